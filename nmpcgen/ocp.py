@@ -1,0 +1,176 @@
+"""The discretised optimal control problem as CasADi functions (DESIGN §4).  No I/O here.
+
+* :func:`stage_functions` gives the per-node functions that the C solver calls N times:
+  RK4 with the Taylor residual in every stage, and its Jacobians.
+* :func:`build_nlp` gives the same discretised problem as an NLP for IPOPT, with either the frozen
+  Taylor slots or the exact network in the dynamics: the correctness oracle of the RTI solver.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from .config import NU, NX, Config
+from .layout import SlotLayout
+from .model import apply_output, features, nominal_dynamics, taylor
+
+
+def layout_of(cfg: Config, with_residual: bool) -> SlotLayout:
+    if not with_residual:
+        return SlotLayout.none()
+    return SlotLayout(cfg.residual.n_in, cfg.residual.n_out, cfg.residual.order)
+
+
+def continuous_dynamics(cfg: Config, residual: Callable | None):
+    """x' = f_nominal(x, u) + output_map(g(phi(x, u))); ``residual`` maps z to y (or None)."""
+    def f(x, u):
+        xd = nominal_dynamics(x, u, cfg.airframe)
+        if residual is not None:
+            xd = apply_output(xd, x, residual(features(x, u, cfg.residual)), cfg.residual)
+        return xd
+    return f
+
+
+def rk4(f, x, u, dt):
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * dt * k1, u)
+    k3 = f(x + 0.5 * dt * k2, u)
+    k4 = f(x + dt * k3, u)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@dataclass
+class StageFunctions:
+    dyn: ca.Function        # (x, u, p) -> x_next
+    lin: ca.Function        # (x, u, p) -> (x_next, A, B)
+    feat: ca.Function       # (x, u) -> z   (only with a residual)
+    layout: SlotLayout
+
+
+def stage_functions(cfg: Config, layout: SlotLayout, prefix: str) -> StageFunctions:
+    """Per-node CasADi functions, named ``<prefix>_dyn``, ``<prefix>_lin``, ``<prefix>_feat``."""
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    p = ca.SX.sym("p", max(layout.nslot, 1))
+    residual = (lambda z: taylor(z, p, layout)) if layout.order else None
+    xn = rk4(continuous_dynamics(cfg, residual), x, u, cfg.ocp.dt)
+    A = ca.jacobian(xn, x)
+    B = ca.jacobian(xn, u)
+    dyn = ca.Function(f"{prefix}_dyn", [x, u, p], [xn], ["x", "u", "p"], ["x_next"], {"cse": True})
+    lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"],
+                      {"cse": True})
+    if layout.order:
+        z = features(x, u, cfg.residual)
+        feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
+    else:
+        feat = ca.Function(f"{prefix}_feat", [x, u], [ca.SX.zeros(1, 1)], ["x", "u"], ["z"])
+    return StageFunctions(dyn, lin, feat, layout)
+
+
+def feature_function(cfg: Config) -> ca.Function:
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    return ca.Function("phi", [x, u], [features(x, u, cfg.residual)])
+
+
+# ---------------------------------------------------------------------------------------------
+def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
+              residual: Callable | None = None):
+    """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
+
+    Dynamics residual: none, the Taylor model with frozen ``slots`` (N x nslot, with ``layout``),
+    or ``residual`` (a CasADi-callable exact network z -> y).  ``yref`` is (N+1) x (NX+NU); the
+    cost is sum_k (y_k - yref_k)^T W (y_k - yref_k) + (x_N - xref_N)^T W_N (x_N - xref_N) with the
+    diagonal weights of the config, exactly as in the generated C.
+    Returns (solver_dict, lbw, ubw, lbg, ubg, unpack) where unpack(w) -> (X (N+1,NX), U (N,NU)).
+    """
+    N, dt = cfg.ocp.N, cfg.ocp.dt
+    W = np.concatenate([cfg.ocp.Q, cfg.ocp.R])
+    WN = np.asarray(cfg.ocp.Q_terminal)
+    yref = np.asarray(yref, dtype=float).reshape(N + 1, NX + NU)
+    xs = [ca.MX.sym(f"x{k}", NX) for k in range(N + 1)]
+    us = [ca.MX.sym(f"u{k}", NU) for k in range(N)]
+    if slots is not None:
+        P = ca.SX.sym("p", layout.nslot)
+        xs_ = ca.SX.sym("x", NX)
+        us_ = ca.SX.sym("u", NU)
+        fk = ca.Function("fk", [xs_, us_, P],
+                         [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout)), xs_, us_, dt)])
+        slots = np.asarray(slots, dtype=float).reshape(N, layout.nslot)
+        step = lambda k, xk, uk: fk(xk, uk, slots[k])  # noqa: E731
+    else:
+        xs_ = ca.SX.sym("x", NX)
+        us_ = ca.SX.sym("u", NU)
+        f1 = ca.Function("f1", [xs_, us_], [rk4(continuous_dynamics(cfg, residual), xs_, us_, dt)])
+        step = lambda k, xk, uk: f1(xk, uk)  # noqa: E731
+    J = 0
+    g = [xs[0] - np.asarray(x0, dtype=float)]
+    for k in range(N):
+        yk = ca.vertcat(xs[k], us[k]) - yref[k]
+        J = J + ca.sum1(W * yk * yk)
+        g.append(step(k, xs[k], us[k]) - xs[k + 1])
+    eN = xs[N] - yref[N, :NX]
+    J = J + ca.sum1(WN * eN * eN)
+    w = []
+    lbw, ubw = [], []
+    rb = cfg.ocp.rate_bound
+    for k in range(N + 1):
+        w.append(xs[k])
+        lo = -np.inf * np.ones(NX)
+        hi = np.inf * np.ones(NX)
+        if rb is not None and k > 0:
+            lo[10:13] = -np.asarray(rb)
+            hi[10:13] = np.asarray(rb)
+        lbw.append(lo)
+        ubw.append(hi)
+        if k < N:
+            w.append(us[k])
+            lbw.append(np.asarray(cfg.ocp.u_min))
+            ubw.append(np.asarray(cfg.ocp.u_max))
+    wv = ca.vertcat(*w)
+    gv = ca.vertcat(*g)
+    nlp = {"x": wv, "f": J, "g": gv}
+
+    def unpack(sol):
+        sol = np.asarray(sol).ravel()
+        X = np.zeros((N + 1, NX))
+        U = np.zeros((N, NU))
+        i = 0
+        for k in range(N + 1):
+            X[k] = sol[i:i + NX]
+            i += NX
+            if k < N:
+                U[k] = sol[i:i + NU]
+                i += NU
+        return X, U
+
+    def pack(X, U):
+        out = []
+        for k in range(N + 1):
+            out.append(X[k])
+            if k < N:
+                out.append(U[k])
+        return np.concatenate(out)
+
+    zeros = np.zeros(gv.shape[0])
+    return nlp, np.concatenate(lbw), np.concatenate(ubw), zeros, zeros, unpack, pack
+
+
+def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **kw):
+    """Solve the discretised NLP with IPOPT; returns (X, U, stats)."""
+    nlp, lbw, ubw, lbg, ubg, unpack, pack = build_nlp(cfg, x0, yref, **kw)
+    opts = {"ipopt.tol": tol, "ipopt.constr_viol_tol": tol, "ipopt.acceptable_tol": tol,
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 3000,
+            "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive"}
+    solver = ca.nlpsol("oracle", "ipopt", nlp, opts)
+    N = cfg.ocp.N
+    if X0 is None:
+        X0 = np.tile(np.asarray(x0, dtype=float), (N + 1, 1))
+    if U0 is None:
+        U0 = np.full((N, NU), cfg.airframe.hover_thrust)
+    res = solver(x0=pack(X0, U0), lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+    X, U = unpack(res["x"])
+    return X, U, solver.stats()

@@ -1,0 +1,95 @@
+"""``nmpcgen build``: config + TorchScript residual in, artefact folder (and compiled module) out.
+
+Generation and compilation are separate steps (:func:`generate`, then
+:func:`nmpcgen.build.build_module`); :func:`build` chains them.  Everything that can fail on bad
+input (config, model) fails before anything is written; the manifest is written last and removed
+again if compiling fails, so no folder is left looking like a valid artefact.
+"""
+from __future__ import annotations
+
+import io
+import shutil
+from pathlib import Path
+
+from . import codegen
+from .build import build_module
+from .config import Config, load_config
+from .errors import BuildError, ConfigError, ModelError
+from .ocp import layout_of
+
+DEFAULT_OUT = Path("generated")
+
+
+def _config(config) -> Config:
+    if isinstance(config, Config):
+        return config
+    return load_config(config)
+
+
+def _check_out_dir(out_dir: Path) -> Path:
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"output folder {out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file() \
+            and not any(out_dir.glob("*_nmpc.h")):
+        raise ConfigError(f"output folder {out_dir}: not empty and not an nmpcgen artefact; "
+                          f"refusing to write into it")
+    return out_dir
+
+
+def _model_files(cfg: Config, model_path) -> tuple[dict, str | None]:
+    """Load and check the model, export the linearizer; returns ({name: bytes}, sha256)."""
+    if model_path is None:
+        return {}, None
+    from . import residual  # torch is only needed with a model
+    model_path = Path(model_path)
+    if not model_path.is_file():
+        raise ModelError(f"{model_path}: model file not found")
+    raw = model_path.read_bytes()
+    model = residual.load_model(model_path, cfg.residual.n_in, cfg.residual.n_out)
+    lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
+    buf = io.BytesIO()
+    import torch
+    torch.jit.save(lin, buf)
+    return {"model.pt": raw, f"{cfg.name}_linearizer.pt": buf.getvalue()}, codegen.sha256_bytes(raw)
+
+
+def generate(config, model=None, out_dir=None) -> Path:
+    """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
+    TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``)."""
+    cfg = _config(config)
+    out_dir = _check_out_dir(Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name)
+    model_files, model_sha = _model_files(cfg, model)
+    layout = layout_of(cfg, model is not None)
+    files = codegen.render(cfg, layout)
+    files.update(model_files)
+    manifest = codegen.make_manifest(cfg, layout, files, model_sha)
+    if (out_dir / "manifest.json").is_file():
+        (out_dir / "manifest.json").unlink()
+    # drop files of an earlier generation that this one does not produce (e.g. a removed model)
+    if out_dir.is_dir():
+        for stale in ("model.pt",):
+            if stale not in files and (out_dir / stale).is_file():
+                (out_dir / stale).unlink()
+        for lin in out_dir.glob("*_linearizer.pt"):
+            if lin.name not in files:
+                lin.unlink()
+    codegen.write_artefact(out_dir, files, manifest)
+    return out_dir
+
+
+def build(config, model=None, out_dir=None, compile: bool = True) -> Path:
+    """Generate, then compile the Python module; returns the artefact folder."""
+    cfg = _config(config)
+    out = generate(cfg, model, out_dir)
+    if compile:
+        try:
+            build_module(out, cfg.name)
+        except BuildError:
+            (out / "manifest.json").unlink(missing_ok=True)
+            raise
+    return out
+
+
+def clean(out_dir) -> None:
+    shutil.rmtree(out_dir, ignore_errors=True)

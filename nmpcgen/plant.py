@@ -1,0 +1,102 @@
+"""The interface between a controller and the thing it controls.
+
+Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own simulator or a bridge
+to real hardware: closed-loop code (``nmpcgen sim``, ``nmpcgen collect``, ``nmpcgen eval``) only ever
+calls the three methods below.
+
+Conventions (DESIGN §2), shared by every plant:
+
+* state ``x`` in R^13: ``[p (3, m, world), q (4, unit quaternion w-x-y-z, body to world),
+  v (3, m/s, world), w (3, rad/s, body rates)]``;
+* input ``u`` in R^4: the four rotor thrusts normalised to ``[0, 1]`` of the airframe's
+  ``max_thrust``, in the rotor order of :class:`nmpcgen.config.Airframe`;
+* times in seconds.
+
+A plant's ``step`` is written in the functional style ``x_next = step(x, u, dt)``: ``x`` is the
+state the caller believes the plant is in (the last value ``reset`` or ``step`` returned).  A
+simulator integrates from it; a hardware bridge may ignore it, apply ``u`` for ``dt`` seconds of
+wall-clock time and return the state it measures.
+
+The helpers :func:`check_state` and :func:`check_input` validate arrays the same way everywhere, so
+that a wrong shape or a NaN fails early with a message naming the argument.
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+NX = 13  #: length of the state vector
+NU = 4   #: number of rotor inputs
+
+#: Slices of the state vector.
+POS = slice(0, 3)
+QUAT = slice(3, 7)
+VEL = slice(7, 10)
+RATE = slice(10, 13)
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A quadrotor, simulated or real, that a controller drives one control period at a time.
+
+    Attributes
+    ----------
+    rng:
+        The plant's random source (:class:`numpy.random.Generator`).  Every random draw a plant
+        makes (noise, disturbances) comes from it, so that :meth:`seed` makes runs reproducible.
+        A deterministic plant still carries one.
+    """
+
+    rng: np.random.Generator
+
+    def seed(self, seed: int | None) -> None:
+        """Restart the random source from ``seed`` (``None``: fresh entropy from the OS)."""
+        ...
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        """Put the plant at state ``x0`` (13,) and return the state it actually starts from
+        (for a simulator: a validated copy of ``x0`` with the quaternion normalised; for hardware:
+        the measured state)."""
+        ...
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """Apply the input ``u`` (4,) for ``dt`` seconds, starting from state ``x`` (13,), and
+        return the state (13,) at the end of the period."""
+        ...
+
+
+def check_state(x, name: str = "x") -> np.ndarray:
+    """Return ``x`` as a float array of shape (13,); raise :class:`ValueError` naming ``name`` if
+    it has another shape or a non-finite entry, or if its quaternion part is far from unit norm
+    (more than 1e-3 off).  The returned copy has its quaternion normalised."""
+    arr = _finite_vector(x, name, NX, "[p(3), q(4, w-x-y-z), v(3), w(3)]")
+    norm = float(np.linalg.norm(arr[QUAT]))
+    if abs(norm - 1.0) > 1e-3:
+        raise ValueError(
+            f"{name}: quaternion part x[3:7] = {arr[QUAT].tolist()} has norm {norm:.6g}; "
+            f"expected a unit quaternion (norm 1 within 1e-3)")
+    arr[QUAT] /= norm
+    return arr
+
+
+def check_input(u, name: str = "u") -> np.ndarray:
+    """Return ``u`` as a float array of shape (4,); raise :class:`ValueError` naming ``name`` if it
+    has another shape or a non-finite entry.  The range is not checked here: plants saturate their
+    inputs to ``[0, 1]`` as real motors do."""
+    return _finite_vector(u, name, NU, "normalised rotor thrusts")
+
+
+def _finite_vector(value, name: str, n: int, what: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected an array of shape ({n},) ({what}), got "
+                         f"{type(value).__name__} {value!r}") from None
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},) ({what}), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        raise ValueError(f"{name}: expected finite values, got {arr[bad[0]]!r} at index {bad[0]} "
+                         f"of {arr.tolist()}")
+    return arr

@@ -1,0 +1,657 @@
+"""The torch side of the residual: loading and checking TorchScript models, batched Taylor linearisation into
+parameter slots, and translation into CasADi (DESIGN §3).
+
+At run time the solver replaces the network ``y = g(z)`` at node ``k`` by its Taylor model around ``zbar_k``.
+:func:`make_linearizer` builds a TorchScript module that computes the slots of all N nodes in one batched pass
+and packs them as :class:`nmpcgen.layout.SlotLayout` defines; :class:`Linearizer` calls it from numpy, writing
+into the solver's slot buffer in place.  Two formulations exist:
+
+``"chain"``
+    For a :class:`nmpcgen.nets.ResidualMLP` or an ``nn.Sequential`` of ``Linear`` layers and the activations
+    in :data:`nmpcgen.nets.ACTIVATIONS`: forward-mode Taylor propagation through the layers, with the value,
+    the n_in first-order directions and (order 2) the n_in (n_in + 1) / 2 second-order directions carried
+    side by side, so each layer costs one matrix product per block and no autograd graph is built.  The
+    normalisation is folded into the first and last affine layer.
+``"autograd"``
+    For any other TorchScript model: the batch is replicated n_out times (order 1) or n_out * n_in times
+    (order 2) and one-hot cotangents are back-propagated with ``torch.autograd.grad`` (a double backward
+    for the Hessians).  It needs autograd: do not call it under ``torch.no_grad`` or, in C++, under a
+    ``NoGradGuard`` or ``InferenceMode``.
+
+Both treat the rows of a batch as independent (no batch statistics in the model) and snapshot the model's
+weights when the linearizer is made.
+"""
+import copy
+import itertools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final, List, Optional, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .errors import ModelError
+from .layout import SlotLayout
+from .nets import ResidualMLP
+
+#: Batch size of the probe in :func:`load_model`.
+PROBE_BATCH = 7
+
+_SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# loading and checking
+
+
+def load_model(path, n_in: int, n_out: int) -> torch.jit.ScriptModule:
+    """Load a residual model from a TorchScript file and check it against the expected sizes.
+
+    The file is read with ``torch.jit.load`` only, onto the CPU: TorchScript is a restricted program format,
+    whereas ``torch.load`` unpickles and can run arbitrary Python code, so state dicts and eager models saved
+    with ``torch.save`` are refused.  The model is switched to eval mode and probed with a random and a zero
+    batch of :data:`PROBE_BATCH` rows in its own dtype (float32 or float64, read from its parameters and
+    buffers); the call must succeed and return finite floating-point values of shape (B, n_out).
+
+    Raises :class:`ModelError` naming the file for any problem found.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ModelError(f"model file {path} not found")
+    if not path.is_file():
+        raise ModelError(f"model file {path} is not a regular file")
+    try:
+        model = torch.jit.load(str(path), map_location="cpu")
+    except Exception as err:  # torch raises RuntimeError / ValueError with reader messages
+        raise ModelError(f"model file {path} is not a TorchScript file: expected a module saved with "
+                         f"torch.jit.save (a torch.save'd state dict or eager model cannot be loaded safely); "
+                         f"torch.jit.load said: {_last_line(err)}") from err
+    model.eval()
+    dtype = model_dtype(model, f"model file {path}")
+    _probe(model, f"model file {path}", n_in, n_out, dtype)
+    return model
+
+
+def model_dtype(model: nn.Module, what: str = "model") -> torch.dtype:
+    """The floating-point dtype of ``model``'s parameters and buffers: float32 or float64 (float32 for a model
+    without tensors).  Integer buffers beside floating-point ones (e.g. counters) are ignored.  Raises
+    :class:`ModelError` for other dtypes or a mix."""
+    dtypes = {t.dtype for t in itertools.chain(model.parameters(), model.buffers())}
+    floating = {d for d in dtypes if d.is_floating_point or d.is_complex}
+    if not floating:
+        if dtypes:
+            raise ModelError(f"{what} has tensors of dtype {_names(dtypes)}; a residual model must be float32 or "
+                             f"float64")
+        return torch.float32
+    if len(floating) > 1:
+        raise ModelError(f"{what} mixes dtypes {_names(floating)}; convert it to one of float32, float64")
+    (dtype,) = floating
+    if dtype not in _SUPPORTED_DTYPES:
+        raise ModelError(f"{what} has dtype {_names([dtype])}; supported are float32 and float64")
+    return dtype
+
+
+def model_device(model: nn.Module) -> torch.device:
+    """The device of ``model``'s first parameter or buffer (CPU for a model without tensors)."""
+    for t in itertools.chain(model.parameters(), model.buffers()):
+        return t.device
+    return torch.device("cpu")
+
+
+def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype) -> None:
+    gen = torch.Generator().manual_seed(0)
+    batches = {"random": torch.randn(PROBE_BATCH, n_in, generator=gen, dtype=dtype),
+               "zero": torch.zeros(PROBE_BATCH, n_in, dtype=dtype)}
+    expected = (PROBE_BATCH, n_out)
+    for kind, z in batches.items():
+        try:
+            with torch.no_grad():
+                y = model(z)
+        except Exception as err:
+            hint = _input_size_hint(model, n_in)
+            raise ModelError(f"{what}: expected input size n_in={n_in}, the model fails on a {kind} "
+                             f"({PROBE_BATCH}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}") from err
+        if not isinstance(y, Tensor):
+            raise ModelError(f"{what}: expected output of shape {expected}, got {type(y).__name__}")
+        if tuple(y.shape) != expected:
+            raise ModelError(f"{what}: expected output of shape {expected}, got {tuple(y.shape)} for input "
+                             f"shape ({PROBE_BATCH}, {n_in})")
+        if not y.is_floating_point():
+            raise ModelError(f"{what}: output dtype {_names([y.dtype])} is not floating point")
+        if not bool(torch.isfinite(y).all()):
+            raise ModelError(f"{what}: the model returns non-finite values (NaN or Inf) on a {kind} "
+                             f"({PROBE_BATCH}, {n_in}) batch")
+
+
+def _input_size_hint(model, n_in: int) -> str:
+    """' (its first weight matrix takes m inputs)' when that differs from n_in, else ''."""
+    for p in model.parameters():
+        if p.dim() == 2:
+            return f" (its first weight matrix takes {p.shape[1]} inputs)" if p.shape[1] != n_in else ""
+    return ""
+
+
+def _last_line(err: BaseException) -> str:
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    return lines[-1] if lines else type(err).__name__
+
+
+def _names(dtypes) -> str:
+    return ", ".join(sorted(str(d).replace("torch.", "") for d in dtypes))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the layer chain of a feed-forward model (shared by to_casadi and the chain linearizer)
+
+#: torch.nn class (module path) -> op kind.
+_LAYER_KINDS = {
+    "torch.nn.modules.linear.Linear": "linear",
+    "torch.nn.modules.linear.Identity": "identity",
+    "torch.nn.modules.activation.Tanh": "tanh",
+    "torch.nn.modules.activation.ReLU": "relu",
+    "torch.nn.modules.activation.Sigmoid": "sigmoid",
+    "torch.nn.modules.activation.ELU": "elu",
+    "torch.nn.modules.activation.Softplus": "softplus",
+    "torch.nn.modules.activation.SiLU": "silu",
+}
+_SEQUENTIAL = "torch.nn.modules.container.Sequential"
+_RESIDUAL_MLP = f"{ResidualMLP.__module__}.{ResidualMLP.__qualname__}"
+SUPPORTED_LAYERS = ("Linear, Identity, Tanh, ReLU, Sigmoid, ELU, Softplus, SiLU, inside (nested) nn.Sequential, "
+                    "or a nmpcgen.nets.ResidualMLP")
+
+
+@dataclass(frozen=True)
+class _Op:
+    """One step of a feed-forward chain.  ``kind`` is "linear" (tensors W, b), "normalise" ((z - mean) / std,
+    tensors mean, std), "denormalise" (mean + std * y), or an activation name with its ``params``."""
+
+    kind: str
+    name: str
+    tensors: tuple = ()
+    params: dict = field(default_factory=dict)
+
+
+def _class_path(module: nn.Module) -> str:
+    """'torch.nn.modules.linear.Linear' for eager and scripted (also reloaded) modules alike."""
+    if isinstance(module, torch.jit.ScriptModule):
+        qualified = module._c._type().qualified_name()
+        parts = [p for p in qualified.split(".") if not p.startswith("___torch_mangle")]
+        return ".".join(parts[1:] if parts[0] == "__torch__" else parts)
+    return f"{type(module).__module__}.{type(module).__qualname__}"
+
+
+def _f64(t: Tensor) -> Tensor:
+    return t.detach().to(device="cpu", dtype=torch.float64).clone()
+
+
+def _chain(model: nn.Module) -> list[_Op]:
+    """The model as a list of ops, or :class:`ModelError` naming the first layer that is not supported."""
+    kind = _class_path(model)
+    if kind == _RESIDUAL_MLP:
+        return ([_Op("normalise", "input normalisation", (_f64(model.x_mean), _f64(model.x_std)))]
+                + _sequential_chain(model.net, "net")
+                + [_Op("denormalise", "output normalisation", (_f64(model.y_mean), _f64(model.y_std)))])
+    if kind == _SEQUENTIAL:
+        return _sequential_chain(model, "")
+    raise ModelError(f"cannot translate a model of type {kind}; supported are {SUPPORTED_LAYERS}")
+
+
+def _sequential_chain(seq: nn.Module, prefix: str) -> list[_Op]:
+    ops: list[_Op] = []
+    for child_name, child in seq.named_children():
+        name = f"{prefix}.{child_name}" if prefix else child_name
+        path = _class_path(child)
+        if path == _SEQUENTIAL:
+            ops += _sequential_chain(child, name)
+            continue
+        kind = _LAYER_KINDS.get(path)
+        if kind is None:
+            raise ModelError(f"cannot translate layer '{name}' of type {path}; supported are {SUPPORTED_LAYERS}")
+        if kind == "linear":
+            W = _f64(child.weight)
+            b = _f64(child.bias) if child.bias is not None else torch.zeros(W.shape[0], dtype=torch.float64)
+            ops.append(_Op("linear", name, (W, b)))
+        elif kind == "elu":
+            ops.append(_Op(kind, name, params={"alpha": float(child.alpha)}))
+        elif kind == "softplus":
+            ops.append(_Op(kind, name, params={"beta": float(child.beta), "threshold": float(child.threshold)}))
+        elif kind != "identity":
+            ops.append(_Op(kind, name))
+    return ops
+
+
+def _chain_sizes(ops: list[_Op]) -> tuple[Optional[int], Optional[int]]:
+    """(input size, output size) that the chain's affine ops fix, None where no op fixes it."""
+    sizes = [(op.tensors[0].shape[1] if op.kind == "linear" else op.tensors[0].numel(),
+              op.tensors[0].shape[0] if op.kind == "linear" else op.tensors[0].numel())
+             for op in ops if op.tensors]
+    return (sizes[0][0], sizes[-1][1]) if sizes else (None, None)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# TorchScript building blocks of the chain linearizer
+#
+# Every op maps (a, T[, S]) -> (a', T'[, S']): a (N, w) the values, T (n_in, N|1, w) the first derivatives
+# with respect to z_j, S (n_pair, N|1, w) the second derivatives with respect to (z_j, z_l), j <= l.  A leading
+# broadcast dimension of 1 means "the same for every node" (true up to the first activation).
+
+
+class _TaylorAffine(nn.Module):
+    def __init__(self, weight: Tensor, bias: Tensor):
+        super().__init__()
+        self.register_buffer("weight", weight)
+        self.register_buffer("bias", bias)
+
+    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
+        return F.linear(a, self.weight, self.bias), F.linear(T, self.weight)
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        return F.linear(a, self.weight, self.bias), F.linear(T, self.weight), F.linear(S, self.weight)
+
+
+class _TaylorActivation(nn.Module):
+    """Elementwise s = f(h): T' = f'(h) T, S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l.  Subclasses define
+    ``d1(h) -> (f, f')`` and ``d2(h) -> (f, f', f'')``."""
+
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        raise NotImplementedError
+
+    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
+        s, f1 = self.d1(a)
+        return s, T * f1
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        s, f1, f2 = self.d2(a)
+        return s, T * f1, S * f1 + f2 * (T.index_select(0, pj) * T.index_select(0, pl))
+
+
+class _TaylorTanh(_TaylorActivation):
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        s = torch.tanh(h)
+        return s, 1.0 - s * s
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        s = torch.tanh(h)
+        f1 = 1.0 - s * s
+        return s, f1, -2.0 * s * f1
+
+
+class _TaylorSigmoid(_TaylorActivation):
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        s = torch.sigmoid(h)
+        return s, s * (1.0 - s)
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        s = torch.sigmoid(h)
+        f1 = s * (1.0 - s)
+        return s, f1, f1 * (1.0 - 2.0 * s)
+
+
+class _TaylorReLU(_TaylorActivation):
+    # f'(0) = 0, as torch's autograd has it
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        return torch.relu(h), (h > 0).to(h.dtype)
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        return torch.relu(h), (h > 0).to(h.dtype), torch.zeros_like(h)
+
+
+class _TaylorELU(_TaylorActivation):
+    alpha: Final[float]
+
+    def __init__(self, alpha: float):
+        super().__init__()
+        self.alpha = alpha
+
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        neg = self.alpha * torch.exp(torch.clamp(h, max=0.0))
+        return F.elu(h, self.alpha), torch.where(h > 0, torch.ones_like(h), neg)
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        neg = self.alpha * torch.exp(torch.clamp(h, max=0.0))
+        pos = h > 0
+        return F.elu(h, self.alpha), torch.where(pos, torch.ones_like(h), neg), torch.where(pos, torch.zeros_like(h), neg)
+
+
+class _TaylorSoftplus(_TaylorActivation):
+    # torch: linear where beta * h > threshold, with derivative 1 (and 0) there
+    beta: Final[float]
+    threshold: Final[float]
+
+    def __init__(self, beta: float, threshold: float):
+        super().__init__()
+        self.beta = beta
+        self.threshold = threshold
+
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        lin = self.beta * h > self.threshold
+        sig = torch.sigmoid(self.beta * h)
+        return F.softplus(h, self.beta, self.threshold), torch.where(lin, torch.ones_like(h), sig)
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        lin = self.beta * h > self.threshold
+        sig = torch.sigmoid(self.beta * h)
+        f1 = torch.where(lin, torch.ones_like(h), sig)
+        f2 = torch.where(lin, torch.zeros_like(h), self.beta * sig * (1.0 - sig))
+        return F.softplus(h, self.beta, self.threshold), f1, f2
+
+
+class _TaylorSiLU(_TaylorActivation):
+    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        sig = torch.sigmoid(h)
+        return h * sig, sig * (1.0 + h * (1.0 - sig))
+
+    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        sig = torch.sigmoid(h)
+        ds = sig * (1.0 - sig)
+        return h * sig, sig + h * ds, ds * (2.0 + h * (1.0 - 2.0 * sig))
+
+
+_TAYLOR_ACTIVATIONS = {"tanh": _TaylorTanh, "sigmoid": _TaylorSigmoid, "relu": _TaylorReLU, "elu": _TaylorELU,
+                       "softplus": _TaylorSoftplus, "silu": _TaylorSiLU}
+
+
+def _affine(op: _Op) -> tuple[Tensor, Tensor]:
+    """(W, b) of an affine op, in float64."""
+    if op.kind == "linear":
+        return op.tensors
+    mean, std = op.tensors
+    if op.kind == "normalise":
+        return torch.diag(1.0 / std), -mean / std
+    return torch.diag(std), mean.clone()
+
+
+def _taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device) -> list[nn.Module]:
+    """Taylor-propagation modules for ``ops``; consecutive affine ops (the normalisation next to the first and
+    last Linear) are merged into one, in float64, before casting to ``dtype``."""
+    modules: list[nn.Module] = []
+    pending: Optional[tuple[Tensor, Tensor]] = None
+
+    def flush():
+        if pending is not None:
+            W, b = pending
+            modules.append(_TaylorAffine(W.to(device, dtype), b.to(device, dtype)))
+
+    for op in ops:
+        if op.kind in ("linear", "normalise", "denormalise"):
+            W, b = _affine(op)
+            pending = (W, b) if pending is None else (W @ pending[0], W @ pending[1] + b)
+        else:
+            flush()
+            pending = None
+            modules.append(_TAYLOR_ACTIVATIONS[op.kind](**op.params))
+    flush()
+    return modules
+
+
+def _pairs(n_in: int) -> tuple[list[int], list[int], list[int]]:
+    """The pairs (j, l), j <= l, as index lists pj, pl, and for every m = j + n_in * l the pair's index."""
+    pairs = [(j, l) for j in range(n_in) for l in range(j, n_in)]
+    index = {p: k for k, p in enumerate(pairs)}
+    full = [index[(min(j, l), max(j, l))] for l in range(n_in) for j in range(n_in)]  # m = j + n_in * l
+    return [p[0] for p in pairs], [p[1] for p in pairs], full
+
+
+class _ChainLinearizer(nn.Module):
+    """Slots of a feed-forward chain by forward-mode Taylor propagation (see the module docstring)."""
+
+    n_in: Final[int]
+    n_out: Final[int]
+    order: Final[int]
+    nslot: Final[int]
+    method: Final[str]
+
+    def __init__(self, modules: list[nn.Module], layout: SlotLayout, dtype: torch.dtype, device: torch.device):
+        super().__init__()
+        self.n_in, self.n_out, self.order, self.nslot = layout.n_in, layout.n_out, layout.order, layout.nslot
+        self.method = "chain"
+        self.ops = nn.ModuleList(modules)
+        pj, pl, full = _pairs(layout.n_in)
+        eye = torch.eye(layout.n_in, dtype=dtype, device=device)
+        self.register_buffer("t0", eye.unsqueeze(1))                                    # (n_in, 1, n_in)
+        self.register_buffer("s0", torch.zeros(len(pj), 1, layout.n_in, dtype=dtype, device=device))
+        self.register_buffer("pj", torch.tensor(pj, dtype=torch.long, device=device))
+        self.register_buffer("pl", torch.tensor(pl, dtype=torch.long, device=device))
+        self.register_buffer("h_index", torch.tensor(full, dtype=torch.long, device=device))
+
+    def forward(self, z: Tensor) -> Tensor:
+        zd = z.to(device=self.t0.device, dtype=torch.float64)
+        a = zd.to(self.t0.dtype)
+        N = a.shape[0]
+        T = self.t0
+        if self.order == 1:
+            for op in self.ops:
+                a, T = op.first(a, T)
+            J = T.expand(self.n_in, N, self.n_out).transpose(0, 1).reshape(N, self.n_in * self.n_out)
+            slots = torch.cat([a, J], 1)
+        else:
+            S = self.s0
+            for op in self.ops:
+                a, T, S = op.second(a, T, S, self.pj, self.pl)
+            J = T.expand(self.n_in, N, self.n_out).transpose(0, 1).reshape(N, self.n_in * self.n_out)
+            H = S.expand(S.shape[0], N, self.n_out).index_select(0, self.h_index)       # (n_in^2, N, n_out)
+            slots = torch.cat([a, J, H.permute(1, 2, 0).reshape(N, self.n_out * self.n_in * self.n_in)], 1)
+        return torch.cat([zd, slots.to(torch.float64)], 1).to(z.device)
+
+
+@torch.jit.script
+def _vjp(y: Tensor, x: Tensor, cotangent: Tensor, create_graph: bool) -> Tensor:
+    """cotangent^T dy/dx, zero where y does not depend on x."""
+    if not y.requires_grad:
+        return torch.zeros_like(x)
+    cotangents: List[Optional[Tensor]] = [cotangent]
+    g = torch.autograd.grad([y], [x], cotangents, create_graph=create_graph, allow_unused=True)[0]
+    if g is None:
+        return torch.zeros_like(x)
+    return g
+
+
+class _AutogradLinearizer(nn.Module):
+    """Slots of any model by reverse mode on a replicated batch (see the module docstring).
+
+    Order 1: rows of block i (of n_out) carry cotangent e_i, so the gradient's block i holds row i of every J_k.
+    Order 2: blocks (i, j) (of n_out * n_in) carry e_i in the first and e_j in the second backward pass, so
+    block (i, j) of the double backward holds row j of every H_k,i."""
+
+    n_in: Final[int]
+    n_out: Final[int]
+    order: Final[int]
+    nslot: Final[int]
+    method: Final[str]
+
+    def __init__(self, model: nn.Module, layout: SlotLayout, dtype: torch.dtype, device: torch.device):
+        super().__init__()
+        self.n_in, self.n_out, self.order, self.nslot = layout.n_in, layout.n_out, layout.order, layout.nslot
+        self.method = "autograd"
+        self.model = model
+        self.register_buffer("e_in", torch.eye(layout.n_in, dtype=dtype, device=device))
+        self.register_buffer("e_out", torch.eye(layout.n_out, dtype=dtype, device=device))
+
+    def forward(self, z: Tensor) -> Tensor:
+        if not torch.is_grad_enabled():
+            raise RuntimeError("the autograd linearizer needs grad mode: do not call it under torch.no_grad(), "
+                               "NoGradGuard or InferenceMode")
+        zd = z.to(device=self.e_in.device, dtype=torch.float64)
+        x = zd.to(self.e_in.dtype)
+        N = x.shape[0]
+        if self.order == 1:
+            xr = x.repeat(self.n_out, 1).requires_grad_(True)
+            y = self.model(xr)
+            G = _vjp(y, xr, self.e_out.repeat_interleave(N, 0), False)
+            J = G.view(self.n_out, N, self.n_in).permute(1, 2, 0).reshape(N, self.n_in * self.n_out)
+            slots = torch.cat([y[:N].detach(), J], 1)
+        else:
+            xr = x.repeat(self.n_out * self.n_in, 1).requires_grad_(True)
+            y = self.model(xr)
+            G = _vjp(y, xr, self.e_out.repeat_interleave(self.n_in * N, 0), True)
+            Hr = _vjp(G, xr, self.e_in.repeat_interleave(N, 0).repeat(self.n_out, 1), False)
+            J = G.detach().view(self.n_out, self.n_in, N, self.n_in)[:, 0].permute(1, 2, 0)
+            H = Hr.view(self.n_out, self.n_in, N, self.n_in).permute(2, 0, 3, 1)           # [k, i, l, j]
+            slots = torch.cat([y[:N].detach(), J.reshape(N, self.n_in * self.n_out),
+                               H.reshape(N, self.n_out * self.n_in * self.n_in)], 1)
+        return torch.cat([zd, slots.to(torch.float64)], 1).to(z.device)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# public linearizer API
+
+
+def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
+                    method: str = "auto") -> torch.jit.ScriptModule:
+    """A TorchScript module computing the Taylor slots of ``model`` at N points in one batched pass.
+
+    ``forward(z: Tensor[N, n_in] float64) -> Tensor[N, nslot] float64``, packed as
+    ``SlotLayout(n_in, n_out, order)`` with ``zbar = z``.  The computation runs on the model's device and in its
+    dtype (float32 or float64); ``z`` may live elsewhere and the result is returned on ``z``'s device.  The module
+    can be saved with ``torch.jit.save`` and called from libtorch (``module.forward({z})``); it exposes the
+    constants ``n_in``, ``n_out``, ``order``, ``nslot`` and ``method``.
+
+    ``method``: "chain" (a ResidualMLP or Sequential of supported layers, no autograd), "autograd" (any
+    model, needs grad mode) or "auto" (chain where the model supports it).  ``model`` (eager or scripted) is
+    copied, so later changes to it do not reach the linearizer.
+    """
+    layout = SlotLayout(n_in, n_out, order)
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order!r}")
+    if method not in ("auto", "chain", "autograd"):
+        raise ValueError(f"method must be 'auto', 'chain' or 'autograd', got {method!r}")
+    dtype = model_dtype(model)
+    device = model_device(model)
+    if method != "autograd":
+        try:
+            ops = _chain(model)
+        except ModelError:
+            if method == "chain":
+                raise
+        else:
+            sizes = _chain_sizes(ops)
+            if sizes != (n_in, n_out):
+                raise ModelError(f"the model maps {sizes[0]} inputs to {sizes[1]} outputs, expected n_in={n_in}, "
+                                 f"n_out={n_out}")
+            return torch.jit.script(_ChainLinearizer(_taylor_modules(ops, dtype, device), layout, dtype, device))
+    scripted = torch.jit.script(copy.deepcopy(model)) if not isinstance(model, torch.jit.ScriptModule) \
+        else copy.deepcopy(model)
+    return torch.jit.script(_AutogradLinearizer(scripted.eval(), layout, dtype, device))
+
+
+def set_threads(n: int) -> None:
+    """Set torch's intra-op thread count (1 for single-core timings, DESIGN §7)."""
+    if int(n) < 1:
+        raise ValueError(f"thread count must be >= 1, got {n!r}")
+    torch.set_num_threads(int(n))
+
+
+class Linearizer:
+    """numpy front end of a linearizer module from :func:`make_linearizer` (or a file it was saved to).
+
+    ``layout`` and ``device`` are read from the module when not given.  Calling it with ``z`` (N, n_in) returns
+    the (N, nslot) slots, or writes them into ``out`` (a C-contiguous, writeable float64 array, e.g. a numpy
+    view onto the C solver's slot buffer) and returns ``out``.
+    """
+
+    def __init__(self, module: torch.jit.ScriptModule, layout: SlotLayout | None = None,
+                 device: torch.device | str | None = None):
+        own = SlotLayout(int(module.n_in), int(module.n_out), int(module.order))
+        if layout is not None and layout != own:
+            raise ValueError(f"layout {layout} does not match the module's {own}")
+        self.module = module
+        self.layout = own
+        self.device = torch.device(device) if device is not None else model_device(module)
+        if self.device != model_device(module):
+            self.module = module.to(self.device)
+
+    @classmethod
+    def load(cls, path, device: torch.device | str = "cpu") -> "Linearizer":
+        """Load a linearizer saved with :meth:`save` onto ``device``."""
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"linearizer file {path} not found")
+        try:
+            module = torch.jit.load(str(path), map_location=device)
+        except Exception as err:
+            raise ModelError(f"linearizer file {path} is not a TorchScript file: {_last_line(err)}") from err
+        if not all(hasattr(module, a) for a in ("n_in", "n_out", "order")):
+            raise ModelError(f"linearizer file {path} is TorchScript but not a linearizer from make_linearizer")
+        return cls(module, device=device)
+
+    @property
+    def nslot(self) -> int:
+        return self.layout.nslot
+
+    def __call__(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        z = np.asarray(z, dtype=np.float64)
+        if z.ndim != 2 or z.shape[1] != self.layout.n_in:
+            raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
+        if out is not None:
+            if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
+                raise ValueError(f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
+                                 f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}")
+            if not (out.flags.c_contiguous and out.flags.writeable):
+                raise ValueError("out must be C-contiguous and writeable")
+        with torch.enable_grad():
+            slots = self.module(torch.from_numpy(np.ascontiguousarray(z)))
+        if out is None:
+            return slots.numpy()
+        torch.from_numpy(out).copy_(slots)
+        return out
+
+    def save(self, path) -> Path:
+        """Write the module with ``torch.jit.save``; :meth:`load` reads it back."""
+        path = Path(path)
+        torch.jit.save(self.module, str(path))
+        return path
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CasADi translation
+
+
+def to_casadi(model: nn.Module, z):
+    """The model's forward as a CasADi expression of the column vector ``z`` (SX or MX, n_in x 1).
+
+    Supports a :class:`nmpcgen.nets.ResidualMLP` (with its normalisation) and ``nn.Sequential`` containers of
+    the layers in :data:`SUPPORTED_LAYERS`, eager or scripted; weights become float64 constants.  Activations
+    follow torch: ReLU is ``fmax(x, 0)``; ELU uses the module's alpha with ``alpha * expm1(x)`` for x <= 0;
+    Softplus follows torch's ``log1p(exp(beta x)) / beta``, switching to the identity where ``beta x >
+    threshold`` (``if_else``, which evaluates only the taken branch in generated code); Sigmoid and SiLU use
+    ``1 / (1 + exp(-x))``.  Raises :class:`ModelError` naming a layer it cannot translate.
+    """
+    import casadi as ca
+
+    ops = _chain(model)
+    n_in, _ = _chain_sizes(ops)
+    if n_in is not None and tuple(z.shape) != (n_in, 1):
+        raise ModelError(f"the model takes {n_in} inputs, but z is {z.shape[0]}x{z.shape[1]}; expected {n_in}x1")
+
+    def const(t: Tensor):
+        return ca.DM(t.numpy())
+
+    x = z
+    for op in ops:
+        if op.kind == "linear":
+            x = ca.mtimes(const(op.tensors[0]), x) + const(op.tensors[1])
+        elif op.kind == "normalise":
+            x = (x - const(op.tensors[0])) / const(op.tensors[1])
+        elif op.kind == "denormalise":
+            x = const(op.tensors[0]) + const(op.tensors[1]) * x
+        elif op.kind == "tanh":
+            x = ca.tanh(x)
+        elif op.kind == "relu":
+            x = ca.fmax(x, 0)
+        elif op.kind == "sigmoid":
+            x = 1 / (1 + ca.exp(-x))
+        elif op.kind == "silu":
+            x = x / (1 + ca.exp(-x))
+        elif op.kind == "elu":
+            x = ca.if_else(x > 0, x, op.params["alpha"] * ca.expm1(x))
+        elif op.kind == "softplus":
+            beta, threshold = op.params["beta"], op.params["threshold"]
+            x = ca.if_else(beta * x > threshold, x, ca.log1p(ca.exp(beta * x)) / beta)
+        else:  # pragma: no cover - _chain only yields the kinds above
+            raise AssertionError(op.kind)
+    return x

@@ -1,0 +1,407 @@
+"""The paper's simplified quadrotor simulator, and the nominal model in plain numpy.
+
+Model (DESIGN §2 and §7).  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.plant`), input ``u`` =
+normalised rotor thrusts, ``T = max_thrust * u`` [N]:
+
+* ``p' = v``
+* ``q' = 1/2 Lambda(w) q``,
+  ``Lambda(w) = [[0,-wx,-wy,-wz],[wx,0,wz,-wy],[wy,-wz,0,wx],[wz,wy,-wx,0]]``
+* ``v' = R(q) (f_T + f_d + f_n) / m - [0, 0, g]`` with the body-frame thrust
+  ``f_T = [0, 0, sum(T)]``
+* ``w' = J^-1 (tau + tau_n - w x J w)``,
+  ``tau = [sum(T * rotor_y), -sum(T * rotor_x), sum(T * yaw_coeff)]``
+
+``R(q)`` is evaluated with the polynomial ``R = [[1-2(y²+z²), 2(xy-wz), 2(xz+wy)], [2(xy+wz),
+1-2(x²+z²), 2(yz-wx)], [2(xz-wy), 2(yz+wx), 1-2(x²+y²)]]``: the body-to-world rotation for a unit
+quaternion (and the same formula the paper's code uses for the non-unit quaternions of the inner
+RK4 stages).
+
+The nominal model (:func:`nominal_dynamics`) has no ``f_d``, ``f_n``, ``tau_n``.  The simulator
+(:class:`SimplifiedSim`) adds, each switchable on its own:
+
+* **drag**: body-frame force ``f_d = -c_q * v_B * |v_B| - diag(c_l) v_B`` with ``v_B = R(q)^T v``,
+  ``c_q = 0.08`` kg/m and ``c_l = (0.3, 0.3, 0)`` kg/s (so ``a_d = f_d / m``, rotated to world);
+* **force and torque noise**: ``f_n``, ``tau_n`` drawn from ``N(0, 0.005²)`` [N], [N m] per axis,
+  once per integration substep, in the body frame (isotropic, so the world-frame distribution is
+  the same);
+* **motor noise**: once per substep and rotor, ``u_applied = clip(u - e, 0, 1)`` with
+  ``e ~ N(0.1 (u / 1.3)², (0.02 sqrt(u))²)``.
+
+Integration: classic RK4 with substep 0.5 ms (configurable), inputs and noise held over a
+substep, quaternion renormalised after every substep.  Commands are saturated to ``[0, 1]``
+before the motor noise is applied, as real motors would.
+
+The inner loop runs on Python floats: for a 13-dimensional state that is several times faster than
+numpy on tiny arrays (a 20 ms control step, 40 substeps, takes well under 2 ms), while the noise is
+drawn for all substeps of a step at once.  The same component-wise derivative function serves the
+vectorised numpy entry points (:func:`nominal_dynamics`, :meth:`SimplifiedSim.derivative`), which
+accept any batch of states.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .config import Airframe
+from .plant import NU, NX, check_input, check_state
+
+__all__ = [
+    "SimplifiedSim", "Disturbances", "nominal_dynamics", "rk4_step", "rotation_matrix",
+    "DEFAULT_SUBSTEP", "DRAG_QUADRATIC", "DRAG_LINEAR", "FORCE_NOISE_STD", "TORQUE_NOISE_STD",
+]
+
+DEFAULT_SUBSTEP = 5e-4               #: integration substep of the simulator [s]
+DRAG_QUADRATIC = 0.08                #: body-frame quadratic drag coefficient c_q [kg/m]
+DRAG_LINEAR = (0.3, 0.3, 0.0)        #: body-frame linear (rotor) drag coefficients c_l [kg/s]
+FORCE_NOISE_STD = 0.005              #: std of the body-frame force noise per axis and substep [N]
+TORQUE_NOISE_STD = 0.005             #: std of the body torque noise per axis and substep [N m]
+
+
+# --------------------------------------------------------------------------------------------
+# Airframe constants and the component-wise derivative
+
+@dataclass(frozen=True)
+class _Consts:
+    mass: float
+    gravity: float
+    max_thrust: float
+    inertia: np.ndarray      # (3,) diagonal of J [kg m²]
+    torque_map: np.ndarray   # (3, 4): tau = torque_map @ T  [m]
+    gyro: tuple              # (kx, ky, kz): w'_i += -k_i * w_j * w_k
+
+
+@functools.lru_cache(maxsize=32)
+def _consts(airframe: Airframe) -> _Consts:
+    jx, jy, jz = (float(j) for j in airframe.inertia)
+    torque_map = np.array([airframe.rotor_y,
+                           [-r for r in airframe.rotor_x],
+                           airframe.yaw_coeff], dtype=float)
+    torque_map.setflags(write=False)
+    inertia = np.array([jx, jy, jz])
+    inertia.setflags(write=False)
+    return _Consts(mass=float(airframe.mass), gravity=float(airframe.gravity),
+                   max_thrust=float(airframe.max_thrust), inertia=inertia, torque_map=torque_map,
+                   gyro=((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz))
+
+
+def _airframe(airframe) -> Airframe:
+    if airframe is None:
+        return Airframe()
+    if not isinstance(airframe, Airframe):
+        raise ValueError(f"airframe: expected an nmpcgen.config.Airframe, got "
+                         f"{type(airframe).__name__} {airframe!r}")
+    return airframe
+
+
+def _xdot(s, thrust, ax, ay, az, fx, fy, fz, drag, gyro, g):
+    """State derivative, component by component; works on Python floats and on numpy arrays.
+
+    ``s``: the 13 state components; ``thrust``: collective thrust per mass [m/s²]; ``ax, ay, az``:
+    ``J^-1 tau`` [rad/s²]; ``fx, fy, fz``: extra body-frame force per mass [m/s²]; ``drag``: None
+    or ``(cqx, cqy, cqz, clx, cly, clz)`` divided by the mass; ``gyro``: see :class:`_Consts`;
+    ``g``: gravity [m/s²].  Returns a tuple of the 13 derivative components.
+    """
+    _, _, _, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = s
+    xx, yy, zz = qx * qx, qy * qy, qz * qz
+    xy, xz, yz = qx * qy, qx * qz, qy * qz
+    wx_, wy_, wz_ = qw * qx, qw * qy, qw * qz
+    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz_), 2.0 * (xz + wy_)
+    r10, r11, r12 = 2.0 * (xy + wz_), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx_)
+    r20, r21, r22 = 2.0 * (xz - wy_), 2.0 * (yz + wx_), 1.0 - 2.0 * (xx + yy)
+    bx, by, bz = fx, fy, fz + thrust
+    if drag is not None:
+        cqx, cqy, cqz, clx, cly, clz = drag
+        vbx = r00 * vx + r10 * vy + r20 * vz
+        vby = r01 * vx + r11 * vy + r21 * vz
+        vbz = r02 * vx + r12 * vy + r22 * vz
+        bx = bx - (cqx * abs(vbx) + clx) * vbx
+        by = by - (cqy * abs(vby) + cly) * vby
+        bz = bz - (cqz * abs(vbz) + clz) * vbz
+    kx, ky, kz = gyro
+    return (
+        vx, vy, vz,
+        -0.5 * (wx * qx + wy * qy + wz * qz),
+        0.5 * (wx * qw + wz * qy - wy * qz),
+        0.5 * (wy * qw - wz * qx + wx * qz),
+        0.5 * (wz * qw + wy * qx - wx * qy),
+        r00 * bx + r01 * by + r02 * bz,
+        r10 * bx + r11 * by + r12 * bz,
+        r20 * bx + r21 * by + r22 * bz - g,
+        ax - kx * wy * wz,
+        ay - ky * wz * wx,
+        az - kz * wx * wy,
+    )
+
+
+def _batch(value, name: str, n: int, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected an array of shape (..., {n}) ({what}), got "
+                         f"{type(value).__name__} {value!r}") from None
+    if arr.ndim == 0 or arr.shape[-1] != n:
+        raise ValueError(f"{name}: expected shape (..., {n}) ({what}), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
+                         f"non-finite entries, e.g. {arr[~np.isfinite(arr)].flat[0]!r}")
+    return arr
+
+
+def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:
+    try:
+        shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    except ValueError:
+        raise ValueError(f"x and u: batch shapes {x.shape[:-1]} and {u.shape[:-1]} do not "
+                         f"broadcast; expected x (..., {NX}) and u (..., {NU}) with matching "
+                         f"leading dimensions") from None
+    thrusts = c.max_thrust * u
+    alpha = (thrusts @ c.torque_map.T) / c.inertia
+    comps = _xdot(tuple(np.broadcast_to(x[..., i], shape) for i in range(NX)),
+                  thrusts.sum(axis=-1) / c.mass, alpha[..., 0], alpha[..., 1], alpha[..., 2],
+                  0.0, 0.0, 0.0, drag, c.gyro, c.gravity)
+    return np.stack(np.broadcast_arrays(*comps), axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Public numpy helpers
+
+def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
+    """State derivative ``x'`` of the nominal model (DESIGN §2).
+
+    Parameters
+    ----------
+    x: array (..., 13) of states ``[p (m), q (unit, w-x-y-z), v (m/s, world), w (rad/s, body)]``.
+    u: array (..., 4) of normalised rotor thrusts (used as given, not saturated).
+    airframe: the vehicle; default ``Airframe()`` (the paper's).
+
+    Returns
+    -------
+    array of the broadcast batch shape plus (13,): ``[p', q', v' (m/s²), w' (rad/s²)]``.
+    """
+    x = _batch(x, "x", NX, "states")
+    u = _batch(u, "u", NU, "normalised rotor thrusts")
+    return _batched_xdot(x, u, _consts(_airframe(airframe)), None)
+
+
+def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
+    """One classic RK4 step of :func:`nominal_dynamics` over ``dt`` seconds with ``u`` held.
+
+    No quaternion renormalisation (this is the discretisation the OCP uses, DESIGN §4).  Accepts
+    batches like :func:`nominal_dynamics`.
+    """
+    x = _batch(x, "x", NX, "states")
+    u = _batch(u, "u", NU, "normalised rotor thrusts")
+    dt = _positive(dt, "dt")
+    c = _consts(_airframe(airframe))
+    k1 = _batched_xdot(x, u, c, None)
+    k2 = _batched_xdot(x + 0.5 * dt * k1, u, c, None)
+    k3 = _batched_xdot(x + 0.5 * dt * k2, u, c, None)
+    k4 = _batched_xdot(x + dt * k3, u, c, None)
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def rotation_matrix(q) -> np.ndarray:
+    """Body-to-world rotation matrix (..., 3, 3) of quaternions ``q`` (..., 4), w-x-y-z, with the
+    polynomial formula of the module docstring (exact rotation for unit quaternions)."""
+    q = _batch(q, "q", 4, "quaternions w-x-y-z")
+    w, x, y, z = (q[..., i] for i in range(4))
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
+
+
+def _positive(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a positive number of seconds, got "
+                         f"{type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name}: expected a positive finite number of seconds, got {value!r}")
+    return value
+
+
+def _flag(value, name: str) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}: expected True or False, got {type(value).__name__} {value!r}")
+    return bool(value)
+
+
+# --------------------------------------------------------------------------------------------
+# The simulator
+
+@dataclass(frozen=True)
+class Disturbances:
+    """What the simulator injected during its last :meth:`SimplifiedSim.step`, one row per
+    substep (zeros, or the saturated command, where a disturbance was switched off)."""
+
+    force: np.ndarray      #: (n, 3) body-frame force noise f_n [N]
+    torque: np.ndarray     #: (n, 3) body torque noise tau_n [N m]
+    u_applied: np.ndarray  #: (n, 4) normalised thrusts after saturation and motor noise
+
+
+class SimplifiedSim:
+    """The simplified simulator of Salzmann et al. (2023): the nominal model plus drag, force and
+    torque noise and motor noise, integrated with RK4 at ``substep`` seconds.  Implements
+    :class:`nmpcgen.plant.Plant`.
+
+    Parameters
+    ----------
+    airframe: the vehicle, default ``Airframe()`` (the paper's).
+    substep: integration step [s], default 0.5 ms.
+    drag, force_torque_noise, motor_noise: switch each disturbance on or off.  They are plain
+        attributes and may be changed between steps.
+    seed: seed of :attr:`rng`.
+    drag_quadratic: ``c_q`` [kg/m], a number or one per body axis.
+    drag_linear: ``c_l`` [kg/s], one per body axis.
+    force_noise_std, torque_noise_std: noise standard deviations [N], [N m] per axis and substep.
+
+    :meth:`perfect` builds the disturbance-free simulator (the "Perfect" row of the paper's
+    tables): exactly the nominal model, integrated at the fine substep.
+    """
+
+    def __init__(self, airframe: Airframe | None = None, *, substep: float = DEFAULT_SUBSTEP,
+                 drag: bool = True, force_torque_noise: bool = True, motor_noise: bool = True,
+                 seed: int | None = None, drag_quadratic: float | Sequence[float] = DRAG_QUADRATIC,
+                 drag_linear: Sequence[float] = DRAG_LINEAR,
+                 force_noise_std: float = FORCE_NOISE_STD,
+                 torque_noise_std: float = TORQUE_NOISE_STD):
+        self.airframe = _airframe(airframe)
+        self.substep = _positive(substep, "substep")
+        self.drag = _flag(drag, "drag")
+        self.force_torque_noise = _flag(force_torque_noise, "force_torque_noise")
+        self.motor_noise = _flag(motor_noise, "motor_noise")
+        self.drag_quadratic = _coeffs(drag_quadratic, "drag_quadratic")
+        self.drag_linear = _coeffs(drag_linear, "drag_linear")
+        self.force_noise_std = _nonnegative(force_noise_std, "force_noise_std")
+        self.torque_noise_std = _nonnegative(torque_noise_std, "torque_noise_std")
+        self._c = _consts(self.airframe)
+        m = self._c.mass
+        self._drag = tuple(k / m for k in self.drag_quadratic + self.drag_linear)
+        self.rng = np.random.default_rng(seed)
+        #: What the last :meth:`step` injected (None before the first step).
+        self.last_disturbances: Disturbances | None = None
+
+    @classmethod
+    def perfect(cls, airframe: Airframe | None = None, *, substep: float = DEFAULT_SUBSTEP,
+                seed: int | None = None) -> "SimplifiedSim":
+        """The disturbance-free simulator: no drag, no noise."""
+        return cls(airframe, substep=substep, drag=False, force_torque_noise=False,
+                   motor_noise=False, seed=seed)
+
+    @property
+    def is_perfect(self) -> bool:
+        """True when every disturbance is switched off."""
+        return not (self.drag or self.force_torque_noise or self.motor_noise)
+
+    def __repr__(self) -> str:
+        return (f"SimplifiedSim(substep={self.substep!r}, drag={self.drag}, "
+                f"force_torque_noise={self.force_torque_noise}, motor_noise={self.motor_noise})")
+
+    # -- Plant protocol ------------------------------------------------------------------------
+    def seed(self, seed: int | None) -> None:
+        """Restart :attr:`rng` from ``seed``."""
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, x0) -> np.ndarray:
+        """Validate ``x0`` (13,) and return it as a new array with its quaternion normalised."""
+        self.last_disturbances = None
+        return check_state(x0, "x0")
+
+    def step(self, x, u, dt: float) -> np.ndarray:
+        """Integrate from state ``x`` (13,) with command ``u`` (4,) for ``dt`` seconds.
+
+        ``dt`` must be a whole number of substeps (within 1e-9 relative).  ``u`` is saturated to
+        ``[0, 1]``; noise is drawn from :attr:`rng` for every substep.  Returns the new state.
+        """
+        x = check_state(x, "x")
+        u = np.clip(check_input(u, "u"), 0.0, 1.0)
+        n = self._substeps(dt)
+        h = self.substep
+        c = self._c
+
+        if self.force_torque_noise:
+            force = self.rng.normal(0.0, self.force_noise_std, size=(n, 3))
+            torque = self.rng.normal(0.0, self.torque_noise_std, size=(n, 3))
+        else:
+            force = np.zeros((n, 3))
+            torque = np.zeros((n, 3))
+        if self.motor_noise:
+            err = self.rng.normal(0.1 * (u / 1.3) ** 2, 0.02 * np.sqrt(u), size=(n, NU))
+            u_applied = np.clip(u - err, 0.0, 1.0)
+        else:
+            u_applied = np.broadcast_to(u, (n, NU))
+        self.last_disturbances = Disturbances(force, torque, u_applied)
+
+        thrusts = c.max_thrust * u_applied
+        per_sub = np.empty((n, 7))
+        per_sub[:, 0] = thrusts.sum(axis=1) / c.mass
+        per_sub[:, 1:4] = (thrusts @ c.torque_map.T + torque) / c.inertia
+        per_sub[:, 4:7] = force / c.mass
+        return self._integrate(x, per_sub.tolist(), h)
+
+    # -- extras --------------------------------------------------------------------------------
+    def derivative(self, x, u) -> np.ndarray:
+        """Deterministic part of the simulator's continuous-time model: :func:`nominal_dynamics`
+        plus drag if :attr:`drag` is on, with ``u`` saturated to ``[0, 1]`` and no noise.
+        Vectorised: ``x`` (..., 13), ``u`` (..., 4)."""
+        x = _batch(x, "x", NX, "states")
+        u = np.clip(_batch(u, "u", NU, "normalised rotor thrusts"), 0.0, 1.0)
+        return _batched_xdot(x, u, self._c, self._drag if self.drag else None)
+
+    def _substeps(self, dt) -> int:
+        dt = _positive(dt, "dt")
+        n = round(dt / self.substep)
+        if n < 1 or abs(n * self.substep - dt) > 1e-9 * dt:
+            raise ValueError(f"dt: {dt!r} s is not a whole multiple of the simulator substep "
+                             f"{self.substep!r} s (within 1e-9 relative)")
+        return n
+
+    def _integrate(self, x: np.ndarray, per_sub: list, h: float) -> np.ndarray:
+        """RK4 over the substeps on Python floats; ``per_sub`` holds, per substep, thrust/m,
+        J^-1 tau (3) and f_n/m (3)."""
+        drag = self._drag if self.drag else None
+        gyro, g = self._c.gyro, self._c.gravity
+        f = _xdot
+        hh, h6 = 0.5 * h, h / 6.0
+        s = x.tolist()
+        for thrust, ax, ay, az, fx, fy, fz in per_sub:
+            k1 = f(s, thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            k2 = f([a + hh * b for a, b in zip(s, k1)], thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            k3 = f([a + hh * b for a, b in zip(s, k2)], thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            k4 = f([a + h * b for a, b in zip(s, k3)], thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            s = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+            inv = 1.0 / math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5] + s[6] * s[6])
+            s[3] *= inv
+            s[4] *= inv
+            s[5] *= inv
+            s[6] *= inv
+        out = np.array(s)
+        if not np.all(np.isfinite(out)):
+            raise FloatingPointError(f"simulation diverged: state became {out.tolist()}")
+        return out
+
+
+def _coeffs(value, name: str) -> tuple:
+    if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
+        value = (value,) * 3
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"{name}: expected a non-negative number or 3 non-negative numbers "
+                         f"(one per body axis), got {value!r}")
+    return tuple(arr.tolist())
+
+
+def _nonnegative(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name}: expected a non-negative finite number, got {value!r}")
+    return float(value)

@@ -1,0 +1,221 @@
+"""Python runtime of a generated solver: ``nmpcgen.load(dir)``.
+
+Per control step::
+
+    solver.set_reference(yref)   # (N+1) x (nx+nu)
+    solver.prepare()             # network slots (torch, one batched call) + QP preparation (C)
+    u0 = solver.feedback(x0)     # QP solve for the measured state; SolverError on failure
+    solver.shift()
+
+``solver.timings`` holds the last step's per-phase wall times in microseconds.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .build import build_module, import_module
+from .codegen import sha256_file
+from .errors import ArtefactError, ConfigError, SolverError
+
+_NS = 1e-3  # ns -> us
+
+
+def read_manifest(art_dir) -> dict:
+    art_dir = Path(art_dir)
+    mpath = art_dir / "manifest.json"
+    if not art_dir.is_dir():
+        raise ArtefactError(f"{art_dir}: artefact folder not found")
+    if not mpath.is_file():
+        raise ArtefactError(f"{mpath}: manifest not found; is {art_dir} a complete nmpcgen artefact?")
+    try:
+        man = json.loads(mpath.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ArtefactError(f"{mpath}: not valid JSON ({exc})") from None
+    for key in ("name", "dims", "sha256", "statuses"):
+        if key not in man:
+            raise ArtefactError(f"{mpath}: missing key {key!r}")
+    return man
+
+
+def verify_artefact(art_dir, man: dict | None = None) -> dict:
+    """Check that every file listed in the manifest exists with its recorded sha256."""
+    art_dir = Path(art_dir)
+    man = man or read_manifest(art_dir)
+    for rel, digest in sorted(man["sha256"]["files"].items()):
+        f = art_dir / rel
+        if not f.is_file():
+            raise ArtefactError(f"{f}: listed in the manifest but missing")
+        got = sha256_file(f)
+        if got != digest:
+            raise ArtefactError(f"{f}: content changed since generation (sha256 {got[:12]}..., "
+                                f"manifest records {digest[:12]}...); regenerate with nmpcgen build")
+    return man
+
+
+def _as_array(value, shape, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: expected a float array of shape {shape}, got {type(value).__name__}") from None
+    if arr.shape != tuple(shape):
+        raise ConfigError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+class Solver:
+    """A loaded solver.  Use :func:`nmpcgen.load`."""
+
+    def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
+                 verify: bool = True):
+        self.dir = Path(art_dir)
+        man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
+        self.manifest = man
+        self.name = man["name"]
+        d = man["dims"]
+        self.nx, self.nu, self.ny, self.N = d["nx"], d["nu"], d["ny"], d["N"]
+        self.dt = d["dt"]
+        self.statuses = {v: k for k, v in man["statuses"].items()}
+        self.raise_on_error = raise_on_error
+        mod = import_module(build_module(self.dir, self.name))
+        self.ffi, self.lib = mod.ffi, mod.lib
+        self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
+        pp = self.ffi.new(f"{self.name}_nmpc_t **")
+        self._check(self._fn("create")(pp), "create")
+        self._s = self.ffi.gc(pp[0], self._fn("free"))
+        res = man.get("residual")
+        self.layout = None
+        self.linearizer = None
+        self.nslot = 0
+        self.nin = 0
+        if res:
+            from .layout import SlotLayout
+            from .residual import Linearizer, set_threads
+            if threads is not None:
+                set_threads(threads)
+            self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
+            self.nslot, self.nin = self.layout.nslot, self.layout.n_in
+            lin_path = self.dir / f"{self.name}_linearizer.pt"
+            self.linearizer = Linearizer.load(lin_path, self.layout, device=device)
+            buf = self._fn("residual_buffer")(self._s)
+            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot),
+                                       dtype=np.float64).reshape(self.N, self.nslot)
+            self._z = np.zeros((self.N, self.nin))
+            self._zp = self.ffi.cast("double *", self._z.ctypes.data)
+        self.device = device
+        self._u0 = np.zeros(self.nu)
+        self._u0p = self.ffi.cast("double *", self._u0.ctypes.data)
+        self._x0 = np.zeros(self.nx)
+        self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
+        self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
+        self.timings = {"network_us": 0.0, "prepare_us": 0.0, "feedback_us": 0.0}
+        self.last_status = 0
+
+    # ---------------------------------------------------------------------------------------
+    def status_name(self, status: int) -> str:
+        return self.statuses.get(int(status), "UNKNOWN")
+
+    def _check(self, status: int, what: str) -> int:
+        self.last_status = status
+        if status != 0 and self.raise_on_error:
+            raise SolverError(f"{self.name}_nmpc_{what} failed", status, self.status_name(status))
+        return status
+
+    def _ptr(self, arr):
+        return self.ffi.cast("double *", arr.ctypes.data)
+
+    def reset(self, x0=None) -> None:
+        """Iterate = x0 at every node (default: the origin, level) and hover thrust."""
+        if x0 is None:
+            self._check(self._fn("reset")(self._s, self.ffi.NULL), "reset")
+        else:
+            x = _as_array(x0, (self.nx,), "x0")
+            self._check(self._fn("reset")(self._s, self._ptr(x)), "reset")
+
+    def set_reference(self, yref) -> None:
+        y = _as_array(yref, (self.N + 1, self.ny), "yref")
+        self._check(self._fn("set_reference")(self._s, self._ptr(y)), "set_reference")
+
+    def set_iterate(self, X, U) -> None:
+        Xa = _as_array(X, (self.N + 1, self.nx), "X")
+        Ua = _as_array(U, (self.N, self.nu), "U")
+        self._check(self._fn("set_iterate")(self._s, self._ptr(Xa), self._ptr(Ua)), "set_iterate")
+
+    def iterate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted states (N+1, nx) and inputs (N, nu) of the current iterate."""
+        X = np.zeros((self.N + 1, self.nx))
+        U = np.zeros((self.N, self.nu))
+        self._fn("get_iterate")(self._s, self._ptr(X), self._ptr(U))
+        return X, U
+
+    @property
+    def x_pred(self) -> np.ndarray:
+        return self.iterate()[0]
+
+    @property
+    def u_pred(self) -> np.ndarray:
+        return self.iterate()[1]
+
+    def features(self) -> np.ndarray:
+        """Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate, (N, n_in)."""
+        self._fn("features")(self._s, self._zp)
+        return self._z.copy()
+
+    def set_slots(self, slots) -> None:
+        """Write the network slots directly (N, nslot), e.g. from another runtime."""
+        s = _as_array(slots, (self.N, self.nslot), "slots")
+        self._check(self._fn("set_residual")(self._s, self._ptr(s)), "set_residual")
+
+    def update_slots(self) -> None:
+        """Network phase: one batched torch call fills every node's slots in the C buffer."""
+        if self.linearizer is None:
+            return
+        self._fn("features")(self._s, self._zp)
+        self.linearizer(self._z, out=self.slots)
+
+    def prepare(self) -> int:
+        t0 = time.perf_counter_ns()
+        self.update_slots()
+        t1 = time.perf_counter_ns()
+        st = self._fn("prepare")(self._s)
+        t2 = time.perf_counter_ns()
+        self.timings["network_us"] = (t1 - t0) * _NS
+        self.timings["prepare_us"] = (t2 - t1) * _NS
+        return self._check(st, "prepare")
+
+    def feedback(self, x0) -> np.ndarray:
+        """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
+        raise_on_error=False, returns the fallback command and sets ``last_status``)."""
+        x = np.asarray(x0, dtype=np.float64)
+        if x.shape != (self.nx,):
+            raise ConfigError(f"x0: expected shape ({self.nx},), got {x.shape}")
+        self._x0[:] = x
+        t0 = time.perf_counter_ns()
+        st = self._fn("feedback")(self._s, self._x0p, self._u0p)
+        self.timings["feedback_us"] = (time.perf_counter_ns() - t0) * _NS
+        self._check(st, "feedback")
+        return self._u0.copy()
+
+    def shift(self) -> None:
+        self._check(self._fn("shift")(self._s), "shift")
+
+    def info(self) -> dict:
+        self._fn("get_info")(self._s, self._info)
+        return {"status": self._info.status, "status_name": self.status_name(self._info.status),
+                "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
+
+    def step(self, x0, yref) -> np.ndarray:
+        """One whole control step: set_reference, prepare, feedback, shift."""
+        self.set_reference(yref)
+        self.prepare()
+        u0 = self.feedback(x0)
+        self.shift()
+        return u0
+
+
+def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None) -> Solver:
+    """Load a generated solver folder: checks the manifest, builds the module if needed."""
+    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads)

@@ -1,0 +1,620 @@
+"""Reference trajectories with full state and input references from differential flatness.
+
+Every trajectory is a :class:`Trajectory`: a flat output (the position, yaw fixed at 0) with
+analytic derivatives up to snap, from which :func:`flat_reference` computes the whole reference:
+
+* attitude: thrust direction ``z_B = (a + g e_z) / |a + g e_z|``; the heading is fixed by asking
+  the body x axis to lie in the world x-z plane (``x_B ∝ e_y × z_B``, ``y_B = z_B × x_B``), i.e.
+  ZYX yaw = 0; quaternion from ``R = [x_B y_B z_B]`` with ``q_w >= 0``;
+* body rates and angular accelerations: ``[w]x = R^T R'`` and ``[w']x = antisym(R^T R'')``, with
+  ``R'``, ``R''`` propagated analytically from jerk and snap (no finite differences);
+* inputs: collective thrust ``m |a + g e_z|`` and torques ``tau = J w' + w x J w``, turned into
+  the four rotor thrusts by solving the 4x4 allocation, normalised by ``max_thrust``.  They are
+  NOT clipped to [0, 1]: a reference that asks for more than the motors give shows it.
+
+Shapes (radius ``r``, height ``z``, angle ``theta(t)``, DESIGN §7):
+
+* :class:`Circle`: ``x = r sin(theta), y = r cos(theta)``, starting at ``(0, r, z)``;
+* :class:`Lemniscate`: ``x = r cos(theta), y = r sin(theta) cos(theta)``, starting at ``(r, 0, z)``.
+
+Speed profile (:class:`AngleProfile`), the angular acceleration ``theta''(t)`` in five phases with
+``alpha = a / r`` and ``a = 0.25 v_max``:
+
+1. ``RAMP_TIME`` = 2 s ramp ``alpha sin²(pi tau / (2 RAMP_TIME))`` from 0 up to ``alpha``;
+2. constant ``alpha`` for ``coast`` seconds;
+3. ``TRANSITION_TIME`` = 4 s transition ``alpha cos(pi tau / TRANSITION_TIME)`` down to ``-alpha``;
+4. constant ``-alpha`` for ``coast`` seconds;
+5. 2 s ramp ``-alpha cos²(pi tau / (2 RAMP_TIME))`` back to 0, which leaves the vehicle at rest.
+
+``coast`` is chosen so that the peak *path* speed ``max_t |p'(t)|`` equals ``v_max``: on the circle
+that is ``r max theta' = v_max``, which gives ``coast = 1/0.25 - RAMP_TIME/2 - TRANSITION_TIME/pi``
+= 3 - 4/pi ≈ 1.727 s for every ``v_max`` (total 14 - 8/pi ≈ 11.45 s).  On the lemniscate the path
+speed is ``r theta' sqrt(sin²theta + cos²2theta)``, so ``coast`` is found numerically (the paper's
+code instead fixes ``coast`` = 2 s and reads ``v_max`` as ``r max theta'``; its circle then peaks at
+1.07 ``v_max``).  Each trajectory reports its measured average speed :attr:`Trajectory.v_avg` =
+path length / duration; :meth:`AngleTrajectory.from_v_avg` finds the ``v_max`` that gives a
+requested ``v_avg`` (the paper's tables are indexed by ``v_avg``).
+
+Outside ``[0, duration]`` every trajectory is hover at its first / last point.  Units: m, s, rad.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from abc import ABC, abstractmethod
+from typing import Sequence
+
+import numpy as np
+from numpy.polynomial import polynomial as P
+from scipy.optimize import brentq, minimize_scalar
+
+from .config import Airframe
+
+__all__ = [
+    "Trajectory", "AngleProfile", "AngleTrajectory", "Circle", "Lemniscate", "Hover",
+    "RandomWaypoints", "circle", "lemniscate", "hover", "random_waypoints", "flat_reference",
+    "RAMP_TIME", "TRANSITION_TIME", "ACCEL_FACTOR",
+]
+
+RAMP_TIME = 2.0         #: duration of the sin² ramps at start and end [s]
+TRANSITION_TIME = 4.0   #: duration of the cosine transition from +alpha to -alpha [s]
+ACCEL_FACTOR = 0.25     #: tangential acceleration a = ACCEL_FACTOR * v_max [1/s]
+
+_GRID_DT = 1e-3         # time grid used to measure speeds and path lengths [s]
+
+
+# --------------------------------------------------------------------------------------------
+# Validation helpers
+
+def _real(value, name: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    if positive and value <= 0.0:
+        raise ValueError(f"{name}: expected a positive number, got {value!r}")
+    if nonnegative and value < 0.0:
+        raise ValueError(f"{name}: expected a non-negative number, got {value!r}")
+    return value
+
+
+def _point(value, name: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected 3 finite coordinates [m], got {value!r}")
+    return arr
+
+
+def _airframe(airframe) -> Airframe:
+    if airframe is None:
+        return Airframe()
+    if not isinstance(airframe, Airframe):
+        raise ValueError(f"airframe: expected an nmpcgen.config.Airframe, got "
+                         f"{type(airframe).__name__} {airframe!r}")
+    return airframe
+
+
+# --------------------------------------------------------------------------------------------
+# Differential flatness
+
+def _normalise(v0, v1, v2):
+    """Unit vector u = v / |v| and its first two time derivatives, from v and its derivatives.
+    Arrays (n, 3).  From v = n u: v' = n' u + n u', v'' = n'' u + 2 n' u' + n u''."""
+    n0 = np.linalg.norm(v0, axis=-1, keepdims=True)
+    u0 = v0 / n0
+    n1 = np.sum(u0 * v1, axis=-1, keepdims=True)
+    n2 = (np.sum(v1 * v1, axis=-1, keepdims=True) + np.sum(v0 * v2, axis=-1, keepdims=True)
+          - n1 * n1) / n0
+    u1 = (v1 - u0 * n1) / n0
+    u2 = (v2 - 2.0 * u1 * n1 - u0 * n2) / n0
+    return n0[..., 0], (u0, u1, u2)
+
+
+def _vee(m: np.ndarray) -> np.ndarray:
+    """Vector of the antisymmetric part of (n, 3, 3) matrices."""
+    return 0.5 * np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
+                           m[:, 1, 0] - m[:, 0, 1]], axis=-1)
+
+
+def _quaternion(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions (n, 4), w-x-y-z with w >= 0, of rotation matrices (n, 3, 3)."""
+    n = r.shape[0]
+    q = np.empty((n, 4))
+    tr = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    diag = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=-1)
+    case = np.where(tr > diag.max(axis=-1), 3, diag.argmax(axis=-1))
+    m = case == 3
+    s = 2.0 * np.sqrt(1.0 + tr[m])
+    q[m] = np.stack([0.25 * s, (r[m, 2, 1] - r[m, 1, 2]) / s, (r[m, 0, 2] - r[m, 2, 0]) / s,
+                     (r[m, 1, 0] - r[m, 0, 1]) / s], axis=-1)
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        m = case == i
+        s = 2.0 * np.sqrt(1.0 + r[m, i, i] - r[m, j, j] - r[m, k, k])
+        qi = np.empty((int(m.sum()), 4))
+        qi[:, 0] = (r[m, k, j] - r[m, j, k]) / s
+        qi[:, 1 + i] = 0.25 * s
+        qi[:, 1 + j] = (r[m, j, i] + r[m, i, j]) / s
+        qi[:, 1 + k] = (r[m, k, i] + r[m, i, k]) / s
+        q[m] = qi
+    q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+@functools.lru_cache(maxsize=32)
+def _allocation_inverse(airframe: Airframe) -> np.ndarray:
+    """Inverse of the map from rotor thrusts T (4,) [N] to [sum T, tau] (4,)."""
+    m = np.array([[1.0] * 4, airframe.rotor_y, [-x for x in airframe.rotor_x],
+                  airframe.yaw_coeff], dtype=float)
+    if np.linalg.cond(m) > 1e12:
+        raise ValueError(f"airframe: the rotor allocation matrix {m.tolist()} is singular; "
+                         f"collective thrust and torques cannot be assigned to the rotors")
+    inv = np.linalg.inv(m)
+    inv.setflags(write=False)
+    return inv
+
+
+def flat_reference(derivs, airframe: Airframe | None = None,
+                   times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Full reference state and input from the flat output (position, yaw = 0).
+
+    Parameters
+    ----------
+    derivs: array (5, n, 3): position [m], velocity [m/s], acceleration [m/s²], jerk [m/s³] and
+        snap [m/s⁴] at n instants (world frame).
+    airframe: the vehicle, default ``Airframe()``.
+    times: only used to name the instant in error messages.
+
+    Returns
+    -------
+    X (n, 13): ``[p, q, v, w]`` (see :mod:`nmpcgen.plant`); U (n, 4): normalised rotor thrusts,
+    not clipped.  Raises ValueError where the thrust vanishes (free fall) or the thrust axis is
+    along world y (heading undefined).
+    """
+    airframe = _airframe(airframe)
+    d = np.asarray(derivs, dtype=float)
+    if d.ndim != 3 or d.shape[0] != 5 or d.shape[2] != 3:
+        raise ValueError(f"derivs: expected shape (5, n, 3) (position to snap), got {d.shape}")
+    pos, vel, acc, jerk, snap = d
+    t0 = acc + np.array([0.0, 0.0, airframe.gravity])
+    thrust_acc, (z0, z1, z2) = _normalise(t0, jerk, snap)
+    _check_nonzero(thrust_acc, "the thrust vanishes (free fall); attitude undefined", times)
+
+    def heading(z):  # e_y x z: linear in z, so it maps derivatives to derivatives
+        return np.stack([z[:, 2], np.zeros(len(z)), -z[:, 0]], axis=-1)
+
+    hx, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
+    _check_nonzero(hx, "the thrust axis points along world y; heading undefined", times)
+    y0 = np.cross(z0, x0)
+    y1 = np.cross(z1, x0) + np.cross(z0, x1)
+    y2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
+    r0 = np.stack([x0, y0, z0], axis=-1)
+    r1 = np.stack([x1, y1, z1], axis=-1)
+    r2 = np.stack([x2, y2, z2], axis=-1)
+    rt = np.swapaxes(r0, 1, 2)
+    w = _vee(rt @ r1)
+    w_dot = _vee(rt @ r2)
+
+    inertia = np.array(airframe.inertia, dtype=float)
+    tau = inertia * w_dot + np.cross(w, inertia * w)
+    wrench = np.concatenate([(airframe.mass * thrust_acc)[:, None], tau], axis=-1)
+    u = wrench @ _allocation_inverse(airframe).T / airframe.max_thrust
+    x = np.concatenate([pos, _quaternion(r0), vel, w], axis=-1)
+    return x, u
+
+
+def _check_nonzero(values: np.ndarray, what: str, times) -> None:
+    bad = np.flatnonzero(values < 1e-9)
+    if bad.size:
+        when = f"t = {times[bad[0]]:.6g} s" if times is not None else f"sample {bad[0]}"
+        raise ValueError(f"flat_reference: at {when} {what}")
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectory base
+
+class Trajectory(ABC):
+    """A reference for the quadrotor: state (13,) and input (4,) as functions of time.
+
+    Subclasses implement :meth:`_flat` (position derivatives up to snap for times inside
+    ``[0, duration]``); everything else comes from :func:`flat_reference`.
+    """
+
+    def __init__(self, duration: float, airframe: Airframe | None):
+        self.duration = _real(duration, "duration", nonnegative=True)
+        self.airframe = _airframe(airframe)
+        _allocation_inverse(self.airframe)  # fail early on an airframe that cannot allocate
+
+    @abstractmethod
+    def _flat(self, t: np.ndarray) -> np.ndarray:
+        """(5, n, 3) position derivatives 0..4 at times ``t`` (n,) inside [0, duration]."""
+
+    def flat_outputs(self, t) -> np.ndarray:
+        """Position, velocity, acceleration, jerk and snap (5, n, 3) at times ``t`` (n,) [s];
+        hover at the end points outside [0, duration]."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.ndim != 1 or not np.all(np.isfinite(t)):
+            raise ValueError(f"t: expected finite times in a 1-D array, got shape {t.shape}")
+        inside = (t >= 0.0) & (t <= self.duration)
+        d = self._flat(np.clip(t, 0.0, self.duration))
+        d[1:, ~inside] = 0.0
+        return d
+
+    def sample_times(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """Reference states (n, 13) and inputs (n, 4) at the times ``t`` (n,) [s]."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return flat_reference(self.flat_outputs(t), self.airframe, t)
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Reference state (13,) and input (4,) at time ``t`` [s]."""
+        x, u = self.sample_times([_real(t, "t")])
+        return x[0], u[0]
+
+    def sample_grid(self, t0: float, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Reference states (n, 13) and inputs (n, 4) at ``t0 + k dt``, k = 0..n-1 [s]."""
+        t0 = _real(t0, "t0")
+        dt = _real(dt, "dt", positive=True)
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n: expected a positive integer, got {n!r}")
+        return self.sample_times(t0 + dt * np.arange(int(n)))
+
+    def speed(self, t) -> np.ndarray:
+        """Path speed |p'(t)| [m/s] at times ``t`` (n,)."""
+        return np.linalg.norm(self.flat_outputs(t)[1], axis=-1)
+
+    @functools.cached_property
+    def path_length(self) -> float:
+        """Length of the path flown over [0, duration] [m] (trapezoidal rule on |p'|, 1 ms grid)."""
+        if self.duration == 0.0:
+            return 0.0
+        n = max(int(math.ceil(self.duration / _GRID_DT)), 2000) + 1
+        t = np.linspace(0.0, self.duration, n)
+        return float(np.trapezoid(self.speed(t), t))
+
+    @functools.cached_property
+    def v_avg(self) -> float:
+        """Measured average speed along the run: path length / duration [m/s]."""
+        return self.path_length / self.duration if self.duration > 0.0 else 0.0
+
+    def peak_speed(self) -> float:
+        """Largest path speed over the run [m/s] (1 ms grid, refined around its maximum)."""
+        return _peak(self.speed, self.duration)
+
+
+def _peak(speed, duration: float) -> float:
+    if duration == 0.0:
+        return float(speed(np.zeros(1))[0])
+    n = max(int(math.ceil(duration / _GRID_DT)), 1000) + 1
+    t = np.linspace(0.0, duration, n)
+    s = speed(t)
+    i = int(np.argmax(s))
+    h = t[1] - t[0]
+    lo, hi = max(t[i] - h, 0.0), min(t[i] + h, duration)
+    res = minimize_scalar(lambda tt: -speed(np.array([tt]))[0], bounds=(lo, hi),
+                          method="bounded", options={"xatol": 1e-10})
+    return float(max(s[i], -res.fun))
+
+
+# --------------------------------------------------------------------------------------------
+# Angle profile and the two closed shapes
+
+class AngleProfile:
+    """The paper's angle profile ``theta(t)`` (module docstring), with ``theta(0) = 0``.
+
+    Parameters
+    ----------
+    alpha: peak angular acceleration [rad/s²], > 0.
+    coast: duration of each constant-acceleration phase [s], >= 0.
+
+    Each phase has ``theta'' = a0 + a1 cos(k tau)`` in its local time ``tau``, so ``theta`` and all
+    its derivatives have closed forms.
+    """
+
+    def __init__(self, alpha: float, coast: float):
+        self.alpha = a = _real(alpha, "alpha", positive=True)
+        self.coast = c = _real(coast, "coast", nonnegative=True)
+        kr, kt = math.pi / RAMP_TIME, math.pi / TRANSITION_TIME
+        phases = [  # duration, a0, a1, k
+            (RAMP_TIME, 0.5 * a, -0.5 * a, kr),
+            (c, a, 0.0, 0.0),
+            (TRANSITION_TIME, 0.0, a, kt),
+            (c, -a, 0.0, 0.0),
+            (RAMP_TIME, -0.5 * a, -0.5 * a, kr),
+        ]
+        self._dur, self._a0, self._a1, self._k = (np.array(col) for col in zip(*phases))
+        self._start = np.concatenate([[0.0], np.cumsum(self._dur)[:-1]])
+        omega, theta = [0.0], [0.0]
+        for dur, a0, a1, k in phases:
+            w, th = self._integrals(np.array([dur]), a0, a1, k)
+            theta.append(theta[-1] + omega[-1] * dur + th[0])
+            omega.append(omega[-1] + w[0])
+        self._omega0 = np.array(omega[:-1])
+        self._theta0 = np.array(theta[:-1])
+        self.duration = float(self._dur.sum())
+        self.theta_end = theta[-1]
+        #: peak angular speed [rad/s], reached halfway through the transition.
+        self.omega_max = a * (0.5 * RAMP_TIME + c + TRANSITION_TIME / math.pi)
+
+    @staticmethod
+    def _integrals(tau, a0, a1, k):
+        """∫ and ∫∫ of a0 + a1 cos(k s) over [0, tau] (a1 = 0 wherever k = 0)."""
+        ks = np.where(k > 0.0, k, 1.0)
+        s1 = np.where(k > 0.0, np.sin(ks * tau) / ks, tau)
+        c2 = np.where(k > 0.0, (1.0 - np.cos(ks * tau)) / ks ** 2, 0.5 * tau ** 2)
+        return a0 * tau + a1 * s1, 0.5 * a0 * tau ** 2 + a1 * c2
+
+    def derivatives(self, t) -> np.ndarray:
+        """``[theta, theta', theta'', theta''', theta'''']`` (5, n) at times ``t`` (n,) [s];
+        at rest at 0 before the start and at :attr:`theta_end` after the end."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        tc = np.clip(t, 0.0, self.duration)
+        i = np.clip(np.searchsorted(self._start, tc, side="right") - 1, 0, len(self._start) - 1)
+        tau = tc - self._start[i]
+        a0, a1, k = self._a0[i], self._a1[i], self._k[i]
+        w, th = self._integrals(tau, a0, a1, k)
+        cos, sin = np.cos(k * tau), np.sin(k * tau)
+        out = np.stack([
+            self._theta0[i] + self._omega0[i] * tau + th,
+            self._omega0[i] + w,
+            a0 + a1 * cos,
+            -a1 * k * sin,
+            -a1 * k * k * cos,
+        ])
+        out[1:, (t < 0.0) | (t > self.duration)] = 0.0
+        return out
+
+
+class AngleTrajectory(Trajectory):
+    """A closed planar curve ``f(theta)`` at height ``z`` flown with an :class:`AngleProfile`
+    chosen so that the peak path speed is ``v_max``.  Subclasses give the shape."""
+
+    def __init__(self, v_max: float, radius: float = 5.0, z: float = 1.0,
+                 airframe: Airframe | None = None):
+        self.v_max = _real(v_max, "v_max", positive=True)
+        self.radius = _real(radius, "radius", positive=True)
+        self.z = _real(z, "z")
+        alpha = ACCEL_FACTOR * self.v_max / self.radius
+        self.profile = AngleProfile(alpha, self._coast(alpha))
+        super().__init__(self.profile.duration, airframe)
+
+    @classmethod
+    def from_v_avg(cls, v_avg: float, radius: float = 5.0, z: float = 1.0,
+                   airframe: Airframe | None = None) -> "AngleTrajectory":
+        """The trajectory whose measured :attr:`v_avg` is ``v_avg`` [m/s] (``v_max`` solved for
+        numerically to 1e-9 relative)."""
+        target = _real(v_avg, "v_avg", positive=True)
+
+        def gap(v_max: float) -> float:
+            return cls(v_max, radius, z, airframe).v_avg - target
+
+        lo, hi = target, 2.0 * target      # v_avg < v_max always
+        while gap(hi) < 0.0:
+            lo, hi = hi, 2.0 * hi
+        v_max = brentq(gap, lo, hi, xtol=1e-12, rtol=1e-10)
+        return cls(v_max, radius, z, airframe)
+
+    # -- shape -----------------------------------------------------------------------------
+    @abstractmethod
+    def _shape(self, theta: np.ndarray) -> np.ndarray:
+        """(5, n, 3): f(theta) and its derivatives 1..4 with respect to theta (z included in
+        f itself, zero in the derivatives)."""
+
+    def _speed_factor(self, theta: np.ndarray) -> np.ndarray:
+        """|df/dtheta| [m/rad]."""
+        return np.linalg.norm(self._shape(theta)[1], axis=-1)
+
+    def _coast(self, alpha: float) -> float:
+        """Coasting time for which the peak path speed is v_max."""
+        c_circle = 1.0 / ACCEL_FACTOR - 0.5 * RAMP_TIME - TRANSITION_TIME / math.pi
+
+        def gap(coast: float) -> float:
+            prof = AngleProfile(alpha, coast)
+
+            def speed(t):
+                th = prof.derivatives(t)
+                return th[1] * self._speed_factor(th[0])
+            return _peak(speed, prof.duration) - self.v_max
+
+        if gap(0.0) >= 0.0:
+            raise ValueError(f"{type(self).__name__}: the speed profile with a = {ACCEL_FACTOR} "
+                             f"v_max already exceeds v_max = {self.v_max} without coasting")
+        hi = c_circle
+        while gap(hi) < 0.0:
+            hi *= 2.0
+        return brentq(gap, 0.0, hi, xtol=1e-10, rtol=1e-12)
+
+    def _flat(self, t: np.ndarray) -> np.ndarray:
+        th = self.profile.derivatives(t)
+        f = self._shape(th[0])
+        t1, t2, t3, t4 = (d[:, None] for d in th[1:])
+        return np.stack([
+            f[0],
+            f[1] * t1,
+            f[2] * t1 ** 2 + f[1] * t2,
+            f[3] * t1 ** 3 + 3.0 * f[2] * t1 * t2 + f[1] * t3,
+            f[4] * t1 ** 4 + 6.0 * f[3] * t1 ** 2 * t2 + f[2] * (3.0 * t2 ** 2 + 4.0 * t1 * t3)
+            + f[1] * t4,
+        ])
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(v_max={self.v_max:.6g}, radius={self.radius:g}, "
+                f"z={self.z:g}; duration={self.duration:.4g} s, v_avg={self.v_avg:.4g} m/s)")
+
+
+class Circle(AngleTrajectory):
+    """Circle ``x = r sin(theta), y = r cos(theta)`` at height ``z`` (clockwise seen from above).
+    Peak speed ``v_max`` [m/s]; see the module docstring for the profile."""
+
+    def _shape(self, theta):
+        r, s, c = self.radius, np.sin(theta), np.cos(theta)
+        zero = np.zeros_like(theta)
+        return np.stack([
+            np.stack([r * s, r * c, zero + self.z], axis=-1),
+            np.stack([r * c, -r * s, zero], axis=-1),
+            np.stack([-r * s, -r * c, zero], axis=-1),
+            np.stack([-r * c, r * s, zero], axis=-1),
+            np.stack([r * s, r * c, zero], axis=-1),
+        ])
+
+    def _coast(self, alpha: float) -> float:
+        # r theta' peaks at r * omega_max = v_max: closed form.
+        return 1.0 / ACCEL_FACTOR - 0.5 * RAMP_TIME - TRANSITION_TIME / math.pi
+
+
+class Lemniscate(AngleTrajectory):
+    """Lemniscate ``x = r cos(theta), y = r sin(theta) cos(theta)`` at height ``z``.  Peak path
+    speed ``v_max`` [m/s] (coasting time solved for numerically)."""
+
+    def _shape(self, theta):
+        r, s, c = self.radius, np.sin(theta), np.cos(theta)
+        s2, c2 = np.sin(2.0 * theta), np.cos(2.0 * theta)
+        zero = np.zeros_like(theta)
+        return np.stack([
+            np.stack([r * c, 0.5 * r * s2, zero + self.z], axis=-1),
+            np.stack([-r * s, r * c2, zero], axis=-1),
+            np.stack([-r * c, -2.0 * r * s2, zero], axis=-1),
+            np.stack([r * s, -4.0 * r * c2, zero], axis=-1),
+            np.stack([r * c, 8.0 * r * s2, zero], axis=-1),
+        ])
+
+
+# --------------------------------------------------------------------------------------------
+# Hover and random waypoints
+
+class Hover(Trajectory):
+    """Hold ``position`` (3,) [m] with yaw 0 for ``duration`` seconds."""
+
+    def __init__(self, position: Sequence[float], duration: float,
+                 airframe: Airframe | None = None):
+        self.position = _point(position, "position")
+        super().__init__(_real(duration, "duration", positive=True), airframe)
+
+    def _flat(self, t):
+        d = np.zeros((5, len(t), 3))
+        d[0] = self.position
+        return d
+
+    def __repr__(self) -> str:
+        return f"Hover(position={self.position.tolist()}, duration={self.duration:g})"
+
+
+# C4 "smoothstep": s(0) = 0, s(1) = 1, derivatives 1..4 zero at both ends.
+_SMOOTH = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
+_SMOOTH_D = [_SMOOTH] + [P.polyder(_SMOOTH, k) for k in range(1, 5)]
+_SMOOTH_PEAK_D1 = 630.0 / 256.0                                                   # s'(1/2)
+_SMOOTH_PEAK_D2 = float(np.max(np.abs(P.polyval(np.linspace(0, 1, 20001), _SMOOTH_D[2]))))
+
+
+class RandomWaypoints(Trajectory):
+    """Rest-to-rest flights between random targets, for data collection (DESIGN §7).
+
+    Starting at ``start``, each target lies ``min_distance``..``max_distance`` metres from the
+    previous one in a uniformly random direction, inside ``bounds`` (rejection sampling).  Each leg
+    follows the straight line with the C4 smoothstep ``s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7
+    - 315 tau^8 + 70 tau^9`` (velocity to snap zero at both ends), timed so that its peak speed is
+    at most ``peak_speed`` [m/s] and its peak acceleration at most ``max_acceleration`` [m/s²];
+    the vehicle then hovers ``dwell`` seconds at the target.  ``seed`` makes it reproducible.
+    """
+
+    def __init__(self, n_waypoints: int = 10, seed: int | None = None, *,
+                 start: Sequence[float] = (0.0, 0.0, 1.0), min_distance: float = 1.5,
+                 max_distance: float = 4.5, peak_speed: float = 4.0,
+                 max_acceleration: float = 5.0, dwell: float = 0.0,
+                 bounds: Sequence[Sequence[float]] = ((-5.0, 5.0), (-5.0, 5.0), (0.5, 4.0)),
+                 airframe: Airframe | None = None):
+        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, (int, np.integer)) \
+                or n_waypoints < 1:
+            raise ValueError(f"n_waypoints: expected a positive integer, got {n_waypoints!r}")
+        self.seed = seed
+        d_min = _real(min_distance, "min_distance", positive=True)
+        d_max = _real(max_distance, "max_distance", positive=True)
+        if d_max < d_min:
+            raise ValueError(f"max_distance: {d_max!r} is below min_distance = {d_min!r}")
+        v_peak = _real(peak_speed, "peak_speed", positive=True)
+        a_max = _real(max_acceleration, "max_acceleration", positive=True)
+        self.dwell = _real(dwell, "dwell", nonnegative=True)
+        try:
+            box = np.array(bounds, dtype=float)
+        except (TypeError, ValueError):
+            box = None
+        if box is None or box.shape != (3, 2) or not np.all(np.isfinite(box)) \
+                or np.any(box[:, 1] <= box[:, 0]):
+            raise ValueError(f"bounds: expected ((xmin, xmax), (ymin, ymax), (zmin, zmax)) with "
+                             f"min < max, got {bounds!r}")
+        self.bounds = box
+        start = _point(start, "start")
+        if np.any(start < box[:, 0]) or np.any(start > box[:, 1]):
+            raise ValueError(f"start: {start.tolist()} lies outside bounds {box.tolist()}")
+
+        rng = np.random.default_rng(seed)
+        points = [start]
+        for i in range(int(n_waypoints)):
+            for _ in range(10000):
+                direction = rng.normal(size=3)
+                direction /= np.linalg.norm(direction)
+                cand = points[-1] + rng.uniform(d_min, d_max) * direction
+                if np.all(cand >= box[:, 0]) and np.all(cand <= box[:, 1]):
+                    break
+            else:
+                raise ValueError(f"bounds: found no target {d_min}-{d_max} m from waypoint {i} "
+                                 f"{points[-1].tolist()} inside {box.tolist()}")
+            points.append(cand)
+        #: (n_waypoints + 1, 3): the start and the targets [m].
+        self.waypoints = np.array(points)
+        dist = np.linalg.norm(np.diff(self.waypoints, axis=0), axis=-1)
+        self._leg = np.maximum(dist * _SMOOTH_PEAK_D1 / v_peak,
+                               np.sqrt(dist * _SMOOTH_PEAK_D2 / a_max))
+        self._start = np.concatenate([[0.0], np.cumsum(self._leg + self.dwell)[:-1]])
+        super().__init__(float(np.sum(self._leg + self.dwell)), airframe)
+
+    def _flat(self, t):
+        i = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, len(self._leg) - 1)
+        tau = np.clip((t - self._start[i]) / self._leg[i], 0.0, 1.0)
+        delta = self.waypoints[i + 1] - self.waypoints[i]
+        d = np.empty((5, len(t), 3))
+        d[0] = self.waypoints[i] + P.polyval(tau, _SMOOTH)[:, None] * delta
+        for k in range(1, 5):
+            d[k] = (P.polyval(tau, _SMOOTH_D[k]) / self._leg[i] ** k)[:, None] * delta
+        return d
+
+    def __repr__(self) -> str:
+        return (f"RandomWaypoints(n_waypoints={len(self.waypoints) - 1}, seed={self.seed!r}; "
+                f"duration={self.duration:.4g} s)")
+
+
+# --------------------------------------------------------------------------------------------
+# Convenience constructors
+
+def _angle_trajectory(cls, v_max, v_avg, radius, z, airframe):
+    if (v_max is None) == (v_avg is None):
+        raise ValueError(f"{cls.__name__.lower()}: give exactly one of v_max and v_avg, got "
+                         f"v_max={v_max!r}, v_avg={v_avg!r}")
+    if v_avg is not None:
+        return cls.from_v_avg(v_avg, radius, z, airframe)
+    return cls(v_max, radius, z, airframe)
+
+
+def circle(v_max: float | None = None, *, v_avg: float | None = None, radius: float = 5.0,
+           z: float = 1.0, airframe: Airframe | None = None) -> Circle:
+    """A :class:`Circle` by peak speed ``v_max`` or by measured average speed ``v_avg`` [m/s]."""
+    return _angle_trajectory(Circle, v_max, v_avg, radius, z, airframe)
+
+
+def lemniscate(v_max: float | None = None, *, v_avg: float | None = None, radius: float = 5.0,
+               z: float = 1.0, airframe: Airframe | None = None) -> Lemniscate:
+    """A :class:`Lemniscate` by peak speed ``v_max`` or by average speed ``v_avg`` [m/s]."""
+    return _angle_trajectory(Lemniscate, v_max, v_avg, radius, z, airframe)
+
+
+def hover(position: Sequence[float], duration: float, airframe: Airframe | None = None) -> Hover:
+    """Hold ``position`` [m] for ``duration`` [s]."""
+    return Hover(position, duration, airframe)
+
+
+def random_waypoints(n_waypoints: int = 10, seed: int | None = None, **kwargs) -> RandomWaypoints:
+    """A :class:`RandomWaypoints` trajectory (keyword arguments as there)."""
+    return RandomWaypoints(n_waypoints, seed, **kwargs)
