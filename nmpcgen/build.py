@@ -69,7 +69,7 @@ def build_module(art_dir, name: str) -> Path:
     bdir.mkdir(exist_ok=True)
     ffi = cffi.FFI()
     ffi.cdef((art_dir / f"{name}_cffi.h").read_text())
-    ffi.set_source(mod, f'#include "{name}_nmpc.h"\n')
+    ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n')
     csrc = bdir / f"{mod}.c"
     with contextlib.redirect_stdout(io.StringIO()):  # cffi announces the file it writes
         ffi.emit_c_code(str(csrc))

@@ -127,7 +127,7 @@ class Artefact:
     manifest: dict
 
 
-def _casadi_source(cfg: Config, layout: SlotLayout) -> tuple[str, str]:
+def _casadi_source(cfg: Config, layout: SlotLayout) -> tuple[str, str, list[str]]:
     p = cfg.name
     sf = stage_functions(cfg, layout, p)
     protos, defs = [], []
@@ -147,7 +147,7 @@ def _casadi_source(cfg: Config, layout: SlotLayout) -> tuple[str, str]:
     body = (f"/* {p}_casadi.c - per-node functions of solver \"{p}\", emitted by nmpcgen {__version__}\n"
             f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
             f"#include \"{p}_casadi.h\"\n\n#include <math.h>\n\n" + "\n".join(defs))
-    return head, body
+    return head, body, protos
 
 
 def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) -> dict:
@@ -170,11 +170,12 @@ def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) 
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
     )
+    h, c, casadi_protos = _casadi_source(cfg, layout)
+    ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
     env = _env()
     files: dict[str, bytes] = {}
     for tmpl, pattern in TEMPLATES:
         files[pattern.format(name=p)] = env.get_template(tmpl).render(**ctx).encode()
-    h, c = _casadi_source(cfg, layout)
     files[f"{p}_casadi.h"] = h.encode()
     files[f"{p}_casadi.c"] = c.encode()
     return files

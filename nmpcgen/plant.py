@@ -97,6 +97,6 @@ def _finite_vector(value, name: str, n: int, what: str) -> np.ndarray:
         raise ValueError(f"{name}: expected shape ({n},) ({what}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = np.flatnonzero(~np.isfinite(arr))
-        raise ValueError(f"{name}: expected finite values, got {arr[bad[0]]!r} at index {bad[0]} "
-                         f"of {arr.tolist()}")
+        raise ValueError(f"{name}: expected finite values, got {float(arr[bad[0]])!r} at index "
+                         f"{bad[0]} of {arr.tolist()}")
     return arr

@@ -22,6 +22,7 @@ Both treat the rows of a batch as independent (no batch statistics in the model)
 weights when the linearizer is made.
 """
 import copy
+import functools
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,10 +101,11 @@ def model_device(model: nn.Module) -> torch.device:
     return torch.device("cpu")
 
 
-def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype) -> None:
+def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype,
+           device: torch.device = torch.device("cpu")) -> None:
     gen = torch.Generator().manual_seed(0)
-    batches = {"random": torch.randn(PROBE_BATCH, n_in, generator=gen, dtype=dtype),
-               "zero": torch.zeros(PROBE_BATCH, n_in, dtype=dtype)}
+    batches = {"random": torch.randn(PROBE_BATCH, n_in, generator=gen, dtype=dtype).to(device),
+               "zero": torch.zeros(PROBE_BATCH, n_in, dtype=dtype, device=device)}
     expected = (PROBE_BATCH, n_out)
     for kind, z in batches.items():
         try:
@@ -162,13 +164,16 @@ SUPPORTED_LAYERS = ("Linear, Identity, Tanh, ReLU, Sigmoid, ELU, Softplus, SiLU,
                     "or a nmpcgen.nets.ResidualMLP")
 
 
+_AFFINE_KINDS = ("linear", "normalise", "denormalise")
+
+
 @dataclass(frozen=True)
 class _Op:
     """One step of a feed-forward chain.  ``kind`` is "linear" (tensors W, b), "normalise" ((z - mean) / std,
-    tensors mean, std), "denormalise" (mean + std * y), or an activation name with its ``params``."""
+    tensors mean, std), "denormalise" (mean + std * y), or an activation name with its ``params``; tensors are
+    float64 CPU copies."""
 
     kind: str
-    name: str
     tensors: tuple = ()
     params: dict = field(default_factory=dict)
 
@@ -190,9 +195,9 @@ def _chain(model: nn.Module) -> list[_Op]:
     """The model as a list of ops, or :class:`ModelError` naming the first layer that is not supported."""
     kind = _class_path(model)
     if kind == _RESIDUAL_MLP:
-        return ([_Op("normalise", "input normalisation", (_f64(model.x_mean), _f64(model.x_std)))]
+        return ([_Op("normalise", (_f64(model.x_mean), _f64(model.x_std)))]
                 + _sequential_chain(model.net, "net")
-                + [_Op("denormalise", "output normalisation", (_f64(model.y_mean), _f64(model.y_std)))])
+                + [_Op("denormalise", (_f64(model.y_mean), _f64(model.y_std)))])
     if kind == _SEQUENTIAL:
         return _sequential_chain(model, "")
     raise ModelError(f"cannot translate a model of type {kind}; supported are {SUPPORTED_LAYERS}")
@@ -200,7 +205,8 @@ def _chain(model: nn.Module) -> list[_Op]:
 
 def _sequential_chain(seq: nn.Module, prefix: str) -> list[_Op]:
     ops: list[_Op] = []
-    for child_name, child in seq.named_children():
+    # _modules, not named_children(): that skips a module instance used twice, e.g. one shared activation
+    for child_name, child in seq._modules.items():
         name = f"{prefix}.{child_name}" if prefix else child_name
         path = _class_path(child)
         if path == _SEQUENTIAL:
@@ -212,148 +218,14 @@ def _sequential_chain(seq: nn.Module, prefix: str) -> list[_Op]:
         if kind == "linear":
             W = _f64(child.weight)
             b = _f64(child.bias) if child.bias is not None else torch.zeros(W.shape[0], dtype=torch.float64)
-            ops.append(_Op("linear", name, (W, b)))
+            ops.append(_Op("linear", (W, b)))
         elif kind == "elu":
-            ops.append(_Op(kind, name, params={"alpha": float(child.alpha)}))
+            ops.append(_Op(kind, params={"alpha": float(child.alpha)}))
         elif kind == "softplus":
-            ops.append(_Op(kind, name, params={"beta": float(child.beta), "threshold": float(child.threshold)}))
+            ops.append(_Op(kind, params={"beta": float(child.beta), "threshold": float(child.threshold)}))
         elif kind != "identity":
-            ops.append(_Op(kind, name))
+            ops.append(_Op(kind))
     return ops
-
-
-def _chain_sizes(ops: list[_Op]) -> tuple[Optional[int], Optional[int]]:
-    """(input size, output size) that the chain's affine ops fix, None where no op fixes it."""
-    sizes = [(op.tensors[0].shape[1] if op.kind == "linear" else op.tensors[0].numel(),
-              op.tensors[0].shape[0] if op.kind == "linear" else op.tensors[0].numel())
-             for op in ops if op.tensors]
-    return (sizes[0][0], sizes[-1][1]) if sizes else (None, None)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# TorchScript building blocks of the chain linearizer
-#
-# Every op maps (a, T[, S]) -> (a', T'[, S']): a (N, w) the values, T (n_in, N|1, w) the first derivatives
-# with respect to z_j, S (n_pair, N|1, w) the second derivatives with respect to (z_j, z_l), j <= l.  A leading
-# broadcast dimension of 1 means "the same for every node" (true up to the first activation).
-
-
-class _TaylorAffine(nn.Module):
-    def __init__(self, weight: Tensor, bias: Tensor):
-        super().__init__()
-        self.register_buffer("weight", weight)
-        self.register_buffer("bias", bias)
-
-    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
-        return F.linear(a, self.weight, self.bias), F.linear(T, self.weight)
-
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        return F.linear(a, self.weight, self.bias), F.linear(T, self.weight), F.linear(S, self.weight)
-
-
-class _TaylorActivation(nn.Module):
-    """Elementwise s = f(h): T' = f'(h) T, S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l.  Subclasses define
-    ``d1(h) -> (f, f')`` and ``d2(h) -> (f, f', f'')``."""
-
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        raise NotImplementedError
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        raise NotImplementedError
-
-    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
-        s, f1 = self.d1(a)
-        return s, T * f1
-
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s, f1, f2 = self.d2(a)
-        return s, T * f1, S * f1 + f2 * (T.index_select(0, pj) * T.index_select(0, pl))
-
-
-class _TaylorTanh(_TaylorActivation):
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        s = torch.tanh(h)
-        return s, 1.0 - s * s
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = torch.tanh(h)
-        f1 = 1.0 - s * s
-        return s, f1, -2.0 * s * f1
-
-
-class _TaylorSigmoid(_TaylorActivation):
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        s = torch.sigmoid(h)
-        return s, s * (1.0 - s)
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = torch.sigmoid(h)
-        f1 = s * (1.0 - s)
-        return s, f1, f1 * (1.0 - 2.0 * s)
-
-
-class _TaylorReLU(_TaylorActivation):
-    # f'(0) = 0, as torch's autograd has it
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        return torch.relu(h), (h > 0).to(h.dtype)
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        return torch.relu(h), (h > 0).to(h.dtype), torch.zeros_like(h)
-
-
-class _TaylorELU(_TaylorActivation):
-    alpha: Final[float]
-
-    def __init__(self, alpha: float):
-        super().__init__()
-        self.alpha = alpha
-
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        neg = self.alpha * torch.exp(torch.clamp(h, max=0.0))
-        return F.elu(h, self.alpha), torch.where(h > 0, torch.ones_like(h), neg)
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        neg = self.alpha * torch.exp(torch.clamp(h, max=0.0))
-        pos = h > 0
-        return F.elu(h, self.alpha), torch.where(pos, torch.ones_like(h), neg), torch.where(pos, torch.zeros_like(h), neg)
-
-
-class _TaylorSoftplus(_TaylorActivation):
-    # torch: linear where beta * h > threshold, with derivative 1 (and 0) there
-    beta: Final[float]
-    threshold: Final[float]
-
-    def __init__(self, beta: float, threshold: float):
-        super().__init__()
-        self.beta = beta
-        self.threshold = threshold
-
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        lin = self.beta * h > self.threshold
-        sig = torch.sigmoid(self.beta * h)
-        return F.softplus(h, self.beta, self.threshold), torch.where(lin, torch.ones_like(h), sig)
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        lin = self.beta * h > self.threshold
-        sig = torch.sigmoid(self.beta * h)
-        f1 = torch.where(lin, torch.ones_like(h), sig)
-        f2 = torch.where(lin, torch.zeros_like(h), self.beta * sig * (1.0 - sig))
-        return F.softplus(h, self.beta, self.threshold), f1, f2
-
-
-class _TaylorSiLU(_TaylorActivation):
-    def d1(self, h: Tensor) -> Tuple[Tensor, Tensor]:
-        sig = torch.sigmoid(h)
-        return h * sig, sig * (1.0 + h * (1.0 - sig))
-
-    def d2(self, h: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        sig = torch.sigmoid(h)
-        ds = sig * (1.0 - sig)
-        return h * sig, sig + h * ds, ds * (2.0 + h * (1.0 - 2.0 * sig))
-
-
-_TAYLOR_ACTIVATIONS = {"tanh": _TaylorTanh, "sigmoid": _TaylorSigmoid, "relu": _TaylorReLU, "elu": _TaylorELU,
-                       "softplus": _TaylorSoftplus, "silu": _TaylorSiLU}
 
 
 def _affine(op: _Op) -> tuple[Tensor, Tensor]:
@@ -366,26 +238,172 @@ def _affine(op: _Op) -> tuple[Tensor, Tensor]:
     return torch.diag(std), mean.clone()
 
 
+def _chain_sizes(ops: list[_Op]) -> tuple[int | None, int | None]:
+    """(input size, output size) that the chain's affine ops fix, None where no op fixes them."""
+    weights = [_affine(op)[0] for op in ops if op.kind in _AFFINE_KINDS]
+    return (weights[0].shape[1], weights[-1].shape[0]) if weights else (None, None)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# TorchScript building blocks of the chain linearizer
+#
+# Every op maps (a, T[, S]) -> (a', T'[, S']): a (N, w) the values, T (n_in, N|1, w) the first derivatives
+# with respect to z_j, S (n_pair, N|1, w) the second derivatives with respect to (z_j, z_l), j <= l.  A leading
+# broadcast dimension of 1 means "the same for every node" (true up to the first activation).
+
+
+class _TaylorAffine(nn.Module):
+    """h = W a + b; the derivatives pass through W alone.  The weight is stored transposed for addmm/matmul."""
+
+    def __init__(self, weight: Tensor, bias: Tensor):
+        super().__init__()
+        self.register_buffer("weight_t", weight.t().contiguous())
+        self.register_buffer("bias", bias)
+
+    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
+        return torch.addmm(self.bias, a, self.weight_t), torch.matmul(T, self.weight_t)
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        return (torch.addmm(self.bias, a, self.weight_t), torch.matmul(T, self.weight_t),
+                torch.matmul(S, self.weight_t))
+
+
+class _TaylorActivation(nn.Module):
+    """Elementwise s = f(h): T' = f'(h) T and S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l.
+
+    Subclasses define ``value(h) = f(h)``, ``scale(g, h, s) = g * f'(h)`` (torch's fused backward kernels, one
+    op instead of three; they match autograd's derivative conventions, e.g. relu'(0) = 0) and
+    ``curvature(h, s) = f''(h)``, where ``s = f(h)``."""
+
+    def value(self, h: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
+        s = self.value(a)
+        return s, self.scale(T, a, s)
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        s = self.value(a)
+        TT = T.index_select(0, pj) * T.index_select(0, pl)
+        return s, self.scale(T, a, s), torch.addcmul(self.scale(S, a, s), self.curvature(a, s), TT)
+
+
+class _TaylorTanh(_TaylorActivation):
+    def value(self, h: Tensor) -> Tensor:
+        return torch.tanh(h)
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        return torch.ops.aten.tanh_backward(g, s)                     # g (1 - s^2)
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        # f'' = -2 s f', so f' S + f'' TT = f' (S - 2 s TT): fewer kernels than the generic form
+        s = torch.tanh(a)
+        TT = T.index_select(0, pj) * T.index_select(0, pl)
+        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, s, TT, value=-2.0), a, s)
+
+
+class _TaylorSigmoid(_TaylorActivation):
+    def value(self, h: Tensor) -> Tensor:
+        return torch.sigmoid(h)
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        return torch.ops.aten.sigmoid_backward(g, s)                  # g s (1 - s)
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        # f'' = (1 - 2 s) f', so f' S + f'' TT = f' (S + (1 - 2 s) TT)
+        s = torch.sigmoid(a)
+        TT = T.index_select(0, pj) * T.index_select(0, pl)
+        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, 1.0 - 2.0 * s, TT), a, s)
+
+
+class _TaylorReLU(_TaylorActivation):
+    def value(self, h: Tensor) -> Tensor:
+        return torch.relu(h)
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        return torch.ops.aten.threshold_backward(g, h, 0.0)           # g where h > 0, else 0
+
+    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        s = self.value(a)                                             # no curvature term
+        return s, self.scale(T, a, s), self.scale(S, a, s)
+
+
+class _TaylorELU(_TaylorActivation):
+    alpha: Final[float]
+
+    def __init__(self, alpha: float):
+        super().__init__()
+        self.alpha = alpha
+
+    def value(self, h: Tensor) -> Tensor:
+        return F.elu(h, self.alpha)
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        return torch.ops.aten.elu_backward(g, self.alpha, 1.0, 1.0, False, h)
+
+    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
+        return torch.where(h > 0, torch.zeros_like(h), self.alpha * torch.exp(h))
+
+
+class _TaylorSoftplus(_TaylorActivation):
+    # torch's Softplus is the identity where beta * h > threshold: there f' = 1 and f'' = 0
+    beta: Final[float]
+    threshold: Final[float]
+
+    def __init__(self, beta: float, threshold: float):
+        super().__init__()
+        self.beta = beta
+        self.threshold = threshold
+
+    def value(self, h: Tensor) -> Tensor:
+        return F.softplus(h, self.beta, self.threshold)
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        return torch.ops.aten.softplus_backward(g, h, self.beta, self.threshold)
+
+    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
+        bh = self.beta * h
+        sig = torch.sigmoid(bh)
+        return torch.where(bh > self.threshold, torch.zeros_like(h), self.beta * sig * (1.0 - sig))
+
+
+class _TaylorSiLU(_TaylorActivation):
+    def value(self, h: Tensor) -> Tensor:
+        return F.silu(h)
+
+    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
+        return torch.ops.aten.silu_backward(g, h)
+
+    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
+        sig = torch.sigmoid(h)
+        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)   # s'(2 + h (1 - 2 sig))
+
+
+_TAYLOR_ACTIVATIONS = {"tanh": _TaylorTanh, "sigmoid": _TaylorSigmoid, "relu": _TaylorReLU, "elu": _TaylorELU,
+                       "softplus": _TaylorSoftplus, "silu": _TaylorSiLU}
+
+
+def _compose(inner: tuple[Tensor, Tensor], outer: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """outer(inner(x)) of two affine maps (W, b)."""
+    return outer[0] @ inner[0], outer[0] @ inner[1] + outer[1]
+
+
 def _taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device) -> list[nn.Module]:
-    """Taylor-propagation modules for ``ops``; consecutive affine ops (the normalisation next to the first and
-    last Linear) are merged into one, in float64, before casting to ``dtype``."""
+    """Taylor-propagation modules for ``ops``; each run of consecutive affine ops (the normalisation next to
+    the first and last Linear) is merged into one, in float64, before casting to ``dtype``."""
     modules: list[nn.Module] = []
-    pending: Optional[tuple[Tensor, Tensor]] = None
-
-    def flush():
-        if pending is not None:
-            W, b = pending
+    for affine, group in itertools.groupby(ops, key=lambda op: op.kind in _AFFINE_KINDS):
+        if affine:
+            W, b = functools.reduce(_compose, map(_affine, group))
             modules.append(_TaylorAffine(W.to(device, dtype), b.to(device, dtype)))
-
-    for op in ops:
-        if op.kind in ("linear", "normalise", "denormalise"):
-            W, b = _affine(op)
-            pending = (W, b) if pending is None else (W @ pending[0], W @ pending[1] + b)
         else:
-            flush()
-            pending = None
-            modules.append(_TAYLOR_ACTIVATIONS[op.kind](**op.params))
-    flush()
+            modules += [_TAYLOR_ACTIVATIONS[op.kind](**op.params) for op in group]
     return modules
 
 
@@ -484,17 +502,18 @@ class _AutogradLinearizer(nn.Module):
             y = self.model(xr)
             G = _vjp(y, xr, self.e_out.repeat_interleave(N, 0), False)
             J = G.view(self.n_out, N, self.n_in).permute(1, 2, 0).reshape(N, self.n_in * self.n_out)
-            slots = torch.cat([y[:N].detach(), J], 1)
+            slots = torch.cat([y[:N], J], 1)
         else:
             xr = x.repeat(self.n_out * self.n_in, 1).requires_grad_(True)
             y = self.model(xr)
             G = _vjp(y, xr, self.e_out.repeat_interleave(self.n_in * N, 0), True)
             Hr = _vjp(G, xr, self.e_in.repeat_interleave(N, 0).repeat(self.n_out, 1), False)
-            J = G.detach().view(self.n_out, self.n_in, N, self.n_in)[:, 0].permute(1, 2, 0)
+            J = G.view(self.n_out, self.n_in, N, self.n_in)[:, 0].permute(1, 2, 0)
             H = Hr.view(self.n_out, self.n_in, N, self.n_in).permute(2, 0, 3, 1)           # [k, i, l, j]
-            slots = torch.cat([y[:N].detach(), J.reshape(N, self.n_in * self.n_out),
+            slots = torch.cat([y[:N], J.reshape(N, self.n_in * self.n_out),
                                H.reshape(N, self.n_out * self.n_in * self.n_in)], 1)
-        return torch.cat([zd, slots.to(torch.float64)], 1).to(z.device)
+        # detach: once the profiling executor has optimised the graph, results can carry requires_grad
+        return torch.cat([zd, slots.to(torch.float64)], 1).detach().to(z.device)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -515,25 +534,23 @@ def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
     model, needs grad mode) or "auto" (chain where the model supports it).  ``model`` (eager or scripted) is
     copied, so later changes to it do not reach the linearizer.
     """
-    layout = SlotLayout(n_in, n_out, order)
     if order not in (1, 2):
         raise ValueError(f"order must be 1 or 2, got {order!r}")
+    layout = SlotLayout(n_in, n_out, order)
     if method not in ("auto", "chain", "autograd"):
         raise ValueError(f"method must be 'auto', 'chain' or 'autograd', got {method!r}")
     dtype = model_dtype(model)
     device = model_device(model)
+    ops = None
     if method != "autograd":
         try:
             ops = _chain(model)
         except ModelError:
             if method == "chain":
                 raise
-        else:
-            sizes = _chain_sizes(ops)
-            if sizes != (n_in, n_out):
-                raise ModelError(f"the model maps {sizes[0]} inputs to {sizes[1]} outputs, expected n_in={n_in}, "
-                                 f"n_out={n_out}")
-            return torch.jit.script(_ChainLinearizer(_taylor_modules(ops, dtype, device), layout, dtype, device))
+    _probe(model, "model", n_in, n_out, dtype, device)
+    if ops is not None:
+        return torch.jit.script(_ChainLinearizer(_taylor_modules(ops, dtype, device), layout, dtype, device))
     scripted = torch.jit.script(copy.deepcopy(model)) if not isinstance(model, torch.jit.ScriptModule) \
         else copy.deepcopy(model)
     return torch.jit.script(_AutogradLinearizer(scripted.eval(), layout, dtype, device))

@@ -147,7 +147,7 @@ def _batch(value, name: str, n: int, what: str) -> np.ndarray:
         raise ValueError(f"{name}: expected shape (..., {n}) ({what}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
-                         f"non-finite entries, e.g. {arr[~np.isfinite(arr)].flat[0]!r}")
+                         f"non-finite entries, e.g. {float(arr[~np.isfinite(arr)].flat[0])!r}")
     return arr
 
 

@@ -99,7 +99,10 @@ class Solver:
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
             lin_path = self.dir / f"{self.name}_linearizer.pt"
-            self.linearizer = Linearizer.load(lin_path, self.layout, device=device)
+            self.linearizer = Linearizer.load(lin_path, device=device)
+            if self.linearizer.layout != self.layout:
+                raise ArtefactError(f"{lin_path}: linearizer layout {self.linearizer.layout} does not match the "
+                                    f"manifest's {self.layout}")
             buf = self._fn("residual_buffer")(self._s)
             self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot),
                                        dtype=np.float64).reshape(self.N, self.nslot)

@@ -1,11 +1,20 @@
 """Reference trajectories with full state and input references from differential flatness.
 
-Every trajectory is a :class:`Trajectory`: a flat output (the position, yaw fixed at 0) with
-analytic derivatives up to snap, from which :func:`flat_reference` computes the whole reference:
+Every trajectory is a :class:`Trajectory`: a flat output (the position) with analytic derivatives
+up to snap, plus a heading rule, from which :func:`flat_reference` computes the whole reference:
 
-* attitude: thrust direction ``z_B = (a + g e_z) / |a + g e_z|``; the heading is fixed by asking
-  the body x axis to lie in the world x-z plane (``x_B ∝ e_y × z_B``, ``y_B = z_B × x_B``), i.e.
-  ZYX yaw = 0; quaternion from ``R = [x_B y_B z_B]`` with ``q_w >= 0``;
+* attitude: thrust direction ``z_B = (a + g e_z) / |a + g e_z|``, and about it
+
+  - ``heading="yaw0"`` (default): ZYX yaw exactly 0, i.e. the body x axis in the world x-z plane
+    (``x_B ∝ e_y × z_B``, ``y_B = z_B × x_B``); quaternion from ``R = [x_B y_B z_B]``, ``q_w >= 0``;
+  - ``heading="zero_rate"``: no rotation about the body z axis (``w_z = 0``), as in the paper's
+    code for its non-yawing references: the shortest-arc tilt from vertical, then a twist about
+    body z by ``psi(t) = -∫ w_tilt,z dt`` (so the heading drifts over a run);
+
+  Holding yaw at 0 while the thrust axis sweeps round at large tilt needs a body z rate that
+  oscillates, and the yaw torque ``yaw_coeff`` provides is small: with the paper's airframe the
+  ``"yaw0"`` reference inputs leave [0, 1] on the 5 m circle from about v_avg = 4.5 m/s, where the
+  ``"zero_rate"`` ones stay inside up to the collective-thrust limit.
 * body rates and angular accelerations: ``[w]x = R^T R'`` and ``[w']x = antisym(R^T R'')``, with
   ``R'``, ``R''`` propagated analytically from jerk and snap (no finite differences);
 * inputs: collective thrust ``m |a + g e_z|`` and torques ``tau = J w' + w x J w``, turned into
@@ -53,7 +62,7 @@ from .config import Airframe
 __all__ = [
     "Trajectory", "AngleProfile", "AngleTrajectory", "Circle", "Lemniscate", "Hover",
     "RandomWaypoints", "circle", "lemniscate", "hover", "random_waypoints", "flat_reference",
-    "RAMP_TIME", "TRANSITION_TIME", "ACCEL_FACTOR",
+    "tilt_yaw_rate", "HEADINGS", "RAMP_TIME", "TRANSITION_TIME", "ACCEL_FACTOR",
 ]
 
 RAMP_TIME = 2.0         #: duration of the sin² ramps at start and end [s]
@@ -158,52 +167,129 @@ def _allocation_inverse(airframe: Airframe) -> np.ndarray:
     return inv
 
 
-def flat_reference(derivs, airframe: Airframe | None = None,
-                   times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Full reference state and input from the flat output (position, yaw = 0).
+HEADINGS = ("yaw0", "zero_rate")
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions (..., 4), w-x-y-z."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def _thrust_axis(derivs: np.ndarray, gravity: float, times):
+    """Mass-normalised thrust (n,) and the thrust axis z_B with two derivatives."""
+    t0 = derivs[2] + np.array([0.0, 0.0, gravity])
+    thrust_acc, z = _normalise(t0, derivs[3], derivs[4])
+    _check_nonzero(thrust_acc, "the thrust vanishes (free fall); attitude undefined", times)
+    return thrust_acc, z
+
+
+def _attitude_yaw0(z0, z1, z2, times):
+    """ZYX yaw 0: x_B ∝ e_y × z_B.  Returns q (w >= 0), body rates, angular accelerations."""
+    def heading(z):  # e_y × z is linear in z, so it maps derivatives to derivatives
+        return np.stack([z[:, 2], np.zeros(len(z)), -z[:, 0]], axis=-1)
+
+    hx, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
+    _check_nonzero(hx, "the thrust axis points along world y; yaw 0 is undefined", times)
+    y0 = np.cross(z0, x0)
+    y1 = np.cross(z1, x0) + np.cross(z0, x1)
+    y2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
+    r0 = np.stack([x0, y0, z0], axis=-1)
+    rt = np.swapaxes(r0, 1, 2)
+    w = _vee(rt @ np.stack([x1, y1, z1], axis=-1))
+    w_dot = _vee(rt @ np.stack([x2, y2, z2], axis=-1))
+    return _quaternion(r0), w, w_dot
+
+
+def _attitude_tilt(z0, z1, z2):
+    """Shortest-arc rotation from e_z to z_B, q_t = [1 + z_z, -z_y, z_x, 0] / norm: quaternion,
+    body rates ``2 vec(q_t* q_t')`` and angular accelerations ``2 vec(q_t* q_t'')``."""
+    def raw(z, one):
+        return np.stack([z[:, 2] + one, -z[:, 1], z[:, 0], np.zeros(len(z))], axis=-1)
+
+    norm, (q0, q1, q2) = _normalise(raw(z0, 1.0), raw(z1, 0.0), raw(z2, 0.0))
+    _check_nonzero(norm, "the thrust points straight down; attitude undefined", None)
+    q0c = q0 * np.array([1.0, -1.0, -1.0, -1.0])
+    return q0, 2.0 * _qmul(q0c, q1)[:, 1:], 2.0 * _qmul(q0c, q2)[:, 1:]
+
+
+def _attitude_zero_rate(z0, z1, z2, twist):
+    """q = q_t ⊗ q_z(twist) with twist' = -w_t,z, so that the body never rotates about z_B."""
+    qt, wt, wt_dot = _attitude_tilt(z0, z1, z2)
+    c, s = np.cos(twist), np.sin(twist)
+    ch, sh = np.cos(0.5 * twist), np.sin(0.5 * twist)
+    q = np.stack([qt[:, 0] * ch, qt[:, 1] * ch + qt[:, 2] * sh,
+                  qt[:, 2] * ch - qt[:, 1] * sh, qt[:, 0] * sh], axis=-1)
+
+    def rz_inv(v):  # Rz(-twist) v
+        return np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]], axis=-1)
+
+    # w = Rz(-psi) w_t + psi' e_z and w' = Rz(-psi) w_t' - psi' e_z × Rz(-psi) w_t + psi'' e_z
+    # with psi' = -w_t,z: both z components vanish exactly.
+    v = rz_inv(wt)
+    psi_dot = -wt[:, 2]
+    a = rz_inv(wt_dot)
+    w = np.stack([v[:, 0], v[:, 1], np.zeros(len(v))], axis=-1)
+    w_dot = np.stack([a[:, 0] + psi_dot * v[:, 1], a[:, 1] - psi_dot * v[:, 0],
+                      np.zeros(len(v))], axis=-1)
+    return q, w, w_dot
+
+
+def tilt_yaw_rate(derivs, gravity: float = 9.81) -> np.ndarray:
+    """Body z rate (n,) [rad/s] of the shortest-arc (tilt-only) attitude along the flat output
+    ``derivs`` (5, n, 3); the ``"zero_rate"`` heading integrates its negative."""
+    d = np.asarray(derivs, dtype=float)
+    _, (z0, z1, z2) = _thrust_axis(d, gravity, None)
+    return _attitude_tilt(z0, z1, z2)[1][:, 2]
+
+
+def flat_reference(derivs, airframe: Airframe | None = None, *, heading: str = "yaw0",
+                   twist=None, times=None) -> tuple[np.ndarray, np.ndarray]:
+    """Full reference state and input from the flat output (position and a heading rule).
 
     Parameters
     ----------
     derivs: array (5, n, 3): position [m], velocity [m/s], acceleration [m/s²], jerk [m/s³] and
         snap [m/s⁴] at n instants (world frame).
     airframe: the vehicle, default ``Airframe()``.
+    heading: ``"yaw0"``: ZYX yaw exactly 0, body x axis in the world x-z plane (quaternion with
+        ``w >= 0``).  ``"zero_rate"``: no rotation about the body z axis (``w_z = 0``): the
+        shortest-arc tilt from vertical followed by a rotation ``twist`` about body z, where the
+        caller supplies ``twist`` (n,) [rad] = minus the integral of :func:`tilt_yaw_rate` since
+        the start (what :class:`Trajectory` does).  This is how the paper's code builds its
+        non-yawing references; the quaternion is then continuous in time but not sign-normalised.
     times: only used to name the instant in error messages.
 
     Returns
     -------
     X (n, 13): ``[p, q, v, w]`` (see :mod:`nmpcgen.plant`); U (n, 4): normalised rotor thrusts,
-    not clipped.  Raises ValueError where the thrust vanishes (free fall) or the thrust axis is
-    along world y (heading undefined).
+    not clipped.  Raises ValueError where the thrust vanishes (free fall) or, for ``"yaw0"``,
+    the thrust axis is along world y (yaw undefined).
     """
     airframe = _airframe(airframe)
     d = np.asarray(derivs, dtype=float)
     if d.ndim != 3 or d.shape[0] != 5 or d.shape[2] != 3:
         raise ValueError(f"derivs: expected shape (5, n, 3) (position to snap), got {d.shape}")
-    pos, vel, acc, jerk, snap = d
-    t0 = acc + np.array([0.0, 0.0, airframe.gravity])
-    thrust_acc, (z0, z1, z2) = _normalise(t0, jerk, snap)
-    _check_nonzero(thrust_acc, "the thrust vanishes (free fall); attitude undefined", times)
-
-    def heading(z):  # e_y x z: linear in z, so it maps derivatives to derivatives
-        return np.stack([z[:, 2], np.zeros(len(z)), -z[:, 0]], axis=-1)
-
-    hx, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
-    _check_nonzero(hx, "the thrust axis points along world y; heading undefined", times)
-    y0 = np.cross(z0, x0)
-    y1 = np.cross(z1, x0) + np.cross(z0, x1)
-    y2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
-    r0 = np.stack([x0, y0, z0], axis=-1)
-    r1 = np.stack([x1, y1, z1], axis=-1)
-    r2 = np.stack([x2, y2, z2], axis=-1)
-    rt = np.swapaxes(r0, 1, 2)
-    w = _vee(rt @ r1)
-    w_dot = _vee(rt @ r2)
+    thrust_acc, (z0, z1, z2) = _thrust_axis(d, airframe.gravity, times)
+    if heading == "yaw0":
+        q, w, w_dot = _attitude_yaw0(z0, z1, z2, times)
+    elif heading == "zero_rate":
+        if twist is None:
+            raise ValueError("twist: the 'zero_rate' heading needs the accumulated twist angle (n,)")
+        twist = np.broadcast_to(np.asarray(twist, dtype=float), thrust_acc.shape)
+        q, w, w_dot = _attitude_zero_rate(z0, z1, z2, twist)
+    else:
+        raise ValueError(f"heading: expected one of {HEADINGS}, got {heading!r}")
 
     inertia = np.array(airframe.inertia, dtype=float)
     tau = inertia * w_dot + np.cross(w, inertia * w)
     wrench = np.concatenate([(airframe.mass * thrust_acc)[:, None], tau], axis=-1)
     u = wrench @ _allocation_inverse(airframe).T / airframe.max_thrust
-    x = np.concatenate([pos, _quaternion(r0), vel, w], axis=-1)
+    x = np.concatenate([d[0], q, d[1], w], axis=-1)
     return x, u
 
 
@@ -221,12 +307,21 @@ class Trajectory(ABC):
     """A reference for the quadrotor: state (13,) and input (4,) as functions of time.
 
     Subclasses implement :meth:`_flat` (position derivatives up to snap for times inside
-    ``[0, duration]``); everything else comes from :func:`flat_reference`.
+    ``[0, duration]``); everything else comes from :func:`flat_reference`.  ``heading`` picks the
+    rotation about the thrust axis (see :func:`flat_reference`): ``"yaw0"`` (default) or
+    ``"zero_rate"``.
     """
 
-    def __init__(self, duration: float, airframe: Airframe | None):
+    #: node spacing of the twist-angle table of the "zero_rate" heading [s]
+    _TWIST_DT = 2e-3
+    _GAUSS = np.polynomial.legendre.leggauss(4)
+
+    def __init__(self, duration: float, airframe: Airframe | None, heading: str = "yaw0"):
         self.duration = _real(duration, "duration", nonnegative=True)
         self.airframe = _airframe(airframe)
+        if heading not in HEADINGS:
+            raise ValueError(f"heading: expected one of {HEADINGS}, got {heading!r}")
+        self.heading = heading
         _allocation_inverse(self.airframe)  # fail early on an airframe that cannot allocate
 
     @abstractmethod
@@ -247,7 +342,9 @@ class Trajectory(ABC):
     def sample_times(self, t) -> tuple[np.ndarray, np.ndarray]:
         """Reference states (n, 13) and inputs (n, 4) at the times ``t`` (n,) [s]."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        return flat_reference(self.flat_outputs(t), self.airframe, t)
+        twist = self.twist(t) if self.heading == "zero_rate" else None
+        return flat_reference(self.flat_outputs(t), self.airframe, heading=self.heading,
+                              twist=twist, times=t)
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference state (13,) and input (4,) at time ``t`` [s]."""
@@ -262,6 +359,34 @@ class Trajectory(ABC):
             raise ValueError(f"n: expected a positive integer, got {n!r}")
         return self.sample_times(t0 + dt * np.arange(int(n)))
 
+    # -- the "zero_rate" heading ---------------------------------------------------------------
+    def _yaw_rate(self, t: np.ndarray) -> np.ndarray:
+        return tilt_yaw_rate(self.flat_outputs(t), self.airframe.gravity)
+
+    def _integral(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """∫_a^b of the tilt yaw rate, 4-point Gauss-Legendre (a, b arrays (n,))."""
+        x, wts = self._GAUSS
+        half = 0.5 * (b - a)
+        s = (0.5 * (a + b))[:, None] + half[:, None] * x[None, :]
+        return half * (self._yaw_rate(s.ravel()).reshape(s.shape) @ wts)
+
+    @functools.cached_property
+    def _twist_nodes(self) -> np.ndarray:
+        n = max(int(math.ceil(self.duration / self._TWIST_DT)), 1)
+        edges = np.linspace(0.0, self.duration, n + 1)
+        return np.concatenate([[0.0], -np.cumsum(self._integral(edges[:-1], edges[1:]))])
+
+    def twist(self, t) -> np.ndarray:
+        """Twist angle psi(t) (n,) [rad] of the ``"zero_rate"`` heading: minus the integral of the
+        tilt-only yaw rate from 0 to ``t`` (a node table every 2 ms plus Gauss-Legendre from the
+        last node, so that psi' = -w_t,z to ~1e-12)."""
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        nodes = self._twist_nodes
+        h = self.duration / (len(nodes) - 1) if self.duration > 0.0 else 1.0
+        k = np.clip(np.floor(t / h).astype(int), 0, len(nodes) - 2)
+        return nodes[k] - self._integral(k * h, t)
+
+    # -- speeds --------------------------------------------------------------------------------
     def speed(self, t) -> np.ndarray:
         """Path speed |p'(t)| [m/s] at times ``t`` (n,)."""
         return np.linalg.norm(self.flat_outputs(t)[1], axis=-1)
@@ -373,29 +498,29 @@ class AngleTrajectory(Trajectory):
     chosen so that the peak path speed is ``v_max``.  Subclasses give the shape."""
 
     def __init__(self, v_max: float, radius: float = 5.0, z: float = 1.0,
-                 airframe: Airframe | None = None):
+                 airframe: Airframe | None = None, heading: str = "yaw0"):
         self.v_max = _real(v_max, "v_max", positive=True)
         self.radius = _real(radius, "radius", positive=True)
         self.z = _real(z, "z")
         alpha = ACCEL_FACTOR * self.v_max / self.radius
         self.profile = AngleProfile(alpha, self._coast(alpha))
-        super().__init__(self.profile.duration, airframe)
+        super().__init__(self.profile.duration, airframe, heading)
 
     @classmethod
     def from_v_avg(cls, v_avg: float, radius: float = 5.0, z: float = 1.0,
-                   airframe: Airframe | None = None) -> "AngleTrajectory":
+                   airframe: Airframe | None = None, heading: str = "yaw0") -> "AngleTrajectory":
         """The trajectory whose measured :attr:`v_avg` is ``v_avg`` [m/s] (``v_max`` solved for
         numerically to 1e-9 relative)."""
         target = _real(v_avg, "v_avg", positive=True)
 
         def gap(v_max: float) -> float:
-            return cls(v_max, radius, z, airframe).v_avg - target
+            return cls(v_max, radius, z).v_avg - target
 
         lo, hi = target, 2.0 * target      # v_avg < v_max always
         while gap(hi) < 0.0:
             lo, hi = hi, 2.0 * hi
         v_max = brentq(gap, lo, hi, xtol=1e-12, rtol=1e-10)
-        return cls(v_max, radius, z, airframe)
+        return cls(v_max, radius, z, airframe, heading)
 
     # -- shape -----------------------------------------------------------------------------
     @abstractmethod
@@ -489,9 +614,9 @@ class Hover(Trajectory):
     """Hold ``position`` (3,) [m] with yaw 0 for ``duration`` seconds."""
 
     def __init__(self, position: Sequence[float], duration: float,
-                 airframe: Airframe | None = None):
+                 airframe: Airframe | None = None, heading: str = "yaw0"):
         self.position = _point(position, "position")
-        super().__init__(_real(duration, "duration", positive=True), airframe)
+        super().__init__(_real(duration, "duration", positive=True), airframe, heading)
 
     def _flat(self, t):
         d = np.zeros((5, len(t), 3))
@@ -516,16 +641,17 @@ class RandomWaypoints(Trajectory):
     previous one in a uniformly random direction, inside ``bounds`` (rejection sampling).  Each leg
     follows the straight line with the C4 smoothstep ``s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7
     - 315 tau^8 + 70 tau^9`` (velocity to snap zero at both ends), timed so that its peak speed is
-    at most ``peak_speed`` [m/s] and its peak acceleration at most ``max_acceleration`` [m/s²];
-    the vehicle then hovers ``dwell`` seconds at the target.  ``seed`` makes it reproducible.
+    at most ``peak_speed`` [m/s] and its peak acceleration at most ``max_acceleration`` [m/s²]
+    (which also bounds the snap, to about ``7.1 max_acceleration² / distance`` [m/s⁴]); the
+    vehicle then hovers ``dwell`` seconds at the target.  ``seed`` makes it reproducible.
     """
 
     def __init__(self, n_waypoints: int = 10, seed: int | None = None, *,
                  start: Sequence[float] = (0.0, 0.0, 1.0), min_distance: float = 1.5,
                  max_distance: float = 4.5, peak_speed: float = 4.0,
-                 max_acceleration: float = 5.0, dwell: float = 0.0,
+                 max_acceleration: float = 3.0, dwell: float = 0.0,
                  bounds: Sequence[Sequence[float]] = ((-5.0, 5.0), (-5.0, 5.0), (0.5, 4.0)),
-                 airframe: Airframe | None = None):
+                 airframe: Airframe | None = None, heading: str = "yaw0"):
         if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, (int, np.integer)) \
                 or n_waypoints < 1:
             raise ValueError(f"n_waypoints: expected a positive integer, got {n_waypoints!r}")
@@ -569,7 +695,7 @@ class RandomWaypoints(Trajectory):
         self._leg = np.maximum(dist * _SMOOTH_PEAK_D1 / v_peak,
                                np.sqrt(dist * _SMOOTH_PEAK_D2 / a_max))
         self._start = np.concatenate([[0.0], np.cumsum(self._leg + self.dwell)[:-1]])
-        super().__init__(float(np.sum(self._leg + self.dwell)), airframe)
+        super().__init__(float(np.sum(self._leg + self.dwell)), airframe, heading)
 
     def _flat(self, t):
         i = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, len(self._leg) - 1)
@@ -589,30 +715,32 @@ class RandomWaypoints(Trajectory):
 # --------------------------------------------------------------------------------------------
 # Convenience constructors
 
-def _angle_trajectory(cls, v_max, v_avg, radius, z, airframe):
+def _angle_trajectory(cls, v_max, v_avg, radius, z, airframe, heading):
     if (v_max is None) == (v_avg is None):
         raise ValueError(f"{cls.__name__.lower()}: give exactly one of v_max and v_avg, got "
                          f"v_max={v_max!r}, v_avg={v_avg!r}")
     if v_avg is not None:
-        return cls.from_v_avg(v_avg, radius, z, airframe)
-    return cls(v_max, radius, z, airframe)
+        return cls.from_v_avg(v_avg, radius, z, airframe, heading)
+    return cls(v_max, radius, z, airframe, heading)
 
 
 def circle(v_max: float | None = None, *, v_avg: float | None = None, radius: float = 5.0,
-           z: float = 1.0, airframe: Airframe | None = None) -> Circle:
+           z: float = 1.0, airframe: Airframe | None = None, heading: str = "yaw0") -> Circle:
     """A :class:`Circle` by peak speed ``v_max`` or by measured average speed ``v_avg`` [m/s]."""
-    return _angle_trajectory(Circle, v_max, v_avg, radius, z, airframe)
+    return _angle_trajectory(Circle, v_max, v_avg, radius, z, airframe, heading)
 
 
 def lemniscate(v_max: float | None = None, *, v_avg: float | None = None, radius: float = 5.0,
-               z: float = 1.0, airframe: Airframe | None = None) -> Lemniscate:
+               z: float = 1.0, airframe: Airframe | None = None,
+               heading: str = "yaw0") -> Lemniscate:
     """A :class:`Lemniscate` by peak speed ``v_max`` or by average speed ``v_avg`` [m/s]."""
-    return _angle_trajectory(Lemniscate, v_max, v_avg, radius, z, airframe)
+    return _angle_trajectory(Lemniscate, v_max, v_avg, radius, z, airframe, heading)
 
 
-def hover(position: Sequence[float], duration: float, airframe: Airframe | None = None) -> Hover:
+def hover(position: Sequence[float], duration: float, airframe: Airframe | None = None,
+          heading: str = "yaw0") -> Hover:
     """Hold ``position`` [m] for ``duration`` [s]."""
-    return Hover(position, duration, airframe)
+    return Hover(position, duration, airframe, heading)
 
 
 def random_waypoints(n_waypoints: int = 10, seed: int | None = None, **kwargs) -> RandomWaypoints:

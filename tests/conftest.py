@@ -1,0 +1,39 @@
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from nmpcgen.config import Config  # noqa: E402
+
+
+def hover_state(p=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)):
+    x = np.zeros(13)
+    x[0:3] = p
+    x[3] = 1.0
+    x[7:10] = v
+    x[10:13] = w
+    return x
+
+
+def constant_reference(cfg: Config, p=(0.0, 0.0, 1.0)):
+    y = np.zeros((cfg.ocp.N + 1, 17))
+    y[:, 0:3] = p
+    y[:, 3] = 1.0
+    y[:, 13:] = cfg.airframe.hover_thrust
+    return y
+
+
+@pytest.fixture(scope="session")
+def gen_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("generated")
+
+
+@pytest.fixture(scope="session")
+def configs_dir():
+    return ROOT / "configs"
