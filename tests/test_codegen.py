@@ -79,9 +79,15 @@ def test_example_runs_hover(quad):
 
 
 def test_emitted_c_matches_casadi(gen_dir):
-    cfg = load_config(__import__("conftest").ROOT / "configs" / "race_quad.toml").replace(name="emitchk")
+    """The C emitted from the CasADi graph computes what CasADi computes (order-2 residual,
+    two output blocks, rate bounds)."""
+    import models
+    from nmpcgen.config import ResidualConfig
+    res = ResidualConfig(inputs=("v_body", "w"), outputs=("a_body", "alpha_body"), order=2)
+    cfg = Config(name="emitchk", residual=res, ocp=OcpConfig(rate_bound=(2.0, 2.0, 1.0)))
     layout = layout_of(cfg, True)
-    out = nmpcgen.build(cfg, out_dir=gen_dir / "emitchk")
+    model, _ = models.quadratic(6, 6, seed=2)
+    out = nmpcgen.build(cfg, models.save(model, gen_dir / "emitchk.pt"), out_dir=gen_dir / "emitchk")
     from nmpcgen.build import import_module
     mod = import_module(build_module(out, "emitchk"))
     sf = stage_functions(cfg, layout, "ref")

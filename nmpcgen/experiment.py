@@ -1,0 +1,114 @@
+"""Closed-loop flights: a solver controls a plant along a reference trajectory.
+
+:func:`fly` runs the RTI loop at the control period, the plant integrating in between, and
+returns what a person would look at: the flown and reference positions, the commands, the
+tracking error and the per-phase step times.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+
+@dataclass
+class Flight:
+    t: np.ndarray            # (T,) time of each control step [s]
+    x: np.ndarray            # (T+1, 13) flown states
+    u: np.ndarray            # (T, 4) commands
+    x_ref: np.ndarray        # (T+1, 13) reference states at the same times
+    step_us: np.ndarray      # (T,) solver step: network + prepare + feedback [us]
+    phase_us: dict = field(default_factory=dict)  # name -> (T,) [us]
+    failures: int = 0        # feedback steps that returned a non-OK status
+
+    @property
+    def position_error(self) -> np.ndarray:
+        return np.linalg.norm(self.x[:, 0:3] - self.x_ref[:, 0:3], axis=1)
+
+    @property
+    def mean_error(self) -> float:
+        """Mean Euclidean position error [m] (the paper's tables call it RMSE)."""
+        return float(self.position_error.mean())
+
+    @property
+    def rmse(self) -> float:
+        """Root-mean-square Euclidean position error [m]."""
+        return float(np.sqrt(np.mean(self.position_error ** 2)))
+
+    def summary(self) -> str:
+        return (f"mean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
+                f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
+                f"failures {self.failures}")
+
+
+def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
+    """(N+1, 17) reference rows [x_ref, u_ref] at t, t+dt, ..., t+N dt."""
+    X, U = traj.sample_grid(t, dt, N + 1)
+    return np.hstack([X, U])
+
+
+def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 0.02,
+        x0=None, warmup: int = 0) -> Flight:
+    """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
+    trajectory's), commanding every ``control_dt`` seconds.  ``warmup`` RTI iterations at the
+    start state settle the iterate before the clock starts."""
+    duration = traj.duration if duration is None else duration
+    steps = int(round(duration / control_dt))
+    xr0, _ = traj.sample(0.0)
+    x = np.array(xr0 if x0 is None else x0, dtype=float)
+    solver.reset(x)
+    for _ in range(warmup):
+        solver.set_reference(reference_window(traj, 0.0, solver.dt, solver.N))
+        solver.prepare()
+        solver.feedback(x)
+    xs = [x.copy()]
+    refs = [xr0.copy()]
+    us, ts, step_us = [], [], []
+    phases = {"network_us": [], "prepare_us": [], "feedback_us": []}
+    failures = 0
+    raise_before = solver.raise_on_error
+    solver.raise_on_error = False
+    try:
+        for i in range(steps):
+            t = i * control_dt
+            solver.set_reference(reference_window(traj, t, solver.dt, solver.N))
+            solver.prepare()
+            u = solver.feedback(x)
+            step_us.append(sum(solver.timings[k] for k in phases))
+            if solver.last_status != 0:
+                failures += 1
+            for k in phases:
+                phases[k].append(solver.timings[k])
+            x = plant.step(x, u, control_dt)
+            xs.append(x.copy())
+            refs.append(traj.sample(t + control_dt)[0])
+            us.append(u)
+            ts.append(t)
+    finally:
+        solver.raise_on_error = raise_before
+    return Flight(np.array(ts), np.array(xs), np.array(us), np.array(refs), np.array(step_us),
+                  {k: np.array(v) for k, v in phases.items()}, failures)
+
+
+def plot_flight(flight: Flight, path, title: str = "") -> None:
+    """Top view of reference and flown path, and the error over time, as a PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
+    a.plot(flight.x_ref[:, 0], flight.x_ref[:, 1], "k--", lw=1, label="reference")
+    a.plot(flight.x[:, 0], flight.x[:, 1], "C0", lw=1.5, label="flown")
+    a.set_xlabel("x [m]")
+    a.set_ylabel("y [m]")
+    a.set_aspect("equal")
+    a.legend()
+    a.set_title(title or "top view")
+    tt = np.arange(len(flight.position_error)) * (flight.t[1] - flight.t[0] if len(flight.t) > 1 else 0.02)
+    b.plot(tt, 1000 * flight.position_error, "C3")
+    b.set_xlabel("t [s]")
+    b.set_ylabel("position error [mm]")
+    b.set_title(f"mean {1000 * flight.mean_error:.0f} mm, RMSE {1000 * flight.rmse:.0f} mm")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
