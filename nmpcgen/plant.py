@@ -1,8 +1,8 @@
 """The interface between a controller and the thing it controls.
 
-Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own simulator or a bridge
-to real hardware: closed-loop code (``nmpcgen sim``, ``nmpcgen collect``, ``nmpcgen eval``) only ever
-calls the three methods below.
+Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own simulator or a
+bridge to real hardware: closed-loop code (``nmpcgen sim``, ``nmpcgen collect``,
+``nmpcgen eval``) needs only the three methods below and the ``rng`` attribute.
 
 Conventions (DESIGN §2), shared by every plant:
 

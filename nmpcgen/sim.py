@@ -370,12 +370,13 @@ class SimplifiedSim:
         f = _xdot
         hh, h6 = 0.5 * h, h / 6.0
         s = x.tolist()
-        for thrust, ax, ay, az, fx, fy, fz in per_sub:
-            k1 = f(s, thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
-            k2 = f([a + hh * b for a, b in zip(s, k1)], thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
-            k3 = f([a + hh * b for a, b in zip(s, k2)], thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
-            k4 = f([a + h * b for a, b in zip(s, k3)], thrust, ax, ay, az, fx, fy, fz, drag, gyro, g)
-            s = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+        for th, ax, ay, az, fx, fy, fz in per_sub:
+            k1 = f(s, th, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            k2 = f([a + hh * b for a, b in zip(s, k1)], th, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            k3 = f([a + hh * b for a, b in zip(s, k2)], th, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            k4 = f([a + h * b for a, b in zip(s, k3)], th, ax, ay, az, fx, fy, fz, drag, gyro, g)
+            s = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
+                 for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
             inv = 1.0 / math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5] + s[6] * s[6])
             s[3] *= inv
             s[4] *= inv

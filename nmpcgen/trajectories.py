@@ -42,7 +42,9 @@ speed is ``r theta' sqrt(sin²theta + cos²2theta)``, so ``coast`` is found nume
 code instead fixes ``coast`` = 2 s and reads ``v_max`` as ``r max theta'``; its circle then peaks at
 1.07 ``v_max``).  Each trajectory reports its measured average speed :attr:`Trajectory.v_avg` =
 path length / duration; :meth:`AngleTrajectory.from_v_avg` finds the ``v_max`` that gives a
-requested ``v_avg`` (the paper's tables are indexed by ``v_avg``).
+requested ``v_avg`` (the paper's tables are indexed by ``v_avg``).  On the 5 m circle
+``v_avg = 0.475 v_max``; at v_avg = 12 m/s that asks for 25 m/s and 127 m/s² of centripetal
+acceleration, beyond the 80 N of the paper's airframe whatever the attitude.
 
 Outside ``[0, duration]`` every trajectory is hover at its first / last point.  Units: m, s, rad.
 """
@@ -55,9 +57,9 @@ from typing import Sequence
 
 import numpy as np
 from numpy.polynomial import polynomial as P
-from scipy.optimize import brentq, minimize_scalar
 
 from .config import Airframe
+from .sim import _airframe
 
 __all__ = [
     "Trajectory", "AngleProfile", "AngleTrajectory", "Circle", "Lemniscate", "Hover",
@@ -98,13 +100,37 @@ def _point(value, name: str) -> np.ndarray:
     return arr
 
 
-def _airframe(airframe) -> Airframe:
-    if airframe is None:
-        return Airframe()
-    if not isinstance(airframe, Airframe):
-        raise ValueError(f"airframe: expected an nmpcgen.config.Airframe, got "
-                         f"{type(airframe).__name__} {airframe!r}")
-    return airframe
+def _root(f, a: float, b: float, rtol: float = 1e-12) -> float:
+    """Root of ``f`` in the bracket [a, b] (f(a), f(b) of opposite signs) by the Illinois
+    variant of regula falsi, falling back to bisection when the bracket stops shrinking.  Needs
+    only continuity (numpy-only, so scipy stays a test dependency)."""
+    fa, fb = f(a), f(b)
+    if fa == 0.0:
+        return a
+    if fb == 0.0:
+        return b
+    if fa * fb > 0.0:
+        raise ValueError(f"_root: f({a!r}) = {fa!r} and f({b!r}) = {fb!r} do not bracket a root")
+    side = 0
+    for it in range(200):
+        width = abs(b - a)
+        c = 0.5 * (a + b) if it % 4 == 3 else (a * fb - b * fa) / (fb - fa)
+        fc = f(c)
+        if fc == 0.0:
+            return c
+        if fc * fb > 0.0:
+            b, fb = c, fc
+            if side == -1:
+                fa *= 0.5
+            side = -1
+        else:
+            a, fa = c, fc
+            if side == 1:
+                fb *= 0.5
+            side = 1
+        if abs(b - a) <= rtol * max(abs(a), abs(b)) or abs(b - a) == width:
+            break
+    return a if abs(fa) < abs(fb) else b
 
 
 # --------------------------------------------------------------------------------------------
@@ -112,7 +138,7 @@ def _airframe(airframe) -> Airframe:
 
 def _normalise(v0, v1, v2):
     """Unit vector u = v / |v| and its first two time derivatives, from v and its derivatives.
-    Arrays (n, 3).  From v = n u: v' = n' u + n u', v'' = n'' u + 2 n' u' + n u''."""
+    Arrays (n, k).  From v = n u: v' = n' u + n u', v'' = n'' u + 2 n' u' + n u''."""
     n0 = np.linalg.norm(v0, axis=-1, keepdims=True)
     u0 = v0 / n0
     n1 = np.sum(u0 * v1, axis=-1, keepdims=True)
@@ -183,9 +209,9 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _thrust_axis(derivs: np.ndarray, gravity: float, times):
     """Mass-normalised thrust (n,) and the thrust axis z_B with two derivatives."""
     t0 = derivs[2] + np.array([0.0, 0.0, gravity])
-    thrust_acc, z = _normalise(t0, derivs[3], derivs[4])
-    _check_nonzero(thrust_acc, "the thrust vanishes (free fall); attitude undefined", times)
-    return thrust_acc, z
+    _check_nonzero(np.linalg.norm(t0, axis=-1),
+                   "the thrust vanishes (free fall); attitude undefined", times)
+    return _normalise(t0, derivs[3], derivs[4])
 
 
 def _attitude_yaw0(z0, z1, z2, times):
@@ -193,8 +219,9 @@ def _attitude_yaw0(z0, z1, z2, times):
     def heading(z):  # e_y × z is linear in z, so it maps derivatives to derivatives
         return np.stack([z[:, 2], np.zeros(len(z)), -z[:, 0]], axis=-1)
 
-    hx, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
-    _check_nonzero(hx, "the thrust axis points along world y; yaw 0 is undefined", times)
+    _check_nonzero(np.linalg.norm(heading(z0), axis=-1),
+                   "the thrust axis points along world y; yaw 0 is undefined", times)
+    _, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
     y0 = np.cross(z0, x0)
     y1 = np.cross(z1, x0) + np.cross(z0, x1)
     y2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
@@ -211,8 +238,8 @@ def _attitude_tilt(z0, z1, z2):
     def raw(z, one):
         return np.stack([z[:, 2] + one, -z[:, 1], z[:, 0], np.zeros(len(z))], axis=-1)
 
-    norm, (q0, q1, q2) = _normalise(raw(z0, 1.0), raw(z1, 0.0), raw(z2, 0.0))
-    _check_nonzero(norm, "the thrust points straight down; attitude undefined", None)
+    _check_nonzero(z0[:, 2] + 1.0, "the thrust points straight down; attitude undefined", None)
+    _, (q0, q1, q2) = _normalise(raw(z0, 1.0), raw(z1, 0.0), raw(z2, 0.0))
     q0c = q0 * np.array([1.0, -1.0, -1.0, -1.0])
     return q0, 2.0 * _qmul(q0c, q1)[:, 1:], 2.0 * _qmul(q0c, q2)[:, 1:]
 
@@ -279,7 +306,8 @@ def flat_reference(derivs, airframe: Airframe | None = None, *, heading: str = "
         q, w, w_dot = _attitude_yaw0(z0, z1, z2, times)
     elif heading == "zero_rate":
         if twist is None:
-            raise ValueError("twist: the 'zero_rate' heading needs the accumulated twist angle (n,)")
+            raise ValueError("twist: the 'zero_rate' heading needs the accumulated twist angle, "
+                             "an array (n,) [rad]")
         twist = np.broadcast_to(np.asarray(twist, dtype=float), thrust_acc.shape)
         q, w, w_dot = _attitude_zero_rate(z0, z1, z2, twist)
     else:
@@ -411,17 +439,22 @@ class Trajectory(ABC):
 
 
 def _peak(speed, duration: float) -> float:
+    """Maximum of ``speed(t)`` over [0, duration]: a 1 ms grid, then a 5 µs grid around the
+    largest sample, then the vertex of the parabola through the best three fine samples."""
     if duration == 0.0:
         return float(speed(np.zeros(1))[0])
     n = max(int(math.ceil(duration / _GRID_DT)), 1000) + 1
     t = np.linspace(0.0, duration, n)
+    i = int(np.argmax(speed(t)))
+    t = np.linspace(t[max(i - 1, 0)], t[min(i + 1, n - 1)], 401)
     s = speed(t)
-    i = int(np.argmax(s))
-    h = t[1] - t[0]
-    lo, hi = max(t[i] - h, 0.0), min(t[i] + h, duration)
-    res = minimize_scalar(lambda tt: -speed(np.array([tt]))[0], bounds=(lo, hi),
-                          method="bounded", options={"xatol": 1e-10})
-    return float(max(s[i], -res.fun))
+    j = int(np.argmax(s))
+    if 0 < j < len(s) - 1:
+        a, b, c = s[j - 1], s[j], s[j + 1]
+        den = a - 2.0 * b + c
+        if den < 0.0:
+            return float(b - 0.125 * (c - a) ** 2 / den)
+    return float(s[j])
 
 
 # --------------------------------------------------------------------------------------------
@@ -513,13 +546,19 @@ class AngleTrajectory(Trajectory):
         numerically to 1e-9 relative)."""
         target = _real(v_avg, "v_avg", positive=True)
 
+        @functools.lru_cache(maxsize=None)
         def gap(v_max: float) -> float:
             return cls(v_max, radius, z).v_avg - target
 
-        lo, hi = target, 2.0 * target      # v_avg < v_max always
+        # v_avg / v_max is nearly constant (exactly so on the circle): probe it, then bracket
+        probe = 3.0 * target
+        guess = target * probe / (gap(probe) + target)
+        lo, hi = 0.99 * guess, 1.01 * guess
+        while gap(lo) > 0.0:
+            lo *= 0.9
         while gap(hi) < 0.0:
-            lo, hi = hi, 2.0 * hi
-        v_max = brentq(gap, lo, hi, xtol=1e-12, rtol=1e-10)
+            hi *= 1.1
+        v_max = _root(gap, lo, hi)
         return cls(v_max, radius, z, airframe, heading)
 
     # -- shape -----------------------------------------------------------------------------
@@ -550,7 +589,7 @@ class AngleTrajectory(Trajectory):
         hi = c_circle
         while gap(hi) < 0.0:
             hi *= 2.0
-        return brentq(gap, 0.0, hi, xtol=1e-10, rtol=1e-12)
+        return _root(gap, 0.0, hi)
 
     def _flat(self, t: np.ndarray) -> np.ndarray:
         th = self.profile.derivatives(t)
@@ -692,19 +731,21 @@ class RandomWaypoints(Trajectory):
         #: (n_waypoints + 1, 3): the start and the targets [m].
         self.waypoints = np.array(points)
         dist = np.linalg.norm(np.diff(self.waypoints, axis=0), axis=-1)
-        self._leg = np.maximum(dist * _SMOOTH_PEAK_D1 / v_peak,
-                               np.sqrt(dist * _SMOOTH_PEAK_D2 / a_max))
-        self._start = np.concatenate([[0.0], np.cumsum(self._leg + self.dwell)[:-1]])
-        super().__init__(float(np.sum(self._leg + self.dwell)), airframe, heading)
+        #: (n_waypoints,): duration of each leg, without the dwell [s].
+        self.leg_durations = np.maximum(dist * _SMOOTH_PEAK_D1 / v_peak,
+                                        np.sqrt(dist * _SMOOTH_PEAK_D2 / a_max))
+        self._start = np.concatenate([[0.0], np.cumsum(self.leg_durations + self.dwell)[:-1]])
+        super().__init__(float(np.sum(self.leg_durations + self.dwell)), airframe, heading)
 
     def _flat(self, t):
-        i = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, len(self._leg) - 1)
-        tau = np.clip((t - self._start[i]) / self._leg[i], 0.0, 1.0)
+        legs = self.leg_durations
+        i = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, len(legs) - 1)
+        tau = np.clip((t - self._start[i]) / legs[i], 0.0, 1.0)   # 1 during the dwell
         delta = self.waypoints[i + 1] - self.waypoints[i]
         d = np.empty((5, len(t), 3))
         d[0] = self.waypoints[i] + P.polyval(tau, _SMOOTH)[:, None] * delta
         for k in range(1, 5):
-            d[k] = (P.polyval(tau, _SMOOTH_D[k]) / self._leg[i] ** k)[:, None] * delta
+            d[k] = (P.polyval(tau, _SMOOTH_D[k]) / legs[i] ** k)[:, None] * delta
         return d
 
     def __repr__(self) -> str:
