@@ -1,7 +1,8 @@
 """``make demo`` / ``nmpcgen demo``: build the default solver and fly a lemniscate.
 
 Builds ``configs/quad_paper.toml`` with the example residual in ``examples/`` if there is one
-(otherwise the nominal solver), flies the lemniscate at 4.5 m/s average speed in the simplified
+(otherwise the nominal solver), flies the lemniscate at 3 m/s average speed (the fastest whose reference thrusts stay in [0, 1]
+for the paper's airframe) in the simplified
 simulator (drag and noise on) at 50 Hz, prints the tracking error and the per-phase step times and
 writes a top-view plot.
 """
@@ -31,7 +32,7 @@ def run_demo(args) -> int:
     print(f"building {cfg_path.name} {'with ' + str(model) if model else '(nominal, no residual model)'} -> {out}")
     build(cfg, model, out)
     solver = load(out, threads=1)
-    traj = tr.lemniscate(v_avg=4.5)
+    traj = tr.lemniscate(v_avg=3.0, heading="zero_rate")  # feasible thrusts; see trajectories
     plant = SimplifiedSim(seed=0)
     print(f"flying a lemniscate (r = 5 m, v_avg = {traj.v_avg:.1f} m/s, {traj.duration:.0f} s) at 50 Hz "
           f"in the simplified simulator with drag and noise ...")

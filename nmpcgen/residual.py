@@ -7,7 +7,7 @@ and packs them as :class:`nmpcgen.layout.SlotLayout` defines; :class:`Linearizer
 into the solver's slot buffer in place.  Two formulations exist:
 
 ``"chain"``
-    For a :class:`nmpcgen.nets.ResidualMLP` or an ``nn.Sequential`` of ``Linear`` layers and the activations
+    For a :class:`~nmpcgen.nets.ResidualMLP` or an ``nn.Sequential`` of ``Linear`` layers and the activations
     in :data:`nmpcgen.nets.ACTIVATIONS`: forward-mode Taylor propagation through the layers, with the value,
     the n_in first-order directions and (order 2) the n_in (n_in + 1) / 2 second-order directions carried
     side by side, so each layer costs one matrix product per block and no autograd graph is built.  The
@@ -28,14 +28,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, List, Optional, Tuple
 
+import casadi as ca
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .errors import ModelError
+from . import nets
 from .layout import SlotLayout
-from .nets import ResidualMLP
 
 #: Batch size of the probe in :func:`load_model`.
 PROBE_BATCH = 7
@@ -159,7 +160,7 @@ _LAYER_KINDS = {
     "torch.nn.modules.activation.SiLU": "silu",
 }
 _SEQUENTIAL = "torch.nn.modules.container.Sequential"
-_RESIDUAL_MLP = f"{ResidualMLP.__module__}.{ResidualMLP.__qualname__}"
+_RESIDUAL_MLP = f"{nets.ResidualMLP.__module__}.{nets.ResidualMLP.__qualname__}"
 SUPPORTED_LAYERS = ("Linear, Identity, Tanh, ReLU, Sigmoid, ELU, Softplus, SiLU, inside (nested) nn.Sequential, "
                     "or a nmpcgen.nets.ResidualMLP")
 
@@ -551,9 +552,7 @@ def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
     _probe(model, "model", n_in, n_out, dtype, device)
     if ops is not None:
         return torch.jit.script(_ChainLinearizer(_taylor_modules(ops, dtype, device), layout, dtype, device))
-    scripted = torch.jit.script(copy.deepcopy(model)) if not isinstance(model, torch.jit.ScriptModule) \
-        else copy.deepcopy(model)
-    return torch.jit.script(_AutogradLinearizer(scripted.eval(), layout, dtype, device))
+    return torch.jit.script(_AutogradLinearizer(nets.script(copy.deepcopy(model)).eval(), layout, dtype, device))
 
 
 def set_threads(n: int) -> None:
@@ -631,15 +630,15 @@ class Linearizer:
 def to_casadi(model: nn.Module, z):
     """The model's forward as a CasADi expression of the column vector ``z`` (SX or MX, n_in x 1).
 
-    Supports a :class:`nmpcgen.nets.ResidualMLP` (with its normalisation) and ``nn.Sequential`` containers of
+    Supports a :class:`~nmpcgen.nets.ResidualMLP` (with its normalisation) and ``nn.Sequential`` containers of
     the layers in :data:`SUPPORTED_LAYERS`, eager or scripted; weights become float64 constants.  Activations
     follow torch: ReLU is ``fmax(x, 0)``; ELU uses the module's alpha with ``alpha * expm1(x)`` for x <= 0;
-    Softplus follows torch's ``log1p(exp(beta x)) / beta``, switching to the identity where ``beta x >
-    threshold`` (``if_else``, which evaluates only the taken branch in generated code); Sigmoid and SiLU use
-    ``1 / (1 + exp(-x))``.  Raises :class:`ModelError` naming a layer it cannot translate.
+    Softplus is torch's ``log1p(exp(beta x)) / beta``, switching to the identity where ``beta x > threshold``
+    (defaults beta = 1, threshold = 20, else the module's); the switch is an ``if_else``, which evaluates both
+    branches but masks the one not taken, so an ``exp`` overflowing there reaches neither the value nor its
+    derivatives.  Sigmoid and SiLU use ``1 / (1 + exp(-x))``.  Raises :class:`ModelError` naming a layer it
+    cannot translate.
     """
-    import casadi as ca
-
     ops = _chain(model)
     n_in, _ = _chain_sizes(ops)
     if n_in is not None and tuple(z.shape) != (n_in, 1):
