@@ -164,7 +164,7 @@ def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) 
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
         hover=_fmt(cfg.airframe.hover_thrust), max_iter=cfg.qp.max_iter,
-        warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol),
+        warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
         sources=c_sources(p), residual=cfg.residual, layout=layout.to_dict(),
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],

@@ -198,10 +198,13 @@ class QpConfig:
     max_iter: int = 200
     warm_start: str = "shift"   # "shift": shift the iterate and active set in shift(); "keep": keep them
     quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
+    fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
 
     def __post_init__(self):
         object.__setattr__(self, "max_iter", _number(self.max_iter, "qp.max_iter", lo=1, hi=100000, integer=True))
         object.__setattr__(self, "quat_tol", _number(self.quat_tol, "qp.quat_tol", lo=0, hi=1.0, lo_open=True))
+        if self.fallback not in ("previous", "hover"):
+            raise ConfigError(f"qp.fallback: expected 'previous' or 'hover', got {self.fallback!r}")
         if self.warm_start not in ("shift", "keep"):
             raise ConfigError(f"qp.warm_start: expected 'shift' or 'keep', got {self.warm_start!r}")
 

@@ -20,6 +20,10 @@ class ConfigError(NmpcgenError):
     exit_code = 2
 
 
+class InputError(ConfigError):
+    """An array or argument given to the Python API has the wrong shape, type or values."""
+
+
 class ModelError(NmpcgenError):
     """A residual model (TorchScript file) is missing, unreadable or does not match the config."""
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from .build import build_module, import_module
 from .codegen import sha256_file
-from .errors import ArtefactError, ConfigError, SolverError
+from .errors import ArtefactError, InputError, SolverError
 
 _NS = 1e-3  # ns -> us
 
@@ -60,9 +60,10 @@ def _as_array(value, shape, name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ConfigError(f"{name}: expected a float array of shape {shape}, got {type(value).__name__}") from None
+        raise InputError(f"{name}: expected a float array of shape {tuple(shape)}, got "
+                         f"{type(value).__name__} of {np.asarray(value).dtype}") from None
     if arr.shape != tuple(shape):
-        raise ConfigError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
+        raise InputError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     return np.ascontiguousarray(arr)
 
 
@@ -192,10 +193,7 @@ class Solver:
     def feedback(self, x0) -> np.ndarray:
         """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
         raise_on_error=False, returns the fallback command and sets ``last_status``)."""
-        x = np.asarray(x0, dtype=np.float64)
-        if x.shape != (self.nx,):
-            raise ConfigError(f"x0: expected shape ({self.nx},), got {x.shape}")
-        self._x0[:] = x
+        self._x0[:] = _as_array(x0, (self.nx,), "x0")
         t0 = time.perf_counter_ns()
         st = self._fn("feedback")(self._s, self._x0p, self._u0p)
         self.timings["feedback_us"] = (time.perf_counter_ns() - t0) * _NS

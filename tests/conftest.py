@@ -37,3 +37,18 @@ def gen_dir(tmp_path_factory):
 @pytest.fixture(scope="session")
 def configs_dir():
     return ROOT / "configs"
+
+
+def pytest_terminal_summary(terminalreporter):
+    from matrix import CASES
+    if not CASES:
+        return
+    groups = {}
+    for g, _, ok in CASES:
+        n, p = groups.get(g, (0, 0))
+        groups[g] = (n + 1, p + ok)
+    terminalreporter.write_sep("-", "fault and bad-input matrix")
+    for g, (n, p) in sorted(groups.items()):
+        terminalreporter.write_line(f"{g:<28} tried {n:4d}  passed {p:4d}")
+    tot = len(CASES)
+    terminalreporter.write_line(f"{'total':<28} tried {tot:4d}  passed {sum(c[2] for c in CASES):4d}")
