@@ -10,8 +10,13 @@ PY = $(VENV)/bin/python
 PIP = $(PY) -m pip
 STAMP = $(VENV)/.nmpcgen-setup
 
-.PHONY: setup demo test bench clean
-setup: $(STAMP)
+# Tools of the deploy and fault tests: cross-compiler, user-mode qemu, cmake, g++, valgrind.
+# Installed with apt-get only when one is missing and apt-get exists (sudo unless root).
+DEPLOY_TOOLS = aarch64-linux-gnu-gcc qemu-aarch64 cmake g++ valgrind
+DEPLOY_PACKAGES = gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user cmake g++ valgrind
+
+.PHONY: setup deploy-tools demo test bench clean
+setup: $(STAMP) deploy-tools
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +24,19 @@ $(STAMP): pyproject.toml Makefile
 	$(PIP) install --quiet "$(TORCH_SPEC)"
 	$(PIP) install --quiet -e ".[test]"
 	touch $(STAMP)
+
+deploy-tools:
+	@missing=""; for t in $(DEPLOY_TOOLS); do command -v $$t >/dev/null 2>&1 || missing="$$missing $$t"; done; \
+	if [ -n "$$missing" ]; then \
+	  if command -v apt-get >/dev/null 2>&1; then \
+	    sudo=""; [ "$$(id -u)" = 0 ] || sudo="sudo"; \
+	    echo "setup: missing$$missing; installing $(DEPLOY_PACKAGES)"; \
+	    $$sudo apt-get update -qq && \
+	    $$sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(DEPLOY_PACKAGES); \
+	  else \
+	    echo "setup: warning: missing$$missing and no apt-get; install them for tests/test_deploy.py" >&2; \
+	  fi; \
+	fi
 
 demo: setup
 	$(PY) -m nmpcgen demo

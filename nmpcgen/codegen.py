@@ -20,7 +20,7 @@ import casadi as ca
 import jinja2
 import numpy as np
 
-from . import __version__
+from . import __version__, deploy
 from .config import NU, NX, Config
 from .emit import emit_function
 from .errors import ArtefactError, BuildError
@@ -37,6 +37,9 @@ TEMPLATES = [
     ("Makefile.j2", "Makefile"),
     ("main.c.j2", "main_{name}.c"),
     ("README.md.j2", "README.md"),
+    # the libtorch C++ runner (nmpcgen.deploy; README "Deploying on the board")
+    ("runner/CMakeLists.txt.j2", "runner/CMakeLists.txt"),
+    ("runner/runner.cpp.j2", "runner/runner_{name}.cpp"),
 ]
 #: C sources of the solver library (the cffi module and the example add their own).
 def c_sources(name: str) -> list[str]:
@@ -169,6 +172,7 @@ def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) 
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
+        deploy=deploy.template_context(),  # the runner's reference flight
     )
     h, c, casadi_protos = _casadi_source(cfg, layout)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
@@ -217,6 +221,7 @@ def write_artefact(out_dir: Path, files: dict, manifest: dict) -> None:
     for a finished artefact."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, data in sorted(files.items()):
+        (out_dir / name).parent.mkdir(parents=True, exist_ok=True)  # runner/
         write_if_changed(out_dir / name, data)
     write_if_changed(out_dir / "manifest.json",
                      (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())

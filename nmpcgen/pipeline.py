@@ -11,7 +11,7 @@ import io
 import shutil
 from pathlib import Path
 
-from . import codegen
+from . import codegen, deploy
 from .build import build_module
 from .config import Config, load_config
 from .errors import BuildError, ConfigError, ModelError
@@ -51,7 +51,8 @@ def _model_files(cfg: Config, model_path) -> tuple[dict, str | None]:
     buf = io.BytesIO()
     import torch
     torch.jit.save(lin, buf)
-    return {"model.pt": raw, f"{cfg.name}_linearizer.pt": buf.getvalue()}, codegen.sha256_bytes(raw)
+    lin_bytes = deploy.portable_torchscript(buf.getvalue())  # reproducible, no host paths
+    return {"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, codegen.sha256_bytes(raw)
 
 
 def generate(config, model=None, out_dir=None) -> Path:
@@ -68,7 +69,7 @@ def generate(config, model=None, out_dir=None) -> Path:
         (out_dir / "manifest.json").unlink()
     # drop files of an earlier generation that this one does not produce (e.g. a removed model)
     if out_dir.is_dir():
-        for stale in ("model.pt",):
+        for stale in ("model.pt", deploy.VECTORS):  # vectors.txt: rewritten by build()
             if stale not in files and (out_dir / stale).is_file():
                 (out_dir / stale).unlink()
         for lin in out_dir.glob("*_linearizer.pt"):
@@ -79,12 +80,15 @@ def generate(config, model=None, out_dir=None) -> Path:
 
 
 def build(config, model=None, out_dir=None, compile: bool = True) -> Path:
-    """Generate, then compile the Python module; returns the artefact folder."""
+    """Generate, then compile the Python module and record the test vectors (``vectors.txt``, the
+    Python runtime's commands over a short closed loop, see :mod:`nmpcgen.deploy`); returns the
+    artefact folder."""
     cfg = _config(config)
     out = generate(cfg, model, out_dir)
     if compile:
         try:
             build_module(out, cfg.name)
+            deploy.write_vectors(out)
         except BuildError:
             (out / "manifest.json").unlink(missing_ok=True)
             raise

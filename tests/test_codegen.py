@@ -32,8 +32,8 @@ def test_regeneration_is_byte_identical(tmp_path):
     cfg = Config(ocp=OcpConfig(rate_bound=(3.0, 3.0, 2.0)))
     a = nmpcgen.generate(cfg, out_dir=tmp_path / "a")
     b = nmpcgen.generate(cfg, out_dir=tmp_path / "b")
-    fa = sorted(p.name for p in a.iterdir())
-    assert fa == sorted(p.name for p in b.iterdir())
+    fa = sorted(str(p.relative_to(a)) for p in a.rglob("*") if p.is_file())
+    assert fa == sorted(str(p.relative_to(b)) for p in b.rglob("*") if p.is_file())
     for name in fa:
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     # unchanged content is not rewritten (make stays incremental)
@@ -53,7 +53,7 @@ def test_no_host_paths_or_timestamps(quad):
 
 
 def test_expected_files_and_manifest(quad):
-    names = {p.name for p in quad.iterdir() if p.is_file()}
+    names = {p.name for p in quad.iterdir() if p.is_file()} | {f"runner/{p.name}" for p in (quad / "runner").iterdir()}
     for want in ("quad_nmpc.h", "quad_nmpc.c", "quad_qp.h", "quad_qp.c", "quad_casadi.h", "quad_casadi.c",
                  "quad_cffi.h", "Makefile", "main_quad.c", "README.md", "manifest.json"):
         assert want in names
