@@ -44,9 +44,25 @@ def module_name(name: str, digest: str) -> str:
     return f"_nmpcgen_{name}_{digest[:12]}"
 
 
+def artefact_sources(art_dir, name: str) -> list[str]:
+    """The solver's C sources as the manifest lists them (older manifests: the default list)."""
+    import json
+    mpath = Path(art_dir) / "manifest.json"
+    if mpath.is_file():
+        try:
+            srcs = json.loads(mpath.read_text()).get("sources")
+        except ValueError:
+            srcs = None
+        if srcs:
+            return list(srcs)
+    return c_sources(name)
+
+
 def _digest(art_dir: Path, name: str, flags: list[str]) -> str:
     h = hashlib.sha256()
-    for f in sorted(c_sources(name) + [f"{name}_nmpc.h", f"{name}_qp.h", f"{name}_casadi.h", f"{name}_cffi.h"]):
+    srcs = artefact_sources(art_dir, name)
+    headers = [s[:-2] + ".h" for s in srcs if s != f"{name}_nmpc.c"] + [f"{name}_nmpc.h", f"{name}_cffi.h"]
+    for f in sorted(srcs + headers):
         h.update(f.encode())
         h.update((art_dir / f).read_bytes())
     h.update(" ".join(flags).encode())
@@ -76,7 +92,7 @@ def build_module(art_dir, name: str) -> Path:
     inc = sysconfig.get_paths()["include"]
     tmp = bdir / (mod + suffix + ".tmp")
     cmd = [compiler(), "-shared", "-fPIC", *flags, "-fvisibility=default", f"-I{inc}", f"-I{art_dir}",
-           str(csrc), *[str(art_dir / s) for s in c_sources(name)], "-o", str(tmp), "-lm"]
+           str(csrc), *[str(art_dir / s) for s in artefact_sources(art_dir, name)], "-o", str(tmp), "-lm"]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     except FileNotFoundError:
@@ -112,7 +128,7 @@ def compile_strict(art_dir, name: str, out=None, extra=()) -> subprocess.Complet
     art_dir = Path(art_dir)
     cmd = [compiler(), "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", *extra, "-c"]
     results = []
-    for s in c_sources(name) + [f"main_{name}.c"]:
+    for s in artefact_sources(art_dir, name) + [f"main_{name}.c"]:
         o = Path(out or art_dir / BUILD_DIR) / (s[:-2] + ".strict.o")
         o.parent.mkdir(exist_ok=True, parents=True)
         r = subprocess.run(cmd + [str(art_dir / s), "-o", str(o)], capture_output=True, text=True)

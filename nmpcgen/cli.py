@@ -26,7 +26,7 @@ def _cmd_build(a) -> int:
     import time
     t0 = time.perf_counter()
     cfg = load_config(a.config)
-    out = build(cfg, a.model, a.output, compile=not a.no_compile)
+    out = build(cfg, a.model, a.output, compile=not a.no_compile, backend=a.backend)
     dt = time.perf_counter() - t0
     size = sum(f.stat().st_size for f in out.iterdir() if f.suffix in (".c", ".h"))
     print(f"built solver {cfg.name!r} in {out} ({dt:.2f} s, {size / 1024:.0f} KiB of C)")
@@ -162,6 +162,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
+    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
+                   help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
+                        "casadi: the exact MLP in every RK4 stage (the naive approach)")
     b.set_defaults(func=_cmd_build)
     i = sub.add_parser("inspect", help="print dims, slot layout and versions of a generated solver")
     i.add_argument("dir")

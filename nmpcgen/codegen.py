@@ -23,7 +23,7 @@ import numpy as np
 from . import __version__, deploy
 from .config import NU, NX, Config
 from .emit import emit_function
-from .errors import ArtefactError, BuildError
+from .errors import ArtefactError, BuildError, ConfigError
 from .layout import SlotLayout
 from .ocp import layout_of, stage_functions
 
@@ -41,9 +41,18 @@ TEMPLATES = [
     ("runner/CMakeLists.txt.j2", "runner/CMakeLists.txt"),
     ("runner/runner.cpp.j2", "runner/runner_{name}.cpp"),
 ]
-#: C sources of the solver library (the cffi module and the example add their own).
-def c_sources(name: str) -> list[str]:
-    return [f"{name}_nmpc.c", f"{name}_qp.c", f"{name}_casadi.c"]
+#: How the residual network reaches the C solver.
+BACKENDS = {
+    "taylor": "Taylor slots filled by torch (the linearizer) before prepare; any TorchScript model",
+    "c-taylor": "Taylor slots of an MLP computed in the generated C inside prepare; no torch at run time",
+    "casadi": "the exact MLP inside every RK4 stage (the 'naive' approach); no slots, no torch at run time",
+}
+
+
+def c_sources(name: str, backend: str = "taylor") -> list[str]:
+    """C sources of the solver library (the cffi module and the example add their own)."""
+    extra = [f"{name}_mlp.c"] if backend == "c-taylor" else []
+    return [f"{name}_nmpc.c", f"{name}_qp.c", f"{name}_casadi.c", *extra]
 
 
 STATUSES = [
@@ -130,9 +139,9 @@ class Artefact:
     manifest: dict
 
 
-def _casadi_source(cfg: Config, layout: SlotLayout) -> tuple[str, str, list[str]]:
+def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, str, list[str]]:
     p = cfg.name
-    sf = stage_functions(cfg, layout, p)
+    sf = stage_functions(cfg, layout, p, exact=exact)
     protos, defs = [], []
     for f, cname, doc in (
         (sf.dyn, f"{p}_casadi_dyn", "x_next = RK4(x, u; slots p)"),
@@ -153,9 +162,24 @@ def _casadi_source(cfg: Config, layout: SlotLayout) -> tuple[str, str, list[str]
     return head, body, protos
 
 
-def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) -> dict:
-    """Render every file of the artefact in memory: returns {relative name: bytes}."""
+def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
+    """Render every file of the artefact in memory: returns {relative name: bytes}.
+
+    ``model`` (a loaded TorchScript module) is needed by the ``c-taylor`` and ``casadi`` backends,
+    which put the network itself into the C."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(BACKENDS)}")
     p = cfg.name
+    mlp_files: dict[str, bytes] = {}
+    mlp_work = 0
+    exact = None
+    if backend == "c-taylor":
+        from . import ctaylor
+        mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
+        mlp_files = {f"{p}_mlp.h": mh.encode(), f"{p}_mlp.c": mc.encode()}
+    elif backend == "casadi":
+        from .residual import to_casadi
+        exact = lambda z: to_casadi(model, z)  # noqa: E731
     ocp = cfg.ocp
     ng = 3 * ocp.N if ocp.rate_bound is not None else 0
     ctx = dict(
@@ -168,13 +192,13 @@ def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) 
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
         hover=_fmt(cfg.airframe.hover_thrust), max_iter=cfg.qp.max_iter,
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
-        sources=c_sources(p), residual=cfg.residual, layout=layout.to_dict(),
+        sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, residual=cfg.residual, layout=layout.to_dict(),
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
         deploy=deploy.template_context(),  # the runner's reference flight
     )
-    h, c, casadi_protos = _casadi_source(cfg, layout)
+    h, c, casadi_protos = _casadi_source(cfg, layout, exact)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
     env = _env()
     files: dict[str, bytes] = {}
@@ -182,11 +206,12 @@ def render(cfg: Config, layout: SlotLayout, extra_manifest: dict | None = None) 
         files[pattern.format(name=p)] = env.get_template(tmpl).render(**ctx).encode()
     files[f"{p}_casadi.h"] = h.encode()
     files[f"{p}_casadi.c"] = c.encode()
+    files.update(mlp_files)
     return files
 
 
 def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str | None,
-                  extra: dict | None = None) -> dict:
+                  extra: dict | None = None, backend: str = "taylor") -> dict:
     import torch  # versions only
     man = {
         "format": 1,
@@ -197,6 +222,8 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
                  "nv": cfg.ocp.N * NU, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
+        "backend": backend if model_sha else None,
+        "sources": c_sources(cfg.name, backend),
         "statuses": {name: value for name, value, _ in STATUSES},
         "config": cfg.to_dict(),
         "sha256": {"config": cfg.sha256(), "model": model_sha,

@@ -50,12 +50,20 @@ class StageFunctions:
     layout: SlotLayout
 
 
-def stage_functions(cfg: Config, layout: SlotLayout, prefix: str) -> StageFunctions:
-    """Per-node CasADi functions, named ``<prefix>_dyn``, ``<prefix>_lin``, ``<prefix>_feat``."""
+def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None) -> StageFunctions:
+    """Per-node CasADi functions, named ``<prefix>_dyn``, ``<prefix>_lin``, ``<prefix>_feat``.
+
+    With ``exact`` (a CasADi-callable network z -> y, the "casadi" backend) the exact network sits
+    in every RK4 stage and there are no slots; otherwise the Taylor model of ``layout``."""
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     p = ca.SX.sym("p", max(layout.nslot, 1))
-    residual = (lambda z: taylor(z, p, layout)) if layout.order else None
+    if exact is not None:
+        if layout.order:
+            raise ValueError("the exact-network backend has no slots")
+        residual = exact
+    else:
+        residual = (lambda z: taylor(z, p, layout)) if layout.order else None
     xn = rk4(continuous_dynamics(cfg, residual), x, u, cfg.ocp.dt)
     A = ca.jacobian(xn, x)
     B = ca.jacobian(xn, u)

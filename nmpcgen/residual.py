@@ -671,3 +671,12 @@ def to_casadi(model: nn.Module, z):
         else:  # pragma: no cover - _chain only yields the kinds above
             raise AssertionError(op.kind)
     return x
+
+
+def check_translatable(model: nn.Module, what: str) -> None:
+    """Raise :class:`ModelError` (prefixed with ``what``) unless ``model`` is a feed-forward chain
+    that the C backends (``c-taylor``, ``casadi``) can translate."""
+    try:
+        _chain(model)
+    except ModelError as exc:
+        raise ModelError(f"{what}: {exc}") from None

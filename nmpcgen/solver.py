@@ -88,22 +88,24 @@ class Solver:
         self._check(self._fn("create")(pp), "create")
         self._s = self.ffi.gc(pp[0], self._fn("free"))
         res = man.get("residual")
+        self.backend = man.get("backend")
         self.layout = None
         self.linearizer = None
         self.nslot = 0
         self.nin = 0
         if res:
             from .layout import SlotLayout
-            from .residual import Linearizer, set_threads
-            if threads is not None:
-                set_threads(threads)
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
-            lin_path = self.dir / f"{self.name}_linearizer.pt"
-            self.linearizer = Linearizer.load(lin_path, device=device)
-            if self.linearizer.layout != self.layout:
-                raise ArtefactError(f"{lin_path}: linearizer layout {self.linearizer.layout} does not match the "
-                                    f"manifest's {self.layout}")
+            if self.backend != "c-taylor":  # c-taylor: the C computes the slots in prepare()
+                from .residual import Linearizer, set_threads
+                if threads is not None:
+                    set_threads(threads)
+                lin_path = self.dir / f"{self.name}_linearizer.pt"
+                self.linearizer = Linearizer.load(lin_path, device=device)
+                if self.linearizer.layout != self.layout:
+                    raise ArtefactError(f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
+                                        f"match the manifest's {self.layout}")
             buf = self._fn("residual_buffer")(self._s)
             self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot),
                                        dtype=np.float64).reshape(self.N, self.nslot)
@@ -174,7 +176,8 @@ class Solver:
         self._check(self._fn("set_residual")(self._s, self._ptr(s)), "set_residual")
 
     def update_slots(self) -> None:
-        """Network phase: one batched torch call fills every node's slots in the C buffer."""
+        """Network phase: one batched torch call fills every node's slots in the C buffer (with
+        the c-taylor backend the C does this inside prepare)."""
         if self.linearizer is None:
             return
         self._fn("features")(self._s, self._zp)
