@@ -20,7 +20,8 @@ import casadi as ca
 import jinja2
 import numpy as np
 
-from . import __version__, deploy
+from . import __version__
+from .checkflight import template_context as check_flight_context
 from .config import NU, NX, Config
 from .emit import emit_function
 from .errors import ArtefactError, BuildError, ConfigError
@@ -196,7 +197,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
-        deploy=deploy.template_context(),  # the runner's reference flight
+        deploy=check_flight_context(),  # the runner's reference flight
     )
     h, c, casadi_protos = _casadi_source(cfg, layout, exact)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]

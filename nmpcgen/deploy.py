@@ -65,11 +65,7 @@ VECTOR_BUDGET = 2_000_000
 #: Rough size of one ``%.17g`` number with its separator, for the budget.
 _BYTES_PER_NUMBER = 24
 
-#: The reference circle: radius (m), height (m), period (s); the start lies 0.2 m below it.
-CIRCLE_RADIUS = 0.5
-CIRCLE_HEIGHT = 1.0
-CIRCLE_PERIOD = 8.0
-START_DROP = 0.2
+from .checkflight import CIRCLE_HEIGHT, CIRCLE_PERIOD, CIRCLE_RADIUS, START_DROP, template_context  # noqa: F401
 
 NX, NU, NY = 13, 4, 17
 
@@ -103,12 +99,6 @@ def circle_reference(N: int, dt: float, hover: float, step: int) -> np.ndarray:
         y[k, 8] = rw * c
         y[k, 13:] = hover
     return y
-
-
-def template_context() -> dict:
-    """The flight's constants for the runner template (exact reprs)."""
-    return {"circle_radius": repr(CIRCLE_RADIUS), "circle_height": repr(CIRCLE_HEIGHT),
-            "circle_period": repr(CIRCLE_PERIOD), "start_drop": repr(START_DROP)}
 
 
 def initial_state() -> np.ndarray:

@@ -3,10 +3,11 @@ faults; reports failures, recoveries, the worst step time and resident memory at
 
     python -m nmpcgen.soak [--steps 100000] [--json PATH]
 
-The plant is the solver's own RK4 model (the generated ``<name>_casadi_dyn``) with random state
-kicks, so the run measures the solver, not a simulator.  Every ~1000 steps a fault is injected
-(NaN state, non-unit quaternion, NaN network slots); the step must fail with its status and a
-finite, admissible command, and the next fault-free step must succeed again ("recovered").
+Control at 50 Hz; the plant is the simplified simulator with drag and noise (``SimplifiedSim``)
+plus random velocity and body-rate kicks; the reference jumps to a new hover target up to 2 m away
+every 4 s.  Every ~1000 steps a fault is injected (NaN state, non-unit quaternion, NaN network
+slots): that step must fail with its status and a finite, admissible command, and the next
+fault-free step must succeed again ("recovered").  Any other non-OK step counts as unrecovered.
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None) -> dict:
     from . import nets
     from .config import Config
     from .pipeline import build
+    from .sim import SimplifiedSim
     from .solver import load
 
     torch.set_num_threads(1)
@@ -43,13 +45,14 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None) -> dict:
     nets.save(model, tmp / "soak.pt")
     cfg = Config(name="soak")
     s = load(build(cfg, tmp / "soak.pt", tmp / "soak"), raise_on_error=False, threads=1)
-    ffi, lib = s.ffi, s.lib
+    lib = s.lib
+    plant = SimplifiedSim(cfg.airframe, seed=seed)
+    control_dt = 0.02
     x = np.zeros(13)
+    x[2] = 1.0
     x[3] = 1.0
     s.reset(x)
-    xn = np.zeros(13)
     u = np.zeros(4)
-    slot0 = np.zeros(max(s.nslot, 1))
     yref = np.zeros((cfg.ocp.N + 1, 17))
     yref[:, 3] = 1.0
     yref[:, 13:] = cfg.airframe.hover_thrust
@@ -61,8 +64,10 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None) -> dict:
     rss0 = None
     t_start = time.perf_counter()
     for i in range(steps):
-        if i % 400 == 0:  # reference jump: a new target up to 3 m away
-            target = np.clip(target + rng.uniform(-3, 3, 3), [-10, -10, 0.5], [10, 10, 6])
+        if i % 200 == 0:  # reference jump: a new hover target up to 2 m away
+            step = rng.normal(size=3)
+            step *= rng.uniform(0.2, 2.0) / np.linalg.norm(step)
+            target = np.clip(target + step, [-10, -10, 0.5], [10, 10, 6])
             yref[:, 0:3] = target
         fault = None
         if i > 0 and i % 997 == 0:
@@ -94,13 +99,10 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None) -> dict:
             stats["failures_unrecovered"] += 1
         else:
             pending_fault = False
-        # plant: the model's own RK4 step (residual off) plus a random kick
-        lib.soak_casadi_dyn(ffi.cast("double *", x.ctypes.data), ffi.cast("double *", u.ctypes.data),
-                            ffi.cast("double *", slot0.ctypes.data), ffi.cast("double *", xn.ctypes.data))
-        x[:] = xn
-        x[7:10] += rng.normal(0, 0.05, 3)
-        x[10:13] += rng.normal(0, 0.1, 3)
-        x[3:7] /= np.linalg.norm(x[3:7])
+        # plant: drag and noise, plus a random kick of velocity and body rates
+        x = plant.step(x, u, control_dt)
+        x[7:10] += rng.normal(0, 0.02, 3)
+        x[10:13] += rng.normal(0, 0.05, 3)
         if i == 1000:
             rss0 = rss_kib()
     stats.update({
