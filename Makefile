@@ -42,7 +42,7 @@ demo: setup
 	$(PY) -m nmpcgen demo
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2
 
 bench: setup
 	$(PY) -m nmpcgen bench qp

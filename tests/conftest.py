@@ -39,16 +39,33 @@ def configs_dir():
     return ROOT / "configs"
 
 
+_MATRIX: list = []
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    from matrix import drain
+    cases = drain()
+    if cases:
+        rep.user_properties.append(("matrix", cases))
+
+
+def pytest_runtest_logreport(report):
+    for key, value in report.user_properties:
+        if key == "matrix":
+            _MATRIX.extend(tuple(c) for c in value)
+
+
 def pytest_terminal_summary(terminalreporter):
-    from matrix import CASES
-    if not CASES:
+    if not _MATRIX:
         return
     groups = {}
-    for g, _, ok in CASES:
+    for g, _, ok in _MATRIX:
         n, p = groups.get(g, (0, 0))
         groups[g] = (n + 1, p + ok)
     terminalreporter.write_sep("-", "fault and bad-input matrix")
     for g, (n, p) in sorted(groups.items()):
         terminalreporter.write_line(f"{g:<28} tried {n:4d}  passed {p:4d}")
-    tot = len(CASES)
-    terminalreporter.write_line(f"{'total':<28} tried {tot:4d}  passed {sum(c[2] for c in CASES):4d}")
+    terminalreporter.write_line(f"{'total':<28} tried {len(_MATRIX):4d}  passed {sum(c[2] for c in _MATRIX):4d}")

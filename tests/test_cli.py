@@ -75,6 +75,9 @@ def test_bad_models(tmp_path, configs_dir, case):
     path, needle = _bad_models(tmp_path)[case]
     out = tmp_path / "out"
     r = run_cli("build", configs_dir / "quad_paper.toml", "--model", path, "-o", out)
+    from matrix import record
+    record("bad model (CLI)", case, r.returncode == ModelError.exit_code and needle in r.stderr
+           and not (out / "manifest.json").exists())
     assert r.returncode == ModelError.exit_code, (r.returncode, r.stderr)
     assert needle in r.stderr and str(path.name) in r.stderr, r.stderr
     assert not (out / "manifest.json").exists()

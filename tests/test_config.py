@@ -49,9 +49,11 @@ BAD = [
 
 @pytest.mark.parametrize("data,field", BAD, ids=[b[1] + f"#{i}" for i, b in enumerate(BAD)])
 def test_bad_field_names_field(data, field):
+    from matrix import record
     with pytest.raises(ConfigError) as e:
         from_dict(data)
     msg = str(e.value)
+    record("bad config (listed)", field, field in msg)
     assert msg.startswith(field) or f" {field}" in msg or field in msg.split(":")[0], msg
     assert "expected" in msg or "unknown" in msg or "must" in msg or "cannot" in msg or "choose" in msg
 
