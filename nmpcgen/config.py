@@ -195,7 +195,7 @@ class ResidualConfig:
 class QpConfig:
     """Options of the generated QP solver."""
 
-    max_iter: int = 200
+    max_iter: int = 1000
     warm_start: str = "shift"   # "shift": shift the iterate and active set in shift(); "keep": keep them
     quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust

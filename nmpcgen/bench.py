@@ -1,0 +1,1202 @@
+"""``nmpcgen bench qp``: one RTI step of the generated solver against CasADi-based RTI steps.
+
+What is timed, on the same machine, in one run, on exactly the same sequence of QPs:
+
+* ``nmpcgen``: the generated C solver: ``prepare()`` (linearise every node, condense, factorise)
+  and ``feedback()`` (gradient recursions, dual active-set solve, expansion, iterate update).
+* ``casadi+qrqp``, ``casadi+hpipm``, ``casadi+osqp``: the same sparse multiple-shooting QP in
+  CasADi's ``conic`` form.  Their "prepare" is one CasADi function that maps the same stage
+  function ``lin(x, u, p) -> (x_next, A, B)`` over the nodes and assembles the QP's gradient,
+  constraint matrix, defects and bounds; their "feedback" sets the x0 bound, solves the QP and
+  adds the step to the iterate.  The prepare function is CasADi-generated C compiled with
+  ``gcc -O3`` (plus the architecture flags of the nmpcgen build); qrqp is CasADi-generated C as
+  well; HPIPM and OSQP run as CasADi's plugins (the casadi wheel's HPIPM / OSQP libraries),
+  constructed and called from the same C++ program (OSQP through ``casadi::FunctionBuffer``,
+  HPIPM through ``Function::call``: CasADi 3.8.2's FunctionBuffer keeps returning HPIPM's first
+  solution).
+
+Everything is timed in one C++ harness (``std::chrono::steady_clock``) that replays the recorded
+problems, so no Python or cffi overhead enters any figure except the extra
+``nmpcgen (Python API)`` row, which is what :attr:`nmpcgen.Solver.timings` measured during the
+recording.
+
+The problems come from closed loops flown with the nmpcgen solver at 50 Hz (no shift: the
+iterate of the last step is the next step's linearisation point): ``hover`` (hold a point in the
+simplified simulator with drag and noise) and ``circle`` (the 5 m circle at 7 m/s average speed).
+Each step's iterate, reference and measured state are recorded; every solver then starts from
+the same iterate at every step, warm-started from its own previous solution where that helps
+(nmpcgen: working set; qrqp and OSQP: previous multipliers; HPIPM: cold, because CasADi's HPIPM
+interface starts the interior point from the given multipliers and then stalls, up to 1e-3 off).
+
+Statistics: each sequence is replayed ``repeats`` times, the solvers taking turns replay by replay;
+per step the best of the replays (this VM-friendly choice filters out other processes; the median
+step of every replay is kept in the JSON as ``replay_step_medians_us``), then the median and the
+99th percentile over the steps.  Threads: BLAS, OpenMP and torch are
+pinned to one thread and the process (and the harness) to one CPU core.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: Environment variables that cap the thread pools of OpenMP, OpenBLAS, MKL and friends.
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
+PY_ROW = "nmpcgen (Python API)"
+SCENARIOS = ("hover", "circle")
+CONTROL_DT = 0.02      # 50 Hz, as in the paper
+CIRCLE_V_AVG = 7.0     # m/s
+TARGETS = {            # the issue's targets (nominal solver)
+    "step_median_N10_us": 60.0,
+    "step_median_N20_us": 150.0,
+    "feedback_median_N10_us": 20.0,
+    "speedup_vs_hpipm": 3.0,
+}
+
+# QP solver options of the CasADi pipelines: tolerances that reach about the accuracy of the
+# dense active-set solve (see the max |du| column of the report), warm starts where supported.
+QRQP_OPTS = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
+             "max_iter": 1000}
+HPIPM_OPTS = {"mode": "robust", "iter_max": 100, "res_g_max": 1e-8, "res_b_max": 1e-8, "res_d_max": 1e-8,
+              "res_m_max": 1e-8}
+OSQP_OPTS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polish": False, "verbose": False}
+
+
+# ---------------------------------------------------------------------------------------------
+# Single core, single thread
+def limit_blas_threads(n: int = 1) -> list[str]:
+    """Cap every OpenBLAS already loaded in this process (numpy's and scipy's bundled copies) to
+    ``n`` threads, and set the environment for libraries loaded later and for child processes.
+    Returns the libraries that were capped.  Linux only (reads /proc/self/maps); elsewhere it
+    only sets the environment."""
+    for var in THREAD_ENV:
+        os.environ[var] = str(n)
+    done = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln}
+    except OSError:
+        return done
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                    "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, sym, None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                done.append(path)
+                break
+    return done
+
+
+def pin_single_core() -> dict:
+    """One thread everywhere and, where the OS allows, this process on one CPU core (children,
+    i.e. the timing harness, inherit it).  Returns what was done, for the report."""
+    limit_blas_threads(1)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    info = {"threads": 1, "cpu": None}
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            cpu = cpus[-1]
+            os.sched_setaffinity(0, {cpu})
+            info["cpu"] = cpu
+        except OSError:
+            pass
+    return info
+
+
+def cpu_model() -> str:
+    try:
+        for ln in Path("/proc/cpuinfo").read_text().splitlines():
+            if ln.startswith("model name"):
+                return ln.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+# ---------------------------------------------------------------------------------------------
+# Recording the problems
+@dataclass
+class Problems:
+    """The QPs of one closed loop: iterate (X, U) before prepare, reference Y, measured x0."""
+
+    X: np.ndarray   # (P, N+1, 13)
+    U: np.ndarray   # (P, N, 4)
+    Y: np.ndarray   # (P, N+1, 17)
+    x0: np.ndarray  # (P, 13)
+    python_us: dict = field(default_factory=dict)   # nmpcgen Python API timings, (P,) each
+    tracking_mm: float = float("nan")               # mean position error of the loop
+    failures: int = 0
+
+    def __len__(self) -> int:
+        return len(self.x0)
+
+    def write(self, path: Path) -> None:
+        """Binary file of the harness: int32 N, int32 P, then per problem X, U, Y, x0 (double)."""
+        P, N1, _ = self.X.shape
+        with open(path, "wb") as fh:
+            np.array([N1 - 1, P], dtype=np.int32).tofile(fh)
+            flat = np.concatenate([self.X.reshape(P, -1), self.U.reshape(P, -1), self.Y.reshape(P, -1),
+                                   self.x0], axis=1)
+            np.ascontiguousarray(flat, dtype=np.float64).tofile(fh)
+
+
+def _plant(cfg):
+    """The simplified simulator (drag and noise) if available, else the nominal model."""
+    try:
+        from .sim import SimplifiedSim
+        return SimplifiedSim(cfg.airframe, seed=0)
+    except ImportError:  # pragma: no cover - sim.py is part of the package
+        return _NominalPlant(cfg)
+
+
+class _NominalPlant:
+    """Fallback plant: the nominal model, RK4 at 2 ms, inputs clipped to [0, 1]."""
+
+    def __init__(self, cfg, substep: float = 0.002):
+        import casadi as ca
+
+        from .ocp import continuous_dynamics, rk4
+        x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+        self.substep = substep
+        self.f = ca.Function("plant", [x, u], [rk4(continuous_dynamics(cfg, None), x, u, substep)])
+
+    def step(self, x, u, dt):
+        x = np.asarray(x, dtype=float)
+        u = np.clip(u, 0.0, 1.0)
+        for _ in range(max(1, int(round(dt / self.substep)))):
+            x = np.asarray(self.f(x, u)).ravel()
+        return x
+
+
+class _CircleReference:
+    """Fallback 5 m circle at constant speed (only if nmpcgen.trajectories is unavailable)."""
+
+    def __init__(self, airframe, v=CIRCLE_V_AVG, r=5.0, z=1.0, duration=9.0):
+        self.airframe, self.v, self.r, self.z, self.duration = airframe, v, r, z, duration
+
+    def sample_grid(self, t0, dt, n):
+        t = t0 + dt * np.arange(n)
+        w = self.v / self.r
+        X = np.zeros((n, 13))
+        X[:, 0] = self.r * np.sin(w * t)
+        X[:, 1] = self.r * np.cos(w * t)
+        X[:, 2] = self.z
+        X[:, 3] = 1.0
+        X[:, 7] = self.v * np.cos(w * t)
+        X[:, 8] = -self.v * np.sin(w * t)
+        U = np.full((n, 4), self.airframe.hover_thrust)
+        return X, U
+
+
+def scenario_reference(name: str, cfg, quick: bool):
+    """(reference object with sample_grid, number of control steps, start state)."""
+    if name == "hover":
+        duration = 1.0 if quick else 4.0
+        from .trajectories import hover
+        ref = hover((0.0, 0.0, 1.0), duration, cfg.airframe)
+    elif name == "circle":
+        try:
+            from .trajectories import circle
+            ref = circle(v_avg=CIRCLE_V_AVG, airframe=cfg.airframe)
+        except ImportError:  # pragma: no cover
+            ref = _CircleReference(cfg.airframe)
+        duration = 3.0 if quick else ref.duration
+    else:
+        raise ValueError(f"unknown scenario {name!r}; expected one of {SCENARIOS}")
+    X0, _ = ref.sample_grid(0.0, 1.0, 1)
+    return ref, int(round(duration / CONTROL_DT)), X0[0]
+
+
+def record_closed_loop(solver, cfg, scenario: str, quick: bool) -> Problems:
+    """Fly the scenario with ``solver`` on the plant and record every step's QP data."""
+    ref, steps, x = scenario_reference(scenario, cfg, quick)
+    plant = _plant(cfg)
+    N = cfg.ocp.N
+    solver.reset(x)
+    raise_before = solver.raise_on_error
+    solver.raise_on_error = False
+    Xs, Us, Ys, x0s, prep, fb, err = [], [], [], [], [], [], []
+    failures = 0
+    try:
+        for i in range(steps):
+            t = i * CONTROL_DT
+            Xr, Ur = ref.sample_grid(t, cfg.ocp.dt, N + 1)
+            Y = np.hstack([Xr, Ur])
+            solver.set_reference(Y)
+            X, U = solver.iterate()
+            solver.prepare()
+            u = solver.feedback(x)
+            failures += int(solver.last_status != 0)
+            Xs.append(X)
+            Us.append(U)
+            Ys.append(Y)
+            x0s.append(x.copy())
+            prep.append(solver.timings["prepare_us"])
+            fb.append(solver.timings["feedback_us"])
+            err.append(np.linalg.norm(x[0:3] - Xr[0, 0:3]))
+            x = plant.step(x, u, CONTROL_DT)
+    finally:
+        solver.raise_on_error = raise_before
+    prep, fb = np.array(prep), np.array(fb)
+    return Problems(np.array(Xs), np.array(Us), np.array(Ys), np.array(x0s),
+                    {"prepare": prep, "feedback": fb, "step": prep + fb}, 1000.0 * float(np.mean(err)),
+                    failures)
+
+
+# ---------------------------------------------------------------------------------------------
+# The CasADi pipelines
+def casadi_pipeline(cfg, prefix: str = "bench"):
+    """(prep, qrqp, hpipm, osqp) CasADi functions of the sparse QP of ``cfg`` (nominal).
+
+    ``prep(X (13 x N+1), U (4 x N), Y (17 x N+1)) -> (g, a, b, lbx, ubx)``: gradient, constraint
+    matrix, right-hand side of ``a w = b`` (minus the defects) and the input bounds, in the
+    variables ``w = [dx_0, du_0, ..., dx_N]``; the x0 bound (entries 0..12) is set per call.
+    """
+    import casadi as ca
+
+    from .config import NU, NX
+    from .ocp import layout_of, stage_functions
+    N = cfg.ocp.N
+    NZ = NX + NU
+    nw = (N + 1) * NX + N * NU
+    lin = stage_functions(cfg, layout_of(cfg, False), prefix).lin
+    X = ca.MX.sym("X", NX, N + 1)
+    U = ca.MX.sym("U", NU, N)
+    Y = ca.MX.sym("Y", NZ, N + 1)
+    xn, A, B = lin.map(N, "serial")(X[:, :N], U, ca.DM.zeros(1, N))
+    eye = ca.DM.eye(NX)
+    rows = []
+    for k in range(N):
+        blocks = [ca.MX(NX, k * NZ)] if k else []
+        blocks += [A[:, k * NX:(k + 1) * NX], B[:, k * NU:(k + 1) * NU], -eye]
+        rest = nw - (k + 1) * NZ - NX
+        if rest:
+            blocks.append(ca.MX(NX, rest))
+        rows.append(ca.horzcat(*blocks))
+    a = ca.vertcat(*rows)
+    Q, R, QN = ca.DM(cfg.ocp.Q), ca.DM(cfg.ocp.R), ca.DM(cfg.ocp.Q_terminal)
+    g, lbx, ubx = [], [], []
+    inf = ca.inf * ca.DM.ones(NX)
+    umin, umax = ca.DM(cfg.ocp.u_min), ca.DM(cfg.ocp.u_max)
+    for k in range(N):
+        g += [Q * (X[:, k] - Y[:NX, k]), R * (U[:, k] - Y[NX:, k])]
+        lbx += [-inf, umin - U[:, k]]
+        ubx += [inf, umax - U[:, k]]
+    g.append(QN * (X[:, N] - Y[:NX, N]))
+    lbx.append(-inf)
+    ubx.append(inf)
+    b = ca.vec(X[:, 1:] - xn)
+    prep = ca.Function(f"{prefix}_prep", [X, U, Y], [ca.vertcat(*g), a, b, ca.vertcat(*lbx), ca.vertcat(*ubx)],
+                       ["X", "U", "Y"], ["g", "a", "b", "lbx", "ubx"])
+    st = {"h": ca.Sparsity.diag(nw), "a": a.sparsity()}
+    qrqp = ca.conic(f"{prefix}_qrqp", "qrqp", st, dict(QRQP_OPTS))
+    structure = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1)}
+    with _quiet_fd(1):  # the HPIPM interface prints the structure it was given
+        hpipm = ca.conic(f"{prefix}_hpipm", "hpipm", st, {**structure, "error_on_fail": False,
+                                                          "hpipm": dict(HPIPM_OPTS)})
+    osqp = ca.conic(f"{prefix}_osqp", "osqp", st, {"error_on_fail": False, "osqp": dict(OSQP_OPTS)})
+    return prep, qrqp, hpipm, osqp
+
+
+class _quiet_fd:
+    """Redirect a C-level file descriptor to /dev/null inside the block."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self.saved = os.dup(self.fd)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, self.fd)
+        os.close(null)
+
+    def __exit__(self, *exc):
+        os.dup2(self.saved, self.fd)
+        os.close(self.saved)
+
+
+HARNESS_CPP = r"""
+// Timing harness of nmpcgen bench qp (generated).  Replays recorded RTI problems through
+//   0: the nmpcgen solver "@p@" (prepare, feedback),
+//   1: CasADi-generated prepare + CasADi-generated qrqp,
+//   2: CasADi-generated prepare + HPIPM (CasADi plugin, built here from the QP's sparsity),
+//   3: CasADi-generated prepare + OSQP (CasADi plugin).
+// usage: harness PROBLEMS RESULTS REPEATS
+// RESULTS: int64 prep[S][R][P], int64 feedback[S][R][P], int32 status[S][R][P], double du[S][P][NV]
+// (status and du of the last repeat only).
+#include <casadi/casadi.hpp>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <vector>
+#include "@p@_nmpc.h"
+#include "@prefix@_casadi.h"
+
+#define NX @P@_NX
+#define NU @P@_NU
+#define NY @P@_NY
+#define N @P@_N
+#define NZ (NX + NU)
+#define NW ((N + 1) * NX + N * NU)
+#define NV (N * NU)
+#define NA (N * NX)
+#define NS 4
+#define NNZ_A @NNZ@
+
+using casadi::Dict;
+typedef std::vector<casadi_int> ivec;
+
+static long long now_ns()
+{
+    return std::chrono::duration_cast<std::chrono::nanoseconds>(
+        std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+static const double WX[NX] = { @Q@ };
+static const double WU[NU] = { @R@ };
+static const double WN[NX] = { @QN@ };
+static const casadi_int A_COLIND[NW + 1] = { @A_COLIND@ };
+static const casadi_int A_ROW[NNZ_A] = { @A_ROW@ };
+
+// One evaluation target: a CasADi-generated C function (gen, with its work vectors), or a CasADi
+// plugin Function called either through casadi::FunctionBuffer (CasADi's low-overhead path, used
+// for OSQP) or through Function::call on DM vectors (used for HPIPM, whose outputs through a
+// FunctionBuffer stay those of the first solve in CasADi 3.8.2).
+static const casadi_int NNZ_IN[12] = {NW, NW, NNZ_A, NA, NA, NW, NW, NW, NW, NA, 0, 0};
+static const casadi_int NNZ_OUT[4] = {NW, 1, NA, NW};
+
+struct Qp {
+    int (*gen)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int) = nullptr;
+    casadi::FunctionBuffer *fb = nullptr;
+    casadi::Function fn;
+    bool use_call = false;
+    std::vector<casadi::DM> in, out;
+    std::vector<const double *> arg;
+    std::vector<double *> res;
+    std::vector<casadi_int> iw;
+    std::vector<double> w;
+    int mem = 0;
+    void size(casadi_int a, casadi_int r, casadi_int i, casadi_int ww)
+    {
+        arg.assign(a, nullptr);
+        res.assign(r, nullptr);
+        iw.assign(i, 0);
+        w.assign(ww, 0.0);
+    }
+    void bind()  // plugins through a FunctionBuffer: bind the argument and result buffers once
+    {
+        if (!fb)
+            return;
+        for (int i = 0; i < 12; ++i)
+            if (arg[i])
+                fb->set_arg(i, arg[i], NNZ_IN[i] * (casadi_int)sizeof(double));
+        for (int i = 0; i < 4; ++i)
+            if (res[i])
+                fb->set_res(i, res[i], NNZ_OUT[i] * (casadi_int)sizeof(double));
+    }
+    int eval()
+    {
+        if (gen)
+            return gen(arg.data(), res.data(), iw.data(), w.data(), mem);
+        if (use_call) {
+            for (int i = 0; i < 12; ++i)
+                if (arg[i])
+                    std::copy(arg[i], arg[i] + NNZ_IN[i], in[i].ptr());
+            fn.call(in, out);
+            for (int i = 0; i < 4; ++i)
+                if (res[i])
+                    std::copy(out[i].ptr(), out[i].ptr() + NNZ_OUT[i], res[i]);
+            return 0;
+        }
+        fb->_eval();
+        return fb->ret();
+    }
+    int failed()  // outside the timed region
+    {
+        if (gen)
+            return 0;
+        casadi::Dict st = use_call ? fn.stats() : fb->stats();
+        auto it = st.find("success");
+        return it != st.end() && !it->second.to_bool();
+    }
+};
+
+static void plugin(Qp &q, const char *name, const char *solver, const Dict &opts, bool use_call)
+{
+    casadi::Sparsity H = casadi::Sparsity::diag(NW);
+    casadi::Sparsity A(NA, NW, ivec(A_COLIND, A_COLIND + NW + 1), ivec(A_ROW, A_ROW + NNZ_A));
+    q.fn = casadi::conic(name, solver, {{"h", H}, {"a", A}}, opts);
+    q.use_call = use_call;
+    if (use_call) {
+        q.in.resize(12);
+        for (int i = 0; i < 12; ++i)
+            q.in[i] = casadi::DM(q.fn.sparsity_in(i));
+    } else {
+        q.fb = new casadi::FunctionBuffer(q.fn);
+    }
+    q.size(12, 4, 0, 0);
+}
+
+int main(int argc, char **argv)
+{
+    if (argc < 4) {
+        std::fprintf(stderr, "usage: %s PROBLEMS RESULTS REPEATS\n", argv[0]);
+        return 2;
+    }
+    const int R = std::atoi(argv[3]);
+    int hdr[2];
+    FILE *fh = std::fopen(argv[1], "rb");
+    if (!fh || std::fread(hdr, sizeof(int), 2, fh) != 2 || hdr[0] != N) {
+        std::fprintf(stderr, "bad problem file %s\n", argv[1]);
+        return 2;
+    }
+    const int P = hdr[1];
+    const size_t per = (size_t)((N + 1) * NX + NV + (N + 1) * NY + NX);
+    std::vector<double> data(per * P);
+    if (std::fread(data.data(), sizeof(double), data.size(), fh) != data.size()) {
+        std::fprintf(stderr, "short problem file\n");
+        return 2;
+    }
+    std::fclose(fh);
+    auto PX = [&](int p) { return data.data() + per * p; };
+    auto PU = [&](int p) { return PX(p) + (N + 1) * NX; };
+    auto PY = [&](int p) { return PU(p) + NV; };
+    auto PX0 = [&](int p) { return PY(p) + (N + 1) * NY; };
+    auto IDX = [&](int s, int r, int p) { return ((size_t)s * R + r) * P + p; };
+    std::vector<long long> t_prep((size_t)NS * R * P), t_fb((size_t)NS * R * P);
+    std::vector<int> status((size_t)NS * R * P);
+    std::vector<double> du_out((size_t)NS * P * NV);
+    static double Un[NV], u0[NU];
+
+    // 0: nmpcgen
+    @p@_nmpc_t *nm = nullptr;
+    if (@p@_nmpc_create(&nm) != @P@_OK)
+        return 3;
+    auto run_nmpcgen = [&](int r) {
+        @p@_nmpc_reset(nm, PX0(0));  // clears the working set: every replay starts alike
+        for (int p = 0; p < P; ++p) {
+            @p@_nmpc_set_reference(nm, PY(p));
+            @p@_nmpc_set_iterate(nm, PX(p), PU(p));
+            const long long t0 = now_ns();
+            int st = @p@_nmpc_prepare(nm);
+            const long long t1 = now_ns();
+            if (st == @P@_OK)
+                st = @p@_nmpc_feedback(nm, PX0(p), u0);
+            const long long t2 = now_ns();
+            t_prep[IDX(0, r, p)] = t1 - t0;
+            t_fb[IDX(0, r, p)] = t2 - t1;
+            status[IDX(0, r, p)] = st;
+            if (r == R - 1) {
+                @p@_nmpc_get_iterate(nm, nullptr, Un);
+                for (int i = 0; i < NV; ++i)
+                    du_out[((size_t)0 * P + p) * NV + i] = Un[i] - PU(p)[i];
+            }
+        }
+    };
+
+    // 1..3: CasADi pipelines
+    Qp prep, qp[NS];
+    {
+        casadi_int a, r, i, w;
+        @prefix@_prep_incref();
+        @prefix@_prep_work(&a, &r, &i, &w);
+        prep.size(a, r, i, w);
+        prep.gen = @prefix@_prep;
+        prep.mem = @prefix@_prep_checkout();
+        @prefix@_qrqp_incref();
+        @prefix@_qrqp_work(&a, &r, &i, &w);
+        qp[1].size(a, r, i, w);
+        qp[1].gen = @prefix@_qrqp;
+        qp[1].mem = @prefix@_qrqp_checkout();
+    }
+    plugin(qp[2], "@prefix@_hpipm", "hpipm", @HPIPM_OPTS@, true);
+    plugin(qp[3], "@prefix@_osqp", "osqp", @OSQP_OPTS@, false);
+    static double h[NW], g[NW], a[NNZ_A], b[NA], lbx[NW], ubx[NW], wx0[NW], lamx[NW], lama[NA];
+    static double sol[NW], cost[1], lama_out[NA], lamx_out[NW], Xn[(N + 1) * NX];
+    static const double zeros_x[NW] = {0.0}, zeros_a[NA] = {0.0};
+    for (int k = 0; k < N; ++k) {
+        for (int i = 0; i < NX; ++i)
+            h[k * NZ + i] = WX[i];
+        for (int i = 0; i < NU; ++i)
+            h[k * NZ + NX + i] = WU[i];
+    }
+    for (int i = 0; i < NX; ++i)
+        h[N * NZ + i] = WN[i];
+    prep.res[0] = g; prep.res[1] = a; prep.res[2] = b; prep.res[3] = lbx; prep.res[4] = ubx;
+    for (int s = 1; s < NS; ++s) {
+        Qp &f = qp[s];
+        f.arg[0] = h; f.arg[1] = g; f.arg[2] = a; f.arg[3] = b; f.arg[4] = b;
+        f.arg[5] = lbx; f.arg[6] = ubx; f.arg[7] = wx0; f.arg[8] = lamx; f.arg[9] = lama;
+        if (s == 2) {  // HPIPM: CasADi's interface would start the IPM from these; cold is better
+            f.arg[8] = zeros_x;
+            f.arg[9] = zeros_a;
+        }
+        f.res[0] = sol; f.res[1] = cost; f.res[2] = lama_out; f.res[3] = lamx_out;
+        f.bind();
+    }
+    auto run_casadi = [&](int s, int r) {
+        Qp &f = qp[s];
+        std::memset(lamx, 0, sizeof(lamx));  // every replay starts cold
+        std::memset(lama, 0, sizeof(lama));
+        for (int p = 0; p < P; ++p) {
+            const double *X = PX(p), *U = PU(p), *x0 = PX0(p);
+            prep.arg[0] = X; prep.arg[1] = U; prep.arg[2] = PY(p);
+            const long long t0 = now_ns();
+            int st = prep.eval();
+            const long long t1 = now_ns();
+            for (int i = 0; i < NX; ++i)
+                lbx[i] = ubx[i] = x0[i] - X[i];
+            st |= f.eval();
+            for (int k = 0; k <= N; ++k)
+                for (int i = 0; i < NX; ++i)
+                    Xn[k * NX + i] = X[k * NX + i] + sol[k * NZ + i];
+            for (int k = 0; k < N; ++k)
+                for (int i = 0; i < NU; ++i)
+                    Un[k * NU + i] = U[k * NU + i] + sol[k * NZ + NX + i];
+            std::memcpy(lamx, lamx_out, sizeof(lamx));  // warm start of the next solve
+            std::memcpy(lama, lama_out, sizeof(lama));
+            const long long t2 = now_ns();
+            t_prep[IDX(s, r, p)] = t1 - t0;
+            t_fb[IDX(s, r, p)] = t2 - t1;
+            if (r == R - 1) {
+                status[IDX(s, r, p)] = st | f.failed();
+                for (int i = 0; i < NV; ++i)
+                    du_out[((size_t)s * P + p) * NV + i] = Un[i] - U[i];
+            }
+        }
+    };
+    // replays interleave the solvers, so a slow phase of the machine hits all of them alike
+    for (int r = 0; r < R; ++r) {
+        run_nmpcgen(r);
+        for (int s = 1; s < NS; ++s)
+            run_casadi(s, r);
+    }
+    @p@_nmpc_free(nm);
+    fh = std::fopen(argv[2], "wb");
+    if (!fh)
+        return 5;
+    std::fwrite(t_prep.data(), sizeof(long long), t_prep.size(), fh);
+    std::fwrite(t_fb.data(), sizeof(long long), t_fb.size(), fh);
+    std::fwrite(status.data(), sizeof(int), status.size(), fh);
+    std::fwrite(du_out.data(), sizeof(double), du_out.size(), fh);
+    std::fclose(fh);
+    return Xn[0] == 12345.678 ? 1 : 0;  // keeps the state update from being optimised away
+}
+"""
+
+
+def _cpp(value) -> str:
+    """A Python option value as a C++ casadi::GenericType initializer."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return f"(casadi_int){value}"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return f'std::string("{value}")'
+    if isinstance(value, (list, tuple)):
+        return "ivec{" + ", ".join(str(int(v)) for v in value) + "}"
+    if isinstance(value, dict):
+        return "Dict{" + ", ".join(f'{{"{k}", {_cpp(v)}}}' for k, v in value.items()) + "}"
+    raise TypeError(f"cannot write option value {value!r} as C++")
+
+
+@dataclass
+class Harness:
+    exe: Path
+    N: int
+    compile_s: float
+
+
+def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harness:
+    """Generate the CasADi pipelines' C (prepare and qrqp), write the C++ harness that also
+    builds the HPIPM and OSQP plugins, and compile it with the nmpcgen solver's sources, all with
+    the same optimisation and architecture flags."""
+    import casadi as ca
+
+    from .build import DEFAULT_CFLAGS, _arch_flags, compiler
+    from .codegen import c_sources
+    from .config import NU, NX
+    prep, qrqp, _, _ = casadi_pipeline(cfg, prefix)
+    work.mkdir(parents=True, exist_ok=True)
+    cg = ca.CodeGenerator(f"{prefix}_casadi.c", {"with_header": True})
+    cg.add(prep)
+    cg.add(qrqp)
+    cg.generate(str(work) + os.sep)
+    N = cfg.ocp.N
+    a_sp = prep.sparsity_out("a")
+    fmt = lambda v: ", ".join(repr(float(x)) for x in v)  # noqa: E731
+    structure = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1)}
+    subs = {
+        "@p@": cfg.name, "@P@": cfg.name.upper(), "@prefix@": prefix, "@NNZ@": str(a_sp.nnz()),
+        "@Q@": fmt(cfg.ocp.Q), "@R@": fmt(cfg.ocp.R), "@QN@": fmt(cfg.ocp.Q_terminal),
+        "@A_COLIND@": ", ".join(map(str, a_sp.colind())), "@A_ROW@": ", ".join(map(str, a_sp.row())),
+        "@HPIPM_OPTS@": _cpp({**structure, "error_on_fail": False, "hpipm": HPIPM_OPTS}),
+        "@OSQP_OPTS@": _cpp({"error_on_fail": False, "osqp": OSQP_OPTS}),
+    }
+    src = HARNESS_CPP
+    for k, v in subs.items():
+        src = src.replace(k, v)
+    (work / "harness.cpp").write_text(src)
+    cdir = Path(ca.__file__).resolve().parent
+    flags = [*DEFAULT_CFLAGS, *_arch_flags()]
+    t0 = time.perf_counter()
+    objs = []
+    for c in [work / f"{prefix}_casadi.c", *[art_dir / s for s in c_sources(cfg.name)]]:
+        o = work / (c.stem + ".o")
+        _run([compiler(), *flags, "-I", str(art_dir), "-c", str(c), "-o", str(o)])
+        objs.append(str(o))
+    exe = work / "harness"
+    _run([os.environ.get("CXX", "g++"), *flags, "-std=c++17", "-I", str(art_dir), "-I", str(work),
+          "-I", str(cdir / "include"), str(work / "harness.cpp"), *objs, "-L", str(cdir), "-lcasadi",
+          f"-Wl,-rpath,{cdir}", "-lm", "-o", str(exe)])
+    return Harness(exe, N, time.perf_counter() - t0)
+
+
+def _run(cmd) -> None:
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        from .errors import BuildError
+        raise BuildError("compiling the benchmark harness failed", cmd, res.returncode,
+                         (res.stdout + res.stderr)[-4000:])
+
+
+def run_harness(h: Harness, problems: Problems, work: Path, repeats: int) -> dict:
+    """Replay ``problems`` through every solver ``repeats`` times; returns {solver: {prepare,
+    feedback, step: (P,) µs, the best of the replays per step; replay_step_medians: the median step
+    of each replay; status (P,), du (P, NV) of the last replay}}."""
+    pfile, rfile = work / "problems.bin", work / "results.bin"
+    problems.write(pfile)
+    env = dict(os.environ)
+    res = subprocess.run([str(h.exe), str(pfile), str(rfile), str(repeats)], capture_output=True, text=True,
+                         env=env)
+    if res.returncode != 0:
+        raise RuntimeError(f"benchmark harness failed ({res.returncode}):\n{res.stdout}\n{res.stderr}")
+    S, R, P, NV = len(SOLVERS), repeats, len(problems), h.N * 4
+    with open(rfile, "rb") as fh:
+        t_prep = np.fromfile(fh, dtype=np.int64, count=S * R * P).reshape(S, R, P)
+        t_fb = np.fromfile(fh, dtype=np.int64, count=S * R * P).reshape(S, R, P)
+        status = np.fromfile(fh, dtype=np.int32, count=S * R * P).reshape(S, R, P)
+        du = np.fromfile(fh, dtype=np.float64, count=S * P * NV).reshape(S, P, NV)
+    out = {}
+    for i, name in enumerate(SOLVERS):
+        step = (t_prep[i] + t_fb[i]) * 1e-3
+        out[name] = {"prepare": t_prep[i].min(axis=0) * 1e-3, "feedback": t_fb[i].min(axis=0) * 1e-3,
+                     "step": step.min(axis=0), "replay_step_medians": np.median(step, axis=1).tolist(),
+                     "status": status[i, -1], "du": du[i]}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Summaries and the report
+def _stats(v: np.ndarray) -> dict:
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+
+
+def summarize(results: dict, problems: Problems, scenario: str, N: int) -> list[dict]:
+    """One record per solver (and the Python API row) for a scenario and horizon."""
+    ours = results["nmpcgen"]
+    records = []
+    for name in SOLVERS:
+        r = results[name]
+        diff = np.abs(r["du"] - ours["du"]).max(axis=1)
+        records.append({
+            "solver": name, "scenario": scenario, "N": N, "problems": len(problems),
+            "prepare_us": _stats(r["prepare"]), "feedback_us": _stats(r["feedback"]), "step_us": _stats(r["step"]),
+            "failures": int(np.count_nonzero(r["status"])),
+            "max_du_diff": float(diff.max()), "median_du_diff": float(np.median(diff)),
+            "off_1e-4": int(np.count_nonzero(diff > 1e-4)),
+            "replay_step_medians_us": [float(v) for v in r["replay_step_medians"]],
+        })
+    py = problems.python_us
+    records.append({
+        "solver": PY_ROW, "scenario": scenario, "N": N, "problems": len(problems),
+        "prepare_us": _stats(py["prepare"]), "feedback_us": _stats(py["feedback"]), "step_us": _stats(py["step"]),
+        "failures": problems.failures, "max_du_diff": 0.0, "median_du_diff": 0.0, "off_1e-4": 0,
+        "tracking_mm": problems.tracking_mm,
+    })
+    return records
+
+
+def _find(records, solver, scenario, N):
+    for r in records:
+        if r["solver"] == solver and r["scenario"] == scenario and r["N"] == N:
+            return r
+    return None
+
+
+def targets_table(records: list[dict]) -> list[str]:
+    lines = ["| target | hover | circle | met |", "|---|---|---|---|"]
+
+    def row(label, key, N, limit, solver="nmpcgen", fmt="{:.1f} µs"):
+        vals = [_find(records, solver, sc, N) for sc in SCENARIOS]
+        if any(v is None for v in vals):
+            return
+        got = [v[key]["median"] for v in vals]
+        lines.append(f"| {label} | " + " | ".join(fmt.format(g) for g in got)
+                     + f" | {'yes' if max(got) <= limit else 'no'} |")
+
+    row("whole RTI step, median, N = 10: ≤ 60 µs", "step_us", 10, TARGETS["step_median_N10_us"])
+    row("whole RTI step, median, N = 20: ≤ 150 µs", "step_us", 20, TARGETS["step_median_N20_us"])
+    row("feedback alone, median, N = 10: ≤ 20 µs", "feedback_us", 10, TARGETS["feedback_median_N10_us"])
+    Ns = sorted({r["N"] for r in records})
+    for N in Ns:
+        sp = []
+        for sc in SCENARIOS:
+            a, b = _find(records, "nmpcgen", sc, N), _find(records, "casadi+hpipm", sc, N)
+            if a and b:
+                sp.append(b["step_us"]["median"] / a["step_us"]["median"])
+        if len(sp) == len(SCENARIOS):
+            lines.append(f"| ≥ 3x faster than CasADi + HPIPM (whole step, median), N = {N} | "
+                         + " | ".join(f"{v:.1f}x" for v in sp) + f" | {'yes' if min(sp) >= 3 else 'no'} |")
+    return lines
+
+
+def results_table(records: list[dict]) -> list[str]:
+    lines = ["| scenario | N | solver | prepare med | prepare p99 | feedback med | feedback p99 | step med "
+             "| step p99 | step vs nmpcgen | max \\|Δdu\\| vs nmpcgen | steps off > 1e-4 | failed |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for sc in SCENARIOS:
+        for N in sorted({r["N"] for r in records}):
+            ours = _find(records, "nmpcgen", sc, N)
+            for name in SOLVERS + (PY_ROW,):
+                r = _find(records, name, sc, N)
+                if r is None:
+                    continue
+                ratio = r["step_us"]["median"] / ours["step_us"]["median"]
+                ratio_s = "1" if name == "nmpcgen" else f"{ratio:.1f}x"
+                diff = "-" if name in ("nmpcgen", PY_ROW) else f"{r['max_du_diff']:.1e}"
+                off = "-" if name in ("nmpcgen", PY_ROW) else str(r["off_1e-4"])
+                lines.append(
+                    f"| {sc} | {N} | {name} | {r['prepare_us']['median']:.1f} | {r['prepare_us']['p99']:.1f} | "
+                    f"{r['feedback_us']['median']:.1f} | {r['feedback_us']['p99']:.1f} | "
+                    f"{r['step_us']['median']:.1f} | {r['step_us']['p99']:.1f} | {ratio_s} | {diff} | {off} | "
+                    f"{r['failures']}/{r['problems']} |")
+    return lines
+
+
+def write_plot(records: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(11, 4.2), sharey=True)
+    colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3"}
+    for ax, sc in zip(axes, SCENARIOS):
+        for name in SOLVERS:
+            rs = sorted((r for r in records if r["solver"] == name and r["scenario"] == sc), key=lambda r: r["N"])
+            if not rs:
+                continue
+            Ns = [r["N"] for r in rs]
+            ax.plot(Ns, [r["step_us"]["median"] for r in rs], "o-", color=colors[name], label=f"{name} median")
+            ax.plot(Ns, [r["step_us"]["p99"] for r in rs], "x--", color=colors[name], alpha=0.6, label=f"{name} p99")
+        ax.plot([10, 20], [TARGETS["step_median_N10_us"], TARGETS["step_median_N20_us"]], "k*", ms=10,
+                label="target (median)")
+        ax.set_yscale("log")
+        ax.set_xticks(sorted({r["N"] for r in records}))
+        ax.set_xlabel("horizon N")
+        ax.set_title(f"{sc}: one RTI step (prepare + feedback)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("time per step [µs]")
+    axes[-1].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def time_cli_build(N: int, work: Path) -> dict:
+    """Wall time of ``nmpcgen build`` (a fresh process, a fresh output folder: the compile is
+    included) for the default config at horizon N."""
+    cfg_file = work / f"bench_build_{N}.toml"
+    cfg_file.write_text(f'name = "buildtime{N}"\n\n[ocp]\nN = {N}\n')
+    out = work / f"buildtime{N}"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
+                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[1]))
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(f"nmpcgen build failed:\n{res.stdout}\n{res.stderr}")
+    c_kib = sum(f.stat().st_size for f in out.iterdir() if f.suffix in (".c", ".h")) / 1024
+    return {"N": N, "wall_s": wall, "c_kib": c_kib, "cli_output": res.stdout.strip()}
+
+
+def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callgrind: bool = True) -> dict | None:
+    """Where an nmpcgen RTI step's time goes, on the recorded problems, in a small C program:
+    the median time of the N stage-function calls alone (the linearisation inside prepare), of
+    prepare and of feedback; and, if valgrind is installed, callgrind's instruction counts per
+    function (self cost) over a few steps."""
+    from .build import DEFAULT_CFLAGS, _arch_flags, compiler
+    from .codegen import c_sources
+    N = problems.X.shape[1] - 1
+    src = work / "prof.c"
+    src.write_text(PROFILE_C.replace("@p@", name).replace("@P@", name.upper()))
+    exe = work / "prof"
+    cmd = [compiler(), *DEFAULT_CFLAGS, *_arch_flags(), "-g", "-I", str(art_dir), str(src),
+           *[str(art_dir / s) for s in c_sources(name)], "-lm", "-o", str(exe)]
+    if subprocess.run(cmd, capture_output=True).returncode != 0:
+        return None
+    pfile = work / "prof_problems.bin"
+    problems.write(pfile)
+    res = subprocess.run([str(exe), str(pfile), "3", str(len(problems))], capture_output=True, text=True)
+    if res.returncode != 0:
+        return None
+    out = {k: float(v) for k, v in (w.split("=") for w in res.stdout.split())}
+    out["N"] = N
+    if callgrind and shutil.which("valgrind") and shutil.which("callgrind_annotate"):
+        # valgrind does not decode AVX-512: the callgrind build targets AVX2 on x86-64
+        cg_exe = work / "prof_cg"
+        arch = ["-march=x86-64-v3"] if platform.machine() in ("x86_64", "AMD64") else _arch_flags()
+        cmd_cg = [compiler(), *DEFAULT_CFLAGS, *arch, "-g", "-I", str(art_dir), str(src),
+                  *[str(art_dir / s) for s in c_sources(name)], "-lm", "-o", str(cg_exe)]
+        cg_out = work / "callgrind.out"
+        n = min(len(problems), 40)
+        r = subprocess.run(cmd_cg, capture_output=True)
+        if r.returncode == 0:
+            r = subprocess.run(["valgrind", "--tool=callgrind", "--compress-strings=no", "--compress-pos=no",
+                                f"--callgrind-out-file={cg_out}", str(cg_exe), str(pfile), "1", str(n), "0"],
+                               capture_output=True, text=True)
+        if r.returncode == 0:
+            out["callgrind"] = callgrind_breakdown(cg_out, art_dir, name)
+    return out
+
+
+def _callgrind_self_costs(path: Path) -> tuple[dict, dict]:
+    """Self cost (Ir) per (file, line) and per function from an uncompressed callgrind file
+    (``--compress-strings=no --compress-pos=no``); the cost lines after ``calls=`` are inclusive
+    costs of calls and are skipped."""
+    by_line, by_fn = {}, {}
+    fl = fn = None
+    skip = False
+    for ln in path.read_text(errors="replace").splitlines():
+        if ln.startswith("fl="):
+            fl = ln[3:].strip()
+        elif ln.startswith(("fi=", "fe=")):
+            fl = ln[3:].strip()
+        elif ln.startswith("fn="):
+            fn = ln[3:].strip()
+        elif ln.startswith("calls="):
+            skip = True
+        elif ln[:1].isdigit():
+            if skip:
+                skip = False
+                continue
+            parts = ln.split()
+            if len(parts) >= 2:
+                line, ir = int(parts[0]), int(parts[1])
+                by_line[(fl, line)] = by_line.get((fl, line), 0) + ir
+                by_fn[fn] = by_fn.get(fn, 0) + ir
+    return by_line, by_fn
+
+
+def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str, float]]:
+    """Share of the instructions of one RTI step by part: prepare's sections (the numbered
+    comments of the generated <name>_nmpc.c: linearisation, backward recursion, condensing,
+    factorisation), the stage function, the QP factorisation and solve, feedback's own work
+    and the libc copies/fills the solver calls."""
+    by_line, by_fn = _callgrind_self_costs(path)
+    src = (Path(art_dir) / f"{name}_nmpc.c").read_text().splitlines()
+    marks = {}
+    for i, ln in enumerate(src, start=1):
+        t = ln.strip()
+        for key, label in (("/* 1.", "prepare: linearise loop, defects, gradients"),
+                           ("/* 2.", "prepare: backward recursion (P_k, W_k)"),
+                           ("/* 3.", "prepare: condensed Hessian (G propagation)"),
+                           ("/* 4.", "prepare: factorise call")):
+            if t.startswith(key) and key not in marks:
+                marks[key] = (i, label)
+        if t.startswith("static void fallback") and "end" not in marks:
+            marks["end"] = (i, "")
+    parts: dict[str, float] = {}
+    keys = [k for k in ("/* 1.", "/* 2.", "/* 3.", "/* 4.", "end") if k in marks]
+    if len(keys) == 5:
+        bounds = [marks[k][0] for k in keys]
+        for (fl, line), ir in by_line.items():
+            if fl and fl.endswith(f"{name}_nmpc.c"):
+                for j in range(4):
+                    if bounds[j] <= line < bounds[j + 1]:
+                        lab = marks[keys[j]][1]
+                        parts[lab] = parts.get(lab, 0) + ir
+    for fn, ir in by_fn.items():
+        if fn is None:
+            continue
+        if fn == f"{name}_casadi_lin":
+            parts["stage function (CasADi C, RK4 + Jacobians)"] = parts.get("stage function (CasADi C, RK4 + Jacobians)", 0) + ir
+        elif fn == f"{name}_qp_factor":
+            parts["qp_factor (Cholesky, L^-1)"] = parts.get("qp_factor (Cholesky, L^-1)", 0) + ir
+        elif fn == f"{name}_qp_warm_factor":
+            parts["qp_warm_factor (guessed working set)"] = parts.get("qp_warm_factor (guessed working set)", 0) + ir
+        elif fn == f"{name}_qp_solve":
+            parts["qp_solve (dual active set)"] = parts.get("qp_solve (dual active set)", 0) + ir
+        elif fn == f"{name}_nmpc_feedback":
+            parts["feedback: recursions, bounds, expansion"] = parts.get("feedback: recursions, bounds, expansion", 0) + ir
+        elif fn.startswith(("__memset", "__memcpy", "__memmove", "memset", "memcpy", "memmove")):
+            parts["libc memset/memcpy"] = parts.get("libc memset/memcpy", 0) + ir
+    total = sum(parts.values()) or 1.0
+    return sorted(((k, v / total) for k, v in parts.items()), key=lambda kv: -kv[1])
+
+
+PROFILE_C = r"""
+/* Profile of the nmpcgen RTI step on recorded problems: median time of the N stage-function
+ * calls alone (the linearisation part of prepare), of prepare and of feedback.
+ * usage: prof PROBLEMS REPEATS COUNT [WITH_LIN]  (WITH_LIN 0: skip the stage-function-alone loop) */
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "@p@_nmpc.h"
+#include "@p@_casadi.h"
+#define NX @P@_NX
+#define NU @P@_NU
+#define NY @P@_NY
+#define N @P@_N
+static long long now_ns(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+static int cmp(const void *a, const void *b)
+{
+    const long long x = *(const long long *)a, y = *(const long long *)b;
+    return (x > y) - (x < y);
+}
+static double median_us(long long *v, int n)
+{
+    qsort(v, (size_t)n, sizeof(long long), cmp);
+    return v[n / 2] * 1e-3;
+}
+int main(int argc, char **argv)
+{
+    int hdr[2], P, p, k, rep, R, n = 0, with_lin;
+    double *d, xn[NX], A[NX * NX], B[NX * NU], p0[1] = {0.0}, u0[NU];
+    long long *tl, *tp, *tf;
+    const size_t per = (N + 1) * NX + N * NU + (N + 1) * NY + NX;
+    FILE *fh;
+    @p@_nmpc_t *s;
+    if (argc < 4 || !(fh = fopen(argv[1], "rb")) || fread(hdr, sizeof(int), 2, fh) != 2 || hdr[0] != N)
+        return 2;
+    R = atoi(argv[2]);
+    P = hdr[1] < atoi(argv[3]) ? hdr[1] : atoi(argv[3]);
+    with_lin = argc > 4 ? atoi(argv[4]) : 1;
+    d = malloc(sizeof(double) * per * hdr[1]);
+    if (fread(d, sizeof(double), per * hdr[1], fh) != per * hdr[1])
+        return 2;
+    tl = malloc(sizeof(long long) * P * R);
+    tp = malloc(sizeof(long long) * P * R);
+    tf = malloc(sizeof(long long) * P * R);
+    @p@_nmpc_create(&s);
+    for (rep = 0; rep < R; ++rep) {
+        @p@_nmpc_reset(s, d + per * 0 + (N + 1) * NX + N * NU + (N + 1) * NY);
+        for (p = 0; p < P; ++p, ++n) {
+            const double *X = d + per * p, *U = X + (N + 1) * NX, *Y = U + N * NU, *x0 = Y + (N + 1) * NY;
+            long long t0 = now_ns();
+            if (with_lin)
+                for (k = 0; k < N; ++k)
+                    @p@_casadi_lin(X + k * NX, U + k * NU, p0, xn, A, B);
+            tl[n] = now_ns() - t0;
+            @p@_nmpc_set_reference(s, Y);
+            @p@_nmpc_set_iterate(s, X, U);
+            t0 = now_ns();
+            @p@_nmpc_prepare(s);
+            tp[n] = now_ns() - t0;
+            t0 = now_ns();
+            @p@_nmpc_feedback(s, x0, u0);
+            tf[n] = now_ns() - t0;
+        }
+    }
+    printf("linearise_us=%.3f prepare_us=%.3f feedback_us=%.3f\n", median_us(tl, n), median_us(tp, n),
+           median_us(tf, n));
+    return 0;
+}
+"""
+
+
+# ---------------------------------------------------------------------------------------------
+def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repeats: int | None = None,
+        horizons=None, log=print) -> dict:
+    """The whole benchmark; returns the report as a dict (also written to ``out_dir``)."""
+    from . import __version__
+    from .config import Config, OcpConfig
+    from .pipeline import build
+    from .solver import load
+    import casadi as ca
+
+    pin = pin_single_core()
+    horizons = tuple(horizons or ((10, 20) if quick else (10, 20, 40)))
+    repeats = repeats or (2 if quick else 5)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="nmpcgen_bench_"))
+    records, profiles = [], []
+    t_start = time.perf_counter()
+    try:
+        log(f"nmpcgen bench qp: {'quick' if quick else 'full'} run, N = {horizons}, {repeats} repeats, "
+            f"CPU {pin['cpu']} of {os.cpu_count()}, work folder {work}")
+        build_info = time_cli_build(20, work)
+        log(f"  nmpcgen build (N = 20, fresh process and folder, compile included): {build_info['wall_s']:.2f} s")
+        for N in horizons:
+            cfg = Config(name=f"bench{N}", ocp=OcpConfig(N=N))
+            art = build(cfg, out_dir=work / f"bench{N}")
+            solver = load(art, raise_on_error=False, threads=1)
+            harness = build_harness(cfg, art, work / f"harness{N}")
+            log(f"  N = {N}: built; harness compiled in {harness.compile_s:.1f} s")
+            for sc in SCENARIOS:
+                problems = record_closed_loop(solver, cfg, sc, quick)
+                t0 = time.perf_counter()
+                results = run_harness(harness, problems, work / f"harness{N}", repeats)
+                recs = summarize(results, problems, sc, N)
+                records += recs
+                ours = recs[0]
+                log(f"    {sc:<6} {len(problems)} steps (tracking {problems.tracking_mm:.0f} mm, "
+                    f"{problems.failures} failed): nmpcgen step median {ours['step_us']['median']:.1f} µs; "
+                    + ", ".join(f"{r['solver']} {r['step_us']['median']:.0f} µs" for r in recs[1:4])
+                    + f" [{time.perf_counter() - t0:.1f} s]")
+                if sc == "circle":
+                    prof = profile_step(art, cfg.name, problems, work / f"harness{N}", callgrind=not quick)
+                    if prof:
+                        profiles.append(prof)
+        report = {
+            "meta": {
+                "nmpcgen": __version__, "casadi": ca.__version__, "python": platform.python_version(),
+                "cpu": cpu_model(), "cpu_pinned": pin["cpu"], "threads": 1, "quick": quick, "repeats": repeats,
+                "compiler_flags": _flags_string(), "control_dt": CONTROL_DT, "circle_v_avg": CIRCLE_V_AVG,
+                "hpipm_options": HPIPM_OPTS, "osqp_options": OSQP_OPTS, "qrqp_options": QRQP_OPTS,
+                "qrqp_mode": "CasADi-generated C, gcc " + " ".join(_flags_list()),
+                "hpipm_mode": "CasADi plugin (the casadi wheel's HPIPM), called from C++ (Function::call)",
+                "osqp_mode": "CasADi plugin (the casadi wheel's OSQP), called from C++ (FunctionBuffer)",
+                "wall_s": time.perf_counter() - t_start,
+            },
+            "build": build_info,
+            "prepare_profile": profiles,
+            "records": records,
+        }
+        md = render_markdown(report)
+        (out_dir / "qp.md").write_text(md)
+        write_plot(records, out_dir / "qp.png")
+        if json_path:
+            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(json_path).write_text(json.dumps(report, indent=2) + "\n")
+        log("")
+        log(md)
+        return report
+    finally:
+        if os.environ.get("NMPCGEN_BENCH_KEEP"):
+            log(f"kept the work folder {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _flags_list() -> list[str]:
+    from .build import DEFAULT_CFLAGS, _arch_flags
+    return [*DEFAULT_CFLAGS, *_arch_flags()]
+
+
+def _flags_string() -> str:
+    return " ".join(_flags_list())
+
+
+def _quality_notes(records: list[dict]) -> list[str]:
+    """Sentences on solvers that failed or returned another solution than nmpcgen's."""
+    notes = []
+    for name in SOLVERS[1:]:
+        rs = [r for r in records if r["solver"] == name]
+        off = sum(r["off_1e-4"] for r in rs)
+        fail = sum(r["failures"] for r in rs)
+        steps = sum(r["problems"] for r in rs)
+        if off or fail:
+            worst = max(rs, key=lambda r: r["max_du_diff"])
+            notes.append(f"{name}: {fail} of {steps} steps reported no success, {off} differ from nmpcgen's "
+                         f"input increments by more than 1e-4 (worst {worst['max_du_diff']:.2g}, "
+                         f"{worst['scenario']} N = {worst['N']}).")
+    return ["", "Solution quality: " + " ".join(notes)] if notes else []
+
+
+def render_markdown(report: dict) -> str:
+    m, b, records = report["meta"], report["build"], report["records"]
+    lines = [
+        "# RTI step: nmpcgen against CasADi QP solvers",
+        "",
+        f"`nmpcgen bench qp{' --quick' if m['quick'] else ''}`; nmpcgen {m['nmpcgen']}, CasADi {m['casadi']}, "
+        f"Python {m['python']}; {m['cpu']}, pinned to CPU {m['cpu_pinned']}, one thread; C compiled with "
+        f"`{m['compiler_flags']}`; {m['repeats']} replays per sequence, solvers taking turns (per step the "
+        f"best of the replays, then median / p99 over the steps); "
+        f"run took {m['wall_s']:.0f} s.",
+        "",
+        "Problems: closed loops at 50 Hz with the nmpcgen solver in the simplified simulator (drag and "
+        f"noise): `hover` holds (0, 0, 1); `circle` flies the 5 m circle at {m['circle_v_avg']:g} m/s average "
+        "speed. Every solver is timed on the same recorded sequence of iterates, references and states. "
+        "Times in µs. See benchmarks/README.md for the columns.",
+        "",
+        "## Targets",
+        "",
+        *targets_table(records),
+        "",
+        "## Results",
+        "",
+        *results_table(records),
+        "",
+        f"qrqp: {m['qrqp_mode']}. HPIPM: {m['hpipm_mode']}. OSQP: {m['osqp_mode']}. "
+        f"HPIPM options {m['hpipm_options']}; OSQP options {m['osqp_options']}.",
+        *_quality_notes(records),
+        "",
+        "## Build time",
+        "",
+        f"`nmpcgen build` of the default config at N = {b['N']} (a fresh process and output folder, so code "
+        f"generation, the C compile and the Python module are all included): **{b['wall_s']:.2f} s** wall "
+        f"({b['c_kib']:.0f} KiB of C). CLI output: `{b['cli_output']}`",
+    ]
+    if report.get("prepare_profile"):
+        lines += ["", "## Where the time goes (nmpcgen, circle problems)", "",
+                  "Medians from a separate C profile program on the same problems; the stage function is "
+                  "timed alone, called N times as prepare does.", "",
+                  "| N | stage function x N (linearisation) | whole prepare | rest of prepare (condensing, "
+                  "Cholesky, L^-1, warm working set) | feedback |", "|---|---|---|---|---|"]
+        for p in report["prepare_profile"]:
+            lines.append(f"| {p['N']} | {p['linearise_us']:.1f} µs | {p['prepare_us']:.1f} µs | "
+                         f"{p['prepare_us'] - p['linearise_us']:.1f} µs | {p['feedback_us']:.1f} µs |")
+        cg = [p for p in report["prepare_profile"] if p.get("callgrind")]
+        if cg:
+            lines += ["", "callgrind (valgrind; the same C built with `-O3 -march=x86-64-v3`, since valgrind "
+                      "does not decode AVX-512): share of the instructions of prepare + feedback over the "
+                      "first 40 circle problems, by part (prepare's own loops split at the numbered "
+                      "comments of the generated C):", ""]
+            for p in cg:
+                lines.append(f"- N = {p['N']}: " + ", ".join(f"`{fn}` {100 * sh:.0f}%" for fn, sh in p["callgrind"]
+                                                             if sh >= 0.005))
+    track = [r for r in records if r["solver"] == PY_ROW]
+    if track:
+        lines += ["", "Closed-loop tracking of the recorded flights (mean position error): "
+                  + ", ".join(f"{r['scenario']} N = {r['N']}: {r['tracking_mm']:.0f} mm" for r in track) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def main(args) -> int:
+    """Entry point of ``nmpcgen bench``: ``args.what`` ('qp'), ``args.quick``, ``args.json``,
+    ``args.out``."""
+    if getattr(args, "what", "qp") != "qp":
+        from .errors import ConfigError
+        raise ConfigError(f"bench: unknown benchmark {args.what!r}; expected 'qp'")
+    run(quick=bool(args.quick), out_dir=args.out or "benchmarks/results", json_path=args.json)
+    return 0

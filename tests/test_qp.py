@@ -1,0 +1,686 @@
+"""The QP of one RTI feedback against an independent solver of the same sparse QP.
+
+The generated C condenses the QP onto the input increments and solves the dense QP with a dual
+active-set method.  Here the primal step (dX, dU) of one ``feedback()`` is compared with the
+solution of the *sparse* (multiple-shooting) QP in the variables w = [dx_0, du_0, ..., dx_N]:
+
+    min  sum_k 1/2 |xbar_k + dx_k - xref_k|^2_Q + 1/2 |ubar_k + du_k - uref_k|^2_R
+         + 1/2 |xbar_N + dx_N - xref_N|^2_QN
+    s.t. dx_0 = x0 - xbar_0,  dx_{k+1} = A_k dx_k + B_k du_k + c_k,
+         u_min <= ubar_k + du_k <= u_max,  |(xbar_k + dx_k)[10:13]| <= rate_bound (k = 1..N)
+
+built here from the CasADi stage function (A_k, B_k, c_k at the iterate).  Two references:
+
+* exact: the equality constraints are removed by a QR null-space basis, the reduced QP becomes a
+  least-distance problem that Lawson and Hanson's NNLS active-set method (scipy) solves exactly,
+  and the result is polished on its active set.  Our step must match it to 1e-7 (the input
+  increments absolutely; the whole step relative to 1 + |step|, since dx_N moves by up to ~1000
+  per unit of du), and satisfy the KKT conditions itself to 1e-8: stationarity (multipliers of
+  the constraints active at our point by least squares), primal feasibility, non-negative
+  multipliers, complementarity by construction.
+* HPIPM through ``casadi.conic`` at tight tolerances (every 4th QP): where HPIPM's own result
+  passes the same KKT check, our step must match it to an interior point's accuracy (1e-6).
+  HPIPM alone cannot be the 1e-7 reference: it stalls short of its tolerance on some of these
+  QPs (degenerate active sets), returning points up to 1e1 away.
+
+Also here: the error statuses (QP_INFEASIBLE, NONFINITE_INPUT, NOT_PREPARED) and a C harness that
+counts heap allocations around prepare/feedback/shift on the artefact's static library.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import warnings
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.sparse as sp
+from scipy.optimize import lsq_linear, nnls
+
+import nmpcgen
+from nmpcgen.bench import limit_blas_threads
+from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig
+from nmpcgen.errors import SolverError
+from nmpcgen.ocp import layout_of, stage_functions
+
+NZ = NX + NU
+RATE = (0.6, 0.6, 0.6)      # rad/s: tight enough to be active in many of the random QPs
+QPS_PER_SOLVER = 130        # 4 solvers -> 520 QPs
+PRIMAL_TOL = 1e-7           # our step against the exact reference: du absolute, the whole step
+                            # relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
+HPIPM_TOL = 1e-6            # against HPIPM where its result passes the KKT check (interior point)
+KKT_TOL = 1e-8              # our step's own KKT residuals
+#: The test solvers allow more QP iterations than the default config: cold starts of random QPs
+#: with 70+ active constraints (N = 20 with rate bounds) need up to about 350.
+MAX_ITER = 1000
+
+CASES = [  # (name, N, rate_bound)
+    ("qpt10", 10, None),
+    ("qpt10r", 10, RATE),
+    ("qpt20", 20, None),
+    ("qpt20r", 20, RATE),
+]
+
+
+class QpSummary(UserWarning):
+    """Carries the comparison's counts to the end of the test report (a warning, so that
+    pytest-xdist workers forward it)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The sparse reference QP
+@dataclass
+class SparseQP:
+    """Numeric data of one sparse QP: 1/2 w^T diag(h) w + g^T w, Aeq w = beq, lbx <= w <= ubx."""
+
+    h: np.ndarray
+    g: np.ndarray
+    Aeq: sp.csc_matrix
+    beq: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    a_nz: np.ndarray = field(repr=False)   # Aeq's nonzeros in the fixed CCS pattern of the conic
+
+    @property
+    def fixed(self) -> np.ndarray:
+        return self.lbx == self.ubx
+
+    def active(self, w, tol):
+        """Boolean masks of the (non-fixed, finite) lower and upper bounds within tol of w."""
+        free = ~self.fixed
+        with np.errstate(invalid="ignore"):
+            lo = free & np.isfinite(self.lbx) & (w - self.lbx <= tol * (1.0 + np.abs(self.lbx)))
+            hi = free & np.isfinite(self.ubx) & (self.ubx - w <= tol * (1.0 + np.abs(self.ubx)))
+        return lo, hi
+
+    def normals(self, lo, hi) -> sp.csc_matrix:
+        """Columns: gradients of the equality rows, the fixed variables, then the active bounds
+        written as n^T w <= b (lower: -e_i, upper: +e_i)."""
+        n = len(self.h)
+        eye = sp.identity(n, format="csc")
+        return sp.hstack([self.Aeq.T, eye[:, self.fixed], -eye[:, lo], eye[:, hi]], format="csc")
+
+    def n_eq(self) -> int:
+        return self.Aeq.shape[0] + int(self.fixed.sum())
+
+    def feasibility(self, w) -> float:
+        r = np.abs(self.Aeq @ w - self.beq).max()
+        return max(r, np.max(self.lbx - w, initial=0.0), np.max(w - self.ubx, initial=0.0))
+
+
+class ReferenceQP:
+    """Builds the sparse QP of one feedback from CasADi's stage function and solves it with
+    HPIPM, then makes the result exact with a KKT active-set loop."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.N = N = cfg.ocp.N
+        self.nw = (N + 1) * NX + N * NU
+        self.lin = stage_functions(cfg, layout_of(cfg, False), "ref").lin
+        self.Q = np.asarray(cfg.ocp.Q)
+        self.R = np.asarray(cfg.ocp.R)
+        self.QN = np.asarray(cfg.ocp.Q_terminal)
+        # the fixed pattern of Aeq: dense [A_k B_k] and -I per gap constraint, in CCS order
+        rows, cols = [], []
+        for k in range(N):
+            for j in range(NZ):
+                rows += range(k * NX, (k + 1) * NX)
+                cols += [k * NZ + j] * NX
+            rows += range(k * NX, (k + 1) * NX)
+            cols += range((k + 1) * NZ, (k + 1) * NZ + NX)
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        self._order = np.lexsort((rows, cols))
+        self._rows, self._cols = rows, cols
+        colind = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=self.nw))])
+        self.a_sp = ca.Sparsity(N * NX, self.nw, colind.tolist(), rows[self._order].tolist())
+        self.h_sp = ca.Sparsity.diag(self.nw)
+        opts = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1),
+                "error_on_fail": False,
+                "hpipm": {"mode": "robust", "iter_max": 100, "res_g_max": 1e-10, "res_b_max": 1e-10,
+                          "res_d_max": 1e-10, "res_m_max": 1e-10}}
+        with _quiet_stdout():  # the HPIPM interface prints its detected structure
+            self.hpipm = ca.conic(f"hpipm_{cfg.name}", "hpipm", {"h": self.h_sp, "a": self.a_sp}, opts)
+
+    def assemble(self, X, U, yref, x0) -> SparseQP:
+        N, ocp = self.N, self.cfg.ocp
+        h = np.zeros(self.nw)
+        g = np.zeros(self.nw)
+        beq = np.zeros(N * NX)
+        lbx = np.full(self.nw, -np.inf)
+        ubx = np.full(self.nw, np.inf)
+        vals = []
+        p = np.zeros(1)
+        for k in range(N):
+            xn, A, B = (np.asarray(v) for v in self.lin(X[k], U[k], p))
+            ix, iu = k * NZ, k * NZ + NX
+            h[ix:ix + NX] = self.Q
+            g[ix:ix + NX] = self.Q * (X[k] - yref[k, :NX])
+            h[iu:iu + NU] = self.R
+            g[iu:iu + NU] = self.R * (U[k] - yref[k, NX:])
+            vals.append(np.hstack([A, B]).T.ravel())   # column by column, as the pattern
+            vals.append(-np.ones(NX))
+            beq[k * NX:(k + 1) * NX] = X[k + 1] - xn.ravel()   # -c_k
+            lbx[iu:iu + NU] = np.asarray(ocp.u_min) - U[k]
+            ubx[iu:iu + NU] = np.asarray(ocp.u_max) - U[k]
+        h[N * NZ:] = self.QN
+        g[N * NZ:] = self.QN * (X[N] - yref[N, :NX])
+        lbx[:NX] = ubx[:NX] = x0 - X[0]
+        if ocp.rate_bound is not None:
+            rb = np.asarray(ocp.rate_bound)
+            for k in range(1, N + 1):
+                lbx[k * NZ + 10:k * NZ + 13] = -rb - X[k, 10:13]
+                ubx[k * NZ + 10:k * NZ + 13] = rb - X[k, 10:13]
+        vals = np.concatenate(vals)
+        Aeq = sp.csc_matrix((vals, (self._rows, self._cols)), shape=(N * NX, self.nw))
+        return SparseQP(h, g, Aeq, beq, lbx, ubx, vals[self._order])
+
+    def hpipm_solve(self, qp: SparseQP):
+        """HPIPM's primal solution and whether it reports convergence."""
+        r = self.hpipm(h=ca.DM(self.h_sp, qp.h), g=qp.g, a=ca.DM(self.a_sp, qp.a_nz), lba=qp.beq,
+                       uba=qp.beq, lbx=qp.lbx, ubx=qp.ubx)
+        return np.asarray(r["x"]).ravel(), self.hpipm.stats()["return_status"] == 0
+
+    @staticmethod
+    def exact(qp: SparseQP) -> np.ndarray:
+        """Exact solution of the sparse QP, independent of the C solver's condensing and method.
+
+        1. Null space of the equality constraints (dynamics and dx_0) by a dense QR:
+           w = w_p + Z v with E w_p = b_e and E Z = 0.
+        2. The reduced QP min 1/2 v^T Hr v + gr^T v s.t. G v <= d (the bounds), with
+           Hr = L L^T, becomes a least-distance problem in u = L^T v + L^-1 gr, solved exactly
+           by Lawson and Hanson's NNLS active-set method (scipy.optimize.nnls).
+        3. Polish: the equality-constrained QP on an independent subset of the bounds that carry
+           a positive multiplier, kept if it is at least as feasible.
+        """
+        free = ~qp.fixed
+        E = sp.vstack([qp.Aeq, sp.identity(len(qp.h), format="csr")[qp.fixed]]).toarray()
+        b_e = np.concatenate([qp.beq, qp.lbx[qp.fixed]])
+        m_e = E.shape[0]
+        Qf, Rf = scipy.linalg.qr(E.T)
+        w_p = Qf[:, :m_e] @ scipy.linalg.solve_triangular(Rf[:m_e], b_e, trans="T")
+        Z = Qf[:, m_e:]
+        Hr = Z.T @ (qp.h[:, None] * Z)
+        gr = Z.T @ (qp.h * w_p + qp.g)
+        lo_idx = np.flatnonzero(free & np.isfinite(qp.lbx))
+        hi_idx = np.flatnonzero(free & np.isfinite(qp.ubx))
+        G = np.vstack([-Z[lo_idx], Z[hi_idx]])
+        d = np.concatenate([w_p[lo_idx] - qp.lbx[lo_idx], qp.ubx[hi_idx] - w_p[hi_idx]])
+        n = Z.shape[1]
+        L = np.linalg.cholesky(Hr)
+        Gh = scipy.linalg.solve_triangular(L, G.T, lower=True).T        # G L^-T
+        c = scipy.linalg.solve_triangular(L, gr, lower=True)            # L^-1 gr
+        e = d + Gh @ c                                                   # Gh u <= e
+        # least distance: min |u| s.t. -Gh u >= -e  <=>  NNLS min |[-Gh^T; -e^T] y - e_{n+1}|
+        A_nnls = np.vstack([-Gh.T, -e[None, :]])
+        rhs = np.zeros(n + 1)
+        rhs[n] = 1.0
+        y, _ = nnls(A_nnls, rhs, maxiter=50 * A_nnls.shape[1])
+        r = A_nnls @ y - rhs
+        if not r[n] < 0.0:
+            raise AssertionError("reference: the QP's bounds are inconsistent (infeasible QP)")
+        v = scipy.linalg.solve_triangular(L.T, -r[:n] / r[n] - c, lower=False)
+        lam = y / -r[n]                                                  # multipliers of G v <= d
+        S = np.flatnonzero(lam > 1e-12 * max(1.0, lam.max(initial=0.0)))
+        if S.size:
+            S = S[_independent_rows(G[S])]
+            K = np.block([[Hr, G[S].T], [G[S], np.zeros((S.size, S.size))]])
+            sol = np.linalg.solve(K, np.concatenate([-gr, d[S]]))
+            if (np.max(G @ sol[:n] - d, initial=0.0) <= max(np.max(G @ v - d, initial=0.0), 1e-12)
+                    and np.min(sol[n:], initial=0.0) >= -1e-9 * max(1.0, np.abs(sol[n:]).max())):
+                v = sol[:n]
+        return w_p + Z @ v
+
+
+def _independent_rows(M, rtol=1e-10) -> np.ndarray:
+    """Indices (sorted) of a maximal linearly independent subset of the rows of M."""
+    _, R, piv = scipy.linalg.qr(M.T, mode="economic", pivoting=True)
+    diag = np.abs(np.diag(R))
+    if diag.size == 0 or diag[0] == 0.0:
+        return np.zeros(0, dtype=int)
+    return np.sort(piv[:int(np.sum(diag > rtol * diag[0]))])
+
+
+def kkt_residuals(qp: SparseQP, w, act_tol=1e-9) -> dict:
+    """KKT conditions of w: multipliers of the constraints active at w by least squares
+    (bounded least squares if that gives a negative one: dependent constraints)."""
+    lo, hi = qp.active(w, act_tol)
+    M = qp.normals(lo, hi).toarray()
+    grad = qp.h * w + qp.g
+    ne = qp.n_eq()
+    y = scipy.linalg.lstsq(M, -grad, lapack_driver="gelsd")[0]
+    if y.size > ne and y[ne:].min() < -KKT_TOL:
+        lb = np.r_[np.full(ne, -np.inf), np.zeros(M.shape[1] - ne)]
+        y = lsq_linear(M, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
+    stat = np.abs(M @ y + grad).max()
+    scale = 1.0 + np.abs(qp.g).max()
+    return {"stationarity": stat / scale, "feasibility": qp.feasibility(w),
+            "min_multiplier": float(y[ne:].min()) if y.size > ne else 0.0,
+            "n_active": int(lo.sum() + hi.sum())}
+
+
+class _quiet_stdout:
+    """Silence C-level stdout (file descriptor 1) inside the block."""
+
+    def __enter__(self):
+        self._saved = os.dup(1)
+        self._null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(self._null, 1)
+
+    def __exit__(self, *exc):
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        os.close(self._null)
+
+
+# ---------------------------------------------------------------------------------------------
+# Random problems
+def random_quaternion(rng, max_tilt):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0.0, max_tilt)
+    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+
+
+def random_state(rng, cfg, gentle=False):
+    x = np.zeros(NX)
+    x[0:3] = rng.uniform(-2, 2, 3)
+    x[3:7] = random_quaternion(rng, 0.05 if gentle else 0.5)   # near level: up to ~30 degrees
+    x[7:10] = rng.uniform(-1, 1, 3) * (0.1 if gentle else 4.0)  # several m/s
+    w_max = np.array([1.0, 1.0, 0.3]) * (0.1 if gentle else 1.0)
+    if cfg.ocp.rate_bound is not None:              # node 0 is not bounded, but keep it reachable
+        w_max = np.minimum(w_max, 0.9 * np.asarray(cfg.ocp.rate_bound))
+    x[10:13] = rng.uniform(-1, 1, 3) * w_max
+    return x
+
+
+def random_reference(rng, cfg, x0, gentle=False):
+    """Hover targets near and far, moving references that ask for full thrust, tilted ones."""
+    N, dt, hover = cfg.ocp.N, cfg.ocp.dt, cfg.airframe.hover_thrust
+    y = np.zeros((N + 1, NZ))
+    y[:, 3] = 1.0
+    y[:, 13:] = hover
+    kind = rng.integers(4)
+    if gentle:  # a small correction: usually no bound active
+        y[:, 0:3] = x0[0:3] + rng.uniform(-0.05, 0.05, 3)
+    elif kind == 0:
+        y[:, 0:3] = x0[0:3] + rng.uniform(-1.5, 1.5, 3)
+    elif kind == 1:  # far away: saturates thrust
+        y[:, 0:3] = x0[0:3] + rng.uniform(-5, 5, 3)
+    elif kind == 2:  # moving fast, with reference inputs up to and beyond full thrust
+        v = rng.uniform(-6, 6, 3)
+        t = np.arange(N + 1) * dt
+        y[:, 0:3] = x0[0:3] + rng.uniform(-1, 1, 3) + t[:, None] * v
+        y[:, 7:10] = v
+        y[:, 13:] = rng.uniform(0.0, 1.2, (N + 1, NU))
+    else:  # tilted, rotating reference attitude
+        for k in range(N + 1):
+            y[k, 3:7] = random_quaternion(rng, 0.5)
+        y[:, 10:13] = rng.uniform(-1.5, 1.5, 3)
+        y[:, 0:3] = x0[0:3] + rng.uniform(-2, 2, 3)
+    return y
+
+
+def random_iterate(rng, cfg, x0, noise=1.0):
+    """A perturbed guess: x0 at every node or a rollout of noisy hover thrust, plus noise."""
+    N, hover = cfg.ocp.N, cfg.airframe.hover_thrust
+    U = np.clip(hover + rng.normal(size=(N, NU)) * rng.uniform(0.0, 0.05 * noise), *_bounds(cfg))
+    if rng.random() < 0.5:
+        X = np.tile(x0, (N + 1, 1))
+    else:
+        from nmpcgen.sim import rk4_step
+        X = np.empty((N + 1, NX))
+        X[0] = x0
+        for k in range(N):
+            X[k + 1] = rk4_step(X[k], U[k], cfg.ocp.dt, cfg.airframe)
+    X = X + rng.normal(size=X.shape) * rng.uniform(0.0, 0.1 * noise)
+    X[:, 3:7] /= np.linalg.norm(X[:, 3:7], axis=1, keepdims=True)
+    U = U + rng.normal(size=U.shape) * rng.uniform(0.0, 0.02 * noise)  # may leave the bounds a little
+    return X, U
+
+
+def _bounds(cfg):
+    return np.asarray(cfg.ocp.u_min), np.asarray(cfg.ocp.u_max)
+
+
+def shift_reference(yref):
+    return np.vstack([yref[1:], yref[-1:]])
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def solvers(gen_dir):
+    limit_blas_threads(1)   # the reference's dense linear algebra is small: threads only cost here
+    out = []
+    for name, N, rb in CASES:
+        cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER))
+        art = nmpcgen.build(cfg, out_dir=gen_dir / name)
+        out.append((cfg, nmpcgen.load(art), ReferenceQP(cfg)))
+    return out
+
+
+def _step_vector(X0, U0, X1, U1):
+    N = U0.shape[0]
+    parts = []
+    for k in range(N):
+        parts += [X1[k] - X0[k], U1[k] - U0[k]]
+    parts.append(X1[N] - X0[N])
+    return np.concatenate(parts)
+
+
+def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
+    """Run ``per_solver`` random QPs on each (cfg, solver, reference) and compare every feedback
+    step with the exact reference.  Returns (stats, failures)."""
+    from nmpcgen.sim import rk4_step
+    stats = {"compared": 0, "input_active": 0, "rate_active": 0, "cold": 0, "chained": 0,
+             "max_err": 0.0, "max_stat": 0.0, "max_iter": 0, "over_default_max_iter": 0,
+             "max_rel_err": 0.0, "max_du_err": 0.0, "hpipm_runs": 0, "hpipm_converged": 0, "hpipm_err": 0.0}
+    failures = []
+    for cfg, s, ref in solvers:
+        N = cfg.ocp.N
+        n = 0
+        while n < per_solver:
+            gentle = rng.random() < 0.15
+            x0 = random_state(rng, cfg, gentle)
+            yref = random_reference(rng, cfg, x0, gentle)
+            X, U = random_iterate(rng, cfg, x0, 0.1 if gentle else 1.0)
+            if rng.random() < 0.25:  # cold start (clears the working set guess) ...
+                s.reset(x0)
+                stats["cold"] += 1
+            s.set_iterate(X, U)      # ... else warm-started from an unrelated QP's working set
+            chain = int(rng.integers(1, 4))  # then a few closed-loop steps on shifted iterates
+            for step in range(min(chain, per_solver - n)):
+                s.set_reference(yref)
+                s.prepare()
+                X0, U0 = s.iterate()
+                s.feedback(x0)
+                X1, U1 = s.iterate()
+                info = s.info()
+                w = _step_vector(X0, U0, X1, U1)
+                qp = ref.assemble(X0, U0, yref, x0)
+                w_ref = ref.exact(qp)
+                err = np.abs(w - w_ref).max()
+                scale = 1.0 + np.abs(w_ref).max()
+                kkt = kkt_residuals(qp, w)
+                lo, hi = qp.active(w_ref, 1e-9)
+                act = lo | hi
+                n_u = sum(int(act[k * NZ + NX:(k + 1) * NZ].sum()) for k in range(N))
+                stats["compared"] += 1
+                stats["input_active"] += int(n_u > 0)
+                stats["rate_active"] += int(act.sum() > n_u)
+                stats["chained"] += int(step > 0)
+                stats["max_err"] = max(stats["max_err"], err)
+                stats["max_rel_err"] = max(stats["max_rel_err"], err / scale)
+                stats["max_stat"] = max(stats["max_stat"], kkt["stationarity"])
+                stats["max_iter"] = max(stats["max_iter"], info["qp_iterations"])
+                stats["over_default_max_iter"] += int(info["qp_iterations"] > QpConfig().max_iter)
+                du_err = max(np.abs(w - w_ref)[k * NZ + NX:(k + 1) * NZ].max() for k in range(N))
+                stats["max_du_err"] = max(stats["max_du_err"], du_err)
+                hpipm_bad = False
+                if stats["compared"] % hpipm_every == 0:
+                    # the CasADi solver: where its own result passes the KKT check, ours must agree
+                    # to an interior point's accuracy
+                    w_h, _ = ref.hpipm_solve(qp)
+                    stats["hpipm_runs"] += 1
+                    k_h = kkt_residuals(qp, w_h)
+                    if max(k_h["stationarity"], k_h["feasibility"], -k_h["min_multiplier"]) <= KKT_TOL:
+                        stats["hpipm_converged"] += 1
+                        e_h = np.abs(w - w_h).max() / scale
+                        stats["hpipm_err"] = max(stats["hpipm_err"], e_h)
+                        hpipm_bad = e_h > HPIPM_TOL
+                bad = (err > PRIMAL_TOL * scale or du_err > PRIMAL_TOL or hpipm_bad or kkt["stationarity"] > KKT_TOL
+                       or kkt["feasibility"] > KKT_TOL or kkt["min_multiplier"] < -KKT_TOL)
+                if bad:
+                    failures.append(f"{cfg.name} QP {n} (step {step} of a chain, {info['qp_iterations']} QP "
+                                    f"iterations, {info['n_active']} active): |dw - ref| = {err:.2e} (du: {du_err:.2e}) with "
+                                    f"|ref| = {scale - 1:.3g}; our KKT residuals {kkt}; the reference's "
+                                    f"{kkt_residuals(qp, w_ref)}")
+                n += 1
+                # the next closed-loop step: nominal plant, shifted reference and iterate
+                x0 = rk4_step(x0, U1[0], cfg.ocp.dt, cfg.airframe)
+                yref = shift_reference(yref)
+                s.shift()
+    return stats, failures
+
+
+def test_feedback_step_matches_sparse_qp(solvers, capsys):
+    """>= 500 QPs: the primal step of one feedback equals the exact solution of the sparse QP."""
+    stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), QPS_PER_SOLVER)
+    summary = (f"test_qp: compared {stats['compared']} QPs (N = 10 and 20, with and without rate bounds; "
+               f"{stats['cold']} cold starts, {stats['chained']} after a shift): {stats['input_active']} with "
+               f"active input bounds, {stats['rate_active']} with active rate bounds; max |dw - ref| = "
+               f"{stats['max_err']:.1e} ({stats['max_rel_err']:.1e} relative to 1 + |ref|; du alone "
+               f"{stats['max_du_err']:.1e}), max stationarity {stats['max_stat']:.1e}; HPIPM's result passed "
+               f"the KKT check on {stats['hpipm_converged']} of {stats['hpipm_runs']} and we agree with it "
+               f"there to {stats['hpipm_err']:.1e} relative; QP iterations up to "
+               f"{stats['max_iter']} "
+               f"({stats['over_default_max_iter']} above the default cap {QpConfig().max_iter})")
+    with capsys.disabled():      # shown in a serial run ...
+        print("\n" + summary)
+    warnings.warn(QpSummary(summary))   # ... and, through the warnings summary, under pytest-xdist
+    assert stats["compared"] >= 500
+    assert stats["input_active"] >= 150 and stats["rate_active"] >= 50, summary
+    assert not failures, f"{len(failures)} of {stats['compared']} QPs disagree:\n" + "\n".join(failures[:20]) \
+        + "\n" + summary
+
+
+# ---------------------------------------------------------------------------------------------
+# Error statuses
+@pytest.fixture(scope="module")
+def tight(gen_dir):
+    cfg = Config(name="qptight", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)))
+    return cfg, nmpcgen.build(cfg, out_dir=gen_dir / "qptight")
+
+
+def _spinning(cfg):
+    x0 = np.zeros(NX)
+    x0[2] = 1.0
+    x0[3] = 1.0
+    x0[10:13] = (20.0, -20.0, 20.0)
+    yref = np.zeros((cfg.ocp.N + 1, NZ))
+    yref[:, 2] = 1.0
+    yref[:, 3] = 1.0
+    yref[:, 13:] = cfg.airframe.hover_thrust
+    return x0, yref
+
+
+def test_infeasible_qp_raises(tight):
+    cfg, art = tight
+    s = nmpcgen.load(art)
+    x0, yref = _spinning(cfg)
+    s.reset(x0)
+    s.set_reference(yref)
+    s.prepare()
+    with pytest.raises(SolverError) as exc:
+        s.feedback(x0)
+    assert exc.value.status_name == "QP_INFEASIBLE"
+    assert s.info()["status_name"] == "QP_INFEASIBLE"
+
+
+def test_infeasible_qp_fallback(tight):
+    """raise_on_error=False: the fallback command (the plan's first input, within the bounds), and,
+    as the C header documents, the iterate restarted from x0 (inputs kept where admissible, else
+    hover) so that the next prepare does not repeat the failure."""
+    cfg, art = tight
+    s = nmpcgen.load(art, raise_on_error=False)
+    x0, yref = _spinning(cfg)
+    s.reset(x0)
+    X, U = s.iterate()
+    U = U + np.linspace(-0.3, 1.2, U.size).reshape(U.shape)   # partly outside the bounds
+    s.set_iterate(X, U)
+    s.set_reference(yref)
+    s.prepare()
+    u0 = s.feedback(x0)
+    assert s.status_name(s.last_status) == "QP_INFEASIBLE"
+    lo, hi = _bounds(cfg)
+    assert np.all(u0 >= lo) and np.all(u0 <= hi)
+    np.testing.assert_array_equal(u0, np.clip(U[0], lo, hi))
+    X1, U1 = s.iterate()
+    np.testing.assert_array_equal(X1, np.tile(x0, (cfg.ocp.N + 1, 1)))
+    admissible = (U >= lo) & (U <= hi)
+    np.testing.assert_array_equal(U1, np.where(admissible, U, cfg.airframe.hover_thrust))
+    assert not admissible.all() and admissible.any()
+
+
+def test_nonfinite_x0_and_not_prepared(tight):
+    cfg, art = tight
+    s = nmpcgen.load(art)
+    x0 = np.zeros(NX)
+    x0[3] = 1.0
+    s.reset(x0)
+    s.prepare()
+    before = s.iterate()
+    for bad in (np.nan, np.inf):
+        x = x0.copy()
+        x[7] = bad
+        with pytest.raises(SolverError) as exc:
+            s.feedback(x)
+        assert exc.value.status_name == "NONFINITE_INPUT"
+        for a, b in zip(s.iterate(), before):   # an invalid x0 leaves the iterate alone
+            np.testing.assert_array_equal(a, b)
+    s.feedback(x0)                     # still prepared: the bad calls changed nothing
+    with pytest.raises(SolverError) as exc:
+        s.feedback(x0)                 # a second feedback needs a new prepare
+    assert exc.value.status_name == "NOT_PREPARED"
+    s.prepare()
+    s.set_reference(np.tile(np.r_[x0, [cfg.airframe.hover_thrust] * NU], (cfg.ocp.N + 1, 1)))
+    with pytest.raises(SolverError) as exc:
+        s.feedback(x0)                 # a new reference also needs a new prepare
+    assert exc.value.status_name == "NOT_PREPARED"
+    fresh = nmpcgen.load(art, raise_on_error=False)
+    u0 = fresh.feedback(x0)            # never prepared
+    assert fresh.status_name(fresh.last_status) == "NOT_PREPARED"
+    assert np.all(np.isfinite(u0))
+
+
+# ---------------------------------------------------------------------------------------------
+# No heap allocation after create
+HARNESS = r"""
+/* Counts heap calls made by the solver library (linked with -Wl,--wrap=...) around a closed loop
+ * of prepare / feedback / shift.  argv[1] = steps, argv[2] = 1 to allocate on purpose inside the
+ * loop (proves the counter works).  Prints "create <n> loop <n> active <n> ok <n>". */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "@P@_nmpc.h"
+#include "@P@_casadi.h"
+
+static long n_calls;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t m, size_t n);
+void *__real_realloc(void *p, size_t n);
+void __real_free(void *p);
+int __real_posix_memalign(void **p, size_t a, size_t n);
+void *__real_aligned_alloc(size_t a, size_t n);
+void *__wrap_malloc(size_t n) { ++n_calls; return __real_malloc(n); }
+void *__wrap_calloc(size_t m, size_t n) { ++n_calls; return __real_calloc(m, n); }
+void *__wrap_realloc(void *p, size_t n) { ++n_calls; return __real_realloc(p, n); }
+void __wrap_free(void *p) { if (p) ++n_calls; __real_free(p); }
+int __wrap_posix_memalign(void **p, size_t a, size_t n) { ++n_calls; return __real_posix_memalign(p, a, n); }
+void *__wrap_aligned_alloc(size_t a, size_t n) { ++n_calls; return __real_aligned_alloc(a, n); }
+
+#define NX @PU@_NX
+#define NU @PU@_NU
+#define NY @PU@_NY
+#define N @PU@_N
+
+int main(int argc, char **argv)
+{
+    static double yref[(N + 1) * NY], x0[NX], xn[NX], u0[NU], p[1];
+    @P@_nmpc_t *s = NULL;
+    @P@_nmpc_info_t info;
+    const int steps = argc > 1 ? atoi(argv[1]) : 200, leak = argc > 2 ? atoi(argv[2]) : 0;
+    long after_create, after_loop;
+    int t, k, i, n_active = 0, n_ok = 0;
+    double bad[NX];
+    if (@P@_nmpc_create(&s) != @PU@_OK)
+        return 2;
+    after_create = n_calls;
+    memset(x0, 0, sizeof(x0));
+    x0[3] = 1.0;
+    x0[10] = 0.5; /* some body rate, and a target far away: thrust and rate bounds active */
+    for (t = 0; t < steps; ++t) {
+        const double tt = 0.1 * t;
+        for (k = 0; k <= N; ++k) {
+            double *y = yref + k * NY;
+            const double tk = tt + 0.1 * k;
+            memset(y, 0, sizeof(double) * NY);
+            y[0] = 5.0 * sin(0.9 * tk);
+            y[1] = 5.0 * cos(0.9 * tk);
+            y[2] = 2.0 + (t / 50 % 2 ? 3.0 : -1.0);
+            y[3] = 1.0;
+            for (i = 0; i < NU; ++i)
+                y[NX + i] = t % 7 == 0 ? 1.0 : 0.12;
+        }
+        @P@_nmpc_set_reference(s, yref);
+        if (@P@_nmpc_prepare(s) != @PU@_OK)
+            return 3;
+        if (leak) { /* volatile: the compiler may not elide the pair */
+            void *volatile v = malloc(16);
+            free(v);
+        }
+        if (@P@_nmpc_feedback(s, x0, u0) == @PU@_OK)
+            ++n_ok;
+        @P@_nmpc_get_info(s, &info);
+        if (info.n_active > 0)
+            ++n_active;
+        /* error paths must not allocate either */
+        memcpy(bad, x0, sizeof(bad));
+        bad[0] = NAN;
+        @P@_nmpc_feedback(s, bad, u0);
+        @P@_nmpc_feedback(s, x0, u0); /* NOT_PREPARED */
+        /* plant: the OCP's own RK4 model over one node (0.1 s); the iterate shifts along */
+        @P@_casadi_dyn(x0, u0, p, xn);
+        memcpy(x0, xn, sizeof(x0));
+        @P@_nmpc_shift(s);
+        if (t % 97 == 0)
+            @P@_nmpc_reset(s, x0);
+    }
+    after_loop = n_calls;
+    @P@_nmpc_free(s);
+    printf("create %ld loop %ld active %d ok %d free %ld\n", after_create, after_loop - after_create,
+           n_active, n_ok, n_calls - after_loop);
+    return 0;
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def alloc_harness(gen_dir, tmp_path_factory):
+    cfg = Config(name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)))
+    art = nmpcgen.generate(cfg, out_dir=gen_dir / "qpalloc")
+    r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    tmp = tmp_path_factory.mktemp("alloc")
+    src = tmp / "alloc.c"
+    src.write_text(HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
+    exe = tmp / "alloc"
+    wrap = ",".join(f"--wrap={f}" for f in ("malloc", "calloc", "realloc", "free", "posix_memalign",
+                                             "aligned_alloc"))
+    cmd = [os.environ.get("CC", "gcc"), "-std=c99", "-O2", "-Wall", "-fno-builtin-malloc", "-fno-builtin-free",
+           f"-I{art}", str(src),
+           str(art / "libqpalloc_nmpc.a"), f"-Wl,{wrap}", "-lm", "-o", str(exe)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, " ".join(cmd) + "\n" + r.stdout + r.stderr
+    return exe
+
+
+def _run_harness(exe, *args) -> dict:
+    r = subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    words = r.stdout.split()
+    return {words[i]: int(words[i + 1]) for i in range(0, len(words), 2)}
+
+
+def test_no_heap_allocation_after_create(alloc_harness):
+    res = _run_harness(alloc_harness, 400, 0)
+    assert res["create"] == 1, res      # the counter sees create's one allocation ...
+    assert res["free"] == 1, res        # ... and free's release
+    assert res["loop"] == 0, res        # prepare / feedback / shift / reset: none
+    assert res["active"] > 50 and res["ok"] > 300, res   # the loop did hit active constraints
+    # the counter is not blind: one malloc/free per step inside the loop is seen
+    leak = _run_harness(alloc_harness, 50, 1)
+    assert leak["loop"] == 100, leak
