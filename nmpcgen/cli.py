@@ -73,6 +73,9 @@ def _cmd_demo(a) -> int:
 
 
 def _cmd_bench(a) -> int:
+    if a.what == "scaling":
+        from . import scaling
+        return scaling.main(a)
     from . import bench
     return bench.main(a)
 
@@ -120,8 +123,8 @@ def _add_learning_parsers(sub) -> None:
                    help="GP i sees feature i only (default) or all features")
     t.add_argument("--lr", type=float, default=1e-4)
     t.add_argument("--batch", type=int, default=64)
-    t.add_argument("--max-epochs", type=int, default=300)
-    t.add_argument("--patience", type=int, default=20, help="epochs without validation improvement before stopping")
+    t.add_argument("--max-epochs", type=int, default=1000)
+    t.add_argument("--patience", type=int, default=50, help="epochs without validation improvement before stopping")
     t.add_argument("--val-fraction", type=float, default=0.2)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -181,7 +184,8 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", default=None)
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
-    be.add_argument("what", choices=["qp"], help="qp: RTI step against CasADi QP solvers")
+    be.add_argument("what", choices=["qp", "scaling"], help="qp: RTI step against CasADi QP solvers; "
+                                                            "scaling: control rate against network size")
     be.add_argument("--quick", action="store_true")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")

@@ -1,0 +1,1104 @@
+"""Learning the residual from flight data: collection, datasets, training, and a sparse-GP baseline
+(DESIGN §3, §7).  Behind ``nmpcgen collect`` and ``nmpcgen train``.
+
+Collection (:func:`collect`)
+    The nominal solver (the config built without a model) flies a :class:`TargetFlight`, a random
+    sequence of targets 1.5–4.5 m apart, in a plant (default: :class:`~nmpcgen.sim.SimplifiedSim`
+    with drag and noise, seeded).  Every control step gives one tuple ``(x, u, x_next, dt)``.
+
+Labels (:func:`labels`)
+    ``r = (x_next - x_pred) / dt``, where ``x_pred`` is the NOMINAL model integrated from ``x`` with
+    the command ``u`` (saturated to [0, 1], as the plant applies it) over the control step ``dt``
+    with classic RK4 (:data:`LABEL_SUBSTEPS` substeps).  Not the OCP's node integrator: that one
+    spans 0.1 s, five control steps, and its discretisation error would be learned as if it were a
+    disturbance.  The RK4 error over 20 ms is below 1e-6 m/s² for the paper's airframe, far
+    under any residual worth learning.  The label is the disturbance averaged over the step,
+    paired with the features at the step start.  Each output block is expressed in its own frame,
+    consistent with the solver's output map (:func:`nmpcgen.model.apply_output`):
+
+    * ``a_body``: ``R(q)^T r_v`` with ``q`` the attitude at the step start (the solver adds
+      ``R(q) y`` to ``v'``);
+    * ``a_world``: ``r_v``;
+    * ``alpha_body``: ``r_w`` (body rates are already in the body frame).
+
+Datasets (:class:`Dataset`)
+    ``.npz`` files with the raw tuples, the features ``z`` and labels ``y`` of the config they were
+    collected for, their names, and the provenance (plant and its settings, seed, config sha256,
+    nmpcgen version, ...).  :meth:`Dataset.load` validates every field and names the file and the
+    field in its :class:`DatasetError`.  :meth:`Dataset.for_config` relabels the raw tuples for
+    another residual spec.
+
+Training (:func:`train_mlp`, :func:`train_module`, :func:`fit_gp`)
+    The paper's recipe: N-L-W tanh MLPs, Adam with lr 1e-4, batch 64, MSE on normalised targets,
+    early stopping on a validation split (whole one-second blocks of flight, so that neighbouring,
+    nearly identical samples do not straddle the split).  The input/output normalisation is set
+    inside the exported model (:meth:`nmpcgen.nets.ResidualMLP.set_normalisation`).  The GP
+    baseline is one sparse GP per output axis (Titsias' variational bound, RBF kernel, inducing
+    points from k-means, hyperparameters and inducing points fit with torch), exported as the
+    TorchScript module :class:`SparseGPResidual`, which the compiler linearises with autograd.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import importlib.util
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import __version__
+from .config import Airframe, Config, ResidualConfig, load_config
+from .errors import ConfigError, ModelError
+from .plant import NU, NX
+from .nets import ResidualMLP
+from .sim import SimplifiedSim, nominal_dynamics, rotation_matrix
+from .trajectories import Trajectory
+
+__all__ = [
+    "DatasetError", "Dataset", "TargetFlight", "feature_names", "target_names", "features", "labels",
+    "collect", "plant_settings", "train_mlp", "train_module", "load_factory", "fit_gp",
+    "SparseGPResidual", "Normalised", "plot_report", "save_model", "LABEL_SUBSTEPS", "DATASET_FORMAT",
+]
+
+LABEL_SUBSTEPS = 4        #: RK4 substeps of the nominal prediction over one control step
+DATASET_FORMAT = 1        #: version of the .npz layout written by :meth:`Dataset.save`
+BLOCK_SECONDS = 1.0       #: length of the flight blocks that the validation split draws [s]
+
+_AXES = {"v_body": "xyz", "v_world": "xyz", "w": "xyz", "q": "wxyz", "u": "0123",
+         "a_body": "xyz", "a_world": "xyz", "alpha_body": "xyz"}
+
+
+class DatasetError(ConfigError):
+    """A dataset file is missing, unreadable, or has a missing, misshapen or non-finite field.
+    A kind of bad input: exit code 2 in the CLI."""
+
+
+# ================================================================================================
+# Features and labels
+
+def feature_names(res: ResidualConfig) -> list[str]:
+    """Names of the network inputs, e.g. ``['v_body_x', 'v_body_y', 'v_body_z']``."""
+    return [f"{b}_{a}" for b in res.inputs for a in _AXES[b]]
+
+
+def target_names(res: ResidualConfig) -> list[str]:
+    """Names of the network outputs, e.g. ``['a_body_x', 'a_body_y', 'a_body_z']``."""
+    return [f"{b}_{a}" for b in res.outputs for a in _AXES[b]]
+
+
+def features(x, u, res: ResidualConfig) -> np.ndarray:
+    """The network input ``z = phi(x, u)`` (n, n_in) of states (n, 13) and inputs (n, 4), the
+    numpy twin of :func:`nmpcgen.model.features`."""
+    x = np.asarray(x, dtype=float).reshape(-1, NX)
+    u = np.asarray(u, dtype=float).reshape(-1, NU)
+    parts = []
+    for name in res.inputs:
+        if name == "v_body":
+            R = rotation_matrix(x[:, 3:7])
+            parts.append(np.einsum("nji,nj->ni", R, x[:, 7:10]))
+        elif name == "v_world":
+            parts.append(x[:, 7:10])
+        elif name == "w":
+            parts.append(x[:, 10:13])
+        elif name == "q":
+            parts.append(x[:, 3:7])
+        elif name == "u":
+            parts.append(u)
+        else:  # pragma: no cover - validated by ResidualConfig
+            raise KeyError(name)
+    return np.concatenate(parts, axis=1)
+
+
+def labels(x, u, x_next, dt, res: ResidualConfig, airframe: Airframe | None = None,
+           substeps: int = LABEL_SUBSTEPS) -> np.ndarray:
+    """Residual labels (n, n_out): ``(x_next - x_pred) / dt`` in each output block's frame, with
+    ``x_pred`` the nominal RK4 prediction over ``dt`` (see the module docstring).  ``dt`` is a
+    number or one per sample."""
+    x = np.asarray(x, dtype=float).reshape(-1, NX)
+    u = np.clip(np.asarray(u, dtype=float).reshape(-1, NU), 0.0, 1.0)
+    x_next = np.asarray(x_next, dtype=float).reshape(-1, NX)
+    dt = np.broadcast_to(np.asarray(dt, dtype=float), (len(x),))
+    if substeps < 1:
+        raise ValueError(f"substeps: expected a positive integer, got {substeps!r}")
+    pred = x.copy()
+    h = (dt / substeps)[:, None]
+    for _ in range(substeps):
+        pred = _rk4_batch(pred, u, h, airframe)
+    r = (x_next - pred) / dt[:, None]
+    parts = []
+    for name in res.outputs:
+        if name == "a_body":
+            R = rotation_matrix(x[:, 3:7])
+            parts.append(np.einsum("nji,nj->ni", R, r[:, 7:10]))
+        elif name == "a_world":
+            parts.append(r[:, 7:10])
+        elif name == "alpha_body":
+            parts.append(r[:, 10:13])
+        else:  # pragma: no cover - validated by ResidualConfig
+            raise KeyError(name)
+    return np.concatenate(parts, axis=1)
+
+
+def _rk4_batch(x, u, h, airframe):
+    """One RK4 step with a per-sample step ``h`` (n, 1); :func:`nmpcgen.sim.rk4_step` takes a
+    scalar step, so the stages are written out here with the same derivative."""
+    k1 = nominal_dynamics(x, u, airframe)
+    k2 = nominal_dynamics(x + 0.5 * h * k1, u, airframe)
+    k3 = nominal_dynamics(x + 0.5 * h * k2, u, airframe)
+    k4 = nominal_dynamics(x + h * k3, u, airframe)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+# ================================================================================================
+# Target flights for collection
+
+def _bspline_matrix(p: int = 5) -> np.ndarray:
+    """(p+1, p+1) matrix M of the uniform B-spline of degree p: on a segment with local time
+    tau in [0, 1), ``point = sum_n tau^n (M @ P)[n]`` for its p+1 control points P."""
+    M = np.zeros((p + 1, p + 1))
+    for j in range(p + 1):
+        m = p - j                      # B_j(tau) = N(tau + p - j), N the cardinal B-spline
+        for k in range(m + 1):
+            M[:, j] += ((-1) ** k * math.comb(p + 1, k) / math.factorial(p)
+                        * np.polynomial.polynomial.polypow([m - k, 1.0], p))
+    return M
+
+
+_BSPLINE = _bspline_matrix(5)
+# falling factorials n! / (n - k)! for the k-th derivative of tau^n, k = 0..4, n = 0..5
+_FALLING = np.array([[math.perm(n, k) for n in range(6)] for k in range(5)], dtype=float)
+
+
+class TargetFlight(Trajectory):
+    """Random targets for data collection: flights through (``targets_per_chunk`` > 1) or to
+    (``= 1``) random targets ``min_distance``..``max_distance`` metres apart.
+
+    The flight is a sequence of chunks, each starting and ending at rest.  A chunk draws a cruise
+    speed from ``speed_range`` [m/s] and a duration from ``chunk_seconds`` (so that every speed
+    gets about the same flight time), and as many targets as fill it (within
+    ``targets_per_chunk``): each is ``min_distance``..``max_distance``
+    from the previous one, in a direction that turns away from the last one by a random angle
+    that shrinks with the speed (so that the turns stay within ``max_acceleration``), kept mostly
+    horizontal and pulled back towards ``start`` when the flight strays more than ``radius`` away.
+    The path is the uniform quintic B-spline with the targets as control points (velocity to snap
+    continuous; the first and last point repeated so that it begins and ends at rest), with one
+    segment per target lasting ``3 m / speed``, lengthened in 10 % steps until the chunk's peak
+    acceleration is within ``max_acceleration`` [m/s²] and its reference rotor thrusts within
+    [-0.1, 1.1] (the spacing of successive targets wanders slowly inside its range, so that the
+    speed does not jump from one target to the next).  Rest-to-rest flights between two
+    targets 4.5 m apart cannot reach the 12–18 m/s that the paper's fast references ask for
+    within the thrust limit; flights through targets can, which is why they are the default for
+    :func:`collect`.
+    """
+
+    def __init__(self, duration: float, seed: int | None = None, *,
+                 speed_range: Sequence[float] = (1.5, 18.0), chunk_seconds: Sequence[float] = (4.0, 10.0),
+                 targets_per_chunk: Sequence[int] = (1, 60),
+                 min_distance: float = 1.5, max_distance: float = 4.5, max_acceleration: float = 30.0,
+                 start: Sequence[float] = (0.0, 0.0, 1.0), radius: float = 30.0,
+                 airframe: Airframe | None = None, heading: str = "zero_rate"):
+        duration = float(duration)
+        if not duration > 0:
+            raise ValueError(f"duration: expected a positive number of seconds, got {duration!r}")
+        lo, hi = (float(v) for v in speed_range)
+        if not 0 < lo <= hi:
+            raise ValueError(f"speed_range: expected 0 < low <= high [m/s], got {tuple(speed_range)!r}")
+        n_lo, n_hi = (int(v) for v in targets_per_chunk)
+        if not 1 <= n_lo <= n_hi:
+            raise ValueError(f"targets_per_chunk: expected 1 <= low <= high, got {tuple(targets_per_chunk)!r}")
+        if not 0 < min_distance <= max_distance:
+            raise ValueError(f"min_distance, max_distance: expected 0 < min <= max, got "
+                             f"{min_distance!r}, {max_distance!r}")
+        self.seed = seed
+        c_lo, c_hi = (float(v) for v in chunk_seconds)
+        if not 0 < c_lo <= c_hi:
+            raise ValueError(f"chunk_seconds: expected 0 < low <= high [s], got {tuple(chunk_seconds)!r}")
+        self.settings = {"speed_range": [lo, hi], "chunk_seconds": [c_lo, c_hi],
+                         "targets_per_chunk": [n_lo, n_hi],
+                         "min_distance": float(min_distance), "max_distance": float(max_distance),
+                         "max_acceleration": float(max_acceleration), "start": [float(s) for s in start],
+                         "radius": float(radius), "heading": heading}
+        rng = np.random.default_rng(seed)
+        home = np.asarray(start, dtype=float)
+        point = home.copy()
+        coeffs, starts, steps = [], [], []
+        t = 0.0
+        self.targets: list[np.ndarray] = []
+        while t < duration:
+            speed = rng.uniform(lo, hi)
+            h = 0.5 * (min_distance + max_distance) / speed
+            # as many targets as fill the chunk's duration (a chunk of n targets spans n + 5 segments)
+            n = int(np.clip(round(rng.uniform(c_lo, c_hi) / h) - 5, n_lo, n_hi))
+            direction = self._direction(rng, None, point, home, radius, 0.0)
+            pts = [point]
+            d = rng.uniform(min_distance, max_distance)
+            for _ in range(n):
+                # the spacing wanders slowly: a jump from 1.5 to 4.5 m at 0.2 s per target would
+                # ask for a 75 m/s² change of speed
+                d = float(np.clip(d + rng.normal(0.0, 0.1 * (max_distance - min_distance)),
+                                  min_distance, max_distance))
+                turn = min(math.pi, max_acceleration * h * h / max(d, 1e-9))
+                direction = self._direction(rng, direction, pts[-1], home, radius, turn)
+                pts.append(pts[-1] + d * direction)
+            ctrl = np.array([pts[0]] * 5 + pts + [pts[-1]] * 5)       # rest at both ends
+            seg = np.einsum("nj,sjk->snk", _BSPLINE,
+                            np.stack([ctrl[i:i + 6] for i in range(len(ctrl) - 5)]))
+            h = self._feasible_step(seg, h, max_acceleration, airframe)
+            coeffs.append(seg)
+            starts.append(t + h * np.arange(len(seg)))
+            steps.append(np.full(len(seg), h))
+            t += h * len(seg)
+            self.targets.extend(pts[1:])
+            point = pts[-1]
+        self._coeffs = np.concatenate(coeffs)            # (S, 6, 3) polynomial coefficients in tau
+        self._seg_start = np.concatenate(starts)         # (S,)
+        self._seg_h = np.concatenate(steps)              # (S,)
+        self.n_chunks = len(coeffs)
+        super().__init__(t, airframe, heading)
+
+    @staticmethod
+    def _direction(rng, previous, point, home, radius, turn):
+        """A unit direction ``turn`` radians (at most, random) away from ``previous``, mostly
+        horizontal, bent homewards beyond ``radius``; a fresh random one if ``previous`` is None."""
+        if previous is None:
+            d = rng.normal(size=3)
+            d[2] *= 0.3
+        else:
+            perp = rng.normal(size=3)
+            perp -= perp @ previous * previous
+            perp /= np.linalg.norm(perp) + 1e-12
+            angle = rng.uniform(0.0, turn)
+            d = math.cos(angle) * previous + math.sin(angle) * perp
+            d[2] *= 0.5                                   # damp climbs and dives
+            away = point - home
+            dist = float(np.linalg.norm(away))
+            if dist > radius:                             # bend towards home, within the turn limit
+                d = d - min(turn, 0.5) * away / dist
+        return d / np.linalg.norm(d)
+
+    @staticmethod
+    def _derivatives(coeffs: np.ndarray, h, tau: np.ndarray) -> np.ndarray:
+        """Position and derivatives 1..4 (5, n, 3) on segments ``coeffs`` (n, 6, 3) of duration
+        ``h`` (a number or (n,)) at local times ``tau`` (n,) in [0, 1]."""
+        h = np.broadcast_to(np.asarray(h, dtype=float), tau.shape)
+        out = np.empty((5, len(tau), 3))
+        for k in range(5):
+            powers = np.stack([_FALLING[k, n] * (tau ** (n - k) if n >= k else np.zeros_like(tau))
+                               for n in range(6)], axis=-1)                  # (n, 6)
+            out[k] = np.einsum("tn,tnk->tk", powers, coeffs) / (h ** k)[:, None]
+        return out
+
+    def _feasible_step(self, seg: np.ndarray, h: float, max_acceleration: float, airframe) -> float:
+        """The segment duration, lengthened from ``h`` in 10 % steps until the chunk's peak
+        acceleration is within ``max_acceleration`` and its reference rotor thrusts (flatness,
+        no twist) within [-0.1, 1.1]; a reference far outside leaves the nominal controller
+        tumbling instead of collecting data."""
+        from .trajectories import flat_reference
+        tau = np.tile(np.linspace(0.0, 1.0, 12), len(seg))
+        c = np.repeat(seg, 12, axis=0)
+        for _ in range(60):
+            d = self._derivatives(c, h, tau)
+            if np.linalg.norm(d[2], axis=-1).max() <= max_acceleration:
+                try:
+                    _, u = flat_reference(d, airframe, heading="zero_rate", twist=np.zeros(len(tau)))
+                    if u.min() >= -0.1 and u.max() <= 1.1:
+                        return h
+                except ValueError:      # thrust vanishes somewhere: slow down
+                    pass
+            h *= 1.1
+        return h
+
+    def _flat(self, t):
+        i = np.clip(np.searchsorted(self._seg_start, t, side="right") - 1, 0, len(self._seg_h) - 1)
+        h = self._seg_h[i]
+        tau = np.clip((t - self._seg_start[i]) / h, 0.0, 1.0)
+        return self._derivatives(self._coeffs[i], h, tau)
+
+    def __repr__(self) -> str:
+        return (f"TargetFlight(seed={self.seed!r}, {len(self.targets)} targets in {self.n_chunks} chunks; "
+                f"duration={self.duration:.4g} s)")
+
+
+# ================================================================================================
+# Datasets
+
+_ARRAYS = {"x": NX, "u": NU, "x_next": NX}
+
+
+@dataclass
+class Dataset:
+    """Flight tuples and their residual labels.
+
+    ``x``, ``x_next`` (n, 13), ``u`` (n, 4), ``dt`` (n,): what was flown.  ``z`` (n, n_in) and ``y``
+    (n, n_out): the features and labels for the residual spec named by ``feature_names`` and
+    ``target_names``.  ``provenance``: a JSON-serialisable dict (see :func:`collect`).
+    ``segment`` (n,): a counter that increases wherever the flight was restarted (sample i and
+    i + 1 are consecutive in time when their segments agree).
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    x_next: np.ndarray
+    dt: np.ndarray
+    z: np.ndarray
+    y: np.ndarray
+    feature_names: list
+    target_names: list
+    provenance: dict = field(default_factory=dict)
+    segment: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.segment is None:
+            self.segment = np.zeros(len(self.x), dtype=np.int64)
+        _validate(self._fields(), "dataset")
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def _fields(self) -> dict:
+        return {"x": self.x, "u": self.u, "x_next": self.x_next, "dt": self.dt, "z": self.z, "y": self.y,
+                "segment": self.segment, "feature_names": np.asarray(self.feature_names, dtype=str),
+                "target_names": np.asarray(self.target_names, dtype=str)}
+
+    # -- files ---------------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Write a compressed ``.npz`` (no pickles); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fields = self._fields()
+        fields["provenance"] = np.asarray(json.dumps(self.provenance, sort_keys=True))
+        fields["format"] = np.asarray(DATASET_FORMAT)
+        with open(path, "wb") as fh:
+            np.savez_compressed(fh, **fields)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Dataset":
+        """Read and validate a dataset file; :class:`DatasetError` names the file and the field."""
+        path = Path(path)
+        where = f"dataset {path}"
+        if not path.is_file():
+            raise DatasetError(f"{where}: file not found")
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                data = {k: npz[k] for k in npz.files}
+        except Exception as exc:  # zipfile, pickle refusal, truncated file ...
+            raise DatasetError(f"{where}: not a readable .npz dataset ({type(exc).__name__}: {exc})") from None
+        missing = [k for k in ("x", "u", "x_next", "dt", "z", "y", "feature_names", "target_names",
+                               "provenance") if k not in data]
+        if missing:
+            raise DatasetError(f"{where}: missing field(s) {', '.join(missing)}; found {sorted(data)}. "
+                               f"Write datasets with nmpcgen collect or Dataset.save")
+        if "format" in data and int(data["format"]) > DATASET_FORMAT:
+            raise DatasetError(f"{where}: field 'format' is {int(data['format'])}; this nmpcgen reads up to "
+                               f"{DATASET_FORMAT}")
+        _validate(data, where)
+        try:
+            prov = json.loads(str(data["provenance"]))
+        except ValueError as exc:
+            raise DatasetError(f"{where}: field 'provenance' is not valid JSON ({exc})") from None
+        if not isinstance(prov, dict):
+            raise DatasetError(f"{where}: field 'provenance': expected a JSON object, got {type(prov).__name__}")
+        seg = data.get("segment")
+        return cls(x=data["x"].astype(float), u=data["u"].astype(float), x_next=data["x_next"].astype(float),
+                   dt=data["dt"].astype(float), z=data["z"].astype(float), y=data["y"].astype(float),
+                   feature_names=[str(s) for s in data["feature_names"]],
+                   target_names=[str(s) for s in data["target_names"]], provenance=prov,
+                   segment=None if seg is None else seg.astype(np.int64))
+
+    def sha256(self) -> str:
+        """Digest of the arrays (not the provenance), to name a dataset in training reports."""
+        h = hashlib.sha256()
+        for k in ("x", "u", "x_next", "dt", "z", "y"):
+            h.update(np.ascontiguousarray(getattr(self, k), dtype=np.float64).tobytes())
+        return h.hexdigest()
+
+    # -- relabelling and splitting ---------------------------------------------------------------
+    def for_config(self, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+        """``(z, y)`` for ``cfg.residual``: the stored arrays when they were made for the same spec
+        and airframe (or the provenance records no airframe), otherwise recomputed from the raw
+        tuples."""
+        res = cfg.residual
+        same_names = self.feature_names == feature_names(res) and self.target_names == target_names(res)
+        recorded = self.provenance.get("airframe")   # None: not recorded (e.g. synthetic data)
+        same_airframe = recorded is None or recorded == _jsonable(dataclasses.asdict(cfg.airframe))
+        if same_names and same_airframe:
+            return self.z, self.y
+        return features(self.x, self.u, res), labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe)
+
+    def split(self, val_fraction: float = 0.2, seed: int = 0,
+              block: float = BLOCK_SECONDS) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (train, validation): whole blocks of ``block`` seconds of flight go to the
+        validation set, drawn at random, until it holds ``val_fraction`` of the samples."""
+        if not 0.0 < val_fraction < 1.0:
+            raise ValueError(f"val_fraction: expected a number in (0, 1), got {val_fraction!r}")
+        n = len(self)
+        per_block = max(1, int(round(block / float(np.median(self.dt)))))
+        blocks = np.arange(n) // per_block
+        ids = np.unique(blocks)
+        rng = np.random.default_rng(seed)
+        n_val = min(max(1, int(round(val_fraction * len(ids)))), len(ids) - 1) if len(ids) > 1 else 0
+        if n_val == 0:  # one block only: fall back to a sample-wise split
+            perm = rng.permutation(n)
+            k = max(1, int(round(val_fraction * n)))
+            return np.sort(perm[k:]), np.sort(perm[:k])
+        val_ids = rng.choice(ids, size=n_val, replace=False)
+        is_val = np.isin(blocks, val_ids)
+        return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _jsonable(value):
+    """``value`` as it reads back from JSON (tuples become lists)."""
+    return json.loads(json.dumps(value))
+
+
+def _validate(data: dict, where: str) -> None:
+    """Shapes, dtypes and finiteness of the dataset fields in ``data``."""
+    def fail(name, msg):
+        raise DatasetError(f"{where}: field '{name}': {msg}")
+
+    for name in ("feature_names", "target_names"):
+        arr = np.asarray(data[name])
+        if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "US":
+            fail(name, f"expected a non-empty 1-D array of strings, got dtype {arr.dtype} shape {arr.shape}")
+    n = None
+    for name, width in list(_ARRAYS.items()) + [("z", len(data["feature_names"])),
+                                                 ("y", len(data["target_names"])), ("dt", None)]:
+        arr = np.asarray(data[name])
+        if arr.dtype.kind not in "fiu":
+            fail(name, f"expected numbers, got dtype {arr.dtype}")
+        expected = (n if n is not None else arr.shape[0],) + ((width,) if width is not None else ())
+        if arr.ndim != len(expected) or arr.shape != expected:
+            what = f"(n, {width})" if width is not None else "(n,)"
+            fail(name, f"expected shape {what} with n = {expected[0]}, got {arr.shape}")
+        if n is None:
+            n = arr.shape[0]
+            if n == 0:
+                fail(name, "no samples")
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            row = int(np.flatnonzero(bad.reshape(len(arr), -1).any(axis=1))[0])
+            fail(name, f"{int(bad.sum())} non-finite value(s) (NaN or Inf), first in sample {row}")
+    if np.any(np.asarray(data["dt"]) <= 0):
+        fail("dt", "expected positive time steps")
+    if data.get("segment") is not None:
+        seg = np.asarray(data["segment"])
+        if seg.shape != (n,) or seg.dtype.kind not in "iu":
+            fail("segment", f"expected integers of shape ({n},), got dtype {seg.dtype} shape {seg.shape}")
+
+
+# ================================================================================================
+# Collection
+
+def plant_settings(plant) -> dict:
+    """A JSON-serialisable description of ``plant`` for the provenance."""
+    out = {"class": f"{type(plant).__module__}.{type(plant).__qualname__}", "repr": repr(plant)}
+    if isinstance(plant, SimplifiedSim):
+        out.update(substep=plant.substep, drag=plant.drag, force_torque_noise=plant.force_torque_noise,
+                   motor_noise=plant.motor_noise, drag_quadratic=list(plant.drag_quadratic),
+                   drag_linear=list(plant.drag_linear), force_noise_std=plant.force_noise_std,
+                   torque_noise_std=plant.torque_noise_std)
+    else:
+        for k, v in sorted(vars(plant).items()):
+            if not k.startswith("_") and isinstance(v, (bool, int, float, str)):
+                out[k] = v
+    return out
+
+
+def _nominal_solver(cfg: Config, solver_dir):
+    from .pipeline import build
+    from .solver import load
+    import tempfile
+    if solver_dir is None:
+        solver_dir = Path(tempfile.mkdtemp(prefix="nmpcgen_collect_")) / cfg.name
+    return load(build(cfg, None, solver_dir), threads=1)
+
+
+def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: int = 0,
+            targets: str = "pass", control_dt: float = 0.02, solver=None, solver_dir=None,
+            progress: bool = True, max_error: float = 3.0, **target_kwargs) -> Dataset:
+    """Fly the nominal solver of ``cfg`` through a :class:`TargetFlight` in ``plant`` and return
+    ``samples`` labelled tuples.
+
+    ``plant``: default ``SimplifiedSim(cfg.airframe, seed=seed)`` (drag and noise on).
+    ``targets``: ``"pass"`` flies through several targets per chunk, ``"stop"`` comes to rest at
+    every target; both 1.5–4.5 m apart (``target_kwargs`` go to :class:`TargetFlight`).
+    ``solver``: a loaded nominal solver to use (default: build one into ``solver_dir`` or a
+    temporary folder).  Where the vehicle strays more than ``max_error`` metres from the
+    reference (or the plant diverges), the flight restarts at the reference state; the restarts
+    are counted in the provenance and mark a new ``segment``.
+    """
+    cfg = cfg if isinstance(cfg, Config) else load_config(cfg)
+    if targets not in ("pass", "stop"):
+        raise ConfigError(f"targets: expected 'pass' or 'stop', got {targets!r}")
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise ConfigError(f"samples: expected a positive integer, got {samples!r}")
+    t_start = time.perf_counter()
+    plant = SimplifiedSim(cfg.airframe, seed=seed) if plant is None else plant
+    plant.seed(seed)
+    solver = solver if solver is not None else _nominal_solver(cfg, solver_dir)
+    ratio = solver.dt / control_dt
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ConfigError(f"control_dt: {control_dt!r} s must divide the solver's node spacing {solver.dt!r} s")
+    ratio = int(round(ratio))
+    if targets == "stop":
+        target_kwargs.setdefault("targets_per_chunk", (1, 1))
+    traj = TargetFlight(samples * control_dt + 1.0, seed=seed, airframe=cfg.airframe, **target_kwargs)
+
+    # The reference on the control grid, once: window k is rows k, k + ratio, ..., k + N * ratio.
+    n_grid = samples + ratio * solver.N + 1
+    X_ref, U_ref = traj.sample_times(control_dt * np.arange(n_grid))
+    Y_ref = np.hstack([X_ref, U_ref])
+    window = ratio * np.arange(solver.N + 1)
+
+    xs = np.empty((samples, NX))
+    us = np.empty((samples, NU))
+    xn = np.empty((samples, NX))
+    seg = np.empty(samples, dtype=np.int64)
+    failures = restarts = 0
+    segment = 0
+    x = plant.reset(X_ref[0])
+    solver.reset(x)
+    raise_before = solver.raise_on_error
+    solver.raise_on_error = False
+    bar = _progress(samples, "collect", progress)
+    try:
+        for k in range(samples):
+            solver.set_reference(Y_ref[k + window])
+            solver.prepare()
+            u = solver.feedback(x)
+            failures += solver.last_status != 0
+            try:
+                x_next = plant.step(x, u, control_dt)
+            except (FloatingPointError, ValueError):
+                x_next = None
+            xs[k], us[k], seg[k] = x, u, segment
+            if x_next is None:                      # diverged: restart on the reference, drop the step
+                xn[k] = np.nan
+            else:
+                xn[k] = x_next
+            far = x_next is None or np.linalg.norm(x_next[0:3] - X_ref[k + 1, 0:3]) > max_error
+            if far:
+                restarts += 1
+                segment += 1
+                x = plant.reset(X_ref[k + 1])
+                solver.reset(x)
+            else:
+                x = x_next
+            bar.update(1)
+    finally:
+        bar.close()
+        solver.raise_on_error = raise_before
+    keep = np.all(np.isfinite(xn), axis=1)
+    xs, us, xn, seg = xs[keep], us[keep], xn[keep], seg[keep]
+    dts = np.full(len(xs), float(control_dt))
+    res = cfg.residual
+    prov = {
+        "kind": "nmpcgen dataset",
+        "nmpcgen_version": __version__,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "command": command_line(),
+        "config": {"name": cfg.name, "source": cfg.source, "sha256": cfg.sha256()},
+        "airframe": _jsonable(dataclasses.asdict(cfg.airframe)),
+        "plant": plant_settings(plant),
+        "seed": int(seed),
+        "samples": int(len(xs)),
+        "control_dt": float(control_dt),
+        "controller": {"kind": "nominal RTI solver (no residual)", "N": solver.N, "dt": solver.dt},
+        "targets": {"kind": targets, "class": "nmpcgen.learn.TargetFlight", **traj.settings,
+                    "n_targets": len(traj.targets), "n_chunks": traj.n_chunks},
+        "labels": {"method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt", "substeps": LABEL_SUBSTEPS,
+                   "frame": {"a_body": "R(q)^T at the step start", "a_world": "world",
+                             "alpha_body": "body"}},
+        "feature_names": feature_names(res),
+        "target_names": target_names(res),
+        "failures": int(failures),
+        "restarts": int(restarts),
+        "dropped": int((~keep).sum()),
+        "speed_max": float(np.linalg.norm(xs[:, 7:10], axis=1).max()),
+        "wall_s": round(time.perf_counter() - t_start, 2),
+    }
+    return Dataset(xs, us, xn, dts, features(xs, us, res), labels(xs, us, xn, dts, res, cfg.airframe),
+                   feature_names(res), target_names(res), prov, seg)
+
+
+def command_line() -> str | None:
+    """``"nmpcgen <args>"`` when running as the nmpcgen command (or ``python -m nmpcgen``), else
+    None (e.g. under pytest or from a script)."""
+    prog = Path(sys.argv[0]).name if sys.argv else ""
+    if prog == "nmpcgen" or (prog == "__main__.py" and "nmpcgen" in sys.argv[0]):
+        return " ".join(["nmpcgen", *sys.argv[1:]])
+    return None
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, unit="it", disable=not enabled, leave=False, file=sys.stderr,
+                mininterval=0.5)
+
+
+# ================================================================================================
+# Training
+
+def load_factory(spec: str) -> Callable:
+    """``"package.module:function"`` or ``"path/to/file.py:function"`` -> the function."""
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ConfigError(f"factory: expected 'module:function' or 'file.py:function', got {spec!r}")
+    mod_name, _, fn_name = spec.rpartition(":")
+    try:
+        if mod_name.endswith(".py"):
+            path = Path(mod_name)
+            if not path.is_file():
+                raise ConfigError(f"factory {spec!r}: file {path} not found")
+            sp = importlib.util.spec_from_file_location(f"nmpcgen_factory_{path.stem}", path)
+            module = importlib.util.module_from_spec(sp)
+            sp.loader.exec_module(module)
+        else:
+            module = importlib.import_module(mod_name)
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"factory {spec!r}: cannot import {mod_name!r} ({type(exc).__name__}: {exc})") from None
+    fn = getattr(module, fn_name, None)
+    if not callable(fn):
+        raise ConfigError(f"factory {spec!r}: {mod_name!r} has no callable {fn_name!r}")
+    return fn
+
+
+def _normalisation(z: np.ndarray, y: np.ndarray):
+    def stats(a):
+        mean, std = a.mean(axis=0), a.std(axis=0)
+        return mean, np.where(std > 1e-8 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+    return stats(z) + stats(y)
+
+
+def _as_residual_module(module, n_in: int, n_out: int):
+    """A module that maps raw z to raw y and has ``set_normalisation``: a ResidualMLP as is, an
+    ``nn.Sequential`` as the body of a ResidualMLP (so the compiler's fast chain linearizer still
+    applies), anything else inside :class:`Normalised`."""
+    if not isinstance(module, nn.Module):
+        raise ModelError(f"factory returned {type(module).__name__}, expected a torch.nn.Module")
+    if hasattr(module, "set_normalisation"):
+        return module
+    if isinstance(module, nn.Sequential):
+        wrapper = ResidualMLP(n_in, n_out, 0, 1).to(_dtype_of(module))
+        wrapper.net = module
+        return wrapper
+    return Normalised(module, n_in, n_out).to(_dtype_of(module))
+
+
+def _dtype_of(module):
+    for p in module.parameters():
+        return p.dtype
+    return torch.float32
+
+
+class Normalised(nn.Module):
+    """``y = y_mean + y_std * body((z - x_mean) / x_std)`` around a user module that has no
+    normalisation of its own (see :func:`train_module`)."""
+
+    def __init__(self, body: nn.Module, n_in: int, n_out: int):
+        super().__init__()
+        self.body = body
+        self.n_in, self.n_out = n_in, n_out
+        self.register_buffer("x_mean", torch.zeros(n_in))
+        self.register_buffer("x_std", torch.ones(n_in))
+        self.register_buffer("y_mean", torch.zeros(n_out))
+        self.register_buffer("y_std", torch.ones(n_out))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.y_mean + self.y_std * self.body((z - self.x_mean) / self.x_std)
+
+    def set_normalisation(self, x_mean, x_std, y_mean, y_std) -> None:
+        with torch.no_grad():
+            for name, v in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
+                buf = getattr(self, name)
+                buf.copy_(torch.as_tensor(v, dtype=buf.dtype).reshape(buf.shape))
+
+
+def _dataset_summary(ds: Dataset, path=None) -> dict:
+    p = ds.provenance
+    return {"path": str(path) if path is not None else None, "sha256": ds.sha256(), "samples": len(ds),
+            "plant": p.get("plant", {}).get("repr"), "seed": p.get("seed"),
+            "config_sha256": p.get("config", {}).get("sha256")}
+
+
+def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: int = 64,
+                 max_epochs: int = 1000, patience: int = 50, val_fraction: float = 0.2, seed: int = 0,
+                 progress: bool = True, dataset_path=None, name: str = "model", min_delta: float = 1e-4):
+    """Train ``module`` (raw z -> raw y, see :func:`_as_residual_module`) on ``ds`` relabelled for
+    ``cfg``: Adam(lr), minibatches of ``batch``, MSE on the normalised targets, early stopping when
+    the validation loss has not improved by ``min_delta`` (relative) for ``patience`` epochs; the
+    best epoch's weights are kept.  Returns ``(module in eval mode, report dict)``."""
+    res = cfg.residual
+    z, y = ds.for_config(cfg)
+    module = _as_residual_module(module, res.n_in, res.n_out)
+    dtype = _dtype_of(module)
+    train_idx, val_idx = ds.split(val_fraction, seed)
+    xm, xs, ym, ys = _normalisation(z[train_idx], y[train_idx])
+    module.set_normalisation(xm, xs, ym, ys)
+    Z = torch.as_tensor(z, dtype=dtype)
+    Y = torch.as_tensor((y - ym) / ys, dtype=dtype)        # losses in normalised target units
+    y_mean = torch.as_tensor(ym, dtype=dtype)
+    y_std = torch.as_tensor(ys, dtype=dtype)
+    tr, va = torch.as_tensor(train_idx), torch.as_tensor(val_idx)
+
+    def loss_on(idx) -> float:
+        with torch.no_grad():
+            return float(torch.mean(((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2))
+
+    t0 = time.perf_counter()
+    history = []
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        opt = torch.optim.Adam(module.parameters(), lr=lr)
+        best, best_epoch, best_state, stale = math.inf, 0, None, 0
+        from tqdm import tqdm
+        bar = tqdm(range(1, max_epochs + 1), desc=f"train {name}", unit="epoch", disable=not progress,
+                   leave=False, file=sys.stderr)
+        stopped = "max_epochs"
+        for epoch in bar:
+            module.train()
+            perm = tr[torch.randperm(len(tr), generator=gen)]
+            total = 0.0
+            for start in range(0, len(perm), batch):
+                idx = perm[start:start + batch]
+                opt.zero_grad(set_to_none=True)
+                loss = torch.mean(((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2)
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(idx)
+            module.eval()
+            train_loss, val_loss = total / len(perm), loss_on(va)
+            history.append({"epoch": epoch, "train": train_loss, "val": val_loss})
+            if val_loss < best * (1.0 - min_delta):
+                best, best_epoch, stale = val_loss, epoch, 0
+                best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+            else:
+                stale += 1
+            bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=best_epoch)
+            if stale >= patience:
+                stopped = "early"
+                break
+        bar.close()
+    module.load_state_dict(best_state)
+    module.eval()
+    with torch.no_grad():
+        pred = module(Z[va]).double().numpy()
+    rmse = np.sqrt(np.mean((pred - y[val_idx]) ** 2, axis=0))
+    report = {
+        "name": name, "kind": "module", "n_params": int(sum(p.numel() for p in module.parameters())),
+        "inputs": feature_names(res), "outputs": target_names(res),
+        "optimizer": {"name": "adam", "lr": lr, "batch": batch}, "loss": "MSE of normalised targets",
+        "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta, "seed": seed,
+        "split": {"val_fraction": val_fraction, "block_s": BLOCK_SECONDS, "train": int(len(train_idx)),
+                  "val": int(len(val_idx))},
+        "normalisation": {"x_mean": xm.tolist(), "x_std": xs.tolist(), "y_mean": ym.tolist(), "y_std": ys.tolist()},
+        "epochs": history, "best_epoch": best_epoch, "best_val": best, "stopped": stopped,
+        "val_rmse": dict(zip(target_names(res), rmse.tolist())),
+        "val_rmse_nominal": dict(zip(target_names(res), np.sqrt(np.mean(y[val_idx] ** 2, axis=0)).tolist())),
+        "dataset": _dataset_summary(ds, dataset_path), "config_sha256": cfg.sha256(),
+        "nmpcgen_version": __version__, "seconds": round(time.perf_counter() - t0, 2),
+    }
+    return module, report
+
+
+def train_mlp(ds: Dataset, cfg: Config, layers: int = 3, width: int = 32, activation: str = "tanh",
+              seed: int = 0, **kwargs):
+    """An N-``layers``-``width`` MLP (:class:`nmpcgen.nets.ResidualMLP`) trained with
+    :func:`train_module`; returns ``(model, report)``."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = ResidualMLP(cfg.residual.n_in, cfg.residual.n_out, layers, width, activation)
+    kwargs.setdefault("name", f"N-{layers}-{width}")
+    model, report = train_module(model, ds, cfg, seed=seed, **kwargs)
+    report.update(kind="mlp", layers=layers, width=width, activation=activation)
+    return model, report
+
+
+def plot_report(report: dict, path) -> Path:
+    """Training and validation loss per epoch (log scale) as a PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ep = report.get("epochs", [])
+    if ep:
+        e = [r["epoch"] for r in ep]
+        ax.semilogy(e, [r["train"] for r in ep], label="train")
+        ax.semilogy(e, [r["val"] for r in ep], label="validation")
+        ax.axvline(report["best_epoch"], color="k", ls=":", lw=1, label=f"best ({report['best_epoch']})")
+        ax.set_xlabel("epoch")
+    else:  # GP: optimiser iterations of the negative bound
+        it = report.get("iterations", [])
+        for axis, hist in it.items() if isinstance(it, dict) else []:
+            ax.plot(hist, label=axis)
+        ax.set_xlabel("iteration")
+        ax.set_yscale("symlog")
+    ax.set_ylabel("loss (normalised MSE)" if ep else "negative ELBO per sample")
+    ax.set_title(report.get("name", ""))
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# ================================================================================================
+# Sparse GP baseline
+
+class SparseGPResidual(nn.Module):
+    """Posterior mean of one sparse GP per output: ``y_i = y_mean_i + y_std_i * sum_m alpha_im
+    exp(-1/2 |(x - Z_im) * inv_ls_i|^2)`` with ``x = (z - x_mean) / x_std``.  An inverse length
+    scale of 0 switches an input off (per-axis GPs).  Float64, TorchScript-scriptable and
+    differentiable, so the compiler linearises it with autograd."""
+
+    def __init__(self, n_in: int, n_out: int, m: int):
+        super().__init__()
+        self.n_in, self.n_out = n_in, n_out
+        f64 = torch.float64
+        self.register_buffer("x_mean", torch.zeros(n_in, dtype=f64))
+        self.register_buffer("x_std", torch.ones(n_in, dtype=f64))
+        self.register_buffer("y_mean", torch.zeros(n_out, dtype=f64))
+        self.register_buffer("y_std", torch.ones(n_out, dtype=f64))
+        self.register_buffer("inducing", torch.zeros(n_out, m, n_in, dtype=f64))
+        self.register_buffer("inv_ls", torch.ones(n_out, n_in, dtype=f64))
+        self.register_buffer("alpha", torch.zeros(n_out, m, dtype=f64))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = (z - self.x_mean) / self.x_std                                        # (B, n_in)
+        d = (x.unsqueeze(1).unsqueeze(2) - self.inducing.unsqueeze(0)) * self.inv_ls.unsqueeze(1)
+        k = torch.exp(-0.5 * (d * d).sum(-1))                                     # (B, n_out, m)
+        return self.y_mean + self.y_std * (k * self.alpha.unsqueeze(0)).sum(-1)
+
+
+def _kmeans(x: np.ndarray, k: int, seed: int, iters: int = 50) -> np.ndarray:
+    """Lloyd's k-means with k-means++ seeding (centres (k, d))."""
+    rng = np.random.default_rng(seed)
+    centres = [x[rng.integers(len(x))]]
+    for _ in range(1, k):
+        d2 = np.min(((x[:, None, :] - np.array(centres)[None]) ** 2).sum(-1), axis=1)
+        centres.append(x[rng.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[rng.integers(len(x))])
+    c = np.array(centres)
+    for _ in range(iters):
+        lab = np.argmin(((x[:, None, :] - c[None]) ** 2).sum(-1), axis=1)
+        new = np.array([x[lab == j].mean(axis=0) if np.any(lab == j) else c[j] for j in range(k)])
+        if np.allclose(new, c):
+            break
+        c = new
+    return c
+
+
+def _sgpr_fit(x: np.ndarray, y: np.ndarray, m: int, seed: int, iters: int, fit_points: int):
+    """One SGPR on normalised data x (n, d), y (n,): maximise Titsias' collapsed bound over the
+    log length scales, log signal and noise variances and the inducing points (init k-means).
+    Returns (inducing (m, d), inv_ls (d,), alpha (m,), history of -bound / n, hyperparameters)."""
+    rng = np.random.default_rng(seed)
+    if len(x) > fit_points:
+        sel = rng.choice(len(x), size=fit_points, replace=False)
+        x, y = x[sel], y[sel]
+    X = torch.as_tensor(x, dtype=torch.float64)
+    Yt = torch.as_tensor(y, dtype=torch.float64)
+    n, d = X.shape
+    Zi = torch.tensor(_kmeans(x, m, seed), dtype=torch.float64, requires_grad=True)
+    log_ls = torch.zeros(d, dtype=torch.float64, requires_grad=True)
+    log_sf2 = torch.zeros((), dtype=torch.float64, requires_grad=True)
+    log_sn2 = torch.tensor(math.log(0.05), dtype=torch.float64, requires_grad=True)
+    eye = torch.eye(m, dtype=torch.float64)
+
+    def kern(a, b, ls, sf2):
+        da = (a.unsqueeze(1) - b.unsqueeze(0)) / ls
+        return sf2 * torch.exp(-0.5 * (da * da).sum(-1))
+
+    def parts():
+        ls, sf2, sn2 = log_ls.exp(), log_sf2.exp(), log_sn2.exp() + 1e-6
+        Kuu = kern(Zi, Zi, ls, sf2) + 1e-6 * sf2 * eye
+        Kuf = kern(Zi, X, ls, sf2)
+        Lu = torch.linalg.cholesky(Kuu)
+        A = torch.linalg.solve_triangular(Lu, Kuf, upper=False) / sn2.sqrt()
+        B = eye + A @ A.T
+        Lb = torch.linalg.cholesky(B)
+        c = torch.linalg.solve_triangular(Lb, (A @ Yt).unsqueeze(1), upper=False).squeeze(1) / sn2.sqrt()
+        return sf2, sn2, Lu, A, Lb, c
+
+    def neg_bound():
+        sf2, sn2, Lu, A, Lb, c = parts()
+        bound = (-0.5 * n * math.log(2 * math.pi) - torch.log(torch.diagonal(Lb)).sum()
+                 - 0.5 * n * torch.log(sn2) - 0.5 * (Yt @ Yt) / sn2 + 0.5 * (c @ c)
+                 - 0.5 * (n * sf2 / sn2 - (A * A).sum()))
+        return -bound / n
+
+    opt = torch.optim.Adam([Zi, log_ls, log_sf2, log_sn2], lr=0.03)
+    history = []
+    for _ in range(iters):
+        opt.zero_grad()
+        loss = neg_bound()
+        loss.backward()
+        opt.step()
+        history.append(float(loss.detach()))
+    with torch.no_grad():
+        sf2, sn2, Lu, A, Lb, c = parts()
+        v = torch.linalg.solve_triangular(Lb.T, c.unsqueeze(1), upper=True)
+        alpha = torch.linalg.solve_triangular(Lu.T, v, upper=True).squeeze(1) * sf2
+    return (Zi.detach().numpy(), (1.0 / log_ls.exp()).detach().numpy(), alpha.numpy(), history,
+            {"lengthscales": log_ls.exp().tolist(), "signal_var": float(sf2), "noise_var": float(sn2)})
+
+
+def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", seed: int = 0,
+           iters: int = 300, fit_points: int = 8000, val_fraction: float = 0.2, progress: bool = True,
+           dataset_path=None):
+    """The GP-``inducing`` baseline: one sparse GP per output axis, RBF kernel.  ``inputs="axis"``:
+    GP i sees only feature i (the literature's per-velocity-axis GPs; needs n_in == n_out);
+    ``"all"``: every GP sees all features (ARD length scales).  Hyperparameters and inducing
+    points maximise Titsias' collapsed variational bound on up to ``fit_points`` training
+    samples.  Returns ``(SparseGPResidual, report)``."""
+    from tqdm import tqdm
+    res = cfg.residual
+    z, y = ds.for_config(cfg)
+    n_in, n_out = res.n_in, res.n_out
+    if inputs not in ("axis", "all"):
+        raise ConfigError(f"gp inputs: expected 'axis' or 'all', got {inputs!r}")
+    if inputs == "axis" and n_in != n_out:
+        raise ConfigError(f"gp inputs 'axis' pairs feature i with output i and needs n_in == n_out; the config's "
+                          f"residual has n_in={n_in}, n_out={n_out}; use inputs='all'")
+    if isinstance(inducing, bool) or not isinstance(inducing, int) or inducing < 1:
+        raise ConfigError(f"gp: expected a positive number of inducing points, got {inducing!r}")
+    t0 = time.perf_counter()
+    train_idx, val_idx = ds.split(val_fraction, seed)
+    xm, xs, ym, ys = _normalisation(z[train_idx], y[train_idx])
+    xn, yn = (z - xm) / xs, (y - ym) / ys
+    model = SparseGPResidual(n_in, n_out, inducing)
+    Zall = np.zeros((n_out, inducing, n_in))
+    inv = np.zeros((n_out, n_in))
+    alpha = np.zeros((n_out, inducing))
+    hist, hyper = {}, {}
+    names = target_names(res)
+    for i in tqdm(range(n_out), desc="fit GP", unit="axis", disable=not progress, leave=False, file=sys.stderr):
+        cols = [i] if inputs == "axis" else list(range(n_in))
+        Zi, inv_i, a_i, h, hp = _sgpr_fit(xn[train_idx][:, cols], yn[train_idx, i], inducing, seed + i, iters,
+                                          fit_points)
+        Zall[i][:, cols] = Zi
+        inv[i, cols] = inv_i
+        alpha[i] = a_i
+        hist[names[i]] = h
+        hyper[names[i]] = hp
+    with torch.no_grad():
+        for name, v in (("x_mean", xm), ("x_std", xs), ("y_mean", ym), ("y_std", ys), ("inducing", Zall),
+                        ("inv_ls", inv), ("alpha", alpha)):
+            getattr(model, name).copy_(torch.as_tensor(v, dtype=torch.float64))
+        pred = model(torch.as_tensor(z[val_idx], dtype=torch.float64)).numpy()
+    model.eval()
+    val = float(np.mean(((pred - y[val_idx]) / ys) ** 2))
+    rmse = np.sqrt(np.mean((pred - y[val_idx]) ** 2, axis=0))
+    report = {
+        "name": f"GP-{inducing}", "kind": "sparse_gp", "inducing": inducing, "inputs": inputs,
+        "features": feature_names(res), "outputs": names, "kernel": "RBF (squared exponential)",
+        "objective": "Titsias collapsed variational bound (SGPR), Adam lr 0.03",
+        "iters": iters, "fit_points": min(fit_points, len(train_idx)), "seed": seed,
+        "split": {"val_fraction": val_fraction, "block_s": BLOCK_SECONDS, "train": int(len(train_idx)),
+                  "val": int(len(val_idx))},
+        "hyperparameters": hyper, "iterations": hist, "best_val": val,
+        "val_rmse": dict(zip(names, rmse.tolist())),
+        "val_rmse_nominal": dict(zip(names, np.sqrt(np.mean(y[val_idx] ** 2, axis=0)).tolist())),
+        "dataset": _dataset_summary(ds, dataset_path), "config_sha256": cfg.sha256(),
+        "nmpcgen_version": __version__, "seconds": round(time.perf_counter() - t0, 2),
+    }
+    return model, report
+
+
+# ================================================================================================
+# CLI entry points (``nmpcgen collect``, ``nmpcgen train``; parsers in :mod:`nmpcgen.cli`)
+
+_ROOT = Path(__file__).resolve().parents[1]
+PLANTS = ("simplified", "drag", "perfect")
+
+
+def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
+    """``"simplified"``: drag and noise (the paper's simulator); ``"drag"``: drag only, no noise;
+    ``"perfect"``: neither."""
+    if kind == "simplified":
+        return SimplifiedSim(airframe, seed=seed)
+    if kind == "drag":
+        return SimplifiedSim(airframe, force_torque_noise=False, motor_noise=False, seed=seed)
+    if kind == "perfect":
+        return SimplifiedSim.perfect(airframe, seed=seed)
+    raise ConfigError(f"plant: expected one of {', '.join(PLANTS)}, got {kind!r}")
+
+
+def _cli_config(path) -> Config:
+    return load_config(path if path else _ROOT / "configs" / "quad_paper.toml")
+
+
+def main_collect(a) -> int:
+    torch.set_num_threads(1)
+    cfg = _cli_config(a.config)
+    plant = make_plant(a.plant, cfg.airframe, a.seed)
+    ds = collect(cfg, plant, samples=a.samples, seed=a.seed, targets=a.targets, progress=not a.no_progress)
+    out = ds.save(a.output)
+    p = ds.provenance
+    print(f"collected {len(ds)} samples ({len(ds) * p['control_dt']:.0f} s of flight, peak speed "
+          f"{p['speed_max']:.1f} m/s, {p['restarts']} restarts, {p['failures']} solver failures) in "
+          f"{p['wall_s']:.1f} s -> {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def save_model(model: nn.Module, path) -> Path:
+    """Script ``model`` and write it as a portable TorchScript file (no host paths, reproducible
+    bytes: :func:`nmpcgen.deploy.portable_torchscript`); returns the path."""
+    import io
+    from . import deploy, nets
+    buf = io.BytesIO()
+    torch.jit.save(nets.script(model), buf)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(deploy.portable_torchscript(buf.getvalue()))
+    return path
+
+
+def main_train(a) -> int:
+    torch.set_num_threads(a.threads)
+    cfg = _cli_config(a.config)
+    ds = Dataset.load(a.data)
+    if sum(x is not None for x in (a.factory, a.gp)) > 1:
+        raise ConfigError("train: give at most one of --factory and --gp")
+    common = dict(seed=a.seed, progress=not a.no_progress, dataset_path=a.data)
+    if a.gp is not None:
+        model, report = fit_gp(ds, cfg, a.gp, inputs=a.gp_inputs, val_fraction=a.val_fraction, **common)
+    else:
+        opts = dict(lr=a.lr, batch=a.batch, max_epochs=a.max_epochs, patience=a.patience,
+                    val_fraction=a.val_fraction, **common)
+        if a.factory:
+            module = load_factory(a.factory)(cfg.residual.n_in, cfg.residual.n_out)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(a.seed)
+                module = _as_residual_module(module, cfg.residual.n_in, cfg.residual.n_out)
+            model, report = train_module(module, ds, cfg, name=a.factory, **opts)
+            report["factory"] = a.factory
+        else:
+            model, report = train_mlp(ds, cfg, a.layers, a.width, a.activation, **opts)
+    out = save_model(model, a.output)
+    from .residual import load_model
+    load_model(out, cfg.residual.n_in, cfg.residual.n_out)      # the file the compiler will read
+    report["command"] = command_line()
+    report["output"] = str(out)
+    rpath = Path(a.report) if a.report else out.with_suffix(".json")
+    rpath.write_text(json.dumps(report, indent=1))
+    png = plot_report(report, rpath.with_suffix(".png"))
+    rmse = ", ".join(f"{k} {v:.3f}" for k, v in report["val_rmse"].items())
+    extra = (f"best epoch {report['best_epoch']} ({report['stopped']})" if "best_epoch" in report
+             else f"{report['iters']} iterations")
+    print(f"trained {report['name']} in {report['seconds']:.1f} s, {extra}; validation loss {report['best_val']:.4g}, "
+          f"RMSE [m/s²] {rmse} -> {out} ({out.stat().st_size / 1024:.0f} KiB), report {rpath}, plot {png}")
+    return 0

@@ -1,0 +1,1430 @@
+"""``nmpcgen bench scaling``: control rate against network size (the paper's Table II and Fig. 3).
+
+One run builds a solver per residual MLP and method, then times them one after the other on one
+CPU core, in the same process, so that every ratio compares figures taken minutes apart on the same
+core.  Models: the paper's Table II sizes (hidden layers x width) 2x16, 2x128, 5x16, 5x128, 12x32,
+12x128, 20x512, one model of more than 5 M parameters (21x512), and the quadrotor networks of its
+Table III, N-3-32, N-4-64 and N-5-128 (the last is the same architecture as 5x128 and is timed
+once).  All are untrained tanh MLPs ``v_body (3) -> a_body (3)`` with a tiny non-zero output layer
+(``output_scale``), so that no code generator can fold the network away (DESIGN §7).
+
+Methods, and exactly what each step time contains:
+
+``ours-torch``
+    backend ``taylor``: per step ``prepare()`` (the linearizer fills the Taylor slots of all N
+    nodes in one batched torch call: ``network_us``; then the C QP preparation: ``prepare_us``) and
+    ``feedback(x0)`` (``feedback_us``).  The step time is the wall time of the two Python calls.
+``c-taylor``
+    backend ``c-taylor``: the same, but the generated C computes the MLP's slots inside
+    ``prepare`` (``network_us`` is then only the Python wrapper's few hundred nanoseconds; the
+    network's cost is part of ``prepare_us``).  Skipped above :data:`C_TAYLOR_MAX_PARAMS`.
+``naive``
+    the exact network in every RK4 stage, the paper's "naive" approach.  Where the ``casadi``
+    backend accepts the network (variant ``casadi-backend``) that is a complete solver, timed like
+    the others (its straight-line C linearises the exact network inside ``prepare_us``).  For larger
+    networks (variant ``mx-codegen``) :func:`naive_function` builds the linearisation as a CasADi MX
+    function: RK4 with the exact MLP (:func:`nmpcgen.residual.to_casadi` on MX symbols) and its
+    Jacobians with respect to x and u (``ca.jacobian``), mapped over the N nodes; CasADi's
+    ``CodeGenerator`` prints it as C, gcc compiles it with the solver's flags together with a
+    small C timing harness (:data:`HARNESS_C`), which calls it repeatedly at a fixed iterate
+    (``network_us``: x_next, A_k and B_k of all N nodes; the median of the calls' thread CPU time,
+    because a call of milliseconds spans scheduler slices on a shared core and its wall time would
+    count other processes' time too; the wall-time median is kept as ``network_wall_us``).  The QP part
+    is added from our nominal
+    solver, measured in the same run on the same closed loop (``prepare_us`` and ``feedback_us``:
+    its median prepare and feedback; the step is the linearisation's median plus the nominal
+    solver's median step).  The nominal solver's prepare also linearises the nominal model (a few
+    microseconds), which the naive linearisation already did, so the naive step is overstated by
+    that much.  If gcc needs more than :data:`NAIVE_COMPILE_LIMIT_S` of CPU time the size is
+    reported as "not run".
+
+The closed loop (all solver-based methods): a gentle 0.5 m circle at 1 m height (period 10 s,
+level attitude, hover thrust), from hover 0.2 m below its start; the plant is the nominal quadrotor
+plus the exact network (float64), integrated by RK4 over one node step; ``shift()`` after every
+step.  Every solver first flies it with the plant computed between the steps (recording the
+measured states), then replays the same steps back to back from the recorded states, in
+``rounds`` interleaved blocks across the solvers (so slow drifts of the shared machine reach every
+method alike); the solvers are deterministic, so the replay repeats the flight exactly (checked,
+``replay_du``).  The reported medians are the replay's, over the counted steps after ``warmup``;
+the flight's (``loop_step_us``, ``loop_network_us``) show the cost of the plant's computation in
+between, through the caches.  Agreement: the flights' commands of every method are compared step by
+step with those of ``ours-torch`` on the same network (``max_du_vs_ours``); the mx-codegen
+linearisation is checked against a float64 numpy/torch RK4 of the exact network and central
+differences (``lin_check``).
+
+Network efficiency: for models of at least 1 M parameters the network phase is compared with the
+least arithmetic the slots need, ``N * (1 + min(n_in, n_out))`` rows through every weight matrix at
+2 flops per weight and row, at this machine's single-core float32 matrix-multiply rate (best of
+several ``torch.mm`` of a (40 x 512) by (512 x 512) block, measured in the same run).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import NU, NX, Config
+
+NY = NX + NU
+
+# ------------------------------------------------------------------------------------------------
+# what is benchmarked
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A residual MLP ``n_in -> n_out`` with ``layers`` hidden layers of ``width`` units.
+    ``aliases`` are other names of the same architecture (e.g. 5x128 is the paper's N-5-128)."""
+
+    name: str
+    layers: int
+    width: int
+    source: str = "Table II"
+    aliases: tuple = ()
+    n_in: int = 3
+    n_out: int = 3
+
+    @property
+    def label(self) -> str:
+        return " = ".join((self.name,) + tuple(self.aliases))
+
+    @property
+    def params(self) -> int:
+        """Weights and biases (the normalisation buffers are not parameters)."""
+        sizes = [self.n_in] + [self.width] * self.layers + [self.n_out]
+        return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    @property
+    def weights(self) -> int:
+        """Entries of the weight matrices alone."""
+        sizes = [self.n_in] + [self.width] * self.layers + [self.n_out]
+        return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    def weight_shapes(self) -> list[tuple[int, int]]:
+        """(in, out) of every Linear layer."""
+        sizes = [self.n_in] + [self.width] * self.layers + [self.n_out]
+        return list(zip(sizes[:-1], sizes[1:]))
+
+
+MODELS = (
+    ModelSpec("2x16", 2, 16),
+    ModelSpec("2x128", 2, 128),
+    ModelSpec("5x16", 5, 16),
+    ModelSpec("5x128", 5, 128, "Table II, III", ("N-5-128",)),
+    ModelSpec("12x32", 12, 32),
+    ModelSpec("12x128", 12, 128),
+    ModelSpec("20x512", 20, 512),
+    ModelSpec("21x512", 21, 512, "> 5 M parameters"),
+    ModelSpec("N-3-32", 3, 32, "Table III"),
+    ModelSpec("N-4-64", 4, 64, "Table III"),
+)
+QUICK_MODELS = ("2x16", "N-3-32", "5x128")
+METHODS = ("ours-torch", "c-taylor", "naive")
+NOMINAL = "nominal"
+
+#: c-taylor prints every weight as a ``static const double`` literal and propagates the value and
+#: the n_in tangents with scalar double loops: above this size its C takes long to compile and its
+#: prepare is already several times slower than the torch path (see the table), so it is skipped.
+C_TAYLOR_MAX_PARAMS = 300_000
+#: gcc CPU-time limit for one mx-codegen naive linearisation ("not run" beyond it).
+NAIVE_COMPILE_LIMIT_S = 150.0
+#: Output-layer scale of the timing models: tiny, non-zero (DESIGN §7).
+OUTPUT_SCALE = 1e-3
+#: Models at least this large get the network-efficiency check.
+EFFICIENCY_MIN_PARAMS = 1_000_000
+#: Shape of the reference matrix product: rows = N (1 + min(n_in, n_out)) of the default problem.
+MM_ROWS, MM_WIDTH = 40, 512
+
+#: The issue's targets.
+TARGETS = {
+    "speedup_5x128": 50.0,           # ours / naive control rate at 5x128, at least
+    "ours_step_N-3-32_us": 200.0,    # ours-torch median step, at most
+    "ours_step_N-5-128_us": 300.0,
+    "c-taylor_step_N-3-32_us": 80.0,
+    "network_vs_min": 2.0,           # network phase / minimal arithmetic, models >= 1 M parameters
+}
+
+#: The paper's Table II (double integrator, i7 laptop CPU, Hz) and Table III (quadrotor, ms per step).
+PAPER_TABLE2_HZ = {"naive": {"none": 4262, "2x16": 2228, "2x128": 116, "5x16": 1139, "5x128": 31},
+                   "rtn": {"none": 1096, "2x16": 1071, "2x128": 885, "5x16": 784, "5x128": 588, "20x512": 39}}
+PAPER_TABLE3_MS = {"naive": {"N-3-32": 8.2, "N-4-64": 35.9, "N-5-128": 178.7},
+                   "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2}}
+
+#: The closed loop: circle radius (m), height (m), period (s), start below the circle (m).
+CIRCLE = (0.5, 1.0, 10.0, 0.2)
+
+
+@dataclass
+class Settings:
+    """Sizes of one run; :func:`settings` gives the full and the quick ones."""
+
+    rounds: int = 3
+    steps: int = 200               # counted steps per round and runner
+    warmup: int = 30
+    naive_budget_s: float = 3.0    # time per mx-codegen naive model (after the first call)
+    naive_min_reps: int = 3
+    naive_max_reps: int = 200
+    naive_mx_always: bool = True   # also time the mx-codegen variant where the casadi backend runs
+    mm_repeats: int = 15
+
+
+def settings(quick: bool) -> Settings:
+    if quick:
+        return Settings(rounds=3, steps=40, warmup=10, naive_budget_s=0.5, naive_min_reps=3,
+                        naive_max_reps=50, naive_mx_always=False, mm_repeats=7)
+    return Settings()
+
+
+def _log(msg: str) -> None:
+    print(f"[scaling {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------------
+# one core, one thread
+
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def single_thread_env() -> None:
+    """Cap the thread pools of libraries loaded from now on and of child processes."""
+    for var in _THREAD_ENV:
+        os.environ[var] = "1"
+
+
+def pin_single_core() -> dict:
+    """torch to one thread, this thread (and the processes it starts) to one CPU: the idlest one
+    allowed (:func:`idlest_cpu`).  Returns {"cpu", "torch_threads", "previous"}; :func:`unpin` undoes it."""
+    import torch
+    single_thread_env()
+    previous = {"threads": torch.get_num_threads(), "cpus": None}
+    torch.set_num_threads(1)
+    cpu = None
+    if hasattr(os, "sched_setaffinity"):
+        cpus = sorted(os.sched_getaffinity(0))
+        previous["cpus"] = set(cpus)
+        cpu = idlest_cpu(cpus)
+        os.sched_setaffinity(0, {cpu})
+    return {"cpu": cpu, "torch_threads": torch.get_num_threads(), "previous": previous}
+
+
+def idlest_cpu(cpus, window_s: float = 0.3) -> int:
+    """The CPU of ``cpus`` with the least busy time over ``window_s`` (from /proc/stat; on a shared
+    machine other processes may be pinned to a core); the last one where that cannot be read."""
+    def busy() -> dict:
+        out = {}
+        for line in Path("/proc/stat").read_text().splitlines():
+            f = line.split()
+            if f[0].startswith("cpu") and f[0] != "cpu":
+                vals = list(map(int, f[1:]))
+                out[int(f[0][3:])] = sum(vals) - vals[3] - (vals[4] if len(vals) > 4 else 0)  # minus idle, iowait
+        return out
+    try:
+        b0 = busy()
+        time.sleep(window_s)
+        b1 = busy()
+        return min(cpus, key=lambda c: (b1.get(c, 0) - b0.get(c, 0), -c))
+    except (OSError, ValueError, IndexError):
+        return cpus[-1]
+
+
+def unpin(pin: dict) -> None:
+    """Restore the CPU set and torch thread count that :func:`pin_single_core` changed."""
+    import torch
+    prev = pin.get("previous") or {}
+    if prev.get("cpus"):
+        os.sched_setaffinity(0, prev["cpus"])
+    if prev.get("threads"):
+        torch.set_num_threads(prev["threads"])
+
+
+def matmul_rate(rows: int = MM_ROWS, width: int = MM_WIDTH, repeats: int = 15, inner: int = 40) -> float:
+    """Best single-thread float32 ``torch.mm`` rate in flop/s for (rows x width) @ (width x width)."""
+    import torch
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(rows, width, generator=gen)
+    b = torch.randn(width, width, generator=gen)
+    out = torch.empty(rows, width)
+    for _ in range(inner):  # warm up
+        torch.mm(a, b, out=out)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for _ in range(inner):
+            torch.mm(a, b, out=out)
+        best = min(best, (time.perf_counter_ns() - t0) / inner)
+    return 2.0 * rows * width * width / (best * 1e-9)
+
+
+def idle_probe(solver, calls: int = 200, sleep_us: float = 50.0) -> dict:
+    """Median network phase (``solver.update_slots()``) back to back and after a short sleep."""
+    def median(gap: float) -> float:
+        ts = []
+        for _ in range(calls):
+            if gap:
+                time.sleep(gap)
+            t0 = time.perf_counter_ns()
+            solver.update_slots()
+            ts.append((time.perf_counter_ns() - t0) * 1e-3)
+        return float(np.median(ts[calls // 10:]))
+    return {"back_to_back_us": median(0.0), "after_sleep_us": median(sleep_us * 1e-6), "sleep_us": sleep_us}
+
+
+def minimal_network_us(spec: ModelSpec, N: int, rate: float) -> float:
+    """The least time the first-order slots need: N (1 + min(n_in, n_out)) rows through every weight
+    matrix, 2 flops per weight and row, at ``rate`` flop/s."""
+    rows = N * (1 + min(spec.n_in, spec.n_out))
+    return 2.0 * rows * spec.weights / rate * 1e6
+
+
+def matmul_profile(spec: ModelSpec, N: int, repeats: int = 7) -> dict:
+    """A profile of the network phase: the best time of the float32 matrix products that the chain
+    linearizer issues for ``spec`` and nothing else (``separate_us``: values (N x in) and tangents
+    (n_in N x in) through each weight, as two products), and of the same arithmetic as one product
+    per weight (``fused_us``: (N (1 + n_in)) x in).  Distinct weight matrices, as in the network,
+    so weights that do not fit the caches are streamed like in the real call."""
+    import torch
+    gen = torch.Generator().manual_seed(1)
+    mats = [(torch.randn(N, i, generator=gen), torch.randn(spec.n_in * N, i, generator=gen),
+             torch.randn((1 + spec.n_in) * N, i, generator=gen), torch.randn(i, o, generator=gen))
+            for i, o in spec.weight_shapes()]
+
+    def best(fn) -> float:
+        b = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter_ns()
+            fn()
+            b = min(b, time.perf_counter_ns() - t0)
+        return b * 1e-3
+
+    def separate():
+        for a, T, _, W in mats:
+            torch.mm(a, W)
+            torch.mm(T, W)
+
+    def fused():
+        for _, _, X, W in mats:
+            torch.mm(X, W)
+    return {"separate_us": best(separate), "fused_us": best(fused)}
+
+
+# ------------------------------------------------------------------------------------------------
+# the exact dynamics in numpy/torch (plant and check of the naive linearisation)
+
+
+class ExactDynamics:
+    """Nominal quadrotor plus the exact network (float64 copy of the model): ``v' += R(q) g(R(q)^T v)``,
+    the residual of the default config (v_body -> a_body).  Batched over leading dimensions."""
+
+    def __init__(self, cfg: Config, model=None):
+        blocks = (tuple(cfg.residual.inputs), tuple(cfg.residual.outputs))
+        if model is not None and blocks != (("v_body",), ("a_body",)):
+            raise ValueError("the scaling benchmark supports the residual v_body -> a_body only, got "
+                             f"{cfg.residual.inputs} -> {cfg.residual.outputs}")
+        self.cfg = cfg
+        self.model = copy.deepcopy(model).double().eval() if model is not None else None
+
+    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        from . import sim
+        xd = sim.nominal_dynamics(x, u, self.cfg.airframe)
+        if self.model is None:
+            return xd
+        import torch
+        R = sim.rotation_matrix(x[..., 3:7])
+        z = np.einsum("...ji,...j->...i", R, x[..., 7:10])
+        with torch.no_grad():
+            y = self.model(torch.from_numpy(np.ascontiguousarray(z.reshape(-1, 3)))).numpy().reshape(z.shape)
+        xd[..., 7:10] += np.einsum("...ij,...j->...i", R, y)
+        return xd
+
+    def rk4(self, x: np.ndarray, u: np.ndarray, dt: float | None = None) -> np.ndarray:
+        h = self.cfg.ocp.dt if dt is None else dt
+        k1 = self.xdot(x, u)
+        k2 = self.xdot(x + 0.5 * h * k1, u)
+        k3 = self.xdot(x + 0.5 * h * k2, u)
+        k4 = self.xdot(x + h * k3, u)
+        return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+        """Central differences of :meth:`rk4` for one node: (A (13 x 13), B (13 x 4))."""
+        xu = np.concatenate([x, u])
+        E = np.eye(NX + NU) * h
+        P = xu + E
+        M = xu - E
+        D = (self.rk4(P[:, :NX], P[:, NX:]) - self.rk4(M[:, :NX], M[:, NX:])) / (2 * h)  # (17, 13)
+        return D.T[:, :NX], D.T[:, NX:]
+
+
+# ------------------------------------------------------------------------------------------------
+# the closed loop
+
+
+def circle_reference(N: int, dt: float, hover: float, step: int) -> np.ndarray:
+    """(N+1, 17) reference window of control step ``step`` on the gentle circle (:data:`CIRCLE`)."""
+    r, height, period, _ = CIRCLE
+    om = 2 * np.pi / period
+    t = (step + np.arange(N + 1)) * dt
+    y = np.zeros((N + 1, NY))
+    y[:, 0] = r * np.cos(om * t)
+    y[:, 1] = r * np.sin(om * t)
+    y[:, 2] = height
+    y[:, 3] = 1.0
+    y[:, 7] = -r * om * np.sin(om * t)
+    y[:, 8] = r * om * np.cos(om * t)
+    y[:, 13:] = hover
+    return y
+
+
+def initial_state() -> np.ndarray:
+    r, height, _, drop = CIRCLE
+    x = np.zeros(NX)
+    x[0], x[2], x[3] = r, height - drop, 1.0
+    return x
+
+
+class LoopRunner:
+    """A solver on the closed loop, in two passes.
+
+    :meth:`fly` flies the loop with the plant integrated between the steps and records the measured
+    states, the commands and the step times.  :meth:`replay` resets the solver and runs the same
+    steps again back to back, feeding the recorded states: the solver is deterministic, so it
+    computes exactly the same steps (checked: ``replay_du``), but no plant code runs between them.
+    The replay's times are the reported ones; the flight's (``loop_*``) show what the plant's
+    computation in between costs through the caches."""
+
+    def __init__(self, solver, plant: ExactDynamics, cfg: Config):
+        self.s = solver
+        self.plant = plant
+        self.N, self.dt, self.hover = cfg.ocp.N, cfg.ocp.dt, cfg.airframe.hover_thrust
+        self.s.raise_on_error = False
+        self.xs: list[np.ndarray] = []       # measured state of every step
+        self.u: list[np.ndarray] = []        # the flight's commands
+        self.loop_rows: list[tuple] = []     # flight: (step_us, network_us, prepare_us, feedback_us)
+        self.rows: list[tuple] = []          # replay: the same
+        self.replay_u: list[np.ndarray] = []
+        self.iterate = None                  # (X, U) of the flight's sampled step
+        self.failures = 0
+        self._t = 0                          # next step of the replay
+
+    def _step(self, t: int, x: np.ndarray):
+        s = self.s
+        s.set_reference(circle_reference(self.N, self.dt, self.hover, t))
+        t0 = time.perf_counter_ns()
+        s.prepare()
+        u = s.feedback(x)
+        t1 = time.perf_counter_ns()
+        tm = s.timings
+        return u, ((t1 - t0) * 1e-3, tm["network_us"], tm["prepare_us"], tm["feedback_us"])
+
+    def fly(self, steps: int, counted_from: int = 0, sample_at: int | None = None) -> None:
+        """The closed loop from hover below the circle; steps before ``counted_from`` are not timed."""
+        x = initial_state()
+        self.s.reset(x)
+        for t in range(steps):
+            u, row = self._step(t, x)
+            self.xs.append(x)
+            self.u.append(u)
+            if t >= counted_from:
+                self.loop_rows.append(row)
+            if self.s.last_status != 0:
+                self.failures += 1
+            if t == sample_at:
+                self.iterate = self.s.iterate()
+            x = self.plant.rk4(x, u)
+            x[3:7] /= np.linalg.norm(x[3:7])
+            self.s.shift()
+
+    def replay(self, steps: int, record: bool = True) -> None:
+        """Continue the replay of the flown steps for ``steps`` steps (from the start: a reset)."""
+        if self._t == 0:
+            self.s.reset(self.xs[0])
+        for _ in range(steps):
+            t = self._t
+            u, row = self._step(t, self.xs[t])
+            self.replay_u.append(u)
+            if record:
+                self.rows.append(row)
+            self.s.shift()
+            self._t += 1
+
+    @staticmethod
+    def _medians(rows) -> dict:
+        a = np.asarray(rows)
+        return {"step_us": float(np.median(a[:, 0])), "step_p90_us": float(np.percentile(a[:, 0], 90)),
+                "network_us": float(np.median(a[:, 1])), "prepare_us": float(np.median(a[:, 2])),
+                "feedback_us": float(np.median(a[:, 3]))}
+
+    def stats(self, rounds: int = 1) -> dict:
+        out = {"steps": len(self.rows), **self._medians(self.rows), "failures": self.failures}
+        per = len(self.rows) // max(rounds, 1)
+        if rounds > 1 and per:
+            chunks = [np.asarray(self.rows[i * per:(i + 1) * per]) for i in range(rounds)]
+            out["round_step_us"] = [float(np.median(c[:, 0])) for c in chunks]
+            out["round_network_us"] = [float(np.median(c[:, 1])) for c in chunks]
+        loop = self._medians(self.loop_rows)
+        out.update({f"loop_{k}": v for k, v in loop.items() if k in ("step_us", "network_us")})
+        n = len(self.replay_u)
+        out["replay_du"] = float(np.abs(np.asarray(self.replay_u) - np.asarray(self.u[:n])).max())
+        return out
+
+
+# ------------------------------------------------------------------------------------------------
+# the naive linearisation as CasADi MX code
+
+
+def naive_function(cfg: Config, model, name: str = "naive_lin"):
+    """``name(X (13 x N), U (4 x N)) -> (X_next (13 x N), A (13 x 13N), B (13 x 4N))``: RK4 with the
+    exact network in every stage and its Jacobians, for all N nodes (a serial map of one node)."""
+    import casadi as ca
+    from .ocp import continuous_dynamics, rk4
+    from .residual import to_casadi
+    N = cfg.ocp.N
+    x = ca.MX.sym("x", NX)
+    u = ca.MX.sym("u", NU)
+    xn = rk4(continuous_dynamics(cfg, lambda z: to_casadi(model, z)), x, u, cfg.ocp.dt)
+    node = ca.Function(f"{name}_node", [x, u], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+    mapped = node.map(N, "serial")
+    X = ca.MX.sym("X", NX, N)
+    U = ca.MX.sym("U", NU, N)
+    return ca.Function(name, [X, U], mapped(X, U), ["X", "U"], ["X_next", "A", "B"])
+
+
+#: The timing harness of the naive linearisation (C99 + POSIX clock_gettime).
+HARNESS_C = r"""/* Times the CasADi-generated naive linearisation @NAME@ (nmpcgen bench scaling).
+ * usage: harness IN.bin OUT.bin TIMES.txt MIN_REPS MAX_REPS BUDGET_S
+ * IN.bin: the inputs' nonzeros (doubles); OUT.bin: the outputs' nonzeros of the last call;
+ * TIMES.txt: per call "wall_us cpu_us" (CLOCK_MONOTONIC, CLOCK_THREAD_CPUTIME_ID), the first line
+ * being the first (cold) call. */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "@NAME@.h"
+
+static double now_us(clockid_t clk)
+{
+    struct timespec ts;
+    clock_gettime(clk, &ts);
+    return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec * 1e-3;
+}
+
+/* CasADi's compressed sparsity: [nrow, ncol, colind..., row...], or [nrow, ncol, 1] if dense */
+static casadi_int nnz(const casadi_int *sp) { return sp[2] == 1 ? sp[0] * sp[1] : sp[2 + sp[1]]; }
+
+int main(int argc, char **argv)
+{
+    casadi_int sz_arg, sz_res, sz_iw, sz_w, i, n_in = @NAME@_n_in(), n_out = @NAME@_n_out();
+    const casadi_real **arg;
+    casadi_real **res, *w;
+    casadi_int *iw;
+    double *wall, *cpu, t0, c0, start;
+    long reps = 0, min_reps, max_reps;
+    double budget;
+    int mem, status = 0;
+    FILE *f;
+    if (argc != 7) {
+        fprintf(stderr, "usage: %s IN.bin OUT.bin TIMES.txt MIN_REPS MAX_REPS BUDGET_S\n", argv[0]);
+        return 2;
+    }
+    min_reps = atol(argv[4]);
+    max_reps = atol(argv[5]);
+    budget = atof(argv[6]) * 1e6;
+    @NAME@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+    arg = calloc((size_t)(sz_arg + n_in), sizeof *arg);
+    res = calloc((size_t)(sz_res + n_out), sizeof *res);
+    iw = malloc(sizeof *iw * (size_t)(sz_iw + 1));
+    w = malloc(sizeof *w * (size_t)(sz_w + 1));
+    wall = malloc(sizeof *wall * (size_t)(max_reps + 1));
+    cpu = malloc(sizeof *cpu * (size_t)(max_reps + 1));
+    f = fopen(argv[1], "rb");
+    if (!f) { perror(argv[1]); return 1; }
+    for (i = 0; i < n_in; ++i) {
+        casadi_int n = nnz(@NAME@_sparsity_in(i));
+        casadi_real *a = malloc(sizeof *a * (size_t)(n + 1));
+        if (fread(a, sizeof *a, (size_t)n, f) != (size_t)n) { fprintf(stderr, "short input\n"); return 1; }
+        arg[i] = a;
+    }
+    fclose(f);
+    for (i = 0; i < n_out; ++i)
+        res[i] = malloc(sizeof(casadi_real) * (size_t)(nnz(@NAME@_sparsity_out(i)) + 1));
+    @NAME@_incref();
+    mem = @NAME@_checkout();
+    for (start = now_us(CLOCK_MONOTONIC); reps <= max_reps; ++reps) {   /* call 0: the cold call */
+        if (reps > min_reps && now_us(CLOCK_MONOTONIC) - start >= budget)
+            break;
+        t0 = now_us(CLOCK_MONOTONIC);
+        c0 = now_us(CLOCK_THREAD_CPUTIME_ID);
+        status |= @NAME@(arg, res, iw, w, mem);
+        cpu[reps] = now_us(CLOCK_THREAD_CPUTIME_ID) - c0;
+        wall[reps] = now_us(CLOCK_MONOTONIC) - t0;
+        if (reps == 0)
+            start = now_us(CLOCK_MONOTONIC);
+    }
+    @NAME@_release(mem);
+    @NAME@_decref();
+    if (status) { fprintf(stderr, "@NAME@ returned %d\n", status); return 1; }
+    f = fopen(argv[2], "wb");
+    for (i = 0; i < n_out; ++i)
+        fwrite(res[i], sizeof(casadi_real), (size_t)nnz(@NAME@_sparsity_out(i)), f);
+    fclose(f);
+    f = fopen(argv[3], "w");
+    for (i = 0; i < reps; ++i)
+        fprintf(f, "%.3f %.3f\n", wall[i], cpu[i]);
+    fclose(f);
+    return 0;
+}
+"""
+
+
+@dataclass
+class NaiveBuild:
+    """A compiled naive linearisation (or why there is none)."""
+
+    dir: Path
+    name: str
+    function: object = None          # the CasADi Function (sparsities of the outputs)
+    exe: Path | None = None
+    gen_s: float = 0.0
+    compile_s: float | None = None
+    compile_cpu_s: float | None = None
+    c_bytes: int = 0
+    cached: bool = False
+    error: str | None = None
+
+
+def _naive_cflags() -> list[str]:
+    from .build import DEFAULT_ARCH_FLAGS, DEFAULT_CFLAGS
+    arch = os.environ.get("NMPCGEN_ARCH_FLAGS")
+    return list(DEFAULT_CFLAGS) + (arch.split() if arch is not None else list(DEFAULT_ARCH_FLAGS))
+
+
+def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin") -> NaiveBuild:
+    """Print :func:`naive_function` and the harness as C into ``out_dir`` (not compiled yet)."""
+    import casadi as ca
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    F = naive_function(cfg, model, name)
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": True})
+    cg.add(F)
+    cg.generate(str(out_dir) + os.sep)
+    (out_dir / "harness.c").write_text(HARNESS_C.replace("@NAME@", name))
+    nb = NaiveBuild(out_dir, name, F, gen_s=time.perf_counter() - t0)
+    nb.c_bytes = (out_dir / f"{name}.c").stat().st_size
+    return nb
+
+
+#: Runs a command under a CPU-time limit and reports its children's CPU time (``times``) on stderr.
+_LIMITED = 'ulimit -t "$1"; shift; "$@"; rc=$?; times >&2; exit $rc'
+
+
+def _children_cpu_s(stderr: str) -> float | None:
+    """User + system seconds of the children from the last line of ``times`` output."""
+    import re
+    lines = [ln for ln in stderr.strip().splitlines() if re.fullmatch(r"\s*\d+m[\d.]+s\s+\d+m[\d.]+s\s*", ln)]
+    if not lines:
+        return None
+    return sum(int(m) * 60 + float(sec) for m, sec in re.findall(r"(\d+)m([\d.]+)s", lines[-1]))
+
+
+def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
+                  limit_s: float = NAIVE_COMPILE_LIMIT_S) -> NaiveBuild:
+    """gcc the generated C and the harness into one program (cached by the hash of sources and
+    flags); sets ``exe``, ``compile_s`` (wall) and ``compile_cpu_s``, or ``error`` when gcc fails
+    or needs more than ``limit_s`` of CPU time (a CPU-time limit, ``ulimit -t``: on a shared
+    machine the wall time of a compile depends on the other processes)."""
+    import signal
+    flags = list(cflags) if cflags is not None else _naive_cflags()
+    srcs = [nb.dir / f"{nb.name}.c", nb.dir / "harness.c"]
+    h = hashlib.sha256(" ".join(flags).encode())
+    for s in srcs + [nb.dir / f"{nb.name}.h"]:
+        h.update(s.read_bytes())
+    digest = h.hexdigest()[:16]
+    exe = nb.dir / f"harness_{digest}"
+    meta = nb.dir / f"harness_{digest}.json"
+    if exe.is_file() and meta.is_file():
+        m = json.loads(meta.read_text())
+        nb.exe, nb.compile_s, nb.compile_cpu_s, nb.cached = exe, m["compile_s"], m.get("compile_cpu_s"), True
+        return nb
+    cc = os.environ.get("CC", "gcc")
+    if shutil.which(cc) is None:
+        nb.error = f"not run: C compiler {cc!r} not found"
+        return nb
+    cmd = ["sh", "-c", _LIMITED, "sh", str(int(limit_s)), cc, *flags, f"-I{nb.dir}", *map(str, srcs),
+           "-o", str(exe) + ".tmp", "-lm"]
+    t0 = time.perf_counter()
+    # own process group: on a timeout the compiler proper (cc1) is killed too, not only the driver
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=8 * limit_s)   # a safety net; the CPU limit acts first
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    cpu = _children_cpu_s(err)
+    nb.compile_cpu_s = cpu
+    if proc.returncode != 0:
+        if (cpu is not None and cpu >= 0.95 * limit_s) or proc.returncode < 0:
+            nb.error = (f"not run: gcc {' '.join(flags)} needed more than {limit_s:.0f} s of CPU time on "
+                        f"{nb.c_bytes / 1e6:.0f} MB of CasADi-generated C (stopped after {wall:.0f} s)")
+        else:
+            nb.error = f"not run: gcc failed ({proc.returncode}): {(out + err).strip()[-500:]}"
+        Path(str(exe) + ".tmp").unlink(missing_ok=True)
+        return nb
+    nb.compile_s = wall
+    os.replace(str(exe) + ".tmp", exe)
+    meta.write_text(json.dumps({"compile_s": wall, "compile_cpu_s": cpu, "flags": flags}))
+    for old in nb.dir.glob("harness_*"):
+        if old.name not in (exe.name, meta.name) and old.name != "harness.c":
+            old.unlink(missing_ok=True)
+    nb.exe = exe
+    return nb
+
+
+def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_reps: int,
+              budget_s: float) -> tuple[np.ndarray, dict]:
+    """Run the harness at the iterate (X (N, 13), U (N, 4)): a first call, then at least
+    ``min_reps`` and at most ``max_reps`` more, until ``budget_s`` has passed.  Returns (times,
+    outputs): times (calls, 2) of [wall µs, thread CPU µs] per call, outputs {"X_next" (N, 13),
+    "A" (N, 13, 13), "B" (N, 13, 4)}.  A first call slower than 1 s counts as a timed call;
+    otherwise it is a warm-up and dropped."""
+    d = nb.dir
+    # column-major X (13 x N) and U (4 x N): node k's state is contiguous, i.e. X (N, 13) row by row
+    data = [np.asarray(X, dtype=np.float64).ravel(), np.asarray(U, dtype=np.float64).ravel()]
+    np.concatenate(data).tofile(d / "in.bin")
+    res = subprocess.run([str(nb.exe), str(d / "in.bin"), str(d / "out.bin"), str(d / "times.txt"),
+                          str(min_reps), str(max_reps), repr(float(budget_s))], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"naive harness failed ({res.returncode}): {res.stderr.strip()}")
+    times = np.loadtxt(d / "times.txt", ndmin=2)
+    times = times if times[0, 0] > 1e6 or times.shape[0] == 1 else times[1:]
+    raw = np.fromfile(d / "out.bin", dtype=np.float64)
+    import casadi as ca
+    F = nb.function
+    outs, off = {}, 0
+    for i, key in enumerate(("X_next", "A", "B")):
+        sp = F.sparsity_out(i)
+        n = sp.nnz()
+        outs[key] = np.asarray(ca.DM(sp, raw[off:off + n]).full())
+        off += n
+    N = X.shape[0]
+    outs["X_next"] = outs["X_next"].T
+    outs["A"] = outs["A"].reshape(NX, N, NX).transpose(1, 0, 2)
+    outs["B"] = outs["B"].reshape(NX, N, NU).transpose(1, 0, 2)
+    return times, outs
+
+
+def check_naive(outs: dict, exact: ExactDynamics, X: np.ndarray, U: np.ndarray) -> dict:
+    """Max abs errors of the naive outputs against the float64 RK4 of the exact network (x_next)
+    and its central differences (A, B)."""
+    xn = exact.rk4(X, U)
+    errA = errB = 0.0
+    for k in range(X.shape[0]):
+        A, B = exact.jacobians(X[k], U[k])
+        errA = max(errA, float(np.abs(outs["A"][k] - A).max()))
+        errB = max(errB, float(np.abs(outs["B"][k] - B).max()))
+    return {"x_next": float(np.abs(outs["X_next"] - xn).max()), "A": errA, "B": errB}
+
+
+# ------------------------------------------------------------------------------------------------
+# building everything
+
+
+@dataclass
+class Job:
+    """One method for one model: what was built and, after timing, its record."""
+
+    spec: ModelSpec | None
+    method: str
+    variant: str
+    dir: Path | None = None
+    build: Future | None = None
+    gen_s: float = 0.0
+    build_s: float | None = None
+    error: str | None = None
+    naive: NaiveBuild | None = None
+    solver: object = None
+    runner: LoopRunner | None = None
+    record: dict = field(default_factory=dict)    # the mx-codegen naive's timings
+    extra: dict = field(default_factory=dict)     # profiles measured in the timing phase
+
+
+def _timed_build(art_dir: Path, name: str) -> float:
+    from .build import build_module
+    t0 = time.perf_counter()
+    build_module(art_dir, name)
+    return time.perf_counter() - t0
+
+
+def _timed_naive_compile(nb: NaiveBuild, cflags) -> NaiveBuild:
+    return compile_naive(nb, cflags)
+
+
+def prepare_jobs(cfg: Config, specs, methods, work: Path, st: Settings, pool: ThreadPoolExecutor,
+                 output_scale: float, naive_cflags=None) -> tuple[list[Job], dict]:
+    """Generate every artefact (here, serially) and queue its compilation in ``pool``; returns the
+    jobs (nominal first) and {model name: torch model}."""
+    from . import nets
+    from .errors import ModelError
+    from .pipeline import generate
+
+    jobs: list[Job] = []
+    nominal = Job(None, NOMINAL, "backend taylor, no network", work / "nominal")
+    generate(cfg, None, nominal.dir)
+    nominal.build = pool.submit(_timed_build, nominal.dir, cfg.name)
+    jobs.append(nominal)
+    models = {}
+    for spec in sorted(specs, key=lambda m: -m.params):  # the longest compiles start first
+        model = nets.mlp(spec.n_in, spec.n_out, spec.layers, spec.width, seed=0, output_scale=output_scale)
+        models[spec.name] = model
+        mdir = work / spec.name
+        mdir.mkdir(parents=True, exist_ok=True)
+        pt = nets.save(model, mdir / "model.pt")
+        for method in methods:
+            if method == "ours-torch":
+                jobs.append(_solver_job(cfg, spec, method, "backend taylor", "taylor", pt, mdir, pool))
+            elif method == "c-taylor":
+                if spec.params > C_TAYLOR_MAX_PARAMS:
+                    jobs.append(Job(spec, method, "backend c-taylor", error=(
+                        f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
+                        f"as a static const double literal ({spec.params * 24 / 1e6:.0f} MB of C) and runs scalar "
+                        f"float64 loops, already slower than the torch path well below this size")))
+                else:
+                    jobs.append(_solver_job(cfg, spec, method, "backend c-taylor", "c-taylor", pt, mdir, pool))
+            elif method == "naive":
+                mx = True
+                try:
+                    jobs.append(_solver_job(cfg, spec, method, "casadi-backend", "casadi", pt, mdir, pool))
+                    mx = st.naive_mx_always
+                except ModelError as exc:
+                    _log(f"{spec.name}: casadi backend refuses ({exc}); naive via MX codegen")
+                if mx:
+                    job = Job(spec, method, "mx-codegen", mdir / "naive_mx")
+                    _log(f"{spec.name}: generating the naive MX linearisation")
+                    job.naive = generate_naive(cfg, model, job.dir)
+                    job.gen_s = job.naive.gen_s
+                    job.build = pool.submit(_timed_naive_compile, job.naive, naive_cflags)
+                    jobs.append(job)
+            else:
+                raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    return jobs, models
+
+
+def _solver_job(cfg, spec, method, variant, backend, pt, mdir, pool) -> Job:
+    from .pipeline import generate
+    job = Job(spec, method, variant, mdir / backend)
+    t0 = time.perf_counter()
+    generate(cfg, pt, job.dir, backend=backend)
+    job.gen_s = time.perf_counter() - t0
+    job.build = pool.submit(_timed_build, job.dir, cfg.name)
+    return job
+
+
+def finish_builds(jobs: list[Job]) -> None:
+    """Wait for every compile; record its time or error."""
+    for job in jobs:
+        if job.build is None:
+            continue
+        try:
+            res = job.build.result()
+        except Exception as exc:  # a failed build is reported, not fatal
+            job.error = f"not run: build failed: {type(exc).__name__}: {str(exc)[:300]}"
+            continue
+        if isinstance(res, NaiveBuild):
+            job.build_s = res.compile_s
+            if res.error:
+                job.error = res.error
+        else:
+            job.build_s = res
+
+
+# ------------------------------------------------------------------------------------------------
+# the run
+
+
+def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_dir=None, models=None,
+        methods=METHODS, st: Settings | None = None, output_scale: float = OUTPUT_SCALE, naive_cflags=None,
+        write: bool = True, jobs_parallel: int = 2) -> dict:
+    """Build, time and report; returns the report {"meta", "records", "targets", "largest"}.
+
+    ``models``: ModelSpecs or names of :data:`MODELS` (default all, or :data:`QUICK_MODELS` with
+    ``quick``).  ``work_dir`` holds the artefacts (default ``generated/scaling``; builds are cached
+    there).  Compiles run ``jobs_parallel`` at a time before any timing; the timings run pinned to
+    one core (the pinning is undone afterwards).  With ``write`` the markdown table and the plot go
+    to ``out_dir`` (``scaling.md`` and ``scaling.png``, or ``scaling_quick.*``) and, if given, the
+    JSON to ``json_path``."""
+    import torch
+    t_start = time.perf_counter()
+    single_thread_env()
+    torch.set_num_threads(1)
+    cfg = Config()
+    st = st or settings(quick)
+    by_name = {m.name: m for m in MODELS}
+    custom = models is not None
+    if models is None:
+        models = QUICK_MODELS if quick else [m.name for m in MODELS]
+    specs = [by_name[m] if isinstance(m, str) else m for m in models]
+    work = Path(work_dir) if work_dir is not None else Path("generated") / "scaling"
+    work.mkdir(parents=True, exist_ok=True)
+
+    _log(f"generating {len(specs)} models x {list(methods)} in {work}")
+    with ThreadPoolExecutor(max_workers=max(1, jobs_parallel)) as pool:
+        jobs, torch_models = prepare_jobs(cfg, specs, methods, work, st, pool, output_scale, naive_cflags)
+        _log("waiting for the compilers")
+        finish_builds(jobs)
+    t_built = time.perf_counter()
+    _log(f"built in {t_built - t_start:.0f} s; timing on one core")
+
+    pin = pin_single_core()
+    try:
+        meta = time_jobs(cfg, jobs, torch_models, st)
+    finally:
+        unpin(pin)
+    records = make_records(cfg, jobs, meta["mm_rate_gflops"] * 1e9, st.rounds,
+                           [v * 1e9 for v in meta["mm_rate_rounds_gflops"]])
+    order = {m: i for i, m in enumerate((NOMINAL,) + METHODS)}
+    records.sort(key=lambda r: (r["params"], order[r["method"]], r["variant"]))
+    for job in jobs:  # free the solvers (the large ones hold tens of MB)
+        job.solver = job.runner = None
+
+    meta.update({"quick": quick, "custom": custom, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": _cpu_model(),
+                 "machine": platform.machine(), "python": platform.python_version(), "torch": torch.__version__,
+                 "casadi": _casadi_version(), "gcc": _gcc_version(), "pinned_cpu": pin["cpu"],
+                 "torch_threads": pin["torch_threads"], "N": cfg.ocp.N, "dt": cfg.ocp.dt, "n_in": 3, "n_out": 3,
+                 "output_scale": output_scale, "settings": dict(st.__dict__),
+                 "naive_cflags": list(naive_cflags or _naive_cflags()), "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
+                 "gpu": "none available in this run (the runtime's cuda path is untested here)",
+                 "build_s": t_built - t_start})
+    report = {"meta": meta, "records": records}
+    report["targets"] = target_checks(records, meta)
+    report["largest"] = largest_at(records)
+    meta["total_s"] = time.perf_counter() - t_start
+    if write:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        stem = "scaling_quick" if quick else "scaling"
+        write_plot(report, out / f"{stem}.png")
+        meta["total_s"] = time.perf_counter() - t_start
+        (out / f"{stem}.md").write_text(render_markdown(report, f"{stem}.png"))
+        if json_path:
+            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(json_path).write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
+    return report
+
+
+def time_jobs(cfg: Config, jobs: list[Job], torch_models: dict, st: Settings) -> dict:
+    """The timing phase (call it pinned to one core): the matrix-multiply rate, the closed loops of
+    every solver in interleaved rounds, then the naive harnesses.  Fills ``job.runner`` /
+    ``job.record``; returns the run's measured metadata."""
+    import nmpcgen
+    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
+    rate_before = matmul_rate(repeats=st.mm_repeats)
+    plants = {NOMINAL: ExactDynamics(cfg)}
+    plants.update({name: ExactDynamics(cfg, m) for name, m in torch_models.items()})
+    loopers = [j for j in jobs if not j.error and j.variant != "mx-codegen"]
+    total = st.warmup + st.rounds * st.steps
+    sample_at = st.warmup + st.steps // 2
+    _log(f"closed loop with the plant: {len(loopers)} solvers x {total} steps")
+    for job in loopers:
+        job.solver = nmpcgen.load(job.dir, threads=1)
+        job.runner = LoopRunner(job.solver, plants[job.spec.name if job.spec else NOMINAL], cfg)
+        job.runner.fly(total, counted_from=st.warmup, sample_at=sample_at)
+    for job in loopers:
+        job.runner.replay(st.warmup, record=False)
+    round_rates = []
+    for r in range(st.rounds):
+        _log(f"replay round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps")
+        # the reference rate next to every round: the core's speed drifts on a shared machine
+        round_rates.append(matmul_rate(repeats=st.mm_repeats))
+        for job in loopers:
+            job.runner.replay(st.steps)
+    nom_stats = jobs[0].runner.stats(st.rounds)
+    ours = {j.spec.name: j for j in loopers if j.method == "ours-torch"}
+    for job in ours.values():
+        job.extra["matmul"] = matmul_profile(job.spec, cfg.ocp.N, repeats=7 if job.spec.params > 1e6 else 15)
+    for job in jobs:
+        if job.variant != "mx-codegen" or job.error:
+            continue
+        _log(f"{job.spec.name}: timing the naive linearisation ({job.naive.c_bytes / 1e6:.1f} MB of C)")
+        ref = ours.get(job.spec.name)
+        if ref is not None and ref.runner.iterate is not None:   # an iterate of ours' closed loop
+            Xs, Us = ref.runner.iterate
+            X, U = Xs[:cfg.ocp.N], Us
+        else:
+            X = np.tile(initial_state(), (cfg.ocp.N, 1))
+            U = np.full((cfg.ocp.N, NU), cfg.airframe.hover_thrust)
+        try:
+            times, outs = run_naive(job.naive, X, U, st.naive_min_reps, st.naive_max_reps, st.naive_budget_s)
+        except RuntimeError as exc:
+            job.error = f"not run: {exc}"
+            continue
+        # thread CPU time: a call of milliseconds spans scheduler slices on a shared core, and its
+        # wall time would then count other processes' time (which flatters ours)
+        lin = float(np.median(times[:, 1]))
+        job.record = {"steps": int(times.shape[0]), "step_us": lin + nom_stats["step_us"],
+                      "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom_stats["step_us"],
+                      "network_us": lin, "network_wall_us": float(np.median(times[:, 0])),
+                      "prepare_us": nom_stats["prepare_us"],
+                      "feedback_us": nom_stats["feedback_us"], "failures": 0,
+                      "lin_check": check_naive(outs, plants[job.spec.name], X, U),
+                      "qp_from": "nominal solver (same run, same closed loop)"}
+    probe = None
+    if ours:
+        first = min(ours.values(), key=lambda j: j.spec.params)
+        probe = {"model": first.spec.name, **idle_probe(first.solver)}
+    rate_after = matmul_rate(repeats=st.mm_repeats)
+    return {"idle_probe": probe, "mm_rate_gflops": float(np.median(round_rates)) / 1e9,
+            "mm_rate_rounds_gflops": [v / 1e9 for v in round_rates], "mm_rate_before_gflops": rate_before / 1e9,
+            "mm_rate_after_gflops": rate_after / 1e9, "loadavg_before_timing": load_before,
+            "loadavg_after_timing": os.getloadavg() if load_before is not None else None}
+
+
+def make_records(cfg: Config, jobs: list[Job], rate: float, rounds: int = 1, round_rates=None) -> list[dict]:
+    """One JSON-ready record per job (model and method); ``rate``: matrix-multiply flop/s;
+    ``rounds``: replay rounds (for the per-round medians); ``round_rates``: the reference rate
+    measured before each round (flop/s)."""
+    ours = {j.spec.name: j for j in jobs if j.method == "ours-torch" and j.runner is not None}
+    nominal = jobs[0]
+    records = []
+    for job in jobs:
+        spec = job.spec
+        rec = {"model": spec.name if spec else NOMINAL, "aliases": list(spec.aliases) if spec else [],
+               "layers": spec.layers if spec else 0, "width": spec.width if spec else 0,
+               "params": spec.params if spec else 0, "method": job.method, "variant": job.variant,
+               "status": "ok", "reason": None, "gen_s": round(job.gen_s, 3),
+               "build_s": None if job.build_s is None else round(job.build_s, 3)}
+        if job.naive is not None:
+            rec["c_mb"] = round(job.naive.c_bytes / 1e6, 2)
+            rec["build_cached"] = job.naive.cached
+            cpu = job.naive.compile_cpu_s
+            rec["build_cpu_s"] = None if cpu is None else round(cpu, 3)
+        if job.error:
+            rec.update(status="skipped" if job.error.startswith("skipped") else "not run", reason=job.error)
+        elif job.runner is not None:
+            rec.update(job.runner.stats(rounds))
+        else:
+            rec.update(job.record)
+        if rec["status"] == "ok":
+            rec["hz"] = 1e6 / rec["step_us"]
+            if job.runner is not None and spec is not None:
+                u_me = np.asarray(job.runner.u)
+                # the network's effect on the commands (the nominal solver flies the nominal plant)
+                rec["max_du_vs_nominal"] = float(np.abs(u_me - np.asarray(nominal.runner.u)).max())
+                if job.method != "ours-torch" and spec.name in ours:
+                    rec["max_du_vs_ours"] = float(np.abs(u_me - np.asarray(ours[spec.name].runner.u)).max())
+            if "matmul" in job.extra:
+                rec["matmul_separate_us"] = job.extra["matmul"]["separate_us"]
+                rec["matmul_fused_us"] = job.extra["matmul"]["fused_us"]
+            if spec is not None and job.method == "ours-torch" and spec.params >= EFFICIENCY_MIN_PARAMS:
+                tmin = minimal_network_us(spec, cfg.ocp.N, rate)
+                rec["network_min_us"] = tmin
+                rates = round_rates or [rate]
+                nets_r = rec.get("round_network_us") or [rec["network_us"]]
+                if len(nets_r) != len(rates):
+                    nets_r, rates = [rec["network_us"]], [rate]
+                # per round: that round's network median against that round's reference rate
+                ratios = [n / minimal_network_us(spec, cfg.ocp.N, r) for n, r in zip(nets_r, rates)]
+                rec["network_vs_min_rounds"] = ratios
+                rec["network_vs_min"] = float(np.median(ratios))
+        records.append(rec)
+    return records
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+# ------------------------------------------------------------------------------------------------
+# evaluation
+
+
+def find(records, model: str, method: str, variant: str | None = None) -> dict | None:
+    """The record of ``model`` (name or alias) and ``method``; for naive the primary variant
+    (casadi-backend where it ran, else mx-codegen) unless ``variant`` is given."""
+    cands = [r for r in records if (r["model"] == model or model in r["aliases"]) and r["method"] == method
+             and (variant is None or r["variant"] == variant)]
+    ok = [r for r in cands if r["status"] == "ok"]
+    pool = ok or cands
+    if not pool:
+        return None
+    order = {"casadi-backend": 0, "mx-codegen": 1}
+    return sorted(pool, key=lambda r: order.get(r["variant"], 0))[0]
+
+
+def target_checks(records, meta) -> list[dict]:
+    """The issue's targets: {"target", "measured", "limit", "ok" (None: not measured), "note"}."""
+    out = []
+
+    def add(target, measured, limit, ok, note=""):
+        out.append({"target": target, "measured": measured, "limit": limit, "ok": ok, "note": note})
+
+    o, n = find(records, "5x128", "ours-torch"), find(records, "5x128", "naive")
+    if o and n and o["status"] == n["status"] == "ok":
+        prof = (f"; ours: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its matrix products alone "
+                f"{o['matmul_separate_us']:.0f} µs" if o.get("matmul_separate_us") else "")
+        add("5x128: ours-torch rate / naive rate", o["hz"] / n["hz"], f">= {TARGETS['speedup_5x128']:.0f}x",
+            o["hz"] / n["hz"] >= TARGETS["speedup_5x128"],
+            f"naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x{prof}")
+    else:
+        add("5x128: ours-torch rate / naive rate", None, f">= {TARGETS['speedup_5x128']:.0f}x", None, "not measured")
+    for model, method, key in (("N-3-32", "ours-torch", "ours_step_N-3-32_us"),
+                               ("N-5-128", "ours-torch", "ours_step_N-5-128_us"),
+                               ("N-3-32", "c-taylor", "c-taylor_step_N-3-32_us")):
+        r = find(records, model, method)
+        label = f"{model}: {method} median full step"
+        if r and r["status"] == "ok":
+            note = (f"network {r['network_us']:.1f}, prepare {r['prepare_us']:.1f}, feedback {r['feedback_us']:.1f} µs")
+            if r.get("round_step_us"):
+                note += "; round medians " + " / ".join(f"{v:.0f}" for v in r["round_step_us"]) + " µs"
+            add(label, r["step_us"], f"<= {TARGETS[key]:.0f} µs", r["step_us"] <= TARGETS[key], note)
+        else:
+            add(label, None, f"<= {TARGETS[key]:.0f} µs", None, "not measured")
+    big = [r for r in records if r["method"] == "ours-torch" and r.get("network_vs_min") is not None]
+    for r in big:
+        add(f"{r['model']} ({r['params'] / 1e6:.2f} M params): network phase / minimal arithmetic",
+            r["network_vs_min"], f"<= {TARGETS['network_vs_min']:.0f}x",
+            r["network_vs_min"] <= TARGETS["network_vs_min"],
+            f"median over the rounds ({' / '.join(f'{v:.2f}' for v in r['network_vs_min_rounds'])}); network "
+            f"{r['network_us']:.0f} µs, minimum {r['network_min_us']:.0f} µs at {meta['mm_rate_gflops']:.1f} GFLOP/s; "
+            f"the linearizer's matrix products alone "
+            f"{r['matmul_separate_us']:.0f} µs (as one product per layer: {r['matmul_fused_us']:.0f} µs)")
+    if not big:
+        add(f"models >= {EFFICIENCY_MIN_PARAMS / 1e6:.0f} M params: network phase / minimal arithmetic", None,
+            f"<= {TARGETS['network_vs_min']:.0f}x", None, "no such model in this run")
+    return out
+
+
+def largest_at(records, rates=(50.0, 100.0)) -> dict:
+    """{method: {"50": (model, params, hz) | None, "100": ...}} among the measured models."""
+    out = {}
+    for method in METHODS:
+        rs = [find(records, r["model"], method) for r in records if r["method"] == method]
+        rs = [r for r in {id(r): r for r in rs if r}.values() if r["status"] == "ok"]
+        out[method] = {}
+        for hz in rates:
+            fast = [r for r in rs if r["hz"] >= hz]
+            best = max(fast, key=lambda r: r["params"]) if fast else None
+            out[method][f"{hz:.0f}"] = None if best is None else {"model": best["model"], "params": best["params"],
+                                                                  "hz": best["hz"]}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# output
+
+
+def _n(v: int) -> str:
+    """12 345 678 (thin groups of three, no commas: the tables use commas between cells' items)."""
+    return f"{int(v):,}".replace(",", " ")
+
+
+def _fmt_ratio(v: float) -> str:
+    return f"{v:.2g}x" if v < 10 else f"{v:.0f}x"
+
+
+def _fmt_us(v) -> str:
+    if v is None:
+        return "–"
+    if v >= 1e5:
+        return f"{v / 1e3:,.0f} ms".replace(",", " ")
+    if v >= 1e4:
+        return f"{v / 1e3:.1f} ms"
+    return f"{v:.1f}" if v < 100 else f"{v:.0f}"
+
+
+def _fmt_hz(v) -> str:
+    if v is None:
+        return "–"
+    if v >= 100:
+        return f"{v:.0f}"
+    if v >= 1:
+        return f"{v:.1f}"
+    return f"{v:.3f}"
+
+
+def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
+    meta, records = report["meta"], report["records"]
+    L = []
+    L.append("# Control rate against network size (`nmpcgen bench scaling`)\n")
+    kind = ("Quick run (`--quick`)" if meta["quick"]
+            else "Run with selected models" if meta.get("custom") else "Full run")
+    L.append(f"{kind} of {meta['date']}: {meta['cpu']}, "
+             f"one core (cpu {meta['pinned_cpu']}, torch threads {meta['torch_threads']}), torch {meta['torch']}, "
+             f"casadi {meta['casadi']}, {meta['gcc']}. Quadrotor NMPC, N = {meta['N']}, dt = {meta['dt']} s, RK4, "
+             f"residual MLPs v_body (3) -> a_body (3), tanh, untrained, output layer scaled by "
+             f"{meta['output_scale']:g}. Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s). "
+             f"**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
+             f"(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n")
+    lb, la = meta.get("loadavg_before_timing"), meta.get("loadavg_after_timing")
+    if lb and la:
+        L.append(f"The machine is shared (2 cores): 1-minute load average {lb[0]:.2f} before and {la[0]:.2f} after "
+                 "the timings.\n")
+    L.append(f"![control rate vs parameters]({plot_name})\n")
+
+    L.append("## Control rate\n")
+    L.append("Median whole step (network + prepare + feedback) in µs and the control rate it allows; "
+             "`ours/naive` is the ratio of the rates. Paper columns: Table II (double integrator, i7 laptop, Hz) "
+             "and Table III (quadrotor, ms per step).\n")
+    L.append("| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours/naive | "
+             "paper naive | paper RTN |")
+    L.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    nom = find(records, NOMINAL, NOMINAL)
+    if nom and nom["status"] == "ok":
+        L.append(f"| nominal (no network) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | "
+                 f"{PAPER_TABLE2_HZ['naive']['none']} Hz | {PAPER_TABLE2_HZ['rtn']['none']} Hz |")
+    names = sorted({r["model"] for r in records if r["model"] != NOMINAL},
+                   key=lambda m: next(r["params"] for r in records if r["model"] == m))
+    for m in names:
+        cells = []
+        rs = {meth: find(records, m, meth) for meth in METHODS}
+        any_r = next(r for r in records if r["model"] == m)
+        for meth in METHODS:
+            r = rs[meth]
+            if r is None:
+                cells += ["", ""]
+            elif r["status"] != "ok":
+                cells += [r["status"], ""]
+            else:
+                cells += [_fmt_us(r["step_us"]), _fmt_hz(r["hz"])]
+        o, n = rs["ours-torch"], rs["naive"]
+        ratio = _fmt_ratio(o["hz"] / n["hz"]) if o and n and o["status"] == n["status"] == "ok" else ""
+        names_all = [m] + any_r["aliases"]
+        pn = [f"{PAPER_TABLE2_HZ['naive'][k]} Hz" for k in names_all if k in PAPER_TABLE2_HZ["naive"]]
+        pn += [f"{PAPER_TABLE3_MS['naive'][k]} ms" for k in names_all if k in PAPER_TABLE3_MS["naive"]]
+        pr = [f"{PAPER_TABLE2_HZ['rtn'][k]} Hz" for k in names_all if k in PAPER_TABLE2_HZ["rtn"]]
+        pr += [f"{PAPER_TABLE3_MS['rtn'][k]} ms" for k in names_all if k in PAPER_TABLE3_MS["rtn"]]
+        label = " = ".join(names_all)
+        L.append(f"| {label} | {_n(any_r['params'])} | " + " | ".join(cells)
+                 + f" | {ratio} | {', '.join(pn)} | {', '.join(pr)} |")
+    L.append("")
+
+    L.append("## Targets\n")
+    L.append("| target | measured | limit | result | note |")
+    L.append("|---|---:|---|---|---|")
+    for t in report["targets"]:
+        v = t["measured"]
+        meas = "–" if v is None else (f"{v:.2f}x" if "x" in t["limit"] else f"{v:.1f} µs")
+        res = "not measured" if t["ok"] is None else ("**met**" if t["ok"] else "**missed**")
+        L.append(f"| {t['target']} | {meas} | {t['limit']} | {res} | {t['note']} |")
+    L.append("")
+
+    L.append("## Largest model that still runs at 50 Hz and at 100 Hz\n")
+    L.append("Among the models of this run (largest parameter count whose median step allows the rate).\n")
+    L.append("| method | 50 Hz | 100 Hz |")
+    L.append("|---|---|---|")
+    for meth, d in report["largest"].items():
+        def cell(v):
+            return "none" if v is None else f"{v['model']} ({_n(v['params'])} params, {_fmt_hz(v['hz'])} Hz)"
+        L.append(f"| {meth} | {cell(d['50'])} | {cell(d['100'])} |")
+    L.append("")
+
+    L.append("## Per-phase medians\n")
+    L.append("µs; `steps`: counted steps (naive mx-codegen: timed calls of the linearisation); `loop step (network)`: "
+             "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive mx-codegen: and CPU seconds) "
+             "(cached builds keep their first time); `max |Δu|`: largest difference of the commands from ours-torch's "
+             "on the same closed loop; `lin err`: naive mx-codegen's x_next / A / B against a float64 RK4 of the exact "
+             "network and its central differences.\n")
+    L.append("| model | method | variant | steps | network | prepare | feedback | step | p90 step | Hz | loop step "
+             "(network) | build s | max \\|Δu\\| | lin err | note |")
+    L.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
+    for r in sorted(records, key=lambda r: (r["params"], METHODS.index(r["method"]) if r["method"] in METHODS else -1)):
+        if r["status"] != "ok":
+            L.append(f"| {r['model']} | {r['method']} | {r['variant']} | | | | | | | | | | | | {r['reason']} |")
+            continue
+        du = f"{r['max_du_vs_ours']:.1e}" if r.get("max_du_vs_ours") is not None else ""
+        lc = r.get("lin_check")
+        le = f"{lc['x_next']:.0e} / {lc['A']:.0e} / {lc['B']:.0e}" if lc else ""
+        note = []
+        if r.get("failures"):
+            note.append(f"{r['failures']} failed steps")
+        if r.get("matmul_separate_us") is not None:
+            note.append(f"its matrix products alone {_fmt_us(r['matmul_separate_us'])} (fused: "
+                        f"{_fmt_us(r['matmul_fused_us'])})")
+        if r.get("network_vs_min") is not None:
+            note.append(f"network / minimum {r['network_vs_min']:.2f}x (minimum {r['network_min_us']:.0f} µs)")
+        if r.get("round_step_us") and len(r["round_step_us"]) > 1:
+            note.append("round medians " + " / ".join(_fmt_us(v) for v in r["round_step_us"]))
+        if r["variant"] == "mx-codegen":
+            note.append(f"{r.get('c_mb', 0):.1f} MB of C; prepare/feedback from the nominal solver")
+        if r["method"] in ("c-taylor",) or r["variant"] == "casadi-backend":
+            note.append("network inside prepare")
+        loop = (f"{_fmt_us(r['loop_step_us'])} ({_fmt_us(r['loop_network_us'])})"
+                if r.get("loop_step_us") is not None else "")
+        bs = "" if r.get("build_s") is None else ("cached" if r["build_s"] < 0.05 else f"{r['build_s']:.1f}")
+        if r.get("build_cpu_s") is not None:
+            bs += f" ({r['build_cpu_s']:.0f} CPU)"
+        if r.get("build_cached"):
+            bs += " (cached)"
+        L.append(f"| {r['model']} | {r['method']} | {r['variant']} | {r['steps']} | {_fmt_us(r['network_us'])} | "
+                 f"{_fmt_us(r['prepare_us'])} | {_fmt_us(r['feedback_us'])} | {_fmt_us(r['step_us'])} | "
+                 f"{_fmt_us(r['step_p90_us'])} | {_fmt_hz(r['hz'])} | {loop} | {bs} | {du} | {le} | "
+                 f"{'; '.join(note)} |")
+    L.append("")
+
+    L.append("## What is timed\n")
+    L.append("- **ours-torch** (backend `taylor`): wall time of `prepare()` + `feedback(x0)` through the Python "
+             "runtime: the batched torch linearizer (float32, one thread; `network`), the C QP preparation "
+             "(`prepare`) and the QP solve (`feedback`).")
+    L.append("- **c-taylor**: the same calls; the generated C computes the MLP's Taylor slots inside `prepare`.")
+    L.append("- **naive, casadi-backend**: a complete solver whose RK4 stages contain the exact network, printed "
+             "as straight-line C; the exact network's linearisation is part of `prepare`.")
+    L.append("- **naive, mx-codegen** (networks the casadi backend refuses, and for comparison the others): RK4 with "
+             "the exact MLP (`to_casadi` on MX symbols) and `ca.jacobian` w.r.t. x and u, mapped serially over the "
+             f"N nodes, printed by `casadi.CodeGenerator`, compiled with `gcc {' '.join(meta['naive_cflags'])}` "
+             "with a C "
+             "harness that calls it back to back at a fixed iterate of the closed loop (`network` column: the median "
+             "of the calls' thread CPU time, `CLOCK_THREAD_CPUTIME_ID`, since a call of milliseconds spans scheduler "
+             "slices on a shared core; their wall-time median is `network_wall_us` in the JSON). The QP part is "
+             "the nominal solver's median prepare and feedback on the same closed "
+             "loop, measured in this run; `step` = linearisation + nominal step. The nominal prepare re-linearises "
+             "the nominal model (a few µs), so this slightly overstates the naive step. A size whose compile needs "
+             f"more than {NAIVE_COMPILE_LIMIT_S:.0f} s of CPU time (`ulimit -t`) is reported as not run.")
+    L.append(f"- Closed loop: a {CIRCLE[0]} m circle at {CIRCLE[1]} m height (period {CIRCLE[2]:.0f} s) from hover "
+             f"{CIRCLE[3]} m below its start; plant = nominal quadrotor + the exact network (float64), RK4 over one "
+             f"node step, `shift()` after every step. Each solver flies it once with the plant computed between the "
+             f"steps (`loop step` column), then replays the same steps back to back from the recorded states "
+             f"(identical commands: the solvers are deterministic) in {meta['settings']['rounds']} rounds of "
+             f"{meta['settings']['steps']} counted steps, interleaved across the solvers, after "
+             f"{meta['settings']['warmup']} warm-up steps; the replay's medians are the reported figures.")
+    L.append(f"- Minimal arithmetic of the network phase: N (1 + min(n_in, n_out)) = {meta['N'] * 4} rows through "
+             f"every weight matrix, 2 flops per weight and row, at {meta['mm_rate_gflops']:.1f} GFLOP/s: the best "
+             f"single-thread float32 `torch.mm` of a ({MM_ROWS} x {MM_WIDTH}) by ({MM_WIDTH} x {MM_WIDTH}) block, "
+             "measured before every replay round (rounds: "
+             + " / ".join(f"{v:.1f}" for v in meta["mm_rate_rounds_gflops"])
+             + f" GFLOP/s; the median is shown; before and after all timings {meta['mm_rate_before_gflops']:.1f} and "
+             f"{meta['mm_rate_after_gflops']:.1f}). The ratio is taken per round, network median against that "
+             "round's rate, and its median reported.")
+    L.append("")
+    L.append("## Notes\n")
+    L.append("- **Deviation from the paper's Table II**: the paper's Table II uses a double-integrator nominal "
+             "model; nmpcgen supports the quadrotor only, so every row here is the quadrotor NMPC (13 states, 4 "
+             "inputs, N = 10, RK4) with the network v_body -> a_body. The paper's columns are for orientation, "
+             "not a like-for-like comparison (other model, machine, QP solver: acados/HPIPM there).")
+    L.append("- 5x128 of Table II and N-5-128 of Table III are the same architecture and are timed once.")
+    L.append(f"- c-taylor is skipped above {_n(C_TAYLOR_MAX_PARAMS)} parameters: it writes every weight into the C "
+             "as a `static const double` literal (compile time and object size grow with the network) and "
+             "propagates value and tangents in scalar float64 loops, which is slower than the torch path long "
+             "before that size (compare the 5x128 and 12x128 rows).")
+    L.append("- Timing models have a tiny but non-zero output layer, so neither CasADi nor gcc can fold the network "
+             "away; the naive linearisation is checked against an independent float64 RK4 (`lin err`).")
+    L.append("- Naive build: the harness links the CasADi C into one executable. A plain `-fPIC -shared` build of "
+             "the same C (the way `casadi.external` loads it) ran several times slower in a spot check, because "
+             "CasADi's generated helpers (`casadi_mtimes_dense`, ...) are not `static` and `-fPIC` keeps gcc from "
+             "inlining them (semantic interposition; `-fno-semantic-interposition` restores the speed). The figures "
+             "here are the fast build's, so the naive baseline is not handicapped.")
+    probe = meta.get("idle_probe")
+    if probe:
+        L.append(f"- Cache and idle sensitivity: the `loop step` column has the plant's numpy/torch code run between "
+                 f"the steps, the replay does not; the torch phase is sensitive to such code and to idle gaps. On "
+                 f"this VM the network phase of {probe['model']} took "
+                 f"{probe['back_to_back_us']:.0f} µs back to back and {probe['after_sleep_us']:.0f} µs after a "
+                 f"{probe['sleep_us']:.0f} µs sleep (measured in this run): a controller that idles between its "
+                 "periods sees figures nearer the loop column.")
+    L.append("- The machine is shared (2 cores); the timings run on the core that was idlest when they began, and "
+             "medians over interleaved rounds damp, but do not remove, interference from other processes.")
+    L.append("")
+    return "\n".join(L)
+
+
+def write_plot(report: dict, path: Path) -> None:
+    """Log-log control rate against parameters per method (like the paper's Fig. 3)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    recs = report["records"]
+    fig, ax = plt.subplots(figsize=(10, 5.5))
+    styles = {"ours-torch": ("C0", "o"), "c-taylor": ("C2", "s"), "naive": ("C3", "^")}
+    for meth in METHODS:
+        rs = [find(recs, r["model"], meth) for r in recs if r["method"] == meth]
+        rs = sorted({id(r): r for r in rs if r and r["status"] == "ok"}.values(), key=lambda r: r["params"])
+        if rs:
+            c, mk = styles[meth]
+            ax.plot([r["params"] for r in rs], [r["hz"] for r in rs], marker=mk, color=c, label=meth)
+    nom = find(recs, NOMINAL, NOMINAL)
+    if nom and nom["status"] == "ok":
+        ax.axhline(nom["hz"], color="grey", ls=":", lw=1, label=f"nominal solver ({nom['hz']:.0f} Hz)")
+    spec = {m.name: m for m in MODELS}
+    for key, (c, mk) in (("naive", ("C3", "^")), ("rtn", ("C0", "o"))):
+        pts = [(spec[k].params, v) for k, v in PAPER_TABLE2_HZ[key].items() if k in spec]
+        if pts:
+            ax.scatter(*zip(*pts), facecolors="none", edgecolors=c, marker=mk, s=60,
+                       label=f"paper Table II {'naive' if key == 'naive' else 'RTN'} (double integrator)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    x_right = ax.get_xlim()[1]
+    for hz in (50, 100):
+        ax.axhline(hz, color="k", ls="--", lw=0.8)
+        ax.text(x_right / 1.15, hz * 1.06, f"{hz} Hz", fontsize=8, ha="right")
+    ax.set_xlabel("network parameters")
+    ax.set_ylabel("control rate [Hz] (1 / median step)")
+    ax.set_title("Quadrotor NMPC, N = 10, one CPU core" + (" (quick run)" if report["meta"]["quick"] else ""))
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------------
+# machine description
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _casadi_version() -> str:
+    import casadi
+    return casadi.__version__
+
+
+def _gcc_version() -> str:
+    try:
+        out = subprocess.run([os.environ.get("CC", "gcc"), "--version"], capture_output=True, text=True).stdout
+        return out.splitlines()[0] if out else "gcc ?"
+    except (OSError, IndexError):
+        return "gcc ?"
+
+
+def summary_lines(report: dict) -> list[str]:
+    """A few lines for the terminal."""
+    out = []
+    for t in report["targets"]:
+        v = t["measured"]
+        meas = "-" if v is None else (f"{v:.2f}x" if "x" in t["limit"] else f"{v:.1f} us")
+        res = "not measured" if t["ok"] is None else ("met" if t["ok"] else "MISSED")
+        out.append(f"{t['target']}: {meas} (limit {t['limit'].replace('µ', 'u')}) {res}")
+    return out
+
+
+def main(args) -> int:
+    """``nmpcgen bench scaling [--quick] [--json PATH] [--out DIR]``."""
+    report = run(quick=bool(getattr(args, "quick", False)), out_dir=getattr(args, "out", "benchmarks/results"),
+                 json_path=getattr(args, "json", None))
+    stem = "scaling_quick" if report["meta"]["quick"] else "scaling"
+    for line in summary_lines(report):
+        print(line)
+    out = Path(getattr(args, "out", "benchmarks/results"))
+    print(f"wrote {out / (stem + '.md')} in {report['meta']['total_s']:.0f} s")
+    return 0

@@ -1,0 +1,125 @@
+"""The closed-loop evaluation (nmpcgen.evaluate, ``nmpcgen eval``)."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from nmpcgen import cli, evaluate
+from nmpcgen.config import Config
+from nmpcgen.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
+
+torch.set_num_threads(1)
+
+
+def test_speed_labels():
+    """'paper': the paper's code's nominal v_max (alpha = 0.25 v_max / r, 2 s coasting); 'peak':
+    the true peak path speed."""
+    c = evaluate.reference("circle", 7.0)
+    assert abs(c.duration - 12.0) < 1e-9 and abs(c.profile.alpha * c.radius - 0.25 * 7.0) < 1e-12
+    assert abs(c.peak_speed() - 0.25 * (3 + 4 / np.pi) * 7.0) < 1e-6           # 1.07 v_max
+    lem = evaluate.reference("lemniscate", 12.0)
+    assert lem.peak_speed() > 1.4 * 12.0
+    assert abs(evaluate.reference("circle", 7.0, "peak").peak_speed() - 7.0) < 1e-6
+    assert evaluate.reference("circle", 2.0).heading == "zero_rate"
+    with pytest.raises(evaluate.ConfigError, match="track"):
+        evaluate.reference("square", 2.0)
+
+
+def test_perfect_residual_is_the_simulators_disturbance():
+    cfg = Config()
+    sim = SimplifiedSim(cfg.airframe)
+    perfect = evaluate.perfect_model(cfg, sim)
+    rng = np.random.default_rng(0)
+    n = 50
+    x = np.zeros((n, 13))
+    q = rng.normal(size=(n, 4))
+    x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x[:, 7:10] = rng.uniform(-10, 10, size=(n, 3))
+    u = rng.uniform(0.1, 0.6, size=(n, 4))
+    R = rotation_matrix(x[:, 3:7])
+    vb = np.einsum("nji,nj->ni", R, x[:, 7:10])
+    y = perfect(torch.tensor(np.hstack([vb, u]))).numpy()
+    # drag: the simulator's deterministic derivative minus the nominal one, in the body frame
+    drag_world = sim.derivative(x, u)[:, 7:10] - nominal_dynamics(x, u)[:, 7:10]
+    loss_world = np.einsum("nij,nj->ni", R, np.hstack([np.zeros((n, 2)), y[:, 2:3] - (
+        -(np.array(sim.drag_quadratic[2]) * np.abs(vb[:, 2:3]) + sim.drag_linear[2]) * vb[:, 2:3])]))
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, y[:, 0:3]) - loss_world, drag_world, atol=1e-9)
+    # motor loss: the mean of what the simulator's motor noise takes off each command
+    u0 = np.array([0.2, 0.35, 0.5, 0.65])
+    sim.seed(1)
+    sim.step(np.r_[0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0.0], u0, 10.0)  # 20000 substeps
+    mean_loss = (u0 - sim.last_disturbances.u_applied).mean(axis=0)
+    expected = evaluate.MOTOR_LOSS_GAIN * (u0 / evaluate.MOTOR_LOSS_SCALE) ** 2
+    np.testing.assert_allclose(mean_loss, expected, atol=5e-4)
+    z = torch.tensor(np.r_[0.0, 0.0, 0.0, u0][None])
+    ypred = perfect(z).numpy()[0]
+    thrust_loss = cfg.airframe.max_thrust * expected
+    assert abs(ypred[2] + thrust_loss.sum() / cfg.airframe.mass) < 1e-12
+    tau = np.array([cfg.airframe.rotor_y, [-r for r in cfg.airframe.rotor_x], cfg.airframe.yaw_coeff]) @ thrust_loss
+    np.testing.assert_allclose(ypred[3:], -tau / np.array(cfg.airframe.inertia), atol=1e-12)
+
+
+def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
+    out = tmp_path / "results"
+    rc = cli.main(["eval", "--table", "--model", "nominal,perfect", "--track", "circle", "--speed", "4.5",
+                   "--duration", "3", "--out", str(out), "--work", str(tmp_path / "work"), "--no-progress",
+                   "--config", str(configs_dir / "quad_paper.toml")])
+    assert rc == 0
+    md = (out / "eval.md").read_text()
+    data = json.loads((out / "eval.json").read_text())
+    assert (out / "eval_circle.png").stat().st_size > 5000
+    assert "| Nominal |" in md and "| Perfect |" in md and "circle 4.5" in md and "## Notes" in md
+    cells = {c["model"]: c for c in data["cells"]}
+    assert set(cells) == {"nominal", "perfect"}
+    for c in cells.values():
+        assert c["track"] == "circle" and c["speed"] == 4.5 and c["failures"] == 0
+        assert abs(c["duration_s"] - 3.0) < 1e-9
+        for k in ("mean_error_mm", "rmse_mm", "step_mean_ms", "step_max_ms", "v_avg", "v_peak"):
+            assert np.isfinite(c[k]) and c[k] >= 0
+    assert cells["perfect"]["mean_error_mm"] < 0.2 * cells["nominal"]["mean_error_mm"]
+    assert data["meta"]["speed_def"] == "paper"
+    assert data["meta"]["models"]["perfect"]["residual"]["inputs"] == ["v_body", "u"]
+
+
+def test_single_configuration(tmp_path, capsys):
+    path = tmp_path / "cell.json"
+    rc = cli.main(["eval", "--model", "nominal", "--track", "lemniscate", "--speed", "2", "--duration", "2",
+                   "--work", str(tmp_path / "work"), "--json", str(path), "--no-progress"])
+    assert rc == 0
+    assert "Nominal lemniscate" in capsys.readouterr().out
+    (cell,) = json.loads(path.read_text())["cells"]
+    assert cell["model"] == "nominal" and cell["speed"] == 2.0 and cell["mean_error_mm"] > 1.0
+
+
+def test_bad_arguments(tmp_path, capsys):
+    assert cli.main(["eval", "--model", "no_such_model", "--work", str(tmp_path)]) == 2
+    assert "no_such_model" in capsys.readouterr().err
+    assert cli.main(["eval", "--model", str(tmp_path / "missing.pt"), "--work", str(tmp_path)]) == 3
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["eval", "--model", "nominal", "--track", "square"])
+    assert exc.value.code == 2
+    assert cli.main(["eval", "--model", "nominal", "--speed", "fast", "--work", str(tmp_path)]) == 2
+
+
+def _cell(model, track, speed, err):
+    return evaluate.Cell(model=model, track=track, speed=speed, v_avg=speed / 2, v_peak=speed, duration_s=12.0,
+                         mean_error_mm=err, rmse_mm=1.2 * err, max_error_mm=3 * err, step_mean_ms=0.3,
+                         step_median_ms=0.25, step_max_ms=1.0, network_mean_ms=0.1, failures=0, seed=1)
+
+
+def test_markdown_layout_and_target_checks():
+    cells = []
+    for t in evaluate.TRACKS:
+        for s in evaluate.SPEEDS:
+            cells += [_cell("nominal", t, s, 30 * s), _cell("perfect", t, s, 1.0), _cell("gp20", t, s, 10.0),
+                      _cell("n3_32", t, s, 5.0 if s < 12 else 11.0)]
+    md = evaluate.markdown(cells, {"notes": ["a note"], "wall_s": 1.0})
+    header = next(line for line in md.splitlines() if line.startswith("| model |"))
+    assert header.count("|") == 14 + 1                              # model, 10 speeds, 3 step columns
+    assert "| N-3-32 |" in md and "| GP-20 |" in md and "n/a" in md and "- a note" in md
+    checks = dict((text, ok) for ok, text in evaluate.target_checks(cells))
+    assert any("N-3-32 on the circle at 12" in t and ok for t, ok in checks.items())
+    assert any("N-3-32 <= GP-20 on the circle at 12" in t and not ok for t, ok in checks.items())
+    assert all(ok for t, ok in checks.items() if t.startswith("Perfect"))
+    assert evaluate.display_name("n5_128") == "N-5-128" and evaluate.display_name("gp20") == "GP-20"
