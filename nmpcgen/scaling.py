@@ -29,11 +29,10 @@ Methods, and exactly what each step time contains:
     small C timing harness (:data:`HARNESS_C`), which calls it repeatedly at a fixed iterate
     (``network_us``: x_next, A_k and B_k of all N nodes; the median of the calls' thread CPU time,
     because a call of milliseconds spans scheduler slices on a shared core and its wall time would
-    count other processes' time too; the wall-time median is kept as ``network_wall_us``).  The QP part
-    is added from our nominal
-    solver, measured in the same run on the same closed loop (``prepare_us`` and ``feedback_us``:
-    its median prepare and feedback; the step is the linearisation's median plus the nominal
-    solver's median step).  The nominal solver's prepare also linearises the nominal model (a few
+    count other processes' time too; the wall-time median is kept as ``network_wall_us``).  The QP
+    part is added from our nominal solver, measured in the same run on the same closed loop
+    (``prepare_us`` and ``feedback_us``: its median prepare and feedback; the step is the
+    linearisation's median plus the nominal solver's median step).  The nominal solver's prepare also linearises the nominal model (a few
     microseconds), which the naive linearisation already did, so the naive step is overstated by
     that much.  If gcc needs more than :data:`NAIVE_COMPILE_LIMIT_S` of CPU time the size is
     reported as "not run".
@@ -752,6 +751,7 @@ class Job:
     build: Future | None = None
     gen_s: float = 0.0
     build_s: float | None = None
+    build_cached: bool = False
     error: str | None = None
     naive: NaiveBuild | None = None
     solver: object = None
@@ -760,11 +760,19 @@ class Job:
     extra: dict = field(default_factory=dict)     # profiles measured in the timing phase
 
 
-def _timed_build(art_dir: Path, name: str) -> float:
+def _timed_build(art_dir: Path, name: str) -> tuple[float | None, bool]:
+    """Compile a solver; returns (seconds, cached).  A module that was already built (same
+    inputs; nothing compiles in under half a second) keeps the compile time recorded beside its
+    folder when it was built (None if there is no record)."""
     from .build import build_module
     t0 = time.perf_counter()
     build_module(art_dir, name)
-    return time.perf_counter() - t0
+    dt = time.perf_counter() - t0
+    side = art_dir.parent / f"{art_dir.name}.build.json"
+    if dt < 0.5:
+        return (float(json.loads(side.read_text())["build_s"]) if side.is_file() else None), True
+    side.write_text(json.dumps({"build_s": dt}))
+    return dt, False
 
 
 def _timed_naive_compile(nb: NaiveBuild, cflags) -> NaiveBuild:
@@ -842,11 +850,11 @@ def finish_builds(jobs: list[Job]) -> None:
             job.error = f"not run: build failed: {type(exc).__name__}: {str(exc)[:300]}"
             continue
         if isinstance(res, NaiveBuild):
-            job.build_s = res.compile_s
+            job.build_s, job.build_cached = res.compile_s, res.cached
             if res.error:
                 job.error = res.error
         else:
-            job.build_s = res
+            job.build_s, job.build_cached = res
 
 
 # ------------------------------------------------------------------------------------------------
@@ -905,7 +913,8 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
                  "output_scale": output_scale, "settings": dict(st.__dict__),
                  "naive_cflags": list(naive_cflags or _naive_cflags()), "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
                  "gpu": "none available in this run (the runtime's cuda path is untested here)",
-                 "build_s": t_built - t_start})
+                 "build_s": t_built - t_start, "builds": sum(1 for j in jobs if j.build is not None),
+                 "builds_cached": sum(1 for j in jobs if j.build_cached)})
     report = {"meta": meta, "records": records}
     report["targets"] = target_checks(records, meta)
     report["largest"] = largest_at(records)
@@ -1003,10 +1012,9 @@ def make_records(cfg: Config, jobs: list[Job], rate: float, rounds: int = 1, rou
                "layers": spec.layers if spec else 0, "width": spec.width if spec else 0,
                "params": spec.params if spec else 0, "method": job.method, "variant": job.variant,
                "status": "ok", "reason": None, "gen_s": round(job.gen_s, 3),
-               "build_s": None if job.build_s is None else round(job.build_s, 3)}
+               "build_s": None if job.build_s is None else round(job.build_s, 3), "build_cached": job.build_cached}
         if job.naive is not None:
             rec["c_mb"] = round(job.naive.c_bytes / 1e6, 2)
-            rec["build_cached"] = job.naive.cached
             cpu = job.naive.compile_cpu_s
             rec["build_cpu_s"] = None if cpu is None else round(cpu, 3)
         if job.error:
@@ -1088,7 +1096,8 @@ def target_checks(records, meta) -> list[dict]:
         r = find(records, model, method)
         label = f"{model}: {method} median full step"
         if r and r["status"] == "ok":
-            note = (f"network {r['network_us']:.1f}, prepare {r['prepare_us']:.1f}, feedback {r['feedback_us']:.1f} µs")
+            note = (f"network {r['network_us']:.1f}, prepare {r['prepare_us']:.1f}, "
+                    f"feedback {r['feedback_us']:.1f} µs")
             if r.get("round_step_us"):
                 note += "; round medians " + " / ".join(f"{v:.0f}" for v in r["round_step_us"]) + " µs"
             add(label, r["step_us"], f"<= {TARGETS[key]:.0f} µs", r["step_us"] <= TARGETS[key], note)
@@ -1100,7 +1109,8 @@ def target_checks(records, meta) -> list[dict]:
             r["network_vs_min"], f"<= {TARGETS['network_vs_min']:.0f}x",
             r["network_vs_min"] <= TARGETS["network_vs_min"],
             f"median over the rounds ({' / '.join(f'{v:.2f}' for v in r['network_vs_min_rounds'])}); network "
-            f"{r['network_us']:.0f} µs, minimum {r['network_min_us']:.0f} µs at {meta['mm_rate_gflops']:.1f} GFLOP/s; "
+            f"{r['network_us']:.0f} µs, minimum {r['network_min_us']:.0f} µs at "
+            f"{meta['mm_rate_gflops']:.1f} GFLOP/s; "
             f"the linearizer's matrix products alone "
             f"{r['matmul_separate_us']:.0f} µs (as one product per layer: {r['matmul_fused_us']:.0f} µs)")
     if not big:
@@ -1167,9 +1177,11 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
              f"one core (cpu {meta['pinned_cpu']}, torch threads {meta['torch_threads']}), torch {meta['torch']}, "
              f"casadi {meta['casadi']}, {meta['gcc']}. Quadrotor NMPC, N = {meta['N']}, dt = {meta['dt']} s, RK4, "
              f"residual MLPs v_body (3) -> a_body (3), tanh, untrained, output layer scaled by "
-             f"{meta['output_scale']:g}. Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s). "
-             f"**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
-             f"(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n")
+             f"{meta['output_scale']:g}. Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s"
+             + (f"; {meta['builds_cached']} of {meta['builds']} compiled artefacts reused from an earlier run in "
+                "the same work folder" if meta.get("builds_cached") else "") + "). "
+             "**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
+             "(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n")
     lb, la = meta.get("loadavg_before_timing"), meta.get("loadavg_after_timing")
     if lb and la:
         L.append(f"The machine is shared (2 cores): 1-minute load average {lb[0]:.2f} before and {la[0]:.2f} after "
@@ -1235,8 +1247,9 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
 
     L.append("## Per-phase medians\n")
     L.append("µs; `steps`: counted steps (naive mx-codegen: timed calls of the linearisation); `loop step (network)`: "
-             "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive mx-codegen: and CPU seconds) "
-             "(cached builds keep their first time); `max |Δu|`: largest difference of the commands from ours-torch's "
+             "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive "
+             "mx-codegen: and CPU seconds; reused builds keep the time of their first compile); `max |Δu|`: "
+             "largest difference of the commands from ours-torch's "
              "on the same closed loop; `lin err`: naive mx-codegen's x_next / A / B against a float64 RK4 of the exact "
              "network and its central differences.\n")
     L.append("| model | method | variant | steps | network | prepare | feedback | step | p90 step | Hz | loop step "
@@ -1265,11 +1278,13 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
             note.append("network inside prepare")
         loop = (f"{_fmt_us(r['loop_step_us'])} ({_fmt_us(r['loop_network_us'])})"
                 if r.get("loop_step_us") is not None else "")
-        bs = "" if r.get("build_s") is None else ("cached" if r["build_s"] < 0.05 else f"{r['build_s']:.1f}")
+        bs = "" if r.get("build_s") is None else f"{r['build_s']:.1f}"
+        if r.get("build_cached") and r.get("build_s") is None:
+            bs = "reused"
         if r.get("build_cpu_s") is not None:
             bs += f" ({r['build_cpu_s']:.0f} CPU)"
-        if r.get("build_cached"):
-            bs += " (cached)"
+        if r.get("build_cached") and r.get("build_s") is not None:
+            bs += " (reused)"
         L.append(f"| {r['model']} | {r['method']} | {r['variant']} | {r['steps']} | {_fmt_us(r['network_us'])} | "
                  f"{_fmt_us(r['prepare_us'])} | {_fmt_us(r['feedback_us'])} | {_fmt_us(r['step_us'])} | "
                  f"{_fmt_us(r['step_p90_us'])} | {_fmt_hz(r['hz'])} | {loop} | {bs} | {du} | {le} | "

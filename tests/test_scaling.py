@@ -55,6 +55,7 @@ def test_records_structure(run):
         assert r["step_us"] > 0 and r["hz"] == pytest.approx(1e6 / r["step_us"])
         assert r["failures"] == 0
         assert r["steps"] == (2 * 15 if r["variant"] != "mx-codegen" else r["steps"])
+        assert r["build_cached"] is False and r["build_s"] > 0  # a fresh work folder
         if r["variant"] != "mx-codegen":
             # the timed replay repeats the flight exactly; the flight's own times are kept too
             assert r["replay_du"] == 0.0, r
