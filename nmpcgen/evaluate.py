@@ -392,11 +392,14 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
             rows.append("| " + " | ".join([display_name(m)] + vals + list(extra(m))) + " |")
         return "\n".join(rows)
 
+    naive_ms = meta.get("naive_ms") or {}
+
     def steps(m):
         mc = [c for c in cells if c.model == m]
         mean = sum(c.step_mean_ms * c.duration_s for c in mc) / sum(c.duration_s for c in mc)
-        naive = "n/a" if m not in ("nominal", "perfect") else "–"
-        return [f"{mean:.2f}", f"{max(c.step_max_ms for c in mc):.2f}", naive]
+        median = float(np.mean([c.step_median_ms for c in mc]))
+        naive = f"{naive_ms[m]['ms']:.2f}" if m in naive_ms else ("n/a" if _MLP_RE.match(m) else "–")
+        return [f"{mean:.2f}", f"{median:.2f}", f"{max(c.step_max_ms for c in mc):.2f}", naive]
 
     out = ["# Closed-loop tracking in the simplified simulator (paper Table III layout)", ""]
     t = meta.get("timings", {})
@@ -408,10 +411,16 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
             f"on {meta.get('machine', '?')}; {meta.get('wall_s', 0):.0f} s in all"
             + (f" ({', '.join(parts)})" if parts else "") + ".", ""]
     out += ["## Mean Euclidean position error [mm] (the paper's metric)", "",
-            table(lambda c: c.mean_error_mm, ("step mean [ms]", "step max [ms]", "naive [ms]"), steps), ""]
+            table(lambda c: c.mean_error_mm, ("step mean [ms]", "step median [ms]", "step max [ms]", "naive [ms]"),
+                  steps), ""]
+    naive_note = ("The naive column (the exact network in every RK4 stage, as in the paper's naive approach) is "
+                  f"the median whole step that `nmpcgen bench scaling` measured for networks of the same size "
+                  f"({meta.get('naive_source', 'benchmarks/results/scaling.json')}; variant "
+                  f"{', '.join(sorted({v['variant'] for v in naive_ms.values()}))}); it is not flown here."
+                  if naive_ms else "No naive timings were found (run `nmpcgen bench scaling`): the column is n/a.")
     out += ["Speed labels follow the paper's code (see notes); step = network + QP preparation + feedback "
-            "per 20 ms control step, over all flights of the row. The naive backend (network inlined in the "
-            "CasADi graph) is not built yet: its column is n/a.", ""]
+            "per 20 ms control step, over all flights of the row (median: the mean of the flights' medians). "
+            + naive_note, ""]
     out += ["## RMSE of the position error [mm]", "", table(lambda c: c.rmse_mm), ""]
     nominal = [m for m in models if m == "nominal"]
     if nominal:
@@ -588,6 +597,11 @@ def main(a) -> int:
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
                    for n, e in entries.items()},
     }
+    naive_path = next((p for p in (Path(a.out) / "scaling.json", ROOT / "benchmarks" / "results" / "scaling.json")
+                       if p.is_file()), None)
+    if naive_path is not None:
+        meta["naive_ms"] = naive_timings(naive_path, entries)
+        meta["naive_source"] = str(naive_path.relative_to(ROOT)) if naive_path.is_relative_to(ROOT) else str(naive_path)
     meta["notes"] = _notes(meta, ev)
     if table:
         out = Path(a.out)
@@ -607,6 +621,31 @@ def main(a) -> int:
         if a.md:
             Path(a.md).write_text(markdown(cells, meta))
     return 0 if all(c.failures == 0 for c in cells) else 6
+
+
+def naive_timings(path, entries) -> dict:
+    """``{model: {"ms", "variant"}}``: the naive approach's median step for the MLP rows, read from
+    the records of ``nmpcgen bench scaling`` (``scaling.json``) for networks of the same depth and
+    width (the step time does not depend on the weights).  The ``casadi-backend`` variant (a whole
+    generated solver) is preferred over ``mx-codegen`` (the linearisation alone, timed in C, plus
+    our QP phases).  Unreadable files give {}."""
+    try:
+        records = json.loads(Path(path).read_text()).get("records", [])
+    except (OSError, ValueError, AttributeError):
+        return {}
+    out = {}
+    for name in entries:
+        m = _MLP_RE.match(name)
+        if not m:
+            continue
+        found = {r.get("variant"): r for r in records
+                 if r.get("method") == "naive" and r.get("status") == "ok" and r.get("layers") == int(m[1])
+                 and r.get("width") == int(m[2]) and isinstance(r.get("step_us"), (int, float))}
+        for variant in ("casadi-backend", "mx-codegen"):
+            if variant in found:
+                out[name] = {"ms": 1e-3 * float(found[variant]["step_us"]), "variant": variant}
+                break
+    return out
 
 
 def _write_json(path: Path, cells, meta) -> None:

@@ -116,7 +116,7 @@ def test_markdown_layout_and_target_checks():
                       _cell("n3_32", t, s, 5.0 if s < 12 else 11.0)]
     md = evaluate.markdown(cells, {"notes": ["a note"], "wall_s": 1.0})
     header = next(line for line in md.splitlines() if line.startswith("| model |"))
-    assert header.count("|") == 14 + 1                              # model, 10 speeds, 3 step columns
+    assert header.count("|") == 15 + 1                              # model, 10 speeds, 4 step columns
     assert "| N-3-32 |" in md and "| GP-20 |" in md and "n/a" in md and "- a note" in md
     checks = dict((text, ok) for ok, text in evaluate.target_checks(cells))
     assert any("N-3-32 on the circle at 12" in t and ok for t, ok in checks.items())
