@@ -73,6 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .bench import cpu_model
 from .config import NU, NX, Config
 
 NY = NX + NU
@@ -906,7 +907,7 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
     for job in jobs:  # free the solvers (the large ones hold tens of MB)
         job.solver = job.runner = None
 
-    meta.update({"quick": quick, "custom": custom, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": _cpu_model(),
+    meta.update({"quick": quick, "custom": custom, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": cpu_model(),
                  "machine": platform.machine(), "python": platform.python_version(), "torch": torch.__version__,
                  "casadi": _casadi_version(), "gcc": _gcc_version(), "pinned_cpu": pin["cpu"],
                  "torch_threads": pin["torch_threads"], "N": cfg.ocp.N, "dt": cfg.ocp.dt, "n_in": 3, "n_out": 3,
@@ -1397,16 +1398,6 @@ def write_plot(report: dict, path: Path) -> None:
 
 # ------------------------------------------------------------------------------------------------
 # machine description
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _casadi_version() -> str:
