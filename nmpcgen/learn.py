@@ -59,7 +59,7 @@ from . import __version__
 from .config import Airframe, Config, ResidualConfig, load_config
 from .errors import ConfigError, ModelError
 from .plant import NU, NX
-from .nets import ResidualMLP
+from .nets import NormalisationMixin, ResidualMLP
 from .sim import SimplifiedSim, nominal_dynamics, rotation_matrix
 from .trajectories import Trajectory
 
@@ -702,27 +702,17 @@ def _dtype_of(module):
     return torch.float32
 
 
-class Normalised(nn.Module):
+class Normalised(NormalisationMixin, nn.Module):
     """``y = y_mean + y_std * body((z - x_mean) / x_std)`` around a user module that has no
     normalisation of its own (see :func:`train_module`)."""
 
     def __init__(self, body: nn.Module, n_in: int, n_out: int):
         super().__init__()
         self.body = body
-        self.n_in, self.n_out = n_in, n_out
-        self.register_buffer("x_mean", torch.zeros(n_in))
-        self.register_buffer("x_std", torch.ones(n_in))
-        self.register_buffer("y_mean", torch.zeros(n_out))
-        self.register_buffer("y_std", torch.ones(n_out))
+        self._init_normalisation(n_in, n_out)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         return self.y_mean + self.y_std * self.body((z - self.x_mean) / self.x_std)
-
-    def set_normalisation(self, x_mean, x_std, y_mean, y_std) -> None:
-        with torch.no_grad():
-            for name, v in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
-                buf = getattr(self, name)
-                buf.copy_(torch.as_tensor(v, dtype=buf.dtype).reshape(buf.shape))
 
 
 def _dataset_summary(ds: Dataset, path=None) -> dict:

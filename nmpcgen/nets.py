@@ -28,7 +28,35 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
 }
 
 
-class ResidualMLP(nn.Module):
+class NormalisationMixin:
+    """Input/output normalisation held in buffers ``x_mean, x_std (n_in)``, ``y_mean, y_std (n_out)``,
+    for an ``nn.Module`` whose forward computes ``y_mean + y_std * f((z - x_mean) / x_std)``; the
+    identity until :meth:`set_normalisation` sets it.  The buffers travel with the TorchScript file."""
+
+    def _init_normalisation(self, n_in: int, n_out: int) -> None:
+        self.n_in = n_in
+        self.n_out = n_out
+        self.register_buffer("x_mean", torch.zeros(n_in))
+        self.register_buffer("x_std", torch.ones(n_in))
+        self.register_buffer("y_mean", torch.zeros(n_out))
+        self.register_buffer("y_std", torch.ones(n_out))
+
+    def set_normalisation(self, x_mean, x_std, y_mean, y_std) -> None:
+        """Set the input and output normalisation (array-likes of length n_in, n_in, n_out, n_out; the
+        standard deviations must be positive).  Values are converted to the model's dtype and device."""
+        for name, value, size in (("x_mean", x_mean, self.n_in), ("x_std", x_std, self.n_in),
+                                  ("y_mean", y_mean, self.n_out), ("y_std", y_std, self.n_out)):
+            buf = getattr(self, name)
+            t = torch.as_tensor(value, dtype=buf.dtype).reshape(-1)
+            if t.numel() != size:
+                raise ValueError(f"{name} must have {size} entries, got {t.numel()}")
+            if name.endswith("std") and not bool(torch.all(t > 0)):
+                raise ValueError(f"{name} must be positive, got {t.tolist()}")
+            with torch.no_grad():
+                buf.copy_(t.to(buf.device))
+
+
+class ResidualMLP(NormalisationMixin, nn.Module):
     """MLP residual ``y = y_mean + y_std * net((z - x_mean) / x_std)``.
 
     ``net`` is ``nn.Sequential(Linear, act, ..., Linear, act, Linear)`` with ``layers`` hidden layers of ``width``
@@ -52,31 +80,12 @@ class ResidualMLP(nn.Module):
             size = width
         modules.append(nn.Linear(size, n_out))
         self.net = nn.Sequential(*modules)
-        self.n_in = n_in
-        self.n_out = n_out
         self.activation = activation
-        self.register_buffer("x_mean", torch.zeros(n_in))
-        self.register_buffer("x_std", torch.ones(n_in))
-        self.register_buffer("y_mean", torch.zeros(n_out))
-        self.register_buffer("y_std", torch.ones(n_out))
+        self._init_normalisation(n_in, n_out)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """``z`` (B, n_in) -> ``y`` (B, n_out)."""
         return self.y_mean + self.y_std * self.net((z - self.x_mean) / self.x_std)
-
-    def set_normalisation(self, x_mean, x_std, y_mean, y_std) -> None:
-        """Set the input and output normalisation (array-likes of length n_in, n_in, n_out, n_out; the
-        standard deviations must be positive).  Values are converted to the model's dtype and device."""
-        for name, value, size in (("x_mean", x_mean, self.n_in), ("x_std", x_std, self.n_in),
-                                  ("y_mean", y_mean, self.n_out), ("y_std", y_std, self.n_out)):
-            buf = getattr(self, name)
-            t = torch.as_tensor(value, dtype=buf.dtype).reshape(-1)
-            if t.numel() != size:
-                raise ValueError(f"{name} must have {size} entries, got {t.numel()}")
-            if name.endswith("std") and not bool(torch.all(t > 0)):
-                raise ValueError(f"{name} must be positive, got {t.tolist()}")
-            with torch.no_grad():
-                buf.copy_(t.to(buf.device))
 
 
 def mlp(n_in: int, n_out: int, layers: int, width: int, activation: str = "tanh", seed: int = 0,
