@@ -22,7 +22,7 @@ import numpy as np
 
 from . import __version__
 from .checkflight import template_context as check_flight_context
-from .config import NU, NX, Config
+from .config import Config
 from .emit import emit_function
 from .errors import ArtefactError, BuildError, ConfigError
 from .layout import SlotLayout
@@ -75,10 +75,11 @@ def prototypes(p: str) -> list[tuple[str, str]]:
     """(doc, prototype) of every exported function, in header order."""
     s = f"{p}_nmpc_t"
     return [
-        ("Allocate and initialise a solver (iterate: hover at the origin). The only allocation.",
+        ("Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
          f"int {p}_nmpc_create({s} **s)"),
         ("Release a solver created by create (NULL is allowed).", f"void {p}_nmpc_free({s} *s)"),
-        ("Reset the iterate to x0 at every node (NULL: the origin) and hover thrust; clears the warm start.",
+        ("Reset the iterate to x0 at every node (NULL: at rest at the origin) and the rest input (hover thrust); "
+         "clears the warm start.",
          f"int {p}_nmpc_reset({s} *s, const double *x0)"),
         ("Set the iterate: x (N+1) x NX, u N x NU.", f"int {p}_nmpc_set_iterate({s} *s, const double *x, const double *u)"),
         ("Copy out the iterate (predicted states and inputs); either pointer may be NULL.",
@@ -91,8 +92,13 @@ def prototypes(p: str) -> list[tuple[str, str]]:
          f"int {p}_nmpc_set_residual({s} *s, const double *slots)"),
         ("Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
          f"double *{p}_nmpc_residual_buffer({s} *s)"),
-        ("Preparation phase: linearise, condense and factorise at the current iterate.",
-         f"int {p}_nmpc_prepare({s} *s)"),
+        ("Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
+         "prepare_finish).", f"int {p}_nmpc_prepare({s} *s)"),
+        ("First part of prepare, independent of the network: checks the iterate and computes the cost "
+         "gradients. It may run while the network phase fills the slot buffer.",
+         f"int {p}_nmpc_prepare_start({s} *s)"),
+        ("Rest of prepare, once the slots are in: linearise, condense and factorise (runs prepare_start's "
+         "part itself if the iterate or reference changed since).", f"int {p}_nmpc_prepare_finish({s} *s)"),
         ("Feedback phase: solve for the measured state x0 (NX), write the command u0 (NU).",
          f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)"),
         ("Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
@@ -184,14 +190,17 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     ocp = cfg.ocp
     ng = 3 * ocp.N if ocp.rate_bound is not None else 0
     ctx = dict(
-        p=p, P=p.upper(), version=__version__, nx=NX, nu=NU, N=ocp.N, dt=_fmt(ocp.dt),
-        nv=ocp.N * NU, ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
+        p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
+        nv=ocp.N * cfg.nu, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
+        u_rest=[_fmt(v) for v in cfg.u_rest], v_index=cfg.spec.v_index, quat_index=cfg.spec.quaternion,
+        rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
+        ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
         nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
         prototypes=prototypes(p), Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
-        hover=_fmt(cfg.airframe.hover_thrust), max_iter=cfg.qp.max_iter,
+        max_iter=cfg.qp.max_iter,
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
         sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, residual=cfg.residual, layout=layout.to_dict(),
         inputs=list(cfg.residual.inputs) if layout.order else [],
@@ -219,8 +228,9 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
         "name": cfg.name,
         "versions": {"nmpcgen": __version__, "casadi": ca.__version__, "torch": torch.__version__,
                      "numpy": np.__version__, "python": platform.python_version()},
-        "dims": {"nx": NX, "nu": NU, "ny": NX + NU, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
-                 "nv": cfg.ocp.N * NU, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
+        "model": cfg.model,
+        "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
+                 "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
         "backend": backend if model_sha else None,

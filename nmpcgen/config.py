@@ -1,12 +1,16 @@
 """Validated configuration of one solver, read from TOML.
 
-A config has four tables besides the solver's ``name``::
+A config has four tables besides the solver's ``name`` and its nominal ``model``::
 
     name = "quad"
-    [airframe]   mass, inertia, rotor_x, rotor_y, yaw_coeff, max_thrust, gravity
-    [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional)
+    model = "quadrotor"       # or "double_integrator" (see MODELS)
+    [airframe]   mass, inertia, rotor_x, rotor_y, yaw_coeff, max_thrust, gravity  (quadrotor only)
+    [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional, quadrotor only)
     [residual]   inputs, outputs, order
-    [qp]         max_iter, warm_start
+    [qp]         max_iter, warm_start, quat_tol, fallback
+
+The state and input sizes, the feature and output blocks a residual may use and the defaults of
+``[ocp]`` and ``[residual]`` come from the model (:data:`MODELS`).
 
 Every value is checked when the config is built; an error names the field (``ocp.N``), the value
 given and what is allowed.  Unknown keys are errors, never ignored.
@@ -25,23 +29,65 @@ from typing import Any, Mapping
 
 from .errors import ConfigError
 
+#: State and input sizes of the quadrotor (the default model).
 NX = 13
 NU = 4
 
 #: Input feature blocks a residual network can see, with their sizes.  Each is a function of the
-#: state and input, kept symbolic and exact in CasADi (see :mod:`nmpcgen.model`).
+#: state and input, kept symbolic and exact in CasADi (see :mod:`nmpcgen.model`); which blocks a
+#: model offers is in :data:`MODELS`.
 FEATURE_BLOCKS = {
     "v_body": 3,   # body-frame linear velocity R(q)^T v
     "v_world": 3,  # world-frame linear velocity v
     "w": 3,        # body rates
     "q": 4,        # attitude quaternion (w, x, y, z)
     "u": 4,        # normalised rotor thrusts
+    "p": 3,        # world-frame position (double integrator)
+    "a_cmd": 3,    # commanded acceleration (the double integrator's input)
 }
 #: Output targets of a residual and where they enter x'.
 OUTPUT_BLOCKS = {
     "a_body": 3,      # body-frame linear acceleration: v' += R(q) y
     "a_world": 3,     # world-frame linear acceleration: v' += y
     "alpha_body": 3,  # angular acceleration: w' += y
+}
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A nominal model's fixed facts: sizes, where position and world velocity sit in the state,
+    the rest state and input (the iterate after ``reset``, the ``hover`` fallback), the blocks a
+    residual may use, and the model's defaults for ``[ocp]`` and ``[residual]``."""
+
+    nx: int
+    nu: int
+    doc: str
+    p_index: int          # x[p_index : p_index + 3] = world position
+    v_index: int          # x[v_index : v_index + 3] = world velocity
+    x_rest: tuple         # state at rest at the origin
+    features: tuple       # FEATURE_BLOCKS this model offers
+    outputs: tuple        # OUTPUT_BLOCKS this model offers
+    Q: tuple
+    R: tuple
+    u_min: tuple
+    u_max: tuple
+    residual: tuple       # default (inputs, outputs)
+    quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
+
+
+MODELS = {
+    "quadrotor": ModelSpec(
+        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts "
+        "(DESIGN §2)", p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
+        features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
+        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
+        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3),
+    "double_integrator": ModelSpec(
+        nx=6, nu=3, doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
+        "(the paper's Table II model)", p_index=0, v_index=3, x_rest=(0.0,) * 6,
+        features=("p", "v_world", "a_cmd"), outputs=("a_world",),
+        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
+        residual=(("v_world",), ("a_world",))),
 }
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 C_KEYWORDS = {
@@ -132,28 +178,45 @@ class OcpConfig:
 
     N: int = 10
     dt: float = 0.1
-    Q: tuple = (10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05)
-    R: tuple = (0.1, 0.1, 0.1, 0.1)
-    Q_terminal: tuple = (0.0,) * NX
-    u_min: tuple = (0.0,) * NU
-    u_max: tuple = (1.0,) * NU
-    rate_bound: tuple | None = None
+    #: The vectors default to None, "the model's default" (:data:`MODELS`): :class:`Config`
+    #: fills them in and checks their lengths against the model's sizes.
+    Q: tuple | None = None
+    R: tuple | None = None
+    Q_terminal: tuple | None = None  # default: zeros
+    u_min: tuple | None = None
+    u_max: tuple | None = None
+    rate_bound: tuple | None = None  # quadrotor only: |body rate i| <= rate_bound[i] at nodes 1..N
 
     def __post_init__(self):
         p = "ocp"
         object.__setattr__(self, "N", _number(self.N, f"{p}.N", lo=1, hi=200, integer=True))
         object.__setattr__(self, "dt", _number(self.dt, f"{p}.dt", lo=0, hi=10.0, lo_open=True))
-        object.__setattr__(self, "Q", _vector(self.Q, f"{p}.Q", NX, lo=0))
-        object.__setattr__(self, "R", _vector(self.R, f"{p}.R", NU, lo=0, lo_open=True))
-        object.__setattr__(self, "Q_terminal", _vector(self.Q_terminal, f"{p}.Q_terminal", NX, lo=0))
-        object.__setattr__(self, "u_min", _vector(self.u_min, f"{p}.u_min", NU))
-        object.__setattr__(self, "u_max", _vector(self.u_max, f"{p}.u_max", NU))
-        for i, (lo, hi) in enumerate(zip(self.u_min, self.u_max)):
-            if not lo < hi:
-                raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
         if self.rate_bound is not None:
             object.__setattr__(self, "rate_bound",
                                _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
+
+    def resolved(self, spec: ModelSpec) -> "OcpConfig":
+        """This table with the model's defaults filled in, every vector checked against its sizes."""
+        p = "ocp"
+        nx, nu = spec.nx, spec.nu
+        pick = lambda v, d: d if v is None else v  # noqa: E731
+        vals = dict(
+            Q=_vector(pick(self.Q, spec.Q), f"{p}.Q", nx, lo=0),
+            R=_vector(pick(self.R, spec.R), f"{p}.R", nu, lo=0, lo_open=True),
+            Q_terminal=_vector(pick(self.Q_terminal, (0.0,) * nx), f"{p}.Q_terminal", nx, lo=0),
+            u_min=_vector(pick(self.u_min, spec.u_min), f"{p}.u_min", nu),
+            u_max=_vector(pick(self.u_max, spec.u_max), f"{p}.u_max", nu),
+        )
+        for i, (lo, hi) in enumerate(zip(vals["u_min"], vals["u_max"])):
+            if not lo < hi:
+                raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
+        if self.rate_bound is not None and spec.quaternion is None:
+            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
+                              f"model 'quadrotor' has; remove it")
+        out = dataclasses.replace(self)
+        for k, v in vals.items():
+            object.__setattr__(out, k, v)
+        return out
 
 
 @dataclass(frozen=True)
@@ -217,14 +280,55 @@ class Config:
     residual: ResidualConfig = field(default_factory=ResidualConfig)
     qp: QpConfig = field(default_factory=QpConfig)
     source: str | None = field(default=None, compare=False)
+    model: str = "quadrotor"
 
     def __post_init__(self):
         check_name(self.name, "name")
+        if not isinstance(self.model, str) or self.model not in MODELS:
+            raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of {sorted(MODELS)}")
+        spec = MODELS[self.model]
+        object.__setattr__(self, "ocp", self.ocp.resolved(spec))
+        res = self.residual
+        if self.model != "quadrotor" and res == ResidualConfig():  # the default residual is the model's
+            res = ResidualConfig(inputs=spec.residual[0], outputs=spec.residual[1], order=res.order)
+            object.__setattr__(self, "residual", res)
+        for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
+            for i, name in enumerate(getattr(res, key)):
+                if name not in offered:
+                    raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
+                                      f"{self.model!r}; expected one of {list(offered)}")
+
+    @property
+    def spec(self) -> ModelSpec:
+        return MODELS[self.model]
+
+    @property
+    def nx(self) -> int:
+        return self.spec.nx
+
+    @property
+    def nu(self) -> int:
+        return self.spec.nu
+
+    @property
+    def x_rest(self) -> tuple:
+        """The state at rest at the origin (level attitude for the quadrotor)."""
+        return self.spec.x_rest
+
+    @property
+    def u_rest(self) -> tuple:
+        """The input that holds ``x_rest``: hover thrust for the quadrotor, zero acceleration for the
+        double integrator.  ``reset`` starts from it and ``qp.fallback = "hover"`` commands it."""
+        if self.model == "quadrotor":
+            return (self.airframe.hover_thrust,) * NU
+        return (0.0,) * self.nu
 
     # ---------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("source", None)
+        if self.model != "quadrotor":
+            d.pop("airframe")
         return d
 
     def canonical_json(self) -> str:
@@ -250,10 +354,13 @@ _TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
-    _check_keys(data, {"name", *_TABLES}, "")
+    _check_keys(data, {"name", "model", *_TABLES}, "")
     kwargs: dict[str, Any] = {}
-    if "name" in data:
-        kwargs["name"] = data["name"]
+    for key in ("name", "model"):
+        if key in data:
+            kwargs[key] = data[key]
+    if "airframe" in data and kwargs.get("model", "quadrotor") != "quadrotor":
+        raise ConfigError(f"airframe: a quadrotor's parameters, but model is {kwargs['model']!r}; remove [airframe]")
     for key, cls in _TABLES.items():
         if key in data:
             table = data[key]

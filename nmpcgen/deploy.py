@@ -67,7 +67,10 @@ _BYTES_PER_NUMBER = 24
 
 from .checkflight import CIRCLE_HEIGHT, CIRCLE_PERIOD, CIRCLE_RADIUS, START_DROP, template_context  # noqa: F401
 
-NX, NU, NY = 13, 4, 17
+from .config import MODELS
+
+#: The quadrotor's sizes: the defaults of the functions below that take nx, nu.
+NX, NU = MODELS["quadrotor"].nx, MODELS["quadrotor"].nu
 
 #: mtime of every member of a bundle (1 January 2000, UTC): fixed, so bundles are reproducible.
 PACK_MTIME = 946684800
@@ -80,33 +83,37 @@ _BUILD_DIRS = ("_build", "build", "__pycache__")
 # the reference and the closed loop
 
 
-def circle_reference(N: int, dt: float, hover: float, step: int) -> np.ndarray:
-    """(N+1, 17) reference window of control step ``step``: row k = [x_ref, u_ref] at time
-    (step + k) dt on the circle (level attitude, zero body rates, hover thrust).
+def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index: int = 7) -> np.ndarray:
+    """(N+1, nx+nu) reference window of control step ``step``: row k = [x_ref, u_ref] at time
+    (step + k) dt on the circle: the rest state ``x_rest`` (default: the quadrotor's, level and with
+    zero body rates) with the circle's position and world velocity (at ``x[v_index:]``), and the rest
+    input ``u_rest`` (hover thrust; a scalar is repeated for the quadrotor's 4 rotors).
 
     The runner (``runner/runner_<name>.cpp``) evaluates the same expressions in the same order."""
+    x_rest = np.asarray(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
+    u_rest = np.broadcast_to(np.asarray(u_rest, dtype=float), (NU,) if np.ndim(u_rest) == 0 else np.shape(u_rest))
+    nx = x_rest.size
     omega = 2.0 * math.pi / CIRCLE_PERIOD
     rw = CIRCLE_RADIUS * omega
-    y = np.zeros((N + 1, NY))
+    y = np.zeros((N + 1, nx + u_rest.size))
     for k in range(N + 1):
         th = omega * (float(step + k) * dt)
         c, s = math.cos(th), math.sin(th)
+        y[k, :nx] = x_rest
         y[k, 0] = CIRCLE_RADIUS * c
         y[k, 1] = CIRCLE_RADIUS * s
         y[k, 2] = CIRCLE_HEIGHT
-        y[k, 3] = 1.0
-        y[k, 7] = -rw * s
-        y[k, 8] = rw * c
-        y[k, 13:] = hover
+        y[k, v_index] = -rw * s
+        y[k, v_index + 1] = rw * c
+        y[k, nx:] = u_rest
     return y
 
 
-def initial_state() -> np.ndarray:
-    """Hover at rest, level, 0.2 m below the circle's start point."""
-    x = np.zeros(NX)
+def initial_state(x_rest=None) -> np.ndarray:
+    """At rest (level, for the quadrotor), 0.2 m below the circle's start point."""
+    x = np.array(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
     x[0] = CIRCLE_RADIUS
     x[2] = CIRCLE_HEIGHT - START_DROP
-    x[3] = 1.0
     return x
 
 
@@ -140,9 +147,9 @@ class _Plant:
         ffi, lib, name = solver.ffi, solver.lib, solver.name
         self._dyn = getattr(lib, f"{name}_casadi_dyn")
         self._feat = getattr(lib, f"{name}_casadi_feat")
-        self._x = np.zeros(NX)
-        self._u = np.zeros(NU)
-        self._xn = np.zeros(NX)
+        self._x = np.zeros(solver.nx)
+        self._u = np.zeros(solver.nu)
+        self._xn = np.zeros(solver.nx)
         self._z = np.zeros((1, max(solver.nin, 1)))
         self._p = np.zeros((1, max(solver.nslot, 1)))
         self._ptr = {k: ffi.cast("double *", a.ctypes.data)
@@ -168,19 +175,19 @@ def fly(solver, steps: int) -> Flight:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     from .config import from_dict
     cfg = from_dict(solver.manifest["config"])
-    N, dt, hover = solver.N, float(solver.dt), cfg.airframe.hover_thrust
+    N, dt = solver.N, float(solver.dt)
     plant = _Plant(solver)
     nslot = solver.nslot
-    x = initial_state()
-    rec = Flight(x_init=x.copy(), yref=np.zeros((steps, N + 1, NY)), slots=np.zeros((steps, N, nslot)),
-                 x0=np.zeros((steps, NX)), u0=np.zeros((steps, NU)), status=np.zeros(steps, dtype=int),
+    x = initial_state(cfg.x_rest)
+    rec = Flight(x_init=x.copy(), yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)), slots=np.zeros((steps, N, nslot)),
+                 x0=np.zeros((steps, cfg.nx)), u0=np.zeros((steps, cfg.nu)), status=np.zeros(steps, dtype=int),
                  timings={k: np.zeros(steps) for k in ("network_us", "prepare_us", "feedback_us")})
     raise_on_error = solver.raise_on_error
     solver.raise_on_error = False  # record fallback commands instead of stopping the flight
     try:
         solver.reset(x)
         for t in range(steps):
-            yref = circle_reference(N, dt, hover, t)
+            yref = circle_reference(N, dt, cfg.u_rest, t, cfg.x_rest, cfg.spec.v_index)
             solver.set_reference(yref)
             solver.prepare()
             if nslot:
@@ -216,8 +223,9 @@ def format_vectors(flight: Flight) -> bytes:
     return ("\n".join(out) + "\n").encode()
 
 
-def parse_vectors(data, N: int, nslot: int) -> Flight:
-    """Read back a vector file (bytes, str or path) for a solver of N nodes and nslot slots."""
+def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Flight:
+    """Read back a vector file (bytes, str or path) for a solver of N nodes, nslot slots, nx states
+    and nu inputs."""
     if isinstance(data, (str, Path)) and Path(data).is_file():
         data = Path(data).read_bytes()
     text = data.decode() if isinstance(data, bytes) else str(data)
@@ -225,20 +233,21 @@ def parse_vectors(data, N: int, nslot: int) -> Flight:
     if len(tok) < 3 or tok[0] != MAGIC or tok[1] != str(FORMAT):
         raise ArtefactError(f"not an {MAGIC} {FORMAT} file")
     steps = int(tok[2])
-    per = (N + 1) * NY + N * nslot + NX + NU
+    ny = nx + nu
+    per = (N + 1) * ny + N * nslot + nx + nu
     vals = np.array(tok[3:], dtype=np.float64)
-    if vals.size != NX + steps * per:
-        raise ArtefactError(f"vector file: expected {NX + steps * per} numbers for {steps} steps, got {vals.size}")
-    body = vals[NX:].reshape(steps, per)
-    a, b, c = (N + 1) * NY, (N + 1) * NY + N * nslot, (N + 1) * NY + N * nslot + NX
-    return Flight(x_init=vals[:NX].copy(), yref=body[:, :a].reshape(steps, N + 1, NY),
+    if vals.size != nx + steps * per:
+        raise ArtefactError(f"vector file: expected {nx + steps * per} numbers for {steps} steps, got {vals.size}")
+    body = vals[nx:].reshape(steps, per)
+    a, b, c = (N + 1) * ny, (N + 1) * ny + N * nslot, (N + 1) * ny + N * nslot + nx
+    return Flight(x_init=vals[:nx].copy(), yref=body[:, :a].reshape(steps, N + 1, ny),
                   slots=body[:, a:b].reshape(steps, N, nslot), x0=body[:, b:c].copy(), u0=body[:, c:].copy())
 
 
-def vector_steps(N: int, nslot: int) -> int:
+def vector_steps(N: int, nslot: int, nx: int = NX, nu: int = NU) -> int:
     """Steps of the build-time flight: :data:`DEFAULT_STEPS`, fewer for big layouts (so the file
     stays under :data:`VECTOR_BUDGET`), never fewer than :data:`MIN_STEPS`."""
-    per = ((N + 1) * NY + N * nslot + NX + NU) * _BYTES_PER_NUMBER
+    per = ((N + 1) * (nx + nu) + N * nslot + nx + nu) * _BYTES_PER_NUMBER
     return max(MIN_STEPS, min(DEFAULT_STEPS, VECTOR_BUDGET // per))
 
 
@@ -255,7 +264,7 @@ def write_vectors(art_dir, steps: int | None = None) -> Path:
     art_dir = Path(art_dir)
     solver = Solver(art_dir)
     if steps is None:
-        steps = vector_steps(solver.N, solver.nslot)
+        steps = vector_steps(solver.N, solver.nslot, solver.nx, solver.nu)
     data = format_vectors(fly(solver, steps))
     path = art_dir / VECTORS
     codegen.write_if_changed(path, data)

@@ -1,15 +1,21 @@
-"""Nominal quadrotor dynamics (DESIGN §2), the residual's input features and output map, and the
-Taylor model of the residual, all as CasADi expressions.
+"""Nominal dynamics (DESIGN §2), the residual's input features and output map, and the Taylor
+model of the residual, all as CasADi expressions.
 
-State ``x = [p(3), q(4, w-x-y-z), v(3, world), w(3, body rates)]``, input ``u`` = 4 rotor thrusts
-normalised to [0, 1] of ``max_thrust``.  Only the network ``g`` is approximated; the feature map
-``phi`` and the output map stay exact and symbolic.
+Two nominal models (:data:`nmpcgen.config.MODELS`):
+
+* ``quadrotor``: state ``x = [p(3), q(4, w-x-y-z), v(3, world), w(3, body rates)]``, input ``u`` =
+  4 rotor thrusts normalised to [0, 1] of ``max_thrust`` (paper Eq. 6);
+* ``double_integrator``: ``x = [p(3), v(3)]``, ``u`` = commanded acceleration, ``p' = v``,
+  ``v' = u`` (the model of the paper's runtime experiment, Table II).
+
+Only the network ``g`` is approximated; the feature map ``phi`` and the output map stay exact and
+symbolic.
 """
 from __future__ import annotations
 
 import casadi as ca
 
-from .config import FEATURE_BLOCKS, OUTPUT_BLOCKS, Airframe, ResidualConfig
+from .config import FEATURE_BLOCKS, OUTPUT_BLOCKS, Airframe, Config, ResidualConfig
 from .layout import SlotLayout
 
 
@@ -58,8 +64,23 @@ def nominal_dynamics(x, u, af: Airframe):
     return ca.vertcat(v, quat_rate(q, w), dv, dw)
 
 
-def features(x, u, res: ResidualConfig):
+def double_integrator_dynamics(x, u):
+    """x' = [v, u] of the double integrator."""
+    return ca.vertcat(x[3:6], u)
+
+
+def nominal(cfg: Config):
+    """The config's nominal model as a function (x, u) -> x'."""
+    if cfg.model == "double_integrator":
+        return double_integrator_dynamics
+    return lambda x, u: nominal_dynamics(x, u, cfg.airframe)
+
+
+def features(x, u, res: ResidualConfig, model: str = "quadrotor"):
     """The network's input z = phi(x, u), the named blocks concatenated in config order."""
+    if model == "double_integrator":
+        blocks = {"p": x[0:3], "v_world": x[3:6], "a_cmd": u}
+        return ca.vertcat(*[blocks[name] for name in res.inputs])
     p, q, v, w = split_state(x)
     parts = []
     for name in res.inputs:
@@ -78,8 +99,10 @@ def features(x, u, res: ResidualConfig):
     return ca.vertcat(*parts)
 
 
-def apply_output(xdot, x, y, res: ResidualConfig):
+def apply_output(xdot, x, y, res: ResidualConfig, model: str = "quadrotor"):
     """Add the network output y to x' through the output map of the configured blocks."""
+    if model == "double_integrator":  # the only block is a_world (checked by Config)
+        return ca.vertcat(xdot[0:3], xdot[3:6] + y[0:3])
     p, q, v, w = split_state(x)
     dp, dq, dv, dw = split_state(xdot)
     off = 0

@@ -13,9 +13,9 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from .config import NU, NX, Config
+from .config import Config
 from .layout import SlotLayout
-from .model import apply_output, features, nominal_dynamics, taylor
+from .model import apply_output, features, nominal, taylor
 
 
 def layout_of(cfg: Config, with_residual: bool) -> SlotLayout:
@@ -26,10 +26,12 @@ def layout_of(cfg: Config, with_residual: bool) -> SlotLayout:
 
 def continuous_dynamics(cfg: Config, residual: Callable | None):
     """x' = f_nominal(x, u) + output_map(g(phi(x, u))); ``residual`` maps z to y (or None)."""
+    f_nom = nominal(cfg)
+
     def f(x, u):
-        xd = nominal_dynamics(x, u, cfg.airframe)
+        xd = f_nom(x, u)
         if residual is not None:
-            xd = apply_output(xd, x, residual(features(x, u, cfg.residual)), cfg.residual)
+            xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg.model)), cfg.residual, cfg.model)
         return xd
     return f
 
@@ -55,6 +57,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
 
     With ``exact`` (a CasADi-callable network z -> y, the "casadi" backend) the exact network sits
     in every RK4 stage and there are no slots; otherwise the Taylor model of ``layout``."""
+    NX, NU = cfg.nx, cfg.nu
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     p = ca.SX.sym("p", max(layout.nslot, 1))
@@ -71,7 +74,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"],
                       {"cse": True})
     if layout.order:
-        z = features(x, u, cfg.residual)
+        z = features(x, u, cfg.residual, cfg.model)
         feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u], [ca.SX.zeros(1, 1)], ["x", "u"], ["z"])
@@ -79,9 +82,9 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
 
 
 def feature_function(cfg: Config) -> ca.Function:
-    x = ca.SX.sym("x", NX)
-    u = ca.SX.sym("u", NU)
-    return ca.Function("phi", [x, u], [features(x, u, cfg.residual)])
+    x = ca.SX.sym("x", cfg.nx)
+    u = ca.SX.sym("u", cfg.nu)
+    return ca.Function("phi", [x, u], [features(x, u, cfg.residual, cfg.model)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -96,6 +99,7 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
     Returns (solver_dict, lbw, ubw, lbg, ubg, unpack) where unpack(w) -> (X (N+1,NX), U (N,NU)).
     """
     N, dt = cfg.ocp.N, cfg.ocp.dt
+    NX, NU = cfg.nx, cfg.nu
     W = np.concatenate([cfg.ocp.Q, cfg.ocp.R])
     WN = np.asarray(cfg.ocp.Q_terminal)
     yref = np.asarray(yref, dtype=float).reshape(N + 1, NX + NU)
@@ -178,7 +182,7 @@ def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **k
     if X0 is None:
         X0 = np.tile(np.asarray(x0, dtype=float), (N + 1, 1))
     if U0 is None:
-        U0 = np.full((N, NU), cfg.airframe.hover_thrust)
+        U0 = np.tile(np.asarray(cfg.u_rest), (N, 1))
     res = solver(x0=pack(X0, U0), lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
     X, U = unpack(res["x"])
     return X, U, solver.stats()

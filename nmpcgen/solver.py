@@ -71,7 +71,7 @@ class Solver:
     """A loaded solver.  Use :func:`nmpcgen.load`."""
 
     def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-                 verify: bool = True):
+                 verify: bool = True, overlap: bool | None = None):
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
         self.manifest = man
@@ -112,6 +112,11 @@ class Solver:
             self._z = np.zeros((self.N, self.nin))
             self._zp = self.ffi.cast("double *", self._z.ctypes.data)
         self.device = device
+        #: Run the network phase on a worker thread while the C computes the network-independent
+        #: part of the preparation (see :meth:`prepare`); default: on when the network runs on a GPU.
+        self.overlap = (str(device).startswith("cuda") if overlap is None else bool(overlap)) \
+            and self.linearizer is not None
+        self._worker = None
         self._u0 = np.zeros(self.nu)
         self._u0p = self.ffi.cast("double *", self._u0.ctypes.data)
         self._x0 = np.zeros(self.nx)
@@ -184,14 +189,48 @@ class Solver:
         self.linearizer(self._z, out=self.slots)
 
     def prepare(self) -> int:
-        t0 = time.perf_counter_ns()
-        self.update_slots()
-        t1 = time.perf_counter_ns()
-        st = self._fn("prepare")(self._s)
-        t2 = time.perf_counter_ns()
+        """Network phase, then the C preparation (linearise, condense, factorise).
+
+        With :attr:`overlap` the network runs on a worker thread (torch releases the GIL; on a GPU the
+        thread mostly waits for the device) while this thread runs ``prepare_start``, the part of the
+        C preparation that does not need the slots (the iterate's checks and the cost gradients);
+        ``prepare_finish`` (the linearisation with the Taylor residual, the condensing and the
+        factorisation: everything else) starts once the slots are in, since every node's dynamics
+        Jacobian depends on them.  ``timings["network_us"]`` is then the wall time until the slots
+        were in (``prepare_start`` ran inside it) and ``prepare_us`` that of ``prepare_finish``."""
+        if not self.overlap:
+            t0 = time.perf_counter_ns()
+            self.update_slots()
+            t1 = time.perf_counter_ns()
+            st = self._fn("prepare")(self._s)
+            t2 = time.perf_counter_ns()
+        else:
+            if self._worker is None:
+                from concurrent.futures import ThreadPoolExecutor
+                self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
+            t0 = time.perf_counter_ns()
+            self._fn("features")(self._s, self._zp)
+            pending = self._worker.submit(self.linearizer, self._z, self.slots)
+            st = self._fn("prepare_start")(self._s)
+            pending.result()   # re-raises the network's error, if any
+            t1 = time.perf_counter_ns()
+            if st == 0:
+                st = self._fn("prepare_finish")(self._s)
+            t2 = time.perf_counter_ns()
         self.timings["network_us"] = (t1 - t0) * _NS
         self.timings["prepare_us"] = (t2 - t1) * _NS
         return self._check(st, "prepare")
+
+    def close(self) -> None:
+        """Stop the overlap worker thread, if one was started (also done when the solver is collected)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
+    def __del__(self):
+        worker = getattr(self, "_worker", None)
+        if worker is not None:
+            worker.shutdown(wait=False)
 
     def feedback(self, x0) -> np.ndarray:
         """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
@@ -220,6 +259,9 @@ class Solver:
         return u0
 
 
-def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None) -> Solver:
-    """Load a generated solver folder: checks the manifest, builds the module if needed."""
-    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads)
+def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
+         overlap: bool | None = None) -> Solver:
+    """Load a generated solver folder: checks the manifest, builds the module if needed.  ``overlap``
+    (default: on for a ``cuda`` device) runs the network phase beside the network-independent C
+    preparation (:meth:`Solver.prepare`)."""
+    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap)
