@@ -42,6 +42,7 @@ def _cmd_inspect(a) -> int:
         return 0
     d = man["dims"]
     print(f"solver     {man['name']}  ({a.dir})")
+    print(f"model      {man.get('model', 'quadrotor')}")
     print(f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
           f"rate bounds={d['n_rate_bounds']}")
     res = man.get("residual")

@@ -47,6 +47,20 @@ def test_build_and_inspect(tmp_path, configs_dir):
     assert r.returncode == 4 and "content changed" in r.stderr
 
 
+def test_double_integrator_config_builds_from_the_cli(tmp_path, configs_dir):
+    nets.save(models.tanh_mlp(3, 3, seed=2), tmp_path / "m.pt")
+    r = run_cli("build", configs_dir / "double_integrator.toml", "--model", tmp_path / "m.pt", "-o", tmp_path / "d")
+    assert r.returncode == 0, r.stderr
+    r = run_cli("inspect", tmp_path / "d")
+    assert r.returncode == 0, r.stderr
+    assert "model      double_integrator" in r.stdout and "nx=6 nu=3 N=10" in r.stdout
+    # a quadrotor network input on the double integrator is refused, naming the field
+    bad = tmp_path / "bad.toml"
+    bad.write_text((configs_dir / "double_integrator.toml").read_text().replace('["v_world"]', '["v_body"]'))
+    r = run_cli("build", bad, "-o", tmp_path / "bad")
+    assert r.returncode == ConfigError.exit_code and "residual.inputs[0]" in r.stderr, r.stderr
+
+
 def _bad_models(tmp_path):
     out = {}
     out["missing"] = (tmp_path / "nope.pt", "model file not found")
