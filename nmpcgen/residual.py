@@ -8,10 +8,13 @@ into the solver's slot buffer in place.  Two formulations exist:
 
 ``"chain"``
     For a :class:`~nmpcgen.nets.ResidualMLP` or an ``nn.Sequential`` of ``Linear`` layers and the activations
-    in :data:`nmpcgen.nets.ACTIVATIONS`: forward-mode Taylor propagation through the layers, with the value,
-    the n_in first-order directions and (order 2) the n_in (n_in + 1) / 2 second-order directions carried
-    side by side, so each layer costs one matrix product per block and no autograd graph is built.  The
-    normalisation is folded into the first and last affine layer.
+    in :data:`nmpcgen.nets.ACTIVATIONS`: Taylor propagation through the layers without an autograd graph.
+    In forward mode the value, the n_in first-order directions and (order 2) the n_in (n_in + 1) / 2
+    second-order directions of all nodes are stacked into one matrix, so each layer costs one matrix
+    product, and the activations update it in place; in reverse mode (order 1, chosen where n_out < n_in
+    saves enough work) the values go forward and the n_out cotangents of all nodes backward.  The
+    normalisation is folded into the first and last affine layer.  The module needs no grad mode and is
+    fastest under ``torch.inference_mode()`` (in C++ ``c10::InferenceMode``).
 ``"autograd"``
     For any other TorchScript model: the batch is replicated n_out times (order 1) or n_out * n_in times
     (order 2) and one-hot cotangents are back-propagated with ``torch.autograd.grad`` (a double backward
@@ -248,33 +251,37 @@ def _chain_sizes(ops: list[_Op]) -> tuple[int | None, int | None]:
 # ----------------------------------------------------------------------------------------------------------------
 # TorchScript building blocks of the chain linearizer
 #
-# Every op maps (a, T[, S]) -> (a', T'[, S']): a (N, w) the values, T (n_in, N|1, w) the first derivatives
-# with respect to z_j, S (n_pair, N|1, w) the second derivatives with respect to (z_j, z_l), j <= l.  A leading
-# broadcast dimension of 1 means "the same for every node" (true up to the first activation).
-
-
-class _TaylorAffine(nn.Module):
-    """h = W a + b; the derivatives pass through W alone.  The weight is stored transposed for addmm/matmul."""
-
-    def __init__(self, weight: Tensor, bias: Tensor):
-        super().__init__()
-        self.register_buffer("weight_t", weight.t().contiguous())
-        self.register_buffer("bias", bias)
-
-    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
-        return torch.addmm(self.bias, a, self.weight_t), torch.matmul(T, self.weight_t)
-
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        return (torch.addmm(self.bias, a, self.weight_t), torch.matmul(T, self.weight_t),
-                torch.matmul(S, self.weight_t))
+# Forward mode ("forward"): the Taylor rows of all nodes, the values a (N rows), the first derivatives
+# T_j = da/dz_j (n_in blocks of N rows) and for order 2 the second derivatives S_(jl) = d2a/dz_j dz_l, j <= l
+# (n_pair blocks of N rows), are stacked block by block, values first, into ONE matrix X (rows * N, w), so each
+# affine layer is one matrix product.  Its bias goes to the value block only, and the activations update the
+# blocks in place through the views V (1, N, w), T (n_in, N, w), S (n_pair, N, w) of X, V broadcast over the
+# leading dimension (contiguous operands: faster elementwise kernels than a node-major order).  Up to the first
+# activation the derivative rows are the same for every node (the first weight matrix), which the first layer
+# uses.  Where the layers have equal widths, two work buffers serve them all in turn, so their block views are
+# made once per call.  The slots equal those of the earlier formulation (one product per block) bit for bit.
+#
+# Reverse mode ("reverse", order 1): the values go forward alone (N rows), then the n_out cotangents of all
+# nodes go backward as one (n_out * N, w) matrix: N (1 + n_out) rows through each weight instead of
+# N (1 + n_in), at the price of more small ops and of reading every weight twice (see _chain_mode).  It keeps
+# each weight in both layouts (twice the memory of forward mode), the product X W^T being slower with a
+# transposed view for few rows.
+#
+# Every op in a call is a TorchScript instruction with a fixed cost of about 0.3-1 µs (more in grad mode), so
+# the code keeps their number low: in-place and out= kernels, few views, no cat per layer.
 
 
 class _TaylorActivation(nn.Module):
     """Elementwise s = f(h): T' = f'(h) T and S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l.
 
-    Subclasses define ``value(h) = f(h)``, ``scale(g, h, s) = g * f'(h)`` (torch's fused backward kernels, one
-    op instead of three; they match autograd's derivative conventions, e.g. relu'(0) = 0) and
-    ``curvature(h, s) = f''(h)``, where ``s = f(h)``."""
+    Subclasses define ``value(h) = f(h)``, ``scale(g, h, s) = g * f'(h)`` and ``scale_out`` (the same into
+    ``out``; torch's fused backward kernels, one op instead of three, matching autograd's derivative conventions,
+    e.g. relu'(0) = 0) and ``curvature(h, s) = f''(h)``, where ``s = f(h)``.  The generic updates below keep h
+    until the end; tanh, sigmoid and ReLU, whose f' (and f'') follow from s alone, overwrite the value in place
+    first.  ``curved`` (a constant every subclass declares, TorchScript does not inherit it): f'' is not
+    identically zero, so the second-order update needs the products T_j T_l."""
+
+    curved: Final[bool] = True
 
     def value(self, h: Tensor) -> Tensor:
         raise NotImplementedError
@@ -282,60 +289,122 @@ class _TaylorActivation(nn.Module):
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
         raise NotImplementedError
 
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        raise NotImplementedError
+
     def curvature(self, h: Tensor, s: Tensor) -> Tensor:
         raise NotImplementedError
 
-    def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
-        s = self.value(a)
-        return s, self.scale(T, a, s)
+    def forward1(self, V: Tensor, G: Tensor, T: Tensor) -> None:
+        """V <- f(V), T <- f'(V) G (G is T itself or a broadcast constant)."""
+        s = self.value(V)
+        self.scale_out(G, V, s, T)
+        V.copy_(s)
 
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)
-        TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), torch.addcmul(self.scale(S, a, s), self.curvature(a, s), TT)
+    def forward2(self, V: Tensor, G: Tensor, T: Tensor, TT: Tensor, GS: Tensor, S: Tensor) -> None:
+        """As forward1, and S <- f'(V) GS + f''(V) TT, where TT holds the products G_j G_l."""
+        s = self.value(V)
+        self.scale_out(GS, V, s, S)
+        S.addcmul_(self.curvature(V, s), TT)
+        self.scale_out(G, V, s, T)
+        V.copy_(s)
+
+    def reverse_value(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        """(f(h), what reverse_scale needs: f(h) or h); h may be overwritten."""
+        return self.value(h), h
+
+    def reverse_scale(self, g: Tensor, keep: Tensor) -> Tensor:
+        return self.scale(g, keep, keep)
+
+    def reverse_scale_out(self, g: Tensor, keep: Tensor, out: Tensor) -> None:
+        self.scale_out(g, keep, keep, out)
 
 
 class _TaylorTanh(_TaylorActivation):
+    curved: Final[bool] = True
+
     def value(self, h: Tensor) -> Tensor:
         return torch.tanh(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
         return torch.ops.aten.tanh_backward(g, s)                     # g (1 - s^2)
 
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        torch.ops.aten.tanh_backward(g, s, grad_input=out)
+
+    def forward1(self, V: Tensor, G: Tensor, T: Tensor) -> None:
+        V.tanh_()
+        torch.ops.aten.tanh_backward(G, V, grad_input=T)
+
+    def forward2(self, V: Tensor, G: Tensor, T: Tensor, TT: Tensor, GS: Tensor, S: Tensor) -> None:
         # f'' = -2 s f', so f' S + f'' TT = f' (S - 2 s TT): fewer kernels than the generic form
-        s = torch.tanh(a)
-        TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, s, TT, value=-2.0), a, s)
+        V.tanh_()
+        torch.addcmul(GS, V, TT, value=-2.0, out=S)
+        torch.ops.aten.tanh_backward(S, V, grad_input=S)
+        torch.ops.aten.tanh_backward(G, V, grad_input=T)
+
+    def reverse_value(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        s = h.tanh_()
+        return s, s
 
 
 class _TaylorSigmoid(_TaylorActivation):
+    curved: Final[bool] = True
+
     def value(self, h: Tensor) -> Tensor:
         return torch.sigmoid(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
         return torch.ops.aten.sigmoid_backward(g, s)                  # g s (1 - s)
 
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        torch.ops.aten.sigmoid_backward(g, s, grad_input=out)
+
+    def forward1(self, V: Tensor, G: Tensor, T: Tensor) -> None:
+        V.sigmoid_()
+        torch.ops.aten.sigmoid_backward(G, V, grad_input=T)
+
+    def forward2(self, V: Tensor, G: Tensor, T: Tensor, TT: Tensor, GS: Tensor, S: Tensor) -> None:
         # f'' = (1 - 2 s) f', so f' S + f'' TT = f' (S + (1 - 2 s) TT)
-        s = torch.sigmoid(a)
-        TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, 1.0 - 2.0 * s, TT), a, s)
+        V.sigmoid_()
+        torch.addcmul(GS, 1.0 - 2.0 * V, TT, out=S)
+        torch.ops.aten.sigmoid_backward(S, V, grad_input=S)
+        torch.ops.aten.sigmoid_backward(G, V, grad_input=T)
+
+    def reverse_value(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        s = h.sigmoid_()
+        return s, s
 
 
 class _TaylorReLU(_TaylorActivation):
+    # f'(h) = [h > 0] = [relu(h) > 0]: the mask can be read from the output
+    curved: Final[bool] = False
+
     def value(self, h: Tensor) -> Tensor:
         return torch.relu(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.threshold_backward(g, h, 0.0)           # g where h > 0, else 0
+        return torch.ops.aten.threshold_backward(g, s, 0.0)           # g where h > 0, else 0
 
-    def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)                                             # no curvature term
-        return s, self.scale(T, a, s), self.scale(S, a, s)
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        torch.ops.aten.threshold_backward(g, s, 0.0, grad_input=out)
+
+    def forward1(self, V: Tensor, G: Tensor, T: Tensor) -> None:
+        V.relu_()
+        torch.ops.aten.threshold_backward(G, V, 0.0, grad_input=T)
+
+    def forward2(self, V: Tensor, G: Tensor, T: Tensor, TT: Tensor, GS: Tensor, S: Tensor) -> None:
+        V.relu_()                                                     # no curvature term
+        torch.ops.aten.threshold_backward(GS, V, 0.0, grad_input=S)
+        torch.ops.aten.threshold_backward(G, V, 0.0, grad_input=T)
+
+    def reverse_value(self, h: Tensor) -> Tuple[Tensor, Tensor]:
+        s = h.relu_()
+        return s, s
 
 
 class _TaylorELU(_TaylorActivation):
+    curved: Final[bool] = True
     alpha: Final[float]
 
     def __init__(self, alpha: float):
@@ -348,12 +417,16 @@ class _TaylorELU(_TaylorActivation):
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
         return torch.ops.aten.elu_backward(g, self.alpha, 1.0, 1.0, False, h)
 
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        torch.ops.aten.elu_backward(g, self.alpha, 1.0, 1.0, False, h, grad_input=out)
+
     def curvature(self, h: Tensor, s: Tensor) -> Tensor:
         return torch.where(h > 0, torch.zeros_like(h), self.alpha * torch.exp(h))
 
 
 class _TaylorSoftplus(_TaylorActivation):
     # torch's Softplus is the identity where beta * h > threshold: there f' = 1 and f'' = 0
+    curved: Final[bool] = True
     beta: Final[float]
     threshold: Final[float]
 
@@ -368,6 +441,9 @@ class _TaylorSoftplus(_TaylorActivation):
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
         return torch.ops.aten.softplus_backward(g, h, self.beta, self.threshold)
 
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        torch.ops.aten.softplus_backward(g, h, self.beta, self.threshold, grad_input=out)
+
     def curvature(self, h: Tensor, s: Tensor) -> Tensor:
         bh = self.beta * h
         sig = torch.sigmoid(bh)
@@ -375,11 +451,16 @@ class _TaylorSoftplus(_TaylorActivation):
 
 
 class _TaylorSiLU(_TaylorActivation):
+    curved: Final[bool] = True
+
     def value(self, h: Tensor) -> Tensor:
         return F.silu(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
         return torch.ops.aten.silu_backward(g, h)
+
+    def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
+        torch.ops.aten.silu_backward(g, h, grad_input=out)
 
     def curvature(self, h: Tensor, s: Tensor) -> Tensor:
         sig = torch.sigmoid(h)
@@ -395,17 +476,23 @@ def _compose(inner: tuple[Tensor, Tensor], outer: tuple[Tensor, Tensor]) -> tupl
     return outer[0] @ inner[0], outer[0] @ inner[1] + outer[1]
 
 
-def _taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device) -> list[nn.Module]:
-    """Taylor-propagation modules for ``ops``; each run of consecutive affine ops (the normalisation next to
-    the first and last Linear) is merged into one, in float64, before casting to ``dtype``."""
-    modules: list[nn.Module] = []
+def _chain_layers(ops: list[_Op], n_in: int, n_out: int) -> list[tuple[tuple[Tensor, Tensor], list[_Op]]]:
+    """The chain as affine layers, each with the run of activations after it: [((W, b), acts), ...], the last
+    with no activations.  Each run of consecutive affine ops (the normalisation next to the first and last
+    Linear) is merged into one, in float64; an identity layer is added where the chain starts or ends with an
+    activation (or is empty), so there is always a first and a last affine layer."""
+    layers: list[tuple[tuple[Tensor, Tensor], list[_Op]]] = []
     for affine, group in itertools.groupby(ops, key=lambda op: op.kind in _AFFINE_KINDS):
+        group = list(group)
         if affine:
-            W, b = functools.reduce(_compose, map(_affine, group))
-            modules.append(_TaylorAffine(W.to(device, dtype), b.to(device, dtype)))
+            layers.append((functools.reduce(_compose, map(_affine, group)), []))
         else:
-            modules += [_TAYLOR_ACTIVATIONS[op.kind](**op.params) for op in group]
-    return modules
+            if not layers:
+                layers.append(((torch.eye(n_in, dtype=torch.float64), torch.zeros(n_in, dtype=torch.float64)), []))
+            layers[-1][1].extend(group)
+    if not layers or layers[-1][1]:
+        layers.append(((torch.eye(n_out, dtype=torch.float64), torch.zeros(n_out, dtype=torch.float64)), []))
+    return layers
 
 
 def _pairs(n_in: int) -> tuple[list[int], list[int], list[int]]:
@@ -416,45 +503,292 @@ def _pairs(n_in: int) -> tuple[list[int], list[int], list[int]]:
     return [p[0] for p in pairs], [p[1] for p in pairs], full
 
 
+#: Cost model of the choice between the modes, measured on one core (benchmarks/linearizer.py): reverse mode
+#: saves N (n_in - n_out) rows through every weight matrix (at REVERSE_RATE flop/s in float32), but costs about
+#: REVERSE_OP_US more per layer in small ops and, for weights beyond the cache (REVERSE_CACHE_BYTES in all),
+#: streams them a second time (REVERSE_STREAM bytes/s).  N is not known when the module is made: REVERSE_N.
+REVERSE_N = 10
+REVERSE_RATE = 150e9
+REVERSE_OP_US = 2.0
+REVERSE_CACHE_BYTES = 2 << 20
+REVERSE_STREAM = 7e9
+
+
+def _reverse_possible(layers, order: int) -> bool:
+    """Reverse mode is implemented for order 1 and one activation after every hidden affine layer."""
+    return order == 1 and len(layers) >= 2 and all(len(acts) == 1 for (_, acts) in layers[:-1])
+
+
+def _chain_mode(layers, order: int, n_in: int, n_out: int, itemsize: int) -> str:
+    """'forward' or 'reverse' for the chain, whichever the cost model above expects to be faster."""
+    if not _reverse_possible(layers, order) or n_in <= n_out:
+        return "forward"
+    params = sum(W.numel() for (W, _), _ in layers)
+    saved = 2.0 * REVERSE_N * (n_in - n_out) * params / (REVERSE_RATE * 4 / itemsize)
+    extra = REVERSE_OP_US * 1e-6 * len(layers)
+    if params * itemsize > REVERSE_CACHE_BYTES:
+        extra += params * itemsize / REVERSE_STREAM
+    return "reverse" if saved > extra else "forward"
+
+
+class _StackedHead(nn.Module):
+    """The first affine layer and the activations after it, forward mode: from the values a (N, n_in) to the
+    stacked rows X (rows * N, w).  Its derivative rows are the weight itself, the same for every node."""
+
+    n_in: Final[int]
+    n_pair: Final[int]
+    rows: Final[int]
+    width: Final[int]
+    order: Final[int]
+
+    def __init__(self, W: Tensor, b: Tensor, acts: list[nn.Module], order: int, n_in: int):
+        super().__init__()
+        self.n_in, self.order = n_in, order
+        self.n_pair = n_in * (n_in + 1) // 2 if order == 2 else 0
+        self.rows = 1 + n_in + self.n_pair
+        self.width = W.shape[0]
+        pj, pl, _ = _pairs(n_in)
+        Wt = W.t().contiguous()
+        self.register_buffer("weight_t", Wt)                                     # (n_in, w)
+        self.register_buffer("bias", b)
+        self.register_buffer("t0", Wt.unsqueeze(1))                              # (n_in, 1, w)
+        tt0 = Wt[pj] * Wt[pl] if order == 2 else Wt[:0]
+        self.register_buffer("tt0", tt0.unsqueeze(1))                            # (n_pair, 1, w)
+        self.register_buffer("s0", torch.zeros(self.n_pair, 1, 1, dtype=W.dtype, device=W.device))
+        self.first = acts[0]
+        self.acts = nn.ModuleList(acts[1:])
+
+    def stacked(self, a: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, List[Tensor]]:
+        """(X (rows * N, w), its blocks [V, T(, S)])."""
+        N = a.shape[0]
+        X = torch.empty([self.rows, N, self.width], dtype=a.dtype, device=a.device)
+        if self.order == 1:
+            blocks = X.split_with_sizes([1, self.n_in])
+            V, T = blocks[0], blocks[1]
+            torch.mm(a, self.weight_t, out=V.squeeze(0))
+            V.add_(self.bias)
+            self.first.forward1(V, self.t0, T)
+            for act in self.acts:
+                act.forward1(V, T, T)
+        else:
+            blocks = X.split_with_sizes([1, self.n_in, self.n_pair])
+            V, T, S = blocks[0], blocks[1], blocks[2]
+            torch.mm(a, self.weight_t, out=V.squeeze(0))
+            V.add_(self.bias)
+            self.first.forward2(V, self.t0, T, self.tt0, self.s0, S)
+            for act in self.acts:
+                TT = T.index_select(0, pj) * T.index_select(0, pl) if act.curved else T
+                act.forward2(V, T, T, TT, S, S)
+        return X.view(self.rows * N, self.width), blocks
+
+
+class _StackedLayer(nn.Module):
+    """An affine layer and the activations after it, forward mode, on the stacked rows (rows * N, w)."""
+
+    n_in: Final[int]
+    n_pair: Final[int]
+    rows: Final[int]
+    order: Final[int]
+
+    def __init__(self, W: Tensor, b: Tensor, acts: list[nn.Module], order: int, n_in: int):
+        super().__init__()
+        self.n_in, self.order = n_in, order
+        self.n_pair = n_in * (n_in + 1) // 2 if order == 2 else 0
+        self.rows = 1 + n_in + self.n_pair
+        self.register_buffer("weight_t", W.t().contiguous())
+        self.register_buffer("bias", b)
+        self.acts = nn.ModuleList(acts)
+
+    def stacked(self, X: Tensor, N: int, pj: Tensor, pl: Tensor) -> Tensor:
+        """The layer of X (rows * N, w_in) -> (rows * N, w)."""
+        Y = torch.mm(X, self.weight_t)
+        if self.order == 1:
+            self.activate(Y.view(self.rows, N, Y.shape[1]).split_with_sizes([1, self.n_in]), pj, pl)
+        else:
+            self.activate(Y.view(self.rows, N, Y.shape[1]).split_with_sizes([1, self.n_in, self.n_pair]), pj, pl)
+        return Y
+
+    def stacked_into(self, X: Tensor, Y: Tensor, blocks: List[Tensor], pj: Tensor, pl: Tensor) -> None:
+        """The same written into Y, whose blocks [V, T(, S)] are given (made once per call for all layers:
+        making views costs about as much as a small elementwise op)."""
+        torch.mm(X, self.weight_t, out=Y)
+        self.activate(blocks, pj, pl)
+
+    def activate(self, blocks: List[Tensor], pj: Tensor, pl: Tensor) -> None:
+        V, T = blocks[0], blocks[1]
+        V.add_(self.bias)
+        if self.order == 1:
+            for act in self.acts:
+                act.forward1(V, T, T)
+        else:
+            S = blocks[2]
+            for act in self.acts:
+                TT = T.index_select(0, pj) * T.index_select(0, pl) if act.curved else T
+                act.forward2(V, T, T, TT, S, S)
+
+
+class _ReverseLayer(nn.Module):
+    """An affine layer and its activation, reverse mode."""
+
+    def __init__(self, W: Tensor, b: Tensor, act: nn.Module):
+        super().__init__()
+        self.register_buffer("weight_t", W.t().contiguous())                   # for the values
+        self.register_buffer("weight", W.contiguous())                         # for the cotangents
+        self.register_buffer("bias", b)
+        self.act = act
+
+    def values(self, a: Tensor) -> Tuple[Tensor, Tensor]:
+        h = torch.mm(a, self.weight_t)
+        h.add_(self.bias)
+        return self.act.reverse_value(h)
+
+    def cotangents(self, G: Tensor, keep: Tensor, first: bool) -> Tensor:
+        """G (n_out, N, w_out), the cotangents of the activation's output, -> (n_out, N, w_in), those of the
+        layer's input.  ``first``: G is the last weight (n_out, 1, w_out), broadcast; else it is scaled in place."""
+        if first:
+            G = self.act.reverse_scale(G, keep)
+        else:
+            self.act.reverse_scale_out(G, keep, G)
+        n_out, N, w = G.shape
+        return torch.mm(G.view(n_out * N, w), self.weight).view(n_out, N, self.weight.shape[1])
+
+
 class _ChainLinearizer(nn.Module):
-    """Slots of a feed-forward chain by forward-mode Taylor propagation (see the module docstring)."""
+    """Slots of a feed-forward chain by Taylor propagation, forward or reverse mode (see above)."""
 
     n_in: Final[int]
     n_out: Final[int]
     order: Final[int]
     nslot: Final[int]
     method: Final[str]
+    mode: Final[str]
+    depth: Final[int]
+    rows: Final[int]
+    uniform: Final[bool]
 
-    def __init__(self, modules: list[nn.Module], layout: SlotLayout, dtype: torch.dtype, device: torch.device):
+    def __init__(self, layers, layout: SlotLayout, dtype: torch.dtype, device: torch.device, mode: str):
         super().__init__()
         self.n_in, self.n_out, self.order, self.nslot = layout.n_in, layout.n_out, layout.order, layout.nslot
         self.method = "chain"
-        self.ops = nn.ModuleList(modules)
-        pj, pl, full = _pairs(layout.n_in)
-        eye = torch.eye(layout.n_in, dtype=dtype, device=device)
-        self.register_buffer("t0", eye.unsqueeze(1))                                    # (n_in, 1, n_in)
-        self.register_buffer("s0", torch.zeros(len(pj), 1, layout.n_in, dtype=dtype, device=device))
+        self.mode = mode
+        self.depth = len(layers) - 1                        # affine layers followed by activations
+        n_in, n_out = layout.n_in, layout.n_out
+        n_pair = n_in * (n_in + 1) // 2 if layout.order == 2 else 0
+        self.rows = 1 + n_in + n_pair
+
+        def cast(t: Tensor) -> Tensor:
+            return t.to(device=device, dtype=dtype)
+
+        def acts_of(ops: list[_Op]) -> list[nn.Module]:
+            return [_TAYLOR_ACTIVATIONS[op.kind](**op.params) for op in ops]
+
+        (W_last, b_last), _ = layers[-1]
+        W_last, b_last = cast(W_last), cast(b_last)
+        self.register_buffer("last_t", W_last.t().contiguous())                  # (w, n_out)
+        self.register_buffer("last_cot", W_last.unsqueeze(1).contiguous())       # (n_out, 1, w)
+        bias_rows = torch.zeros(1, self.rows, n_out, dtype=dtype, device=device)
+        bias_rows[0, 0] = b_last
+        self.register_buffer("last_bias", b_last)
+        self.register_buffer("last_bias_rows", bias_rows)                        # on the value block only
+        # affine-only chain: J = W_last for every node (column-major), H = 0
+        self.register_buffer("affine_rest", torch.cat([W_last.t().reshape(-1),
+                                                       W_last.new_zeros(layout.size_H)]).unsqueeze(0))
+        pj, pl, full = _pairs(n_in)
         self.register_buffer("pj", torch.tensor(pj, dtype=torch.long, device=device))
         self.register_buffer("pl", torch.tensor(pl, dtype=torch.long, device=device))
-        self.register_buffer("h_index", torch.tensor(full, dtype=torch.long, device=device))
+        # order 2: a node's output rows [g | T_j | S_(jl)] (n_out each) -> slot order [g | J | H]
+        gather = list(range((1 + n_in) * n_out))
+        if layout.order == 2:
+            gather += [(1 + n_in + full[j + n_in * l]) * n_out + i
+                       for i in range(n_out) for l in range(n_in) for j in range(n_in)]
+        self.register_buffer("gather", torch.tensor(gather, dtype=torch.long, device=device))
+
+        hidden = [((cast(W), cast(b)), acts_of(ops)) for (W, b), ops in layers[:-1]]
+        self.head = nn.ModuleList()
+        self.layers = nn.ModuleList()
+        self.reverse = nn.ModuleList()
+        self.reverse_back = nn.ModuleList()
+        if mode == "forward" and hidden:
+            (W, b), acts = hidden[0]
+            self.head.append(_StackedHead(W, b, acts, layout.order, n_in))
+            for (W, b), acts in hidden[1:]:
+                self.layers.append(_StackedLayer(W, b, acts, layout.order, n_in))
+        elif mode == "reverse":
+            rev = [_ReverseLayer(W, b, acts[0]) for (W, b), acts in hidden]
+            self.reverse.extend(rev)
+            self.reverse_back.extend(rev[::-1])
+        # two or more layers after the first, all square and of its width: two work buffers serve them all
+        self.uniform = len(hidden) > 2 and all(tuple(W.shape) == (hidden[0][0][0].shape[0],) * 2
+                                               for (W, _), _ in hidden[1:])
+
+    def _blocks(self, X: Tensor, N: int) -> List[Tensor]:
+        if self.order == 1:
+            return X.view(self.rows, N, X.shape[1]).split_with_sizes([1, self.n_in])
+        return X.view(self.rows, N, X.shape[1]).split_with_sizes([1, self.n_in, self.rows - 1 - self.n_in])
 
     def forward(self, z: Tensor) -> Tensor:
-        zd = z.to(device=self.t0.device, dtype=torch.float64)
-        a = zd.to(self.t0.dtype)
+        if z.requires_grad:
+            z = z.detach()
+        zd = z.to(device=self.last_t.device, dtype=torch.float64)
+        a = zd.to(self.last_t.dtype)
         N = a.shape[0]
-        T = self.t0
-        if self.order == 1:
-            for op in self.ops:
-                a, T = op.first(a, T)
-            J = T.expand(self.n_in, N, self.n_out).transpose(0, 1).reshape(N, self.n_in * self.n_out)
-            slots = torch.cat([a, J], 1)
+        if self.depth == 0:
+            # mm + add_, not addmm: TorchScript's optimiser splits addmm into mm + add once the profiling runs
+            # are over, which rounds differently from the first calls
+            g = torch.mm(a, self.last_t)
+            g.add_(self.last_bias)
+            slots = torch.cat([g, self.affine_rest.expand(N, -1)], 1)
+        elif self.mode == "reverse":
+            keeps: List[Tensor] = []
+            for layer in self.reverse:
+                a, keep = layer.values(a)
+                keeps.append(keep)
+            g = torch.mm(a, self.last_t)
+            g.add_(self.last_bias)
+            G = self.last_cot
+            k = self.depth
+            if self.uniform:
+                # equal widths: two buffers for the cotangents, used in turn, with their 2-d views made once
+                G = torch.empty([self.n_out, N, self.last_cot.shape[2]], dtype=a.dtype, device=a.device)
+                H = torch.empty_like(G)
+                G2, H2 = G.view(self.n_out * N, G.shape[2]), H.view(self.n_out * N, G.shape[2])
+                for layer in self.reverse_back:
+                    k -= 1
+                    layer.act.reverse_scale_out(self.last_cot if k == self.depth - 1 else G, keeps[k], G)
+                    if k > 0:
+                        torch.mm(G2, layer.weight, out=H2)
+                        G, H, G2, H2 = H, G, H2, G2
+                    else:
+                        G = torch.mm(G2, layer.weight)
+            else:
+                for layer in self.reverse_back:
+                    k -= 1
+                    G = layer.cotangents(G, keeps[k], k == self.depth - 1)
+            J = G.view(self.n_out, N, self.n_in).permute(1, 2, 0)                      # (N, n_in, n_out)
+            slots = torch.cat([g.unsqueeze(1), J], 1).view(N, (1 + self.n_in) * self.n_out)
         else:
-            S = self.s0
-            for op in self.ops:
-                a, T, S = op.second(a, T, S, self.pj, self.pl)
-            J = T.expand(self.n_in, N, self.n_out).transpose(0, 1).reshape(N, self.n_in * self.n_out)
-            H = S.expand(S.shape[0], N, self.n_out).index_select(0, self.h_index)       # (n_in^2, N, n_out)
-            slots = torch.cat([a, J, H.permute(1, 2, 0).reshape(N, self.n_out * self.n_in * self.n_in)], 1)
+            X = a
+            blocks: List[Tensor] = []
+            for head in self.head:
+                X, blocks = head.stacked(a, self.pj, self.pl)
+            if self.uniform:
+                # equal widths: two buffers, used in turn, with their block views made once
+                Y = torch.empty_like(X)
+                yblocks = self._blocks(Y, N)
+                for layer in self.layers:
+                    layer.stacked_into(X, Y, yblocks, self.pj, self.pl)
+                    X, Y, blocks, yblocks = Y, X, yblocks, blocks
+            else:
+                for layer in self.layers:
+                    X = layer.stacked(X, N, self.pj, self.pl)
+            Y = torch.mm(X, self.last_t).view(self.rows, N, self.n_out).transpose(0, 1)
+            if self.order == 1:
+                # node by node [g | T_0 | T_1 ...] = [gbar | J column-major]; one op adds the bias to the values
+                # (in the model's dtype), transposes and casts
+                slots = torch.empty([N, self.rows, self.n_out], dtype=torch.float64, device=Y.device)
+                torch.add(Y, self.last_bias_rows, out=slots)
+                return torch.cat([zd, slots.view(N, self.rows * self.n_out)], 1).to(z.device)
+            slots = torch.add(Y, self.last_bias_rows).reshape(N, self.rows * self.n_out).index_select(1, self.gather)
         return torch.cat([zd, slots.to(torch.float64)], 1).to(z.device)
 
 
@@ -522,7 +856,7 @@ class _AutogradLinearizer(nn.Module):
 
 
 def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
-                    method: str = "auto") -> torch.jit.ScriptModule:
+                    method: str = "auto", *, chain_mode: str = "auto") -> torch.jit.ScriptModule:
     """A TorchScript module computing the Taylor slots of ``model`` at N points in one batched pass.
 
     ``forward(z: Tensor[N, n_in] float64) -> Tensor[N, nslot] float64``, packed as
@@ -534,12 +868,20 @@ def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
     ``method``: "chain" (a ResidualMLP or Sequential of supported layers, no autograd), "autograd" (any
     model, needs grad mode) or "auto" (chain where the model supports it).  ``model`` (eager or scripted) is
     copied, so later changes to it do not reach the linearizer.
+
+    ``chain_mode`` (chain only): "forward" (derivatives carried forward with the values), "reverse" (order 1:
+    values forward, then the n_out cotangents backward) or "auto" (reverse where it saves enough rows, see
+    :func:`_chain_mode`); the module's constant ``mode`` tells which.  The chain module does not need grad
+    mode; it is fastest under ``torch.inference_mode()`` (C++: ``c10::InferenceMode``), which
+    :class:`Linearizer` uses for it.
     """
     if order not in (1, 2):
         raise ValueError(f"order must be 1 or 2, got {order!r}")
     layout = SlotLayout(n_in, n_out, order)
     if method not in ("auto", "chain", "autograd"):
         raise ValueError(f"method must be 'auto', 'chain' or 'autograd', got {method!r}")
+    if chain_mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"chain_mode must be 'auto', 'forward' or 'reverse', got {chain_mode!r}")
     dtype = model_dtype(model)
     device = model_device(model)
     ops = None
@@ -551,7 +893,12 @@ def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
                 raise
     _probe(model, "model", n_in, n_out, dtype, device)
     if ops is not None:
-        return torch.jit.script(_ChainLinearizer(_taylor_modules(ops, dtype, device), layout, dtype, device))
+        layers = _chain_layers(ops, n_in, n_out)
+        auto = _chain_mode(layers, order, n_in, n_out, dtype.itemsize)
+        mode = auto if chain_mode == "auto" else chain_mode
+        if mode == "reverse" and not _reverse_possible(layers, order):
+            raise ValueError("chain_mode 'reverse' needs order 1 and one activation after every hidden layer")
+        return torch.jit.script(_ChainLinearizer(layers, layout, dtype, device, mode))
     return torch.jit.script(_AutogradLinearizer(nets.script(copy.deepcopy(model)).eval(), layout, dtype, device))
 
 
@@ -567,7 +914,8 @@ class Linearizer:
 
     ``layout`` and ``device`` are read from the module when not given.  Calling it with ``z`` (N, n_in) returns
     the (N, nslot) slots, or writes them into ``out`` (a C-contiguous, writeable float64 array, e.g. a numpy
-    view onto the C solver's slot buffer) and returns ``out``.
+    view onto the C solver's slot buffer) and returns ``out``.  A chain module runs under
+    ``torch.inference_mode()``, an autograd one under ``torch.enable_grad()``.
     """
 
     def __init__(self, module: torch.jit.ScriptModule, layout: SlotLayout | None = None,
@@ -577,6 +925,8 @@ class Linearizer:
             raise ValueError(f"layout {layout} does not match the module's {own}")
         self.module = module
         self.layout = own
+        self._chain = getattr(module, "method", None) == "chain"
+        self._z_cache = self._out_cache = None              # (array, its shape, torch view) of the last call
         self.device = torch.device(device) if device is not None else model_device(module)
         if self.device != model_device(module):
             self.module = module.to(self.device)
@@ -609,11 +959,23 @@ class Linearizer:
                                  f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}")
             if not (out.flags.c_contiguous and out.flags.writeable):
                 raise ValueError("out must be C-contiguous and writeable")
-        with torch.enable_grad():
-            slots = self.module(torch.from_numpy(np.ascontiguousarray(z)))
-        if out is None:
-            return slots.numpy()
-        torch.from_numpy(out).copy_(slots)
+        # torch views of the arrays of the last call, reused when the caller passes the same arrays again (the
+        # solver does, every step): only for a contiguous z, whose view then sees its new contents
+        zc = self._z_cache
+        if zc is None or zc[0] is not z or zc[1] != z.shape:
+            zc = (z, z.shape, torch.from_numpy(np.ascontiguousarray(z)))
+            if z.flags.c_contiguous:
+                self._z_cache = zc
+        # the chain module needs no autograd and runs fastest in inference mode (the dispatcher then skips the
+        # autograd and view-tracking layers of every op); the autograd one needs grad mode
+        with (torch.inference_mode() if self._chain else torch.enable_grad()):
+            slots = self.module(zc[2])
+            if out is None:
+                return slots.numpy()
+            oc = self._out_cache
+            if oc is None or oc[0] is not out or oc[1] != out.shape:
+                oc = self._out_cache = (out, out.shape, torch.from_numpy(out))
+            oc[2].copy_(slots)
         return out
 
     def save(self, path) -> Path:

@@ -17,6 +17,7 @@ from nmpcgen.layout import SlotLayout
 from nmpcgen.residual import Linearizer, load_model, make_linearizer, set_threads, to_casadi
 
 METHODS = ("chain", "autograd")
+CHAIN_MODES = ("forward", "reverse")
 ACTIVATIONS = tuple(nets.ACTIVATIONS)
 
 
@@ -175,6 +176,10 @@ def test_chain_formulas_of_every_activation(activation):
     slots = make_linearizer(model, 2, 3, 2, method="chain")(z).numpy()
     g, J, H = per_node_reference(model, z)
     np.testing.assert_allclose(slots, SlotLayout(3, 2, 2).pack(z.numpy(), g, J, H), rtol=0, atol=1e-10)
+    for mode in CHAIN_MODES:
+        lin = make_linearizer(model, 1, 3, 2, method="chain", chain_mode=mode)
+        assert lin.mode == mode
+        np.testing.assert_allclose(lin(z).numpy(), SlotLayout(3, 2, 1).pack(z.numpy(), g, J), rtol=0, atol=1e-10)
     if activation == "softplus":  # both branches were hit
         h = 2.0 * model[0](z)
         assert bool((h > 3.0).any()) and bool((h < 3.0).any())
@@ -192,17 +197,97 @@ def test_chain_and_autograd_agree(n_in, n_out, N, order, layers, seed):
     torch.testing.assert_close(chain, auto, rtol=0, atol=1e-10)
 
 
-@pytest.mark.parametrize("method", METHODS)
+def _irregular_chains():
+    """Chains off the usual Linear/activation alternation, as (name, model, n_in, n_out)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(5)
+        return [pytest.param(*case, id=case[0]) for case in _irregular_chain_models()]
+
+
+def _irregular_chain_models():
+    yield "deep-uniform", nn.Sequential(nn.Linear(4, 6), nn.Tanh(), *[m for _ in range(3) for m in
+                                        (nn.Linear(6, 6), nn.SiLU())], nn.Linear(6, 2)).double(), 4, 2
+    yield "widths-differ", nn.Sequential(nn.Linear(4, 7), nn.ELU(0.5), nn.Linear(7, 5), nn.Sigmoid(),
+                                         nn.Linear(5, 5, bias=False), nn.Softplus(2.0, 3.0),
+                                         nn.Linear(5, 2)).double(), 4, 2
+    yield "two-activations", nn.Sequential(nn.Linear(4, 6), nn.Tanh(), nn.SiLU(), nn.Linear(6, 6), nn.ReLU(),
+                                           nn.Sigmoid(), nn.Linear(6, 6), nn.Tanh(), nn.Linear(6, 1)).double(), 4, 1
+    yield "starts-with-activation", nn.Sequential(nn.Tanh(), nn.Linear(3, 5), nn.Sigmoid(),
+                                                  nn.Linear(5, 2)).double(), 3, 2
+    yield "ends-with-activation", nn.Sequential(nn.Linear(4, 5), nn.Tanh(), nn.Linear(5, 2), nn.Tanh()).double(), 4, 2
+    yield "activation-only", nn.Sequential(nn.Softplus()).double(), 3, 3
+    yield "empty", nn.Sequential().double(), 2, 2
+
+
 @pytest.mark.parametrize("order", (1, 2))
-def test_float32_models(method, order):
+@pytest.mark.parametrize("name,model,n_in,n_out", _irregular_chains())
+def test_chain_modes_of_irregular_chains(name, model, n_in, n_out, order):
+    """Both chain modes (where available) against per-node autograd: consecutive activations, differing widths
+    (no shared work buffers), a Linear without bias, chains starting or ending with an activation, no Linear."""
+    z = points(9, n_in, seed=2, scale=2.0)
+    g, J, H = per_node_reference(model, z)
+    layout = SlotLayout(n_in, n_out, order)
+    expected = layout.pack(z.numpy(), g, J, H if order == 2 else None)
+    tol = 1e-10 if any(True for _ in model.parameters()) else 1e-6  # no tensors: the linearizer uses float32
+    for mode in CHAIN_MODES:
+        try:
+            lin = make_linearizer(model, order, n_in, n_out, method="chain", chain_mode=mode)
+        except ValueError as err:
+            assert mode == "reverse" and "needs order 1 and one activation" in str(err)
+            assert order == 2 or name in ("two-activations", "activation-only", "empty")
+            continue
+        np.testing.assert_allclose(lin(z).numpy(), expected, rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize("N", (1, 2, 37))
+@pytest.mark.parametrize("mode", CHAIN_MODES)
+def test_chain_modes_for_any_batch_size(N, mode):
+    model = normalised_mlp(5, 2, layers=4, width=8, seed=4)        # several equal layers: shared work buffers
+    z = points(N, 5, seed=N)
+    lin = make_linearizer(model, 1, 5, 2, method="chain", chain_mode=mode)
+    auto = make_linearizer(model, 1, 5, 2, method="autograd")
+    torch.testing.assert_close(lin(z), auto(z), rtol=0, atol=1e-10)
+    assert lin(z[:0]).shape == (0, SlotLayout(5, 2, 1).nslot)
+
+
+def test_chain_mode_choice_and_errors():
+    """"auto" picks reverse mode only where the cost model expects it to pay: fewer outputs than inputs and
+    enough arithmetic saved (not for tiny networks), never for order 2."""
+    def mode(n_in, layers, width, order=1):
+        return make_linearizer(nets.mlp(n_in, 3, layers, width), order, n_in, 3).mode
+
+    assert mode(3, 5, 128) == "forward" and mode(6, 5, 128) == "reverse" and mode(9, 2, 16) == "forward"
+    assert mode(6, 5, 128, order=2) == "forward"
+    model = nets.mlp(6, 3, 2, 8)
+    assert make_linearizer(model, 1, 6, 3, chain_mode="reverse").mode == "reverse"
+    assert make_linearizer(model, 1, 6, 3, method="autograd", chain_mode="reverse").method == "autograd"
+    with pytest.raises(ValueError, match="chain_mode must be"):
+        make_linearizer(model, 1, 6, 3, chain_mode="backward")
+    with pytest.raises(ValueError, match="'reverse' needs order 1"):
+        make_linearizer(model, 2, 6, 3, chain_mode="reverse")
+
+
+@pytest.mark.parametrize("mode", CHAIN_MODES)
+def test_chain_input_requiring_grad(mode):
+    model = normalised_mlp(4, 2, seed=6)
+    z = points(5, 4)
+    lin = make_linearizer(model, 1, 4, 2, method="chain", chain_mode=mode)
+    torch.testing.assert_close(lin(z.clone().requires_grad_(True)), lin(z), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("method,mode", [("chain", "forward"), ("chain", "reverse"), ("autograd", "forward")])
+@pytest.mark.parametrize("order", (1, 2))
+def test_float32_models(method, mode, order):
+    if mode == "reverse" and order == 2:
+        pytest.skip("reverse mode is first order only")
     model32 = normalised_mlp(3, 2, dtype=torch.float32)
     model64 = normalised_mlp(3, 2, dtype=torch.float64)  # the same weights, in float64
     z = points(10, 3)
-    lin32 = make_linearizer(model32, order, 3, 2, method=method)
+    lin32 = make_linearizer(model32, order, 3, 2, method=method, chain_mode=mode)
     slots = lin32(z)
     assert slots.dtype == torch.float64
     assert torch.equal(slots[:, :3], z)  # zbar is the float64 input itself, not a float32 round trip
-    exact = make_linearizer(model64, order, 3, 2, method=method)(z)
+    exact = make_linearizer(model64, order, 3, 2, method=method, chain_mode=mode)(z)
     torch.testing.assert_close(slots, exact, rtol=1e-4, atol=1e-5)
     assert not torch.equal(slots, exact)  # it really computed in float32
 
@@ -250,6 +335,8 @@ def test_linearizer_snapshots_the_model():
     model = normalised_mlp(3, 3)
     z = points(4, 3)
     lins = [make_linearizer(model, 1, 3, 3, method=m) for m in METHODS]
+    for lin in lins:  # TorchScript's profiling runs of the autograd graph may round differently in the last bit
+        lin(z), lin(z)
     before = [lin(z) for lin in lins]
     with torch.no_grad():
         model.net[0].weight.mul_(2.0)
@@ -283,11 +370,37 @@ def test_linearizer_writes_into_a_buffer_view(method):
     z = points(10, 3).numpy()
     raw = bytearray(10 * lin.nslot * 8)                 # stands in for the C solver's slot buffer
     out = np.frombuffer(raw, dtype=np.float64).reshape(10, lin.nslot)
+    for _ in range(2):  # TorchScript's profiling runs of the autograd graph may round differently in the last bit
+        lin(z)
     with torch.no_grad():                               # the wrapper works under no_grad, even for autograd
         result = lin(z, out=out)
     assert result is out
     np.testing.assert_array_equal(np.frombuffer(raw, dtype=np.float64).reshape(10, -1), lin(z))
     assert isinstance(lin(z), np.ndarray) and lin(z).shape == (10, lin.nslot)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_linearizer_follows_changes_of_the_same_arrays(method):
+    """The wrapper keeps torch views of the arrays of the last call: it sees new contents of the same z (a
+    non-contiguous z is copied every call), writes into a new out, and checks a z given a new shape again."""
+    lin = Linearizer(make_linearizer(normalised_mlp(3, 2), 1, 3, 2, method=method))
+    module = lin.module
+    z = points(6, 3).numpy().copy()
+    out = np.empty((6, lin.nslot))
+    for k in range(3):
+        z[:] = points(6, 3, seed=10 + k).numpy()
+        lin(z, out=out)
+        np.testing.assert_allclose(out, module(torch.from_numpy(z)).numpy(), rtol=0, atol=1e-14)
+    wide = np.zeros((6, 6))                             # wide[:, ::2]: a non-contiguous z
+    for k in range(2):
+        wide[:, ::2] = points(6, 3, seed=20 + k).numpy()
+        np.testing.assert_allclose(lin(wide[:, ::2]), module(torch.from_numpy(wide[:, ::2].copy())).numpy(),
+                                   rtol=0, atol=1e-14)
+    other = np.empty_like(out)
+    assert lin(z, out=other) is other and np.array_equal(other, out)
+    z.shape = (3, 6)                                    # same array, new shape: refused, not misread
+    with pytest.raises(ValueError, match=r"z must have shape \(N, 3\)"):
+        lin(z)
 
 
 def test_linearizer_rejects_bad_arrays():
@@ -311,16 +424,20 @@ def test_autograd_module_refuses_no_grad_mode():
         lin(points(3, 2))
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method,mode", [("chain", "forward"), ("chain", "reverse"), ("autograd", "forward")])
 @pytest.mark.parametrize("order", (1, 2))
-def test_saved_linearizer_reloads_identically(tmp_path, method, order):
+def test_saved_linearizer_reloads_identically(tmp_path, method, mode, order):
     """Identical from the second call on: TorchScript's first (profiling) run of the autograd graph may round
     differently in the last bit."""
-    lin = Linearizer(make_linearizer(normalised_mlp(3, 3), order, 3, 3, method=method))
+    if mode == "reverse" and order == 2:
+        pytest.skip("reverse mode is first order only")
+    lin = Linearizer(make_linearizer(normalised_mlp(3, 3, layers=3), order, 3, 3, method=method, chain_mode=mode))
     z = points(10, 3).numpy()
     path = lin.save(tmp_path / "lin.pt")
     again, plain = Linearizer.load(path), torch.jit.load(str(path))
     assert again.layout == lin.layout and again.module.method == method
+    if method == "chain":
+        assert again.module.mode == mode
     for _ in range(2):
         expected, reloaded, direct = lin(z), again(z), plain(torch.from_numpy(z)).numpy()
     np.testing.assert_array_equal(reloaded, expected)
@@ -332,8 +449,9 @@ def test_saved_linearizer_needs_neither_nmpcgen_nor_python_code(tmp_path):
     interpreter that never imports nmpcgen)."""
     z = points(10, 3)
     expected = []
-    for k, (method, order) in enumerate((("chain", 2), ("autograd", 2))):
-        lin = make_linearizer(normalised_mlp(3, 3), order, 3, 3, method=method)
+    for k, (method, order, mode) in enumerate((("chain", 2, "forward"), ("chain", 1, "reverse"),
+                                               ("autograd", 2, "forward"))):
+        lin = make_linearizer(normalised_mlp(3, 3), order, 3, 3, method=method, chain_mode=mode)
         torch.jit.save(lin, str(tmp_path / f"lin{k}.pt"))
         lin(z)
         expected.append(lin(z))
@@ -553,13 +671,15 @@ def test_to_casadi_checks_the_input_size():
 
 
 @cuda
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method,mode", [("chain", "forward"), ("chain", "reverse"), ("autograd", "forward")])
 @pytest.mark.parametrize("order", (1, 2))
-def test_cuda_linearizer_matches_cpu(method, order, tmp_path):
-    model = normalised_mlp(3, 2)
+def test_cuda_linearizer_matches_cpu(method, mode, order, tmp_path):
+    if mode == "reverse" and order == 2:
+        pytest.skip("reverse mode is first order only")
+    model = normalised_mlp(3, 2, layers=3)
     z = points(10, 3)
-    cpu = make_linearizer(model, order, 3, 2, method=method)(z)
-    gpu_module = make_linearizer(model.to("cuda"), order, 3, 2, method=method)
+    cpu = make_linearizer(model, order, 3, 2, method=method, chain_mode=mode)(z)
+    gpu_module = make_linearizer(model.to("cuda"), order, 3, 2, method=method, chain_mode=mode)
     out = gpu_module(z)                       # CPU input, computed on the GPU, returned on the CPU
     assert out.device.type == "cpu"
     torch.testing.assert_close(out, cpu, rtol=0, atol=1e-10)
