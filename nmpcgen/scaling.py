@@ -1,11 +1,21 @@
-"""``nmpcgen bench scaling``: control rate against network size (the paper's Table II and Fig. 3).
+"""``nmpcgen bench scaling``: control rate against network size (the paper's Table II and Fig. 3,
+and the optimisation times of its Table III).
 
 One run builds a solver per residual MLP and method, then times them one after the other on one
 CPU core, in the same process, so that every ratio compares figures taken minutes apart on the same
-core.  Models: the paper's Table II sizes (hidden layers x width) 2x16, 2x128, 5x16, 5x128, 12x32,
-12x128, 20x512, one model of more than 5 M parameters (21x512), and the quadrotor networks of its
-Table III, N-3-32, N-4-64 and N-5-128 (the last is the same architecture as 5x128 and is timed
-once).  All are untrained tanh MLPs ``v_body (3) -> a_body (3)`` with a tiny non-zero output layer
+core.  Two nominal models ("plants", :data:`PLANTS`), each with its own nominal solver ("no
+network" row):
+
+``double_integrator`` (the paper's runtime experiment, Table II)
+    x = [p, v] (world), u = commanded acceleration, p' = v, v' = u + g(v): residual
+    ``v_world (3) -> a_world (3)``; the paper's sizes (hidden layers x width) 2x16, 2x128, 5x16,
+    5x128, 12x32, 12x128, 20x512 and one model of more than 5 M parameters (21x512).
+``quadrotor`` (Table III)
+    the quadrotor NMPC (13 states, 4 rotor thrusts) with ``v' += R(q) g(R(q)^T v)``: residual
+    ``v_body (3) -> a_body (3)``; the paper's N-3-32, N-4-64 and N-5-128.
+
+Both: N = 10, dt = 0.1 s, RK4, the config's default weights and bounds.  All networks are untrained
+tanh MLPs 3 -> 3 (the same shapes on both plants) with a tiny non-zero output layer
 (``output_scale``), so that no code generator can fold the network away (DESIGN §7).
 
 Methods, and exactly what each step time contains:
@@ -25,31 +35,36 @@ Methods, and exactly what each step time contains:
     networks (variant ``mx-codegen``) :func:`naive_function` builds the linearisation as a CasADi MX
     function: RK4 with the exact MLP (:func:`nmpcgen.residual.to_casadi` on MX symbols) and its
     Jacobians with respect to x and u (``ca.jacobian``), mapped over the N nodes; CasADi's
-    ``CodeGenerator`` prints it as C, gcc compiles it with the solver's flags together with a
+    ``CodeGenerator`` prints it as C; its dense matrix-vector helper gets its loops interchanged
+    (stride 1, bitwise the same results, see :func:`generate_naive`; variant ``mx-codegen, CasADi
+    loop order`` keeps them as printed, for :attr:`Settings.naive_casadi_order`); gcc compiles it
+    with the solver's flags together with a
     small C timing harness (:data:`HARNESS_C`), which calls it repeatedly at a fixed iterate
     (``network_us``: x_next, A_k and B_k of all N nodes; the median of the calls' thread CPU time,
     because a call of milliseconds spans scheduler slices on a shared core and its wall time would
     count other processes' time too; the wall-time median is kept as ``network_wall_us``).  The QP
-    part is added from our nominal solver, measured in the same run on the same closed loop
-    (``prepare_us`` and ``feedback_us``: its median prepare and feedback; the step is the
-    linearisation's median plus the nominal solver's median step).  The nominal solver's prepare also linearises the nominal model (a few
-    microseconds), which the naive linearisation already did, so the naive step is overstated by
-    that much.  If gcc needs more than :data:`NAIVE_COMPILE_LIMIT_S` of CPU time the size is
-    reported as "not run".
+    part is added from the nominal solver of the same plant, measured in the same run on the same
+    closed loop (``prepare_us`` and ``feedback_us``: its median prepare and feedback; the step is
+    the linearisation's median plus the nominal solver's median step).  The nominal solver's
+    prepare also linearises the nominal model (a few microseconds), which the naive linearisation
+    already did, so the naive step is overstated by that much.  If gcc needs more than
+    :data:`NAIVE_COMPILE_LIMIT_S` of CPU time the size is reported as "not run".
 
-The closed loop (all solver-based methods): a gentle 0.5 m circle at 1 m height (period 10 s,
-level attitude, hover thrust), from hover 0.2 m below its start; the plant is the nominal quadrotor
-plus the exact network (float64), integrated by RK4 over one node step; ``shift()`` after every
-step.  Every solver first flies it with the plant computed between the steps (recording the
-measured states), then replays the same steps back to back from the recorded states, in
-``rounds`` interleaved blocks across the solvers (so slow drifts of the shared machine reach every
-method alike); the solvers are deterministic, so the replay repeats the flight exactly (checked,
-``replay_du``).  The reported medians are the replay's, over the counted steps after ``warmup``;
-the flight's (``loop_step_us``, ``loop_network_us``) show the cost of the plant's computation in
-between, through the caches.  Agreement: the flights' commands of every method are compared step by
-step with those of ``ours-torch`` on the same network (``max_du_vs_ours``); the mx-codegen
-linearisation is checked against a float64 numpy/torch RK4 of the exact network and central
-differences (``lin_check``).
+The closed loop (all solver-based methods): a gentle 0.5 m circle at 1 m height (period 10 s; the
+plant's rest state with the circle's position and world velocity, and its rest input: zero
+acceleration, or level attitude and hover thrust), from rest 0.2 m below its start; the plant is the
+nominal model plus the exact network (float64, :class:`ExactDynamics`), integrated by RK4 over one
+node step (the quaternion renormalised); ``shift()`` after every step.  Every solver first flies it
+with the plant computed between the steps (recording the measured states), then replays the same
+steps back to back from the recorded states, in ``rounds`` interleaved blocks across the solvers
+(so slow drifts of the shared machine reach every method alike); the solvers are deterministic, so
+the replay repeats the flight exactly (checked, ``replay_du``).  The reported medians are the
+replay's, over the counted steps after ``warmup``; the flight's (``loop_step_us``,
+``loop_network_us``) show the cost of the plant's computation in between, through the caches.
+Agreement: the flights' commands of every method are compared step by step with those of
+``ours-torch`` on the same network and plant (``max_du_vs_ours``); the mx-codegen linearisation is
+checked against the float64 numpy/torch RK4 of the exact network and central differences
+(``lin_check``).
 
 Network efficiency: for models of at least 1 M parameters the network phase is compared with the
 least arithmetic the slots need, ``N * (1 + min(n_in, n_out))`` rows through every weight matrix at
@@ -74,18 +89,31 @@ from pathlib import Path
 import numpy as np
 
 from .bench import cpu_model
-from .config import NU, NX, Config
-
-NY = NX + NU
+from .config import Config
 
 # ------------------------------------------------------------------------------------------------
 # what is benchmarked
 
+#: The nominal models, in report order: the paper's Table II (runtime) and Table III (quadrotor).
+PLANTS = ("double_integrator", "quadrotor")
+PLANT_LABEL = {"double_integrator": "double integrator", "quadrotor": "quadrotor"}
+#: Solver name of each plant's configs (the C prefix).
+PLANT_NAME = {"double_integrator": "dint", "quadrotor": "quad"}
+
+
+def plant_config(plant: str) -> Config:
+    """The benchmark's config of ``plant``: the model's defaults (N = 10, dt = 0.1 s, RK4, its
+    weights and bounds, its default residual: v_world -> a_world or v_body -> a_body)."""
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r}; expected one of {PLANTS}")
+    return Config(name=PLANT_NAME[plant], model=plant)
+
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """A residual MLP ``n_in -> n_out`` with ``layers`` hidden layers of ``width`` units.
-    ``aliases`` are other names of the same architecture (e.g. 5x128 is the paper's N-5-128)."""
+    """A residual MLP ``n_in -> n_out`` with ``layers`` hidden layers of ``width`` units, timed on
+    the nominal model ``plant`` (one of :data:`PLANTS`).  ``aliases``: other names of the same
+    model on the same plant (none at present)."""
 
     name: str
     layers: int
@@ -94,6 +122,7 @@ class ModelSpec:
     aliases: tuple = ()
     n_in: int = 3
     n_out: int = 3
+    plant: str = "double_integrator"
 
     @property
     def label(self) -> str:
@@ -121,15 +150,17 @@ MODELS = (
     ModelSpec("2x16", 2, 16),
     ModelSpec("2x128", 2, 128),
     ModelSpec("5x16", 5, 16),
-    ModelSpec("5x128", 5, 128, "Table II, III", ("N-5-128",)),
+    ModelSpec("5x128", 5, 128),
     ModelSpec("12x32", 12, 32),
     ModelSpec("12x128", 12, 128),
     ModelSpec("20x512", 20, 512),
     ModelSpec("21x512", 21, 512, "> 5 M parameters"),
-    ModelSpec("N-3-32", 3, 32, "Table III"),
-    ModelSpec("N-4-64", 4, 64, "Table III"),
+    ModelSpec("N-3-32", 3, 32, "Table III", plant="quadrotor"),
+    ModelSpec("N-4-64", 4, 64, "Table III", plant="quadrotor"),
+    ModelSpec("N-5-128", 5, 128, "Table III", plant="quadrotor"),
 )
-QUICK_MODELS = ("2x16", "N-3-32", "5x128")
+#: One model of each plant at least; 5x128 for the speed-up target.
+QUICK_MODELS = ("2x16", "5x128", "N-3-32")
 METHODS = ("ours-torch", "c-taylor", "naive")
 NOMINAL = "nominal"
 
@@ -137,6 +168,8 @@ NOMINAL = "nominal"
 #: the n_in tangents with scalar double loops: above this size its C takes long to compile and its
 #: prepare is already several times slower than the torch path (see the table), so it is skipped.
 C_TAYLOR_MAX_PARAMS = 300_000
+#: The naive variants: CasADi MX code with the stride-1 product (primary) and as CasADi prints it.
+MX, MX_CASADI = "mx-codegen", "mx-codegen, CasADi loop order"
 #: gcc CPU-time limit for one mx-codegen naive linearisation ("not run" beyond it).
 NAIVE_COMPILE_LIMIT_S = 150.0
 #: Output-layer scale of the timing models: tiny, non-zero (DESIGN §7).
@@ -148,18 +181,18 @@ MM_ROWS, MM_WIDTH = 40, 512
 
 #: The issue's targets.
 TARGETS = {
-    "speedup_5x128": 50.0,           # ours / naive control rate at 5x128, at least
-    "ours_step_N-3-32_us": 200.0,    # ours-torch median step, at most
+    "speedup_5x128": 50.0,           # ours / naive control rate at 5x128 (double integrator), at least
+    "ours_step_N-3-32_us": 200.0,    # ours-torch median step (quadrotor), at most
     "ours_step_N-5-128_us": 300.0,
     "c-taylor_step_N-3-32_us": 80.0,
-    "network_vs_min": 2.0,           # network phase / minimal arithmetic, models >= 1 M parameters
+    "network_vs_min": 2.0,           # network phase / minimal arithmetic, models >= 1 M parameters (d. i.)
 }
 
 #: The paper's Table II (double integrator, i7 laptop CPU, Hz) and Table III (quadrotor, ms per step).
 PAPER_TABLE2_HZ = {"naive": {"none": 4262, "2x16": 2228, "2x128": 116, "5x16": 1139, "5x128": 31},
                    "rtn": {"none": 1096, "2x16": 1071, "2x128": 885, "5x16": 784, "5x128": 588, "20x512": 39}}
 PAPER_TABLE3_MS = {"naive": {"N-3-32": 8.2, "N-4-64": 35.9, "N-5-128": 178.7},
-                   "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2}}
+                   "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2}, "nominal": 1.0}
 
 #: The closed loop: circle radius (m), height (m), period (s), start below the circle (m).
 CIRCLE = (0.5, 1.0, 10.0, 0.2)
@@ -176,6 +209,8 @@ class Settings:
     naive_min_reps: int = 3
     naive_max_reps: int = 200
     naive_mx_always: bool = True   # also time the mx-codegen variant where the casadi backend runs
+    #: models (names) whose mx-codegen naive is also timed unpatched, in CasADi's own loop order
+    naive_casadi_order: tuple = ("5x128", "N-5-128")
     mm_repeats: int = 15
 
 
@@ -289,10 +324,10 @@ def minimal_network_us(spec: ModelSpec, N: int, rate: float) -> float:
 
 
 def matmul_profile(spec: ModelSpec, N: int, repeats: int = 7) -> dict:
-    """A profile of the network phase: the best time of the float32 matrix products that the chain
-    linearizer issues for ``spec`` and nothing else (``separate_us``: values (N x in) and tangents
-    (n_in N x in) through each weight, as two products), and of the same arithmetic as one product
-    per weight (``fused_us``: (N (1 + n_in)) x in).  Distinct weight matrices, as in the network,
+    """A profile of the network phase: the best time of the first-order slots' arithmetic for
+    ``spec`` as bare float32 matrix products and nothing else: values (N x in) and tangents
+    (n_in N x in) through each weight as two products (``separate_us``), and stacked into one
+    product per weight (``fused_us``: (N (1 + n_in)) x in), as the chain linearizer does.  Distinct weight matrices, as in the network,
     so weights that do not fit the caches are streamed like in the real call."""
     import torch
     gen = torch.Generator().manual_seed(1)
@@ -324,28 +359,73 @@ def matmul_profile(spec: ModelSpec, N: int, repeats: int = 7) -> dict:
 
 
 class ExactDynamics:
-    """Nominal quadrotor plus the exact network (float64 copy of the model): ``v' += R(q) g(R(q)^T v)``,
-    the residual of the default config (v_body -> a_body).  Batched over leading dimensions."""
+    """The config's nominal model plus the exact network (a float64 copy of ``model``), the plant of
+    the closed loop and the reference of the naive linearisation.  Batched over leading dimensions.
+
+    Nominal models: ``quadrotor`` (:func:`nmpcgen.sim.nominal_dynamics` with the config's airframe)
+    and ``double_integrator`` (p' = v, v' = u).  Feature blocks: ``v_world``, ``v_body``
+    (quadrotor), ``p``, ``a_cmd`` (the double integrator's input); outputs ``a_world`` (v' += y)
+    and ``a_body`` (v' += R(q) y, quadrotor), as :mod:`nmpcgen.model` defines them."""
+
+    _FEATURES = {"double_integrator": ("p", "v_world", "a_cmd"), "quadrotor": ("v_body", "v_world")}
+    _OUTPUTS = {"double_integrator": ("a_world",), "quadrotor": ("a_body", "a_world")}
 
     def __init__(self, cfg: Config, model=None):
-        blocks = (tuple(cfg.residual.inputs), tuple(cfg.residual.outputs))
-        if model is not None and blocks != (("v_body",), ("a_body",)):
-            raise ValueError("the scaling benchmark supports the residual v_body -> a_body only, got "
-                             f"{cfg.residual.inputs} -> {cfg.residual.outputs}")
         self.cfg = cfg
+        self.kind = cfg.model
+        if self.kind not in PLANTS:
+            raise ValueError(f"unsupported nominal model {self.kind!r}; expected one of {PLANTS}")
+        self.nx, self.nu = cfg.nx, cfg.nu
+        self.vi = cfg.spec.v_index
+        self.pi = cfg.spec.p_index
+        self.qi = cfg.spec.quaternion
+        self.inputs, self.outputs = tuple(cfg.residual.inputs), tuple(cfg.residual.outputs)
+        if model is not None:
+            bad = [b for b in self.inputs if b not in self._FEATURES[self.kind]]
+            bad += [b for b in self.outputs if b not in self._OUTPUTS[self.kind]]
+            if bad:
+                raise ValueError(f"the scaling benchmark's plant supports the residual blocks "
+                                 f"{self._FEATURES[self.kind]} -> {self._OUTPUTS[self.kind]} of model "
+                                 f"{self.kind!r}, got {cfg.residual.inputs} -> {cfg.residual.outputs}")
         self.model = copy.deepcopy(model).double().eval() if model is not None else None
 
-    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def nominal(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if self.kind == "quadrotor":
+            from . import sim
+            return sim.nominal_dynamics(x, u, self.cfg.airframe)
+        v = x[..., self.vi:self.vi + 3]
+        return np.concatenate(np.broadcast_arrays(v, u), axis=-1)
+
+    def _rot(self, x: np.ndarray) -> np.ndarray:
         from . import sim
-        xd = sim.nominal_dynamics(x, u, self.cfg.airframe)
+        return sim.rotation_matrix(x[..., self.qi:self.qi + 4])
+
+    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        xd = self.nominal(x, u)
         if self.model is None:
             return xd
         import torch
-        R = sim.rotation_matrix(x[..., 3:7])
-        z = np.einsum("...ji,...j->...i", R, x[..., 7:10])
+        R = self._rot(x) if self.qi is not None else None
+        v = x[..., self.vi:self.vi + 3]
+        parts = []
+        for name in self.inputs:
+            if name == "v_world":
+                parts.append(v)
+            elif name == "v_body":
+                parts.append(np.einsum("...ji,...j->...i", R, v))
+            elif name == "p":
+                parts.append(x[..., self.pi:self.pi + 3])
+            else:  # a_cmd
+                parts.append(np.broadcast_to(u, x.shape[:-1] + (self.nu,)))
+        z = np.concatenate(parts, axis=-1)
         with torch.no_grad():
-            y = self.model(torch.from_numpy(np.ascontiguousarray(z.reshape(-1, 3)))).numpy().reshape(z.shape)
-        xd[..., 7:10] += np.einsum("...ij,...j->...i", R, y)
+            y = self.model(torch.from_numpy(np.ascontiguousarray(z.reshape(-1, z.shape[-1])))).numpy()
+        y = y.reshape(z.shape[:-1] + (y.shape[-1],))
+        off = 0
+        for name in self.outputs:
+            yb = y[..., off:off + 3]
+            off += 3
+            xd[..., self.vi:self.vi + 3] += yb if name == "a_world" else np.einsum("...ij,...j->...i", R, yb)
         return xd
 
     def rk4(self, x: np.ndarray, u: np.ndarray, dt: float | None = None) -> np.ndarray:
@@ -356,40 +436,53 @@ class ExactDynamics:
         k4 = self.xdot(x + h * k3, u)
         return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One node step of the plant: :meth:`rk4`, the quaternion (if any) renormalised."""
+        xn = self.rk4(x, u)
+        if self.qi is not None:
+            xn[..., self.qi:self.qi + 4] /= np.linalg.norm(xn[..., self.qi:self.qi + 4], axis=-1, keepdims=True)
+        return xn
+
     def jacobians(self, x: np.ndarray, u: np.ndarray, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
-        """Central differences of :meth:`rk4` for one node: (A (13 x 13), B (13 x 4))."""
+        """Central differences of :meth:`rk4` for one node: (A (nx x nx), B (nx x nu))."""
+        nx = self.nx
         xu = np.concatenate([x, u])
-        E = np.eye(NX + NU) * h
+        E = np.eye(nx + self.nu) * h
         P = xu + E
         M = xu - E
-        D = (self.rk4(P[:, :NX], P[:, NX:]) - self.rk4(M[:, :NX], M[:, NX:])) / (2 * h)  # (17, 13)
-        return D.T[:, :NX], D.T[:, NX:]
+        D = (self.rk4(P[:, :nx], P[:, nx:]) - self.rk4(M[:, :nx], M[:, nx:])) / (2 * h)  # (nx+nu, nx)
+        return D.T[:, :nx], D.T[:, nx:]
 
 
 # ------------------------------------------------------------------------------------------------
 # the closed loop
 
 
-def circle_reference(N: int, dt: float, hover: float, step: int) -> np.ndarray:
-    """(N+1, 17) reference window of control step ``step`` on the gentle circle (:data:`CIRCLE`)."""
+def circle_reference(N: int, dt: float, step: int, x_rest, u_rest, v_index: int) -> np.ndarray:
+    """(N+1, nx+nu) reference window of control step ``step`` on the gentle circle (:data:`CIRCLE`):
+    the rest state ``x_rest`` with the circle's position (x[0:3]) and world velocity
+    (``x[v_index:v_index+2]``), and the rest input ``u_rest``."""
     r, height, period, _ = CIRCLE
+    x_rest, u_rest = np.asarray(x_rest, dtype=float), np.asarray(u_rest, dtype=float)
+    nx = x_rest.size
     om = 2 * np.pi / period
     t = (step + np.arange(N + 1)) * dt
-    y = np.zeros((N + 1, NY))
+    y = np.empty((N + 1, nx + u_rest.size))
+    y[:, :nx] = x_rest
+    y[:, nx:] = u_rest
     y[:, 0] = r * np.cos(om * t)
     y[:, 1] = r * np.sin(om * t)
     y[:, 2] = height
-    y[:, 3] = 1.0
-    y[:, 7] = -r * om * np.sin(om * t)
-    y[:, 8] = r * om * np.cos(om * t)
-    y[:, 13:] = hover
+    y[:, v_index] = -r * om * np.sin(om * t)
+    y[:, v_index + 1] = r * om * np.cos(om * t)
     return y
 
 
-def initial_state() -> np.ndarray:
+def initial_state(x_rest) -> np.ndarray:
+    """At rest (level, for the quadrotor), :data:`CIRCLE`'s drop below the circle's start point."""
     r, height, _, drop = CIRCLE
-    x = np.zeros(NX)
-    x[0], x[2], x[3] = r, height - drop, 1.0
+    x = np.array(x_rest, dtype=float)
+    x[0], x[1], x[2] = r, 0.0, height - drop
     return x
 
 
@@ -406,7 +499,8 @@ class LoopRunner:
     def __init__(self, solver, plant: ExactDynamics, cfg: Config):
         self.s = solver
         self.plant = plant
-        self.N, self.dt, self.hover = cfg.ocp.N, cfg.ocp.dt, cfg.airframe.hover_thrust
+        self.N, self.dt = cfg.ocp.N, cfg.ocp.dt
+        self.x_rest, self.u_rest, self.v_index = cfg.x_rest, cfg.u_rest, cfg.spec.v_index
         self.s.raise_on_error = False
         self.xs: list[np.ndarray] = []       # measured state of every step
         self.u: list[np.ndarray] = []        # the flight's commands
@@ -419,7 +513,7 @@ class LoopRunner:
 
     def _step(self, t: int, x: np.ndarray):
         s = self.s
-        s.set_reference(circle_reference(self.N, self.dt, self.hover, t))
+        s.set_reference(circle_reference(self.N, self.dt, t, self.x_rest, self.u_rest, self.v_index))
         t0 = time.perf_counter_ns()
         s.prepare()
         u = s.feedback(x)
@@ -428,8 +522,8 @@ class LoopRunner:
         return u, ((t1 - t0) * 1e-3, tm["network_us"], tm["prepare_us"], tm["feedback_us"])
 
     def fly(self, steps: int, counted_from: int = 0, sample_at: int | None = None) -> None:
-        """The closed loop from hover below the circle; steps before ``counted_from`` are not timed."""
-        x = initial_state()
+        """The closed loop from rest below the circle; steps before ``counted_from`` are not timed."""
+        x = initial_state(self.x_rest)
         self.s.reset(x)
         for t in range(steps):
             u, row = self._step(t, x)
@@ -441,8 +535,7 @@ class LoopRunner:
                 self.failures += 1
             if t == sample_at:
                 self.iterate = self.s.iterate()
-            x = self.plant.rk4(x, u)
-            x[3:7] /= np.linalg.norm(x[3:7])
+            x = self.plant.step(x, u)
             self.s.shift()
 
     def replay(self, steps: int, record: bool = True) -> None:
@@ -484,12 +577,14 @@ class LoopRunner:
 
 
 def naive_function(cfg: Config, model, name: str = "naive_lin"):
-    """``name(X (13 x N), U (4 x N)) -> (X_next (13 x N), A (13 x 13N), B (13 x 4N))``: RK4 with the
-    exact network in every stage and its Jacobians, for all N nodes (a serial map of one node)."""
+    """``name(X (nx x N), U (nu x N)) -> (X_next (nx x N), A (nx x nx N), B (nx x nu N))``: RK4 with
+    the exact network in every stage (the config's nominal model and residual blocks, through
+    :func:`nmpcgen.ocp.continuous_dynamics`) and its Jacobians, for all N nodes (a serial map of
+    one node)."""
     import casadi as ca
     from .ocp import continuous_dynamics, rk4
     from .residual import to_casadi
-    N = cfg.ocp.N
+    N, NX, NU = cfg.ocp.N, cfg.nx, cfg.nu
     x = ca.MX.sym("x", NX)
     u = ca.MX.sym("u", NU)
     xn = rk4(continuous_dynamics(cfg, lambda z: to_casadi(model, z)), x, u, cfg.ocp.dt)
@@ -601,6 +696,7 @@ class NaiveBuild:
     c_bytes: int = 0
     cached: bool = False
     error: str | None = None
+    stride1: bool = False            # casadi_mtimes_dense's loops interchanged (generate_naive)
 
 
 def _naive_cflags() -> list[str]:
@@ -609,8 +705,36 @@ def _naive_cflags() -> list[str]:
     return list(DEFAULT_CFLAGS) + (arch.split() if arch is not None else list(DEFAULT_ARCH_FLAGS))
 
 
-def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin") -> NaiveBuild:
-    """Print :func:`naive_function` and the harness as C into ``out_dir`` (not compiled yet)."""
+#: CasADi's dense product ``z += x y`` (x column-major), as its code generator prints it: for
+#: every z[j] the k-loop runs innermost, i.e. along a row of x with a stride of nrow_x.
+_MTIMES_CASADI = """    for (i=0; i<ncol_y; ++i) {
+      for (j=0; j<nrow_x; ++j) {
+        for (k=0; k<ncol_x; ++k) {
+          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
+        }
+      }
+    }"""
+#: The same loops interchanged (j innermost: stride 1, vectorisable).  Every z[j] still sums its
+#: terms in the same k order, so the results are bitwise the same; gcc's own loop interchange
+#: (-O3) does this for some generated files and not for others (see :func:`generate_naive`).
+_MTIMES_STRIDE1 = """    for (i=0; i<ncol_y; ++i) {
+      for (k=0; k<ncol_x; ++k) {
+        for (j=0; j<nrow_x; ++j) {
+          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
+        }
+      }
+    }"""
+
+
+def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin", stride1: bool = True) -> NaiveBuild:
+    """Print :func:`naive_function` and the harness as C into ``out_dir`` (not compiled yet).
+
+    With ``stride1`` the loops of CasADi's dense matrix-vector helper ``casadi_mtimes_dense`` are
+    interchanged (:data:`_MTIMES_STRIDE1`): the same arithmetic in the same order per output, so
+    bitwise the same results, but a stride-1 inner loop.  gcc -O3 interchanges these loops itself
+    in some generated files (the quadrotor's, measured) and not in others (the double
+    integrator's: 6x slower at 5x128), so without the patch the naive baseline would depend on a
+    compiler heuristic.  ``nb.stride1`` tells whether the helper was found and patched."""
     import casadi as ca
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -619,9 +743,16 @@ def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin") -
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": True})
     cg.add(F)
     cg.generate(str(out_dir) + os.sep)
+    src = out_dir / f"{name}.c"
+    patched = False
+    if stride1:
+        text = src.read_text()
+        if text.count(_MTIMES_CASADI) == 1:
+            src.write_text(text.replace(_MTIMES_CASADI, _MTIMES_STRIDE1))
+            patched = True
     (out_dir / "harness.c").write_text(HARNESS_C.replace("@NAME@", name))
-    nb = NaiveBuild(out_dir, name, F, gen_s=time.perf_counter() - t0)
-    nb.c_bytes = (out_dir / f"{name}.c").stat().st_size
+    nb = NaiveBuild(out_dir, name, F, gen_s=time.perf_counter() - t0, stride1=patched)
+    nb.c_bytes = src.stat().st_size
     return nb
 
 
@@ -694,13 +825,13 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
 
 def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_reps: int,
               budget_s: float) -> tuple[np.ndarray, dict]:
-    """Run the harness at the iterate (X (N, 13), U (N, 4)): a first call, then at least
+    """Run the harness at the iterate (X (N, nx), U (N, nu)): a first call, then at least
     ``min_reps`` and at most ``max_reps`` more, until ``budget_s`` has passed.  Returns (times,
-    outputs): times (calls, 2) of [wall µs, thread CPU µs] per call, outputs {"X_next" (N, 13),
-    "A" (N, 13, 13), "B" (N, 13, 4)}.  A first call slower than 1 s counts as a timed call;
+    outputs): times (calls, 2) of [wall µs, thread CPU µs] per call, outputs {"X_next" (N, nx),
+    "A" (N, nx, nx), "B" (N, nx, nu)}.  A first call slower than 1 s counts as a timed call;
     otherwise it is a warm-up and dropped."""
     d = nb.dir
-    # column-major X (13 x N) and U (4 x N): node k's state is contiguous, i.e. X (N, 13) row by row
+    # column-major X (nx x N) and U (nu x N): node k's state is contiguous, i.e. X (N, nx) row by row
     data = [np.asarray(X, dtype=np.float64).ravel(), np.asarray(U, dtype=np.float64).ravel()]
     np.concatenate(data).tofile(d / "in.bin")
     res = subprocess.run([str(nb.exe), str(d / "in.bin"), str(d / "out.bin"), str(d / "times.txt"),
@@ -718,7 +849,7 @@ def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_r
         n = sp.nnz()
         outs[key] = np.asarray(ca.DM(sp, raw[off:off + n]).full())
         off += n
-    N = X.shape[0]
+    N, NX, NU = X.shape[0], X.shape[1], U.shape[1]
     outs["X_next"] = outs["X_next"].T
     outs["A"] = outs["A"].reshape(NX, N, NX).transpose(1, 0, 2)
     outs["B"] = outs["B"].reshape(NX, N, NU).transpose(1, 0, 2)
@@ -759,6 +890,16 @@ class Job:
     runner: LoopRunner | None = None
     record: dict = field(default_factory=dict)    # the mx-codegen naive's timings
     extra: dict = field(default_factory=dict)     # profiles measured in the timing phase
+    cfg: Config | None = None                     # the plant's config
+
+    @property
+    def plant(self) -> str:
+        return self.cfg.model
+
+    @property
+    def key(self) -> tuple:
+        """(plant, model name): models are told apart by plant and name."""
+        return self.plant, (self.spec.name if self.spec else NOMINAL)
 
 
 def _timed_build(art_dir: Path, name: str) -> tuple[float | None, bool]:
@@ -780,24 +921,29 @@ def _timed_naive_compile(nb: NaiveBuild, cflags) -> NaiveBuild:
     return compile_naive(nb, cflags)
 
 
-def prepare_jobs(cfg: Config, specs, methods, work: Path, st: Settings, pool: ThreadPoolExecutor,
+def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: ThreadPoolExecutor,
                  output_scale: float, naive_cflags=None) -> tuple[list[Job], dict]:
     """Generate every artefact (here, serially) and queue its compilation in ``pool``; returns the
-    jobs (nominal first) and {model name: torch model}."""
+    jobs (the nominal solvers first, in :data:`PLANTS` order) and {(plant, model name): torch
+    model}.  ``cfgs``: {plant: config} of the plants of ``specs``; artefacts go to
+    ``work/<plant>/<model>/<backend>``."""
     from . import nets
     from .errors import ModelError
     from .pipeline import generate
 
     jobs: list[Job] = []
-    nominal = Job(None, NOMINAL, "backend taylor, no network", work / "nominal")
-    generate(cfg, None, nominal.dir)
-    nominal.build = pool.submit(_timed_build, nominal.dir, cfg.name)
-    jobs.append(nominal)
+    for plant in (p for p in PLANTS if p in cfgs):
+        cfg = cfgs[plant]
+        nominal = Job(None, NOMINAL, "backend taylor, no network", work / plant / "nominal", cfg=cfg)
+        generate(cfg, None, nominal.dir)
+        nominal.build = pool.submit(_timed_build, nominal.dir, cfg.name)
+        jobs.append(nominal)
     models = {}
     for spec in sorted(specs, key=lambda m: -m.params):  # the longest compiles start first
+        cfg = cfgs[spec.plant]
         model = nets.mlp(spec.n_in, spec.n_out, spec.layers, spec.width, seed=0, output_scale=output_scale)
-        models[spec.name] = model
-        mdir = work / spec.name
+        models[(spec.plant, spec.name)] = model
+        mdir = work / spec.plant / spec.name
         mdir.mkdir(parents=True, exist_ok=True)
         pt = nets.save(model, mdir / "model.pt")
         for method in methods:
@@ -805,7 +951,7 @@ def prepare_jobs(cfg: Config, specs, methods, work: Path, st: Settings, pool: Th
                 jobs.append(_solver_job(cfg, spec, method, "backend taylor", "taylor", pt, mdir, pool))
             elif method == "c-taylor":
                 if spec.params > C_TAYLOR_MAX_PARAMS:
-                    jobs.append(Job(spec, method, "backend c-taylor", error=(
+                    jobs.append(Job(spec, method, "backend c-taylor", cfg=cfg, error=(
                         f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
                         f"as a static const double literal ({spec.params * 24 / 1e6:.0f} MB of C) and runs scalar "
                         f"float64 loops, already slower than the torch path well below this size")))
@@ -817,11 +963,14 @@ def prepare_jobs(cfg: Config, specs, methods, work: Path, st: Settings, pool: Th
                     jobs.append(_solver_job(cfg, spec, method, "casadi-backend", "casadi", pt, mdir, pool))
                     mx = st.naive_mx_always
                 except ModelError as exc:
-                    _log(f"{spec.name}: casadi backend refuses ({exc}); naive via MX codegen")
-                if mx:
-                    job = Job(spec, method, "mx-codegen", mdir / "naive_mx")
-                    _log(f"{spec.name}: generating the naive MX linearisation")
-                    job.naive = generate_naive(cfg, model, job.dir)
+                    _log(f"{spec.plant}/{spec.name}: casadi backend refuses ({exc}); naive via MX codegen")
+                variants = [(MX, "naive_mx", True)] if mx else []
+                if spec.name in st.naive_casadi_order:
+                    variants.append((MX_CASADI, "naive_mx_casadi_order", False))
+                for variant, sub, stride1 in variants:
+                    job = Job(spec, method, variant, mdir / sub, cfg=cfg)
+                    _log(f"{spec.plant}/{spec.name}: generating the naive MX linearisation ({variant})")
+                    job.naive = generate_naive(cfg, model, job.dir, stride1=stride1)
                     job.gen_s = job.naive.gen_s
                     job.build = pool.submit(_timed_naive_compile, job.naive, naive_cflags)
                     jobs.append(job)
@@ -832,7 +981,7 @@ def prepare_jobs(cfg: Config, specs, methods, work: Path, st: Settings, pool: Th
 
 def _solver_job(cfg, spec, method, variant, backend, pt, mdir, pool) -> Job:
     from .pipeline import generate
-    job = Job(spec, method, variant, mdir / backend)
+    job = Job(spec, method, variant, mdir / backend, cfg=cfg)
     t0 = time.perf_counter()
     generate(cfg, pt, job.dir, backend=backend)
     job.gen_s = time.perf_counter() - t0
@@ -862,34 +1011,53 @@ def finish_builds(jobs: list[Job]) -> None:
 # the run
 
 
+def _residual_label(cfg: Config) -> str:
+    n_in, n_out = cfg.residual.n_in, cfg.residual.n_out
+    return f"{' + '.join(cfg.residual.inputs)} ({n_in}) -> {' + '.join(cfg.residual.outputs)} ({n_out})"
+
+
+def plant_meta(cfg: Config) -> dict:
+    """The facts of one plant's config that the report states."""
+    o = cfg.ocp
+    return {"model": cfg.model, "name": cfg.name, "nx": cfg.nx, "nu": cfg.nu, "N": o.N, "dt": o.dt,
+            "integrator": "RK4", "residual": _residual_label(cfg), "Q": list(o.Q), "R": list(o.R),
+            "u_min": list(o.u_min), "u_max": list(o.u_max), "x_rest": list(cfg.x_rest), "u_rest": list(cfg.u_rest)}
+
+
 def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_dir=None, models=None,
         methods=METHODS, st: Settings | None = None, output_scale: float = OUTPUT_SCALE, naive_cflags=None,
         write: bool = True, jobs_parallel: int = 2) -> dict:
     """Build, time and report; returns the report {"meta", "records", "targets", "largest"}.
 
     ``models``: ModelSpecs or names of :data:`MODELS` (default all, or :data:`QUICK_MODELS` with
-    ``quick``).  ``work_dir`` holds the artefacts (default ``generated/scaling``; builds are cached
-    there).  Compiles run ``jobs_parallel`` at a time before any timing; the timings run pinned to
-    one core (the pinning is undone afterwards).  With ``write`` the markdown table and the plot go
-    to ``out_dir`` (``scaling.md`` and ``scaling.png``, or ``scaling_quick.*``) and, if given, the
+    ``quick``); each runs on its ``plant``, and every plant present gets its nominal solver.
+    ``work_dir`` holds the artefacts (default ``generated/scaling``; builds are cached there).
+    Compiles run ``jobs_parallel`` at a time before any timing; the timings run pinned to one core
+    (the pinning is undone afterwards).  With ``write`` the markdown table and the plot go to
+    ``out_dir`` (``scaling.md`` and ``scaling.png``, or ``scaling_quick.*``) and, if given, the
     JSON to ``json_path``."""
     import torch
     t_start = time.perf_counter()
     single_thread_env()
     torch.set_num_threads(1)
-    cfg = Config()
+    # which linearizer was timed (nmpcgen/residual.py is being tuned): its source's digest, at the start
+    lin_src = hashlib.sha256((Path(__file__).parent / "residual.py").read_bytes()).hexdigest()[:16]
     st = st or settings(quick)
     by_name = {m.name: m for m in MODELS}
     custom = models is not None
     if models is None:
         models = QUICK_MODELS if quick else [m.name for m in MODELS]
     specs = [by_name[m] if isinstance(m, str) else m for m in models]
+    keys = [(m.plant, m.name) for m in specs]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"duplicate models: {keys}")
+    cfgs = {p: plant_config(p) for p in PLANTS if any(m.plant == p for m in specs)}
     work = Path(work_dir) if work_dir is not None else Path("generated") / "scaling"
     work.mkdir(parents=True, exist_ok=True)
 
-    _log(f"generating {len(specs)} models x {list(methods)} in {work}")
+    _log(f"generating {len(specs)} models x {list(methods)} on {list(cfgs)} in {work}")
     with ThreadPoolExecutor(max_workers=max(1, jobs_parallel)) as pool:
-        jobs, torch_models = prepare_jobs(cfg, specs, methods, work, st, pool, output_scale, naive_cflags)
+        jobs, torch_models = prepare_jobs(cfgs, specs, methods, work, st, pool, output_scale, naive_cflags)
         _log("waiting for the compilers")
         finish_builds(jobs)
     t_built = time.perf_counter()
@@ -897,20 +1065,23 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
 
     pin = pin_single_core()
     try:
-        meta = time_jobs(cfg, jobs, torch_models, st)
+        meta = time_jobs(jobs, torch_models, st)
     finally:
         unpin(pin)
-    records = make_records(cfg, jobs, meta["mm_rate_gflops"] * 1e9, st.rounds,
+    records = make_records(jobs, meta["mm_rate_gflops"] * 1e9, st.rounds,
                            [v * 1e9 for v in meta["mm_rate_rounds_gflops"]])
     order = {m: i for i, m in enumerate((NOMINAL,) + METHODS)}
-    records.sort(key=lambda r: (r["params"], order[r["method"]], r["variant"]))
+    records.sort(key=lambda r: (PLANTS.index(r["plant"]), r["params"], order[r["method"]], r["variant"]))
     for job in jobs:  # free the solvers (the large ones hold tens of MB)
         job.solver = job.runner = None
 
+    first = next(iter(cfgs.values()))
     meta.update({"quick": quick, "custom": custom, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": cpu_model(),
                  "machine": platform.machine(), "python": platform.python_version(), "torch": torch.__version__,
                  "casadi": _casadi_version(), "gcc": _gcc_version(), "pinned_cpu": pin["cpu"],
-                 "torch_threads": pin["torch_threads"], "N": cfg.ocp.N, "dt": cfg.ocp.dt, "n_in": 3, "n_out": 3,
+                 "torch_threads": pin["torch_threads"], "plants": {p: plant_meta(c) for p, c in cfgs.items()},
+                 "residual_py_sha256": lin_src,
+                 "N": first.ocp.N, "dt": first.ocp.dt, "n_in": 3, "n_out": 3,
                  "output_scale": output_scale, "settings": dict(st.__dict__),
                  "naive_cflags": list(naive_cflags or _naive_cflags()), "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
                  "gpu": "none available in this run (the runtime's cuda path is untested here)",
@@ -933,22 +1104,23 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
     return report
 
 
-def time_jobs(cfg: Config, jobs: list[Job], torch_models: dict, st: Settings) -> dict:
+def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     """The timing phase (call it pinned to one core): the matrix-multiply rate, the closed loops of
     every solver in interleaved rounds, then the naive harnesses.  Fills ``job.runner`` /
-    ``job.record``; returns the run's measured metadata."""
+    ``job.record``; returns the run's measured metadata.  ``torch_models``: {(plant, name): model}."""
     import nmpcgen
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     rate_before = matmul_rate(repeats=st.mm_repeats)
-    plants = {NOMINAL: ExactDynamics(cfg)}
-    plants.update({name: ExactDynamics(cfg, m) for name, m in torch_models.items()})
-    loopers = [j for j in jobs if not j.error and j.variant != "mx-codegen"]
+    nominals = {j.plant: j for j in jobs if j.spec is None}
+    plants = {(p, NOMINAL): ExactDynamics(j.cfg) for p, j in nominals.items()}
+    plants.update({key: ExactDynamics(nominals[key[0]].cfg, m) for key, m in torch_models.items()})
+    loopers = [j for j in jobs if not j.error and j.naive is None]
     total = st.warmup + st.rounds * st.steps
     sample_at = st.warmup + st.steps // 2
     _log(f"closed loop with the plant: {len(loopers)} solvers x {total} steps")
     for job in loopers:
         job.solver = nmpcgen.load(job.dir, threads=1)
-        job.runner = LoopRunner(job.solver, plants[job.spec.name if job.spec else NOMINAL], cfg)
+        job.runner = LoopRunner(job.solver, plants[job.key], job.cfg)
         job.runner.fly(total, counted_from=st.warmup, sample_at=sample_at)
     for job in loopers:
         job.runner.replay(st.warmup, record=False)
@@ -959,21 +1131,26 @@ def time_jobs(cfg: Config, jobs: list[Job], torch_models: dict, st: Settings) ->
         round_rates.append(matmul_rate(repeats=st.mm_repeats))
         for job in loopers:
             job.runner.replay(st.steps)
-    nom_stats = jobs[0].runner.stats(st.rounds)
-    ours = {j.spec.name: j for j in loopers if j.method == "ours-torch"}
+    nom_stats = {p: j.runner.stats(st.rounds) for p, j in nominals.items() if j.runner is not None}
+    ours = {j.key: j for j in loopers if j.method == "ours-torch"}
     for job in ours.values():
-        job.extra["matmul"] = matmul_profile(job.spec, cfg.ocp.N, repeats=7 if job.spec.params > 1e6 else 15)
+        job.extra["matmul"] = matmul_profile(job.spec, job.cfg.ocp.N, repeats=7 if job.spec.params > 1e6 else 15)
     for job in jobs:
-        if job.variant != "mx-codegen" or job.error:
+        if job.naive is None or job.error:
             continue
-        _log(f"{job.spec.name}: timing the naive linearisation ({job.naive.c_bytes / 1e6:.1f} MB of C)")
-        ref = ours.get(job.spec.name)
+        cfg = job.cfg
+        if job.plant not in nom_stats:
+            job.error = "not run: the nominal solver of this plant did not run (its QP part is missing)"
+            continue
+        _log(f"{job.plant}/{job.spec.name}: timing the naive linearisation, {job.variant} "
+             f"({job.naive.c_bytes / 1e6:.1f} MB of C)")
+        ref = ours.get(job.key)
         if ref is not None and ref.runner.iterate is not None:   # an iterate of ours' closed loop
             Xs, Us = ref.runner.iterate
             X, U = Xs[:cfg.ocp.N], Us
         else:
-            X = np.tile(initial_state(), (cfg.ocp.N, 1))
-            U = np.full((cfg.ocp.N, NU), cfg.airframe.hover_thrust)
+            X = np.tile(initial_state(cfg.x_rest), (cfg.ocp.N, 1))
+            U = np.tile(np.asarray(cfg.u_rest, dtype=float), (cfg.ocp.N, 1))
         try:
             times, outs = run_naive(job.naive, X, U, st.naive_min_reps, st.naive_max_reps, st.naive_budget_s)
         except RuntimeError as exc:
@@ -982,17 +1159,20 @@ def time_jobs(cfg: Config, jobs: list[Job], torch_models: dict, st: Settings) ->
         # thread CPU time: a call of milliseconds spans scheduler slices on a shared core, and its
         # wall time would then count other processes' time (which flatters ours)
         lin = float(np.median(times[:, 1]))
-        job.record = {"steps": int(times.shape[0]), "step_us": lin + nom_stats["step_us"],
-                      "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom_stats["step_us"],
+        nom = nom_stats[job.plant]
+        job.record = {"steps": int(times.shape[0]), "step_us": lin + nom["step_us"],
+                      "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom["step_us"],
                       "network_us": lin, "network_wall_us": float(np.median(times[:, 0])),
-                      "prepare_us": nom_stats["prepare_us"],
-                      "feedback_us": nom_stats["feedback_us"], "failures": 0,
-                      "lin_check": check_naive(outs, plants[job.spec.name], X, U),
-                      "qp_from": "nominal solver (same run, same closed loop)"}
+                      "prepare_us": nom["prepare_us"],
+                      "feedback_us": nom["feedback_us"], "failures": 0,
+                      "lin_check": check_naive(outs, plants[job.key], X, U), "stride1": job.naive.stride1,
+                      "outputs_sha256": hashlib.sha256(b"".join(np.ascontiguousarray(outs[k]).tobytes()
+                                                                for k in ("X_next", "A", "B"))).hexdigest()[:16],
+                      "qp_from": f"nominal {PLANT_LABEL[job.plant]} solver (same run, same closed loop)"}
     probe = None
     if ours:
-        first = min(ours.values(), key=lambda j: j.spec.params)
-        probe = {"model": first.spec.name, **idle_probe(first.solver)}
+        first = min(ours.values(), key=lambda j: (j.spec.params, PLANTS.index(j.plant)))
+        probe = {"model": first.spec.name, "plant": first.plant, **idle_probe(first.solver)}
     rate_after = matmul_rate(repeats=st.mm_repeats)
     return {"idle_probe": probe, "mm_rate_gflops": float(np.median(round_rates)) / 1e9,
             "mm_rate_rounds_gflops": [v / 1e9 for v in round_rates], "mm_rate_before_gflops": rate_before / 1e9,
@@ -1000,16 +1180,17 @@ def time_jobs(cfg: Config, jobs: list[Job], torch_models: dict, st: Settings) ->
             "loadavg_after_timing": os.getloadavg() if load_before is not None else None}
 
 
-def make_records(cfg: Config, jobs: list[Job], rate: float, rounds: int = 1, round_rates=None) -> list[dict]:
-    """One JSON-ready record per job (model and method); ``rate``: matrix-multiply flop/s;
+def make_records(jobs: list[Job], rate: float, rounds: int = 1, round_rates=None) -> list[dict]:
+    """One JSON-ready record per job (model, plant and method); ``rate``: matrix-multiply flop/s;
     ``rounds``: replay rounds (for the per-round medians); ``round_rates``: the reference rate
     measured before each round (flop/s)."""
-    ours = {j.spec.name: j for j in jobs if j.method == "ours-torch" and j.runner is not None}
-    nominal = jobs[0]
+    ours = {j.key: j for j in jobs if j.method == "ours-torch" and j.runner is not None}
+    nominals = {j.plant: j for j in jobs if j.spec is None}
     records = []
     for job in jobs:
-        spec = job.spec
-        rec = {"model": spec.name if spec else NOMINAL, "aliases": list(spec.aliases) if spec else [],
+        spec, N = job.spec, job.cfg.ocp.N
+        nominal = nominals.get(job.plant)
+        rec = {"model": spec.name if spec else NOMINAL, "plant": job.plant, "aliases": list(spec.aliases) if spec else [],
                "layers": spec.layers if spec else 0, "width": spec.width if spec else 0,
                "params": spec.params if spec else 0, "method": job.method, "variant": job.variant,
                "status": "ok", "reason": None, "gen_s": round(job.gen_s, 3),
@@ -1022,28 +1203,31 @@ def make_records(cfg: Config, jobs: list[Job], rate: float, rounds: int = 1, rou
             rec.update(status="skipped" if job.error.startswith("skipped") else "not run", reason=job.error)
         elif job.runner is not None:
             rec.update(job.runner.stats(rounds))
-        else:
+        elif job.record:
             rec.update(job.record)
+        else:
+            rec.update(status="not run", reason="not run: not timed")
         if rec["status"] == "ok":
             rec["hz"] = 1e6 / rec["step_us"]
             if job.runner is not None and spec is not None:
                 u_me = np.asarray(job.runner.u)
                 # the network's effect on the commands (the nominal solver flies the nominal plant)
-                rec["max_du_vs_nominal"] = float(np.abs(u_me - np.asarray(nominal.runner.u)).max())
-                if job.method != "ours-torch" and spec.name in ours:
-                    rec["max_du_vs_ours"] = float(np.abs(u_me - np.asarray(ours[spec.name].runner.u)).max())
+                if nominal is not None and nominal.runner is not None:
+                    rec["max_du_vs_nominal"] = float(np.abs(u_me - np.asarray(nominal.runner.u)).max())
+                if job.method != "ours-torch" and job.key in ours:
+                    rec["max_du_vs_ours"] = float(np.abs(u_me - np.asarray(ours[job.key].runner.u)).max())
             if "matmul" in job.extra:
                 rec["matmul_separate_us"] = job.extra["matmul"]["separate_us"]
                 rec["matmul_fused_us"] = job.extra["matmul"]["fused_us"]
             if spec is not None and job.method == "ours-torch" and spec.params >= EFFICIENCY_MIN_PARAMS:
-                tmin = minimal_network_us(spec, cfg.ocp.N, rate)
+                tmin = minimal_network_us(spec, N, rate)
                 rec["network_min_us"] = tmin
                 rates = round_rates or [rate]
                 nets_r = rec.get("round_network_us") or [rec["network_us"]]
                 if len(nets_r) != len(rates):
                     nets_r, rates = [rec["network_us"]], [rate]
                 # per round: that round's network median against that round's reference rate
-                ratios = [n / minimal_network_us(spec, cfg.ocp.N, r) for n, r in zip(nets_r, rates)]
+                ratios = [n / minimal_network_us(spec, N, r) for n, r in zip(nets_r, rates)]
                 rec["network_vs_min_rounds"] = ratios
                 rec["network_vs_min"] = float(np.median(ratios))
         records.append(rec)
@@ -1062,40 +1246,45 @@ def _json_default(o):
 # evaluation
 
 
-def find(records, model: str, method: str, variant: str | None = None) -> dict | None:
-    """The record of ``model`` (name or alias) and ``method``; for naive the primary variant
-    (casadi-backend where it ran, else mx-codegen) unless ``variant`` is given."""
+def find(records, model: str, method: str, variant: str | None = None, plant: str | None = None) -> dict | None:
+    """The record of ``model`` (name or alias) and ``method`` on ``plant`` (default: any); for
+    naive the primary variant (casadi-backend where it ran, else mx-codegen) unless ``variant``
+    is given."""
     cands = [r for r in records if (r["model"] == model or model in r["aliases"]) and r["method"] == method
-             and (variant is None or r["variant"] == variant)]
+             and (variant is None or r["variant"] == variant) and (plant is None or r.get("plant") == plant)]
     ok = [r for r in cands if r["status"] == "ok"]
     pool = ok or cands
     if not pool:
         return None
-    order = {"casadi-backend": 0, "mx-codegen": 1}
+    order = {"casadi-backend": 0, MX: 1, MX_CASADI: 2}
     return sorted(pool, key=lambda r: order.get(r["variant"], 0))[0]
 
 
 def target_checks(records, meta) -> list[dict]:
-    """The issue's targets: {"target", "measured", "limit", "ok" (None: not measured), "note"}."""
+    """The issue's targets: {"target", "measured", "limit", "ok" (None: not measured), "note"}.
+    The speed-up and the network efficiency on the double integrator (the paper's Table II
+    setting), the step times on the quadrotor (Table III)."""
     out = []
+    DI, QUAD = "double_integrator", "quadrotor"
 
     def add(target, measured, limit, ok, note=""):
         out.append({"target": target, "measured": measured, "limit": limit, "ok": ok, "note": note})
 
-    o, n = find(records, "5x128", "ours-torch"), find(records, "5x128", "naive")
+    o, n = find(records, "5x128", "ours-torch", plant=DI), find(records, "5x128", "naive", plant=DI)
+    label = "5x128 (double integrator): ours-torch rate / naive rate"
     if o and n and o["status"] == n["status"] == "ok":
-        prof = (f"; ours: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its matrix products alone "
-                f"{o['matmul_separate_us']:.0f} µs" if o.get("matmul_separate_us") else "")
-        add("5x128: ours-torch rate / naive rate", o["hz"] / n["hz"], f">= {TARGETS['speedup_5x128']:.0f}x",
+        prof = (f"; ours: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare matrix "
+                f"products {o['matmul_fused_us']:.0f} µs" if o.get("matmul_fused_us") else "")
+        add(label, o["hz"] / n["hz"], f">= {TARGETS['speedup_5x128']:.0f}x",
             o["hz"] / n["hz"] >= TARGETS["speedup_5x128"],
-            f"naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x{prof}")
+            f"naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x (588 / 31 Hz){prof}")
     else:
-        add("5x128: ours-torch rate / naive rate", None, f">= {TARGETS['speedup_5x128']:.0f}x", None, "not measured")
+        add(label, None, f">= {TARGETS['speedup_5x128']:.0f}x", None, "not measured")
     for model, method, key in (("N-3-32", "ours-torch", "ours_step_N-3-32_us"),
                                ("N-5-128", "ours-torch", "ours_step_N-5-128_us"),
                                ("N-3-32", "c-taylor", "c-taylor_step_N-3-32_us")):
-        r = find(records, model, method)
-        label = f"{model}: {method} median full step"
+        r = find(records, model, method, plant=QUAD)
+        label = f"{model} (quadrotor): {method} median full step"
         if r and r["status"] == "ok":
             note = (f"network {r['network_us']:.1f}, prepare {r['prepare_us']:.1f}, "
                     f"feedback {r['feedback_us']:.1f} µs")
@@ -1104,27 +1293,30 @@ def target_checks(records, meta) -> list[dict]:
             add(label, r["step_us"], f"<= {TARGETS[key]:.0f} µs", r["step_us"] <= TARGETS[key], note)
         else:
             add(label, None, f"<= {TARGETS[key]:.0f} µs", None, "not measured")
-    big = [r for r in records if r["method"] == "ours-torch" and r.get("network_vs_min") is not None]
+    big = [r for r in records if r["method"] == "ours-torch" and r.get("plant") == DI
+           and r.get("network_vs_min") is not None]
     for r in big:
-        add(f"{r['model']} ({r['params'] / 1e6:.2f} M params): network phase / minimal arithmetic",
+        add(f"{r['model']} (double integrator, {r['params'] / 1e6:.2f} M params): network phase / minimal arithmetic",
             r["network_vs_min"], f"<= {TARGETS['network_vs_min']:.0f}x",
             r["network_vs_min"] <= TARGETS["network_vs_min"],
             f"median over the rounds ({' / '.join(f'{v:.2f}' for v in r['network_vs_min_rounds'])}); network "
             f"{r['network_us']:.0f} µs, minimum {r['network_min_us']:.0f} µs at "
             f"{meta['mm_rate_gflops']:.1f} GFLOP/s; "
-            f"the linearizer's matrix products alone "
-            f"{r['matmul_separate_us']:.0f} µs (as one product per layer: {r['matmul_fused_us']:.0f} µs)")
+            f"its arithmetic as bare matrix products: {r['matmul_fused_us']:.0f} µs stacked into one product per "
+            f"layer, {r['matmul_separate_us']:.0f} µs as two (values, tangents)")
     if not big:
-        add(f"models >= {EFFICIENCY_MIN_PARAMS / 1e6:.0f} M params: network phase / minimal arithmetic", None,
-            f"<= {TARGETS['network_vs_min']:.0f}x", None, "no such model in this run")
+        add(f"models >= {EFFICIENCY_MIN_PARAMS / 1e6:.0f} M params (double integrator): network phase / minimal "
+            "arithmetic", None, f"<= {TARGETS['network_vs_min']:.0f}x", None, "no such model in this run")
     return out
 
 
-def largest_at(records, rates=(50.0, 100.0)) -> dict:
-    """{method: {"50": (model, params, hz) | None, "100": ...}} among the measured models."""
+def largest_at(records, rates=(50.0, 100.0), plant: str = "double_integrator") -> dict:
+    """{method: {"50": {"model", "params", "hz"} | None, "100": ...}} among the measured models of
+    ``plant`` (the paper's Table II setting by default)."""
     out = {}
     for method in METHODS:
-        rs = [find(records, r["model"], method) for r in records if r["method"] == method]
+        rs = [find(records, r["model"], method, plant=plant) for r in records
+              if r["method"] == method and r.get("plant") == plant]
         rs = [r for r in {id(r): r for r in rs if r}.values() if r["status"] == "ok"]
         out[method] = {}
         for hz in rates:
@@ -1168,44 +1360,39 @@ def _fmt_hz(v) -> str:
     return f"{v:.3f}"
 
 
-def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
-    meta, records = report["meta"], report["records"]
-    L = []
-    L.append("# Control rate against network size (`nmpcgen bench scaling`)\n")
-    kind = ("Quick run (`--quick`)" if meta["quick"]
-            else "Run with selected models" if meta.get("custom") else "Full run")
-    L.append(f"{kind} of {meta['date']}: {meta['cpu']}, "
-             f"one core (cpu {meta['pinned_cpu']}, torch threads {meta['torch_threads']}), torch {meta['torch']}, "
-             f"casadi {meta['casadi']}, {meta['gcc']}. Quadrotor NMPC, N = {meta['N']}, dt = {meta['dt']} s, RK4, "
-             f"residual MLPs v_body (3) -> a_body (3), tanh, untrained, output layer scaled by "
-             f"{meta['output_scale']:g}. Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s"
-             + (f"; {meta['builds_cached']} of {meta['builds']} compiled artefacts reused from an earlier run in "
-                "the same work folder" if meta.get("builds_cached") else "") + "). "
-             "**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
-             "(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n")
-    lb, la = meta.get("loadavg_before_timing"), meta.get("loadavg_after_timing")
-    if lb and la:
-        L.append(f"The machine is shared (2 cores): 1-minute load average {lb[0]:.2f} before and {la[0]:.2f} after "
-                 "the timings.\n")
-    L.append(f"![control rate vs parameters]({plot_name})\n")
+def _fmt_time(v) -> str:
+    """A step time with its unit, like the paper's Table III (µs below 1 ms, else ms)."""
+    if v is None:
+        return "–"
+    if v < 1e3:
+        return f"{v:.0f} µs" if v >= 100 else f"{v:.1f} µs"
+    return f"{v / 1e3:.2f} ms" if v < 1e4 else f"{v / 1e3:.1f} ms" if v < 1e5 else f"{v / 1e3:,.0f} ms".replace(",", " ")
 
-    L.append("## Control rate\n")
-    L.append("Median whole step (network + prepare + feedback) in µs and the control rate it allows; "
-             "`ours/naive` is the ratio of the rates. Paper columns: Table II (double integrator, i7 laptop, Hz) "
-             "and Table III (quadrotor, ms per step).\n")
-    L.append("| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours/naive | "
-             "paper naive | paper RTN |")
-    L.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    nom = find(records, NOMINAL, NOMINAL)
+
+def _model_names(records, plant: str) -> list[str]:
+    rs = [r for r in records if r.get("plant") == plant and r["model"] != NOMINAL]
+    return sorted({r["model"] for r in rs}, key=lambda m: (next(r["params"] for r in rs if r["model"] == m), m))
+
+
+def _table2(records) -> list[str]:
+    """The double integrator's rows, in Hz like the paper's Table II."""
+    P = "double_integrator"
+    L = ["| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours/naive | "
+         "paper naive Hz | paper RTN Hz | paper RTN/naive |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def paper(k):
+        pn, pr = PAPER_TABLE2_HZ["naive"].get(k), PAPER_TABLE2_HZ["rtn"].get(k)
+        ratio = _fmt_ratio(pr / pn) if pn and pr else ""
+        return f"{pn or ''} | {pr or ''} | {ratio}"
+    nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
-        L.append(f"| nominal (no network) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | "
-                 f"{PAPER_TABLE2_HZ['naive']['none']} Hz | {PAPER_TABLE2_HZ['rtn']['none']} Hz |")
-    names = sorted({r["model"] for r in records if r["model"] != NOMINAL},
-                   key=lambda m: next(r["params"] for r in records if r["model"] == m))
-    for m in names:
+        L.append(f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | "
+                 f"{paper('none')} |")
+    for m in _model_names(records, P):
+        rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
+        any_r = next(r for r in records if r["model"] == m and r.get("plant") == P)
         cells = []
-        rs = {meth: find(records, m, meth) for meth in METHODS}
-        any_r = next(r for r in records if r["model"] == m)
         for meth in METHODS:
             r = rs[meth]
             if r is None:
@@ -1216,47 +1403,42 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
                 cells += [_fmt_us(r["step_us"]), _fmt_hz(r["hz"])]
         o, n = rs["ours-torch"], rs["naive"]
         ratio = _fmt_ratio(o["hz"] / n["hz"]) if o and n and o["status"] == n["status"] == "ok" else ""
-        names_all = [m] + any_r["aliases"]
-        pn = [f"{PAPER_TABLE2_HZ['naive'][k]} Hz" for k in names_all if k in PAPER_TABLE2_HZ["naive"]]
-        pn += [f"{PAPER_TABLE3_MS['naive'][k]} ms" for k in names_all if k in PAPER_TABLE3_MS["naive"]]
-        pr = [f"{PAPER_TABLE2_HZ['rtn'][k]} Hz" for k in names_all if k in PAPER_TABLE2_HZ["rtn"]]
-        pr += [f"{PAPER_TABLE3_MS['rtn'][k]} ms" for k in names_all if k in PAPER_TABLE3_MS["rtn"]]
-        label = " = ".join(names_all)
-        L.append(f"| {label} | {_n(any_r['params'])} | " + " | ".join(cells)
-                 + f" | {ratio} | {', '.join(pn)} | {', '.join(pr)} |")
-    L.append("")
+        L.append(f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | " + " | ".join(cells)
+                 + f" | {ratio} | {paper(m)} |")
+    return L
 
-    L.append("## Targets\n")
-    L.append("| target | measured | limit | result | note |")
-    L.append("|---|---:|---|---|---|")
-    for t in report["targets"]:
-        v = t["measured"]
-        meas = "–" if v is None else (f"{v:.2f}x" if "x" in t["limit"] else f"{v:.1f} µs")
-        res = "not measured" if t["ok"] is None else ("**met**" if t["ok"] else "**missed**")
-        L.append(f"| {t['target']} | {meas} | {t['limit']} | {res} | {t['note']} |")
-    L.append("")
 
-    L.append("## Largest model that still runs at 50 Hz and at 100 Hz\n")
-    L.append("Among the models of this run (largest parameter count whose median step allows the rate).\n")
-    L.append("| method | 50 Hz | 100 Hz |")
-    L.append("|---|---|---|")
-    for meth, d in report["largest"].items():
-        def cell(v):
-            return "none" if v is None else f"{v['model']} ({_n(v['params'])} params, {_fmt_hz(v['hz'])} Hz)"
-        L.append(f"| {meth} | {cell(d['50'])} | {cell(d['100'])} |")
-    L.append("")
+def _table3(records) -> list[str]:
+    """The quadrotor's rows, as times per step like the paper's Table III."""
+    P = "quadrotor"
+    L = ["| model | params | ours-torch | c-taylor | naive | ours/naive | paper naive | paper RTN |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    nom = find(records, NOMINAL, NOMINAL, plant=P)
+    if nom and nom["status"] == "ok":
+        L.append(f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | "
+                 f"{PAPER_TABLE3_MS['nominal']} ms |")
+    for m in _model_names(records, P):
+        rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
+        any_r = next(r for r in records if r["model"] == m and r.get("plant") == P)
+        cells = []
+        for meth in METHODS:
+            r = rs[meth]
+            cells.append("" if r is None else r["status"] if r["status"] != "ok" else _fmt_time(r["step_us"]))
+        o, n = rs["ours-torch"], rs["naive"]
+        ratio = _fmt_ratio(n["step_us"] / o["step_us"]) if o and n and o["status"] == n["status"] == "ok" else ""
+        pn, pr = PAPER_TABLE3_MS["naive"].get(m), PAPER_TABLE3_MS["rtn"].get(m)
+        L.append(f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | " + " | ".join(cells)
+                 + f" | {ratio} | {'' if pn is None else f'{pn} ms'} | {'' if pr is None else f'{pr} ms'} |")
+    return L
 
-    L.append("## Per-phase medians\n")
-    L.append("µs; `steps`: counted steps (naive mx-codegen: timed calls of the linearisation); `loop step (network)`: "
-             "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive "
-             "mx-codegen: and CPU seconds; reused builds keep the time of their first compile); `max |Δu|`: "
-             "largest difference of the commands from ours-torch's "
-             "on the same closed loop; `lin err`: naive mx-codegen's x_next / A / B against a float64 RK4 of the exact "
-             "network and its central differences.\n")
-    L.append("| model | method | variant | steps | network | prepare | feedback | step | p90 step | Hz | loop step "
-             "(network) | build s | max \\|Δu\\| | lin err | note |")
-    L.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
-    for r in sorted(records, key=lambda r: (r["params"], METHODS.index(r["method"]) if r["method"] in METHODS else -1)):
+
+def _phase_rows(records, plant: str) -> list[str]:
+    L = ["| model | method | variant | steps | network | prepare | feedback | step | p90 step | Hz | loop step "
+         "(network) | build s | max \\|Δu\\| | lin err | note |",
+         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+    rs = [r for r in records if r.get("plant") == plant]
+    for r in sorted(rs, key=lambda r: (r["params"], METHODS.index(r["method"]) if r["method"] in METHODS else -1,
+                                       r["variant"])):
         if r["status"] != "ok":
             L.append(f"| {r['model']} | {r['method']} | {r['variant']} | | | | | | | | | | | | {r['reason']} |")
             continue
@@ -1267,14 +1449,15 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
         if r.get("failures"):
             note.append(f"{r['failures']} failed steps")
         if r.get("matmul_separate_us") is not None:
-            note.append(f"its matrix products alone {_fmt_us(r['matmul_separate_us'])} (fused: "
-                        f"{_fmt_us(r['matmul_fused_us'])})")
+            note.append(f"bare matrix products {_fmt_us(r['matmul_fused_us'])} stacked, "
+                        f"{_fmt_us(r['matmul_separate_us'])} as two")
         if r.get("network_vs_min") is not None:
             note.append(f"network / minimum {r['network_vs_min']:.2f}x (minimum {r['network_min_us']:.0f} µs)")
         if r.get("round_step_us") and len(r["round_step_us"]) > 1:
             note.append("round medians " + " / ".join(_fmt_us(v) for v in r["round_step_us"]))
-        if r["variant"] == "mx-codegen":
-            note.append(f"{r.get('c_mb', 0):.1f} MB of C; prepare/feedback from the nominal solver")
+        if r["variant"].startswith(MX):
+            note.append(f"{r.get('c_mb', 0):.1f} MB of C; prepare/feedback from the nominal solver"
+                        + ("; stride-1 product" if r.get("stride1") else "; CasADi's product loops, as printed"))
         if r["method"] in ("c-taylor",) or r["variant"] == "casadi-backend":
             note.append("network inside prepare")
         loop = (f"{_fmt_us(r['loop_step_us'])} ({_fmt_us(r['loop_network_us'])})"
@@ -1290,7 +1473,89 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
                  f"{_fmt_us(r['prepare_us'])} | {_fmt_us(r['feedback_us'])} | {_fmt_us(r['step_us'])} | "
                  f"{_fmt_us(r['step_p90_us'])} | {_fmt_hz(r['hz'])} | {loop} | {bs} | {du} | {le} | "
                  f"{'; '.join(note)} |")
+    return L
+
+
+def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
+    meta, records = report["meta"], report["records"]
+    plants = [p for p in PLANTS if p in meta.get("plants", {})]
+    pm = meta.get("plants", {})
+    L = []
+    L.append("# Control rate against network size (`nmpcgen bench scaling`)\n")
+    kind = ("Quick run (`--quick`)" if meta["quick"]
+            else "Run with selected models" if meta.get("custom") else "Full run")
+    setup = []
+    if "double_integrator" in pm:
+        d = pm["double_integrator"]
+        setup.append(f"the **double integrator** of the paper's Table II (x = [p, v] world, u = commanded acceleration "
+                     f"in [{d['u_min'][0]:g}, {d['u_max'][0]:g}] m/s², p' = v, v' = u + g(v); residual {d['residual']})")
+    if "quadrotor" in pm:
+        q = pm["quadrotor"]
+        setup.append(f"the **quadrotor** of its Table III ({q['nx']} states, {q['nu']} normalised rotor thrusts; "
+                     f"residual {q['residual']}, v' += R(q) g(R(q)^T v))")
+    L.append(f"{kind} of {meta['date']}: {meta['cpu']}, "
+             f"one core (cpu {meta['pinned_cpu']}, torch threads {meta['torch_threads']}), torch {meta['torch']}, "
+             f"casadi {meta['casadi']}, {meta['gcc']}. Nominal models: " + " and ".join(setup)
+             + f"; both NMPC with N = {meta['N']}, dt = {meta['dt']} s, RK4, the config's default weights. Residual "
+             f"MLPs: tanh, untrained, output layer scaled by {meta['output_scale']:g} (non-zero, so that no code "
+             f"generator folds the network away). Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s"
+             + (f"; {meta['builds_cached']} of {meta['builds']} compiled artefacts reused from an earlier run in "
+                "the same work folder" if meta.get("builds_cached") else "") + "). "
+             "**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
+             "(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n")
+    lb, la = meta.get("loadavg_before_timing"), meta.get("loadavg_after_timing")
+    if lb and la:
+        L.append(f"The machine is shared (2 cores): 1-minute load average {lb[0]:.2f} before and {la[0]:.2f} after "
+                 "the timings.\n")
+    L.append(f"![control rate vs parameters]({plot_name})\n")
+
+    if "double_integrator" in plants:
+        L.append("## Table II: double integrator, control rate\n")
+        L.append("Median whole step (network + prepare + feedback) in µs and the control rate it allows (1 / step); "
+                 "`ours/naive` is the ratio of the rates. Paper columns: its Table II (same nominal model, N = 10, "
+                 "RK4, untrained MLPs; i7 laptop CPU, acados with HPIPM).\n")
+        L += _table2(records)
+        L.append("")
+    if "quadrotor" in plants:
+        L.append("## Table III: quadrotor, optimisation time per step\n")
+        L.append("Median whole step; `ours/naive` is how many times longer the naive step takes. Paper columns: its "
+                 "Table III (the same networks' sizes on the quadrotor, one CPU core; its RTN times include the "
+                 "network on the CPU as well).\n")
+        L += _table3(records)
+        L.append("")
+
+    L.append("## Targets\n")
+    L.append("| target | measured | limit | result | note |")
+    L.append("|---|---:|---|---|---|")
+    for t in report["targets"]:
+        v = t["measured"]
+        meas = "–" if v is None else (f"{v:.2f}x" if "x" in t["limit"] else f"{v:.1f} µs")
+        res = "not measured" if t["ok"] is None else ("**met**" if t["ok"] else "**missed**")
+        L.append(f"| {t['target']} | {meas} | {t['limit']} | {res} | {t['note']} |")
     L.append("")
+
+    L.append("## Largest model that still runs at 50 Hz and at 100 Hz (double integrator)\n")
+    L.append("Among the double-integrator models of this run (largest parameter count whose median step allows "
+             "the rate; the paper: RTN still 39 Hz at 20x512).\n")
+    L.append("| method | 50 Hz | 100 Hz |")
+    L.append("|---|---|---|")
+    for meth, d in report["largest"].items():
+        def cell(v):
+            return "none" if v is None else f"{v['model']} ({_n(v['params'])} params, {_fmt_hz(v['hz'])} Hz)"
+        L.append(f"| {meth} | {cell(d['50'])} | {cell(d['100'])} |")
+    L.append("")
+
+    L.append("## Per-phase medians\n")
+    L.append("µs; `steps`: counted steps (naive mx-codegen: timed calls of the linearisation); `loop step (network)`: "
+             "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive "
+             "mx-codegen: and CPU seconds; reused builds keep the time of their first compile); `max |Δu|`: "
+             "largest difference of the commands from ours-torch's "
+             "on the same closed loop; `lin err`: naive mx-codegen's x_next / A / B against a float64 RK4 of the exact "
+             "network and its central differences.\n")
+    for p in plants:
+        L.append(f"### {PLANT_LABEL[p].capitalize()}\n")
+        L += _phase_rows(records, p)
+        L.append("")
 
     L.append("## What is timed\n")
     L.append("- **ours-torch** (backend `taylor`): wall time of `prepare()` + `feedback(x0)` through the Python "
@@ -1301,22 +1566,29 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
              "as straight-line C; the exact network's linearisation is part of `prepare`.")
     L.append("- **naive, mx-codegen** (networks the casadi backend refuses, and for comparison the others): RK4 with "
              "the exact MLP (`to_casadi` on MX symbols) and `ca.jacobian` w.r.t. x and u, mapped serially over the "
-             f"N nodes, printed by `casadi.CodeGenerator`, compiled with `gcc {' '.join(meta['naive_cflags'])}` "
-             "with a C "
+             "N nodes, printed by `casadi.CodeGenerator` (its network products are matrix-vector products, one per "
+             "layer, RK4 stage and derivative direction), with the loops of CasADi's dense product helper "
+             "`casadi_mtimes_dense` interchanged so that the inner loop runs along a column (stride 1; every output "
+             "still sums its terms in the same order, so the results are bitwise the same: `outputs_sha256` in the "
+             "JSON), compiled with "
+             f"`gcc {' '.join(meta['naive_cflags'])}` with a C "
              "harness that calls it back to back at a fixed iterate of the closed loop (`network` column: the median "
              "of the calls' thread CPU time, `CLOCK_THREAD_CPUTIME_ID`, since a call of milliseconds spans scheduler "
              "slices on a shared core; their wall-time median is `network_wall_us` in the JSON). The QP part is "
-             "the nominal solver's median prepare and feedback on the same closed "
+             "the median prepare and feedback of the nominal solver of the same nominal model on the same closed "
              "loop, measured in this run; `step` = linearisation + nominal step. The nominal prepare re-linearises "
              "the nominal model (a few µs), so this slightly overstates the naive step. A size whose compile needs "
              f"more than {NAIVE_COMPILE_LIMIT_S:.0f} s of CPU time (`ulimit -t`) is reported as not run.")
-    L.append(f"- Closed loop: a {CIRCLE[0]} m circle at {CIRCLE[1]} m height (period {CIRCLE[2]:.0f} s) from hover "
-             f"{CIRCLE[3]} m below its start; plant = nominal quadrotor + the exact network (float64), RK4 over one "
-             f"node step, `shift()` after every step. Each solver flies it once with the plant computed between the "
-             f"steps (`loop step` column), then replays the same steps back to back from the recorded states "
-             f"(identical commands: the solvers are deterministic) in {meta['settings']['rounds']} rounds of "
-             f"{meta['settings']['steps']} counted steps, interleaved across the solvers, after "
-             f"{meta['settings']['warmup']} warm-up steps; the replay's medians are the reported figures.")
+    L.append(f"- Closed loop, both nominal models: a {CIRCLE[0]} m circle at {CIRCLE[1]} m height (period "
+             f"{CIRCLE[2]:.0f} s; reference = the model's rest state with the circle's position and world velocity, "
+             f"and its rest input: zero acceleration, or level attitude and hover thrust) from rest {CIRCLE[3]} m "
+             "below its start; plant = the nominal model + the exact network (float64), RK4 over one node step "
+             "(the quadrotor's quaternion renormalised), `shift()` after every step. Each solver flies it once with "
+             "the plant computed between the steps (`loop step` column), then replays the same steps back to back "
+             "from the recorded states (identical commands: the solvers are deterministic) in "
+             f"{meta['settings']['rounds']} rounds of {meta['settings']['steps']} counted steps, interleaved across "
+             f"all solvers of both models, after {meta['settings']['warmup']} warm-up steps; the replay's medians "
+             "are the reported figures.")
     L.append(f"- Minimal arithmetic of the network phase: N (1 + min(n_in, n_out)) = {meta['N'] * 4} rows through "
              f"every weight matrix, 2 flops per weight and row, at {meta['mm_rate_gflops']:.1f} GFLOP/s: the best "
              f"single-thread float32 `torch.mm` of a ({MM_ROWS} x {MM_WIDTH}) by ({MM_WIDTH} x {MM_WIDTH}) block, "
@@ -1327,17 +1599,34 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
              "round's rate, and its median reported.")
     L.append("")
     L.append("## Notes\n")
-    L.append("- **Deviation from the paper's Table II**: the paper's Table II uses a double-integrator nominal "
-             "model; nmpcgen supports the quadrotor only, so every row here is the quadrotor NMPC (13 states, 4 "
-             "inputs, N = 10, RK4) with the network v_body -> a_body. The paper's columns are for orientation, "
-             "not a like-for-like comparison (other model, machine, QP solver: acados/HPIPM there).")
-    L.append("- 5x128 of Table II and N-5-128 of Table III are the same architecture and are timed once.")
+    L.append("- The paper's columns are for orientation, not a like-for-like comparison: other machine (an i7 "
+             "laptop), other QP solver (acados with HPIPM there, nmpcgen's own condensed dual active-set solver "
+             "here) and other code generation. Compare the ratios and the trends with network size.")
+    L.append("- 5x128 (Table II, double integrator) and N-5-128 (Table III, quadrotor) have the same architecture "
+             "but different nominal models; they are built and timed separately. The network phase of ours-torch "
+             "is the same computation on both (3 -> 3 networks, N = 10), the QP parts differ (6 states and 3 "
+             "inputs against 13 and 4).")
     L.append(f"- c-taylor is skipped above {_n(C_TAYLOR_MAX_PARAMS)} parameters: it writes every weight into the C "
              "as a `static const double` literal (compile time and object size grow with the network) and "
              "propagates value and tangents in scalar float64 loops, which is slower than the torch path long "
              "before that size (compare the 5x128 and 12x128 rows).")
     L.append("- Timing models have a tiny but non-zero output layer, so neither CasADi nor gcc can fold the network "
              "away; the naive linearisation is checked against an independent float64 RK4 (`lin err`).")
+    casadi_order = [r for r in records if r["variant"] == MX_CASADI and r["status"] == "ok"]
+    if casadi_order:
+        cmp = []
+        for r in casadi_order:
+            f = find(records, r["model"], "naive", MX, plant=r["plant"])
+            if f and f["status"] == "ok":
+                same = ("bitwise the same outputs" if f.get("outputs_sha256") == r.get("outputs_sha256")
+                        else "**different outputs**")
+                cmp.append(f"{r['model']} ({PLANT_LABEL[r['plant']]}): {_fmt_time(r['network_us'])} as printed "
+                           f"against {_fmt_time(f['network_us'])} with the stride-1 loops, {same}")
+        L.append("- Naive loop order: gcc -O3 interchanges the loops of CasADi's `casadi_mtimes_dense` itself in some "
+                 "generated files and not in others (with gcc 12 here: in the quadrotor's, not in the double "
+                 "integrator's), so as printed the naive figures would hang on a compiler heuristic; the naive rows "
+                 "use the interchanged (stride-1) loops, the stronger baseline. The variant "
+                 "`mx-codegen, CasADi loop order` times the C exactly as CasADi prints it (thread CPU time): " + "; ".join(cmp) + ".")
     L.append("- Naive build: the harness links the CasADi C into one executable. A plain `-fPIC -shared` build of "
              "the same C (the way `casadi.external` loads it) ran several times slower in a spot check, because "
              "CasADi's generated helpers (`casadi_mtimes_dense`, ...) are not `static` and `-fPIC` keeps gcc from "
@@ -1347,7 +1636,7 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
     if probe:
         L.append(f"- Cache and idle sensitivity: the `loop step` column has the plant's numpy/torch code run between "
                  f"the steps, the replay does not; the torch phase is sensitive to such code and to idle gaps. On "
-                 f"this VM the network phase of {probe['model']} took "
+                 f"this VM the network phase of {probe['model']} ({PLANT_LABEL.get(probe.get('plant'), '')}) took "
                  f"{probe['back_to_back_us']:.0f} µs back to back and {probe['after_sleep_us']:.0f} µs after a "
                  f"{probe['sleep_us']:.0f} µs sleep (measured in this run): a controller that idles between its "
                  "periods sees figures nearer the loop column.")
@@ -1358,27 +1647,35 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
 
 
 def write_plot(report: dict, path: Path) -> None:
-    """Log-log control rate against parameters per method (like the paper's Fig. 3)."""
+    """Log-log control rate against parameters per method and nominal model (like the paper's
+    Fig. 3): the double integrator solid, the quadrotor dashed, the paper's Table II hollow."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     recs = report["records"]
-    fig, ax = plt.subplots(figsize=(10, 5.5))
+    fig, ax = plt.subplots(figsize=(10.5, 5.8))
     styles = {"ours-torch": ("C0", "o"), "c-taylor": ("C2", "s"), "naive": ("C3", "^")}
-    for meth in METHODS:
-        rs = [find(recs, r["model"], meth) for r in recs if r["method"] == meth]
-        rs = sorted({id(r): r for r in rs if r and r["status"] == "ok"}.values(), key=lambda r: r["params"])
-        if rs:
-            c, mk = styles[meth]
-            ax.plot([r["params"] for r in rs], [r["hz"] for r in rs], marker=mk, color=c, label=meth)
-    nom = find(recs, NOMINAL, NOMINAL)
-    if nom and nom["status"] == "ok":
-        ax.axhline(nom["hz"], color="grey", ls=":", lw=1, label=f"nominal solver ({nom['hz']:.0f} Hz)")
+    lines = {"double_integrator": ("-", 1.8), "quadrotor": ("--", 1.0)}
+    short = {"double_integrator": "double int.", "quadrotor": "quadrotor"}
+    for plant in PLANTS:
+        ls, lw = lines[plant]
+        for meth in METHODS:
+            rs = [find(recs, r["model"], meth, plant=plant) for r in recs
+                  if r["method"] == meth and r.get("plant") == plant]
+            rs = sorted({id(r): r for r in rs if r and r["status"] == "ok"}.values(), key=lambda r: r["params"])
+            if rs:
+                c, mk = styles[meth]
+                ax.plot([r["params"] for r in rs], [r["hz"] for r in rs], marker=mk, color=c, ls=ls, lw=lw,
+                        ms=6 if plant == "double_integrator" else 4, label=f"{meth}, {short[plant]}")
+        nom = find(recs, NOMINAL, NOMINAL, plant=plant)
+        if nom and nom["status"] == "ok":
+            ax.axhline(nom["hz"], color="grey", ls=":" if plant == "double_integrator" else "-.", lw=1,
+                       label=f"nominal solver, {short[plant]} ({nom['hz']:.0f} Hz)")
     spec = {m.name: m for m in MODELS}
     for key, (c, mk) in (("naive", ("C3", "^")), ("rtn", ("C0", "o"))):
         pts = [(spec[k].params, v) for k, v in PAPER_TABLE2_HZ[key].items() if k in spec]
         if pts:
-            ax.scatter(*zip(*pts), facecolors="none", edgecolors=c, marker=mk, s=60,
+            ax.scatter(*zip(*pts), facecolors="none", edgecolors=c, marker=mk, s=70,
                        label=f"paper Table II {'naive' if key == 'naive' else 'RTN'} (double integrator)")
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -1388,7 +1685,8 @@ def write_plot(report: dict, path: Path) -> None:
         ax.text(x_right / 1.15, hz * 1.06, f"{hz} Hz", fontsize=8, ha="right")
     ax.set_xlabel("network parameters")
     ax.set_ylabel("control rate [Hz] (1 / median step)")
-    ax.set_title("Quadrotor NMPC, N = 10, one CPU core" + (" (quick run)" if report["meta"]["quick"] else ""))
+    ax.set_title("NMPC with residual MLPs, N = 10, RK4, one CPU core"
+                 + (" (quick run)" if report["meta"]["quick"] else ""))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
