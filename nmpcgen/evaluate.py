@@ -1,7 +1,9 @@
 """``nmpcgen eval``: the paper's closed-loop experiment (DESIGN §7, Table III).
 
-Models (rows): ``nominal`` (no residual), ``perfect`` (the simulator's exact deterministic
-disturbance, see :class:`PerfectResidual`), ``gp<M>`` (the sparse-GP baseline with M inducing
+Models (rows): ``nominal`` (no residual), ``perfect`` (the paper's Perfect row: the nominal
+controller flying in the disturbance-free simulator, see below), ``exact`` (the simulator's exact
+deterministic disturbance as a residual, flown in the disturbed simulator like the learned
+models, see :class:`PerfectResidual`), ``gp<M>`` (the sparse-GP baseline with M inducing
 points), ``n<L>_<W>`` (N-L-W tanh MLPs), or any TorchScript file.  Named learned models are
 trained on demand into a work folder (``generated/eval``: the dataset from ``nmpcgen collect``'s
 defaults, the models and their training reports, the built solvers) and reused on later runs.
@@ -29,6 +31,20 @@ How the speed labels are read (``speed_def``)
     ``v_max``).  Either way the measured v_avg and peak speed of every column are reported.  The
     heading is ``"zero_rate"``: with ``"yaw0"`` the reference thrusts leave [0, 1] from about
     v_avg = 4.5 m/s.
+
+The two "perfect" rows
+    The paper's code (``comparative_experiment.py`` of its repository) builds its ``perfect``
+    entry as the controller WITHOUT a learned model in a simulator with drag, noise, motor noise
+    and payload all switched off (``perfect_sim_options``): perfect knowledge because there is
+    nothing to know.  Our ``perfect`` row is exactly that, and reproduces the paper's row to
+    within 1 mm in every column.  It is not an upper bound for the learned models, which fly in
+    the disturbed simulator; ``exact`` is: the simulator's deterministic disturbance compiled as
+    a residual.  Under drag the references (flatness of the drag-free model, DESIGN §7) ask for
+    body rates and attitudes that are not the ones that fly the path, and the cost's rate weights
+    pull the vehicle off it, so ``exact`` tracks the fast lemniscate a few mm worse than
+    ``perfect`` (8.9 mm at 7 m/s in a noise-free drag plant; 3.8 mm with the rate weights zeroed,
+    3.0 mm with only the position weighted; no input saturates there, and two or three RTI
+    iterations per step change nothing).
 
 Metrics: mean Euclidean position error over the run (what the paper's tables report, and call
 RMSE) and the RMSE, in mm; step time = network + QP preparation + feedback per control step, mean
@@ -60,7 +76,7 @@ from .sim import SimplifiedSim
 
 __all__ = [
     "SPEEDS", "TRACKS", "PAPER_TABLE_III", "PaperCircle", "PaperLemniscate", "reference",
-    "PerfectResidual", "perfect_config", "perfect_model", "Cell", "fly_cell", "Evaluation",
+    "PerfectResidual", "perfect_config", "perfect_model", "exact_model", "Cell", "fly_cell", "Evaluation",
     "markdown", "main",
 ]
 
@@ -68,7 +84,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)          #: the paper's speed labels [m/s]
 QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
-TABLE_MODELS = ("nominal", "perfect", "gp20", "gp20_all", "n3_32", "n4_64", "n5_128")
+TABLE_MODELS = ("nominal", "perfect", "exact", "gp20", "gp20_all", "n3_32", "n4_64", "n5_128")
 PAPER_COAST = 2.0                            #: coasting time of the paper's code [s]
 CONTROL_DT = 0.02                            #: 50 Hz
 SEED = 2023                                  #: base seed of the plants' noise
@@ -94,7 +110,7 @@ def display_name(name: str) -> str:
         return f"N-{m[1]}-{m[2]}"
     if m := _GP_RE.match(name):
         return f"GP-{m[1]}" + (" (3-D in)" if m[2] else "")
-    return name.capitalize() if name in ("nominal", "perfect") else name
+    return name.capitalize() if name in ("nominal", "perfect", "exact") else name
 
 
 # ================================================================================================
@@ -133,7 +149,7 @@ def reference(track: str, speed: float, speed_def: str = "paper", airframe=None,
 
 
 # ================================================================================================
-# The "Perfect" residual
+# The "Exact" residual (formerly flown as the Perfect row)
 
 #: Mean motor-thrust loss of :meth:`SimplifiedSim.step`: ``E[e] = MOTOR_LOSS_GAIN (u / MOTOR_LOSS_SCALE)²``.
 MOTOR_LOSS_GAIN = 0.1
@@ -183,10 +199,33 @@ def perfect_config(cfg: Config) -> Config:
 
 
 def perfect_model(cfg: Config, plant: SimplifiedSim | None = None) -> PerfectResidual:
-    """The Perfect residual of ``plant`` (default: the simulator with its default coefficients)."""
+    """The exact residual of ``plant`` (default: the simulator with its default coefficients):
+    the ``exact`` row's model."""
     plant = plant if plant is not None else SimplifiedSim(cfg.airframe)
     return PerfectResidual(cfg.airframe, plant.drag_quadratic, plant.drag_linear, drag=plant.drag,
                            motor_loss=plant.motor_noise).eval()
+
+
+exact_model = perfect_model
+
+
+def drag_fit_rms(path, cfg: Config, ds, plant: SimplifiedSim | None = None) -> list | None:
+    """RMS error [m/s²] per body axis of the residual model in ``path`` against the simulator's
+    true body drag ``-(c_q |v_B| + c_l) v_B / m`` on the dataset's states (None unless the
+    residual is v_body -> a_body).  The z axis also carries the motor noise's thrust loss, which
+    depends on the commands; x and y are pure drag."""
+    from . import learn
+    res = cfg.residual
+    if tuple(res.inputs) != ("v_body",) or tuple(res.outputs) != ("a_body",):
+        return None
+    plant = plant if plant is not None else SimplifiedSim(cfg.airframe)
+    model = torch.jit.load(str(path))
+    vb = learn.features(ds.x, ds.u, res)
+    truth = -(np.array(plant.drag_quadratic) * np.abs(vb) + np.array(plant.drag_linear)) * vb / cfg.airframe.mass
+    dtype = next(iter(model.buffers())).dtype
+    with torch.no_grad():
+        pred = model(torch.as_tensor(vb, dtype=dtype)).double().numpy()
+    return [round(float(v), 5) for v in np.sqrt(np.mean((pred - truth) ** 2, axis=0))]
 
 
 # ================================================================================================
@@ -253,6 +292,7 @@ class ModelEntry:
     config: Config
     path: Path | None          #: TorchScript file, None for the nominal solver
     info: dict                 #: what went into it (training report summary, provenance)
+    plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.learn.make_plant` kinds)
 
 
 class Evaluation:
@@ -298,11 +338,16 @@ class Evaluation:
         if name == "nominal":
             return ModelEntry(name, self.cfg, None, {"description": "nominal model, no residual"})
         if name == "perfect":
-            path = models / "perfect.pt"
+            return ModelEntry(name, self.cfg, None,
+                              {"description": "the paper's Perfect: nominal model, no residual, flown in the "
+                                              "disturbance-free simulator (no drag, no noise)"}, plant="perfect")
+        if name == "exact":
+            path = models / "exact.pt"
             path.parent.mkdir(parents=True, exist_ok=True)
             learn.save_model(perfect_model(self.cfg), path)
             return ModelEntry(name, perfect_config(self.cfg), path,
-                              {"description": "simulator drag + mean motor-thrust loss (exact, analytic)"})
+                              {"description": "simulator drag + mean motor-thrust loss (exact, analytic) as a "
+                                              "residual, flown in the disturbed simulator"})
         mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
         if mlp or gp:
             path = models / f"{name}.pt"
@@ -327,18 +372,21 @@ class Evaluation:
             info = {k: report.get(k) for k in ("name", "kind", "best_epoch", "best_val", "stopped", "seconds",
                                                "val_rmse", "n_params", "inducing", "inputs")}
             info["dataset"] = report.get("dataset")
+            info["drag_fit_rms"] = drag_fit_rms(path, self.cfg, self.dataset())
             return ModelEntry(name, self.cfg, path, info)
         path = Path(name)
         if path.suffix == ".pt" or path.exists():
             if not path.is_file():
                 raise ModelError(f"model file {path} not found")
             return ModelEntry(path.stem, self.cfg, path, {"file": str(path)})
-        raise ConfigError(f"model: {name!r} is neither a file nor one of nominal, perfect, gp<M> (e.g. gp20; "
+        raise ConfigError(f"model: {name!r} is neither a file nor one of nominal, perfect, exact, gp<M> (e.g. gp20; "
                           f"gp20_all: every GP sees all features), n<L>_<W> (e.g. n3_32)")
 
     def _stale(self, report_path: Path, gp) -> bool:
-        """True when a trained model in the work folder came from another dataset, config or
-        training budget than this evaluation asks for (it is then trained again)."""
+        """True when a trained model in the work folder came from another dataset, config,
+        label pairing or training recipe than this evaluation asks for (it is then trained
+        again)."""
+        from . import learn
         try:
             report = json.loads(report_path.read_text())
         except ValueError:
@@ -348,8 +396,11 @@ class Evaluation:
         if gp:
             budget = report.get("iters") == self.gp_iters
         else:
-            budget = report.get("max_epochs") == self.max_epochs and report.get("patience") == self.patience
+            budget = (report.get("max_epochs") == self.max_epochs and report.get("patience") == self.patience
+                      and report.get("average") == learn.AVERAGE and report.get("criterion") == "geomean")
         if not budget or report.get("seed") != self.seed:
+            return True
+        if report.get("label_pairing", "start") not in (learn.LABEL_PAIRING, None):   # None: data without a record
             return True
         if self.data_path.is_file():
             return (report.get("dataset") or {}).get("sha256") != self.dataset().sha256()
@@ -476,6 +527,12 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
             if c:
                 checks.append((c.mean_error_mm <= 5.0, f"Perfect on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm "
                                                        f"(target <= 5 mm)"))
+    for t in TRACKS:
+        for s in sorted({c.speed for c in cells if c.track == t and c.speed <= 7.0}):
+            c = by.get(("exact", t, s))
+            if c:
+                checks.append((c.mean_error_mm <= 5.0, f"Exact on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm "
+                                                       f"(<= 5 mm; context, not a target)"))
     return checks
 
 
@@ -572,8 +629,9 @@ def main(a) -> int:
         solver = ev.solver(e)
         for t in tracks:
             for s in speeds:
+                from .learn import make_plant
                 cell, f = fly_cell(solver, name, t, s, speed_def=a.speed_def, duration=a.duration,
-                                   airframe=cfg.airframe)
+                                   airframe=cfg.airframe, plant=make_plant(e.plant, cfg.airframe, None))
                 cells.append(cell)
                 flights[(name, t, s)] = f
                 bar.update(1)
@@ -592,7 +650,7 @@ def main(a) -> int:
         "config": {"source": cfg.source, "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
         "control_dt": CONTROL_DT, "plant": "SimplifiedSim(drag, force/torque noise, motor noise; RK4 0.5 ms)",
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
-        "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None,
+        "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None, "plant": e.plant,
                        "residual": {"inputs": list(e.config.residual.inputs),
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
                    for n, e in entries.items()},
@@ -625,8 +683,9 @@ def main(a) -> int:
 
 def naive_timings(path, entries) -> dict:
     """``{model: {"ms", "variant"}}``: the naive approach's median step for the MLP rows, read from
-    the records of ``nmpcgen bench scaling`` (``scaling.json``) for networks of the same depth and
-    width (the step time does not depend on the weights).  The ``casadi-backend`` variant (a whole
+    the records of ``nmpcgen bench scaling`` (``scaling.json``) for quadrotor networks of the same
+    depth and width (the step time does not depend on the weights; records without a ``plant`` are
+    from before the benchmark also ran the double integrator, and are all quadrotor).  The ``casadi-backend`` variant (a whole
     generated solver) is preferred over ``mx-codegen`` (the linearisation alone, timed in C, plus
     our QP phases).  Unreadable files give {}."""
     try:
@@ -640,6 +699,7 @@ def naive_timings(path, entries) -> dict:
             continue
         found = {r.get("variant"): r for r in records
                  if r.get("method") == "naive" and r.get("status") == "ok" and r.get("layers") == int(m[1])
+                 and r.get("plant", "quadrotor") == "quadrotor"
                  and r.get("width") == int(m[2]) and isinstance(r.get("step_us"), (int, float))}
         for variant in ("casadi-backend", "mx-codegen"):
             if variant in found:
@@ -665,6 +725,16 @@ def _machine() -> str:
     return f"{platform.processor() or platform.machine()}, {cpus} cores, {platform.system()}"
 
 
+def _fit_note(meta: dict) -> str:
+    """'GP-20 0.004 / 0.003, N-3-32 ...' from the models' recorded drag-fit errors."""
+    parts = []
+    for name, info in meta.get("models", {}).items():
+        fit = info.get("drag_fit_rms")
+        if fit:
+            parts.append(f"{display_name(name)} {fit[0]:.3f} / {fit[1]:.3f}")
+    return ", ".join(parts) if parts else "not measured"
+
+
 def _notes(meta: dict, ev: Evaluation) -> list[str]:
     notes = [
         "Speed labels: " + ("the paper's code's nominal v_max (angular acceleration 0.25 v_max / r, 2 s "
@@ -679,32 +749,49 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
                             "v_max); the paper's code uses them as a nominal v_max with 2 s coasting phases."),
         "Heading 'zero_rate' (no rotation about body z, as the paper's code does): with 'yaw0' the reference "
         "thrusts leave [0, 1] from about v_avg = 4.5 m/s.",
-        "Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms; controller at 50 Hz "
-        "(one RTI step per control period, N = 10, dt = 0.1 s); every model flies the same seeded plant noise "
-        "per column.",
-        "Perfect: the simulator's deterministic disturbance (body drag and the motor noise's mean thrust loss, "
-        "with the torques it removes) as a TorchScript residual with inputs v_body + u and outputs a_body + "
-        "alpha_body, compiled like the learned models.",
+        "Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
+        "none of them); controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
+        "flies the same seeded plant noise per column.",
+        "Perfect: as the paper's code builds its Perfect entry (comparative_experiment.py: perfect_sim_options "
+        "switch drag, noise, motor noise and payload off, and no model is loaded): the nominal controller in the "
+        "disturbance-free simulator. It reproduces the paper's Perfect row to within 1 mm in every column. It "
+        "is not an upper bound for the learned models, which fly the disturbed simulator; Exact is: the "
+        "simulator's deterministic disturbance (body drag and the motor noise's mean thrust loss, with the "
+        "torques it removes) as a TorchScript residual with inputs v_body + u and outputs a_body + alpha_body, "
+        "compiled like the learned models and flown in the disturbed simulator (this row was called Perfect "
+        "before).",
+        "Exact stays above 5 mm on the lemniscate from 7 m/s (8.6 mm; peak reference speed 10.5 m/s): the "
+        "references come from the differential flatness of the drag-free model (DESIGN §7), so under ~11 m/s² "
+        "of drag their body rates and attitudes are not the ones that fly the path, and the cost's rate weights "
+        "(0.05) pull the vehicle off it where the lemniscate turns hardest. Measured in a noise-free drag plant "
+        "with the exact residual: 8.9 mm with the paper's weights, 3.8 mm with only the rate weights zeroed, "
+        "3.0 mm with only the position weighted; no rotor command reaches 0 or 1 there (0.03-0.40), and two or "
+        "three RTI iterations per control step give 9.1 / 9.1 mm, so neither saturation nor the RTI lag is "
+        "the cause.",
         "Learned models: residual inputs v_body, outputs a_body (configs/quad_paper.toml); data from "
         f"`nmpcgen collect` ({ev.data_path}): the nominal solver flying through random targets 1.5-4.5 m apart "
-        "at cruise speeds of 1.5-18 m/s; MLPs trained with Adam (lr 1e-4, batch 64, MSE, early stopping, patience "
-        f"{ev.patience}, at most {ev.max_epochs} epochs); GP-20 = one sparse GP per output axis on its own "
-        "velocity axis (the literature's per-axis GPs), 20 inducing points, RBF, Titsias bound; GP-20 (3-D in) = "
-        "the same with all three velocity components as every GP's input (ARD length scales), i.e. the inputs "
-        "the MLPs get.",
-        "Where GP-20 beats the MLPs (unlike in the paper): the simulator's drag is separable per body axis "
-        "(a_B,i depends on v_B,i alone), which is exactly the per-axis GP's structure, and our data covers the "
-        "whole speed envelope, so GP-20 sits close to Perfect. The MLPs reach the same validation MSE as the GP "
-        "(the label noise dominates it) but fly a few mm worse, mostly through a small bias at low speed. The "
-        "GP-20 (3-D in) row shows the GP given the MLPs' inputs.",
-        "Perfect misses 5 mm on the lemniscate at 7 m/s and grows beyond: the references come from the "
-        "differential flatness of the drag-free model, so under drag their body rates (and attitude) are not "
-        "the ones that fly the path, and the cost's velocity and rate weights (0.05) pull the vehicle off it "
-        "where the lemniscate turns hardest. Measured once with the same exact residual in a noise-free drag "
-        "plant: 8.4 mm with the paper's weights, 1.8 mm with only the position weighted; the nominal controller "
-        "in the disturbance-free simulator flies it at 3.1 mm (the paper's Perfect: 3 mm).",
+        "at cruise speeds of 1.5-18 m/s; each label (the disturbance averaged over a 20 ms step) paired with the "
+        "mid-step state, in its body frame (paired with the step start, as before, the body frame's rotation "
+        "during the step scatters the labels by 0.06 m/s² RMS per horizontal axis around the true drag, against "
+        f"0.002 m/s² now). MLPs: Adam (lr 1e-4, batch 64, MSE), early stopping (patience {ev.patience}, at most "
+        f"{ev.max_epochs} epochs) on the geometric mean of the per-output validation MSEs, weights averaged "
+        "(exponential moving average, decay 0.999 per step; validated and kept). GP-20 = one sparse GP per "
+        "output axis on its own velocity axis (the literature's per-axis GPs), 20 inducing points, RBF, Titsias "
+        "bound; GP-20 (3-D in) = the same with all three velocity components as every GP's input (ARD length "
+        "scales), i.e. the inputs the MLPs get.",
+        "Where GP-20 beats the MLPs (unlike in the paper): it is the x/y fit. RMS model error against the "
+        "simulator's true drag on the dataset's states (x, y) [m/s²]: " + _fit_note(meta) + ". Swapping axes "
+        "between models (measured with an earlier N-3-32): GP-20's x/y with the MLP's z flies like GP-20, the "
+        "MLP's x/y with GP-20's z like the MLP. Why: the simulator's drag is separable per body axis, which is "
+        "exactly the per-axis GP's structure; and the body-z label carries 0.14 m/s² RMS that no velocity "
+        "feature explains (the motor noise's mean thrust loss depends on the commands), which the MLPs' shared "
+        "hidden layers start memorising (training loss falls, validation error rises on every axis) before the "
+        "x/y fit reaches the GP's precision at the recipe's learning rate. Giving the MLPs u as well (the "
+        "paper's code's u_inp) explains z (validation RMSE 0.06 m/s²) but slows the x/y fit further (N-3-32: "
+        "validation RMSE 0.031 m/s² in x after 1000 epochs, 2.2 mm on the 2 m/s circle). With the same plant noise, N-5-128 and GP-20 differ by "
+        "0.1-0.2 mm at v <= 7, about the spread over plant seeds.",
         "Step times are this machine's (2 cores, shared with other jobs while the table ran; torch on one "
         "thread), not the paper's i7 / Jetson; compare them between rows, not with the paper's column. "
-        "Perfect and the GPs use the generic autograd linearizer, the MLPs the faster layer-chain one.",
+        "Exact and the GPs use the generic autograd linearizer, the MLPs the faster layer-chain one.",
     ]
     return notes

@@ -12,11 +12,20 @@ Labels (:func:`labels`)
     with classic RK4 (:data:`LABEL_SUBSTEPS` substeps).  Not the OCP's node integrator: that one
     spans 0.1 s, five control steps, and its discretisation error would be learned as if it were a
     disturbance.  The RK4 error over 20 ms is below 1e-6 m/s² for the paper's airframe, far
-    under any residual worth learning.  The label is the disturbance averaged over the step,
-    paired with the features at the step start.  Each output block is expressed in its own frame,
-    consistent with the solver's output map (:func:`nmpcgen.model.apply_output`):
+    under any residual worth learning.  The label is the disturbance averaged over the step, so
+    (:data:`LABEL_PAIRING` ``"midpoint"``, the default) it is paired with the features of the
+    mid-step state ``x_mid`` (:func:`midpoint_states`: the mean of ``x`` and ``x_next``, quaternion
+    renormalised) and expressed in the body frame of ``x_mid``: both are then the instantaneous
+    residual to second order in ``dt``.  Pairing it with the step START instead (``"start"``, the
+    layout of datasets from nmpcgen <= 0.1.0) is only first-order accurate: in a turn the body
+    frame rotates by ``w dt`` during the step, which rotates a 10 m/s² drag by ~0.3 m/s² in the
+    start frame, and the labels of the paper's data scatter by 0.06 m/s² (RMS, per horizontal
+    axis) around the true drag, against 0.002 m/s² with the midpoint (both measured on the
+    default 20k-sample dataset against the simulator's noise-free drag; the plant's force and
+    motor noise add 0.001 m/s²).  Each output block is expressed in its own frame, consistent
+    with the solver's output map (:func:`nmpcgen.model.apply_output`):
 
-    * ``a_body``: ``R(q)^T r_v`` with ``q`` the attitude at the step start (the solver adds
+    * ``a_body``: ``R(q)^T r_v`` with ``q`` the attitude of the paired state (the solver adds
       ``R(q) y`` to ``v'``);
     * ``a_world``: ``r_v``;
     * ``alpha_body``: ``r_w`` (body rates are already in the body frame).
@@ -31,7 +40,11 @@ Datasets (:class:`Dataset`)
 Training (:func:`train_mlp`, :func:`train_module`, :func:`fit_gp`)
     The paper's recipe: N-L-W tanh MLPs, Adam with lr 1e-4, batch 64, MSE on normalised targets,
     early stopping on a validation split (whole one-second blocks of flight, so that neighbouring,
-    nearly identical samples do not straddle the split).  The input/output normalisation is set
+    nearly identical samples do not straddle the split).  Two choices the recipe leaves open are
+    made for the small fixed learning rate and the data's unexplained z variance (see
+    :func:`train_module`): the weights are averaged over the steps (moving average, validated and
+    kept), and early stopping watches the geometric mean of the per-output validation MSEs.  The
+    input/output normalisation is set
     inside the exported model (:meth:`nmpcgen.nets.ResidualMLP.set_normalisation`).  The GP
     baseline is one sparse GP per output axis (Titsias' variational bound, RBF kernel, inducing
     points from k-means, hyperparameters and inducing points fit with torch), exported as the
@@ -67,11 +80,14 @@ __all__ = [
     "DatasetError", "Dataset", "TargetFlight", "feature_names", "target_names", "features", "labels",
     "collect", "plant_settings", "train_mlp", "train_module", "load_factory", "fit_gp",
     "SparseGPResidual", "Normalised", "plot_report", "save_model", "LABEL_SUBSTEPS", "DATASET_FORMAT",
+    "LABEL_PAIRING", "PAIRINGS", "midpoint_states", "training_features",
 ]
 
 LABEL_SUBSTEPS = 4        #: RK4 substeps of the nominal prediction over one control step
 DATASET_FORMAT = 1        #: version of the .npz layout written by :meth:`Dataset.save`
 BLOCK_SECONDS = 1.0       #: length of the flight blocks that the validation split draws [s]
+PAIRINGS = ("midpoint", "start")   #: which state of a step its label is paired with (see the module docstring)
+LABEL_PAIRING = "midpoint"         #: the pairing of new datasets and of relabelling
 
 _AXES = {"v_body": "xyz", "v_world": "xyz", "w": "xyz", "q": "wxyz", "u": "0123",
          "a_body": "xyz", "a_world": "xyz", "alpha_body": "xyz"}
@@ -118,11 +134,38 @@ def features(x, u, res: ResidualConfig) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
+def midpoint_states(x, x_next) -> np.ndarray:
+    """The mid-step states (n, 13): the mean of ``x`` and ``x_next``, with the quaternion
+    renormalised (``x_next``'s sign aligned with ``x``'s first)."""
+    x = np.asarray(x, dtype=float).reshape(-1, NX)
+    x_next = np.asarray(x_next, dtype=float).reshape(-1, NX)
+    q0, q1 = x[:, 3:7], x_next[:, 3:7]
+    q1 = np.where(np.sum(q0 * q1, axis=1, keepdims=True) < 0.0, -q1, q1)
+    mid = 0.5 * (x + x_next)
+    q = 0.5 * (q0 + q1)
+    mid[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return mid
+
+
+def _check_pairing(pairing: str) -> None:
+    if pairing not in PAIRINGS:
+        raise ValueError(f"pairing: expected one of {', '.join(PAIRINGS)}, got {pairing!r}")
+
+
+def training_features(x, u, x_next, res: ResidualConfig, pairing: str = LABEL_PAIRING) -> np.ndarray:
+    """The network input paired with each step's label: :func:`features` of the mid-step state
+    (``pairing="midpoint"``) or of the step start (``"start"``)."""
+    _check_pairing(pairing)
+    return features(midpoint_states(x, x_next) if pairing == "midpoint" else x, u, res)
+
+
 def labels(x, u, x_next, dt, res: ResidualConfig, airframe: Airframe | None = None,
-           substeps: int = LABEL_SUBSTEPS) -> np.ndarray:
+           substeps: int = LABEL_SUBSTEPS, pairing: str = LABEL_PAIRING) -> np.ndarray:
     """Residual labels (n, n_out): ``(x_next - x_pred) / dt`` in each output block's frame, with
-    ``x_pred`` the nominal RK4 prediction over ``dt`` (see the module docstring).  ``dt`` is a
-    number or one per sample."""
+    ``x_pred`` the nominal RK4 prediction over ``dt``; body-frame blocks in the frame of the
+    mid-step state (``pairing="midpoint"``) or of the step start (``"start"``), see the module
+    docstring.  ``dt`` is a number or one per sample."""
+    _check_pairing(pairing)
     x = np.asarray(x, dtype=float).reshape(-1, NX)
     u = np.clip(np.asarray(u, dtype=float).reshape(-1, NU), 0.0, 1.0)
     x_next = np.asarray(x_next, dtype=float).reshape(-1, NX)
@@ -134,10 +177,11 @@ def labels(x, u, x_next, dt, res: ResidualConfig, airframe: Airframe | None = No
     for _ in range(substeps):
         pred = _rk4_batch(pred, u, h, airframe)
     r = (x_next - pred) / dt[:, None]
+    frame = midpoint_states(x, x_next) if pairing == "midpoint" else x
     parts = []
     for name in res.outputs:
         if name == "a_body":
-            R = rotation_matrix(x[:, 3:7])
+            R = rotation_matrix(frame[:, 3:7])
             parts.append(np.einsum("nji,nj->ni", R, r[:, 7:10]))
         elif name == "a_world":
             parts.append(r[:, 7:10])
@@ -340,7 +384,8 @@ class Dataset:
 
     ``x``, ``x_next`` (n, 13), ``u`` (n, 4), ``dt`` (n,): what was flown.  ``z`` (n, n_in) and ``y``
     (n, n_out): the features and labels for the residual spec named by ``feature_names`` and
-    ``target_names``.  ``provenance``: a JSON-serialisable dict (see :func:`collect`).
+    ``target_names``, paired as :attr:`pairing` says (:func:`collect`: the mid-step state).
+    ``provenance``: a JSON-serialisable dict (see :func:`collect`).
     ``segment`` (n,): a counter that increases wherever the flight was restarted (sample i and
     i + 1 are consecutive in time when their segments agree).
     """
@@ -423,17 +468,29 @@ class Dataset:
         return h.hexdigest()
 
     # -- relabelling and splitting ---------------------------------------------------------------
-    def for_config(self, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-        """``(z, y)`` for ``cfg.residual``: the stored arrays when they were made for the same spec
-        and airframe (or the provenance records no airframe), otherwise recomputed from the raw
-        tuples."""
+    @property
+    def pairing(self) -> str | None:
+        """The label pairing of the stored ``z``, ``y`` (see the module docstring): what the
+        provenance records; ``"start"`` for datasets collected before it was recorded; None when
+        the provenance has no labelling record at all (e.g. synthetic data, used as given)."""
+        lab = self.provenance.get("labels")
+        if not isinstance(lab, dict):
+            return None
+        return lab.get("pairing", "start")
+
+    def for_config(self, cfg: Config, pairing: str = LABEL_PAIRING) -> tuple[np.ndarray, np.ndarray]:
+        """``(z, y)`` for ``cfg.residual``: the stored arrays when they were made for the same spec,
+        airframe and label pairing (or the provenance records none of them), otherwise recomputed
+        from the raw tuples."""
         res = cfg.residual
         same_names = self.feature_names == feature_names(res) and self.target_names == target_names(res)
         recorded = self.provenance.get("airframe")   # None: not recorded (e.g. synthetic data)
         same_airframe = recorded is None or recorded == _jsonable(dataclasses.asdict(cfg.airframe))
-        if same_names and same_airframe:
+        same_pairing = self.pairing in (None, pairing)
+        if same_names and same_airframe and same_pairing:
             return self.z, self.y
-        return features(self.x, self.u, res), labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe)
+        return (training_features(self.x, self.u, self.x_next, res, pairing),
+                labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe, pairing=pairing))
 
     def split(self, val_fraction: float = 0.2, seed: int = 0,
               block: float = BLOCK_SECONDS) -> tuple[np.ndarray, np.ndarray]:
@@ -617,8 +674,10 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
         "targets": {"kind": targets, "class": "nmpcgen.learn.TargetFlight", **traj.settings,
                     "n_targets": len(traj.targets), "n_chunks": traj.n_chunks},
         "labels": {"method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt", "substeps": LABEL_SUBSTEPS,
-                   "frame": {"a_body": "R(q)^T at the step start", "a_world": "world",
-                             "alpha_body": "body"}},
+                   "pairing": LABEL_PAIRING,
+                   "frame": {"a_body": "R(q_mid)^T, q_mid the mid-step attitude", "a_world": "world",
+                             "alpha_body": "body"},
+                   "features": "phi(x_mid, u), x_mid = mean of x and x_next (quaternion renormalised)"},
         "feature_names": feature_names(res),
         "target_names": target_names(res),
         "failures": int(failures),
@@ -627,7 +686,7 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
         "speed_max": float(np.linalg.norm(xs[:, 7:10], axis=1).max()),
         "wall_s": round(time.perf_counter() - t_start, 2),
     }
-    return Dataset(xs, us, xn, dts, features(xs, us, res), labels(xs, us, xn, dts, res, cfg.airframe),
+    return Dataset(xs, us, xn, dts, training_features(xs, us, xn, res), labels(xs, us, xn, dts, res, cfg.airframe),
                    feature_names(res), target_names(res), prov, seg)
 
 
@@ -722,17 +781,48 @@ def _dataset_summary(ds: Dataset, path=None) -> dict:
             "config_sha256": p.get("config", {}).get("sha256")}
 
 
+def _sig(value: float) -> float:
+    """``value`` to 7 significant digits (keeps the per-epoch history of the reports small)."""
+    return float(f"{value:.7g}")
+
+
+#: Defaults of :func:`train_module` beyond the paper's recipe (see its docstring).
+AVERAGE = 0.999             #: decay per step of the moving average of the weights
+CRITERIA = ("geomean", "mean")
+
+
 def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: int = 64,
                  max_epochs: int = 1000, patience: int = 50, val_fraction: float = 0.2, seed: int = 0,
-                 progress: bool = True, dataset_path=None, name: str = "model", min_delta: float = 1e-4):
+                 progress: bool = True, dataset_path=None, name: str = "model", min_delta: float = 1e-4,
+                 average: float | None = AVERAGE, criterion: str = "geomean"):
     """Train ``module`` (raw z -> raw y, see :func:`_as_residual_module`) on ``ds`` relabelled for
     ``cfg``: Adam(lr), minibatches of ``batch``, MSE on the normalised targets, early stopping when
-    the validation loss has not improved by ``min_delta`` (relative) for ``patience`` epochs; the
-    best epoch's weights are kept.  Returns ``(module in eval mode, report dict)``."""
+    the validation ``criterion`` has not improved by ``min_delta`` (relative) for ``patience``
+    epochs; the best epoch's weights are kept.
+
+    ``average``: the decay per optimiser step of an exponential moving average of the weights
+    (Polyak averaging; None or 0: off).  With it the validation, the best epoch and the returned
+    weights are the averaged ones: at the recipe's small fixed learning rate the Adam iterate
+    keeps jittering around the minimum (the validation loss of the raw iterate scatters by ~10 %
+    from one epoch to the next on the paper's data, which made early stopping pick an arbitrary
+    epoch), and the average removes that jitter.
+
+    ``criterion``: what early stopping watches, from the per-output validation MSEs (normalised
+    targets): ``"mean"``, their mean (the training loss on the validation set), or
+    ``"geomean"``, their geometric mean, so that every output's relative improvement counts the
+    same.  On the simulator's data the body-z label carries variance that no velocity feature
+    explains (the motor-noise thrust loss depends on the commands), which makes up 95 % of the
+    mean; with it, early stopping sees neither the x/y fit improving nor the network starting to
+    trade it for memorising z.  Returns ``(module in eval mode, report dict)``."""
     res = cfg.residual
     z, y = ds.for_config(cfg)
     module = _as_residual_module(module, res.n_in, res.n_out)
     dtype = _dtype_of(module)
+    if average is not None and not 0.0 <= float(average) < 1.0:
+        raise ConfigError(f"average: expected a decay in [0, 1) per step, or None, got {average!r}")
+    if criterion not in CRITERIA:
+        raise ConfigError(f"criterion: expected one of {', '.join(CRITERIA)}, got {criterion!r}")
+    decay = float(average or 0.0)
     train_idx, val_idx = ds.split(val_fraction, seed)
     xm, xs, ym, ys = _normalisation(z[train_idx], y[train_idx])
     module.set_normalisation(xm, xs, ym, ys)
@@ -741,13 +831,27 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     y_mean = torch.as_tensor(ym, dtype=dtype)
     y_std = torch.as_tensor(ys, dtype=dtype)
     tr, va = torch.as_tensor(train_idx), torch.as_tensor(val_idx)
+    params = [p for p in module.parameters() if p.requires_grad]
+    shadow = [p.detach().clone() for p in params] if decay > 0 else None
 
-    def loss_on(idx) -> float:
+    def swap() -> None:
+        """Exchange the live weights with the averaged ones (no-op without averaging)."""
+        if shadow is not None:
+            with torch.no_grad():
+                for p, q in zip(params, shadow):
+                    tmp = p.detach().clone()
+                    p.copy_(q)
+                    q.copy_(tmp)
+
+    def loss_on(idx) -> tuple[float, list]:
+        """Validation loss and its per-output parts (normalised MSE)."""
         with torch.no_grad():
-            return float(torch.mean(((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2))
+            per = torch.mean(((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2, dim=0)
+            return float(per.mean()), [float(v) for v in per]
 
     t0 = time.perf_counter()
     history = []
+    steps = 0
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
@@ -768,15 +872,24 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
                 loss.backward()
                 opt.step()
                 total += float(loss.detach()) * len(idx)
+                if shadow is not None:
+                    steps += 1
+                    d = min(decay, (1.0 + steps) / (10.0 + steps))      # short warm-up of the average
+                    with torch.no_grad():
+                        torch._foreach_lerp_(shadow, [p.detach() for p in params], 1.0 - d)
             module.eval()
-            train_loss, val_loss = total / len(perm), loss_on(va)
-            history.append({"epoch": epoch, "train": train_loss, "val": val_loss})
-            if val_loss < best * (1.0 - min_delta):
-                best, best_epoch, stale = val_loss, epoch, 0
+            swap()                                          # validate (and keep) the averaged weights
+            train_loss, (val_loss, val_parts) = total / len(perm), loss_on(va)
+            score = val_loss if criterion == "mean" else math.exp(np.mean(np.log(np.maximum(val_parts, 1e-300))))
+            history.append({"epoch": epoch, "train": _sig(train_loss), "val": _sig(val_loss),
+                            "val_outputs": [_sig(v) for v in val_parts], "criterion": _sig(score)})
+            if score < best * (1.0 - min_delta):
+                best, best_epoch, stale = score, epoch, 0
                 best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
             else:
                 stale += 1
-            bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=best_epoch)
+            swap()
+            bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4g}", best=best_epoch)
             if stale >= patience:
                 stopped = "early"
                 break
@@ -791,10 +904,13 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
         "inputs": feature_names(res), "outputs": target_names(res),
         "optimizer": {"name": "adam", "lr": lr, "batch": batch}, "loss": "MSE of normalised targets",
         "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta, "seed": seed,
+        "average": decay or None, "criterion": criterion, "dtype": str(dtype).replace("torch.", ""),
+        "label_pairing": LABEL_PAIRING if ds.pairing is not None else None,
         "split": {"val_fraction": val_fraction, "block_s": BLOCK_SECONDS, "train": int(len(train_idx)),
                   "val": int(len(val_idx))},
         "normalisation": {"x_mean": xm.tolist(), "x_std": xs.tolist(), "y_mean": ym.tolist(), "y_std": ys.tolist()},
-        "epochs": history, "best_epoch": best_epoch, "best_val": best, "stopped": stopped,
+        "epochs": history, "best_epoch": best_epoch, "best_val": history[best_epoch - 1]["val"],
+        "best_criterion": best, "stopped": stopped,
         "val_rmse": dict(zip(target_names(res), rmse.tolist())),
         "val_rmse_nominal": dict(zip(target_names(res), np.sqrt(np.mean(y[val_idx] ** 2, axis=0)).tolist())),
         "dataset": _dataset_summary(ds, dataset_path), "config_sha256": cfg.sha256(),
@@ -804,12 +920,15 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
 
 
 def train_mlp(ds: Dataset, cfg: Config, layers: int = 3, width: int = 32, activation: str = "tanh",
-              seed: int = 0, **kwargs):
-    """An N-``layers``-``width`` MLP (:class:`nmpcgen.nets.ResidualMLP`) trained with
-    :func:`train_module`; returns ``(model, report)``."""
+              seed: int = 0, dtype: str = "float32", **kwargs):
+    """An N-``layers``-``width`` MLP (:class:`nmpcgen.nets.ResidualMLP`, ``dtype`` float32 or
+    float64) trained with :func:`train_module`; returns ``(model, report)``."""
+    dtypes = {"float32": torch.float32, "float64": torch.float64}
+    if dtype not in dtypes:
+        raise ConfigError(f"dtype: expected float32 or float64, got {dtype!r}")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = ResidualMLP(cfg.residual.n_in, cfg.residual.n_out, layers, width, activation)
+        model = ResidualMLP(cfg.residual.n_in, cfg.residual.n_out, layers, width, activation).to(dtypes[dtype])
     kwargs.setdefault("name", f"N-{layers}-{width}")
     model, report = train_module(model, ds, cfg, seed=seed, **kwargs)
     report.update(kind="mlp", layers=layers, width=width, activation=activation)
@@ -997,6 +1116,7 @@ def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", s
         "features": feature_names(res), "outputs": names, "kernel": "RBF (squared exponential)",
         "objective": "Titsias collapsed variational bound (SGPR), Adam lr 0.03",
         "iters": iters, "fit_points": min(fit_points, len(train_idx)), "seed": seed,
+        "label_pairing": LABEL_PAIRING if ds.pairing is not None else None,
         "split": {"val_fraction": val_fraction, "block_s": BLOCK_SECONDS, "train": int(len(train_idx)),
                   "val": int(len(val_idx))},
         "hyperparameters": hyper, "iterations": hist, "best_val": val,

@@ -62,24 +62,31 @@ def test_perfect_residual_is_the_simulators_disturbance():
 
 def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
     out = tmp_path / "results"
-    rc = cli.main(["eval", "--table", "--model", "nominal,perfect", "--track", "circle", "--speed", "4.5",
+    rc = cli.main(["eval", "--table", "--model", "nominal,perfect,exact", "--track", "circle", "--speed", "4.5",
                    "--duration", "3", "--out", str(out), "--work", str(tmp_path / "work"), "--no-progress",
                    "--config", str(configs_dir / "quad_paper.toml")])
     assert rc == 0
     md = (out / "eval.md").read_text()
     data = json.loads((out / "eval.json").read_text())
     assert (out / "eval_circle.png").stat().st_size > 5000
-    assert "| Nominal |" in md and "| Perfect |" in md and "circle 4.5" in md and "## Notes" in md
+    assert "| Nominal |" in md and "| Perfect |" in md and "| Exact |" in md and "circle 4.5" in md
+    assert "## Notes" in md
     cells = {c["model"]: c for c in data["cells"]}
-    assert set(cells) == {"nominal", "perfect"}
+    assert set(cells) == {"nominal", "perfect", "exact"}
     for c in cells.values():
         assert c["track"] == "circle" and c["speed"] == 4.5 and c["failures"] == 0
         assert abs(c["duration_s"] - 3.0) < 1e-9
         for k in ("mean_error_mm", "rmse_mm", "step_mean_ms", "step_max_ms", "v_avg", "v_peak"):
             assert np.isfinite(c[k]) and c[k] >= 0
-    assert cells["perfect"]["mean_error_mm"] < 0.2 * cells["nominal"]["mean_error_mm"]
+    # Perfect (the paper's): the nominal controller in the disturbance-free plant; Exact: the exact
+    # disturbance model in the disturbed plant; both far below Nominal, Perfect below Exact
+    assert cells["exact"]["mean_error_mm"] < 0.2 * cells["nominal"]["mean_error_mm"]
+    assert cells["perfect"]["mean_error_mm"] < 0.5 * cells["exact"]["mean_error_mm"]
     assert data["meta"]["speed_def"] == "paper"
-    assert data["meta"]["models"]["perfect"]["residual"]["inputs"] == ["v_body", "u"]
+    models = data["meta"]["models"]
+    assert models["exact"]["residual"]["inputs"] == ["v_body", "u"] and models["exact"]["plant"] == "simplified"
+    assert models["perfect"]["path"] is None and models["perfect"]["plant"] == "perfect"
+    assert any("Exact on the circle at 4.5" in t["check"] for t in data["targets"])
 
 
 def test_single_configuration(tmp_path, capsys):
@@ -123,3 +130,74 @@ def test_markdown_layout_and_target_checks():
     assert any("N-3-32 <= GP-20 on the circle at 12" in t and not ok for t, ok in checks.items())
     assert all(ok for t, ok in checks.items() if t.startswith("Perfect"))
     assert evaluate.display_name("n5_128") == "N-5-128" and evaluate.display_name("gp20") == "GP-20"
+
+
+def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
+    """A model in the work folder is trained again when its report records another label pairing
+    or training recipe than the current one."""
+    from nmpcgen import learn
+    cfg = Config()
+    ev = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None)
+    good = {"config_sha256": cfg.sha256(), "max_epochs": 1000, "patience": 50, "seed": 0,
+            "average": learn.AVERAGE, "criterion": "geomean", "label_pairing": learn.LABEL_PAIRING}
+    path = tmp_path / "r.json"
+
+    def stale(**change):
+        report = {k: v for k, v in {**good, **change}.items() if v is not ...}
+        path.write_text(json.dumps(report))
+        return ev._stale(path, None)
+
+    assert not stale()
+    assert stale(label_pairing=...)                  # a report from before the midpoint pairing
+    assert stale(label_pairing="start")
+    assert stale(average=None) and stale(criterion="mean") and stale(patience=10)
+    gp = {"config_sha256": cfg.sha256(), "iters": 300, "seed": 0, "label_pairing": learn.LABEL_PAIRING}
+    path.write_text(json.dumps(gp))
+    assert not ev._stale(path, object())
+    path.write_text(json.dumps({**gp, "label_pairing": "start"}))
+    assert ev._stale(path, object())
+
+
+def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
+    """drag_fit_rms measures a model against the simulator's drag law: zero for the drag itself."""
+    from nmpcgen import learn
+    cfg = Config()
+    rng = np.random.default_rng(3)
+    n = 200
+    x = np.zeros((n, 13))
+    q = rng.normal(size=(n, 4))
+    x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x[:, 7:10] = rng.uniform(-8, 8, size=(n, 3))
+    u = np.full((n, 4), 0.2)
+    res = cfg.residual
+    ds = learn.Dataset(x, u, x, np.full(n, 0.02), learn.features(x, u, res), np.zeros((n, 3)),
+                       learn.feature_names(res), learn.target_names(res), {})
+    sim = SimplifiedSim(cfg.airframe)
+    drag = evaluate.PerfectResidual(cfg.airframe, sim.drag_quadratic, sim.drag_linear, motor_loss=False)
+
+    class DragOnly(torch.nn.Module):
+        def __init__(self, bias: float):
+            super().__init__()
+            self.inner = drag
+            self.bias = bias
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            full = torch.cat([z, torch.zeros(z.shape[0], 4, dtype=z.dtype)], dim=1)
+            return self.inner(full)[:, 0:3] + self.bias
+
+    fit = evaluate.drag_fit_rms(learn.save_model(DragOnly(0.0).eval(), tmp_path / "d.pt"), cfg, ds, sim)
+    assert max(fit) < 1e-12, fit
+    fit = evaluate.drag_fit_rms(learn.save_model(DragOnly(0.1).eval(), tmp_path / "b.pt"), cfg, ds, sim)
+    np.testing.assert_allclose(fit, 0.1, atol=1e-9)
+    assert evaluate.drag_fit_rms(tmp_path / "d.pt", evaluate.perfect_config(cfg), ds) is None
+
+
+def test_naive_timings_take_the_quadrotor_records(tmp_path):
+    """bench scaling also times the double integrator; eval's naive column is the quadrotor's."""
+    rec = lambda plant, us: {"method": "naive", "status": "ok", "layers": 5, "width": 128,  # noqa: E731
+                             "variant": "mx-codegen", "step_us": us, "plant": plant}
+    path = tmp_path / "scaling.json"
+    path.write_text(json.dumps({"records": [rec("quadrotor", 5000.0), rec("double_integrator", 2000.0)]}))
+    assert evaluate.naive_timings(path, ["n5_128"]) == {"n5_128": {"ms": 5.0, "variant": "mx-codegen"}}
+    path.write_text(json.dumps({"records": [rec("double_integrator", 2000.0)]}))
+    assert evaluate.naive_timings(path, ["n5_128"]) == {}

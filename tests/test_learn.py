@@ -73,7 +73,8 @@ def _random_states(n, seed=0):
 
 def test_labels_recover_a_known_residual_in_its_own_frame():
     """Plant = nominal + known a_body(v_B, w) and alpha(w), no noise: the labels are the known
-    residual, in the body frame of the step start."""
+    residual at the mid-step state, in its body frame (the default pairing), to second order in
+    dt; paired with the step start they are only first-order accurate."""
     x, u = _random_states(400)
     u = np.full_like(u, 0.1226)          # hover thrusts: no torques, so the body rates stay put
     x[:, 10:13] = 0.0
@@ -85,29 +86,44 @@ def test_labels_recover_a_known_residual_in_its_own_frame():
         return np.hstack([_synthetic_body_accel(z[:, 0:3], z[:, 3:6]), _synthetic_alpha(z[:, 3:6])])
 
     xn = _plant_step(x, u, dt)
+    mid = learn.midpoint_states(x, xn)
+    assert learn.LABEL_PAIRING == "midpoint"
+    np.testing.assert_allclose(np.linalg.norm(mid[:, 3:7], axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(learn.training_features(x, u, xn, res), learn.features(mid, u, res), atol=1e-12)
     y = learn.labels(x, u, xn, dt, res)
-    # a label is the residual averaged over the step: the value at the mid-step state, to 2e-3
-    np.testing.assert_allclose(y, truth(0.5 * (x + xn)), atol=3e-3)
-    # and within the residual's change over half a step of its value at the step start
-    assert np.all(np.abs(y - truth(x)) <= 1.5 * np.abs(truth(0.5 * (x + xn)) - truth(x)) + 3e-3)
+    # a label is the residual averaged over the step: the value at the mid-step state
+    np.testing.assert_allclose(y, truth(mid), atol=3e-3)
+    y_start = learn.labels(x, u, xn, dt, res, pairing="start")
+    assert np.all(np.abs(y_start - truth(x)) <= 1.5 * np.abs(truth(mid) - truth(x)) + 3e-3)
 
-    # turning and torqued states: the body frame rotates during the step, still a few % of the residual
+    # turning and torqued states: the body frame rotates by w dt during the step.  The midpoint
+    # pairing follows it; the start pairing leaves a first-order error of a few % of the residual
     x, u = _random_states(400, seed=1)
     u = 0.1226 + np.random.default_rng(2).uniform(-0.03, 0.03, size=u.shape)
     xn = _plant_step(x, u, dt)
+    mid = learn.midpoint_states(x, xn)
     y = learn.labels(x, u, xn, dt, res)
-    err = y - truth(x)
-    assert np.sqrt(np.mean(err ** 2)) < 0.05 * np.sqrt(np.mean(truth(x) ** 2))
+    y_start = learn.labels(x, u, xn, dt, res, pairing="start")
+    rms = np.sqrt(np.mean(truth(x) ** 2))
+    assert np.sqrt(np.mean((y_start - truth(x)) ** 2)) < 0.05 * rms
+    # (the angular-acceleration block keeps a first-order error either way: the residual changes the
+    # rates, and with them the nominal gyroscopic term the prediction subtracts)
+    err_mid = np.sqrt(np.mean((y[:, 0:3] - truth(mid)[:, 0:3]) ** 2))
+    err_start = np.sqrt(np.mean((y_start[:, 0:3] - truth(x)[:, 0:3]) ** 2))
+    assert err_mid < 0.05 * err_start and err_mid < 2e-3, (err_mid, err_start)
 
-    # the world-frame label is the body one rotated with the attitude at the step start
+    # the world-frame label is the body one rotated with the paired state's attitude
     yw = learn.labels(x, u, xn, dt, ResidualConfig(outputs=("a_world",)))
-    np.testing.assert_allclose(yw, np.einsum("nij,nj->ni", rotation_matrix(x[:, 3:7]), y[:, 0:3]), atol=1e-9)
+    np.testing.assert_allclose(yw, np.einsum("nij,nj->ni", rotation_matrix(mid[:, 3:7]), y[:, 0:3]), atol=1e-9)
+    np.testing.assert_allclose(yw, np.einsum("nij,nj->ni", rotation_matrix(x[:, 3:7]), y_start[:, 0:3]), atol=1e-9)
     # with no residual at all the labels vanish (the nominal RK4 prediction is exact enough)
     from nmpcgen.sim import rk4_step
     xs = x
     for _ in range(40):
         xs = rk4_step(xs, u, dt / 40)
     assert np.abs(learn.labels(x, u, xs, dt, res)).max() < 1e-6
+    with pytest.raises(ValueError, match="pairing"):
+        learn.labels(x, u, xn, dt, res, pairing="end")
 
 
 def test_collected_labels_match_the_plants_drag(cfg, nominal):
@@ -118,10 +134,30 @@ def test_collected_labels_match_the_plants_drag(cfg, nominal):
                           motor_noise=False)
     ds = learn.collect(cfg, plant, samples=800, seed=3, solver=nominal, progress=False)
     assert len(ds) == 800 and ds.provenance["restarts"] == 0
-    vb = ds.z
+    vb = ds.z                                    # body velocity at the mid-step states
     truth = -(np.array(cq) * np.abs(vb) + np.array(cl)) * vb / cfg.airframe.mass
     err = ds.y - truth
-    assert np.sqrt(np.mean(err ** 2)) < 0.03 * np.sqrt(np.mean(truth ** 2)) + 1e-3
+    assert np.sqrt(np.mean(err ** 2)) < 0.003 * np.sqrt(np.mean(truth ** 2)) + 1e-3
+    # paired with the step start (the earlier layout) the same labels scatter far more
+    res = cfg.residual
+    vb0 = learn.features(ds.x, ds.u, res)
+    y0 = learn.labels(ds.x, ds.u, ds.x_next, ds.dt, res, cfg.airframe, pairing="start")
+    truth0 = -(np.array(cq) * np.abs(vb0) + np.array(cl)) * vb0 / cfg.airframe.mass
+    assert np.sqrt(np.mean((y0 - truth0) ** 2)) > 3 * np.sqrt(np.mean(err ** 2))
+    # the dataset records its pairing and hands its arrays out as they are ...
+    assert ds.pairing == "midpoint" and ds.provenance["labels"]["pairing"] == "midpoint"
+    z, y = ds.for_config(cfg)
+    assert z is ds.z and y is ds.y
+    # ... while a dataset from before the pairing was recorded is relabelled from its raw tuples
+    old_prov = json.loads(json.dumps(ds.provenance))
+    del old_prov["labels"]["pairing"]
+    old = learn.Dataset(ds.x, ds.u, ds.x_next, ds.dt, vb0, y0, ds.feature_names, ds.target_names, old_prov,
+                        ds.segment)
+    assert old.pairing == "start"
+    z, y = old.for_config(cfg)
+    np.testing.assert_allclose(z, ds.z, atol=1e-12)
+    np.testing.assert_allclose(y, ds.y, atol=1e-9)
+    np.testing.assert_allclose(old.for_config(cfg, pairing="start")[1], y0, atol=1e-12)
     assert np.linalg.norm(ds.x[:, 7:10], axis=1).max() > 2.0       # it really flew
     # consecutive tuples chain: x_next of one step is x of the next
     np.testing.assert_allclose(ds.x_next[:-1], ds.x[1:], atol=1e-12)
@@ -240,6 +276,35 @@ def test_training_reaches_a_low_validation_loss(tmp_path):
     again, _ = learn.train_mlp(ds, cfg, layers=2, width=16, lr=3e-3, max_epochs=3, patience=8, progress=False)
     twice, _ = learn.train_mlp(ds, cfg, layers=2, width=16, lr=3e-3, max_epochs=3, patience=8, progress=False)
     assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), twice.state_dict().values()))
+
+
+def test_weight_averaging_and_the_early_stopping_criterion():
+    """The moving average of the weights smooths the validation curve (at a fixed learning rate
+    the raw iterate jitters); the criterion is the geometric mean of the per-output validation
+    MSEs and the best epoch is where it is lowest."""
+    ds = _synthetic_dataset(2000, noise=0.0)
+    ds.y[:, 2] += np.random.default_rng(7).normal(0.0, 1.0, len(ds))   # one output much noisier
+    cfg = Config()
+    common = dict(layers=2, width=16, lr=3e-3, max_epochs=30, patience=1000, min_delta=0.0, progress=False)
+    _, raw = learn.train_mlp(ds, cfg, average=None, criterion="mean", **common)
+    _, avg = learn.train_mlp(ds, cfg, average=0.99, **common)
+    assert raw["average"] is None and avg["average"] == 0.99 and avg["criterion"] == "geomean"
+
+    def jitter(report):
+        return float(np.std(np.diff([e["val"] for e in report["epochs"][10:]])))
+
+    assert jitter(avg) < 0.5 * jitter(raw), (jitter(avg), jitter(raw))
+    crit = np.array([e["criterion"] for e in avg["epochs"]])
+    parts = np.array([e["val_outputs"] for e in avg["epochs"]])
+    np.testing.assert_allclose(crit, np.exp(np.log(parts).mean(axis=1)), rtol=1e-6)
+    np.testing.assert_allclose(parts.mean(axis=1), [e["val"] for e in avg["epochs"]], rtol=1e-6)
+    assert avg["best_epoch"] == 1 + int(np.argmin(crit))
+    assert abs(avg["best_criterion"] / crit.min() - 1) < 1e-6
+    assert [e["criterion"] for e in raw["epochs"]] == [e["val"] for e in raw["epochs"]]
+    with pytest.raises(nmpcgen.ConfigError, match="average"):
+        learn.train_mlp(ds, cfg, average=1.0, **common)
+    with pytest.raises(nmpcgen.ConfigError, match="criterion"):
+        learn.train_mlp(ds, cfg, criterion="median", **common)
 
 
 def my_factory(n_in, n_out):
