@@ -134,8 +134,10 @@ def _add_learning_parsers(sub) -> None:
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("eval", help="closed-loop tracking error and step time (paper Table III); one configuration "
                                     "or, with --table, the whole table")
-    e.add_argument("--model", action="append", help="nominal, perfect, gp20, n3_32, n4_64, n5_128, or a .pt file "
-                                                    "(repeat or comma-separate)")
+    e.add_argument("--model", action="append",
+                   help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
+                        "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
+                        "n4_64, n5_128, or a .pt file (repeat or comma-separate)")
     e.add_argument("--track", action="append", choices=["circle", "lemniscate"])
     e.add_argument("--speed", action="append", help="speed label(s) [m/s] (repeat or comma-separate)")
     e.add_argument("--table", action="store_true", help="all models, tracks and speeds; write eval.md/json/png")
