@@ -221,14 +221,24 @@ class OcpConfig:
 
 @dataclass(frozen=True)
 class ResidualConfig:
-    """What the residual network sees and returns, and the order of its Taylor model."""
+    """What the residual network sees and returns, and the order of its Taylor model.
 
-    inputs: tuple = ("v_body",)
-    outputs: tuple = ("a_body",)
+    ``inputs`` and ``outputs`` left out (None) are the quadrotor's ``v_body -> a_body``; a
+    :class:`Config` of another model replaces blocks that were left out by that model's default."""
+
+    inputs: tuple | None = None
+    outputs: tuple | None = None
     order: int = 1
 
     def __post_init__(self):
         p = "residual"
+        quad = MODELS["quadrotor"].residual
+        # which blocks were left out (an attribute, not a field: not compared, not serialised)
+        object.__setattr__(self, "_left_out", (self.inputs is None, self.outputs is None))
+        if self.inputs is None:
+            object.__setattr__(self, "inputs", quad[0])
+        if self.outputs is None:
+            object.__setattr__(self, "outputs", quad[1])
         for key, blocks in (("inputs", FEATURE_BLOCKS), ("outputs", OUTPUT_BLOCKS)):
             val = getattr(self, key)
             if isinstance(val, str) or not isinstance(val, (list, tuple)) or not val:
@@ -289,8 +299,10 @@ class Config:
         spec = MODELS[self.model]
         object.__setattr__(self, "ocp", self.ocp.resolved(spec))
         res = self.residual
-        if self.model != "quadrotor" and res == ResidualConfig():  # the default residual is the model's
-            res = ResidualConfig(inputs=spec.residual[0], outputs=spec.residual[1], order=res.order)
+        left_out = getattr(res, "_left_out", (False, False))
+        if self.model != "quadrotor" and any(left_out):  # blocks left out are the model's defaults
+            res = ResidualConfig(inputs=spec.residual[0] if left_out[0] else res.inputs,
+                                 outputs=spec.residual[1] if left_out[1] else res.outputs, order=res.order)
             object.__setattr__(self, "residual", res)
         for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
             for i, name in enumerate(getattr(res, key)):

@@ -51,6 +51,18 @@ def test_sizes_and_defaults_come_from_the_model():
     assert from_dict(d) == cfg
 
 
+def test_residual_blocks_left_out_are_the_models_defaults():
+    # only the order given: the blocks are the double integrator's, not the quadrotor's
+    cfg = from_dict({"name": "d", "model": DI, "residual": {"order": 2}})
+    assert (cfg.residual.inputs, cfg.residual.outputs, cfg.residual.order) == (("v_world",), ("a_world",), 2)
+    cfg = di("d", residual=ResidualConfig(inputs=("v_world", "a_cmd")))
+    assert cfg.residual.inputs == ("v_world", "a_cmd") and cfg.residual.outputs == ("a_world",)
+    # blocks given explicitly are never replaced: a quadrotor block is an error, not silently swapped
+    with pytest.raises(ConfigError, match=r"residual.inputs\[0\]"):
+        di("d", residual=ResidualConfig(inputs=("v_body",), outputs=("a_world",)))
+    assert ResidualConfig().inputs == ("v_body",) and ResidualConfig() == ResidualConfig(inputs=("v_body",))
+
+
 @pytest.mark.parametrize("data,field,needle", [
     ({"model": "tricopter"}, "model", "'tricopter'"),
     ({"model": DI, "airframe": {"mass": 1.0}}, "airframe", "remove [airframe]"),
