@@ -83,37 +83,41 @@ _BUILD_DIRS = ("_build", "build", "__pycache__")
 # the reference and the closed loop
 
 
-def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index: int = 7) -> np.ndarray:
+def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index: int = 7, *,
+                     radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT,
+                     period: float = CIRCLE_PERIOD) -> np.ndarray:
     """(N+1, nx+nu) reference window of control step ``step``: row k = [x_ref, u_ref] at time
     (step + k) dt on the circle: the rest state ``x_rest`` (default: the quadrotor's, level and with
     zero body rates) with the circle's position and world velocity (at ``x[v_index:]``), and the rest
     input ``u_rest`` (hover thrust; a scalar is repeated for the quadrotor's 4 rotors).
 
-    The runner (``runner/runner_<name>.cpp``) evaluates the same expressions in the same order."""
+    The runner (``runner/runner_<name>.cpp``) evaluates the same expressions in the same order for
+    the default circle (:mod:`nmpcgen.checkflight`); other circles are for the benchmarks."""
     x_rest = np.asarray(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
     u_rest = np.broadcast_to(np.asarray(u_rest, dtype=float), (NU,) if np.ndim(u_rest) == 0 else np.shape(u_rest))
     nx = x_rest.size
-    omega = 2.0 * math.pi / CIRCLE_PERIOD
-    rw = CIRCLE_RADIUS * omega
+    omega = 2.0 * math.pi / period
+    rw = radius * omega
     y = np.zeros((N + 1, nx + u_rest.size))
     for k in range(N + 1):
         th = omega * (float(step + k) * dt)
         c, s = math.cos(th), math.sin(th)
         y[k, :nx] = x_rest
-        y[k, 0] = CIRCLE_RADIUS * c
-        y[k, 1] = CIRCLE_RADIUS * s
-        y[k, 2] = CIRCLE_HEIGHT
+        y[k, 0] = radius * c
+        y[k, 1] = radius * s
+        y[k, 2] = height
         y[k, v_index] = -rw * s
         y[k, v_index + 1] = rw * c
         y[k, nx:] = u_rest
     return y
 
 
-def initial_state(x_rest=None) -> np.ndarray:
-    """At rest (level, for the quadrotor), 0.2 m below the circle's start point."""
+def initial_state(x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT,
+                  drop: float = START_DROP) -> np.ndarray:
+    """At rest (level, for the quadrotor), ``drop`` (0.2 m) below the circle's start point."""
     x = np.array(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
-    x[0] = CIRCLE_RADIUS
-    x[2] = CIRCLE_HEIGHT - START_DROP
+    x[0] = radius
+    x[2] = height - drop
     return x
 
 

@@ -88,6 +88,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import deploy
 from .bench import cpu_model
 from .config import Config
 
@@ -460,30 +461,15 @@ class ExactDynamics:
 
 def circle_reference(N: int, dt: float, step: int, x_rest, u_rest, v_index: int) -> np.ndarray:
     """(N+1, nx+nu) reference window of control step ``step`` on the gentle circle (:data:`CIRCLE`):
-    the rest state ``x_rest`` with the circle's position (x[0:3]) and world velocity
-    (``x[v_index:v_index+2]``), and the rest input ``u_rest``."""
+    :func:`nmpcgen.deploy.circle_reference` with this benchmark's circle."""
     r, height, period, _ = CIRCLE
-    x_rest, u_rest = np.asarray(x_rest, dtype=float), np.asarray(u_rest, dtype=float)
-    nx = x_rest.size
-    om = 2 * np.pi / period
-    t = (step + np.arange(N + 1)) * dt
-    y = np.empty((N + 1, nx + u_rest.size))
-    y[:, :nx] = x_rest
-    y[:, nx:] = u_rest
-    y[:, 0] = r * np.cos(om * t)
-    y[:, 1] = r * np.sin(om * t)
-    y[:, 2] = height
-    y[:, v_index] = -r * om * np.sin(om * t)
-    y[:, v_index + 1] = r * om * np.cos(om * t)
-    return y
+    return deploy.circle_reference(N, dt, u_rest, step, x_rest, v_index, radius=r, height=height, period=period)
 
 
 def initial_state(x_rest) -> np.ndarray:
     """At rest (level, for the quadrotor), :data:`CIRCLE`'s drop below the circle's start point."""
     r, height, _, drop = CIRCLE
-    x = np.array(x_rest, dtype=float)
-    x[0], x[1], x[2] = r, 0.0, height - drop
-    return x
+    return deploy.initial_state(x_rest, radius=r, height=height, drop=drop)
 
 
 class LoopRunner:
