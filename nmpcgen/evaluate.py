@@ -521,18 +521,13 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                                        f"{display_name(m)} <= {display_name(base)} on the {t} at {s:g} m/s: "
                                        f"{c.mean_error_mm:.1f} vs {gp.mean_error_mm:.1f} mm"
                                        + (" (context, not a target)" if base != "gp20" else "")))
-    for t in TRACKS:
-        for s in sorted({c.speed for c in cells if c.track == t and c.speed <= 7.0}):
-            c = by.get(("perfect", t, s))
-            if c:
-                checks.append((c.mean_error_mm <= 5.0, f"Perfect on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm "
-                                                       f"(target <= 5 mm)"))
-    for t in TRACKS:
-        for s in sorted({c.speed for c in cells if c.track == t and c.speed <= 7.0}):
-            c = by.get(("exact", t, s))
-            if c:
-                checks.append((c.mean_error_mm <= 5.0, f"Exact on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm "
-                                                       f"(<= 5 mm; context, not a target)"))
+    for name, limit in (("perfect", "target <= 5 mm"), ("exact", "<= 5 mm; context, not a target")):
+        for t in TRACKS:
+            for s in sorted({c.speed for c in cells if c.track == t and c.speed <= 7.0}):
+                c = by.get((name, t, s))
+                if c:
+                    checks.append((c.mean_error_mm <= 5.0, f"{display_name(name)} on the {t} at {s:g} m/s: "
+                                                           f"{c.mean_error_mm:.1f} mm ({limit})"))
     return checks
 
 

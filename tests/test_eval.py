@@ -26,16 +26,22 @@ def test_speed_labels():
         evaluate.reference("square", 2.0)
 
 
+def _random_states(rng, n, v_max):
+    """n quadrotor states: random attitudes, world velocities uniform in [-v_max, v_max]."""
+    x = np.zeros((n, 13))
+    q = rng.normal(size=(n, 4))
+    x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x[:, 7:10] = rng.uniform(-v_max, v_max, size=(n, 3))
+    return x
+
+
 def test_perfect_residual_is_the_simulators_disturbance():
     cfg = Config()
     sim = SimplifiedSim(cfg.airframe)
     perfect = evaluate.perfect_model(cfg, sim)
     rng = np.random.default_rng(0)
     n = 50
-    x = np.zeros((n, 13))
-    q = rng.normal(size=(n, 4))
-    x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x[:, 7:10] = rng.uniform(-10, 10, size=(n, 3))
+    x = _random_states(rng, n, 10.0)
     u = rng.uniform(0.1, 0.6, size=(n, 4))
     R = rotation_matrix(x[:, 3:7])
     vb = np.einsum("nji,nj->ni", R, x[:, 7:10])
@@ -164,10 +170,7 @@ def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
     cfg = Config()
     rng = np.random.default_rng(3)
     n = 200
-    x = np.zeros((n, 13))
-    q = rng.normal(size=(n, 4))
-    x[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x[:, 7:10] = rng.uniform(-8, 8, size=(n, 3))
+    x = _random_states(rng, n, 8.0)
     u = np.full((n, 4), 0.2)
     res = cfg.residual
     ds = learn.Dataset(x, u, x, np.full(n, 0.02), learn.features(x, u, res), np.zeros((n, 3)),
