@@ -126,6 +126,9 @@ def _add_learning_parsers(sub) -> None:
     t.add_argument("--batch", type=int, default=64)
     t.add_argument("--max-epochs", type=int, default=1000)
     t.add_argument("--patience", type=int, default=50, help="epochs without validation improvement before stopping")
+    t.add_argument("--loss-weights", metavar="W,W,...",
+                   help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
+                        "weight a noisy body-z label down")
     t.add_argument("--val-fraction", type=float, default=0.2)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -151,6 +154,8 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--samples", type=int, help="samples to collect when the dataset is missing")
     e.add_argument("--max-epochs", type=int, help="training epochs at most for named MLPs")
     e.add_argument("--retrain", action="store_true", help="train named models again even if present")
+    e.add_argument("--jobs", type=int, help="models trained at once, one process and torch thread each "
+                                           "(default: 2, or 1 on a one-core machine); the results do not depend on it")
     e.add_argument("--seed", type=int, default=0, help="seed of data collection and training")
     e.add_argument("--out", default="benchmarks/results", help="folder of the table's files (with --table)")
     e.add_argument("--json", help="write every cell as JSON here")

@@ -794,7 +794,7 @@ CRITERIA = ("geomean", "mean")
 def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: int = 64,
                  max_epochs: int = 1000, patience: int = 50, val_fraction: float = 0.2, seed: int = 0,
                  progress: bool = True, dataset_path=None, name: str = "model", min_delta: float = 1e-4,
-                 average: float | None = AVERAGE, criterion: str = "geomean"):
+                 average: float | None = AVERAGE, criterion: str = "geomean", loss_weights=None):
     """Train ``module`` (raw z -> raw y, see :func:`_as_residual_module`) on ``ds`` relabelled for
     ``cfg``: Adam(lr), minibatches of ``batch``, MSE on the normalised targets, early stopping when
     the validation ``criterion`` has not improved by ``min_delta`` (relative) for ``patience``
@@ -813,7 +813,15 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     same.  On the simulator's data the body-z label carries variance that no velocity feature
     explains (the motor-noise thrust loss depends on the commands), which makes up 95 % of the
     mean; with it, early stopping sees neither the x/y fit improving nor the network starting to
-    trade it for memorising z.  Returns ``(module in eval mode, report dict)``."""
+    trade it for memorising z.
+
+    ``loss_weights``: one positive weight per output for its term of the MSE (the loss is
+    ``sum_i w_i MSE_i / sum_i w_i``; None: equal weights, the plain MSE).  An output whose label
+    carries variance that no feature explains feeds the shared hidden layers gradient noise, and
+    Adam's step sizes shrink with it for every output: on the simulator's data, weighting body z
+    by 0.1 brings the x/y fit to the true drag about twice as far in the same epochs (see
+    :data:`nmpcgen.evaluate.LOSS_WEIGHTS`).  Early stopping still watches the unweighted
+    per-output validation MSEs.  Returns ``(module in eval mode, report dict)``."""
     res = cfg.residual
     z, y = ds.for_config(cfg)
     module = _as_residual_module(module, res.n_in, res.n_out)
@@ -823,6 +831,7 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     if criterion not in CRITERIA:
         raise ConfigError(f"criterion: expected one of {', '.join(CRITERIA)}, got {criterion!r}")
     decay = float(average or 0.0)
+    weights = _loss_weights(loss_weights, target_names(res))
     train_idx, val_idx = ds.split(val_fraction, seed)
     xm, xs, ym, ys = _normalisation(z[train_idx], y[train_idx])
     module.set_normalisation(xm, xs, ym, ys)
@@ -831,6 +840,7 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     y_mean = torch.as_tensor(ym, dtype=dtype)
     y_std = torch.as_tensor(ys, dtype=dtype)
     tr, va = torch.as_tensor(train_idx), torch.as_tensor(val_idx)
+    w_loss = None if weights is None else torch.as_tensor(np.asarray(weights) / np.sum(weights), dtype=dtype)
     params = [p for p in module.parameters() if p.requires_grad]
     shadow = [p.detach().clone() for p in params] if decay > 0 else None
 
@@ -868,7 +878,8 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
             for start in range(0, len(perm), batch):
                 idx = perm[start:start + batch]
                 opt.zero_grad(set_to_none=True)
-                loss = torch.mean(((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2)
+                sq = ((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2
+                loss = torch.mean(sq) if weights is None else torch.mean(sq, 0).mul(w_loss).sum()
                 loss.backward()
                 opt.step()
                 total += float(loss.detach()) * len(idx)
@@ -902,7 +913,9 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     report = {
         "name": name, "kind": "module", "n_params": int(sum(p.numel() for p in module.parameters())),
         "inputs": feature_names(res), "outputs": target_names(res),
-        "optimizer": {"name": "adam", "lr": lr, "batch": batch}, "loss": "MSE of normalised targets",
+        "optimizer": {"name": "adam", "lr": lr, "batch": batch},
+        "loss": "MSE of normalised targets" if weights is None else "weighted MSE of normalised targets",
+        "loss_weights": None if weights is None else list(weights),
         "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta, "seed": seed,
         "average": decay or None, "criterion": criterion, "dtype": str(dtype).replace("torch.", ""),
         "label_pairing": LABEL_PAIRING if ds.pairing is not None else None,
@@ -917,6 +930,24 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
         "nmpcgen_version": __version__, "seconds": round(time.perf_counter() - t0, 2),
     }
     return module, report
+
+
+def _loss_weights(weights, names: list[str]) -> list[float] | None:
+    """``weights`` checked against the outputs ``names``: None, or one finite positive number each."""
+    if weights is None:
+        return None
+    try:
+        w = [float(v) for v in weights]
+    except (TypeError, ValueError):
+        raise ConfigError(f"loss_weights: expected {len(names)} numbers (one per output: {', '.join(names)}), "
+                          f"got {weights!r}") from None
+    if len(w) != len(names):
+        raise ConfigError(f"loss_weights: expected {len(names)} weights (one per output: {', '.join(names)}), "
+                          f"got {len(w)}: {weights!r}")
+    for name, v in zip(names, w):
+        if not math.isfinite(v) or v <= 0:
+            raise ConfigError(f"loss_weights: the weight of {name} must be a finite number > 0, got {v!r}")
+    return w
 
 
 def train_mlp(ds: Dataset, cfg: Config, layers: int = 3, width: int = 32, activation: str = "tanh",
@@ -1177,6 +1208,16 @@ def save_model(model: nn.Module, path) -> Path:
     return path
 
 
+def _parse_weights(text: str | None) -> list | None:
+    """'1,1,0.1' -> [1.0, 1.0, 0.1] (None stays None); the count and values are checked by train_module."""
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--loss-weights: expected comma-separated numbers, e.g. 1,1,0.1, got {text!r}") from None
+
+
 def main_train(a) -> int:
     torch.set_num_threads(a.threads)
     cfg = _cli_config(a.config)
@@ -1188,7 +1229,7 @@ def main_train(a) -> int:
         model, report = fit_gp(ds, cfg, a.gp, inputs=a.gp_inputs, val_fraction=a.val_fraction, **common)
     else:
         opts = dict(lr=a.lr, batch=a.batch, max_epochs=a.max_epochs, patience=a.patience,
-                    val_fraction=a.val_fraction, **common)
+                    val_fraction=a.val_fraction, loss_weights=_parse_weights(a.loss_weights), **common)
         if a.factory:
             module = load_factory(a.factory)(cfg.residual.n_in, cfg.residual.n_out)
             with torch.random.fork_rng(devices=[]):

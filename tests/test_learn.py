@@ -307,6 +307,36 @@ def test_weight_averaging_and_the_early_stopping_criterion():
         learn.train_mlp(ds, cfg, criterion="median", **common)
 
 
+def test_loss_weights_shift_the_fit_between_outputs_and_are_checked(tmp_path, configs_dir):
+    """A noisy output weighted down: the loss is sum_i w_i MSE_i / sum_i w_i, so the quiet outputs
+    fit better in the same epochs and the weighted one worse; early stopping and the report's
+    per-output validation MSEs stay unweighted; bad weights name the field and the outputs."""
+    ds = _synthetic_dataset(2000, noise=0.0)
+    ds.y[:, 2] += np.random.default_rng(7).normal(0.0, 1.0, len(ds))   # z: much noisier than x, y
+    cfg = Config()
+    common = dict(layers=2, width=16, lr=1e-3, max_epochs=15, patience=1000, progress=False)
+    _, equal = learn.train_mlp(ds, cfg, **common)
+    _, down = learn.train_mlp(ds, cfg, loss_weights=(1.0, 1.0, 0.01), **common)
+    assert equal["loss_weights"] is None and equal["loss"] == "MSE of normalised targets"
+    assert down["loss_weights"] == [1.0, 1.0, 0.01] and down["loss"].startswith("weighted")
+    e, d = np.array(equal["epochs"][-1]["val_outputs"]), np.array(down["epochs"][-1]["val_outputs"])
+    assert d[0] < e[0] and d[1] < e[1], (d, e)              # x, y fit better
+    assert d[2] > e[2], (d, e)                              # z worse (it is fitted less)
+    np.testing.assert_allclose(down["epochs"][-1]["val"], d.mean(), rtol=1e-6)   # unweighted report
+    for bad, text in [((1.0, 1.0), "expected 3 weights"), ((1.0, 0.0, 1.0), "a_body_y must be a finite"),
+                      ((1.0, float("nan"), 1.0), "a_body_y must be a finite"), ("abc", "expected 3")]:
+        with pytest.raises(nmpcgen.ConfigError, match="loss_weights") as exc:
+            learn.train_mlp(ds, cfg, loss_weights=bad, **common)
+        assert text in str(exc.value), str(exc.value)
+    data = ds.save(tmp_path / "d.npz")
+    out = tmp_path / "w.pt"
+    base = ["train", str(data), "--max-epochs", "2", "-o", str(out), "--no-progress",
+            "--config", str(configs_dir / "quad_paper.toml")]
+    assert cli.main(base + ["--loss-weights", "1,1,0.1"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["loss_weights"] == [1.0, 1.0, 0.1]
+    assert cli.main(base + ["--loss-weights", "1,x,0.1"]) == 2
+
+
 def my_factory(n_in, n_out):
     """A user factory for the test below: a Sequential, so the chain linearizer still applies."""
     return nn.Sequential(nn.Linear(n_in, 8), nn.SiLU(), nn.Linear(8, n_out))
