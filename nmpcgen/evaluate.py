@@ -55,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import platform
 import re
 import sys
@@ -99,6 +100,22 @@ PAPER_TABLE_III = {
     "n4_64": {"circle": [10, 14, 18, 23, 23], "lemniscate": [11, 17, 27, 27, 45], "ms": 2.3, "naive_ms": 35.9},
     "n5_128": {"circle": [13, 18, 22, 28, 29], "lemniscate": [16, 19, 31, 29, 47], "ms": 3.2, "naive_ms": 178.7},
 }
+
+#: The table's dataset and training budget: 60 000 samples (20 minutes of flight, three times the
+#: paper's ~20k).  On 20k the larger MLPs start fitting the validation split worse while their x/y
+#: fit to the true drag is still twice the GP's (N-5-128 with the weights below: 0.0074 / 0.0069
+#: m/s² after 300 epochs of 20k, 0.0048 / 0.0042 after 150 epochs of 60k).
+SAMPLES = 60000
+MAX_EPOCHS = 600
+
+#: Output weights of the MLPs' training loss per residual output block (see
+#: :func:`nmpcgen.learn.train_module`): body z weighted by 0.1.  Its label carries 0.24 m/s² RMS
+#: that no velocity feature explains (the motor noise's thrust loss, which depends on the
+#: commands; x and y: 0.002 m/s²), and with equal weights that noise sets the step sizes of the
+#: shared hidden layers: measured on 20k samples of this table's data, N-3-32 fits the true x/y
+#: drag to 0.010 m/s² RMS after 600 epochs with the weight, to 0.018 at its best epoch (826) with
+#: equal weights.
+LOSS_WEIGHTS = {("a_body",): (1.0, 1.0, 0.1)}
 
 _MLP_RE = re.compile(r"^n(\d+)_(\d+)$")
 _GP_RE = re.compile(r"^gp(\d+)(_all)?$")
@@ -302,10 +319,15 @@ class Evaluation:
     dataset is ``data`` if given, else ``work/data.npz`` (collected with ``collect``'s defaults
     when missing)."""
 
-    def __init__(self, cfg: Config, work, *, data=None, samples: int = 20000, max_epochs: int = 1000,
+    def __init__(self, cfg: Config, work, *, data=None, samples: int = SAMPLES, max_epochs: int = MAX_EPOCHS,
                  patience: int = 50, gp_iters: int = 300, seed: int = 0, retrain: bool = False,
-                 progress: bool = True, log=print):
+                 progress: bool = True, log=print, loss_weights="auto"):
         self.cfg = cfg
+        #: the MLPs' loss weights: "auto" = :data:`LOSS_WEIGHTS` for the config's outputs (else equal)
+        self.loss_weights = (LOSS_WEIGHTS.get(tuple(cfg.residual.outputs)) if loss_weights == "auto"
+                             else loss_weights)
+        self._init_args = dict(data=data, samples=samples, max_epochs=max_epochs, patience=patience,
+                               gp_iters=gp_iters, seed=seed, retrain=retrain, loss_weights=loss_weights)
         self.work = Path(work)
         self.data_path = Path(data) if data is not None else self.work / "data.npz"
         self.data_given = data is not None
@@ -352,25 +374,11 @@ class Evaluation:
         if mlp or gp:
             path = models / f"{name}.pt"
             report_path = models / f"{name}.json"
-            if self.retrain or not path.is_file() or not report_path.is_file() or self._stale(report_path, gp):
-                ds = self.dataset()
-                t0 = time.perf_counter()
-                self.log(f"training {display_name(name)} on {self.data_path} ({len(ds)} samples) ...")
-                if mlp:
-                    model, report = learn.train_mlp(ds, self.cfg, int(mlp[1]), int(mlp[2]), seed=self.seed,
-                                                    max_epochs=self.max_epochs, patience=self.patience,
-                                                    progress=self.progress, dataset_path=self.data_path)
-                else:
-                    model, report = learn.fit_gp(ds, self.cfg, int(gp[1]), inputs="all" if gp[2] else "axis",
-                                                 seed=self.seed, iters=self.gp_iters, progress=self.progress,
-                                                 dataset_path=self.data_path)
-                learn.save_model(model, path)
-                report_path.write_text(json.dumps(report, indent=1))
-                learn.plot_report(report, models / f"{name}.png")
-                self.timings[f"train_{name}_s"] = round(time.perf_counter() - t0, 1)
+            if self.needs_training(name):
+                self.timings[f"train_{name}_s"] = self.train(name)
             report = json.loads(report_path.read_text())
             info = {k: report.get(k) for k in ("name", "kind", "best_epoch", "best_val", "stopped", "seconds",
-                                               "val_rmse", "n_params", "inducing", "inputs")}
+                                               "val_rmse", "n_params", "inducing", "inputs", "loss_weights")}
             info["dataset"] = report.get("dataset")
             info["drag_fit_rms"] = drag_fit_rms(path, self.cfg, self.dataset())
             return ModelEntry(name, self.cfg, path, info)
@@ -381,6 +389,69 @@ class Evaluation:
             return ModelEntry(path.stem, self.cfg, path, {"file": str(path)})
         raise ConfigError(f"model: {name!r} is neither a file nor one of nominal, perfect, exact, gp<M> (e.g. gp20; "
                           f"gp20_all: every GP sees all features), n<L>_<W> (e.g. n3_32)")
+
+    def needs_training(self, name: str) -> bool:
+        """True for a named learned model (gp<M>, n<L>_<W>) that the work folder lacks, or holds
+        from another dataset, config or recipe (or ``retrain``)."""
+        mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
+        if not (mlp or gp):
+            return False
+        path, report_path = self.work / "models" / f"{name}.pt", self.work / "models" / f"{name}.json"
+        return self.retrain or not path.is_file() or not report_path.is_file() or self._stale(report_path, gp)
+
+    def train(self, name: str) -> float:
+        """Train the named model into ``work/models`` (TorchScript, report JSON, loss plot); returns
+        the seconds it took."""
+        from . import learn
+        mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
+        models = self.work / "models"
+        models.mkdir(parents=True, exist_ok=True)
+        path, report_path = models / f"{name}.pt", models / f"{name}.json"
+        ds = self.dataset()
+        t0 = time.perf_counter()
+        self.log(f"training {display_name(name)} on {self.data_path} ({len(ds)} samples) ...")
+        if mlp:
+            model, report = learn.train_mlp(ds, self.cfg, int(mlp[1]), int(mlp[2]), seed=self.seed,
+                                            max_epochs=self.max_epochs, patience=self.patience,
+                                            progress=self.progress, dataset_path=self.data_path,
+                                            loss_weights=self.loss_weights)
+        else:
+            model, report = learn.fit_gp(ds, self.cfg, int(gp[1]), inputs="all" if gp[2] else "axis",
+                                         seed=self.seed, iters=self.gp_iters, progress=self.progress,
+                                         dataset_path=self.data_path)
+        learn.save_model(model, path)
+        report_path.write_text(json.dumps(report, indent=1))
+        learn.plot_report(report, models / f"{name}.png")
+        return round(time.perf_counter() - t0, 1)
+
+    def train_missing(self, names, jobs: int = 1) -> None:
+        """Train every model of ``names`` that :meth:`needs_training`, ``jobs`` at a time in worker
+        processes (one torch thread each; the models and their reports do not depend on ``jobs``).
+        The dataset is collected first, here, if it is missing."""
+        todo = [n for n in dict.fromkeys(names) if self.needs_training(n)]
+        if not todo:
+            return
+        self.dataset()
+        if jobs <= 1 or len(todo) == 1:
+            for n in todo:
+                self.timings[f"train_{n}_s"] = self.train(n)
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        def cost(n):                      # longest first: layers x width² for an MLP; the GPs are short
+            m = _MLP_RE.match(n)
+            return int(m[1]) * int(m[2]) ** 2 if m else 0
+        todo.sort(key=cost, reverse=True)
+        self.log(f"training {', '.join(display_name(n) for n in todo)} in {min(jobs, len(todo))} processes ...")
+        t0 = time.perf_counter()
+        args = dict(self._init_args, data=self.data_path)
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
+            futures = {n: pool.submit(_train_job, self.cfg, self.work, args, n) for n in todo}
+            for n, fut in futures.items():
+                self.timings[f"train_{n}_s"] = fut.result()
+        self.timings["train_wall_s"] = round(time.perf_counter() - t0, 1)
 
     def _stale(self, report_path: Path, gp) -> bool:
         """True when a trained model in the work folder came from another dataset, config,
@@ -396,8 +467,10 @@ class Evaluation:
         if gp:
             budget = report.get("iters") == self.gp_iters
         else:
+            weights = list(self.loss_weights) if self.loss_weights is not None else None
             budget = (report.get("max_epochs") == self.max_epochs and report.get("patience") == self.patience
-                      and report.get("average") == learn.AVERAGE and report.get("criterion") == "geomean")
+                      and report.get("average") == learn.AVERAGE and report.get("criterion") == "geomean"
+                      and report.get("loss_weights") == weights)
         if not budget or report.get("seed") != self.seed:
             return True
         if report.get("label_pairing", "start") not in (learn.LABEL_PAIRING, None):   # None: data without a record
@@ -414,6 +487,12 @@ class Evaluation:
         cfg = entry.config.replace(name=cname)
         out = build(cfg, entry.path, self.work / "solvers" / cname)
         return load(out, threads=1)
+
+
+def _train_job(cfg: Config, work, args: dict, name: str) -> float:
+    """One model of :meth:`Evaluation.train_missing`, in a worker process."""
+    torch.set_num_threads(1)
+    return Evaluation(cfg, work, progress=False, log=lambda s: None, **args).train(name)
 
 
 # ================================================================================================
@@ -455,7 +534,9 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     out = ["# Closed-loop tracking in the simplified simulator (paper Table III layout)", ""]
     t = meta.get("timings", {})
     parts = ([f"collecting the data {t['collect_s']:.0f} s"] if "collect_s" in t else []) + \
-        ([f"training {sum(v for k, v in t.items() if k.startswith('train_')):.0f} s"]
+        ([f"training {sum(v for k, v in t.items() if k.startswith('train_') and k != 'train_wall_s'):.0f} s"
+          + (f" of model time in {t['train_wall_s']:.0f} s wall in {meta.get('train_processes', 1)} processes"
+             if "train_wall_s" in t else "")]
          if any(k.startswith("train_") for k in t) else []) + \
         ([f"building and flying {meta['flight_s']:.0f} s"] if "flight_s" in meta else [])
     out += [f"Generated by `{meta.get('command', 'nmpcgen eval --table')}` with nmpcgen {__version__} "
@@ -607,10 +688,14 @@ def main(a) -> int:
     speeds = _speeds(a.speed) if a.speed else (list(QUICK_SPEEDS if a.quick else SPEEDS) if table else [7.0])
     quick = bool(a.quick)
     work = Path(a.work) if a.work else Path("generated") / ("eval_quick" if quick else "eval")
-    ev = Evaluation(cfg, work, data=a.data, samples=a.samples or (6000 if quick else 20000),
-                    max_epochs=a.max_epochs or (40 if quick else 1000), patience=10 if quick else 50,
+    ev = Evaluation(cfg, work, data=a.data, samples=a.samples or (6000 if quick else SAMPLES),
+                    max_epochs=a.max_epochs or (40 if quick else MAX_EPOCHS), patience=10 if quick else 50,
                     gp_iters=150 if quick else 300, seed=a.seed, retrain=a.retrain, progress=not a.no_progress,
                     log=lambda s: print(s, file=sys.stderr))
+    workers = a.jobs if a.jobs is not None else min(2, os.cpu_count() or 1)
+    if workers < 1:
+        raise ConfigError(f"jobs: expected a number of processes >= 1, got {workers}")
+    ev.train_missing(models, jobs=workers)
     entries = {}
     for m in models:
         e = ev.resolve(m)
@@ -645,6 +730,7 @@ def main(a) -> int:
         "config": {"source": cfg.source, "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
         "control_dt": CONTROL_DT, "plant": "SimplifiedSim(drag, force/torque noise, motor noise; RK4 0.5 ms)",
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
+        "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
         "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None, "plant": e.plant,
                        "residual": {"inputs": list(e.config.residual.inputs),
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
@@ -720,6 +806,12 @@ def _machine() -> str:
     return f"{platform.processor() or platform.machine()}, {cpus} cores, {platform.system()}"
 
 
+def _samples(ev: Evaluation) -> str:
+    """', 60000 samples' once the evaluation has loaded its dataset (it does when it trains or
+    measures a learned model), else ''."""
+    return f", {len(ev._dataset)} samples" if ev._dataset is not None else ""
+
+
 def _fit_note(meta: dict) -> str:
     """'GP-20 0.004 / 0.003, N-3-32 ...' from the models' recorded drag-fit errors."""
     parts = []
@@ -764,27 +856,38 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "three RTI iterations per control step give 9.1 / 9.1 mm, so neither saturation nor the RTI lag is "
         "the cause.",
         "Learned models: residual inputs v_body, outputs a_body (configs/quad_paper.toml); data from "
-        f"`nmpcgen collect` ({ev.data_path}): the nominal solver flying through random targets 1.5-4.5 m apart "
-        "at cruise speeds of 1.5-18 m/s; each label (the disturbance averaged over a 20 ms step) paired with the "
-        "mid-step state, in its body frame (paired with the step start, as before, the body frame's rotation "
-        "during the step scatters the labels by 0.06 m/s² RMS per horizontal axis around the true drag, against "
-        f"0.002 m/s² now). MLPs: Adam (lr 1e-4, batch 64, MSE), early stopping (patience {ev.patience}, at most "
-        f"{ev.max_epochs} epochs) on the geometric mean of the per-output validation MSEs, weights averaged "
-        "(exponential moving average, decay 0.999 per step; validated and kept). GP-20 = one sparse GP per "
-        "output axis on its own velocity axis (the literature's per-axis GPs), 20 inducing points, RBF, Titsias "
-        "bound; GP-20 (3-D in) = the same with all three velocity components as every GP's input (ARD length "
-        "scales), i.e. the inputs the MLPs get.",
-        "Where GP-20 beats the MLPs (unlike in the paper): it is the x/y fit. RMS model error against the "
-        "simulator's true drag on the dataset's states (x, y) [m/s²]: " + _fit_note(meta) + ". Swapping axes "
-        "between models (measured with an earlier N-3-32): GP-20's x/y with the MLP's z flies like GP-20, the "
-        "MLP's x/y with GP-20's z like the MLP. Why: the simulator's drag is separable per body axis, which is "
-        "exactly the per-axis GP's structure; and the body-z label carries 0.14 m/s² RMS that no velocity "
-        "feature explains (the motor noise's mean thrust loss depends on the commands), which the MLPs' shared "
-        "hidden layers start memorising (training loss falls, validation error rises on every axis) before the "
-        "x/y fit reaches the GP's precision at the recipe's learning rate. Giving the MLPs u as well (the "
-        "paper's code's u_inp) explains z (validation RMSE 0.06 m/s²) but slows the x/y fit further (N-3-32: "
-        "validation RMSE 0.031 m/s² in x after 1000 epochs, 2.2 mm on the 2 m/s circle). With the same plant noise, N-5-128 and GP-20 differ by "
-        "0.1-0.2 mm at v <= 7, about the spread over plant seeds.",
+        f"`nmpcgen collect` ({ev.data_path}{_samples(ev)}): the nominal solver flying through random "
+        "targets 1.5-4.5 m apart at cruise speeds of 1.5-18 m/s; each label (the disturbance averaged over a 20 ms "
+        "step) paired with the mid-step state, in its body frame (paired with the step start, as before, the body "
+        "frame's rotation during the step scatters the labels by 0.06 m/s² RMS per horizontal axis around the true "
+        "drag, against 0.002 m/s² now). MLPs: Adam (lr 1e-4, batch 64), MSE of the normalised targets "
+        + (f"weighted {' / '.join(f'{w:g}' for w in ev.loss_weights)} per output x / y / z (`nmpcgen train "
+           "--loss-weights`; see the next note)" if ev.loss_weights is not None else "(equal weights)")
+        + f", early stopping (patience {ev.patience}, at most {ev.max_epochs} epochs) on the geometric mean of the "
+        "per-output validation MSEs, weights averaged (exponential moving average, decay 0.999 per step; validated "
+        "and kept). GP-20 = one sparse GP per output axis on its own velocity axis (the literature's per-axis GPs), "
+        "20 inducing points, RBF, Titsias bound; GP-20 (3-D in) = the same with all three velocity components as "
+        "every GP's input (ARD length scales), i.e. the inputs the MLPs get.",
+        "GP-20 and the MLPs (in the paper the MLPs win clearly; here the table is close). The simulator's drag is "
+        "separable per body axis, which is exactly the per-axis GP's structure. RMS model error against the "
+        "simulator's true drag on the dataset's states (x, y) [m/s²]: " + _fit_note(meta) + ". Two departures "
+        "from the paper's recipe bring the MLPs there, both measured on this task: (1) the loss weights above. "
+        "The body-z label differs from the true drag by 0.24 m/s² RMS that no velocity feature explains (the "
+        "motor noise's thrust loss, which depends on the commands), x and y by 0.002; with equal weights that "
+        "noise sets Adam's step sizes in the shared hidden layers and the x/y fit crawls. N-3-32 on 20k samples: "
+        "0.018 / 0.017 at its best epoch (826) with equal weights; 0.010 / 0.010 after 600 epochs and 0.006 / "
+        "0.007 after 2000 with body z weighted 0.1. (2) Three times the paper's ~20k samples: on 20k, N-5-128 "
+        "(weighted) stalls at 0.007 / 0.007 while its validation error starts rising; on 60k it passes 0.005 / "
+        "0.004 within 150 epochs. Where GP-20 still flies better, the circle at 12 m/s (GP-20 4.3 mm, the MLPs "
+        "4.5-4.6 mm, Exact 2.9 mm), it is the z output: N-5-128's x/y with GP-20's z fly it at 4.3 mm, GP-20's "
+        "x/y with N-5-128's z at 4.5 mm (the two outputs swapped between this table's models). Our reading, not "
+        "measured further: the MLPs learn the thrust loss as a function of the whole body velocity on the training "
+        "flights, where thrust and speed go together differently from the 12 m/s circle; GP-20's z sees v_z alone "
+        "and transfers better. Giving the "
+        "MLPs u as well (the paper's code's u_inp) explains z (N-5-128 on 60k: validation RMSE 0.055 m/s² against "
+        "0.135) but slows the x/y fit (0.019 / 0.021 after 60 epochs, against 0.007 / 0.006 without u). The "
+        "other cells where an MLP trails GP-20 differ by at most 0.13 mm, about the spread over plant seeds "
+        "(0.1-0.2 mm).",
         "Step times are this machine's (2 cores, shared with other jobs while the table ran; torch on one "
         "thread), not the paper's i7 / Jetson; compare them between rows, not with the paper's column. "
         "Exact and the GPs use the generic autograd linearizer, the MLPs the faster layer-chain one.",

@@ -113,6 +113,8 @@ def test_bad_arguments(tmp_path, capsys):
         cli.main(["eval", "--model", "nominal", "--track", "square"])
     assert exc.value.code == 2
     assert cli.main(["eval", "--model", "nominal", "--speed", "fast", "--work", str(tmp_path)]) == 2
+    assert cli.main(["eval", "--model", "nominal", "--jobs", "0", "--work", str(tmp_path)]) == 2
+    assert "jobs" in capsys.readouterr().err
 
 
 def _cell(model, track, speed, err):
@@ -136,6 +138,9 @@ def test_markdown_layout_and_target_checks():
     assert any("N-3-32 <= GP-20 on the circle at 12" in t and not ok for t, ok in checks.items())
     assert all(ok for t, ok in checks.items() if t.startswith("Perfect"))
     assert evaluate.display_name("n5_128") == "N-5-128" and evaluate.display_name("gp20") == "GP-20"
+    timed = evaluate.markdown(cells, {"notes": [], "wall_s": 9.0, "train_processes": 2, "flight_s": 2.0,
+                                      "timings": {"train_n3_32_s": 3.0, "train_gp20_s": 4.0, "train_wall_s": 4.6}})
+    assert "(training 7 s of model time in 5 s wall in 2 processes, building and flying 2 s)" in timed
 
 
 def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
@@ -144,8 +149,10 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     from nmpcgen import learn
     cfg = Config()
     ev = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None)
-    good = {"config_sha256": cfg.sha256(), "max_epochs": 1000, "patience": 50, "seed": 0,
-            "average": learn.AVERAGE, "criterion": "geomean", "label_pairing": learn.LABEL_PAIRING}
+    assert ev.loss_weights == evaluate.LOSS_WEIGHTS[("a_body",)]           # "auto" for the a_body residual
+    good = {"config_sha256": cfg.sha256(), "max_epochs": evaluate.MAX_EPOCHS, "patience": 50, "seed": 0,
+            "average": learn.AVERAGE, "criterion": "geomean", "label_pairing": learn.LABEL_PAIRING,
+            "loss_weights": list(ev.loss_weights)}
     path = tmp_path / "r.json"
 
     def stale(**change):
@@ -157,11 +164,42 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     assert stale(label_pairing=...)                  # a report from before the midpoint pairing
     assert stale(label_pairing="start")
     assert stale(average=None) and stale(criterion="mean") and stale(patience=10)
+    assert stale(loss_weights=None) and stale(loss_weights=[1.0, 1.0, 1.0])   # equal weights: another recipe
+    plain = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None, loss_weights=None)
+    path.write_text(json.dumps({**good, "loss_weights": None}))
+    assert not plain._stale(path, None)
     gp = {"config_sha256": cfg.sha256(), "iters": 300, "seed": 0, "label_pairing": learn.LABEL_PAIRING}
     path.write_text(json.dumps(gp))
     assert not ev._stale(path, object())
     path.write_text(json.dumps({**gp, "label_pairing": "start"}))
     assert ev._stale(path, object())
+
+
+def test_parallel_training_gives_the_same_models(tmp_path):
+    """train_missing trains in worker processes; the models do not depend on how many, and a
+    model that is present and current is not trained again."""
+    from test_learn import _synthetic_dataset
+    cfg = Config()
+    data = _synthetic_dataset(400).save(tmp_path / "d.npz")
+    names = ["n1_4", "n2_8", "gp4"]
+    kw = dict(data=data, max_epochs=2, patience=5, gp_iters=5, progress=False, log=lambda s: None)
+    serial = evaluate.Evaluation(cfg, tmp_path / "serial", **kw)
+    serial.train_missing(names, jobs=1)
+    par = evaluate.Evaluation(cfg, tmp_path / "par", **kw)
+    par.train_missing(names, jobs=2)
+    assert "train_wall_s" in par.timings and all(f"train_{n}_s" in par.timings for n in names)
+    for n in names:
+        a = torch.jit.load(str(tmp_path / "serial" / "models" / f"{n}.pt")).state_dict()
+        b = torch.jit.load(str(tmp_path / "par" / "models" / f"{n}.pt")).state_dict()
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), n
+        report = json.loads((tmp_path / "par" / "models" / f"{n}.json").read_text())
+        if n.startswith("n"):
+            assert report["loss_weights"] == list(evaluate.LOSS_WEIGHTS[("a_body",)])
+    assert not any(par.needs_training(n) for n in names)
+    again = evaluate.Evaluation(cfg, tmp_path / "par", **kw)
+    again.train_missing(names, jobs=2)
+    assert again.timings == {}                                       # nothing trained twice
+    assert again.needs_training("n1_4") is False and again.needs_training("nominal") is False
 
 
 def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
