@@ -1261,6 +1261,16 @@ def target_checks(records, meta) -> list[dict]:
     if o and n and o["status"] == n["status"] == "ok":
         prof = (f"; ours: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare matrix "
                 f"products {o['matmul_fused_us']:.0f} µs" if o.get("matmul_fused_us") else "")
+        nominal = find(records, "nominal", "nominal", plant=DI)
+        if o.get("matmul_fused_us") and nominal and nominal["status"] == "ok":
+            # what ours could reach with no cost beyond the bare products and the network-free solver
+            floor = o["matmul_fused_us"] + nominal["step_us"]
+            prof += (f"; ceiling with nothing but those products and the network-free solver "
+                     f"({nominal['step_us']:.1f} µs): {n['step_us'] / floor:.0f}x")
+        printed = find(records, "5x128", "naive", variant=MX_CASADI, plant=DI)
+        if printed and printed["status"] == "ok" and printed is not n:
+            prof += (f"; against the naive C as CasADi prints it ({printed['step_us'] / 1e3:.1f} ms): "
+                     f"{o['hz'] * printed['step_us'] / 1e6:.0f}x")
         add(label, o["hz"] / n["hz"], f">= {TARGETS['speedup_5x128']:.0f}x",
             o["hz"] / n["hz"] >= TARGETS["speedup_5x128"],
             f"naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x (588 / 31 Hz){prof}")
