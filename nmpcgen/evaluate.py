@@ -437,7 +437,7 @@ class Evaluation:
                 self.timings[f"train_{n}_s"] = self.train(n)
             return
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         def cost(n):                      # longest first: layers x width² for an MLP; the GPs are short
             m = _MLP_RE.match(n)
@@ -448,9 +448,11 @@ class Evaluation:
         args = dict(self._init_args, data=self.data_path)
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
-            futures = {n: pool.submit(_train_job, self.cfg, self.work, args, n) for n in todo}
-            for n, fut in futures.items():
+            futures = {pool.submit(_train_job, self.cfg, self.work, args, n): n for n in todo}
+            for fut in as_completed(futures):
+                n = futures[fut]
                 self.timings[f"train_{n}_s"] = fut.result()
+                self.log(f"trained {display_name(n)} in {self.timings[f'train_{n}_s']:.0f} s")
         self.timings["train_wall_s"] = round(time.perf_counter() - t0, 1)
 
     def _stale(self, report_path: Path, gp) -> bool:
