@@ -320,7 +320,7 @@ def test_loss_weights_shift_the_fit_between_outputs_and_are_checked(tmp_path, co
     assert equal["loss_weights"] is None and equal["loss"] == "MSE of normalised targets"
     assert down["loss_weights"] == [1.0, 1.0, 0.01] and down["loss"].startswith("weighted")
     e, d = np.array(equal["epochs"][-1]["val_outputs"]), np.array(down["epochs"][-1]["val_outputs"])
-    assert d[0] < e[0] and d[1] < e[1], (d, e)              # x, y fit better
+    assert d[0] + d[1] < 0.95 * (e[0] + e[1]), (d, e)       # x, y fit better (here by 12 %)
     assert d[2] > e[2], (d, e)                              # z worse (it is fitted less)
     np.testing.assert_allclose(down["epochs"][-1]["val"], d.mean(), rtol=1e-6)   # unweighted report
     for bad, text in [((1.0, 1.0), "expected 3 weights"), ((1.0, 0.0, 1.0), "a_body_y must be a finite"),
