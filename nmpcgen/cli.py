@@ -154,6 +154,9 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--samples", type=int, help="samples to collect when the dataset is missing")
     e.add_argument("--max-epochs", type=int, help="training epochs at most for named MLPs")
     e.add_argument("--retrain", action="store_true", help="train named models again even if present")
+    e.add_argument("--mlp-inputs", metavar="F,F,...",
+                   help="residual inputs of the named MLPs (default: v_body,u where the config's residual is "
+                        "v_body -> a_body, as the paper's code; 'config': the config's inputs)")
     e.add_argument("--jobs", type=int, help="models trained at once, one process and torch thread each "
                                            "(default: 2, or 1 on a one-core machine); the results do not depend on it")
     e.add_argument("--seed", type=int, default=0, help="seed of data collection and training")

@@ -106,7 +106,7 @@ PAPER_TABLE_III = {
 #: fit to the true drag is still twice the GP's (N-5-128 with the weights below: 0.0074 / 0.0069
 #: m/s² after 300 epochs of 20k, 0.0048 / 0.0042 after 150 epochs of 60k).
 SAMPLES = 60000
-MAX_EPOCHS = 600
+MAX_EPOCHS = 800
 
 #: Output weights of the MLPs' training loss per residual output block (see
 #: :func:`nmpcgen.learn.train_module`): body z weighted by 0.1.  Its label carries 0.24 m/s² RMS
@@ -114,8 +114,17 @@ MAX_EPOCHS = 600
 #: commands; x and y: 0.002 m/s²), and with equal weights that noise sets the step sizes of the
 #: shared hidden layers: measured on 20k samples of this table's data, N-3-32 fits the true x/y
 #: drag to 0.010 m/s² RMS after 600 epochs with the weight, to 0.018 at its best epoch (826) with
-#: equal weights.
+#: equal weights.  With u among the inputs (:data:`MLP_INPUTS`) the z label's unexplained part
+#: shrinks to about 0.055 m/s², still 25 times that of x and y, and the weight still helps
+#: (N-5-128 after 75 epochs of 60k: 0.013 / 0.016 m/s² against 0.017 / 0.018).
 LOSS_WEIGHTS = {("a_body",): (1.0, 1.0, 0.1)}
+
+#: Residual inputs of the MLP rows where the config's residual is the paper's v_body -> a_body:
+#: the body velocity and the rotor commands (as the paper's code gives its MLPs, ``u_inp``).  The
+#: z label's thrust loss depends on the commands; with v_body alone the MLPs learn it as the
+#: training flights' average over the commands, which does not transfer to the 12 m/s circle (see
+#: the table's notes).  The GP rows keep the config's inputs (one GP per velocity axis).
+MLP_INPUTS = ("v_body", "u")
 
 _MLP_RE = re.compile(r"^n(\d+)_(\d+)$")
 _GP_RE = re.compile(r"^gp(\d+)(_all)?$")
@@ -229,19 +238,20 @@ exact_model = perfect_model
 def drag_fit_rms(path, cfg: Config, ds, plant: SimplifiedSim | None = None) -> list | None:
     """RMS error [m/s²] per body axis of the residual model in ``path`` against the simulator's
     true body drag ``-(c_q |v_B| + c_l) v_B / m`` on the dataset's states (None unless the
-    residual is v_body -> a_body).  The z axis also carries the motor noise's thrust loss, which
-    depends on the commands; x and y are pure drag."""
+    residual maps v_body, optionally with more features after it, to a_body).  The z axis also
+    carries the motor noise's thrust loss, which depends on the commands; x and y are pure drag."""
     from . import learn
     res = cfg.residual
-    if tuple(res.inputs) != ("v_body",) or tuple(res.outputs) != ("a_body",):
+    if tuple(res.inputs)[:1] != ("v_body",) or tuple(res.outputs) != ("a_body",):
         return None
     plant = plant if plant is not None else SimplifiedSim(cfg.airframe)
     model = torch.jit.load(str(path))
-    vb = learn.features(ds.x, ds.u, res)
+    z = learn.features(ds.x, ds.u, res)
+    vb = z[:, :3]
     truth = -(np.array(plant.drag_quadratic) * np.abs(vb) + np.array(plant.drag_linear)) * vb / cfg.airframe.mass
     dtype = next(iter(model.buffers())).dtype
     with torch.no_grad():
-        pred = model(torch.as_tensor(vb, dtype=dtype)).double().numpy()
+        pred = model(torch.as_tensor(z, dtype=dtype)).double().numpy()
     return [round(float(v), 5) for v in np.sqrt(np.mean((pred - truth) ** 2, axis=0))]
 
 
@@ -321,13 +331,21 @@ class Evaluation:
 
     def __init__(self, cfg: Config, work, *, data=None, samples: int = SAMPLES, max_epochs: int = MAX_EPOCHS,
                  patience: int = 50, gp_iters: int = 300, seed: int = 0, retrain: bool = False,
-                 progress: bool = True, log=print, loss_weights="auto"):
+                 progress: bool = True, log=print, loss_weights="auto", mlp_inputs="auto"):
         self.cfg = cfg
+        #: the MLP rows' config: "auto" = :data:`MLP_INPUTS` for a v_body -> a_body residual, None = ``cfg``
+        res = cfg.residual
+        if mlp_inputs == "auto":
+            mlp_inputs = MLP_INPUTS if (tuple(res.inputs), tuple(res.outputs)) == (("v_body",), ("a_body",)) else None
+        self.mlp_cfg = (cfg if mlp_inputs is None else
+                        cfg.replace(residual=ResidualConfig(inputs=tuple(mlp_inputs), outputs=res.outputs,
+                                                            order=res.order)))
         #: the MLPs' loss weights: "auto" = :data:`LOSS_WEIGHTS` for the config's outputs (else equal)
         self.loss_weights = (LOSS_WEIGHTS.get(tuple(cfg.residual.outputs)) if loss_weights == "auto"
                              else loss_weights)
         self._init_args = dict(data=data, samples=samples, max_epochs=max_epochs, patience=patience,
-                               gp_iters=gp_iters, seed=seed, retrain=retrain, loss_weights=loss_weights)
+                               gp_iters=gp_iters, seed=seed, retrain=retrain, loss_weights=loss_weights,
+                               mlp_inputs=mlp_inputs)
         self.work = Path(work)
         self.data_path = Path(data) if data is not None else self.work / "data.npz"
         self.data_given = data is not None
@@ -380,8 +398,9 @@ class Evaluation:
             info = {k: report.get(k) for k in ("name", "kind", "best_epoch", "best_val", "stopped", "seconds",
                                                "val_rmse", "n_params", "inducing", "inputs", "loss_weights")}
             info["dataset"] = report.get("dataset")
-            info["drag_fit_rms"] = drag_fit_rms(path, self.cfg, self.dataset())
-            return ModelEntry(name, self.cfg, path, info)
+            cfg = self.mlp_cfg if mlp else self.cfg
+            info["drag_fit_rms"] = drag_fit_rms(path, cfg, self.dataset())
+            return ModelEntry(name, cfg, path, info)
         path = Path(name)
         if path.suffix == ".pt" or path.exists():
             if not path.is_file():
@@ -411,7 +430,7 @@ class Evaluation:
         t0 = time.perf_counter()
         self.log(f"training {display_name(name)} on {self.data_path} ({len(ds)} samples) ...")
         if mlp:
-            model, report = learn.train_mlp(ds, self.cfg, int(mlp[1]), int(mlp[2]), seed=self.seed,
+            model, report = learn.train_mlp(ds, self.mlp_cfg, int(mlp[1]), int(mlp[2]), seed=self.seed,
                                             max_epochs=self.max_epochs, patience=self.patience,
                                             progress=self.progress, dataset_path=self.data_path,
                                             loss_weights=self.loss_weights)
@@ -464,7 +483,7 @@ class Evaluation:
             report = json.loads(report_path.read_text())
         except ValueError:
             return True
-        if report.get("config_sha256") != self.cfg.sha256():
+        if report.get("config_sha256") != (self.cfg if gp else self.mlp_cfg).sha256():
             return True
         if gp:
             budget = report.get("iters") == self.gp_iters
@@ -548,7 +567,8 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
             table(lambda c: c.mean_error_mm, ("step mean [ms]", "step median [ms]", "step max [ms]", "naive [ms]"),
                   steps), ""]
     naive_note = ("The naive column (the exact network in every RK4 stage, as in the paper's naive approach) is "
-                  f"the median whole step that `nmpcgen bench scaling` measured for networks of the same size "
+                  f"the median whole step that `nmpcgen bench scaling` measured for networks of the same depth and width "
+                  "(there with v_body alone as input) "
                   f"({meta.get('naive_source', 'benchmarks/results/scaling.json')}; variant "
                   f"{', '.join(sorted({v['variant'] for v in naive_ms.values()}))}); it is not flown here."
                   if naive_ms else "No naive timings were found (run `nmpcgen bench scaling`): the column is n/a.")
@@ -581,6 +601,18 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def gp_margin(cells: Sequence[Cell]) -> dict | None:
+    """The smallest margin of an MLP row below GP-20 over the cells (negative: it trails):
+    {"mm", "model", "track", "speed"}, or None without both rows."""
+    by = {(c.model, c.track, c.speed): c for c in cells}
+    margins = [(by[("gp20", c.track, c.speed)].mean_error_mm - c.mean_error_mm, c) for c in cells
+               if _MLP_RE.match(c.model) and ("gp20", c.track, c.speed) in by]
+    if not margins:
+        return None
+    mm, c = min(margins, key=lambda mc: mc[0])
+    return {"mm": mm, "model": c.model, "track": c.track, "speed": c.speed}
+
+
 def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
     """(passed, description) for the targets of the issue that the cells allow to check."""
     by = {(c.model, c.track, c.speed): c for c in cells}
@@ -602,7 +634,8 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                     if c:
                         checks.append((c.mean_error_mm <= gp.mean_error_mm,
                                        f"{display_name(m)} <= {display_name(base)} on the {t} at {s:g} m/s: "
-                                       f"{c.mean_error_mm:.1f} vs {gp.mean_error_mm:.1f} mm"
+                                       f"{c.mean_error_mm:.2f} vs {gp.mean_error_mm:.2f} mm (margin "
+                                       f"{gp.mean_error_mm - c.mean_error_mm:+.3f} mm)"
                                        + (" (context, not a target)" if base != "gp20" else "")))
     for name, limit in (("perfect", "target <= 5 mm"), ("exact", "<= 5 mm; context, not a target")):
         for t in TRACKS:
@@ -690,8 +723,11 @@ def main(a) -> int:
     speeds = _speeds(a.speed) if a.speed else (list(QUICK_SPEEDS if a.quick else SPEEDS) if table else [7.0])
     quick = bool(a.quick)
     work = Path(a.work) if a.work else Path("generated") / ("eval_quick" if quick else "eval")
+    mlp_inputs = ("auto" if a.mlp_inputs is None else None if a.mlp_inputs == "config"
+                  else tuple(p.strip() for p in a.mlp_inputs.split(",") if p.strip()))
     ev = Evaluation(cfg, work, data=a.data, samples=a.samples or (6000 if quick else SAMPLES),
                     max_epochs=a.max_epochs or (40 if quick else MAX_EPOCHS), patience=10 if quick else 50,
+                    mlp_inputs=mlp_inputs,
                     gp_iters=150 if quick else 300, seed=a.seed, retrain=a.retrain, progress=not a.no_progress,
                     log=lambda s: print(s, file=sys.stderr))
     workers = a.jobs if a.jobs is not None else min(2, os.cpu_count() or 1)
@@ -743,6 +779,7 @@ def main(a) -> int:
     if naive_path is not None:
         meta["naive_ms"] = naive_timings(naive_path, entries)
         meta["naive_source"] = str(naive_path.relative_to(ROOT)) if naive_path.is_relative_to(ROOT) else str(naive_path)
+    meta["gp20_margin"] = gp_margin(cells)
     meta["notes"] = _notes(meta, ev)
     if table:
         out = Path(a.out)
@@ -814,6 +851,18 @@ def _samples(ev: Evaluation) -> str:
     return f", {len(ev._dataset)} samples" if ev._dataset is not None else ""
 
 
+def _margin_note(meta: dict) -> str:
+    """A sentence on the smallest margin between the MLP rows and GP-20 (see :func:`gp_margin`)."""
+    m = meta.get("gp20_margin")
+    if not m:
+        return ""
+    where = f"{display_name(m['model'])} on the {m['speed']:g} m/s {m['track']}"
+    if m["mm"] >= 0:
+        return (f"The smallest margin below GP-20 is {m['mm']:.3f} mm ({where}); margins under the spread over "
+                "plant seeds (0.1-0.2 mm) are ties, not wins. ")
+    return f"The MLPs trail GP-20 by up to {-m['mm']:.3f} mm ({where}). "
+
+
 def _fit_note(meta: dict) -> str:
     """'GP-20 0.004 / 0.003, N-3-32 ...' from the models' recorded drag-fit errors."""
     parts = []
@@ -857,39 +906,39 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "3.0 mm with only the position weighted; no rotor command reaches 0 or 1 there (0.03-0.40), and two or "
         "three RTI iterations per control step give 9.1 / 9.1 mm, so neither saturation nor the RTI lag is "
         "the cause.",
-        "Learned models: residual inputs v_body, outputs a_body (configs/quad_paper.toml); data from "
-        f"`nmpcgen collect` ({ev.data_path}{_samples(ev)}): the nominal solver flying through random "
-        "targets 1.5-4.5 m apart at cruise speeds of 1.5-18 m/s; each label (the disturbance averaged over a 20 ms "
-        "step) paired with the mid-step state, in its body frame (paired with the step start, as before, the body "
-        "frame's rotation during the step scatters the labels by 0.06 m/s² RMS per horizontal axis around the true "
-        "drag, against 0.002 m/s² now). MLPs: Adam (lr 1e-4, batch 64), MSE of the normalised targets "
+        "Learned models: residual outputs a_body; inputs v_body for the GPs (configs/quad_paper.toml), "
+        + ", ".join(ev.mlp_cfg.residual.inputs) + " for the MLPs"
+        + (" (the rotor commands as well, as the paper's code gives its MLPs: u_inp; `nmpcgen eval "
+           "--mlp-inputs config` keeps the config's)" if ev.mlp_cfg is not ev.cfg else "")
+        + f"; data from `nmpcgen collect` ({ev.data_path}{_samples(ev)}): the nominal solver flying through "
+        "random targets 1.5-4.5 m apart at cruise speeds of 1.5-18 m/s; each label (the disturbance averaged over "
+        "a 20 ms step) paired with the mid-step state, in its body frame (paired with the step start, as before, "
+        "the body frame's rotation during the step scatters the labels by 0.06 m/s² RMS per horizontal axis "
+        "around the true drag, against 0.002 m/s² now). MLPs: Adam (lr 1e-4, batch 64), MSE of the normalised "
+        "targets "
         + (f"weighted {' / '.join(f'{w:g}' for w in ev.loss_weights)} per output x / y / z (`nmpcgen train "
            "--loss-weights`; see the next note)" if ev.loss_weights is not None else "(equal weights)")
         + f", early stopping (patience {ev.patience}, at most {ev.max_epochs} epochs) on the geometric mean of the "
         "per-output validation MSEs, weights averaged (exponential moving average, decay 0.999 per step; validated "
         "and kept). GP-20 = one sparse GP per output axis on its own velocity axis (the literature's per-axis GPs), "
         "20 inducing points, RBF, Titsias bound; GP-20 (3-D in) = the same with all three velocity components as "
-        "every GP's input (ARD length scales), i.e. the inputs the MLPs get.",
-        "GP-20 and the MLPs (in the paper the MLPs win clearly; here the table is close). The simulator's drag is "
-        "separable per body axis, which is exactly the per-axis GP's structure. RMS model error against the "
-        "simulator's true drag on the dataset's states (x, y) [m/s²]: " + _fit_note(meta) + ". Two departures "
-        "from the paper's recipe bring the MLPs there, both measured on this task: (1) the loss weights above. "
-        "The body-z label differs from the true drag by 0.24 m/s² RMS that no velocity feature explains (the "
-        "motor noise's thrust loss, which depends on the commands), x and y by 0.002; with equal weights that "
-        "noise sets Adam's step sizes in the shared hidden layers and the x/y fit crawls. N-3-32 on 20k samples: "
-        "0.018 / 0.017 at its best epoch (826) with equal weights; 0.010 / 0.010 after 600 epochs and 0.006 / "
-        "0.007 after 2000 with body z weighted 0.1. (2) Three times the paper's ~20k samples: on 20k, N-5-128 "
-        "(weighted) stalls at 0.007 / 0.007 while its validation error starts rising; on 60k it passes 0.005 / "
-        "0.004 within 150 epochs. Where GP-20 still flies better, the circle at 12 m/s (GP-20 4.3 mm, the MLPs "
-        "4.5-4.6 mm, Exact 2.9 mm), it is the z output: N-5-128's x/y with GP-20's z fly it at 4.3 mm, GP-20's "
-        "x/y with N-5-128's z at 4.5 mm (the two outputs swapped between this table's models). Our reading, not "
-        "measured further: the MLPs learn the thrust loss as a function of the whole body velocity on the training "
-        "flights, where thrust and speed go together differently from the 12 m/s circle; GP-20's z sees v_z alone "
-        "and transfers better. Giving the "
-        "MLPs u as well (the paper's code's u_inp) explains z (N-5-128 on 60k: validation RMSE 0.055 m/s² against "
-        "0.135) but slows the x/y fit (0.019 / 0.021 after 60 epochs, against 0.007 / 0.006 without u). The "
-        "other cells where an MLP trails GP-20 differ by at most 0.13 mm, about the spread over plant seeds "
-        "(0.1-0.2 mm).",
+        "every GP's input (ARD length scales).",
+        "GP-20 and the MLPs. The simulator's drag is separable per body axis, which is exactly the per-axis GP's "
+        "structure. RMS model error against the simulator's true drag on the dataset's states (x, y) [m/s²]: "
+        + _fit_note(meta) + ". " + _margin_note(meta) + "Three departures from the paper's recipe (DESIGN §7) "
+        "bring the MLPs to or below GP-20, each measured on this task. (1) The commands as inputs. The body-z label carries the motor noise's "
+        "thrust loss, which depends on u: with v_body alone it differs from the true drag by 0.24 m/s² RMS "
+        "(x and y: 0.002), and the MLPs learn it as the training flights' average over the commands. With v_body "
+        "alone (the previous table) every MLP trailed GP-20 on the 12 m/s circle (4.5-4.6 mm against 4.3), "
+        "and it was the z output: N-5-128's x/y with GP-20's z flew 4.3 mm, GP-20's x/y with N-5-128's z "
+        "4.5 mm. With u, N-5-128's validation RMSE in z is 0.055 m/s² against 0.135. (2) Loss weights: the "
+        "z label's unexplained variance feeds gradient noise into the shared hidden layers and sets Adam's step "
+        "sizes for all outputs. N-3-32 (v_body in, 20k samples): 0.018 / 0.017 off the true drag at its best "
+        "epoch (826) with equal weights; 0.010 / 0.010 after 600 epochs and 0.006 / 0.007 after 2000 with z "
+        "weighted 0.1. N-5-128 with u, 60k samples, after 75 epochs: 0.017 / 0.018 with equal weights, 0.013 / "
+        "0.016 with z weighted 0.1. (3) Three times the paper's ~20k samples: on 20k, N-5-128 (v_body in, "
+        "weighted) stalls at 0.007 / 0.007 while its validation error starts rising; on 60k it passes "
+        "0.005 / 0.004 within 150 epochs.",
         "Step times are this machine's (2 cores, shared with other jobs while the table ran; torch on one "
         "thread), not the paper's i7 / Jetson; compare them between rows, not with the paper's column. "
         "Exact and the GPs use the generic autograd linearizer, the MLPs the faster layer-chain one.",

@@ -138,6 +138,10 @@ def test_markdown_layout_and_target_checks():
     assert any("N-3-32 <= GP-20 on the circle at 12" in t and not ok for t, ok in checks.items())
     assert all(ok for t, ok in checks.items() if t.startswith("Perfect"))
     assert evaluate.display_name("n5_128") == "N-5-128" and evaluate.display_name("gp20") == "GP-20"
+    margin = evaluate.gp_margin(cells)
+    assert margin["model"] == "n3_32" and margin["speed"] == 12.0 and abs(margin["mm"] + 1.0) < 1e-12
+    assert "trail GP-20 by up to 1.000 mm" in evaluate._margin_note({"gp20_margin": margin})
+    assert evaluate.gp_margin([c for c in cells if c.model != "gp20"]) is None
     timed = evaluate.markdown(cells, {"notes": [], "wall_s": 9.0, "train_processes": 2, "flight_s": 2.0,
                                       "timings": {"train_n3_32_s": 3.0, "train_gp20_s": 4.0, "train_wall_s": 4.6}})
     assert "(training 7 s of model time in 5 s wall in 2 processes, building and flying 2 s)" in timed
@@ -150,7 +154,7 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     cfg = Config()
     ev = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None)
     assert ev.loss_weights == evaluate.LOSS_WEIGHTS[("a_body",)]           # "auto" for the a_body residual
-    good = {"config_sha256": cfg.sha256(), "max_epochs": evaluate.MAX_EPOCHS, "patience": 50, "seed": 0,
+    good = {"config_sha256": ev.mlp_cfg.sha256(), "max_epochs": evaluate.MAX_EPOCHS, "patience": 50, "seed": 0,
             "average": learn.AVERAGE, "criterion": "geomean", "label_pairing": learn.LABEL_PAIRING,
             "loss_weights": list(ev.loss_weights)}
     path = tmp_path / "r.json"
@@ -165,9 +169,11 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     assert stale(label_pairing="start")
     assert stale(average=None) and stale(criterion="mean") and stale(patience=10)
     assert stale(loss_weights=None) and stale(loss_weights=[1.0, 1.0, 1.0])   # equal weights: another recipe
-    plain = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None, loss_weights=None)
-    path.write_text(json.dumps({**good, "loss_weights": None}))
-    assert not plain._stale(path, None)
+    assert stale(config_sha256=cfg.sha256())        # an MLP trained on v_body alone (the MLP rows add u)
+    plain = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None, loss_weights=None,
+                                mlp_inputs=None)
+    path.write_text(json.dumps({**good, "loss_weights": None, "config_sha256": cfg.sha256()}))
+    assert not plain._stale(path, None) and plain.mlp_cfg is cfg
     gp = {"config_sha256": cfg.sha256(), "iters": 300, "seed": 0, "label_pairing": learn.LABEL_PAIRING}
     path.write_text(json.dumps(gp))
     assert not ev._stale(path, object())
@@ -231,6 +237,21 @@ def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
     fit = evaluate.drag_fit_rms(learn.save_model(DragOnly(0.1).eval(), tmp_path / "b.pt"), cfg, ds, sim)
     np.testing.assert_allclose(fit, 0.1, atol=1e-9)
     assert evaluate.drag_fit_rms(tmp_path / "d.pt", evaluate.perfect_config(cfg), ds) is None
+    # the MLP rows' inputs v_body + u: the drag of the same states, the model gets the commands too
+    from nmpcgen.config import ResidualConfig
+    cfg_u = cfg.replace(residual=ResidualConfig(inputs=("v_body", "u"), outputs=("a_body",)))
+    assert evaluate.Evaluation(cfg, tmp_path).mlp_cfg.residual.inputs == ("v_body", "u")
+
+    class DragU(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner = drag
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            return self.inner(z)[:, 0:3] + 0.01 * z[:, 3:6]              # 0.002 m/s² from u = 0.2
+
+    fit = evaluate.drag_fit_rms(learn.save_model(DragU().eval(), tmp_path / "u.pt"), cfg_u, ds, sim)
+    np.testing.assert_allclose(fit, 0.002, atol=1e-9)
 
 
 def test_naive_timings_take_the_quadrotor_records(tmp_path):
