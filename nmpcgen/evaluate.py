@@ -390,8 +390,7 @@ class Evaluation:
                                               "residual, flown in the disturbed simulator"})
         mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
         if mlp or gp:
-            path = models / f"{name}.pt"
-            report_path = models / f"{name}.json"
+            path, report_path = self._files(name)
             if self.needs_training(name):
                 self.timings[f"train_{name}_s"] = self.train(name)
             report = json.loads(report_path.read_text())
@@ -415,7 +414,7 @@ class Evaluation:
         mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
         if not (mlp or gp):
             return False
-        path, report_path = self.work / "models" / f"{name}.pt", self.work / "models" / f"{name}.json"
+        path, report_path = self._files(name)
         return self.retrain or not path.is_file() or not report_path.is_file() or self._stale(report_path, gp)
 
     def train(self, name: str) -> float:
@@ -423,9 +422,8 @@ class Evaluation:
         the seconds it took."""
         from . import learn
         mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
-        models = self.work / "models"
-        models.mkdir(parents=True, exist_ok=True)
-        path, report_path = models / f"{name}.pt", models / f"{name}.json"
+        path, report_path = self._files(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
         ds = self.dataset()
         t0 = time.perf_counter()
         self.log(f"training {display_name(name)} on {self.data_path} ({len(ds)} samples) ...")
@@ -440,8 +438,13 @@ class Evaluation:
                                          dataset_path=self.data_path)
         learn.save_model(model, path)
         report_path.write_text(json.dumps(report, indent=1))
-        learn.plot_report(report, models / f"{name}.png")
+        learn.plot_report(report, path.with_suffix(".png"))
         return round(time.perf_counter() - t0, 1)
+
+    def _files(self, name: str) -> tuple[Path, Path]:
+        """The TorchScript file and the training report of the named learned model."""
+        models = self.work / "models"
+        return models / f"{name}.pt", models / f"{name}.json"
 
     def train_missing(self, names, jobs: int = 1) -> None:
         """Train every model of ``names`` that :meth:`needs_training`, ``jobs`` at a time in worker
