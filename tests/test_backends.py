@@ -1,5 +1,7 @@
 """The three ways the network reaches the C: taylor (torch slots), c-taylor (MLP slots computed in
 the C) and casadi (the exact MLP in every RK4 stage: the paper's naive approach)."""
+import copy
+import shutil
 import subprocess
 
 import numpy as np
@@ -80,3 +82,114 @@ def test_naive_backend_refuses_huge_networks(tmp_path):
     path = models.save(m, tmp_path / "big.pt")
     with pytest.raises(ModelError, match="too large for backend 'casadi'"):
         nmpcgen.build(Config(name="big"), path, tmp_path / "big", backend="casadi")
+
+
+# --------------------------------------------------------------------------------------------------------
+# c-taylor's C on its own: every register blocking the preprocessor picks, float and double
+C_MAIN = r"""#include <stdio.h>
+#include "@p@_mlp.h"
+static @p@_mlp_real work[@P@_MLP_WORK];
+static const double z[@NZ@] = { @Z@ };
+static double slots[@NS@];
+int main(void)
+{
+    int i;
+    @p@_mlp_slots(z, slots, work + 1); /* + 1: the function aligns its buffers itself */
+    for (i = 0; i < @NS@; ++i)
+        printf("%.17g\n", slots[i]);
+    return 0;
+}
+"""
+
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+#: the builds and which blocking of <name>_mlp.c each one takes (see the #if chain in ctaylor.render)
+BUILDS = {"native -O3 (AVX-512 here: 10 x 2 vectors)": (["gcc", "-O3", "-march=native"], None),
+          "x86-64-v3 -O3 (AVX2: 6 x 1)": (["gcc", "-O3", "-march=x86-64-v3"], None),
+          "x86-64 -O2 (plain C: 3 x 1)": (["gcc", "-O2"], None),
+          "aarch64 -O3 under qemu (NEON: 6 x 1)": (["aarch64-linux-gnu-gcc", "-O3"],
+                                                   ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"])}
+
+
+def _every_activation(dtype):
+    nn = torch.nn
+    torch.manual_seed(5)
+    m = nn.Sequential(nn.Linear(3, 40), nn.Tanh(), nn.Linear(40, 40), nn.SiLU(), nn.Linear(40, 24), nn.Sigmoid(),
+                      nn.Linear(24, 20), nn.ELU(0.7), nn.Linear(20, 20), nn.Softplus(beta=1.5), nn.Linear(20, 17),
+                      nn.ReLU(), nn.Linear(17, 3))
+    return m.to(dtype).eval()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
+@pytest.mark.parametrize("order", [1, 2])
+def test_c_taylor_kernels_on_every_blocking(tmp_path, dtype, order):
+    """The slots of the generated C, built for every instruction set it has a blocking for (the row and column
+    remainders included: N = 7 gives 28 or 70 rows, widths 40, 24, 20 and 17 are no multiple of the vectors), equal
+    the exact float64 slots: to 1e-12 for a float64 model, and for a float32 one as closely as torch's own float32
+    slots do, within a factor of 2 (the C computes in float, its tanh a rational approximation)."""
+    from nmpcgen import ctaylor
+    from nmpcgen.layout import SlotLayout
+    from nmpcgen.residual import make_linearizer, Linearizer
+    need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
+    if need:
+        pytest.fail(f"{', '.join(need)} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
+    N = 7
+    model = _every_activation(dtype)
+    layout = SlotLayout(3, 3, order)
+    head, src, _ = ctaylor.render("kt", model, layout, N)
+    assert ("float" if dtype == torch.float32 else "double") in head
+    (tmp_path / "kt_mlp.h").write_text(head)
+    (tmp_path / "kt_mlp.c").write_text(src)
+    z = np.random.default_rng(1).normal(size=(N, 3)) * 2.0
+    main = (C_MAIN.replace("@p@", "kt").replace("@P@", "KT").replace("@NZ@", str(z.size))
+            .replace("@Z@", ", ".join(repr(float(v)) for v in z.ravel())).replace("@NS@", str(N * layout.nslot)))
+    (tmp_path / "main.c").write_text(main)
+    exact = Linearizer(make_linearizer(copy.deepcopy(model).double(), order, 3, 3))(z)  # the same weights
+    torch32 = Linearizer(make_linearizer(model, order, 3, 3))(z)
+    scale = np.abs(exact).max()
+    tol = 1e-12 * scale if dtype == torch.float64 else 2 * np.abs(torch32 - exact).max() + 1e-9 * scale
+    for what, (cc, run) in BUILDS.items():
+        exe = tmp_path / f"main_{cc[0]}_{cc[-1].lstrip('-')}"
+        r = subprocess.run([*cc, *STRICT, str(tmp_path / "main.c"), str(tmp_path / "kt_mlp.c"), "-o", str(exe),
+                            "-lm"], capture_output=True, text=True)
+        assert r.returncode == 0, f"{what}: {r.stderr}"
+        out = subprocess.run([*(run or []), str(exe)], capture_output=True, text=True, check=True).stdout
+        got = np.array([float(v) for v in out.split()]).reshape(N, layout.nslot)
+        err = np.abs(got - exact).max()
+        assert err <= tol, f"{what}: max |C - exact| {err:.3g} > {tol:.3g}"
+
+
+def test_c_taylor_float_tanh_is_within_7_ulp(tmp_path):
+    """The rational tanh of the float C (no branch, no libm call), checked on 2.2 million points of [-11, 11]:
+    at most 7 ulp from tanh, odd, within [-1, 1], and exactly 0 at 0 and +-1 beyond the clamp."""
+    from nmpcgen import ctaylor
+    from nmpcgen.layout import SlotLayout
+    m = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 3)).eval()
+    head, src, _ = ctaylor.render("th", m, SlotLayout(3, 3, 1), 2)
+    (tmp_path / "th_mlp.h").write_text(head)
+    (tmp_path / "th_mlp.c").write_text(src)
+    (tmp_path / "t.c").write_text(r"""#include "th_mlp.c"
+#include <stdio.h>
+int main(void)
+{
+    double worst = 0.0, at = 0.0;
+    int i, odd = 1, bounded = 1;
+    for (i = -1100000; i <= 1100000; ++i) {
+        const float x = (float)i * 1e-5f, y = th_mlp_tanh(x);
+        const double t = tanh((double)x), ulp = nextafterf((float)fabs(t), 2.0f) - (float)fabs(t);
+        const double e = fabs((double)y - t) / ulp;
+        if (e > worst) { worst = e; at = x; }
+        odd &= th_mlp_tanh(-x) == -y;
+        bounded &= y <= 1.0f && y >= -1.0f;
+    }
+    printf("%g %g %d %d %g %g %g\n", worst, at, odd, bounded, (double)th_mlp_tanh(0.0f), (double)th_mlp_tanh(30.0f),
+           (double)th_mlp_tanh(-1e30f));
+    return 0;
+}
+""")
+    exe = tmp_path / "t"
+    subprocess.run(["gcc", "-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-I", str(tmp_path), str(tmp_path / "t.c"),
+                    "-o", str(exe), "-lm"], check=True, capture_output=True, text=True)
+    worst, at, odd, bounded, t0, tbig, tneg = subprocess.run([str(exe)], capture_output=True, text=True,
+                                                             check=True).stdout.split()
+    assert float(worst) <= 7.0, f"{worst} ulp at x = {at}"
+    assert odd == "1" and bounded == "1" and float(t0) == 0.0 and float(tbig) == 1.0 and float(tneg) == -1.0
