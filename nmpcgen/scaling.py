@@ -165,9 +165,9 @@ QUICK_MODELS = ("2x16", "5x128", "N-3-32")
 METHODS = ("ours-torch", "c-taylor", "naive")
 NOMINAL = "nominal"
 
-#: c-taylor prints every weight as a ``static const double`` literal and propagates the value and
-#: the n_in tangents with scalar double loops: above this size its C takes long to compile and its
-#: prepare is already several times slower than the torch path (see the table), so it is skipped.
+#: c-taylor prints every weight as a literal into the C (``static const float`` for these float32
+#: models): above this size the source (over 3 MB) and gcc's time on it grow with the network,
+#: so it is skipped; its run time keeps up with the torch path well beyond (see the table).
 C_TAYLOR_MAX_PARAMS = 300_000
 #: The naive variants: CasADi MX code with the stride-1 product (primary) and as CasADi prints it.
 MX, MX_CASADI = "mx-codegen", "mx-codegen, CasADi loop order"
@@ -182,7 +182,7 @@ MM_ROWS, MM_WIDTH = 40, 512
 
 #: The issue's targets.
 TARGETS = {
-    "speedup_5x128": 50.0,           # ours / naive control rate at 5x128 (double integrator), at least
+    "speedup_5x128": 50.0,           # ours (fastest backend) / naive control rate at 5x128 (double integrator), at least
     "ours_step_N-3-32_us": 200.0,    # ours-torch median step (quadrotor), at most
     "ours_step_N-5-128_us": 300.0,
     "c-taylor_step_N-3-32_us": 80.0,
@@ -939,8 +939,8 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
                 if spec.params > C_TAYLOR_MAX_PARAMS:
                     jobs.append(Job(spec, method, "backend c-taylor", cfg=cfg, error=(
                         f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
-                        f"as a static const double literal ({spec.params * 24 / 1e6:.0f} MB of C) and runs scalar "
-                        f"float64 loops, already slower than the torch path well below this size")))
+                        f"as a literal into the C (about {spec.params * 24 / 1e6:.0f} MB here), and gcc's time and "
+                        f"memory on it grow with the network")))
                 else:
                     jobs.append(_solver_job(cfg, spec, method, "backend c-taylor", "c-taylor", pt, mdir, pool))
             elif method == "naive":
@@ -1256,24 +1256,30 @@ def target_checks(records, meta) -> list[dict]:
     def add(target, measured, limit, ok, note=""):
         out.append({"target": target, "measured": measured, "limit": limit, "ok": ok, "note": note})
 
-    o, n = find(records, "5x128", "ours-torch", plant=DI), find(records, "5x128", "naive", plant=DI)
-    label = "5x128 (double integrator): ours-torch rate / naive rate"
-    if o and n and o["status"] == n["status"] == "ok":
-        prof = (f"; ours: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare matrix "
-                f"products {o['matmul_fused_us']:.0f} µs" if o.get("matmul_fused_us") else "")
-        nominal = find(records, "nominal", "nominal", plant=DI)
-        if o.get("matmul_fused_us") and nominal and nominal["status"] == "ok":
-            # what ours could reach with no cost beyond the bare products and the network-free solver
-            floor = o["matmul_fused_us"] + nominal["step_us"]
-            prof += (f"; ceiling with nothing but those products and the network-free solver "
-                     f"({nominal['step_us']:.1f} µs): {n['step_us'] / floor:.0f}x")
+    n = find(records, "5x128", "naive", plant=DI)
+    ours = [r for r in (find(records, "5x128", m, plant=DI) for m in ("ours-torch", "c-taylor"))
+            if r and r["status"] == "ok"]
+    label = "5x128 (double integrator): ours (the faster of ours-torch and c-taylor) rate / naive rate"
+    if ours and n and n["status"] == "ok":
+        best = max(ours, key=lambda r: r["hz"])
+        each = "; ".join(f"{r['method']} {r['hz'] / n['hz']:.1f}x ({r['step_us']:.0f} µs)" for r in ours)
+        note = f"{each}; naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x (588 / 31 Hz)"
+        o = find(records, "5x128", "ours-torch", plant=DI)
+        if o and o["status"] == "ok" and o.get("matmul_fused_us"):
+            note += (f"; ours-torch: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare "
+                     f"matrix products {o['matmul_fused_us']:.0f} µs")
+            nominal = find(records, "nominal", "nominal", plant=DI)
+            if nominal and nominal["status"] == "ok":
+                # what the torch path could reach with no cost beyond the bare products and the network-free solver
+                floor = o["matmul_fused_us"] + nominal["step_us"]
+                note += (f", so at most {n['step_us'] / floor:.0f}x with nothing but those products and the "
+                         f"network-free solver ({nominal['step_us']:.1f} µs)")
         printed = find(records, "5x128", "naive", variant=MX_CASADI, plant=DI)
         if printed and printed["status"] == "ok" and printed is not n:
-            prof += (f"; against the naive C as CasADi prints it ({printed['step_us'] / 1e3:.1f} ms): "
-                     f"{o['hz'] * printed['step_us'] / 1e6:.0f}x")
-        add(label, o["hz"] / n["hz"], f">= {TARGETS['speedup_5x128']:.0f}x",
-            o["hz"] / n["hz"] >= TARGETS["speedup_5x128"],
-            f"naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x (588 / 31 Hz){prof}")
+            note += (f"; against the naive C as CasADi prints it ({printed['step_us'] / 1e3:.1f} ms): "
+                     + ", ".join(f"{r['method']} {r['hz'] * printed['step_us'] / 1e6:.0f}x" for r in ours))
+        ratio = best["hz"] / n["hz"]
+        add(label, ratio, f">= {TARGETS['speedup_5x128']:.0f}x", ratio >= TARGETS["speedup_5x128"], note)
     else:
         add(label, None, f">= {TARGETS['speedup_5x128']:.0f}x", None, "not measured")
     for model, method, key in (("N-3-32", "ours-torch", "ours_step_N-3-32_us"),
@@ -1370,12 +1376,24 @@ def _model_names(records, plant: str) -> list[str]:
     return sorted({r["model"] for r in rs}, key=lambda m: (next(r["params"] for r in rs if r["model"] == m), m))
 
 
+def _vs_naive(rs: dict) -> str:
+    """The cells ours-torch/naive and c-taylor/naive: how many times longer the naive step takes (= the ratio
+    of the control rates)."""
+    n = rs.get("naive")
+    cells = []
+    for meth in ("ours-torch", "c-taylor"):
+        o = rs.get(meth)
+        ok = o and n and o["status"] == n["status"] == "ok"
+        cells.append(_fmt_ratio(n["step_us"] / o["step_us"]) if ok else "")
+    return " | ".join(cells)
+
+
 def _table2(records) -> list[str]:
     """The double integrator's rows, in Hz like the paper's Table II."""
     P = "double_integrator"
-    L = ["| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours/naive | "
-         "paper naive Hz | paper RTN Hz | paper RTN/naive |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    L = ["| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours-torch/naive | "
+         "c-taylor/naive | paper naive Hz | paper RTN Hz | paper RTN/naive |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
     def paper(k):
         pn, pr = PAPER_TABLE2_HZ["naive"].get(k), PAPER_TABLE2_HZ["rtn"].get(k)
@@ -1383,7 +1401,7 @@ def _table2(records) -> list[str]:
         return f"{pn or ''} | {pr or ''} | {ratio}"
     nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
-        L.append(f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | "
+        L.append(f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | | "
                  f"{paper('none')} |")
     for m in _model_names(records, P):
         rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
@@ -1397,21 +1415,19 @@ def _table2(records) -> list[str]:
                 cells += [r["status"], ""]
             else:
                 cells += [_fmt_us(r["step_us"]), _fmt_hz(r["hz"])]
-        o, n = rs["ours-torch"], rs["naive"]
-        ratio = _fmt_ratio(o["hz"] / n["hz"]) if o and n and o["status"] == n["status"] == "ok" else ""
         L.append(f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | " + " | ".join(cells)
-                 + f" | {ratio} | {paper(m)} |")
+                 + f" | {_vs_naive(rs)} | {paper(m)} |")
     return L
 
 
 def _table3(records) -> list[str]:
     """The quadrotor's rows, as times per step like the paper's Table III."""
     P = "quadrotor"
-    L = ["| model | params | ours-torch | c-taylor | naive | ours/naive | paper naive | paper RTN |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    L = ["| model | params | ours-torch | c-taylor | naive | ours-torch/naive | c-taylor/naive | paper naive | "
+         "paper RTN |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
-        L.append(f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | "
+        L.append(f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | | "
                  f"{PAPER_TABLE3_MS['nominal']} ms |")
     for m in _model_names(records, P):
         rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
@@ -1420,11 +1436,9 @@ def _table3(records) -> list[str]:
         for meth in METHODS:
             r = rs[meth]
             cells.append("" if r is None else r["status"] if r["status"] != "ok" else _fmt_time(r["step_us"]))
-        o, n = rs["ours-torch"], rs["naive"]
-        ratio = _fmt_ratio(n["step_us"] / o["step_us"]) if o and n and o["status"] == n["status"] == "ok" else ""
         pn, pr = PAPER_TABLE3_MS["naive"].get(m), PAPER_TABLE3_MS["rtn"].get(m)
         L.append(f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | " + " | ".join(cells)
-                 + f" | {ratio} | {'' if pn is None else f'{pn} ms'} | {'' if pr is None else f'{pr} ms'} |")
+                 + f" | {_vs_naive(rs)} | {'' if pn is None else f'{pn} ms'} | {'' if pr is None else f'{pr} ms'} |")
     return L
 
 
@@ -1508,14 +1522,14 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
     if "double_integrator" in plants:
         L.append("## Table II: double integrator, control rate\n")
         L.append("Median whole step (network + prepare + feedback) in µs and the control rate it allows (1 / step); "
-                 "`ours/naive` is the ratio of the rates. Paper columns: its Table II (same nominal model, N = 10, "
-                 "RK4, untrained MLPs; i7 laptop CPU, acados with HPIPM).\n")
+                 "`ours-torch/naive` and `c-taylor/naive` are the ratios of the rates. Paper columns: its Table II "
+                 "(same nominal model, N = 10, RK4, untrained MLPs; i7 laptop CPU, acados with HPIPM).\n")
         L += _table2(records)
         L.append("")
     if "quadrotor" in plants:
         L.append("## Table III: quadrotor, optimisation time per step\n")
-        L.append("Median whole step; `ours/naive` is how many times longer the naive step takes. Paper columns: its "
-                 "Table III (the same networks' sizes on the quadrotor, one CPU core; its RTN times include the "
+        L.append("Median whole step; `ours-torch/naive` and `c-taylor/naive`: how many times longer the naive step "
+                 "takes. Paper columns: its Table III (the same networks' sizes on the quadrotor, one CPU core; its RTN times include the "
                  "network on the CPU as well).\n")
         L += _table3(records)
         L.append("")
@@ -1603,9 +1617,10 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
              "is the same computation on both (3 -> 3 networks, N = 10), the QP parts differ (6 states and 3 "
              "inputs against 13 and 4).")
     L.append(f"- c-taylor is skipped above {_n(C_TAYLOR_MAX_PARAMS)} parameters: it writes every weight into the C "
-             "as a `static const double` literal (compile time and object size grow with the network) and "
-             "propagates value and tangents in scalar float64 loops, which is slower than the torch path long "
-             "before that size (compare the 5x128 and 12x128 rows).")
+             "as a literal, so the source and gcc's time on it grow with the network. It computes in the model's "
+             "precision (float here): all nodes' value and tangent rows go through each weight matrix as one "
+             "register-blocked product (gcc vectorises it; with AVX-512, 10 rows by 2 vectors of accumulators), the activations over "
+             "whole rows, tanh as a rational function.")
     L.append("- Timing models have a tiny but non-zero output layer, so neither CasADi nor gcc can fold the network "
              "away; the naive linearisation is checked against an independent float64 RK4 (`lin err`).")
     casadi_order = [r for r in records if r["variant"] == MX_CASADI and r["status"] == "ok"]

@@ -127,7 +127,7 @@ def test_naive_and_ours_fly_the_same_network(run, plant):
     naive = _rec(report, plant, "naive", "casadi-backend")
     # exact network in every RK4 stage vs its Taylor model per node: close, not identical
     assert naive["max_du_vs_ours"] < 0.02 * net_effect
-    # c-taylor evaluates the same Taylor model in C (float64) as torch (float32)
+    # c-taylor evaluates the same Taylor model in C as torch, both in float32 (their own rounding and tanh)
     assert _rec(report, plant, "c-taylor")["max_du_vs_ours"] < 1e-5
     lin = _rec(report, plant, "naive", "mx-codegen")["lin_check"]
     assert lin["x_next"] < 1e-12
@@ -221,6 +221,14 @@ def test_targets_and_largest_take_the_right_plant():
     t = {x["target"].split(":")[0]: x for x in scaling.target_checks(recs, {"mm_rate_gflops": 100.0})}
     assert t["5x128 (double integrator)"]["measured"] == pytest.approx(60.0)
     assert t["5x128 (double integrator)"]["ok"] is True
+    # ours is the faster of the two nmpcgen backends, and the note gives both
+    for ct_us, ratio, ok in ((200.0, 30.0, False), (75.0, 80.0, True)):
+        five = [r for r in recs if r["model"] == "5x128"]
+        slow = [dict(five[0], step_us=500.0, hz=2e3), five[1], _fake(DI, "5x128", "c-taylor", 66947, ct_us)]
+        (x,) = [x for x in scaling.target_checks(slow + recs[2:], {"mm_rate_gflops": 100.0})
+                if x["target"].startswith("5x128")]
+        assert x["measured"] == pytest.approx(ratio) and x["ok"] is ok
+        assert "ours-torch 12.0x (500 µs)" in x["note"] and f"c-taylor {6000 / ct_us:.1f}x" in x["note"]
     assert t["N-5-128 (quadrotor)"]["measured"] == 250.0 and t["N-5-128 (quadrotor)"]["ok"] is True
     n3 = [x for x in scaling.target_checks(recs, {"mm_rate_gflops": 100.0}) if x["target"].startswith("N-3-32")]
     assert [(x["measured"], x["ok"]) for x in n3] == [(150.0, True), (90.0, False)]
