@@ -135,10 +135,9 @@ def _pad(n: int, q: int) -> int:
 
 def _block(R: str, B: str, indent: str, r: _Real) -> str:
     """One register block of the product: rows c0 .. c0+R, columns i0 .. i0+B (R, B compile-time)."""
-    t = r.ctype
     return "\n".join(indent + ln for ln in [
         "{",
-        f"    {t} acc[{R}][{B}];",
+        f"    REAL acc[{R}][{B}];",
         "    int rr, ii, j;",
         f"    for (rr = 0; rr < {R}; ++rr)",
         f"        for (ii = 0; ii < {B}; ++ii)",

@@ -56,8 +56,10 @@ acceleration, or level attitude and hover thrust), from rest 0.2 m below its sta
 nominal model plus the exact network (float64, :class:`ExactDynamics`), integrated by RK4 over one
 node step (the quaternion renormalised); ``shift()`` after every step.  Every solver first flies it
 with the plant computed between the steps (recording the measured states), then replays the same
-steps back to back from the recorded states, in ``rounds`` interleaved blocks across the solvers
-(so slow drifts of the shared machine reach every method alike); the solvers are deterministic, so
+steps back to back from the recorded states, in ``rounds`` interleaved blocks across the solvers,
+each round followed by a share of the naive harnesses' calls (so slow drifts of the shared machine
+reach every method alike, and the 5x128 target takes the median of the rounds' ratios); the
+solvers are deterministic, so
 the replay repeats the flight exactly (checked, ``replay_du``).  The reported medians are the
 replay's, over the counted steps after ``warmup``; the flight's (``loop_step_us``,
 ``loop_network_us``) show the cost of the plant's computation in between, through the caches.
@@ -1092,8 +1094,10 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
 
 def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     """The timing phase (call it pinned to one core): the matrix-multiply rate, the closed loops of
-    every solver in interleaved rounds, then the naive harnesses.  Fills ``job.runner`` /
-    ``job.record``; returns the run's measured metadata.  ``torch_models``: {(plant, name): model}."""
+    every solver, then interleaved rounds of their replays and of the naive harnesses (every round
+    times every method, so ours and naive are measured side by side under the same load).  Fills
+    ``job.runner`` / ``job.record``; returns the run's measured metadata.  ``torch_models``:
+    {(plant, name): model}."""
     import nmpcgen
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     rate_before = matmul_rate(repeats=st.mm_repeats)
@@ -1110,44 +1114,54 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
         job.runner.fly(total, counted_from=st.warmup, sample_at=sample_at)
     for job in loopers:
         job.runner.replay(st.warmup, record=False)
-    round_rates = []
+    ours = {j.key: j for j in loopers if j.method == "ours-torch"}
+    naive: dict[int, tuple] = {}                                 # id(job) -> (job, X, U, [times per round])
+    for job in jobs:
+        if job.naive is None or job.error:
+            continue
+        if job.plant not in nominals or nominals[job.plant].runner is None:
+            job.error = "not run: the nominal solver of this plant did not run (its QP part is missing)"
+            continue
+        ref = ours.get(job.key)
+        if ref is not None and ref.runner.iterate is not None:   # an iterate of ours' closed loop
+            Xs, Us = ref.runner.iterate
+            X, U = Xs[:job.cfg.ocp.N], Us
+        else:
+            X = np.tile(initial_state(job.cfg.x_rest), (job.cfg.ocp.N, 1))
+            U = np.tile(np.asarray(job.cfg.u_rest, dtype=float), (job.cfg.ocp.N, 1))
+        naive[id(job)] = (job, X, U, [])
+    round_rates, outputs = [], {}
     for r in range(st.rounds):
-        _log(f"replay round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps")
+        _log(f"round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps, {len(naive)} naive "
+             "linearisations")
         # the reference rate next to every round: the core's speed drifts on a shared machine
         round_rates.append(matmul_rate(repeats=st.mm_repeats))
         for job in loopers:
             job.runner.replay(st.steps)
+        for key, (job, X, U, per_round) in list(naive.items()):
+            try:
+                times, outputs[key] = run_naive(job.naive, X, U, -(-st.naive_min_reps // st.rounds),
+                                                max(1, st.naive_max_reps // st.rounds), st.naive_budget_s / st.rounds)
+            except RuntimeError as exc:
+                job.error = f"not run: {exc}"
+                del naive[key]
+                continue
+            per_round.append(times)
     nom_stats = {p: j.runner.stats(st.rounds) for p, j in nominals.items() if j.runner is not None}
-    ours = {j.key: j for j in loopers if j.method == "ours-torch"}
     for job in ours.values():
         job.extra["matmul"] = matmul_profile(job.spec, job.cfg.ocp.N, repeats=7 if job.spec.params > 1e6 else 15)
-    for job in jobs:
-        if job.naive is None or job.error:
-            continue
-        cfg = job.cfg
-        if job.plant not in nom_stats:
-            job.error = "not run: the nominal solver of this plant did not run (its QP part is missing)"
-            continue
-        _log(f"{job.plant}/{job.spec.name}: timing the naive linearisation, {job.variant} "
-             f"({job.naive.c_bytes / 1e6:.1f} MB of C)")
-        ref = ours.get(job.key)
-        if ref is not None and ref.runner.iterate is not None:   # an iterate of ours' closed loop
-            Xs, Us = ref.runner.iterate
-            X, U = Xs[:cfg.ocp.N], Us
-        else:
-            X = np.tile(initial_state(cfg.x_rest), (cfg.ocp.N, 1))
-            U = np.tile(np.asarray(cfg.u_rest, dtype=float), (cfg.ocp.N, 1))
-        try:
-            times, outs = run_naive(job.naive, X, U, st.naive_min_reps, st.naive_max_reps, st.naive_budget_s)
-        except RuntimeError as exc:
-            job.error = f"not run: {exc}"
-            continue
+    for key, (job, X, U, per_round) in naive.items():
+        _log(f"{job.plant}/{job.spec.name}: the naive linearisation, {job.variant} ({job.naive.c_bytes / 1e6:.1f} MB "
+             "of C): checking its outputs")
+        outs, times = outputs[key], np.concatenate(per_round)
         # thread CPU time: a call of milliseconds spans scheduler slices on a shared core, and its
         # wall time would then count other processes' time (which flatters ours)
         lin = float(np.median(times[:, 1]))
         nom = nom_stats[job.plant]
+        nom_rounds = nom.get("round_step_us") or [nom["step_us"]] * len(per_round)
         job.record = {"steps": int(times.shape[0]), "step_us": lin + nom["step_us"],
                       "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom["step_us"],
+                      "round_step_us": [float(np.median(t[:, 1])) + n for t, n in zip(per_round, nom_rounds)],
                       "network_us": lin, "network_wall_us": float(np.median(times[:, 0])),
                       "prepare_us": nom["prepare_us"],
                       "feedback_us": nom["feedback_us"], "failures": 0,
@@ -1264,6 +1278,14 @@ def target_checks(records, meta) -> list[dict]:
         best = max(ours, key=lambda r: r["hz"])
         each = "; ".join(f"{r['method']} {r['hz'] / n['hz']:.1f}x ({r['step_us']:.0f} µs)" for r in ours)
         note = f"{each}; naive {n['step_us'] / 1e3:.2f} ms ({n['variant']}); the paper measured 19x (588 / 31 Hz)"
+        ratio = best["hz"] / n["hz"]
+        rounds = list(zip(n.get("round_step_us") or [], best.get("round_step_us") or []))
+        if len(rounds) > 1:
+            # every round timed both under the same load: the median of the rounds' ratios
+            per = [a / b for a, b in rounds]
+            ratio = float(np.median(per))
+            note = (f"median of the {len(per)} rounds' ratios, {best['method']}: "
+                    + " / ".join(f"{v:.1f}x" for v in per) + f"; medians of all steps: {note}")
         o = find(records, "5x128", "ours-torch", plant=DI)
         if o and o["status"] == "ok" and o.get("matmul_fused_us"):
             note += (f"; ours-torch: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare "
@@ -1278,7 +1300,6 @@ def target_checks(records, meta) -> list[dict]:
         if printed and printed["status"] == "ok" and printed is not n:
             note += (f"; against the naive C as CasADi prints it ({printed['step_us'] / 1e3:.1f} ms): "
                      + ", ".join(f"{r['method']} {r['hz'] * printed['step_us'] / 1e6:.0f}x" for r in ours))
-        ratio = best["hz"] / n["hz"]
         add(label, ratio, f">= {TARGETS['speedup_5x128']:.0f}x", ratio >= TARGETS["speedup_5x128"], note)
     else:
         add(label, None, f">= {TARGETS['speedup_5x128']:.0f}x", None, "not measured")
@@ -1597,8 +1618,9 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
              "the plant computed between the steps (`loop step` column), then replays the same steps back to back "
              "from the recorded states (identical commands: the solvers are deterministic) in "
              f"{meta['settings']['rounds']} rounds of {meta['settings']['steps']} counted steps, interleaved across "
-             f"all solvers of both models, after {meta['settings']['warmup']} warm-up steps; the replay's medians "
-             "are the reported figures.")
+             f"all solvers of both models, after {meta['settings']['warmup']} warm-up steps, every round followed by "
+             f"its share (1/{meta['settings']['rounds']}) of the naive linearisations' timed calls; the replay's "
+             "medians are the reported figures (the 5x128 target: the median of the rounds' ratios).")
     L.append(f"- Minimal arithmetic of the network phase: N (1 + min(n_in, n_out)) = {meta['N'] * 4} rows through "
              f"every weight matrix, 2 flops per weight and row, at {meta['mm_rate_gflops']:.1f} GFLOP/s: the best "
              f"single-thread float32 `torch.mm` of a ({MM_ROWS} x {MM_WIDTH}) by ({MM_WIDTH} x {MM_WIDTH}) block, "

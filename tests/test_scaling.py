@@ -229,6 +229,11 @@ def test_targets_and_largest_take_the_right_plant():
                 if x["target"].startswith("5x128")]
         assert x["measured"] == pytest.approx(ratio) and x["ok"] is ok
         assert "ours-torch 12.0x (500 µs)" in x["note"] and f"c-taylor {6000 / ct_us:.1f}x" in x["note"]
+    # with rounds (every round times ours and naive side by side) the median of the rounds' ratios counts
+    five = [dict(r, round_step_us=v) for r, v in zip(recs[:2], ([90.0, 100.0, 150.0], [6300.0, 6000.0, 6000.0]))]
+    (x,) = [x for x in scaling.target_checks(five + recs[2:], {"mm_rate_gflops": 100.0})
+            if x["target"].startswith("5x128")]
+    assert x["measured"] == pytest.approx(60.0) and "70.0x / 60.0x / 40.0x" in x["note"]
     assert t["N-5-128 (quadrotor)"]["measured"] == 250.0 and t["N-5-128 (quadrotor)"]["ok"] is True
     n3 = [x for x in scaling.target_checks(recs, {"mm_rate_gflops": 100.0}) if x["target"].startswith("N-3-32")]
     assert [(x["measured"], x["ok"]) for x in n3] == [(150.0, True), (90.0, False)]
