@@ -76,6 +76,7 @@ several ``torch.mm`` of a (40 x 512) by (512 x 512) block, measured in the same 
 from __future__ import annotations
 
 import copy
+import gc
 import hashlib
 import json
 import os
@@ -1052,9 +1053,18 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
     _log(f"built in {t_built - t_start:.0f} s; timing on one core")
 
     pin = pin_single_core()
+    # no garbage collection while timing (as timeit does): with the naive CasADi graphs and the
+    # models alive, Python's collector ran through the first round's steps and made every in-process
+    # solver's median about 1.5x slower in that round only (measured; the naive harnesses run in
+    # processes of their own)
+    gc.collect()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
     try:
         meta = time_jobs(jobs, torch_models, st)
     finally:
+        if gc_was_enabled:
+            gc.enable()
         unpin(pin)
     records = make_records(jobs, meta["mm_rate_gflops"] * 1e9, st.rounds,
                            [v * 1e9 for v in meta["mm_rate_rounds_gflops"]])
