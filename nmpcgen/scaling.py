@@ -1684,7 +1684,8 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
                  f"{probe['sleep_us']:.0f} µs sleep (measured in this run): a controller that idles between its "
                  "periods sees figures nearer the loop column.")
     L.append("- The machine is shared (2 cores); the timings run on the core that was idlest when they began, and "
-             "medians over interleaved rounds damp, but do not remove, interference from other processes.")
+             "medians over interleaved rounds damp, but do not remove, interference from other processes. Python's "
+             "garbage collector is off while timing (as in `timeit`).")
     L.append("")
     return "\n".join(L)
 
