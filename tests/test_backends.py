@@ -126,7 +126,6 @@ def test_c_taylor_kernels_on_every_blocking(tmp_path, dtype, order):
     remainders included: N = 7 gives 28 or 70 rows, widths 40, 24, 20 and 17 are no multiple of the vectors), equal
     the exact float64 slots: to 1e-12 for a float64 model, and for a float32 one as closely as torch's own float32
     slots do, within a factor of 2 (the C computes in float, its tanh a rational approximation)."""
-    from nmpcgen import ctaylor
     from nmpcgen.layout import SlotLayout
     from nmpcgen.residual import make_linearizer, Linearizer
     need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
@@ -135,27 +134,62 @@ def test_c_taylor_kernels_on_every_blocking(tmp_path, dtype, order):
     N = 7
     model = _every_activation(dtype)
     layout = SlotLayout(3, 3, order)
-    head, src, _ = ctaylor.render("kt", model, layout, N)
-    assert ("float" if dtype == torch.float32 else "double") in head
-    (tmp_path / "kt_mlp.h").write_text(head)
-    (tmp_path / "kt_mlp.c").write_text(src)
     z = np.random.default_rng(1).normal(size=(N, 3)) * 2.0
-    main = (C_MAIN.replace("@p@", "kt").replace("@P@", "KT").replace("@NZ@", str(z.size))
-            .replace("@Z@", ", ".join(repr(float(v)) for v in z.ravel())).replace("@NS@", str(N * layout.nslot)))
-    (tmp_path / "main.c").write_text(main)
     exact = Linearizer(make_linearizer(copy.deepcopy(model).double(), order, 3, 3))(z)  # the same weights
     torch32 = Linearizer(make_linearizer(model, order, 3, 3))(z)
     scale = np.abs(exact).max()
     tol = 1e-12 * scale if dtype == torch.float64 else 2 * np.abs(torch32 - exact).max() + 1e-9 * scale
     for what, (cc, run) in BUILDS.items():
-        exe = tmp_path / f"main_{cc[0]}_{cc[-1].lstrip('-')}"
-        r = subprocess.run([*cc, *STRICT, str(tmp_path / "main.c"), str(tmp_path / "kt_mlp.c"), "-o", str(exe),
-                            "-lm"], capture_output=True, text=True)
-        assert r.returncode == 0, f"{what}: {r.stderr}"
-        out = subprocess.run([*(run or []), str(exe)], capture_output=True, text=True, check=True).stdout
-        got = np.array([float(v) for v in out.split()]).reshape(N, layout.nslot)
-        err = np.abs(got - exact).max()
+        err = np.abs(_c_slots(tmp_path, model, layout, z, cc, run, what) - exact).max()
         assert err <= tol, f"{what}: max |C - exact| {err:.3g} > {tol:.3g}"
+
+
+def _c_slots(tmp_path, model, layout, z, cc, run=None, what=""):
+    """Render ``model``'s c-taylor C, build it with C_MAIN by ``cc`` (strict flags), run it (under ``run``) and
+    return its slots at ``z``."""
+    from nmpcgen import ctaylor
+    N = z.shape[0]
+    head, src, _ = ctaylor.render("kt", model, layout, N)
+    assert ("float" if next(model.parameters()).dtype == torch.float32 else "double") in head
+    (tmp_path / "kt_mlp.h").write_text(head)
+    (tmp_path / "kt_mlp.c").write_text(src)
+    main = (C_MAIN.replace("@p@", "kt").replace("@P@", "KT").replace("@NZ@", str(z.size))
+            .replace("@Z@", ", ".join(repr(float(v)) for v in z.ravel())).replace("@NS@", str(N * layout.nslot)))
+    (tmp_path / "main.c").write_text(main)
+    exe = tmp_path / f"main_{cc[0]}_{cc[-1].lstrip('-')}"
+    r = subprocess.run([*cc, *STRICT, str(tmp_path / "main.c"), str(tmp_path / "kt_mlp.c"), "-o", str(exe), "-lm"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, f"{what}: {r.stderr}"
+    out = subprocess.run([*(run or []), str(exe)], capture_output=True, text=True, check=True).stdout
+    return np.array([float(v) for v in out.split()]).reshape(N, layout.nslot)
+
+
+_nn = torch.nn
+SHAPES = {"ends in an activation": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 3),
+                                                          _nn.Tanh()),
+          "starts with one": lambda: _nn.Sequential(_nn.Tanh(), _nn.Linear(3, 20), _nn.Sigmoid(), _nn.Linear(20, 3)),
+          "one affine map": lambda: _nn.Sequential(_nn.Linear(3, 3)),
+          "two activations in a row": lambda: _nn.Sequential(_nn.Linear(3, 33), _nn.Tanh(), _nn.ReLU(),
+                                                             _nn.Linear(33, 3)),
+          "a wide output layer": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 20))}
+
+
+@pytest.mark.parametrize("shape", sorted(SHAPES))
+def test_c_taylor_network_shapes(tmp_path, shape):
+    """The other shapes a chain can have (no leading affine map, none after the last activation, no activation,
+    an output layer too wide for the dot-product kernel), float and double, orders 1 and 2."""
+    from nmpcgen.layout import SlotLayout
+    from nmpcgen.residual import make_linearizer, Linearizer
+    torch.manual_seed(0)
+    base = SHAPES[shape]().eval()
+    n_out = base[-1].out_features if isinstance(base[-1], _nn.Linear) else base[-2].out_features
+    z = np.random.default_rng(1).normal(size=(5, 3))
+    for dtype in (torch.float32, torch.float64):
+        model = copy.deepcopy(base).to(dtype)
+        for order in (1, 2):
+            exact = Linearizer(make_linearizer(copy.deepcopy(model).double(), order, 3, n_out))(z)
+            got = _c_slots(tmp_path, model, SlotLayout(3, n_out, order), z, ["gcc", "-O3", "-march=native"])
+            assert np.abs(got - exact).max() <= (1e-14 if dtype == torch.float64 else 3e-7), (dtype, order)
 
 
 def test_c_taylor_float_tanh_is_within_7_ulp(tmp_path):
