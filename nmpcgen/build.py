@@ -24,6 +24,11 @@ from .codegen import c_sources
 from .errors import BuildError
 
 DEFAULT_CFLAGS = ("-O3",)
+#: The solver module's floating point as in the artefact's Makefile and runner, which compile ISO C99:
+#: no implicit contraction of a * b + c into FMAs (gcc's GNU modes contract), so the Python runtime, the
+#: C example and the runner compute bit for bit the same on one host (the float c-taylor network
+#: included; its explicit fmaf calls are not affected).
+MODULE_FP_FLAGS = ("-ffp-contract=off",)
 #: Extra flags for the host build; override with the environment variable NMPCGEN_ARCH_FLAGS.
 DEFAULT_ARCH_FLAGS = ("-march=native",)
 BUILD_DIR = "_build"
@@ -74,7 +79,7 @@ def _digest(art_dir: Path, name: str, flags: list[str]) -> str:
 def build_module(art_dir, name: str) -> Path:
     """Compile (if needed) and return the path of the extension module of solver ``name``."""
     art_dir = Path(art_dir)
-    flags = list(DEFAULT_CFLAGS) + _arch_flags()
+    flags = list(DEFAULT_CFLAGS) + list(MODULE_FP_FLAGS) + _arch_flags()
     digest = _digest(art_dir, name, flags)
     mod = module_name(name, digest)
     suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
@@ -85,7 +90,8 @@ def build_module(art_dir, name: str) -> Path:
     bdir.mkdir(exist_ok=True)
     ffi = cffi.FFI()
     ffi.cdef((art_dir / f"{name}_cffi.h").read_text())
-    ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n')
+    mlp = f'#include "{name}_mlp.h"\n' if f"{name}_mlp.c" in artefact_sources(art_dir, name) else ""
+    ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n' + mlp)
     csrc = bdir / f"{mod}.c"
     with contextlib.redirect_stdout(io.StringIO()):  # cffi announces the file it writes
         ffi.emit_c_code(str(csrc))

@@ -178,11 +178,12 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(BACKENDS)}")
     p = cfg.name
     mlp_files: dict[str, bytes] = {}
-    mlp_work = 0
+    mlp_work, mlp_real = 0, None
     exact = None
     if backend == "c-taylor":
         from . import ctaylor
         mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
+        mlp_real = ctaylor.precision(model)
         mlp_files = {f"{p}_mlp.h": mh.encode(), f"{p}_mlp.c": mc.encode()}
     elif backend == "casadi":
         from .residual import to_casadi
@@ -202,7 +203,10 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
         max_iter=cfg.qp.max_iter,
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
-        sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, residual=cfg.residual, layout=layout.to_dict(),
+        sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
+        residual=cfg.residual, layout=layout.to_dict(),
+        # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none
+        torch_net=bool(layout.order) and backend != "c-taylor", c_net=backend == "c-taylor",
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),

@@ -183,11 +183,16 @@ def _narrow_fn(name: str, li: int, no: int, ni: int, rows: int, stride: int, pq:
     return "\n".join(lines) + "\n"
 
 
+def precision(model) -> str:
+    """The C type the MLP's C computes in: ``float`` for a float32 model, ``double`` for float64."""
+    import torch
+    from .residual import model_dtype
+    return "float" if model_dtype(model, "c-taylor model") == torch.float32 else "double"
+
+
 def render(name: str, model, layout: SlotLayout, N: int) -> tuple[str, str, int]:
     """(header, source, work size in elements of ``<name>_mlp_real``) of ``<name>_mlp``."""
-    from .residual import model_dtype
-    import torch
-    r = _Real("float" if model_dtype(model, "c-taylor model") == torch.float32 else "double")
+    r = _Real(precision(model))
     layers = mlp_layers(model)
     nin, nout, order = layout.n_in, layout.n_out, layout.order
     affines = [l for l in layers if l[0] == "affine"]

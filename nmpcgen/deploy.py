@@ -144,7 +144,8 @@ class Flight:
 
 class _Plant:
     """The solver's own RK4 node ``<name>_casadi_dyn`` as the plant, with the network's slots taken
-    at the true z = phi(x, u) (zero slots for a nominal solver)."""
+    at the true z = phi(x, u): from the linearizer (backend taylor), from the generated C's
+    ``<name>_mlp_slots`` (c-taylor: the C runner does the same), zero for a nominal solver."""
 
     def __init__(self, solver):
         self.s = solver
@@ -159,6 +160,14 @@ class _Plant:
         self._ptr = {k: ffi.cast("double *", a.ctypes.data)
                      for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z),
                                   ("p", self._p))}
+        self._mlp = None
+        if solver.backend == "c-taylor":
+            # the C function fills all N nodes: every row gets the same z, row 0's slots are taken
+            self._mlp = getattr(lib, f"{name}_mlp_slots")
+            self._zn = np.zeros((solver.N, solver.nin))
+            self._pn = np.zeros((solver.N, solver.nslot))
+            self._work = ffi.new(f"{name}_mlp_real[]", getattr(lib, f"{name.upper()}_MLP_WORK"))
+            self._ptr.update(zn=ffi.cast("double *", self._zn.ctypes.data), pn=ffi.cast("double *", self._pn.ctypes.data))
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         P = self._ptr
@@ -167,6 +176,11 @@ class _Plant:
         if self.s.linearizer is not None:
             self._feat(P["x"], P["u"], P["z"])
             self.s.linearizer(self._z, out=self._p)
+        elif self._mlp is not None:
+            self._feat(P["x"], P["u"], P["z"])
+            self._zn[:] = self._z
+            self._mlp(P["zn"], P["pn"], self._work)
+            self._p[0] = self._pn[0]
         self._dyn(P["x"], P["u"], P["p"], P["xn"])
         return self._xn.copy()
 

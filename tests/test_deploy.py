@@ -21,7 +21,7 @@ import torch
 
 import nmpcgen
 from nmpcgen import cli, deploy, nets
-from nmpcgen.build import BUILD_DIR
+from nmpcgen.build import BUILD_DIR, _arch_flags
 from nmpcgen.config import Config
 from nmpcgen.residual import Linearizer
 
@@ -254,6 +254,33 @@ def test_nominal_runner_needs_no_torch(tmp_path):
     out = run([str(build / "runner_jetnom"), "--vectors", "vectors.txt"], art)
     assert "nominal solver" in out
     assert worst_u(out) <= TOL
+
+
+def test_c_taylor_runner_needs_no_torch(model_file, tmp_path):
+    """A c-taylor artefact's runner computes the network in C (the plant's slots too, like the Python
+    fly), builds without libtorch and reproduces the Python runtime's commands and slots; with a float32
+    network, so that the float C takes part.  Its Python flight has the network in the plant: the
+    taylor artefact of the same float64 network flies the same commands."""
+    torch.manual_seed(3)
+    f32 = nets.save(nets.mlp(3, 3, 2, 24, seed=3, output_scale=0.5), tmp_path / "f32.pt")
+    art = nmpcgen.build(Config(name="jetct"), f32, out_dir=tmp_path / "jetct", backend="c-taylor")
+    runner_src = (art / "runner" / "runner_jetct.cpp").read_text()
+    assert "find_package(Torch" not in (art / "runner" / "CMakeLists.txt").read_text()
+    assert "torch/" not in runner_src and "jetct_mlp_slots" in runner_src
+    # the Python build's flags, so that the float C rounds alike in both
+    arch = " ".join(_arch_flags())
+    build = cmake_build(art / "runner", tmp_path / "build", f"-DARCH_FLAGS={arch}")
+    out = run([str(build / "runner_jetct"), "--vectors", "vectors.txt"], art)
+    assert "network in C (jetct_mlp.c, float" in out and "solver failures 0" in out
+    assert worst_u(out) <= TOL, out
+    assert float(re.search(r"max \|slots - expected\| (\S+)", out).group(1)) <= 1e-9, out
+    # the plant of the c-taylor flight holds the network (float64: the same slots as torch's to rounding)
+    ct = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ct2", backend="c-taylor"))
+    ta = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ta2"))
+    nominal = nmpcgen.load(nmpcgen.build(Config(name="jetnom2"), out_dir=tmp_path / "nom2"))
+    u_ct, u_ta, u_nom = (deploy.fly(s, 60).u0 for s in (ct, ta, nominal))
+    assert np.abs(u_ct - u_ta).max() <= 1e-9
+    assert np.abs(u_ct - u_nom).max() > 1e-3  # the network moves the commands: it is in the plant
 
 
 # ------------------------------------------------------------------------------------------------
