@@ -258,8 +258,9 @@ def render(name: str, model, layout: SlotLayout, N: int) -> tuple[str, str, int]
                    f"    return y > {L(1.0)} ? {L(1.0)} : (y < -{L(1.0)} ? -{L(1.0)} : y);\n}}\n")
     body = [f"void {name}_mlp_slots(const double *z, double *slots, {name}_mlp_real *work)\n{{\n",
             "    int k, i;\n",
-            f"    REAL *cur = work + (PQ - (int)(((uintptr_t)work / sizeof(REAL)) % PQ)) % PQ;\n",
-            "@BUFFERS@"]
+            f"    REAL *cur = work + (PQ - (int)(((uintptr_t)work / sizeof(REAL)) % PQ)) % PQ;\n"]
+    if any(l[0] == "affine" for l in layers[1:]):  # a second buffer for the affine layers after the first
+        body.append(f"    REAL *nxt = cur + {rows * stride}, *tmp;\n")
 
     def act_loop(kind, params, bias: str | None, width: int, head: bool) -> list[str]:
         """The activation over node k's rows (or, for the head, the first affine map fused in)."""
@@ -286,8 +287,7 @@ def render(name: str, model, layout: SlotLayout, N: int) -> tuple[str, str, int]
         return out
 
     ops = layers[1:]
-    W0, b0 = layers[0][1], layers[0][2]
-    width = W0.shape[0]
+    width = layers[0][1].shape[0]
     pending = None                           # the bias not yet added to the value rows
     if ops and ops[0][0] != "affine":
         body.append(f"    /* affine {nin} -> {width} and {ops[0][0]}: the tangents start as the columns of W */\n")
@@ -336,8 +336,6 @@ def render(name: str, model, layout: SlotLayout, N: int) -> tuple[str, str, int]
         if j != m:
             body.append(f"            sk[{layout.off_H} + i * {nin * nin} + {m + nin * j}] = (double)h[{(1 + nin + pi) * stride} + i];\n")
     body.append("        }\n    }\n}\n")
-    hidden = li > 1
-    body[body.index("@BUFFERS@")] = f"    REAL *nxt = cur + {rows * stride}, *tmp;\n" if hidden else ""
     src.extend(narrow)
     if wide:
         # the product of `rows` rows by W^T: every full MR x NB block, then the column and row remainders

@@ -1281,8 +1281,8 @@ def target_checks(records, meta) -> list[dict]:
         out.append({"target": target, "measured": measured, "limit": limit, "ok": ok, "note": note})
 
     n = find(records, "5x128", "naive", plant=DI)
-    ours = [r for r in (find(records, "5x128", m, plant=DI) for m in ("ours-torch", "c-taylor"))
-            if r and r["status"] == "ok"]
+    found = {m: find(records, "5x128", m, plant=DI) for m in ("ours-torch", "c-taylor")}
+    ours = [r for r in found.values() if r and r["status"] == "ok"]
     label = "5x128 (double integrator): ours (the faster of ours-torch and c-taylor) rate / naive rate"
     if ours and n and n["status"] == "ok":
         best = max(ours, key=lambda r: r["hz"])
@@ -1296,7 +1296,7 @@ def target_checks(records, meta) -> list[dict]:
             ratio = float(np.median(per))
             note = (f"median of the {len(per)} rounds' ratios, {best['method']}: "
                     + " / ".join(f"{v:.1f}x" for v in per) + f"; medians of all steps: {note}")
-        o = find(records, "5x128", "ours-torch", plant=DI)
+        o = found["ours-torch"]
         if o and o["status"] == "ok" and o.get("matmul_fused_us"):
             note += (f"; ours-torch: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare "
                      f"matrix products {o['matmul_fused_us']:.0f} µs")
