@@ -42,6 +42,11 @@ TEMPLATES = [
     ("runner/CMakeLists.txt.j2", "runner/CMakeLists.txt"),
     ("runner/runner.cpp.j2", "runner/runner_{name}.cpp"),
 ]
+#: The QP solver's templates (``qp.solver``): rendered into the same {name}_qp.h/.c.
+QP_TEMPLATES = {"dense": {}, "riccati": {"qp.h.j2": "riccati.h.j2", "qp.c.j2": "riccati.c.j2"}}
+#: Changes of the Riccati solver's base working set (released or added input bounds) that it
+#: absorbs through its Schur complement before it refactorises the base.
+RICCATI_REFACTOR = 8
 #: How the residual network reaches the C solver.
 BACKENDS = {
     "taylor": "Taylor slots filled by torch (the linearizer) before prepare; any TorchScript model",
@@ -201,7 +206,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
-        max_iter=cfg.qp.max_iter,
+        max_iter=cfg.qp.max_iter, qp_solver=cfg.qp.solver_for(ocp.N), refactor=RICCATI_REFACTOR,
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
         sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
         residual=cfg.residual, layout=layout.to_dict(),
@@ -217,6 +222,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     env = _env()
     files: dict[str, bytes] = {}
     for tmpl, pattern in TEMPLATES:
+        tmpl = QP_TEMPLATES[ctx["qp_solver"]].get(tmpl, tmpl)
         files[pattern.format(name=p)] = env.get_template(tmpl).render(**ctx).encode()
     files[f"{p}_casadi.h"] = h.encode()
     files[f"{p}_casadi.c"] = c.encode()
@@ -235,6 +241,7 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
         "model": cfg.model,
         "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
                  "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
+        "qp_solver": cfg.qp.solver_for(cfg.ocp.N),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
         "backend": backend if model_sha else None,

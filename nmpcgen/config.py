@@ -264,6 +264,9 @@ class ResidualConfig:
         return sum(OUTPUT_BLOCKS[b] for b in self.outputs)
 
 
+QP_SOLVERS = ("auto", "dense", "riccati")
+
+
 @dataclass(frozen=True)
 class QpConfig:
     """Options of the generated QP solver."""
@@ -272,14 +275,29 @@ class QpConfig:
     warm_start: str = "shift"   # "shift": shift the iterate and active set in shift(); "keep": keep them
     quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
+    #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
+    #: "riccati" (dual active set on the stage structure, O(N)), or "auto": dense up to
+    #: N = DENSE_MAX_N, riccati above (where each wins, measured by `nmpcgen bench qp`).
+    solver: str = "auto"
+
+    #: The longest horizon for which solver = "auto" takes the dense solver.
+    DENSE_MAX_N = 10
 
     def __post_init__(self):
+        if self.solver not in QP_SOLVERS:
+            raise ConfigError(f"qp.solver: expected one of {list(QP_SOLVERS)}, got {self.solver!r}")
         object.__setattr__(self, "max_iter", _number(self.max_iter, "qp.max_iter", lo=1, hi=100000, integer=True))
         object.__setattr__(self, "quat_tol", _number(self.quat_tol, "qp.quat_tol", lo=0, hi=1.0, lo_open=True))
         if self.fallback not in ("previous", "hover"):
             raise ConfigError(f"qp.fallback: expected 'previous' or 'hover', got {self.fallback!r}")
         if self.warm_start not in ("shift", "keep"):
             raise ConfigError(f"qp.warm_start: expected 'shift' or 'keep', got {self.warm_start!r}")
+
+    def solver_for(self, N: int) -> str:
+        """The QP solver generated for horizon N: ``solver`` unless it is "auto"."""
+        if self.solver != "auto":
+            return self.solver
+        return "dense" if N <= self.DENSE_MAX_N else "riccati"
 
 
 @dataclass(frozen=True)
