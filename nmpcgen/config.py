@@ -277,11 +277,11 @@ class QpConfig:
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
     #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
     #: "riccati" (dual active set on the stage structure, O(N)), or "auto": dense up to
-    #: N = DENSE_MAX_N, riccati above (where each wins, measured by `nmpcgen bench qp`).
+    #: N = DENSE_MAX_N, riccati above (the crossover measured on the quadrotor lies between N = 3 and 5).
     solver: str = "auto"
 
     #: The longest horizon for which solver = "auto" takes the dense solver.
-    DENSE_MAX_N = 10
+    DENSE_MAX_N = 4
 
     def __post_init__(self):
         if self.solver not in QP_SOLVERS:

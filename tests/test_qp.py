@@ -28,6 +28,7 @@ counts heap allocations around prepare/feedback/shift on the artefact's static l
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import warnings
@@ -48,7 +49,8 @@ from nmpcgen.ocp import layout_of, stage_functions
 
 NZ = NX + NU
 RATE = (0.6, 0.6, 0.6)      # rad/s: tight enough to be active in many of the random QPs
-QPS_PER_SOLVER = 130        # 4 solvers -> 520 QPs
+QPS_PER_SOLVER = 65         # 8 solvers -> 520 QPs
+QPS_LONG = 30               # per long-horizon solver (N = 40 and 80): 4 solvers -> 120 QPs
 PRIMAL_TOL = 1e-7           # our step against the exact reference: du absolute, the whole step
                             # relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
 HPIPM_TOL = 1e-6            # against HPIPM where its result passes the KKT check (interior point)
@@ -57,11 +59,21 @@ KKT_TOL = 1e-8              # our step's own KKT residuals
 #: with 70+ active constraints (N = 20 with rate bounds) need up to about 350.
 MAX_ITER = 1000
 
-CASES = [  # (name, N, rate_bound)
-    ("qpt10", 10, None),
-    ("qpt10r", 10, RATE),
-    ("qpt20", 20, None),
-    ("qpt20r", 20, RATE),
+CASES = [  # (name, N, rate_bound, qp.solver): both solvers on both short horizons
+    ("qpt10", 10, None, "dense"),
+    ("qpt10r", 10, RATE, "dense"),
+    ("qpt20", 20, None, "dense"),
+    ("qpt20r", 20, RATE, "dense"),
+    ("qpt10s", 10, None, "riccati"),
+    ("qpt10rs", 10, RATE, "riccati"),
+    ("qpt20s", 20, None, "riccati"),
+    ("qpt20rs", 20, RATE, "riccati"),
+]
+LONG_CASES = [  # the long horizons with the default (auto: riccati)
+    ("qpt40", 40, None, "auto"),
+    ("qpt40r", 40, RATE, "auto"),
+    ("qpt80", 80, None, "auto"),
+    ("qpt80r", 80, RATE, "auto"),
 ]
 
 
@@ -350,15 +362,25 @@ def shift_reference(yref):
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def solvers(gen_dir):
+def _solvers(gen_dir, cases):
     limit_blas_threads(1)   # the reference's dense linear algebra is small: threads only cost here
     out = []
-    for name, N, rb in CASES:
-        cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER))
+    for name, N, rb, qp_solver in cases:
+        cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER, solver=qp_solver))
         art = nmpcgen.build(cfg, out_dir=gen_dir / name)
+        assert json.loads((art / "manifest.json").read_text())["qp_solver"] == cfg.qp.solver_for(N)
         out.append((cfg, nmpcgen.load(art), ReferenceQP(cfg)))
     return out
+
+
+@pytest.fixture(scope="module")
+def solvers(gen_dir):
+    return _solvers(gen_dir, CASES)
+
+
+@pytest.fixture(scope="module")
+def long_solvers(gen_dir):
+    return _solvers(gen_dir, LONG_CASES)
 
 
 def _step_vector(X0, U0, X1, U1):
@@ -446,9 +468,20 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
 
 
 def test_feedback_step_matches_sparse_qp(solvers, capsys):
-    """>= 500 QPs: the primal step of one feedback equals the exact solution of the sparse QP."""
-    stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), QPS_PER_SOLVER)
-    summary = (f"test_qp: compared {stats['compared']} QPs (N = 10 and 20, with and without rate bounds; "
+    """>= 500 QPs: the primal step of one feedback equals the exact solution of the sparse QP, for
+    both QP solvers (dense and riccati) at N = 10 and 20."""
+    _check_steps(solvers, QPS_PER_SOLVER, 500, 150, 50, "N = 10 and 20, dense and riccati", capsys)
+
+
+@pytest.mark.slow
+def test_long_horizon_steps_match_sparse_qp(long_solvers, capsys):
+    """N = 40 and 80 (the default solver there: riccati): the same check, the same tolerances."""
+    _check_steps(long_solvers, QPS_LONG, 120, 30, 10, "N = 40 and 80, riccati", capsys)
+
+
+def _check_steps(solvers, per_solver, n_min, input_min, rate_min, what, capsys):
+    stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), per_solver)
+    summary = (f"test_qp: compared {stats['compared']} QPs ({what}, with and without rate bounds; "
                f"{stats['cold']} cold starts, {stats['chained']} after a shift): {stats['input_active']} with "
                f"active input bounds, {stats['rate_active']} with active rate bounds; max |dw - ref| = "
                f"{stats['max_err']:.1e} ({stats['max_rel_err']:.1e} relative to 1 + |ref|; du alone "
@@ -460,18 +493,19 @@ def test_feedback_step_matches_sparse_qp(solvers, capsys):
     with capsys.disabled():      # shown in a serial run ...
         print("\n" + summary)
     warnings.warn(QpSummary(summary))   # ... and, through the warnings summary, under pytest-xdist
-    assert stats["compared"] >= 500
-    assert stats["input_active"] >= 150 and stats["rate_active"] >= 50, summary
+    assert stats["compared"] >= n_min
+    assert stats["input_active"] >= input_min and stats["rate_active"] >= rate_min, summary
     assert not failures, f"{len(failures)} of {stats['compared']} QPs disagree:\n" + "\n".join(failures[:20]) \
         + "\n" + summary
 
 
 # ---------------------------------------------------------------------------------------------
 # Error statuses
-@pytest.fixture(scope="module")
-def tight(gen_dir):
-    cfg = Config(name="qptight", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)))
-    return cfg, nmpcgen.build(cfg, out_dir=gen_dir / "qptight")
+@pytest.fixture(scope="module", params=["dense", "riccati"])
+def tight(gen_dir, request):
+    cfg = Config(name=f"qptight{request.param[0]}", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)),
+                 qp=QpConfig(solver=request.param))
+    return cfg, nmpcgen.build(cfg, out_dir=gen_dir / cfg.name)
 
 
 def _spinning(cfg):
@@ -648,10 +682,11 @@ int main(int argc, char **argv)
 """
 
 
-@pytest.fixture(scope="module")
-def alloc_harness(gen_dir, tmp_path_factory):
-    cfg = Config(name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)))
-    art = nmpcgen.generate(cfg, out_dir=gen_dir / "qpalloc")
+@pytest.fixture(scope="module", params=["dense", "riccati"])
+def alloc_harness(gen_dir, tmp_path_factory, request):
+    cfg = Config(name=f"qpalloc{request.param[0]}", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)),
+                 qp=QpConfig(solver=request.param))
+    art = nmpcgen.generate(cfg, out_dir=gen_dir / cfg.name)
     r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     tmp = tmp_path_factory.mktemp("alloc")
@@ -662,7 +697,7 @@ def alloc_harness(gen_dir, tmp_path_factory):
                                              "aligned_alloc"))
     cmd = [os.environ.get("CC", "gcc"), "-std=c99", "-O2", "-Wall", "-fno-builtin-malloc", "-fno-builtin-free",
            f"-I{art}", str(src),
-           str(art / "libqpalloc_nmpc.a"), f"-Wl,{wrap}", "-lm", "-o", str(exe)]
+           str(art / f"lib{cfg.name}_nmpc.a"), f"-Wl,{wrap}", "-lm", "-o", str(exe)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, " ".join(cmd) + "\n" + r.stdout + r.stderr
     return exe
