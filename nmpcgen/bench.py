@@ -54,15 +54,17 @@ import numpy as np
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
-SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
+SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp", "nmpcgen (dense)")
+CASADI_SOLVERS = SOLVERS[1:4]
+DENSE_ROW = "nmpcgen (dense)"
 PY_ROW = "nmpcgen (Python API)"
 SCENARIOS = ("hover", "circle")
 CONTROL_DT = 0.02      # 50 Hz, as in the paper
 CIRCLE_V_AVG = 7.0     # m/s
-TARGETS = {            # the issue's targets (nominal solver)
-    "step_median_N10_us": 60.0,
-    "step_median_N20_us": 150.0,
-    "feedback_median_N10_us": 20.0,
+TARGETS = {            # the targets (nominal solver, the default qp.solver)
+    "step_median_us": {10: 25.0, 20: 60.0, 40: 130.0, 80: 300.0},
+    "feedback_median_us": {10: 20.0, 40: 10.0},
+    "step_ratio_N80_N20": 6.0,   # linear growth: the N = 80 step at most 6x the N = 20 step
     "speedup_vs_hpipm": 3.0,
 }
 
@@ -341,7 +343,8 @@ HARNESS_CPP = r"""
 //   0: the nmpcgen solver "@p@" (prepare, feedback),
 //   1: CasADi-generated prepare + CasADi-generated qrqp,
 //   2: CasADi-generated prepare + HPIPM (CasADi plugin, built here from the QP's sparsity),
-//   3: CasADi-generated prepare + OSQP (CasADi plugin).
+//   3: CasADi-generated prepare + OSQP (CasADi plugin),
+//   4: the nmpcgen solver "@dp@" of the same problem with qp.solver = dense.
 // usage: harness PROBLEMS RESULTS REPEATS
 // RESULTS: int64 prep[S][R][P], int64 feedback[S][R][P], int32 status[S][R][P], double du[S][P][NV]
 // (status and du of the last repeat only).
@@ -352,6 +355,7 @@ HARNESS_CPP = r"""
 #include <cstring>
 #include <vector>
 #include "@p@_nmpc.h"
+#include "@dp@_nmpc.h"
 #include "@prefix@_casadi.h"
 
 #define NX @P@_NX
@@ -362,7 +366,8 @@ HARNESS_CPP = r"""
 #define NW ((N + 1) * NX + N * NU)
 #define NV (N * NU)
 #define NA (N * NX)
-#define NS 4
+#define NS 5
+#define NCAS 4
 #define NNZ_A @NNZ@
 
 using casadi::Dict;
@@ -515,9 +520,34 @@ int main(int argc, char **argv)
             }
         }
     };
+    // 4: nmpcgen, dense QP
+    @dp@_nmpc_t *nm4 = nullptr;
+    if (@dp@_nmpc_create(&nm4) != @DP@_OK)
+        return 3;
+    auto run_dense = [&](int r) {
+        @dp@_nmpc_reset(nm4, PX0(0));  // clears the working set: every replay starts alike
+        for (int p = 0; p < P; ++p) {
+            @dp@_nmpc_set_reference(nm4, PY(p));
+            @dp@_nmpc_set_iterate(nm4, PX(p), PU(p));
+            const long long t0 = now_ns();
+            int st = @dp@_nmpc_prepare(nm4);
+            const long long t1 = now_ns();
+            if (st == @DP@_OK)
+                st = @dp@_nmpc_feedback(nm4, PX0(p), u0);
+            const long long t2 = now_ns();
+            t_prep[IDX(4, r, p)] = t1 - t0;
+            t_fb[IDX(4, r, p)] = t2 - t1;
+            status[IDX(4, r, p)] = st;
+            if (r == R - 1) {
+                @dp@_nmpc_get_iterate(nm4, nullptr, Un);
+                for (int i = 0; i < NV; ++i)
+                    du_out[((size_t)4 * P + p) * NV + i] = Un[i] - PU(p)[i];
+            }
+        }
+    };
 
     // 1..3: CasADi pipelines
-    Qp prep, qp[NS];
+    Qp prep, qp[NCAS];
     {
         casadi_int a, r, i, w;
         @prefix@_prep_incref();
@@ -545,7 +575,7 @@ int main(int argc, char **argv)
     for (int i = 0; i < NX; ++i)
         h[N * NZ + i] = WN[i];
     prep.res[0] = g; prep.res[1] = a; prep.res[2] = b; prep.res[3] = lbx; prep.res[4] = ubx;
-    for (int s = 1; s < NS; ++s) {
+    for (int s = 1; s < NCAS; ++s) {
         Qp &f = qp[s];
         f.arg[0] = h; f.arg[1] = g; f.arg[2] = a; f.arg[3] = b; f.arg[4] = b;
         f.arg[5] = lbx; f.arg[6] = ubx; f.arg[7] = wx0; f.arg[8] = lamx; f.arg[9] = lama;
@@ -590,10 +620,12 @@ int main(int argc, char **argv)
     // replays interleave the solvers, so a slow phase of the machine hits all of them alike
     for (int r = 0; r < R; ++r) {
         run_nmpcgen(r);
-        for (int s = 1; s < NS; ++s)
+        for (int s = 1; s < NCAS; ++s)
             run_casadi(s, r);
+        run_dense(r);
     }
     @p@_nmpc_free(nm);
+    @dp@_nmpc_free(nm4);
     fh = std::fopen(argv[2], "wb");
     if (!fh)
         return 5;
@@ -631,9 +663,11 @@ class Harness:
     compile_s: float
 
 
-def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harness:
+def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench", dense_cfg=None,
+                  dense_dir: Path | None = None) -> Harness:
     """Generate the CasADi pipelines' C (prepare and qrqp), write the C++ harness that also
-    builds the HPIPM and OSQP plugins, and compile it with the nmpcgen solver's sources, all with
+    builds the HPIPM and OSQP plugins, and compile it with the nmpcgen solvers' sources (the
+    default one, ``art_dir``, and the same problem with qp.solver = dense, ``dense_dir``), all with
     the same optimisation and architecture flags."""
     import casadi as ca
 
@@ -651,7 +685,8 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     fmt = lambda v: ", ".join(repr(float(x)) for x in v)  # noqa: E731
     structure = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1)}
     subs = {
-        "@p@": cfg.name, "@P@": cfg.name.upper(), "@prefix@": prefix, "@NNZ@": str(a_sp.nnz()),
+        "@p@": cfg.name, "@P@": cfg.name.upper(), "@dp@": dense_cfg.name, "@DP@": dense_cfg.name.upper(),
+        "@prefix@": prefix, "@NNZ@": str(a_sp.nnz()),
         "@Q@": fmt(cfg.ocp.Q), "@R@": fmt(cfg.ocp.R), "@QN@": fmt(cfg.ocp.Q_terminal),
         "@A_COLIND@": ", ".join(map(str, a_sp.colind())), "@A_ROW@": ", ".join(map(str, a_sp.row())),
         "@HPIPM_OPTS@": _cpp({**structure, "error_on_fail": False, "hpipm": HPIPM_OPTS}),
@@ -665,12 +700,14 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     flags = [*DEFAULT_CFLAGS, *_arch_flags()]
     t0 = time.perf_counter()
     objs = []
-    for c in [work / f"{prefix}_casadi.c", *[art_dir / s for s in c_sources(cfg.name)]]:
+    for c in [work / f"{prefix}_casadi.c", *[art_dir / s for s in c_sources(cfg.name)],
+              *[dense_dir / s for s in c_sources(dense_cfg.name)]]:
         o = work / (c.stem + ".o")
-        _run([compiler(), *flags, "-I", str(art_dir), "-c", str(c), "-o", str(o)])
+        _run([compiler(), *flags, "-I", str(c.parent), "-c", str(c), "-o", str(o)])
         objs.append(str(o))
     exe = work / "harness"
-    _run([os.environ.get("CXX", "g++"), *flags, "-std=c++17", "-I", str(art_dir), "-I", str(work),
+    _run([os.environ.get("CXX", "g++"), *flags, "-std=c++17", "-I", str(art_dir), "-I", str(dense_dir),
+          "-I", str(work),
           "-I", str(cdir / "include"), str(work / "harness.cpp"), *objs, "-L", str(cdir), "-lcasadi",
           f"-Wl,-rpath,{cdir}", "-lm", "-o", str(exe)])
     return Harness(exe, N, time.perf_counter() - t0)
@@ -759,9 +796,19 @@ def targets_table(records: list[dict]) -> list[str]:
         lines.append(f"| {label} | " + " | ".join(fmt.format(g) for g in got)
                      + f" | {'yes' if max(got) <= limit else 'no'} |")
 
-    row("whole RTI step, median, N = 10: ≤ 60 µs", "step_us", 10, TARGETS["step_median_N10_us"])
-    row("whole RTI step, median, N = 20: ≤ 150 µs", "step_us", 20, TARGETS["step_median_N20_us"])
-    row("feedback alone, median, N = 10: ≤ 20 µs", "feedback_us", 10, TARGETS["feedback_median_N10_us"])
+    for N, limit in TARGETS["step_median_us"].items():
+        row(f"whole RTI step, median, N = {N}: ≤ {limit:g} µs", "step_us", N, limit)
+    for N, limit in TARGETS["feedback_median_us"].items():
+        row(f"feedback alone, median, N = {N}: ≤ {limit:g} µs", "feedback_us", N, limit)
+    ratio = []
+    for sc in SCENARIOS:
+        a, b = _find(records, "nmpcgen", sc, 80), _find(records, "nmpcgen", sc, 20)
+        if a and b:
+            ratio.append(a["step_us"]["median"] / b["step_us"]["median"])
+    if len(ratio) == len(SCENARIOS):
+        lim = TARGETS["step_ratio_N80_N20"]
+        lines.append(f"| step at N = 80 / step at N = 20 (same run): ≤ {lim:g} | "
+                     + " | ".join(f"{v:.2f}" for v in ratio) + f" | {'yes' if max(ratio) <= lim else 'no'} |")
     Ns = sorted({r["N"] for r in records})
     for N in Ns:
         sp = []
@@ -772,6 +819,15 @@ def targets_table(records: list[dict]) -> list[str]:
         if len(sp) == len(SCENARIOS):
             lines.append(f"| ≥ 3x faster than CasADi + HPIPM (whole step, median), N = {N} | "
                          + " | ".join(f"{v:.1f}x" for v in sp) + f" | {'yes' if min(sp) >= 3 else 'no'} |")
+    for N in Ns:
+        sp = []
+        for sc in SCENARIOS:
+            a, b = _find(records, "nmpcgen", sc, N), _find(records, DENSE_ROW, sc, N)
+            if a and b:
+                sp.append(b["step_us"]["median"] / a["step_us"]["median"])
+        if len(sp) == len(SCENARIOS):
+            lines.append(f"| (for information) the default solver against qp.solver = dense, N = {N} | "
+                         + " | ".join(f"{v:.2f}x" for v in sp) + " | - |")
     return lines
 
 
@@ -803,7 +859,8 @@ def write_plot(records: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(11, 4.2), sharey=True)
-    colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3"}
+    colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3",
+              DENSE_ROW: "C4"}
     for ax, sc in zip(axes, SCENARIOS):
         for name in SOLVERS:
             rs = sorted((r for r in records if r["solver"] == name and r["scenario"] == sc), key=lambda r: r["N"])
@@ -812,8 +869,8 @@ def write_plot(records: list[dict], path: Path) -> None:
             Ns = [r["N"] for r in rs]
             ax.plot(Ns, [r["step_us"]["median"] for r in rs], "o-", color=colors[name], label=f"{name} median")
             ax.plot(Ns, [r["step_us"]["p99"] for r in rs], "x--", color=colors[name], alpha=0.6, label=f"{name} p99")
-        ax.plot([10, 20], [TARGETS["step_median_N10_us"], TARGETS["step_median_N20_us"]], "k*", ms=10,
-                label="target (median)")
+        tN = sorted(TARGETS["step_median_us"])
+        ax.plot(tN, [TARGETS["step_median_us"][n] for n in tN], "k*", ms=10, label="target (median)")
         ax.set_yscale("log")
         ax.set_xticks(sorted({r["N"] for r in records}))
         ax.set_xlabel("horizon N")
@@ -911,6 +968,16 @@ def _callgrind_self_costs(path: Path) -> tuple[dict, dict]:
     return by_line, by_fn
 
 
+#: Static functions of the riccati QP solver (templates/riccati.c.j2) -> the part they belong to.
+RICCATI_PARTS = {
+    "factor": "factorisation", "backward": "backward passes", "forward": "forward passes",
+    "column": "working-set change solves", "schur_correct": "Schur complement", "schur_factor": "Schur complement",
+    "add_column": "Schur complement", "remove_column": "Schur complement", "multipliers": "active-set logic",
+    "working_point": "active-set logic", "direction": "active-set logic", "drop_entry": "active-set logic",
+    "add_entry": "active-set logic", "refactor": "active-set logic", "con_val": "active-set logic",
+}
+
+
 def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str, float]]:
     """Share of the instructions of one RTI step by part: prepare's sections (the numbered
     comments of the generated <name>_nmpc.c: linearisation, backward recursion, condensing,
@@ -954,6 +1021,9 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
             parts["feedback: recursions, bounds, expansion"] = parts.get("feedback: recursions, bounds, expansion", 0) + ir
         elif fn.startswith(("__memset", "__memcpy", "__memmove", "memset", "memcpy", "memmove")):
             parts["libc memset/memcpy"] = parts.get("libc memset/memcpy", 0) + ir
+        elif fn.split(".")[0] in RICCATI_PARTS or fn in (f"{name}_qp_prepare", f"{name}_qp_solve"):
+            lab = "qp (riccati): " + RICCATI_PARTS.get(fn.split(".")[0], "active-set logic")
+            parts[lab] = parts.get(lab, 0) + ir
     total = sum(parts.values()) or 1.0
     return sorted(((k, v / total) for k, v in parts.items()), key=lambda kv: -kv[1])
 
@@ -1038,18 +1108,19 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
         horizons=None, log=print) -> dict:
     """The whole benchmark; returns the report as a dict (also written to ``out_dir``)."""
     from . import __version__
-    from .config import Config, OcpConfig
-    from .pipeline import build
+    from .config import Config, OcpConfig, QpConfig
+    from .codegen import qp_solver_of
+    from .pipeline import build, generate
     from .solver import load
     import casadi as ca
 
     pin = pin_single_core()
-    horizons = tuple(horizons or ((10, 20) if quick else (10, 20, 40)))
+    horizons = tuple(horizons or ((10, 20, 40) if quick else (10, 20, 40, 80)))
     repeats = repeats or (2 if quick else 5)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="nmpcgen_bench_"))
-    records, profiles = [], []
+    records, profiles, qp_solvers = [], [], {}
     t_start = time.perf_counter()
     try:
         log(f"nmpcgen bench qp: {'quick' if quick else 'full'} run, N = {horizons}, {repeats} repeats, "
@@ -1059,8 +1130,11 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
         for N in horizons:
             cfg = Config(name=f"bench{N}", ocp=OcpConfig(N=N))
             art = build(cfg, out_dir=work / f"bench{N}")
+            dcfg = Config(name=f"bench{N}d", ocp=OcpConfig(N=N), qp=QpConfig(solver="dense"))
+            dart = generate(dcfg, out_dir=work / f"bench{N}d")
             solver = load(art, raise_on_error=False, threads=1)
-            harness = build_harness(cfg, art, work / f"harness{N}")
+            qp_solvers[N] = qp_solver_of(cfg)
+            harness = build_harness(cfg, art, work / f"harness{N}", dense_cfg=dcfg, dense_dir=dart)
             log(f"  N = {N}: built; harness compiled in {harness.compile_s:.1f} s")
             for sc in SCENARIOS:
                 problems = record_closed_loop(solver, cfg, sc, quick)
@@ -1086,7 +1160,7 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
                 "qrqp_mode": "CasADi-generated C, gcc " + " ".join(_flags_list()),
                 "hpipm_mode": "CasADi plugin (the casadi wheel's HPIPM), called from C++ (Function::call)",
                 "osqp_mode": "CasADi plugin (the casadi wheel's OSQP), called from C++ (FunctionBuffer)",
-                "wall_s": time.perf_counter() - t_start,
+                "wall_s": time.perf_counter() - t_start, "qp_solver": qp_solvers,
             },
             "build": build_info,
             "prepare_profile": profiles,
@@ -1122,6 +1196,8 @@ def _quality_notes(records: list[dict]) -> list[str]:
     notes = []
     for name in SOLVERS[1:]:
         rs = [r for r in records if r["solver"] == name]
+        if not rs:
+            continue
         off = sum(r["off_1e-4"] for r in rs)
         fail = sum(r["failures"] for r in rs)
         steps = sum(r["problems"] for r in rs)
@@ -1147,7 +1223,10 @@ def render_markdown(report: dict) -> str:
         "Problems: closed loops at 50 Hz with the nmpcgen solver in the simplified simulator (drag and "
         f"noise): `hover` holds (0, 0, 1); `circle` flies the 5 m circle at {m['circle_v_avg']:g} m/s average "
         "speed. Every solver is timed on the same recorded sequence of iterates, references and states. "
-        "Times in µs. See benchmarks/README.md for the columns.",
+        "Times in µs. See benchmarks/README.md for the columns. `nmpcgen` is the default generated solver "
+        "(qp.solver = auto: " + ", ".join(f"N = {n}: {v}" for n, v in sorted((int(k), v) for k, v in
+                                                     m.get("qp_solver", {}).items())) +
+        f"); `{DENSE_ROW}` the same problem with qp.solver = dense (condensing and the dense dual active set).",
         "",
         "## Targets",
         "",
@@ -1171,8 +1250,8 @@ def render_markdown(report: dict) -> str:
         lines += ["", "## Where the time goes (nmpcgen, circle problems)", "",
                   "Medians from a separate C profile program on the same problems; the stage function is "
                   "timed alone, called N times as prepare does.", "",
-                  "| N | stage function x N (linearisation) | whole prepare | rest of prepare (condensing, "
-                  "Cholesky, L^-1, warm working set) | feedback |", "|---|---|---|---|---|"]
+                  "| N | stage function x N (linearisation) | whole prepare | rest of prepare (the QP's "
+                  "preparation: factorisation, warm working set) | feedback |", "|---|---|---|---|---|"]
         for p in report["prepare_profile"]:
             lines.append(f"| {p['N']} | {p['linearise_us']:.1f} µs | {p['prepare_us']:.1f} µs | "
                          f"{p['prepare_us'] - p['linearise_us']:.1f} µs | {p['feedback_us']:.1f} µs |")

@@ -55,6 +55,16 @@ BACKENDS = {
 }
 
 
+def general_rows(cfg: Config) -> int:
+    """Rows of the QP's general inequalities (the rate bounds: three per node 1..N)."""
+    return 3 * cfg.ocp.N if cfg.ocp.rate_bound is not None else 0
+
+
+def qp_solver_of(cfg: Config) -> str:
+    """The QP solver generated for ``cfg`` (``qp.solver``, "auto" resolved)."""
+    return cfg.qp.solver_for(cfg.ocp.N, general_rows(cfg))
+
+
 def c_sources(name: str, backend: str = "taylor") -> list[str]:
     """C sources of the solver library (the cffi module and the example add their own)."""
     extra = [f"{name}_mlp.c"] if backend == "c-taylor" else []
@@ -206,7 +216,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
-        max_iter=cfg.qp.max_iter, qp_solver=cfg.qp.solver_for(ocp.N), refactor=RICCATI_REFACTOR,
+        max_iter=cfg.qp.max_iter, qp_solver=qp_solver_of(cfg), refactor=RICCATI_REFACTOR,
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
         sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
         residual=cfg.residual, layout=layout.to_dict(),
@@ -241,7 +251,7 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
         "model": cfg.model,
         "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
                  "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
-        "qp_solver": cfg.qp.solver_for(cfg.ocp.N),
+        "qp_solver": qp_solver_of(cfg),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
         "backend": backend if model_sha else None,

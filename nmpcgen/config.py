@@ -276,8 +276,10 @@ class QpConfig:
     quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
     #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
-    #: "riccati" (dual active set on the stage structure, O(N)), or "auto": dense up to
-    #: N = DENSE_MAX_N, riccati above (the crossover measured on the quadrotor lies between N = 3 and 5).
+    #: "riccati" (dual active set on the stage structure, O(N)), or "auto": riccati above
+    #: N = DENSE_MAX_N (the crossover measured on the quadrotor lies between N = 3 and 5) when the QP
+    #: has input bounds only; dense with general rows (rate bounds), whose many simultaneous
+    #: active rows the riccati solver takes through a Schur complement refactorised per change.
     solver: str = "auto"
 
     #: The longest horizon for which solver = "auto" takes the dense solver.
@@ -293,11 +295,12 @@ class QpConfig:
         if self.warm_start not in ("shift", "keep"):
             raise ConfigError(f"qp.warm_start: expected 'shift' or 'keep', got {self.warm_start!r}")
 
-    def solver_for(self, N: int) -> str:
-        """The QP solver generated for horizon N: ``solver`` unless it is "auto"."""
+    def solver_for(self, N: int, general_rows: int = 0) -> str:
+        """The QP solver generated for horizon N and that many general rows: ``solver`` unless it
+        is "auto"."""
         if self.solver != "auto":
             return self.solver
-        return "dense" if N <= self.DENSE_MAX_N else "riccati"
+        return "dense" if N <= self.DENSE_MAX_N or general_rows > 0 else "riccati"
 
 
 @dataclass(frozen=True)

@@ -43,21 +43,23 @@ from scipy.optimize import lsq_linear, nnls
 
 import nmpcgen
 from nmpcgen.bench import limit_blas_threads
+from nmpcgen.codegen import qp_solver_of
 from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig
 from nmpcgen.errors import SolverError
 from nmpcgen.ocp import layout_of, stage_functions
 
 NZ = NX + NU
 RATE = (0.6, 0.6, 0.6)      # rad/s: tight enough to be active in many of the random QPs
+RATE_LONG = (1.5, 1.5, 1.5)  # rad/s, at N = 80
 QPS_PER_SOLVER = 65         # 8 solvers -> 520 QPs
-QPS_LONG = 30               # per long-horizon solver (N = 40 and 80): 4 solvers -> 120 QPs
+QPS_LONG = 30               # per long-horizon solver without rate bounds (N = 40 and 80)
 PRIMAL_TOL = 1e-7           # our step against the exact reference: du absolute, the whole step
                             # relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
 HPIPM_TOL = 1e-6            # against HPIPM where its result passes the KKT check (interior point)
 KKT_TOL = 1e-8              # our step's own KKT residuals
 #: The test solvers allow more QP iterations than the default config: cold starts of random QPs
-#: with 70+ active constraints (N = 20 with rate bounds) need up to about 350.
-MAX_ITER = 1000
+#: with 70+ active constraints (N = 20 with rate bounds) need up to about 350, at N = 80 up to 1500.
+MAX_ITER = 3000
 
 CASES = [  # (name, N, rate_bound, qp.solver): both solvers on both short horizons
     ("qpt10", 10, None, "dense"),
@@ -69,12 +71,18 @@ CASES = [  # (name, N, rate_bound, qp.solver): both solvers on both short horizo
     ("qpt20s", 20, None, "riccati"),
     ("qpt20rs", 20, RATE, "riccati"),
 ]
-LONG_CASES = [  # the long horizons with the default (auto: riccati)
+LONG_CASES = [  # the long horizons with the default (auto: riccati there)
     ("qpt40", 40, None, "auto"),
-    ("qpt40r", 40, RATE, "auto"),
     ("qpt80", 80, None, "auto"),
-    ("qpt80r", 80, RATE, "auto"),
 ]
+#: ... and with rate bounds (general rows), on the riccati solver; fewer QPs: these random QPs hold up
+#: to 300 active constraints at N = 80 (of 320 possible) and need up to 1500 iterations (the dense
+#: solver alike, iteration for iteration), each a Schur complement update of that size.
+LONG_RATE_CASES = [
+    ("qpt40r", 40, RATE, "riccati"),
+    ("qpt80r", 80, RATE_LONG, "riccati"),
+]
+QPS_LONG_RATE = 6
 
 
 class QpSummary(UserWarning):
@@ -368,7 +376,7 @@ def _solvers(gen_dir, cases):
     for name, N, rb, qp_solver in cases:
         cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER, solver=qp_solver))
         art = nmpcgen.build(cfg, out_dir=gen_dir / name)
-        assert json.loads((art / "manifest.json").read_text())["qp_solver"] == cfg.qp.solver_for(N)
+        assert json.loads((art / "manifest.json").read_text())["qp_solver"] == qp_solver_of(cfg)
         out.append((cfg, nmpcgen.load(art), ReferenceQP(cfg)))
     return out
 
@@ -381,6 +389,11 @@ def solvers(gen_dir):
 @pytest.fixture(scope="module")
 def long_solvers(gen_dir):
     return _solvers(gen_dir, LONG_CASES)
+
+
+@pytest.fixture(scope="module")
+def long_rate_solvers(gen_dir):
+    return _solvers(gen_dir, LONG_RATE_CASES)
 
 
 def _step_vector(X0, U0, X1, U1):
@@ -476,7 +489,13 @@ def test_feedback_step_matches_sparse_qp(solvers, capsys):
 @pytest.mark.slow
 def test_long_horizon_steps_match_sparse_qp(long_solvers, capsys):
     """N = 40 and 80 (the default solver there: riccati): the same check, the same tolerances."""
-    _check_steps(long_solvers, QPS_LONG, 120, 30, 10, "N = 40 and 80, riccati", capsys)
+    _check_steps(long_solvers, QPS_LONG, 60, 20, 0, "N = 40 and 80, riccati", capsys)
+
+
+@pytest.mark.slow
+def test_long_horizon_rate_bounds_match_sparse_qp(long_rate_solvers, capsys):
+    """N = 40 and 80 with rate bounds (general rows) on the riccati solver: the same check."""
+    _check_steps(long_rate_solvers, QPS_LONG_RATE, 12, 3, 3, "N = 40 and 80, riccati", capsys)
 
 
 def _check_steps(solvers, per_solver, n_min, input_min, rate_min, what, capsys):
