@@ -835,7 +835,7 @@ def time_cli_build(N: int, work: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
-                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[1]))
+                         capture_output=True, text=True, cwd=str(work))
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise RuntimeError(f"nmpcgen build failed:\n{res.stdout}\n{res.stderr}")

@@ -1,4 +1,4 @@
-"""Command line: ``nmpcgen build | inspect | pack | demo | bench | collect | train | eval ...`` (also ``python -m nmpcgen``).
+"""Command line: ``nmpcgen init | build | inspect | pack | demo | bench | collect | train | eval`` (also ``python -m nmpcgen``).
 
 Exit codes: 0 success, 2 bad config or arguments, 3 bad model, 4 bad artefact, 5 build failure,
 6 solver failure, 1 anything unexpected.
@@ -18,6 +18,16 @@ class _Parser(argparse.ArgumentParser):
         self.print_usage(sys.stderr)
         print(f"nmpcgen: error: {message}", file=sys.stderr)
         raise SystemExit(ConfigError.exit_code)
+
+
+def _cmd_init(a) -> int:
+    from . import resources
+    files = resources.init_project(a.dir, config=a.config, with_model=not a.no_model)
+    print(f"wrote {', '.join(str(f) for f in files)}")
+    cfg = files[0]
+    model = f" --model {files[1]}" if len(files) > 1 else ""
+    print(f"next: edit {cfg}, then  nmpcgen build {cfg}{model} -o {Path(a.dir) / 'generated'}")
+    return 0
 
 
 def _cmd_build(a) -> int:
@@ -53,7 +63,7 @@ def _cmd_inspect(a) -> int:
     else:
         print("residual   none (nominal solver)")
     print("versions   " + " ".join(f"{k}={v}" for k, v in sorted(man["versions"].items())))
-    print(f"model      sha256 {man['sha256']['model'] or '-'}")
+    print(f"model.pt   sha256 {man['sha256']['model'] or '- (no residual model)'}")
     print(f"files      {len(man['sha256']['files'])} verified against the manifest")
     return 0
 
@@ -74,6 +84,8 @@ def _cmd_demo(a) -> int:
 
 
 def _cmd_bench(a) -> int:
+    if a.out is None:
+        a.out = f"bench_{a.what}"
     if a.what == "scaling":
         from . import scaling
         return scaling.main(a)
@@ -108,7 +120,7 @@ def _add_learning_parsers(sub) -> None:
                    help="simplified: drag and noise (default); drag: drag only; perfect: neither")
     c.add_argument("--targets", choices=["pass", "stop"], default="pass",
                    help="fly through the targets (default) or come to rest at each")
-    c.add_argument("--no-progress", action="store_true")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     c.set_defaults(func=_cmd_collect)
     t = sub.add_parser("train", help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a "
                                      "dataset; export TorchScript")
@@ -117,23 +129,24 @@ def _add_learning_parsers(sub) -> None:
     t.add_argument("-o", "--output", default="generated/residual.pt", help="model file (TorchScript)")
     t.add_argument("--layers", type=int, default=3, help="hidden layers L of an N-L-W MLP (default 3)")
     t.add_argument("--width", type=int, default=32, help="hidden width W (default 32)")
-    t.add_argument("--activation", default="tanh")
+    t.add_argument("--activation", default="tanh", help="hidden activation of the MLP (default tanh)")
     t.add_argument("--factory", help="module:function (or file.py:function) returning an nn.Module for (n_in, n_out)")
     t.add_argument("--gp", type=int, metavar="M", help="a sparse-GP baseline with M inducing points per output axis")
     t.add_argument("--gp-inputs", choices=["axis", "all"], default="axis",
                    help="GP i sees feature i only (default) or all features")
-    t.add_argument("--lr", type=float, default=1e-4)
-    t.add_argument("--batch", type=int, default=64)
-    t.add_argument("--max-epochs", type=int, default=1000)
+    t.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    t.add_argument("--batch", type=int, default=64, help="minibatch size (default 64)")
+    t.add_argument("--max-epochs", type=int, default=1000, help="training epochs at most (default 1000)")
     t.add_argument("--patience", type=int, default=50, help="epochs without validation improvement before stopping")
     t.add_argument("--loss-weights", metavar="W,W,...",
                    help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
                         "weight a noisy body-z label down")
-    t.add_argument("--val-fraction", type=float, default=0.2)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--val-fraction", type=float, default=0.2,
+                   help="share of the dataset held out for validation, in whole blocks of flight (default 0.2)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the split, the initial weights and the batches")
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     t.add_argument("--report", help="training report JSON (default <output>.json, plot beside it)")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("eval", help="closed-loop tracking error and step time (paper Table III); one configuration "
                                     "or, with --table, the whole table")
@@ -141,7 +154,8 @@ def _add_learning_parsers(sub) -> None:
                    help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
                         "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
                         "n4_64, n5_128, or a .pt file (repeat or comma-separate)")
-    e.add_argument("--track", action="append", choices=["circle", "lemniscate"])
+    e.add_argument("--track", action="append", choices=["circle", "lemniscate"],
+                   help="reference track(s) (repeat; default circle, with --table both)")
     e.add_argument("--speed", action="append", help="speed label(s) [m/s] (repeat or comma-separate)")
     e.add_argument("--table", action="store_true", help="all models, tracks and speeds; write eval.md/json/png")
     e.add_argument("--quick", action="store_true", help="a reduced table: less data and training, speeds 2, 7, 12")
@@ -160,17 +174,42 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--jobs", type=int, help="models trained at once, one process and torch thread each "
                                            "(default: 2, or 1 on a one-core machine); the results do not depend on it")
     e.add_argument("--seed", type=int, default=0, help="seed of data collection and training")
-    e.add_argument("--out", default="benchmarks/results", help="folder of the table's files (with --table)")
+    e.add_argument("--out", default="eval", help="folder of the table's files (with --table; default ./eval)")
     e.add_argument("--json", help="write every cell as JSON here")
     e.add_argument("--md", help="write the markdown table here")
     e.add_argument("--plot", help="folder for one top-view PNG per flight")
-    e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     e.set_defaults(func=_cmd_eval)
 
 
+DESCRIPTION = ("Compile a trained residual network (TorchScript) and a vehicle config (TOML)\n"
+               "into an embedded real-time-iteration NMPC solver in C.")
+EPILOG = """\
+start here:
+  nmpcgen init myquad                       a starter config and the example model in ./myquad
+  nmpcgen build myquad/quad_paper.toml --model myquad/residual_n3_32.pt -o myquad/generated
+  nmpcgen demo                              nominal and learned controller on a lemniscate
+
+exit codes: 0 success, 1 unexpected error, 2 bad config or arguments, 3 bad model,
+4 bad artefact, 5 build failure, 6 solver failure.
+"nmpcgen COMMAND --help" describes each command's options."""
+
+
 def make_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="nmpcgen", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    """The argparse parser of every command (used by :func:`main` and by the docs)."""
+    from . import __version__
+    p = _Parser(prog="nmpcgen", description=DESCRIPTION, epilog=EPILOG,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"nmpcgen {__version__}",
+                   help="print the version and exit")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser, metavar="COMMAND")
+    n = sub.add_parser("init", help="copy a starter config and the example residual model into a folder")
+    n.add_argument("dir", help="folder to write into (created if missing; existing files are never overwritten)")
+    n.add_argument("--config", default="quad_paper",
+                   help="which shipped config: quad_paper (default; the example model fits it), race_quad, "
+                        "double_integrator")
+    n.add_argument("--no-model", action="store_true", help="copy only the config, not the example model")
+    n.set_defaults(func=_cmd_init)
     b = sub.add_parser("build", help="generate and compile a solver from a config and a TorchScript model")
     b.add_argument("config", help="TOML config file")
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
@@ -181,7 +220,7 @@ def make_parser() -> argparse.ArgumentParser:
                         "casadi: the exact MLP in every RK4 stage (the naive approach)")
     b.set_defaults(func=_cmd_build)
     i = sub.add_parser("inspect", help="print dims, slot layout and versions of a generated solver")
-    i.add_argument("dir")
+    i.add_argument("dir", help="artefact folder (from nmpcgen build)")
     i.add_argument("--json", action="store_true", help="print the whole manifest")
     i.set_defaults(func=_cmd_inspect)
     pk = sub.add_parser("pack", help="bundle an artefact's sources (C, Makefile, runner, vectors, models) as a .tar.gz")
@@ -189,29 +228,49 @@ def make_parser() -> argparse.ArgumentParser:
     pk.add_argument("-o", "--output", help="bundle file (default <dir name>.tar.gz)")
     pk.add_argument("--prefix", help="top folder inside the bundle (default: the solver's name)")
     pk.set_defaults(func=_cmd_pack)
-    d = sub.add_parser("demo", help="build the default example solver and fly it")
-    d.add_argument("--config", default=None)
-    d.add_argument("--model", default=None)
-    d.add_argument("-o", "--output", default=None)
+    d = sub.add_parser("demo", help="build the nominal and the learned example solver and fly both on a "
+                                    "lemniscate; plot the comparison")
+    d.add_argument("--config", default=None, help="TOML config (default: the shipped quad_paper.toml)")
+    d.add_argument("--model", default=None,
+                   help="TorchScript residual for the learned controller (default: the shipped example model)")
+    d.add_argument("--nominal", action="store_true", help="fly only the nominal controller (no residual model)")
+    d.add_argument("-o", "--output", default=None,
+                   help="folder of the two solvers and the plot (default generated/demo)")
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
     be.add_argument("what", choices=["qp", "scaling"], help="qp: RTI step against CasADi QP solvers; "
                                                             "scaling: control rate against network size")
-    be.add_argument("--quick", action="store_true")
+    be.add_argument("--quick", action="store_true", help="a shorter run: fewer horizons, repeats or models")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
-    be.add_argument("--out", default="benchmarks/results")
+    be.add_argument("--work", default=None,
+                    help="bench scaling: folder of its solver builds, kept as a cache (default generated/scaling); "
+                         "bench qp builds in a temporary folder it removes")
+    be.add_argument("--out", default=None,
+                    help="folder of the results (markdown table, plot; default ./bench_qp or ./bench_scaling)")
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
     return p
 
 
+#: Packages of the optional extras (pyproject.toml), so a missing one names the extra to install.
+_EXTRAS = {"matplotlib": "experiments", "tqdm": "experiments"}
+
+
 def main(argv=None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     args = make_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except NmpcgenError as exc:
         print(f"nmpcgen: {type(exc).__name__}: {exc}", file=sys.stderr)
         return exc.exit_code
+    except ModuleNotFoundError as exc:
+        extra = _EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"nmpcgen: {args.cmd} needs the Python package {exc.name!r}, which is not installed; install "
+              f"the extra: pip install 'nmpcgen[{extra}]'", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

@@ -11,8 +11,6 @@ import hashlib
 import json
 import os
 import platform
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,9 +22,9 @@ from . import __version__
 from .checkflight import template_context as check_flight_context
 from .config import Config
 from .emit import emit_function
-from .errors import ArtefactError, BuildError, ConfigError
+from .errors import ArtefactError, ConfigError
 from .layout import SlotLayout
-from .ocp import layout_of, stage_functions
+from .ocp import stage_functions
 
 #: (template, output name pattern): the declarative list of rendered files.
 TEMPLATES = [

@@ -77,8 +77,8 @@ class ModelSpec:
 
 MODELS = {
     "quadrotor": ModelSpec(
-        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts "
-        "(DESIGN §2)", p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
+        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts",
+        p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
         features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
         Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
         u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3),
@@ -136,7 +136,7 @@ def _vector(value, where: str, n: int, **kw) -> tuple:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Airframe:
-    """Quadrotor parameters (DESIGN §2).  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
+    """Quadrotor parameters.  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
     frame and produces ``max_thrust * u[i]`` newtons along body z and ``yaw_coeff[i]`` newton-metres
     of yaw torque per newton."""
 
@@ -174,7 +174,7 @@ class Airframe:
 
 @dataclass(frozen=True)
 class OcpConfig:
-    """Optimal control problem: horizon, weights and bounds (DESIGN §4)."""
+    """Optimal control problem: horizon, weights and bounds."""
 
     N: int = 10
     dt: float = 0.1
@@ -257,10 +257,12 @@ class ResidualConfig:
 
     @property
     def n_in(self) -> int:
+        """Width of the network input z (the sum of the input blocks' sizes)."""
         return sum(FEATURE_BLOCKS[b] for b in self.inputs)
 
     @property
     def n_out(self) -> int:
+        """Width of the network output (the sum of the output blocks' sizes)."""
         return sum(OUTPUT_BLOCKS[b] for b in self.outputs)
 
 
@@ -284,6 +286,13 @@ class QpConfig:
 
 @dataclass(frozen=True)
 class Config:
+    """One solver's validated configuration: ``name``, the nominal ``model`` and the tables
+    ``airframe``, ``ocp``, ``residual`` and ``qp``.  Read one from TOML with :func:`load_config`,
+    or build it in Python from the table dataclasses (every value is checked on construction)::
+
+        cfg = Config(name="quad20", ocp=OcpConfig(N=20, dt=0.05), residual=ResidualConfig(order=2))
+    """
+
     name: str = "quad"
     airframe: Airframe = field(default_factory=Airframe)
     ocp: OcpConfig = field(default_factory=OcpConfig)
@@ -312,14 +321,17 @@ class Config:
 
     @property
     def spec(self) -> ModelSpec:
+        """The nominal model's description (sizes, defaults, allowed blocks) from ``MODELS``."""
         return MODELS[self.model]
 
     @property
     def nx(self) -> int:
+        """Number of states of the nominal model."""
         return self.spec.nx
 
     @property
     def nu(self) -> int:
+        """Number of inputs of the nominal model."""
         return self.spec.nu
 
     @property
@@ -337,6 +349,7 @@ class Config:
 
     # ---------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        """The config as plain nested dicts and lists (the TOML's tables; without ``source``)."""
         d = dataclasses.asdict(self)
         d.pop("source", None)
         if self.model != "quadrotor":
@@ -344,12 +357,15 @@ class Config:
         return d
 
     def canonical_json(self) -> str:
+        """:meth:`to_dict` as compact JSON with sorted keys: the same text for equal configs."""
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
     def sha256(self) -> str:
+        """sha256 of :meth:`canonical_json` (recorded in the manifest)."""
         return hashlib.sha256(self.canonical_json().encode()).hexdigest()
 
     def replace(self, **changes) -> "Config":
+        """A copy with the given top-level fields replaced (``cfg.replace(name="other")``)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -366,6 +382,8 @@ _TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
+    """Build a validated :class:`Config` from the nested dict of a TOML file (``source`` names it in
+    errors); :class:`ConfigError` naming the field on bad input."""
     _check_keys(data, {"name", "model", *_TABLES}, "")
     kwargs: dict[str, Any] = {}
     for key in ("name", "model"):

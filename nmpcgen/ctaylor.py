@@ -258,7 +258,7 @@ def render(name: str, model, layout: SlotLayout, N: int) -> tuple[str, str, int]
                    f"    return y > {L(1.0)} ? {L(1.0)} : (y < -{L(1.0)} ? -{L(1.0)} : y);\n}}\n")
     body = [f"void {name}_mlp_slots(const double *z, double *slots, {name}_mlp_real *work)\n{{\n",
             "    int k, i;\n",
-            f"    REAL *cur = work + (PQ - (int)(((uintptr_t)work / sizeof(REAL)) % PQ)) % PQ;\n"]
+            "    REAL *cur = work + (PQ - (int)(((uintptr_t)work / sizeof(REAL)) % PQ)) % PQ;\n"]
     if any(l[0] == "affine" for l in layers[1:]):  # a second buffer for the affine layers after the first
         body.append(f"    REAL *nxt = cur + {rows * stride}, *tmp;\n")
 
@@ -272,7 +272,7 @@ def render(name: str, model, layout: SlotLayout, N: int) -> tuple[str, str, int]
         out.append(f"        for (i = 0; i < {width}; ++i) {{\n")
         pw = _pad(width, PQ)
         if head:
-            a = f"B0[i]" + "".join(f" + WT0[{j * pw} + i] * z{j}" for j in range(nin))
+            a = "B0[i]" + "".join(f" + WT0[{j * pw} + i] * z{j}" for j in range(nin))
             out.append(f"            const REAL a = {a};\n")
         else:
             out.append(f"            const REAL a = h[i]{f' + {bias}[i]' if bias else ''};\n")

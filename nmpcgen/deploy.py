@@ -139,6 +139,7 @@ class Flight:
 
     @property
     def steps(self) -> int:
+        """Number of recorded control steps."""
         return int(self.u0.shape[0])
 
 

@@ -714,7 +714,8 @@ def main(a) -> int:
     """``nmpcgen eval`` (arguments from :func:`nmpcgen.cli.make_parser`)."""
     t_start = time.perf_counter()
     torch.set_num_threads(1)
-    cfg = load_config(a.config or ROOT / "configs" / "quad_paper.toml")
+    from .resources import config_file
+    cfg = load_config(a.config or config_file())
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
     if not models:

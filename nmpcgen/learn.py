@@ -602,6 +602,12 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
     t_start = time.perf_counter()
     plant = SimplifiedSim(cfg.airframe, seed=seed) if plant is None else plant
     plant.seed(seed)
+    scratch = None
+    if solver is None and solver_dir is None:
+        import tempfile
+        # the nominal solver's build folder, removed when collect returns (the object's finaliser)
+        scratch = tempfile.TemporaryDirectory(prefix="nmpcgen_collect_")
+        solver_dir = Path(scratch.name) / cfg.name
     solver = solver if solver is not None else _nominal_solver(cfg, solver_dir)
     ratio = solver.dt / control_dt
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
@@ -967,11 +973,22 @@ def train_mlp(ds: Dataset, cfg: Config, layers: int = 3, width: int = 32, activa
 
 
 def plot_report(report: dict, path) -> Path:
-    """Training and validation loss per epoch (log scale) as a PNG."""
+    """Training and validation loss per epoch (an MLP) or the bound per iteration (a GP) as a PNG."""
+    import matplotlib.pyplot as plt
+    path = Path(path)
+    fig = report_figure(report)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def report_figure(report: dict):
+    """The figure of :func:`plot_report`; its y axis always labels several ticks (linear below a
+    decade of range, log with 1-2-5 ticks above)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    path = Path(path)
     fig, ax = plt.subplots(figsize=(6, 4))
     ep = report.get("epochs", [])
     if ep:
@@ -980,20 +997,32 @@ def plot_report(report: dict, path) -> Path:
         ax.semilogy(e, [r["val"] for r in ep], label="validation")
         ax.axvline(report["best_epoch"], color="k", ls=":", lw=1, label=f"best ({report['best_epoch']})")
         ax.set_xlabel("epoch")
-    else:  # GP: optimiser iterations of the negative bound
+    else:  # GP: optimiser iterations of the negative bound, as the excess over each axis's best value
         it = report.get("iterations", [])
         for axis, hist in it.items() if isinstance(it, dict) else []:
-            ax.plot(hist, label=axis)
+            h = np.asarray(hist, dtype=float)
+            if h.size:
+                excess = h - h.min()
+                floor = max(1e-6 * (np.abs(h).max() or 1.0), 1e-12)
+                ax.semilogy(np.maximum(excess, floor), label=f"{axis} (best {h.min():.4g})")
         ax.set_xlabel("iteration")
-        ax.set_yscale("symlog")
-    ax.set_ylabel("loss (normalised MSE)" if ep else "negative ELBO per sample")
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+    lo, hi = ax.get_ylim()
+    decades = np.log10(hi / lo) if lo > 0 and hi > lo else 1.0
+    if decades < 1.0:     # less than a decade: a log axis would label one or two ticks
+        ax.set_yscale("linear")
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
+    else:                 # several labelled ticks per decade where there are few decades
+        subs = (1.0, 2.0, 5.0) if decades < 4 else (1.0,)
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=subs, numticks=15))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.grid(True, which="major", alpha=0.3)
+    ax.set_ylabel("loss (normalised MSE)" if ep else "negative ELBO per sample, above its best")
     ax.set_title(report.get("name", ""))
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return fig
 
 
 # ================================================================================================
@@ -1162,7 +1191,6 @@ def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", s
 # ================================================================================================
 # CLI entry points (``nmpcgen collect``, ``nmpcgen train``; parsers in :mod:`nmpcgen.cli`)
 
-_ROOT = Path(__file__).resolve().parents[1]
 PLANTS = ("simplified", "drag", "perfect")
 
 
@@ -1179,7 +1207,8 @@ def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
 
 
 def _cli_config(path) -> Config:
-    return load_config(path if path else _ROOT / "configs" / "quad_paper.toml")
+    from .resources import config_file
+    return load_config(path if path else config_file())
 
 
 def main_collect(a) -> int:

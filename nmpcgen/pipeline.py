@@ -122,4 +122,5 @@ def build(config, model=None, out_dir=None, compile: bool = True, backend: str =
 
 
 def clean(out_dir) -> None:
+    """Remove an output folder and everything in it (no error if it is absent)."""
     shutil.rmtree(out_dir, ignore_errors=True)

@@ -1769,7 +1769,7 @@ def summary_lines(report: dict) -> list[str]:
 def main(args) -> int:
     """``nmpcgen bench scaling [--quick] [--json PATH] [--out DIR]``."""
     report = run(quick=bool(getattr(args, "quick", False)), out_dir=getattr(args, "out", "benchmarks/results"),
-                 json_path=getattr(args, "json", None))
+                 json_path=getattr(args, "json", None), work_dir=getattr(args, "work", None))
     stem = "scaling_quick" if report["meta"]["quick"] else "scaling"
     for line in summary_lines(report):
         print(line)

@@ -12,6 +12,7 @@ Per control step::
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 
@@ -24,7 +25,33 @@ from .errors import ArtefactError, InputError, SolverError
 _NS = 1e-3  # ns -> us
 
 
+def check_device(device) -> str:
+    """Validate a torch device string (``"cpu"``, ``"cuda"``, ``"cuda:N"``, or another type torch
+    parses) and return it; :class:`InputError` naming the value otherwise.  A CUDA device that torch
+    cannot see is an error too (checked only then, so nominal solvers never import torch)."""
+    if not isinstance(device, str):
+        device = str(device)          # a torch.device
+    if re.fullmatch(r"cpu|cuda(:\d+)?", device) is None:
+        try:
+            import torch
+            torch.device(device)
+        except (RuntimeError, ValueError, ImportError):
+            raise InputError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}") from None
+    if device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise InputError(f"device {device!r}: torch {torch.__version__} sees no CUDA device on this "
+                             f"machine; use device='cpu'")
+        idx = int(device.split(":")[1]) if ":" in device else 0
+        if idx >= torch.cuda.device_count():
+            raise InputError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) "
+                             f"(cuda:0 ... cuda:{torch.cuda.device_count() - 1})")
+    return device
+
+
 def read_manifest(art_dir) -> dict:
+    """Read and check ``manifest.json`` of an artefact folder (keys present, valid JSON); returns it
+    as a dict.  :class:`ArtefactError` naming the file otherwise."""
     art_dir = Path(art_dir)
     mpath = art_dir / "manifest.json"
     if not art_dir.is_dir():
@@ -68,10 +95,24 @@ def _as_array(value, shape, name: str) -> np.ndarray:
 
 
 class Solver:
-    """A loaded solver.  Use :func:`nmpcgen.load`."""
+    """A loaded solver: the compiled C module of one artefact and, for the ``taylor`` backend, its
+    TorchScript linearizer.  Create it with :func:`nmpcgen.load`.
+
+    Attributes: ``name``, ``nx``, ``nu``, ``ny`` (= nx + nu), ``N``, ``dt``, ``backend``, ``device``,
+    ``manifest`` (the artefact's manifest as a dict), ``timings`` (per-phase wall times of the last
+    step in microseconds), ``last_status`` (status of the last C call), ``slots`` (the C's network
+    slot buffer as an (N, nslot) array; valid until :meth:`close`).
+
+    The C memory is freed by :meth:`close`, at the end of a ``with`` block, or when the object is
+    collected::
+
+        with nmpcgen.load("generated/quad") as solver:
+            u0 = solver.step(x0, yref)
+    """
 
     def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
                  verify: bool = True, overlap: bool | None = None):
+        device = check_device(device)
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
         self.manifest = man
@@ -126,7 +167,24 @@ class Solver:
         self.last_status = 0
 
     # ---------------------------------------------------------------------------------------
+    def __repr__(self) -> str:
+        state = ", closed" if self.closed else ""
+        return (f"<nmpcgen.Solver {self.name!r} nx={self.nx} nu={self.nu} N={self.N} dt={self.dt} "
+                f"backend={self.backend or 'nominal'} device={self.device!r}{state}>")
+
+    def __enter__(self) -> "Solver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` has freed the C memory."""
+        return getattr(self, "_s", None) is None
+
     def status_name(self, status: int) -> str:
+        """Symbolic name of a C status code (``"OK"``, ``"QP_MAXITER"``, ...; ``"UNKNOWN"`` if not one)."""
         return self.statuses.get(int(status), "UNKNOWN")
 
     def _check(self, status: int, what: str) -> int:
@@ -147,10 +205,14 @@ class Solver:
             self._check(self._fn("reset")(self._s, self._ptr(x)), "reset")
 
     def set_reference(self, yref) -> None:
+        """Set the reference of every node: ``yref`` is (N+1, nx+nu), rows ``[x_ref, u_ref]`` (the
+        last row's ``u_ref`` is unused)."""
         y = _as_array(yref, (self.N + 1, self.ny), "yref")
         self._check(self._fn("set_reference")(self._s, self._ptr(y)), "set_reference")
 
     def set_iterate(self, X, U) -> None:
+        """Replace the iterate (the linearisation point of the next :meth:`prepare`): states ``X``
+        (N+1, nx) and inputs ``U`` (N, nu), e.g. a warm start from another solver or a plan."""
         Xa = _as_array(X, (self.N + 1, self.nx), "X")
         Ua = _as_array(U, (self.N, self.nu), "U")
         self._check(self._fn("set_iterate")(self._s, self._ptr(Xa), self._ptr(Ua)), "set_iterate")
@@ -164,10 +226,12 @@ class Solver:
 
     @property
     def x_pred(self) -> np.ndarray:
+        """Predicted states (N+1, nx) of the current iterate (a copy)."""
         return self.iterate()[0]
 
     @property
     def u_pred(self) -> np.ndarray:
+        """Predicted inputs (N, nu) of the current iterate (a copy)."""
         return self.iterate()[1]
 
     def features(self) -> np.ndarray:
@@ -222,10 +286,24 @@ class Solver:
         return self._check(st, "prepare")
 
     def close(self) -> None:
-        """Stop the overlap worker thread, if one was started (also done when the solver is collected)."""
+        """Stop the overlap worker thread and free the C memory now (also done at the end of a
+        ``with`` block, or when the solver is collected).  Any later call raises
+        :class:`SolverError`; arrays taken from :attr:`slots` before must not be used after.
+        Closing twice is harmless."""
         if self._worker is not None:
             self._worker.shutdown(wait=True)
             self._worker = None
+        if getattr(self, "_s", None) is not None:
+            name = self.name
+
+            def closed(n):
+                raise SolverError(f"{name}_nmpc_{n}: the solver is closed (close() or a with block freed "
+                                  f"its C memory); load it again", -1, "CLOSED")
+            self._fn = closed
+            if getattr(self, "slots", None) is not None:
+                self.slots = self.slots.copy()   # the C buffer it viewed goes away
+            self.ffi.release(self._s)
+            self._s = None
 
     def __del__(self):
         worker = getattr(self, "_worker", None)
@@ -243,9 +321,13 @@ class Solver:
         return self._u0.copy()
 
     def shift(self) -> None:
+        """Move the iterate one node ahead (node k takes node k+1's values, the last node is kept):
+        the warm start of the next step."""
         self._check(self._fn("shift")(self._s), "shift")
 
     def info(self) -> dict:
+        """Status and QP statistics of the last feedback: ``{"status", "status_name",
+        "qp_iterations", "n_active"}``."""
         self._fn("get_info")(self._s, self._info)
         return {"status": self._info.status, "status_name": self.status_name(self._info.status),
                 "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
@@ -261,7 +343,11 @@ class Solver:
 
 def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
          overlap: bool | None = None) -> Solver:
-    """Load a generated solver folder: checks the manifest, builds the module if needed.  ``overlap``
-    (default: on for a ``cuda`` device) runs the network phase beside the network-independent C
-    preparation (:meth:`Solver.prepare`)."""
+    """Load a generated solver folder: checks the manifest, builds the module if needed.
+
+    ``device``: where the network runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``; checked first, an
+    :class:`InputError` names a bad one).  ``raise_on_error``: raise :class:`SolverError` on a failed
+    step (default) or return the fallback command and set ``last_status``.  ``threads``: torch's
+    intra-op threads.  ``overlap`` (default: on for a ``cuda`` device) runs the network phase beside
+    the network-independent C preparation (:meth:`Solver.prepare`).  Returns a :class:`Solver`."""
     return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap)

@@ -1,6 +1,5 @@
 """Residual models for the tests, saved as TorchScript, and their exact CasADi expressions."""
 import casadi as ca
-import numpy as np
 import torch
 
 from nmpcgen import nets

@@ -2,7 +2,6 @@
 import re
 import subprocess
 
-import casadi as ca
 import numpy as np
 import pytest
 

@@ -1,0 +1,1 @@
+"""Configs shipped with nmpcgen (package data ``nmpcgen.configs``; read via nmpcgen.resources)."""

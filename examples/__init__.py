@@ -1,0 +1,1 @@
+"""The example residual model shipped with nmpcgen (package data ``nmpcgen.examples``)."""

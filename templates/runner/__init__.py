@@ -1,0 +1,1 @@
+"""The libtorch C++ runner templates (package data)."""
