@@ -2,6 +2,10 @@
 real-time-iteration NMPC solver in C."""
 __version__ = "0.1.0"
 
+from . import _moved  # noqa: E402  (old flat import paths of the lab and bench modules)
+
+_moved.install()
+
 from .config import Config, load_config  # noqa: E402
 from .errors import (ArtefactError, BuildError, ConfigError, ModelError, NmpcgenError,  # noqa: E402
                      SolverError)

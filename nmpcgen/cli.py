@@ -69,35 +69,35 @@ def _cmd_pack(a) -> int:
 
 
 def _cmd_demo(a) -> int:
-    from .demo import run_demo
+    from .lab.demo import run_demo
     return run_demo(a)
 
 
 def _cmd_bench(a) -> int:
     if a.what == "scaling":
-        from . import scaling
+        from .bench import scaling
         return scaling.main(a)
-    from . import bench
+    from .bench import qp as bench
     return bench.main(a)
 
 
 def _cmd_collect(a) -> int:
-    from . import learn
+    from .lab import learn
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
-    from . import learn
+    from .lab import learn
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
-    from . import evaluate
+    from .lab import evaluate
     return evaluate.main(a)
 
 
 def _add_learning_parsers(sub) -> None:
-    """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
+    """collect / train / eval (nmpcgen.lab.learn, nmpcgen.lab.evaluate)."""
     c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
                                        "labelled residual dataset (.npz)")
     c.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")

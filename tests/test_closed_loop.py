@@ -4,9 +4,9 @@ import pytest
 
 import nmpcgen
 from nmpcgen.config import Config
-from nmpcgen.experiment import fly
-from nmpcgen.sim import SimplifiedSim
-from nmpcgen import trajectories as tr
+from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.sim import SimplifiedSim
+from nmpcgen.lab import trajectories as tr
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,14 @@
-"""The closed-loop evaluation (nmpcgen.evaluate, ``nmpcgen eval``)."""
+"""The closed-loop evaluation (nmpcgen.lab.evaluate, ``nmpcgen eval``)."""
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from nmpcgen import cli, evaluate
+from nmpcgen import cli
+from nmpcgen.lab import evaluate
 from nmpcgen.config import Config
-from nmpcgen.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
+from nmpcgen.lab.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
 
 torch.set_num_threads(1)
 
@@ -150,7 +151,7 @@ def test_markdown_layout_and_target_checks():
 def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     """A model in the work folder is trained again when its report records another label pairing
     or training recipe than the current one."""
-    from nmpcgen import learn
+    from nmpcgen.lab import learn
     cfg = Config()
     ev = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None)
     assert ev.loss_weights == evaluate.LOSS_WEIGHTS[("a_body",)]           # "auto" for the a_body residual
@@ -210,7 +211,7 @@ def test_parallel_training_gives_the_same_models(tmp_path):
 
 def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
     """drag_fit_rms measures a model against the simulator's drag law: zero for the drag itself."""
-    from nmpcgen import learn
+    from nmpcgen.lab import learn
     cfg = Config()
     rng = np.random.default_rng(3)
     n = 200

@@ -1,4 +1,4 @@
-"""Data collection, labels, datasets, training and the GP baseline (nmpcgen.learn)."""
+"""Data collection, labels, datasets, training and the GP baseline (nmpcgen.lab.learn)."""
 import json
 
 import numpy as np
@@ -7,11 +7,12 @@ import torch
 from torch import nn
 
 import nmpcgen
-from nmpcgen import cli, learn, nets
+from nmpcgen import cli, nets
+from nmpcgen.lab import learn
 from nmpcgen.config import Config, ResidualConfig, load_config
-from nmpcgen.experiment import fly
-from nmpcgen.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
-from nmpcgen import trajectories as tr
+from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
+from nmpcgen.lab import trajectories as tr
 
 torch.set_num_threads(1)
 
@@ -117,7 +118,7 @@ def test_labels_recover_a_known_residual_in_its_own_frame():
     np.testing.assert_allclose(yw, np.einsum("nij,nj->ni", rotation_matrix(mid[:, 3:7]), y[:, 0:3]), atol=1e-9)
     np.testing.assert_allclose(yw, np.einsum("nij,nj->ni", rotation_matrix(x[:, 3:7]), y_start[:, 0:3]), atol=1e-9)
     # with no residual at all the labels vanish (the nominal RK4 prediction is exact enough)
-    from nmpcgen.sim import rk4_step
+    from nmpcgen.lab.sim import rk4_step
     xs = x
     for _ in range(40):
         xs = rk4_step(xs, u, dt / 40)

@@ -41,7 +41,7 @@ import scipy.sparse as sp
 from scipy.optimize import lsq_linear, nnls
 
 import nmpcgen
-from nmpcgen.bench import limit_blas_threads
+from nmpcgen.bench.qp import limit_blas_threads
 from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig
 from nmpcgen.errors import SolverError
 from nmpcgen.ocp import layout_of, stage_functions
@@ -330,7 +330,7 @@ def random_iterate(rng, cfg, x0, noise=1.0):
     if rng.random() < 0.5:
         X = np.tile(x0, (N + 1, 1))
     else:
-        from nmpcgen.sim import rk4_step
+        from nmpcgen.lab.sim import rk4_step
         X = np.empty((N + 1, NX))
         X[0] = x0
         for k in range(N):
@@ -373,7 +373,7 @@ def _step_vector(X0, U0, X1, U1):
 def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
     """Run ``per_solver`` random QPs on each (cfg, solver, reference) and compare every feedback
     step with the exact reference.  Returns (stats, failures)."""
-    from nmpcgen.sim import rk4_step
+    from nmpcgen.lab.sim import rk4_step
     stats = {"compared": 0, "input_active": 0, "rate_active": 0, "cold": 0, "chained": 0,
              "max_err": 0.0, "max_stat": 0.0, "max_iter": 0, "over_default_max_iter": 0,
              "max_rel_err": 0.0, "max_du_err": 0.0, "hpipm_runs": 0, "hpipm_converged": 0, "hpipm_err": 0.0}

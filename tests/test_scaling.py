@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from nmpcgen import nets, scaling
+from nmpcgen import nets
+from nmpcgen.bench import scaling
 from nmpcgen.cli import make_parser
 
 DI, QUAD = "double_integrator", "quadrotor"

@@ -1,4 +1,4 @@
-"""Tests of nmpcgen.sim (the simplified simulator and the numpy nominal model) and of the Plant
+"""Tests of nmpcgen.lab.sim (the simplified simulator and the numpy nominal model) and of the Plant
 protocol it implements."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
 from nmpcgen.config import Airframe
-from nmpcgen.plant import Plant, check_state
-from nmpcgen.sim import (SimplifiedSim, nominal_dynamics, rk4_step, rotation_matrix)
+from nmpcgen.lab.plant import Plant, check_state
+from nmpcgen.lab.sim import (SimplifiedSim, nominal_dynamics, rk4_step, rotation_matrix)
 
 AF = Airframe()
 H = 5e-4  # default substep

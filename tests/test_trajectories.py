@@ -1,5 +1,5 @@
-"""Tests of nmpcgen.trajectories: the speed profile, the flatness references (checked against the
-nominal model of nmpcgen.sim), the v_avg constructor, hover and random waypoints."""
+"""Tests of nmpcgen.lab.trajectories: the speed profile, the flatness references (checked against the
+nominal model of nmpcgen.lab.sim), the v_avg constructor, hover and random waypoints."""
 from __future__ import annotations
 
 import functools
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from nmpcgen.config import Airframe
-from nmpcgen.sim import nominal_dynamics
-from nmpcgen.trajectories import (HEADINGS, AngleProfile, Circle, Hover, Lemniscate,
+from nmpcgen.lab.sim import nominal_dynamics
+from nmpcgen.lab.trajectories import (HEADINGS, AngleProfile, Circle, Hover, Lemniscate,
                                   RandomWaypoints, circle, flat_reference, hover, lemniscate,
                                   random_waypoints)
 

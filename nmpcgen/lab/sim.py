@@ -1,6 +1,6 @@
 """The paper's simplified quadrotor simulator, and the nominal model in plain numpy.
 
-Model (DESIGN §2 and §7).  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.plant`), input ``u`` =
+Model (DESIGN §2 and §7).  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`), input ``u`` =
 normalised rotor thrusts, ``T = max_thrust * u`` [N]:
 
 * ``p' = v``
@@ -46,7 +46,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import Airframe
+from ..config import Airframe
 from .plant import NU, NX, check_input, check_state
 
 __all__ = [
@@ -248,7 +248,7 @@ class Disturbances:
 class SimplifiedSim:
     """The simplified simulator of Salzmann et al. (2023): the nominal model plus drag, force and
     torque noise and motor noise, integrated with RK4 at ``substep`` seconds.  Implements
-    :class:`nmpcgen.plant.Plant`.
+    :class:`nmpcgen.lab.plant.Plant`.
 
     Parameters
     ----------

@@ -2,9 +2,9 @@
 below, classes renamed ``_Old*``) against the current ``nmpcgen.residual.make_linearizer``, side by side in one
 process, one thread, float32 models, N nodes (default 10).
 
-    .venv/bin/python benchmarks/linearizer.py                # writes benchmarks/results/linearizer.md
-    .venv/bin/python benchmarks/linearizer.py --quick        # fewer repetitions, no file
-    .venv/bin/python benchmarks/linearizer.py --n-in 3,6,9 --clock wall
+    .venv/bin/python -m nmpcgen.bench.linearizer             # writes benchmarks/results/linearizer.md
+    .venv/bin/python -m nmpcgen.bench.linearizer --quick     # fewer repetitions, no file
+    .venv/bin/python -m nmpcgen.bench.linearizer --n-in 3,6,9 --clock wall
 
 Columns, per model (tanh MLP ``layers x width``, n_in -> n_out = 3), each the median time of one module call:
 
@@ -31,7 +31,6 @@ import itertools
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 from typing import Final, Tuple
@@ -41,15 +40,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from nmpcgen import nets                                              # noqa: E402
-from nmpcgen.layout import SlotLayout                                 # noqa: E402
-from nmpcgen.residual import (_AFFINE_KINDS, Linearizer, _Op, _affine, _chain, make_linearizer,  # noqa: E402
-                              model_device, model_dtype)
+from .. import nets
+from ..layout import SlotLayout
+from ..residual import (_AFFINE_KINDS, Linearizer, _Op, _affine, _chain, make_linearizer, model_device,
+                        model_dtype)
 
 SIZES = ((2, 16), (3, 32), (5, 128), (12, 128), (20, 512))
-RESULTS = Path(__file__).resolve().parent / "results" / "linearizer.md"
+RESULTS = Path("benchmarks") / "results" / "linearizer.md"
 #: Time per variant and repetition (s): short, so that the variants alternate often.
 TARGET_S = 0.001
 
@@ -439,7 +436,7 @@ def main(argv=None):
     except OSError:
         pass
     text = [
-        "# Chain linearizer: old against new (`benchmarks/linearizer.py`)",
+        "# Chain linearizer: old against new (`python -m nmpcgen.bench.linearizer`)",
         "",
         f"Run of {time.strftime('%Y-%m-%d %H:%M:%S')}: {cpu}, torch {torch.__version__}, one thread, float32 "
         f"{args.activation} MLPs (untrained, output layer scaled by 1e-3), order {args.order}, "

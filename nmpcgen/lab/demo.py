@@ -12,16 +12,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def run_demo(args) -> int:
     from . import trajectories as tr
-    from .config import load_config
+    from ..config import load_config
     from .experiment import fly, plot_flight
-    from .pipeline import build
+    from ..pipeline import build
     from .sim import SimplifiedSim
-    from .solver import load
+    from ..solver import load
 
     cfg_path = Path(args.config) if args.config else ROOT / "configs" / "quad_paper.toml"
     model = args.model

@@ -91,9 +91,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import deploy
-from .bench import cpu_model
-from .config import Config
+from .. import deploy
+from .qp import cpu_model
+from ..config import Config
 
 # ------------------------------------------------------------------------------------------------
 # what is benchmarked
@@ -366,7 +366,7 @@ class ExactDynamics:
     """The config's nominal model plus the exact network (a float64 copy of ``model``), the plant of
     the closed loop and the reference of the naive linearisation.  Batched over leading dimensions.
 
-    Nominal models: ``quadrotor`` (:func:`nmpcgen.sim.nominal_dynamics` with the config's airframe)
+    Nominal models: ``quadrotor`` (:func:`nmpcgen.lab.sim.nominal_dynamics` with the config's airframe)
     and ``double_integrator`` (p' = v, v' = u).  Feature blocks: ``v_world``, ``v_body``
     (quadrotor), ``p``, ``a_cmd`` (the double integrator's input); outputs ``a_world`` (v' += y)
     and ``a_body`` (v' += R(q) y, quadrotor), as :mod:`nmpcgen.model` defines them."""
@@ -395,13 +395,13 @@ class ExactDynamics:
 
     def nominal(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         if self.kind == "quadrotor":
-            from . import sim
+            from ..lab import sim
             return sim.nominal_dynamics(x, u, self.cfg.airframe)
         v = x[..., self.vi:self.vi + 3]
         return np.concatenate(np.broadcast_arrays(v, u), axis=-1)
 
     def _rot(self, x: np.ndarray) -> np.ndarray:
-        from . import sim
+        from ..lab import sim
         return sim.rotation_matrix(x[..., self.qi:self.qi + 4])
 
     def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -571,8 +571,8 @@ def naive_function(cfg: Config, model, name: str = "naive_lin"):
     :func:`nmpcgen.ocp.continuous_dynamics`) and its Jacobians, for all N nodes (a serial map of
     one node)."""
     import casadi as ca
-    from .ocp import continuous_dynamics, rk4
-    from .residual import to_casadi
+    from ..ocp import continuous_dynamics, rk4
+    from ..residual import to_casadi
     N, NX, NU = cfg.ocp.N, cfg.nx, cfg.nu
     x = ca.MX.sym("x", NX)
     u = ca.MX.sym("u", NU)
@@ -689,7 +689,7 @@ class NaiveBuild:
 
 
 def _naive_cflags() -> list[str]:
-    from .build import DEFAULT_ARCH_FLAGS, DEFAULT_CFLAGS
+    from ..build import DEFAULT_ARCH_FLAGS, DEFAULT_CFLAGS
     arch = os.environ.get("NMPCGEN_ARCH_FLAGS")
     return list(DEFAULT_CFLAGS) + (arch.split() if arch is not None else list(DEFAULT_ARCH_FLAGS))
 
@@ -895,7 +895,7 @@ def _timed_build(art_dir: Path, name: str) -> tuple[float | None, bool]:
     """Compile a solver; returns (seconds, cached).  A module that was already built (same
     inputs; nothing compiles in under half a second) keeps the compile time recorded beside its
     folder when it was built (None if there is no record)."""
-    from .build import build_module
+    from ..build import build_module
     t0 = time.perf_counter()
     build_module(art_dir, name)
     dt = time.perf_counter() - t0
@@ -916,9 +916,9 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
     jobs (the nominal solvers first, in :data:`PLANTS` order) and {(plant, model name): torch
     model}.  ``cfgs``: {plant: config} of the plants of ``specs``; artefacts go to
     ``work/<plant>/<model>/<backend>``."""
-    from . import nets
-    from .errors import ModelError
-    from .pipeline import generate
+    from .. import nets
+    from ..errors import ModelError
+    from ..pipeline import generate
 
     jobs: list[Job] = []
     for plant in (p for p in PLANTS if p in cfgs):
@@ -969,7 +969,7 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
 
 
 def _solver_job(cfg, spec, method, variant, backend, pt, mdir, pool) -> Job:
-    from .pipeline import generate
+    from ..pipeline import generate
     job = Job(spec, method, variant, mdir / backend, cfg=cfg)
     t0 = time.perf_counter()
     generate(cfg, pt, job.dir, backend=backend)
@@ -1030,7 +1030,7 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
     single_thread_env()
     torch.set_num_threads(1)
     # which linearizer was timed (nmpcgen/residual.py is being tuned): its source's digest, at the start
-    lin_src = hashlib.sha256((Path(__file__).parent / "residual.py").read_bytes()).hexdigest()[:16]
+    lin_src = hashlib.sha256((Path(__file__).resolve().parents[1] / "residual.py").read_bytes()).hexdigest()[:16]
     st = st or settings(quick)
     by_name = {m.name: m for m in MODELS}
     custom = models is not None

@@ -163,7 +163,7 @@ class Problems:
 def _plant(cfg):
     """The simplified simulator (drag and noise) if available, else the nominal model."""
     try:
-        from .sim import SimplifiedSim
+        from ..lab.sim import SimplifiedSim
         return SimplifiedSim(cfg.airframe, seed=0)
     except ImportError:  # pragma: no cover - sim.py is part of the package
         return _NominalPlant(cfg)
@@ -175,7 +175,7 @@ class _NominalPlant:
     def __init__(self, cfg, substep: float = 0.002):
         import casadi as ca
 
-        from .ocp import continuous_dynamics, rk4
+        from ..ocp import continuous_dynamics, rk4
         x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
         self.substep = substep
         self.f = ca.Function("plant", [x, u], [rk4(continuous_dynamics(cfg, None), x, u, substep)])
@@ -189,7 +189,7 @@ class _NominalPlant:
 
 
 class _CircleReference:
-    """Fallback 5 m circle at constant speed (only if nmpcgen.trajectories is unavailable)."""
+    """Fallback 5 m circle at constant speed (only if nmpcgen.lab.trajectories is unavailable)."""
 
     def __init__(self, airframe, v=CIRCLE_V_AVG, r=5.0, z=1.0, duration=9.0):
         self.airframe, self.v, self.r, self.z, self.duration = airframe, v, r, z, duration
@@ -212,11 +212,11 @@ def scenario_reference(name: str, cfg, quick: bool):
     """(reference object with sample_grid, number of control steps, start state)."""
     if name == "hover":
         duration = 1.0 if quick else 4.0
-        from .trajectories import hover
+        from ..lab.trajectories import hover
         ref = hover((0.0, 0.0, 1.0), duration, cfg.airframe)
     elif name == "circle":
         try:
-            from .trajectories import circle
+            from ..lab.trajectories import circle
             ref = circle(v_avg=CIRCLE_V_AVG, airframe=cfg.airframe)
         except ImportError:  # pragma: no cover
             ref = _CircleReference(cfg.airframe)
@@ -274,8 +274,8 @@ def casadi_pipeline(cfg, prefix: str = "bench"):
     """
     import casadi as ca
 
-    from .config import NU, NX
-    from .ocp import layout_of, stage_functions
+    from ..config import NU, NX
+    from ..ocp import layout_of, stage_functions
     N = cfg.ocp.N
     NZ = NX + NU
     nw = (N + 1) * NX + N * NU
@@ -637,9 +637,9 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     the same optimisation and architecture flags."""
     import casadi as ca
 
-    from .build import DEFAULT_CFLAGS, _arch_flags, compiler
-    from .codegen import c_sources
-    from .config import NU, NX
+    from ..build import DEFAULT_CFLAGS, _arch_flags, compiler
+    from ..codegen import c_sources
+    from ..config import NU, NX
     prep, qrqp, _, _ = casadi_pipeline(cfg, prefix)
     work.mkdir(parents=True, exist_ok=True)
     cg = ca.CodeGenerator(f"{prefix}_casadi.c", {"with_header": True})
@@ -679,7 +679,7 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
 def _run(cmd) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
-        from .errors import BuildError
+        from ..errors import BuildError
         raise BuildError("compiling the benchmark harness failed", cmd, res.returncode,
                          (res.stdout + res.stderr)[-4000:])
 
@@ -835,7 +835,7 @@ def time_cli_build(N: int, work: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
-                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[1]))
+                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[2]))
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise RuntimeError(f"nmpcgen build failed:\n{res.stdout}\n{res.stderr}")
@@ -848,8 +848,8 @@ def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callg
     the median time of the N stage-function calls alone (the linearisation inside prepare), of
     prepare and of feedback; and, if valgrind is installed, callgrind's instruction counts per
     function (self cost) over a few steps."""
-    from .build import DEFAULT_CFLAGS, _arch_flags, compiler
-    from .codegen import c_sources
+    from ..build import DEFAULT_CFLAGS, _arch_flags, compiler
+    from ..codegen import c_sources
     N = problems.X.shape[1] - 1
     src = work / "prof.c"
     src.write_text(PROFILE_C.replace("@p@", name).replace("@P@", name.upper()))
@@ -1037,10 +1037,10 @@ int main(int argc, char **argv)
 def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repeats: int | None = None,
         horizons=None, log=print) -> dict:
     """The whole benchmark; returns the report as a dict (also written to ``out_dir``)."""
-    from . import __version__
-    from .config import Config, OcpConfig
-    from .pipeline import build
-    from .solver import load
+    from .. import __version__
+    from ..config import Config, OcpConfig
+    from ..pipeline import build
+    from ..solver import load
     import casadi as ca
 
     pin = pin_single_core()
@@ -1109,7 +1109,7 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
 
 
 def _flags_list() -> list[str]:
-    from .build import DEFAULT_CFLAGS, _arch_flags
+    from ..build import DEFAULT_CFLAGS, _arch_flags
     return [*DEFAULT_CFLAGS, *_arch_flags()]
 
 
@@ -1196,7 +1196,7 @@ def main(args) -> int:
     """Entry point of ``nmpcgen bench``: ``args.what`` ('qp'), ``args.quick``, ``args.json``,
     ``args.out``."""
     if getattr(args, "what", "qp") != "qp":
-        from .errors import ConfigError
+        from ..errors import ConfigError
         raise ConfigError(f"bench: unknown benchmark {args.what!r}; expected 'qp'")
     run(quick=bool(args.quick), out_dir=args.out or "benchmarks/results", json_path=args.json)
     return 0

@@ -11,13 +11,13 @@ Every model goes through the same compiler (:func:`nmpcgen.build`) and runtime.
 
 Flights (columns): the circle and the lemniscate of radius 5 m at z = 1 m, speeds
 {2, 4.5, 7, 9.5, 12} m/s, heading ``"zero_rate"``, flown at 50 Hz in
-:class:`~nmpcgen.sim.SimplifiedSim` (drag and noise on, RK4 at 0.5 ms), one seed per track and
+:class:`~nmpcgen.lab.sim.SimplifiedSim` (drag and noise on, RK4 at 0.5 ms), one seed per track and
 speed shared by all models.
 
 How the speed labels are read (``speed_def``)
     The paper's table heads say v_avg, but a 5 m circle at v_avg = 12 m/s needs about 25 m/s of
     peak speed and 127 m/s² of centripetal acceleration, beyond the 80 N of the airframe (see
-    :mod:`nmpcgen.trajectories`); the paper's own code instead parameterises its references by
+    :mod:`nmpcgen.lab.trajectories`); the paper's own code instead parameterises its references by
     v_max, a nominal speed that enters only through the angular acceleration
     ``alpha = 0.25 v_max / r``, with coasting phases of a fixed 2 s.  ``"paper"`` (the default)
     rebuilds exactly that profile
@@ -27,7 +27,7 @@ How the speed labels are read (``speed_def``)
     4/pi) v_max = 1.07 v_max``, and the lemniscate, whose path speed is ``r theta' sqrt(sin² theta
     + cos² 2 theta)``, at up to 1.5 v_max (18 m/s in the last column, where the reference's rotor
     thrusts leave [0, 1]).  ``"peak"``
-    reads the label as the true peak path speed (:func:`nmpcgen.trajectories.circle` with
+    reads the label as the true peak path speed (:func:`nmpcgen.lab.trajectories.circle` with
     ``v_max``).  Either way the measured v_avg and peak speed of every column are reported.  The
     heading is ``"zero_rate"``: with ``"yaw0"`` the reference thrusts leave [0, 1] from about
     v_avg = 4.5 m/s.
@@ -68,10 +68,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import __version__
+from .. import __version__
 from . import trajectories as tr
-from .config import Config, ResidualConfig, load_config
-from .errors import ConfigError, ModelError
+from ..config import Config, ResidualConfig, load_config
+from ..errors import ConfigError, ModelError
 from .learn import command_line
 from .sim import SimplifiedSim
 
@@ -81,7 +81,7 @@ __all__ = [
     "markdown", "main",
 ]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)          #: the paper's speed labels [m/s]
 QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
@@ -109,7 +109,7 @@ SAMPLES = 60000
 MAX_EPOCHS = 800
 
 #: Output weights of the MLPs' training loss per residual output block (see
-#: :func:`nmpcgen.learn.train_module`): body z weighted by 0.1.  Its label carries 0.24 m/s² RMS
+#: :func:`nmpcgen.lab.learn.train_module`): body z weighted by 0.1.  Its label carries 0.24 m/s² RMS
 #: that no velocity feature explains (the motor noise's thrust loss, which depends on the
 #: commands; x and y: 0.002 m/s²), and with equal weights that noise sets the step sizes of the
 #: shared hidden layers: measured on 20k samples of this table's data, N-3-32 fits the true x/y
@@ -319,7 +319,7 @@ class ModelEntry:
     config: Config
     path: Path | None          #: TorchScript file, None for the nominal solver
     info: dict                 #: what went into it (training report summary, provenance)
-    plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.learn.make_plant` kinds)
+    plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.lab.learn.make_plant` kinds)
 
 
 class Evaluation:
@@ -505,8 +505,8 @@ class Evaluation:
 
     def solver(self, entry: ModelEntry):
         """Build (cached by the compiler) and load the solver of ``entry``."""
-        from .pipeline import build
-        from .solver import load
+        from ..pipeline import build
+        from ..solver import load
         cname = "ev_" + re.sub(r"[^a-z0-9_]", "_", entry.name.lower())[:29]
         cfg = entry.config.replace(name=cname)
         out = build(cfg, entry.path, self.work / "solvers" / cname)

@@ -58,7 +58,7 @@ from typing import Sequence
 import numpy as np
 from numpy.polynomial import polynomial as P
 
-from .config import Airframe
+from ..config import Airframe
 from .sim import _airframe
 
 __all__ = [
@@ -293,7 +293,7 @@ def flat_reference(derivs, airframe: Airframe | None = None, *, heading: str = "
 
     Returns
     -------
-    X (n, 13): ``[p, q, v, w]`` (see :mod:`nmpcgen.plant`); U (n, 4): normalised rotor thrusts,
+    X (n, 13): ``[p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`); U (n, 4): normalised rotor thrusts,
     not clipped.  Raises ValueError where the thrust vanishes (free fall) or, for ``"yaw0"``,
     the thrust axis is along world y (yaw undefined).
     """

@@ -3,7 +3,7 @@
 
 Collection (:func:`collect`)
     The nominal solver (the config built without a model) flies a :class:`TargetFlight`, a random
-    sequence of targets 1.5–4.5 m apart, in a plant (default: :class:`~nmpcgen.sim.SimplifiedSim`
+    sequence of targets 1.5–4.5 m apart, in a plant (default: :class:`~nmpcgen.lab.sim.SimplifiedSim`
     with drag and noise, seeded).  Every control step gives one tuple ``(x, u, x_next, dt)``.
 
 Labels (:func:`labels`)
@@ -68,11 +68,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import __version__
-from .config import Airframe, Config, ResidualConfig, load_config
-from .errors import ConfigError, ModelError
+from .. import __version__
+from ..config import Airframe, Config, ResidualConfig, load_config
+from ..errors import ConfigError, ModelError
 from .plant import NU, NX
-from .nets import NormalisationMixin, ResidualMLP
+from ..nets import NormalisationMixin, ResidualMLP
 from .sim import SimplifiedSim, nominal_dynamics, rotation_matrix
 from .trajectories import Trajectory
 
@@ -193,7 +193,7 @@ def labels(x, u, x_next, dt, res: ResidualConfig, airframe: Airframe | None = No
 
 
 def _rk4_batch(x, u, h, airframe):
-    """One RK4 step with a per-sample step ``h`` (n, 1); :func:`nmpcgen.sim.rk4_step` takes a
+    """One RK4 step with a per-sample step ``h`` (n, 1); :func:`nmpcgen.lab.sim.rk4_step` takes a
     scalar step, so the stages are written out here with the same derivative."""
     k1 = nominal_dynamics(x, u, airframe)
     k2 = nominal_dynamics(x + 0.5 * h * k1, u, airframe)
@@ -572,8 +572,8 @@ def plant_settings(plant) -> dict:
 
 
 def _nominal_solver(cfg: Config, solver_dir):
-    from .pipeline import build
-    from .solver import load
+    from ..pipeline import build
+    from ..solver import load
     import tempfile
     if solver_dir is None:
         solver_dir = Path(tempfile.mkdtemp(prefix="nmpcgen_collect_")) / cfg.name
@@ -671,7 +671,7 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
         "samples": int(len(xs)),
         "control_dt": float(control_dt),
         "controller": {"kind": "nominal RTI solver (no residual)", "N": solver.N, "dt": solver.dt},
-        "targets": {"kind": targets, "class": "nmpcgen.learn.TargetFlight", **traj.settings,
+        "targets": {"kind": targets, "class": "nmpcgen.lab.learn.TargetFlight", **traj.settings,
                     "n_targets": len(traj.targets), "n_chunks": traj.n_chunks},
         "labels": {"method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt", "substeps": LABEL_SUBSTEPS,
                    "pairing": LABEL_PAIRING,
@@ -820,7 +820,7 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     carries variance that no feature explains feeds the shared hidden layers gradient noise, and
     Adam's step sizes shrink with it for every output: on the simulator's data, weighting body z
     by 0.1 brings the x/y fit to the true drag about twice as far in the same epochs (see
-    :data:`nmpcgen.evaluate.LOSS_WEIGHTS`).  Early stopping still watches the unweighted
+    :data:`nmpcgen.lab.evaluate.LOSS_WEIGHTS`).  Early stopping still watches the unweighted
     per-output validation MSEs.  Returns ``(module in eval mode, report dict)``."""
     res = cfg.residual
     z, y = ds.for_config(cfg)
@@ -1162,7 +1162,7 @@ def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", s
 # ================================================================================================
 # CLI entry points (``nmpcgen collect``, ``nmpcgen train``; parsers in :mod:`nmpcgen.cli`)
 
-_ROOT = Path(__file__).resolve().parents[1]
+_ROOT = Path(__file__).resolve().parents[2]
 PLANTS = ("simplified", "drag", "perfect")
 
 
@@ -1199,7 +1199,7 @@ def save_model(model: nn.Module, path) -> Path:
     """Script ``model`` and write it as a portable TorchScript file (no host paths, reproducible
     bytes: :func:`nmpcgen.deploy.portable_torchscript`); returns the path."""
     import io
-    from . import deploy, nets
+    from .. import deploy, nets
     buf = io.BytesIO()
     torch.jit.save(nets.script(model), buf)
     path = Path(path)
@@ -1240,7 +1240,7 @@ def main_train(a) -> int:
         else:
             model, report = train_mlp(ds, cfg, a.layers, a.width, a.activation, **opts)
     out = save_model(model, a.output)
-    from .residual import load_model
+    from ..residual import load_model
     load_model(out, cfg.residual.n_in, cfg.residual.n_out)      # the file the compiler will read
     report["command"] = command_line()
     report["output"] = str(out)
