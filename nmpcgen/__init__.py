@@ -1,6 +1,9 @@
 """nmpcgen: compile a trained residual network and a quadrotor config into an embedded
-real-time-iteration NMPC solver in C."""
-__version__ = "0.1.0"
+real-time-iteration NMPC solver in C (see docs/design.md).
+
+Importing the package loads neither CasADi nor jinja2: they are imported by the compiler
+(:func:`generate`) when it runs, so a runtime-only user of :func:`load` does not pay for them."""
+from .version import __version__  # noqa: F401
 
 from . import _moved  # noqa: E402  (old flat import paths of the lab and bench modules)
 

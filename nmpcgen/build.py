@@ -20,7 +20,7 @@ from pathlib import Path
 
 import cffi
 
-from .codegen import c_sources
+from .artefact import artefact_sources, c_headers
 from .errors import BuildError
 
 DEFAULT_CFLAGS = ("-O3",)
@@ -49,25 +49,10 @@ def module_name(name: str, digest: str) -> str:
     return f"_nmpcgen_{name}_{digest[:12]}"
 
 
-def artefact_sources(art_dir, name: str) -> list[str]:
-    """The solver's C sources as the manifest lists them (older manifests: the default list)."""
-    import json
-    mpath = Path(art_dir) / "manifest.json"
-    if mpath.is_file():
-        try:
-            srcs = json.loads(mpath.read_text()).get("sources")
-        except ValueError:
-            srcs = None
-        if srcs:
-            return list(srcs)
-    return c_sources(name)
-
-
 def _digest(art_dir: Path, name: str, flags: list[str]) -> str:
     h = hashlib.sha256()
     srcs = artefact_sources(art_dir, name)
-    headers = [s[:-2] + ".h" for s in srcs if s != f"{name}_nmpc.c"] + [f"{name}_nmpc.h", f"{name}_cffi.h"]
-    for f in sorted(srcs + headers):
+    for f in sorted(srcs + c_headers(name, srcs)):
         h.update(f.encode())
         h.update((art_dir / f).read_bytes())
     h.update(" ".join(flags).encode())
@@ -90,8 +75,9 @@ def build_module(art_dir, name: str) -> Path:
     bdir.mkdir(exist_ok=True)
     ffi = cffi.FFI()
     ffi.cdef((art_dir / f"{name}_cffi.h").read_text())
-    mlp = f'#include "{name}_mlp.h"\n' if f"{name}_mlp.c" in artefact_sources(art_dir, name) else ""
-    ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n' + mlp)
+    # the API header and the headers of the functions the module exports besides it (not the QP's)
+    srcs = [s for s in artefact_sources(art_dir, name) if s != f"{name}_qp.c"]
+    ffi.set_source(mod, "".join(f'#include "{h}"\n' for h in c_headers(name, srcs)[:-1]))
     csrc = bdir / f"{mod}.c"
     with contextlib.redirect_stdout(io.StringIO()):  # cffi announces the file it writes
         ffi.emit_c_code(str(csrc))

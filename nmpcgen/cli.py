@@ -10,6 +10,7 @@ import json
 import sys
 from pathlib import Path
 
+from .backends import BACKENDS, DEFAULT as DEFAULT_BACKEND
 from .errors import ConfigError, NmpcgenError
 
 
@@ -34,7 +35,7 @@ def _cmd_build(a) -> int:
 
 
 def _cmd_inspect(a) -> int:
-    from .solver import read_manifest, verify_artefact
+    from .artefact import read_manifest, verify_artefact
     man = read_manifest(a.dir)
     verify_artefact(a.dir, man)
     if a.json:
@@ -176,7 +177,7 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
-    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
+    b.add_argument("--backend", default=DEFAULT_BACKEND, choices=list(BACKENDS),
                    help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
                         "casadi: the exact MLP in every RK4 stage (the naive approach)")
     b.set_defaults(func=_cmd_build)

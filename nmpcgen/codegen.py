@@ -1,4 +1,4 @@
-"""Render a solver's self-contained C artefact (DESIGN §6).
+"""Render a solver's self-contained C artefact (docs/design.md, "The artefact").
 
 The artefact is the list of files in :data:`TEMPLATES` (template -> output, every output named
 after the solver) plus the stage functions emitted from CasADi's graph and ``manifest.json``.
@@ -7,26 +7,20 @@ when its content changed, so ``make`` stays incremental.
 """
 from __future__ import annotations
 
-import hashlib
-import json
-import os
-import platform
-import shutil
-import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 import jinja2
-import numpy as np
 
-from . import __version__
+from .artefact import STATUSES, c_sources
+from .backends import get as get_backend
 from .checkflight import template_context as check_flight_context
 from .config import Config
 from .emit import emit_function
-from .errors import ArtefactError, BuildError, ConfigError
+from .errors import ArtefactError
 from .layout import SlotLayout
-from .ocp import layout_of, stage_functions
+from .ocp import stage_functions
+from .version import __version__
 
 #: (template, output name pattern): the declarative list of rendered files.
 TEMPLATES = [
@@ -40,36 +34,10 @@ TEMPLATES = [
     ("README.md.j2", "README.md"),
     # the libtorch C++ runner (nmpcgen.deploy; README "Deploying on the board")
     ("runner/CMakeLists.txt.j2", "runner/CMakeLists.txt"),
-    ("runner/runner.cpp.j2", "runner/runner_{name}.cpp"),
+    ("runner/{runner}.cpp.j2", "runner/runner_{name}.cpp"),  # one variant of runner/runner.cpp.j2
 ]
-#: How the residual network reaches the C solver.
-BACKENDS = {
-    "taylor": "Taylor slots filled by torch (the linearizer) before prepare; any TorchScript model",
-    "c-taylor": "Taylor slots of an MLP computed in the generated C inside prepare; no torch at run time",
-    "casadi": "the exact MLP inside every RK4 stage (the 'naive' approach); no slots, no torch at run time",
-}
-
-
-def c_sources(name: str, backend: str = "taylor") -> list[str]:
-    """C sources of the solver library (the cffi module and the example add their own)."""
-    extra = [f"{name}_mlp.c"] if backend == "c-taylor" else []
-    return [f"{name}_nmpc.c", f"{name}_qp.c", f"{name}_casadi.c", *extra]
-
-
-STATUSES = [
-    ("OK", 0, "success"),
-    ("QP_MAXITER", 1, "QP iteration cap reached; fallback command returned"),
-    ("QP_INFEASIBLE", 2, "QP infeasible (state bounds cannot be met); fallback command returned"),
-    ("QP_NONCONVEX", 3, "condensed Hessian not positive definite"),
-    ("NONFINITE_INPUT", 4, "NaN or Inf in x0, reference or iterate"),
-    ("NONFINITE_SLOTS", 5, "NaN or Inf in the network slots"),
-    ("NONFINITE_RESULT", 6, "NaN or Inf produced by linearisation or solve"),
-    ("BAD_QUATERNION", 7, "x0's quaternion norm differs from 1 by more than the tolerance"),
-    ("NOT_PREPARED", 8, "feedback called without a prepare since the last change"),
-    ("BAD_ARGUMENT", 9, "NULL pointer argument"),
-    ("NOMEM", 10, "allocation failed in create"),
-]
-
+#: The runner's variant by where the network runs: libtorch, the generated C, or none.
+RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 
 def prototypes(p: str) -> list[tuple[str, str]]:
     """(doc, prototype) of every exported function, in header order."""
@@ -125,25 +93,13 @@ def _env() -> jinja2.Environment:
                               keep_trailing_newline=True, trim_blocks=True, lstrip_blocks=True)
 
 
+def render_template(template: str, **ctx) -> str:
+    """Render one template of ``templates/`` (e.g. a benchmark harness under ``templates/bench/``)."""
+    return _env().get_template(template).render(**ctx)
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
-
-
-def sha256_bytes(b: bytes) -> str:
-    return hashlib.sha256(b).hexdigest()
-
-
-def sha256_file(path) -> str:
-    return sha256_bytes(Path(path).read_bytes())
-
-
-@dataclass
-class Artefact:
-    """What :func:`generate` produced: the folder, the files and the manifest."""
-
-    out_dir: Path
-    files: dict  # relative name -> bytes
-    manifest: dict
 
 
 def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, str, list[str]]:
@@ -174,18 +130,17 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
 
     ``model`` (a loaded TorchScript module) is needed by the ``c-taylor`` and ``casadi`` backends,
     which put the network itself into the C."""
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(BACKENDS)}")
+    desc = get_backend(backend)
     p = cfg.name
     mlp_files: dict[str, bytes] = {}
     mlp_work, mlp_real = 0, None
     exact = None
-    if backend == "c-taylor":
+    if desc.slots_in_c:  # c-taylor: the MLP's slots in C
         from . import ctaylor
         mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
         mlp_real = ctaylor.precision(model)
         mlp_files = {f"{p}_mlp.h": mh.encode(), f"{p}_mlp.c": mc.encode()}
-    elif backend == "casadi":
+    elif desc.network_in_c:  # casadi: the exact MLP in every RK4 stage
         from .residual import to_casadi
         exact = lambda z: to_casadi(model, z)  # noqa: E731
     ocp = cfg.ocp
@@ -194,6 +149,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
         nv=ocp.N * cfg.nu, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
         u_rest=[_fmt(v) for v in cfg.u_rest], v_index=cfg.spec.v_index, quat_index=cfg.spec.quaternion,
+        rate_index=cfg.spec.rate_index,
         rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
         ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
         nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
@@ -206,7 +162,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
         residual=cfg.residual, layout=layout.to_dict(),
         # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none
-        torch_net=bool(layout.order) and backend != "c-taylor", c_net=backend == "c-taylor",
+        torch_net=bool(layout.order) and desc.torch_at_runtime, c_net=desc.slots_in_c,
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
@@ -216,54 +172,10 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
     env = _env()
     files: dict[str, bytes] = {}
+    runner = RUNNERS["torch" if ctx["torch_net"] else "c" if ctx["c_net"] else "none"]
     for tmpl, pattern in TEMPLATES:
-        files[pattern.format(name=p)] = env.get_template(tmpl).render(**ctx).encode()
+        files[pattern.format(name=p)] = env.get_template(tmpl.format(runner=runner)).render(**ctx).encode()
     files[f"{p}_casadi.h"] = h.encode()
     files[f"{p}_casadi.c"] = c.encode()
     files.update(mlp_files)
     return files
-
-
-def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str | None,
-                  extra: dict | None = None, backend: str = "taylor") -> dict:
-    import torch  # versions only
-    man = {
-        "format": 1,
-        "name": cfg.name,
-        "versions": {"nmpcgen": __version__, "casadi": ca.__version__, "torch": torch.__version__,
-                     "numpy": np.__version__, "python": platform.python_version()},
-        "model": cfg.model,
-        "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
-                 "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
-        "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
-                     **layout.to_dict()} if layout.order else None,
-        "backend": backend if model_sha else None,
-        "sources": c_sources(cfg.name, backend),
-        "statuses": {name: value for name, value, _ in STATUSES},
-        "config": cfg.to_dict(),
-        "sha256": {"config": cfg.sha256(), "model": model_sha,
-                   "files": {k: sha256_bytes(v) for k, v in sorted(files.items())}},
-    }
-    if extra:
-        man.update(extra)
-    return man
-
-
-def write_if_changed(path: Path, data: bytes) -> bool:
-    if path.is_file() and path.read_bytes() == data:
-        return False
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return True
-
-
-def write_artefact(out_dir: Path, files: dict, manifest: dict) -> None:
-    """Write all files; the manifest last, so a folder without a valid manifest is never taken
-    for a finished artefact."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name, data in sorted(files.items()):
-        (out_dir / name).parent.mkdir(parents=True, exist_ok=True)  # runner/
-        write_if_changed(out_dir / name, data)
-    write_if_changed(out_dir / "manifest.json",
-                     (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())

@@ -73,15 +73,17 @@ class ModelSpec:
     u_max: tuple
     residual: tuple       # default (inputs, outputs)
     quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
+    rate_index: int | None = None  # x[rate_index : rate_index + 3] = body rates (ocp.rate_bound), if any
 
 
 MODELS = {
     "quadrotor": ModelSpec(
-        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts "
-        "(DESIGN §2)", p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
+        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts",
+        p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
         features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
         Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
-        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3),
+        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3,
+        rate_index=10),
     "double_integrator": ModelSpec(
         nx=6, nu=3, doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
         "(the paper's Table II model)", p_index=0, v_index=3, x_rest=(0.0,) * 6,
@@ -136,7 +138,7 @@ def _vector(value, where: str, n: int, **kw) -> tuple:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Airframe:
-    """Quadrotor parameters (DESIGN §2).  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
+    """Quadrotor parameters (docs/design.md, "The nominal models").  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
     frame and produces ``max_thrust * u[i]`` newtons along body z and ``yaw_coeff[i]`` newton-metres
     of yaw torque per newton."""
 
@@ -174,7 +176,7 @@ class Airframe:
 
 @dataclass(frozen=True)
 class OcpConfig:
-    """Optimal control problem: horizon, weights and bounds (DESIGN §4)."""
+    """Optimal control problem: horizon, weights and bounds (docs/design.md, "The optimal control problem")."""
 
     N: int = 10
     dt: float = 0.1
@@ -210,7 +212,7 @@ class OcpConfig:
         for i, (lo, hi) in enumerate(zip(vals["u_min"], vals["u_max"])):
             if not lo < hi:
                 raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
-        if self.rate_bound is not None and spec.quaternion is None:
+        if self.rate_bound is not None and spec.rate_index is None:
             raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
                               f"model 'quadrotor' has; remove it")
         out = dataclasses.replace(self)

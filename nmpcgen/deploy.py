@@ -3,7 +3,7 @@
 Three pieces let a generated solver be checked away from the build host:
 
 ``vectors.txt``
-    At build time the Python runtime flies a short, deterministic closed loop (:func:`fly`) and
+    At build time the Python runtime flies a short, deterministic closed loop (:func:`fly_check`) and
     :func:`write_vectors` records, per step, the reference, the network slots it used, the measured
     state and the command it returned (``%.17g``, so every double round-trips exactly).  The C
     example replays the file (``make check``) and the libtorch runner flies the same loop against
@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .artefact import MANIFEST, add_file, verify_artefact, write_if_changed
+from .backends import backend_of
 from .errors import ArtefactError
 
 #: Name of the test-vector file in the artefact.
@@ -122,7 +124,7 @@ def initial_state(x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float =
 
 
 @dataclass
-class Flight:
+class CheckFlight:
     """A recorded closed loop: what :func:`format_vectors` writes and :func:`parse_vectors` reads.
 
     ``yref`` (T, N+1, 17), ``slots`` (T, N, nslot), ``x0`` (T, 13) the measured states, ``u0``
@@ -161,7 +163,7 @@ class _Plant:
                      for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z),
                                   ("p", self._p))}
         self._mlp = None
-        if solver.backend == "c-taylor":
+        if backend_of(solver.backend).slots_in_c:
             # the C function fills all N nodes: every row gets the same z, row 0's slots are taken
             self._mlp = getattr(lib, f"{name}_mlp_slots")
             self._zn = np.zeros((solver.N, solver.nin))
@@ -185,7 +187,7 @@ class _Plant:
         return self._xn.copy()
 
 
-def fly(solver, steps: int) -> Flight:
+def fly_check(solver, steps: int) -> CheckFlight:
     """Fly the module docstring's closed loop with a loaded :class:`nmpcgen.solver.Solver` for
     ``steps`` control steps, from a fresh ``reset``; the recorded slots are the ones the solver's
     linearizer wrote before each ``prepare``."""
@@ -197,7 +199,7 @@ def fly(solver, steps: int) -> Flight:
     plant = _Plant(solver)
     nslot = solver.nslot
     x = initial_state(cfg.x_rest)
-    rec = Flight(x_init=x.copy(), yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)), slots=np.zeros((steps, N, nslot)),
+    rec = CheckFlight(x_init=x.copy(), yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)), slots=np.zeros((steps, N, nslot)),
                  x0=np.zeros((steps, cfg.nx)), u0=np.zeros((steps, cfg.nu)), status=np.zeros(steps, dtype=int),
                  timings={k: np.zeros(steps) for k in ("network_us", "prepare_us", "feedback_us")})
     raise_on_error = solver.raise_on_error
@@ -230,7 +232,7 @@ def _line(values) -> str:
     return " ".join("%.17g" % v for v in np.asarray(values, dtype=np.float64).ravel())
 
 
-def format_vectors(flight: Flight) -> bytes:
+def format_vectors(flight: CheckFlight) -> bytes:
     """The ``nmpcgen-vectors 1`` text of a flight: header, x_init, then per step the (N+1) rows of
     the reference, the N rows of slots, x0 and the expected u0; one row per line, ``%.17g``."""
     out = [f"{MAGIC} {FORMAT} {flight.steps}", _line(flight.x_init)]
@@ -241,7 +243,7 @@ def format_vectors(flight: Flight) -> bytes:
     return ("\n".join(out) + "\n").encode()
 
 
-def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Flight:
+def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> CheckFlight:
     """Read back a vector file (bytes, str or path) for a solver of N nodes, nslot slots, nx states
     and nu inputs."""
     if isinstance(data, (str, Path)) and Path(data).is_file():
@@ -258,7 +260,7 @@ def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Fligh
         raise ArtefactError(f"vector file: expected {nx + steps * per} numbers for {steps} steps, got {vals.size}")
     body = vals[nx:].reshape(steps, per)
     a, b, c = (N + 1) * ny, (N + 1) * ny + N * nslot, (N + 1) * ny + N * nslot + nx
-    return Flight(x_init=vals[:nx].copy(), yref=body[:, :a].reshape(steps, N + 1, ny),
+    return CheckFlight(x_init=vals[:nx].copy(), yref=body[:, :a].reshape(steps, N + 1, ny),
                   slots=body[:, a:b].reshape(steps, N, nslot), x0=body[:, b:c].copy(), u0=body[:, c:].copy())
 
 
@@ -269,28 +271,15 @@ def vector_steps(N: int, nslot: int, nx: int = NX, nu: int = NU) -> int:
     return max(MIN_STEPS, min(DEFAULT_STEPS, VECTOR_BUDGET // per))
 
 
-def manifest_bytes(manifest: dict) -> bytes:
-    """The manifest as written to ``manifest.json`` (the format :mod:`nmpcgen.codegen` writes)."""
-    return (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
-
-
 def write_vectors(art_dir, steps: int | None = None) -> Path:
-    """Load the (compiled) artefact in ``art_dir``, fly :func:`fly` and write ``vectors.txt``, then
+    """Load the (compiled) artefact in ``art_dir``, fly :func:`fly_check` and write ``vectors.txt``, then
     record the file's sha256 in the manifest.  Returns the file's path."""
-    from . import codegen
     from .solver import Solver
     art_dir = Path(art_dir)
     solver = Solver(art_dir)
     if steps is None:
         steps = vector_steps(solver.N, solver.nslot, solver.nx, solver.nu)
-    data = format_vectors(fly(solver, steps))
-    path = art_dir / VECTORS
-    codegen.write_if_changed(path, data)
-    man = json.loads((art_dir / "manifest.json").read_text())
-    man["sha256"]["files"][VECTORS] = codegen.sha256_bytes(data)
-    man["sha256"]["files"] = dict(sorted(man["sha256"]["files"].items()))
-    codegen.write_if_changed(art_dir / "manifest.json", manifest_bytes(man))
-    return path
+    return add_file(art_dir, VECTORS, format_vectors(fly_check(solver, steps)))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -379,9 +368,8 @@ def bundle_files(art_dir) -> list[str]:
     """Relative paths of what :func:`pack` puts into a bundle: every file the manifest lists, and
     the manifest; sorted.  Raises :class:`ArtefactError` when the artefact does not verify or the
     manifest lists a build product."""
-    from .solver import verify_artefact
     man = verify_artefact(art_dir)
-    names = sorted(set(man["sha256"]["files"]) | {"manifest.json"})
+    names = sorted(set(man["sha256"]["files"]) | {MANIFEST})
     for n in names:
         p = Path(n)
         if p.is_absolute() or ".." in p.parts:
@@ -411,7 +399,7 @@ def pack_bytes(art_dir, prefix: str | None = None) -> bytes:
     art_dir = Path(art_dir)
     names = bundle_files(art_dir)
     if prefix is None:
-        prefix = json.loads((art_dir / "manifest.json").read_text())["name"]
+        prefix = json.loads((art_dir / MANIFEST).read_text())["name"]
     prefix = prefix.strip("/")
     if not prefix or "/" in prefix or prefix in (".", ".."):
         raise ArtefactError(f"bundle prefix {prefix!r}: expected one folder name")
@@ -438,11 +426,10 @@ def pack_bytes(art_dir, prefix: str | None = None) -> bytes:
 
 def pack(art_dir, out, prefix: str | None = None) -> Path:
     """Write the source bundle of ``art_dir`` to ``out`` (a ``.tar.gz``); see :func:`pack_bytes`."""
-    from . import codegen
     out = Path(out)
     data = pack_bytes(art_dir, prefix)
     out.parent.mkdir(parents=True, exist_ok=True)
-    codegen.write_if_changed(out, data)
+    write_if_changed(out, data)
     return out
 
 

@@ -1,4 +1,4 @@
-"""Parameter-slot layout of the Taylor model of the residual network (DESIGN §3).
+"""Parameter-slot layout of the Taylor model of the residual network (docs/design.md, "The slots").
 
 For node k the network ``y = g(z)`` is replaced by
 

@@ -1,4 +1,4 @@
-"""Nominal dynamics (DESIGN §2), the residual's input features and output map, and the Taylor
+"""Nominal dynamics (docs/design.md, "The nominal models"), the residual's input features and output map, and the Taylor
 model of the residual, all as CasADi expressions.
 
 Two nominal models (:data:`nmpcgen.config.MODELS`):

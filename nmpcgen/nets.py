@@ -1,4 +1,4 @@
-"""Residual networks ``y = g(z)`` and small analytic stand-ins for tests (DESIGN §3, §7).
+"""Residual networks ``y = g(z)`` and small analytic stand-ins for tests (docs/design.md, "The residual").
 
 :class:`ResidualMLP` is the network the paper trains: an MLP with ``layers`` hidden layers of ``width`` units
 and the input/output normalisation inside the model, so the exported TorchScript maps raw features ``z`` to raw
@@ -94,7 +94,7 @@ def mlp(n_in: int, n_out: int, layers: int, width: int, activation: str = "tanh"
     (the global RNG is left untouched).
 
     ``output_scale`` multiplies the last layer's weight and bias.  Timing models should use a tiny but
-    non-zero scale: a zeroed output layer lets CasADi constant-fold the whole network away (DESIGN §7)."""
+    non-zero scale: a zeroed output layer lets CasADi constant-fold the whole network away (docs/design.md, "The experiments")."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = ResidualMLP(n_in, n_out, layers, width, activation)

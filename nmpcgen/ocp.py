@@ -1,4 +1,4 @@
-"""The discretised optimal control problem as CasADi functions (DESIGN §4).  No I/O here.
+"""The discretised optimal control problem as CasADi functions (docs/design.md, "The optimal control problem").  No I/O here.
 
 * :func:`stage_functions` gives the per-node functions that the C solver calls N times:
   RK4 with the Taylor residual in every stage, and its Jacobians.
@@ -134,8 +134,9 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         lo = -np.inf * np.ones(NX)
         hi = np.inf * np.ones(NX)
         if rb is not None and k > 0:
-            lo[10:13] = -np.asarray(rb)
-            hi[10:13] = np.asarray(rb)
+            r = cfg.spec.rate_index
+            lo[r:r + 3] = -np.asarray(rb)
+            hi[r:r + 3] = np.asarray(rb)
         lbw.append(lo)
         ubw.append(hi)
         if k < N:

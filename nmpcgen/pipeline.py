@@ -11,11 +11,10 @@ import io
 import shutil
 from pathlib import Path
 
-from . import codegen, deploy
+from . import artefact, backends, deploy
 from .build import build_module
 from .config import Config, load_config
 from .errors import BuildError, ConfigError, ModelError
-from .ocp import layout_of
 
 DEFAULT_OUT = Path("generated")
 
@@ -44,8 +43,9 @@ CASADI_BACKEND_MAX_OPS = 300_000
 
 def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     """Load and check the model, export the linearizer; returns ({name: bytes}, sha256, model)."""
+    desc = backends.get(backend)
     if model_path is None:
-        if backend != "taylor":
+        if desc.needs_model:
             raise ConfigError(f"backend: {backend!r} needs a model (--model)")
         return {}, None, None
     from . import residual  # torch is only needed with a model
@@ -54,34 +54,36 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
         raise ModelError(f"{model_path}: model file not found")
     raw = model_path.read_bytes()
     model = residual.load_model(model_path, cfg.residual.n_in, cfg.residual.n_out)
-    if backend in ("c-taylor", "casadi"):
+    if desc.network_in_c:
         residual.check_translatable(model, f"{model_path} (backend {backend!r})")
-        return {"model.pt": raw}, codegen.sha256_bytes(raw), model
+    if not desc.torch_at_runtime:
+        return {"model.pt": raw}, artefact.sha256_bytes(raw), model
     lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
     buf = io.BytesIO()
     import torch
     torch.jit.save(lin, buf)
     lin_bytes = deploy.portable_torchscript(buf.getvalue())  # reproducible, no host paths
-    return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, codegen.sha256_bytes(raw), model)
+    return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, artefact.sha256_bytes(raw), model)
 
 
 def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
     """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
     TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``).  ``backend`` is one of
-    :data:`nmpcgen.codegen.BACKENDS`."""
+    :data:`nmpcgen.backends.BACKENDS`."""
+    from . import codegen  # the compiler (CasADi, jinja2): imported here, so `import nmpcgen` stays light
+    from .ocp import layout_of
     cfg = _config(config)
-    if backend not in codegen.BACKENDS:
-        raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(codegen.BACKENDS)}")
+    desc = backends.get(backend)
     out_dir = _check_out_dir(Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name)
     model_files, model_sha, net = _model_files(cfg, model, backend)
-    layout = layout_of(cfg, model is not None and backend != "casadi")
-    if backend == "casadi":
+    layout = layout_of(cfg, model is not None and desc.slots)
+    if desc.network_in_c and not desc.slots:  # the exact network in every RK4 stage
         _check_casadi_size(cfg, net, model)
     files = codegen.render(cfg, layout, backend, net)
     files.update(model_files)
-    manifest = codegen.make_manifest(cfg, layout, files, model_sha, backend=backend)
-    if (out_dir / "manifest.json").is_file():
-        (out_dir / "manifest.json").unlink()
+    manifest = artefact.make_manifest(cfg, layout, files, model_sha, backend=backend)
+    if (out_dir / artefact.MANIFEST).is_file():
+        (out_dir / artefact.MANIFEST).unlink()
     # drop files of an earlier generation that this one does not produce (e.g. a removed model)
     if out_dir.is_dir():
         for stale in ("model.pt", deploy.VECTORS, f"{cfg.name}_mlp.c", f"{cfg.name}_mlp.h"):  # vectors: build()
@@ -90,7 +92,7 @@ def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
         for lin in out_dir.glob("*_linearizer.pt"):
             if lin.name not in files:
                 lin.unlink()
-    codegen.write_artefact(out_dir, files, manifest)
+    artefact.write_artefact(out_dir, files, manifest)
     return out_dir
 
 
@@ -116,7 +118,7 @@ def build(config, model=None, out_dir=None, compile: bool = True, backend: str =
             build_module(out, cfg.name)
             deploy.write_vectors(out)
         except BuildError:
-            (out / "manifest.json").unlink(missing_ok=True)
+            (out / artefact.MANIFEST).unlink(missing_ok=True)
             raise
     return out
 

@@ -1,5 +1,5 @@
 """The torch side of the residual: loading and checking TorchScript models, batched Taylor linearisation into
-parameter slots, and translation into CasADi (DESIGN §3).
+parameter slots, and translation into CasADi (docs/design.md, "The residual").
 
 At run time the solver replaces the network ``y = g(z)`` at node ``k`` by its Taylor model around ``zbar_k``.
 :func:`make_linearizer` builds a TorchScript module that computes the slots of all N nodes in one batched pass
@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, List, Optional, Tuple
 
-import casadi as ca
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -903,7 +902,7 @@ def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
 
 
 def set_threads(n: int) -> None:
-    """Set torch's intra-op thread count (1 for single-core timings, DESIGN §7)."""
+    """Set torch's intra-op thread count (1 for single-core timings)."""
     if int(n) < 1:
         raise ValueError(f"thread count must be >= 1, got {n!r}")
     torch.set_num_threads(int(n))
@@ -1001,6 +1000,8 @@ def to_casadi(model: nn.Module, z):
     derivatives.  Sigmoid and SiLU use ``1 / (1 + exp(-x))``.  Raises :class:`ModelError` naming a layer it
     cannot translate.
     """
+    import casadi as ca  # the compiler's side only: the runtime's linearizer never needs CasADi
+
     ops = _chain(model)
     n_in, _ = _chain_sizes(ops)
     if n_in is not None and tuple(z.shape) != (n_in, 1):

@@ -11,49 +11,17 @@ Per control step::
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .artefact import read_manifest, verify_artefact
+from .backends import backend_of
 from .build import build_module, import_module
-from .codegen import sha256_file
 from .errors import ArtefactError, InputError, SolverError
 
 _NS = 1e-3  # ns -> us
-
-
-def read_manifest(art_dir) -> dict:
-    art_dir = Path(art_dir)
-    mpath = art_dir / "manifest.json"
-    if not art_dir.is_dir():
-        raise ArtefactError(f"{art_dir}: artefact folder not found")
-    if not mpath.is_file():
-        raise ArtefactError(f"{mpath}: manifest not found; is {art_dir} a complete nmpcgen artefact?")
-    try:
-        man = json.loads(mpath.read_text())
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ArtefactError(f"{mpath}: not valid JSON ({exc})") from None
-    for key in ("name", "dims", "sha256", "statuses"):
-        if key not in man:
-            raise ArtefactError(f"{mpath}: missing key {key!r}")
-    return man
-
-
-def verify_artefact(art_dir, man: dict | None = None) -> dict:
-    """Check that every file listed in the manifest exists with its recorded sha256."""
-    art_dir = Path(art_dir)
-    man = man or read_manifest(art_dir)
-    for rel, digest in sorted(man["sha256"]["files"].items()):
-        f = art_dir / rel
-        if not f.is_file():
-            raise ArtefactError(f"{f}: listed in the manifest but missing")
-        got = sha256_file(f)
-        if got != digest:
-            raise ArtefactError(f"{f}: content changed since generation (sha256 {got[:12]}..., "
-                                f"manifest records {digest[:12]}...); regenerate with nmpcgen build")
-    return man
 
 
 def _as_array(value, shape, name: str) -> np.ndarray:
@@ -97,7 +65,7 @@ class Solver:
             from .layout import SlotLayout
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
-            if self.backend != "c-taylor":  # c-taylor: the C computes the slots in prepare()
+            if backend_of(self.backend).torch_at_runtime:  # else the C computes the slots in prepare()
                 from .residual import Linearizer, set_threads
                 if threads is not None:
                     set_threads(threads)

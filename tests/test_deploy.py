@@ -124,7 +124,7 @@ def test_vectors_come_from_the_python_runtime(art):
     err = np.linalg.norm(rec.x0[-1, :3] - rec.yref[-1, 0, :3])
     assert err < 0.05, err
     # flying again reproduces the file byte for byte
-    assert deploy.format_vectors(deploy.fly(solver, rec.steps)) == data
+    assert deploy.format_vectors(deploy.fly_check(solver, rec.steps)) == data
 
 
 def test_rebuild_is_byte_identical(art, model_file, tmp_path):
@@ -219,7 +219,7 @@ def test_runner_matches_python_runtime(runner, art, tmp_path):
     """Over 200 closed-loop steps the runner (libtorch slots, C solver, C plant) reproduces the
     Python runtime's commands to 1e-9, against a vector file and on its own built-in flight."""
     solver = nmpcgen.load(art)
-    flight = deploy.fly(solver, RUNNER_STEPS)
+    flight = deploy.fly_check(solver, RUNNER_STEPS)
     vec = tmp_path / "vectors200.txt"
     vec.write_bytes(deploy.format_vectors(flight))
     out = run([str(runner), "--vectors", str(vec), "--model", str(art / f"{NAME}_linearizer.pt")], tmp_path)
@@ -278,7 +278,7 @@ def test_c_taylor_runner_needs_no_torch(model_file, tmp_path):
     ct = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ct2", backend="c-taylor"))
     ta = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ta2"))
     nominal = nmpcgen.load(nmpcgen.build(Config(name="jetnom2"), out_dir=tmp_path / "nom2"))
-    u_ct, u_ta, u_nom = (deploy.fly(s, 60).u0 for s in (ct, ta, nominal))
+    u_ct, u_ta, u_nom = (deploy.fly_check(s, 60).u0 for s in (ct, ta, nominal))
     assert np.abs(u_ct - u_ta).max() <= 1e-9
     assert np.abs(u_ct - u_nom).max() > 1e-3  # the network moves the commands: it is in the plant
 

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import nmpcgen
-from nmpcgen.codegen import c_sources
+from nmpcgen.artefact import c_sources
 from nmpcgen.config import Config, OcpConfig, QpConfig, from_dict
 from nmpcgen.errors import ConfigError, InputError, SolverError
 

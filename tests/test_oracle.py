@@ -1,4 +1,4 @@
-"""The correctness oracle of the whole pipeline (DESIGN §4): RTI iterated to convergence at a
+"""The correctness oracle of the whole pipeline (docs/design.md, "The optimal control problem"): RTI iterated to convergence at a
 fixed x0 against IPOPT on the same discretised NLP.
 
 (a) no residual, or residuals the Taylor model represents exactly: the RTI fixed point is the

@@ -41,7 +41,7 @@ import scipy.sparse as sp
 from scipy.optimize import lsq_linear, nnls
 
 import nmpcgen
-from nmpcgen.bench.qp import limit_blas_threads
+from nmpcgen.bench.machine import limit_blas_threads
 from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig
 from nmpcgen.errors import SolverError
 from nmpcgen.ocp import layout_of, stage_functions

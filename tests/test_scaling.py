@@ -14,17 +14,19 @@ import numpy as np
 import pytest
 import torch
 
-from nmpcgen import nets
+from nmpcgen import deploy, nets
 from nmpcgen.bench import scaling
+from nmpcgen.bench.scaling import efficiency as scaling_efficiency, exact as scaling_exact
+from nmpcgen.bench.scaling import report as scaling_report, spec as scaling_spec
 from nmpcgen.cli import make_parser
 
 DI, QUAD = "double_integrator", "quadrotor"
 # the same name on both plants: records are told apart by plant
-TINY = {DI: scaling.ModelSpec("t2x8", 2, 8, source="test"),
-        QUAD: scaling.ModelSpec("t2x8", 2, 8, source="test", plant=QUAD)}
+TINY = {DI: scaling_spec.NetworkSpec("t2x8", 2, 8, source="test"),
+        QUAD: scaling_spec.NetworkSpec("t2x8", 2, 8, source="test", plant=QUAD)}
 PHASES = ("step_us", "step_p90_us", "network_us", "prepare_us", "feedback_us")
 SCALE = 0.3  # a clearly visible network, so that agreeing commands mean the same network
-ST = scaling.Settings(rounds=2, steps=15, warmup=5, naive_budget_s=0.05, naive_min_reps=3,
+ST = scaling_spec.Settings(rounds=2, steps=15, warmup=5, naive_budget_s=0.05, naive_min_reps=3,
                       naive_max_reps=10, naive_mx_always=True, naive_casadi_order=("t2x8",), mm_repeats=3)
 
 
@@ -71,7 +73,7 @@ def test_records_structure(run):
                  (p, "t2x8", "c-taylor", "backend c-taylor"), (p, "t2x8", "naive", "casadi-backend"),
                  (p, "t2x8", "naive", "mx-codegen"), (p, "t2x8", "naive", "mx-codegen, CasADi loop order")}
     assert got == want
-    assert [r["plant"] for r in recs] == sorted((r["plant"] for r in recs), key=scaling.PLANTS.index)
+    assert [r["plant"] for r in recs] == sorted((r["plant"] for r in recs), key=scaling_spec.NOMINAL_MODELS.index)
     for r in recs:
         assert r["status"] == "ok", r
         assert r["params"] == (TINY[DI].params if r["model"] == "t2x8" else 0)
@@ -95,8 +97,8 @@ def test_records_structure(run):
         assert mx["outputs_sha256"] == casadi_order["outputs_sha256"]
         assert mx["lin_check"] == casadi_order["lin_check"]
         # the primary naive record: the casadi backend's, then the stride-1 mx-codegen
-        assert scaling.find(report["records"], "t2x8", "naive", plant=p)["variant"] == "casadi-backend"
-        assert scaling.find([r for r in report["records"] if r["variant"] != "casadi-backend"], "t2x8", "naive",
+        assert scaling_report.find(report["records"], "t2x8", "naive", plant=p)["variant"] == "casadi-backend"
+        assert scaling_report.find([r for r in report["records"] if r["variant"] != "casadi-backend"], "t2x8", "naive",
                             plant=p)["variant"] == "mx-codegen"
         nom = _rec(report, p, "nominal")
         # mx-codegen: linearisation from the harness plus the same plant's nominal solver's QP part
@@ -114,7 +116,7 @@ def test_records_structure(run):
     assert meta["plants"][QUAD]["nx"] == 13 and meta["plants"][QUAD]["residual"] == "v_body (3) -> a_body (3)"
     assert meta["idle_probe"]["model"] == "t2x8" and meta["idle_probe"]["back_to_back_us"] > 0
     assert {t["target"] for t in report["targets"]} and all(t["ok"] is None for t in report["targets"])
-    assert set(report["largest"]) == set(scaling.METHODS)
+    assert set(report["largest"]) == set(scaling_spec.METHODS)
     # t2x8 of the double integrator runs at >= 100 Hz with every method
     assert all(d["100"] is not None and d["100"]["model"] == "t2x8" for d in report["largest"].values())
 
@@ -149,13 +151,13 @@ def test_exact_dynamics_is_the_compiled_exact_node(run, plant):
     RK4 node and its Jacobians (the exact network in every stage, float64)."""
     import nmpcgen
     _, tmp = run
-    cfg = scaling.plant_config(plant)
+    cfg = scaling_spec.plant_config(plant)
     mdir = tmp / "work" / plant / "t2x8"
     solver = nmpcgen.load(mdir / "casadi", threads=1)
     assert (solver.nx, solver.nu) == (cfg.nx, cfg.nu)
     model = nets.mlp(3, 3, 2, 8, seed=0, output_scale=SCALE)
-    exact = scaling.ExactDynamics(cfg, model)
-    nominal = scaling.ExactDynamics(cfg)
+    exact = scaling_exact.ExactDynamics(cfg, model)
+    nominal = scaling_exact.ExactDynamics(cfg)
     ffi, lib, name = solver.ffi, solver.lib, solver.name
     c = lambda a: ffi.cast("double *", a.ctypes.data)  # noqa: E731
     p = np.zeros(1)
@@ -178,9 +180,9 @@ def test_exact_dynamics_is_the_compiled_exact_node(run, plant):
 
 
 def test_double_integrator_nominal_plant_is_exact():
-    cfg = scaling.plant_config(DI)
+    cfg = scaling_spec.plant_config(DI)
     dt = cfg.ocp.dt
-    plant = scaling.ExactDynamics(cfg)
+    plant = scaling_exact.ExactDynamics(cfg)
     rng = np.random.default_rng(0)
     x, u = rng.normal(size=6), rng.normal(size=3)
     xn = plant.step(x, u)
@@ -191,16 +193,16 @@ def test_double_integrator_nominal_plant_is_exact():
     assert np.allclose(A, np.block([[I3, dt * I3], [0 * I3, I3]]), atol=1e-9)
     assert np.allclose(B, np.vstack([0.5 * dt * dt * I3, dt * I3]), atol=1e-9)
     # the reference: rest state (zeros) with the circle's position and world velocity at x[3:5]
-    y = scaling.circle_reference(cfg.ocp.N, dt, 7, cfg.x_rest, cfg.u_rest, cfg.spec.v_index)
+    y = deploy.circle_reference(cfg.ocp.N, dt, cfg.u_rest, 7, cfg.x_rest, cfg.spec.v_index, **scaling_spec.CIRCLE)
     assert y.shape == (cfg.ocp.N + 1, 9)
-    r, height, period, drop = scaling.CIRCLE
+    r, height, period, drop = (*scaling_spec.CIRCLE.values(), scaling_spec.START_DROP)
     om = 2 * np.pi / period
     t = 7 * dt
     assert np.allclose(y[0], [r * np.cos(om * t), r * np.sin(om * t), height, -r * om * np.sin(om * t),
                               r * om * np.cos(om * t), 0, 0, 0, 0])
-    assert np.allclose(scaling.initial_state(cfg.x_rest), [r, 0, height - drop, 0, 0, 0])
-    q = scaling.plant_config(QUAD)
-    yq = scaling.circle_reference(q.ocp.N, dt, 7, q.x_rest, q.u_rest, q.spec.v_index)
+    assert np.allclose(scaling_spec.start_state(cfg.x_rest), [r, 0, height - drop, 0, 0, 0])
+    q = scaling_spec.plant_config(QUAD)
+    yq = deploy.circle_reference(q.ocp.N, dt, q.u_rest, 7, q.x_rest, q.spec.v_index, **scaling_spec.CIRCLE)
     assert yq.shape == (q.ocp.N + 1, 17) and np.allclose(yq[:, 3:7], [1, 0, 0, 0])
     assert np.allclose(yq[0, 7:9], y[0, 3:5]) and np.allclose(yq[:, 13:], q.airframe.hover_thrust)
 
@@ -219,32 +221,32 @@ def test_targets_and_largest_take_the_right_plant():
             _fake(QUAD, "21x512", "ours-torch", 5_256_707, 5000.0, network_vs_min=9.0),
             _fake(DI, "20x512", "ours-torch", 4_994_051, 15000.0, network_vs_min=1.5, network_vs_min_rounds=[1.5],
                   network_min_us=3000.0, matmul_separate_us=1.0, matmul_fused_us=1.0)]
-    t = {x["target"].split(":")[0]: x for x in scaling.target_checks(recs, {"mm_rate_gflops": 100.0})}
+    t = {x["target"].split(":")[0]: x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0})}
     assert t["5x128 (double integrator)"]["measured"] == pytest.approx(60.0)
     assert t["5x128 (double integrator)"]["ok"] is True
     # ours is the faster of the two nmpcgen backends, and the note gives both
     for ct_us, ratio, ok in ((200.0, 30.0, False), (75.0, 80.0, True)):
         five = [r for r in recs if r["model"] == "5x128"]
         slow = [dict(five[0], step_us=500.0, hz=2e3), five[1], _fake(DI, "5x128", "c-taylor", 66947, ct_us)]
-        (x,) = [x for x in scaling.target_checks(slow + recs[2:], {"mm_rate_gflops": 100.0})
+        (x,) = [x for x in scaling_report.target_checks(slow + recs[2:], {"mm_rate_gflops": 100.0})
                 if x["target"].startswith("5x128")]
         assert x["measured"] == pytest.approx(ratio) and x["ok"] is ok
         assert "ours-torch 12.0x (500 µs)" in x["note"] and f"c-taylor {6000 / ct_us:.1f}x" in x["note"]
     # with rounds (every round times ours and naive side by side) the median of the rounds' ratios counts
     five = [dict(r, round_step_us=v) for r, v in zip(recs[:2], ([90.0, 100.0, 150.0], [6300.0, 6000.0, 6000.0]))]
-    (x,) = [x for x in scaling.target_checks(five + recs[2:], {"mm_rate_gflops": 100.0})
+    (x,) = [x for x in scaling_report.target_checks(five + recs[2:], {"mm_rate_gflops": 100.0})
             if x["target"].startswith("5x128")]
     assert x["measured"] == pytest.approx(60.0) and "70.0x / 60.0x / 40.0x" in x["note"]
     assert t["N-5-128 (quadrotor)"]["measured"] == 250.0 and t["N-5-128 (quadrotor)"]["ok"] is True
-    n3 = [x for x in scaling.target_checks(recs, {"mm_rate_gflops": 100.0}) if x["target"].startswith("N-3-32")]
+    n3 = [x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if x["target"].startswith("N-3-32")]
     assert [(x["measured"], x["ok"]) for x in n3] == [(150.0, True), (90.0, False)]
-    eff = [x for x in scaling.target_checks(recs, {"mm_rate_gflops": 100.0}) if "minimal arithmetic" in x["target"]]
+    eff = [x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if "minimal arithmetic" in x["target"]]
     assert len(eff) == 1 and eff[0]["target"].startswith("20x512") and eff[0]["ok"] is True
-    big = scaling.largest_at(recs)
+    big = scaling_report.largest_at(recs)
     assert big["ours-torch"]["50"]["model"] == "20x512" and big["ours-torch"]["100"]["model"] == "5x128"
     assert big["c-taylor"]["50"] is None  # N-3-32 is the quadrotor's
-    assert scaling.largest_at(recs, plant=QUAD)["ours-torch"]["100"]["model"] == "21x512"
-    assert scaling.find(recs, "5x128", "naive", plant=QUAD) is None
+    assert scaling_report.largest_at(recs, plant=QUAD)["ours-torch"]["100"]["model"] == "21x512"
+    assert scaling_report.find(recs, "5x128", "naive", plant=QUAD) is None
 
 
 def test_outputs_written(run):
@@ -267,22 +269,22 @@ def test_outputs_written(run):
 
 
 def test_model_sizes_and_minimal_arithmetic():
-    for spec in scaling.MODELS:
+    for spec in scaling_spec.NETWORKS:
         if spec.params < 200_000:
             m = nets.mlp(spec.n_in, spec.n_out, spec.layers, spec.width)
             assert spec.params == sum(p.numel() for p in m.parameters()), spec.name
-    by = {m.name: m for m in scaling.MODELS}
+    by = {m.name: m for m in scaling_spec.NETWORKS}
     assert by["21x512"].params >= 5_000_000
     table2 = ("2x16", "2x128", "5x16", "5x128", "12x32", "12x128", "20x512", "21x512")
     assert all(by[n].plant == DI for n in table2)
     assert all(by[n].plant == QUAD for n in ("N-3-32", "N-4-64", "N-5-128"))
     # N-5-128 is its own model on the quadrotor, the same shape as 5x128
     assert by["5x128"].params == by["N-5-128"].params == 66947 and not by["5x128"].aliases
-    assert {by[n].plant for n in scaling.QUICK_MODELS} == {DI, QUAD} and "5x128" in scaling.QUICK_MODELS
+    assert {by[n].plant for n in scaling_spec.QUICK_NETWORKS} == {DI, QUAD} and "5x128" in scaling_spec.QUICK_NETWORKS
     spec = by["20x512"]
     # 40 rows through every weight matrix, 2 flops each, at 1e11 flop/s
-    assert scaling.minimal_network_us(spec, 10, 1e11) == pytest.approx(2 * 40 * spec.weights / 1e11 * 1e6)
-    di, q = scaling.plant_config(DI), scaling.plant_config(QUAD)
+    assert scaling_efficiency.minimal_network_us(spec, 10, 1e11) == pytest.approx(2 * 40 * spec.weights / 1e11 * 1e6)
+    di, q = scaling_spec.plant_config(DI), scaling_spec.plant_config(QUAD)
     assert (di.nx, di.nu, di.ocp.N, di.ocp.dt) == (6, 3, 10, 0.1) and (q.nx, q.nu, q.ocp.N) == (13, 4, 10)
 
 

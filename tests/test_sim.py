@@ -33,7 +33,7 @@ def random_states(rng, n):
 
 
 def reference_xdot(x, u, af=AF):
-    """Independent, matrix-form implementation of DESIGN §2 (scipy's rotation, explicit Lambda,
+    """Independent, matrix-form implementation of docs/design.md, "The nominal models" (scipy's rotation, explicit Lambda,
     np.cross), for one state."""
     q = x[3:7]
     r = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()   # scipy wants x-y-z-w

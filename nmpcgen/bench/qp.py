@@ -36,7 +36,6 @@ pinned to one thread and the process (and the harness) to one CPU core.
 """
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import platform
@@ -50,14 +49,13 @@ from pathlib import Path
 
 import numpy as np
 
-#: Environment variables that cap the thread pools of OpenMP, OpenBLAS, MKL and friends.
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+from ..lab.experiment import CONTROL_DT
+from ..codegen import render_template
+from .machine import cpu_model, pin_single_core
 
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
 PY_ROW = "nmpcgen (Python API)"
 SCENARIOS = ("hover", "circle")
-CONTROL_DT = 0.02      # 50 Hz, as in the paper
 CIRCLE_V_AVG = 7.0     # m/s
 TARGETS = {            # the issue's targets (nominal solver)
     "step_median_N10_us": 60.0,
@@ -77,62 +75,6 @@ OSQP_OPTS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polish": Fals
 
 # ---------------------------------------------------------------------------------------------
 # Single core, single thread
-def limit_blas_threads(n: int = 1) -> list[str]:
-    """Cap every OpenBLAS already loaded in this process (numpy's and scipy's bundled copies) to
-    ``n`` threads, and set the environment for libraries loaded later and for child processes.
-    Returns the libraries that were capped.  Linux only (reads /proc/self/maps); elsewhere it
-    only sets the environment."""
-    for var in THREAD_ENV:
-        os.environ[var] = str(n)
-    done = []
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln}
-    except OSError:
-        return done
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                    "openblas_set_num_threads64_", "openblas_set_num_threads"):
-            fn = getattr(lib, sym, None)
-            if fn is not None:
-                fn(ctypes.c_int(n))
-                done.append(path)
-                break
-    return done
-
-
-def pin_single_core() -> dict:
-    """One thread everywhere and, where the OS allows, this process on one CPU core (children,
-    i.e. the timing harness, inherit it).  Returns what was done, for the report."""
-    limit_blas_threads(1)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-    info = {"threads": 1, "cpu": None}
-    if hasattr(os, "sched_setaffinity"):
-        try:
-            cpus = sorted(os.sched_getaffinity(0))
-            cpu = cpus[-1]
-            os.sched_setaffinity(0, {cpu})
-            info["cpu"] = cpu
-        except OSError:
-            pass
-    return info
-
-
-def cpu_model() -> str:
-    try:
-        for ln in Path("/proc/cpuinfo").read_text().splitlines():
-            if ln.startswith("model name"):
-                return ln.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 # ---------------------------------------------------------------------------------------------
 # Recording the problems
 @dataclass
@@ -161,51 +103,9 @@ class Problems:
 
 
 def _plant(cfg):
-    """The simplified simulator (drag and noise) if available, else the nominal model."""
-    try:
-        from ..lab.sim import SimplifiedSim
-        return SimplifiedSim(cfg.airframe, seed=0)
-    except ImportError:  # pragma: no cover - sim.py is part of the package
-        return _NominalPlant(cfg)
-
-
-class _NominalPlant:
-    """Fallback plant: the nominal model, RK4 at 2 ms, inputs clipped to [0, 1]."""
-
-    def __init__(self, cfg, substep: float = 0.002):
-        import casadi as ca
-
-        from ..ocp import continuous_dynamics, rk4
-        x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
-        self.substep = substep
-        self.f = ca.Function("plant", [x, u], [rk4(continuous_dynamics(cfg, None), x, u, substep)])
-
-    def step(self, x, u, dt):
-        x = np.asarray(x, dtype=float)
-        u = np.clip(u, 0.0, 1.0)
-        for _ in range(max(1, int(round(dt / self.substep)))):
-            x = np.asarray(self.f(x, u)).ravel()
-        return x
-
-
-class _CircleReference:
-    """Fallback 5 m circle at constant speed (only if nmpcgen.lab.trajectories is unavailable)."""
-
-    def __init__(self, airframe, v=CIRCLE_V_AVG, r=5.0, z=1.0, duration=9.0):
-        self.airframe, self.v, self.r, self.z, self.duration = airframe, v, r, z, duration
-
-    def sample_grid(self, t0, dt, n):
-        t = t0 + dt * np.arange(n)
-        w = self.v / self.r
-        X = np.zeros((n, 13))
-        X[:, 0] = self.r * np.sin(w * t)
-        X[:, 1] = self.r * np.cos(w * t)
-        X[:, 2] = self.z
-        X[:, 3] = 1.0
-        X[:, 7] = self.v * np.cos(w * t)
-        X[:, 8] = -self.v * np.sin(w * t)
-        U = np.full((n, 4), self.airframe.hover_thrust)
-        return X, U
+    """The simplified simulator (drag and noise)."""
+    from ..lab.sim import SimplifiedSim
+    return SimplifiedSim(cfg.airframe, seed=0)
 
 
 def scenario_reference(name: str, cfg, quick: bool):
@@ -215,11 +115,8 @@ def scenario_reference(name: str, cfg, quick: bool):
         from ..lab.trajectories import hover
         ref = hover((0.0, 0.0, 1.0), duration, cfg.airframe)
     elif name == "circle":
-        try:
-            from ..lab.trajectories import circle
-            ref = circle(v_avg=CIRCLE_V_AVG, airframe=cfg.airframe)
-        except ImportError:  # pragma: no cover
-            ref = _CircleReference(cfg.airframe)
+        from ..lab.trajectories import circle
+        ref = circle(v_avg=CIRCLE_V_AVG, airframe=cfg.airframe)
         duration = 3.0 if quick else ref.duration
     else:
         raise ValueError(f"unknown scenario {name!r}; expected one of {SCENARIOS}")
@@ -336,277 +233,6 @@ class _quiet_fd:
         os.close(self.saved)
 
 
-HARNESS_CPP = r"""
-// Timing harness of nmpcgen bench qp (generated).  Replays recorded RTI problems through
-//   0: the nmpcgen solver "@p@" (prepare, feedback),
-//   1: CasADi-generated prepare + CasADi-generated qrqp,
-//   2: CasADi-generated prepare + HPIPM (CasADi plugin, built here from the QP's sparsity),
-//   3: CasADi-generated prepare + OSQP (CasADi plugin).
-// usage: harness PROBLEMS RESULTS REPEATS
-// RESULTS: int64 prep[S][R][P], int64 feedback[S][R][P], int32 status[S][R][P], double du[S][P][NV]
-// (status and du of the last repeat only).
-#include <casadi/casadi.hpp>
-#include <chrono>
-#include <cstdio>
-#include <cstdlib>
-#include <cstring>
-#include <vector>
-#include "@p@_nmpc.h"
-#include "@prefix@_casadi.h"
-
-#define NX @P@_NX
-#define NU @P@_NU
-#define NY @P@_NY
-#define N @P@_N
-#define NZ (NX + NU)
-#define NW ((N + 1) * NX + N * NU)
-#define NV (N * NU)
-#define NA (N * NX)
-#define NS 4
-#define NNZ_A @NNZ@
-
-using casadi::Dict;
-typedef std::vector<casadi_int> ivec;
-
-static long long now_ns()
-{
-    return std::chrono::duration_cast<std::chrono::nanoseconds>(
-        std::chrono::steady_clock::now().time_since_epoch()).count();
-}
-
-static const double WX[NX] = { @Q@ };
-static const double WU[NU] = { @R@ };
-static const double WN[NX] = { @QN@ };
-static const casadi_int A_COLIND[NW + 1] = { @A_COLIND@ };
-static const casadi_int A_ROW[NNZ_A] = { @A_ROW@ };
-
-// One evaluation target: a CasADi-generated C function (gen, with its work vectors), or a CasADi
-// plugin Function called either through casadi::FunctionBuffer (CasADi's low-overhead path, used
-// for OSQP) or through Function::call on DM vectors (used for HPIPM, whose outputs through a
-// FunctionBuffer stay those of the first solve in CasADi 3.8.2).
-static const casadi_int NNZ_IN[12] = {NW, NW, NNZ_A, NA, NA, NW, NW, NW, NW, NA, 0, 0};
-static const casadi_int NNZ_OUT[4] = {NW, 1, NA, NW};
-
-struct Qp {
-    int (*gen)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int) = nullptr;
-    casadi::FunctionBuffer *fb = nullptr;
-    casadi::Function fn;
-    bool use_call = false;
-    std::vector<casadi::DM> in, out;
-    std::vector<const double *> arg;
-    std::vector<double *> res;
-    std::vector<casadi_int> iw;
-    std::vector<double> w;
-    int mem = 0;
-    void size(casadi_int a, casadi_int r, casadi_int i, casadi_int ww)
-    {
-        arg.assign(a, nullptr);
-        res.assign(r, nullptr);
-        iw.assign(i, 0);
-        w.assign(ww, 0.0);
-    }
-    void bind()  // plugins through a FunctionBuffer: bind the argument and result buffers once
-    {
-        if (!fb)
-            return;
-        for (int i = 0; i < 12; ++i)
-            if (arg[i])
-                fb->set_arg(i, arg[i], NNZ_IN[i] * (casadi_int)sizeof(double));
-        for (int i = 0; i < 4; ++i)
-            if (res[i])
-                fb->set_res(i, res[i], NNZ_OUT[i] * (casadi_int)sizeof(double));
-    }
-    int eval()
-    {
-        if (gen)
-            return gen(arg.data(), res.data(), iw.data(), w.data(), mem);
-        if (use_call) {
-            for (int i = 0; i < 12; ++i)
-                if (arg[i])
-                    std::copy(arg[i], arg[i] + NNZ_IN[i], in[i].ptr());
-            fn.call(in, out);
-            for (int i = 0; i < 4; ++i)
-                if (res[i])
-                    std::copy(out[i].ptr(), out[i].ptr() + NNZ_OUT[i], res[i]);
-            return 0;
-        }
-        fb->_eval();
-        return fb->ret();
-    }
-    int failed()  // outside the timed region
-    {
-        if (gen)
-            return 0;
-        casadi::Dict st = use_call ? fn.stats() : fb->stats();
-        auto it = st.find("success");
-        return it != st.end() && !it->second.to_bool();
-    }
-};
-
-static void plugin(Qp &q, const char *name, const char *solver, const Dict &opts, bool use_call)
-{
-    casadi::Sparsity H = casadi::Sparsity::diag(NW);
-    casadi::Sparsity A(NA, NW, ivec(A_COLIND, A_COLIND + NW + 1), ivec(A_ROW, A_ROW + NNZ_A));
-    q.fn = casadi::conic(name, solver, {{"h", H}, {"a", A}}, opts);
-    q.use_call = use_call;
-    if (use_call) {
-        q.in.resize(12);
-        for (int i = 0; i < 12; ++i)
-            q.in[i] = casadi::DM(q.fn.sparsity_in(i));
-    } else {
-        q.fb = new casadi::FunctionBuffer(q.fn);
-    }
-    q.size(12, 4, 0, 0);
-}
-
-int main(int argc, char **argv)
-{
-    if (argc < 4) {
-        std::fprintf(stderr, "usage: %s PROBLEMS RESULTS REPEATS\n", argv[0]);
-        return 2;
-    }
-    const int R = std::atoi(argv[3]);
-    int hdr[2];
-    FILE *fh = std::fopen(argv[1], "rb");
-    if (!fh || std::fread(hdr, sizeof(int), 2, fh) != 2 || hdr[0] != N) {
-        std::fprintf(stderr, "bad problem file %s\n", argv[1]);
-        return 2;
-    }
-    const int P = hdr[1];
-    const size_t per = (size_t)((N + 1) * NX + NV + (N + 1) * NY + NX);
-    std::vector<double> data(per * P);
-    if (std::fread(data.data(), sizeof(double), data.size(), fh) != data.size()) {
-        std::fprintf(stderr, "short problem file\n");
-        return 2;
-    }
-    std::fclose(fh);
-    auto PX = [&](int p) { return data.data() + per * p; };
-    auto PU = [&](int p) { return PX(p) + (N + 1) * NX; };
-    auto PY = [&](int p) { return PU(p) + NV; };
-    auto PX0 = [&](int p) { return PY(p) + (N + 1) * NY; };
-    auto IDX = [&](int s, int r, int p) { return ((size_t)s * R + r) * P + p; };
-    std::vector<long long> t_prep((size_t)NS * R * P), t_fb((size_t)NS * R * P);
-    std::vector<int> status((size_t)NS * R * P);
-    std::vector<double> du_out((size_t)NS * P * NV);
-    static double Un[NV], u0[NU];
-
-    // 0: nmpcgen
-    @p@_nmpc_t *nm = nullptr;
-    if (@p@_nmpc_create(&nm) != @P@_OK)
-        return 3;
-    auto run_nmpcgen = [&](int r) {
-        @p@_nmpc_reset(nm, PX0(0));  // clears the working set: every replay starts alike
-        for (int p = 0; p < P; ++p) {
-            @p@_nmpc_set_reference(nm, PY(p));
-            @p@_nmpc_set_iterate(nm, PX(p), PU(p));
-            const long long t0 = now_ns();
-            int st = @p@_nmpc_prepare(nm);
-            const long long t1 = now_ns();
-            if (st == @P@_OK)
-                st = @p@_nmpc_feedback(nm, PX0(p), u0);
-            const long long t2 = now_ns();
-            t_prep[IDX(0, r, p)] = t1 - t0;
-            t_fb[IDX(0, r, p)] = t2 - t1;
-            status[IDX(0, r, p)] = st;
-            if (r == R - 1) {
-                @p@_nmpc_get_iterate(nm, nullptr, Un);
-                for (int i = 0; i < NV; ++i)
-                    du_out[((size_t)0 * P + p) * NV + i] = Un[i] - PU(p)[i];
-            }
-        }
-    };
-
-    // 1..3: CasADi pipelines
-    Qp prep, qp[NS];
-    {
-        casadi_int a, r, i, w;
-        @prefix@_prep_incref();
-        @prefix@_prep_work(&a, &r, &i, &w);
-        prep.size(a, r, i, w);
-        prep.gen = @prefix@_prep;
-        prep.mem = @prefix@_prep_checkout();
-        @prefix@_qrqp_incref();
-        @prefix@_qrqp_work(&a, &r, &i, &w);
-        qp[1].size(a, r, i, w);
-        qp[1].gen = @prefix@_qrqp;
-        qp[1].mem = @prefix@_qrqp_checkout();
-    }
-    plugin(qp[2], "@prefix@_hpipm", "hpipm", @HPIPM_OPTS@, true);
-    plugin(qp[3], "@prefix@_osqp", "osqp", @OSQP_OPTS@, false);
-    static double h[NW], g[NW], a[NNZ_A], b[NA], lbx[NW], ubx[NW], wx0[NW], lamx[NW], lama[NA];
-    static double sol[NW], cost[1], lama_out[NA], lamx_out[NW], Xn[(N + 1) * NX];
-    static const double zeros_x[NW] = {0.0}, zeros_a[NA] = {0.0};
-    for (int k = 0; k < N; ++k) {
-        for (int i = 0; i < NX; ++i)
-            h[k * NZ + i] = WX[i];
-        for (int i = 0; i < NU; ++i)
-            h[k * NZ + NX + i] = WU[i];
-    }
-    for (int i = 0; i < NX; ++i)
-        h[N * NZ + i] = WN[i];
-    prep.res[0] = g; prep.res[1] = a; prep.res[2] = b; prep.res[3] = lbx; prep.res[4] = ubx;
-    for (int s = 1; s < NS; ++s) {
-        Qp &f = qp[s];
-        f.arg[0] = h; f.arg[1] = g; f.arg[2] = a; f.arg[3] = b; f.arg[4] = b;
-        f.arg[5] = lbx; f.arg[6] = ubx; f.arg[7] = wx0; f.arg[8] = lamx; f.arg[9] = lama;
-        if (s == 2) {  // HPIPM: CasADi's interface would start the IPM from these; cold is better
-            f.arg[8] = zeros_x;
-            f.arg[9] = zeros_a;
-        }
-        f.res[0] = sol; f.res[1] = cost; f.res[2] = lama_out; f.res[3] = lamx_out;
-        f.bind();
-    }
-    auto run_casadi = [&](int s, int r) {
-        Qp &f = qp[s];
-        std::memset(lamx, 0, sizeof(lamx));  // every replay starts cold
-        std::memset(lama, 0, sizeof(lama));
-        for (int p = 0; p < P; ++p) {
-            const double *X = PX(p), *U = PU(p), *x0 = PX0(p);
-            prep.arg[0] = X; prep.arg[1] = U; prep.arg[2] = PY(p);
-            const long long t0 = now_ns();
-            int st = prep.eval();
-            const long long t1 = now_ns();
-            for (int i = 0; i < NX; ++i)
-                lbx[i] = ubx[i] = x0[i] - X[i];
-            st |= f.eval();
-            for (int k = 0; k <= N; ++k)
-                for (int i = 0; i < NX; ++i)
-                    Xn[k * NX + i] = X[k * NX + i] + sol[k * NZ + i];
-            for (int k = 0; k < N; ++k)
-                for (int i = 0; i < NU; ++i)
-                    Un[k * NU + i] = U[k * NU + i] + sol[k * NZ + NX + i];
-            std::memcpy(lamx, lamx_out, sizeof(lamx));  // warm start of the next solve
-            std::memcpy(lama, lama_out, sizeof(lama));
-            const long long t2 = now_ns();
-            t_prep[IDX(s, r, p)] = t1 - t0;
-            t_fb[IDX(s, r, p)] = t2 - t1;
-            if (r == R - 1) {
-                status[IDX(s, r, p)] = st | f.failed();
-                for (int i = 0; i < NV; ++i)
-                    du_out[((size_t)s * P + p) * NV + i] = Un[i] - U[i];
-            }
-        }
-    };
-    // replays interleave the solvers, so a slow phase of the machine hits all of them alike
-    for (int r = 0; r < R; ++r) {
-        run_nmpcgen(r);
-        for (int s = 1; s < NS; ++s)
-            run_casadi(s, r);
-    }
-    @p@_nmpc_free(nm);
-    fh = std::fopen(argv[2], "wb");
-    if (!fh)
-        return 5;
-    std::fwrite(t_prep.data(), sizeof(long long), t_prep.size(), fh);
-    std::fwrite(t_fb.data(), sizeof(long long), t_fb.size(), fh);
-    std::fwrite(status.data(), sizeof(int), status.size(), fh);
-    std::fwrite(du_out.data(), sizeof(double), du_out.size(), fh);
-    std::fclose(fh);
-    return Xn[0] == 12345.678 ? 1 : 0;  // keeps the state update from being optimised away
-}
-"""
-
-
 def _cpp(value) -> str:
     """A Python option value as a C++ casadi::GenericType initializer."""
     if isinstance(value, bool):
@@ -638,7 +264,7 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     import casadi as ca
 
     from ..build import DEFAULT_CFLAGS, _arch_flags, compiler
-    from ..codegen import c_sources
+    from ..artefact import c_sources
     from ..config import NU, NX
     prep, qrqp, _, _ = casadi_pipeline(cfg, prefix)
     work.mkdir(parents=True, exist_ok=True)
@@ -650,16 +276,12 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     a_sp = prep.sparsity_out("a")
     fmt = lambda v: ", ".join(repr(float(x)) for x in v)  # noqa: E731
     structure = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1)}
-    subs = {
-        "@p@": cfg.name, "@P@": cfg.name.upper(), "@prefix@": prefix, "@NNZ@": str(a_sp.nnz()),
-        "@Q@": fmt(cfg.ocp.Q), "@R@": fmt(cfg.ocp.R), "@QN@": fmt(cfg.ocp.Q_terminal),
-        "@A_COLIND@": ", ".join(map(str, a_sp.colind())), "@A_ROW@": ", ".join(map(str, a_sp.row())),
-        "@HPIPM_OPTS@": _cpp({**structure, "error_on_fail": False, "hpipm": HPIPM_OPTS}),
-        "@OSQP_OPTS@": _cpp({"error_on_fail": False, "osqp": OSQP_OPTS}),
-    }
-    src = HARNESS_CPP
-    for k, v in subs.items():
-        src = src.replace(k, v)
+    src = render_template(
+        "bench/qp_harness.cpp.j2", p=cfg.name, P=cfg.name.upper(), prefix=prefix, nnz=str(a_sp.nnz()),
+        Q=fmt(cfg.ocp.Q), R=fmt(cfg.ocp.R), QN=fmt(cfg.ocp.Q_terminal),
+        a_colind=", ".join(map(str, a_sp.colind())), a_row=", ".join(map(str, a_sp.row())),
+        hpipm_opts=_cpp({**structure, "error_on_fail": False, "hpipm": HPIPM_OPTS}),
+        osqp_opts=_cpp({"error_on_fail": False, "osqp": OSQP_OPTS}))
     (work / "harness.cpp").write_text(src)
     cdir = Path(ca.__file__).resolve().parent
     flags = [*DEFAULT_CFLAGS, *_arch_flags()]
@@ -849,10 +471,10 @@ def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callg
     prepare and of feedback; and, if valgrind is installed, callgrind's instruction counts per
     function (self cost) over a few steps."""
     from ..build import DEFAULT_CFLAGS, _arch_flags, compiler
-    from ..codegen import c_sources
+    from ..artefact import c_sources
     N = problems.X.shape[1] - 1
     src = work / "prof.c"
-    src.write_text(PROFILE_C.replace("@p@", name).replace("@P@", name.upper()))
+    src.write_text(render_template("bench/qp_profile.c.j2", p=name, P=name.upper()))
     exe = work / "prof"
     cmd = [compiler(), *DEFAULT_CFLAGS, *_arch_flags(), "-g", "-I", str(art_dir), str(src),
            *[str(art_dir / s) for s in c_sources(name)], "-lm", "-o", str(exe)]
@@ -956,81 +578,6 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
             parts["libc memset/memcpy"] = parts.get("libc memset/memcpy", 0) + ir
     total = sum(parts.values()) or 1.0
     return sorted(((k, v / total) for k, v in parts.items()), key=lambda kv: -kv[1])
-
-
-PROFILE_C = r"""
-/* Profile of the nmpcgen RTI step on recorded problems: median time of the N stage-function
- * calls alone (the linearisation part of prepare), of prepare and of feedback.
- * usage: prof PROBLEMS REPEATS COUNT [WITH_LIN]  (WITH_LIN 0: skip the stage-function-alone loop) */
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-#include "@p@_nmpc.h"
-#include "@p@_casadi.h"
-#define NX @P@_NX
-#define NU @P@_NU
-#define NY @P@_NY
-#define N @P@_N
-static long long now_ns(void)
-{
-    struct timespec t;
-    clock_gettime(CLOCK_MONOTONIC, &t);
-    return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
-}
-static int cmp(const void *a, const void *b)
-{
-    const long long x = *(const long long *)a, y = *(const long long *)b;
-    return (x > y) - (x < y);
-}
-static double median_us(long long *v, int n)
-{
-    qsort(v, (size_t)n, sizeof(long long), cmp);
-    return v[n / 2] * 1e-3;
-}
-int main(int argc, char **argv)
-{
-    int hdr[2], P, p, k, rep, R, n = 0, with_lin;
-    double *d, xn[NX], A[NX * NX], B[NX * NU], p0[1] = {0.0}, u0[NU];
-    long long *tl, *tp, *tf;
-    const size_t per = (N + 1) * NX + N * NU + (N + 1) * NY + NX;
-    FILE *fh;
-    @p@_nmpc_t *s;
-    if (argc < 4 || !(fh = fopen(argv[1], "rb")) || fread(hdr, sizeof(int), 2, fh) != 2 || hdr[0] != N)
-        return 2;
-    R = atoi(argv[2]);
-    P = hdr[1] < atoi(argv[3]) ? hdr[1] : atoi(argv[3]);
-    with_lin = argc > 4 ? atoi(argv[4]) : 1;
-    d = malloc(sizeof(double) * per * hdr[1]);
-    if (fread(d, sizeof(double), per * hdr[1], fh) != per * hdr[1])
-        return 2;
-    tl = malloc(sizeof(long long) * P * R);
-    tp = malloc(sizeof(long long) * P * R);
-    tf = malloc(sizeof(long long) * P * R);
-    @p@_nmpc_create(&s);
-    for (rep = 0; rep < R; ++rep) {
-        @p@_nmpc_reset(s, d + per * 0 + (N + 1) * NX + N * NU + (N + 1) * NY);
-        for (p = 0; p < P; ++p, ++n) {
-            const double *X = d + per * p, *U = X + (N + 1) * NX, *Y = U + N * NU, *x0 = Y + (N + 1) * NY;
-            long long t0 = now_ns();
-            if (with_lin)
-                for (k = 0; k < N; ++k)
-                    @p@_casadi_lin(X + k * NX, U + k * NU, p0, xn, A, B);
-            tl[n] = now_ns() - t0;
-            @p@_nmpc_set_reference(s, Y);
-            @p@_nmpc_set_iterate(s, X, U);
-            t0 = now_ns();
-            @p@_nmpc_prepare(s);
-            tp[n] = now_ns() - t0;
-            t0 = now_ns();
-            @p@_nmpc_feedback(s, x0, u0);
-            tf[n] = now_ns() - t0;
-        }
-    }
-    printf("linearise_us=%.3f prepare_us=%.3f feedback_us=%.3f\n", median_us(tl, n), median_us(tp, n),
-           median_us(tf, n));
-    return 0;
-}
-"""
 
 
 # ---------------------------------------------------------------------------------------------

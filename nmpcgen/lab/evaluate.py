@@ -1,4 +1,4 @@
-"""``nmpcgen eval``: the paper's closed-loop experiment (DESIGN §7, Table III).
+"""``nmpcgen eval``: the paper's closed-loop experiment (docs/design.md, "The experiments"; the paper's Table III).
 
 Models (rows): ``nominal`` (no residual), ``perfect`` (the paper's Perfect row: the nominal
 controller flying in the disturbance-free simulator, see below), ``exact`` (the simulator's exact
@@ -39,7 +39,7 @@ The two "perfect" rows
     nothing to know.  Our ``perfect`` row is exactly that, and reproduces the paper's row to
     within 1 mm in every column.  It is not an upper bound for the learned models, which fly in
     the disturbed simulator; ``exact`` is: the simulator's deterministic disturbance compiled as
-    a residual.  Under drag the references (flatness of the drag-free model, DESIGN §7) ask for
+    a residual.  Under drag the references (flatness of the drag-free model, docs/design.md, "The experiments") ask for
     body rates and attitudes that are not the ones that fly the path, and the cost's rate weights
     pull the vehicle off it, so ``exact`` tracks the fast lemniscate a few mm worse than
     ``perfect`` (8.9 mm at 7 m/s in a noise-free drag plant; 3.8 mm with the rate weights zeroed,
@@ -73,6 +73,7 @@ from . import trajectories as tr
 from ..config import Config, ResidualConfig, load_config
 from ..errors import ConfigError, ModelError
 from .learn import command_line
+from .experiment import CONTROL_DT
 from .sim import SimplifiedSim
 
 __all__ = [
@@ -87,7 +88,6 @@ QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
 TABLE_MODELS = ("nominal", "perfect", "exact", "gp20", "gp20_all", "n3_32", "n4_64", "n5_128")
 PAPER_COAST = 2.0                            #: coasting time of the paper's code [s]
-CONTROL_DT = 0.02                            #: 50 Hz
 SEED = 2023                                  #: base seed of the plants' noise
 
 #: The paper's Table III (simplified simulation): mean error [mm] per speed, circle and
@@ -902,7 +902,7 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "compiled like the learned models and flown in the disturbed simulator (this row was called Perfect "
         "before).",
         "Exact stays above 5 mm on the lemniscate from 7 m/s (8.6 mm; peak reference speed 10.5 m/s): the "
-        "references come from the differential flatness of the drag-free model (DESIGN §7), so under ~11 m/s² "
+        "references come from the differential flatness of the drag-free model, so under ~11 m/s² "
         "of drag their body rates and attitudes are not the ones that fly the path, and the cost's rate weights "
         "(0.05) pull the vehicle off it where the lemniscate turns hardest. Measured in a noise-free drag plant "
         "with the exact residual: 8.9 mm with the paper's weights, 3.8 mm with only the rate weights zeroed, "
@@ -928,7 +928,7 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "every GP's input (ARD length scales).",
         "GP-20 and the MLPs. The simulator's drag is separable per body axis, which is exactly the per-axis GP's "
         "structure. RMS model error against the simulator's true drag on the dataset's states (x, y) [m/s²]: "
-        + _fit_note(meta) + ". " + _margin_note(meta) + "Three departures from the paper's recipe (DESIGN §7) "
+        + _fit_note(meta) + ". " + _margin_note(meta) + "Three departures from the paper's recipe "
         "bring the MLPs to or below GP-20, each measured on this task. (1) The commands as inputs. The body-z label carries the motor noise's "
         "thrust loss, which depends on u: with v_body alone it differs from the true drag by 0.24 m/s² RMS "
         "(x and y: 0.002), and the MLPs learn it as the training flights' average over the commands. With v_body "

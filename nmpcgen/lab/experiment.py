@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: Control period of the experiments and benchmarks [s]: 50 Hz, as in the paper.
+CONTROL_DT = 0.02
 
 
 @dataclass
@@ -48,7 +50,7 @@ def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
     return np.hstack([X, U])
 
 
-def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 0.02,
+def fly(solver, plant, traj, duration: float | None = None, control_dt: float = CONTROL_DT,
         x0=None, warmup: int = 0) -> Flight:
     """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
     trajectory's), commanding every ``control_dt`` seconds.  ``warmup`` RTI iterations at the

@@ -1,5 +1,5 @@
 """Learning the residual from flight data: collection, datasets, training, and a sparse-GP baseline
-(DESIGN §3, §7).  Behind ``nmpcgen collect`` and ``nmpcgen train``.
+(docs/design.md, "The residual" and "The experiments").  Behind ``nmpcgen collect`` and ``nmpcgen train``.
 
 Collection (:func:`collect`)
     The nominal solver (the config built without a model) flies a :class:`TargetFlight`, a random
@@ -1163,7 +1163,7 @@ def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", s
 # CLI entry points (``nmpcgen collect``, ``nmpcgen train``; parsers in :mod:`nmpcgen.cli`)
 
 _ROOT = Path(__file__).resolve().parents[2]
-PLANTS = ("simplified", "drag", "perfect")
+PLANT_KINDS = ("simplified", "drag", "perfect")
 
 
 def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
@@ -1175,7 +1175,7 @@ def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
         return SimplifiedSim(airframe, force_torque_noise=False, motor_noise=False, seed=seed)
     if kind == "perfect":
         return SimplifiedSim.perfect(airframe, seed=seed)
-    raise ConfigError(f"plant: expected one of {', '.join(PLANTS)}, got {kind!r}")
+    raise ConfigError(f"plant: expected one of {', '.join(PLANT_KINDS)}, got {kind!r}")
 
 
 def _cli_config(path) -> Config:

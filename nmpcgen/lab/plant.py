@@ -4,7 +4,7 @@ Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own si
 bridge to real hardware: closed-loop code (``nmpcgen sim``, ``nmpcgen collect``,
 ``nmpcgen eval``) needs only the three methods below and the ``rng`` attribute.
 
-Conventions (DESIGN §2), shared by every plant:
+Conventions (docs/design.md, "The nominal models"), shared by every plant:
 
 * state ``x`` in R^13: ``[p (3, m, world), q (4, unit quaternion w-x-y-z, body to world),
   v (3, m/s, world), w (3, rad/s, body rates)]``;

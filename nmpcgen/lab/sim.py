@@ -1,6 +1,6 @@
 """The paper's simplified quadrotor simulator, and the nominal model in plain numpy.
 
-Model (DESIGN §2 and §7).  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`), input ``u`` =
+Model (docs/design.md, "The nominal models" and "The experiments").  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`), input ``u`` =
 normalised rotor thrusts, ``T = max_thrust * u`` [N]:
 
 * ``p' = v``
@@ -170,7 +170,7 @@ def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:
 # Public numpy helpers
 
 def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
-    """State derivative ``x'`` of the nominal model (DESIGN §2).
+    """State derivative ``x'`` of the nominal model (docs/design.md, "The nominal models").
 
     Parameters
     ----------
@@ -190,7 +190,7 @@ def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
 def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
     """One classic RK4 step of :func:`nominal_dynamics` over ``dt`` seconds with ``u`` held.
 
-    No quaternion renormalisation (this is the discretisation the OCP uses, DESIGN §4).  Accepts
+    No quaternion renormalisation (this is the discretisation the OCP uses, docs/design.md, "The optimal control problem").  Accepts
     batches like :func:`nominal_dynamics`.
     """
     x = _batch(x, "x", NX, "states")

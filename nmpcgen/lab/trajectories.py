@@ -21,7 +21,7 @@ up to snap, plus a heading rule, from which :func:`flat_reference` computes the 
   the four rotor thrusts by solving the 4x4 allocation, normalised by ``max_thrust``.  They are
   NOT clipped to [0, 1]: a reference that asks for more than the motors give shows it.
 
-Shapes (radius ``r``, height ``z``, angle ``theta(t)``, DESIGN §7):
+Shapes (radius ``r``, height ``z``, angle ``theta(t)``, docs/design.md, "The experiments"):
 
 * :class:`Circle`: ``x = r sin(theta), y = r cos(theta)``, starting at ``(0, r, z)``;
 * :class:`Lemniscate`: ``x = r cos(theta), y = r sin(theta) cos(theta)``, starting at ``(r, 0, z)``.
@@ -674,7 +674,7 @@ _SMOOTH_PEAK_D2 = float(np.max(np.abs(P.polyval(np.linspace(0, 1, 20001), _SMOOT
 
 
 class RandomWaypoints(Trajectory):
-    """Rest-to-rest flights between random targets, for data collection (DESIGN §7).
+    """Rest-to-rest flights between random targets, for data collection (docs/design.md, "The experiments").
 
     Starting at ``start``, each target lies ``min_distance``..``max_distance`` metres from the
     previous one in a uniformly random direction, inside ``bounds`` (rejection sampling).  Each leg
