@@ -156,4 +156,11 @@ def test_templates_are_packaged():
     py = tomllib.loads((root / "pyproject.toml").read_text())
     assert py["tool"]["setuptools"]["package-dir"]["nmpcgen.templates"] == "templates"
     for t, _ in codegen.TEMPLATES:
-        assert (root / "templates" / t).is_file()
+        for name in {t.format(runner=r) for r in codegen.RUNNERS.values()}:  # the runner's variants
+            assert (root / "templates" / name).is_file(), name
+    # every template under templates/ (the benchmark harnesses too) goes into the wheel
+    from fnmatch import fnmatch
+    globs = [Path(g) for g in py["tool"]["setuptools"]["package-data"]["nmpcgen.templates"]]
+    for f in (root / "templates").rglob("*.j2"):
+        rel = f.relative_to(root / "templates")
+        assert any(rel.parent == g.parent and fnmatch(rel.name, g.name) for g in globs), rel
