@@ -11,8 +11,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_subpackages_are_in_the_wheel():
     packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    for sub in (p for p in (ROOT / "nmpcgen").iterdir() if (p / "__init__.py").is_file()):
-        assert f"nmpcgen.{sub.name}" in packages, sub
+    for init in (ROOT / "nmpcgen").rglob("__init__.py"):
+        name = ".".join(init.parent.relative_to(ROOT).parts)
+        assert name in packages, f"{name} is not in pyproject's packages: the wheel would lack it"
 
 
 def test_old_import_paths_alias_the_moved_modules():
