@@ -11,6 +11,7 @@ theme:
   name: mkdocs
 nav:
   - Overview: index.md
+  - Design: design.md
   - Getting started: getting-started.md
   - Config reference: config.md
   - Command line: cli.md

@@ -181,7 +181,8 @@ def config_reference() -> str:
 def c_api_reference(name: str = "quad") -> str:
     """The exported C functions and status codes of a solver called ``name`` as markdown, from the
     same lists the header ``<name>_nmpc.h`` is rendered from (:mod:`nmpcgen.codegen`)."""
-    from .codegen import STATUSES, prototypes
+    from .artefact import STATUSES
+    from .codegen import prototypes
     out = ["### Functions\n", "| function | what it does |", "|---|---|"]
     for doc, proto in prototypes(name):
         out.append(f"| `{proto}` | {_cell(doc)} |")

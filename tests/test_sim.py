@@ -1,4 +1,4 @@
-"""Tests of nmpcgen.sim (the simplified simulator and the numpy nominal model) and of the Plant
+"""Tests of nmpcgen.lab.sim (the simplified simulator and the numpy nominal model) and of the Plant
 protocol it implements."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
 from nmpcgen.config import Airframe
-from nmpcgen.plant import Plant, check_state
-from nmpcgen.sim import (SimplifiedSim, nominal_dynamics, rk4_step, rotation_matrix)
+from nmpcgen.lab.plant import Plant, check_state
+from nmpcgen.lab.sim import (SimplifiedSim, nominal_dynamics, rk4_step, rotation_matrix)
 
 AF = Airframe()
 H = 5e-4  # default substep
@@ -33,7 +33,7 @@ def random_states(rng, n):
 
 
 def reference_xdot(x, u, af=AF):
-    """Independent, matrix-form implementation of DESIGN §2 (scipy's rotation, explicit Lambda,
+    """Independent, matrix-form implementation of docs/design.md, "The nominal models" (scipy's rotation, explicit Lambda,
     np.cross), for one state."""
     q = x[3:7]
     r = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()   # scipy wants x-y-z-w

@@ -1,4 +1,4 @@
-"""``nmpcgen eval``: the paper's closed-loop experiment (DESIGN §7, Table III).
+"""``nmpcgen eval``: the paper's closed-loop experiment (docs/design.md, "The experiments"; the paper's Table III).
 
 Models (rows): ``nominal`` (no residual), ``perfect`` (the paper's Perfect row: the nominal
 controller flying in the disturbance-free simulator, see below), ``exact`` (the simulator's exact
@@ -11,13 +11,13 @@ Every model goes through the same compiler (:func:`nmpcgen.build`) and runtime.
 
 Flights (columns): the circle and the lemniscate of radius 5 m at z = 1 m, speeds
 {2, 4.5, 7, 9.5, 12} m/s, heading ``"zero_rate"``, flown at 50 Hz in
-:class:`~nmpcgen.sim.SimplifiedSim` (drag and noise on, RK4 at 0.5 ms), one seed per track and
+:class:`~nmpcgen.lab.sim.SimplifiedSim` (drag and noise on, RK4 at 0.5 ms), one seed per track and
 speed shared by all models.
 
 How the speed labels are read (``speed_def``)
     The paper's table heads say v_avg, but a 5 m circle at v_avg = 12 m/s needs about 25 m/s of
     peak speed and 127 m/s² of centripetal acceleration, beyond the 80 N of the airframe (see
-    :mod:`nmpcgen.trajectories`); the paper's own code instead parameterises its references by
+    :mod:`nmpcgen.lab.trajectories`); the paper's own code instead parameterises its references by
     v_max, a nominal speed that enters only through the angular acceleration
     ``alpha = 0.25 v_max / r``, with coasting phases of a fixed 2 s.  ``"paper"`` (the default)
     rebuilds exactly that profile
@@ -27,7 +27,7 @@ How the speed labels are read (``speed_def``)
     4/pi) v_max = 1.07 v_max``, and the lemniscate, whose path speed is ``r theta' sqrt(sin² theta
     + cos² 2 theta)``, at up to 1.5 v_max (18 m/s in the last column, where the reference's rotor
     thrusts leave [0, 1]).  ``"peak"``
-    reads the label as the true peak path speed (:func:`nmpcgen.trajectories.circle` with
+    reads the label as the true peak path speed (:func:`nmpcgen.lab.trajectories.circle` with
     ``v_max``).  Either way the measured v_avg and peak speed of every column are reported.  The
     heading is ``"zero_rate"``: with ``"yaw0"`` the reference thrusts leave [0, 1] from about
     v_avg = 4.5 m/s.
@@ -39,7 +39,7 @@ The two "perfect" rows
     nothing to know.  Our ``perfect`` row is exactly that, and reproduces the paper's row to
     within 1 mm in every column.  It is not an upper bound for the learned models, which fly in
     the disturbed simulator; ``exact`` is: the simulator's deterministic disturbance compiled as
-    a residual.  Under drag the references (flatness of the drag-free model, DESIGN §7) ask for
+    a residual.  Under drag the references (flatness of the drag-free model, docs/design.md, "The experiments") ask for
     body rates and attitudes that are not the ones that fly the path, and the cost's rate weights
     pull the vehicle off it, so ``exact`` tracks the fast lemniscate a few mm worse than
     ``perfect`` (8.9 mm at 7 m/s in a noise-free drag plant; 3.8 mm with the rate weights zeroed,
@@ -68,11 +68,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import __version__
+from .. import __version__
 from . import trajectories as tr
-from .config import Config, ResidualConfig, load_config
-from .errors import ConfigError, ModelError
+from ..config import Config, ResidualConfig, load_config
+from ..errors import ConfigError, ModelError
 from .learn import command_line
+from .experiment import CONTROL_DT
 from .sim import SimplifiedSim
 
 __all__ = [
@@ -81,13 +82,12 @@ __all__ = [
     "markdown", "main",
 ]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)          #: the paper's speed labels [m/s]
 QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
 TABLE_MODELS = ("nominal", "perfect", "exact", "gp20", "gp20_all", "n3_32", "n4_64", "n5_128")
 PAPER_COAST = 2.0                            #: coasting time of the paper's code [s]
-CONTROL_DT = 0.02                            #: 50 Hz
 SEED = 2023                                  #: base seed of the plants' noise
 
 #: The paper's Table III (simplified simulation): mean error [mm] per speed, circle and
@@ -109,7 +109,7 @@ SAMPLES = 60000
 MAX_EPOCHS = 800
 
 #: Output weights of the MLPs' training loss per residual output block (see
-#: :func:`nmpcgen.learn.train_module`): body z weighted by 0.1.  Its label carries 0.24 m/s² RMS
+#: :func:`nmpcgen.lab.learn.train_module`): body z weighted by 0.1.  Its label carries 0.24 m/s² RMS
 #: that no velocity feature explains (the motor noise's thrust loss, which depends on the
 #: commands; x and y: 0.002 m/s²), and with equal weights that noise sets the step sizes of the
 #: shared hidden layers: measured on 20k samples of this table's data, N-3-32 fits the true x/y
@@ -319,7 +319,7 @@ class ModelEntry:
     config: Config
     path: Path | None          #: TorchScript file, None for the nominal solver
     info: dict                 #: what went into it (training report summary, provenance)
-    plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.learn.make_plant` kinds)
+    plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.lab.learn.make_plant` kinds)
 
 
 class Evaluation:
@@ -505,8 +505,8 @@ class Evaluation:
 
     def solver(self, entry: ModelEntry):
         """Build (cached by the compiler) and load the solver of ``entry``."""
-        from .pipeline import build
-        from .solver import load
+        from ..pipeline import build
+        from ..solver import load
         cname = "ev_" + re.sub(r"[^a-z0-9_]", "_", entry.name.lower())[:29]
         cfg = entry.config.replace(name=cname)
         out = build(cfg, entry.path, self.work / "solvers" / cname)
@@ -714,7 +714,7 @@ def main(a) -> int:
     """``nmpcgen eval`` (arguments from :func:`nmpcgen.cli.make_parser`)."""
     t_start = time.perf_counter()
     torch.set_num_threads(1)
-    from .resources import config_file
+    from ..resources import config_file
     cfg = load_config(a.config or config_file())
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
@@ -903,7 +903,7 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "compiled like the learned models and flown in the disturbed simulator (this row was called Perfect "
         "before).",
         "Exact stays above 5 mm on the lemniscate from 7 m/s (8.6 mm; peak reference speed 10.5 m/s): the "
-        "references come from the differential flatness of the drag-free model (DESIGN §7), so under ~11 m/s² "
+        "references come from the differential flatness of the drag-free model, so under ~11 m/s² "
         "of drag their body rates and attitudes are not the ones that fly the path, and the cost's rate weights "
         "(0.05) pull the vehicle off it where the lemniscate turns hardest. Measured in a noise-free drag plant "
         "with the exact residual: 8.9 mm with the paper's weights, 3.8 mm with only the rate weights zeroed, "
@@ -929,7 +929,7 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "every GP's input (ARD length scales).",
         "GP-20 and the MLPs. The simulator's drag is separable per body axis, which is exactly the per-axis GP's "
         "structure. RMS model error against the simulator's true drag on the dataset's states (x, y) [m/s²]: "
-        + _fit_note(meta) + ". " + _margin_note(meta) + "Three departures from the paper's recipe (DESIGN §7) "
+        + _fit_note(meta) + ". " + _margin_note(meta) + "Three departures from the paper's recipe "
         "bring the MLPs to or below GP-20, each measured on this task. (1) The commands as inputs. The body-z label carries the motor noise's "
         "thrust loss, which depends on u: with v_body alone it differs from the true drag by 0.24 m/s² RMS "
         "(x and y: 0.002), and the MLPs learn it as the training flights' average over the commands. With v_body "

@@ -1,6 +1,6 @@
 """The paper's simplified quadrotor simulator, and the nominal model in plain numpy.
 
-Model (DESIGN §2 and §7).  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.plant`), input ``u`` =
+Model (docs/design.md, "The nominal models" and "The experiments").  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`), input ``u`` =
 normalised rotor thrusts, ``T = max_thrust * u`` [N]:
 
 * ``p' = v``
@@ -46,7 +46,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import Airframe
+from ..config import Airframe
 from .plant import NU, NX, check_input, check_state
 
 __all__ = [
@@ -170,7 +170,7 @@ def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:
 # Public numpy helpers
 
 def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
-    """State derivative ``x'`` of the nominal model (DESIGN §2).
+    """State derivative ``x'`` of the nominal model (docs/design.md, "The nominal models").
 
     Parameters
     ----------
@@ -190,7 +190,7 @@ def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
 def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
     """One classic RK4 step of :func:`nominal_dynamics` over ``dt`` seconds with ``u`` held.
 
-    No quaternion renormalisation (this is the discretisation the OCP uses, DESIGN §4).  Accepts
+    No quaternion renormalisation (this is the discretisation the OCP uses, docs/design.md, "The optimal control problem").  Accepts
     batches like :func:`nominal_dynamics`.
     """
     x = _batch(x, "x", NX, "states")
@@ -248,7 +248,7 @@ class Disturbances:
 class SimplifiedSim:
     """The simplified simulator of Salzmann et al. (2023): the nominal model plus drag, force and
     torque noise and motor noise, integrated with RK4 at ``substep`` seconds.  Implements
-    :class:`nmpcgen.plant.Plant`.
+    :class:`nmpcgen.lab.plant.Plant`.
 
     Parameters
     ----------

@@ -54,18 +54,18 @@ def plot_comparison(flights: dict, path, title: str = "") -> Path:
 
 
 def run_demo(args) -> int:
-    from . import resources
+    from .. import resources
     from . import trajectories as tr
-    from .config import load_config
+    from ..config import load_config
     from .experiment import fly
-    from .pipeline import build
+    from ..pipeline import build
     from .sim import SimplifiedSim
-    from .solver import load
+    from ..solver import load
 
     cfg_path = Path(args.config) if args.config else resources.config_file()
     nominal_only = bool(getattr(args, "nominal", False))
     if nominal_only and args.model:
-        from .errors import ConfigError
+        from ..errors import ConfigError
         raise ConfigError("demo: give either --model or --nominal, not both")
     model = None if nominal_only else (Path(args.model) if args.model else resources.example_model())
     out = Path(args.output) if args.output else Path("generated") / "demo"

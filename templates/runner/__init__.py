@@ -1,1 +1,0 @@
-"""The libtorch C++ runner templates (package data)."""
