@@ -833,14 +833,18 @@ def time_cli_build(N: int, work: Path) -> dict:
     cfg_file.write_text(f'name = "buildtime{N}"\n\n[ocp]\nN = {N}\n')
     out = work / f"buildtime{N}"
     shutil.rmtree(out, ignore_errors=True)
+    cache = work / f"module-cache-{N}"  # an empty module cache: the compile is timed
+    shutil.rmtree(cache, ignore_errors=True)
+    env = {**os.environ, "NMPCGEN_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
-                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[1]))
+                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[1]), env=env)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise RuntimeError(f"nmpcgen build failed:\n{res.stdout}\n{res.stderr}")
     c_kib = sum(f.stat().st_size for f in out.iterdir() if f.suffix in (".c", ".h")) / 1024
-    return {"N": N, "wall_s": wall, "c_kib": c_kib, "cli_output": res.stdout.strip()}
+    # the results are committed: the temporary folder's path is the host's, not the result's
+    return {"N": N, "wall_s": wall, "c_kib": c_kib, "cli_output": res.stdout.strip().replace(str(work), "<work>")}
 
 
 def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callgrind: bool = True) -> dict | None:

@@ -4,6 +4,12 @@ cffi writes the binding module's C (API mode); gcc is called directly (argument 
 shell) so that a failed compile raises :class:`BuildError` with the command, the exit code and
 the compiler's output.  The module is named after the solver and the hash of every input, so two
 different solvers load side by side in one process and nothing is rebuilt when nothing changed.
+
+Only the files the manifest lists are compiled, and not where they lie: their bytes are copied
+into a private folder of the module cache (:func:`cache_dir`; owned by the user, mode 0700) and
+compiled there without any ``-I`` of a folder the artefact controls, so a header placed beside the
+sources (a ``math.h`` with a constructor, say) is never seen, and the compiled module lives in the
+cache, not in the artefact folder, where someone else's prebuilt ``.so`` could wait.
 """
 from __future__ import annotations
 
@@ -13,9 +19,13 @@ import io
 import importlib.machinery
 import importlib.util
 import os
+import shutil
+import stat
 import subprocess
 import sys
 import sysconfig
+import tempfile
+import time
 from pathlib import Path
 
 import cffi
@@ -63,57 +73,122 @@ def artefact_sources(art_dir, name: str) -> list[str]:
     return c_sources(name)
 
 
-def _digest(art_dir: Path, name: str, flags: list[str]) -> str:
-    h = hashlib.sha256()
+#: Cached modules unused for this long are removed when another module is compiled.
+CACHE_MAX_AGE_S = 30 * 24 * 3600
+
+
+def cache_dir() -> Path:
+    """The private module cache: ``$NMPCGEN_CACHE_DIR``, else ``$XDG_CACHE_HOME/nmpcgen``, else
+    ``~/.cache/nmpcgen``.  Created with mode 0700; a folder that another user owns or that others
+    may write is refused (:class:`BuildError`)."""
+    env = os.environ.get("NMPCGEN_CACHE_DIR")
+    if env:
+        d = Path(env)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        d = Path(base) / "nmpcgen"
+    try:
+        d.mkdir(parents=True, exist_ok=True, mode=0o700)
+        st = d.stat()
+    except OSError as exc:
+        raise BuildError(f"module cache {d}: cannot create it ({exc.strerror}); set NMPCGEN_CACHE_DIR") from None
+    if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise BuildError(f"module cache {d}: owned by another user or writable by others (mode "
+                         f"{stat.S_IMODE(st.st_mode):o}); expected a private folder (chmod 700) or set "
+                         f"NMPCGEN_CACHE_DIR")
+    return d
+
+
+def _sources(art_dir: Path, name: str, expected: dict | None) -> dict[str, bytes]:
+    """{file: bytes} of the C sources and headers the module is compiled from, read once; with
+    ``expected`` ({file: sha256}, the manifest's) every file must match its digest."""
     srcs = artefact_sources(art_dir, name)
     headers = [s[:-2] + ".h" for s in srcs if s != f"{name}_nmpc.c"] + [f"{name}_nmpc.h", f"{name}_cffi.h"]
-    for f in sorted(srcs + headers):
+    out = {}
+    for f in sorted(set(srcs + headers)):
+        try:
+            data = (art_dir / f).read_bytes()
+        except OSError as exc:
+            raise BuildError(f"{art_dir / f}: cannot read a source of solver {name!r} ({exc.strerror})") from None
+        if expected is not None:
+            from .errors import ArtefactError
+            if f not in expected:
+                raise ArtefactError(f"{art_dir / f}: compiled into the module but not listed in the manifest")
+            if hashlib.sha256(data).hexdigest() != expected[f]:
+                raise ArtefactError(f"{art_dir / f}: content changed since generation; regenerate with "
+                                    f"nmpcgen build")
+        out[f] = data
+    return out
+
+
+def _digest(files: dict[str, bytes], flags: list[str]) -> str:
+    h = hashlib.sha256()
+    for f, data in sorted(files.items()):
         h.update(f.encode())
-        h.update((art_dir / f).read_bytes())
+        h.update(data)
     h.update(" ".join(flags).encode())
     h.update(compiler().encode())
     h.update(sys.version.encode())
     return h.hexdigest()
 
 
-def build_module(art_dir, name: str) -> Path:
-    """Compile (if needed) and return the path of the extension module of solver ``name``."""
+def _prune(cache: Path, keep: Path) -> None:
+    now = time.time()
+    for old in cache.glob("_nmpcgen_*"):
+        try:
+            st = old.stat()  # last use: the access time (importing reads it), else the compile
+            if old != keep and now - max(st.st_atime, st.st_mtime) > CACHE_MAX_AGE_S:
+                old.unlink()
+        except OSError:
+            pass
+    for work in cache.glob("build-*"):  # left by a killed compile
+        with contextlib.suppress(OSError):
+            if now - work.stat().st_mtime > 24 * 3600:
+                shutil.rmtree(work, ignore_errors=True)
+
+
+def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
+    """Compile (if needed) and return the path of the extension module of solver ``name``.
+
+    ``expected`` ({file: sha256}, the manifest's ``sha256.files``) makes every compiled file match
+    its digest (:class:`ArtefactError` otherwise)."""
     art_dir = Path(art_dir)
     flags = list(DEFAULT_CFLAGS) + list(MODULE_FP_FLAGS) + _arch_flags()
-    digest = _digest(art_dir, name, flags)
+    files = _sources(art_dir, name, expected)
+    digest = _digest(files, flags)
     mod = module_name(name, digest)
     suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
-    bdir = art_dir / BUILD_DIR
-    target = bdir / (mod + suffix)
+    cache = cache_dir()
+    target = cache / (mod + suffix)
     if target.is_file():
         return target
-    bdir.mkdir(exist_ok=True)
-    ffi = cffi.FFI()
-    ffi.cdef((art_dir / f"{name}_cffi.h").read_text())
-    mlp = f'#include "{name}_mlp.h"\n' if f"{name}_mlp.c" in artefact_sources(art_dir, name) else ""
-    ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n' + mlp)
-    csrc = bdir / f"{mod}.c"
-    with contextlib.redirect_stdout(io.StringIO()):  # cffi announces the file it writes
-        ffi.emit_c_code(str(csrc))
-    inc = sysconfig.get_paths()["include"]
-    tmp = bdir / (mod + suffix + ".tmp")
-    cmd = [compiler(), "-shared", "-fPIC", *flags, "-fvisibility=default", f"-I{inc}", f"-I{art_dir}",
-           str(csrc), *[str(art_dir / s) for s in artefact_sources(art_dir, name)], "-o", str(tmp), "-lm"]
+    work = Path(tempfile.mkdtemp(prefix=f"build-{name}-", dir=cache))
     try:
-        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    except FileNotFoundError:
-        raise BuildError(f"C compiler {compiler()!r} not found (set CC)", cmd) from None
-    if res.returncode != 0:
-        raise BuildError(f"compiling solver {name!r} failed", cmd, res.returncode,
-                         (res.stdout + res.stderr).strip())
-    os.replace(tmp, target)
-    # remove stale modules of earlier inputs
-    for old in bdir.glob(f"_nmpcgen_{name}_*"):
-        if old.name not in (target.name, csrc.name):
-            try:
-                old.unlink()
-            except OSError:
-                pass
+        for f, data in files.items():
+            (work / f).write_bytes(data)
+        ffi = cffi.FFI()
+        ffi.cdef(files[f"{name}_cffi.h"].decode())
+        mlp = f'#include "{name}_mlp.h"\n' if f"{name}_mlp.c" in files else ""
+        ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n' + mlp)
+        csrc = work / f"{mod}.c"
+        with contextlib.redirect_stdout(io.StringIO()):  # cffi announces the file it writes
+            ffi.emit_c_code(str(csrc))
+        inc = sysconfig.get_paths()["include"]
+        tmp = work / (mod + suffix)
+        # quoted includes resolve in the sources' own (private) folder; no -I of the artefact's
+        cmd = [compiler(), "-shared", "-fPIC", *flags, "-fvisibility=default", f"-I{inc}", csrc.name,
+               *artefact_sources(art_dir, name), "-o", tmp.name, "-lm"]
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=work)
+        except FileNotFoundError:
+            raise BuildError(f"C compiler {compiler()!r} not found (set CC)", cmd) from None
+        if res.returncode != 0:
+            raise BuildError(f"compiling solver {name!r} failed", cmd, res.returncode,
+                             (res.stdout + res.stderr).strip())
+        os.replace(tmp, target)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    _prune(cache, target)
     return target
 
 

@@ -1,13 +1,15 @@
 """Command line: ``nmpcgen build | inspect | pack | demo | bench | collect | train | eval ...`` (also ``python -m nmpcgen``).
 
 Exit codes: 0 success, 2 bad config or arguments, 3 bad model, 4 bad artefact, 5 build failure,
-6 solver failure, 1 anything unexpected.
+6 solver failure, 1 anything unexpected.  Every error is one line on stderr; ``--debug`` (anywhere
+on the command line) adds the traceback.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import traceback
 from pathlib import Path
 
 from .errors import ConfigError, NmpcgenError
@@ -61,6 +63,7 @@ def _cmd_inspect(a) -> int:
 def _cmd_pack(a) -> int:
     from . import deploy
     out = Path(a.output) if a.output else Path(f"{Path(a.dir).resolve().name}.tar.gz")
+    deploy.check_bundle_path(a.dir, out)
     for note in deploy.pack_warnings(a.dir):
         print(f"nmpcgen: note: {note}", file=sys.stderr)
     deploy.pack(a.dir, out, prefix=a.prefix)
@@ -169,7 +172,8 @@ def _add_learning_parsers(sub) -> None:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="nmpcgen", description=__doc__.splitlines()[0])
+    p = _Parser(prog="nmpcgen", description=__doc__.splitlines()[0],
+                epilog="--debug (any position): print the traceback of an error as well")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     b = sub.add_parser("build", help="generate and compile a solver from a config and a TorchScript model")
     b.add_argument("config", help="TOML config file")
@@ -205,15 +209,42 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Operating-system errors the CLI reports as bad input (exit 2): a path that is not what the
+#: command needs.  Any other unexpected exception is an internal error (exit 1).
+_INPUT_OS_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, FileExistsError)
+
+
 def main(argv=None) -> int:
+    """Run one command; returns its exit code.  Errors print one line (``nmpcgen: Class: message``) and
+    a hint; ``--debug`` prints the traceback as well."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if debug:
+        argv.remove("--debug")
     args = make_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except NmpcgenError as exc:
+        if debug:
+            traceback.print_exc()
         print(f"nmpcgen: {type(exc).__name__}: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+    except _INPUT_OS_ERRORS as exc:
+        if debug:
+            traceback.print_exc()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"nmpcgen: ConfigError: {where}{exc.strerror or exc}", file=sys.stderr)
+        return ConfigError.exit_code
+    except Exception as exc:  # noqa: BLE001 - the CLI never shows a traceback unless asked
+        if debug:
+            traceback.print_exc()
+        first = (str(exc).strip().splitlines() or [""])[0]
+        print(f"nmpcgen: internal error: {type(exc).__name__}: {first}", file=sys.stderr)
+        print("nmpcgen: hint: this is a bug in nmpcgen or an input it does not check yet; rerun with --debug "
+              "for the traceback and report it", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -89,7 +89,7 @@ MODELS = {
         Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
         residual=(("v_world",), ("a_world",))),
 }
-NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,31}\Z")  # \Z: "$" would accept a trailing newline
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
     "enum", "extern", "float", "for", "goto", "if", "inline", "int", "long", "register",
@@ -309,6 +309,7 @@ class Config:
                 if name not in offered:
                     raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
                                       f"{self.model!r}; expected one of {list(offered)}")
+        check_physics(self)
 
     @property
     def spec(self) -> ModelSpec:
@@ -351,6 +352,53 @@ class Config:
 
     def replace(self, **changes) -> "Config":
         return dataclasses.replace(self, **changes)
+
+
+#: Every cost weight lies in this range (zeros allowed in Q and Q_terminal), and the largest weight
+#: is at most :data:`MAX_WEIGHT_RATIO` times the smallest input weight: beyond that the condensed
+#: QP's Hessian is numerically singular in double precision and every step fails.
+WEIGHT_RANGE = (1e-6, 1e6)
+MAX_WEIGHT_RATIO = 1e9
+
+
+def check_physics(cfg: "Config") -> None:
+    """Refuse what no vehicle can fly: the quadrotor's normalised rotor thrusts lie in [0, 1] (0: off,
+    1: ``max_thrust``) and hover thrust strictly inside ``[u_min, u_max]`` for every rotor; cost weights
+    in :data:`WEIGHT_RANGE` with a ratio of at most :data:`MAX_WEIGHT_RATIO`.  Messages name the field,
+    the number and the allowed range."""
+    ocp = cfg.ocp
+    if cfg.model == "quadrotor":
+        hover = cfg.airframe.hover_thrust
+        for i, (lo, hi) in enumerate(zip(ocp.u_min, ocp.u_max)):
+            if lo < 0.0:
+                raise ConfigError(f"ocp.u_min[{i}]: value {lo!r} is a negative thrust; expected a normalised "
+                                  f"rotor thrust in [0, 1] (rotors push, they cannot pull)")
+            if hi > 1.0:
+                raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} is {hi:g} x the rotor's maximum thrust "
+                                  f"(airframe.max_thrust = {cfg.airframe.max_thrust:g} N); expected a normalised "
+                                  f"rotor thrust in [0, 1]")
+            if not lo < hover < hi:
+                raise ConfigError(f"ocp.u_{'max' if hi <= hover else 'min'}[{i}]: value "
+                                  f"{hi if hi <= hover else lo!r} leaves no room for hover thrust {hover:.6g} "
+                                  f"(mass * gravity / (4 * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
+                                  f"u_max[{i}], or the vehicle cannot hover")
+    lo_w, hi_w = WEIGHT_RANGE
+    weights = []
+    for key in ("Q", "Q_terminal", "R"):
+        for i, w in enumerate(getattr(ocp, key)):
+            if w == 0.0 and key != "R":
+                continue
+            if not lo_w <= w <= hi_w:
+                raise ConfigError(f"ocp.{key}[{i}]: weight {w!r} is out of range; expected a weight in "
+                                  f"[{lo_w:g}, {hi_w:g}]" + (" or 0" if key != "R" else "")
+                                  + " (beyond it the QP is numerically singular)")
+            weights.append((w, f"ocp.{key}[{i}]"))
+    big = max(weights, key=lambda t: t[0])
+    small = min((t for t in weights if t[1].startswith("ocp.R")), key=lambda t: t[0])
+    if big[0] / small[0] > MAX_WEIGHT_RATIO:
+        raise ConfigError(f"{big[1]}: weight {big[0]!r} is {big[0] / small[0]:.3g} x {small[1]} = {small[0]!r}; "
+                          f"expected a ratio of at most {MAX_WEIGHT_RATIO:g} (beyond it the condensed QP is "
+                          f"numerically singular)")
 
 
 def check_name(name, where: str = "name") -> str:

@@ -436,10 +436,33 @@ def pack_bytes(art_dir, prefix: str | None = None) -> bytes:
     return gz.getvalue()
 
 
+def check_bundle_path(art_dir, out) -> None:
+    """Refuse (:class:`ConfigError`) a bundle path that is a folder, lies under a file, or lies inside the
+    artefact folder (the bundle would overwrite or join what it packs)."""
+    from .errors import ConfigError
+    out, art = Path(out), Path(art_dir)
+    if out.is_dir():
+        raise ConfigError(f"bundle {out}: is a folder; expected a file name such as {out / (art.resolve().name + '.tar.gz')}")
+    anc = out.parent
+    while not anc.exists() and anc.parent != anc:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ConfigError(f"bundle {out}: {anc} is a file, not a folder")
+    try:
+        inside = art.is_dir() and out.resolve().is_relative_to(art.resolve())
+    except OSError:
+        inside = False
+    if inside:
+        raise ConfigError(f"bundle {out}: inside the artefact folder {art_dir}; write it elsewhere (the bundle "
+                          f"must not replace or join the files it packs)")
+
+
 def pack(art_dir, out, prefix: str | None = None) -> Path:
-    """Write the source bundle of ``art_dir`` to ``out`` (a ``.tar.gz``); see :func:`pack_bytes`."""
+    """Write the source bundle of ``art_dir`` to ``out`` (a ``.tar.gz``); see :func:`pack_bytes`.
+    ``out`` must not be a folder nor lie inside the artefact (:func:`check_bundle_path`)."""
     from . import codegen
     out = Path(out)
+    check_bundle_path(art_dir, out)
     data = pack_bytes(art_dir, prefix)
     out.parent.mkdir(parents=True, exist_ok=True)
     codegen.write_if_changed(out, data)

@@ -68,6 +68,14 @@ class SolverError(NmpcgenError):
         super().__init__(f"{message} (status {status}: {status_name})")
 
 
+class ConcurrentUseError(SolverError):
+    """A Solver was called from a second thread while another thread was inside one of its calls.
+    One Solver serves one thread at a time; load one solver per thread instead."""
+
+    def __init__(self, message: str):
+        super().__init__(message, -1, "CONCURRENT_USE")
+
+
 EXIT_CODES = {
     "ok": 0,
     "internal": 1,

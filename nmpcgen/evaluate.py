@@ -82,6 +82,20 @@ __all__ = [
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def repo_path(path) -> str | None:
+    """A path as the results record it: relative to the repository (or the working folder) when it lies
+    inside, else only its file name, so no committed result names a folder of the host that made it."""
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_absolute():
+        return p.as_posix()
+    for base in (ROOT, Path.cwd()):
+        if p.is_relative_to(base):
+            return p.relative_to(base).as_posix()
+    return p.name
 SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)          #: the paper's speed labels [m/s]
 QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
@@ -768,11 +782,11 @@ def main(a) -> int:
     meta = {
         "command": command_line() or "nmpcgen eval (from Python)",
         "nmpcgen_version": __version__, "torch": torch.__version__, "machine": _machine(),
-        "config": {"source": cfg.source, "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
+        "config": {"source": repo_path(cfg.source), "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
         "control_dt": CONTROL_DT, "plant": "SimplifiedSim(drag, force/torque noise, motor noise; RK4 0.5 ms)",
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
         "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
-        "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None, "plant": e.plant,
+        "models": {n: {"display": display_name(n), "path": repo_path(e.path), "plant": e.plant,
                        "residual": {"inputs": list(e.config.residual.inputs),
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
                    for n, e in entries.items()},
@@ -781,7 +795,7 @@ def main(a) -> int:
                        if p.is_file()), None)
     if naive_path is not None:
         meta["naive_ms"] = naive_timings(naive_path, entries)
-        meta["naive_source"] = str(naive_path.relative_to(ROOT)) if naive_path.is_relative_to(ROOT) else str(naive_path)
+        meta["naive_source"] = repo_path(naive_path)
     meta["gp20_margin"] = gp_margin(cells)
     meta["notes"] = _notes(meta, ev)
     if table:

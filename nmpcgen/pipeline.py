@@ -2,8 +2,9 @@
 
 Generation and compilation are separate steps (:func:`generate`, then
 :func:`nmpcgen.build.build_module`); :func:`build` chains them.  Everything that can fail on bad
-input (config, model) fails before anything is written; the manifest is written last and removed
-again if compiling fails, so no folder is left looking like a valid artefact.
+input (config, model) fails before anything is written; the rest happens in a staging folder that
+is moved into place at the end, manifest last (:mod:`nmpcgen.outdir`), so no failed or killed build
+leaves a folder looking like a valid artefact.
 """
 from __future__ import annotations
 
@@ -11,10 +12,10 @@ import io
 import shutil
 from pathlib import Path
 
-from . import codegen, deploy
+from . import codegen, deploy, outdir
 from .build import build_module
 from .config import Config, load_config
-from .errors import BuildError, ConfigError, ModelError
+from .errors import ConfigError, ModelError
 from .ocp import layout_of
 
 DEFAULT_OUT = Path("generated")
@@ -26,20 +27,16 @@ def _config(config) -> Config:
     return load_config(config)
 
 
-def _check_out_dir(out_dir: Path) -> Path:
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"output folder {out_dir}: exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file() \
-            and not any(out_dir.glob("*_nmpc.h")):
-        raise ConfigError(f"output folder {out_dir}: not empty and not an nmpcgen artefact; "
-                          f"refusing to write into it")
-    return out_dir
-
-
 #: Graph size (CasADi SX nodes of one stage Jacobian) above which the casadi backend refuses:
 #: the straight-line C would take minutes to compile.
 CASADI_BACKEND_MAX_OPS = 300_000
+
+
+def probe_rows(cfg: Config) -> tuple[int, ...]:
+    """The batch sizes the network sees: the solver's N nodes at once (the Python runtime and the
+    C++ runner), one row (the runner's and the test vectors' plant) and the load-time probe."""
+    from .residual import PROBE_BATCH
+    return (1, PROBE_BATCH, cfg.ocp.N)
 
 
 def _model_files(cfg: Config, model_path, backend: str = "taylor"):
@@ -54,10 +51,17 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
         raise ModelError(f"{model_path}: model file not found")
     raw = model_path.read_bytes()
     model = residual.load_model(model_path, cfg.residual.n_in, cfg.residual.n_out)
+    what = f"model file {model_path}"
+    rows = probe_rows(cfg)
+    residual.probe_batches(model, what, cfg.residual.n_in, cfg.residual.n_out, rows)
     if backend in ("c-taylor", "casadi"):
         residual.check_translatable(model, f"{model_path} (backend {backend!r})")
         return {"model.pt": raw}, codegen.sha256_bytes(raw), model
-    lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
+    try:
+        lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
+    except ModelError as exc:
+        raise ModelError(f"{what}: {exc}") from None
+    residual.probe_linearizer(lin, what, rows)
     buf = io.BytesIO()
     import torch
     torch.jit.save(lin, buf)
@@ -65,33 +69,47 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, codegen.sha256_bytes(raw), model)
 
 
-def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
-    """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
-    TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``).  ``backend`` is one of
-    :data:`nmpcgen.codegen.BACKENDS`."""
-    cfg = _config(config)
+def _render(cfg: Config, model, backend: str) -> tuple[dict, dict]:
+    """Every file of the artefact and its manifest, in memory: all checks of the config and the
+    model run here, before anything is written."""
     if backend not in codegen.BACKENDS:
         raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(codegen.BACKENDS)}")
-    out_dir = _check_out_dir(Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name)
     model_files, model_sha, net = _model_files(cfg, model, backend)
     layout = layout_of(cfg, model is not None and backend != "casadi")
     if backend == "casadi":
         _check_casadi_size(cfg, net, model)
     files = codegen.render(cfg, layout, backend, net)
     files.update(model_files)
-    manifest = codegen.make_manifest(cfg, layout, files, model_sha, backend=backend)
-    if (out_dir / "manifest.json").is_file():
-        (out_dir / "manifest.json").unlink()
-    # drop files of an earlier generation that this one does not produce (e.g. a removed model)
-    if out_dir.is_dir():
-        for stale in ("model.pt", deploy.VECTORS, f"{cfg.name}_mlp.c", f"{cfg.name}_mlp.h"):  # vectors: build()
-            if stale not in files and (out_dir / stale).is_file():
-                (out_dir / stale).unlink()
-        for lin in out_dir.glob("*_linearizer.pt"):
-            if lin.name not in files:
-                lin.unlink()
-    codegen.write_artefact(out_dir, files, manifest)
+    return files, codegen.make_manifest(cfg, layout, files, model_sha, backend=backend)
+
+
+def _produce(config, model, out_dir, backend: str, compile: bool) -> Path:
+    cfg = _config(config)
+    out_dir = Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name
+    outdir.check_output(out_dir)              # refuses foreign folders before any work
+    files, manifest = _render(cfg, model, backend)
+    with outdir.build_lock(out_dir) as created:
+        owned = outdir.check_output(out_dir)  # again, now that no other build can change it
+        staging = outdir.new_staging(out_dir)
+        try:
+            codegen.write_artefact(staging, files, manifest)
+            if compile:
+                build_module(staging, cfg.name)
+                deploy.write_vectors(staging)
+            outdir.commit(out_dir, staging, owned)
+        except BaseException:
+            outdir.discard(out_dir, created)
+            raise
+        outdir.discard(out_dir, False)
     return out_dir
+
+
+def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
+    """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
+    TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``).  ``backend`` is one of
+    :data:`nmpcgen.codegen.BACKENDS`.  The folder must be new, empty or an nmpcgen artefact
+    (:mod:`nmpcgen.outdir`); the artefact is staged and moved into place with its manifest last."""
+    return _produce(config, model, out_dir, backend, compile=False)
 
 
 def _check_casadi_size(cfg: Config, net, model_path) -> None:
@@ -108,17 +126,10 @@ def _check_casadi_size(cfg: Config, net, model_path) -> None:
 def build(config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor") -> Path:
     """Generate, then compile the Python module and record the test vectors (``vectors.txt``, the
     Python runtime's commands over a short closed loop, see :mod:`nmpcgen.deploy`); returns the
-    artefact folder."""
-    cfg = _config(config)
-    out = generate(cfg, model, out_dir, backend)
-    if compile:
-        try:
-            build_module(out, cfg.name)
-            deploy.write_vectors(out)
-        except BuildError:
-            (out / "manifest.json").unlink(missing_ok=True)
-            raise
-    return out
+    artefact folder.  All of it happens in a staging folder: a build that fails or is killed leaves
+    no artefact that ``inspect``, ``load`` or ``pack`` would accept, and an earlier artefact in the
+    folder stays as it was until the new one is complete."""
+    return _produce(config, model, out_dir, backend, compile=compile)
 
 
 def clean(out_dir) -> None:

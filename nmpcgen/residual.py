@@ -106,11 +106,11 @@ def model_device(model: nn.Module) -> torch.device:
 
 
 def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype,
-           device: torch.device = torch.device("cpu")) -> None:
+           device: torch.device = torch.device("cpu"), rows: int = PROBE_BATCH) -> None:
     gen = torch.Generator().manual_seed(0)
-    batches = {"random": torch.randn(PROBE_BATCH, n_in, generator=gen, dtype=dtype).to(device),
-               "zero": torch.zeros(PROBE_BATCH, n_in, dtype=dtype, device=device)}
-    expected = (PROBE_BATCH, n_out)
+    batches = {"random": torch.randn(rows, n_in, generator=gen, dtype=dtype).to(device),
+               "zero": torch.zeros(rows, n_in, dtype=dtype, device=device)}
+    expected = (rows, n_out)
     for kind, z in batches.items():
         try:
             with torch.no_grad():
@@ -118,17 +118,48 @@ def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype,
         except Exception as err:
             hint = _input_size_hint(model, n_in)
             raise ModelError(f"{what}: expected input size n_in={n_in}, the model fails on a {kind} "
-                             f"({PROBE_BATCH}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}") from err
+                             f"({rows}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}") from err
         if not isinstance(y, Tensor):
             raise ModelError(f"{what}: expected output of shape {expected}, got {type(y).__name__}")
         if tuple(y.shape) != expected:
             raise ModelError(f"{what}: expected output of shape {expected}, got {tuple(y.shape)} for input "
-                             f"shape ({PROBE_BATCH}, {n_in})")
+                             f"shape ({rows}, {n_in})")
         if not y.is_floating_point():
             raise ModelError(f"{what}: output dtype {_names([y.dtype])} is not floating point")
         if not bool(torch.isfinite(y).all()):
             raise ModelError(f"{what}: the model returns non-finite values (NaN or Inf) on a {kind} "
-                             f"({PROBE_BATCH}, {n_in}) batch")
+                             f"({rows}, {n_in}) batch")
+
+
+def probe_batches(model, what: str, n_in: int, n_out: int, rows) -> None:
+    """:func:`load_model`'s probe at every batch size in ``rows`` (those the runtime and the C++ runner
+    will use: N nodes at once, one row for the runner's plant)."""
+    dtype, device = model_dtype(model, what), model_device(model)
+    for r in sorted(set(int(r) for r in rows)):
+        _probe(model, what, n_in, n_out, dtype, device, rows=r)
+
+
+def probe_linearizer(module, what: str, rows) -> None:
+    """Call a linearizer module from :func:`make_linearizer` through :class:`Linearizer` (the runtime's
+    own path: inference mode for a chain, grad mode for autograd) on a random and a zero float64 batch
+    of every size in ``rows``; it must return finite slots of shape (rows, nslot).  Raises
+    :class:`ModelError` naming ``what`` and the batch."""
+    lin = Linearizer(module)
+    n_in, nslot = lin.layout.n_in, lin.nslot
+    gen = np.random.default_rng(0)
+    for r in sorted(set(int(r) for r in rows)):
+        for kind, z in (("random", gen.standard_normal((r, n_in))), ("zero", np.zeros((r, n_in)))):
+            try:
+                slots = lin(z)
+            except Exception as err:
+                raise ModelError(f"{what}: the model fails inside the linearizer on a {kind} ({r}, {n_in}) batch, "
+                                 f"a batch size the solver uses: {_last_line(err)}") from err
+            if not isinstance(slots, np.ndarray) or slots.shape != (r, nslot):
+                raise ModelError(f"{what}: the linearizer returns shape {getattr(slots, 'shape', None)} on a {kind} "
+                                 f"({r}, {n_in}) batch; expected {(r, nslot)}")
+            if not np.all(np.isfinite(slots)):
+                raise ModelError(f"{what}: the model's Taylor slots are not finite (NaN or Inf) on a {kind} "
+                                 f"({r}, {n_in}) batch, a batch size the solver uses")
 
 
 def _input_size_hint(model, n_in: int) -> str:

@@ -11,7 +11,9 @@ Per control step::
 """
 from __future__ import annotations
 
+import functools
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +21,7 @@ import numpy as np
 
 from .build import build_module, import_module
 from .codegen import sha256_file
-from .errors import ArtefactError, InputError, SolverError
+from .errors import ArtefactError, ConcurrentUseError, InputError, SolverError
 
 _NS = 1e-3  # ns -> us
 
@@ -67,11 +69,41 @@ def _as_array(value, shape, name: str) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def _exclusive(method):
+    """One thread at a time per solver: a call while another thread is inside a method of the same
+    solver raises :class:`ConcurrentUseError` instead of letting two threads share the C workspace
+    (the C API is not re-entrant per solver instance).  Calls from within a method of the same thread
+    (``step`` calls ``prepare``) pass."""
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        me = threading.get_ident()
+        if self._owner == me:
+            return method(self, *args, **kwargs)
+        if not self._busy.acquire(blocking=False):
+            raise ConcurrentUseError(f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
+                                     f"another thread is inside a call of the same solver; one Solver serves "
+                                     f"one thread at a time (load one solver per thread, or serialise the calls)")
+        self._owner = me
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self._owner = None
+            self._busy.release()
+    return guarded
+
+
 class Solver:
-    """A loaded solver.  Use :func:`nmpcgen.load`."""
+    """A loaded solver.  Use :func:`nmpcgen.load`.
+
+    Not thread-safe, but guarded: a Solver is used by one thread at a time, and a call that overlaps
+    another thread's call on the same solver raises :class:`~nmpcgen.errors.ConcurrentUseError`
+    (nothing is computed).  Separate solvers, even of one artefact, run in parallel."""
+
+    _owner = None
 
     def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-                 verify: bool = True, overlap: bool | None = None):
+                 verify: bool = True, overlap: bool | None = None, warmup: bool = True):
+        self._busy = threading.Lock()
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
         self.manifest = man
@@ -81,7 +113,7 @@ class Solver:
         self.dt = d["dt"]
         self.statuses = {v: k for k, v in man["statuses"].items()}
         self.raise_on_error = raise_on_error
-        mod = import_module(build_module(self.dir, self.name))
+        mod = import_module(build_module(self.dir, self.name, man["sha256"]["files"] if verify else None))
         self.ffi, self.lib = mod.ffi, mod.lib
         self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
@@ -124,6 +156,56 @@ class Solver:
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
         self.timings = {"network_us": 0.0, "prepare_us": 0.0, "feedback_us": 0.0}
         self.last_status = 0
+        #: Wall time of the warm-up in load, in milliseconds (0 without it).
+        self.warmup_ms = 0.0
+        if warmup:
+            self._warm_up()
+
+    #: Control steps the warm-up runs on a scratch instance of the C solver.
+    WARMUP_STEPS = 4
+
+    def _warm_up(self) -> None:
+        """Run the network and the C through a few whole steps before the first real one, so the
+        first control step is not cold: TorchScript's profiling executor compiles its graph on the
+        first calls (tens of milliseconds), the module's code and the workspaces fault into memory.
+        The steps run on a second, scratch instance of the C solver (created and freed here) with the
+        rest state as iterate and reference, so this solver's own state is as ``create`` left it."""
+        t0 = time.perf_counter()
+        pp = self.ffi.new(f"{self.name}_nmpc_t **")
+        if self._fn("create")(pp) != 0:
+            return
+        scratch = self.ffi.gc(pp[0], self._fn("free"))
+        self._fn("reset")(scratch, self.ffi.NULL)
+        X, _ = self._iterate_of(scratch)
+        x0 = np.ascontiguousarray(X[0])
+        u = np.zeros(self.nu)
+        z = np.zeros((self.N, self.nin)) if self.nslot else None
+        slots = None
+        if self.linearizer is not None:
+            slots = np.frombuffer(self.ffi.buffer(self._fn("residual_buffer")(scratch), 8 * self.N * self.nslot),
+                                  dtype=np.float64).reshape(self.N, self.nslot)
+        for _ in range(self.WARMUP_STEPS):
+            if slots is not None:
+                self._fn("features")(scratch, self._ptr(z))
+                self.linearizer(z, out=slots)
+            self._fn("prepare")(scratch)
+            self._fn("feedback")(scratch, self._ptr(x0), self._ptr(u))
+            self._fn("shift")(scratch)
+        if self.overlap:  # start the worker thread now rather than in the first step
+            from concurrent.futures import ThreadPoolExecutor
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
+            self._worker.submit(lambda: None).result()
+        if self.linearizer is not None:  # the next call brings this solver's arrays back into the cache
+            self.linearizer(self._z, out=self.slots)
+            self.slots[:] = 0.0
+        del scratch
+        self.warmup_ms = (time.perf_counter() - t0) * 1e3
+
+    def _iterate_of(self, handle) -> tuple[np.ndarray, np.ndarray]:
+        X = np.zeros((self.N + 1, self.nx))
+        U = np.zeros((self.N, self.nu))
+        self._fn("get_iterate")(handle, self._ptr(X), self._ptr(U))
+        return X, U
 
     # ---------------------------------------------------------------------------------------
     def status_name(self, status: int) -> str:
@@ -138,6 +220,7 @@ class Solver:
     def _ptr(self, arr):
         return self.ffi.cast("double *", arr.ctypes.data)
 
+    @_exclusive
     def reset(self, x0=None) -> None:
         """Iterate = x0 at every node (default: the origin, level) and hover thrust."""
         if x0 is None:
@@ -146,15 +229,18 @@ class Solver:
             x = _as_array(x0, (self.nx,), "x0")
             self._check(self._fn("reset")(self._s, self._ptr(x)), "reset")
 
+    @_exclusive
     def set_reference(self, yref) -> None:
         y = _as_array(yref, (self.N + 1, self.ny), "yref")
         self._check(self._fn("set_reference")(self._s, self._ptr(y)), "set_reference")
 
+    @_exclusive
     def set_iterate(self, X, U) -> None:
         Xa = _as_array(X, (self.N + 1, self.nx), "X")
         Ua = _as_array(U, (self.N, self.nu), "U")
         self._check(self._fn("set_iterate")(self._s, self._ptr(Xa), self._ptr(Ua)), "set_iterate")
 
+    @_exclusive
     def iterate(self) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states (N+1, nx) and inputs (N, nu) of the current iterate."""
         X = np.zeros((self.N + 1, self.nx))
@@ -170,16 +256,19 @@ class Solver:
     def u_pred(self) -> np.ndarray:
         return self.iterate()[1]
 
+    @_exclusive
     def features(self) -> np.ndarray:
         """Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate, (N, n_in)."""
         self._fn("features")(self._s, self._zp)
         return self._z.copy()
 
+    @_exclusive
     def set_slots(self, slots) -> None:
         """Write the network slots directly (N, nslot), e.g. from another runtime."""
         s = _as_array(slots, (self.N, self.nslot), "slots")
         self._check(self._fn("set_residual")(self._s, self._ptr(s)), "set_residual")
 
+    @_exclusive
     def update_slots(self) -> None:
         """Network phase: one batched torch call fills every node's slots in the C buffer (with
         the c-taylor backend the C does this inside prepare)."""
@@ -188,6 +277,7 @@ class Solver:
         self._fn("features")(self._s, self._zp)
         self.linearizer(self._z, out=self.slots)
 
+    @_exclusive
     def prepare(self) -> int:
         """Network phase, then the C preparation (linearise, condense, factorise).
 
@@ -232,6 +322,7 @@ class Solver:
         if worker is not None:
             worker.shutdown(wait=False)
 
+    @_exclusive
     def feedback(self, x0) -> np.ndarray:
         """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
         raise_on_error=False, returns the fallback command and sets ``last_status``)."""
@@ -242,14 +333,17 @@ class Solver:
         self._check(st, "feedback")
         return self._u0.copy()
 
+    @_exclusive
     def shift(self) -> None:
         self._check(self._fn("shift")(self._s), "shift")
 
+    @_exclusive
     def info(self) -> dict:
         self._fn("get_info")(self._s, self._info)
         return {"status": self._info.status, "status_name": self.status_name(self._info.status),
                 "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
 
+    @_exclusive
     def step(self, x0, yref) -> np.ndarray:
         """One whole control step: set_reference, prepare, feedback, shift."""
         self.set_reference(yref)
@@ -260,8 +354,11 @@ class Solver:
 
 
 def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-         overlap: bool | None = None) -> Solver:
+         overlap: bool | None = None, warmup: bool = True) -> Solver:
     """Load a generated solver folder: checks the manifest, builds the module if needed.  ``overlap``
     (default: on for a ``cuda`` device) runs the network phase beside the network-independent C
-    preparation (:meth:`Solver.prepare`)."""
-    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap)
+    preparation (:meth:`Solver.prepare`).  ``warmup`` (default on) runs a few steps on a scratch
+    instance before returning, so that the first real control step is not slowed by TorchScript's
+    graph compilation and first-touch page faults (``solver.warmup_ms`` says how long it took)."""
+    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap,
+                  warmup=warmup)

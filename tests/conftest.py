@@ -29,6 +29,18 @@ def constant_reference(cfg: Config, p=(0.0, 0.0, 1.0)):
     return y
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _module_cache(tmp_path_factory):
+    """Compiled solver modules go to a cache of this session (also for the CLI's subprocesses)."""
+    old = os.environ.get("NMPCGEN_CACHE_DIR")
+    os.environ["NMPCGEN_CACHE_DIR"] = str(tmp_path_factory.mktemp("module-cache"))
+    yield
+    if old is None:
+        os.environ.pop("NMPCGEN_CACHE_DIR", None)
+    else:
+        os.environ["NMPCGEN_CACHE_DIR"] = old
+
+
 @pytest.fixture(scope="session")
 def gen_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("generated")

@@ -113,7 +113,7 @@ def test_build_failure_exit_code_leaves_no_valid_artefact(tmp_path, configs_dir)
     r = run_cli("build", configs_dir / "quad_paper.toml", "-o", out, env={"CC": "false"})
     assert r.returncode == BuildError.exit_code, r.stderr
     assert "command: false" in r.stderr
-    assert (out / "quad_nmpc.c").is_file() and not (out / "manifest.json").exists()
+    assert not out.exists()  # the build staged everything; the folder it created is gone again
 
 
 def test_refuses_foreign_output_folder(tmp_path, configs_dir):

@@ -135,7 +135,8 @@ def test_rebuild_only_when_inputs_change(tmp_path):
     assert build_module(out, "cache") == m1 and m1.stat().st_mtime_ns == t1
     nmpcgen.build(Config(name="cache", ocp=OcpConfig(N=12)), out_dir=tmp_path / "c")
     m2 = build_module(out, "cache")
-    assert m2 != m1 and m2.is_file() and not m1.exists()
+    assert m2 != m1 and m2.is_file() and m1.is_file()  # both cached (pruned after 30 days unused)
+    assert not (out / "_build").exists() and m2.parent != out  # the module lives in the private cache
 
 
 def test_build_error_carries_compiler_output(tmp_path):
