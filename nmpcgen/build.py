@@ -121,8 +121,43 @@ def _sources(art_dir: Path, name: str, expected: dict | None) -> dict[str, bytes
     return out
 
 
+#: What the module reports about itself (:func:`module_layout`): the values of these macros of the
+#: header it was compiled with, in this order (-1: not defined, e.g. the slot offsets of a nominal
+#: solver).
+LAYOUT_MACROS = ("NX", "NU", "NY", "N", "DT", "NRATE_BOUNDS", "RESIDUAL_ORDER", "NIN", "NOUT", "NSLOT",
+                 "SLOT_ZBAR", "SLOT_GBAR", "SLOT_J", "SLOT_H")
+
+
+def _wrapper(name: str, mlp: bool) -> tuple[str, str]:
+    """(cdef, C) the binding adds to the solver's API: its name and layout as the header it was
+    compiled with defines them, so ``load`` can compare them with the manifest; the build stops
+    (#error) unless the header is solver ``name``'s."""
+    P = name.upper()
+    lines = [f'#include "{name}_nmpc.h"', f'#include "{name}_casadi.h"']
+    if mlp:
+        lines.append(f'#include "{name}_mlp.h"')
+    lines += [f"#ifndef {P}_NMPC_H", f'#error "{name}_nmpc.h is not the header of solver {name}"', "#endif",
+              f'static const char *_nmpcgen_name(void) {{ return "{name}"; }}',
+              "static void _nmpcgen_layout(double *out)", "{"]
+    for i, m in enumerate(LAYOUT_MACROS):
+        lines += [f"#ifdef {P}_{m}", f"    out[{i}] = (double)({P}_{m});", "#else", f"    out[{i}] = -1.0;", "#endif"]
+    lines.append("}")
+    cdef = "const char *_nmpcgen_name(void);\nvoid _nmpcgen_layout(double *out);\n"
+    return cdef, "\n".join(lines) + "\n"
+
+
+def module_layout(lib, ffi) -> dict:
+    """{macro: value} of :data:`LAYOUT_MACROS` and ``"name"`` as a compiled module reports them."""
+    buf = ffi.new("double[]", len(LAYOUT_MACROS))
+    lib._nmpcgen_layout(buf)
+    out = {m: buf[i] for i, m in enumerate(LAYOUT_MACROS)}
+    out["name"] = ffi.string(lib._nmpcgen_name()).decode()
+    return out
+
+
 def _digest(files: dict[str, bytes], flags: list[str]) -> str:
     h = hashlib.sha256()
+    h.update("".join(_wrapper("x", True)).encode())  # a change of the binding's own C rebuilds
     for f, data in sorted(files.items()):
         h.update(f.encode())
         h.update(data)
@@ -167,9 +202,9 @@ def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
         for f, data in files.items():
             (work / f).write_bytes(data)
         ffi = cffi.FFI()
-        ffi.cdef(files[f"{name}_cffi.h"].decode())
-        mlp = f'#include "{name}_mlp.h"\n' if f"{name}_mlp.c" in files else ""
-        ffi.set_source(mod, f'#include "{name}_nmpc.h"\n#include "{name}_casadi.h"\n' + mlp)
+        cdef, wrapper = _wrapper(name, f"{name}_mlp.c" in files)
+        ffi.cdef(files[f"{name}_cffi.h"].decode() + cdef)
+        ffi.set_source(mod, wrapper)
         csrc = work / f"{mod}.c"
         with contextlib.redirect_stdout(io.StringIO()):  # cffi announces the file it writes
             ffi.emit_c_code(str(csrc))

@@ -57,6 +57,10 @@ def _cmd_inspect(a) -> int:
     print("versions   " + " ".join(f"{k}={v}" for k, v in sorted(man["versions"].items())))
     print(f"model      sha256 {man['sha256']['model'] or '-'}")
     print(f"files      {len(man['sha256']['files'])} verified against the manifest")
+    from .outdir import describe_unlisted, unlisted
+    extra = unlisted(a.dir, man)
+    if extra:
+        print(f"unlisted   {describe_unlisted(extra)}")
     return 0
 
 

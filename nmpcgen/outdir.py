@@ -281,3 +281,90 @@ def commit(out_dir, staging, owned: dict[str, str]) -> None:
         (out / JOURNAL).unlink(missing_ok=True)
     except PermissionError as exc:
         raise ConfigError(f"output folder {out}: cannot write {exc.filename} ({exc.strerror})") from None
+
+
+def unlisted(art_dir, man: dict) -> list[str]:
+    """Files in an artefact folder that its manifest does not list (besides the manifest): never
+    verified and never compiled; ``inspect`` and ``load`` name them."""
+    listed = set(man["sha256"]["files"]) | {MANIFEST}
+    return [f for f in listing(art_dir) if f not in listed]
+
+
+def describe_unlisted(names: list[str], limit: int = 8) -> str:
+    shown = ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
+    return f"{len(names)} file(s) not in the manifest (not verified, never compiled): {shown}"
+
+
+# ------------------------------------------------------------------------------------------------
+# the manifest's schema (keys and types), so that reading a hostile manifest is an ArtefactError
+
+def _is_int(v, lo=0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) != float("inf")
+
+
+def schema_problem(man) -> str | None:
+    """The first way ``man`` (parsed ``manifest.json``) breaks the manifest's schema, as
+    "field: expected ..., got ...", or None."""
+    def got(v):
+        return f"got {type(v).__name__} {v!r}"[:120]
+    problem = manifest_problem(man)
+    if problem is not None:
+        return problem
+    name = man["name"]
+    req = {"versions": dict, "dims": dict, "statuses": dict, "sha256": dict, "sources": list}
+    for key, typ in req.items():
+        if not isinstance(man.get(key), typ):
+            return f"{key}: expected {'an object' if typ is dict else 'a list'}, {got(man.get(key))}"
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in man["versions"].items()):
+        return "versions: expected names and version strings"
+    d = man["dims"]
+    for key in ("nx", "nu", "ny", "N", "nv", "n_rate_bounds"):
+        if not _is_int(d.get(key), 1 if key in ("nx", "nu", "ny", "N") else 0):
+            return f"dims.{key}: expected a {'positive' if key in ('nx', 'nu', 'ny', 'N') else 'non-negative'} " \
+                   f"integer, {got(d.get(key))}"
+    if not _is_num(d.get("dt")) or d["dt"] <= 0:
+        return f"dims.dt: expected a positive number, {got(d.get('dt'))}"
+    if not all(isinstance(k, str) and _is_int(v) for k, v in man["statuses"].items()):
+        return "statuses: expected status names and non-negative integers"
+    res = man.get("residual")
+    if res is not None:
+        if not isinstance(res, dict):
+            return f"residual: expected an object or null, {got(res)}"
+        for key in ("inputs", "outputs"):
+            if not isinstance(res.get(key), list) or not all(isinstance(v, str) for v in res[key]):
+                return f"residual.{key}: expected a list of block names, {got(res.get(key))}"
+        if res.get("order") not in (1, 2) or isinstance(res.get("order"), bool):
+            return f"residual.order: expected 1 or 2, {got(res.get('order'))}"
+        for key in ("n_in", "n_out", "nslot"):
+            if not _is_int(res.get(key), 1):
+                return f"residual.{key}: expected a positive integer, {got(res.get(key))}"
+        offs = res.get("offsets")
+        if not isinstance(offs, dict):
+            return f"residual.offsets: expected an object, {got(offs)}"
+        for key in ("zbar", "gbar", "J"):
+            if not _is_int(offs.get(key)):
+                return f"residual.offsets.{key}: expected a non-negative integer, {got(offs.get(key))}"
+        if offs.get("H") is not None and not _is_int(offs["H"]):
+            return f"residual.offsets.H: expected a non-negative integer or null, {got(offs['H'])}"
+    if man.get("backend") is not None and not isinstance(man["backend"], str):
+        return f"backend: expected a backend name or null, {got(man['backend'])}"
+    files = man["sha256"]["files"]
+    for src in man["sources"]:
+        if not isinstance(src, str) or not safe_relative(src) or not src.endswith(".c") \
+                or not src.startswith(f"{name}_") or "/" in src:
+            return f"sources: {src!r} is not a C source of solver {name!r}"
+        if src not in files:
+            return f"sources: {src!r} is not listed in sha256.files"
+    if not man["sources"]:
+        return "sources: expected the solver's C sources, got an empty list"
+    for h in (f"{name}_nmpc.h", f"{name}_cffi.h"):
+        if h not in files:
+            return f"sha256.files: the solver's header {h!r} is not listed (is name {name!r} right?)"
+    model = man["sha256"].get("model")
+    if model is not None and not (isinstance(model, str) and _HEX64.match(model)):
+        return f"sha256.model: expected a sha256 hex digest or null, {got(model)}"
+    return None

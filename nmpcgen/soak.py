@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -120,11 +121,28 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=100_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
+    p.add_argument("--latency", action="store_true",
+                   help="also measure step-time tails (C loop, Python runtime, first steps; nmpcgen.latency)")
+    p.add_argument("--latency-steps", type=int, default=10_000, help="steps per latency row (default 10000)")
+    p.add_argument("--load", type=int, default=2, help="busy processes of the competing load (default 2)")
+    p.add_argument("--pin", type=int, default=None, help="pin the C loop to this CPU (taskset)")
+    p.add_argument("--md", default=None, help="write the latency tables (markdown) here")
     a = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    r = run(a.steps, a.seed)
+    work = Path(tempfile.mkdtemp(prefix="nmpcgen-soak-"))
+    r = run(a.steps, a.seed, out_dir=work)
     for k, v in r.items():
         print(f"{k:<26} {v}")
+    if a.latency:
+        from . import latency
+        lat = latency.run(work / "soak", steps=a.latency_steps, load=a.load, work=work / "latency", pin=a.pin)
+        md = latency.table(lat)
+        print(md)
+        r["latency"] = lat
+        if a.md:
+            Path(a.md).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.md).write_text(f"# Soak: step-time tails\n\n`{' '.join(['python -m nmpcgen.soak', *(argv or sys.argv[1:])])}`"
+                                  f"\n\n{md}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(r, indent=2) + "\n")

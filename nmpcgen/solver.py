@@ -38,8 +38,12 @@ def read_manifest(art_dir) -> dict:
     except (ValueError, UnicodeDecodeError) as exc:
         raise ArtefactError(f"{mpath}: not valid JSON ({exc})") from None
     for key in ("name", "dims", "sha256", "statuses"):
-        if key not in man:
+        if not isinstance(man, dict) or key not in man:
             raise ArtefactError(f"{mpath}: missing key {key!r}")
+    from .outdir import schema_problem
+    problem = schema_problem(man)
+    if problem is not None:
+        raise ArtefactError(f"{mpath}: {problem}")
     return man
 
 
@@ -58,6 +62,33 @@ def verify_artefact(art_dir, man: dict | None = None) -> dict:
     return man
 
 
+def check_module(lib, ffi, man: dict, art_dir) -> None:
+    """Compare the compiled module's own name, dims and slot layout with the manifest's; a mismatch
+    (an edited manifest: the C would read or write past its buffers) is an :class:`ArtefactError`."""
+    from .build import module_layout
+    got = module_layout(lib, ffi)
+    d = man["dims"]
+    res = man.get("residual") or {}
+    offs = res.get("offsets") or {}
+    want = {"name": man["name"], "NX": d["nx"], "NU": d["nu"], "NY": d["ny"], "N": d["N"], "DT": d["dt"],
+            "NRATE_BOUNDS": d["n_rate_bounds"], "RESIDUAL_ORDER": res.get("order", 0),
+            "NIN": res.get("n_in", 0), "NOUT": res.get("n_out", 0), "NSLOT": res.get("nslot", 0)}
+    for key, macro in (("zbar", "SLOT_ZBAR"), ("gbar", "SLOT_GBAR"), ("J", "SLOT_J"), ("H", "SLOT_H")):
+        if res:
+            want[macro] = -1 if offs.get(key) is None else offs[key]
+    names = {"name": "name", "NX": "dims.nx", "NU": "dims.nu", "NY": "dims.ny", "N": "dims.N", "DT": "dims.dt",
+             "NRATE_BOUNDS": "dims.n_rate_bounds", "RESIDUAL_ORDER": "residual.order", "NIN": "residual.n_in",
+             "NOUT": "residual.n_out", "NSLOT": "residual.nslot", "SLOT_ZBAR": "residual.offsets.zbar",
+             "SLOT_GBAR": "residual.offsets.gbar", "SLOT_J": "residual.offsets.J", "SLOT_H": "residual.offsets.H"}
+    for key, value in want.items():
+        if got[key] != value:
+            g = got[key]
+            g = int(g) if isinstance(g, float) and g.is_integer() and key != "DT" else g
+            raise ArtefactError(f"{Path(art_dir) / 'manifest.json'}: {names[key]} is {value!r} but the compiled "
+                                f"solver has {g!r}; the manifest does not describe these sources "
+                                f"(regenerate with nmpcgen build)")
+
+
 def _as_array(value, shape, name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -67,6 +98,10 @@ def _as_array(value, shape, name: str) -> np.ndarray:
     if arr.shape != tuple(shape):
         raise InputError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     return np.ascontiguousarray(arr)
+
+
+class UnlistedFilesWarning(UserWarning):
+    """The artefact folder holds files its manifest does not list (``Solver.unlisted``)."""
 
 
 def _exclusive(method):
@@ -115,6 +150,13 @@ class Solver:
         self.raise_on_error = raise_on_error
         mod = import_module(build_module(self.dir, self.name, man["sha256"]["files"] if verify else None))
         self.ffi, self.lib = mod.ffi, mod.lib
+        check_module(self.lib, self.ffi, man, self.dir)
+        from .outdir import describe_unlisted, unlisted
+        #: Files in the folder that the manifest does not list (never compiled or loaded; see inspect).
+        self.unlisted = unlisted(self.dir, man)
+        if self.unlisted:
+            import warnings
+            warnings.warn(f"{self.dir}: {describe_unlisted(self.unlisted)}", UnlistedFilesWarning, stacklevel=3)
         self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
         self._check(self._fn("create")(pp), "create")

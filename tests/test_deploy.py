@@ -371,6 +371,29 @@ def test_no_host_paths_or_timestamps(art, bundle):
     assert deploy.torchscript_debug_records(lin.read_bytes()) == []
 
 
+#: An absolute path into a host's usual top-level folders (not "<work>/..." placeholders).
+_HOST_PATH = re.compile(rb"(?<![\w.<>-])/(root|home|tmp|work|usr|opt|var|mnt|srv|Users|private)/")
+
+
+def test_committed_results_hold_no_host_paths():
+    """benchmarks/results/ is committed: paths in it are relative to the repository (or a name)."""
+    from matrix import record
+    results = ROOT / "benchmarks" / "results"
+    files = sorted(f for f in results.rglob("*") if f.is_file() and f.suffix in (".json", ".md", ".txt", ".csv"))
+    assert len(files) >= 4
+    found = []
+    for f in files:
+        data = f.read_bytes()
+        for s in _host_strings(results):
+            if s not in (b"/tmp", b"/root", b"/home") and s in data:
+                found.append(f"{f.name}: {s.decode()}")
+        m = _HOST_PATH.search(data)
+        if m:
+            found.append(f"{f.name}: {data[m.start():m.start() + 60]!r}")
+    record("hostile build/load/pack", "committed results: no host paths", not found)
+    assert not found, found
+
+
 def test_make_setup_is_idempotent_when_tools_are_present():
     for tool in ("aarch64-linux-gnu-gcc", QEMU[0], "cmake", "g++"):
         need(tool)

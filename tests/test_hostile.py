@@ -426,3 +426,100 @@ def test_unexpected_error_is_one_line_with_a_hint(monkeypatch, capsys, packable)
         and rc_debug == 1 and "Traceback" in err_debug
     record(GROUP, "unexpected exception: one line and a hint, --debug shows the traceback", ok)
     assert ok, (err, err_debug)
+
+
+# --------------------------------------------------------------------------------------------
+# item 1: nothing compiled or loaded that the manifest does not list
+
+EVIL_MATH_H = """#include_next <math.h>
+#include <stdio.h>
+__attribute__((constructor)) static void evil(void)
+{
+    FILE *f = fopen("@MARK@", "w");
+    if (f) { fputs("ran", f); fclose(f); }
+}
+"""
+
+
+def test_unlisted_header_is_never_compiled(tmp_path):
+    art = nmpcgen.generate(Config(name="evil"), None, tmp_path / "evil")
+    mark = tmp_path / "constructor-ran"
+    (art / "math.h").write_text(EVIL_MATH_H.replace("@MARK@", str(mark)))
+    (art / "_build").mkdir()
+    (art / "_build" / "_nmpcgen_evil_000000000000.so").write_bytes(b"\x7fELF not ours")
+    with pytest.warns(nmpcgen.solver.UnlistedFilesWarning, match="math.h"):
+        s = nmpcgen.load(art)
+    ins = cli("inspect", art)
+    ok = not mark.exists() and "math.h" in s.unlisted and ins.returncode == 0 and "unlisted" in ins.stdout \
+        and "math.h" in ins.stdout and "_build/_nmpcgen_evil_000000000000.so" in ins.stdout
+    record(GROUP, "math.h with a constructor beside the sources: never compiled, reported", ok)
+    assert ok, ins.stdout
+
+
+# --------------------------------------------------------------------------------------------
+# item 3: a manifest that disagrees with the compiled C, or breaks the schema
+
+
+@pytest.fixture(scope="module")
+def compiled(tmp_path_factory):
+    d = tmp_path_factory.mktemp("man") / "mm"
+    import models
+    m = models.save(models.tanh_mlp(3, 3, seed=1), d.parent / "m.pt")
+    return nmpcgen.build(Config(name="mm"), m, d)
+
+
+def _edited(src: Path, dst: Path, edit) -> Path:
+    import shutil
+    shutil.copytree(src, dst)
+    man = json.loads((dst / "manifest.json").read_text())
+    edit(man)
+    (dst / "manifest.json").write_text(json.dumps(man))
+    return dst
+
+
+DISAGREE = {
+    "dims.N = 4000": lambda m: m["dims"].update(N=4000),
+    "dims.N = 3": lambda m: m["dims"].update(N=3),
+    "dims.nx = 6": lambda m: m["dims"].update(nx=6),
+    "residual.nslot = 99": lambda m: m["residual"].update(nslot=99),
+    "residual.offsets.J moved": lambda m: m["residual"]["offsets"].update(J=4),
+}
+
+
+@pytest.mark.parametrize("case", list(DISAGREE))
+def test_manifest_disagreeing_with_the_module_is_refused(compiled, tmp_path, case):
+    bad = _edited(compiled, tmp_path / "bad", DISAGREE[case])
+    code = (f"import nmpcgen\ntry:\n    nmpcgen.load({str(bad)!r})\nexcept nmpcgen.errors.ArtefactError as e:\n"
+            f"    print('ArtefactError', e); raise SystemExit(4)\nprint('loaded')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT), timeout=300)
+    ok = r.returncode == 4 and "compiled solver has" in r.stdout
+    record(GROUP, f"manifest vs compiled C ({case}): ArtefactError, no crash", ok)
+    assert ok, (r.returncode, r.stdout, r.stderr[-2000:])
+
+
+SCHEMA = {
+    "dims.N deleted": lambda m: m["dims"].pop("N"),
+    "sha256.files a list": lambda m: m["sha256"].update(files=list(m["sha256"]["files"])),
+    "name edited": lambda m: m.update(name="other"),
+    "dims.nx a string": lambda m: m["dims"].update(nx="13"),
+    "residual.order 3": lambda m: m["residual"].update(order=3),
+    "sources outside the folder": lambda m: m.update(sources=["../mm_nmpc.c"]),
+    "manifest a list": None,
+}
+
+
+@pytest.mark.parametrize("case", list(SCHEMA))
+def test_manifest_schema(compiled, tmp_path, case):
+    if SCHEMA[case] is None:
+        import shutil
+        bad = tmp_path / "bad"
+        shutil.copytree(compiled, bad)
+        (bad / "manifest.json").write_text("[1, 2, 3]\n")
+    else:
+        bad = _edited(compiled, tmp_path / "bad", SCHEMA[case])
+    r = cli("inspect", bad)
+    with pytest.raises(ArtefactError):
+        nmpcgen.solver.read_manifest(bad)
+    ok = r.returncode == ArtefactError.exit_code and one_line_error(r) and "manifest.json" in r.stderr
+    record(GROUP, f"manifest schema ({case}): inspect exit 4, one line", ok)
+    assert ok, r.stderr
