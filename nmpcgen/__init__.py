@@ -7,6 +7,7 @@ from .errors import (ArtefactError, BuildError, ConfigError, ModelError, Nmpcgen
                      SolverError)
 from .pipeline import build, generate  # noqa: E402
 from .solver import Solver, load  # noqa: E402
+from .realtime import realtime  # noqa: E402
 
 __all__ = ["Config", "load_config", "build", "generate", "load", "Solver", "NmpcgenError", "ConfigError",
-           "ModelError", "BuildError", "SolverError", "ArtefactError"]
+           "ModelError", "BuildError", "SolverError", "ArtefactError", "realtime"]

@@ -11,6 +11,9 @@ Three measurements, each printed and written as a table:
   loop should run it (``gc.freeze()`` after loading, collector off inside the loop);
 * the **first steps** after ``nmpcgen.load`` in a fresh process, with and without its warm-up.
 
+The C loop runs as it comes and under ``chrt -f 10 taskset -c CPU`` (where SCHED_FIFO is permitted);
+the Python loop also inside :func:`nmpcgen.realtime.realtime` (pinned, SCHED_FIFO, gc off).
+
 Each loop runs on its own ("no added load") and beside ``--load K`` busy processes (a competing CPU
 load started here).  The machine's load average is recorded beside every figure: on a shared machine
 "no added load" is not "quiet", so the tables give p99 / p50 ratios, which drift less with the machine's
@@ -152,18 +155,30 @@ def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
     return exe, vec
 
 
-def c_loop(exe: Path, vec: Path, steps: int, pin: int | None = None) -> np.ndarray:
+def rt_prefix(cpu: int, priority: int = 10) -> list[str] | None:
+    """``chrt -f PRIORITY taskset -c CPU`` when both tools exist and SCHED_FIFO is permitted, else None."""
+    if not (shutil.which("chrt") and shutil.which("taskset")):
+        return None
+    ok = subprocess.run(["chrt", "-f", str(priority), "true"], capture_output=True).returncode == 0
+    return ["chrt", "-f", str(priority), "taskset", "-c", str(cpu)] if ok else None
+
+
+def c_loop(exe: Path, vec: Path, steps: int, prefix: list[str] | None = None) -> np.ndarray:
     out = exe.with_suffix(".times")
-    cmd = [str(exe), str(vec), str(steps), str(out)]
-    if pin is not None and shutil.which("taskset"):
-        cmd = ["taskset", "-c", str(pin)] + cmd
-    subprocess.run(cmd, check=True, timeout=600)
+    subprocess.run([*(prefix or []), str(exe), str(vec), str(steps), str(out)], check=True, timeout=600)
     return np.fromfile(out, dtype=np.float64)
 
 
-def python_loop(solver, steps: int, seed: int = 0, realtime: bool = False) -> dict:
+def python_loop(solver, steps: int, seed: int = 0, realtime: bool = False, rt_cpu: int | None = None) -> dict:
     """Closed loop through the Python runtime; returns step times (us) and the top-1 % attribution.
-    ``realtime``: ``gc.freeze()`` first, then the collector off for the loop (on again after)."""
+    ``realtime``: ``gc.freeze()`` first, then the collector off for the loop (on again after).
+    ``rt_cpu``: the loop inside :func:`nmpcgen.realtime.realtime` on that CPU (SCHED_FIFO 10)."""
+    if rt_cpu is not None:
+        from .realtime import realtime as rt
+        with rt(cpu=rt_cpu, priority=10, threads=1, gc_off=False) as applied:
+            out = python_loop(solver, steps, seed, realtime=True)
+        out["applied"] = applied
+        return out
     from .config import Config
     from .sim import SimplifiedSim
     cfg = Config(name=solver.name)
@@ -261,30 +276,40 @@ def first_steps(art_dir: Path, warmup: bool, repeats: int = 3) -> dict:
             "step1_over_median": float(np.median(steps[:, 0]) / np.median(steps[:, 100:]))}
 
 
-def run(art_dir, steps: int = 10_000, load: int = 2, work=None, pin: int | None = None) -> dict:
-    """All three measurements on the artefact ``art_dir`` (built with test vectors)."""
+def run(art_dir, steps: int = 10_000, load: int = 2, work=None, pin: int | None = None,
+        py_steps: int | None = None) -> dict:
+    """All three measurements on the artefact ``art_dir`` (built with test vectors).  ``pin``: the CPU
+    of the real-time rows (default: the last one this process may use); ``py_steps``: steps of the
+    Python rows (default ``steps``)."""
     from .solver import load as load_solver
     art_dir = Path(art_dir)
     work = Path(work or tempfile.mkdtemp(prefix="nmpcgen-latency-"))
+    py_steps = py_steps or steps
+    cpu = max(os.sched_getaffinity(0)) if pin is None else pin
     exe, vec = build_c_loop(art_dir, work / "c")
+    prefix = rt_prefix(cpu)
     rows = []
     first = [first_steps(art_dir, False), first_steps(art_dir, True)]
     solver = load_solver(art_dir, raise_on_error=False, threads=1)
-    c_loop(exe, vec, min(steps, 2000), pin)     # warm the caches and the CPU's clock
-    python_loop(solver, min(steps, 500))
+    c_loop(exe, vec, min(steps, 2000))     # warm the caches and the CPU's clock
+    python_loop(solver, min(py_steps, 500))
     for k in (0, load):
         with competing_load(k):
-            la0 = loadavg()
-            rows.append({"loop": "C", "variant": "example loop", "added_load": k, "loadavg": la0,
-                         **stats(c_loop(exe, vec, steps, pin))})
-            for rt in (False, True):
-                r = python_loop(solver, steps, realtime=rt)
-                rows.append({"loop": "Python", "variant": "gc.freeze + gc off in the loop" if rt else "gc as is",
-                             "added_load": k, "loadavg": loadavg(), **stats(r["times"]),
-                             "gc_steps": r["gc_steps"], "top1_blame": r["top1_blame"],
-                             "phase_p50_us": r["phase_p50_us"], "phase_p99_us": r["phase_p99_us"]})
-    return {"steps": steps, "added_load_processes": load, "cpus": os.cpu_count(), "pin": pin,
-            "rows": rows, "first_steps": first}
+            c_variants = [("example loop", None)] + ([(f"example loop, {' '.join(prefix)}", prefix)] if prefix else [])
+            for variant, pre in c_variants:
+                la0 = loadavg()
+                rows.append({"loop": "C", "variant": variant, "added_load": k, "loadavg": la0,
+                             **stats(c_loop(exe, vec, steps, pre))})
+            for variant, kw in (("gc as is", {}), ("gc.freeze + gc off", {"realtime": True}),
+                                (f"nmpcgen.realtime(cpu={cpu}, priority=10)", {"rt_cpu": cpu})):
+                la0 = loadavg()
+                r = python_loop(solver, py_steps, **kw)
+                rows.append({"loop": "Python", "variant": variant, "added_load": k, "loadavg": la0,
+                             **stats(r["times"]), "gc_steps": r["gc_steps"], "top1_blame": r["top1_blame"],
+                             "phase_p50_us": r["phase_p50_us"], "phase_p99_us": r["phase_p99_us"],
+                             **({"applied": r["applied"]} if "applied" in r else {})})
+    return {"steps": steps, "py_steps": py_steps, "added_load_processes": load, "cpus": os.cpu_count(),
+            "rt_cpu": cpu, "rows": rows, "first_steps": first}
 
 
 def table(res: dict) -> str:

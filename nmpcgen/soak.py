@@ -125,7 +125,9 @@ def main(argv=None) -> int:
                    help="also measure step-time tails (C loop, Python runtime, first steps; nmpcgen.latency)")
     p.add_argument("--latency-steps", type=int, default=10_000, help="steps per latency row (default 10000)")
     p.add_argument("--load", type=int, default=2, help="busy processes of the competing load (default 2)")
-    p.add_argument("--pin", type=int, default=None, help="pin the C loop to this CPU (taskset)")
+    p.add_argument("--latency-py-steps", type=int, default=None, help="steps per Python latency row (default: "
+                                                                     "--latency-steps)")
+    p.add_argument("--pin", type=int, default=None, help="CPU of the real-time rows (default: the last one)")
     p.add_argument("--md", default=None, help="write the latency tables (markdown) here")
     a = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -135,7 +137,8 @@ def main(argv=None) -> int:
         print(f"{k:<26} {v}")
     if a.latency:
         from . import latency
-        lat = latency.run(work / "soak", steps=a.latency_steps, load=a.load, work=work / "latency", pin=a.pin)
+        lat = latency.run(work / "soak", steps=a.latency_steps, load=a.load, work=work / "latency", pin=a.pin,
+                          py_steps=a.latency_py_steps)
         md = latency.table(lat)
         print(md)
         r["latency"] = lat
