@@ -327,4 +327,8 @@ def table(res: dict) -> str:
         lines.append(f"| warmup={'on' if f['warmup'] else 'off'} | {f['load_ms']:.0f} | {f['warmup_ms']:.1f} | "
                      f"{f['step1_us']:.0f} | {f['step2_us']:.0f} | {f['step3_us']:.0f} | {f['median_us']:.0f} | "
                      f"{f['step1_over_median']:.1f} |")
+    lines += ["", f"{res['cpus']} CPUs; load avg: the 1-minute load average when the row started (every process on "
+                  f"the machine, the added busy ones included); real-time rows on CPU {res['rt_cpu']}; C rows "
+                  f"{res['steps']} steps, Python rows {res['py_steps']} steps; top-1 % blame: the phase that overran "
+                  f"its median most in each step above p99 (gc: a collection ran in the step)."]
     return "\n".join(lines) + "\n"

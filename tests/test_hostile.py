@@ -523,3 +523,38 @@ def test_manifest_schema(compiled, tmp_path, case):
     ok = r.returncode == ArtefactError.exit_code and one_line_error(r) and "manifest.json" in r.stderr
     record(GROUP, f"manifest schema ({case}): inspect exit 4, one line", ok)
     assert ok, r.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# items 10 and 11: the first steps after load, the step-time tail
+
+
+def test_load_warms_up_the_first_step(compiled):
+    from nmpcgen.latency import FIRST_STEP_CHILD
+    res = {}
+    for warm in ("0", "1"):
+        r = subprocess.run([sys.executable, "-c", FIRST_STEP_CHILD, str(compiled), warm], capture_output=True,
+                           text=True, cwd=str(ROOT), timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        assert r.returncode == 0, r.stderr[-2000:]
+        res[warm] = json.loads(r.stdout.strip().splitlines()[-1])
+    cold, warm = res["0"]["steps_us"][0], res["1"]["steps_us"][0]
+    ok = warm < cold / 3 and res["1"]["warmup_ms"] > 0 and res["0"]["warmup_ms"] == 0
+    record(GROUP, "first step after load: warmed up (step 1 < cold step 1 / 3)", ok)
+    assert ok, (cold, warm, res["1"]["warmup_ms"])
+
+
+def test_latency_tails_and_realtime(compiled, tmp_path):
+    import gc
+    from nmpcgen import latency
+    exe, vec = latency.build_c_loop(compiled, tmp_path / "c")
+    c = latency.stats(latency.c_loop(exe, vec, 300))
+    s = nmpcgen.load(compiled, raise_on_error=False)
+    py = latency.python_loop(s, 60)
+    aff, gc_on, threads = os.sched_getaffinity(0), gc.isenabled(), torch.get_num_threads()
+    with nmpcgen.realtime(priority=None, threads=1) as rt:
+        inside = (os.sched_getaffinity(0) == {max(aff)}, gc.isenabled(), torch.get_num_threads())
+    restored = (os.sched_getaffinity(0), gc.isenabled(), torch.get_num_threads()) == (aff, gc_on, threads)
+    ok = c["n"] == 300 and 0 < c["p50_us"] <= c["p99_us"] <= c["max_us"] and py["times"].size == 60 \
+        and sum(py["top1_blame"].values()) >= 1 and inside == (True, False, 1) and restored and rt["cpu"] == max(aff)
+    record(GROUP, "step-time tails: C loop and Python runtime measured; realtime() applied and restored", ok)
+    assert ok, (c, py["top1_blame"], inside, restored)
