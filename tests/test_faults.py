@@ -85,7 +85,9 @@ def test_runtime_fault(mlp_solver, fault, tmp_path):
         class Bad(torch.nn.Module):
             def forward(self, z):
                 y = torch.tanh(z) * 0.1
-                return torch.where(z.abs().sum(dim=1, keepdim=True) > 20.0, y * float("nan"), y)
+                # NaN only far out (fast flight); the build's probes (batches near zero) see a finite model.
+                # (y * nan in the other branch would make every Jacobian NaN: 0 * nan in the backward pass)
+                return torch.where(z.abs().sum(dim=1, keepdim=True) > 20.0, torch.full_like(y, float("nan")), y)
         path = models.save(Bad(), tmp_path / "bad.pt")
         b = nmpcgen.load(nmpcgen.build(Config(name="badnet"), path, out_dir=tmp_path / "badnet"),
                          raise_on_error=False)
