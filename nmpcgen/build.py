@@ -30,7 +30,7 @@ from pathlib import Path
 
 import cffi
 
-from .codegen import c_sources
+from .artefact import artefact_sources, c_headers
 from .errors import BuildError
 
 DEFAULT_CFLAGS = ("-O3",)
@@ -57,20 +57,6 @@ def compiler() -> str:
 
 def module_name(name: str, digest: str) -> str:
     return f"_nmpcgen_{name}_{digest[:12]}"
-
-
-def artefact_sources(art_dir, name: str) -> list[str]:
-    """The solver's C sources as the manifest lists them (older manifests: the default list)."""
-    import json
-    mpath = Path(art_dir) / "manifest.json"
-    if mpath.is_file():
-        try:
-            srcs = json.loads(mpath.read_text()).get("sources")
-        except ValueError:
-            srcs = None
-        if srcs:
-            return list(srcs)
-    return c_sources(name)
 
 
 #: Cached modules unused for this long are removed when another module is compiled.
@@ -103,9 +89,8 @@ def _sources(art_dir: Path, name: str, expected: dict | None) -> dict[str, bytes
     """{file: bytes} of the C sources and headers the module is compiled from, read once; with
     ``expected`` ({file: sha256}, the manifest's) every file must match its digest."""
     srcs = artefact_sources(art_dir, name)
-    headers = [s[:-2] + ".h" for s in srcs if s != f"{name}_nmpc.c"] + [f"{name}_nmpc.h", f"{name}_cffi.h"]
     out = {}
-    for f in sorted(set(srcs + headers)):
+    for f in sorted(set(srcs + c_headers(name, srcs))):
         try:
             data = (art_dir / f).read_bytes()
         except OSError as exc:
@@ -128,14 +113,13 @@ LAYOUT_MACROS = ("NX", "NU", "NY", "N", "DT", "NRATE_BOUNDS", "RESIDUAL_ORDER", 
                  "SLOT_ZBAR", "SLOT_GBAR", "SLOT_J", "SLOT_H")
 
 
-def _wrapper(name: str, mlp: bool) -> tuple[str, str]:
-    """(cdef, C) the binding adds to the solver's API: its name and layout as the header it was
-    compiled with defines them, so ``load`` can compare them with the manifest; the build stops
-    (#error) unless the header is solver ``name``'s."""
+def _wrapper(name: str, headers: list[str]) -> tuple[str, str]:
+    """(cdef, C) of the binding: ``headers`` (the API header and those of the functions the module
+    exports besides it) and the solver's name and layout as the header it was compiled with defines
+    them, so ``load`` can compare them with the manifest; the build stops (#error) unless the header
+    is solver ``name``'s."""
     P = name.upper()
-    lines = [f'#include "{name}_nmpc.h"', f'#include "{name}_casadi.h"']
-    if mlp:
-        lines.append(f'#include "{name}_mlp.h"')
+    lines = [f'#include "{h}"' for h in headers]
     lines += [f"#ifndef {P}_NMPC_H", f'#error "{name}_nmpc.h is not the header of solver {name}"', "#endif",
               f'static const char *_nmpcgen_name(void) {{ return "{name}"; }}',
               "static void _nmpcgen_layout(double *out)", "{"]
@@ -157,7 +141,7 @@ def module_layout(lib, ffi) -> dict:
 
 def _digest(files: dict[str, bytes], flags: list[str]) -> str:
     h = hashlib.sha256()
-    h.update("".join(_wrapper("x", True)).encode())  # a change of the binding's own C rebuilds
+    h.update("".join(_wrapper("x", ["x.h"])).encode())  # a change of the binding's own C rebuilds
     for f, data in sorted(files.items()):
         h.update(f.encode())
         h.update(data)
@@ -202,7 +186,9 @@ def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
         for f, data in files.items():
             (work / f).write_bytes(data)
         ffi = cffi.FFI()
-        cdef, wrapper = _wrapper(name, f"{name}_mlp.c" in files)
+        # the API header and the headers of the functions the module exports besides it (not the QP's)
+        srcs = [f for f in artefact_sources(art_dir, name) if f != f"{name}_qp.c"]
+        cdef, wrapper = _wrapper(name, c_headers(name, srcs)[:-1])
         ffi.cdef(files[f"{name}_cffi.h"].decode() + cdef)
         ffi.set_source(mod, wrapper)
         csrc = work / f"{mod}.c"

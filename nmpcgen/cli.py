@@ -12,6 +12,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from .backends import BACKENDS, DEFAULT as DEFAULT_BACKEND
 from .errors import ConfigError, NmpcgenError
 
 
@@ -36,7 +37,7 @@ def _cmd_build(a) -> int:
 
 
 def _cmd_inspect(a) -> int:
-    from .solver import read_manifest, verify_artefact
+    from .artefact import read_manifest, verify_artefact
     man = read_manifest(a.dir)
     verify_artefact(a.dir, man)
     if a.json:
@@ -51,13 +52,13 @@ def _cmd_inspect(a) -> int:
     if res:
         print(f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "
               f"order={res['order']} n_in={res['n_in']} n_out={res['n_out']} nslot={res['nslot']}")
-        print(f"slots      {json.dumps(res['offsets'])}; {res['J_order']}")
+        print(f"slots      {json.dumps(res['offsets'])}; {res.get('J_order', '')}")
     else:
         print("residual   none (nominal solver)")
     print("versions   " + " ".join(f"{k}={v}" for k, v in sorted(man["versions"].items())))
     print(f"model      sha256 {man['sha256']['model'] or '-'}")
     print(f"files      {len(man['sha256']['files'])} verified against the manifest")
-    from .outdir import describe_unlisted, unlisted
+    from .artefact import describe_unlisted, unlisted
     extra = unlisted(a.dir, man)
     if extra:
         print(f"unlisted   {describe_unlisted(extra)}")
@@ -76,35 +77,35 @@ def _cmd_pack(a) -> int:
 
 
 def _cmd_demo(a) -> int:
-    from .demo import run_demo
+    from .lab.demo import run_demo
     return run_demo(a)
 
 
 def _cmd_bench(a) -> int:
     if a.what == "scaling":
-        from . import scaling
+        from .bench import scaling
         return scaling.main(a)
-    from . import bench
+    from .bench import qp as bench
     return bench.main(a)
 
 
 def _cmd_collect(a) -> int:
-    from . import learn
+    from .lab import learn
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
-    from . import learn
+    from .lab import learn
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
-    from . import evaluate
+    from .lab import evaluate
     return evaluate.main(a)
 
 
 def _add_learning_parsers(sub) -> None:
-    """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
+    """collect / train / eval (nmpcgen.lab.learn, nmpcgen.lab.evaluate)."""
     c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
                                        "labelled residual dataset (.npz)")
     c.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
@@ -184,7 +185,7 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
-    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
+    b.add_argument("--backend", default=DEFAULT_BACKEND, choices=list(BACKENDS),
                    help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
                         "casadi: the exact MLP in every RK4 stage (the naive approach)")
     b.set_defaults(func=_cmd_build)

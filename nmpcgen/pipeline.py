@@ -12,11 +12,10 @@ import io
 import shutil
 from pathlib import Path
 
-from . import codegen, deploy, outdir
+from . import artefact, backends, deploy, outdir
 from .build import build_module
 from .config import Config, load_config
 from .errors import ConfigError, ModelError
-from .ocp import layout_of
 
 DEFAULT_OUT = Path("generated")
 
@@ -41,8 +40,9 @@ def probe_rows(cfg: Config) -> tuple[int, ...]:
 
 def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     """Load and check the model, export the linearizer; returns ({name: bytes}, sha256, model)."""
+    desc = backends.get(backend)
     if model_path is None:
-        if backend != "taylor":
+        if desc.needs_model:
             raise ConfigError(f"backend: {backend!r} needs a model (--model)")
         return {}, None, None
     from . import residual  # torch is only needed with a model
@@ -54,9 +54,10 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     what = f"model file {model_path}"
     rows = probe_rows(cfg)
     residual.probe_batches(model, what, cfg.residual.n_in, cfg.residual.n_out, rows)
-    if backend in ("c-taylor", "casadi"):
+    if desc.network_in_c:
         residual.check_translatable(model, f"{model_path} (backend {backend!r})")
-        return {"model.pt": raw}, codegen.sha256_bytes(raw), model
+    if not desc.torch_at_runtime:
+        return {"model.pt": raw}, artefact.sha256_bytes(raw), model
     try:
         lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
     except ModelError as exc:
@@ -66,25 +67,27 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     import torch
     torch.jit.save(lin, buf)
     lin_bytes = deploy.portable_torchscript(buf.getvalue())  # reproducible, no host paths
-    return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, codegen.sha256_bytes(raw), model)
+    return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, artefact.sha256_bytes(raw), model)
 
 
 def _render(cfg: Config, model, backend: str) -> tuple[dict, dict]:
     """Every file of the artefact and its manifest, in memory: all checks of the config and the
     model run here, before anything is written."""
-    if backend not in codegen.BACKENDS:
-        raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(codegen.BACKENDS)}")
+    from . import codegen  # the compiler (CasADi, jinja2): imported here, so `import nmpcgen` stays light
+    from .ocp import layout_of
+    desc = backends.get(backend)
     model_files, model_sha, net = _model_files(cfg, model, backend)
-    layout = layout_of(cfg, model is not None and backend != "casadi")
-    if backend == "casadi":
+    layout = layout_of(cfg, model is not None and desc.slots)
+    if desc.network_in_c and not desc.slots:  # the exact network in every RK4 stage
         _check_casadi_size(cfg, net, model)
     files = codegen.render(cfg, layout, backend, net)
     files.update(model_files)
-    return files, codegen.make_manifest(cfg, layout, files, model_sha, backend=backend)
+    return files, artefact.make_manifest(cfg, layout, files, model_sha, backend=backend)
 
 
 def _produce(config, model, out_dir, backend: str, compile: bool) -> Path:
     cfg = _config(config)
+    backends.get(backend)                     # an unknown backend is a ConfigError before anything else
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name
     outdir.check_output(out_dir)              # refuses foreign folders before any work
     files, manifest = _render(cfg, model, backend)
@@ -92,7 +95,7 @@ def _produce(config, model, out_dir, backend: str, compile: bool) -> Path:
         owned = outdir.check_output(out_dir)  # again, now that no other build can change it
         staging = outdir.new_staging(out_dir)
         try:
-            codegen.write_artefact(staging, files, manifest)
+            artefact.write_artefact(staging, files, manifest)
             if compile:
                 build_module(staging, cfg.name)
                 deploy.write_vectors(staging)
@@ -107,7 +110,7 @@ def _produce(config, model, out_dir, backend: str, compile: bool) -> Path:
 def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
     """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
     TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``).  ``backend`` is one of
-    :data:`nmpcgen.codegen.BACKENDS`.  The folder must be new, empty or an nmpcgen artefact
+    :data:`nmpcgen.backends.BACKENDS`.  The folder must be new, empty or an nmpcgen artefact
     (:mod:`nmpcgen.outdir`); the artefact is staged and moved into place with its manifest last."""
     return _produce(config, model, out_dir, backend, compile=False)
 

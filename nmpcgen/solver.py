@@ -12,54 +12,18 @@ Per control step::
 from __future__ import annotations
 
 import functools
-import json
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .artefact import read_manifest, verify_artefact
+from .backends import backend_of
 from .build import build_module, import_module
-from .codegen import sha256_file
 from .errors import ArtefactError, ConcurrentUseError, InputError, SolverError
 
 _NS = 1e-3  # ns -> us
-
-
-def read_manifest(art_dir) -> dict:
-    art_dir = Path(art_dir)
-    mpath = art_dir / "manifest.json"
-    if not art_dir.is_dir():
-        raise ArtefactError(f"{art_dir}: artefact folder not found")
-    if not mpath.is_file():
-        raise ArtefactError(f"{mpath}: manifest not found; is {art_dir} a complete nmpcgen artefact?")
-    try:
-        man = json.loads(mpath.read_text())
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ArtefactError(f"{mpath}: not valid JSON ({exc})") from None
-    for key in ("name", "dims", "sha256", "statuses"):
-        if not isinstance(man, dict) or key not in man:
-            raise ArtefactError(f"{mpath}: missing key {key!r}")
-    from .outdir import schema_problem
-    problem = schema_problem(man)
-    if problem is not None:
-        raise ArtefactError(f"{mpath}: {problem}")
-    return man
-
-
-def verify_artefact(art_dir, man: dict | None = None) -> dict:
-    """Check that every file listed in the manifest exists with its recorded sha256."""
-    art_dir = Path(art_dir)
-    man = man or read_manifest(art_dir)
-    for rel, digest in sorted(man["sha256"]["files"].items()):
-        f = art_dir / rel
-        if not f.is_file():
-            raise ArtefactError(f"{f}: listed in the manifest but missing")
-        got = sha256_file(f)
-        if got != digest:
-            raise ArtefactError(f"{f}: content changed since generation (sha256 {got[:12]}..., "
-                                f"manifest records {digest[:12]}...); regenerate with nmpcgen build")
-    return man
 
 
 def check_module(lib, ffi, man: dict, art_dir) -> None:
@@ -151,7 +115,7 @@ class Solver:
         mod = import_module(build_module(self.dir, self.name, man["sha256"]["files"] if verify else None))
         self.ffi, self.lib = mod.ffi, mod.lib
         check_module(self.lib, self.ffi, man, self.dir)
-        from .outdir import describe_unlisted, unlisted
+        from .artefact import describe_unlisted, unlisted
         #: Files in the folder that the manifest does not list (never compiled or loaded; see inspect).
         self.unlisted = unlisted(self.dir, man)
         if self.unlisted:
@@ -171,7 +135,7 @@ class Solver:
             from .layout import SlotLayout
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
-            if self.backend != "c-taylor":  # c-taylor: the C computes the slots in prepare()
+            if backend_of(self.backend).torch_at_runtime:  # else the C computes the slots in prepare()
                 from .residual import Linearizer, set_threads
                 if threads is not None:
                     set_threads(threads)

@@ -530,7 +530,7 @@ def test_manifest_schema(compiled, tmp_path, case):
 
 
 def test_load_warms_up_the_first_step(compiled):
-    from nmpcgen.latency import FIRST_STEP_CHILD
+    from nmpcgen.bench.latency import FIRST_STEP_CHILD
     res = {}
     for warm in ("0", "1"):
         r = subprocess.run([sys.executable, "-c", FIRST_STEP_CHILD, str(compiled), warm], capture_output=True,
@@ -545,7 +545,7 @@ def test_load_warms_up_the_first_step(compiled):
 
 def test_latency_tails_and_realtime(compiled, tmp_path):
     import gc
-    from nmpcgen import latency
+    from nmpcgen.bench import latency
     exe, vec = latency.build_c_loop(compiled, tmp_path / "c")
     c = latency.stats(latency.c_loop(exe, vec, 300))
     s = nmpcgen.load(compiled, raise_on_error=False)

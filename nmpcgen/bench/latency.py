@@ -1,4 +1,4 @@
-"""Step-time tails of a generated solver, for the soak benchmark (``python -m nmpcgen.soak --latency``).
+"""Step-time tails of a generated solver, for the soak benchmark (``python -m nmpcgen.soak --latency``, :mod:`nmpcgen.bench.soak`).
 
 Three measurements, each printed and written as a table:
 
@@ -131,8 +131,8 @@ def competing_load(k: int):
 
 def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
     """Compile the harness against the artefact's sources; returns (executable, binary vectors)."""
-    from . import deploy
-    from .solver import read_manifest
+    from .. import deploy
+    from ..solver import read_manifest
     man = read_manifest(art_dir)
     name, d = man["name"], man["dims"]
     nslot = man["residual"]["nslot"] if man.get("residual") else 0
@@ -148,7 +148,7 @@ def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
     src = work / "soak_loop.c"
     src.write_text(C_HARNESS.replace("@P@", name).replace("@U@", name.upper()))
     exe = work / "soak_loop"
-    from .build import MODULE_FP_FLAGS, _arch_flags, compiler
+    from ..build import MODULE_FP_FLAGS, _arch_flags, compiler
     cmd = [compiler(), "-std=c99", "-O3", *MODULE_FP_FLAGS, *_arch_flags(), f"-I{art_dir}", str(src),
            *[str(art_dir / s) for s in man["sources"]], "-o", str(exe), "-lm"]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
@@ -174,13 +174,13 @@ def python_loop(solver, steps: int, seed: int = 0, realtime: bool = False, rt_cp
     ``realtime``: ``gc.freeze()`` first, then the collector off for the loop (on again after).
     ``rt_cpu``: the loop inside :func:`nmpcgen.realtime.realtime` on that CPU (SCHED_FIFO 10)."""
     if rt_cpu is not None:
-        from .realtime import realtime as rt
+        from ..realtime import realtime as rt
         with rt(cpu=rt_cpu, priority=10, threads=1, gc_off=False) as applied:
             out = python_loop(solver, steps, seed, realtime=True)
         out["applied"] = applied
         return out
-    from .config import Config
-    from .sim import SimplifiedSim
+    from ..config import Config
+    from ..lab.sim import SimplifiedSim
     cfg = Config(name=solver.name)
     plant = SimplifiedSim(cfg.airframe, seed=seed)
     rng = np.random.default_rng(seed)
@@ -281,7 +281,7 @@ def run(art_dir, steps: int = 10_000, load: int = 2, work=None, pin: int | None 
     """All three measurements on the artefact ``art_dir`` (built with test vectors).  ``pin``: the CPU
     of the real-time rows (default: the last one this process may use); ``py_steps``: steps of the
     Python rows (default ``steps``)."""
-    from .solver import load as load_solver
+    from ..solver import load as load_solver
     art_dir = Path(art_dir)
     work = Path(work or tempfile.mkdtemp(prefix="nmpcgen-latency-"))
     py_steps = py_steps or steps
