@@ -51,12 +51,21 @@ def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
 def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 0.02,
         x0=None, warmup: int = 0) -> Flight:
     """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
-    trajectory's), commanding every ``control_dt`` seconds.  ``warmup`` RTI iterations at the
-    start state settle the iterate before the clock starts."""
+    trajectory's), commanding every ``control_dt`` seconds.
+
+    The flight starts with ``plant.reset(x0)`` (``x0``: default the reference's first state) and
+    from the state that call returns (for a simulator the validated ``x0``; for a plant with
+    hidden state or hardware, what it measures after resetting): the solver, the first command
+    and the recorded ``x[0]`` all see that state, as every later step sees what ``plant.step``
+    returned.  ``warmup`` RTI iterations at the start state settle the iterate before the clock
+    starts."""
     duration = traj.duration if duration is None else duration
     steps = int(round(duration / control_dt))
     xr0, _ = traj.sample(0.0)
-    x = np.array(xr0 if x0 is None else x0, dtype=float)
+    x = np.array(plant.reset(np.array(xr0 if x0 is None else x0, dtype=float)), dtype=float)
+    if x.shape != (13,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"plant.reset: expected the start state, a finite array of shape (13,), got "
+                         f"shape {x.shape}: {x.tolist()}")
     solver.reset(x)
     for _ in range(warmup):
         solver.set_reference(reference_window(traj, 0.0, solver.dt, solver.N))

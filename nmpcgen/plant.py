@@ -1,10 +1,12 @@
 """The interface between a controller and the thing it controls.
 
 Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own simulator or a
-bridge to real hardware: closed-loop code (``nmpcgen sim``, ``nmpcgen collect``,
-``nmpcgen eval``) needs only the three methods below and the ``rng`` attribute.
+bridge to real hardware: closed-loop code (:func:`nmpcgen.experiment.fly`, ``nmpcgen collect``,
+``nmpcgen eval``, ``nmpcgen demo``) needs only the three methods below and the ``rng`` attribute.
+Every flight begins with ``reset(x0)`` and continues from the state it returns; each later step
+starts from what the previous ``step`` returned.
 
-Conventions (DESIGN §2), shared by every plant:
+Conventions, shared by every plant:
 
 * state ``x`` in R^13: ``[p (3, m, world), q (4, unit quaternion w-x-y-z, body to world),
   v (3, m/s, world), w (3, rad/s, body rates)]``;
