@@ -104,8 +104,10 @@ def _add_learning_parsers(sub) -> None:
     c.add_argument("-o", "--output", default="generated/residual_data.npz", help="dataset file (.npz)")
     c.add_argument("--samples", type=int, default=20000, help="control steps to record (50 Hz; default 20000)")
     c.add_argument("--seed", type=int, default=0, help="seed of the targets and the plant's noise")
-    c.add_argument("--plant", choices=["simplified", "drag", "perfect"], default="simplified",
-                   help="simplified: drag and noise (default); drag: drag only; perfect: neither")
+    c.add_argument("--plant", default="simplified", metavar="PLANT",
+                   help="simplified: the built-in simulator with drag and noise (default); drag: drag only; "
+                        "perfect: neither; or your own plant: FILE.py:FACTORY or package.module:FACTORY, "
+                        "called as FACTORY(config, seed) (see examples/plants/rotor_lag.py)")
     c.add_argument("--targets", choices=["pass", "stop"], default="pass",
                    help="fly through the targets (default) or come to rest at each")
     c.add_argument("--no-progress", action="store_true")
@@ -148,6 +150,10 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--speed-def", choices=["paper", "peak"], default="paper",
                    help="paper: the paper's code's v_max (default); peak: the reference's true peak speed")
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
+    e.add_argument("--plant", default="simplified", metavar="PLANT",
+                   help="the plant every model flies (the 'perfect' row excepted) and named models' data is "
+                        "collected in: simplified (default), drag, or FILE.py:FACTORY / package.module:FACTORY "
+                        "called as FACTORY(config, seed)")
     e.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
     e.add_argument("--data", help="dataset for training named models (default <work>/data.npz, collected if missing)")
     e.add_argument("--work", help="folder for data, trained models and solvers (default generated/eval)")

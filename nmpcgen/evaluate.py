@@ -331,8 +331,11 @@ class Evaluation:
 
     def __init__(self, cfg: Config, work, *, data=None, samples: int = SAMPLES, max_epochs: int = MAX_EPOCHS,
                  patience: int = 50, gp_iters: int = 300, seed: int = 0, retrain: bool = False,
-                 progress: bool = True, log=print, loss_weights="auto", mlp_inputs="auto"):
+                 progress: bool = True, log=print, loss_weights="auto", mlp_inputs="auto",
+                 plant: str = "simplified"):
         self.cfg = cfg
+        #: the plant spec (:func:`nmpcgen.learn.load_plant`) that the data is collected in
+        self.plant = plant
         #: the MLP rows' config: "auto" = :data:`MLP_INPUTS` for a v_body -> a_body residual, None = ``cfg``
         res = cfg.residual
         if mlp_inputs == "auto":
@@ -345,7 +348,7 @@ class Evaluation:
                              else loss_weights)
         self._init_args = dict(data=data, samples=samples, max_epochs=max_epochs, patience=patience,
                                gp_iters=gp_iters, seed=seed, retrain=retrain, loss_weights=loss_weights,
-                               mlp_inputs=mlp_inputs)
+                               mlp_inputs=mlp_inputs, plant=plant)
         self.work = Path(work)
         self.data_path = Path(data) if data is not None else self.work / "data.npz"
         self.data_given = data is not None
@@ -364,11 +367,18 @@ class Evaluation:
                     raise learn.DatasetError(f"dataset {self.data_path}: file not found")
                 self.log(f"collecting {self.samples} samples into {self.data_path} ...")
                 t0 = time.perf_counter()
-                ds = learn.collect(self.cfg, samples=self.samples, seed=self.seed, progress=self.progress,
+                plant = learn.load_plant(self.plant, self.cfg, self.seed)
+                ds = learn.collect(self.cfg, plant, samples=self.samples, seed=self.seed, progress=self.progress,
                                    solver_dir=self.work / "solvers" / "collect")
+                ds.provenance["plant"]["spec"] = self.plant
                 ds.save(self.data_path)
                 self.timings["collect_s"] = round(time.perf_counter() - t0, 1)
-            self._dataset = learn.Dataset.load(self.data_path)
+            ds = learn.Dataset.load(self.data_path)
+            recorded = ds.provenance.get("plant", {}).get("spec", "simplified")
+            if not self.data_given and recorded != self.plant:
+                raise ConfigError(f"dataset {self.data_path}: collected in plant {recorded!r}, but this evaluation "
+                                  f"flies plant {self.plant!r}; give another --work folder (or --data to use it)")
+            self._dataset = ds
         return self._dataset
 
     # -- models ------------------------------------------------------------------------------
@@ -511,6 +521,23 @@ class Evaluation:
         cfg = entry.config.replace(name=cname)
         out = build(cfg, entry.path, self.work / "solvers" / cname)
         return load(out, threads=1)
+
+
+def cell_plant(entry: ModelEntry, spec: str, cfg: Config, seed: int):
+    """The plant a model flies: the disturbance-free simulator for the ``perfect`` row, else the
+    plant ``spec`` (:func:`nmpcgen.learn.load_plant`) made for the cell's ``seed``."""
+    from .learn import load_plant
+    return load_plant("perfect" if entry.plant == "perfect" else spec, cfg, seed)
+
+
+def plant_description(entry: ModelEntry | None, spec: str, cfg: Config) -> dict:
+    """Metadata of the plant a model (``entry``; None: the learned rows) flies: its own name,
+    the spec it came from, its class and repr."""
+    from .learn import load_plant, plant_name
+    spec = "perfect" if entry is not None and entry.plant == "perfect" else spec
+    plant = load_plant(spec, cfg, SEED)
+    return {"name": plant_name(plant), "spec": spec, "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
+            "repr": repr(plant)}
 
 
 def _train_job(cfg: Config, work, args: dict, name: str) -> float:
@@ -715,6 +742,7 @@ def main(a) -> int:
     t_start = time.perf_counter()
     torch.set_num_threads(1)
     cfg = load_config(a.config or ROOT / "configs" / "quad_paper.toml")
+    plant_description(None, a.plant, cfg)        # a bad --plant fails here, before anything is built
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
     if not models:
@@ -732,6 +760,7 @@ def main(a) -> int:
                     max_epochs=a.max_epochs or (40 if quick else MAX_EPOCHS), patience=10 if quick else 50,
                     mlp_inputs=mlp_inputs,
                     gp_iters=150 if quick else 300, seed=a.seed, retrain=a.retrain, progress=not a.no_progress,
+                    plant=a.plant,
                     log=lambda s: print(s, file=sys.stderr))
     workers = a.jobs if a.jobs is not None else min(2, os.cpu_count() or 1)
     if workers < 1:
@@ -742,7 +771,7 @@ def main(a) -> int:
         e = ev.resolve(m)
         entries[e.name] = e
     t_fly = time.perf_counter()
-    cells, flights = [], {}
+    cells, flights, plants = [], {}, {}
     from tqdm import tqdm
     jobs = [(n, t, s) for n in entries for t in tracks for s in speeds]
     bar = tqdm(total=len(jobs), desc="eval", unit="flight", disable=a.no_progress, leave=False, file=sys.stderr)
@@ -750,9 +779,9 @@ def main(a) -> int:
         solver = ev.solver(e)
         for t in tracks:
             for s in speeds:
-                from .learn import make_plant
                 cell, f = fly_cell(solver, name, t, s, speed_def=a.speed_def, duration=a.duration,
-                                   airframe=cfg.airframe, plant=make_plant(e.plant, cfg.airframe, None))
+                                   airframe=cfg.airframe, plant=cell_plant(e, a.plant, cfg, cell_seed(t, s)))
+                plants[name] = plant_description(e, a.plant, cfg)
                 cells.append(cell)
                 flights[(name, t, s)] = f
                 bar.update(1)
@@ -769,10 +798,11 @@ def main(a) -> int:
         "command": command_line() or "nmpcgen eval (from Python)",
         "nmpcgen_version": __version__, "torch": torch.__version__, "machine": _machine(),
         "config": {"source": cfg.source, "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
-        "control_dt": CONTROL_DT, "plant": "SimplifiedSim(drag, force/torque noise, motor noise; RK4 0.5 ms)",
+        "control_dt": CONTROL_DT, "plant": plant_description(None, a.plant, cfg),
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
         "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
-        "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None, "plant": e.plant,
+        "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None,
+                       "plant": plants.get(n, plant_description(e, a.plant, cfg)),
                        "residual": {"inputs": list(e.config.residual.inputs),
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
                    for n, e in entries.items()},
@@ -890,8 +920,10 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
                             "v_max); the paper's code uses them as a nominal v_max with 2 s coasting phases."),
         "Heading 'zero_rate' (no rotation about body z, as the paper's code does): with 'yaw0' the reference "
         "thrusts leave [0, 1] from about v_avg = 4.5 m/s.",
-        "Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
-        "none of them); controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
+        ("Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
+         "none of them)" if meta["plant"]["spec"] == "simplified" else
+         f"Plant: {meta['plant']['name']} ({meta['plant']['spec']}: {meta['plant']['repr']}; the Perfect row: "
+         "the disturbance-free simulator)") + "; controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
         "flies the same seeded plant noise per column.",
         "Perfect: as the paper's code builds its Perfect entry (comparative_experiment.py: perfect_sim_options "
         "switch drag, noise, motor noise and payload off, and no model is loaded): the nominal controller in the "

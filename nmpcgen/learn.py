@@ -80,7 +80,8 @@ __all__ = [
     "DatasetError", "Dataset", "TargetFlight", "feature_names", "target_names", "features", "labels",
     "collect", "plant_settings", "train_mlp", "train_module", "load_factory", "fit_gp",
     "SparseGPResidual", "Normalised", "plot_report", "save_model", "LABEL_SUBSTEPS", "DATASET_FORMAT",
-    "LABEL_PAIRING", "PAIRINGS", "midpoint_states", "training_features",
+    "LABEL_PAIRING", "PAIRINGS", "midpoint_states", "training_features", "load_plant", "check_plant",
+    "plant_name", "make_plant", "PLANTS",
 ]
 
 LABEL_SUBSTEPS = 4        #: RK4 substeps of the nominal prediction over one control step
@@ -558,7 +559,8 @@ def _validate(data: dict, where: str) -> None:
 
 def plant_settings(plant) -> dict:
     """A JSON-serialisable description of ``plant`` for the provenance."""
-    out = {"class": f"{type(plant).__module__}.{type(plant).__qualname__}", "repr": repr(plant)}
+    out = {"name": plant_name(plant), "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
+           "repr": repr(plant)}
     if isinstance(plant, SimplifiedSim):
         out.update(substep=plant.substep, drag=plant.drag, force_torque_noise=plant.force_torque_noise,
                    motor_noise=plant.motor_noise, drag_quadratic=list(plant.drag_quadratic),
@@ -1178,6 +1180,53 @@ def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
     raise ConfigError(f"plant: expected one of {', '.join(PLANTS)}, got {kind!r}")
 
 
+def plant_name(plant) -> str:
+    """The plant's own name for metadata: its ``name`` attribute when that is a non-empty
+    string, else its class name."""
+    name = getattr(plant, "name", None)
+    return name if isinstance(name, str) and name else type(plant).__name__
+
+
+#: What :func:`check_plant` asks of a plant (see :class:`nmpcgen.plant.Plant`).
+PLANT_METHODS = ("seed", "reset", "step")
+
+
+def check_plant(plant, where: str):
+    """``plant`` if it implements the plant protocol (callable ``seed``, ``reset``, ``step`` and
+    an ``rng`` attribute); else :class:`ConfigError` naming ``where`` and what is missing."""
+    missing = [m for m in PLANT_METHODS if not callable(getattr(plant, m, None))]
+    if not hasattr(plant, "rng"):
+        missing.append("rng (attribute)")
+    if missing:
+        raise ConfigError(f"{where}: returned {type(plant).__name__} {plant!r:.80}, which is not a plant: it lacks "
+                          f"{', '.join(missing)}; expected an object with seed(seed), reset(x0) -> x, "
+                          f"step(x, u, dt) -> x and an rng attribute (see nmpcgen.plant.Plant)")
+    return plant
+
+
+def load_plant(spec: str, cfg: Config, seed: int | None):
+    """The plant named by ``spec``: one of :data:`PLANTS` (the built-in simulator's variants,
+    :func:`make_plant`), or a factory ``path/to/file.py:FACTORY`` / ``package.module:FACTORY``
+    called as ``FACTORY(cfg, seed)`` that returns an object implementing the plant protocol.
+    Bad specs, a factory that fails and a result that is no plant raise :class:`ConfigError`
+    (exit code 2) naming the spec."""
+    if spec in PLANTS:
+        return make_plant(spec, cfg.airframe, seed)
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ConfigError(f"plant: expected one of {', '.join(PLANTS)} or a factory 'file.py:FACTORY' / "
+                          f"'package.module:FACTORY', got {spec!r}")
+    try:
+        factory = load_factory(spec)
+    except ConfigError as exc:
+        raise ConfigError(f"plant {exc}") from None
+    try:
+        plant = factory(cfg, seed)
+    except Exception as exc:
+        raise ConfigError(f"plant factory {spec!r}: calling it with (config, seed={seed!r}) raised "
+                          f"{type(exc).__name__}: {exc}") from None
+    return check_plant(plant, f"plant factory {spec!r}")
+
+
 def _cli_config(path) -> Config:
     return load_config(path if path else _ROOT / "configs" / "quad_paper.toml")
 
@@ -1185,8 +1234,9 @@ def _cli_config(path) -> Config:
 def main_collect(a) -> int:
     torch.set_num_threads(1)
     cfg = _cli_config(a.config)
-    plant = make_plant(a.plant, cfg.airframe, a.seed)
+    plant = load_plant(a.plant, cfg, a.seed)
     ds = collect(cfg, plant, samples=a.samples, seed=a.seed, targets=a.targets, progress=not a.no_progress)
+    ds.provenance["plant"]["spec"] = a.plant
     out = ds.save(a.output)
     p = ds.provenance
     print(f"collected {len(ds)} samples ({len(ds) * p['control_dt']:.0f} s of flight, peak speed "

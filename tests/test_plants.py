@@ -81,3 +81,77 @@ def test_fly_rejects_a_reset_that_returns_no_state(nominal):
             return None
     with pytest.raises(ValueError, match="plant.reset"):
         fly(nominal, Bad(), tr.hover((0.0, 0.0, 1.0), 0.2))
+
+
+# ------------------------------------------------------------------------------------------------
+# user plants through the CLI: --plant FILE.py:FACTORY or package.module:FACTORY
+
+import json                                                       # noqa: E402
+import sys                                                        # noqa: E402
+from pathlib import Path                                          # noqa: E402
+
+from nmpcgen import cli, learn                                    # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "plants" / "rotor_lag.py"
+
+
+def test_collect_and_eval_fly_the_example_plant_through_the_cli(tmp_path, capsys):
+    spec = f"{EXAMPLE}:make_plant"
+    data = tmp_path / "lag.npz"
+    assert cli.main(["collect", "--plant", spec, "--samples", "150", "--seed", "2", "-o", str(data),
+                     "--no-progress"]) == 0
+    ds = learn.Dataset.load(data)
+    assert ds.provenance["plant"]["name"] == "RotorLagQuad"
+    assert ds.provenance["plant"]["spec"] == spec
+    assert "tau=0.02" in ds.provenance["plant"]["repr"]
+    # the rotor lag and the plant's drag are in the labels: the nominal model does not know them
+    assert np.sqrt(np.mean(ds.y[:, :2] ** 2)) > 1e-3
+    out = tmp_path / "eval.json"
+    assert cli.main(["eval", "--plant", spec, "--model", "nominal,perfect", "--track", "circle", "--speed", "2",
+                     "--duration", "1.5", "--work", str(tmp_path / "w"), "--json", str(out), "--no-progress"]) == 0
+    meta = json.loads(out.read_text())["meta"]
+    assert meta["plant"]["name"] == "RotorLagQuad" and meta["plant"]["spec"] == spec
+    assert meta["models"]["nominal"]["plant"]["name"] == "RotorLagQuad"
+    assert meta["models"]["perfect"]["plant"]["name"] == "SimplifiedSim"      # the paper's Perfect row
+    cells = {c["model"]: c for c in json.loads(out.read_text())["cells"]}
+    # the lagging, dragged plant is flown, not the ideal one
+    assert cells["nominal"]["mean_error_mm"] > cells["perfect"]["mean_error_mm"]
+
+
+def test_a_plant_factory_from_a_module(tmp_path, monkeypatch, capsys):
+    pkg = tmp_path / "myplants"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "quad.py").write_text(
+        "from nmpcgen.sim import SimplifiedSim\n"
+        "class Mine(SimplifiedSim):\n"
+        "    name = 'MyQuad'\n"
+        "def factory(config, seed):\n"
+        "    return Mine(config.airframe, seed=seed)\n"
+        "def not_a_plant(config, seed):\n"
+        "    return 42\n"
+        "def broken(config, seed):\n"
+        "    raise RuntimeError('no hardware attached')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    data = tmp_path / "d.npz"
+    assert cli.main(["collect", "--plant", "myplants.quad:factory", "--samples", "50", "-o", str(data),
+                     "--no-progress"]) == 0
+    assert learn.Dataset.load(data).provenance["plant"]["name"] == "MyQuad"
+    capsys.readouterr()
+    for spec, text in (("myplants.quad:not_a_plant", "not a plant: it lacks seed, reset, step, rng"),
+                       ("myplants.quad:broken", "raised RuntimeError: no hardware attached"),
+                       ("myplants.quad:nothing", "has no callable 'nothing'"),
+                       ("myplants.nowhere:factory", "cannot import 'myplants.nowhere'"),
+                       (f"{tmp_path / 'missing.py'}:make_plant", "missing.py not found"),
+                       ("rotorlag", "expected one of simplified, drag, perfect or a factory")):
+        out = tmp_path / "never.npz"
+        for cmd in (["collect", "--plant", spec, "--samples", "20", "-o", str(out), "--no-progress"],
+                    ["eval", "--plant", spec, "--model", "nominal", "--duration", "0.2", "--work",
+                     str(tmp_path / "w"), "--no-progress"]):
+            assert cli.main(cmd) == 2, (spec, cmd[0])
+            err = capsys.readouterr().err
+            assert text in err and spec in err, (spec, err)
+        assert not out.exists()
+    sys.modules.pop("myplants.quad", None)
+    sys.modules.pop("myplants", None)
