@@ -150,6 +150,9 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--speed-def", choices=["paper", "peak"], default="paper",
                    help="paper: the paper's code's v_max (default); peak: the reference's true peak speed")
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
+    e.add_argument("--trajectory", metavar="FILE.csv",
+                   help="fly this tabulated reference instead of the circle/lemniscate: CSV with columns t,x,y,z "
+                        "and optionally vx,vy,vz, ax,ay,az, yaw (see nmpcgen.tabulated)")
     e.add_argument("--plant", default="simplified", metavar="PLANT",
                    help="the plant every model flies (the 'perfect' row excepted) and named models' data is "
                         "collected in: simplified (default), drag, or FILE.py:FACTORY / package.module:FACTORY "

@@ -291,10 +291,14 @@ def cell_seed(track: str, speed: float, base: int = SEED) -> int:
 
 
 def fly_cell(solver, model: str, track: str, speed: float, *, speed_def: str = "paper",
-             duration: float | None = None, seed: int | None = None, airframe=None, plant=None):
-    """Fly one configuration; returns ``(Cell, Flight)``."""
+             duration: float | None = None, seed: int | None = None, airframe=None, plant=None, traj=None):
+    """Fly one configuration; returns ``(Cell, Flight)``.  ``traj``: fly this reference instead of
+    the track's (``track`` and ``speed`` then only label the cell; give ``seed``)."""
     from .experiment import fly
-    traj = reference(track, speed, speed_def, airframe)
+    if traj is None:
+        traj = reference(track, speed, speed_def, airframe)
+    elif seed is None:
+        raise ConfigError("fly_cell: a given traj needs a seed")
     seed = cell_seed(track, speed) if seed is None else seed
     plant = plant if plant is not None else SimplifiedSim(airframe, seed=seed)
     plant.seed(seed)
@@ -561,6 +565,7 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     against the targets and the notes."""
     models = list(dict.fromkeys(c.model for c in cells))
     tracks = [t for t in TRACKS if any(c.track == t for c in cells)]
+    tracks += [t for t in dict.fromkeys(c.track for c in cells) if t not in TRACKS]     # --trajectory files
     speeds = {t: sorted({c.speed for c in cells if c.track == t}) for t in tracks}
     by = {(c.model, c.track, c.speed): c for c in cells}
     head = ["model"] + [f"{t[:4]}. {s:g}" if i else f"{t} {s:g}" for t in tracks for i, s in enumerate(speeds[t])]
@@ -752,6 +757,15 @@ def main(a) -> int:
         if t not in TRACKS:
             raise ConfigError(f"track: expected one of {', '.join(TRACKS)}, got {t!r}")
     speeds = _speeds(a.speed) if a.speed else (list(QUICK_SPEEDS if a.quick else SPEEDS) if table else [7.0])
+    custom = None                                  # --trajectory: (track name, reference)
+    if getattr(a, "trajectory", None):
+        if table or a.track or a.speed:
+            raise ConfigError("eval: --trajectory flies the one reference of its file; give it without --table, "
+                              "--quick, --track and --speed")
+        from .tabulated import read_trajectory_csv
+        traj = read_trajectory_csv(a.trajectory, cfg.airframe)
+        custom = (Path(a.trajectory).name, traj)
+        tracks, speeds = [custom[0]], [round(float(traj.v_avg), 3)]
     quick = bool(a.quick)
     work = Path(a.work) if a.work else Path("generated") / ("eval_quick" if quick else "eval")
     mlp_inputs = ("auto" if a.mlp_inputs is None else None if a.mlp_inputs == "config"
@@ -779,8 +793,10 @@ def main(a) -> int:
         solver = ev.solver(e)
         for t in tracks:
             for s in speeds:
+                seed = SEED if custom else cell_seed(t, s)
                 cell, f = fly_cell(solver, name, t, s, speed_def=a.speed_def, duration=a.duration,
-                                   airframe=cfg.airframe, plant=cell_plant(e, a.plant, cfg, cell_seed(t, s)))
+                                   airframe=cfg.airframe, plant=cell_plant(e, a.plant, cfg, seed), seed=seed,
+                                   traj=custom[1] if custom else None)
                 plants[name] = plant_description(e, a.plant, cfg)
                 cells.append(cell)
                 flights[(name, t, s)] = f
@@ -798,6 +814,8 @@ def main(a) -> int:
         "command": command_line() or "nmpcgen eval (from Python)",
         "nmpcgen_version": __version__, "torch": torch.__version__, "machine": _machine(),
         "config": {"source": cfg.source, "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
+        "trajectory": ({"file": str(a.trajectory), "repr": repr(custom[1]), "columns": custom[1].columns,
+                        "speed": "the column's speed is the reference's measured v_avg [m/s]"} if custom else None),
         "control_dt": CONTROL_DT, "plant": plant_description(None, a.plant, cfg),
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
         "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
