@@ -110,12 +110,25 @@ def _add_learning_parsers(sub) -> None:
                         "called as FACTORY(config, seed) (see examples/plants/rotor_lag.py)")
     c.add_argument("--targets", choices=["pass", "stop"], default="pass",
                    help="fly through the targets (default) or come to rest at each")
+    c.add_argument("--jobs", type=int, default=1, help="parts collected at once, one process each (default 1); "
+                                                       "the dataset does not depend on it")
+    c.add_argument("--save-every", type=int, default=5000, metavar="N",
+                   help="samples per part (default 5000): each part flies its own targets and is saved to "
+                        "<output>.parts/ as it completes")
+    c.add_argument("--solver-dir", metavar="DIR",
+                   help="build the nominal solver here and keep it (a later collect reuses it when up to date); "
+                        "default: a temporary folder, removed at the end")
+    c.add_argument("--resume", action="store_true",
+                   help="keep the parts an interrupted collection left in <output>.parts/ and fly only the rest")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_collect)
     t = sub.add_parser("train", help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a "
                                      "dataset; export TorchScript")
-    t.add_argument("data", help="dataset from nmpcgen collect")
-    t.add_argument("--config", help="TOML config whose residual spec the model serves (default configs/quad_paper.toml)")
+    t.add_argument("data", nargs="+", help="dataset(s) from nmpcgen collect or nmpcgen import (several are merged)")
+    t.add_argument("--config", help="TOML config whose residual spec the model serves (default: the config the "
+                                    "datasets record)")
+    t.add_argument("--allow-other-config", action="store_true",
+                   help="train on datasets collected for another config than --config, relabelling their flights")
     t.add_argument("-o", "--output", default="generated/residual.pt", help="model file (TorchScript)")
     t.add_argument("--layers", type=int, default=3, help="hidden layers L of an N-L-W MLP (default 3)")
     t.add_argument("--width", type=int, default=32, help="hidden width W (default 32)")

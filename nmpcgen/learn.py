@@ -58,6 +58,7 @@ import importlib
 import importlib.util
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -514,6 +515,27 @@ class Dataset:
         return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
+def concatenate(datasets: Sequence[Dataset], provenance: dict) -> Dataset:
+    """One dataset of the samples of ``datasets`` in order (their stored ``z``, ``y``, which must
+    have the same names); the segments are renumbered so that no two datasets share one.
+    ``provenance`` becomes the result's."""
+    if not datasets:
+        raise DatasetError("concatenate: no datasets")
+    first = datasets[0]
+    for d in datasets[1:]:
+        if d.feature_names != first.feature_names or d.target_names != first.target_names:
+            raise DatasetError(f"concatenate: features/targets {d.feature_names}/{d.target_names} differ from "
+                               f"{first.feature_names}/{first.target_names}")
+    segs, offset = [], 0
+    for d in datasets:
+        seg = d.segment - d.segment.min() + offset
+        segs.append(seg)
+        offset = int(seg.max()) + 1
+    cat = lambda k: np.concatenate([getattr(d, k) for d in datasets])       # noqa: E731
+    return Dataset(cat("x"), cat("u"), cat("x_next"), cat("dt"), cat("z"), cat("y"), list(first.feature_names),
+                   list(first.target_names), provenance, np.concatenate(segs))
+
+
 def _jsonable(value):
     """``value`` as it reads back from JSON (tuples become lists)."""
     return json.loads(json.dumps(value))
@@ -574,12 +596,21 @@ def plant_settings(plant) -> dict:
 
 
 def _nominal_solver(cfg: Config, solver_dir):
+    """``(solver, temporary folder or None)``: the nominal solver of ``cfg`` built into
+    ``solver_dir``, or into a new temporary folder that the caller removes."""
     from .pipeline import build
     from .solver import load
     import tempfile
+    tmp = None
     if solver_dir is None:
-        solver_dir = Path(tempfile.mkdtemp(prefix="nmpcgen_collect_")) / cfg.name
-    return load(build(cfg, None, solver_dir), threads=1)
+        tmp = Path(tempfile.mkdtemp(prefix="nmpcgen_collect_"))
+        solver_dir = tmp / cfg.name
+    try:
+        return load(build(cfg, None, solver_dir), threads=1), tmp
+    except BaseException:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: int = 0,
@@ -604,7 +635,20 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
     t_start = time.perf_counter()
     plant = SimplifiedSim(cfg.airframe, seed=seed) if plant is None else plant
     plant.seed(seed)
-    solver = solver if solver is not None else _nominal_solver(cfg, solver_dir)
+    tmp = None
+    if solver is None:
+        solver, tmp = _nominal_solver(cfg, solver_dir)
+    try:
+        return _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, max_error, t_start,
+                        target_kwargs)
+    finally:
+        if tmp is not None:                 # the temporary solver folder goes with the collection
+            del solver
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, max_error, t_start,
+             target_kwargs) -> Dataset:
     ratio = solver.dt / control_dt
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ConfigError(f"control_dt: {control_dt!r} s must divide the solver's node spacing {solver.dt!r} s")
@@ -671,6 +715,7 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
         "plant": plant_settings(plant),
         "seed": int(seed),
         "samples": int(len(xs)),
+        "requested_samples": int(samples),
         "control_dt": float(control_dt),
         "controller": {"kind": "nominal RTI solver (no residual)", "N": solver.N, "dt": solver.dt},
         "targets": {"kind": targets, "class": "nmpcgen.learn.TargetFlight", **traj.settings,
@@ -1231,17 +1276,136 @@ def _cli_config(path) -> Config:
     return load_config(path if path else _ROOT / "configs" / "quad_paper.toml")
 
 
+SAVE_EVERY = 5000     #: samples per part of ``nmpcgen collect`` (each part is saved as it completes)
+
+
+def part_seed(seed: int, k: int) -> int:
+    """The seed of part ``k`` of a collection with seed ``seed`` (part 0: ``seed`` itself, so that a
+    collection of one part is exactly :func:`collect`'s)."""
+    return int(seed) if k == 0 else int(np.random.SeedSequence([int(seed), int(k)]).generate_state(1)[0])
+
+
+def _part_plan(samples: int, every: int) -> list[int]:
+    n = -(-samples // every)
+    return [min(every, samples - k * every) for k in range(n)]
+
+
+def _collect_part(cfg: Config, spec: str, samples: int, seed: int, targets: str, progress: bool,
+                  path: Path, solver_dir) -> Path:
+    """One part of :func:`collect_parts`, written to ``path`` (atomically: a temporary file renamed),
+    flown by the nominal solver built in ``solver_dir``."""
+    from .solver import load
+    torch.set_num_threads(1)
+    plant = load_plant(spec, cfg, seed)
+    ds = collect(cfg, plant, samples=samples, seed=seed, targets=targets, progress=progress,
+                 solver=load(solver_dir, threads=1))
+    ds.provenance["plant"]["spec"] = spec
+    tmp = path.with_name(path.name + ".tmp")
+    ds.save(tmp)
+    tmp.replace(path)
+    return path
+
+
+def _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, solver_dir, log) -> None:
+    if jobs <= 1 or len(todo) <= 1:
+        for k in todo:
+            _collect_part(cfg, spec, plan[k], part_seed(seed, k), targets, progress, files[k], solver_dir)
+            log(f"collect: part {k + 1}/{len(plan)} saved ({plan[k]} samples) -> {files[k]}")
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
+        futures = {pool.submit(_collect_part, cfg, spec, plan[k], part_seed(seed, k), targets, False,
+                               files[k], solver_dir): k for k in todo}
+        for fut in as_completed(futures):
+            k = futures[fut]
+            fut.result()
+            log(f"collect: part {k + 1}/{len(plan)} saved ({plan[k]} samples) -> {files[k]}")
+
+
+def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0, targets: str = "pass",
+                  jobs: int = 1, save_every: int = SAVE_EVERY, resume: bool = False, progress: bool = True,
+                  log=print, solver_dir=None) -> Dataset:
+    """``nmpcgen collect``: :func:`collect` in parts of ``save_every`` samples (part ``k`` flies its
+    own target flight with :func:`part_seed`), ``jobs`` parts at a time in worker processes; each
+    part is saved in ``<output>.parts/`` as it completes, and with ``resume`` the parts already
+    there (of the same config, plant, seed and size) are kept instead of flown again.  The parts
+    are then merged into ``output`` and their folder removed.  The result does not depend on
+    ``jobs``.  The nominal solver is built once, into ``solver_dir`` (kept, and reused by a later
+    collection when up to date) or a temporary folder (removed at the end)."""
+    output = Path(output)
+    for name, v, lo in (("samples", samples, 1), ("jobs", jobs, 1), ("save_every", save_every, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ConfigError(f"{name}: expected a positive integer, got {v!r}")
+    parts_dir = output.with_name(output.name + ".parts")
+    plan = _part_plan(samples, save_every)
+    files = [parts_dir / f"part_{k:04d}.npz" for k in range(len(plan))]
+    if parts_dir.exists() and not resume:
+        raise ConfigError(f"collect: {parts_dir} holds the parts of an unfinished collection; give --resume to "
+                          f"continue it (same config, plant, seed, --samples and --save-every), or remove it")
+    if resume and not parts_dir.exists():
+        log(f"collect: nothing to resume in {parts_dir}; collecting from the start")
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    done = []
+    for k, (f, n) in enumerate(zip(files, plan)):
+        if f.is_file():
+            p = Dataset.load(f).provenance
+            want = {"config": cfg.sha256(), "plant": spec, "seed": part_seed(seed, k), "samples": n}
+            got = {"config": p.get("config", {}).get("sha256"), "plant": p.get("plant", {}).get("spec"),
+                   "seed": p.get("seed"), "samples": p.get("requested_samples")}
+            if got != want:
+                diff = ", ".join(f"{key} {got[key]!r} (this collection: {want[key]!r})" for key in want
+                                 if got[key] != want[key])
+                raise ConfigError(f"collect --resume: part {f} is of another collection: {diff}; remove "
+                                  f"{parts_dir} or collect with the same options")
+            done.append(k)
+    todo = [k for k in range(len(plan)) if k not in done]
+    if done:
+        log(f"collect: resuming, {len(done)} of {len(plan)} parts already in {parts_dir}")
+    t0 = time.perf_counter()
+    if todo:
+        import tempfile
+        from .pipeline import build
+        tmp = None if solver_dir is not None else Path(tempfile.mkdtemp(prefix="nmpcgen_collect_"))
+        try:
+            built = build(cfg, None, solver_dir if tmp is None else tmp / cfg.name)   # one solver for every part
+            _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, built, log)
+        finally:
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+    parts = [Dataset.load(f) for f in files]
+    prov = dict(parts[0].provenance)
+    prov.update(
+        seed=int(seed), samples=int(sum(len(d) for d in parts)), requested_samples=int(samples),
+        restarts=int(sum(d.provenance["restarts"] for d in parts)),
+        failures=int(sum(d.provenance["failures"] for d in parts)),
+        dropped=int(sum(d.provenance["dropped"] for d in parts)),
+        speed_max=float(max(d.provenance["speed_max"] for d in parts)),
+        wall_s=round(time.perf_counter() - t0, 2), command=command_line(),
+        parts=[{"seed": d.provenance["seed"], "samples": len(d), "targets": d.provenance["targets"]["n_targets"]}
+               for d in parts],
+        collection={"save_every": int(save_every), "jobs": int(jobs), "resumed_parts": len(done)})
+    ds = concatenate(parts, prov)
+    tmp = output.with_name(output.name + ".tmp")
+    ds.save(tmp)
+    tmp.replace(output)
+    shutil.rmtree(parts_dir)
+    return ds
+
+
 def main_collect(a) -> int:
     torch.set_num_threads(1)
     cfg = _cli_config(a.config)
-    plant = load_plant(a.plant, cfg, a.seed)
-    ds = collect(cfg, plant, samples=a.samples, seed=a.seed, targets=a.targets, progress=not a.no_progress)
-    ds.provenance["plant"]["spec"] = a.plant
-    out = ds.save(a.output)
+    load_plant(a.plant, cfg, a.seed)                # a bad --plant fails here, before any flight
+    ds = collect_parts(cfg, a.plant, a.output, samples=a.samples, seed=a.seed, targets=a.targets, jobs=a.jobs,
+                       save_every=a.save_every, resume=a.resume, progress=not a.no_progress,
+                       log=lambda m: print(m, file=sys.stderr), solver_dir=a.solver_dir)
+    out = Path(a.output)
     p = ds.provenance
-    print(f"collected {len(ds)} samples ({len(ds) * p['control_dt']:.0f} s of flight, peak speed "
-          f"{p['speed_max']:.1f} m/s, {p['restarts']} restarts, {p['failures']} solver failures) in "
-          f"{p['wall_s']:.1f} s -> {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    print(f"collected {len(ds)} samples ({len(ds) * p['control_dt']:.0f} s of flight in {len(p['parts'])} "
+          f"part(s), peak speed {p['speed_max']:.1f} m/s, {p['restarts']} restarts, {p['failures']} solver "
+          f"failures) in {p['wall_s']:.1f} s -> {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 
@@ -1268,13 +1432,80 @@ def _parse_weights(text: str | None) -> list | None:
         raise ConfigError(f"--loss-weights: expected comma-separated numbers, e.g. 1,1,0.1, got {text!r}") from None
 
 
+def train_config(datasets: Sequence[Dataset], paths: Sequence, config=None, allow_other: bool = False) -> Config:
+    """The config ``nmpcgen train`` trains for: ``config`` (a path) if given, else the one the
+    datasets record (their provenance's config source, which must still hold the same config).
+    A dataset collected for another config (its recorded sha256 differs) is refused unless
+    ``allow_other``, which relabels its flights for the chosen config.  :class:`ConfigError`
+    names the dataset file and both configs."""
+    recs = [ds.provenance.get("config") if isinstance(ds.provenance.get("config"), dict) else None
+            for ds in datasets]
+    hint = "--allow-other-config relabels its flights for the given config"
+    if config is not None:
+        cfg = load_config(config)
+        for rec, path in zip(recs, paths):
+            if rec is not None and rec.get("sha256") != cfg.sha256() and not allow_other:
+                raise ConfigError(f"dataset {path}: collected for config {rec.get('source') or rec.get('name')!r} "
+                                  f"(sha256 {str(rec.get('sha256'))[:12]}), not for --config {config} (sha256 "
+                                  f"{cfg.sha256()[:12]}); {hint}")
+        return cfg
+    for rec, path in zip(recs, paths):
+        if rec is None:
+            raise ConfigError(f"dataset {path}: records no config it was collected for; give --config")
+    shas = {rec.get("sha256") for rec in recs}
+    if len(shas) > 1 and not allow_other:
+        listing = "; ".join(f"{p}: {r.get('source') or r.get('name')!r} ({str(r.get('sha256'))[:12]})"
+                            for r, p in zip(recs, paths))
+        raise ConfigError(f"train: the datasets were collected for different configs ({listing}); give --config "
+                          f"and {hint}")
+    rec, path = recs[0], paths[0]
+    source = rec.get("source")
+    if not source or not Path(source).is_file():
+        raise ConfigError(f"dataset {path}: collected for config {source or rec.get('name')!r}, which is not "
+                          f"there now; give --config")
+    cfg = load_config(source)
+    if cfg.sha256() != rec.get("sha256"):
+        raise ConfigError(f"dataset {path}: config {source} has changed since the dataset was collected (sha256 "
+                          f"{str(rec.get('sha256'))[:12]}, now {cfg.sha256()[:12]}); give --config (with "
+                          f"--allow-other-config to relabel for it)")
+    return cfg
+
+
+def merge_for_config(datasets: Sequence[Dataset], paths: Sequence, cfg: Config) -> Dataset:
+    """One dataset of ``datasets``, each relabelled for ``cfg`` (:meth:`Dataset.for_config`); a
+    single dataset is returned as it is."""
+    if len(datasets) == 1:
+        return datasets[0]
+    parts = []
+    for ds in datasets:
+        z, y = ds.for_config(cfg)
+        parts.append(Dataset(ds.x, ds.u, ds.x_next, ds.dt, z, y, feature_names(cfg.residual),
+                             target_names(cfg.residual), {}, ds.segment))
+    pairings = {ds.pairing for ds in datasets}
+    prov = {"kind": "nmpcgen dataset (merged)", "nmpcgen_version": __version__,
+            "config": {"name": cfg.name, "source": cfg.source, "sha256": cfg.sha256()},
+            "airframe": _jsonable(dataclasses.asdict(cfg.airframe)),
+            "sources": [{"path": str(p), "samples": len(ds), "sha256": ds.sha256(),
+                         "plant": (ds.provenance.get("plant") or {}).get("name"),
+                         "source": ds.provenance.get("source"),
+                         "config_sha256": (ds.provenance.get("config") or {}).get("sha256")}
+                        for ds, p in zip(datasets, paths)],
+            "samples": int(sum(len(d) for d in datasets))}
+    if None not in pairings:
+        prov["labels"] = {"pairing": LABEL_PAIRING}
+    return concatenate(parts, prov)
+
+
 def main_train(a) -> int:
     torch.set_num_threads(a.threads)
-    cfg = _cli_config(a.config)
-    ds = Dataset.load(a.data)
+    paths = list(a.data)
+    datasets = [Dataset.load(p) for p in paths]
+    cfg = train_config(datasets, paths, a.config, a.allow_other_config)
+    ds = merge_for_config(datasets, paths, cfg)
+    data_name = paths[0] if len(paths) == 1 else ",".join(str(p) for p in paths)
     if sum(x is not None for x in (a.factory, a.gp)) > 1:
         raise ConfigError("train: give at most one of --factory and --gp")
-    common = dict(seed=a.seed, progress=not a.no_progress, dataset_path=a.data)
+    common = dict(seed=a.seed, progress=not a.no_progress, dataset_path=data_name)
     if a.gp is not None:
         model, report = fit_gp(ds, cfg, a.gp, inputs=a.gp_inputs, val_fraction=a.val_fraction, **common)
     else:
@@ -1294,6 +1525,7 @@ def main_train(a) -> int:
     load_model(out, cfg.residual.n_in, cfg.residual.n_out)      # the file the compiler will read
     report["command"] = command_line()
     report["output"] = str(out)
+    report["datasets"] = [_dataset_summary(d, p) for d, p in zip(datasets, paths)]
     rpath = Path(a.report) if a.report else out.with_suffix(".json")
     rpath.write_text(json.dumps(report, indent=1))
     png = plot_report(report, rpath.with_suffix(".png"))
