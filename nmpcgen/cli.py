@@ -96,6 +96,54 @@ def _cmd_eval(a) -> int:
     return evaluate.main(a)
 
 
+def _cmd_import(a) -> int:
+    from . import logs
+    from .learn import _cli_config
+    if not a.config:
+        raise ConfigError("import: give --config, the config whose residual the dataset labels")
+    cfg = _cli_config(a.config)
+    motors = None
+    if a.motors is not None:
+        try:
+            motors = [int(v) for v in a.motors.split(",")]
+        except ValueError:
+            raise ConfigError(f"--motors: expected 4 comma-separated integers, e.g. 0,1,2,3, got {a.motors!r}") from None
+    opts = {"motors": motors}
+    if a.format == "ulog":
+        opts.update(pwm_min=a.pwm_min, pwm_max=a.pwm_max)
+    elif a.format == "rosbag2":
+        opts.update(odom_topic=a.odom_topic, command_topic=a.command_topic, twist_frame=a.twist_frame)
+    out = Path(a.output)
+    ds = logs.import_logs(cfg, a.logs, a.format, out, control_dt=a.control_dt, window=a.window, **opts)
+    p = ds.provenance
+    print(f"imported {len(ds)} samples ({len(ds) * a.control_dt:.1f} s of flight from {len(a.logs)} log(s), peak "
+          f"speed {p['speed_max']:.1f} m/s) -> {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+def _add_import_parser(sub) -> None:
+    m = sub.add_parser("import", help="a residual dataset (.npz) from recorded flight logs (PX4 ULog, ROS 2 bag, CSV)")
+    m.add_argument("logs", nargs="+", metavar="LOG", help="log file(s) (a ROS 2 bag: its folder); each is a segment")
+    m.add_argument("--format", required=True, choices=["ulog", "rosbag2", "csv"])
+    m.add_argument("--config", help="TOML config whose residual (features, outputs, airframe) the labels are for")
+    m.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
+    m.add_argument("--control-dt", type=float, default=0.02,
+                   help="control period of the labels [s] (default 0.02, as nmpcgen collect flies)")
+    m.add_argument("--window", type=float, default=0.05,
+                   help="Savitzky-Golay window [s] (default 0.05: longer smooths noisy logs more, and blurs the "
+                        "thrust steps of each control period)")
+    m.add_argument("--motors", metavar="I,J,K,L", help="the log's motor index of each of the config's rotors")
+    m.add_argument("--pwm-min", type=float, default=1000.0, help="ulog actuator_outputs: PWM of zero thrust")
+    m.add_argument("--pwm-max", type=float, default=2000.0, help="ulog actuator_outputs: PWM of full thrust")
+    m.add_argument("--odom-topic", default="/odom", help="rosbag2: nav_msgs/msg/Odometry topic (default /odom)")
+    m.add_argument("--command-topic", default="/command",
+                   help="rosbag2: std_msgs/msg/Float32MultiArray or Float64MultiArray of normalised rotor "
+                        "thrusts (default /command)")
+    m.add_argument("--twist-frame", choices=["child", "world"], default="child",
+                   help="rosbag2: frame of the odometry twist (default child, the body, as REP 147)")
+    m.set_defaults(func=_cmd_import)
+
+
 def _add_learning_parsers(sub) -> None:
     """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
     c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
@@ -224,6 +272,7 @@ def make_parser() -> argparse.ArgumentParser:
     be.add_argument("--out", default="benchmarks/results")
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
+    _add_import_parser(sub)
     return p
 
 
