@@ -234,6 +234,9 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--json", help="write every cell as JSON here")
     e.add_argument("--md", help="write the markdown table here")
     e.add_argument("--plot", help="folder for one top-view PNG per flight")
+    e.add_argument("--log-csv", metavar="DIR", help="folder for one CSV flight log per flight "
+                                                   "(eval_<model>_<track>_<speed>.csv)")
+    e.add_argument("--log-bag", metavar="DIR", help="folder for one ROS 2 bag per flight (eval_<model>_<track>_<speed>)")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_eval)
 
@@ -263,6 +266,8 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", default=None)
     d.add_argument("--model", default=None)
     d.add_argument("-o", "--output", default=None)
+    d.add_argument("--log-csv", metavar="FILE.csv", help="write the flight as CSV (see nmpcgen.logs)")
+    d.add_argument("--log-bag", metavar="DIR", help="write the flight as a ROS 2 bag (a new folder)")
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
     be.add_argument("what", choices=["qp", "scaling"], help="qp: RTI step against CasADi QP solvers; "

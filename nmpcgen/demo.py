@@ -4,7 +4,8 @@ Builds ``configs/quad_paper.toml`` with the example residual in ``examples/`` if
 (otherwise the nominal solver), flies the lemniscate at 3 m/s average speed (the fastest whose reference thrusts stay in [0, 1]
 for the paper's airframe) in the simplified
 simulator (drag and noise on) at 50 Hz, prints the tracking error and the per-phase step times and
-writes a top-view plot.
+writes a top-view plot; ``--log-csv FILE`` / ``--log-bag DIR`` also write the flight as a log
+(:mod:`nmpcgen.logs`).
 """
 from __future__ import annotations
 
@@ -40,6 +41,10 @@ def run_demo(args) -> int:
     print(f"  {f.summary()}")
     for k, v in f.phase_us.items():
         print(f"  {k:<12} median {np.median(v):7.1f} us   p99 {np.percentile(v, 99):7.1f} us")
+    if getattr(args, "log_csv", None):
+        print(f"  flight log (CSV): {f.to_csv(args.log_csv)}")
+    if getattr(args, "log_bag", None):
+        print(f"  flight log (ROS 2 bag): {f.to_rosbag2(args.log_bag)}")
     png = out / "demo_lemniscate.png"
     plot_flight(f, png, title=f"{cfg.name}: lemniscate {traj.v_avg:.1f} m/s")
     print(f"  plot: {png}")

@@ -803,6 +803,13 @@ def main(a) -> int:
                 bar.update(1)
                 if not table:
                     print(cell.line())
+                stem = f"eval_{name}_{t}_{s:g}"
+                if getattr(a, "log_csv", None):
+                    Path(a.log_csv).mkdir(parents=True, exist_ok=True)
+                    f.to_csv(Path(a.log_csv) / f"{stem}.csv", CONTROL_DT)
+                if getattr(a, "log_bag", None):
+                    Path(a.log_bag).mkdir(parents=True, exist_ok=True)
+                    f.to_rosbag2(Path(a.log_bag) / stem, CONTROL_DT)
                 if a.plot:
                     from .experiment import plot_flight
                     Path(a.plot).mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,19 @@ class Flight:
     step_us: np.ndarray      # (T,) solver step: network + prepare + feedback [us]
     phase_us: dict = field(default_factory=dict)  # name -> (T,) [us]
     failures: int = 0        # feedback steps that returned a non-OK status
+    status: np.ndarray | None = None   # (T,) the solver's status of each step (0: OK)
+    u_ref: np.ndarray | None = None    # (T, 4) the reference's inputs at each step
+
+    def to_csv(self, path, control_dt: float | None = None):
+        """Write the flight as CSV (columns: :data:`nmpcgen.logs.CSV_COLUMNS` and
+        :data:`nmpcgen.logs.CSV_EXPORT_EXTRA`); returns the path."""
+        from .logs import write_flight_csv
+        return write_flight_csv(self, path, control_dt)
+
+    def to_rosbag2(self, path, control_dt: float | None = None, start_ns: int = 0):
+        """Write the flight as a ROS 2 bag (topics: :data:`nmpcgen.logs.BAG_TOPICS`); returns the path."""
+        from .logs import write_flight_rosbag2
+        return write_flight_rosbag2(self, path, control_dt, start_ns)
 
     @property
     def position_error(self) -> np.ndarray:
@@ -73,7 +86,8 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
         solver.feedback(x)
     xs = [x.copy()]
     refs = [xr0.copy()]
-    us, ts, step_us = [], [], []
+    ur = traj.sample(0.0)[1]
+    us, ts, step_us, statuses, u_refs = [], [], [], [], []
     phases = {"network_us": [], "prepare_us": [], "feedback_us": []}
     failures = 0
     raise_before = solver.raise_on_error
@@ -85,19 +99,23 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
             solver.prepare()
             u = solver.feedback(x)
             step_us.append(sum(solver.timings[k] for k in phases))
+            statuses.append(int(solver.last_status))
+            u_refs.append(ur)
             if solver.last_status != 0:
                 failures += 1
             for k in phases:
                 phases[k].append(solver.timings[k])
             x = plant.step(x, u, control_dt)
             xs.append(x.copy())
-            refs.append(traj.sample(t + control_dt)[0])
+            xr, ur = traj.sample(t + control_dt)
+            refs.append(xr)
             us.append(u)
             ts.append(t)
     finally:
         solver.raise_on_error = raise_before
     return Flight(np.array(ts), np.array(xs), np.array(us), np.array(refs), np.array(step_us),
-                  {k: np.array(v) for k, v in phases.items()}, failures)
+                  {k: np.array(v) for k, v in phases.items()}, failures, np.array(statuses, dtype=np.int64),
+                  np.array(u_refs).reshape(-1, 4))
 
 
 def plot_flight(flight: Flight, path, title: str = "") -> None:
