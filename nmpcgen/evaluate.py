@@ -46,8 +46,9 @@ The two "perfect" rows
     3.0 mm with only the position weighted; no input saturates there, and two or three RTI
     iterations per step change nothing).
 
-Metrics: mean Euclidean position error over the run (what the paper's tables report, and call
-RMSE) and the RMSE, in mm; step time = network + QP preparation + feedback per control step, mean
+Metrics (named in every table and in the JSON's ``metrics``, :data:`METRICS`): the mean Euclidean
+position error over the run (what the paper's tables report, and call RMSE) and the root mean square
+of the Euclidean position error (RMSE), in mm; step time = network + QP preparation + feedback per control step, mean
 and max over the flight, in ms, with torch pinned to one thread.
 """
 from __future__ import annotations
@@ -280,7 +281,7 @@ class Cell:
 
     def line(self) -> str:
         return (f"{display_name(self.model):>9} {self.track:<10} {self.speed:>4g} m/s "
-                f"(v_avg {self.v_avg:.2f}, peak {self.v_peak:.2f}): mean error {self.mean_error_mm:7.1f} mm, "
+                f"(v_avg {self.v_avg:.2f}, peak {self.v_peak:.2f}): mean Euclidean error {self.mean_error_mm:7.1f} mm, "
                 f"RMSE {self.rmse_mm:7.1f} mm, step mean {self.step_mean_ms:.3f} / max {self.step_max_ms:.3f} ms"
                 + (f", {self.failures} solver failures" if self.failures else ""))
 
@@ -610,10 +611,10 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     out += ["Speed labels follow the paper's code (see notes); step = network + QP preparation + feedback "
             "per 20 ms control step, over all flights of the row (median: the mean of the flights' medians). "
             + naive_note, ""]
-    out += ["## RMSE of the position error [mm]", "", table(lambda c: c.rmse_mm), ""]
+    out += ["## RMSE (root mean square) of the Euclidean position error [mm]", "", table(lambda c: c.rmse_mm), ""]
     nominal = [m for m in models if m == "nominal"]
     if nominal:
-        out += ["## Reduction of the mean error against Nominal [%]", "",
+        out += ["## Reduction of the mean Euclidean position error against Nominal [%]", "",
                 table(lambda c: 100.0 * (1.0 - c.mean_error_mm / by[("nominal", c.track, c.speed)].mean_error_mm)
                       if ("nominal", c.track, c.speed) in by else float("nan")), ""]
     out += ["## Measured reference speeds", "",
@@ -623,7 +624,8 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
         for s in speeds[t]:
             c = next(c for c in cells if c.track == t and c.speed == s)
             out.append(f"| {t} | {s:g} | {c.v_avg:.2f} | {c.v_peak:.2f} | {c.duration_s:.2f} | {c.seed} |")
-    out += ["", "## The paper's Table III (mean error [mm]; RTN step time [ms])", ""]
+    out += ["", "## The paper's Table III (its 'RMSE' [mm], which is the mean Euclidean position error; RTN step "
+                "time [ms])", ""]
     p_head = ["model"] + [f"{t[:4]}. {s:g}" if i else f"{t} {s:g}" for t in TRACKS for i, s in enumerate(SPEEDS)]
     out += ["| " + " | ".join(p_head + ["ms", "naive ms"]) + " |", "|" + "---|" * (len(p_head) + 2)]
     for m, row in PAPER_TABLE_III.items():
@@ -849,7 +851,7 @@ def main(a) -> int:
         meta["plots"] = [str(p) for p in plots]
         md.write_text(markdown(cells, meta))
         _write_json(json_path, cells, meta)
-        print(markdown(cells, meta).split("## RMSE")[0].rstrip())
+        print(markdown(cells, meta).split("## RMSE (root mean square)")[0].rstrip())
         print(f"\nwrote {md}, {json_path}, {', '.join(str(p) for p in plots)} ({wall:.0f} s)")
     else:
         if a.json:
@@ -886,9 +888,19 @@ def naive_timings(path, entries) -> dict:
     return out
 
 
+#: What each error field of a cell (JSON ``cells``) measures; written beside them as ``metrics``.
+METRICS = {
+    "mean_error_mm": "mean Euclidean position error over the flight, mean_t |p(t) - p_ref(t)| [mm]; what the "
+                     "paper's tables report and call RMSE",
+    "rmse_mm": "root mean square of the Euclidean position error, sqrt(mean_t |p(t) - p_ref(t)|^2) [mm]",
+    "max_error_mm": "largest Euclidean position error of the flight [mm]",
+    "step_mean_ms": "mean solver step (network + QP preparation + feedback) [ms]",
+}
+
+
 def _write_json(path: Path, cells, meta) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"meta": meta, "cells": [dataclasses.asdict(c) for c in cells],
+    path.write_text(json.dumps({"meta": meta, "metrics": METRICS, "cells": [dataclasses.asdict(c) for c in cells],
                                 "paper_table_iii": PAPER_TABLE_III,
                                 "targets": [{"pass": ok, "check": text} for ok, text in target_checks(cells)]},
                                indent=1, default=str))

@@ -41,7 +41,7 @@ class Flight:
 
     @property
     def mean_error(self) -> float:
-        """Mean Euclidean position error [m] (the paper's tables call it RMSE)."""
+        """Mean Euclidean position error [m], ``mean |p - p_ref|`` (the paper's tables call it RMSE)."""
         return float(self.position_error.mean())
 
     @property
@@ -50,7 +50,7 @@ class Flight:
         return float(np.sqrt(np.mean(self.position_error ** 2)))
 
     def summary(self) -> str:
-        return (f"mean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
+        return (f"mean Euclidean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
                 f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
                 f"failures {self.failures}")
 
@@ -135,7 +135,7 @@ def plot_flight(flight: Flight, path, title: str = "") -> None:
     b.plot(tt, 1000 * flight.position_error, "C3")
     b.set_xlabel("t [s]")
     b.set_ylabel("position error [mm]")
-    b.set_title(f"mean {1000 * flight.mean_error:.0f} mm, RMSE {1000 * flight.rmse:.0f} mm")
+    b.set_title(f"mean Euclidean error {1000 * flight.mean_error:.0f} mm, RMSE {1000 * flight.rmse:.0f} mm")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

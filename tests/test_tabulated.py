@@ -86,14 +86,25 @@ def test_eval_flies_a_csv_trajectory(tmp_path, capsys):
     out = tmp_path / "cell.json"
     assert cli.main(["eval", "--model", "nominal", "--trajectory", str(path), "--duration", "3", "--work",
                      str(tmp_path / "w"), "--json", str(out), "--md", str(tmp_path / "cell.md"),
-                     "--no-progress"]) == 0
+                     "--log-csv", str(tmp_path / "logs"), "--log-bag", str(tmp_path / "bags"), "--no-progress"]) == 0
+    # the flight as logs (nmpcgen.logs): one CSV and one bag folder per flight
+    stem = f"eval_nominal_my_track.csv_{json.loads(out.read_text())['cells'][0]['speed']:g}"
+    assert (tmp_path / "logs" / f"{stem}.csv").is_file()
+    assert (tmp_path / "bags" / stem / "metadata.yaml").is_file()
     data = json.loads(out.read_text())
     (cell,) = data["cells"]
     assert cell["track"] == "my_track.csv" and 5.0 < cell["mean_error_mm"] < 300.0
     assert cell["speed"] == pytest.approx(2.0, abs=0.05) and cell["v_avg"] == pytest.approx(2.0, abs=0.05)
     assert data["meta"]["trajectory"]["columns"] == ["t", "x", "y", "z"]
-    assert "my_track.csv" in (tmp_path / "cell.md").read_text()
-    assert "Nominal my_track.csv" in capsys.readouterr().out
+    md = (tmp_path / "cell.md").read_text()
+    assert "my_track.csv" in md
+    # the error measures are named: in the tables' headings and the JSON's metrics
+    assert "## Mean Euclidean position error [mm]" in md
+    assert "## RMSE (root mean square) of the Euclidean position error [mm]" in md
+    assert data["metrics"]["mean_error_mm"].startswith("mean Euclidean position error")
+    assert data["metrics"]["rmse_mm"].startswith("root mean square of the Euclidean position error")
+    assert cell["rmse_mm"] >= cell["mean_error_mm"]
+    assert "Nominal my_track.csv" in capsys.readouterr().out.replace("  ", " ")
 
 
 def _bad(tmp_path, name, text):
