@@ -158,11 +158,11 @@ def _add_learning_parsers(sub) -> None:
                         "called as FACTORY(config, seed) (see examples/plants/rotor_lag.py)")
     c.add_argument("--targets", choices=["pass", "stop"], default="pass",
                    help="fly through the targets (default) or come to rest at each")
-    c.add_argument("--jobs", type=int, default=1, help="parts collected at once, one process each (default 1); "
-                                                       "the dataset does not depend on it")
-    c.add_argument("--save-every", type=int, default=5000, metavar="N",
-                   help="samples per part (default 5000): each part flies its own targets and is saved to "
-                        "<output>.parts/ as it completes")
+    c.add_argument("--jobs", type=int, default=1, help="parts collected at once, one process each (default 1; "
+                                                       "needs --save-every); the dataset does not depend on it")
+    c.add_argument("--save-every", type=int, default=None, metavar="N",
+                   help="collect in parts of N samples, each flying its own targets and saved to <output>.parts/ "
+                        "as it completes (default: one part, the single flight of earlier versions)")
     c.add_argument("--solver-dir", metavar="DIR",
                    help="build the nominal solver here and keep it (a later collect reuses it when up to date); "
                         "default: a temporary folder, removed at the end")

@@ -1276,9 +1276,6 @@ def _cli_config(path) -> Config:
     return load_config(path if path else _ROOT / "configs" / "quad_paper.toml")
 
 
-SAVE_EVERY = 5000     #: samples per part of ``nmpcgen collect`` (each part is saved as it completes)
-
-
 def part_seed(seed: int, k: int) -> int:
     """The seed of part ``k`` of a collection with seed ``seed`` (part 0: ``seed`` itself, so that a
     collection of one part is exactly :func:`collect`'s)."""
@@ -1325,16 +1322,22 @@ def _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, solv
 
 
 def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0, targets: str = "pass",
-                  jobs: int = 1, save_every: int = SAVE_EVERY, resume: bool = False, progress: bool = True,
+                  jobs: int = 1, save_every: int | None = None, resume: bool = False, progress: bool = True,
                   log=print, solver_dir=None) -> Dataset:
     """``nmpcgen collect``: :func:`collect` in parts of ``save_every`` samples (part ``k`` flies its
-    own target flight with :func:`part_seed`), ``jobs`` parts at a time in worker processes; each
+    own target flight with :func:`part_seed`; None: one part, the flight :func:`collect` flies for
+    ``seed``, so the default reproduces earlier datasets), ``jobs`` parts at a time in worker processes; each
     part is saved in ``<output>.parts/`` as it completes, and with ``resume`` the parts already
     there (of the same config, plant, seed and size) are kept instead of flown again.  The parts
     are then merged into ``output`` and their folder removed.  The result does not depend on
     ``jobs``.  The nominal solver is built once, into ``solver_dir`` (kept, and reused by a later
     collection when up to date) or a temporary folder (removed at the end)."""
     output = Path(output)
+    if save_every is None:                # one part: exactly collect's flight for this seed
+        if not isinstance(jobs, bool) and isinstance(jobs, (int, np.integer)) and jobs > 1:
+            raise ConfigError(f"jobs: {jobs} processes need parts to share; give --save-every N (samples per part) "
+                              f"as well")
+        save_every = samples
     for name, v, lo in (("samples", samples, 1), ("jobs", jobs, 1), ("save_every", save_every, 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ConfigError(f"{name}: expected a positive integer, got {v!r}")

@@ -362,6 +362,8 @@ def read_rosbag2(path, *, odom_topic: str = "/odom", command_topic: str = "/comm
     where = f"log {path}"
     if twist_frame not in ("child", "world"):
         raise LogError(f"{where}: --twist-frame: expected 'child' or 'world', got {twist_frame!r}")
+    if not (path / "metadata.yaml").is_file():
+        raise LogError(f"{where}: no metadata.yaml in it; expected a ROS 2 bag folder (as ros2 bag record writes)")
     store = get_typestore(Stores.ROS2_HUMBLE)
     odom, cmd = [], []
     try:

@@ -104,9 +104,11 @@ def test_collect_in_parts_jobs_and_resume(tmp_path, private_tmp, monkeypatch, ca
 
 
 def test_collect_bad_part_options(tmp_path, capsys):
-    for opt, val in (("--jobs", "0"), ("--save-every", "0"), ("--samples", "0")):
-        assert cli.main(["collect", opt, val, "-o", str(tmp_path / "x.npz"), "--no-progress"]) == 2
-        assert opt.lstrip("-").replace("-", "_") in capsys.readouterr().err
+    for opts in (["--jobs", "0", "--save-every", "10"], ["--save-every", "0"], ["--samples", "0"]):
+        assert cli.main(["collect", *opts, "-o", str(tmp_path / "x.npz"), "--no-progress"]) == 2
+        assert opts[0].lstrip("-").replace("-", "_") in capsys.readouterr().err
+    assert cli.main(["collect", "--jobs", "2", "-o", str(tmp_path / "x.npz"), "--no-progress"]) == 2
+    assert "jobs: 2 processes need parts to share; give --save-every" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
 
 

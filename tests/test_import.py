@@ -90,7 +90,7 @@ def ned(v):
     return v * np.array([1.0, -1.0, -1.0])
 
 
-def write_px4_ulog(path, ts_us, X, tu_us, U, *, skip_topic=None, drop_field=None, edit=None):
+def write_px4_ulog(path, ts_us, X, tu_us, U, *, skip_topic=None, drop_field=None, edit=None, pwm=None):
     """vehicle_local_position / vehicle_attitude / vehicle_angular_velocity at the state rate and
     actuator_motors at the command rate, in PX4's NED / FRD frames.  ``edit(topic, rows)`` may
     spoil the rows of a topic."""
@@ -109,6 +109,12 @@ def write_px4_ulog(path, ts_us, X, tu_us, U, *, skip_topic=None, drop_field=None
         "actuator_motors": ([("uint64_t", "timestamp"), ("float[12]", "control")],
                             [(int(t),) + tuple(map(float, U[i])) + (float("nan"),) * 8 for i, t in enumerate(tu_us)]),
     }
+    if pwm is not None:             # actuator_outputs: PWM lo..hi, log motor j = rotor order.index(j)
+        lo, hi, order = pwm
+        topics.pop("actuator_motors")
+        topics["actuator_outputs"] = ([("uint64_t", "timestamp"), ("float[16]", "output")],
+                                      [(int(t),) + tuple(lo + (hi - lo) * U[i, order.index(j)] for j in range(4))
+                                       + (900.0,) * 12 for i, t in enumerate(tu_us)])
     if skip_topic:
         topics.pop(skip_topic)
     if edit:
@@ -216,6 +222,19 @@ def test_imported_labels_match_the_known_drag(tmp_path, cfg, flown, fmt, capsys)
     assert prov["source"]["logs"][0]["file"] == str(path) and prov["source"]["logs"][0]["sha256"]
     assert prov["labels"]["pairing"] == "midpoint" and prov["plant"]["name"] == f"flight log ({fmt})"
     assert prov["source"]["logs"][0]["signals"]["position"]["rate_hz"] == pytest.approx(250.0)
+
+
+def test_ulog_pwm_outputs_and_motor_order(tmp_path, cfg, flown):
+    """actuator_outputs (PWM) instead of actuator_motors, with the motors in another order."""
+    ds_c, plant = flown
+    _, X, _, U, ts_us, tu_us = plant.log()
+    path = write_px4_ulog(tmp_path / "pwm.ulg", ts_us, X, tu_us, U, pwm=(1100.0, 1900.0, [2, 0, 3, 1]))
+    out = tmp_path / "pwm.npz"
+    assert cli.main(["import", str(path), "--format", "ulog", "--config", str(QUAD), "-o", str(out),
+                     "--pwm-min", "1100", "--pwm-max", "1900", "--motors", "2,0,3,1"]) == 0
+    ds = learn.Dataset.load(out)
+    np.testing.assert_allclose(ds.u, ds_c.u, atol=1e-5)
+    assert "actuator_outputs.output[2,0,3,1] (PWM 1100..1900 -> 0..1)" in json.dumps(ds.provenance)
 
 
 def test_csv_without_velocity_differentiates_the_position(tmp_path, cfg, flown):
@@ -335,6 +354,8 @@ def test_bad_bags_and_csvs(tmp_path, flown, capsys):
     db.write_bytes(db.read_bytes()[: db.stat().st_size // 3])
     assert "not a readable ROS 2 bag" in run(bag, "rosbag2")
     assert "not found" in run(tmp_path / "nothing", "rosbag2")
+    (tmp_path / "empty_dir").mkdir()
+    assert "no metadata.yaml in it; expected a ROS 2 bag folder" in run(tmp_path / "empty_dir", "rosbag2")
 
     good = write_csv_log(tmp_path / "ok.csv", t[:100], X[:100], tu, U)
     lines = good.read_text().splitlines()
