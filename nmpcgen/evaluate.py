@@ -535,12 +535,9 @@ def cell_plant(entry: ModelEntry, spec: str, cfg: Config, seed: int):
     return load_plant("perfect" if entry.plant == "perfect" else spec, cfg, seed)
 
 
-def plant_description(entry: ModelEntry | None, spec: str, cfg: Config) -> dict:
-    """Metadata of the plant a model (``entry``; None: the learned rows) flies: its own name,
-    the spec it came from, its class and repr."""
-    from .learn import load_plant, plant_name
-    spec = "perfect" if entry is not None and entry.plant == "perfect" else spec
-    plant = load_plant(spec, cfg, SEED)
+def plant_description(plant, spec: str) -> dict:
+    """Metadata of a plant: its own name, the spec it came from, its class and repr."""
+    from .learn import plant_name
     return {"name": plant_name(plant), "spec": spec, "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
             "repr": repr(plant)}
 
@@ -749,7 +746,8 @@ def main(a) -> int:
     t_start = time.perf_counter()
     torch.set_num_threads(1)
     cfg = load_config(a.config or ROOT / "configs" / "quad_paper.toml")
-    plant_description(None, a.plant, cfg)        # a bad --plant fails here, before anything is built
+    from .learn import load_plant
+    plant_meta = plant_description(load_plant(a.plant, cfg, SEED), a.plant)    # a bad --plant fails here
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
     if not models:
@@ -796,10 +794,11 @@ def main(a) -> int:
         for t in tracks:
             for s in speeds:
                 seed = SEED if custom else cell_seed(t, s)
+                plant = cell_plant(e, a.plant, cfg, seed)
+                plants[name] = plant_description(plant, "perfect" if e.plant == "perfect" else a.plant)
                 cell, f = fly_cell(solver, name, t, s, speed_def=a.speed_def, duration=a.duration,
-                                   airframe=cfg.airframe, plant=cell_plant(e, a.plant, cfg, seed), seed=seed,
+                                   airframe=cfg.airframe, plant=plant, seed=seed,
                                    traj=custom[1] if custom else None)
-                plants[name] = plant_description(e, a.plant, cfg)
                 cells.append(cell)
                 flights[(name, t, s)] = f
                 bar.update(1)
@@ -825,11 +824,11 @@ def main(a) -> int:
         "config": {"source": cfg.source, "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
         "trajectory": ({"file": str(a.trajectory), "repr": repr(custom[1]), "columns": custom[1].columns,
                         "speed": "the column's speed is the reference's measured v_avg [m/s]"} if custom else None),
-        "control_dt": CONTROL_DT, "plant": plant_description(None, a.plant, cfg),
+        "control_dt": CONTROL_DT, "plant": plant_meta,
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
         "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
         "models": {n: {"display": display_name(n), "path": str(e.path) if e.path else None,
-                       "plant": plants.get(n, plant_description(e, a.plant, cfg)),
+                       "plant": plants.get(n),
                        "residual": {"inputs": list(e.config.residual.inputs),
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
                    for n, e in entries.items()},
