@@ -90,8 +90,11 @@ def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
     assert cells["perfect"]["mean_error_mm"] < 0.5 * cells["exact"]["mean_error_mm"]
     assert data["meta"]["speed_def"] == "paper"
     models = data["meta"]["models"]
-    assert models["exact"]["residual"]["inputs"] == ["v_body", "u"] and models["exact"]["plant"] == "simplified"
-    assert models["perfect"]["path"] is None and models["perfect"]["plant"] == "perfect"
+    assert models["exact"]["residual"]["inputs"] == ["v_body", "u"]
+    assert models["exact"]["plant"]["spec"] == "simplified" and models["exact"]["plant"]["name"] == "SimplifiedSim"
+    assert "drag=True" in models["exact"]["plant"]["repr"] and "drag=False" in models["perfect"]["plant"]["repr"]
+    assert models["perfect"]["path"] is None and models["perfect"]["plant"]["spec"] == "perfect"
+    assert data["meta"]["plant"]["spec"] == "simplified"
     assert any("Exact on the circle at 4.5" in t["check"] for t in data["targets"])
 
 

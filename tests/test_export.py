@@ -87,5 +87,5 @@ def test_demo_writes_its_flight(tmp_path, capsys):
     ds = logs.import_logs(load_config(QUAD), [csv_path], "csv")
     ds2 = logs.import_logs(load_config(QUAD), [bag], "rosbag2", odom_topic="/nmpcgen/odometry",
                            command_topic="/nmpcgen/command")
-    assert len(ds) == len(ds2) > 1000
+    assert len(ds) == len(ds2) >= 500                     # the lemniscate at 3 m/s: 10.2 s, 510 steps
     np.testing.assert_allclose(ds.u, ds2.u)

@@ -96,6 +96,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "plants" / "rotor_lag.py"
 
 
+@pytest.mark.slow
 def test_collect_and_eval_fly_the_example_plant_through_the_cli(tmp_path, capsys):
     spec = f"{EXAMPLE}:make_plant"
     data = tmp_path / "lag.npz"
