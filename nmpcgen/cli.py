@@ -10,6 +10,7 @@ import json
 import sys
 from pathlib import Path
 
+from .backends import BACKENDS, DEFAULT as DEFAULT_BACKEND
 from .errors import ConfigError, NmpcgenError
 
 
@@ -34,7 +35,7 @@ def _cmd_build(a) -> int:
 
 
 def _cmd_inspect(a) -> int:
-    from .solver import read_manifest, verify_artefact
+    from .artefact import read_manifest, verify_artefact
     man = read_manifest(a.dir)
     verify_artefact(a.dir, man)
     if a.json:
@@ -69,36 +70,36 @@ def _cmd_pack(a) -> int:
 
 
 def _cmd_demo(a) -> int:
-    from .demo import run_demo
+    from .lab.demo import run_demo
     return run_demo(a)
 
 
 def _cmd_bench(a) -> int:
     if a.what == "scaling":
-        from . import scaling
+        from .bench import scaling
         return scaling.main(a)
-    from . import bench
+    from .bench import qp as bench
     return bench.main(a)
 
 
 def _cmd_collect(a) -> int:
-    from . import learn
+    from .lab import learn
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
-    from . import learn
+    from .lab import learn
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
-    from . import evaluate
+    from .lab import evaluate
     return evaluate.main(a)
 
 
 def _cmd_import(a) -> int:
-    from . import logs
-    from .learn import _cli_config
+    from .lab import logs
+    from .lab.learn import _cli_config
     if not a.config:
         raise ConfigError("import: give --config, the config whose residual the dataset labels")
     cfg = _cli_config(a.config)
@@ -145,7 +146,7 @@ def _add_import_parser(sub) -> None:
 
 
 def _add_learning_parsers(sub) -> None:
-    """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
+    """collect / train / eval (nmpcgen.lab.learn, nmpcgen.lab.evaluate)."""
     c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
                                        "labelled residual dataset (.npz)")
     c.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
@@ -213,7 +214,7 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
     e.add_argument("--trajectory", metavar="FILE.csv",
                    help="fly this tabulated reference instead of the circle/lemniscate: CSV with columns t,x,y,z "
-                        "and optionally vx,vy,vz, ax,ay,az, yaw (see nmpcgen.tabulated)")
+                        "and optionally vx,vy,vz, ax,ay,az, yaw (see nmpcgen.lab.tabulated)")
     e.add_argument("--plant", default="simplified", metavar="PLANT",
                    help="the plant every model flies (the 'perfect' row excepted) and named models' data is "
                         "collected in: simplified (default), drag, or FILE.py:FACTORY / package.module:FACTORY "
@@ -249,7 +250,7 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
-    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
+    b.add_argument("--backend", default=DEFAULT_BACKEND, choices=list(BACKENDS),
                    help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
                         "casadi: the exact MLP in every RK4 stage (the naive approach)")
     b.set_defaults(func=_cmd_build)
@@ -266,7 +267,7 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", default=None)
     d.add_argument("--model", default=None)
     d.add_argument("-o", "--output", default=None)
-    d.add_argument("--log-csv", metavar="FILE.csv", help="write the flight as CSV (see nmpcgen.logs)")
+    d.add_argument("--log-csv", metavar="FILE.csv", help="write the flight as CSV (see nmpcgen.lab.logs)")
     d.add_argument("--log-bag", metavar="DIR", help="write the flight as a ROS 2 bag (a new folder)")
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmpcgen import cli, learn
+from nmpcgen import cli
+from nmpcgen.lab import learn
 from nmpcgen.config import load_config
 from test_learn import _synthetic_dataset
 
@@ -17,8 +18,8 @@ QUAD = ROOT / "configs" / "quad_paper.toml"
 
 PLANT = '''
 import os
-from nmpcgen.sim import SimplifiedSim
-from nmpcgen.learn import part_seed
+from nmpcgen.lab.sim import SimplifiedSim
+from nmpcgen.lab.learn import part_seed
 
 
 class Interrupted(SimplifiedSim):

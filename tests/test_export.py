@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 import nmpcgen
-from nmpcgen import cli, learn, logs
-from nmpcgen import trajectories as tr
+from nmpcgen import cli
+from nmpcgen.lab import learn, logs
+from nmpcgen.lab import trajectories as tr
 from nmpcgen.config import load_config
-from nmpcgen.experiment import fly
-from nmpcgen.sim import SimplifiedSim, rotation_matrix
+from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.sim import SimplifiedSim, rotation_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 QUAD = ROOT / "configs" / "quad_paper.toml"

@@ -4,9 +4,9 @@ import pytest
 
 import nmpcgen
 from nmpcgen.config import Config
-from nmpcgen.experiment import fly
-from nmpcgen.sim import SimplifiedSim
-from nmpcgen import trajectories as tr
+from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.sim import SimplifiedSim
+from nmpcgen.lab import trajectories as tr
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,8 @@ import json                                                       # noqa: E402
 import sys                                                        # noqa: E402
 from pathlib import Path                                          # noqa: E402
 
-from nmpcgen import cli, learn                                    # noqa: E402
+from nmpcgen import cli                                    # noqa: E402
+from nmpcgen.lab import learn                                    # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "plants" / "rotor_lag.py"
@@ -125,7 +126,7 @@ def test_a_plant_factory_from_a_module(tmp_path, monkeypatch, capsys):
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "quad.py").write_text(
-        "from nmpcgen.sim import SimplifiedSim\n"
+        "from nmpcgen.lab.sim import SimplifiedSim\n"
         "class Mine(SimplifiedSim):\n"
         "    name = 'MyQuad'\n"
         "def factory(config, seed):\n"

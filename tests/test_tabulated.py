@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from nmpcgen import cli
-from nmpcgen import trajectories as tr
-from nmpcgen.sim import nominal_dynamics, rotation_matrix
-from nmpcgen.tabulated import TabulatedTrajectory, read_trajectory_csv
+from nmpcgen.lab import trajectories as tr
+from nmpcgen.lab.sim import nominal_dynamics, rotation_matrix
+from nmpcgen.lab.tabulated import TabulatedTrajectory, read_trajectory_csv
 
 
 def write_csv(path, cols: dict, header=None):

@@ -3,7 +3,7 @@
 A quadrotor that nmpcgen's own simulator does not model: the rotors follow their commands with a
 first-order lag (time constant ``tau``), which is hidden state outside the 13-state, and the air
 drags the body linearly and quadratically with coefficients of its own (body frame).  It is
-written against the plant protocol only (:class:`nmpcgen.plant.Plant`): ``rng``, ``seed``,
+written against the plant protocol only (:class:`nmpcgen.lab.plant.Plant`): ``rng``, ``seed``,
 ``reset`` and ``step``; ``name`` is what metadata records.
 
 Use it from the command line as ``examples/plants/rotor_lag.py:make_plant``: nmpcgen calls
@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nmpcgen.plant import check_input, check_state
-from nmpcgen.sim import nominal_dynamics, rotation_matrix
+from nmpcgen.lab.plant import check_input, check_state
+from nmpcgen.lab.sim import nominal_dynamics, rotation_matrix
 
 
 class RotorLagQuad:

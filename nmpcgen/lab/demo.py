@@ -5,7 +5,7 @@ Builds ``configs/quad_paper.toml`` with the example residual in ``examples/`` if
 for the paper's airframe) in the simplified
 simulator (drag and noise on) at 50 Hz, prints the tracking error and the per-phase step times and
 writes a top-view plot; ``--log-csv FILE`` / ``--log-bag DIR`` also write the flight as a log
-(:mod:`nmpcgen.logs`).
+(:mod:`nmpcgen.lab.logs`).
 """
 from __future__ import annotations
 
@@ -13,16 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def run_demo(args) -> int:
     from . import trajectories as tr
-    from .config import load_config
+    from ..config import load_config
     from .experiment import fly, plot_flight
-    from .pipeline import build
+    from ..pipeline import build
     from .sim import SimplifiedSim
-    from .solver import load
+    from ..solver import load
 
     cfg_path = Path(args.config) if args.config else ROOT / "configs" / "quad_paper.toml"
     model = args.model

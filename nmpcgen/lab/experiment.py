@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: Control period of the experiments and benchmarks [s]: 50 Hz, as in the paper.
+CONTROL_DT = 0.02
 
 
 @dataclass
@@ -25,13 +27,13 @@ class Flight:
     u_ref: np.ndarray | None = None    # (T, 4) the reference's inputs at each step
 
     def to_csv(self, path, control_dt: float | None = None):
-        """Write the flight as CSV (columns: :data:`nmpcgen.logs.CSV_COLUMNS` and
-        :data:`nmpcgen.logs.CSV_EXPORT_EXTRA`); returns the path."""
+        """Write the flight as CSV (columns: :data:`nmpcgen.lab.logs.CSV_COLUMNS` and
+        :data:`nmpcgen.lab.logs.CSV_EXPORT_EXTRA`); returns the path."""
         from .logs import write_flight_csv
         return write_flight_csv(self, path, control_dt)
 
     def to_rosbag2(self, path, control_dt: float | None = None, start_ns: int = 0):
-        """Write the flight as a ROS 2 bag (topics: :data:`nmpcgen.logs.BAG_TOPICS`); returns the path."""
+        """Write the flight as a ROS 2 bag (topics: :data:`nmpcgen.lab.logs.BAG_TOPICS`); returns the path."""
         from .logs import write_flight_rosbag2
         return write_flight_rosbag2(self, path, control_dt, start_ns)
 
@@ -61,7 +63,7 @@ def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
     return np.hstack([X, U])
 
 
-def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 0.02,
+def fly(solver, plant, traj, duration: float | None = None, control_dt: float = CONTROL_DT,
         x0=None, warmup: int = 0) -> Flight:
     """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
     trajectory's), commanding every ``control_dt`` seconds.

@@ -29,7 +29,7 @@ Smooth derivatives (scipy splines):
 * ``yaw``: unwrapped, then its quintic interpolating spline gives yaw rate and acceleration.
 
 Attitude and inputs come from differential flatness as for every other reference
-(:func:`nmpcgen.trajectories.flat_reference`): without a ``yaw`` column the heading rule
+(:func:`nmpcgen.lab.trajectories.flat_reference`): without a ``yaw`` column the heading rule
 ``heading`` (default ``"zero_rate"``, no rotation about body z); with one, the body x axis is
 kept in the vertical plane at that yaw (``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)``),
 and body rates, angular accelerations and rotor thrusts follow from ψ, ψ', ψ'' and the position
@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Airframe
-from .errors import ConfigError
+from ..config import Airframe
+from ..errors import ConfigError
 from . import trajectories as tr
 
 __all__ = ["TabulatedTrajectory", "read_trajectory_csv", "COLUMNS", "REQUIRED", "MIN_ROWS"]
@@ -146,7 +146,7 @@ def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
     """Reference states (n, 13) and inputs (n, 4) from the flat output: position derivatives
     ``derivs`` (5, n, 3) and the yaw with two derivatives ``psi`` (3, n).  The body x axis is
     ``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)`` (ZYX yaw ψ), so ψ = 0 gives
-    :func:`nmpcgen.trajectories.flat_reference`'s ``"yaw0"`` attitude."""
+    :func:`nmpcgen.lab.trajectories.flat_reference`'s ``"yaw0"`` attitude."""
     airframe = tr._airframe(airframe)
     d = np.asarray(derivs, dtype=float)
     thrust_acc, (z0, z1, z2) = tr._thrust_axis(d, airframe.gravity, times)

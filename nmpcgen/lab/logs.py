@@ -18,8 +18,8 @@ Import (:func:`import_logs`)
     4. takes as the command of step k its time average over ``[t_k, t_k + dt)`` (commands are
        held from one message to the next), which is the command itself when commands are logged
        once per control period on the grid;
-    5. labels each step exactly as :func:`nmpcgen.learn.collect` labels simulated flights
-       (:func:`nmpcgen.learn.labels`: the measured state at ``t_{k+1}`` minus the nominal RK4
+    5. labels each step exactly as :func:`nmpcgen.lab.learn.collect` labels simulated flights
+       (:func:`nmpcgen.lab.learn.labels`: the measured state at ``t_{k+1}`` minus the nominal RK4
        prediction from ``t_k``, over ``dt``, in the residual's output frames, paired with the
        mid-step features).
 
@@ -52,7 +52,7 @@ Formats and frames
     config's model must have rotor-thrust inputs.
 
 Export (:func:`write_flight_csv`, :func:`write_flight_rosbag2`)
-    A flown :class:`nmpcgen.experiment.Flight`: states, references, commands, solver statuses
+    A flown :class:`nmpcgen.lab.experiment.Flight`: states, references, commands, solver statuses
     and step times, as the CSV above (which ``nmpcgen import --format csv`` reads back) or as a
     ROS 2 bag with the topics of :data:`BAG_TOPICS`.
 """
@@ -70,9 +70,9 @@ from typing import Sequence
 
 import numpy as np
 
-from . import __version__
-from .config import Config
-from .errors import ConfigError
+from .. import __version__
+from ..config import Config
+from ..errors import ConfigError
 
 __all__ = ["Signal", "FlightLog", "LogError", "read_log", "read_csv_log", "read_ulog", "read_rosbag2",
            "log_dataset", "import_logs", "write_flight_csv", "write_flight_rosbag2", "FORMATS", "WINDOW",
@@ -465,7 +465,7 @@ def _mean_command(sig: Signal, t_grid: np.ndarray, dt: float) -> np.ndarray:
 
 def log_dataset(cfg: Config, log: FlightLog, *, control_dt: float = 0.02, window: float = WINDOW,
                 segment: int = 0):
-    """The labelled steps of one flight log (a :class:`nmpcgen.learn.Dataset` with a provenance of
+    """The labelled steps of one flight log (a :class:`nmpcgen.lab.learn.Dataset` with a provenance of
     its own; :func:`import_logs` merges logs)."""
     from . import learn
     where = f"log {log.source}"
@@ -538,7 +538,7 @@ def _file_sha256(path: Path) -> str | None:
 def import_logs(cfg: Config, paths: Sequence, fmt: str, output=None, *, control_dt: float = 0.02,
                 window: float = WINDOW, **options):
     """``nmpcgen import``: read every log in ``paths`` (format ``fmt``, reader ``options``), label
-    it (:func:`log_dataset`) and return one :class:`nmpcgen.learn.Dataset` of all, each log its
+    it (:func:`log_dataset`) and return one :class:`nmpcgen.lab.learn.Dataset` of all, each log its
     own segment; written to ``output`` when given, only after every log was read."""
     from . import learn
     t_start = time.perf_counter()

@@ -1,9 +1,9 @@
 """Learning the residual from flight data: collection, datasets, training, and a sparse-GP baseline
-(DESIGN §3, §7).  Behind ``nmpcgen collect`` and ``nmpcgen train``.
+(docs/design.md, "The residual" and "The experiments").  Behind ``nmpcgen collect`` and ``nmpcgen train``.
 
 Collection (:func:`collect`)
     The nominal solver (the config built without a model) flies a :class:`TargetFlight`, a random
-    sequence of targets 1.5–4.5 m apart, in a plant (default: :class:`~nmpcgen.sim.SimplifiedSim`
+    sequence of targets 1.5–4.5 m apart, in a plant (default: :class:`~nmpcgen.lab.sim.SimplifiedSim`
     with drag and noise, seeded).  Every control step gives one tuple ``(x, u, x_next, dt)``.
 
 Labels (:func:`labels`)
@@ -69,11 +69,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import __version__
-from .config import Airframe, Config, ResidualConfig, load_config
-from .errors import ConfigError, ModelError
+from .. import __version__
+from ..config import Airframe, Config, ResidualConfig, load_config
+from ..errors import ConfigError, ModelError
 from .plant import NU, NX
-from .nets import NormalisationMixin, ResidualMLP
+from ..nets import NormalisationMixin, ResidualMLP
 from .sim import SimplifiedSim, nominal_dynamics, rotation_matrix
 from .trajectories import Trajectory
 
@@ -195,7 +195,7 @@ def labels(x, u, x_next, dt, res: ResidualConfig, airframe: Airframe | None = No
 
 
 def _rk4_batch(x, u, h, airframe):
-    """One RK4 step with a per-sample step ``h`` (n, 1); :func:`nmpcgen.sim.rk4_step` takes a
+    """One RK4 step with a per-sample step ``h`` (n, 1); :func:`nmpcgen.lab.sim.rk4_step` takes a
     scalar step, so the stages are written out here with the same derivative."""
     k1 = nominal_dynamics(x, u, airframe)
     k2 = nominal_dynamics(x + 0.5 * h * k1, u, airframe)
@@ -598,8 +598,8 @@ def plant_settings(plant) -> dict:
 def _nominal_solver(cfg: Config, solver_dir):
     """``(solver, temporary folder or None)``: the nominal solver of ``cfg`` built into
     ``solver_dir``, or into a new temporary folder that the caller removes."""
-    from .pipeline import build
-    from .solver import load
+    from ..pipeline import build
+    from ..solver import load
     import tempfile
     tmp = None
     if solver_dir is None:
@@ -718,7 +718,7 @@ def _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, m
         "requested_samples": int(samples),
         "control_dt": float(control_dt),
         "controller": {"kind": "nominal RTI solver (no residual)", "N": solver.N, "dt": solver.dt},
-        "targets": {"kind": targets, "class": "nmpcgen.learn.TargetFlight", **traj.settings,
+        "targets": {"kind": targets, "class": "nmpcgen.lab.learn.TargetFlight", **traj.settings,
                     "n_targets": len(traj.targets), "n_chunks": traj.n_chunks},
         "labels": {"method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt", "substeps": LABEL_SUBSTEPS,
                    "pairing": LABEL_PAIRING,
@@ -867,7 +867,7 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     carries variance that no feature explains feeds the shared hidden layers gradient noise, and
     Adam's step sizes shrink with it for every output: on the simulator's data, weighting body z
     by 0.1 brings the x/y fit to the true drag about twice as far in the same epochs (see
-    :data:`nmpcgen.evaluate.LOSS_WEIGHTS`).  Early stopping still watches the unweighted
+    :data:`nmpcgen.lab.evaluate.LOSS_WEIGHTS`).  Early stopping still watches the unweighted
     per-output validation MSEs.  Returns ``(module in eval mode, report dict)``."""
     res = cfg.residual
     z, y = ds.for_config(cfg)
@@ -1209,8 +1209,8 @@ def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", s
 # ================================================================================================
 # CLI entry points (``nmpcgen collect``, ``nmpcgen train``; parsers in :mod:`nmpcgen.cli`)
 
-_ROOT = Path(__file__).resolve().parents[1]
-PLANTS = ("simplified", "drag", "perfect")
+_ROOT = Path(__file__).resolve().parents[2]
+PLANT_KINDS = ("simplified", "drag", "perfect")
 
 
 def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
@@ -1222,7 +1222,7 @@ def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
         return SimplifiedSim(airframe, force_torque_noise=False, motor_noise=False, seed=seed)
     if kind == "perfect":
         return SimplifiedSim.perfect(airframe, seed=seed)
-    raise ConfigError(f"plant: expected one of {', '.join(PLANTS)}, got {kind!r}")
+    raise ConfigError(f"plant: expected one of {', '.join(PLANT_KINDS)}, got {kind!r}")
 
 
 def plant_name(plant) -> str:
@@ -1232,7 +1232,7 @@ def plant_name(plant) -> str:
     return name if isinstance(name, str) and name else type(plant).__name__
 
 
-#: What :func:`check_plant` asks of a plant (see :class:`nmpcgen.plant.Plant`).
+#: What :func:`check_plant` asks of a plant (see :class:`nmpcgen.lab.plant.Plant`).
 PLANT_METHODS = ("seed", "reset", "step")
 
 
@@ -1245,7 +1245,7 @@ def check_plant(plant, where: str):
     if missing:
         raise ConfigError(f"{where}: returned {type(plant).__name__} {plant!r:.80}, which is not a plant: it lacks "
                           f"{', '.join(missing)}; expected an object with seed(seed), reset(x0) -> x, "
-                          f"step(x, u, dt) -> x and an rng attribute (see nmpcgen.plant.Plant)")
+                          f"step(x, u, dt) -> x and an rng attribute (see nmpcgen.lab.plant.Plant)")
     return plant
 
 
@@ -1291,7 +1291,7 @@ def _collect_part(cfg: Config, spec: str, samples: int, seed: int, targets: str,
                   path: Path, solver_dir) -> Path:
     """One part of :func:`collect_parts`, written to ``path`` (atomically: a temporary file renamed),
     flown by the nominal solver built in ``solver_dir``."""
-    from .solver import load
+    from ..solver import load
     torch.set_num_threads(1)
     plant = load_plant(spec, cfg, seed)
     ds = collect(cfg, plant, samples=samples, seed=seed, targets=targets, progress=progress,
@@ -1369,7 +1369,7 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
     t0 = time.perf_counter()
     if todo:
         import tempfile
-        from .pipeline import build
+        from ..pipeline import build
         tmp = None if solver_dir is not None else Path(tempfile.mkdtemp(prefix="nmpcgen_collect_"))
         try:
             built = build(cfg, None, solver_dir if tmp is None else tmp / cfg.name)   # one solver for every part
@@ -1416,7 +1416,7 @@ def save_model(model: nn.Module, path) -> Path:
     """Script ``model`` and write it as a portable TorchScript file (no host paths, reproducible
     bytes: :func:`nmpcgen.deploy.portable_torchscript`); returns the path."""
     import io
-    from . import deploy, nets
+    from .. import deploy, nets
     buf = io.BytesIO()
     torch.jit.save(nets.script(model), buf)
     path = Path(path)
@@ -1524,7 +1524,7 @@ def main_train(a) -> int:
         else:
             model, report = train_mlp(ds, cfg, a.layers, a.width, a.activation, **opts)
     out = save_model(model, a.output)
-    from .residual import load_model
+    from ..residual import load_model
     load_model(out, cfg.residual.n_in, cfg.residual.n_out)      # the file the compiler will read
     report["command"] = command_line()
     report["output"] = str(out)
