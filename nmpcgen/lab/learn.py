@@ -82,7 +82,7 @@ __all__ = [
     "collect", "plant_settings", "train_mlp", "train_module", "load_factory", "fit_gp",
     "SparseGPResidual", "Normalised", "plot_report", "save_model", "LABEL_SUBSTEPS", "DATASET_FORMAT",
     "LABEL_PAIRING", "PAIRINGS", "midpoint_states", "training_features", "load_plant", "check_plant",
-    "plant_name", "make_plant", "PLANTS",
+    "plant_name", "make_plant", "PLANT_KINDS",
 ]
 
 LABEL_SUBSTEPS = 4        #: RK4 substeps of the nominal prediction over one control step
@@ -1250,15 +1250,15 @@ def check_plant(plant, where: str):
 
 
 def load_plant(spec: str, cfg: Config, seed: int | None):
-    """The plant named by ``spec``: one of :data:`PLANTS` (the built-in simulator's variants,
+    """The plant named by ``spec``: one of :data:`PLANT_KINDS` (the built-in simulator's variants,
     :func:`make_plant`), or a factory ``path/to/file.py:FACTORY`` / ``package.module:FACTORY``
     called as ``FACTORY(cfg, seed)`` that returns an object implementing the plant protocol.
     Bad specs, a factory that fails and a result that is no plant raise :class:`ConfigError`
     (exit code 2) naming the spec."""
-    if spec in PLANTS:
+    if spec in PLANT_KINDS:
         return make_plant(spec, cfg.airframe, seed)
     if not isinstance(spec, str) or ":" not in spec:
-        raise ConfigError(f"plant: expected one of {', '.join(PLANTS)} or a factory 'file.py:FACTORY' / "
+        raise ConfigError(f"plant: expected one of {', '.join(PLANT_KINDS)} or a factory 'file.py:FACTORY' / "
                           f"'package.module:FACTORY', got {spec!r}")
     try:
         factory = load_factory(spec)
