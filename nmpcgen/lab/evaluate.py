@@ -46,8 +46,9 @@ The two "perfect" rows
     3.0 mm with only the position weighted; no input saturates there, and two or three RTI
     iterations per step change nothing).
 
-Metrics: mean Euclidean position error over the run (what the paper's tables report, and call
-RMSE) and the RMSE, in mm; step time = network + QP preparation + feedback per control step, mean
+Metrics (named in every table and in the JSON's ``metrics``, :data:`METRICS`): the mean Euclidean
+position error over the run (what the paper's tables report, and call RMSE) and the root mean square
+of the Euclidean position error (RMSE), in mm; step time = network + QP preparation + feedback per control step, mean
 and max over the flight, in ms, with torch pinned to one thread.
 """
 from __future__ import annotations
@@ -294,7 +295,7 @@ class Cell:
 
     def line(self) -> str:
         return (f"{display_name(self.model):>9} {self.track:<10} {self.speed:>4g} m/s "
-                f"(v_avg {self.v_avg:.2f}, peak {self.v_peak:.2f}): mean error {self.mean_error_mm:7.1f} mm, "
+                f"(v_avg {self.v_avg:.2f}, peak {self.v_peak:.2f}): mean Euclidean error {self.mean_error_mm:7.1f} mm, "
                 f"RMSE {self.rmse_mm:7.1f} mm, step mean {self.step_mean_ms:.3f} / max {self.step_max_ms:.3f} ms"
                 + (f", {self.failures} solver failures" if self.failures else ""))
 
@@ -305,10 +306,14 @@ def cell_seed(track: str, speed: float, base: int = SEED) -> int:
 
 
 def fly_cell(solver, model: str, track: str, speed: float, *, speed_def: str = "paper",
-             duration: float | None = None, seed: int | None = None, airframe=None, plant=None):
-    """Fly one configuration; returns ``(Cell, Flight)``."""
+             duration: float | None = None, seed: int | None = None, airframe=None, plant=None, traj=None):
+    """Fly one configuration; returns ``(Cell, Flight)``.  ``traj``: fly this reference instead of
+    the track's (``track`` and ``speed`` then only label the cell; give ``seed``)."""
     from .experiment import fly
-    traj = reference(track, speed, speed_def, airframe)
+    if traj is None:
+        traj = reference(track, speed, speed_def, airframe)
+    elif seed is None:
+        raise ConfigError("fly_cell: a given traj needs a seed")
     seed = cell_seed(track, speed) if seed is None else seed
     plant = plant if plant is not None else SimplifiedSim(airframe, seed=seed)
     plant.seed(seed)
@@ -345,8 +350,11 @@ class Evaluation:
 
     def __init__(self, cfg: Config, work, *, data=None, samples: int = SAMPLES, max_epochs: int = MAX_EPOCHS,
                  patience: int = 50, gp_iters: int = 300, seed: int = 0, retrain: bool = False,
-                 progress: bool = True, log=print, loss_weights="auto", mlp_inputs="auto"):
+                 progress: bool = True, log=print, loss_weights="auto", mlp_inputs="auto",
+                 plant: str = "simplified"):
         self.cfg = cfg
+        #: the plant spec (:func:`nmpcgen.lab.learn.load_plant`) that the data is collected in
+        self.plant = plant
         #: the MLP rows' config: "auto" = :data:`MLP_INPUTS` for a v_body -> a_body residual, None = ``cfg``
         res = cfg.residual
         if mlp_inputs == "auto":
@@ -359,7 +367,7 @@ class Evaluation:
                              else loss_weights)
         self._init_args = dict(data=data, samples=samples, max_epochs=max_epochs, patience=patience,
                                gp_iters=gp_iters, seed=seed, retrain=retrain, loss_weights=loss_weights,
-                               mlp_inputs=mlp_inputs)
+                               mlp_inputs=mlp_inputs, plant=plant)
         self.work = Path(work)
         self.data_path = Path(data) if data is not None else self.work / "data.npz"
         self.data_given = data is not None
@@ -378,11 +386,18 @@ class Evaluation:
                     raise learn.DatasetError(f"dataset {self.data_path}: file not found")
                 self.log(f"collecting {self.samples} samples into {self.data_path} ...")
                 t0 = time.perf_counter()
-                ds = learn.collect(self.cfg, samples=self.samples, seed=self.seed, progress=self.progress,
+                plant = learn.load_plant(self.plant, self.cfg, self.seed)
+                ds = learn.collect(self.cfg, plant, samples=self.samples, seed=self.seed, progress=self.progress,
                                    solver_dir=self.work / "solvers" / "collect")
+                ds.provenance["plant"]["spec"] = self.plant
                 ds.save(self.data_path)
                 self.timings["collect_s"] = round(time.perf_counter() - t0, 1)
-            self._dataset = learn.Dataset.load(self.data_path)
+            ds = learn.Dataset.load(self.data_path)
+            recorded = ds.provenance.get("plant", {}).get("spec", "simplified")
+            if not self.data_given and recorded != self.plant:
+                raise ConfigError(f"dataset {self.data_path}: collected in plant {recorded!r}, but this evaluation "
+                                  f"flies plant {self.plant!r}; give another --work folder (or --data to use it)")
+            self._dataset = ds
         return self._dataset
 
     # -- models ------------------------------------------------------------------------------
@@ -527,6 +542,20 @@ class Evaluation:
         return load(out, threads=1)
 
 
+def cell_plant(entry: ModelEntry, spec: str, cfg: Config, seed: int):
+    """The plant a model flies: the disturbance-free simulator for the ``perfect`` row, else the
+    plant ``spec`` (:func:`nmpcgen.lab.learn.load_plant`) made for the cell's ``seed``."""
+    from .learn import load_plant
+    return load_plant("perfect" if entry.plant == "perfect" else spec, cfg, seed)
+
+
+def plant_description(plant, spec: str) -> dict:
+    """Metadata of a plant: its own name, the spec it came from, its class and repr."""
+    from .learn import plant_name
+    return {"name": plant_name(plant), "spec": spec, "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
+            "repr": repr(plant)}
+
+
 def _train_job(cfg: Config, work, args: dict, name: str) -> float:
     """One model of :meth:`Evaluation.train_missing`, in a worker process."""
     torch.set_num_threads(1)
@@ -548,6 +577,7 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     against the targets and the notes."""
     models = list(dict.fromkeys(c.model for c in cells))
     tracks = [t for t in TRACKS if any(c.track == t for c in cells)]
+    tracks += [t for t in dict.fromkeys(c.track for c in cells) if t not in TRACKS]     # --trajectory files
     speeds = {t: sorted({c.speed for c in cells if c.track == t}) for t in tracks}
     by = {(c.model, c.track, c.speed): c for c in cells}
     head = ["model"] + [f"{t[:4]}. {s:g}" if i else f"{t} {s:g}" for t in tracks for i, s in enumerate(speeds[t])]
@@ -592,10 +622,10 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     out += ["Speed labels follow the paper's code (see notes); step = network + QP preparation + feedback "
             "per 20 ms control step, over all flights of the row (median: the mean of the flights' medians). "
             + naive_note, ""]
-    out += ["## RMSE of the position error [mm]", "", table(lambda c: c.rmse_mm), ""]
+    out += ["## RMSE (root mean square) of the Euclidean position error [mm]", "", table(lambda c: c.rmse_mm), ""]
     nominal = [m for m in models if m == "nominal"]
     if nominal:
-        out += ["## Reduction of the mean error against Nominal [%]", "",
+        out += ["## Reduction of the mean Euclidean position error against Nominal [%]", "",
                 table(lambda c: 100.0 * (1.0 - c.mean_error_mm / by[("nominal", c.track, c.speed)].mean_error_mm)
                       if ("nominal", c.track, c.speed) in by else float("nan")), ""]
     out += ["## Measured reference speeds", "",
@@ -605,7 +635,8 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
         for s in speeds[t]:
             c = next(c for c in cells if c.track == t and c.speed == s)
             out.append(f"| {t} | {s:g} | {c.v_avg:.2f} | {c.v_peak:.2f} | {c.duration_s:.2f} | {c.seed} |")
-    out += ["", "## The paper's Table III (mean error [mm]; RTN step time [ms])", ""]
+    out += ["", "## The paper's Table III (its 'RMSE' [mm], which is the mean Euclidean position error; RTN step "
+                "time [ms])", ""]
     p_head = ["model"] + [f"{t[:4]}. {s:g}" if i else f"{t} {s:g}" for t in TRACKS for i, s in enumerate(SPEEDS)]
     out += ["| " + " | ".join(p_head + ["ms", "naive ms"]) + " |", "|" + "---|" * (len(p_head) + 2)]
     for m, row in PAPER_TABLE_III.items():
@@ -729,6 +760,8 @@ def main(a) -> int:
     t_start = time.perf_counter()
     torch.set_num_threads(1)
     cfg = load_config(a.config or ROOT / "configs" / "quad_paper.toml")
+    from .learn import load_plant
+    plant_meta = plant_description(load_plant(a.plant, cfg, SEED), a.plant)    # a bad --plant fails here
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
     if not models:
@@ -738,6 +771,15 @@ def main(a) -> int:
         if t not in TRACKS:
             raise ConfigError(f"track: expected one of {', '.join(TRACKS)}, got {t!r}")
     speeds = _speeds(a.speed) if a.speed else (list(QUICK_SPEEDS if a.quick else SPEEDS) if table else [7.0])
+    custom = None                                  # --trajectory: (track name, reference)
+    if getattr(a, "trajectory", None):
+        if table or a.track or a.speed:
+            raise ConfigError("eval: --trajectory flies the one reference of its file; give it without --table, "
+                              "--quick, --track and --speed")
+        from .tabulated import read_trajectory_csv
+        traj = read_trajectory_csv(a.trajectory, cfg.airframe)
+        custom = (Path(a.trajectory).name, traj)
+        tracks, speeds = [custom[0]], [round(float(traj.v_avg), 3)]
     quick = bool(a.quick)
     work = Path(a.work) if a.work else Path("generated") / ("eval_quick" if quick else "eval")
     mlp_inputs = ("auto" if a.mlp_inputs is None else None if a.mlp_inputs == "config"
@@ -746,6 +788,7 @@ def main(a) -> int:
                     max_epochs=a.max_epochs or (40 if quick else MAX_EPOCHS), patience=10 if quick else 50,
                     mlp_inputs=mlp_inputs,
                     gp_iters=150 if quick else 300, seed=a.seed, retrain=a.retrain, progress=not a.no_progress,
+                    plant=a.plant,
                     log=lambda s: print(s, file=sys.stderr))
     workers = a.jobs if a.jobs is not None else min(2, os.cpu_count() or 1)
     if workers < 1:
@@ -756,7 +799,7 @@ def main(a) -> int:
         e = ev.resolve(m)
         entries[e.name] = e
     t_fly = time.perf_counter()
-    cells, flights = [], {}
+    cells, flights, plants = [], {}, {}
     from tqdm import tqdm
     jobs = [(n, t, s) for n in entries for t in tracks for s in speeds]
     bar = tqdm(total=len(jobs), desc="eval", unit="flight", disable=a.no_progress, leave=False, file=sys.stderr)
@@ -764,14 +807,24 @@ def main(a) -> int:
         solver = ev.solver(e)
         for t in tracks:
             for s in speeds:
-                from .learn import make_plant
+                seed = SEED if custom else cell_seed(t, s)
+                plant = cell_plant(e, a.plant, cfg, seed)
+                plants[name] = plant_description(plant, "perfect" if e.plant == "perfect" else a.plant)
                 cell, f = fly_cell(solver, name, t, s, speed_def=a.speed_def, duration=a.duration,
-                                   airframe=cfg.airframe, plant=make_plant(e.plant, cfg.airframe, None))
+                                   airframe=cfg.airframe, plant=plant, seed=seed,
+                                   traj=custom[1] if custom else None)
                 cells.append(cell)
                 flights[(name, t, s)] = f
                 bar.update(1)
                 if not table:
                     print(cell.line())
+                stem = f"eval_{name}_{t}_{s:g}"
+                if getattr(a, "log_csv", None):
+                    Path(a.log_csv).mkdir(parents=True, exist_ok=True)
+                    f.to_csv(Path(a.log_csv) / f"{stem}.csv", CONTROL_DT)
+                if getattr(a, "log_bag", None):
+                    Path(a.log_bag).mkdir(parents=True, exist_ok=True)
+                    f.to_rosbag2(Path(a.log_bag) / stem, CONTROL_DT)
                 if a.plot:
                     from .experiment import plot_flight
                     Path(a.plot).mkdir(parents=True, exist_ok=True)
@@ -783,10 +836,13 @@ def main(a) -> int:
         "command": command_line() or "nmpcgen eval (from Python)",
         "nmpcgen_version": __version__, "torch": torch.__version__, "machine": _machine(),
         "config": {"source": repo_path(cfg.source), "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
-        "control_dt": CONTROL_DT, "plant": "SimplifiedSim(drag, force/torque noise, motor noise; RK4 0.5 ms)",
+        "trajectory": ({"file": repo_path(a.trajectory), "repr": repr(custom[1]), "columns": custom[1].columns,
+                        "speed": "the column's speed is the reference's measured v_avg [m/s]"} if custom else None),
+        "control_dt": CONTROL_DT, "plant": plant_meta,
         "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
         "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
-        "models": {n: {"display": display_name(n), "path": repo_path(e.path), "plant": e.plant,
+        "models": {n: {"display": display_name(n), "path": repo_path(e.path),
+                       "plant": plants.get(n),
                        "residual": {"inputs": list(e.config.residual.inputs),
                                     "outputs": list(e.config.residual.outputs)}, **e.info}
                    for n, e in entries.items()},
@@ -808,7 +864,7 @@ def main(a) -> int:
         meta["plots"] = [str(p) for p in plots]
         md.write_text(markdown(cells, meta))
         _write_json(json_path, cells, meta)
-        print(markdown(cells, meta).split("## RMSE")[0].rstrip())
+        print(markdown(cells, meta).split("## RMSE (root mean square)")[0].rstrip())
         print(f"\nwrote {md}, {json_path}, {', '.join(str(p) for p in plots)} ({wall:.0f} s)")
     else:
         if a.json:
@@ -845,9 +901,19 @@ def naive_timings(path, entries) -> dict:
     return out
 
 
+#: What each error field of a cell (JSON ``cells``) measures; written beside them as ``metrics``.
+METRICS = {
+    "mean_error_mm": "mean Euclidean position error over the flight, mean_t |p(t) - p_ref(t)| [mm]; what the "
+                     "paper's tables report and call RMSE",
+    "rmse_mm": "root mean square of the Euclidean position error, sqrt(mean_t |p(t) - p_ref(t)|^2) [mm]",
+    "max_error_mm": "largest Euclidean position error of the flight [mm]",
+    "step_mean_ms": "mean solver step (network + QP preparation + feedback) [ms]",
+}
+
+
 def _write_json(path: Path, cells, meta) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"meta": meta, "cells": [dataclasses.asdict(c) for c in cells],
+    path.write_text(json.dumps({"meta": meta, "metrics": METRICS, "cells": [dataclasses.asdict(c) for c in cells],
                                 "paper_table_iii": PAPER_TABLE_III,
                                 "targets": [{"pass": ok, "check": text} for ok, text in target_checks(cells)]},
                                indent=1, default=str))
@@ -904,8 +970,10 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
                             "v_max); the paper's code uses them as a nominal v_max with 2 s coasting phases."),
         "Heading 'zero_rate' (no rotation about body z, as the paper's code does): with 'yaw0' the reference "
         "thrusts leave [0, 1] from about v_avg = 4.5 m/s.",
-        "Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
-        "none of them); controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
+        ("Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
+         "none of them)" if meta["plant"]["spec"] == "simplified" else
+         f"Plant: {meta['plant']['name']} ({meta['plant']['spec']}: {meta['plant']['repr']}; the Perfect row: "
+         "the disturbance-free simulator)") + "; controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
         "flies the same seeded plant noise per column.",
         "Perfect: as the paper's code builds its Perfect entry (comparative_experiment.py: perfect_sim_options "
         "switch drag, noise, motor noise and payload off, and no model is loaded): the nominal controller in the "
