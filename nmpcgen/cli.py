@@ -44,7 +44,7 @@ def _cmd_inspect(a) -> int:
     print(f"solver     {man['name']}  ({a.dir})")
     print(f"model      {man.get('model', 'quadrotor')}")
     print(f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
-          f"rate bounds={d['n_rate_bounds']}")
+          f"constraint rows={d.get('ng', 0)} slacks={d.get('ns', 0)}")
     res = man.get("residual")
     if res:
         print(f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "

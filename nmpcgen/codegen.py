@@ -23,6 +23,7 @@ import numpy as np
 from . import __version__
 from .checkflight import template_context as check_flight_context
 from .config import Config
+from .constraints import layout as constraint_layout
 from .emit import emit_function
 from .errors import ArtefactError, BuildError, ConfigError
 from .layout import SlotLayout
@@ -59,7 +60,8 @@ def c_sources(name: str, backend: str = "taylor") -> list[str]:
 STATUSES = [
     ("OK", 0, "success"),
     ("QP_MAXITER", 1, "QP iteration cap reached; fallback command returned"),
-    ("QP_INFEASIBLE", 2, "QP infeasible (state bounds cannot be met); fallback command returned"),
+    ("QP_INFEASIBLE", 2, "a hard constraint cannot be met (e.g. already violated at x0 beyond what the inputs can "
+     "repair): the QP is infeasible; fallback command returned"),
     ("QP_NONCONVEX", 3, "condensed Hessian not positive definite"),
     ("NONFINITE_INPUT", 4, "NaN or Inf in x0, reference or iterate"),
     ("NONFINITE_SLOTS", 5, "NaN or Inf in the network slots"),
@@ -106,6 +108,20 @@ def prototypes(p: str) -> list[tuple[str, str]]:
         ("Status and QP statistics of the last feedback.",
          f"int {p}_nmpc_get_info(const {s} *s, {p}_nmpc_info_t *info)"),
         ("Name of a status code.", f"const char *{p}_nmpc_status_string(int status)"),
+        ("Set the constraint parameters (NCP values, see the CP_ macros; e.g. an obstacle's centre and radius). "
+         "Takes effect at the next prepare; BAD_ARGUMENT (nothing changed) if a value is not finite or out of "
+         "its range (a negative radius, a cosine outside [-1, 1]).",
+         f"int {p}_nmpc_set_constraint_params({s} *s, const double *cp)"),
+        ("Copy out the constraint parameters (NCP values).",
+         f"int {p}_nmpc_get_constraint_params(const {s} *s, double *cp)"),
+        ("Slack values of the soft constraint rows (NS values, see the manifest's constraint layout) after the "
+         "last successful feedback: 0 where the constraint holds.",
+         f"int {p}_nmpc_get_slacks(const {s} *s, double *slack)"),
+        ("Active constraint rows after the last successful feedback (NG values): -1 at the lower bound, +1 at "
+         "the upper bound, 0 inactive.", f"int {p}_nmpc_get_active(const {s} *s, int *active)"),
+        ("Signed multipliers of the constraint rows (NG values: upper side minus lower side, in the units of "
+         "half the cost) as the next prepare uses them (after a shift: shifted).",
+         f"int {p}_nmpc_get_multipliers(const {s} *s, double *mu)"),
     ]
 
 
@@ -150,11 +166,18 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
     p = cfg.name
     sf = stage_functions(cfg, layout, p, exact=exact)
     protos, defs = [], []
-    for f, cname, doc in (
+    funcs = [
         (sf.dyn, f"{p}_casadi_dyn", "x_next = RK4(x, u; slots p)"),
         (sf.lin, f"{p}_casadi_lin", "x_next, A = dx_next/dx, B = dx_next/du (column-major)"),
         (sf.feat, f"{p}_casadi_feat", "z = phi(x, u), the network's input features"),
-    ):
+    ]
+    if sf.con is not None:
+        funcs.append((sf.con, f"{p}_casadi_con", "constraint rows at one node: rlo = lo - h, rhi = hi - h, "
+                      "Cx = dh/dx, Cu = dh/du (column-major)"))
+    if sf.con_hess is not None:
+        funcs.append((sf.con_hess, f"{p}_casadi_conhess", "M = d2/dx2 sum_r mu_r h_r over the rows of convex "
+                      "terms (tilt, speed): the multipliers' curvature"))
+    for f, cname, doc in funcs:
         proto, d = emit_function(f, cname, doc)
         protos.append(proto)
         defs.append(d)
@@ -189,18 +212,37 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         from .residual import to_casadi
         exact = lambda z: to_casadi(model, z)  # noqa: E731
     ocp = cfg.ocp
-    ng = 3 * ocp.N if ocp.rate_bound is not None else 0
+    clay = constraint_layout(cfg)
+    ng, ns = clay.ng, clay.ns
+    shift_to, row_last = clay.shift_tables()
+    g_start = [0] * (ocp.N + 2)
+    for k, *_ in clay.rows:
+        g_start[k + 1] += 1
+    for k in range(1, ocp.N + 2):
+        g_start[k] += g_start[k - 1]
+    cp_defines = []
+    for ci, fld, off, n, _, _ in clay.params:
+        cname = f"{p.upper()}_CP_{clay.items[ci].name.upper()}_{fld.upper()}"
+        cp_defines.append((cname, off, f"{clay.items[ci].kind} {clay.items[ci].name!r}: {fld} ({n})"))
     ctx = dict(
         p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
-        nv=ocp.N * cfg.nu, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
+        nv=ocp.N * cfg.nu + constraint_layout(cfg).ns, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
         u_rest=[_fmt(v) for v in cfg.u_rest], v_index=cfg.spec.v_index, quat_index=cfg.spec.quaternion,
         rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
-        ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
+        ng=ng, ns=ns, nr=clay.nr, curved=clay.curved, ncp=clay.ncp, nvu=ocp.N * cfg.nu,
+        g_node=[r[0] for r in clay.rows], g_row=[r[1] for r in clay.rows], g_slack=[r[2] for r in clay.rows],
+        g_side=[r[3] for r in clay.rows], g_start=g_start, shift_row=shift_to, row_last=row_last,
+        slack_row=[g for g, r in enumerate(clay.rows) if r[2] >= 0],
+        slack_l1=[_fmt(w[0] / 2.0) for w in clay.slack_weights()], slack_l2=[_fmt(w[1]) for w in clay.slack_weights()],
+        cp_default=[_fmt(v) for v in clay.cp_default()],
+        cp_lo=[_fmt(max(p_[5][0], -1e300)) for p_ in clay.params for _ in range(p_[3])],
+        cp_hi=[_fmt(min(p_[5][1], 1e300)) for p_ in clay.params for _ in range(p_[3])],
+        cp_defines=cp_defines, constraint_items=[(c.name, c.kind, c.soft, c.span(ocp.N)) for c in clay.items],
+        order=layout.order, nin=layout.n_in, nout=layout.n_out,
         nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
         prototypes=prototypes(p), Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
-        rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
         max_iter=cfg.qp.max_iter,
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
         sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
@@ -234,7 +276,9 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
                      "numpy": np.__version__, "python": platform.python_version()},
         "model": cfg.model,
         "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
-                 "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
+                 "nv": cfg.ocp.N * cfg.nu, "ng": constraint_layout(cfg).ng, "ns": constraint_layout(cfg).ns,
+                 "ncp": constraint_layout(cfg).ncp},
+        "constraints": constraint_layout(cfg).to_dict(),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
         "backend": backend if model_sha else None,

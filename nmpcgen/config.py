@@ -8,6 +8,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional, quadrotor only)
     [residual]   inputs, outputs, order
     [qp]         max_iter, warm_start, quat_tol, fallback
+    [[constraints]]  kind, its parameters, name, nodes, soft, l1, l2 (see nmpcgen.constraints)
 
 The state and input sizes, the feature and output blocks a residual may use and the defaults of
 ``[ocp]`` and ``[residual]`` come from the model (:data:`MODELS`).
@@ -291,6 +292,8 @@ class Config:
     qp: QpConfig = field(default_factory=QpConfig)
     source: str | None = field(default=None, compare=False)
     model: str = "quadrotor"
+    #: ``[[constraints]]``: state, tilt, speed and keep-out constraints (:mod:`nmpcgen.constraints`)
+    constraints: tuple = ()
 
     def __post_init__(self):
         check_name(self.name, "name")
@@ -309,6 +312,20 @@ class Config:
                 if name not in offered:
                     raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
                                       f"{self.model!r}; expected one of {list(offered)}")
+        from .constraints import parse
+        cons = parse(self.constraints, self.model, spec, self.ocp.N)
+        if self.ocp.rate_bound is not None:
+            for i, c in enumerate(cons):
+                if c.name == "rate_bound":
+                    raise ConfigError(f"constraints[{i}].name: 'rate_bound' is the name of ocp.rate_bound's "
+                                      f"constraint; choose another")
+        object.__setattr__(self, "constraints", cons)
+
+    def all_constraints(self) -> tuple:
+        """``ocp.rate_bound`` (as the ``state`` constraint it stands for), then ``[[constraints]]``."""
+        from .constraints import rate_bound_alias
+        alias = (rate_bound_alias(self.ocp.rate_bound, self.ocp.N),) if self.ocp.rate_bound is not None else ()
+        return alias + tuple(self.constraints)
 
     @property
     def spec(self) -> ModelSpec:
@@ -339,6 +356,9 @@ class Config:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("source", None)
+        d.pop("constraints")
+        if self.constraints:
+            d["constraints"] = [c.to_dict() for c in self.constraints]
         if self.model != "quadrotor":
             d.pop("airframe")
         return d
@@ -366,9 +386,9 @@ _TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
-    _check_keys(data, {"name", "model", *_TABLES}, "")
+    _check_keys(data, {"name", "model", "constraints", *_TABLES}, "")
     kwargs: dict[str, Any] = {}
-    for key in ("name", "model"):
+    for key in ("name", "model", "constraints"):
         if key in data:
             kwargs[key] = data[key]
     if "airframe" in data and kwargs.get("model", "quadrotor") != "quadrotor":

@@ -13,6 +13,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from . import constraints as cons
 from .config import Config
 from .layout import SlotLayout
 from .model import apply_output, features, nominal, taylor
@@ -50,6 +51,53 @@ class StageFunctions:
     lin: ca.Function        # (x, u, p) -> (x_next, A, B)
     feat: ca.Function       # (x, u) -> z   (only with a residual)
     layout: SlotLayout
+    con: ca.Function | None = None  # (x, u, cp) -> (rlo, rhi, Cx, Cu): the constraint rows, if any
+    con_hess: ca.Function | None = None  # (x, u, cp, mu) -> M = d2/dx2 sum_r mu_r h_r (convex kinds)
+
+
+def constraint_functions(cfg: Config, prefix: str):
+    """(``<prefix>_con``, ``<prefix>_conhess``) or (None, None) without constraints.
+
+    ``<prefix>_conhess(x, u, cp, mu) -> M``: the curvature the rows' multipliers add to the
+    Lagrangian's state Hessian, ``M = d2/dx2 sum_r mu_r h_r`` with ``mu_r`` = (multiplier of the
+    upper side) - (multiplier of the lower side), over the rows of the kinds whose term is
+    positive semidefinite by construction (tilt: a lower bound on a concave h; speed: an upper
+    bound on a convex h).  Keep-out rows (a lower bound on a convex h: a concave term) and linear
+    rows add none, so the QP stays convex; their curvature is left to the Gauss-Newton model."""
+    con = constraint_function(cfg, prefix)
+    if con is None:
+        return None, None
+    lay = cons.layout(cfg)
+    curv = [r for r, (ci, _, _) in enumerate(lay.func_rows) if lay.items[ci].kind in cons.CURVED_KINDS]
+    if not curv:
+        return con, None
+    x = ca.SX.sym("x", cfg.nx)
+    u = ca.SX.sym("u", cfg.nu)
+    cp = ca.SX.sym("cp", max(lay.ncp, 1))
+    mu = ca.SX.sym("mu", lay.nr)
+    hs, _, _ = cons.expressions(cfg, lay, x, u, cp)
+    lag = sum(mu[r] * hs[r] for r in curv)
+    M, _ = ca.hessian(lag, x)
+    hess = ca.Function(f"{prefix}_conhess", [x, u, cp, mu], [M], ["x", "u", "cp", "mu"], ["M"], {"cse": True})
+    return con, hess
+
+
+def constraint_function(cfg: Config, prefix: str) -> ca.Function | None:
+    """``<prefix>_con(x, u, cp) -> (rlo, rhi, Cx, Cu)``: the constraint function rows at one node
+    (:class:`nmpcgen.constraints.ConstraintLayout`), linearised at (x, u) as
+    ``rlo <= Cx dx + Cu du <= rhi`` with ``rlo = lo - h``, ``rhi = hi - h``."""
+    lay = cons.layout(cfg)
+    if not lay.nr:
+        return None
+    x = ca.SX.sym("x", cfg.nx)
+    u = ca.SX.sym("u", cfg.nu)
+    cp = ca.SX.sym("cp", max(lay.ncp, 1))
+    hs, los, his = cons.expressions(cfg, lay, x, u, cp)
+    h = ca.vertcat(*hs)
+    rlo = ca.vertcat(*los) - h
+    rhi = ca.vertcat(*his) - h
+    return ca.Function(f"{prefix}_con", [x, u, cp], [rlo, rhi, ca.jacobian(h, x), ca.jacobian(h, u)],
+                       ["x", "u", "cp"], ["rlo", "rhi", "Cx", "Cu"], {"cse": True})
 
 
 def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None) -> StageFunctions:
@@ -78,7 +126,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
         feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u], [ca.SX.zeros(1, 1)], ["x", "u"], ["z"])
-    return StageFunctions(dyn, lin, feat, layout)
+    return StageFunctions(dyn, lin, feat, layout, *constraint_functions(cfg, prefix))
 
 
 def feature_function(cfg: Config) -> ca.Function:
@@ -89,14 +137,19 @@ def feature_function(cfg: Config) -> ca.Function:
 
 # ---------------------------------------------------------------------------------------------
 def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
-              residual: Callable | None = None):
+              residual: Callable | None = None, cp=None):
     """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
 
     Dynamics residual: none, the Taylor model with frozen ``slots`` (N x nslot, with ``layout``),
     or ``residual`` (a CasADi-callable exact network z -> y).  ``yref`` is (N+1) x (NX+NU); the
     cost is sum_k (y_k - yref_k)^T W (y_k - yref_k) + (x_N - xref_N)^T W_N (x_N - xref_N) with the
     diagonal weights of the config, exactly as in the generated C.
-    Returns (solver_dict, lbw, ubw, lbg, ubg, unpack) where unpack(w) -> (X (N+1,NX), U (N,NU)).
+    The ``[[constraints]]`` (and ``ocp.rate_bound``) enter as the C solver has them: the rows
+    ``lo <= h(x_k, u_k; cp) <= hi`` on their nodes, a soft row with a slack ``s >= 0`` at the end
+    of w (``h + s >= lo`` or ``h - s <= hi``) and ``l1 s + l2 s^2`` in the cost; ``cp`` defaults to
+    the config's parameter values.
+    Returns (solver_dict, lbw, ubw, lbg, ubg, unpack, pack) where unpack(w) -> (X (N+1,NX), U (N,NU));
+    the slacks are ``w[-ns:]`` in the order of the layout's slacks.
     """
     N, dt = cfg.ocp.N, cfg.ocp.dt
     NX, NU = cfg.nx, cfg.nu
@@ -126,22 +179,51 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         g.append(step(k, xs[k], us[k]) - xs[k + 1])
     eN = xs[N] - yref[N, :NX]
     J = J + ca.sum1(WN * eN * eN)
+    lbg = [np.zeros(NX * (N + 1))]
+    ubg = [np.zeros(NX * (N + 1))]
+    lay = cons.layout(cfg)
+    slacks = []
+    if lay.ng:
+        cpv = np.asarray(lay.cp_default() if cp is None else cp, dtype=float).ravel()
+        xs_ = ca.SX.sym("x", NX)
+        us_ = ca.SX.sym("u", NU)
+        cps = ca.SX.sym("cp", max(lay.ncp, 1))
+        hs, los, his = cons.expressions(cfg, lay, xs_, us_, cps)
+        hf = ca.Function("hf", [xs_, us_, cps], [ca.vertcat(*hs)])
+        cpv1 = cpv if lay.ncp else np.zeros(1)
+        bf = ca.Function("bf", [cps], [ca.vertcat(*los), ca.vertcat(*his)])
+        lo_all, hi_all = (np.asarray(v).ravel() for v in bf(cpv1))
+        s_all = ca.MX.sym("s", lay.ns) if lay.ns else None
+        weights = lay.slack_weights()
+        for k, r, si, side in lay.rows:
+            hk = hf(xs[k], us[k] if k < N else np.zeros(NU), cpv1)
+            lo, hi = float(lo_all[r]), float(hi_all[r])
+            lo = -np.inf if lo <= -cons.BIG else lo
+            hi = np.inf if hi >= cons.BIG else hi
+            gk = hk[r]
+            if si >= 0:
+                sk = s_all[si]
+                gk = gk + sk if side > 0 else gk - sk
+                J = J + weights[si][0] * sk + weights[si][1] * sk * sk
+            g.append(gk)
+            lbg.append(np.array([lo]))
+            ubg.append(np.array([hi]))
+        if lay.ns:
+            slacks.append(s_all)
     w = []
     lbw, ubw = [], []
-    rb = cfg.ocp.rate_bound
     for k in range(N + 1):
         w.append(xs[k])
-        lo = -np.inf * np.ones(NX)
-        hi = np.inf * np.ones(NX)
-        if rb is not None and k > 0:
-            lo[10:13] = -np.asarray(rb)
-            hi[10:13] = np.asarray(rb)
-        lbw.append(lo)
-        ubw.append(hi)
+        lbw.append(-np.inf * np.ones(NX))
+        ubw.append(np.inf * np.ones(NX))
         if k < N:
             w.append(us[k])
             lbw.append(np.asarray(cfg.ocp.u_min))
             ubw.append(np.asarray(cfg.ocp.u_max))
+    for sv in slacks:
+        w.append(sv)
+        lbw.append(np.zeros(lay.ns))
+        ubw.append(np.full(lay.ns, np.inf))
     wv = ca.vertcat(*w)
     gv = ca.vertcat(*g)
     nlp = {"x": wv, "f": J, "g": gv}
@@ -159,20 +241,23 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
                 i += NU
         return X, U
 
-    def pack(X, U):
+    def pack(X, U, S=None):
         out = []
         for k in range(N + 1):
             out.append(X[k])
             if k < N:
                 out.append(U[k])
+        if lay.ns:
+            out.append(np.zeros(lay.ns) if S is None else np.asarray(S, dtype=float))
         return np.concatenate(out)
 
-    zeros = np.zeros(gv.shape[0])
-    return nlp, np.concatenate(lbw), np.concatenate(ubw), zeros, zeros, unpack, pack
+    return nlp, np.concatenate(lbw), np.concatenate(ubw), np.concatenate(lbg), np.concatenate(ubg), unpack, pack
 
 
 def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **kw):
-    """Solve the discretised NLP with IPOPT; returns (X, U, stats)."""
+    """Solve the discretised NLP with IPOPT; returns (X, U, stats).  With constraints, ``stats``
+    also holds ``slacks`` (ns) and ``g`` / ``lam_g`` of the constraint rows (after the
+    dynamics rows) as ``con_g``, ``con_lam``."""
     nlp, lbw, ubw, lbg, ubg, unpack, pack = build_nlp(cfg, x0, yref, **kw)
     opts = {"ipopt.tol": tol, "ipopt.constr_viol_tol": tol, "ipopt.acceptable_tol": tol,
             "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 3000,
@@ -185,4 +270,11 @@ def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **k
         U0 = np.tile(np.asarray(cfg.u_rest), (N, 1))
     res = solver(x0=pack(X0, U0), lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
     X, U = unpack(res["x"])
-    return X, U, solver.stats()
+    stats = dict(solver.stats())
+    lay = cons.layout(cfg)
+    nd = cfg.nx * (N + 1)
+    stats["slacks"] = np.asarray(res["x"]).ravel()[len(lbw) - lay.ns:] if lay.ns else np.zeros(0)
+    stats["con_g"] = np.asarray(res["g"]).ravel()[nd:]
+    stats["con_lam"] = np.asarray(res["lam_g"]).ravel()[nd:]
+    stats["con_lbg"], stats["con_ubg"] = lbg[nd:], ubg[nd:]
+    return X, U, stats

@@ -122,6 +122,14 @@ class Solver:
         self._x0 = np.zeros(self.nx)
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
+        # constraints: the layout of rows, slacks and parameters (nmpcgen.constraints)
+        self.constraints = man.get("constraints") or {"ng": 0, "ns": 0, "ncp": 0, "items": [], "rows": [],
+                                                      "func_rows": [], "params": []}
+        c = self.constraints
+        self.ng, self.ns, self.ncp = c["ng"], c["ns"], c["ncp"]
+        self._cp = np.zeros(max(self.ncp, 1))
+        self._slack = np.zeros(max(self.ns, 1))
+        self._active = self.ffi.new("int[]", max(self.ng, 1))
         self.timings = {"network_us": 0.0, "prepare_us": 0.0, "feedback_us": 0.0}
         self.last_status = 0
 
@@ -249,6 +257,87 @@ class Solver:
         self._fn("get_info")(self._s, self._info)
         return {"status": self._info.status, "status_name": self.status_name(self._info.status),
                 "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
+
+    # ---------------------------------------------------------------------------------------
+    # constraints
+    def _item(self, name: str) -> tuple[int, dict]:
+        for i, it in enumerate(self.constraints["items"]):
+            if it["name"] == name:
+                return i, it
+        raise InputError(f"constraint {name!r}: no such constraint; the solver has "
+                         f"{[it['name'] for it in self.constraints['items']] or 'none'}")
+
+    def constraint_params(self, name: str | None = None) -> dict:
+        """The run-time constraint parameters, per constraint name and field (a tilt limit as
+        ``max_deg`` besides the stored ``cos_max``); with ``name``, that constraint's only."""
+        self._fn("get_constraint_params")(self._s, self._ptr(self._cp))
+        out: dict = {}
+        for p in self.constraints["params"]:
+            v = self._cp[p["offset"]:p["offset"] + p["size"]].copy()
+            d = out.setdefault(p["constraint"], {})
+            d[p["field"]] = v
+            if p["field"] == "cos_max":
+                d["max_deg"] = np.degrees(np.arccos(np.clip(v, -1.0, 1.0)))
+        return out[name] if name is not None else out
+
+    def set_constraint_params(self, name: str, **fields) -> None:
+        """Change a constraint's parameters at run time, e.g. ``set_constraint_params("sphere",
+        centre=(1, 2, 1), radius=0.8)`` or ``set_constraint_params("tilt", max_deg=25)``; takes
+        effect at the next ``prepare``.  A field the constraint lacks, a wrong size, a value out of
+        range (negative radius) or min >= max is an :class:`InputError` and changes nothing."""
+        _, it = self._item(name)
+        self._fn("get_constraint_params")(self._s, self._ptr(self._cp))
+        cp = self._cp.copy()
+        mine = {p["field"]: p for p in self.constraints["params"] if p["constraint"] == name}
+        if "max_deg" in fields and "cos_max" in mine:
+            deg = fields.pop("max_deg")
+            if isinstance(deg, bool) or not isinstance(deg, (int, float)) or not 0 < deg < 180:
+                raise InputError(f"constraint {name!r}.max_deg: expected a number in (0, 180), got {deg!r}")
+            fields["cos_max"] = float(np.cos(np.radians(deg)))
+        for fld, val in fields.items():
+            if fld not in mine:
+                raise InputError(f"constraint {name!r} ({it['kind']}): no parameter {fld!r}; expected one of "
+                                 f"{sorted(mine) + (['max_deg'] if 'cos_max' in mine else [])}")
+            p = mine[fld]
+            arr = np.atleast_1d(np.asarray(val, dtype=float)).ravel()
+            if arr.size != p["size"]:
+                raise InputError(f"constraint {name!r}.{fld}: expected {p['size']} value(s), got {arr.size}")
+            lo = -np.inf if p["range"][0] is None else p["range"][0]
+            hi = np.inf if p["range"][1] is None else p["range"][1]
+            if not np.all(np.isfinite(arr)) or np.any(arr < lo) or np.any(arr > hi):
+                raise InputError(f"constraint {name!r}.{fld}: value {arr.tolist()} is out of range; expected "
+                                 f"finite values in [{lo}, {hi}]")
+            cp[p["offset"]:p["offset"] + p["size"]] = arr
+        if "min" in mine and "max" in mine:
+            a, b = mine["min"], mine["max"]
+            lo, hi = cp[a["offset"]:a["offset"] + a["size"]], cp[b["offset"]:b["offset"] + b["size"]]
+            if np.any(lo >= hi):
+                raise InputError(f"constraint {name!r}: min {lo.tolist()} must be below max {hi.tolist()}")
+        self._check(self._fn("set_constraint_params")(self._s, self._ptr(cp)), "set_constraint_params")
+
+    def slacks(self) -> dict:
+        """Slacks of the soft constraints after the last successful feedback: per name an array
+        (nodes, soft rows of that constraint at a node) with the node numbers; 0 where it holds."""
+        self._fn("get_slacks")(self._s, self._ptr(self._slack))
+        return self._per_constraint(lambda g, row: self._slack[row[2]] if row[2] >= 0 else None)
+
+    def active_constraints(self) -> dict:
+        """Active rows after the last successful feedback, per constraint name: an int array
+        (nodes, rows) with -1 at the lower bound, +1 at the upper, 0 inactive, and the nodes."""
+        self._fn("get_active")(self._s, self._active)
+        return self._per_constraint(lambda g, row: self._active[g])
+
+    def _per_constraint(self, value) -> dict:
+        c = self.constraints
+        out: dict = {}
+        for g, row in enumerate(c["rows"]):
+            v = value(g, row)
+            if v is None:
+                continue
+            name = c["items"][c["func_rows"][row[1]][0]]["name"]
+            out.setdefault(name, {}).setdefault(row[0], []).append(v)
+        return {n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])}
+                for n, d in out.items()}
 
     def step(self, x0, yref) -> np.ndarray:
         """One whole control step: set_reference, prepare, feedback, shift."""

@@ -650,7 +650,12 @@ int main(int argc, char **argv)
 
 @pytest.fixture(scope="module")
 def alloc_harness(gen_dir, tmp_path_factory):
-    cfg = Config(name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)))
+    # rate bounds, and soft and hard constraints of every other kind (far away / loose: the rate and
+    # thrust bounds stay what the loop hits; the rows are condensed and checked all the same)
+    cons = [{"kind": "tilt", "max_deg": 170}, {"kind": "speed", "max": 1000.0},
+            {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
+            {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1}]
+    cfg = Config(name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)), constraints=cons)
     art = nmpcgen.generate(cfg, out_dir=gen_dir / "qpalloc")
     r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
