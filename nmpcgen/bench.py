@@ -1077,7 +1077,9 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
                     prof = profile_step(art, cfg.name, problems, work / f"harness{N}", callgrind=not quick)
                     if prof:
                         profiles.append(prof)
+        constrained = constraint_overhead(tuple(n for n in horizons if n in (10, 20)), quick, work, log=log)
         report = {
+            "constraints": constrained,
             "meta": {
                 "nmpcgen": __version__, "casadi": ca.__version__, "python": platform.python_version(),
                 "cpu": cpu_model(), "cpu_pinned": pin["cpu"], "threads": 1, "quick": quick, "repeats": repeats,
@@ -1106,6 +1108,69 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
             log(f"kept the work folder {work}")
         else:
             shutil.rmtree(work, ignore_errors=True)
+
+
+#: The constrained problem of ``nmpcgen bench qp``: tilt + speed + two soft obstacles (4 rows a node)
+#: on the circle, where all of them bind at times.
+BENCH_CONSTRAINTS = [
+    {"kind": "tilt", "max_deg": 30.0},
+    {"kind": "speed", "max": 6.0},
+    {"kind": "sphere", "centre": [5.0, 0.0, 1.0], "radius": 0.6, "soft": True, "l1": 1000.0, "l2": 10.0,
+     "name": "obstacle1"},
+    {"kind": "sphere", "centre": [0.0, -5.0, 1.0], "radius": 0.6, "soft": True, "l1": 1000.0, "l2": 10.0,
+     "name": "obstacle2"},
+]
+CONSTRAINT_TARGET = 2.0   # constrained RTI step / unconstrained RTI step, same run
+
+
+def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
+    """Whole RTI step (prepare + feedback, medians over the steps, C profile program) of the nominal
+    solver with and without :data:`BENCH_CONSTRAINTS`, on the same recorded problems (the circle
+    flown with the constrained solver); the two take turns for ``rounds`` rounds, the best round of
+    each counts."""
+    from .config import Config, OcpConfig
+    from .pipeline import build
+    from .solver import load
+    out = []
+    for N in horizons:
+        free_cfg = Config(name=f"cfree{N}", ocp=OcpConfig(N=N))
+        con_cfg = Config(name=f"ccon{N}", ocp=OcpConfig(N=N), constraints=BENCH_CONSTRAINTS)
+        free_art = build(free_cfg, out_dir=work / free_cfg.name)
+        con_art = build(con_cfg, out_dir=work / con_cfg.name)
+        con = load(con_art, raise_on_error=False, threads=1)
+        problems = record_closed_loop(con, con_cfg, "circle", quick)
+        act = int(sum(np.count_nonzero(v["values"]) for v in con.active_constraints().values()))
+        best = {"free": None, "con": None}
+        for _ in range(rounds):
+            for key, art, cfg in (("free", free_art, free_cfg), ("con", con_art, con_cfg)):
+                (work / f"prof_{cfg.name}").mkdir(parents=True, exist_ok=True)
+                prof = profile_step(art, cfg.name, problems, work / f"prof_{cfg.name}", callgrind=False)
+                if prof is None:
+                    raise RuntimeError(f"bench: the profile program of {cfg.name} failed")
+                step = prof["prepare_us"] + prof["feedback_us"]
+                if best[key] is None or step < best[key]["step_us"]:
+                    best[key] = dict(prof, step_us=step)
+        ratio = best["con"]["step_us"] / best["free"]["step_us"]
+        rec = {"N": N, "problems": len(problems), "failures": problems.failures, "tracking_mm": problems.tracking_mm,
+               "rows": con.ng, "slacks": con.ns, "active_rows_last_step": act,
+               "unconstrained": best["free"], "constrained": best["con"], "ratio": ratio,
+               "target": CONSTRAINT_TARGET, "met": ratio <= CONSTRAINT_TARGET}
+        log(f"  constraints N = {N}: {con.ng} rows ({con.ns} soft), step {best['con']['step_us']:.1f} µs vs "
+            f"unconstrained {best['free']['step_us']:.1f} µs: {ratio:.2f}x (target <= {CONSTRAINT_TARGET:g}x), "
+            f"{problems.failures} failed steps")
+        out.append(rec)
+    return out
+
+
+def constraints_table(recs: list[dict]) -> list[str]:
+    lines = ["| N | rows (soft) | unconstrained step | prepare / feedback | constrained step | prepare / feedback "
+             "| ratio | target |", "|---|---|---|---|---|---|---|---|"]
+    for r in recs:
+        f, c = r["unconstrained"], r["constrained"]
+        lines.append(f"| {r['N']} | {r['rows']} ({r['slacks']}) | {f['step_us']:.1f} µs | {f['prepare_us']:.1f} / "
+                     f"{f['feedback_us']:.1f} | {c['step_us']:.1f} µs | {c['prepare_us']:.1f} / {c['feedback_us']:.1f} "
+                     f"| {r['ratio']:.2f}x | <= {r['target']:g}x {'met' if r['met'] else 'MISSED'} |")
+    return lines
 
 
 def _flags_list() -> list[str]:
@@ -1185,6 +1250,12 @@ def render_markdown(report: dict) -> str:
             for p in cg:
                 lines.append(f"- N = {p['N']}: " + ", ".join(f"`{fn}` {100 * sh:.0f}%" for fn, sh in p["callgrind"]
                                                              if sh >= 0.005))
+    if report.get("constraints"):
+        lines += ["", "## Constraints", "",
+                  "Nominal solver with a 30° tilt limit, a 6 m/s speed limit and two soft spheres (radius 0.6 m, "
+                  "l1 = 1000, l2 = 10) on the circle: 4 rows a node. Both solvers replay the same problems (the "
+                  "circle flown with the constrained one) in the C profile program, taking turns; step = median "
+                  "prepare + median feedback, best of the rounds.", "", *constraints_table(report["constraints"])]
     track = [r for r in records if r["solver"] == PY_ROW]
     if track:
         lines += ["", "Closed-loop tracking of the recorded flights (mean position error): "

@@ -37,6 +37,7 @@ def tilt_deg(x):
     return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x[:, 4] ** 2 + x[:, 5] ** 2), -1.0, 1.0)))
 
 
+@pytest.mark.slow
 def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
     traj = tr.circle(v_max=12.0)
     free = nmpcgen.load(nmpcgen.build(Config(name="cfree"), out_dir=tmp_path / "cfree"))
@@ -53,6 +54,7 @@ def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
     assert fc.mean_error < 10 * fu.mean_error + 2.0   # degrades, but still follows the track
 
 
+@pytest.mark.slow
 def test_sphere_across_a_straight_reference(tmp_path):
     centre = np.array([0.0, 0.05, 1.0])
     cfg = Config(name="csph", constraints=[{"kind": "sphere", "centre": centre.tolist(), "radius": 1.0}])
@@ -67,6 +69,7 @@ def test_sphere_across_a_straight_reference(tmp_path):
     assert f.failures == 0
 
 
+@pytest.mark.slow
 def test_altitude_floor_under_a_dipping_reference(tmp_path):
     cfg = Config(name="cfloor", constraints=[{"kind": "state", "states": ["pz"], "min": 0.5, "name": "floor"}])
     s = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "cfloor"))

@@ -689,3 +689,221 @@ def test_no_heap_allocation_after_create(alloc_harness):
     # the counter is not blind: one malloc/free per step inside the loop is seen
     leak = _run_harness(alloc_harness, 50, 1)
     assert leak["loop"] == 100, leak
+
+
+# ---------------------------------------------------------------------------------------------
+# General inequalities: the [[constraints]] rows (hard and soft) in the same reference QP
+GENERAL_CASES = [  # (name, N, constraints, rate_bound)
+    ("qpg10", 10, [{"kind": "tilt", "max_deg": 25.0}, {"kind": "speed", "max": 2.5},
+                   {"kind": "state", "states": ["pz"], "min": -1.5, "name": "floor"},
+                   {"kind": "sphere", "centre": [0.5, 0.5, 0.0], "radius": 1.0, "soft": True, "l1": 20.0,
+                    "l2": 2.0}], RATE),
+    ("qpg20", 20, [{"kind": "tilt", "max_deg": 30.0, "nodes": [2, 20]},
+                   {"kind": "cylinder", "centre": [0.0, 0.0], "radius": 1.2, "soft": True, "l1": 5.0, "l2": 1.0},
+                   {"kind": "state", "states": ["vz", "pz"], "min": [-2.0, -1.5], "max": [2.0, 3.0], "soft": True,
+                    "l1": 10.0, "l2": 1.0, "name": "band"}], None),
+]
+BIG_BOUND = 1e299
+
+
+@dataclass
+class GeneralQP:
+    """A SparseQP (variables w = [dx_0, du_0, ..., dx_N, s]) plus rows glo <= Cg w <= ghi."""
+
+    base: SparseQP
+    Cg: np.ndarray
+    glo: np.ndarray
+    ghi: np.ndarray
+
+    def row_active(self, w, tol):
+        r = self.Cg @ w
+        lo = (self.glo > -BIG_BOUND) & (r - self.glo <= tol * (1.0 + np.abs(self.glo)))
+        hi = (self.ghi < BIG_BOUND) & (self.ghi - r <= tol * (1.0 + np.abs(self.ghi)))
+        return lo, hi
+
+    def feasibility(self, w) -> float:
+        r = self.Cg @ w
+        viol = np.concatenate([np.where(self.glo > -BIG_BOUND, self.glo - r, 0.0),
+                               np.where(self.ghi < BIG_BOUND, r - self.ghi, 0.0)])
+        return max(self.base.feasibility(w), np.max(viol, initial=0.0))
+
+
+class GeneralReferenceQP(ReferenceQP):
+    """The sparse QP of one feedback with the solver's constraint rows, slacks and the multipliers'
+    curvature (from the multipliers the solver's prepare used, read back from the C)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__(cfg)
+        from nmpcgen.constraints import layout as constraint_layout
+        sf = stage_functions(cfg, layout_of(cfg, False), "gref")
+        self.con, self.hess = sf.con, sf.con_hess
+        self.lay = constraint_layout(cfg)
+
+    def assemble_general(self, X, U, yref, x0, mu, cp) -> GeneralQP:
+        N, lay = self.N, self.lay
+        base = self.assemble(X, U, yref, x0)
+        nw0 = self.nw
+        ns = lay.ns
+        h = np.concatenate([base.h, np.zeros(ns)])
+        g = np.concatenate([base.g, np.zeros(ns)])
+        for j, (l1, l2) in enumerate(lay.slack_weights()):
+            h[nw0 + j], g[nw0 + j] = l2, l1 / 2.0
+        lbx = np.concatenate([base.lbx, np.zeros(ns)])
+        ubx = np.concatenate([base.ubx, np.full(ns, np.inf)])
+        Aeq = sp.hstack([base.Aeq, sp.csc_matrix((base.Aeq.shape[0], ns))], format="csc")
+        lin = {}
+        for k in range(1, N + 1):
+            uk = U[k] if k < N else np.zeros(NU)
+            lin[k] = [np.asarray(v) for v in self.con(X[k], uk, cp)]
+            if self.hess is not None:   # the multipliers' curvature on x_k (diagonal for tilt and speed)
+                mur = np.zeros(lay.nr)
+                for gi, (kk, r, _, _) in enumerate(lay.rows):
+                    if kk == k:
+                        mur[r] = mu[gi]
+                M = np.asarray(self.hess(X[k], uk, cp, mur))
+                assert np.abs(M - np.diag(np.diag(M))).max() == 0.0
+                h[k * NZ:k * NZ + NX] += np.diag(M)
+        Cg = np.zeros((lay.ng, nw0 + ns))
+        glo, ghi = np.zeros(lay.ng), np.zeros(lay.ng)
+        for gi, (k, r, si, side) in enumerate(lay.rows):
+            rlo, rhi, Cx, Cu = lin[k]
+            Cg[gi, k * NZ:k * NZ + NX] = Cx[r]
+            if k < N:
+                Cg[gi, k * NZ + NX:(k + 1) * NZ] = Cu[r]
+            if si >= 0:
+                Cg[gi, nw0 + si] = 1.0 if side > 0 else -1.0
+            glo[gi], ghi[gi] = rlo[r, 0], rhi[r, 0]
+        return GeneralQP(SparseQP(h, g, Aeq, base.beq, lbx, ubx, base.a_nz), Cg, glo, ghi)
+
+
+def exact_general(q: GeneralQP) -> np.ndarray:
+    """exact() of ReferenceQP with the general rows among the inequalities."""
+    qp = q.base
+    free = ~qp.fixed
+    E = sp.vstack([qp.Aeq, sp.identity(len(qp.h), format="csr")[qp.fixed]]).toarray()
+    b_e = np.concatenate([qp.beq, qp.lbx[qp.fixed]])
+    m_e = E.shape[0]
+    Qf, Rf = scipy.linalg.qr(E.T)
+    w_p = Qf[:, :m_e] @ scipy.linalg.solve_triangular(Rf[:m_e], b_e, trans="T")
+    Z = Qf[:, m_e:]
+    Hr = Z.T @ (qp.h[:, None] * Z)
+    gr = Z.T @ (qp.h * w_p + qp.g)
+    lo_idx = np.flatnonzero(free & np.isfinite(qp.lbx))
+    hi_idx = np.flatnonzero(free & np.isfinite(qp.ubx))
+    CZ, Cw = q.Cg @ Z, q.Cg @ w_p
+    glo_i, ghi_i = np.flatnonzero(q.glo > -BIG_BOUND), np.flatnonzero(q.ghi < BIG_BOUND)
+    G = np.vstack([-Z[lo_idx], Z[hi_idx], -CZ[glo_i], CZ[ghi_i]])
+    d = np.concatenate([w_p[lo_idx] - qp.lbx[lo_idx], qp.ubx[hi_idx] - w_p[hi_idx], Cw[glo_i] - q.glo[glo_i],
+                        q.ghi[ghi_i] - Cw[ghi_i]])
+    n = Z.shape[1]
+    L = np.linalg.cholesky(Hr)
+    Gh = scipy.linalg.solve_triangular(L, G.T, lower=True).T
+    c = scipy.linalg.solve_triangular(L, gr, lower=True)
+    e = d + Gh @ c
+    A_nnls = np.vstack([-Gh.T, -e[None, :]])
+    rhs = np.zeros(n + 1)
+    rhs[n] = 1.0
+    y, _ = nnls(A_nnls, rhs, maxiter=50 * A_nnls.shape[1])
+    r = A_nnls @ y - rhs
+    if not r[n] < 0.0:
+        raise AssertionError("reference: infeasible QP")
+    v = scipy.linalg.solve_triangular(L.T, -r[:n] / r[n] - c, lower=False)
+    lam = y / -r[n]
+    S = np.flatnonzero(lam > 1e-12 * max(1.0, lam.max(initial=0.0)))
+    if S.size:
+        S = S[_independent_rows(G[S])]
+        K = np.block([[Hr, G[S].T], [G[S], np.zeros((S.size, S.size))]])
+        sol = np.linalg.solve(K, np.concatenate([-gr, d[S]]))
+        if (np.max(G @ sol[:n] - d, initial=0.0) <= max(np.max(G @ v - d, initial=0.0), 1e-12)
+                and np.min(sol[n:], initial=0.0) >= -1e-9 * max(1.0, np.abs(sol[n:]).max())):
+            v = sol[:n]
+    return w_p + Z @ v
+
+
+def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
+    qp = q.base
+    lo, hi = qp.active(w, act_tol)
+    rlo, rhi = q.row_active(w, act_tol)
+    M = sp.hstack([qp.normals(lo, hi), sp.csc_matrix(-q.Cg[rlo].T), sp.csc_matrix(q.Cg[rhi].T)]).toarray()
+    grad = qp.h * w + qp.g
+    ne = qp.n_eq()
+    y = scipy.linalg.lstsq(M, -grad, lapack_driver="gelsd")[0]
+    if y.size > ne and y[ne:].min() < -KKT_TOL:
+        lb = np.r_[np.full(ne, -np.inf), np.zeros(M.shape[1] - ne)]
+        y = lsq_linear(M, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
+    return {"stationarity": np.abs(M @ y + grad).max() / (1.0 + np.abs(qp.g).max()),
+            "feasibility": q.feasibility(w), "min_multiplier": float(y[ne:].min()) if y.size > ne else 0.0,
+            "n_rows_active": int(rlo.sum() + rhi.sum())}
+
+
+@pytest.fixture(scope="module")
+def general_solvers(gen_dir):
+    limit_blas_threads(1)
+    out = []
+    for name, N, cons, rb in GENERAL_CASES:
+        cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER), constraints=cons)
+        out.append((cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / name)), GeneralReferenceQP(cfg)))
+    return out
+
+
+@pytest.mark.slow
+def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
+    """The same check with constraint rows: tilt, speed, floor, soft sphere, soft cylinder, a soft
+    two-sided band, on part of the horizon too; the step (slacks included) equals the exact
+    reference to 1e-7 and passes the KKT check to 1e-8."""
+    from nmpcgen.sim import rk4_step
+    rng = np.random.default_rng(7)
+    n_total, n_rows_active, n_soft_active, worst, worst_kkt, failures = 0, 0, 0, 0.0, 0.0, []
+    n_infeasible = 0
+    for cfg, s, ref in general_solvers:
+        N = cfg.ocp.N
+        cp = np.asarray(ref.lay.cp_default())
+        for n in range(60):
+            x0 = random_state(rng, cfg)
+            x0[0:3] = rng.uniform(-1.0, 1.0, 3)
+            x0[7:10] = np.clip(x0[7:10], -1.2, 1.2)
+            yref = random_reference(rng, cfg, x0)
+            X, U = random_iterate(rng, cfg, x0, 0.5)
+            if n % 4 == 0:
+                s.reset(x0)
+            s.set_iterate(X, U)
+            for step in range(2):
+                s.set_reference(yref)
+                s.prepare()
+                X0, U0 = s.iterate()
+                mu = np.zeros(max(s.ng, 1))
+                s._fn("get_multipliers")(s._s, s._ptr(mu))
+                st = s._fn("feedback")(s._s, s._ptr(np.ascontiguousarray(x0)), s._u0p)
+                q = ref.assemble_general(X0, U0, yref, x0, mu[:s.ng], cp)
+                try:
+                    w_ref = exact_general(q)
+                    feasible = q.feasibility(w_ref) <= 1e-6
+                except AssertionError:
+                    feasible = False
+                if not feasible:   # hard rows that cannot be met: the solver must say so
+                    assert s.status_name(st) == "QP_INFEASIBLE", (cfg.name, n, s.status_name(st))
+                    n_infeasible += 1
+                    break
+                assert s.status_name(st) == "OK", (cfg.name, n, s.status_name(st))
+                X1, U1 = s.iterate()
+                slack = np.zeros(max(s.ns, 1))
+                s._fn("get_slacks")(s._s, s._ptr(slack))
+                w = np.concatenate([_step_vector(X0, U0, X1, U1), slack[:s.ns]])
+                scale = 1.0 + np.abs(w_ref).max()
+                err = np.abs(w - w_ref).max()
+                kkt = kkt_general(q, w)
+                n_total += 1
+                n_rows_active += int(kkt["n_rows_active"] > 0)
+                n_soft_active += int(slack[:s.ns].max(initial=0.0) > 1e-9)
+                worst = max(worst, err / scale)
+                worst_kkt = max(worst_kkt, kkt["stationarity"])
+                if err > PRIMAL_TOL * scale or kkt["stationarity"] > KKT_TOL or kkt["feasibility"] > KKT_TOL \
+                        or kkt["min_multiplier"] < -KKT_TOL:
+                    failures.append(f"{cfg.name} QP {n}.{step}: |dw - ref| {err:.2e} (|ref| {scale - 1:.3g}), {kkt}")
+                x0 = rk4_step(x0, U1[0], cfg.ocp.dt, cfg.airframe)
+                yref = shift_reference(yref)
+                s.shift()
+    print(f"\n  general rows: {n_total} QPs, {n_rows_active} with active constraint rows, {n_soft_active} with "
+          f"positive slacks, {n_infeasible} infeasible (both agree); max |dw - ref| / (1 + |ref|) {worst:.1e}, max stationarity {worst_kkt:.1e}")
+    assert n_total >= 150 and n_rows_active >= 50 and n_soft_active >= 10, (n_total, n_rows_active, n_soft_active)
+    assert not failures, f"{len(failures)} of {n_total} disagree:\n" + "\n".join(failures[:10])
