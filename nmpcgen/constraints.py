@@ -62,7 +62,9 @@ _NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 
 def state_names(model: str, spec=None) -> tuple:
     names = getattr(spec, "state_names", None)
-    return tuple(names) if names else STATE_NAMES[model]
+    if names:
+        return tuple(names)
+    return STATE_NAMES.get(model) or tuple(f"x{i}" for i in range(spec.nx))
 
 
 def _num(value, where, *, lo=None, hi=None, lo_open=False, hi_open=False) -> float:
@@ -253,11 +255,11 @@ def _params(kind, c, w, model, spec) -> tuple:
     return tuple(sorted(p.items()))
 
 
-def rate_bound_alias(rate_bound, N: int) -> Constraint:
+def rate_bound_alias(rate_bound, names=("wx", "wy", "wz")) -> Constraint:
     """``ocp.rate_bound`` as the hard ``state`` constraint it stands for (nodes 1..N)."""
     rb = tuple(float(v) for v in rate_bound)
     return Constraint("state", "rate_bound", (("max", rb), ("min", tuple(-v for v in rb)),
-                                              ("states", ("wx", "wy", "wz"))), None)
+                                              ("states", tuple(names))), None)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The discretised optimal control problem as CasADi functions (DESIGN §4).  No I/O here.
+"""The discretised optimal control problem as CasADi functions (docs/design.md, "The optimal control problem").  No I/O here.
 
 * :func:`stage_functions` gives the per-node functions that the C solver calls N times:
   RK4 with the Taylor residual in every stage, and its Jacobians.
