@@ -30,7 +30,8 @@ _HEX64 = re.compile(r"[0-9a-f]{64}\Z")
 STATUSES = [
     ("OK", 0, "success"),
     ("QP_MAXITER", 1, "QP iteration cap reached; fallback command returned"),
-    ("QP_INFEASIBLE", 2, "QP infeasible (state bounds cannot be met); fallback command returned"),
+    ("QP_INFEASIBLE", 2, "a hard constraint cannot be met (e.g. already violated at x0 beyond what the inputs can "
+     "repair): the QP is infeasible; fallback command returned"),
     ("QP_NONCONVEX", 3, "condensed Hessian not positive definite"),
     ("NONFINITE_INPUT", 4, "NaN or Inf in x0, reference or iterate"),
     ("NONFINITE_SLOTS", 5, "NaN or Inf in the network slots"),
@@ -109,6 +110,7 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
     import numpy as np
     import torch
 
+    from .constraints import layout as constraint_layout
     from .version import __version__
     return {
         "format": FORMAT,
@@ -117,7 +119,9 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
                      "numpy": np.__version__, "python": platform.python_version()},
         "model": cfg.model,
         "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
-                 "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
+                 "nv": cfg.ocp.N * cfg.nu, "ng": constraint_layout(cfg).ng, "ns": constraint_layout(cfg).ns,
+                 "ncp": constraint_layout(cfg).ncp},
+        "constraints": constraint_layout(cfg).to_dict(),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
         "backend": backend if model_sha else None,
