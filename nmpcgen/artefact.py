@@ -264,7 +264,7 @@ def schema_problem(man) -> str | None:
     if not all(isinstance(k, str) and isinstance(v, str) for k, v in man["versions"].items()):
         return "versions: expected names and version strings"
     d = man["dims"]
-    for key in ("nx", "nu", "ny", "N", "nv", "n_rate_bounds"):
+    for key in ("nx", "nu", "ny", "N", "nv"):
         if not _is_int(d.get(key), 1 if key in ("nx", "nu", "ny", "N") else 0):
             return f"dims.{key}: expected a {'positive' if key in ('nx', 'nu', 'ny', 'N') else 'non-negative'} " \
                    f"integer, {got(d.get(key))}"
@@ -272,6 +272,13 @@ def schema_problem(man) -> str | None:
         return f"dims.dt: expected a positive number, {got(d.get('dt'))}"
     if not all(isinstance(k, str) and _is_int(v) for k, v in man["statuses"].items()):
         return "statuses: expected status names and non-negative integers"
+    cons = man.get("constraints")
+    if cons is not None:
+        if not isinstance(cons, dict):
+            return f"constraints: expected an object or null, {got(cons)}"
+        for key in ("ng", "ns", "ncp"):
+            if not _is_int(cons.get(key), 0):
+                return f"constraints.{key}: expected a non-negative integer, {got(cons.get(key))}"
     res = man.get("residual")
     if res is not None:
         if not isinstance(res, dict):

@@ -109,7 +109,7 @@ def _sources(art_dir: Path, name: str, expected: dict | None) -> dict[str, bytes
 #: What the module reports about itself (:func:`module_layout`): the values of these macros of the
 #: header it was compiled with, in this order (-1: not defined, e.g. the slot offsets of a nominal
 #: solver).
-LAYOUT_MACROS = ("NX", "NU", "NY", "N", "DT", "NRATE_BOUNDS", "RESIDUAL_ORDER", "NIN", "NOUT", "NSLOT",
+LAYOUT_MACROS = ("NX", "NU", "NY", "N", "DT", "NG", "NS", "NCP", "RESIDUAL_ORDER", "NIN", "NOUT", "NSLOT",
                  "SLOT_ZBAR", "SLOT_GBAR", "SLOT_J", "SLOT_H")
 
 

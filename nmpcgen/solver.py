@@ -34,14 +34,15 @@ def check_module(lib, ffi, man: dict, art_dir) -> None:
     d = man["dims"]
     res = man.get("residual") or {}
     offs = res.get("offsets") or {}
+    cons = man.get("constraints") or {}
     want = {"name": man["name"], "NX": d["nx"], "NU": d["nu"], "NY": d["ny"], "N": d["N"], "DT": d["dt"],
-            "NRATE_BOUNDS": d["n_rate_bounds"], "RESIDUAL_ORDER": res.get("order", 0),
+            "NG": cons.get("ng", 0), "NS": cons.get("ns", 0), "NCP": cons.get("ncp", 0), "RESIDUAL_ORDER": res.get("order", 0),
             "NIN": res.get("n_in", 0), "NOUT": res.get("n_out", 0), "NSLOT": res.get("nslot", 0)}
     for key, macro in (("zbar", "SLOT_ZBAR"), ("gbar", "SLOT_GBAR"), ("J", "SLOT_J"), ("H", "SLOT_H")):
         if res:
             want[macro] = -1 if offs.get(key) is None else offs[key]
     names = {"name": "name", "NX": "dims.nx", "NU": "dims.nu", "NY": "dims.ny", "N": "dims.N", "DT": "dims.dt",
-             "NRATE_BOUNDS": "dims.n_rate_bounds", "RESIDUAL_ORDER": "residual.order", "NIN": "residual.n_in",
+             "NG": "constraints.ng", "NS": "constraints.ns", "NCP": "constraints.ncp", "RESIDUAL_ORDER": "residual.order", "NIN": "residual.n_in",
              "NOUT": "residual.n_out", "NSLOT": "residual.nslot", "SLOT_ZBAR": "residual.offsets.zbar",
              "SLOT_GBAR": "residual.offsets.gbar", "SLOT_J": "residual.offsets.J", "SLOT_H": "residual.offsets.H"}
     for key, value in want.items():
