@@ -62,11 +62,13 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
         lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
     except ModelError as exc:
         raise ModelError(f"{what}: {exc}") from None
-    residual.probe_linearizer(lin, what, rows)
     buf = io.BytesIO()
     import torch
     torch.jit.save(lin, buf)
     lin_bytes = deploy.portable_torchscript(buf.getvalue())  # reproducible, no host paths
+    # probe the file the artefact will hold, as the runtime loads it (and the saved bytes do not depend
+    # on what running the module first may leave in it)
+    residual.probe_linearizer(torch.jit.load(io.BytesIO(lin_bytes), map_location="cpu"), what, rows)
     return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, artefact.sha256_bytes(raw), model)
 
 

@@ -24,6 +24,7 @@ into the solver's slot buffer in place.  Two formulations exist:
 Both treat the rows of a batch as independent (no batch statistics in the model) and snapshot the model's
 weights when the linearizer is made.
 """
+import contextlib
 import copy
 import functools
 import itertools
@@ -928,8 +929,26 @@ def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
         mode = auto if chain_mode == "auto" else chain_mode
         if mode == "reverse" and not _reverse_possible(layers, order):
             raise ValueError("chain_mode 'reverse' needs order 1 and one activation after every hidden layer")
-        return torch.jit.script(_ChainLinearizer(layers, layout, dtype, device, mode))
-    return torch.jit.script(_AutogradLinearizer(nets.script(copy.deepcopy(model)).eval(), layout, dtype, device))
+        with _fresh_script_state():
+            return torch.jit.script(_ChainLinearizer(layers, layout, dtype, device, mode))
+    with _fresh_script_state():
+        return torch.jit.script(_AutogradLinearizer(nets.script(copy.deepcopy(model)).eval(), layout, dtype, device))
+
+
+@contextlib.contextmanager
+def _fresh_script_state():
+    """Script in a compilation unit and type store of its own: TorchScript numbers the variants of a
+    class it compiles (``___torch_mangle_N``) per process, so without this the saved linearizer's
+    bytes depended on what the process had scripted before (the artefact was not reproducible)."""
+    import torch.jit._recursive as rec
+    import torch.jit._state as state
+    saved = (state._python_cu, rec.concrete_type_store)
+    state._python_cu = torch._C.CompilationUnit()
+    rec.concrete_type_store = rec.ConcreteTypeStore()
+    try:
+        yield
+    finally:
+        state._python_cu, rec.concrete_type_store = saved
 
 
 def set_threads(n: int) -> None:
