@@ -675,9 +675,9 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
     solver with and without :data:`BENCH_CONSTRAINTS`, on the same recorded problems (the circle
     flown with the constrained solver); the two take turns for ``rounds`` rounds, the best round of
     each counts."""
-    from .config import Config, OcpConfig
-    from .pipeline import build
-    from .solver import load
+    from ..config import Config, OcpConfig
+    from ..pipeline import build
+    from ..solver import load
     out = []
     for N in horizons:
         free_cfg = Config(name=f"cfree{N}", ocp=OcpConfig(N=N))
