@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip setuptools wheel
 	$(PIP) install --quiet "$(TORCH_SPEC)"
-	$(PIP) install --quiet -e ".[experiments,test,docs,lint]"
+	$(PIP) install --quiet -e ".[experiments,test,logs,docs,lint]"
 	touch $(STAMP)
 
 deploy-tools:
