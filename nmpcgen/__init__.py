@@ -10,10 +10,11 @@ from . import _moved  # noqa: E402  (old flat import paths of the lab and bench 
 _moved.install()
 
 from .config import Config, load_config  # noqa: E402
-from .errors import (ArtefactError, BuildError, ConfigError, InputError, ModelError,  # noqa: E402
-                     NmpcgenError, SolverError)
+from .errors import (ArtefactError, BuildError, ConcurrentUseError, ConfigError, InputError,  # noqa: E402
+                     ModelError, NmpcgenError, SolverError)
 from .pipeline import build, generate  # noqa: E402
 from .solver import Solver, load  # noqa: E402
+from .realtime import realtime  # noqa: E402
 
 __all__ = ["Config", "load_config", "build", "generate", "load", "Solver", "NmpcgenError", "ConfigError",
-           "ModelError", "BuildError", "SolverError", "ArtefactError", "InputError"]
+           "ModelError", "BuildError", "SolverError", "ArtefactError", "InputError", "ConcurrentUseError", "realtime"]

@@ -12,6 +12,8 @@ Per control step::
 from __future__ import annotations
 
 import re
+import functools
+import threading
 import time
 from pathlib import Path
 
@@ -20,7 +22,7 @@ import numpy as np
 from .artefact import read_manifest, verify_artefact
 from .backends import backend_of
 from .build import build_module, import_module
-from .errors import ArtefactError, InputError, SolverError
+from .errors import ArtefactError, ConcurrentUseError, InputError, SolverError
 
 _NS = 1e-3  # ns -> us
 
@@ -47,6 +49,32 @@ def check_device(device) -> str:
             raise InputError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) "
                              f"(cuda:0 ... cuda:{torch.cuda.device_count() - 1})")
     return device
+def check_module(lib, ffi, man: dict, art_dir) -> None:
+    """Compare the compiled module's own name, dims and slot layout with the manifest's; a mismatch
+    (an edited manifest: the C would read or write past its buffers) is an :class:`ArtefactError`."""
+    from .build import module_layout
+    got = module_layout(lib, ffi)
+    d = man["dims"]
+    res = man.get("residual") or {}
+    offs = res.get("offsets") or {}
+    cons = man.get("constraints") or {}
+    want = {"name": man["name"], "NX": d["nx"], "NU": d["nu"], "NY": d["ny"], "N": d["N"], "DT": d["dt"],
+            "NG": cons.get("ng", 0), "NS": cons.get("ns", 0), "NCP": cons.get("ncp", 0), "RESIDUAL_ORDER": res.get("order", 0),
+            "NIN": res.get("n_in", 0), "NOUT": res.get("n_out", 0), "NSLOT": res.get("nslot", 0)}
+    for key, macro in (("zbar", "SLOT_ZBAR"), ("gbar", "SLOT_GBAR"), ("J", "SLOT_J"), ("H", "SLOT_H")):
+        if res:
+            want[macro] = -1 if offs.get(key) is None else offs[key]
+    names = {"name": "name", "NX": "dims.nx", "NU": "dims.nu", "NY": "dims.ny", "N": "dims.N", "DT": "dims.dt",
+             "NG": "constraints.ng", "NS": "constraints.ns", "NCP": "constraints.ncp", "RESIDUAL_ORDER": "residual.order", "NIN": "residual.n_in",
+             "NOUT": "residual.n_out", "NSLOT": "residual.nslot", "SLOT_ZBAR": "residual.offsets.zbar",
+             "SLOT_GBAR": "residual.offsets.gbar", "SLOT_J": "residual.offsets.J", "SLOT_H": "residual.offsets.H"}
+    for key, value in want.items():
+        if got[key] != value:
+            g = got[key]
+            g = int(g) if isinstance(g, float) and g.is_integer() and key != "DT" else g
+            raise ArtefactError(f"{Path(art_dir) / 'manifest.json'}: {names[key]} is {value!r} but the compiled "
+                                f"solver has {g!r}; the manifest does not describe these sources "
+                                f"(regenerate with nmpcgen build)")
 
 
 def _as_array(value, shape, name: str) -> np.ndarray:
@@ -58,6 +86,33 @@ def _as_array(value, shape, name: str) -> np.ndarray:
     if arr.shape != tuple(shape):
         raise InputError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     return np.ascontiguousarray(arr)
+
+
+class UnlistedFilesWarning(UserWarning):
+    """The artefact folder holds files its manifest does not list (``Solver.unlisted``)."""
+
+
+def _exclusive(method):
+    """One thread at a time per solver: a call while another thread is inside a method of the same
+    solver raises :class:`ConcurrentUseError` instead of letting two threads share the C workspace
+    (the C API is not re-entrant per solver instance).  Calls from within a method of the same thread
+    (``step`` calls ``prepare``) pass."""
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        me = threading.get_ident()
+        if self._owner == me:
+            return method(self, *args, **kwargs)
+        if not self._busy.acquire(blocking=False):
+            raise ConcurrentUseError(f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
+                                     f"another thread is inside a call of the same solver; one Solver serves "
+                                     f"one thread at a time (load one solver per thread, or serialise the calls)")
+        self._owner = me
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self._owner = None
+            self._busy.release()
+    return guarded
 
 
 class Solver:
@@ -74,11 +129,17 @@ class Solver:
 
         with nmpcgen.load("generated/quad") as solver:
             u0 = solver.step(x0, yref)
-    """
+
+    Not thread-safe, but guarded: a Solver is used by one thread at a time, and a call that overlaps
+    another thread's call on the same solver raises :class:`~nmpcgen.errors.ConcurrentUseError`
+    (nothing is computed).  Separate solvers, even of one artefact, run in parallel."""
+
+    _owner = None
 
     def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-                 verify: bool = True, overlap: bool | None = None):
+                 verify: bool = True, overlap: bool | None = None, warmup: bool = True):
         device = check_device(device)
+        self._busy = threading.Lock()
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
         self.manifest = man
@@ -88,8 +149,15 @@ class Solver:
         self.dt = d["dt"]
         self.statuses = {v: k for k, v in man["statuses"].items()}
         self.raise_on_error = raise_on_error
-        mod = import_module(build_module(self.dir, self.name))
+        mod = import_module(build_module(self.dir, self.name, man["sha256"]["files"] if verify else None))
         self.ffi, self.lib = mod.ffi, mod.lib
+        check_module(self.lib, self.ffi, man, self.dir)
+        from .artefact import describe_unlisted, unlisted
+        #: Files in the folder that the manifest does not list (never compiled or loaded; see inspect).
+        self.unlisted = unlisted(self.dir, man)
+        if self.unlisted:
+            import warnings
+            warnings.warn(f"{self.dir}: {describe_unlisted(self.unlisted)}", UnlistedFilesWarning, stacklevel=3)
         self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
         self._check(self._fn("create")(pp), "create")
@@ -129,8 +197,66 @@ class Solver:
         self._x0 = np.zeros(self.nx)
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
+        # constraints: the layout of rows, slacks and parameters (nmpcgen.constraints)
+        self.constraints = man.get("constraints") or {"ng": 0, "ns": 0, "ncp": 0, "items": [], "rows": [],
+                                                      "func_rows": [], "params": []}
+        c = self.constraints
+        self.ng, self.ns, self.ncp = c["ng"], c["ns"], c["ncp"]
+        self._cp = np.zeros(max(self.ncp, 1))
+        self._slack = np.zeros(max(self.ns, 1))
+        self._active = self.ffi.new("int[]", max(self.ng, 1))
         self.timings = {"network_us": 0.0, "prepare_us": 0.0, "feedback_us": 0.0}
         self.last_status = 0
+        #: Wall time of the warm-up in load, in milliseconds (0 without it).
+        self.warmup_ms = 0.0
+        if warmup:
+            self._warm_up()
+
+    #: Control steps the warm-up runs on a scratch instance of the C solver.
+    WARMUP_STEPS = 4
+
+    def _warm_up(self) -> None:
+        """Run the network and the C through a few whole steps before the first real one, so the
+        first control step is not cold: TorchScript's profiling executor compiles its graph on the
+        first calls (tens of milliseconds), the module's code and the workspaces fault into memory.
+        The steps run on a second, scratch instance of the C solver (created and freed here) with the
+        rest state as iterate and reference, so this solver's own state is as ``create`` left it."""
+        t0 = time.perf_counter()
+        pp = self.ffi.new(f"{self.name}_nmpc_t **")
+        if self._fn("create")(pp) != 0:
+            return
+        scratch = self.ffi.gc(pp[0], self._fn("free"))
+        self._fn("reset")(scratch, self.ffi.NULL)
+        X, _ = self._iterate_of(scratch)
+        x0 = np.ascontiguousarray(X[0])
+        u = np.zeros(self.nu)
+        z = np.zeros((self.N, self.nin)) if self.nslot else None
+        slots = None
+        if self.linearizer is not None:
+            slots = np.frombuffer(self.ffi.buffer(self._fn("residual_buffer")(scratch), 8 * self.N * self.nslot),
+                                  dtype=np.float64).reshape(self.N, self.nslot)
+        for _ in range(self.WARMUP_STEPS):
+            if slots is not None:
+                self._fn("features")(scratch, self._ptr(z))
+                self.linearizer(z, out=slots)
+            self._fn("prepare")(scratch)
+            self._fn("feedback")(scratch, self._ptr(x0), self._ptr(u))
+            self._fn("shift")(scratch)
+        if self.overlap:  # start the worker thread now rather than in the first step
+            from concurrent.futures import ThreadPoolExecutor
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
+            self._worker.submit(lambda: None).result()
+        if self.linearizer is not None:  # the next call brings this solver's arrays back into the cache
+            self.linearizer(self._z, out=self.slots)
+            self.slots[:] = 0.0
+        del scratch
+        self.warmup_ms = (time.perf_counter() - t0) * 1e3
+
+    def _iterate_of(self, handle) -> tuple[np.ndarray, np.ndarray]:
+        X = np.zeros((self.N + 1, self.nx))
+        U = np.zeros((self.N, self.nu))
+        self._fn("get_iterate")(handle, self._ptr(X), self._ptr(U))
+        return X, U
 
     # ---------------------------------------------------------------------------------------
     def __repr__(self) -> str:
@@ -162,6 +288,7 @@ class Solver:
     def _ptr(self, arr):
         return self.ffi.cast("double *", arr.ctypes.data)
 
+    @_exclusive
     def reset(self, x0=None) -> None:
         """Iterate = x0 at every node (default: the origin, level) and hover thrust."""
         if x0 is None:
@@ -170,12 +297,14 @@ class Solver:
             x = _as_array(x0, (self.nx,), "x0")
             self._check(self._fn("reset")(self._s, self._ptr(x)), "reset")
 
+    @_exclusive
     def set_reference(self, yref) -> None:
         """Set the reference of every node: ``yref`` is (N+1, nx+nu), rows ``[x_ref, u_ref]`` (the
         last row's ``u_ref`` is unused)."""
         y = _as_array(yref, (self.N + 1, self.ny), "yref")
         self._check(self._fn("set_reference")(self._s, self._ptr(y)), "set_reference")
 
+    @_exclusive
     def set_iterate(self, X, U) -> None:
         """Replace the iterate (the linearisation point of the next :meth:`prepare`): states ``X``
         (N+1, nx) and inputs ``U`` (N, nu), e.g. a warm start from another solver or a plan."""
@@ -183,6 +312,7 @@ class Solver:
         Ua = _as_array(U, (self.N, self.nu), "U")
         self._check(self._fn("set_iterate")(self._s, self._ptr(Xa), self._ptr(Ua)), "set_iterate")
 
+    @_exclusive
     def iterate(self) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states (N+1, nx) and inputs (N, nu) of the current iterate."""
         X = np.zeros((self.N + 1, self.nx))
@@ -200,16 +330,19 @@ class Solver:
         """Predicted inputs (N, nu) of the current iterate (a copy)."""
         return self.iterate()[1]
 
+    @_exclusive
     def features(self) -> np.ndarray:
         """Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate, (N, n_in)."""
         self._fn("features")(self._s, self._zp)
         return self._z.copy()
 
+    @_exclusive
     def set_slots(self, slots) -> None:
         """Write the network slots directly (N, nslot), e.g. from another runtime."""
         s = _as_array(slots, (self.N, self.nslot), "slots")
         self._check(self._fn("set_residual")(self._s, self._ptr(s)), "set_residual")
 
+    @_exclusive
     def update_slots(self) -> None:
         """Network phase: one batched torch call fills every node's slots in the C buffer (with
         the c-taylor backend the C does this inside prepare)."""
@@ -218,6 +351,7 @@ class Solver:
         self._fn("features")(self._s, self._zp)
         self.linearizer(self._z, out=self.slots)
 
+    @_exclusive
     def prepare(self) -> int:
         """Network phase, then the C preparation (linearise, condense, factorise).
 
@@ -276,6 +410,7 @@ class Solver:
         if worker is not None:
             worker.shutdown(wait=False)
 
+    @_exclusive
     def feedback(self, x0) -> np.ndarray:
         """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
         raise_on_error=False, returns the fallback command and sets ``last_status``)."""
@@ -286,11 +421,13 @@ class Solver:
         self._check(st, "feedback")
         return self._u0.copy()
 
+    @_exclusive
     def shift(self) -> None:
         """Move the iterate one node ahead (node k takes node k+1's values, the last node is kept):
         the warm start of the next step."""
         self._check(self._fn("shift")(self._s), "shift")
 
+    @_exclusive
     def info(self) -> dict:
         """Status and QP statistics of the last feedback: ``{"status", "status_name",
         "qp_iterations", "n_active"}``."""
@@ -298,6 +435,88 @@ class Solver:
         return {"status": self._info.status, "status_name": self.status_name(self._info.status),
                 "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
 
+    # ---------------------------------------------------------------------------------------
+    # constraints
+    def _item(self, name: str) -> tuple[int, dict]:
+        for i, it in enumerate(self.constraints["items"]):
+            if it["name"] == name:
+                return i, it
+        raise InputError(f"constraint {name!r}: no such constraint; the solver has "
+                         f"{[it['name'] for it in self.constraints['items']] or 'none'}")
+
+    def constraint_params(self, name: str | None = None) -> dict:
+        """The run-time constraint parameters, per constraint name and field (a tilt limit as
+        ``max_deg`` besides the stored ``cos_max``); with ``name``, that constraint's only."""
+        self._fn("get_constraint_params")(self._s, self._ptr(self._cp))
+        out: dict = {}
+        for p in self.constraints["params"]:
+            v = self._cp[p["offset"]:p["offset"] + p["size"]].copy()
+            d = out.setdefault(p["constraint"], {})
+            d[p["field"]] = v
+            if p["field"] == "cos_max":
+                d["max_deg"] = np.degrees(np.arccos(np.clip(v, -1.0, 1.0)))
+        return out[name] if name is not None else out
+
+    def set_constraint_params(self, name: str, **fields) -> None:
+        """Change a constraint's parameters at run time, e.g. ``set_constraint_params("sphere",
+        centre=(1, 2, 1), radius=0.8)`` or ``set_constraint_params("tilt", max_deg=25)``; takes
+        effect at the next ``prepare``.  A field the constraint lacks, a wrong size, a value out of
+        range (negative radius) or min >= max is an :class:`InputError` and changes nothing."""
+        _, it = self._item(name)
+        self._fn("get_constraint_params")(self._s, self._ptr(self._cp))
+        cp = self._cp.copy()
+        mine = {p["field"]: p for p in self.constraints["params"] if p["constraint"] == name}
+        if "max_deg" in fields and "cos_max" in mine:
+            deg = fields.pop("max_deg")
+            if isinstance(deg, bool) or not isinstance(deg, (int, float)) or not 0 < deg < 180:
+                raise InputError(f"constraint {name!r}.max_deg: expected a number in (0, 180), got {deg!r}")
+            fields["cos_max"] = float(np.cos(np.radians(deg)))
+        for fld, val in fields.items():
+            if fld not in mine:
+                raise InputError(f"constraint {name!r} ({it['kind']}): no parameter {fld!r}; expected one of "
+                                 f"{sorted(mine) + (['max_deg'] if 'cos_max' in mine else [])}")
+            p = mine[fld]
+            arr = np.atleast_1d(np.asarray(val, dtype=float)).ravel()
+            if arr.size != p["size"]:
+                raise InputError(f"constraint {name!r}.{fld}: expected {p['size']} value(s), got {arr.size}")
+            lo = -np.inf if p["range"][0] is None else p["range"][0]
+            hi = np.inf if p["range"][1] is None else p["range"][1]
+            if not np.all(np.isfinite(arr)) or np.any(arr < lo) or np.any(arr > hi):
+                raise InputError(f"constraint {name!r}.{fld}: value {arr.tolist()} is out of range; expected "
+                                 f"finite values in [{lo}, {hi}]")
+            cp[p["offset"]:p["offset"] + p["size"]] = arr
+        if "min" in mine and "max" in mine:
+            a, b = mine["min"], mine["max"]
+            lo, hi = cp[a["offset"]:a["offset"] + a["size"]], cp[b["offset"]:b["offset"] + b["size"]]
+            if np.any(lo >= hi):
+                raise InputError(f"constraint {name!r}: min {lo.tolist()} must be below max {hi.tolist()}")
+        self._check(self._fn("set_constraint_params")(self._s, self._ptr(cp)), "set_constraint_params")
+
+    def slacks(self) -> dict:
+        """Slacks of the soft constraints after the last successful feedback: per name an array
+        (nodes, soft rows of that constraint at a node) with the node numbers; 0 where it holds."""
+        self._fn("get_slacks")(self._s, self._ptr(self._slack))
+        return self._per_constraint(lambda g, row: self._slack[row[2]] if row[2] >= 0 else None)
+
+    def active_constraints(self) -> dict:
+        """Active rows after the last successful feedback, per constraint name: an int array
+        (nodes, rows) with -1 at the lower bound, +1 at the upper, 0 inactive, and the nodes."""
+        self._fn("get_active")(self._s, self._active)
+        return self._per_constraint(lambda g, row: self._active[g])
+
+    def _per_constraint(self, value) -> dict:
+        c = self.constraints
+        out: dict = {}
+        for g, row in enumerate(c["rows"]):
+            v = value(g, row)
+            if v is None:
+                continue
+            name = c["items"][c["func_rows"][row[1]][0]]["name"]
+            out.setdefault(name, {}).setdefault(row[0], []).append(v)
+        return {n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])}
+                for n, d in out.items()}
+
+    @_exclusive
     def step(self, x0, yref) -> np.ndarray:
         """One whole control step: set_reference, prepare, feedback, shift."""
         self.set_reference(yref)
@@ -308,12 +527,15 @@ class Solver:
 
 
 def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-         overlap: bool | None = None) -> Solver:
+         overlap: bool | None = None, warmup: bool = True) -> Solver:
     """Load a generated solver folder: checks the manifest, builds the module if needed.
 
     ``device``: where the network runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``; checked first, an
     :class:`InputError` names a bad one).  ``raise_on_error``: raise :class:`SolverError` on a failed
     step (default) or return the fallback command and set ``last_status``.  ``threads``: torch's
     intra-op threads.  ``overlap`` (default: on for a ``cuda`` device) runs the network phase beside
-    the network-independent C preparation (:meth:`Solver.prepare`).  Returns a :class:`Solver`."""
-    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap)
+    the network-independent C preparation (:meth:`Solver.prepare`).  ``warmup`` (default on) runs a few steps on a scratch
+    instance before returning, so that the first real control step is not slowed by TorchScript's
+    graph compilation and first-touch page faults (``solver.warmup_ms`` says how long it took)."""
+    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap,
+                  warmup=warmup)

@@ -7,6 +7,8 @@ in the simplified simulator (drag and noise on) at 50 Hz with each, prints the t
 the per-phase step times and writes one plot: the reference with both flown paths (top view) and
 both position errors over time.  A missing example model is a :class:`~nmpcgen.errors.ModelError`,
 never a silent nominal-only demo; ``--nominal`` flies the nominal solver alone on purpose.
+``--log-csv FILE`` / ``--log-bag DIR`` also write the last flight (the learned controller's) as a log
+(:mod:`nmpcgen.lab.logs`).
 """
 from __future__ import annotations
 
@@ -91,6 +93,10 @@ def run_demo(args) -> int:
         n, lrn = flights["nominal"].mean_error, flights["learned"].mean_error
         print(f"  the learned residual cuts the mean position error from {1000 * n:.1f} mm to {1000 * lrn:.1f} mm "
               f"({n / max(lrn, 1e-12):.1f}x)")
+    if getattr(args, "log_csv", None):        # the last flight: the learned controller's, or the nominal alone
+        print(f"  flight log (CSV): {f.to_csv(args.log_csv)}")
+    if getattr(args, "log_bag", None):
+        print(f"  flight log (ROS 2 bag): {f.to_rosbag2(args.log_bag)}")
     png = plot_comparison(flights, out / "demo_lemniscate.png",
                           title=f"{cfg.name}: lemniscate {traj.v_avg:.1f} m/s")
     print(f"  plot: {png}")

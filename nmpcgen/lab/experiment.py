@@ -23,6 +23,19 @@ class Flight:
     step_us: np.ndarray      # (T,) solver step: network + prepare + feedback [us]
     phase_us: dict = field(default_factory=dict)  # name -> (T,) [us]
     failures: int = 0        # feedback steps that returned a non-OK status
+    status: np.ndarray | None = None   # (T,) the solver's status of each step (0: OK)
+    u_ref: np.ndarray | None = None    # (T, 4) the reference's inputs at each step
+
+    def to_csv(self, path, control_dt: float | None = None):
+        """Write the flight as CSV (columns: :data:`nmpcgen.lab.logs.CSV_COLUMNS` and
+        :data:`nmpcgen.lab.logs.CSV_EXPORT_EXTRA`); returns the path."""
+        from .logs import write_flight_csv
+        return write_flight_csv(self, path, control_dt)
+
+    def to_rosbag2(self, path, control_dt: float | None = None, start_ns: int = 0):
+        """Write the flight as a ROS 2 bag (topics: :data:`nmpcgen.lab.logs.BAG_TOPICS`); returns the path."""
+        from .logs import write_flight_rosbag2
+        return write_flight_rosbag2(self, path, control_dt, start_ns)
 
     @property
     def position_error(self) -> np.ndarray:
@@ -30,7 +43,7 @@ class Flight:
 
     @property
     def mean_error(self) -> float:
-        """Mean Euclidean position error [m] (the paper's tables call it RMSE)."""
+        """Mean Euclidean position error [m], ``mean |p - p_ref|`` (the paper's tables call it RMSE)."""
         return float(self.position_error.mean())
 
     @property
@@ -39,7 +52,7 @@ class Flight:
         return float(np.sqrt(np.mean(self.position_error ** 2)))
 
     def summary(self) -> str:
-        return (f"mean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
+        return (f"mean Euclidean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
                 f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
                 f"failures {self.failures}")
 
@@ -53,12 +66,21 @@ def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
 def fly(solver, plant, traj, duration: float | None = None, control_dt: float = CONTROL_DT,
         x0=None, warmup: int = 0) -> Flight:
     """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
-    trajectory's), commanding every ``control_dt`` seconds.  ``warmup`` RTI iterations at the
-    start state settle the iterate before the clock starts."""
+    trajectory's), commanding every ``control_dt`` seconds.
+
+    The flight starts with ``plant.reset(x0)`` (``x0``: default the reference's first state) and
+    from the state that call returns (for a simulator the validated ``x0``; for a plant with
+    hidden state or hardware, what it measures after resetting): the solver, the first command
+    and the recorded ``x[0]`` all see that state, as every later step sees what ``plant.step``
+    returned.  ``warmup`` RTI iterations at the start state settle the iterate before the clock
+    starts."""
     duration = traj.duration if duration is None else duration
     steps = int(round(duration / control_dt))
     xr0, _ = traj.sample(0.0)
-    x = np.array(xr0 if x0 is None else x0, dtype=float)
+    x = np.array(plant.reset(np.array(xr0 if x0 is None else x0, dtype=float)), dtype=float)
+    if x.shape != (13,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"plant.reset: expected the start state, a finite array of shape (13,), got "
+                         f"shape {x.shape}: {x.tolist()}")
     solver.reset(x)
     for _ in range(warmup):
         solver.set_reference(reference_window(traj, 0.0, solver.dt, solver.N))
@@ -66,7 +88,8 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
         solver.feedback(x)
     xs = [x.copy()]
     refs = [xr0.copy()]
-    us, ts, step_us = [], [], []
+    ur = traj.sample(0.0)[1]
+    us, ts, step_us, statuses, u_refs = [], [], [], [], []
     phases = {"network_us": [], "prepare_us": [], "feedback_us": []}
     failures = 0
     raise_before = solver.raise_on_error
@@ -78,19 +101,23 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
             solver.prepare()
             u = solver.feedback(x)
             step_us.append(sum(solver.timings[k] for k in phases))
+            statuses.append(int(solver.last_status))
+            u_refs.append(ur)
             if solver.last_status != 0:
                 failures += 1
             for k in phases:
                 phases[k].append(solver.timings[k])
             x = plant.step(x, u, control_dt)
             xs.append(x.copy())
-            refs.append(traj.sample(t + control_dt)[0])
+            xr, ur = traj.sample(t + control_dt)
+            refs.append(xr)
             us.append(u)
             ts.append(t)
     finally:
         solver.raise_on_error = raise_before
     return Flight(np.array(ts), np.array(xs), np.array(us), np.array(refs), np.array(step_us),
-                  {k: np.array(v) for k, v in phases.items()}, failures)
+                  {k: np.array(v) for k, v in phases.items()}, failures, np.array(statuses, dtype=np.int64),
+                  np.array(u_refs).reshape(-1, 4))
 
 
 def plot_flight(flight: Flight, path, title: str = "") -> None:
@@ -110,7 +137,7 @@ def plot_flight(flight: Flight, path, title: str = "") -> None:
     b.plot(tt, 1000 * flight.position_error, "C3")
     b.set_xlabel("t [s]")
     b.set_ylabel("position error [mm]")
-    b.set_title(f"mean {1000 * flight.mean_error:.0f} mm, RMSE {1000 * flight.rmse:.0f} mm")
+    b.set_title(f"mean Euclidean error {1000 * flight.mean_error:.0f} mm, RMSE {1000 * flight.rmse:.0f} mm")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
