@@ -144,7 +144,8 @@ def _cmd_import(a) -> int:
 def _add_import_parser(sub) -> None:
     m = sub.add_parser("import", help="a residual dataset (.npz) from recorded flight logs (PX4 ULog, ROS 2 bag, CSV)")
     m.add_argument("logs", nargs="+", metavar="LOG", help="log file(s) (a ROS 2 bag: its folder); each is a segment")
-    m.add_argument("--format", required=True, choices=["ulog", "rosbag2", "csv"])
+    m.add_argument("--format", required=True, choices=["ulog", "rosbag2", "csv"],
+                   help="log format: ulog (PX4), rosbag2 (a ROS 2 bag folder) or csv")
     m.add_argument("--config", help="TOML config whose residual (features, outputs, airframe) the labels are for")
     m.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
     m.add_argument("--control-dt", type=float, default=0.02,
