@@ -10,7 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-from .backends import BACKENDS, DEFAULT as DEFAULT_BACKEND
 from .errors import ConfigError, NmpcgenError
 
 
@@ -35,7 +34,7 @@ def _cmd_build(a) -> int:
 
 
 def _cmd_inspect(a) -> int:
-    from .artefact import read_manifest, verify_artefact
+    from .solver import read_manifest, verify_artefact
     man = read_manifest(a.dir)
     verify_artefact(a.dir, man)
     if a.json:
@@ -70,35 +69,38 @@ def _cmd_pack(a) -> int:
 
 
 def _cmd_demo(a) -> int:
-    from .lab.demo import run_demo
+    from .demo import run_demo
     return run_demo(a)
 
 
 def _cmd_bench(a) -> int:
     if a.what == "scaling":
-        from .bench import scaling
+        from . import scaling
         return scaling.main(a)
-    from .bench import qp as bench
+    if a.what == "robust":
+        from . import robust
+        return robust.main(a)
+    from . import bench
     return bench.main(a)
 
 
 def _cmd_collect(a) -> int:
-    from .lab import learn
+    from . import learn
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
-    from .lab import learn
+    from . import learn
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
-    from .lab import evaluate
+    from . import evaluate
     return evaluate.main(a)
 
 
 def _add_learning_parsers(sub) -> None:
-    """collect / train / eval (nmpcgen.lab.learn, nmpcgen.lab.evaluate)."""
+    """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
     c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
                                        "labelled residual dataset (.npz)")
     c.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
@@ -177,7 +179,7 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
-    b.add_argument("--backend", default=DEFAULT_BACKEND, choices=list(BACKENDS),
+    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
                    help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
                         "casadi: the exact MLP in every RK4 stage (the naive approach)")
     b.set_defaults(func=_cmd_build)
@@ -196,11 +198,14 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", default=None)
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
-    be.add_argument("what", choices=["qp", "scaling"], help="qp: RTI step against CasADi QP solvers; "
-                                                            "scaling: control rate against network size")
+    be.add_argument("what", choices=["qp", "scaling", "robust"],
+                    help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
+                         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)")
     be.add_argument("--quick", action="store_true")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")
+    be.add_argument("--work", default=None, help="robust: folder of the built solvers (default generated/robust)")
+    be.add_argument("--cases", default=None, help="robust: comma-separated case names (default: all)")
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
     return p

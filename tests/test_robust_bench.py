@@ -1,0 +1,28 @@
+"""`nmpcgen bench robust`: the matrix runner's criteria on short flights."""
+import numpy as np
+
+import nmpcgen
+from nmpcgen import robust
+from nmpcgen.config import load_config
+
+from conftest import ROOT
+
+
+def test_runner_reports_a_hover_step_and_catches_a_lost_vehicle(tmp_path):
+    cfg = load_config(ROOT / "configs" / "quad_paper.toml")
+    solver = nmpcgen.load(nmpcgen.build(cfg, None, out_dir=tmp_path / "quad"))
+    ok = robust.fly_case(solver, cfg, robust.cases(names=["step_x_1m"])[0])
+    assert ok.success, ok.reason
+    assert 0.3 < ok.time_to_target_s < 3.0 and 5.0 < ok.max_tilt_deg < robust.tilt_limit(cfg)
+    assert abs(ok.max_error_m - 1.0) < 1e-9 and ok.bad_commands == 0
+    # upside down at rest: this solver's plan keeps the thrust at zero and the vehicle falls
+    lost = robust.fly_case(solver, cfg, robust.cases(names=["tilt_180"])[0])
+    assert not lost.success and lost.max_error_m > 5.0 and "never within" in lost.reason
+
+
+def test_case_names_are_checked():
+    import pytest
+    with pytest.raises(nmpcgen.ConfigError, match="unknown case"):
+        robust.cases(names=["step_x_3m"])
+    assert [c.name for c in robust.cases(quick=True)] == list(robust.QUICK)
+    assert np.isclose(robust.tilt_deg(robust.state(q=robust.quat_axis_angle((1, 0, 0), 2.0))), np.degrees(2.0))
