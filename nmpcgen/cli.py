@@ -1,13 +1,15 @@
 """Command line: ``nmpcgen build | inspect | pack | demo | bench | collect | train | eval ...`` (also ``python -m nmpcgen``).
 
 Exit codes: 0 success, 2 bad config or arguments, 3 bad model, 4 bad artefact, 5 build failure,
-6 solver failure, 1 anything unexpected.
+6 solver failure, 1 anything unexpected.  Every error is one line on stderr; ``--debug`` (anywhere
+on the command line) adds the traceback.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import traceback
 from pathlib import Path
 
 from .errors import ConfigError, NmpcgenError
@@ -44,23 +46,28 @@ def _cmd_inspect(a) -> int:
     print(f"solver     {man['name']}  ({a.dir})")
     print(f"model      {man.get('model', 'quadrotor')}")
     print(f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
-          f"rate bounds={d['n_rate_bounds']}")
+          f"constraint rows={d.get('ng', 0)} slacks={d.get('ns', 0)}")
     res = man.get("residual")
     if res:
         print(f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "
               f"order={res['order']} n_in={res['n_in']} n_out={res['n_out']} nslot={res['nslot']}")
-        print(f"slots      {json.dumps(res['offsets'])}; {res['J_order']}")
+        print(f"slots      {json.dumps(res['offsets'])}; {res.get('J_order', '')}")
     else:
         print("residual   none (nominal solver)")
     print("versions   " + " ".join(f"{k}={v}" for k, v in sorted(man["versions"].items())))
     print(f"model      sha256 {man['sha256']['model'] or '-'}")
     print(f"files      {len(man['sha256']['files'])} verified against the manifest")
+    from .artefact import describe_unlisted, unlisted
+    extra = unlisted(a.dir, man)
+    if extra:
+        print(f"unlisted   {describe_unlisted(extra)}")
     return 0
 
 
 def _cmd_pack(a) -> int:
     from . import deploy
     out = Path(a.output) if a.output else Path(f"{Path(a.dir).resolve().name}.tar.gz")
+    deploy.check_bundle_path(a.dir, out)
     for note in deploy.pack_warnings(a.dir):
         print(f"nmpcgen: note: {note}", file=sys.stderr)
     deploy.pack(a.dir, out, prefix=a.prefix)
@@ -99,6 +106,54 @@ def _cmd_eval(a) -> int:
     return evaluate.main(a)
 
 
+def _cmd_import(a) -> int:
+    from .lab import logs
+    from .lab.learn import _cli_config
+    if not a.config:
+        raise ConfigError("import: give --config, the config whose residual the dataset labels")
+    cfg = _cli_config(a.config)
+    motors = None
+    if a.motors is not None:
+        try:
+            motors = [int(v) for v in a.motors.split(",")]
+        except ValueError:
+            raise ConfigError(f"--motors: expected 4 comma-separated integers, e.g. 0,1,2,3, got {a.motors!r}") from None
+    opts = {"motors": motors}
+    if a.format == "ulog":
+        opts.update(pwm_min=a.pwm_min, pwm_max=a.pwm_max)
+    elif a.format == "rosbag2":
+        opts.update(odom_topic=a.odom_topic, command_topic=a.command_topic, twist_frame=a.twist_frame)
+    out = Path(a.output)
+    ds = logs.import_logs(cfg, a.logs, a.format, out, control_dt=a.control_dt, window=a.window, **opts)
+    p = ds.provenance
+    print(f"imported {len(ds)} samples ({len(ds) * a.control_dt:.1f} s of flight from {len(a.logs)} log(s), peak "
+          f"speed {p['speed_max']:.1f} m/s) -> {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+def _add_import_parser(sub) -> None:
+    m = sub.add_parser("import", help="a residual dataset (.npz) from recorded flight logs (PX4 ULog, ROS 2 bag, CSV)")
+    m.add_argument("logs", nargs="+", metavar="LOG", help="log file(s) (a ROS 2 bag: its folder); each is a segment")
+    m.add_argument("--format", required=True, choices=["ulog", "rosbag2", "csv"])
+    m.add_argument("--config", help="TOML config whose residual (features, outputs, airframe) the labels are for")
+    m.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
+    m.add_argument("--control-dt", type=float, default=0.02,
+                   help="control period of the labels [s] (default 0.02, as nmpcgen collect flies)")
+    m.add_argument("--window", type=float, default=0.05,
+                   help="Savitzky-Golay window [s] (default 0.05: longer smooths noisy logs more, and blurs the "
+                        "thrust steps of each control period)")
+    m.add_argument("--motors", metavar="I,J,K,L", help="the log's motor index of each of the config's rotors")
+    m.add_argument("--pwm-min", type=float, default=1000.0, help="ulog actuator_outputs: PWM of zero thrust")
+    m.add_argument("--pwm-max", type=float, default=2000.0, help="ulog actuator_outputs: PWM of full thrust")
+    m.add_argument("--odom-topic", default="/odom", help="rosbag2: nav_msgs/msg/Odometry topic (default /odom)")
+    m.add_argument("--command-topic", default="/command",
+                   help="rosbag2: std_msgs/msg/Float32MultiArray or Float64MultiArray of normalised rotor "
+                        "thrusts (default /command)")
+    m.add_argument("--twist-frame", choices=["child", "world"], default="child",
+                   help="rosbag2: frame of the odometry twist (default child, the body, as REP 147)")
+    m.set_defaults(func=_cmd_import)
+
+
 def _add_learning_parsers(sub) -> None:
     """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
     c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
@@ -107,16 +162,31 @@ def _add_learning_parsers(sub) -> None:
     c.add_argument("-o", "--output", default="generated/residual_data.npz", help="dataset file (.npz)")
     c.add_argument("--samples", type=int, default=20000, help="control steps to record (50 Hz; default 20000)")
     c.add_argument("--seed", type=int, default=0, help="seed of the targets and the plant's noise")
-    c.add_argument("--plant", choices=["simplified", "drag", "perfect"], default="simplified",
-                   help="simplified: drag and noise (default); drag: drag only; perfect: neither")
+    c.add_argument("--plant", default="simplified", metavar="PLANT",
+                   help="simplified: the built-in simulator with drag and noise (default); drag: drag only; "
+                        "perfect: neither; or your own plant: FILE.py:FACTORY or package.module:FACTORY, "
+                        "called as FACTORY(config, seed) (see examples/plants/rotor_lag.py)")
     c.add_argument("--targets", choices=["pass", "stop"], default="pass",
                    help="fly through the targets (default) or come to rest at each")
+    c.add_argument("--jobs", type=int, default=1, help="parts collected at once, one process each (default 1; "
+                                                       "needs --save-every); the dataset does not depend on it")
+    c.add_argument("--save-every", type=int, default=None, metavar="N",
+                   help="collect in parts of N samples, each flying its own targets and saved to <output>.parts/ "
+                        "as it completes (default: one part, the single flight of earlier versions)")
+    c.add_argument("--solver-dir", metavar="DIR",
+                   help="build the nominal solver here and keep it (a later collect reuses it when up to date); "
+                        "default: a temporary folder, removed at the end")
+    c.add_argument("--resume", action="store_true",
+                   help="keep the parts an interrupted collection left in <output>.parts/ and fly only the rest")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_collect)
     t = sub.add_parser("train", help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a "
                                      "dataset; export TorchScript")
-    t.add_argument("data", help="dataset from nmpcgen collect")
-    t.add_argument("--config", help="TOML config whose residual spec the model serves (default configs/quad_paper.toml)")
+    t.add_argument("data", nargs="+", help="dataset(s) from nmpcgen collect or nmpcgen import (several are merged)")
+    t.add_argument("--config", help="TOML config whose residual spec the model serves (default: the config the "
+                                    "datasets record)")
+    t.add_argument("--allow-other-config", action="store_true",
+                   help="train on datasets collected for another config than --config, relabelling their flights")
     t.add_argument("-o", "--output", default="generated/residual.pt", help="model file (TorchScript)")
     t.add_argument("--layers", type=int, default=3, help="hidden layers L of an N-L-W MLP (default 3)")
     t.add_argument("--width", type=int, default=32, help="hidden width W (default 32)")
@@ -151,6 +221,13 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--speed-def", choices=["paper", "peak"], default="paper",
                    help="paper: the paper's code's v_max (default); peak: the reference's true peak speed")
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
+    e.add_argument("--trajectory", metavar="FILE.csv",
+                   help="fly this tabulated reference instead of the circle/lemniscate: CSV with columns t,x,y,z "
+                        "and optionally vx,vy,vz, ax,ay,az, yaw (see nmpcgen.lab.tabulated)")
+    e.add_argument("--plant", default="simplified", metavar="PLANT",
+                   help="the plant every model flies (the 'perfect' row excepted) and named models' data is "
+                        "collected in: simplified (default), drag, or FILE.py:FACTORY / package.module:FACTORY "
+                        "called as FACTORY(config, seed)")
     e.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
     e.add_argument("--data", help="dataset for training named models (default <work>/data.npz, collected if missing)")
     e.add_argument("--work", help="folder for data, trained models and solvers (default generated/eval)")
@@ -167,12 +244,16 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--json", help="write every cell as JSON here")
     e.add_argument("--md", help="write the markdown table here")
     e.add_argument("--plot", help="folder for one top-view PNG per flight")
+    e.add_argument("--log-csv", metavar="DIR", help="folder for one CSV flight log per flight "
+                                                   "(eval_<model>_<track>_<speed>.csv)")
+    e.add_argument("--log-bag", metavar="DIR", help="folder for one ROS 2 bag per flight (eval_<model>_<track>_<speed>)")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_eval)
 
 
 def make_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="nmpcgen", description=__doc__.splitlines()[0])
+    p = _Parser(prog="nmpcgen", description=__doc__.splitlines()[0],
+                epilog="--debug (any position): print the traceback of an error as well")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     b = sub.add_parser("build", help="generate and compile a solver from a config and a TorchScript model")
     b.add_argument("config", help="TOML config file")
@@ -196,6 +277,8 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", default=None)
     d.add_argument("--model", default=None)
     d.add_argument("-o", "--output", default=None)
+    d.add_argument("--log-csv", metavar="FILE.csv", help="write the flight as CSV (see nmpcgen.lab.logs)")
+    d.add_argument("--log-bag", metavar="DIR", help="write the flight as a ROS 2 bag (a new folder)")
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
     be.add_argument("what", choices=["qp", "scaling", "robust"],
@@ -208,18 +291,46 @@ def make_parser() -> argparse.ArgumentParser:
     be.add_argument("--cases", default=None, help="robust: comma-separated case names (default: all)")
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
+    _add_import_parser(sub)
     return p
 
 
+#: Operating-system errors the CLI reports as bad input (exit 2): a path that is not what the
+#: command needs.  Any other unexpected exception is an internal error (exit 1).
+_INPUT_OS_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, FileExistsError)
+
+
 def main(argv=None) -> int:
+    """Run one command; returns its exit code.  Errors print one line (``nmpcgen: Class: message``) and
+    a hint; ``--debug`` prints the traceback as well."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if debug:
+        argv.remove("--debug")
     args = make_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except NmpcgenError as exc:
+        if debug:
+            traceback.print_exc()
         print(f"nmpcgen: {type(exc).__name__}: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+    except _INPUT_OS_ERRORS as exc:
+        if debug:
+            traceback.print_exc()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"nmpcgen: ConfigError: {where}{exc.strerror or exc}", file=sys.stderr)
+        return ConfigError.exit_code
+    except Exception as exc:  # noqa: BLE001 - the CLI never shows a traceback unless asked
+        if debug:
+            traceback.print_exc()
+        first = (str(exc).strip().splitlines() or [""])[0]
+        print(f"nmpcgen: internal error: {type(exc).__name__}: {first}", file=sys.stderr)
+        print("nmpcgen: hint: this is a bug in nmpcgen or an input it does not check yet; rerun with --debug "
+              "for the traceback and report it", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

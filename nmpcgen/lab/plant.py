@@ -1,8 +1,10 @@
 """The interface between a controller and the thing it controls.
 
 Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own simulator or a
-bridge to real hardware: closed-loop code (``nmpcgen sim``, ``nmpcgen collect``,
-``nmpcgen eval``) needs only the three methods below and the ``rng`` attribute.
+bridge to real hardware: closed-loop code (:func:`nmpcgen.lab.experiment.fly`, ``nmpcgen collect``,
+``nmpcgen eval``, ``nmpcgen demo``) needs only the three methods below and the ``rng`` attribute.
+Every flight begins with ``reset(x0)`` and continues from the state it returns; each later step
+starts from what the previous ``step`` returned.
 
 Conventions (docs/design.md, "The nominal models"), shared by every plant:
 
