@@ -47,14 +47,11 @@ SEED = 1700
 
 
 def tilt_limit(cfg) -> float:
-    """The tilt limit [deg] of ``cfg``: its tilt constraint when it has one, else
-    :data:`DEFAULT_TILT_LIMIT_DEG`."""
-    for c in getattr(cfg, "constraints", ()) or ():
-        if getattr(c, "kind", None) == "tilt":
-            for key in ("max_deg", "max_tilt_deg", "limit_deg"):
-                if hasattr(c, key):
-                    return float(getattr(c, key))
-    return DEFAULT_TILT_LIMIT_DEG
+    """The tilt limit [deg] of ``cfg``: its ``[[constraints]]`` of kind ``tilt`` (the smallest
+    ``max_deg``) when it has one, else :data:`DEFAULT_TILT_LIMIT_DEG`."""
+    limits = [float(c.param("max_deg")) for c in getattr(cfg, "constraints", ()) or ()
+              if getattr(c, "kind", None) == "tilt" and c.param("max_deg") is not None]
+    return min(limits) if limits else DEFAULT_TILT_LIMIT_DEG
 
 
 # --------------------------------------------------------------------------------------------

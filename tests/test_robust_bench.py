@@ -26,3 +26,10 @@ def test_case_names_are_checked():
         robust.cases(names=["step_x_3m"])
     assert [c.name for c in robust.cases(quick=True)] == list(robust.QUICK)
     assert np.isclose(robust.tilt_deg(robust.state(q=robust.quat_axis_angle((1, 0, 0), 2.0))), np.degrees(2.0))
+
+
+def test_tilt_limit_is_the_configs_tilt_constraint():
+    from nmpcgen.config import from_dict
+    assert robust.tilt_limit(from_dict({})) == robust.DEFAULT_TILT_LIMIT_DEG
+    cfg = from_dict({"constraints": [{"kind": "tilt", "max_deg": 60.0}]})
+    assert robust.tilt_limit(cfg) == 60.0
