@@ -1,6 +1,7 @@
 # nmpcgen - set-up, demo, tests and benchmarks.  Everything installs into .venv.
 #   make demo      set up, build the default solver and fly it
-#   make test      set up and run the test suite
+#   make test      set up, lint and run the quick suite (every test not marked slow)
+#   make test-all  the whole suite, the slow end-to-end tests too
 #   make bench     set up and run the benchmarks (results under benchmarks/results/)
 #   make lint      ruff check (part of make test)
 #   make docs      the documentation, warnings as errors (part of make test; site in build/site)
@@ -28,7 +29,7 @@ AARCH64_CUDA_WHEELS ?= nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85
 AARCH64_LIBTORCH ?= $(HOME)/.cache/nmpcgen/aarch64-libtorch-$(AARCH64_TORCH_VERSION)
 AARCH64_PLATFORMS = --platform manylinux_2_28_aarch64 --platform manylinux_2_25_aarch64 --platform manylinux_2_17_aarch64
 
-.PHONY: setup deploy-tools demo test bench lint docs aarch64-libtorch clean
+.PHONY: setup deploy-tools demo test test-all bench lint docs aarch64-libtorch clean
 setup: $(STAMP) deploy-tools
 
 $(STAMP): pyproject.toml Makefile
@@ -55,6 +56,9 @@ demo: setup
 	$(PY) -m nmpcgen demo
 
 test: setup lint
+	$(PY) -m pytest -q -n 2 -m "not slow"
+
+test-all: setup lint
 	$(PY) -m pytest -q -n 2
 
 lint: setup

@@ -47,8 +47,18 @@ def run(tmp_path_factory):
             return json.loads((tmp / "out" / "scaling.json").read_text()), tmp
         affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
         threads = torch.get_num_threads()
-        report = scaling.run(models=[TINY[DI], TINY[QUAD]], st=ST, work_dir=tmp / "work", out_dir=tmp / "out",
-                             json_path=tmp / "out" / "scaling.json", output_scale=SCALE, naive_cflags=["-O1"])
+        # compiled modules live in a private cache shared by every build of the user; a cache of this run's
+        # own makes every build here a fresh one, whatever other tests compiled before
+        saved = os.environ.get("NMPCGEN_CACHE_DIR")
+        os.environ["NMPCGEN_CACHE_DIR"] = str(tmp / "module_cache")
+        try:
+            report = scaling.run(models=[TINY[DI], TINY[QUAD]], st=ST, work_dir=tmp / "work", out_dir=tmp / "out",
+                                 json_path=tmp / "out" / "scaling.json", output_scale=SCALE, naive_cflags=["-O1"])
+        finally:
+            if saved is None:
+                os.environ.pop("NMPCGEN_CACHE_DIR", None)
+            else:
+                os.environ["NMPCGEN_CACHE_DIR"] = saved
         if affinity is not None:
             assert os.sched_getaffinity(0) == affinity  # the pinning is undone
         assert torch.get_num_threads() == threads
