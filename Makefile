@@ -1,9 +1,9 @@
 # nmpcgen - set-up, demo, tests and benchmarks.  Everything installs into .venv.
 #   make demo      set up, build the default solver and fly it
-#   make test      set up, lint and run the quick suite (every test not marked slow)
-#   make test-all  the whole suite, the slow end-to-end tests too
+#   make test      set up, lint and run the suite (every test not marked slow)
+#   make test-all  the whole suite, the tests marked slow too
 #   make bench     set up and run the benchmarks (results under benchmarks/results/)
-#   make lint      ruff check (part of make test)
+#   make lint      ruff check and ruff format --check (part of make test)
 #   make docs      the documentation, warnings as errors (part of make test; site in build/site)
 #   make aarch64-libtorch   fetch the aarch64 torch wheel's libtorch for the cross-built runner test
 # Override the torch pin for another build, e.g. make setup TORCH_SPEC='torch==2.13.0+cu126'.
@@ -63,6 +63,7 @@ test-all: setup lint
 
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 docs: setup
 	$(VENV)/bin/mkdocs build --strict --quiet

@@ -1,6 +1,7 @@
 """mkdocs hooks: the reference pages' markers are replaced by text generated from the code
 (nmpcgen.reference), so the config reference, the CLI options and the C API cannot drift; the
 changelog page is the repository's CHANGELOG.md."""
+
 import re
 from pathlib import Path
 

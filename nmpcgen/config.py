@@ -16,6 +16,7 @@ The state and input sizes, the feature and output blocks a residual may use and 
 Every value is checked when the config is built; an error names the field (``ocp.N``), the value
 given and what is allowed.  Unknown keys are errors, never ignored.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,18 +39,18 @@ NU = 4
 #: state and input, kept symbolic and exact in CasADi (see :mod:`nmpcgen.model`); which blocks a
 #: model offers is in :data:`MODELS`.
 FEATURE_BLOCKS = {
-    "v_body": 3,   # body-frame linear velocity R(q)^T v
+    "v_body": 3,  # body-frame linear velocity R(q)^T v
     "v_world": 3,  # world-frame linear velocity v
-    "w": 3,        # body rates
-    "q": 4,        # attitude quaternion (w, x, y, z)
-    "u": 4,        # normalised rotor thrusts
-    "p": 3,        # world-frame position (double integrator)
-    "a_cmd": 3,    # commanded acceleration (the double integrator's input)
+    "w": 3,  # body rates
+    "q": 4,  # attitude quaternion (w, x, y, z)
+    "u": 4,  # normalised rotor thrusts
+    "p": 3,  # world-frame position (double integrator)
+    "a_cmd": 3,  # commanded acceleration (the double integrator's input)
 }
 #: Output targets of a residual and where they enter x'.
 OUTPUT_BLOCKS = {
-    "a_body": 3,      # body-frame linear acceleration: v' += R(q) y
-    "a_world": 3,     # world-frame linear acceleration: v' += y
+    "a_body": 3,  # body-frame linear acceleration: v' += R(q) y
+    "a_world": 3,  # world-frame linear acceleration: v' += y
     "alpha_body": 3,  # angular acceleration: w' += y
 }
 
@@ -63,41 +64,91 @@ class ModelSpec:
     nx: int
     nu: int
     doc: str
-    p_index: int          # x[p_index : p_index + 3] = world position
-    v_index: int          # x[v_index : v_index + 3] = world velocity
-    x_rest: tuple         # state at rest at the origin
-    features: tuple       # FEATURE_BLOCKS this model offers
-    outputs: tuple        # OUTPUT_BLOCKS this model offers
+    p_index: int  # x[p_index : p_index + 3] = world position
+    v_index: int  # x[v_index : v_index + 3] = world velocity
+    x_rest: tuple  # state at rest at the origin
+    features: tuple  # FEATURE_BLOCKS this model offers
+    outputs: tuple  # OUTPUT_BLOCKS this model offers
     Q: tuple
     R: tuple
     u_min: tuple
     u_max: tuple
-    residual: tuple       # default (inputs, outputs)
+    residual: tuple  # default (inputs, outputs)
     quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
     rate_index: int | None = None  # x[rate_index : rate_index + 3] = body rates (ocp.rate_bound), if any
 
 
 MODELS = {
     "quadrotor": ModelSpec(
-        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts",
-        p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
-        features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
-        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
-        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3,
-        rate_index=10),
+        nx=NX,
+        nu=NU,
+        doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts",
+        p_index=0,
+        v_index=7,
+        x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
+        features=("v_body", "v_world", "w", "q", "u"),
+        outputs=("a_body", "a_world", "alpha_body"),
+        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05),
+        R=(0.1,) * 4,
+        u_min=(0.0,) * 4,
+        u_max=(1.0,) * 4,
+        residual=(("v_body",), ("a_body",)),
+        quaternion=3,
+        rate_index=10,
+    ),
     "double_integrator": ModelSpec(
-        nx=6, nu=3, doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
-        "(the paper's Table II model)", p_index=0, v_index=3, x_rest=(0.0,) * 6,
-        features=("p", "v_world", "a_cmd"), outputs=("a_world",),
-        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
-        residual=(("v_world",), ("a_world",))),
+        nx=6,
+        nu=3,
+        doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u (the paper's Table II model)",
+        p_index=0,
+        v_index=3,
+        x_rest=(0.0,) * 6,
+        features=("p", "v_world", "a_cmd"),
+        outputs=("a_world",),
+        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05),
+        R=(0.1,) * 3,
+        u_min=(-20.0,) * 3,
+        u_max=(20.0,) * 3,
+        residual=(("v_world",), ("a_world",)),
+    ),
 }
 NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,31}\Z")  # \Z: "$" would accept a trailing newline
 C_KEYWORDS = {
-    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
-    "enum", "extern", "float", "for", "goto", "if", "inline", "int", "long", "register",
-    "restrict", "return", "short", "signed", "sizeof", "static", "struct", "switch", "typedef",
-    "union", "unsigned", "void", "volatile", "while", "main",
+    "auto",
+    "break",
+    "case",
+    "char",
+    "const",
+    "continue",
+    "default",
+    "do",
+    "double",
+    "else",
+    "enum",
+    "extern",
+    "float",
+    "for",
+    "goto",
+    "if",
+    "inline",
+    "int",
+    "long",
+    "register",
+    "restrict",
+    "return",
+    "short",
+    "signed",
+    "sizeof",
+    "static",
+    "struct",
+    "switch",
+    "typedef",
+    "union",
+    "unsigned",
+    "void",
+    "volatile",
+    "while",
+    "main",
 }
 
 
@@ -112,7 +163,8 @@ def _check_keys(table: Mapping[str, Any], allowed, prefix: str) -> None:
     if unknown:
         raise ConfigError(
             f"{_where(prefix, unknown[0])}: unknown key (value {table[unknown[0]]!r}); "
-            f"allowed keys in [{prefix or 'top level'}] are {', '.join(sorted(allowed))}")
+            f"allowed keys in [{prefix or 'top level'}] are {', '.join(sorted(allowed))}"
+        )
 
 
 def _number(value, where: str, *, lo=None, hi=None, lo_open=False, integer=False) -> float:
@@ -162,7 +214,8 @@ class Airframe:
         if 4 * self.max_thrust <= self.mass * self.gravity:
             raise ConfigError(
                 f"airframe.max_thrust: value {self.max_thrust!r} cannot lift the vehicle; expected "
-                f"4 * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+                f"4 * max_thrust > mass * gravity = {self.mass * self.gravity:g} N"
+            )
 
     @property
     def hover_thrust(self) -> float:
@@ -195,8 +248,7 @@ class OcpConfig:
         object.__setattr__(self, "N", _number(self.N, f"{p}.N", lo=1, hi=200, integer=True))
         object.__setattr__(self, "dt", _number(self.dt, f"{p}.dt", lo=0, hi=10.0, lo_open=True))
         if self.rate_bound is not None:
-            object.__setattr__(self, "rate_bound",
-                               _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
+            object.__setattr__(self, "rate_bound", _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
 
     def resolved(self, spec: ModelSpec) -> "OcpConfig":
         """This table with the model's defaults filled in, every vector checked against its sizes."""
@@ -214,8 +266,10 @@ class OcpConfig:
             if not lo < hi:
                 raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
         if self.rate_bound is not None and spec.rate_index is None:
-            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
-                              f"model 'quadrotor' has; remove it")
+            raise ConfigError(
+                f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
+                f"model 'quadrotor' has; remove it"
+            )
         out = dataclasses.replace(self)
         for k, v in vals.items():
             object.__setattr__(out, k, v)
@@ -245,8 +299,7 @@ class ResidualConfig:
         for key, blocks in (("inputs", FEATURE_BLOCKS), ("outputs", OUTPUT_BLOCKS)):
             val = getattr(self, key)
             if isinstance(val, str) or not isinstance(val, (list, tuple)) or not val:
-                raise ConfigError(f"{p}.{key}: expected a non-empty list of names from "
-                                  f"{sorted(blocks)}, got {val!r}")
+                raise ConfigError(f"{p}.{key}: expected a non-empty list of names from {sorted(blocks)}, got {val!r}")
             for i, name in enumerate(val):
                 if name not in blocks:
                     raise ConfigError(f"{p}.{key}[{i}]: unknown block {name!r}; expected one of {sorted(blocks)}")
@@ -254,7 +307,9 @@ class ResidualConfig:
                 raise ConfigError(f"{p}.{key}: blocks must not repeat, got {list(val)!r}")
             object.__setattr__(self, key, tuple(val))
         if "a_body" in self.outputs and "a_world" in self.outputs:
-            raise ConfigError(f"{p}.outputs: 'a_body' and 'a_world' both target v'; choose one, got {list(self.outputs)!r}")
+            raise ConfigError(
+                f"{p}.outputs: 'a_body' and 'a_world' both target v'; choose one, got {list(self.outputs)!r}"
+            )
         if isinstance(self.order, bool) or self.order not in (1, 2):
             raise ConfigError(f"{p}.order: expected 1 or 2, got {self.order!r}")
 
@@ -274,8 +329,8 @@ class QpConfig:
     """Options of the generated QP solver."""
 
     max_iter: int = 1000
-    warm_start: str = "shift"   # "shift": shift the iterate and active set in shift(); "keep": keep them
-    quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
+    warm_start: str = "shift"  # "shift": shift the iterate and active set in shift(); "keep": keep them
+    quat_tol: float = 0.05  # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
 
     def __post_init__(self):
@@ -315,31 +370,40 @@ class Config:
         res = self.residual
         left_out = getattr(res, "_left_out", (False, False))
         if self.model != "quadrotor" and any(left_out):  # blocks left out are the model's defaults
-            res = ResidualConfig(inputs=spec.residual[0] if left_out[0] else res.inputs,
-                                 outputs=spec.residual[1] if left_out[1] else res.outputs, order=res.order)
+            res = ResidualConfig(
+                inputs=spec.residual[0] if left_out[0] else res.inputs,
+                outputs=spec.residual[1] if left_out[1] else res.outputs,
+                order=res.order,
+            )
             object.__setattr__(self, "residual", res)
         for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
             for i, name in enumerate(getattr(res, key)):
                 if name not in offered:
-                    raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
-                                      f"{self.model!r}; expected one of {list(offered)}")
+                    raise ConfigError(
+                        f"residual.{key}[{i}]: block {name!r} is not available with model "
+                        f"{self.model!r}; expected one of {list(offered)}"
+                    )
         check_physics(self)
         from .constraints import parse
+
         cons = parse(self.constraints, self.model, spec, self.ocp.N)
         if self.ocp.rate_bound is not None:
             for i, c in enumerate(cons):
                 if c.name == "rate_bound":
-                    raise ConfigError(f"constraints[{i}].name: 'rate_bound' is the name of ocp.rate_bound's "
-                                      f"constraint; choose another")
+                    raise ConfigError(
+                        f"constraints[{i}].name: 'rate_bound' is the name of ocp.rate_bound's "
+                        f"constraint; choose another"
+                    )
         object.__setattr__(self, "constraints", cons)
 
     def all_constraints(self) -> tuple:
         """``ocp.rate_bound`` (as the ``state`` constraint it stands for), then ``[[constraints]]``."""
         from .constraints import rate_bound_alias, state_names
+
         alias = ()
         if self.ocp.rate_bound is not None:
             r = self.spec.rate_index
-            alias = (rate_bound_alias(self.ocp.rate_bound, state_names(self.model, self.spec)[r:r + 3]),)
+            alias = (rate_bound_alias(self.ocp.rate_bound, state_names(self.model, self.spec)[r : r + 3]),)
         return alias + tuple(self.constraints)
 
     @property
@@ -412,17 +476,23 @@ def check_physics(cfg: "Config") -> None:
         hover = cfg.airframe.hover_thrust
         for i, (lo, hi) in enumerate(zip(ocp.u_min, ocp.u_max)):
             if lo < 0.0:
-                raise ConfigError(f"ocp.u_min[{i}]: value {lo!r} is a negative thrust; expected a normalised "
-                                  f"rotor thrust in [0, 1] (rotors push, they cannot pull)")
+                raise ConfigError(
+                    f"ocp.u_min[{i}]: value {lo!r} is a negative thrust; expected a normalised "
+                    f"rotor thrust in [0, 1] (rotors push, they cannot pull)"
+                )
             if hi > 1.0:
-                raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} is {hi:g} x the rotor's maximum thrust "
-                                  f"(airframe.max_thrust = {cfg.airframe.max_thrust:g} N); expected a normalised "
-                                  f"rotor thrust in [0, 1]")
+                raise ConfigError(
+                    f"ocp.u_max[{i}]: value {hi!r} is {hi:g} x the rotor's maximum thrust "
+                    f"(airframe.max_thrust = {cfg.airframe.max_thrust:g} N); expected a normalised "
+                    f"rotor thrust in [0, 1]"
+                )
             if not lo < hover < hi:
-                raise ConfigError(f"ocp.u_{'max' if hi <= hover else 'min'}[{i}]: value "
-                                  f"{hi if hi <= hover else lo!r} leaves no room for hover thrust {hover:.6g} "
-                                  f"(mass * gravity / (4 * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
-                                  f"u_max[{i}], or the vehicle cannot hover")
+                raise ConfigError(
+                    f"ocp.u_{'max' if hi <= hover else 'min'}[{i}]: value "
+                    f"{hi if hi <= hover else lo!r} leaves no room for hover thrust {hover:.6g} "
+                    f"(mass * gravity / (4 * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
+                    f"u_max[{i}], or the vehicle cannot hover"
+                )
     lo_w, hi_w = WEIGHT_RANGE
     weights = []
     for key in ("Q", "Q_terminal", "R"):
@@ -430,24 +500,31 @@ def check_physics(cfg: "Config") -> None:
             if w == 0.0 and key != "R":
                 continue
             if not lo_w <= w <= hi_w:
-                raise ConfigError(f"ocp.{key}[{i}]: weight {w!r} is out of range; expected a weight in "
-                                  f"[{lo_w:g}, {hi_w:g}]" + (" or 0" if key != "R" else "")
-                                  + " (beyond it the QP is numerically singular)")
+                raise ConfigError(
+                    f"ocp.{key}[{i}]: weight {w!r} is out of range; expected a weight in "
+                    f"[{lo_w:g}, {hi_w:g}]"
+                    + (" or 0" if key != "R" else "")
+                    + " (beyond it the QP is numerically singular)"
+                )
             weights.append((w, f"ocp.{key}[{i}]"))
     big = max(weights, key=lambda t: t[0])
     small = min((t for t in weights if t[1].startswith("ocp.R")), key=lambda t: t[0])
     if big[0] / small[0] > MAX_WEIGHT_RATIO:
-        raise ConfigError(f"{big[1]}: weight {big[0]!r} is {big[0] / small[0]:.3g} x {small[1]} = {small[0]!r}; "
-                          f"expected a ratio of at most {MAX_WEIGHT_RATIO:g} (beyond it the condensed QP is "
-                          f"numerically singular)")
+        raise ConfigError(
+            f"{big[1]}: weight {big[0]!r} is {big[0] / small[0]:.3g} x {small[1]} = {small[0]!r}; "
+            f"expected a ratio of at most {MAX_WEIGHT_RATIO:g} (beyond it the condensed QP is "
+            f"numerically singular)"
+        )
 
 
 def check_name(name, where: str = "name") -> str:
     """A solver name becomes C identifiers, file names and a Python module name: only lower-case
     letters, digits and underscores, starting with a letter, at most 32 characters."""
     if not isinstance(name, str) or not NAME_RE.match(name) or name in C_KEYWORDS:
-        raise ConfigError(f"{where}: invalid solver name {name!r}; expected lower-case letters, digits and "
-                          f"'_', starting with a letter, at most 32 characters, not a C keyword")
+        raise ConfigError(
+            f"{where}: invalid solver name {name!r}; expected lower-case letters, digits and "
+            f"'_', starting with a letter, at most 32 characters, not a C keyword"
+        )
     return name
 
 

@@ -5,6 +5,7 @@
 * :func:`build_nlp` gives the same discretised problem as an NLP for IPOPT, with either the frozen
   Taylor slots or the exact network in the dynamics: the correctness oracle of the RTI solver.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ def continuous_dynamics(cfg: Config, residual: Callable | None):
         if residual is not None:
             xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg.model)), cfg.residual, cfg.model)
         return xd
+
     return f
 
 
@@ -47,9 +49,9 @@ def rk4(f, x, u, dt):
 
 @dataclass
 class StageFunctions:
-    dyn: ca.Function        # (x, u, p) -> x_next
-    lin: ca.Function        # (x, u, p) -> (x_next, A, B)
-    feat: ca.Function       # (x, u) -> z   (only with a residual)
+    dyn: ca.Function  # (x, u, p) -> x_next
+    lin: ca.Function  # (x, u, p) -> (x_next, A, B)
+    feat: ca.Function  # (x, u) -> z   (only with a residual)
     layout: SlotLayout
     con: ca.Function | None = None  # (x, u, cp) -> (rlo, rhi, Cx, Cu): the constraint rows, if any
     con_hess: ca.Function | None = None  # (x, u, cp, mu) -> M = d2/dx2 sum_r mu_r h_r (convex kinds)
@@ -96,8 +98,14 @@ def constraint_function(cfg: Config, prefix: str) -> ca.Function | None:
     h = ca.vertcat(*hs)
     rlo = ca.vertcat(*los) - h
     rhi = ca.vertcat(*his) - h
-    return ca.Function(f"{prefix}_con", [x, u, cp], [rlo, rhi, ca.jacobian(h, x), ca.jacobian(h, u)],
-                       ["x", "u", "cp"], ["rlo", "rhi", "Cx", "Cu"], {"cse": True})
+    return ca.Function(
+        f"{prefix}_con",
+        [x, u, cp],
+        [rlo, rhi, ca.jacobian(h, x), ca.jacobian(h, u)],
+        ["x", "u", "cp"],
+        ["rlo", "rhi", "Cx", "Cu"],
+        {"cse": True},
+    )
 
 
 def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None) -> StageFunctions:
@@ -119,8 +127,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     A = ca.jacobian(xn, x)
     B = ca.jacobian(xn, u)
     dyn = ca.Function(f"{prefix}_dyn", [x, u, p], [xn], ["x", "u", "p"], ["x_next"], {"cse": True})
-    lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"],
-                      {"cse": True})
+    lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"], {"cse": True})
     if layout.order:
         z = features(x, u, cfg.residual, cfg.model)
         feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
@@ -136,8 +143,9 @@ def feature_function(cfg: Config) -> ca.Function:
 
 
 # ---------------------------------------------------------------------------------------------
-def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
-              residual: Callable | None = None, cp=None):
+def build_nlp(
+    cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None, residual: Callable | None = None, cp=None
+):
     """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
 
     Dynamics residual: none, the Taylor model with frozen ``slots`` (N x nslot, with ``layout``),
@@ -162,8 +170,9 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         P = ca.SX.sym("p", layout.nslot)
         xs_ = ca.SX.sym("x", NX)
         us_ = ca.SX.sym("u", NU)
-        fk = ca.Function("fk", [xs_, us_, P],
-                         [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout)), xs_, us_, dt)])
+        fk = ca.Function(
+            "fk", [xs_, us_, P], [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout)), xs_, us_, dt)]
+        )
         slots = np.asarray(slots, dtype=float).reshape(N, layout.nslot)
         step = lambda k, xk, uk: fk(xk, uk, slots[k])  # noqa: E731
     else:
@@ -234,10 +243,10 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         U = np.zeros((N, NU))
         i = 0
         for k in range(N + 1):
-            X[k] = sol[i:i + NX]
+            X[k] = sol[i : i + NX]
             i += NX
             if k < N:
-                U[k] = sol[i:i + NU]
+                U[k] = sol[i : i + NU]
                 i += NU
         return X, U
 
@@ -259,9 +268,16 @@ def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **k
     also holds ``slacks`` (ns) and ``g`` / ``lam_g`` of the constraint rows (after the
     dynamics rows) as ``con_g``, ``con_lam``."""
     nlp, lbw, ubw, lbg, ubg, unpack, pack = build_nlp(cfg, x0, yref, **kw)
-    opts = {"ipopt.tol": tol, "ipopt.constr_viol_tol": tol, "ipopt.acceptable_tol": tol,
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 3000,
-            "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive"}
+    opts = {
+        "ipopt.tol": tol,
+        "ipopt.constr_viol_tol": tol,
+        "ipopt.acceptable_tol": tol,
+        "ipopt.print_level": 0,
+        "print_time": False,
+        "ipopt.max_iter": 3000,
+        "ipopt.bound_relax_factor": 0.0,
+        "ipopt.mu_strategy": "adaptive",
+    }
     solver = ca.nlpsol("oracle", "ipopt", nlp, opts)
     N = cfg.ocp.N
     if X0 is None:
@@ -273,7 +289,7 @@ def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **k
     stats = dict(solver.stats())
     lay = cons.layout(cfg)
     nd = cfg.nx * (N + 1)
-    stats["slacks"] = np.asarray(res["x"]).ravel()[len(lbw) - lay.ns:] if lay.ns else np.zeros(0)
+    stats["slacks"] = np.asarray(res["x"]).ravel()[len(lbw) - lay.ns :] if lay.ns else np.zeros(0)
     stats["con_g"] = np.asarray(res["g"]).ravel()[nd:]
     stats["con_lam"] = np.asarray(res["lam_g"]).ravel()[nd:]
     stats["con_lbg"], stats["con_ubg"] = lbg[nd:], ubg[nd:]

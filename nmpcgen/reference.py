@@ -11,6 +11,7 @@
 The documentation build (``mkdocs build``, ``docs/hooks.py``) replaces the markers
 of :data:`MARKERS` with these; ``python -m nmpcgen.reference config|cli|c-api`` prints one.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -19,14 +20,22 @@ import io
 import sys
 import tokenize
 
-__all__ = ["FIELD_DOCS", "MARKERS", "field_comments", "config_tables", "config_reference", "c_api_reference",
-           "cli_reference", "expand"]
+__all__ = [
+    "FIELD_DOCS",
+    "MARKERS",
+    "field_comments",
+    "config_tables",
+    "config_reference",
+    "c_api_reference",
+    "cli_reference",
+    "expand",
+]
 
 #: Descriptions of the keys whose source line carries no comment (``table.key``).  A comment in the
 #: source wins; a key with neither is listed with "(no description)".
 FIELD_DOCS = {
     "name": "solver name: the prefix of every C symbol (`<name>_nmpc_*`) and file; lower case letters, "
-            "digits and `_`, at most 32 characters, not a C keyword",
+    "digits and `_`, at most 32 characters, not a C keyword",
     "model": "nominal model whose dynamics the network corrects",
     "airframe.mass": "vehicle mass [kg]",
     "airframe.inertia": "diagonal of the inertia matrix [kg m²]",
@@ -45,7 +54,7 @@ FIELD_DOCS = {
     "residual.inputs": "feature blocks the network sees, in order (its input z)",
     "residual.outputs": "output blocks the network returns, in order, and where each enters x'",
     "residual.order": "order of the Taylor model of the network at each node: 1 (value and Jacobian) or 2 "
-                      "(also the Hessian)",
+    "(also the Hessian)",
     "qp.max_iter": "active-set iterations of one QP solve at most (1 to 100000)",
 }
 
@@ -96,6 +105,7 @@ def config_tables() -> list:
     """``[(table or "", dataclass, [fields])]``: the top-level keys first, then each table, as
     :class:`nmpcgen.config.Config` declares them."""
     from .config import Config
+
     top, tables = [], []
     for f in dataclasses.fields(Config):
         if f.name == "source" or not f.init:
@@ -110,6 +120,7 @@ def config_tables() -> list:
 
 def _default(table: str, f) -> str:
     from .config import MODELS
+
     if f.default is not dataclasses.MISSING:
         value = f.default
     elif f.default_factory is not dataclasses.MISSING:
@@ -148,6 +159,7 @@ def _type(f) -> str:
 def config_reference() -> str:
     """The config reference as markdown: one table per TOML table, one row per key."""
     from .config import MODELS
+
     out = []
     for table, cls, fields in config_tables():
         comments = field_comments(cls)
@@ -166,10 +178,14 @@ def config_reference() -> str:
             out.append(f"| `{f.name}` | {_type(f)} | {_default(table, f)} | {_cell(desc)} |")
         out.append("")
     from .config import FEATURE_BLOCKS, OUTPUT_BLOCKS
-    out += ["### Residual blocks\n",
-            "The blocks `residual.inputs` and `residual.outputs` name, their sizes and the models that offer "
-            "them (a block the model lacks is a `ConfigError`).\n",
-            "| block | kind | size | models |", "|---|---|---|---|"]
+
+    out += [
+        "### Residual blocks\n",
+        "The blocks `residual.inputs` and `residual.outputs` name, their sizes and the models that offer "
+        "them (a block the model lacks is a `ConfigError`).\n",
+        "| block | kind | size | models |",
+        "|---|---|---|---|",
+    ]
     for kind, blocks, attr in (("input", FEATURE_BLOCKS, "features"), ("output", OUTPUT_BLOCKS, "outputs")):
         for b, n in blocks.items():
             models = ", ".join(m for m, spec in MODELS.items() if b in getattr(spec, attr))
@@ -183,11 +199,18 @@ def c_api_reference(name: str = "quad") -> str:
     same lists the header ``<name>_nmpc.h`` is rendered from (:mod:`nmpcgen.codegen`)."""
     from .artefact import STATUSES
     from .codegen import prototypes
+
     out = ["### Functions\n", "| function | what it does |", "|---|---|"]
     for doc, proto in prototypes(name):
         out.append(f"| `{proto}` | {_cell(doc)} |")
-    out += ["", "### Status codes\n", f"Every `int` function returns one of these (`{name.upper()}_<STATUS>` macros); "
-            f"`{name}_nmpc_status_string` names them.\n", "| macro | value | meaning |", "|---|---|---|"]
+    out += [
+        "",
+        "### Status codes\n",
+        f"Every `int` function returns one of these (`{name.upper()}_<STATUS>` macros); "
+        f"`{name}_nmpc_status_string` names them.\n",
+        "| macro | value | meaning |",
+        "|---|---|---|",
+    ]
     for st, val, doc in STATUSES:
         out.append(f"| `{name.upper()}_{st}` | {val} | {_cell(doc)} |")
     return "\n".join(out) + "\n"
@@ -197,6 +220,7 @@ def cli_reference() -> str:
     """Every command's usage and options as markdown, from the CLI's parser."""
     import argparse
     from .cli import make_parser
+
     p = make_parser()
     out = []
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))

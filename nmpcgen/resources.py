@@ -5,6 +5,7 @@ packages ``nmpcgen.configs`` and ``nmpcgen.examples`` (see ``pyproject.toml``), 
 reads them through :mod:`importlib.resources`, never from a path built from the source tree.
 ``nmpcgen init DIR`` copies a starter config and the example model into a folder a user owns.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -15,8 +16,8 @@ from .errors import ConfigError, ModelError
 
 __all__ = ["DEFAULT_CONFIG", "EXAMPLE_MODEL", "config_names", "config_file", "example_model", "init_project"]
 
-DEFAULT_CONFIG = "quad_paper.toml"     #: the config every command uses when none is given
-EXAMPLE_MODEL = "residual_n3_32.pt"    #: the example residual (N-3-32 MLP) for :data:`DEFAULT_CONFIG`
+DEFAULT_CONFIG = "quad_paper.toml"  #: the config every command uses when none is given
+EXAMPLE_MODEL = "residual_n3_32.pt"  #: the example residual (N-3-32 MLP) for :data:`DEFAULT_CONFIG`
 
 
 _SOURCE_FOLDERS = {"nmpcgen.configs": "configs", "nmpcgen.examples": "examples"}
@@ -50,8 +51,10 @@ def config_file(name: str = DEFAULT_CONFIG) -> Path:
     fname = name if name.endswith(".toml") else f"{name}.toml"
     path = _data_file("nmpcgen.configs", fname)
     if not path.is_file():
-        raise ConfigError(f"config {name!r}: not shipped with nmpcgen; expected one of "
-                          f"{', '.join(config_names()) or '(none installed)'}")
+        raise ConfigError(
+            f"config {name!r}: not shipped with nmpcgen; expected one of "
+            f"{', '.join(config_names()) or '(none installed)'}"
+        )
     return path
 
 
@@ -61,9 +64,11 @@ def example_model() -> Path:
     Raises :class:`ModelError` if the installed package lacks it (a broken or partial install)."""
     path = _data_file("nmpcgen.examples", EXAMPLE_MODEL)
     if not path.is_file():
-        raise ModelError(f"{path}: the example residual model is missing from this nmpcgen install "
-                         f"(expected package data nmpcgen.examples/{EXAMPLE_MODEL}); reinstall nmpcgen or "
-                         f"give --model")
+        raise ModelError(
+            f"{path}: the example residual model is missing from this nmpcgen install "
+            f"(expected package data nmpcgen.examples/{EXAMPLE_MODEL}); reinstall nmpcgen or "
+            f"give --model"
+        )
     return path
 
 
@@ -79,8 +84,10 @@ def init_project(folder, config: str = DEFAULT_CONFIG, with_model: bool = True) 
     targets = [folder / s.name for s in sources]
     existing = [str(t) for t in targets if t.exists()]
     if existing:
-        raise ConfigError(f"init: {', '.join(existing)} already exist; nmpcgen init does not overwrite "
-                          f"files, choose another folder or remove them")
+        raise ConfigError(
+            f"init: {', '.join(existing)} already exist; nmpcgen init does not overwrite "
+            f"files, choose another folder or remove them"
+        )
     if folder.exists() and not folder.is_dir():
         raise ConfigError(f"init: {folder} exists and is not a folder")
     folder.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,7 @@ Per control step::
 
 ``solver.timings`` holds the last step's per-phase wall times in microseconds.
 """
+
 from __future__ import annotations
 
 import re
@@ -32,57 +33,96 @@ def check_device(device) -> str:
     parses) and return it; :class:`InputError` naming the value otherwise.  A CUDA device that torch
     cannot see is an error too (checked only then, so nominal solvers never import torch)."""
     if not isinstance(device, str):
-        device = str(device)          # a torch.device
+        device = str(device)  # a torch.device
     if re.fullmatch(r"cpu|cuda(:\d+)?", device) is None:
         try:
             import torch
+
             torch.device(device)
         except (RuntimeError, ValueError, ImportError):
             raise InputError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}") from None
     if device.startswith("cuda"):
         import torch
+
         if not torch.cuda.is_available():
-            raise InputError(f"device {device!r}: torch {torch.__version__} sees no CUDA device on this "
-                             f"machine; use device='cpu'")
+            raise InputError(
+                f"device {device!r}: torch {torch.__version__} sees no CUDA device on this machine; use device='cpu'"
+            )
         idx = int(device.split(":")[1]) if ":" in device else 0
         if idx >= torch.cuda.device_count():
-            raise InputError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) "
-                             f"(cuda:0 ... cuda:{torch.cuda.device_count() - 1})")
+            raise InputError(
+                f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) "
+                f"(cuda:0 ... cuda:{torch.cuda.device_count() - 1})"
+            )
     return device
+
+
 def check_module(lib, ffi, man: dict, art_dir) -> None:
     """Compare the compiled module's own name, dims and slot layout with the manifest's; a mismatch
     (an edited manifest: the C would read or write past its buffers) is an :class:`ArtefactError`."""
     from .build import module_layout
+
     got = module_layout(lib, ffi)
     d = man["dims"]
     res = man.get("residual") or {}
     offs = res.get("offsets") or {}
     cons = man.get("constraints") or {}
-    want = {"name": man["name"], "NX": d["nx"], "NU": d["nu"], "NY": d["ny"], "N": d["N"], "DT": d["dt"],
-            "NG": cons.get("ng", 0), "NS": cons.get("ns", 0), "NCP": cons.get("ncp", 0), "RESIDUAL_ORDER": res.get("order", 0),
-            "NIN": res.get("n_in", 0), "NOUT": res.get("n_out", 0), "NSLOT": res.get("nslot", 0)}
+    want = {
+        "name": man["name"],
+        "NX": d["nx"],
+        "NU": d["nu"],
+        "NY": d["ny"],
+        "N": d["N"],
+        "DT": d["dt"],
+        "NG": cons.get("ng", 0),
+        "NS": cons.get("ns", 0),
+        "NCP": cons.get("ncp", 0),
+        "RESIDUAL_ORDER": res.get("order", 0),
+        "NIN": res.get("n_in", 0),
+        "NOUT": res.get("n_out", 0),
+        "NSLOT": res.get("nslot", 0),
+    }
     for key, macro in (("zbar", "SLOT_ZBAR"), ("gbar", "SLOT_GBAR"), ("J", "SLOT_J"), ("H", "SLOT_H")):
         if res:
             want[macro] = -1 if offs.get(key) is None else offs[key]
-    names = {"name": "name", "NX": "dims.nx", "NU": "dims.nu", "NY": "dims.ny", "N": "dims.N", "DT": "dims.dt",
-             "NG": "constraints.ng", "NS": "constraints.ns", "NCP": "constraints.ncp", "RESIDUAL_ORDER": "residual.order", "NIN": "residual.n_in",
-             "NOUT": "residual.n_out", "NSLOT": "residual.nslot", "SLOT_ZBAR": "residual.offsets.zbar",
-             "SLOT_GBAR": "residual.offsets.gbar", "SLOT_J": "residual.offsets.J", "SLOT_H": "residual.offsets.H"}
+    names = {
+        "name": "name",
+        "NX": "dims.nx",
+        "NU": "dims.nu",
+        "NY": "dims.ny",
+        "N": "dims.N",
+        "DT": "dims.dt",
+        "NG": "constraints.ng",
+        "NS": "constraints.ns",
+        "NCP": "constraints.ncp",
+        "RESIDUAL_ORDER": "residual.order",
+        "NIN": "residual.n_in",
+        "NOUT": "residual.n_out",
+        "NSLOT": "residual.nslot",
+        "SLOT_ZBAR": "residual.offsets.zbar",
+        "SLOT_GBAR": "residual.offsets.gbar",
+        "SLOT_J": "residual.offsets.J",
+        "SLOT_H": "residual.offsets.H",
+    }
     for key, value in want.items():
         if got[key] != value:
             g = got[key]
             g = int(g) if isinstance(g, float) and g.is_integer() and key != "DT" else g
-            raise ArtefactError(f"{Path(art_dir) / 'manifest.json'}: {names[key]} is {value!r} but the compiled "
-                                f"solver has {g!r}; the manifest does not describe these sources "
-                                f"(regenerate with nmpcgen build)")
+            raise ArtefactError(
+                f"{Path(art_dir) / 'manifest.json'}: {names[key]} is {value!r} but the compiled "
+                f"solver has {g!r}; the manifest does not describe these sources "
+                f"(regenerate with nmpcgen build)"
+            )
 
 
 def _as_array(value, shape, name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a float array of shape {tuple(shape)}, got "
-                         f"{type(value).__name__} of {np.asarray(value).dtype}") from None
+        raise InputError(
+            f"{name}: expected a float array of shape {tuple(shape)}, got "
+            f"{type(value).__name__} of {np.asarray(value).dtype}"
+        ) from None
     if arr.shape != tuple(shape):
         raise InputError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     return np.ascontiguousarray(arr)
@@ -97,21 +137,25 @@ def _exclusive(method):
     solver raises :class:`ConcurrentUseError` instead of letting two threads share the C workspace
     (the C API is not re-entrant per solver instance).  Calls from within a method of the same thread
     (``step`` calls ``prepare``) pass."""
+
     @functools.wraps(method)
     def guarded(self, *args, **kwargs):
         me = threading.get_ident()
         if self._owner == me:
             return method(self, *args, **kwargs)
         if not self._busy.acquire(blocking=False):
-            raise ConcurrentUseError(f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
-                                     f"another thread is inside a call of the same solver; one Solver serves "
-                                     f"one thread at a time (load one solver per thread, or serialise the calls)")
+            raise ConcurrentUseError(
+                f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
+                f"another thread is inside a call of the same solver; one Solver serves "
+                f"one thread at a time (load one solver per thread, or serialise the calls)"
+            )
         self._owner = me
         try:
             return method(self, *args, **kwargs)
         finally:
             self._owner = None
             self._busy.release()
+
     return guarded
 
 
@@ -136,8 +180,16 @@ class Solver:
 
     _owner = None
 
-    def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-                 verify: bool = True, overlap: bool | None = None, warmup: bool = True):
+    def __init__(
+        self,
+        art_dir,
+        device: str = "cpu",
+        raise_on_error: bool = True,
+        threads: int | None = None,
+        verify: bool = True,
+        overlap: bool | None = None,
+        warmup: bool = True,
+    ):
         device = check_device(device)
         self._busy = threading.Lock()
         self.dir = Path(art_dir)
@@ -153,10 +205,12 @@ class Solver:
         self.ffi, self.lib = mod.ffi, mod.lib
         check_module(self.lib, self.ffi, man, self.dir)
         from .artefact import describe_unlisted, unlisted
+
         #: Files in the folder that the manifest does not list (never compiled or loaded; see inspect).
         self.unlisted = unlisted(self.dir, man)
         if self.unlisted:
             import warnings
+
             warnings.warn(f"{self.dir}: {describe_unlisted(self.unlisted)}", UnlistedFilesWarning, stacklevel=3)
         self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
@@ -170,27 +224,33 @@ class Solver:
         self.nin = 0
         if res:
             from .layout import SlotLayout
+
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
             if backend_of(self.backend).torch_at_runtime:  # else the C computes the slots in prepare()
                 from .residual import Linearizer, set_threads
+
                 if threads is not None:
                     set_threads(threads)
                 lin_path = self.dir / f"{self.name}_linearizer.pt"
                 self.linearizer = Linearizer.load(lin_path, device=device)
                 if self.linearizer.layout != self.layout:
-                    raise ArtefactError(f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
-                                        f"match the manifest's {self.layout}")
+                    raise ArtefactError(
+                        f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
+                        f"match the manifest's {self.layout}"
+                    )
             buf = self._fn("residual_buffer")(self._s)
-            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot),
-                                       dtype=np.float64).reshape(self.N, self.nslot)
+            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot), dtype=np.float64).reshape(
+                self.N, self.nslot
+            )
             self._z = np.zeros((self.N, self.nin))
             self._zp = self.ffi.cast("double *", self._z.ctypes.data)
         self.device = device
         #: Run the network phase on a worker thread while the C computes the network-independent
         #: part of the preparation (see :meth:`prepare`); default: on when the network runs on a GPU.
-        self.overlap = (str(device).startswith("cuda") if overlap is None else bool(overlap)) \
-            and self.linearizer is not None
+        self.overlap = (
+            str(device).startswith("cuda") if overlap is None else bool(overlap)
+        ) and self.linearizer is not None
         self._worker = None
         self._u0 = np.zeros(self.nu)
         self._u0p = self.ffi.cast("double *", self._u0.ctypes.data)
@@ -198,8 +258,15 @@ class Solver:
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
         # constraints: the layout of rows, slacks and parameters (nmpcgen.constraints)
-        self.constraints = man.get("constraints") or {"ng": 0, "ns": 0, "ncp": 0, "items": [], "rows": [],
-                                                      "func_rows": [], "params": []}
+        self.constraints = man.get("constraints") or {
+            "ng": 0,
+            "ns": 0,
+            "ncp": 0,
+            "items": [],
+            "rows": [],
+            "func_rows": [],
+            "params": [],
+        }
         c = self.constraints
         self.ng, self.ns, self.ncp = c["ng"], c["ns"], c["ncp"]
         self._cp = np.zeros(max(self.ncp, 1))
@@ -233,8 +300,9 @@ class Solver:
         z = np.zeros((self.N, self.nin)) if self.nslot else None
         slots = None
         if self.linearizer is not None:
-            slots = np.frombuffer(self.ffi.buffer(self._fn("residual_buffer")(scratch), 8 * self.N * self.nslot),
-                                  dtype=np.float64).reshape(self.N, self.nslot)
+            slots = np.frombuffer(
+                self.ffi.buffer(self._fn("residual_buffer")(scratch), 8 * self.N * self.nslot), dtype=np.float64
+            ).reshape(self.N, self.nslot)
         for _ in range(self.WARMUP_STEPS):
             if slots is not None:
                 self._fn("features")(scratch, self._ptr(z))
@@ -244,6 +312,7 @@ class Solver:
             self._fn("shift")(scratch)
         if self.overlap:  # start the worker thread now rather than in the first step
             from concurrent.futures import ThreadPoolExecutor
+
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
             self._worker.submit(lambda: None).result()
         if self.linearizer is not None:  # the next call brings this solver's arrays back into the cache
@@ -261,8 +330,10 @@ class Solver:
     # ---------------------------------------------------------------------------------------
     def __repr__(self) -> str:
         state = ", closed" if self.closed else ""
-        return (f"<nmpcgen.Solver {self.name!r} nx={self.nx} nu={self.nu} N={self.N} dt={self.dt} "
-                f"backend={self.backend or 'nominal'} device={self.device!r}{state}>")
+        return (
+            f"<nmpcgen.Solver {self.name!r} nx={self.nx} nu={self.nu} N={self.N} dt={self.dt} "
+            f"backend={self.backend or 'nominal'} device={self.device!r}{state}>"
+        )
 
     def __enter__(self) -> "Solver":
         return self
@@ -371,12 +442,13 @@ class Solver:
         else:
             if self._worker is None:
                 from concurrent.futures import ThreadPoolExecutor
+
                 self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
             t0 = time.perf_counter_ns()
             self._fn("features")(self._s, self._zp)
             pending = self._worker.submit(self.linearizer, self._z, self.slots)
             st = self._fn("prepare_start")(self._s)
-            pending.result()   # re-raises the network's error, if any
+            pending.result()  # re-raises the network's error, if any
             t1 = time.perf_counter_ns()
             if st == 0:
                 st = self._fn("prepare_finish")(self._s)
@@ -397,11 +469,16 @@ class Solver:
             name = self.name
 
             def closed(n):
-                raise SolverError(f"{name}_nmpc_{n}: the solver is closed (close() or a with block freed "
-                                  f"its C memory); load it again", -1, "CLOSED")
+                raise SolverError(
+                    f"{name}_nmpc_{n}: the solver is closed (close() or a with block freed "
+                    f"its C memory); load it again",
+                    -1,
+                    "CLOSED",
+                )
+
             self._fn = closed
             if getattr(self, "slots", None) is not None:
-                self.slots = self.slots.copy()   # the C buffer it viewed goes away
+                self.slots = self.slots.copy()  # the C buffer it viewed goes away
             self.ffi.release(self._s)
             self._s = None
 
@@ -432,8 +509,12 @@ class Solver:
         """Status and QP statistics of the last feedback: ``{"status", "status_name",
         "qp_iterations", "n_active"}``."""
         self._fn("get_info")(self._s, self._info)
-        return {"status": self._info.status, "status_name": self.status_name(self._info.status),
-                "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
+        return {
+            "status": self._info.status,
+            "status_name": self.status_name(self._info.status),
+            "qp_iterations": self._info.qp_iterations,
+            "n_active": self._info.n_active,
+        }
 
     # ---------------------------------------------------------------------------------------
     # constraints
@@ -441,8 +522,10 @@ class Solver:
         for i, it in enumerate(self.constraints["items"]):
             if it["name"] == name:
                 return i, it
-        raise InputError(f"constraint {name!r}: no such constraint; the solver has "
-                         f"{[it['name'] for it in self.constraints['items']] or 'none'}")
+        raise InputError(
+            f"constraint {name!r}: no such constraint; the solver has "
+            f"{[it['name'] for it in self.constraints['items']] or 'none'}"
+        )
 
     def constraint_params(self, name: str | None = None) -> dict:
         """The run-time constraint parameters, per constraint name and field (a tilt limit as
@@ -450,7 +533,7 @@ class Solver:
         self._fn("get_constraint_params")(self._s, self._ptr(self._cp))
         out: dict = {}
         for p in self.constraints["params"]:
-            v = self._cp[p["offset"]:p["offset"] + p["size"]].copy()
+            v = self._cp[p["offset"] : p["offset"] + p["size"]].copy()
             d = out.setdefault(p["constraint"], {})
             d[p["field"]] = v
             if p["field"] == "cos_max":
@@ -473,8 +556,10 @@ class Solver:
             fields["cos_max"] = float(np.cos(np.radians(deg)))
         for fld, val in fields.items():
             if fld not in mine:
-                raise InputError(f"constraint {name!r} ({it['kind']}): no parameter {fld!r}; expected one of "
-                                 f"{sorted(mine) + (['max_deg'] if 'cos_max' in mine else [])}")
+                raise InputError(
+                    f"constraint {name!r} ({it['kind']}): no parameter {fld!r}; expected one of "
+                    f"{sorted(mine) + (['max_deg'] if 'cos_max' in mine else [])}"
+                )
             p = mine[fld]
             arr = np.atleast_1d(np.asarray(val, dtype=float)).ravel()
             if arr.size != p["size"]:
@@ -482,12 +567,14 @@ class Solver:
             lo = -np.inf if p["range"][0] is None else p["range"][0]
             hi = np.inf if p["range"][1] is None else p["range"][1]
             if not np.all(np.isfinite(arr)) or np.any(arr < lo) or np.any(arr > hi):
-                raise InputError(f"constraint {name!r}.{fld}: value {arr.tolist()} is out of range; expected "
-                                 f"finite values in [{lo}, {hi}]")
-            cp[p["offset"]:p["offset"] + p["size"]] = arr
+                raise InputError(
+                    f"constraint {name!r}.{fld}: value {arr.tolist()} is out of range; expected "
+                    f"finite values in [{lo}, {hi}]"
+                )
+            cp[p["offset"] : p["offset"] + p["size"]] = arr
         if "min" in mine and "max" in mine:
             a, b = mine["min"], mine["max"]
-            lo, hi = cp[a["offset"]:a["offset"] + a["size"]], cp[b["offset"]:b["offset"] + b["size"]]
+            lo, hi = cp[a["offset"] : a["offset"] + a["size"]], cp[b["offset"] : b["offset"] + b["size"]]
             if np.any(lo >= hi):
                 raise InputError(f"constraint {name!r}: min {lo.tolist()} must be below max {hi.tolist()}")
         self._check(self._fn("set_constraint_params")(self._s, self._ptr(cp)), "set_constraint_params")
@@ -513,8 +600,9 @@ class Solver:
                 continue
             name = c["items"][c["func_rows"][row[1]][0]]["name"]
             out.setdefault(name, {}).setdefault(row[0], []).append(v)
-        return {n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])}
-                for n, d in out.items()}
+        return {
+            n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])} for n, d in out.items()
+        }
 
     @_exclusive
     def step(self, x0, yref) -> np.ndarray:
@@ -526,8 +614,14 @@ class Solver:
         return u0
 
 
-def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-         overlap: bool | None = None, warmup: bool = True) -> Solver:
+def load(
+    art_dir,
+    device: str = "cpu",
+    raise_on_error: bool = True,
+    threads: int | None = None,
+    overlap: bool | None = None,
+    warmup: bool = True,
+) -> Solver:
     """Load a generated solver folder: checks the manifest, builds the module if needed.
 
     ``device``: where the network runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``; checked first, an
@@ -537,5 +631,6 @@ def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int
     the network-independent C preparation (:meth:`Solver.prepare`).  ``warmup`` (default on) runs a few steps on a scratch
     instance before returning, so that the first real control step is not slowed by TorchScript's
     graph compilation and first-touch page faults (``solver.warmup_ms`` says how long it took)."""
-    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap,
-                  warmup=warmup)
+    return Solver(
+        art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap, warmup=warmup
+    )

@@ -1,5 +1,6 @@
 """nmpcgen as a library and a command (issue 20): package data, ``init``, ``--version``, help text of every
 option, the public API's docstrings, ``Solver.__repr__``, the context manager, device errors."""
+
 import argparse
 import inspect
 import subprocess
@@ -18,8 +19,9 @@ from conftest import constant_reference, hover_state
 
 
 def run_cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "nmpcgen", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "nmpcgen", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
 
 
 # ------------------------------------------------------------------------------ package data
@@ -40,6 +42,7 @@ def test_missing_example_model_is_a_model_error(monkeypatch, tmp_path):
     args = argparse.Namespace(config=None, model=None, nominal=False, output=str(tmp_path / "out"))
     monkeypatch.setattr(resources, "config_file", lambda name="quad_paper.toml": Path("configs") / name)
     from nmpcgen.lab.demo import run_demo
+
     with pytest.raises(ModelError, match="example residual model is missing"):
         run_demo(args)
     assert not (tmp_path / "out").exists()
@@ -51,7 +54,7 @@ def test_init_copies_and_never_overwrites(tmp_path):
     assert cfg.read_bytes() == resources.config_file().read_bytes()
     assert model.read_bytes() == resources.example_model().read_bytes()
     cfg.write_text(cfg.read_text().replace('name = "quad"', 'name = "mine"'))
-    assert main(["init", str(tmp_path / "p")]) == 2            # the user's edit survives
+    assert main(["init", str(tmp_path / "p")]) == 2  # the user's edit survives
     assert 'name = "mine"' in cfg.read_text()
     assert main(["init", str(tmp_path / "q"), "--config", "double_integrator", "--no-model"]) == 0
     assert [p.name for p in (tmp_path / "q").iterdir()] == ["double_integrator.toml"]
@@ -103,12 +106,21 @@ def test_inspect_rows_are_unique(tmp_path, configs_dir, capsys):
 
 
 # ------------------------------------------------------------------------------ Python API
-PUBLIC_MODULES = ["nmpcgen", "nmpcgen.config", "nmpcgen.errors", "nmpcgen.pipeline", "nmpcgen.solver",
-                  "nmpcgen.resources", "nmpcgen.cli", "nmpcgen.deploy"]
+PUBLIC_MODULES = [
+    "nmpcgen",
+    "nmpcgen.config",
+    "nmpcgen.errors",
+    "nmpcgen.pipeline",
+    "nmpcgen.solver",
+    "nmpcgen.resources",
+    "nmpcgen.cli",
+    "nmpcgen.deploy",
+]
 
 
 def _public_members():
     import importlib
+
     for modname in PUBLIC_MODULES:
         mod = importlib.import_module(modname)
         names = getattr(mod, "__all__", None) or [n for n in vars(mod) if not n.startswith("_")]
@@ -116,7 +128,7 @@ def _public_members():
             obj = getattr(mod, n)
             if not (inspect.isclass(obj) or inspect.isfunction(obj)):
                 continue
-            home = obj.__module__ == modname or modname == "nmpcgen"    # defined here, or the top level's API
+            home = obj.__module__ == modname or modname == "nmpcgen"  # defined here, or the top level's API
             if home and obj.__module__.startswith("nmpcgen"):
                 yield f"{modname}.{n}", obj
                 if inspect.isclass(obj):
@@ -135,6 +147,7 @@ def test_every_public_name_has_a_docstring():
 
 def test_all_error_classes_are_exported():
     import nmpcgen.errors as E
+
     classes = {n for n, c in vars(E).items() if inspect.isclass(c) and issubclass(c, NmpcgenError)}
     assert classes <= set(nmpcgen.__all__), classes - set(nmpcgen.__all__)
     assert nmpcgen.InputError is InputError
@@ -148,6 +161,7 @@ def test_bad_device_names_the_device(gen_dir, configs_dir):
         with pytest.raises(InputError, match=rf"device: expected 'cpu', 'cuda' or 'cuda:N', got '{bad}'"):
             nmpcgen.load(art, device=bad)
     import torch
+
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="sees no CUDA device"):
             nmpcgen.load(art, device="cuda")
@@ -165,7 +179,7 @@ def test_repr_and_context_manager_free_the_c_memory(gen_dir, configs_dir):
     assert s.closed and repr(s).endswith(", closed>")
     with pytest.raises(SolverError, match="the solver is closed"):
         s.feedback(x0)
-    s.close()                                             # twice is harmless
+    s.close()  # twice is harmless
     # the same artefact loads again, and an exception inside the block still frees it
     with pytest.raises(RuntimeError):
         with nmpcgen.load(art) as s2:
@@ -179,6 +193,7 @@ def test_generated_references_cover_the_code():
     from nmpcgen import reference
     from nmpcgen.artefact import STATUSES
     from nmpcgen.codegen import prototypes
+
     text = reference.config_reference()
     for table, cls, fields in reference.config_tables():
         if table:
@@ -187,8 +202,10 @@ def test_generated_references_cover_the_code():
             assert f"| `{f.name}` |" in text, (table, f.name)
     assert {t for t, _, _ in reference.config_tables()} >= {"", "airframe", "ocp", "residual", "qp"}
     from nmpcgen.config import Config
-    assert {f.name for f in dataclasses.fields(Config)} - {"source"} <= \
-        {f.name for _, _, fs in reference.config_tables() for f in fs} | {t for t, _, _ in reference.config_tables()}
+
+    assert {f.name for f in dataclasses.fields(Config)} - {"source"} <= {
+        f.name for _, _, fs in reference.config_tables() for f in fs
+    } | {t for t, _, _ in reference.config_tables()}
     assert "(no description)" not in text
     cli = reference.cli_reference()
     for prog, parser in _all_parsers(make_parser()):
@@ -203,20 +220,23 @@ def test_generated_references_cover_the_code():
     assert page.startswith("a\n### Top level") and page.endswith("\nb")
 
 
-@pytest.mark.slow
 def test_docs_build_with_warnings_as_errors(tmp_path):
     """mkdocs build --strict: a broken link, a missing page or an API name that no longer exists fails."""
     pytest.importorskip("mkdocs", reason="the docs extra is not installed: run make setup")
     pytest.importorskip("mkdocstrings", reason="the docs extra is not installed: run make setup")
     root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
-                       cwd=root, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     config = (tmp_path / "site" / "config" / "index.html").read_text()
     assert "ocp" in config and "max_iter" in config and "nmpcgen:config-reference" not in config
     api = (tmp_path / "site" / "python-api" / "index.html").read_text()
     assert "set_reference" in api and "InputError" in api and ":class:<code>" not in api
-
 
 
 # ------------------------------------------------------------------------------ pictures
@@ -230,14 +250,23 @@ def _labelled_y_ticks(ax):
 def test_training_plots_have_readable_y_axes(kind):
     import matplotlib.pyplot as plt
     from nmpcgen.lab.learn import report_figure
+
     it = np.arange(150)
-    if kind == "gp":   # negative bounds of both signs, the case whose symlog axis had one tick
-        report = {"name": "GP-20", "iterations": {"x": list(-2 + 3 * np.exp(-it / 20)),
-                                                  "z": list(0.5 + np.exp(-it / 10))}}
+    if kind == "gp":  # negative bounds of both signs, the case whose symlog axis had one tick
+        report = {
+            "name": "GP-20",
+            "iterations": {"x": list(-2 + 3 * np.exp(-it / 20)), "z": list(0.5 + np.exp(-it / 10))},
+        }
     else:
         scale = 1.2 if kind == "mlp_narrow" else 1e3
-        ep = [{"epoch": i, "train": 0.01 * (1 + (scale - 1) * np.exp(-i / 10)), "val": 0.012 * (1 + (scale - 1)
-               * np.exp(-i / 12))} for i in range(40)]
+        ep = [
+            {
+                "epoch": i,
+                "train": 0.01 * (1 + (scale - 1) * np.exp(-i / 10)),
+                "val": 0.012 * (1 + (scale - 1) * np.exp(-i / 12)),
+            }
+            for i in range(40)
+        ]
         report = {"name": "N-3-32", "epochs": ep, "best_epoch": 39}
     fig = report_figure(report)
     try:

@@ -2,6 +2,7 @@
 unrelated folder.  Every command a new user tries exits 0 there, and nothing is written outside
 that folder (the installed package, the source tree and the temporary-files folder stay as they
 were)."""
+
 import os
 import re
 import shutil
@@ -22,15 +23,23 @@ def _torch_spec() -> str:
 
 
 def _snapshot(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
-            for p in folder.rglob("*") if p.is_file() or p.is_symlink()}
+    return {
+        str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in folder.rglob("*")
+        if p.is_file() or p.is_symlink()
+    }
 
 
 def _source_copy(dest: Path) -> Path:
     """The repository's files (tracked and new, not ignored) in ``dest``, so the wheel's build
     writes nothing into the checkout."""
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
-                           capture_output=True).stdout.decode().split("\0")
+    files = (
+        subprocess.run(
+            ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True, capture_output=True
+        )
+        .stdout.decode()
+        .split("\0")
+    )
     for rel in filter(None, files):
         src = ROOT / rel
         if src.is_file():
@@ -39,29 +48,42 @@ def _source_copy(dest: Path) -> Path:
     return dest
 
 
-@pytest.mark.slow
 def test_wheel_in_a_fresh_venv_from_an_unrelated_folder(tmp_path_factory):
     if shutil.which("git") is None or not (ROOT / ".git").exists():
         pytest.skip("needs the git checkout to list the source files")
     base = tmp_path_factory.mktemp("installed")
     src = _source_copy(base / "src")
     dist = base / "dist"
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                        "-w", str(dist), str(src)], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(src)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     wheel = next(dist.glob("nmpcgen-*.whl"))
     venv = base / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
     py = venv / "bin" / "python"
     # the CPU torch pin of the Makefile, then the wheel with the experiments' extra (the pip cache is reused)
-    r = subprocess.run([str(py), "-m", "pip", "install", "-q", _torch_spec(), f"{wheel}[experiments]"],
-                       capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [str(py), "-m", "pip", "install", "-q", _torch_spec(), f"{wheel}[experiments]"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
 
     import zipfile
+
     names = set(zipfile.ZipFile(wheel).namelist())
-    for need in ("nmpcgen/py.typed", "nmpcgen/configs/quad_paper.toml", "nmpcgen/examples/residual_n3_32.pt",
-                 "nmpcgen/templates/nmpc.c.j2", "nmpcgen/templates/runner/runner.cpp.j2"):
+    for need in (
+        "nmpcgen/py.typed",
+        "nmpcgen/configs/quad_paper.toml",
+        "nmpcgen/examples/residual_n3_32.pt",
+        "nmpcgen/templates/nmpc.c.j2",
+        "nmpcgen/templates/runner/runner.cpp.j2",
+    ):
         assert need in names, need
     assert any(n.endswith("licenses/LICENSE") for n in names)
 
@@ -71,8 +93,9 @@ def test_wheel_in_a_fresh_venv_from_an_unrelated_folder(tmp_path_factory):
     for d in (work, home, tmp):
         d.mkdir()
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV", "MPL"))}
-    env.update(HOME=str(home), TMPDIR=str(tmp), PATH=f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}",
-               OMP_NUM_THREADS="1")
+    env.update(
+        HOME=str(home), TMPDIR=str(tmp), PATH=f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}", OMP_NUM_THREADS="1"
+    )
     before = {"venv": _snapshot(venv), "src": _snapshot(src)}
     exe = str(venv / "bin" / "nmpcgen")
 
@@ -92,12 +115,30 @@ def test_wheel_in_a_fresh_venv_from_an_unrelated_folder(tmp_path_factory):
     run("collect", "--samples", "100", "-o", "data.npz", "--no-progress")
     run("train", "data.npz", "--layers", "1", "--width", "8", "--max-epochs", "2", "-o", "r.pt", "--no-progress")
     assert (work / "r.pt").is_file() and (work / "r.png").is_file()
-    out = run("eval", "--model", "r.pt", "--track", "circle", "--speed", "2", "--duration", "1",
-              "--work", "eval_work", "--no-progress")
+    out = run(
+        "eval",
+        "--model",
+        "r.pt",
+        "--track",
+        "circle",
+        "--speed",
+        "2",
+        "--duration",
+        "1",
+        "--work",
+        "eval_work",
+        "--no-progress",
+    )
     assert "circle" in out
     # the Python API from the same folder
-    r = subprocess.run([str(py), "-c", "import nmpcgen; s = nmpcgen.load('quad'); print(repr(s)); s.close()"],
-                       cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [str(py), "-c", "import nmpcgen; s = nmpcgen.load('quad'); print(repr(s)); s.close()"],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0 and "<nmpcgen.Solver 'quad'" in r.stdout, r.stderr
 
     assert _snapshot(venv) == before["venv"], "a command wrote into the installed environment"

@@ -10,6 +10,7 @@ never a silent nominal-only demo; ``--nominal`` flies the nominal solver alone o
 ``--log-csv FILE`` / ``--log-bag DIR`` also write the last flight (the learned controller's) as a log
 (:mod:`nmpcgen.lab.logs`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,14 +22,17 @@ def plot_comparison(flights: dict, path, title: str = "") -> Path:
     """One PNG: the reference and every flown path (top view), and every flight's position error
     over time.  ``flights`` maps a label to a :class:`nmpcgen.experiment.Flight` (same reference)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
     first = next(iter(flights.values()))
     styles = ["C3", "C0", "C2", "C1"]
     # a wide grey band under the flown paths, so it stays visible where a path tracks it closely
-    a.plot(first.x_ref[:, 0], first.x_ref[:, 1], color="0.75", lw=5, solid_capstyle="round", label="reference",
-           zorder=1)
+    a.plot(
+        first.x_ref[:, 0], first.x_ref[:, 1], color="0.75", lw=5, solid_capstyle="round", label="reference", zorder=1
+    )
     for (label, f), c in zip(flights.items(), styles):
         a.plot(f.x[:, 0], f.x[:, 1], c, lw=1.2, label=f"{label} (mean {1000 * f.mean_error:.0f} mm)", zorder=2)
     a.set_xlabel("x [m]")
@@ -68,6 +72,7 @@ def run_demo(args) -> int:
     nominal_only = bool(getattr(args, "nominal", False))
     if nominal_only and args.model:
         from ..errors import ConfigError
+
         raise ConfigError("demo: give either --model or --nominal, not both")
     model = None if nominal_only else (Path(args.model) if args.model else resources.example_model())
     out = Path(args.output) if args.output else Path("generated") / "demo"
@@ -81,8 +86,10 @@ def run_demo(args) -> int:
         build(cfg, m, folder)
         solver = load(folder, threads=1)
         plant = SimplifiedSim(cfg.airframe, seed=0)
-        print(f"flying a lemniscate (r = 5 m, v_avg = {traj.v_avg:.1f} m/s, {traj.duration:.0f} s) at 50 Hz "
-              f"in the simplified simulator with drag and noise, {label} controller ...")
+        print(
+            f"flying a lemniscate (r = 5 m, v_avg = {traj.v_avg:.1f} m/s, {traj.duration:.0f} s) at 50 Hz "
+            f"in the simplified simulator with drag and noise, {label} controller ..."
+        )
         f = fly(solver, plant, traj)
         print(f"  {label}: {f.summary()}")
         for k, v in f.phase_us.items():
@@ -91,13 +98,14 @@ def run_demo(args) -> int:
         failures += f.failures
     if len(flights) == 2:
         n, lrn = flights["nominal"].mean_error, flights["learned"].mean_error
-        print(f"  the learned residual cuts the mean position error from {1000 * n:.1f} mm to {1000 * lrn:.1f} mm "
-              f"({n / max(lrn, 1e-12):.1f}x)")
-    if getattr(args, "log_csv", None):        # the last flight: the learned controller's, or the nominal alone
+        print(
+            f"  the learned residual cuts the mean position error from {1000 * n:.1f} mm to {1000 * lrn:.1f} mm "
+            f"({n / max(lrn, 1e-12):.1f}x)"
+        )
+    if getattr(args, "log_csv", None):  # the last flight: the learned controller's, or the nominal alone
         print(f"  flight log (CSV): {f.to_csv(args.log_csv)}")
     if getattr(args, "log_bag", None):
         print(f"  flight log (ROS 2 bag): {f.to_rosbag2(args.log_bag)}")
-    png = plot_comparison(flights, out / "demo_lemniscate.png",
-                          title=f"{cfg.name}: lemniscate {traj.v_avg:.1f} m/s")
+    png = plot_comparison(flights, out / "demo_lemniscate.png", title=f"{cfg.name}: lemniscate {traj.v_avg:.1f} m/s")
     print(f"  plot: {png}")
     return 0 if failures == 0 else 6
