@@ -77,6 +77,9 @@ def _cmd_bench(a) -> int:
     if a.what == "scaling":
         from . import scaling
         return scaling.main(a)
+    if a.what == "robust":
+        from . import robust
+        return robust.main(a)
     from . import bench
     return bench.main(a)
 
@@ -195,11 +198,14 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", default=None)
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
-    be.add_argument("what", choices=["qp", "scaling"], help="qp: RTI step against CasADi QP solvers; "
-                                                            "scaling: control rate against network size")
+    be.add_argument("what", choices=["qp", "scaling", "robust"],
+                    help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
+                         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)")
     be.add_argument("--quick", action="store_true")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")
+    be.add_argument("--work", default=None, help="robust: folder of the built solvers (default generated/robust)")
+    be.add_argument("--cases", default=None, help="robust: comma-separated case names (default: all)")
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
     return p

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -169,6 +170,30 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
     return head, body, protos
 
 
+def robust_context(cfg: Config) -> dict:
+    """Template values of the ``[robust]`` safeguards (see :class:`nmpcgen.config.RobustConfig`)."""
+    rb = cfg.robust
+    pi = cfg.spec.p_index
+    wp = [float(v) for v in cfg.ocp.Q[pi:pi + 3]]
+    wpn = [float(v) for v in cfg.ocp.Q_terminal[pi:pi + 3]]
+    # the clamp acts on the weighted distance sqrt(e^T W_p e); for isotropic weights its radius is
+    # exactly position_clamp metres
+    clamp = rb.position_clamp * math.sqrt(sum(wp) / 3.0) if rb.position_clamp > 0 else 0.0
+    clamp_n = rb.position_clamp * math.sqrt(sum(wpn) / 3.0) if rb.position_clamp > 0 else 0.0
+    return dict(double_cover=cfg.spec.quaternion is not None and rb.attitude_error == "double_cover",
+                p_index=pi, pos_clamp=_fmt(clamp) if clamp > 0 else None,
+                pos_clamp_n=_fmt(clamp_n) if clamp_n > 0 else None,
+                lm=_fmt(rb.lm) if rb.lm > 0 else None, jump_iterations=rb.jump_iterations,
+                jump_threshold=_fmt(rb.jump_threshold),
+                attitude_first=[_fmt(math.cos(math.radians(a))) for a in rb.attitude_first]
+                if rb.attitude_first is not None and cfg.spec.quaternion is not None else None,
+                v_index=cfg.spec.v_index,
+                approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
+                approach_r0=_fmt(rb.approach_radius),
+                tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
+                if rb.tilt_max > 0 and cfg.spec.quaternion is not None else None)
+
+
 def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
     """Render every file of the artefact in memory: returns {relative name: bytes}.
 
@@ -193,7 +218,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     ctx = dict(
         p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
         nv=ocp.N * cfg.nu, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
-        u_rest=[_fmt(v) for v in cfg.u_rest], v_index=cfg.spec.v_index, quat_index=cfg.spec.quaternion,
+        u_rest=[_fmt(v) for v in cfg.u_rest], quat_index=cfg.spec.quaternion,
         rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
         ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
         nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
@@ -201,7 +226,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
-        max_iter=cfg.qp.max_iter,
+        max_iter=cfg.qp.max_iter, **robust_context(cfg),
         warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
         sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
         residual=cfg.residual, layout=layout.to_dict(),

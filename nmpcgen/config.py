@@ -8,6 +8,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional, quadrotor only)
     [residual]   inputs, outputs, order
     [qp]         max_iter, warm_start, quat_tol, fallback
+    [robust]     attitude_error, position_clamp, lm, jump_iterations, jump_threshold (safeguards)
 
 The state and input sizes, the feature and output blocks a residual may use and the defaults of
 ``[ocp]`` and ``[residual]`` come from the model (:data:`MODELS`).
@@ -283,12 +284,76 @@ class QpConfig:
 
 
 @dataclass(frozen=True)
+class RobustConfig:
+    """Safeguards of the closed loop (``[robust]``; README, "Robust closed loop").  Each is optional; the
+    defaults are the ones the robustness matrix (``nmpcgen bench robust``) was measured with.
+
+    * ``attitude_error``: ``"double_cover"`` compares the attitude with whichever of ``q_ref`` and
+      ``-q_ref`` (the same attitude) is nearer, node by node; ``"components"`` is the plain
+      least-squares difference of the quaternion components (treats q and -q as opposite).
+    * ``position_clamp`` [m]: beyond this distance from its reference a node's position cost grows
+      linearly instead of quadratically (a Huber cost in the position weights' norm), so a far
+      waypoint pulls as hard as one ``position_clamp`` away; 0 turns it off.
+    * ``lm``: Levenberg-Marquardt regularisation added to the condensed Hessian's diagonal
+      (damps every QP step; the fixed point is unchanged); 0 turns it off.
+    * ``jump_iterations``, ``jump_threshold``: when the measured x0 differs from the iterate's
+      first node by more than ``jump_threshold`` in some component (SI units), ``feedback`` runs
+      up to ``jump_iterations`` further SQP iterations at that x0 (slots held) before it returns.
+    * ``attitude_first`` = [start, end] degrees: a node tilted beyond ``start`` has its position
+      and velocity errors scaled down (linearly in the cosine of the tilt) to nothing at ``end``,
+      so that a vehicle far from upright turns upright first instead of trading its attitude for
+      position (the upside-down trap: thrust would push it further down); None turns it off.
+    * ``tilt_max`` [deg], ``tilt_weight``: a soft tilt limit in the cost, ``tilt_weight *
+      max(0, s - s_max)^2`` per node with ``s = qx^2 + qy^2 = (1 - cos tilt) / 2``: zero below
+      ``tilt_max``, steep beyond it; 0 turns it off.  (A hard limit is a constraint's job.)
+    * ``approach_speed`` [m/s], ``approach_radius`` [m]: a far waypoint is approached at a bounded
+      speed.  Node k's position reference is pulled to within ``approach_radius + approach_speed
+      * k dt`` of the iterate's first position (the waypoint becomes a point moving towards it at
+      ``approach_speed``) and its velocity reference gains ``approach_speed`` towards the target;
+      a reference closer than that is left alone.  0 turns it off.
+    """
+
+    attitude_error: str = "double_cover"
+    position_clamp: float = 1.0
+    lm: float = 0.0
+    jump_iterations: int = 3
+    jump_threshold: float = 0.5
+    attitude_first: tuple | None = (80.0, 140.0)
+    tilt_max: float = 75.0
+    tilt_weight: float = 3000.0
+    approach_speed: float = 4.0
+    approach_radius: float = 0.5
+
+    def __post_init__(self):
+        p = "robust"
+        object.__setattr__(self, "approach_speed", _number(self.approach_speed, f"{p}.approach_speed", lo=0))
+        object.__setattr__(self, "approach_radius", _number(self.approach_radius, f"{p}.approach_radius", lo=0))
+        object.__setattr__(self, "tilt_max", _number(self.tilt_max, f"{p}.tilt_max", lo=0, hi=180))
+        object.__setattr__(self, "tilt_weight", _number(self.tilt_weight, f"{p}.tilt_weight", lo=0, lo_open=True))
+        if self.attitude_first is not None:
+            af = _vector(self.attitude_first, f"{p}.attitude_first", 2, lo=0, hi=180)
+            if not af[0] < af[1]:
+                raise ConfigError(f"{p}.attitude_first: expected [start, end] degrees with start < end, got {list(af)!r}")
+            object.__setattr__(self, "attitude_first", af)
+        if self.attitude_error not in ("double_cover", "components"):
+            raise ConfigError(f"{p}.attitude_error: expected 'double_cover' or 'components', got "
+                              f"{self.attitude_error!r}")
+        object.__setattr__(self, "position_clamp", _number(self.position_clamp, f"{p}.position_clamp", lo=0))
+        object.__setattr__(self, "lm", _number(self.lm, f"{p}.lm", lo=0))
+        object.__setattr__(self, "jump_iterations",
+                           _number(self.jump_iterations, f"{p}.jump_iterations", lo=0, hi=100, integer=True))
+        object.__setattr__(self, "jump_threshold",
+                           _number(self.jump_threshold, f"{p}.jump_threshold", lo=0, lo_open=True))
+
+
+@dataclass(frozen=True)
 class Config:
     name: str = "quad"
     airframe: Airframe = field(default_factory=Airframe)
     ocp: OcpConfig = field(default_factory=OcpConfig)
     residual: ResidualConfig = field(default_factory=ResidualConfig)
     qp: QpConfig = field(default_factory=QpConfig)
+    robust: RobustConfig = field(default_factory=RobustConfig)
     source: str | None = field(default=None, compare=False)
     model: str = "quadrotor"
 
@@ -362,7 +427,8 @@ def check_name(name, where: str = "name") -> str:
     return name
 
 
-_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig}
+_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig,
+           "robust": RobustConfig}
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:

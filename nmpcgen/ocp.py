@@ -88,6 +88,58 @@ def feature_function(cfg: Config) -> ca.Function:
 
 
 # ---------------------------------------------------------------------------------------------
+def shaped_reference(cfg: Config, x0, yref) -> np.ndarray:
+    """The reference the generated C's cost uses at a fixed point (its first node at ``x0``) with
+    ``[robust] approach_speed``: the tracking error d = p_ref_0 - p_0 that node k is asked to close
+    is limited to ``approach_radius + approach_speed * k dt``, the velocity reference gains
+    ``approach_speed`` along d.  Unchanged without it."""
+    rb = cfg.robust
+    yref = np.array(yref, dtype=float)
+    if rb.approach_speed <= 0:
+        return yref
+    pi, vi = cfg.spec.p_index, cfg.spec.v_index
+    d = yref[0, pi:pi + 3] - np.asarray(x0, dtype=float)[pi:pi + 3]
+    L = float(np.linalg.norm(d))
+    for k in range(yref.shape[0]):
+        rk = rb.approach_radius + rb.approach_speed * k * cfg.ocp.dt
+        if L > rk:
+            yref[k, pi:pi + 3] -= d * (1.0 - rk / L)
+            yref[k, vi:vi + 3] += rb.approach_speed * d / L
+    return yref
+
+
+# ---------------------------------------------------------------------------------------------
+def node_cost(cfg: Config, x, xref, w):
+    """State cost of one node, e^T diag(w) e with the error e of the generated C (``[robust]``):
+    the quaternion part against the nearer of q_ref and -q_ref (``attitude_error =
+    "double_cover"``), and beyond ``position_clamp`` a position cost that grows linearly with the
+    weighted distance d = sqrt(e_p^T W_p e_p) (Huber: d^2 up to c, then 2 c d - c^2)."""
+    w = np.asarray(w, dtype=float)
+    xref = np.asarray(xref, dtype=float)
+    e = x - xref
+    rb = cfg.robust
+    qi, pi = cfg.spec.quaternion, cfg.spec.p_index
+    mask = np.ones(cfg.nx)
+    J = 0
+    if qi is not None and rb.attitude_error == "double_cover":
+        mask[qi:qi + 4] = 0.0
+        wq = w[qi:qi + 4]
+        em, ep = x[qi:qi + 4] - xref[qi:qi + 4], x[qi:qi + 4] + xref[qi:qi + 4]
+        J = J + ca.fmin(ca.sum1(wq * em * em), ca.sum1(wq * ep * ep))
+    wp = w[pi:pi + 3]
+    c = float(rb.position_clamp * np.sqrt(wp.sum() / 3.0))
+    if c > 0:
+        mask[pi:pi + 3] = 0.0
+        d2 = ca.sum1(wp * e[pi:pi + 3] * e[pi:pi + 3])
+        J = J + ca.if_else(d2 <= c * c, d2, 2 * c * ca.sqrt(d2 + 1e-300) - c * c, True)
+    if qi is not None and rb.tilt_max > 0:
+        s_max = float((1.0 - np.cos(np.radians(rb.tilt_max))) / 2.0)
+        r = ca.fmax(0, x[qi + 1] * x[qi + 1] + x[qi + 2] * x[qi + 2] - s_max)
+        J = J + rb.tilt_weight * r * r
+    return J + ca.sum1(mask * w * e * e)
+
+
+# ---------------------------------------------------------------------------------------------
 def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
               residual: Callable | None = None):
     """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
@@ -102,7 +154,7 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
     NX, NU = cfg.nx, cfg.nu
     W = np.concatenate([cfg.ocp.Q, cfg.ocp.R])
     WN = np.asarray(cfg.ocp.Q_terminal)
-    yref = np.asarray(yref, dtype=float).reshape(N + 1, NX + NU)
+    yref = shaped_reference(cfg, x0, np.asarray(yref, dtype=float).reshape(N + 1, NX + NU))
     xs = [ca.MX.sym(f"x{k}", NX) for k in range(N + 1)]
     us = [ca.MX.sym(f"u{k}", NU) for k in range(N)]
     if slots is not None:
@@ -121,11 +173,11 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
     J = 0
     g = [xs[0] - np.asarray(x0, dtype=float)]
     for k in range(N):
-        yk = ca.vertcat(xs[k], us[k]) - yref[k]
-        J = J + ca.sum1(W * yk * yk)
+        J = J + node_cost(cfg, xs[k], yref[k, :NX], W[:NX])
+        eu = us[k] - yref[k, NX:]
+        J = J + ca.sum1(W[NX:] * eu * eu)
         g.append(step(k, xs[k], us[k]) - xs[k + 1])
-    eN = xs[N] - yref[N, :NX]
-    J = J + ca.sum1(WN * eN * eN)
+    J = J + node_cost(cfg, xs[N], yref[N, :NX], WN)
     w = []
     lbw, ubw = [], []
     rb = cfg.ocp.rate_bound
