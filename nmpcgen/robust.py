@@ -431,3 +431,87 @@ def main(a) -> int:
         (out / "robust.md").write_text(markdown(results, meta))
         print(f"wrote {out / 'robust.md'}", file=sys.stderr)
     return 0 if ok == len(results) else 1
+
+
+# --------------------------------------------------------------------------------------------
+# What the safeguards cost
+
+#: the closed loop without any safeguard (nmpcgen before the [robust] table)
+PLAIN = dict(attitude_error="components", position_clamp=0.0, jump_iterations=0, attitude_first=None,
+             tilt_max=0.0, approach_speed=0.0, lm=0.0)
+
+
+def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> list[dict]:
+    """Median prepare + feedback time [us] of the nominal solver of ``config_path`` per variant,
+    measured in interleaved rounds in one process: the shipped defaults against the plain solver
+    on a well-behaved flight (the 5 m circle at 2 m/s, tracked within cm: no safeguard acts), and
+    each safeguard where it acts (``jump_iterations``: every step's x0 off the prediction by 1 m/s;
+    ``tilt_max``: a reference tilted 80 deg; ``lm``: always)."""
+    import dataclasses
+    import gc
+
+    import nmpcgen
+    from .config import RobustConfig, load_config
+    base = load_config(config_path)
+    variants = {
+        "plain (no safeguards)": PLAIN,
+        "shipped defaults": {},
+        "defaults + lm = 1e-3": {"lm": 1e-3},
+    }
+    solvers = {}
+    for i, (label, rb) in enumerate(variants.items()):
+        cfg = base.replace(name=f"cost{i}", robust=dataclasses.replace(base.robust, **rb))
+        solvers[label] = (cfg, nmpcgen.load(nmpcgen.build(cfg, None, out_dir=Path(work) / f"cost{i}")))
+    circle = SteadyCircle(2.0, 10.0, airframe=base.airframe)
+    N = base.ocp.N
+
+    def flight(solver, cfg, kind):
+        X, U = circle.sample_grid(0.0, cfg.ocp.dt, N + 1)
+        x = X[0].copy()
+        solver.reset(x)
+        ts = []
+        for i in range(steps):
+            t = i * CONTROL_DT
+            X, U = circle.sample_grid(t, cfg.ocp.dt, N + 1)
+            yref = np.hstack([X, U])
+            if kind == "tilt":   # a reference tilted 80 deg about x: the tilt penalty acts at every node
+                yref[:, 3:7] = quat_axis_angle((1, 0, 0), math.radians(80.0))
+            xm = x.copy()
+            if kind == "jump":
+                xm[7] += 1.0 if i % 2 else -1.0
+            t0 = time.perf_counter_ns()
+            solver.set_reference(yref)
+            solver.prepare()
+            u = solver.feedback(xm)
+            ts.append((time.perf_counter_ns() - t0) * 1e-3)
+            x = solver.iterate()[0][1] if kind == "jump" else X[1]
+        return float(np.median(ts))
+
+    rows = {(label, kind): [] for label in variants for kind in ("calm", "jump", "tilt")}
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(rounds):
+            for (label, kind) in rows:
+                cfg, s = solvers[label]
+                s.raise_on_error = False
+                rows[(label, kind)].append(flight(s, cfg, kind))
+    finally:
+        if gc_was:
+            gc.enable()
+    ref = float(np.median(rows[("plain (no safeguards)", "calm")]))
+    out = []
+    for (label, kind), v in rows.items():
+        med = float(np.median(v))
+        out.append({"variant": label, "flight": kind, "step_median_us": med, "ratio_to_plain_calm": med / ref})
+    return out
+
+
+def costs_markdown(rows) -> str:
+    what = {"calm": "calm (2 m/s circle)", "jump": "x0 off by 1 m/s every step",
+            "tilt": "reference tilted 80 deg"}
+    lines = ["| solver | flight | step median [us] | / plain, calm |", "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {what[r['flight']]} | {r['step_median_us']:.1f} | "
+                     f"{r['ratio_to_plain_calm']:.2f} |")
+    return "\n".join(lines) + "\n"
