@@ -5,6 +5,7 @@ shell) so that a failed compile raises :class:`BuildError` with the command, the
 the compiler's output.  The module is named after the solver and the hash of every input, so two
 different solvers load side by side in one process and nothing is rebuilt when nothing changed.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -52,6 +53,7 @@ def module_name(name: str, digest: str) -> str:
 def artefact_sources(art_dir, name: str) -> list[str]:
     """The solver's C sources as the manifest lists them (older manifests: the default list)."""
     import json
+
     mpath = Path(art_dir) / "manifest.json"
     if mpath.is_file():
         try:
@@ -97,15 +99,26 @@ def build_module(art_dir, name: str) -> Path:
         ffi.emit_c_code(str(csrc))
     inc = sysconfig.get_paths()["include"]
     tmp = bdir / (mod + suffix + ".tmp")
-    cmd = [compiler(), "-shared", "-fPIC", *flags, "-fvisibility=default", f"-I{inc}", f"-I{art_dir}",
-           str(csrc), *[str(art_dir / s) for s in artefact_sources(art_dir, name)], "-o", str(tmp), "-lm"]
+    cmd = [
+        compiler(),
+        "-shared",
+        "-fPIC",
+        *flags,
+        "-fvisibility=default",
+        f"-I{inc}",
+        f"-I{art_dir}",
+        str(csrc),
+        *[str(art_dir / s) for s in artefact_sources(art_dir, name)],
+        "-o",
+        str(tmp),
+        "-lm",
+    ]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     except FileNotFoundError:
         raise BuildError(f"C compiler {compiler()!r} not found (set CC)", cmd) from None
     if res.returncode != 0:
-        raise BuildError(f"compiling solver {name!r} failed", cmd, res.returncode,
-                         (res.stdout + res.stderr).strip())
+        raise BuildError(f"compiling solver {name!r} failed", cmd, res.returncode, (res.stdout + res.stderr).strip())
     os.replace(tmp, target)
     # remove stale modules of earlier inputs
     for old in bdir.glob(f"_nmpcgen_{name}_*"):

@@ -3,6 +3,7 @@
 Exit codes: 0 success, 2 bad config or arguments, 3 bad model, 4 bad artefact, 5 build failure,
 6 solver failure, 1 anything unexpected.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,6 +25,7 @@ def _cmd_build(a) -> int:
     from .pipeline import build
     from .config import load_config
     import time
+
     t0 = time.perf_counter()
     cfg = load_config(a.config)
     out = build(cfg, a.model, a.output, compile=not a.no_compile, backend=a.backend)
@@ -35,6 +37,7 @@ def _cmd_build(a) -> int:
 
 def _cmd_inspect(a) -> int:
     from .solver import read_manifest, verify_artefact
+
     man = read_manifest(a.dir)
     verify_artefact(a.dir, man)
     if a.json:
@@ -43,12 +46,13 @@ def _cmd_inspect(a) -> int:
     d = man["dims"]
     print(f"solver     {man['name']}  ({a.dir})")
     print(f"model      {man.get('model', 'quadrotor')}")
-    print(f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
-          f"rate bounds={d['n_rate_bounds']}")
+    print(f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} rate bounds={d['n_rate_bounds']}")
     res = man.get("residual")
     if res:
-        print(f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "
-              f"order={res['order']} n_in={res['n_in']} n_out={res['n_out']} nslot={res['nslot']}")
+        print(
+            f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "
+            f"order={res['order']} n_in={res['n_in']} n_out={res['n_out']} nslot={res['nslot']}"
+        )
         print(f"slots      {json.dumps(res['offsets'])}; {res['J_order']}")
     else:
         print("residual   none (nominal solver)")
@@ -60,6 +64,7 @@ def _cmd_inspect(a) -> int:
 
 def _cmd_pack(a) -> int:
     from . import deploy
+
     out = Path(a.output) if a.output else Path(f"{Path(a.dir).resolve().name}.tar.gz")
     for note in deploy.pack_warnings(a.dir):
         print(f"nmpcgen: note: {note}", file=sys.stderr)
@@ -70,86 +75,124 @@ def _cmd_pack(a) -> int:
 
 def _cmd_demo(a) -> int:
     from .demo import run_demo
+
     return run_demo(a)
 
 
 def _cmd_bench(a) -> int:
     if a.what == "scaling":
         from . import scaling
+
         return scaling.main(a)
     if a.what == "robust":
         from . import robust
+
         return robust.main(a)
     from . import bench
+
     return bench.main(a)
 
 
 def _cmd_collect(a) -> int:
     from . import learn
+
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
     from . import learn
+
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
     from . import evaluate
+
     return evaluate.main(a)
 
 
 def _add_learning_parsers(sub) -> None:
     """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
-    c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
-                                       "labelled residual dataset (.npz)")
+    c = sub.add_parser(
+        "collect",
+        help="fly the nominal solver to random targets in the simulator; write a labelled residual dataset (.npz)",
+    )
     c.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
     c.add_argument("-o", "--output", default="generated/residual_data.npz", help="dataset file (.npz)")
     c.add_argument("--samples", type=int, default=20000, help="control steps to record (50 Hz; default 20000)")
     c.add_argument("--seed", type=int, default=0, help="seed of the targets and the plant's noise")
-    c.add_argument("--plant", choices=["simplified", "drag", "perfect"], default="simplified",
-                   help="simplified: drag and noise (default); drag: drag only; perfect: neither")
-    c.add_argument("--targets", choices=["pass", "stop"], default="pass",
-                   help="fly through the targets (default) or come to rest at each")
+    c.add_argument(
+        "--plant",
+        choices=["simplified", "drag", "perfect"],
+        default="simplified",
+        help="simplified: drag and noise (default); drag: drag only; perfect: neither",
+    )
+    c.add_argument(
+        "--targets",
+        choices=["pass", "stop"],
+        default="pass",
+        help="fly through the targets (default) or come to rest at each",
+    )
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_collect)
-    t = sub.add_parser("train", help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a "
-                                     "dataset; export TorchScript")
+    t = sub.add_parser(
+        "train",
+        help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a dataset; export TorchScript",
+    )
     t.add_argument("data", help="dataset from nmpcgen collect")
-    t.add_argument("--config", help="TOML config whose residual spec the model serves (default configs/quad_paper.toml)")
+    t.add_argument(
+        "--config", help="TOML config whose residual spec the model serves (default configs/quad_paper.toml)"
+    )
     t.add_argument("-o", "--output", default="generated/residual.pt", help="model file (TorchScript)")
     t.add_argument("--layers", type=int, default=3, help="hidden layers L of an N-L-W MLP (default 3)")
     t.add_argument("--width", type=int, default=32, help="hidden width W (default 32)")
     t.add_argument("--activation", default="tanh")
     t.add_argument("--factory", help="module:function (or file.py:function) returning an nn.Module for (n_in, n_out)")
     t.add_argument("--gp", type=int, metavar="M", help="a sparse-GP baseline with M inducing points per output axis")
-    t.add_argument("--gp-inputs", choices=["axis", "all"], default="axis",
-                   help="GP i sees feature i only (default) or all features")
+    t.add_argument(
+        "--gp-inputs",
+        choices=["axis", "all"],
+        default="axis",
+        help="GP i sees feature i only (default) or all features",
+    )
     t.add_argument("--lr", type=float, default=1e-4)
     t.add_argument("--batch", type=int, default=64)
     t.add_argument("--max-epochs", type=int, default=1000)
     t.add_argument("--patience", type=int, default=50, help="epochs without validation improvement before stopping")
-    t.add_argument("--loss-weights", metavar="W,W,...",
-                   help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
-                        "weight a noisy body-z label down")
+    t.add_argument(
+        "--loss-weights",
+        metavar="W,W,...",
+        help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
+        "weight a noisy body-z label down",
+    )
     t.add_argument("--val-fraction", type=float, default=0.2)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     t.add_argument("--report", help="training report JSON (default <output>.json, plot beside it)")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
-    e = sub.add_parser("eval", help="closed-loop tracking error and step time (paper Table III); one configuration "
-                                    "or, with --table, the whole table")
-    e.add_argument("--model", action="append",
-                   help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
-                        "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
-                        "n4_64, n5_128, or a .pt file (repeat or comma-separate)")
+    e = sub.add_parser(
+        "eval",
+        help="closed-loop tracking error and step time (paper Table III); one configuration "
+        "or, with --table, the whole table",
+    )
+    e.add_argument(
+        "--model",
+        action="append",
+        help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
+        "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
+        "n4_64, n5_128, or a .pt file (repeat or comma-separate)",
+    )
     e.add_argument("--track", action="append", choices=["circle", "lemniscate"])
     e.add_argument("--speed", action="append", help="speed label(s) [m/s] (repeat or comma-separate)")
     e.add_argument("--table", action="store_true", help="all models, tracks and speeds; write eval.md/json/png")
     e.add_argument("--quick", action="store_true", help="a reduced table: less data and training, speeds 2, 7, 12")
-    e.add_argument("--speed-def", choices=["paper", "peak"], default="paper",
-                   help="paper: the paper's code's v_max (default); peak: the reference's true peak speed")
+    e.add_argument(
+        "--speed-def",
+        choices=["paper", "peak"],
+        default="paper",
+        help="paper: the paper's code's v_max (default); peak: the reference's true peak speed",
+    )
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
     e.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
     e.add_argument("--data", help="dataset for training named models (default <work>/data.npz, collected if missing)")
@@ -157,11 +200,18 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--samples", type=int, help="samples to collect when the dataset is missing")
     e.add_argument("--max-epochs", type=int, help="training epochs at most for named MLPs")
     e.add_argument("--retrain", action="store_true", help="train named models again even if present")
-    e.add_argument("--mlp-inputs", metavar="F,F,...",
-                   help="residual inputs of the named MLPs (default: v_body,u where the config's residual is "
-                        "v_body -> a_body, as the paper's code; 'config': the config's inputs)")
-    e.add_argument("--jobs", type=int, help="models trained at once, one process and torch thread each "
-                                           "(default: 2, or 1 on a one-core machine); the results do not depend on it")
+    e.add_argument(
+        "--mlp-inputs",
+        metavar="F,F,...",
+        help="residual inputs of the named MLPs (default: v_body,u where the config's residual is "
+        "v_body -> a_body, as the paper's code; 'config': the config's inputs)",
+    )
+    e.add_argument(
+        "--jobs",
+        type=int,
+        help="models trained at once, one process and torch thread each "
+        "(default: 2, or 1 on a one-core machine); the results do not depend on it",
+    )
     e.add_argument("--seed", type=int, default=0, help="seed of data collection and training")
     e.add_argument("--out", default="benchmarks/results", help="folder of the table's files (with --table)")
     e.add_argument("--json", help="write every cell as JSON here")
@@ -179,9 +229,13 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
-    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
-                   help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
-                        "casadi: the exact MLP in every RK4 stage (the naive approach)")
+    b.add_argument(
+        "--backend",
+        default="taylor",
+        choices=["taylor", "c-taylor", "casadi"],
+        help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
+        "casadi: the exact MLP in every RK4 stage (the naive approach)",
+    )
     b.set_defaults(func=_cmd_build)
     i = sub.add_parser("inspect", help="print dims, slot layout and versions of a generated solver")
     i.add_argument("dir")
@@ -198,9 +252,12 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", default=None)
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
-    be.add_argument("what", choices=["qp", "scaling", "robust"],
-                    help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
-                         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)")
+    be.add_argument(
+        "what",
+        choices=["qp", "scaling", "robust"],
+        help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
+        "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)",
+    )
     be.add_argument("--quick", action="store_true")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")

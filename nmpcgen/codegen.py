@@ -5,6 +5,7 @@ after the solver) plus the stage functions emitted from CasADi's graph and ``man
 Rendering is deterministic (sorted keys, no timestamps, no host paths) and a file is written only
 when its content changed, so ``make`` stays incremental.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -76,36 +77,67 @@ def prototypes(p: str) -> list[tuple[str, str]]:
     """(doc, prototype) of every exported function, in header order."""
     s = f"{p}_nmpc_t"
     return [
-        ("Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
-         f"int {p}_nmpc_create({s} **s)"),
+        (
+            "Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
+            f"int {p}_nmpc_create({s} **s)",
+        ),
         ("Release a solver created by create (NULL is allowed).", f"void {p}_nmpc_free({s} *s)"),
-        ("Reset the iterate to x0 at every node (NULL: at rest at the origin) and the rest input (hover thrust); "
-         "clears the warm start.",
-         f"int {p}_nmpc_reset({s} *s, const double *x0)"),
-        ("Set the iterate: x (N+1) x NX, u N x NU.", f"int {p}_nmpc_set_iterate({s} *s, const double *x, const double *u)"),
-        ("Copy out the iterate (predicted states and inputs); either pointer may be NULL.",
-         f"int {p}_nmpc_get_iterate(const {s} *s, double *x, double *u)"),
-        ("Set the reference: (N+1) x NY, row k = [xref_k, uref_k] (row N: only xref is used).",
-         f"int {p}_nmpc_set_reference({s} *s, const double *yref)"),
-        ("Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate: N x NIN.",
-         f"int {p}_nmpc_features(const {s} *s, double *z)"),
-        ("Copy the network slots of all nodes: N x NSLOT (see the slot macros).",
-         f"int {p}_nmpc_set_residual({s} *s, const double *slots)"),
-        ("Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
-         f"double *{p}_nmpc_residual_buffer({s} *s)"),
-        ("Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
-         "prepare_finish).", f"int {p}_nmpc_prepare({s} *s)"),
-        ("First part of prepare, independent of the network: checks the iterate and computes the cost "
-         "gradients. It may run while the network phase fills the slot buffer.",
-         f"int {p}_nmpc_prepare_start({s} *s)"),
-        ("Rest of prepare, once the slots are in: linearise, condense and factorise (runs prepare_start's "
-         "part itself if the iterate or reference changed since).", f"int {p}_nmpc_prepare_finish({s} *s)"),
-        ("Feedback phase: solve for the measured state x0 (NX), write the command u0 (NU).",
-         f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)"),
-        ("Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
-         f"int {p}_nmpc_shift({s} *s)"),
-        ("Status and QP statistics of the last feedback.",
-         f"int {p}_nmpc_get_info(const {s} *s, {p}_nmpc_info_t *info)"),
+        (
+            "Reset the iterate to x0 at every node (NULL: at rest at the origin) and the rest input (hover thrust); "
+            "clears the warm start.",
+            f"int {p}_nmpc_reset({s} *s, const double *x0)",
+        ),
+        (
+            "Set the iterate: x (N+1) x NX, u N x NU.",
+            f"int {p}_nmpc_set_iterate({s} *s, const double *x, const double *u)",
+        ),
+        (
+            "Copy out the iterate (predicted states and inputs); either pointer may be NULL.",
+            f"int {p}_nmpc_get_iterate(const {s} *s, double *x, double *u)",
+        ),
+        (
+            "Set the reference: (N+1) x NY, row k = [xref_k, uref_k] (row N: only xref is used).",
+            f"int {p}_nmpc_set_reference({s} *s, const double *yref)",
+        ),
+        (
+            "Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate: N x NIN.",
+            f"int {p}_nmpc_features(const {s} *s, double *z)",
+        ),
+        (
+            "Copy the network slots of all nodes: N x NSLOT (see the slot macros).",
+            f"int {p}_nmpc_set_residual({s} *s, const double *slots)",
+        ),
+        (
+            "Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
+            f"double *{p}_nmpc_residual_buffer({s} *s)",
+        ),
+        (
+            "Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
+            "prepare_finish).",
+            f"int {p}_nmpc_prepare({s} *s)",
+        ),
+        (
+            "First part of prepare, independent of the network: checks the iterate and computes the cost "
+            "gradients. It may run while the network phase fills the slot buffer.",
+            f"int {p}_nmpc_prepare_start({s} *s)",
+        ),
+        (
+            "Rest of prepare, once the slots are in: linearise, condense and factorise (runs prepare_start's "
+            "part itself if the iterate or reference changed since).",
+            f"int {p}_nmpc_prepare_finish({s} *s)",
+        ),
+        (
+            "Feedback phase: solve for the measured state x0 (NX), write the command u0 (NU).",
+            f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)",
+        ),
+        (
+            "Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
+            f"int {p}_nmpc_shift({s} *s)",
+        ),
+        (
+            "Status and QP statistics of the last feedback.",
+            f"int {p}_nmpc_get_info(const {s} *s, {p}_nmpc_info_t *info)",
+        ),
         ("Name of a status code.", f"const char *{p}_nmpc_status_string(int status)"),
     ]
 
@@ -121,9 +153,14 @@ def template_dir() -> Path:
 
 
 def _env() -> jinja2.Environment:
-    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
-                              undefined=jinja2.StrictUndefined, autoescape=False,
-                              keep_trailing_newline=True, trim_blocks=True, lstrip_blocks=True)
+    return jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(template_dir())),
+        undefined=jinja2.StrictUndefined,
+        autoescape=False,
+        keep_trailing_newline=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
 
 
 def _fmt(v: float) -> str:
@@ -159,14 +196,19 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
         proto, d = emit_function(f, cname, doc)
         protos.append(proto)
         defs.append(d)
-    head = (f"/* {p}_casadi.h - per-node functions of solver \"{p}\", emitted by nmpcgen {__version__}\n"
-            f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
-            f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
-            f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
-            + "\n".join(protos) + f"\n\n#endif /* {p.upper()}_CASADI_H */\n")
-    body = (f"/* {p}_casadi.c - per-node functions of solver \"{p}\", emitted by nmpcgen {__version__}\n"
-            f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
-            f"#include \"{p}_casadi.h\"\n\n#include <math.h>\n\n" + "\n".join(defs))
+    head = (
+        f'/* {p}_casadi.h - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
+        f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
+        f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
+        f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
+        + "\n".join(protos)
+        + f"\n\n#endif /* {p.upper()}_CASADI_H */\n"
+    )
+    body = (
+        f'/* {p}_casadi.c - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
+        f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
+        f'#include "{p}_casadi.h"\n\n#include <math.h>\n\n' + "\n".join(defs)
+    )
     return head, body, protos
 
 
@@ -174,24 +216,30 @@ def robust_context(cfg: Config) -> dict:
     """Template values of the ``[robust]`` safeguards (see :class:`nmpcgen.config.RobustConfig`)."""
     rb = cfg.robust
     pi = cfg.spec.p_index
-    wp = [float(v) for v in cfg.ocp.Q[pi:pi + 3]]
-    wpn = [float(v) for v in cfg.ocp.Q_terminal[pi:pi + 3]]
+    wp = [float(v) for v in cfg.ocp.Q[pi : pi + 3]]
+    wpn = [float(v) for v in cfg.ocp.Q_terminal[pi : pi + 3]]
     # the clamp acts on the weighted distance sqrt(e^T W_p e); for isotropic weights its radius is
     # exactly position_clamp metres
     clamp = rb.position_clamp * math.sqrt(sum(wp) / 3.0) if rb.position_clamp > 0 else 0.0
     clamp_n = rb.position_clamp * math.sqrt(sum(wpn) / 3.0) if rb.position_clamp > 0 else 0.0
-    return dict(double_cover=cfg.spec.quaternion is not None and rb.attitude_error == "double_cover",
-                p_index=pi, pos_clamp=_fmt(clamp) if clamp > 0 else None,
-                pos_clamp_n=_fmt(clamp_n) if clamp_n > 0 else None,
-                lm=_fmt(rb.lm) if rb.lm > 0 else None, jump_iterations=rb.jump_iterations,
-                jump_threshold=_fmt(rb.jump_threshold),
-                attitude_first=[_fmt(math.cos(math.radians(a))) for a in rb.attitude_first]
-                if rb.attitude_first is not None and cfg.spec.quaternion is not None else None,
-                v_index=cfg.spec.v_index,
-                approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
-                approach_r0=_fmt(rb.approach_radius),
-                tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
-                if rb.tilt_max > 0 and cfg.spec.quaternion is not None else None)
+    return dict(
+        double_cover=cfg.spec.quaternion is not None and rb.attitude_error == "double_cover",
+        p_index=pi,
+        pos_clamp=_fmt(clamp) if clamp > 0 else None,
+        pos_clamp_n=_fmt(clamp_n) if clamp_n > 0 else None,
+        lm=_fmt(rb.lm) if rb.lm > 0 else None,
+        jump_iterations=rb.jump_iterations,
+        jump_threshold=_fmt(rb.jump_threshold),
+        attitude_first=[_fmt(math.cos(math.radians(a))) for a in rb.attitude_first]
+        if rb.attitude_first is not None and cfg.spec.quaternion is not None
+        else None,
+        v_index=cfg.spec.v_index,
+        approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
+        approach_r0=_fmt(rb.approach_radius),
+        tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
+        if rb.tilt_max > 0 and cfg.spec.quaternion is not None
+        else None,
+    )
 
 
 def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
@@ -207,31 +255,59 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     exact = None
     if backend == "c-taylor":
         from . import ctaylor
+
         mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
         mlp_real = ctaylor.precision(model)
         mlp_files = {f"{p}_mlp.h": mh.encode(), f"{p}_mlp.c": mc.encode()}
     elif backend == "casadi":
         from .residual import to_casadi
+
         exact = lambda z: to_casadi(model, z)  # noqa: E731
     ocp = cfg.ocp
     ng = 3 * ocp.N if ocp.rate_bound is not None else 0
     ctx = dict(
-        p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
-        nv=ocp.N * cfg.nu, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
-        u_rest=[_fmt(v) for v in cfg.u_rest], quat_index=cfg.spec.quaternion,
+        p=p,
+        P=p.upper(),
+        version=__version__,
+        nx=cfg.nx,
+        nu=cfg.nu,
+        N=ocp.N,
+        dt=_fmt(ocp.dt),
+        nv=ocp.N * cfg.nu,
+        model=cfg.model,
+        model_doc=cfg.spec.doc,
+        x_rest=[_fmt(v) for v in cfg.x_rest],
+        u_rest=[_fmt(v) for v in cfg.u_rest],
+        quat_index=cfg.spec.quaternion,
         rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
-        ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
-        nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
-        prototypes=prototypes(p), Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],
-        QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
+        ng=ng,
+        order=layout.order,
+        nin=layout.n_in,
+        nout=layout.n_out,
+        nslot=layout.nslot,
+        slot_defines=layout.c_defines(p),
+        statuses=STATUSES,
+        prototypes=prototypes(p),
+        Q=[_fmt(v) for v in ocp.Q],
+        R=[_fmt(v) for v in ocp.R],
+        QN=[_fmt(v) for v in ocp.Q_terminal],
+        u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
-        max_iter=cfg.qp.max_iter, **robust_context(cfg),
-        warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
-        sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
-        residual=cfg.residual, layout=layout.to_dict(),
+        max_iter=cfg.qp.max_iter,
+        **robust_context(cfg),
+        warm_start=cfg.qp.warm_start,
+        quat_tol=_fmt(cfg.qp.quat_tol),
+        fallback=cfg.qp.fallback,
+        sources=c_sources(p, backend),
+        backend=backend,
+        mlp_work=mlp_work,
+        mlp_real=mlp_real,
+        residual=cfg.residual,
+        layout=layout.to_dict(),
         # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none
-        torch_net=bool(layout.order) and backend != "c-taylor", c_net=backend == "c-taylor",
+        torch_net=bool(layout.order) and backend != "c-taylor",
+        c_net=backend == "c-taylor",
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
@@ -249,25 +325,48 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     return files
 
 
-def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str | None,
-                  extra: dict | None = None, backend: str = "taylor") -> dict:
+def make_manifest(
+    cfg: Config,
+    layout: SlotLayout,
+    files: dict,
+    model_sha: str | None,
+    extra: dict | None = None,
+    backend: str = "taylor",
+) -> dict:
     import torch  # versions only
+
     man = {
         "format": 1,
         "name": cfg.name,
-        "versions": {"nmpcgen": __version__, "casadi": ca.__version__, "torch": torch.__version__,
-                     "numpy": np.__version__, "python": platform.python_version()},
+        "versions": {
+            "nmpcgen": __version__,
+            "casadi": ca.__version__,
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
         "model": cfg.model,
-        "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
-                 "nv": cfg.ocp.N * cfg.nu, "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0},
-        "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
-                     **layout.to_dict()} if layout.order else None,
+        "dims": {
+            "nx": cfg.nx,
+            "nu": cfg.nu,
+            "ny": cfg.nx + cfg.nu,
+            "N": cfg.ocp.N,
+            "dt": cfg.ocp.dt,
+            "nv": cfg.ocp.N * cfg.nu,
+            "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0,
+        },
+        "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs), **layout.to_dict()}
+        if layout.order
+        else None,
         "backend": backend if model_sha else None,
         "sources": c_sources(cfg.name, backend),
         "statuses": {name: value for name, value, _ in STATUSES},
         "config": cfg.to_dict(),
-        "sha256": {"config": cfg.sha256(), "model": model_sha,
-                   "files": {k: sha256_bytes(v) for k, v in sorted(files.items())}},
+        "sha256": {
+            "config": cfg.sha256(),
+            "model": model_sha,
+            "files": {k: sha256_bytes(v) for k, v in sorted(files.items())},
+        },
     }
     if extra:
         man.update(extra)
@@ -290,5 +389,4 @@ def write_artefact(out_dir: Path, files: dict, manifest: dict) -> None:
     for name, data in sorted(files.items()):
         (out_dir / name).parent.mkdir(parents=True, exist_ok=True)  # runner/
         write_if_changed(out_dir / name, data)
-    write_if_changed(out_dir / "manifest.json",
-                     (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+    write_if_changed(out_dir / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())

@@ -16,6 +16,7 @@ The state and input sizes, the feature and output blocks a residual may use and 
 Every value is checked when the config is built; an error names the field (``ocp.N``), the value
 given and what is allowed.  Unknown keys are errors, never ignored.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,18 +39,18 @@ NU = 4
 #: state and input, kept symbolic and exact in CasADi (see :mod:`nmpcgen.model`); which blocks a
 #: model offers is in :data:`MODELS`.
 FEATURE_BLOCKS = {
-    "v_body": 3,   # body-frame linear velocity R(q)^T v
+    "v_body": 3,  # body-frame linear velocity R(q)^T v
     "v_world": 3,  # world-frame linear velocity v
-    "w": 3,        # body rates
-    "q": 4,        # attitude quaternion (w, x, y, z)
-    "u": 4,        # normalised rotor thrusts
-    "p": 3,        # world-frame position (double integrator)
-    "a_cmd": 3,    # commanded acceleration (the double integrator's input)
+    "w": 3,  # body rates
+    "q": 4,  # attitude quaternion (w, x, y, z)
+    "u": 4,  # normalised rotor thrusts
+    "p": 3,  # world-frame position (double integrator)
+    "a_cmd": 3,  # commanded acceleration (the double integrator's input)
 }
 #: Output targets of a residual and where they enter x'.
 OUTPUT_BLOCKS = {
-    "a_body": 3,      # body-frame linear acceleration: v' += R(q) y
-    "a_world": 3,     # world-frame linear acceleration: v' += y
+    "a_body": 3,  # body-frame linear acceleration: v' += R(q) y
+    "a_world": 3,  # world-frame linear acceleration: v' += y
     "alpha_body": 3,  # angular acceleration: w' += y
 }
 
@@ -63,39 +64,89 @@ class ModelSpec:
     nx: int
     nu: int
     doc: str
-    p_index: int          # x[p_index : p_index + 3] = world position
-    v_index: int          # x[v_index : v_index + 3] = world velocity
-    x_rest: tuple         # state at rest at the origin
-    features: tuple       # FEATURE_BLOCKS this model offers
-    outputs: tuple        # OUTPUT_BLOCKS this model offers
+    p_index: int  # x[p_index : p_index + 3] = world position
+    v_index: int  # x[v_index : v_index + 3] = world velocity
+    x_rest: tuple  # state at rest at the origin
+    features: tuple  # FEATURE_BLOCKS this model offers
+    outputs: tuple  # OUTPUT_BLOCKS this model offers
     Q: tuple
     R: tuple
     u_min: tuple
     u_max: tuple
-    residual: tuple       # default (inputs, outputs)
+    residual: tuple  # default (inputs, outputs)
     quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
 
 
 MODELS = {
     "quadrotor": ModelSpec(
-        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts "
-        "(DESIGN §2)", p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
-        features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
-        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
-        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3),
+        nx=NX,
+        nu=NU,
+        doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts (DESIGN §2)",
+        p_index=0,
+        v_index=7,
+        x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
+        features=("v_body", "v_world", "w", "q", "u"),
+        outputs=("a_body", "a_world", "alpha_body"),
+        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05),
+        R=(0.1,) * 4,
+        u_min=(0.0,) * 4,
+        u_max=(1.0,) * 4,
+        residual=(("v_body",), ("a_body",)),
+        quaternion=3,
+    ),
     "double_integrator": ModelSpec(
-        nx=6, nu=3, doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
-        "(the paper's Table II model)", p_index=0, v_index=3, x_rest=(0.0,) * 6,
-        features=("p", "v_world", "a_cmd"), outputs=("a_world",),
-        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
-        residual=(("v_world",), ("a_world",))),
+        nx=6,
+        nu=3,
+        doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u (the paper's Table II model)",
+        p_index=0,
+        v_index=3,
+        x_rest=(0.0,) * 6,
+        features=("p", "v_world", "a_cmd"),
+        outputs=("a_world",),
+        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05),
+        R=(0.1,) * 3,
+        u_min=(-20.0,) * 3,
+        u_max=(20.0,) * 3,
+        residual=(("v_world",), ("a_world",)),
+    ),
 }
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 C_KEYWORDS = {
-    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
-    "enum", "extern", "float", "for", "goto", "if", "inline", "int", "long", "register",
-    "restrict", "return", "short", "signed", "sizeof", "static", "struct", "switch", "typedef",
-    "union", "unsigned", "void", "volatile", "while", "main",
+    "auto",
+    "break",
+    "case",
+    "char",
+    "const",
+    "continue",
+    "default",
+    "do",
+    "double",
+    "else",
+    "enum",
+    "extern",
+    "float",
+    "for",
+    "goto",
+    "if",
+    "inline",
+    "int",
+    "long",
+    "register",
+    "restrict",
+    "return",
+    "short",
+    "signed",
+    "sizeof",
+    "static",
+    "struct",
+    "switch",
+    "typedef",
+    "union",
+    "unsigned",
+    "void",
+    "volatile",
+    "while",
+    "main",
 }
 
 
@@ -110,7 +161,8 @@ def _check_keys(table: Mapping[str, Any], allowed, prefix: str) -> None:
     if unknown:
         raise ConfigError(
             f"{_where(prefix, unknown[0])}: unknown key (value {table[unknown[0]]!r}); "
-            f"allowed keys in [{prefix or 'top level'}] are {', '.join(sorted(allowed))}")
+            f"allowed keys in [{prefix or 'top level'}] are {', '.join(sorted(allowed))}"
+        )
 
 
 def _number(value, where: str, *, lo=None, hi=None, lo_open=False, integer=False) -> float:
@@ -160,7 +212,8 @@ class Airframe:
         if 4 * self.max_thrust <= self.mass * self.gravity:
             raise ConfigError(
                 f"airframe.max_thrust: value {self.max_thrust!r} cannot lift the vehicle; expected "
-                f"4 * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+                f"4 * max_thrust > mass * gravity = {self.mass * self.gravity:g} N"
+            )
 
     @property
     def hover_thrust(self) -> float:
@@ -193,8 +246,7 @@ class OcpConfig:
         object.__setattr__(self, "N", _number(self.N, f"{p}.N", lo=1, hi=200, integer=True))
         object.__setattr__(self, "dt", _number(self.dt, f"{p}.dt", lo=0, hi=10.0, lo_open=True))
         if self.rate_bound is not None:
-            object.__setattr__(self, "rate_bound",
-                               _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
+            object.__setattr__(self, "rate_bound", _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
 
     def resolved(self, spec: ModelSpec) -> "OcpConfig":
         """This table with the model's defaults filled in, every vector checked against its sizes."""
@@ -212,8 +264,10 @@ class OcpConfig:
             if not lo < hi:
                 raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
         if self.rate_bound is not None and spec.quaternion is None:
-            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
-                              f"model 'quadrotor' has; remove it")
+            raise ConfigError(
+                f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
+                f"model 'quadrotor' has; remove it"
+            )
         out = dataclasses.replace(self)
         for k, v in vals.items():
             object.__setattr__(out, k, v)
@@ -243,8 +297,7 @@ class ResidualConfig:
         for key, blocks in (("inputs", FEATURE_BLOCKS), ("outputs", OUTPUT_BLOCKS)):
             val = getattr(self, key)
             if isinstance(val, str) or not isinstance(val, (list, tuple)) or not val:
-                raise ConfigError(f"{p}.{key}: expected a non-empty list of names from "
-                                  f"{sorted(blocks)}, got {val!r}")
+                raise ConfigError(f"{p}.{key}: expected a non-empty list of names from {sorted(blocks)}, got {val!r}")
             for i, name in enumerate(val):
                 if name not in blocks:
                     raise ConfigError(f"{p}.{key}[{i}]: unknown block {name!r}; expected one of {sorted(blocks)}")
@@ -252,7 +305,9 @@ class ResidualConfig:
                 raise ConfigError(f"{p}.{key}: blocks must not repeat, got {list(val)!r}")
             object.__setattr__(self, key, tuple(val))
         if "a_body" in self.outputs and "a_world" in self.outputs:
-            raise ConfigError(f"{p}.outputs: 'a_body' and 'a_world' both target v'; choose one, got {list(self.outputs)!r}")
+            raise ConfigError(
+                f"{p}.outputs: 'a_body' and 'a_world' both target v'; choose one, got {list(self.outputs)!r}"
+            )
         if isinstance(self.order, bool) or self.order not in (1, 2):
             raise ConfigError(f"{p}.order: expected 1 or 2, got {self.order!r}")
 
@@ -270,8 +325,8 @@ class QpConfig:
     """Options of the generated QP solver."""
 
     max_iter: int = 1000
-    warm_start: str = "shift"   # "shift": shift the iterate and active set in shift(); "keep": keep them
-    quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
+    warm_start: str = "shift"  # "shift": shift the iterate and active set in shift(); "keep": keep them
+    quat_tol: float = 0.05  # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
 
     def __post_init__(self):
@@ -333,17 +388,22 @@ class RobustConfig:
         if self.attitude_first is not None:
             af = _vector(self.attitude_first, f"{p}.attitude_first", 2, lo=0, hi=180)
             if not af[0] < af[1]:
-                raise ConfigError(f"{p}.attitude_first: expected [start, end] degrees with start < end, got {list(af)!r}")
+                raise ConfigError(
+                    f"{p}.attitude_first: expected [start, end] degrees with start < end, got {list(af)!r}"
+                )
             object.__setattr__(self, "attitude_first", af)
         if self.attitude_error not in ("double_cover", "components"):
-            raise ConfigError(f"{p}.attitude_error: expected 'double_cover' or 'components', got "
-                              f"{self.attitude_error!r}")
+            raise ConfigError(
+                f"{p}.attitude_error: expected 'double_cover' or 'components', got {self.attitude_error!r}"
+            )
         object.__setattr__(self, "position_clamp", _number(self.position_clamp, f"{p}.position_clamp", lo=0))
         object.__setattr__(self, "lm", _number(self.lm, f"{p}.lm", lo=0))
-        object.__setattr__(self, "jump_iterations",
-                           _number(self.jump_iterations, f"{p}.jump_iterations", lo=0, hi=100, integer=True))
-        object.__setattr__(self, "jump_threshold",
-                           _number(self.jump_threshold, f"{p}.jump_threshold", lo=0, lo_open=True))
+        object.__setattr__(
+            self, "jump_iterations", _number(self.jump_iterations, f"{p}.jump_iterations", lo=0, hi=100, integer=True)
+        )
+        object.__setattr__(
+            self, "jump_threshold", _number(self.jump_threshold, f"{p}.jump_threshold", lo=0, lo_open=True)
+        )
 
 
 @dataclass(frozen=True)
@@ -366,14 +426,19 @@ class Config:
         res = self.residual
         left_out = getattr(res, "_left_out", (False, False))
         if self.model != "quadrotor" and any(left_out):  # blocks left out are the model's defaults
-            res = ResidualConfig(inputs=spec.residual[0] if left_out[0] else res.inputs,
-                                 outputs=spec.residual[1] if left_out[1] else res.outputs, order=res.order)
+            res = ResidualConfig(
+                inputs=spec.residual[0] if left_out[0] else res.inputs,
+                outputs=spec.residual[1] if left_out[1] else res.outputs,
+                order=res.order,
+            )
             object.__setattr__(self, "residual", res)
         for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
             for i, name in enumerate(getattr(res, key)):
                 if name not in offered:
-                    raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
-                                      f"{self.model!r}; expected one of {list(offered)}")
+                    raise ConfigError(
+                        f"residual.{key}[{i}]: block {name!r} is not available with model "
+                        f"{self.model!r}; expected one of {list(offered)}"
+                    )
 
     @property
     def spec(self) -> ModelSpec:
@@ -422,13 +487,14 @@ def check_name(name, where: str = "name") -> str:
     """A solver name becomes C identifiers, file names and a Python module name: only lower-case
     letters, digits and underscores, starting with a letter, at most 32 characters."""
     if not isinstance(name, str) or not NAME_RE.match(name) or name in C_KEYWORDS:
-        raise ConfigError(f"{where}: invalid solver name {name!r}; expected lower-case letters, digits and "
-                          f"'_', starting with a letter, at most 32 characters, not a C keyword")
+        raise ConfigError(
+            f"{where}: invalid solver name {name!r}; expected lower-case letters, digits and "
+            f"'_', starting with a letter, at most 32 characters, not a C keyword"
+        )
     return name
 
 
-_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig,
-           "robust": RobustConfig}
+_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig, "robust": RobustConfig}
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:

@@ -34,6 +34,7 @@ The closed loop (shared with the runner, which repeats it in C++ bit for bit on 
 with ``dyn`` = ``<name>_casadi_dyn``: the plant is the solver's model with the network evaluated
 at the true state and input (for a nominal solver, the nominal model).
 """
+
 from __future__ import annotations
 
 import gzip
@@ -83,9 +84,18 @@ _BUILD_DIRS = ("_build", "build", "__pycache__")
 # the reference and the closed loop
 
 
-def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index: int = 7, *,
-                     radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT,
-                     period: float = CIRCLE_PERIOD) -> np.ndarray:
+def circle_reference(
+    N: int,
+    dt: float,
+    u_rest,
+    step: int,
+    x_rest=None,
+    v_index: int = 7,
+    *,
+    radius: float = CIRCLE_RADIUS,
+    height: float = CIRCLE_HEIGHT,
+    period: float = CIRCLE_PERIOD,
+) -> np.ndarray:
     """(N+1, nx+nu) reference window of control step ``step``: row k = [x_ref, u_ref] at time
     (step + k) dt on the circle: the rest state ``x_rest`` (default: the quadrotor's, level and with
     zero body rates) with the circle's position and world velocity (at ``x[v_index:]``), and the rest
@@ -112,8 +122,9 @@ def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index:
     return y
 
 
-def initial_state(x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT,
-                  drop: float = START_DROP) -> np.ndarray:
+def initial_state(
+    x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT, drop: float = START_DROP
+) -> np.ndarray:
     """At rest (level, for the quadrotor), ``drop`` (0.2 m) below the circle's start point."""
     x = np.array(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
     x[0] = radius
@@ -157,9 +168,10 @@ class _Plant:
         self._xn = np.zeros(solver.nx)
         self._z = np.zeros((1, max(solver.nin, 1)))
         self._p = np.zeros((1, max(solver.nslot, 1)))
-        self._ptr = {k: ffi.cast("double *", a.ctypes.data)
-                     for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z),
-                                  ("p", self._p))}
+        self._ptr = {
+            k: ffi.cast("double *", a.ctypes.data)
+            for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z), ("p", self._p))
+        }
         self._mlp = None
         if solver.backend == "c-taylor":
             # the C function fills all N nodes: every row gets the same z, row 0's slots are taken
@@ -167,7 +179,9 @@ class _Plant:
             self._zn = np.zeros((solver.N, solver.nin))
             self._pn = np.zeros((solver.N, solver.nslot))
             self._work = ffi.new(f"{name}_mlp_real[]", getattr(lib, f"{name.upper()}_MLP_WORK"))
-            self._ptr.update(zn=ffi.cast("double *", self._zn.ctypes.data), pn=ffi.cast("double *", self._pn.ctypes.data))
+            self._ptr.update(
+                zn=ffi.cast("double *", self._zn.ctypes.data), pn=ffi.cast("double *", self._pn.ctypes.data)
+            )
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         P = self._ptr
@@ -192,14 +206,21 @@ def fly(solver, steps: int) -> Flight:
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     from .config import from_dict
+
     cfg = from_dict(solver.manifest["config"])
     N, dt = solver.N, float(solver.dt)
     plant = _Plant(solver)
     nslot = solver.nslot
     x = initial_state(cfg.x_rest)
-    rec = Flight(x_init=x.copy(), yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)), slots=np.zeros((steps, N, nslot)),
-                 x0=np.zeros((steps, cfg.nx)), u0=np.zeros((steps, cfg.nu)), status=np.zeros(steps, dtype=int),
-                 timings={k: np.zeros(steps) for k in ("network_us", "prepare_us", "feedback_us")})
+    rec = Flight(
+        x_init=x.copy(),
+        yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)),
+        slots=np.zeros((steps, N, nslot)),
+        x0=np.zeros((steps, cfg.nx)),
+        u0=np.zeros((steps, cfg.nu)),
+        status=np.zeros(steps, dtype=int),
+        timings={k: np.zeros(steps) for k in ("network_us", "prepare_us", "feedback_us")},
+    )
     raise_on_error = solver.raise_on_error
     solver.raise_on_error = False  # record fallback commands instead of stopping the flight
     try:
@@ -258,8 +279,13 @@ def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Fligh
         raise ArtefactError(f"vector file: expected {nx + steps * per} numbers for {steps} steps, got {vals.size}")
     body = vals[nx:].reshape(steps, per)
     a, b, c = (N + 1) * ny, (N + 1) * ny + N * nslot, (N + 1) * ny + N * nslot + nx
-    return Flight(x_init=vals[:nx].copy(), yref=body[:, :a].reshape(steps, N + 1, ny),
-                  slots=body[:, a:b].reshape(steps, N, nslot), x0=body[:, b:c].copy(), u0=body[:, c:].copy())
+    return Flight(
+        x_init=vals[:nx].copy(),
+        yref=body[:, :a].reshape(steps, N + 1, ny),
+        slots=body[:, a:b].reshape(steps, N, nslot),
+        x0=body[:, b:c].copy(),
+        u0=body[:, c:].copy(),
+    )
 
 
 def vector_steps(N: int, nslot: int, nx: int = NX, nu: int = NU) -> int:
@@ -279,6 +305,7 @@ def write_vectors(art_dir, steps: int | None = None) -> Path:
     record the file's sha256 in the manifest.  Returns the file's path."""
     from . import codegen
     from .solver import Solver
+
     art_dir = Path(art_dir)
     solver = Solver(art_dir)
     if steps is None:
@@ -348,7 +375,7 @@ def portable_torchscript(data: bytes) -> bytes:
         h.update(rel.encode() + b"\0" + hashlib.sha256(body).digest())
     had_id = f"{root}/.data/serialization_id" in names
     if had_id:  # 40 decimal digits, like torch's own ids
-        records.append((".data/serialization_id", str(int(h.hexdigest(), 16) % 10 ** 40).zfill(40).encode()))
+        records.append((".data/serialization_id", str(int(h.hexdigest(), 16) % 10**40).zfill(40).encode()))
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zout:
         for rel, body in records:
@@ -380,6 +407,7 @@ def bundle_files(art_dir) -> list[str]:
     the manifest; sorted.  Raises :class:`ArtefactError` when the artefact does not verify or the
     manifest lists a build product."""
     from .solver import verify_artefact
+
     man = verify_artefact(art_dir)
     names = sorted(set(man["sha256"]["files"]) | {"manifest.json"})
     for n in names:
@@ -439,6 +467,7 @@ def pack_bytes(art_dir, prefix: str | None = None) -> bytes:
 def pack(art_dir, out, prefix: str | None = None) -> Path:
     """Write the source bundle of ``art_dir`` to ``out`` (a ``.tar.gz``); see :func:`pack_bytes`."""
     from . import codegen
+
     out = Path(out)
     data = pack_bytes(art_dir, prefix)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -452,10 +481,14 @@ def pack_warnings(art_dir) -> list[str]:
     notes = []
     names = bundle_files(art_dir)
     if VECTORS not in names:
-        notes.append(f"{VECTORS} missing (artefact generated without compiling): `make check` in the "
-                     f"bundle cannot run; rebuild with `nmpcgen build` to record test vectors")
+        notes.append(
+            f"{VECTORS} missing (artefact generated without compiling): `make check` in the "
+            f"bundle cannot run; rebuild with `nmpcgen build` to record test vectors"
+        )
     for n in names:
         if n.endswith(".pt") and torchscript_debug_records((art_dir / n).read_bytes()):
-            notes.append(f"{n} holds TorchScript debug records, which may name paths of the host it was "
-                         f"saved on; it is packed as given (nmpcgen.deploy.portable_torchscript strips them)")
+            notes.append(
+                f"{n} holds TorchScript debug records, which may name paths of the host it was "
+                f"saved on; it is packed as given (nmpcgen.deploy.portable_torchscript strips them)"
+            )
     return notes

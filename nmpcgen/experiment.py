@@ -4,6 +4,7 @@
 returns what a person would look at: the flown and reference positions, the commands, the
 tracking error and the per-phase step times.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -11,16 +12,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-
 @dataclass
 class Flight:
-    t: np.ndarray            # (T,) time of each control step [s]
-    x: np.ndarray            # (T+1, 13) flown states
-    u: np.ndarray            # (T, 4) commands
-    x_ref: np.ndarray        # (T+1, 13) reference states at the same times
-    step_us: np.ndarray      # (T,) solver step: network + prepare + feedback [us]
+    t: np.ndarray  # (T,) time of each control step [s]
+    x: np.ndarray  # (T+1, 13) flown states
+    u: np.ndarray  # (T, 4) commands
+    x_ref: np.ndarray  # (T+1, 13) reference states at the same times
+    step_us: np.ndarray  # (T,) solver step: network + prepare + feedback [us]
     phase_us: dict = field(default_factory=dict)  # name -> (T,) [us]
-    failures: int = 0        # feedback steps that returned a non-OK status
+    failures: int = 0  # feedback steps that returned a non-OK status
 
     @property
     def position_error(self) -> np.ndarray:
@@ -34,12 +34,14 @@ class Flight:
     @property
     def rmse(self) -> float:
         """Root-mean-square Euclidean position error [m]."""
-        return float(np.sqrt(np.mean(self.position_error ** 2)))
+        return float(np.sqrt(np.mean(self.position_error**2)))
 
     def summary(self) -> str:
-        return (f"mean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
-                f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
-                f"failures {self.failures}")
+        return (
+            f"mean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
+            f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
+            f"failures {self.failures}"
+        )
 
 
 def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
@@ -48,8 +50,9 @@ def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
     return np.hstack([X, U])
 
 
-def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 0.02,
-        x0=None, warmup: int = 0) -> Flight:
+def fly(
+    solver, plant, traj, duration: float | None = None, control_dt: float = 0.02, x0=None, warmup: int = 0
+) -> Flight:
     """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
     trajectory's), commanding every ``control_dt`` seconds.  ``warmup`` RTI iterations at the
     start state settle the iterate before the clock starts."""
@@ -87,15 +90,24 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
             ts.append(t)
     finally:
         solver.raise_on_error = raise_before
-    return Flight(np.array(ts), np.array(xs), np.array(us), np.array(refs), np.array(step_us),
-                  {k: np.array(v) for k, v in phases.items()}, failures)
+    return Flight(
+        np.array(ts),
+        np.array(xs),
+        np.array(us),
+        np.array(refs),
+        np.array(step_us),
+        {k: np.array(v) for k, v in phases.items()},
+        failures,
+    )
 
 
 def plot_flight(flight: Flight, path, title: str = "") -> None:
     """Top view of reference and flown path, and the error over time, as a PNG."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
     a.plot(flight.x_ref[:, 0], flight.x_ref[:, 1], "k--", lw=1, label="reference")
     a.plot(flight.x[:, 0], flight.x[:, 1], "C0", lw=1.5, label="flown")

@@ -5,6 +5,7 @@
 * :func:`build_nlp` gives the same discretised problem as an NLP for IPOPT, with either the frozen
   Taylor slots or the exact network in the dynamics: the correctness oracle of the RTI solver.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ def continuous_dynamics(cfg: Config, residual: Callable | None):
         if residual is not None:
             xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg.model)), cfg.residual, cfg.model)
         return xd
+
     return f
 
 
@@ -46,9 +48,9 @@ def rk4(f, x, u, dt):
 
 @dataclass
 class StageFunctions:
-    dyn: ca.Function        # (x, u, p) -> x_next
-    lin: ca.Function        # (x, u, p) -> (x_next, A, B)
-    feat: ca.Function       # (x, u) -> z   (only with a residual)
+    dyn: ca.Function  # (x, u, p) -> x_next
+    lin: ca.Function  # (x, u, p) -> (x_next, A, B)
+    feat: ca.Function  # (x, u) -> z   (only with a residual)
     layout: SlotLayout
 
 
@@ -71,8 +73,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     A = ca.jacobian(xn, x)
     B = ca.jacobian(xn, u)
     dyn = ca.Function(f"{prefix}_dyn", [x, u, p], [xn], ["x", "u", "p"], ["x_next"], {"cse": True})
-    lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"],
-                      {"cse": True})
+    lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"], {"cse": True})
     if layout.order:
         z = features(x, u, cfg.residual, cfg.model)
         feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
@@ -98,13 +99,13 @@ def shaped_reference(cfg: Config, x0, yref) -> np.ndarray:
     if rb.approach_speed <= 0:
         return yref
     pi, vi = cfg.spec.p_index, cfg.spec.v_index
-    d = yref[0, pi:pi + 3] - np.asarray(x0, dtype=float)[pi:pi + 3]
+    d = yref[0, pi : pi + 3] - np.asarray(x0, dtype=float)[pi : pi + 3]
     L = float(np.linalg.norm(d))
     for k in range(yref.shape[0]):
         rk = rb.approach_radius + rb.approach_speed * k * cfg.ocp.dt
         if L > rk:
-            yref[k, pi:pi + 3] -= d * (1.0 - rk / L)
-            yref[k, vi:vi + 3] += rb.approach_speed * d / L
+            yref[k, pi : pi + 3] -= d * (1.0 - rk / L)
+            yref[k, vi : vi + 3] += rb.approach_speed * d / L
     return yref
 
 
@@ -122,15 +123,15 @@ def node_cost(cfg: Config, x, xref, w):
     mask = np.ones(cfg.nx)
     J = 0
     if qi is not None and rb.attitude_error == "double_cover":
-        mask[qi:qi + 4] = 0.0
-        wq = w[qi:qi + 4]
-        em, ep = x[qi:qi + 4] - xref[qi:qi + 4], x[qi:qi + 4] + xref[qi:qi + 4]
+        mask[qi : qi + 4] = 0.0
+        wq = w[qi : qi + 4]
+        em, ep = x[qi : qi + 4] - xref[qi : qi + 4], x[qi : qi + 4] + xref[qi : qi + 4]
         J = J + ca.fmin(ca.sum1(wq * em * em), ca.sum1(wq * ep * ep))
-    wp = w[pi:pi + 3]
+    wp = w[pi : pi + 3]
     c = float(rb.position_clamp * np.sqrt(wp.sum() / 3.0))
     if c > 0:
-        mask[pi:pi + 3] = 0.0
-        d2 = ca.sum1(wp * e[pi:pi + 3] * e[pi:pi + 3])
+        mask[pi : pi + 3] = 0.0
+        d2 = ca.sum1(wp * e[pi : pi + 3] * e[pi : pi + 3])
         J = J + ca.if_else(d2 <= c * c, d2, 2 * c * ca.sqrt(d2 + 1e-300) - c * c, True)
     if qi is not None and rb.tilt_max > 0:
         s_max = float((1.0 - np.cos(np.radians(rb.tilt_max))) / 2.0)
@@ -140,8 +141,7 @@ def node_cost(cfg: Config, x, xref, w):
 
 
 # ---------------------------------------------------------------------------------------------
-def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
-              residual: Callable | None = None):
+def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None, residual: Callable | None = None):
     """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
 
     Dynamics residual: none, the Taylor model with frozen ``slots`` (N x nslot, with ``layout``),
@@ -161,8 +161,9 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         P = ca.SX.sym("p", layout.nslot)
         xs_ = ca.SX.sym("x", NX)
         us_ = ca.SX.sym("u", NU)
-        fk = ca.Function("fk", [xs_, us_, P],
-                         [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout)), xs_, us_, dt)])
+        fk = ca.Function(
+            "fk", [xs_, us_, P], [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout)), xs_, us_, dt)]
+        )
         slots = np.asarray(slots, dtype=float).reshape(N, layout.nslot)
         step = lambda k, xk, uk: fk(xk, uk, slots[k])  # noqa: E731
     else:
@@ -204,10 +205,10 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         U = np.zeros((N, NU))
         i = 0
         for k in range(N + 1):
-            X[k] = sol[i:i + NX]
+            X[k] = sol[i : i + NX]
             i += NX
             if k < N:
-                U[k] = sol[i:i + NU]
+                U[k] = sol[i : i + NU]
                 i += NU
         return X, U
 
@@ -226,9 +227,16 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
 def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **kw):
     """Solve the discretised NLP with IPOPT; returns (X, U, stats)."""
     nlp, lbw, ubw, lbg, ubg, unpack, pack = build_nlp(cfg, x0, yref, **kw)
-    opts = {"ipopt.tol": tol, "ipopt.constr_viol_tol": tol, "ipopt.acceptable_tol": tol,
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 3000,
-            "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive"}
+    opts = {
+        "ipopt.tol": tol,
+        "ipopt.constr_viol_tol": tol,
+        "ipopt.acceptable_tol": tol,
+        "ipopt.print_level": 0,
+        "print_time": False,
+        "ipopt.max_iter": 3000,
+        "ipopt.bound_relax_factor": 0.0,
+        "ipopt.mu_strategy": "adaptive",
+    }
     solver = ca.nlpsol("oracle", "ipopt", nlp, opts)
     N = cfg.ocp.N
     if X0 is None:

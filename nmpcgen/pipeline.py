@@ -5,6 +5,7 @@ Generation and compilation are separate steps (:func:`generate`, then
 input (config, model) fails before anything is written; the manifest is written last and removed
 again if compiling fails, so no folder is left looking like a valid artefact.
 """
+
 from __future__ import annotations
 
 import io
@@ -30,10 +31,13 @@ def _check_out_dir(out_dir: Path) -> Path:
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError(f"output folder {out_dir}: exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file() \
-            and not any(out_dir.glob("*_nmpc.h")):
-        raise ConfigError(f"output folder {out_dir}: not empty and not an nmpcgen artefact; "
-                          f"refusing to write into it")
+    if (
+        out_dir.is_dir()
+        and any(out_dir.iterdir())
+        and not (out_dir / "manifest.json").is_file()
+        and not any(out_dir.glob("*_nmpc.h"))
+    ):
+        raise ConfigError(f"output folder {out_dir}: not empty and not an nmpcgen artefact; refusing to write into it")
     return out_dir
 
 
@@ -49,6 +53,7 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
             raise ConfigError(f"backend: {backend!r} needs a model (--model)")
         return {}, None, None
     from . import residual  # torch is only needed with a model
+
     model_path = Path(model_path)
     if not model_path.is_file():
         raise ModelError(f"{model_path}: model file not found")
@@ -60,6 +65,7 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     lin = residual.make_linearizer(model, cfg.residual.order, cfg.residual.n_in, cfg.residual.n_out)
     buf = io.BytesIO()
     import torch
+
     torch.jit.save(lin, buf)
     lin_bytes = deploy.portable_torchscript(buf.getvalue())  # reproducible, no host paths
     return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, codegen.sha256_bytes(raw), model)
@@ -100,9 +106,11 @@ def _check_casadi_size(cfg: Config, net, model_path) -> None:
     n_params = sum(p.numel() for p in net.parameters())
     est = 4 * 2 * (1 + 17) * n_params  # 4 RK4 stages, mult+add, value and 17 directions
     if est > CASADI_BACKEND_MAX_OPS:
-        raise ModelError(f"{model_path}: network too large for backend 'casadi' ({n_params} parameters, about "
-                         f"{est} operations per stage Jacobian, limit {CASADI_BACKEND_MAX_OPS}); use backend "
-                         f"'taylor' or 'c-taylor'")
+        raise ModelError(
+            f"{model_path}: network too large for backend 'casadi' ({n_params} parameters, about "
+            f"{est} operations per stage Jacobian, limit {CASADI_BACKEND_MAX_OPS}); use backend "
+            f"'taylor' or 'c-taylor'"
+        )
 
 
 def build(config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor") -> Path:

@@ -73,6 +73,7 @@ least arithmetic the slots need, ``N * (1 + min(n_in, n_out))`` rows through eve
 2 flops per weight and row, at this machine's single-core float32 matrix-multiply rate (best of
 several ``torch.mm`` of a (40 x 512) by (512 x 512) block, measured in the same run).
 """
+
 from __future__ import annotations
 
 import copy
@@ -185,18 +186,23 @@ MM_ROWS, MM_WIDTH = 40, 512
 
 #: The issue's targets.
 TARGETS = {
-    "speedup_5x128": 50.0,           # ours (fastest backend) / naive control rate at 5x128 (double integrator), at least
-    "ours_step_N-3-32_us": 200.0,    # ours-torch median step (quadrotor), at most
+    "speedup_5x128": 50.0,  # ours (fastest backend) / naive control rate at 5x128 (double integrator), at least
+    "ours_step_N-3-32_us": 200.0,  # ours-torch median step (quadrotor), at most
     "ours_step_N-5-128_us": 300.0,
     "c-taylor_step_N-3-32_us": 80.0,
-    "network_vs_min": 2.0,           # network phase / minimal arithmetic, models >= 1 M parameters (d. i.)
+    "network_vs_min": 2.0,  # network phase / minimal arithmetic, models >= 1 M parameters (d. i.)
 }
 
 #: The paper's Table II (double integrator, i7 laptop CPU, Hz) and Table III (quadrotor, ms per step).
-PAPER_TABLE2_HZ = {"naive": {"none": 4262, "2x16": 2228, "2x128": 116, "5x16": 1139, "5x128": 31},
-                   "rtn": {"none": 1096, "2x16": 1071, "2x128": 885, "5x16": 784, "5x128": 588, "20x512": 39}}
-PAPER_TABLE3_MS = {"naive": {"N-3-32": 8.2, "N-4-64": 35.9, "N-5-128": 178.7},
-                   "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2}, "nominal": 1.0}
+PAPER_TABLE2_HZ = {
+    "naive": {"none": 4262, "2x16": 2228, "2x128": 116, "5x16": 1139, "5x128": 31},
+    "rtn": {"none": 1096, "2x16": 1071, "2x128": 885, "5x16": 784, "5x128": 588, "20x512": 39},
+}
+PAPER_TABLE3_MS = {
+    "naive": {"N-3-32": 8.2, "N-4-64": 35.9, "N-5-128": 178.7},
+    "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2},
+    "nominal": 1.0,
+}
 
 #: The closed loop: circle radius (m), height (m), period (s), start below the circle (m).
 CIRCLE = (0.5, 1.0, 10.0, 0.2)
@@ -207,12 +213,12 @@ class Settings:
     """Sizes of one run; :func:`settings` gives the full and the quick ones."""
 
     rounds: int = 3
-    steps: int = 200               # counted steps per round and runner
+    steps: int = 200  # counted steps per round and runner
     warmup: int = 30
-    naive_budget_s: float = 3.0    # time per mx-codegen naive model (after the first call)
+    naive_budget_s: float = 3.0  # time per mx-codegen naive model (after the first call)
     naive_min_reps: int = 3
     naive_max_reps: int = 200
-    naive_mx_always: bool = True   # also time the mx-codegen variant where the casadi backend runs
+    naive_mx_always: bool = True  # also time the mx-codegen variant where the casadi backend runs
     #: models (names) whose mx-codegen naive is also timed unpatched, in CasADi's own loop order
     naive_casadi_order: tuple = ("5x128", "N-5-128")
     mm_repeats: int = 15
@@ -220,8 +226,16 @@ class Settings:
 
 def settings(quick: bool) -> Settings:
     if quick:
-        return Settings(rounds=3, steps=40, warmup=10, naive_budget_s=0.5, naive_min_reps=3,
-                        naive_max_reps=50, naive_mx_always=False, mm_repeats=7)
+        return Settings(
+            rounds=3,
+            steps=40,
+            warmup=10,
+            naive_budget_s=0.5,
+            naive_min_reps=3,
+            naive_max_reps=50,
+            naive_mx_always=False,
+            mm_repeats=7,
+        )
     return Settings()
 
 
@@ -232,8 +246,14 @@ def _log(msg: str) -> None:
 # ------------------------------------------------------------------------------------------------
 # one core, one thread
 
-_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+_THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
 
 
 def single_thread_env() -> None:
@@ -246,6 +266,7 @@ def pin_single_core() -> dict:
     """torch to one thread, this thread (and the processes it starts) to one CPU: the idlest one
     allowed (:func:`idlest_cpu`).  Returns {"cpu", "torch_threads", "previous"}; :func:`unpin` undoes it."""
     import torch
+
     single_thread_env()
     previous = {"threads": torch.get_num_threads(), "cpus": None}
     torch.set_num_threads(1)
@@ -261,6 +282,7 @@ def pin_single_core() -> dict:
 def idlest_cpu(cpus, window_s: float = 0.3) -> int:
     """The CPU of ``cpus`` with the least busy time over ``window_s`` (from /proc/stat; on a shared
     machine other processes may be pinned to a core); the last one where that cannot be read."""
+
     def busy() -> dict:
         out = {}
         for line in Path("/proc/stat").read_text().splitlines():
@@ -269,6 +291,7 @@ def idlest_cpu(cpus, window_s: float = 0.3) -> int:
                 vals = list(map(int, f[1:]))
                 out[int(f[0][3:])] = sum(vals) - vals[3] - (vals[4] if len(vals) > 4 else 0)  # minus idle, iowait
         return out
+
     try:
         b0 = busy()
         time.sleep(window_s)
@@ -281,6 +304,7 @@ def idlest_cpu(cpus, window_s: float = 0.3) -> int:
 def unpin(pin: dict) -> None:
     """Restore the CPU set and torch thread count that :func:`pin_single_core` changed."""
     import torch
+
     prev = pin.get("previous") or {}
     if prev.get("cpus"):
         os.sched_setaffinity(0, prev["cpus"])
@@ -291,6 +315,7 @@ def unpin(pin: dict) -> None:
 def matmul_rate(rows: int = MM_ROWS, width: int = MM_WIDTH, repeats: int = 15, inner: int = 40) -> float:
     """Best single-thread float32 ``torch.mm`` rate in flop/s for (rows x width) @ (width x width)."""
     import torch
+
     gen = torch.Generator().manual_seed(0)
     a = torch.randn(rows, width, generator=gen)
     b = torch.randn(width, width, generator=gen)
@@ -308,6 +333,7 @@ def matmul_rate(rows: int = MM_ROWS, width: int = MM_WIDTH, repeats: int = 15, i
 
 def idle_probe(solver, calls: int = 200, sleep_us: float = 50.0) -> dict:
     """Median network phase (``solver.update_slots()``) back to back and after a short sleep."""
+
     def median(gap: float) -> float:
         ts = []
         for _ in range(calls):
@@ -316,7 +342,8 @@ def idle_probe(solver, calls: int = 200, sleep_us: float = 50.0) -> dict:
             t0 = time.perf_counter_ns()
             solver.update_slots()
             ts.append((time.perf_counter_ns() - t0) * 1e-3)
-        return float(np.median(ts[calls // 10:]))
+        return float(np.median(ts[calls // 10 :]))
+
     return {"back_to_back_us": median(0.0), "after_sleep_us": median(sleep_us * 1e-6), "sleep_us": sleep_us}
 
 
@@ -334,10 +361,17 @@ def matmul_profile(spec: ModelSpec, N: int, repeats: int = 7) -> dict:
     product per weight (``fused_us``: (N (1 + n_in)) x in), as the chain linearizer does.  Distinct weight matrices, as in the network,
     so weights that do not fit the caches are streamed like in the real call."""
     import torch
+
     gen = torch.Generator().manual_seed(1)
-    mats = [(torch.randn(N, i, generator=gen), torch.randn(spec.n_in * N, i, generator=gen),
-             torch.randn((1 + spec.n_in) * N, i, generator=gen), torch.randn(i, o, generator=gen))
-            for i, o in spec.weight_shapes()]
+    mats = [
+        (
+            torch.randn(N, i, generator=gen),
+            torch.randn(spec.n_in * N, i, generator=gen),
+            torch.randn((1 + spec.n_in) * N, i, generator=gen),
+            torch.randn(i, o, generator=gen),
+        )
+        for i, o in spec.weight_shapes()
+    ]
 
     def best(fn) -> float:
         b = float("inf")
@@ -355,6 +389,7 @@ def matmul_profile(spec: ModelSpec, N: int, repeats: int = 7) -> dict:
     def fused():
         for _, _, X, W in mats:
             torch.mm(X, W)
+
     return {"separate_us": best(separate), "fused_us": best(fused)}
 
 
@@ -388,29 +423,34 @@ class ExactDynamics:
             bad = [b for b in self.inputs if b not in self._FEATURES[self.kind]]
             bad += [b for b in self.outputs if b not in self._OUTPUTS[self.kind]]
             if bad:
-                raise ValueError(f"the scaling benchmark's plant supports the residual blocks "
-                                 f"{self._FEATURES[self.kind]} -> {self._OUTPUTS[self.kind]} of model "
-                                 f"{self.kind!r}, got {cfg.residual.inputs} -> {cfg.residual.outputs}")
+                raise ValueError(
+                    f"the scaling benchmark's plant supports the residual blocks "
+                    f"{self._FEATURES[self.kind]} -> {self._OUTPUTS[self.kind]} of model "
+                    f"{self.kind!r}, got {cfg.residual.inputs} -> {cfg.residual.outputs}"
+                )
         self.model = copy.deepcopy(model).double().eval() if model is not None else None
 
     def nominal(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         if self.kind == "quadrotor":
             from . import sim
+
             return sim.nominal_dynamics(x, u, self.cfg.airframe)
-        v = x[..., self.vi:self.vi + 3]
+        v = x[..., self.vi : self.vi + 3]
         return np.concatenate(np.broadcast_arrays(v, u), axis=-1)
 
     def _rot(self, x: np.ndarray) -> np.ndarray:
         from . import sim
-        return sim.rotation_matrix(x[..., self.qi:self.qi + 4])
+
+        return sim.rotation_matrix(x[..., self.qi : self.qi + 4])
 
     def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         xd = self.nominal(x, u)
         if self.model is None:
             return xd
         import torch
+
         R = self._rot(x) if self.qi is not None else None
-        v = x[..., self.vi:self.vi + 3]
+        v = x[..., self.vi : self.vi + 3]
         parts = []
         for name in self.inputs:
             if name == "v_world":
@@ -418,7 +458,7 @@ class ExactDynamics:
             elif name == "v_body":
                 parts.append(np.einsum("...ji,...j->...i", R, v))
             elif name == "p":
-                parts.append(x[..., self.pi:self.pi + 3])
+                parts.append(x[..., self.pi : self.pi + 3])
             else:  # a_cmd
                 parts.append(np.broadcast_to(u, x.shape[:-1] + (self.nu,)))
         z = np.concatenate(parts, axis=-1)
@@ -427,9 +467,9 @@ class ExactDynamics:
         y = y.reshape(z.shape[:-1] + (y.shape[-1],))
         off = 0
         for name in self.outputs:
-            yb = y[..., off:off + 3]
+            yb = y[..., off : off + 3]
             off += 3
-            xd[..., self.vi:self.vi + 3] += yb if name == "a_world" else np.einsum("...ij,...j->...i", R, yb)
+            xd[..., self.vi : self.vi + 3] += yb if name == "a_world" else np.einsum("...ij,...j->...i", R, yb)
         return xd
 
     def rk4(self, x: np.ndarray, u: np.ndarray, dt: float | None = None) -> np.ndarray:
@@ -444,7 +484,7 @@ class ExactDynamics:
         """One node step of the plant: :meth:`rk4`, the quaternion (if any) renormalised."""
         xn = self.rk4(x, u)
         if self.qi is not None:
-            xn[..., self.qi:self.qi + 4] /= np.linalg.norm(xn[..., self.qi:self.qi + 4], axis=-1, keepdims=True)
+            xn[..., self.qi : self.qi + 4] /= np.linalg.norm(xn[..., self.qi : self.qi + 4], axis=-1, keepdims=True)
         return xn
 
     def jacobians(self, x: np.ndarray, u: np.ndarray, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
@@ -491,14 +531,14 @@ class LoopRunner:
         self.N, self.dt = cfg.ocp.N, cfg.ocp.dt
         self.x_rest, self.u_rest, self.v_index = cfg.x_rest, cfg.u_rest, cfg.spec.v_index
         self.s.raise_on_error = False
-        self.xs: list[np.ndarray] = []       # measured state of every step
-        self.u: list[np.ndarray] = []        # the flight's commands
-        self.loop_rows: list[tuple] = []     # flight: (step_us, network_us, prepare_us, feedback_us)
-        self.rows: list[tuple] = []          # replay: the same
+        self.xs: list[np.ndarray] = []  # measured state of every step
+        self.u: list[np.ndarray] = []  # the flight's commands
+        self.loop_rows: list[tuple] = []  # flight: (step_us, network_us, prepare_us, feedback_us)
+        self.rows: list[tuple] = []  # replay: the same
         self.replay_u: list[np.ndarray] = []
-        self.iterate = None                  # (X, U) of the flight's sampled step
+        self.iterate = None  # (X, U) of the flight's sampled step
         self.failures = 0
-        self._t = 0                          # next step of the replay
+        self._t = 0  # next step of the replay
 
     def _step(self, t: int, x: np.ndarray):
         s = self.s
@@ -543,15 +583,19 @@ class LoopRunner:
     @staticmethod
     def _medians(rows) -> dict:
         a = np.asarray(rows)
-        return {"step_us": float(np.median(a[:, 0])), "step_p90_us": float(np.percentile(a[:, 0], 90)),
-                "network_us": float(np.median(a[:, 1])), "prepare_us": float(np.median(a[:, 2])),
-                "feedback_us": float(np.median(a[:, 3]))}
+        return {
+            "step_us": float(np.median(a[:, 0])),
+            "step_p90_us": float(np.percentile(a[:, 0], 90)),
+            "network_us": float(np.median(a[:, 1])),
+            "prepare_us": float(np.median(a[:, 2])),
+            "feedback_us": float(np.median(a[:, 3])),
+        }
 
     def stats(self, rounds: int = 1) -> dict:
         out = {"steps": len(self.rows), **self._medians(self.rows), "failures": self.failures}
         per = len(self.rows) // max(rounds, 1)
         if rounds > 1 and per:
-            chunks = [np.asarray(self.rows[i * per:(i + 1) * per]) for i in range(rounds)]
+            chunks = [np.asarray(self.rows[i * per : (i + 1) * per]) for i in range(rounds)]
             out["round_step_us"] = [float(np.median(c[:, 0])) for c in chunks]
             out["round_network_us"] = [float(np.median(c[:, 1])) for c in chunks]
         loop = self._medians(self.loop_rows)
@@ -573,6 +617,7 @@ def naive_function(cfg: Config, model, name: str = "naive_lin"):
     import casadi as ca
     from .ocp import continuous_dynamics, rk4
     from .residual import to_casadi
+
     N, NX, NU = cfg.ocp.N, cfg.nx, cfg.nu
     x = ca.MX.sym("x", NX)
     u = ca.MX.sym("u", NU)
@@ -677,7 +722,7 @@ class NaiveBuild:
 
     dir: Path
     name: str
-    function: object = None          # the CasADi Function (sparsities of the outputs)
+    function: object = None  # the CasADi Function (sparsities of the outputs)
     exe: Path | None = None
     gen_s: float = 0.0
     compile_s: float | None = None
@@ -685,11 +730,12 @@ class NaiveBuild:
     c_bytes: int = 0
     cached: bool = False
     error: str | None = None
-    stride1: bool = False            # casadi_mtimes_dense's loops interchanged (generate_naive)
+    stride1: bool = False  # casadi_mtimes_dense's loops interchanged (generate_naive)
 
 
 def _naive_cflags() -> list[str]:
     from .build import DEFAULT_ARCH_FLAGS, DEFAULT_CFLAGS
+
     arch = os.environ.get("NMPCGEN_ARCH_FLAGS")
     return list(DEFAULT_CFLAGS) + (arch.split() if arch is not None else list(DEFAULT_ARCH_FLAGS))
 
@@ -725,6 +771,7 @@ def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin", s
     integrator's: 6x slower at 5x128), so without the patch the naive baseline would depend on a
     compiler heuristic.  ``nb.stride1`` tells whether the helper was found and patched."""
     import casadi as ca
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -752,19 +799,22 @@ _LIMITED = 'ulimit -t "$1"; shift; "$@"; rc=$?; times >&2; exit $rc'
 def _children_cpu_s(stderr: str) -> float | None:
     """User + system seconds of the children from the last line of ``times`` output."""
     import re
+
     lines = [ln for ln in stderr.strip().splitlines() if re.fullmatch(r"\s*\d+m[\d.]+s\s+\d+m[\d.]+s\s*", ln)]
     if not lines:
         return None
     return sum(int(m) * 60 + float(sec) for m, sec in re.findall(r"(\d+)m([\d.]+)s", lines[-1]))
 
 
-def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
-                  limit_s: float = NAIVE_COMPILE_LIMIT_S) -> NaiveBuild:
+def compile_naive(
+    nb: NaiveBuild, cflags: list[str] | None = None, limit_s: float = NAIVE_COMPILE_LIMIT_S
+) -> NaiveBuild:
     """gcc the generated C and the harness into one program (cached by the hash of sources and
     flags); sets ``exe``, ``compile_s`` (wall) and ``compile_cpu_s``, or ``error`` when gcc fails
     or needs more than ``limit_s`` of CPU time (a CPU-time limit, ``ulimit -t``: on a shared
     machine the wall time of a compile depends on the other processes)."""
     import signal
+
     flags = list(cflags) if cflags is not None else _naive_cflags()
     srcs = [nb.dir / f"{nb.name}.c", nb.dir / "harness.c"]
     h = hashlib.sha256(" ".join(flags).encode())
@@ -781,13 +831,25 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
     if shutil.which(cc) is None:
         nb.error = f"not run: C compiler {cc!r} not found"
         return nb
-    cmd = ["sh", "-c", _LIMITED, "sh", str(int(limit_s)), cc, *flags, f"-I{nb.dir}", *map(str, srcs),
-           "-o", str(exe) + ".tmp", "-lm"]
+    cmd = [
+        "sh",
+        "-c",
+        _LIMITED,
+        "sh",
+        str(int(limit_s)),
+        cc,
+        *flags,
+        f"-I{nb.dir}",
+        *map(str, srcs),
+        "-o",
+        str(exe) + ".tmp",
+        "-lm",
+    ]
     t0 = time.perf_counter()
     # own process group: on a timeout the compiler proper (cc1) is killed too, not only the driver
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        out, err = proc.communicate(timeout=8 * limit_s)   # a safety net; the CPU limit acts first
+        out, err = proc.communicate(timeout=8 * limit_s)  # a safety net; the CPU limit acts first
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
@@ -796,8 +858,10 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
     nb.compile_cpu_s = cpu
     if proc.returncode != 0:
         if (cpu is not None and cpu >= 0.95 * limit_s) or proc.returncode < 0:
-            nb.error = (f"not run: gcc {' '.join(flags)} needed more than {limit_s:.0f} s of CPU time on "
-                        f"{nb.c_bytes / 1e6:.0f} MB of CasADi-generated C (stopped after {wall:.0f} s)")
+            nb.error = (
+                f"not run: gcc {' '.join(flags)} needed more than {limit_s:.0f} s of CPU time on "
+                f"{nb.c_bytes / 1e6:.0f} MB of CasADi-generated C (stopped after {wall:.0f} s)"
+            )
         else:
             nb.error = f"not run: gcc failed ({proc.returncode}): {(out + err).strip()[-500:]}"
         Path(str(exe) + ".tmp").unlink(missing_ok=True)
@@ -812,8 +876,9 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
     return nb
 
 
-def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_reps: int,
-              budget_s: float) -> tuple[np.ndarray, dict]:
+def run_naive(
+    nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_reps: int, budget_s: float
+) -> tuple[np.ndarray, dict]:
     """Run the harness at the iterate (X (N, nx), U (N, nu)): a first call, then at least
     ``min_reps`` and at most ``max_reps`` more, until ``budget_s`` has passed.  Returns (times,
     outputs): times (calls, 2) of [wall µs, thread CPU µs] per call, outputs {"X_next" (N, nx),
@@ -823,20 +888,32 @@ def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_r
     # column-major X (nx x N) and U (nu x N): node k's state is contiguous, i.e. X (N, nx) row by row
     data = [np.asarray(X, dtype=np.float64).ravel(), np.asarray(U, dtype=np.float64).ravel()]
     np.concatenate(data).tofile(d / "in.bin")
-    res = subprocess.run([str(nb.exe), str(d / "in.bin"), str(d / "out.bin"), str(d / "times.txt"),
-                          str(min_reps), str(max_reps), repr(float(budget_s))], capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            str(nb.exe),
+            str(d / "in.bin"),
+            str(d / "out.bin"),
+            str(d / "times.txt"),
+            str(min_reps),
+            str(max_reps),
+            repr(float(budget_s)),
+        ],
+        capture_output=True,
+        text=True,
+    )
     if res.returncode != 0:
         raise RuntimeError(f"naive harness failed ({res.returncode}): {res.stderr.strip()}")
     times = np.loadtxt(d / "times.txt", ndmin=2)
     times = times if times[0, 0] > 1e6 or times.shape[0] == 1 else times[1:]
     raw = np.fromfile(d / "out.bin", dtype=np.float64)
     import casadi as ca
+
     F = nb.function
     outs, off = {}, 0
     for i, key in enumerate(("X_next", "A", "B")):
         sp = F.sparsity_out(i)
         n = sp.nnz()
-        outs[key] = np.asarray(ca.DM(sp, raw[off:off + n]).full())
+        outs[key] = np.asarray(ca.DM(sp, raw[off : off + n]).full())
         off += n
     N, NX, NU = X.shape[0], X.shape[1], U.shape[1]
     outs["X_next"] = outs["X_next"].T
@@ -877,9 +954,9 @@ class Job:
     naive: NaiveBuild | None = None
     solver: object = None
     runner: LoopRunner | None = None
-    record: dict = field(default_factory=dict)    # the mx-codegen naive's timings
-    extra: dict = field(default_factory=dict)     # profiles measured in the timing phase
-    cfg: Config | None = None                     # the plant's config
+    record: dict = field(default_factory=dict)  # the mx-codegen naive's timings
+    extra: dict = field(default_factory=dict)  # profiles measured in the timing phase
+    cfg: Config | None = None  # the plant's config
 
     @property
     def plant(self) -> str:
@@ -896,6 +973,7 @@ def _timed_build(art_dir: Path, name: str) -> tuple[float | None, bool]:
     inputs; nothing compiles in under half a second) keeps the compile time recorded beside its
     folder when it was built (None if there is no record)."""
     from .build import build_module
+
     t0 = time.perf_counter()
     build_module(art_dir, name)
     dt = time.perf_counter() - t0
@@ -910,8 +988,16 @@ def _timed_naive_compile(nb: NaiveBuild, cflags) -> NaiveBuild:
     return compile_naive(nb, cflags)
 
 
-def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: ThreadPoolExecutor,
-                 output_scale: float, naive_cflags=None) -> tuple[list[Job], dict]:
+def prepare_jobs(
+    cfgs: dict,
+    specs,
+    methods,
+    work: Path,
+    st: Settings,
+    pool: ThreadPoolExecutor,
+    output_scale: float,
+    naive_cflags=None,
+) -> tuple[list[Job], dict]:
     """Generate every artefact (here, serially) and queue its compilation in ``pool``; returns the
     jobs (the nominal solvers first, in :data:`PLANTS` order) and {(plant, model name): torch
     model}.  ``cfgs``: {plant: config} of the plants of ``specs``; artefacts go to
@@ -940,10 +1026,19 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
                 jobs.append(_solver_job(cfg, spec, method, "backend taylor", "taylor", pt, mdir, pool))
             elif method == "c-taylor":
                 if spec.params > C_TAYLOR_MAX_PARAMS:
-                    jobs.append(Job(spec, method, "backend c-taylor", cfg=cfg, error=(
-                        f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
-                        f"as a literal into the C (about {spec.params * 24 / 1e6:.0f} MB here), and gcc's time and "
-                        f"memory on it grow with the network")))
+                    jobs.append(
+                        Job(
+                            spec,
+                            method,
+                            "backend c-taylor",
+                            cfg=cfg,
+                            error=(
+                                f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
+                                f"as a literal into the C (about {spec.params * 24 / 1e6:.0f} MB here), and gcc's time and "
+                                f"memory on it grow with the network"
+                            ),
+                        )
+                    )
                 else:
                     jobs.append(_solver_job(cfg, spec, method, "backend c-taylor", "c-taylor", pt, mdir, pool))
             elif method == "naive":
@@ -970,6 +1065,7 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
 
 def _solver_job(cfg, spec, method, variant, backend, pt, mdir, pool) -> Job:
     from .pipeline import generate
+
     job = Job(spec, method, variant, mdir / backend, cfg=cfg)
     t0 = time.perf_counter()
     generate(cfg, pt, job.dir, backend=backend)
@@ -1008,14 +1104,37 @@ def _residual_label(cfg: Config) -> str:
 def plant_meta(cfg: Config) -> dict:
     """The facts of one plant's config that the report states."""
     o = cfg.ocp
-    return {"model": cfg.model, "name": cfg.name, "nx": cfg.nx, "nu": cfg.nu, "N": o.N, "dt": o.dt,
-            "integrator": "RK4", "residual": _residual_label(cfg), "Q": list(o.Q), "R": list(o.R),
-            "u_min": list(o.u_min), "u_max": list(o.u_max), "x_rest": list(cfg.x_rest), "u_rest": list(cfg.u_rest)}
+    return {
+        "model": cfg.model,
+        "name": cfg.name,
+        "nx": cfg.nx,
+        "nu": cfg.nu,
+        "N": o.N,
+        "dt": o.dt,
+        "integrator": "RK4",
+        "residual": _residual_label(cfg),
+        "Q": list(o.Q),
+        "R": list(o.R),
+        "u_min": list(o.u_min),
+        "u_max": list(o.u_max),
+        "x_rest": list(cfg.x_rest),
+        "u_rest": list(cfg.u_rest),
+    }
 
 
-def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_dir=None, models=None,
-        methods=METHODS, st: Settings | None = None, output_scale: float = OUTPUT_SCALE, naive_cflags=None,
-        write: bool = True, jobs_parallel: int = 2) -> dict:
+def run(
+    quick: bool = False,
+    out_dir="benchmarks/results",
+    json_path=None,
+    work_dir=None,
+    models=None,
+    methods=METHODS,
+    st: Settings | None = None,
+    output_scale: float = OUTPUT_SCALE,
+    naive_cflags=None,
+    write: bool = True,
+    jobs_parallel: int = 2,
+) -> dict:
     """Build, time and report; returns the report {"meta", "records", "targets", "largest"}.
 
     ``models``: ModelSpecs or names of :data:`MODELS` (default all, or :data:`QUICK_MODELS` with
@@ -1026,6 +1145,7 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
     ``out_dir`` (``scaling.md`` and ``scaling.png``, or ``scaling_quick.*``) and, if given, the
     JSON to ``json_path``."""
     import torch
+
     t_start = time.perf_counter()
     single_thread_env()
     torch.set_num_threads(1)
@@ -1066,25 +1186,44 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
         if gc_was_enabled:
             gc.enable()
         unpin(pin)
-    records = make_records(jobs, meta["mm_rate_gflops"] * 1e9, st.rounds,
-                           [v * 1e9 for v in meta["mm_rate_rounds_gflops"]])
+    records = make_records(
+        jobs, meta["mm_rate_gflops"] * 1e9, st.rounds, [v * 1e9 for v in meta["mm_rate_rounds_gflops"]]
+    )
     order = {m: i for i, m in enumerate((NOMINAL,) + METHODS)}
     records.sort(key=lambda r: (PLANTS.index(r["plant"]), r["params"], order[r["method"]], r["variant"]))
     for job in jobs:  # free the solvers (the large ones hold tens of MB)
         job.solver = job.runner = None
 
     first = next(iter(cfgs.values()))
-    meta.update({"quick": quick, "custom": custom, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": cpu_model(),
-                 "machine": platform.machine(), "python": platform.python_version(), "torch": torch.__version__,
-                 "casadi": _casadi_version(), "gcc": _gcc_version(), "pinned_cpu": pin["cpu"],
-                 "torch_threads": pin["torch_threads"], "plants": {p: plant_meta(c) for p, c in cfgs.items()},
-                 "residual_py_sha256": lin_src,
-                 "N": first.ocp.N, "dt": first.ocp.dt, "n_in": 3, "n_out": 3,
-                 "output_scale": output_scale, "settings": dict(st.__dict__),
-                 "naive_cflags": list(naive_cflags or _naive_cflags()), "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
-                 "gpu": "none available in this run (the runtime's cuda path is untested here)",
-                 "build_s": t_built - t_start, "builds": sum(1 for j in jobs if j.build is not None),
-                 "builds_cached": sum(1 for j in jobs if j.build_cached)})
+    meta.update(
+        {
+            "quick": quick,
+            "custom": custom,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "cpu": cpu_model(),
+            "machine": platform.machine(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "casadi": _casadi_version(),
+            "gcc": _gcc_version(),
+            "pinned_cpu": pin["cpu"],
+            "torch_threads": pin["torch_threads"],
+            "plants": {p: plant_meta(c) for p, c in cfgs.items()},
+            "residual_py_sha256": lin_src,
+            "N": first.ocp.N,
+            "dt": first.ocp.dt,
+            "n_in": 3,
+            "n_out": 3,
+            "output_scale": output_scale,
+            "settings": dict(st.__dict__),
+            "naive_cflags": list(naive_cflags or _naive_cflags()),
+            "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
+            "gpu": "none available in this run (the runtime's cuda path is untested here)",
+            "build_s": t_built - t_start,
+            "builds": sum(1 for j in jobs if j.build is not None),
+            "builds_cached": sum(1 for j in jobs if j.build_cached),
+        }
+    )
     report = {"meta": meta, "records": records}
     report["targets"] = target_checks(records, meta)
     report["largest"] = largest_at(records)
@@ -1109,6 +1248,7 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     ``job.runner`` / ``job.record``; returns the run's measured metadata.  ``torch_models``:
     {(plant, name): model}."""
     import nmpcgen
+
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     rate_before = matmul_rate(repeats=st.mm_repeats)
     nominals = {j.plant: j for j in jobs if j.spec is None}
@@ -1125,7 +1265,7 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     for job in loopers:
         job.runner.replay(st.warmup, record=False)
     ours = {j.key: j for j in loopers if j.method == "ours-torch"}
-    naive: dict[int, tuple] = {}                                 # id(job) -> (job, X, U, [times per round])
+    naive: dict[int, tuple] = {}  # id(job) -> (job, X, U, [times per round])
     for job in jobs:
         if job.naive is None or job.error:
             continue
@@ -1133,25 +1273,30 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
             job.error = "not run: the nominal solver of this plant did not run (its QP part is missing)"
             continue
         ref = ours.get(job.key)
-        if ref is not None and ref.runner.iterate is not None:   # an iterate of ours' closed loop
+        if ref is not None and ref.runner.iterate is not None:  # an iterate of ours' closed loop
             Xs, Us = ref.runner.iterate
-            X, U = Xs[:job.cfg.ocp.N], Us
+            X, U = Xs[: job.cfg.ocp.N], Us
         else:
             X = np.tile(initial_state(job.cfg.x_rest), (job.cfg.ocp.N, 1))
             U = np.tile(np.asarray(job.cfg.u_rest, dtype=float), (job.cfg.ocp.N, 1))
         naive[id(job)] = (job, X, U, [])
     round_rates, outputs = [], {}
     for r in range(st.rounds):
-        _log(f"round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps, {len(naive)} naive "
-             "linearisations")
+        _log(f"round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps, {len(naive)} naive linearisations")
         # the reference rate next to every round: the core's speed drifts on a shared machine
         round_rates.append(matmul_rate(repeats=st.mm_repeats))
         for job in loopers:
             job.runner.replay(st.steps)
         for key, (job, X, U, per_round) in list(naive.items()):
             try:
-                times, outputs[key] = run_naive(job.naive, X, U, -(-st.naive_min_reps // st.rounds),
-                                                max(1, st.naive_max_reps // st.rounds), st.naive_budget_s / st.rounds)
+                times, outputs[key] = run_naive(
+                    job.naive,
+                    X,
+                    U,
+                    -(-st.naive_min_reps // st.rounds),
+                    max(1, st.naive_max_reps // st.rounds),
+                    st.naive_budget_s / st.rounds,
+                )
             except RuntimeError as exc:
                 job.error = f"not run: {exc}"
                 del naive[key]
@@ -1161,33 +1306,47 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     for job in ours.values():
         job.extra["matmul"] = matmul_profile(job.spec, job.cfg.ocp.N, repeats=7 if job.spec.params > 1e6 else 15)
     for key, (job, X, U, per_round) in naive.items():
-        _log(f"{job.plant}/{job.spec.name}: the naive linearisation, {job.variant} ({job.naive.c_bytes / 1e6:.1f} MB "
-             "of C): checking its outputs")
+        _log(
+            f"{job.plant}/{job.spec.name}: the naive linearisation, {job.variant} ({job.naive.c_bytes / 1e6:.1f} MB "
+            "of C): checking its outputs"
+        )
         outs, times = outputs[key], np.concatenate(per_round)
         # thread CPU time: a call of milliseconds spans scheduler slices on a shared core, and its
         # wall time would then count other processes' time (which flatters ours)
         lin = float(np.median(times[:, 1]))
         nom = nom_stats[job.plant]
         nom_rounds = nom.get("round_step_us") or [nom["step_us"]] * len(per_round)
-        job.record = {"steps": int(times.shape[0]), "step_us": lin + nom["step_us"],
-                      "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom["step_us"],
-                      "round_step_us": [float(np.median(t[:, 1])) + n for t, n in zip(per_round, nom_rounds)],
-                      "network_us": lin, "network_wall_us": float(np.median(times[:, 0])),
-                      "prepare_us": nom["prepare_us"],
-                      "feedback_us": nom["feedback_us"], "failures": 0,
-                      "lin_check": check_naive(outs, plants[job.key], X, U), "stride1": job.naive.stride1,
-                      "outputs_sha256": hashlib.sha256(b"".join(np.ascontiguousarray(outs[k]).tobytes()
-                                                                for k in ("X_next", "A", "B"))).hexdigest()[:16],
-                      "qp_from": f"nominal {PLANT_LABEL[job.plant]} solver (same run, same closed loop)"}
+        job.record = {
+            "steps": int(times.shape[0]),
+            "step_us": lin + nom["step_us"],
+            "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom["step_us"],
+            "round_step_us": [float(np.median(t[:, 1])) + n for t, n in zip(per_round, nom_rounds)],
+            "network_us": lin,
+            "network_wall_us": float(np.median(times[:, 0])),
+            "prepare_us": nom["prepare_us"],
+            "feedback_us": nom["feedback_us"],
+            "failures": 0,
+            "lin_check": check_naive(outs, plants[job.key], X, U),
+            "stride1": job.naive.stride1,
+            "outputs_sha256": hashlib.sha256(
+                b"".join(np.ascontiguousarray(outs[k]).tobytes() for k in ("X_next", "A", "B"))
+            ).hexdigest()[:16],
+            "qp_from": f"nominal {PLANT_LABEL[job.plant]} solver (same run, same closed loop)",
+        }
     probe = None
     if ours:
         first = min(ours.values(), key=lambda j: (j.spec.params, PLANTS.index(j.plant)))
         probe = {"model": first.spec.name, "plant": first.plant, **idle_probe(first.solver)}
     rate_after = matmul_rate(repeats=st.mm_repeats)
-    return {"idle_probe": probe, "mm_rate_gflops": float(np.median(round_rates)) / 1e9,
-            "mm_rate_rounds_gflops": [v / 1e9 for v in round_rates], "mm_rate_before_gflops": rate_before / 1e9,
-            "mm_rate_after_gflops": rate_after / 1e9, "loadavg_before_timing": load_before,
-            "loadavg_after_timing": os.getloadavg() if load_before is not None else None}
+    return {
+        "idle_probe": probe,
+        "mm_rate_gflops": float(np.median(round_rates)) / 1e9,
+        "mm_rate_rounds_gflops": [v / 1e9 for v in round_rates],
+        "mm_rate_before_gflops": rate_before / 1e9,
+        "mm_rate_after_gflops": rate_after / 1e9,
+        "loadavg_before_timing": load_before,
+        "loadavg_after_timing": os.getloadavg() if load_before is not None else None,
+    }
 
 
 def make_records(jobs: list[Job], rate: float, rounds: int = 1, round_rates=None) -> list[dict]:
@@ -1200,11 +1359,21 @@ def make_records(jobs: list[Job], rate: float, rounds: int = 1, round_rates=None
     for job in jobs:
         spec, N = job.spec, job.cfg.ocp.N
         nominal = nominals.get(job.plant)
-        rec = {"model": spec.name if spec else NOMINAL, "plant": job.plant, "aliases": list(spec.aliases) if spec else [],
-               "layers": spec.layers if spec else 0, "width": spec.width if spec else 0,
-               "params": spec.params if spec else 0, "method": job.method, "variant": job.variant,
-               "status": "ok", "reason": None, "gen_s": round(job.gen_s, 3),
-               "build_s": None if job.build_s is None else round(job.build_s, 3), "build_cached": job.build_cached}
+        rec = {
+            "model": spec.name if spec else NOMINAL,
+            "plant": job.plant,
+            "aliases": list(spec.aliases) if spec else [],
+            "layers": spec.layers if spec else 0,
+            "width": spec.width if spec else 0,
+            "params": spec.params if spec else 0,
+            "method": job.method,
+            "variant": job.variant,
+            "status": "ok",
+            "reason": None,
+            "gen_s": round(job.gen_s, 3),
+            "build_s": None if job.build_s is None else round(job.build_s, 3),
+            "build_cached": job.build_cached,
+        }
         if job.naive is not None:
             rec["c_mb"] = round(job.naive.c_bytes / 1e6, 2)
             cpu = job.naive.compile_cpu_s
@@ -1260,8 +1429,14 @@ def find(records, model: str, method: str, variant: str | None = None, plant: st
     """The record of ``model`` (name or alias) and ``method`` on ``plant`` (default: any); for
     naive the primary variant (casadi-backend where it ran, else mx-codegen) unless ``variant``
     is given."""
-    cands = [r for r in records if (r["model"] == model or model in r["aliases"]) and r["method"] == method
-             and (variant is None or r["variant"] == variant) and (plant is None or r.get("plant") == plant)]
+    cands = [
+        r
+        for r in records
+        if (r["model"] == model or model in r["aliases"])
+        and r["method"] == method
+        and (variant is None or r["variant"] == variant)
+        and (plant is None or r.get("plant") == plant)
+    ]
     ok = [r for r in cands if r["status"] == "ok"]
     pool = ok or cands
     if not pool:
@@ -1294,52 +1469,73 @@ def target_checks(records, meta) -> list[dict]:
             # every round timed both under the same load: the median of the rounds' ratios
             per = [a / b for a, b in rounds]
             ratio = float(np.median(per))
-            note = (f"median of the {len(per)} rounds' ratios, {best['method']}: "
-                    + " / ".join(f"{v:.1f}x" for v in per) + f"; medians of all steps: {note}")
+            note = (
+                f"median of the {len(per)} rounds' ratios, {best['method']}: "
+                + " / ".join(f"{v:.1f}x" for v in per)
+                + f"; medians of all steps: {note}"
+            )
         o = found["ours-torch"]
         if o and o["status"] == "ok" and o.get("matmul_fused_us"):
-            note += (f"; ours-torch: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare "
-                     f"matrix products {o['matmul_fused_us']:.0f} µs")
+            note += (
+                f"; ours-torch: network {o['network_us']:.0f} of {o['step_us']:.0f} µs, its arithmetic as bare "
+                f"matrix products {o['matmul_fused_us']:.0f} µs"
+            )
             nominal = find(records, "nominal", "nominal", plant=DI)
             if nominal and nominal["status"] == "ok":
                 # what the torch path could reach with no cost beyond the bare products and the network-free solver
                 floor = o["matmul_fused_us"] + nominal["step_us"]
-                note += (f", so at most {n['step_us'] / floor:.0f}x with nothing but those products and the "
-                         f"network-free solver ({nominal['step_us']:.1f} µs)")
+                note += (
+                    f", so at most {n['step_us'] / floor:.0f}x with nothing but those products and the "
+                    f"network-free solver ({nominal['step_us']:.1f} µs)"
+                )
         printed = find(records, "5x128", "naive", variant=MX_CASADI, plant=DI)
         if printed and printed["status"] == "ok" and printed is not n:
-            note += (f"; against the naive C as CasADi prints it ({printed['step_us'] / 1e3:.1f} ms): "
-                     + ", ".join(f"{r['method']} {r['hz'] * printed['step_us'] / 1e6:.0f}x" for r in ours))
+            note += f"; against the naive C as CasADi prints it ({printed['step_us'] / 1e3:.1f} ms): " + ", ".join(
+                f"{r['method']} {r['hz'] * printed['step_us'] / 1e6:.0f}x" for r in ours
+            )
         add(label, ratio, f">= {TARGETS['speedup_5x128']:.0f}x", ratio >= TARGETS["speedup_5x128"], note)
     else:
         add(label, None, f">= {TARGETS['speedup_5x128']:.0f}x", None, "not measured")
-    for model, method, key in (("N-3-32", "ours-torch", "ours_step_N-3-32_us"),
-                               ("N-5-128", "ours-torch", "ours_step_N-5-128_us"),
-                               ("N-3-32", "c-taylor", "c-taylor_step_N-3-32_us")):
+    for model, method, key in (
+        ("N-3-32", "ours-torch", "ours_step_N-3-32_us"),
+        ("N-5-128", "ours-torch", "ours_step_N-5-128_us"),
+        ("N-3-32", "c-taylor", "c-taylor_step_N-3-32_us"),
+    ):
         r = find(records, model, method, plant=QUAD)
         label = f"{model} (quadrotor): {method} median full step"
         if r and r["status"] == "ok":
-            note = (f"network {r['network_us']:.1f}, prepare {r['prepare_us']:.1f}, "
-                    f"feedback {r['feedback_us']:.1f} µs")
+            note = f"network {r['network_us']:.1f}, prepare {r['prepare_us']:.1f}, feedback {r['feedback_us']:.1f} µs"
             if r.get("round_step_us"):
                 note += "; round medians " + " / ".join(f"{v:.0f}" for v in r["round_step_us"]) + " µs"
             add(label, r["step_us"], f"<= {TARGETS[key]:.0f} µs", r["step_us"] <= TARGETS[key], note)
         else:
             add(label, None, f"<= {TARGETS[key]:.0f} µs", None, "not measured")
-    big = [r for r in records if r["method"] == "ours-torch" and r.get("plant") == DI
-           and r.get("network_vs_min") is not None]
+    big = [
+        r
+        for r in records
+        if r["method"] == "ours-torch" and r.get("plant") == DI and r.get("network_vs_min") is not None
+    ]
     for r in big:
-        add(f"{r['model']} (double integrator, {r['params'] / 1e6:.2f} M params): network phase / minimal arithmetic",
-            r["network_vs_min"], f"<= {TARGETS['network_vs_min']:.0f}x",
+        add(
+            f"{r['model']} (double integrator, {r['params'] / 1e6:.2f} M params): network phase / minimal arithmetic",
+            r["network_vs_min"],
+            f"<= {TARGETS['network_vs_min']:.0f}x",
             r["network_vs_min"] <= TARGETS["network_vs_min"],
             f"median over the rounds ({' / '.join(f'{v:.2f}' for v in r['network_vs_min_rounds'])}); network "
             f"{r['network_us']:.0f} µs, minimum {r['network_min_us']:.0f} µs at "
             f"{meta['mm_rate_gflops']:.1f} GFLOP/s; "
             f"its arithmetic as bare matrix products: {r['matmul_fused_us']:.0f} µs stacked into one product per "
-            f"layer, {r['matmul_separate_us']:.0f} µs as two (values, tangents)")
+            f"layer, {r['matmul_separate_us']:.0f} µs as two (values, tangents)",
+        )
     if not big:
-        add(f"models >= {EFFICIENCY_MIN_PARAMS / 1e6:.0f} M params (double integrator): network phase / minimal "
-            "arithmetic", None, f"<= {TARGETS['network_vs_min']:.0f}x", None, "no such model in this run")
+        add(
+            f"models >= {EFFICIENCY_MIN_PARAMS / 1e6:.0f} M params (double integrator): network phase / minimal "
+            "arithmetic",
+            None,
+            f"<= {TARGETS['network_vs_min']:.0f}x",
+            None,
+            "no such model in this run",
+        )
     return out
 
 
@@ -1348,15 +1544,19 @@ def largest_at(records, rates=(50.0, 100.0), plant: str = "double_integrator") -
     ``plant`` (the paper's Table II setting by default)."""
     out = {}
     for method in METHODS:
-        rs = [find(records, r["model"], method, plant=plant) for r in records
-              if r["method"] == method and r.get("plant") == plant]
+        rs = [
+            find(records, r["model"], method, plant=plant)
+            for r in records
+            if r["method"] == method and r.get("plant") == plant
+        ]
         rs = [r for r in {id(r): r for r in rs if r}.values() if r["status"] == "ok"]
         out[method] = {}
         for hz in rates:
             fast = [r for r in rs if r["hz"] >= hz]
             best = max(fast, key=lambda r: r["params"]) if fast else None
-            out[method][f"{hz:.0f}"] = None if best is None else {"model": best["model"], "params": best["params"],
-                                                                  "hz": best["hz"]}
+            out[method][f"{hz:.0f}"] = (
+                None if best is None else {"model": best["model"], "params": best["params"], "hz": best["hz"]}
+            )
     return out
 
 
@@ -1399,7 +1599,9 @@ def _fmt_time(v) -> str:
         return "–"
     if v < 1e3:
         return f"{v:.0f} µs" if v >= 100 else f"{v:.1f} µs"
-    return f"{v / 1e3:.2f} ms" if v < 1e4 else f"{v / 1e3:.1f} ms" if v < 1e5 else f"{v / 1e3:,.0f} ms".replace(",", " ")
+    return (
+        f"{v / 1e3:.2f} ms" if v < 1e4 else f"{v / 1e3:.1f} ms" if v < 1e5 else f"{v / 1e3:,.0f} ms".replace(",", " ")
+    )
 
 
 def _model_names(records, plant: str) -> list[str]:
@@ -1422,18 +1624,23 @@ def _vs_naive(rs: dict) -> str:
 def _table2(records) -> list[str]:
     """The double integrator's rows, in Hz like the paper's Table II."""
     P = "double_integrator"
-    L = ["| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours-torch/naive | "
-         "c-taylor/naive | paper naive Hz | paper RTN Hz | paper RTN/naive |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    L = [
+        "| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours-torch/naive | "
+        "c-taylor/naive | paper naive Hz | paper RTN Hz | paper RTN/naive |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
 
     def paper(k):
         pn, pr = PAPER_TABLE2_HZ["naive"].get(k), PAPER_TABLE2_HZ["rtn"].get(k)
         ratio = _fmt_ratio(pr / pn) if pn and pr else ""
         return f"{pn or ''} | {pr or ''} | {ratio}"
+
     nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
-        L.append(f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | | "
-                 f"{paper('none')} |")
+        L.append(
+            f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | | "
+            f"{paper('none')} |"
+        )
     for m in _model_names(records, P):
         rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
         any_r = next(r for r in records if r["model"] == m and r.get("plant") == P)
@@ -1446,20 +1653,28 @@ def _table2(records) -> list[str]:
                 cells += [r["status"], ""]
             else:
                 cells += [_fmt_us(r["step_us"]), _fmt_hz(r["hz"])]
-        L.append(f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | " + " | ".join(cells)
-                 + f" | {_vs_naive(rs)} | {paper(m)} |")
+        L.append(
+            f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | "
+            + " | ".join(cells)
+            + f" | {_vs_naive(rs)} | {paper(m)} |"
+        )
     return L
 
 
 def _table3(records) -> list[str]:
     """The quadrotor's rows, as times per step like the paper's Table III."""
     P = "quadrotor"
-    L = ["| model | params | ours-torch | c-taylor | naive | ours-torch/naive | c-taylor/naive | paper naive | "
-         "paper RTN |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    L = [
+        "| model | params | ours-torch | c-taylor | naive | ours-torch/naive | c-taylor/naive | paper naive | "
+        "paper RTN |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
-        L.append(f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | | "
-                 f"{PAPER_TABLE3_MS['nominal']} ms |")
+        L.append(
+            f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | | "
+            f"{PAPER_TABLE3_MS['nominal']} ms |"
+        )
     for m in _model_names(records, P):
         rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
         any_r = next(r for r in records if r["model"] == m and r.get("plant") == P)
@@ -1468,18 +1683,24 @@ def _table3(records) -> list[str]:
             r = rs[meth]
             cells.append("" if r is None else r["status"] if r["status"] != "ok" else _fmt_time(r["step_us"]))
         pn, pr = PAPER_TABLE3_MS["naive"].get(m), PAPER_TABLE3_MS["rtn"].get(m)
-        L.append(f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | " + " | ".join(cells)
-                 + f" | {_vs_naive(rs)} | {'' if pn is None else f'{pn} ms'} | {'' if pr is None else f'{pr} ms'} |")
+        L.append(
+            f"| {' = '.join([m] + any_r['aliases'])} | {_n(any_r['params'])} | "
+            + " | ".join(cells)
+            + f" | {_vs_naive(rs)} | {'' if pn is None else f'{pn} ms'} | {'' if pr is None else f'{pr} ms'} |"
+        )
     return L
 
 
 def _phase_rows(records, plant: str) -> list[str]:
-    L = ["| model | method | variant | steps | network | prepare | feedback | step | p90 step | Hz | loop step "
-         "(network) | build s | max \\|Δu\\| | lin err | note |",
-         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+    L = [
+        "| model | method | variant | steps | network | prepare | feedback | step | p90 step | Hz | loop step "
+        "(network) | build s | max \\|Δu\\| | lin err | note |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|",
+    ]
     rs = [r for r in records if r.get("plant") == plant]
-    for r in sorted(rs, key=lambda r: (r["params"], METHODS.index(r["method"]) if r["method"] in METHODS else -1,
-                                       r["variant"])):
+    for r in sorted(
+        rs, key=lambda r: (r["params"], METHODS.index(r["method"]) if r["method"] in METHODS else -1, r["variant"])
+    ):
         if r["status"] != "ok":
             L.append(f"| {r['model']} | {r['method']} | {r['variant']} | | | | | | | | | | | | {r['reason']} |")
             continue
@@ -1490,19 +1711,26 @@ def _phase_rows(records, plant: str) -> list[str]:
         if r.get("failures"):
             note.append(f"{r['failures']} failed steps")
         if r.get("matmul_separate_us") is not None:
-            note.append(f"bare matrix products {_fmt_us(r['matmul_fused_us'])} stacked, "
-                        f"{_fmt_us(r['matmul_separate_us'])} as two")
+            note.append(
+                f"bare matrix products {_fmt_us(r['matmul_fused_us'])} stacked, "
+                f"{_fmt_us(r['matmul_separate_us'])} as two"
+            )
         if r.get("network_vs_min") is not None:
             note.append(f"network / minimum {r['network_vs_min']:.2f}x (minimum {r['network_min_us']:.0f} µs)")
         if r.get("round_step_us") and len(r["round_step_us"]) > 1:
             note.append("round medians " + " / ".join(_fmt_us(v) for v in r["round_step_us"]))
         if r["variant"].startswith(MX):
-            note.append(f"{r.get('c_mb', 0):.1f} MB of C; prepare/feedback from the nominal solver"
-                        + ("; stride-1 product" if r.get("stride1") else "; CasADi's product loops, as printed"))
+            note.append(
+                f"{r.get('c_mb', 0):.1f} MB of C; prepare/feedback from the nominal solver"
+                + ("; stride-1 product" if r.get("stride1") else "; CasADi's product loops, as printed")
+            )
         if r["method"] in ("c-taylor",) or r["variant"] == "casadi-backend":
             note.append("network inside prepare")
-        loop = (f"{_fmt_us(r['loop_step_us'])} ({_fmt_us(r['loop_network_us'])})"
-                if r.get("loop_step_us") is not None else "")
+        loop = (
+            f"{_fmt_us(r['loop_step_us'])} ({_fmt_us(r['loop_network_us'])})"
+            if r.get("loop_step_us") is not None
+            else ""
+        )
         bs = "" if r.get("build_s") is None else f"{r['build_s']:.1f}"
         if r.get("build_cached") and r.get("build_s") is None:
             bs = "reused"
@@ -1510,10 +1738,12 @@ def _phase_rows(records, plant: str) -> list[str]:
             bs += f" ({r['build_cpu_s']:.0f} CPU)"
         if r.get("build_cached") and r.get("build_s") is not None:
             bs += " (reused)"
-        L.append(f"| {r['model']} | {r['method']} | {r['variant']} | {r['steps']} | {_fmt_us(r['network_us'])} | "
-                 f"{_fmt_us(r['prepare_us'])} | {_fmt_us(r['feedback_us'])} | {_fmt_us(r['step_us'])} | "
-                 f"{_fmt_us(r['step_p90_us'])} | {_fmt_hz(r['hz'])} | {loop} | {bs} | {du} | {le} | "
-                 f"{'; '.join(note)} |")
+        L.append(
+            f"| {r['model']} | {r['method']} | {r['variant']} | {r['steps']} | {_fmt_us(r['network_us'])} | "
+            f"{_fmt_us(r['prepare_us'])} | {_fmt_us(r['feedback_us'])} | {_fmt_us(r['step_us'])} | "
+            f"{_fmt_us(r['step_p90_us'])} | {_fmt_hz(r['hz'])} | {loop} | {bs} | {du} | {le} | "
+            f"{'; '.join(note)} |"
+        )
     return L
 
 
@@ -1523,45 +1753,64 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
     pm = meta.get("plants", {})
     L = []
     L.append("# Control rate against network size (`nmpcgen bench scaling`)\n")
-    kind = ("Quick run (`--quick`)" if meta["quick"]
-            else "Run with selected models" if meta.get("custom") else "Full run")
+    kind = (
+        "Quick run (`--quick`)" if meta["quick"] else "Run with selected models" if meta.get("custom") else "Full run"
+    )
     setup = []
     if "double_integrator" in pm:
         d = pm["double_integrator"]
-        setup.append(f"the **double integrator** of the paper's Table II (x = [p, v] world, u = commanded acceleration "
-                     f"in [{d['u_min'][0]:g}, {d['u_max'][0]:g}] m/s², p' = v, v' = u + g(v); residual {d['residual']})")
+        setup.append(
+            f"the **double integrator** of the paper's Table II (x = [p, v] world, u = commanded acceleration "
+            f"in [{d['u_min'][0]:g}, {d['u_max'][0]:g}] m/s², p' = v, v' = u + g(v); residual {d['residual']})"
+        )
     if "quadrotor" in pm:
         q = pm["quadrotor"]
-        setup.append(f"the **quadrotor** of its Table III ({q['nx']} states, {q['nu']} normalised rotor thrusts; "
-                     f"residual {q['residual']}, v' += R(q) g(R(q)^T v))")
-    L.append(f"{kind} of {meta['date']}: {meta['cpu']}, "
-             f"one core (cpu {meta['pinned_cpu']}, torch threads {meta['torch_threads']}), torch {meta['torch']}, "
-             f"casadi {meta['casadi']}, {meta['gcc']}. Nominal models: " + " and ".join(setup)
-             + f"; both NMPC with N = {meta['N']}, dt = {meta['dt']} s, RK4, the config's default weights. Residual "
-             f"MLPs: tanh, untrained, output layer scaled by {meta['output_scale']:g} (non-zero, so that no code "
-             f"generator folds the network away). Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s"
-             + (f"; {meta['builds_cached']} of {meta['builds']} compiled artefacts reused from an earlier run in "
-                "the same work folder" if meta.get("builds_cached") else "") + "). "
-             "**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
-             "(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n")
+        setup.append(
+            f"the **quadrotor** of its Table III ({q['nx']} states, {q['nu']} normalised rotor thrusts; "
+            f"residual {q['residual']}, v' += R(q) g(R(q)^T v))"
+        )
+    L.append(
+        f"{kind} of {meta['date']}: {meta['cpu']}, "
+        f"one core (cpu {meta['pinned_cpu']}, torch threads {meta['torch_threads']}), torch {meta['torch']}, "
+        f"casadi {meta['casadi']}, {meta['gcc']}. Nominal models: "
+        + " and ".join(setup)
+        + f"; both NMPC with N = {meta['N']}, dt = {meta['dt']} s, RK4, the config's default weights. Residual "
+        f"MLPs: tanh, untrained, output layer scaled by {meta['output_scale']:g} (non-zero, so that no code "
+        f"generator folds the network away). Run time {meta['total_s']:.0f} s (building {meta['build_s']:.0f} s"
+        + (
+            f"; {meta['builds_cached']} of {meta['builds']} compiled artefacts reused from an earlier run in "
+            "the same work folder"
+            if meta.get("builds_cached")
+            else ""
+        )
+        + "). "
+        "**No GPU was available in this run**: every figure is CPU; the runtime's cuda path "
+        "(`nmpcgen.load(..., device='cuda')`) exists but is untested here.\n"
+    )
     lb, la = meta.get("loadavg_before_timing"), meta.get("loadavg_after_timing")
     if lb and la:
-        L.append(f"The machine is shared (2 cores): 1-minute load average {lb[0]:.2f} before and {la[0]:.2f} after "
-                 "the timings.\n")
+        L.append(
+            f"The machine is shared (2 cores): 1-minute load average {lb[0]:.2f} before and {la[0]:.2f} after "
+            "the timings.\n"
+        )
     L.append(f"![control rate vs parameters]({plot_name})\n")
 
     if "double_integrator" in plants:
         L.append("## Table II: double integrator, control rate\n")
-        L.append("Median whole step (network + prepare + feedback) in µs and the control rate it allows (1 / step); "
-                 "`ours-torch/naive` and `c-taylor/naive` are the ratios of the rates. Paper columns: its Table II "
-                 "(same nominal model, N = 10, RK4, untrained MLPs; i7 laptop CPU, acados with HPIPM).\n")
+        L.append(
+            "Median whole step (network + prepare + feedback) in µs and the control rate it allows (1 / step); "
+            "`ours-torch/naive` and `c-taylor/naive` are the ratios of the rates. Paper columns: its Table II "
+            "(same nominal model, N = 10, RK4, untrained MLPs; i7 laptop CPU, acados with HPIPM).\n"
+        )
         L += _table2(records)
         L.append("")
     if "quadrotor" in plants:
         L.append("## Table III: quadrotor, optimisation time per step\n")
-        L.append("Median whole step; `ours-torch/naive` and `c-taylor/naive`: how many times longer the naive step "
-                 "takes. Paper columns: its Table III (the same networks' sizes on the quadrotor, one CPU core; its RTN times include the "
-                 "network on the CPU as well).\n")
+        L.append(
+            "Median whole step; `ours-torch/naive` and `c-taylor/naive`: how many times longer the naive step "
+            "takes. Paper columns: its Table III (the same networks' sizes on the quadrotor, one CPU core; its RTN times include the "
+            "network on the CPU as well).\n"
+        )
         L += _table3(records)
         L.append("")
 
@@ -1576,116 +1825,155 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
     L.append("")
 
     L.append("## Largest model that still runs at 50 Hz and at 100 Hz (double integrator)\n")
-    L.append("Among the double-integrator models of this run (largest parameter count whose median step allows "
-             "the rate; the paper: RTN still 39 Hz at 20x512).\n")
+    L.append(
+        "Among the double-integrator models of this run (largest parameter count whose median step allows "
+        "the rate; the paper: RTN still 39 Hz at 20x512).\n"
+    )
     L.append("| method | 50 Hz | 100 Hz |")
     L.append("|---|---|---|")
     for meth, d in report["largest"].items():
+
         def cell(v):
             return "none" if v is None else f"{v['model']} ({_n(v['params'])} params, {_fmt_hz(v['hz'])} Hz)"
+
         L.append(f"| {meth} | {cell(d['50'])} | {cell(d['100'])} |")
     L.append("")
 
     L.append("## Per-phase medians\n")
-    L.append("µs; `steps`: counted steps (naive mx-codegen: timed calls of the linearisation); `loop step (network)`: "
-             "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive "
-             "mx-codegen: and CPU seconds; reused builds keep the time of their first compile); `max |Δu|`: "
-             "largest difference of the commands from ours-torch's "
-             "on the same closed loop; `lin err`: naive mx-codegen's x_next / A / B against a float64 RK4 of the exact "
-             "network and its central differences.\n")
+    L.append(
+        "µs; `steps`: counted steps (naive mx-codegen: timed calls of the linearisation); `loop step (network)`: "
+        "medians of the flight with the plant computed between the steps; `build`: gcc wall seconds (naive "
+        "mx-codegen: and CPU seconds; reused builds keep the time of their first compile); `max |Δu|`: "
+        "largest difference of the commands from ours-torch's "
+        "on the same closed loop; `lin err`: naive mx-codegen's x_next / A / B against a float64 RK4 of the exact "
+        "network and its central differences.\n"
+    )
     for p in plants:
         L.append(f"### {PLANT_LABEL[p].capitalize()}\n")
         L += _phase_rows(records, p)
         L.append("")
 
     L.append("## What is timed\n")
-    L.append("- **ours-torch** (backend `taylor`): wall time of `prepare()` + `feedback(x0)` through the Python "
-             "runtime: the batched torch linearizer (float32, one thread; `network`), the C QP preparation "
-             "(`prepare`) and the QP solve (`feedback`).")
+    L.append(
+        "- **ours-torch** (backend `taylor`): wall time of `prepare()` + `feedback(x0)` through the Python "
+        "runtime: the batched torch linearizer (float32, one thread; `network`), the C QP preparation "
+        "(`prepare`) and the QP solve (`feedback`)."
+    )
     L.append("- **c-taylor**: the same calls; the generated C computes the MLP's Taylor slots inside `prepare`.")
-    L.append("- **naive, casadi-backend**: a complete solver whose RK4 stages contain the exact network, printed "
-             "as straight-line C; the exact network's linearisation is part of `prepare`.")
-    L.append("- **naive, mx-codegen** (networks the casadi backend refuses, and for comparison the others): RK4 with "
-             "the exact MLP (`to_casadi` on MX symbols) and `ca.jacobian` w.r.t. x and u, mapped serially over the "
-             "N nodes, printed by `casadi.CodeGenerator` (its network products are matrix-vector products, one per "
-             "layer, RK4 stage and derivative direction), with the loops of CasADi's dense product helper "
-             "`casadi_mtimes_dense` interchanged so that the inner loop runs along a column (stride 1; every output "
-             "still sums its terms in the same order, so the results are bitwise the same: `outputs_sha256` in the "
-             "JSON), compiled with "
-             f"`gcc {' '.join(meta['naive_cflags'])}` with a C "
-             "harness that calls it back to back at a fixed iterate of the closed loop (`network` column: the median "
-             "of the calls' thread CPU time, `CLOCK_THREAD_CPUTIME_ID`, since a call of milliseconds spans scheduler "
-             "slices on a shared core; their wall-time median is `network_wall_us` in the JSON). The QP part is "
-             "the median prepare and feedback of the nominal solver of the same nominal model on the same closed "
-             "loop, measured in this run; `step` = linearisation + nominal step. The nominal prepare re-linearises "
-             "the nominal model (a few µs), so this slightly overstates the naive step. A size whose compile needs "
-             f"more than {NAIVE_COMPILE_LIMIT_S:.0f} s of CPU time (`ulimit -t`) is reported as not run.")
-    L.append(f"- Closed loop, both nominal models: a {CIRCLE[0]} m circle at {CIRCLE[1]} m height (period "
-             f"{CIRCLE[2]:.0f} s; reference = the model's rest state with the circle's position and world velocity, "
-             f"and its rest input: zero acceleration, or level attitude and hover thrust) from rest {CIRCLE[3]} m "
-             "below its start; plant = the nominal model + the exact network (float64), RK4 over one node step "
-             "(the quadrotor's quaternion renormalised), `shift()` after every step. Each solver flies it once with "
-             "the plant computed between the steps (`loop step` column), then replays the same steps back to back "
-             "from the recorded states (identical commands: the solvers are deterministic) in "
-             f"{meta['settings']['rounds']} rounds of {meta['settings']['steps']} counted steps, interleaved across "
-             f"all solvers of both models, after {meta['settings']['warmup']} warm-up steps, every round followed by "
-             f"its share (1/{meta['settings']['rounds']}) of the naive linearisations' timed calls; the replay's "
-             "medians are the reported figures (the 5x128 target: the median of the rounds' ratios).")
-    L.append(f"- Minimal arithmetic of the network phase: N (1 + min(n_in, n_out)) = {meta['N'] * 4} rows through "
-             f"every weight matrix, 2 flops per weight and row, at {meta['mm_rate_gflops']:.1f} GFLOP/s: the best "
-             f"single-thread float32 `torch.mm` of a ({MM_ROWS} x {MM_WIDTH}) by ({MM_WIDTH} x {MM_WIDTH}) block, "
-             "measured before every replay round (rounds: "
-             + " / ".join(f"{v:.1f}" for v in meta["mm_rate_rounds_gflops"])
-             + f" GFLOP/s; the median is shown; before and after all timings {meta['mm_rate_before_gflops']:.1f} and "
-             f"{meta['mm_rate_after_gflops']:.1f}). The ratio is taken per round, network median against that "
-             "round's rate, and its median reported.")
+    L.append(
+        "- **naive, casadi-backend**: a complete solver whose RK4 stages contain the exact network, printed "
+        "as straight-line C; the exact network's linearisation is part of `prepare`."
+    )
+    L.append(
+        "- **naive, mx-codegen** (networks the casadi backend refuses, and for comparison the others): RK4 with "
+        "the exact MLP (`to_casadi` on MX symbols) and `ca.jacobian` w.r.t. x and u, mapped serially over the "
+        "N nodes, printed by `casadi.CodeGenerator` (its network products are matrix-vector products, one per "
+        "layer, RK4 stage and derivative direction), with the loops of CasADi's dense product helper "
+        "`casadi_mtimes_dense` interchanged so that the inner loop runs along a column (stride 1; every output "
+        "still sums its terms in the same order, so the results are bitwise the same: `outputs_sha256` in the "
+        "JSON), compiled with "
+        f"`gcc {' '.join(meta['naive_cflags'])}` with a C "
+        "harness that calls it back to back at a fixed iterate of the closed loop (`network` column: the median "
+        "of the calls' thread CPU time, `CLOCK_THREAD_CPUTIME_ID`, since a call of milliseconds spans scheduler "
+        "slices on a shared core; their wall-time median is `network_wall_us` in the JSON). The QP part is "
+        "the median prepare and feedback of the nominal solver of the same nominal model on the same closed "
+        "loop, measured in this run; `step` = linearisation + nominal step. The nominal prepare re-linearises "
+        "the nominal model (a few µs), so this slightly overstates the naive step. A size whose compile needs "
+        f"more than {NAIVE_COMPILE_LIMIT_S:.0f} s of CPU time (`ulimit -t`) is reported as not run."
+    )
+    L.append(
+        f"- Closed loop, both nominal models: a {CIRCLE[0]} m circle at {CIRCLE[1]} m height (period "
+        f"{CIRCLE[2]:.0f} s; reference = the model's rest state with the circle's position and world velocity, "
+        f"and its rest input: zero acceleration, or level attitude and hover thrust) from rest {CIRCLE[3]} m "
+        "below its start; plant = the nominal model + the exact network (float64), RK4 over one node step "
+        "(the quadrotor's quaternion renormalised), `shift()` after every step. Each solver flies it once with "
+        "the plant computed between the steps (`loop step` column), then replays the same steps back to back "
+        "from the recorded states (identical commands: the solvers are deterministic) in "
+        f"{meta['settings']['rounds']} rounds of {meta['settings']['steps']} counted steps, interleaved across "
+        f"all solvers of both models, after {meta['settings']['warmup']} warm-up steps, every round followed by "
+        f"its share (1/{meta['settings']['rounds']}) of the naive linearisations' timed calls; the replay's "
+        "medians are the reported figures (the 5x128 target: the median of the rounds' ratios)."
+    )
+    L.append(
+        f"- Minimal arithmetic of the network phase: N (1 + min(n_in, n_out)) = {meta['N'] * 4} rows through "
+        f"every weight matrix, 2 flops per weight and row, at {meta['mm_rate_gflops']:.1f} GFLOP/s: the best "
+        f"single-thread float32 `torch.mm` of a ({MM_ROWS} x {MM_WIDTH}) by ({MM_WIDTH} x {MM_WIDTH}) block, "
+        "measured before every replay round (rounds: "
+        + " / ".join(f"{v:.1f}" for v in meta["mm_rate_rounds_gflops"])
+        + f" GFLOP/s; the median is shown; before and after all timings {meta['mm_rate_before_gflops']:.1f} and "
+        f"{meta['mm_rate_after_gflops']:.1f}). The ratio is taken per round, network median against that "
+        "round's rate, and its median reported."
+    )
     L.append("")
     L.append("## Notes\n")
-    L.append("- The paper's columns are for orientation, not a like-for-like comparison: other machine (an i7 "
-             "laptop), other QP solver (acados with HPIPM there, nmpcgen's own condensed dual active-set solver "
-             "here) and other code generation. Compare the ratios and the trends with network size.")
-    L.append("- 5x128 (Table II, double integrator) and N-5-128 (Table III, quadrotor) have the same architecture "
-             "but different nominal models; they are built and timed separately. The network phase of ours-torch "
-             "is the same computation on both (3 -> 3 networks, N = 10), the QP parts differ (6 states and 3 "
-             "inputs against 13 and 4).")
-    L.append(f"- c-taylor is skipped above {_n(C_TAYLOR_MAX_PARAMS)} parameters: it writes every weight into the C "
-             "as a literal, so the source and gcc's time on it grow with the network. It computes in the model's "
-             "precision (float here): all nodes' value and tangent rows go through each weight matrix as one "
-             "register-blocked product (gcc vectorises it; with AVX-512, 10 rows by 2 vectors of accumulators), the activations over "
-             "whole rows, tanh as a rational function.")
-    L.append("- Timing models have a tiny but non-zero output layer, so neither CasADi nor gcc can fold the network "
-             "away; the naive linearisation is checked against an independent float64 RK4 (`lin err`).")
+    L.append(
+        "- The paper's columns are for orientation, not a like-for-like comparison: other machine (an i7 "
+        "laptop), other QP solver (acados with HPIPM there, nmpcgen's own condensed dual active-set solver "
+        "here) and other code generation. Compare the ratios and the trends with network size."
+    )
+    L.append(
+        "- 5x128 (Table II, double integrator) and N-5-128 (Table III, quadrotor) have the same architecture "
+        "but different nominal models; they are built and timed separately. The network phase of ours-torch "
+        "is the same computation on both (3 -> 3 networks, N = 10), the QP parts differ (6 states and 3 "
+        "inputs against 13 and 4)."
+    )
+    L.append(
+        f"- c-taylor is skipped above {_n(C_TAYLOR_MAX_PARAMS)} parameters: it writes every weight into the C "
+        "as a literal, so the source and gcc's time on it grow with the network. It computes in the model's "
+        "precision (float here): all nodes' value and tangent rows go through each weight matrix as one "
+        "register-blocked product (gcc vectorises it; with AVX-512, 10 rows by 2 vectors of accumulators), the activations over "
+        "whole rows, tanh as a rational function."
+    )
+    L.append(
+        "- Timing models have a tiny but non-zero output layer, so neither CasADi nor gcc can fold the network "
+        "away; the naive linearisation is checked against an independent float64 RK4 (`lin err`)."
+    )
     casadi_order = [r for r in records if r["variant"] == MX_CASADI and r["status"] == "ok"]
     if casadi_order:
         cmp = []
         for r in casadi_order:
             f = find(records, r["model"], "naive", MX, plant=r["plant"])
             if f and f["status"] == "ok":
-                same = ("bitwise the same outputs" if f.get("outputs_sha256") == r.get("outputs_sha256")
-                        else "**different outputs**")
-                cmp.append(f"{r['model']} ({PLANT_LABEL[r['plant']]}): {_fmt_time(r['network_us'])} as printed "
-                           f"against {_fmt_time(f['network_us'])} with the stride-1 loops, {same}")
-        L.append("- Naive loop order: gcc -O3 interchanges the loops of CasADi's `casadi_mtimes_dense` itself in some "
-                 "generated files and not in others (with gcc 12 here: in the quadrotor's, not in the double "
-                 "integrator's), so as printed the naive figures would hang on a compiler heuristic; the naive rows "
-                 "use the interchanged (stride-1) loops, the stronger baseline. The variant "
-                 "`mx-codegen, CasADi loop order` times the C exactly as CasADi prints it (thread CPU time): " + "; ".join(cmp) + ".")
-    L.append("- Naive build: the harness links the CasADi C into one executable. A plain `-fPIC -shared` build of "
-             "the same C (the way `casadi.external` loads it) ran several times slower in a spot check, because "
-             "CasADi's generated helpers (`casadi_mtimes_dense`, ...) are not `static` and `-fPIC` keeps gcc from "
-             "inlining them (semantic interposition; `-fno-semantic-interposition` restores the speed). The figures "
-             "here are the fast build's, so the naive baseline is not handicapped.")
+                same = (
+                    "bitwise the same outputs"
+                    if f.get("outputs_sha256") == r.get("outputs_sha256")
+                    else "**different outputs**"
+                )
+                cmp.append(
+                    f"{r['model']} ({PLANT_LABEL[r['plant']]}): {_fmt_time(r['network_us'])} as printed "
+                    f"against {_fmt_time(f['network_us'])} with the stride-1 loops, {same}"
+                )
+        L.append(
+            "- Naive loop order: gcc -O3 interchanges the loops of CasADi's `casadi_mtimes_dense` itself in some "
+            "generated files and not in others (with gcc 12 here: in the quadrotor's, not in the double "
+            "integrator's), so as printed the naive figures would hang on a compiler heuristic; the naive rows "
+            "use the interchanged (stride-1) loops, the stronger baseline. The variant "
+            "`mx-codegen, CasADi loop order` times the C exactly as CasADi prints it (thread CPU time): "
+            + "; ".join(cmp)
+            + "."
+        )
+    L.append(
+        "- Naive build: the harness links the CasADi C into one executable. A plain `-fPIC -shared` build of "
+        "the same C (the way `casadi.external` loads it) ran several times slower in a spot check, because "
+        "CasADi's generated helpers (`casadi_mtimes_dense`, ...) are not `static` and `-fPIC` keeps gcc from "
+        "inlining them (semantic interposition; `-fno-semantic-interposition` restores the speed). The figures "
+        "here are the fast build's, so the naive baseline is not handicapped."
+    )
     probe = meta.get("idle_probe")
     if probe:
-        L.append(f"- Cache and idle sensitivity: the `loop step` column has the plant's numpy/torch code run between "
-                 f"the steps, the replay does not; the torch phase is sensitive to such code and to idle gaps. On "
-                 f"this VM the network phase of {probe['model']} ({PLANT_LABEL.get(probe.get('plant'), '')}) took "
-                 f"{probe['back_to_back_us']:.0f} µs back to back and {probe['after_sleep_us']:.0f} µs after a "
-                 f"{probe['sleep_us']:.0f} µs sleep (measured in this run): a controller that idles between its "
-                 "periods sees figures nearer the loop column.")
-    L.append("- The machine is shared (2 cores); the timings run on the core that was idlest when they began, and "
-             "medians over interleaved rounds damp, but do not remove, interference from other processes. Python's "
-             "garbage collector is off while timing (as in `timeit`).")
+        L.append(
+            f"- Cache and idle sensitivity: the `loop step` column has the plant's numpy/torch code run between "
+            f"the steps, the replay does not; the torch phase is sensitive to such code and to idle gaps. On "
+            f"this VM the network phase of {probe['model']} ({PLANT_LABEL.get(probe.get('plant'), '')}) took "
+            f"{probe['back_to_back_us']:.0f} µs back to back and {probe['after_sleep_us']:.0f} µs after a "
+            f"{probe['sleep_us']:.0f} µs sleep (measured in this run): a controller that idles between its "
+            "periods sees figures nearer the loop column."
+        )
+    L.append(
+        "- The machine is shared (2 cores); the timings run on the core that was idlest when they began, and "
+        "medians over interleaved rounds damp, but do not remove, interference from other processes. Python's "
+        "garbage collector is off while timing (as in `timeit`)."
+    )
     L.append("")
     return "\n".join(L)
 
@@ -1694,8 +1982,10 @@ def write_plot(report: dict, path: Path) -> None:
     """Log-log control rate against parameters per method and nominal model (like the paper's
     Fig. 3): the double integrator solid, the quadrotor dashed, the paper's Table II hollow."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     recs = report["records"]
     fig, ax = plt.subplots(figsize=(10.5, 5.8))
     styles = {"ours-torch": ("C0", "o"), "c-taylor": ("C2", "s"), "naive": ("C3", "^")}
@@ -1704,23 +1994,45 @@ def write_plot(report: dict, path: Path) -> None:
     for plant in PLANTS:
         ls, lw = lines[plant]
         for meth in METHODS:
-            rs = [find(recs, r["model"], meth, plant=plant) for r in recs
-                  if r["method"] == meth and r.get("plant") == plant]
+            rs = [
+                find(recs, r["model"], meth, plant=plant)
+                for r in recs
+                if r["method"] == meth and r.get("plant") == plant
+            ]
             rs = sorted({id(r): r for r in rs if r and r["status"] == "ok"}.values(), key=lambda r: r["params"])
             if rs:
                 c, mk = styles[meth]
-                ax.plot([r["params"] for r in rs], [r["hz"] for r in rs], marker=mk, color=c, ls=ls, lw=lw,
-                        ms=6 if plant == "double_integrator" else 4, label=f"{meth}, {short[plant]}")
+                ax.plot(
+                    [r["params"] for r in rs],
+                    [r["hz"] for r in rs],
+                    marker=mk,
+                    color=c,
+                    ls=ls,
+                    lw=lw,
+                    ms=6 if plant == "double_integrator" else 4,
+                    label=f"{meth}, {short[plant]}",
+                )
         nom = find(recs, NOMINAL, NOMINAL, plant=plant)
         if nom and nom["status"] == "ok":
-            ax.axhline(nom["hz"], color="grey", ls=":" if plant == "double_integrator" else "-.", lw=1,
-                       label=f"nominal solver, {short[plant]} ({nom['hz']:.0f} Hz)")
+            ax.axhline(
+                nom["hz"],
+                color="grey",
+                ls=":" if plant == "double_integrator" else "-.",
+                lw=1,
+                label=f"nominal solver, {short[plant]} ({nom['hz']:.0f} Hz)",
+            )
     spec = {m.name: m for m in MODELS}
     for key, (c, mk) in (("naive", ("C3", "^")), ("rtn", ("C0", "o"))):
         pts = [(spec[k].params, v) for k, v in PAPER_TABLE2_HZ[key].items() if k in spec]
         if pts:
-            ax.scatter(*zip(*pts), facecolors="none", edgecolors=c, marker=mk, s=70,
-                       label=f"paper Table II {'naive' if key == 'naive' else 'RTN'} (double integrator)")
+            ax.scatter(
+                *zip(*pts),
+                facecolors="none",
+                edgecolors=c,
+                marker=mk,
+                s=70,
+                label=f"paper Table II {'naive' if key == 'naive' else 'RTN'} (double integrator)",
+            )
     ax.set_xscale("log")
     ax.set_yscale("log")
     x_right = ax.get_xlim()[1]
@@ -1729,8 +2041,9 @@ def write_plot(report: dict, path: Path) -> None:
         ax.text(x_right / 1.15, hz * 1.06, f"{hz} Hz", fontsize=8, ha="right")
     ax.set_xlabel("network parameters")
     ax.set_ylabel("control rate [Hz] (1 / median step)")
-    ax.set_title("NMPC with residual MLPs, N = 10, RK4, one CPU core"
-                 + (" (quick run)" if report["meta"]["quick"] else ""))
+    ax.set_title(
+        "NMPC with residual MLPs, N = 10, RK4, one CPU core" + (" (quick run)" if report["meta"]["quick"] else "")
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
@@ -1744,6 +2057,7 @@ def write_plot(report: dict, path: Path) -> None:
 
 def _casadi_version() -> str:
     import casadi
+
     return casadi.__version__
 
 
@@ -1768,8 +2082,11 @@ def summary_lines(report: dict) -> list[str]:
 
 def main(args) -> int:
     """``nmpcgen bench scaling [--quick] [--json PATH] [--out DIR]``."""
-    report = run(quick=bool(getattr(args, "quick", False)), out_dir=getattr(args, "out", "benchmarks/results"),
-                 json_path=getattr(args, "json", None))
+    report = run(
+        quick=bool(getattr(args, "quick", False)),
+        out_dir=getattr(args, "out", "benchmarks/results"),
+        json_path=getattr(args, "json", None),
+    )
     stem = "scaling_quick" if report["meta"]["quick"] else "scaling"
     for line in summary_lines(report):
         print(line)

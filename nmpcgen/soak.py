@@ -9,6 +9,7 @@ every 4 s.  Every ~1000 steps a fault is injected (NaN state, non-unit quaternio
 slots): that step must fail with its status and a finite, admissible command, and the next
 fault-free step must succeed again ("recovered").  Any other non-OK step counts as unrecovered.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,8 +58,14 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None) -> dict:
     yref[:, 3] = 1.0
     yref[:, 13:] = cfg.airframe.hover_thrust
     target = np.array([0.0, 0.0, 1.0])
-    stats = {"steps": steps, "fault_steps": 0, "faults_handled": 0, "failures_unrecovered": 0,
-             "nonfinite_commands": 0, "inadmissible_commands": 0}
+    stats = {
+        "steps": steps,
+        "fault_steps": 0,
+        "faults_handled": 0,
+        "failures_unrecovered": 0,
+        "nonfinite_commands": 0,
+        "inadmissible_commands": 0,
+    }
     times = np.empty(steps)
     pending_fault = False
     rss0 = None
@@ -105,13 +112,18 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None) -> dict:
         x[10:13] += rng.normal(0, 0.05, 3)
         if i == 1000:
             rss0 = rss_kib()
-    stats.update({
-        "pending_fault_at_end": pending_fault,
-        "wall_s": round(time.perf_counter() - t_start, 1),
-        "step_us_median": float(np.median(times)), "step_us_p99": float(np.percentile(times, 99)),
-        "step_us_p999": float(np.percentile(times, 99.9)), "step_us_max": float(times.max()),
-        "rss_kib_after_1000_steps": rss0, "rss_kib_end": rss_kib(),
-    })
+    stats.update(
+        {
+            "pending_fault_at_end": pending_fault,
+            "wall_s": round(time.perf_counter() - t_start, 1),
+            "step_us_median": float(np.median(times)),
+            "step_us_p99": float(np.percentile(times, 99)),
+            "step_us_p999": float(np.percentile(times, 99.9)),
+            "step_us_max": float(times.max()),
+            "rss_kib_after_1000_steps": rss0,
+            "rss_kib_end": rss_kib(),
+        }
+    )
     return stats
 
 
@@ -128,8 +140,12 @@ def main(argv=None) -> int:
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(r, indent=2) + "\n")
-    ok = r["failures_unrecovered"] == 0 and r["nonfinite_commands"] == 0 and r["inadmissible_commands"] == 0 \
+    ok = (
+        r["failures_unrecovered"] == 0
+        and r["nonfinite_commands"] == 0
+        and r["inadmissible_commands"] == 0
         and r["faults_handled"] == r["fault_steps"]
+    )
     return 0 if ok else 6
 
 

@@ -9,6 +9,7 @@ Per control step::
 
 ``solver.timings`` holds the last step's per-phase wall times in microseconds.
 """
+
 from __future__ import annotations
 
 import json
@@ -51,8 +52,10 @@ def verify_artefact(art_dir, man: dict | None = None) -> dict:
             raise ArtefactError(f"{f}: listed in the manifest but missing")
         got = sha256_file(f)
         if got != digest:
-            raise ArtefactError(f"{f}: content changed since generation (sha256 {got[:12]}..., "
-                                f"manifest records {digest[:12]}...); regenerate with nmpcgen build")
+            raise ArtefactError(
+                f"{f}: content changed since generation (sha256 {got[:12]}..., "
+                f"manifest records {digest[:12]}...); regenerate with nmpcgen build"
+            )
     return man
 
 
@@ -60,8 +63,10 @@ def _as_array(value, shape, name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a float array of shape {tuple(shape)}, got "
-                         f"{type(value).__name__} of {np.asarray(value).dtype}") from None
+        raise InputError(
+            f"{name}: expected a float array of shape {tuple(shape)}, got "
+            f"{type(value).__name__} of {np.asarray(value).dtype}"
+        ) from None
     if arr.shape != tuple(shape):
         raise InputError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     return np.ascontiguousarray(arr)
@@ -70,8 +75,15 @@ def _as_array(value, shape, name: str) -> np.ndarray:
 class Solver:
     """A loaded solver.  Use :func:`nmpcgen.load`."""
 
-    def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-                 verify: bool = True, overlap: bool | None = None):
+    def __init__(
+        self,
+        art_dir,
+        device: str = "cpu",
+        raise_on_error: bool = True,
+        threads: int | None = None,
+        verify: bool = True,
+        overlap: bool | None = None,
+    ):
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
         self.manifest = man
@@ -95,27 +107,33 @@ class Solver:
         self.nin = 0
         if res:
             from .layout import SlotLayout
+
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
             if self.backend != "c-taylor":  # c-taylor: the C computes the slots in prepare()
                 from .residual import Linearizer, set_threads
+
                 if threads is not None:
                     set_threads(threads)
                 lin_path = self.dir / f"{self.name}_linearizer.pt"
                 self.linearizer = Linearizer.load(lin_path, device=device)
                 if self.linearizer.layout != self.layout:
-                    raise ArtefactError(f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
-                                        f"match the manifest's {self.layout}")
+                    raise ArtefactError(
+                        f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
+                        f"match the manifest's {self.layout}"
+                    )
             buf = self._fn("residual_buffer")(self._s)
-            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot),
-                                       dtype=np.float64).reshape(self.N, self.nslot)
+            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot), dtype=np.float64).reshape(
+                self.N, self.nslot
+            )
             self._z = np.zeros((self.N, self.nin))
             self._zp = self.ffi.cast("double *", self._z.ctypes.data)
         self.device = device
         #: Run the network phase on a worker thread while the C computes the network-independent
         #: part of the preparation (see :meth:`prepare`); default: on when the network runs on a GPU.
-        self.overlap = (str(device).startswith("cuda") if overlap is None else bool(overlap)) \
-            and self.linearizer is not None
+        self.overlap = (
+            str(device).startswith("cuda") if overlap is None else bool(overlap)
+        ) and self.linearizer is not None
         self._worker = None
         self._u0 = np.zeros(self.nu)
         self._u0p = self.ffi.cast("double *", self._u0.ctypes.data)
@@ -207,12 +225,13 @@ class Solver:
         else:
             if self._worker is None:
                 from concurrent.futures import ThreadPoolExecutor
+
                 self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
             t0 = time.perf_counter_ns()
             self._fn("features")(self._s, self._zp)
             pending = self._worker.submit(self.linearizer, self._z, self.slots)
             st = self._fn("prepare_start")(self._s)
-            pending.result()   # re-raises the network's error, if any
+            pending.result()  # re-raises the network's error, if any
             t1 = time.perf_counter_ns()
             if st == 0:
                 st = self._fn("prepare_finish")(self._s)
@@ -247,8 +266,12 @@ class Solver:
 
     def info(self) -> dict:
         self._fn("get_info")(self._s, self._info)
-        return {"status": self._info.status, "status_name": self.status_name(self._info.status),
-                "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
+        return {
+            "status": self._info.status,
+            "status_name": self.status_name(self._info.status),
+            "qp_iterations": self._info.qp_iterations,
+            "n_active": self._info.n_active,
+        }
 
     def step(self, x0, yref) -> np.ndarray:
         """One whole control step: set_reference, prepare, feedback, shift."""
@@ -259,8 +282,9 @@ class Solver:
         return u0
 
 
-def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-         overlap: bool | None = None) -> Solver:
+def load(
+    art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None, overlap: bool | None = None
+) -> Solver:
     """Load a generated solver folder: checks the manifest, builds the module if needed.  ``overlap``
     (default: on for a ``cuda`` device) runs the network phase beside the network-independent C
     preparation (:meth:`Solver.prepare`)."""

@@ -1,5 +1,6 @@
 """The [robust] safeguards: their oracle (RTI fixed point = IPOPT on the same cost), their config
 errors, and the quick robustness matrix (`nmpcgen bench robust --quick`) with the shipped config."""
+
 import math
 
 import numpy as np
@@ -15,8 +16,14 @@ from helpers import rti_converge
 
 TOL = 1e-6
 #: the closed loop of nmpcgen before the [robust] table existed
-PLAIN = RobustConfig(attitude_error="components", position_clamp=0.0, jump_iterations=0, attitude_first=None,
-                     tilt_max=0.0, approach_speed=0.0)
+PLAIN = RobustConfig(
+    attitude_error="components",
+    position_clamp=0.0,
+    jump_iterations=0,
+    attitude_first=None,
+    tilt_max=0.0,
+    approach_speed=0.0,
+)
 
 
 def _solver(tmp_path, cfg, model=None):
@@ -69,15 +76,18 @@ def test_clamp_tilt_penalty_and_approach_reach_ipopt(tmp_path):
     assert robust.tilt_deg(Xp).max() > tilt + 10.0  # the plain optimum tilts much further
 
 
-@pytest.mark.parametrize("table,match", [
-    ({"attitude_error": "euler"}, "robust.attitude_error"),
-    ({"position_clamp": -1.0}, "robust.position_clamp"),
-    ({"attitude_first": [120, 60]}, "robust.attitude_first"),
-    ({"attitude_first": [60]}, "robust.attitude_first"),
-    ({"tilt_max": 200}, "robust.tilt_max"),
-    ({"jump_iterations": 1.5}, "robust.jump_iterations"),
-    ({"approach_sped": 3}, "robust.approach_sped"),
-])
+@pytest.mark.parametrize(
+    "table,match",
+    [
+        ({"attitude_error": "euler"}, "robust.attitude_error"),
+        ({"position_clamp": -1.0}, "robust.position_clamp"),
+        ({"attitude_first": [120, 60]}, "robust.attitude_first"),
+        ({"attitude_first": [60]}, "robust.attitude_first"),
+        ({"tilt_max": 200}, "robust.tilt_max"),
+        ({"jump_iterations": 1.5}, "robust.jump_iterations"),
+        ({"approach_sped": 3}, "robust.approach_sped"),
+    ],
+)
 def test_robust_table_errors_name_the_field(table, match):
     with pytest.raises(ConfigError, match=match):
         from_dict({"robust": table})
