@@ -8,6 +8,7 @@ when its content changed, so ``make`` stays incremental.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import casadi as ca
@@ -211,6 +212,35 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
     return head, body, protos
 
 
+def robust_context(cfg: Config) -> dict:
+    """Template values of the ``[robust]`` safeguards (see :class:`nmpcgen.config.RobustConfig`)."""
+    rb = cfg.robust
+    pi = cfg.spec.p_index
+    wp = [float(v) for v in cfg.ocp.Q[pi : pi + 3]]
+    wpn = [float(v) for v in cfg.ocp.Q_terminal[pi : pi + 3]]
+    # the clamp acts on the weighted distance sqrt(e^T W_p e); for isotropic weights its radius is
+    # exactly position_clamp metres
+    clamp = rb.position_clamp * math.sqrt(sum(wp) / 3.0) if rb.position_clamp > 0 else 0.0
+    clamp_n = rb.position_clamp * math.sqrt(sum(wpn) / 3.0) if rb.position_clamp > 0 else 0.0
+    return dict(
+        double_cover=cfg.spec.quaternion is not None and rb.attitude_error == "double_cover",
+        p_index=pi,
+        pos_clamp=_fmt(clamp) if clamp > 0 else None,
+        pos_clamp_n=_fmt(clamp_n) if clamp_n > 0 else None,
+        lm=_fmt(rb.lm) if rb.lm > 0 else None,
+        jump_iterations=rb.jump_iterations,
+        jump_threshold=_fmt(rb.jump_threshold),
+        attitude_first=[_fmt(math.cos(math.radians(a))) for a in rb.attitude_first]
+        if rb.attitude_first is not None and cfg.spec.quaternion is not None
+        else None,
+        approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
+        approach_r0=_fmt(rb.approach_radius),
+        tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
+        if rb.tilt_max > 0 and cfg.spec.quaternion is not None
+        else None,
+    )
+
+
 def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
     """Render every file of the artefact in memory: returns {relative name: bytes}.
 
@@ -295,6 +325,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         max_iter=cfg.qp.max_iter,
+        **robust_context(cfg),
         warm_start=cfg.qp.warm_start,
         quat_tol=_fmt(cfg.qp.quat_tol),
         fallback=cfg.qp.fallback,
