@@ -45,6 +45,11 @@ STATUSES = [
     ("NOT_PREPARED", 8, "feedback called without a prepare since the last change"),
     ("BAD_ARGUMENT", 9, "NULL pointer argument"),
     ("NOMEM", 10, "allocation failed in create"),
+    (
+        "NOT_CONVERGED",
+        11,
+        "solve: max_iter SQP iterations without reaching the step tolerance; the iterate is the last one",
+    ),
 ]
 
 

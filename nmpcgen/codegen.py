@@ -101,6 +101,13 @@ def prototypes(p: str) -> list[tuple[str, str]]:
             f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)",
         ),
         (
+            "Solve to convergence (initialisation, replanning): SQP iterations at x0 (NX), each a prepare and a "
+            "feedback with a merit line search on the step (slots held; a taylor artefact's network phase is the "
+            "caller's), until the full step is below tol in every component or max_iter iterations; u0 (NU) gets "
+            "the first input.  NOT_CONVERGED when max_iter ran out; *iterations (may be NULL) the iterations run.",
+            f"int {p}_nmpc_solve({s} *s, const double *x0, int max_iter, double tol, double *u0, int *iterations)",
+        ),
+        (
             "Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
             f"int {p}_nmpc_shift({s} *s)",
         ),

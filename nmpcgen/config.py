@@ -379,8 +379,8 @@ class RobustConfig:
     jump_iterations: int = 3
     jump_threshold: float = 0.5
     attitude_first: tuple | None = (80.0, 140.0)
-    tilt_max: float = 75.0
-    tilt_weight: float = 3000.0
+    tilt_max: float = 85.0
+    tilt_weight: float = 30000.0
     approach_speed: float = 4.0
     approach_radius: float = 0.5
 

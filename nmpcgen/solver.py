@@ -499,6 +499,34 @@ class Solver:
         return self._u0.copy()
 
     @_exclusive
+    def solve(self, x0, max_iter: int = 50, tol: float = 1e-8) -> np.ndarray:
+        """Solve the OCP at the measured state ``x0`` to convergence (initialisation, replanning
+        after a jump): SQP iterations, each a prepare (the network phase included) and a feedback
+        whose step is globalised by a merit line search, until the full step is below ``tol`` in
+        every component of the iterate.  Returns u0; :meth:`info` reports ``sqp_iterations``,
+        ``step`` and ``alpha`` of the last iteration.  When ``max_iter`` iterations do not reach
+        ``tol`` the status is ``NOT_CONVERGED`` (SolverError, or with raise_on_error=False the last
+        iterate's first input and ``last_status``).  The C twin is ``<name>_nmpc_solve``."""
+        self._x0[:] = _as_array(x0, (self.nx,), "x0")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+            raise InputError(f"solve: max_iter must be a positive integer, got {max_iter!r}")
+        if not (isinstance(tol, (int, float, np.floating)) and np.isfinite(tol) and tol > 0):
+            raise InputError(f"solve: tol must be a finite number > 0, got {tol!r}")
+        it = self.ffi.new("int *")
+        fn = self._fn("solve")
+        if self.linearizer is None:  # the C holds or computes everything the iterations need
+            st = fn(self._s, self._x0p, int(max_iter), float(tol), self._u0p, it)
+        else:  # the network phase at every iterate, then one C iteration
+            st = 0
+            for _ in range(int(max_iter)):
+                self.update_slots()
+                st = fn(self._s, self._x0p, 1, float(tol), self._u0p, it)
+                if self.status_name(st) != "NOT_CONVERGED":  # converged (OK) or failed
+                    break
+        self._check(st, "solve")
+        return self._u0.copy()
+
+    @_exclusive
     def shift(self) -> None:
         """Move the iterate one node ahead (node k takes node k+1's values, the last node is kept):
         the warm start of the next step."""
@@ -507,13 +535,17 @@ class Solver:
     @_exclusive
     def info(self) -> dict:
         """Status and QP statistics of the last feedback: ``{"status", "status_name",
-        "qp_iterations", "n_active"}``."""
+        "qp_iterations", "n_active"}``; of the last :meth:`solve`: ``"sqp_iterations"``, ``"step"``
+        (the largest component of its last full step) and ``"alpha"`` (the step length taken)."""
         self._fn("get_info")(self._s, self._info)
         return {
             "status": self._info.status,
             "status_name": self.status_name(self._info.status),
             "qp_iterations": self._info.qp_iterations,
             "n_active": self._info.n_active,
+            "sqp_iterations": self._info.sqp_iterations,
+            "step": self._info.step,
+            "alpha": self._info.alpha,
         }
 
     # ---------------------------------------------------------------------------------------
@@ -605,12 +637,19 @@ class Solver:
         }
 
     @_exclusive
-    def step(self, x0, yref) -> np.ndarray:
-        """One whole control step: set_reference, prepare, feedback, shift."""
+    def step(self, x0, yref, shift: bool = False) -> np.ndarray:
+        """One whole control step: set_reference, prepare, feedback; returns u0.
+
+        ``shift=True`` then moves the iterate one node (``dt``) ahead: right only when the control
+        period equals ``dt``.  At a faster control rate (50 Hz with ``dt = 0.1 s``) a shift per step
+        runs the warm start ahead of the vehicle, five nodes per node of flight, and a large
+        manoeuvre (a 2 m waypoint step) then diverges; without it the iterate lags by one control
+        period, which the next RTI step absorbs."""
         self.set_reference(yref)
         self.prepare()
         u0 = self.feedback(x0)
-        self.shift()
+        if shift:
+            self.shift()
         return u0
 
 

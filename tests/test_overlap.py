@@ -31,7 +31,7 @@ def _fly(solver, steps=40):
     us = []
     for t in range(steps):
         yref = constant_reference(cfg, (0.5 * np.sin(0.1 * t), 0.3, 1.0))
-        u = solver.step(x, yref)
+        u = solver.step(x, yref, shift=True)  # the 'plant' below advances one node (dt)
         us.append(u)
         x = solver.iterate()[0][0].copy()  # after the shift: the plan's state one step ahead as the plant
         x[3:7] /= np.linalg.norm(x[3:7])

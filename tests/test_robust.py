@@ -1,6 +1,7 @@
 """The [robust] safeguards: their oracle (RTI fixed point = IPOPT on the same cost), their config
 errors, and the quick robustness matrix (`nmpcgen bench robust --quick`) with the shipped config."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -30,11 +31,23 @@ def _solver(tmp_path, cfg, model=None):
     return nmpcgen.load(nmpcgen.build(cfg, model, out_dir=tmp_path / cfg.name))
 
 
-def _oracle(solver, cfg, x0, yref):
+def _oracle(solver, cfg, x0, yref, solve=False, tol=1e-9):
     solver.reset(x0)
-    X, U, its = rti_converge(solver, x0, yref)
-    Xi, Ui, st = solve_ipopt(cfg, x0, yref, X0=X, U0=U)
-    assert st["success"], st["return_status"]
+    if solve:  # Solver.solve: SQP with the merit line search, to a tight step tolerance
+        solver.set_reference(yref)
+        solver.solve(x0, max_iter=5000, tol=tol)
+        X, U = solver.iterate()
+        its = solver.info()["sqp_iterations"]
+    else:
+        X, U, its = rti_converge(solver, x0, yref)
+    # IPOPT from our point nudged by 1e-4 (started exactly at a KKT point it may stop at once with
+    # Search_Direction_Becomes_Too_Small): it must come back to the same optimum
+    X0, U0 = X + 1e-4, np.clip(U + 1e-4, 0.0, 1.0)
+    X0[:, 3:7] /= np.linalg.norm(X0[:, 3:7], axis=1, keepdims=True)
+    Xi, Ui, st = solve_ipopt(cfg, x0, yref, X0=X0, U0=U0)
+    # (IPOPT may end with Search_Direction_Becomes_Too_Small once back at the point: the distance
+    # below, against the 1e-4 nudge, says whether it came back)
+    assert st["success"] or st["return_status"] == "Search_Direction_Becomes_Too_Small", st["return_status"]
     return X, U, np.abs(X - Xi).max(), np.abs(U - Ui).max(), its
 
 
@@ -61,13 +74,22 @@ def test_double_cover_attitude_error_reaches_ipopt_and_turns_the_short_way(tmp_p
 
 def test_clamp_tilt_penalty_and_approach_reach_ipopt(tmp_path):
     """A 3 m step with the position clamp, the approach shaping and a tilt penalty that binds
-    (tilt_max 15 deg): the RTI fixed point is the IPOPT optimum of the same cost."""
+    (tilt_max 15 deg): Solver.solve reaches the IPOPT optimum of the same cost (undamped RTI cycles
+    here: the binding penalty and the input bounds trade places from one iteration to the next)."""
     cfg = Config(name="clamp", robust=RobustConfig(tilt_max=15.0, tilt_weight=300.0, attitude_first=None))
     x0 = hover_state(p=(0.0, 0.0, 1.0))
     yref = constant_reference(cfg, (3.0, 0.0, 1.0))
-    X, U, ex, eu, its = _oracle(_solver(tmp_path, cfg), cfg, x0, yref)
+    solver = _solver(tmp_path, cfg)
+    solver.reset(x0)
+    with pytest.raises(AssertionError, match="did not converge"):
+        rti_converge(solver, x0, yref, max_iter=300)
+    # the binding penalty's Hessian jumps where the tilt crosses the limit: the last digits come
+    # slowly (linear convergence), so the step tolerance is 1e-6 here
+    X, U, ex, eu, its = _oracle(solver, cfg, x0, yref, solve=True, tol=1e-6)
     tilt = robust.tilt_deg(X).max()
-    print(f"\n  clamp + approach + tilt penalty: RTI {its} its, |dX| {ex:.1e} |dU| {eu:.1e}, plan tilt {tilt:.1f} deg")
+    print(
+        f"\n  clamp + approach + tilt penalty: solve {its} its, |dX| {ex:.1e} |dU| {eu:.1e}, plan tilt {tilt:.1f} deg"
+    )
     assert ex < TOL and eu < TOL
     assert tilt > 15.0  # the penalty is active (soft)
     plain = Config(name="plain", robust=PLAIN)
@@ -127,3 +149,50 @@ def test_quick_matrix_catches_the_plain_solver(tmp_path):
     solver = _solver(tmp_path, cfg.replace(name="plainquad"))
     r = robust.fly_case(solver, cfg, robust.cases(names=["tilt_180"])[0])
     assert not r.success and r.max_error_m > 5.0
+
+
+# --------------------------------------------------------------------------------------------
+# Solver.solve: SQP to convergence with a merit line search
+def test_solve_converges_where_undamped_rti_does_not(tmp_path):
+    """race_quad (shipped safeguards, attitude_first off: it is a heuristic outside the oracle's
+    cost) from 5 m/s sideways with body rates of (3, -2, 1) rad/s, asked to hover at the start
+    point: RTI iterated at the fixed x0 has not settled after 300 iterations; solve reaches the
+    IPOPT optimum."""
+    base = load_config(ROOT / "configs" / "race_quad.toml")
+    cfg = base.replace(name="racesolve", robust=dataclasses.replace(base.robust, attitude_first=None))
+    x0 = hover_state(p=(0.0, 0.0, 1.0))
+    x0[7:10] = (3.0, 4.0, 0.0)
+    x0[10:13] = (3.0, -2.0, 1.0)
+    yref = constant_reference(cfg, (0.0, 0.0, 1.0))
+    solver = _solver(tmp_path, cfg)
+    solver.reset(x0)
+    with pytest.raises(AssertionError, match="did not converge"):
+        rti_converge(solver, x0, yref, max_iter=300)
+    X, U, ex, eu, its = _oracle(solver, cfg, x0, yref, solve=True)
+    info = solver.info()
+    print(f"\n  race_quad sideways start: solve {its} its (step {info['step']:.1e}), |dX| {ex:.1e} |dU| {eu:.1e}")
+    assert info["status_name"] == "OK" and info["step"] < 1e-9
+    assert ex < TOL and eu < TOL
+
+
+def test_solve_reports_and_refuses(tmp_path):
+    cfg = Config(name="solvebad", robust=PLAIN)
+    solver = _solver(tmp_path, cfg)
+    x0 = hover_state(p=(0.0, 0.0, 1.0))
+    solver.reset(x0)
+    solver.set_reference(constant_reference(cfg, (1.0, 0.0, 1.0)))
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(nmpcgen.InputError, match="max_iter"):
+            solver.solve(x0, max_iter=bad)
+    for bad in (0.0, -1e-3, float("nan")):
+        with pytest.raises(nmpcgen.InputError, match="tol"):
+            solver.solve(x0, tol=bad)
+    with pytest.raises(nmpcgen.SolverError) as e:  # two iterations cannot reach 1e-12 from hover
+        solver.solve(x0, max_iter=2, tol=1e-12)
+    assert e.value.status_name == "NOT_CONVERGED" and solver.info()["sqp_iterations"] == 2
+    solver.raise_on_error = False
+    u = solver.solve(x0, max_iter=2, tol=1e-12)
+    assert solver.status_name(solver.last_status) == "NOT_CONVERGED"
+    assert np.all(np.isfinite(u)) and np.all((u >= 0) & (u <= 1))
+    u = solver.solve(x0, max_iter=500, tol=1e-9)
+    assert solver.last_status == 0 and solver.info()["step"] < 1e-9
