@@ -8,10 +8,7 @@ when its content changed, so ``make`` stays incremental.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import casadi as ca
-import jinja2
 
 from .artefact import STATUSES, c_sources
 from .backends import get as get_backend
@@ -19,9 +16,9 @@ from .checkflight import template_context as check_flight_context
 from .config import Config
 from .constraints import layout as constraint_layout
 from .emit import emit_function
-from .errors import ArtefactError
 from .layout import SlotLayout
 from .ocp import stage_functions
+from .templating import environment, render_template
 from .version import __version__
 
 #: (template, output name pattern): the declarative list of rendered files.
@@ -136,32 +133,6 @@ def prototypes(p: str) -> list[tuple[str, str]]:
     ]
 
 
-def template_dir() -> Path:
-    """Templates live in ``templates/`` at the repository top; the wheel maps them into
-    ``nmpcgen/templates``."""
-    here = Path(__file__).resolve().parent
-    for cand in (here / "templates", here.parent / "templates"):
-        if (cand / "nmpc.c.j2").is_file():
-            return cand
-    raise ArtefactError(f"nmpcgen templates not found next to {here}")
-
-
-def _env() -> jinja2.Environment:
-    return jinja2.Environment(
-        loader=jinja2.FileSystemLoader(str(template_dir())),
-        undefined=jinja2.StrictUndefined,
-        autoescape=False,
-        keep_trailing_newline=True,
-        trim_blocks=True,
-        lstrip_blocks=True,
-    )
-
-
-def render_template(template: str, **ctx) -> str:
-    """Render one template of ``templates/`` (e.g. a benchmark harness under ``templates/bench/``)."""
-    return _env().get_template(template).render(**ctx)
-
-
 def _fmt(v: float) -> str:
     return repr(float(v))
 
@@ -169,7 +140,6 @@ def _fmt(v: float) -> str:
 def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, str, list[str]]:
     p = cfg.name
     sf = stage_functions(cfg, layout, p, exact=exact)
-    protos, defs = [], []
     funcs = [
         (sf.dyn, f"{p}_casadi_dyn", "x_next = RK4(x, u; slots p)"),
         (sf.lin, f"{p}_casadi_lin", "x_next, A = dx_next/dx, B = dx_next/du (column-major)"),
@@ -191,24 +161,11 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
                 "M = d2/dx2 sum_r mu_r h_r over the rows of convex terms (tilt, speed): the multipliers' curvature",
             )
         )
-    for f, cname, doc in funcs:
-        proto, d = emit_function(f, cname, doc)
-        protos.append(proto)
-        defs.append(d)
-    head = (
-        f'/* {p}_casadi.h - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
-        f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
-        f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
-        f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
-        + "\n".join(protos)
-        + f"\n\n#endif /* {p.upper()}_CASADI_H */\n"
-    )
-    body = (
-        f'/* {p}_casadi.c - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
-        f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
-        f'#include "{p}_casadi.h"\n\n#include <math.h>\n\n' + "\n".join(defs)
-    )
-    return head, body, protos
+    protos, defs = zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs))
+    ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
+    head = render_template("casadi.h.j2", prototypes=protos, **ctx)
+    body = render_template("casadi.c.j2", definitions=defs, **ctx)
+    return head, body, list(protos)
 
 
 def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
@@ -314,7 +271,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     )
     h, c, casadi_protos = _casadi_source(cfg, layout, exact)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
-    env = _env()
+    env = environment()
     files: dict[str, bytes] = {}
     runner = RUNNERS["torch" if ctx["torch_net"] else "c" if ctx["c_net"] else "none"]
     for tmpl, pattern in TEMPLATES:

@@ -15,6 +15,7 @@ import math
 import casadi as ca
 
 from .errors import BuildError
+from .templating import render_template
 
 
 def _c_const(v: float) -> str:
@@ -98,7 +99,8 @@ _OPS = _op_table()
 
 
 def emit_function(f: ca.Function, c_name: str, doc: str = "") -> tuple[str, str]:
-    """Return (prototype, definition) of a C function computing the SX function ``f``.
+    """Return (prototype, definition) of a C function computing the SX function ``f``
+    (``templates/casadi_function.c.j2``; the statements, one per instruction of CasADi's graph, are printed here).
 
     The C function takes one ``const double *`` per input (dense, column-major) and one
     ``double *`` per output (dense, column-major; structural zeros are written too)."""
@@ -131,18 +133,18 @@ def emit_function(f: ca.Function, c_name: str, doc: str = "") -> tuple[str, str]
         if op == ca.OP_INPUT:
             nreg = max(nreg, o_[0] + 1)
             used_in.add(i_[0])
-            body.append(f"  w{o_[0]} = {in_names[i_[0]]}[{in_pos[i_[0]][i_[1]]}];")
+            body.append(f"w{o_[0]} = {in_names[i_[0]]}[{in_pos[i_[0]][i_[1]]}];")
         elif op == ca.OP_OUTPUT:
-            body.append(f"  {out_names[o_[0]]}[{out_pos[o_[0]][o_[1]]}] = w{i_[0]};")
+            body.append(f"{out_names[o_[0]]}[{out_pos[o_[0]][o_[1]]}] = w{i_[0]};")
         elif op == ca.OP_CONST:
             nreg = max(nreg, o_[0] + 1)
-            body.append(f"  w{o_[0]} = {_c_const(f.instruction_constant(k))};")
+            body.append(f"w{o_[0]} = {_c_const(f.instruction_constant(k))};")
         elif op in _OPS:
             nreg = max(nreg, o_[0] + 1)
             name, fn = _OPS[op]
             a = f"w{i_[0]}" if len(i_) > 0 else ""
             b = f"w{i_[1]}" if len(i_) > 1 else ""
-            body.append(f"  w{o_[0]} = {fn(a, b)};")
+            body.append(f"w{o_[0]} = {fn(a, b)};")
         else:
             raise BuildError(f"emit_function: CasADi operation {op} in {f.name()} has no C translation")
     zeros = []
@@ -150,19 +152,14 @@ def emit_function(f: ca.Function, c_name: str, doc: str = "") -> tuple[str, str]
         nz = set(out_pos[i])
         for j in range(out_size[i]):
             if j not in nz:
-                zeros.append(f"  {out_names[i]}[{j}] = 0.0;")
-    lines = []
-    if doc:
-        lines.append(f"/* {doc} */")
-    lines.append(proto + " {")
-    if nreg:
-        regs = [f"w{r}" for r in range(nreg)]
-        for s in range(0, len(regs), 16):
-            lines.append("  double " + ", ".join(regs[s : s + 16]) + ";")
-    for i in range(f.n_in()):
-        if i not in used_in:
-            lines.append(f"  (void){in_names[i]};")
-    lines.extend(zeros)
-    lines.extend(body)
-    lines.append("}")
-    return proto + ";", "\n".join(lines) + "\n"
+                zeros.append((out_names[i], j))
+    definition = render_template(
+        "casadi_function.c.j2",
+        doc=doc,
+        prototype=proto,
+        registers=[f"w{r}" for r in range(nreg)],
+        unused=[in_names[i] for i in range(f.n_in()) if i not in used_in],
+        zeros=zeros,
+        statements=body,
+    )
+    return proto + ";", definition

@@ -384,3 +384,29 @@ def test_model_sizes_and_minimal_arithmetic():
 def test_cli_hook():
     args = make_parser().parse_args(["bench", "scaling", "--quick", "--json", "x.json"])
     assert args.what == "scaling" and args.quick and args.json == "x.json"
+
+
+def test_naive_patch_interchanges_casadis_product_loops(tmp_path):
+    """The one post-processing step of CasADi's generated C (bench/scaling/naive.py): the loops of its dense
+    product helper, as this CasADi prints them (templates/bench/casadi_mtimes_dense.c.j2), are found exactly once
+    and interchanged; without the patch, or on text without the helper, nothing changes."""
+    from pathlib import Path
+
+    from nmpcgen.bench.scaling import naive
+    from nmpcgen.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "double_integrator.toml")
+    model = nets.mlp(cfg.residual.n_in, cfg.residual.n_out, 2, 8, seed=2, output_scale=0.3, dtype=torch.float64)
+    casadi, stride1 = naive.mtimes_loops(False), naive.mtimes_loops(True)
+    assert casadi != stride1 and sorted(map(str.strip, casadi.splitlines())) == sorted(
+        map(str.strip, stride1.splitlines())
+    )
+    plain = naive.generate_naive(cfg, model, tmp_path / "plain", stride1=False)
+    patched = naive.generate_naive(cfg, model, tmp_path / "patched", stride1=True)
+    a = (plain.dir / "naive_lin.c").read_text()
+    b = (patched.dir / "naive_lin.c").read_text()
+    assert plain.stride1 is False and patched.stride1 is True
+    assert a.count(casadi) == 1 and stride1 not in a
+    assert b.count(stride1) == 1 and casadi not in b
+    assert b == a.replace(casadi, stride1)
+    assert naive.patch_mtimes("int f(void) { return 0; }\n") == ("int f(void) { return 0; }\n", False)

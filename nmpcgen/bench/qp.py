@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from ..lab.experiment import CONTROL_DT
-from ..codegen import render_template
+from ..templating import render_template
 from .machine import cpu_model, pin_single_core
 
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...codegen import render_template
+from ...templating import render_template
 from ...config import Config
 from .exact import ExactDynamics
 from .spec import NAIVE_COMPILE_LIMIT_S
@@ -69,32 +69,27 @@ def _naive_cflags() -> list[str]:
     return list(DEFAULT_CFLAGS) + (arch.split() if arch is not None else list(DEFAULT_ARCH_FLAGS))
 
 
-#: CasADi's dense product ``z += x y`` (x column-major), as its code generator prints it: for
-#: every z[j] the k-loop runs innermost, i.e. along a row of x with a stride of nrow_x.
-_MTIMES_CASADI = """    for (i=0; i<ncol_y; ++i) {
-      for (j=0; j<nrow_x; ++j) {
-        for (k=0; k<ncol_x; ++k) {
-          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
-        }
-      }
-    }"""
-#: The same loops interchanged (j innermost: stride 1, vectorisable).  Every z[j] still sums its
-#: terms in the same k order, so the results are bitwise the same; gcc's own loop interchange
-#: (-O3) does this for some generated files and not for others (see :func:`generate_naive`).
-_MTIMES_STRIDE1 = """    for (i=0; i<ncol_y; ++i) {
-      for (k=0; k<ncol_x; ++k) {
-        for (j=0; j<nrow_x; ++j) {
-          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
-        }
-      }
-    }"""
+def mtimes_loops(stride1: bool) -> str:
+    """The loops of CasADi's dense product helper ``casadi_mtimes_dense`` as CasADi prints them, or (``stride1``)
+    interchanged: ``templates/bench/casadi_mtimes_dense.c.j2``."""
+    return render_template("bench/casadi_mtimes_dense.c.j2", stride1=stride1)
+
+
+def patch_mtimes(text: str) -> tuple[str, bool]:
+    """The one post-processing step of CasADi's generated C: its ``casadi_mtimes_dense`` loops interchanged
+    (:func:`mtimes_loops`).  Returns (text, whether the helper was found once and replaced); a CasADi that
+    prints the helper differently leaves the text as it is (and ``False``)."""
+    casadi, stride1 = mtimes_loops(False), mtimes_loops(True)
+    if text.count(casadi) != 1:
+        return text, False
+    return text.replace(casadi, stride1), True
 
 
 def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin", stride1: bool = True) -> NaiveBuild:
     """Print :func:`naive_function` and the harness as C into ``out_dir`` (not compiled yet).
 
     With ``stride1`` the loops of CasADi's dense matrix-vector helper ``casadi_mtimes_dense`` are
-    interchanged (:data:`_MTIMES_STRIDE1`): the same arithmetic in the same order per output, so
+    interchanged (:func:`patch_mtimes`): the same arithmetic in the same order per output, so
     bitwise the same results, but a stride-1 inner loop.  gcc -O3 interchanges these loops itself
     in some generated files (the quadrotor's, measured) and not in others (the double
     integrator's: 6x slower at 5x128), so without the patch the naive baseline would depend on a
@@ -111,10 +106,9 @@ def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin", s
     src = out_dir / f"{name}.c"
     patched = False
     if stride1:
-        text = src.read_text()
-        if text.count(_MTIMES_CASADI) == 1:
-            src.write_text(text.replace(_MTIMES_CASADI, _MTIMES_STRIDE1))
-            patched = True
+        text, patched = patch_mtimes(src.read_text())
+        if patched:
+            src.write_text(text)
     (out_dir / "harness.c").write_text(render_template("bench/naive_harness.c.j2", name=name))
     nb = NaiveBuild(out_dir, name, F, gen_s=time.perf_counter() - t0, stride1=patched)
     nb.c_bytes = src.stat().st_size
