@@ -194,7 +194,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
         nv=ocp.N * cfg.nu, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
         u_rest=[_fmt(v) for v in cfg.u_rest], v_index=cfg.spec.v_index, quat_index=cfg.spec.quaternion,
-        rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
+        rate_index=cfg.spec.rates, rest_input=cfg.spec.rest_input,
         ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
         nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
         prototypes=prototypes(p), Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from . import vehicle
 from .errors import ConfigError
 
 #: State and input sizes of the quadrotor (the default model).
@@ -55,40 +56,48 @@ OUTPUT_BLOCKS = {
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """A nominal model's fixed facts: sizes, where position and world velocity sit in the state,
-    the rest state and input (the iterate after ``reset``, the ``hover`` fallback), the blocks a
-    residual may use, and the model's defaults for ``[ocp]`` and ``[residual]``."""
+    """A nominal model's fixed facts, derived from its :class:`nmpcgen.vehicle.Model`: sizes, where
+    position and world velocity sit in the state, the rest state and input (the iterate after
+    ``reset``, the ``hover`` fallback), the blocks a residual may use and their sizes, and the
+    model's defaults for ``[ocp]`` and ``[residual]``."""
 
     nx: int
     nu: int
     doc: str
-    p_index: int          # x[p_index : p_index + 3] = world position
-    v_index: int          # x[v_index : v_index + 3] = world velocity
+    p_index: int | None   # x[p_index : p_index + 3] = world position
+    v_index: int | None   # x[v_index : v_index + 3] = world velocity
     x_rest: tuple         # state at rest at the origin
-    features: tuple       # FEATURE_BLOCKS this model offers
-    outputs: tuple        # OUTPUT_BLOCKS this model offers
+    features: tuple       # feature blocks this model offers
+    outputs: tuple        # output blocks this model offers
     Q: tuple
     R: tuple
     u_min: tuple
     u_max: tuple
     residual: tuple       # default (inputs, outputs)
     quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
+    rates: int | None = None       # index of the 3 body rates in x, if any
+    u_rest: tuple = ()
+    feature_sizes: tuple = ()      # (name, size) of every offered feature block
+    output_sizes: tuple = ()       # (name, size) of every offered output block
+    output_targets: tuple = ()     # (name, state block) of every offered output block
+    name: str = ""
+    rest_input: str = "the rest input"
+    parameters: tuple = ()         # (name, size) of the model's parameters, in order
+
+    @classmethod
+    def of(cls, m) -> "ModelSpec":
+        """The facts of a :class:`nmpcgen.vehicle.Model`."""
+        return cls(nx=m.nx, nu=m.nu, doc=m.doc, p_index=m.p_index, v_index=m.v_index, x_rest=tuple(m.x_rest),
+                   features=tuple(m.features), outputs=tuple(m.outputs), Q=tuple(m.Q), R=tuple(m.R),
+                   u_min=tuple(m.u_min), u_max=tuple(m.u_max),
+                   residual=(tuple(m.residual[0]), tuple(m.residual[1])), quaternion=m.quat_index,
+                   rates=m.rate_index, u_rest=tuple(float(v) for v in m.u_rest),
+                   feature_sizes=tuple((k, f.size) for k, f in m.features.items()),
+                   output_sizes=tuple((k, o.size) for k, o in m.outputs.items()),
+                   output_targets=tuple((k, o.state) for k, o in m.outputs.items()), name=m.name,
+                   rest_input=m.rest_input, parameters=tuple((k, m.parameter_size(k)) for k in m.parameters))
 
 
-MODELS = {
-    "quadrotor": ModelSpec(
-        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts "
-        "(DESIGN §2)", p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
-        features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
-        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
-        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3),
-    "double_integrator": ModelSpec(
-        nx=6, nu=3, doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
-        "(the paper's Table II model)", p_index=0, v_index=3, x_rest=(0.0,) * 6,
-        features=("p", "v_world", "a_cmd"), outputs=("a_world",),
-        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
-        residual=(("v_world",), ("a_world",))),
-}
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
@@ -172,6 +181,14 @@ class Airframe:
         return cls()
 
 
+#: The built-in models' facts with their default parameters (the paper's airframe); a config's own
+#: model is :attr:`Config.vehicle` (the :class:`nmpcgen.vehicle.Model`) and :attr:`Config.spec`.
+MODELS = {
+    "quadrotor": ModelSpec.of(vehicle.quadrotor(Airframe())),
+    "double_integrator": ModelSpec.of(vehicle.double_integrator()),
+}
+
+
 @dataclass(frozen=True)
 class OcpConfig:
     """Optimal control problem: horizon, weights and bounds (DESIGN §4)."""
@@ -210,9 +227,9 @@ class OcpConfig:
         for i, (lo, hi) in enumerate(zip(vals["u_min"], vals["u_max"])):
             if not lo < hi:
                 raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
-        if self.rate_bound is not None and spec.quaternion is None:
-            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
-                              f"model 'quadrotor' has; remove it")
+        if self.rate_bound is not None and spec.rates is None:
+            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which model "
+                              f"{spec.name!r} does not have in its state; remove it")
         out = dataclasses.replace(self)
         for k, v in vals.items():
             object.__setattr__(out, k, v)
@@ -245,23 +262,32 @@ class ResidualConfig:
                 raise ConfigError(f"{p}.{key}: expected a non-empty list of names from "
                                   f"{sorted(blocks)}, got {val!r}")
             for i, name in enumerate(val):
-                if name not in blocks:
+                # a model's own blocks are checked by Config, which knows the model
+                if not isinstance(name, str) or not name.isidentifier():
                     raise ConfigError(f"{p}.{key}[{i}]: unknown block {name!r}; expected one of {sorted(blocks)}")
             if len(set(val)) != len(val):
                 raise ConfigError(f"{p}.{key}: blocks must not repeat, got {list(val)!r}")
             object.__setattr__(self, key, tuple(val))
-        if "a_body" in self.outputs and "a_world" in self.outputs:
-            raise ConfigError(f"{p}.outputs: 'a_body' and 'a_world' both target v'; choose one, got {list(self.outputs)!r}")
+        # block sizes: the built-in blocks' until a Config sets its model's (not a field)
+        object.__setattr__(self, "_sizes", {**FEATURE_BLOCKS, **{f"out:{k}": v for k, v in OUTPUT_BLOCKS.items()}})
         if isinstance(self.order, bool) or self.order not in (1, 2):
             raise ConfigError(f"{p}.order: expected 1 or 2, got {self.order!r}")
 
     @property
     def n_in(self) -> int:
-        return sum(FEATURE_BLOCKS[b] for b in self.inputs)
+        return sum(self._sizes[b] for b in self.inputs)
 
     @property
     def n_out(self) -> int:
-        return sum(OUTPUT_BLOCKS[b] for b in self.outputs)
+        return sum(self._sizes[f"out:{b}"] for b in self.outputs)
+
+    def sized(self, spec: ModelSpec) -> "ResidualConfig":
+        """This table with the block sizes of ``spec``'s model (checked by :class:`Config`)."""
+        out = ResidualConfig(inputs=self.inputs, outputs=self.outputs, order=self.order)
+        object.__setattr__(out, "_left_out", getattr(self, "_left_out", (False, False)))
+        object.__setattr__(out, "_sizes", {**dict(spec.feature_sizes),
+                                           **{f"out:{k}": v for k, v in spec.output_sizes}})
+        return out
 
 
 @dataclass(frozen=True)
@@ -294,25 +320,44 @@ class Config:
 
     def __post_init__(self):
         check_name(self.name, "name")
-        if not isinstance(self.model, str) or self.model not in MODELS:
-            raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of {sorted(MODELS)}")
-        spec = MODELS[self.model]
+        if not isinstance(self.model, str) or not (self.model in vehicle.BUILTIN
+                                                   or self.model.startswith(vehicle.FILE_PREFIX)):
+            raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of "
+                              f"{sorted(vehicle.BUILTIN)} or 'file:PATH' (a Python model file relative to the config)")
+        base = Path(self.source).parent if self.source else None
+        veh = vehicle.resolve(self.model, self.airframe, base)
+        spec = ModelSpec.of(veh)
+        object.__setattr__(self, "_vehicle", veh)
+        object.__setattr__(self, "_spec", spec)
         object.__setattr__(self, "ocp", self.ocp.resolved(spec))
         res = self.residual
         left_out = getattr(res, "_left_out", (False, False))
-        if self.model != "quadrotor" and any(left_out):  # blocks left out are the model's defaults
+        if any(left_out) and (res.inputs, res.outputs) != spec.residual:  # blocks left out: the model's defaults
             res = ResidualConfig(inputs=spec.residual[0] if left_out[0] else res.inputs,
                                  outputs=spec.residual[1] if left_out[1] else res.outputs, order=res.order)
-            object.__setattr__(self, "residual", res)
+            object.__setattr__(res, "_left_out", left_out)
         for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
             for i, name in enumerate(getattr(res, key)):
                 if name not in offered:
                     raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
                                       f"{self.model!r}; expected one of {list(offered)}")
+        targets = dict(spec.output_targets)
+        seen: dict = {}
+        for name in res.outputs:
+            if targets[name] in seen:
+                raise ConfigError(f"residual.outputs: {seen[targets[name]]!r} and {name!r} both target "
+                                  f"{targets[name]}'; choose one, got {list(res.outputs)!r}")
+            seen[targets[name]] = name
+        object.__setattr__(self, "residual", res.sized(spec))
+
+    @property
+    def vehicle(self):
+        """The nominal model (:class:`nmpcgen.vehicle.Model`): dynamics, features, outputs."""
+        return self._vehicle
 
     @property
     def spec(self) -> ModelSpec:
-        return MODELS[self.model]
+        return self._spec
 
     @property
     def nx(self) -> int:
@@ -331,15 +376,17 @@ class Config:
     def u_rest(self) -> tuple:
         """The input that holds ``x_rest``: hover thrust for the quadrotor, zero acceleration for the
         double integrator.  ``reset`` starts from it and ``qp.fallback = "hover"`` commands it."""
-        if self.model == "quadrotor":
-            return (self.airframe.hover_thrust,) * NU
-        return (0.0,) * self.nu
+        return self.spec.u_rest
+
+    @property
+    def uses_airframe(self) -> bool:
+        return vehicle.BUILTIN.get(self.model, False)
 
     # ---------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("source", None)
-        if self.model != "quadrotor":
+        if not self.uses_airframe:
             d.pop("airframe")
         return d
 
@@ -371,7 +418,7 @@ def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
     for key in ("name", "model"):
         if key in data:
             kwargs[key] = data[key]
-    if "airframe" in data and kwargs.get("model", "quadrotor") != "quadrotor":
+    if "airframe" in data and not vehicle.BUILTIN.get(kwargs.get("model", "quadrotor"), False):
         raise ConfigError(f"airframe: a quadrotor's parameters, but model is {kwargs['model']!r}; remove [airframe]")
     for key, cls in _TABLES.items():
         if key in data:

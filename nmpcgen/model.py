@@ -1,10 +1,12 @@
 """Nominal dynamics (DESIGN §2), the residual's input features and output map, and the Taylor
 model of the residual, all as CasADi expressions.
 
-Two nominal models (:data:`nmpcgen.config.MODELS`):
+The models themselves are described through the public interface of :mod:`nmpcgen.vehicle`
+(:class:`nmpcgen.vehicle.Model`; the built-in ``quadrotor`` and ``double_integrator`` are written
+with it); this module evaluates a config's model:
 
 * ``quadrotor``: state ``x = [p(3), q(4, w-x-y-z), v(3, world), w(3, body rates)]``, input ``u`` =
-  4 rotor thrusts normalised to [0, 1] of ``max_thrust`` (paper Eq. 6);
+  the rotor thrusts normalised to [0, 1] of ``max_thrust`` (paper Eq. 6);
 * ``double_integrator``: ``x = [p(3), v(3)]``, ``u`` = commanded acceleration, ``p' = v``,
   ``v' = u`` (the model of the paper's runtime experiment, Table II).
 
@@ -15,30 +17,10 @@ from __future__ import annotations
 
 import casadi as ca
 
-from .config import FEATURE_BLOCKS, OUTPUT_BLOCKS, Airframe, Config, ResidualConfig
+from .config import Airframe, Config, ResidualConfig
 from .layout import SlotLayout
-
-
-def quat_to_rot(q):
-    """Rotation matrix (body to world) of the unit quaternion q = (w, x, y, z)."""
-    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
-    return ca.vertcat(
-        ca.horzcat(1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)),
-        ca.horzcat(2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)),
-        ca.horzcat(2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)),
-    )
-
-
-def quat_rate(q, w):
-    """q' = 1/2 Lambda(w) q."""
-    wx, wy, wz = w[0], w[1], w[2]
-    lam = ca.vertcat(
-        ca.horzcat(0, -wx, -wy, -wz),
-        ca.horzcat(wx, 0, wz, -wy),
-        ca.horzcat(wy, -wz, 0, wx),
-        ca.horzcat(wz, wy, -wx, 0),
-    )
-    return 0.5 * ca.mtimes(lam, q)
+from .vehicle import Model, quat_rate, quat_to_rot  # noqa: F401  (re-exported)
+from . import vehicle
 
 
 def split_state(x):
@@ -46,22 +28,9 @@ def split_state(x):
 
 
 def nominal_dynamics(x, u, af: Airframe):
-    """x' of the nominal model (paper Eq. 6)."""
-    p, q, v, w = split_state(x)
-    T = af.max_thrust * u
-    R = quat_to_rot(q)
-    thrust = ca.sum1(T)
-    dv = ca.mtimes(R, ca.vertcat(0, 0, thrust / af.mass)) - ca.vertcat(0, 0, af.gravity)
-    tau = ca.vertcat(
-        sum(T[i] * af.rotor_y[i] for i in range(4)),
-        -sum(T[i] * af.rotor_x[i] for i in range(4)),
-        sum(T[i] * af.yaw_coeff[i] for i in range(4)),
-    )
-    Jd = af.inertia
-    Jw = ca.vertcat(Jd[0] * w[0], Jd[1] * w[1], Jd[2] * w[2])
-    rhs = tau - ca.cross(w, Jw)
-    dw = ca.vertcat(rhs[0] / Jd[0], rhs[1] / Jd[1], rhs[2] / Jd[2])
-    return ca.vertcat(v, quat_rate(q, w), dv, dw)
+    """x' of the nominal quadrotor (paper Eq. 6) with the airframe's parameters."""
+    m = vehicle.quadrotor(af)
+    return m.dynamics(x, u, m.parameter_values())
 
 
 def double_integrator_dynamics(x, u):
@@ -69,54 +38,32 @@ def double_integrator_dynamics(x, u):
     return ca.vertcat(x[3:6], u)
 
 
-def nominal(cfg: Config):
-    """The config's nominal model as a function (x, u) -> x'."""
-    if cfg.model == "double_integrator":
-        return double_integrator_dynamics
-    return lambda x, u: nominal_dynamics(x, u, cfg.airframe)
+def _vehicle(model) -> Model:
+    if isinstance(model, Model):
+        return model
+    if isinstance(model, Config):
+        return model.vehicle
+    return vehicle.resolve(model, Airframe())
 
 
-def features(x, u, res: ResidualConfig, model: str = "quadrotor"):
-    """The network's input z = phi(x, u), the named blocks concatenated in config order."""
-    if model == "double_integrator":
-        blocks = {"p": x[0:3], "v_world": x[3:6], "a_cmd": u}
-        return ca.vertcat(*[blocks[name] for name in res.inputs])
-    p, q, v, w = split_state(x)
-    parts = []
-    for name in res.inputs:
-        if name == "v_body":
-            parts.append(ca.mtimes(quat_to_rot(q).T, v))
-        elif name == "v_world":
-            parts.append(v)
-        elif name == "w":
-            parts.append(w)
-        elif name == "q":
-            parts.append(q)
-        elif name == "u":
-            parts.append(u)
-        else:  # pragma: no cover - validated by ResidualConfig
-            raise KeyError(name)
-    return ca.vertcat(*parts)
+def nominal(cfg: Config, params: dict | None = None):
+    """The config's nominal model as a function (x, u) -> x' (``params``: the ``p`` dict, default the
+    nominal values with the run-time ones as given)."""
+    m = cfg.vehicle
+    p = m.parameter_values() if params is None else params
+    return lambda x, u: m.dynamics(x, u, p)
 
 
-def apply_output(xdot, x, y, res: ResidualConfig, model: str = "quadrotor"):
+def features(x, u, res: ResidualConfig, model="quadrotor", params: dict | None = None):
+    """The network's input z = phi(x, u), the named blocks concatenated in config order.
+    ``model``: a Config, a Model or a built-in model's name."""
+    m = _vehicle(model)
+    return m.feature_expr(x, u, m.parameter_values() if params is None else params, res.inputs)
+
+
+def apply_output(xdot, x, y, res: ResidualConfig, model="quadrotor"):
     """Add the network output y to x' through the output map of the configured blocks."""
-    if model == "double_integrator":  # the only block is a_world (checked by Config)
-        return ca.vertcat(xdot[0:3], xdot[3:6] + y[0:3])
-    p, q, v, w = split_state(x)
-    dp, dq, dv, dw = split_state(xdot)
-    off = 0
-    for name in res.outputs:
-        n = OUTPUT_BLOCKS[name]
-        yb = y[off:off + n]
-        off += n
-        if name == "a_body":
-            dv = dv + ca.mtimes(quat_to_rot(q), yb)
-        elif name == "a_world":
-            dv = dv + yb
-        elif name == "alpha_body":
-            dw = dw + yb
-    return ca.vertcat(dp, dq, dv, dw)
+    return _vehicle(model).apply_output(xdot, x, y, res.outputs)
 
 
 def taylor(z, slots, layout: SlotLayout):
@@ -137,4 +84,4 @@ def taylor(z, slots, layout: SlotLayout):
 
 
 def feature_size(res: ResidualConfig) -> int:
-    return sum(FEATURE_BLOCKS[b] for b in res.inputs)
+    return res.n_in

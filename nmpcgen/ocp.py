@@ -31,7 +31,7 @@ def continuous_dynamics(cfg: Config, residual: Callable | None):
     def f(x, u):
         xd = f_nom(x, u)
         if residual is not None:
-            xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg.model)), cfg.residual, cfg.model)
+            xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg)), cfg.residual, cfg)
         return xd
     return f
 
@@ -74,7 +74,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"],
                       {"cse": True})
     if layout.order:
-        z = features(x, u, cfg.residual, cfg.model)
+        z = features(x, u, cfg.residual, cfg)
         feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u], [ca.SX.zeros(1, 1)], ["x", "u"], ["z"])
@@ -84,7 +84,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
 def feature_function(cfg: Config) -> ca.Function:
     x = ca.SX.sym("x", cfg.nx)
     u = ca.SX.sym("u", cfg.nu)
-    return ca.Function("phi", [x, u], [features(x, u, cfg.residual, cfg.model)])
+    return ca.Function("phi", [x, u], [features(x, u, cfg.residual, cfg)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -129,13 +129,14 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
     w = []
     lbw, ubw = [], []
     rb = cfg.ocp.rate_bound
+    ri = cfg.spec.rates
     for k in range(N + 1):
         w.append(xs[k])
         lo = -np.inf * np.ones(NX)
         hi = np.inf * np.ones(NX)
         if rb is not None and k > 0:
-            lo[10:13] = -np.asarray(rb)
-            hi[10:13] = np.asarray(rb)
+            lo[ri:ri + 3] = -np.asarray(rb)
+            hi[ri:ri + 3] = np.asarray(rb)
         lbw.append(lo)
         ubw.append(hi)
         if k < N:

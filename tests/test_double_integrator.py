@@ -68,7 +68,7 @@ def test_residual_blocks_left_out_are_the_models_defaults():
     ({"model": DI, "airframe": {"mass": 1.0}}, "airframe", "remove [airframe]"),
     ({"model": DI, "ocp": {"Q": [1.0] * 13}}, "ocp.Q", "expected a list of 6 numbers, got 13"),
     ({"model": DI, "ocp": {"u_min": [0.0, 0.0, 0.0, 0.0]}}, "ocp.u_min", "expected a list of 3 numbers"),
-    ({"model": DI, "ocp": {"rate_bound": [1.0, 1.0, 1.0]}}, "ocp.rate_bound", "only model 'quadrotor'"),
+    ({"model": DI, "ocp": {"rate_bound": [1.0, 1.0, 1.0]}}, "ocp.rate_bound", "model 'double_integrator' does not have"),
     ({"model": DI, "residual": {"inputs": ["v_body"], "outputs": ["a_world"]}}, "residual.inputs[0]",
      "'v_body' is not available with model 'double_integrator'"),
     ({"model": DI, "residual": {"inputs": ["v_world"], "outputs": ["a_body"]}}, "residual.outputs[0]",
