@@ -71,9 +71,21 @@ STATUSES = [
 ]
 
 
-def prototypes(p: str) -> list[tuple[str, str]]:
-    """(doc, prototype) of every exported function, in header order."""
+def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
+    """(doc, prototype) of every exported function, in header order (``tunable``: with the run-time
+    weights and bounds)."""
     s = f"{p}_nmpc_t"
+    tune = [
+        ("Set the cost weights at run time: the diagonals of Q (NX), R (NU) and Q_terminal (NX); a NULL "
+         "pointer keeps that part. Q, Q_terminal >= 0 and R > 0, else BAD_ARGUMENT (nothing changed).",
+         f"int {p}_nmpc_set_weights({s} *s, const double *q, const double *r, const double *q_terminal)"),
+        ("Set the input bounds at run time (NU each; NULL keeps that side); u_min < u_max, else "
+         "BAD_ARGUMENT (nothing changed). Clears the warm start.",
+         f"int {p}_nmpc_set_bounds({s} *s, const double *u_min, const double *u_max)"),
+        ("Copy out the current weights and bounds; any pointer may be NULL.",
+         f"int {p}_nmpc_get_weights(const {s} *s, double *q, double *r, double *q_terminal, double *u_min, "
+         f"double *u_max)"),
+    ] if tunable else []
     return [
         ("Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
          f"int {p}_nmpc_create({s} **s)"),
@@ -92,6 +104,13 @@ def prototypes(p: str) -> list[tuple[str, str]]:
          f"int {p}_nmpc_set_residual({s} *s, const double *slots)"),
         ("Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
          f"double *{p}_nmpc_residual_buffer({s} *s)"),
+        ("Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
+         f"int {p}_nmpc_set_parameters({s} *s, const double *par)"),
+        ("Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
+         f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)"),
+        ("Copy out the run-time parameters of all nodes: N x NPAR.",
+         f"int {p}_nmpc_get_parameters(const {s} *s, double *par)"),
+        *tune,
         ("Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
          "prepare_finish).", f"int {p}_nmpc_prepare({s} *s)"),
         ("First part of prepare, independent of the network: checks the iterate and computes the cost "
@@ -169,11 +188,13 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
     return head, body, protos
 
 
-def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
+def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None, tunable: bool = True) -> dict:
     """Render every file of the artefact in memory: returns {relative name: bytes}.
 
     ``model`` (a loaded TorchScript module) is needed by the ``c-taylor`` and ``casadi`` backends,
-    which put the network itself into the C."""
+    which put the network itself into the C.  ``tunable=False`` compiles the weights and bounds in as
+    constants, without set_weights / set_bounds (the code path before they existed, kept for the
+    benchmark's comparison)."""
     if backend not in BACKENDS:
         raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(BACKENDS)}")
     p = cfg.name
@@ -197,7 +218,9 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         rate_index=cfg.spec.rates, rest_input=cfg.spec.rest_input,
         ng=ng, order=layout.order, nin=layout.n_in, nout=layout.n_out,
         nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
-        prototypes=prototypes(p), Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],
+        prototypes=prototypes(p, tunable), tunable=tunable, npar=cfg.npar,
+        runtime_parameters=cfg.runtime_parameters, par_names=[r[0] for r in cfg.runtime_parameters],
+        par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]], Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
@@ -238,6 +261,8 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
                      **layout.to_dict()} if layout.order else None,
         "backend": backend if model_sha else None,
+        "parameters": {"npar": cfg.npar, "runtime": [
+            {"name": n, "size": size, "offset": off, "nominal": vals} for n, size, off, vals in cfg.runtime_parameters]},
         "sources": c_sources(cfg.name, backend),
         "statuses": {name: value for name, value, _ in STATUSES},
         "config": cfg.to_dict(),

@@ -8,6 +8,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional, quadrotor only)
     [residual]   inputs, outputs, order
     [qp]         max_iter, warm_start, quat_tol, fallback
+    [parameters] runtime: model parameters kept as symbols in the C, set at run time
 
 The state and input sizes, the feature and output blocks a residual may use and the defaults of
 ``[ocp]`` and ``[residual]`` come from the model (:data:`MODELS`).
@@ -145,9 +146,10 @@ def _vector(value, where: str, n: int, **kw) -> tuple:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Airframe:
-    """Quadrotor parameters (DESIGN §2).  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
+    """Multirotor parameters (DESIGN §2).  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
     frame and produces ``max_thrust * u[i]`` newtons along body z and ``yaw_coeff[i]`` newton-metres
-    of yaw torque per newton."""
+    of yaw torque per newton.  Any number of rotors >= 4 (the three vectors of equal length); the
+    input size follows."""
 
     mass: float = 1.0
     inertia: tuple = (0.03, 0.03, 0.06)
@@ -161,19 +163,31 @@ class Airframe:
         p = "airframe"
         object.__setattr__(self, "mass", _number(self.mass, f"{p}.mass", lo=0, lo_open=True))
         object.__setattr__(self, "inertia", _vector(self.inertia, f"{p}.inertia", 3, lo=0, lo_open=True))
+        rx = self.rotor_x
+        if not isinstance(rx, (list, tuple)) or len(rx) < 4:
+            raise ConfigError(f"{p}.rotor_x: expected a list of at least 4 numbers (one per rotor), got {rx!r}")
+        n = len(rx)
         for k in ("rotor_x", "rotor_y", "yaw_coeff"):
-            object.__setattr__(self, k, _vector(getattr(self, k), f"{p}.{k}", 4))
+            v = getattr(self, k)
+            if isinstance(v, (list, tuple)) and len(v) != n:
+                raise ConfigError(f"{p}.{k}: expected {n} numbers (one per rotor, as {p}.rotor_x), got "
+                                  f"{len(v)}: {list(v)!r}")
+            object.__setattr__(self, k, _vector(v, f"{p}.{k}", n))
         object.__setattr__(self, "max_thrust", _number(self.max_thrust, f"{p}.max_thrust", lo=0, lo_open=True))
         object.__setattr__(self, "gravity", _number(self.gravity, f"{p}.gravity", lo=0))
-        if 4 * self.max_thrust <= self.mass * self.gravity:
+        if n * self.max_thrust <= self.mass * self.gravity:
             raise ConfigError(
                 f"airframe.max_thrust: value {self.max_thrust!r} cannot lift the vehicle; expected "
-                f"4 * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+                f"{n} * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+
+    @property
+    def n_rotors(self) -> int:
+        return len(self.rotor_x)
 
     @property
     def hover_thrust(self) -> float:
         """Normalised thrust per rotor that holds hover."""
-        return self.mass * self.gravity / (4.0 * self.max_thrust)
+        return self.mass * self.gravity / (self.n_rotors * self.max_thrust)
 
     @classmethod
     def paper(cls) -> "Airframe":
@@ -291,6 +305,46 @@ class ResidualConfig:
 
 
 @dataclass(frozen=True)
+class CtbrConfig:
+    """Model ``quadrotor_ctbr`` (collective thrust + body rates): ``rate_time_constant`` [s] of the
+    first-order body-rate response of the flight controller's inner loop (0: the rates follow the
+    commands at once and w is not in the state; > 0 adds w to the state), ``rate_max`` [rad/s]: the
+    default bounds of the three rate commands."""
+
+    rate_time_constant: float = 0.05
+    rate_max: tuple = (6.0, 6.0, 3.0)
+
+    def __post_init__(self):
+        p = "ctbr"
+        object.__setattr__(self, "rate_time_constant",
+                           _number(self.rate_time_constant, f"{p}.rate_time_constant", lo=0, hi=10.0))
+        object.__setattr__(self, "rate_max", _vector(self.rate_max, f"{p}.rate_max", 3, lo=0, lo_open=True))
+
+
+@dataclass(frozen=True)
+class ParametersConfig:
+    """Model parameters that stay symbols in the generated C (``runtime``), set at run time with
+    ``Solver.set_parameters`` / ``<name>_nmpc_set_parameters``; their nominal values (the
+    ``[airframe]`` table's, or the model's) are the solver's initial values."""
+
+    runtime: tuple = ()
+
+    def __post_init__(self):
+        p = "parameters.runtime"
+        val = self.runtime
+        if isinstance(val, str) or not isinstance(val, (list, tuple)):
+            raise ConfigError(f"{p}: expected a list of parameter names, got {type(val).__name__} {val!r}")
+        seen = set()
+        for i, name in enumerate(val):
+            if not isinstance(name, str) or not name.isidentifier():
+                raise ConfigError(f"{p}[{i}]: expected a parameter name, got {name!r}")
+            if name in seen:
+                raise ConfigError(f"{p}[{i}]: duplicate parameter name {name!r}; name each parameter once")
+            seen.add(name)
+        object.__setattr__(self, "runtime", tuple(val))
+
+
+@dataclass(frozen=True)
 class QpConfig:
     """Options of the generated QP solver."""
 
@@ -317,6 +371,8 @@ class Config:
     qp: QpConfig = field(default_factory=QpConfig)
     source: str | None = field(default=None, compare=False)
     model: str = "quadrotor"
+    parameters: ParametersConfig = field(default_factory=ParametersConfig)
+    ctbr: CtbrConfig = field(default_factory=CtbrConfig)
 
     def __post_init__(self):
         check_name(self.name, "name")
@@ -325,7 +381,7 @@ class Config:
             raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of "
                               f"{sorted(vehicle.BUILTIN)} or 'file:PATH' (a Python model file relative to the config)")
         base = Path(self.source).parent if self.source else None
-        veh = vehicle.resolve(self.model, self.airframe, base)
+        veh = vehicle.resolve(self.model, self.airframe, base, self.ctbr)
         spec = ModelSpec.of(veh)
         object.__setattr__(self, "_vehicle", veh)
         object.__setattr__(self, "_spec", spec)
@@ -349,6 +405,28 @@ class Config:
                                   f"{targets[name]}'; choose one, got {list(res.outputs)!r}")
             seen[targets[name]] = name
         object.__setattr__(self, "residual", res.sized(spec))
+        known = [k for k, _ in spec.parameters]
+        for i, name in enumerate(self.parameters.runtime):
+            if name not in known:
+                raise ConfigError(f"parameters.runtime[{i}]: unknown parameter {name!r} of model {self.model!r}; "
+                                  f"expected one of {known}")
+
+    @property
+    def runtime_parameters(self) -> list:
+        """(name, size, offset, nominal values) of every run-time parameter, in config order: the
+        layout of the parameter vector of one stage (length :attr:`npar`)."""
+        sizes = dict(self.spec.parameters)
+        out, off = [], 0
+        for name in self.parameters.runtime:
+            v = self.vehicle.parameters[name]
+            vals = [float(v)] if isinstance(v, (int, float)) else [float(e) for e in v]
+            out.append((name, sizes[name], off, vals))
+            off += sizes[name]
+        return out
+
+    @property
+    def npar(self) -> int:
+        return sum(r[1] for r in self.runtime_parameters)
 
     @property
     def vehicle(self):
@@ -386,8 +464,12 @@ class Config:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("source", None)
+        if not self.parameters.runtime:  # the table's default: configs without it hash as before
+            d.pop("parameters")
         if not self.uses_airframe:
             d.pop("airframe")
+        if self.model != "quadrotor_ctbr":
+            d.pop("ctbr")
         return d
 
     def canonical_json(self) -> str:
@@ -409,7 +491,8 @@ def check_name(name, where: str = "name") -> str:
     return name
 
 
-_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig}
+_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig,
+           "parameters": ParametersConfig, "ctbr": CtbrConfig}
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
@@ -418,6 +501,9 @@ def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
     for key in ("name", "model"):
         if key in data:
             kwargs[key] = data[key]
+    if "ctbr" in data and kwargs.get("model", "quadrotor") != "quadrotor_ctbr":
+        raise ConfigError(f"ctbr: the collective-thrust model's table, but model is "
+                          f"{kwargs.get('model', 'quadrotor')!r}; remove [ctbr] or set model = 'quadrotor_ctbr'")
     if "airframe" in data and not vehicle.BUILTIN.get(kwargs.get("model", "quadrotor"), False):
         raise ConfigError(f"airframe: a quadrotor's parameters, but model is {kwargs['model']!r}; remove [airframe]")
     for key, cls in _TABLES.items():

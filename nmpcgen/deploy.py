@@ -160,6 +160,8 @@ class _Plant:
         self._ptr = {k: ffi.cast("double *", a.ctypes.data)
                      for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z),
                                   ("p", self._p))}
+        # run-time parameters: the plant flies with their nominal values
+        self._par = (getattr(lib, f"{name}_nmpc_par_nominal"),) if solver.npar else ()
         self._mlp = None
         if solver.backend == "c-taylor":
             # the C function fills all N nodes: every row gets the same z, row 0's slots are taken
@@ -174,14 +176,14 @@ class _Plant:
         self._x[:] = x
         self._u[:] = u
         if self.s.linearizer is not None:
-            self._feat(P["x"], P["u"], P["z"])
+            self._feat(P["x"], P["u"], *self._par, P["z"])
             self.s.linearizer(self._z, out=self._p)
         elif self._mlp is not None:
-            self._feat(P["x"], P["u"], P["z"])
+            self._feat(P["x"], P["u"], *self._par, P["z"])
             self._zn[:] = self._z
             self._mlp(P["zn"], P["pn"], self._work)
             self._p[0] = self._pn[0]
-        self._dyn(P["x"], P["u"], P["p"], P["xn"])
+        self._dyn(P["x"], P["u"], P["p"], *self._par, P["xn"])
         return self._xn.copy()
 
 

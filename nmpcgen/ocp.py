@@ -24,14 +24,31 @@ def layout_of(cfg: Config, with_residual: bool) -> SlotLayout:
     return SlotLayout(cfg.residual.n_in, cfg.residual.n_out, cfg.residual.order)
 
 
-def continuous_dynamics(cfg: Config, residual: Callable | None):
-    """x' = f_nominal(x, u) + output_map(g(phi(x, u))); ``residual`` maps z to y (or None)."""
-    f_nom = nominal(cfg)
+def parameter_dict(cfg: Config, par=None) -> dict:
+    """The model's ``p`` dict: fixed parameters at their nominal values, the run-time ones
+    (:attr:`Config.runtime_parameters`) read from ``par`` (a CasADi vector of length ``cfg.npar``;
+    None: their nominal values too)."""
+    if par is None or not cfg.npar:
+        return cfg.vehicle.parameter_values()
+    runtime = {name: (par[off] if n == 1 else par[off:off + n]) for name, n, off, _ in cfg.runtime_parameters}
+    return cfg.vehicle.parameter_values(runtime)
+
+
+def nominal_parameters(cfg: Config) -> np.ndarray:
+    """The nominal values of the run-time parameter vector (length ``cfg.npar``)."""
+    return np.array([v for r in cfg.runtime_parameters for v in r[3]], dtype=float)
+
+
+def continuous_dynamics(cfg: Config, residual: Callable | None, par=None):
+    """x' = f_nominal(x, u) + output_map(g(phi(x, u))); ``residual`` maps z to y (or None);
+    ``par``: the run-time parameter vector (see :func:`parameter_dict`)."""
+    params = parameter_dict(cfg, par)
+    f_nom = nominal(cfg, params)
 
     def f(x, u):
         xd = f_nom(x, u)
         if residual is not None:
-            xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg)), cfg.residual, cfg)
+            xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg, params)), cfg.residual, cfg)
         return xd
     return f
 
@@ -46,62 +63,98 @@ def rk4(f, x, u, dt):
 
 @dataclass
 class StageFunctions:
-    dyn: ca.Function        # (x, u, p) -> x_next
-    lin: ca.Function        # (x, u, p) -> (x_next, A, B)
-    feat: ca.Function       # (x, u) -> z   (only with a residual)
+    dyn: ca.Function        # (x, u, p[, par]) -> x_next
+    lin: ca.Function        # (x, u, p[, par]) -> (x_next, A, B)
+    feat: ca.Function       # (x, u[, par]) -> z   (only with a residual)
     layout: SlotLayout
+    npar: int = 0           # run-time parameters: the functions take them as their last input
 
 
 def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None) -> StageFunctions:
     """Per-node CasADi functions, named ``<prefix>_dyn``, ``<prefix>_lin``, ``<prefix>_feat``.
 
     With ``exact`` (a CasADi-callable network z -> y, the "casadi" backend) the exact network sits
-    in every RK4 stage and there are no slots; otherwise the Taylor model of ``layout``."""
+    in every RK4 stage and there are no slots; otherwise the Taylor model of ``layout``.  With
+    run-time parameters (``cfg.npar > 0``) every function takes the parameter vector ``par`` last."""
     NX, NU = cfg.nx, cfg.nu
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     p = ca.SX.sym("p", max(layout.nslot, 1))
+    npar = cfg.npar
+    par = ca.SX.sym("par", npar) if npar else None
+    extra, extra_names = ([par], ["par"]) if npar else ([], [])
     if exact is not None:
         if layout.order:
             raise ValueError("the exact-network backend has no slots")
         residual = exact
     else:
         residual = (lambda z: taylor(z, p, layout)) if layout.order else None
-    xn = rk4(continuous_dynamics(cfg, residual), x, u, cfg.ocp.dt)
+    xn = rk4(continuous_dynamics(cfg, residual, par), x, u, cfg.ocp.dt)
     A = ca.jacobian(xn, x)
     B = ca.jacobian(xn, u)
-    dyn = ca.Function(f"{prefix}_dyn", [x, u, p], [xn], ["x", "u", "p"], ["x_next"], {"cse": True})
-    lin = ca.Function(f"{prefix}_lin", [x, u, p], [xn, A, B], ["x", "u", "p"], ["x_next", "A", "B"],
+    dyn = ca.Function(f"{prefix}_dyn", [x, u, p, *extra], [xn], ["x", "u", "p", *extra_names], ["x_next"],
                       {"cse": True})
+    lin = ca.Function(f"{prefix}_lin", [x, u, p, *extra], [xn, A, B], ["x", "u", "p", *extra_names],
+                      ["x_next", "A", "B"], {"cse": True})
     if layout.order:
-        z = features(x, u, cfg.residual, cfg)
-        feat = ca.Function(f"{prefix}_feat", [x, u], [z], ["x", "u"], ["z"], {"cse": True})
+        z = features(x, u, cfg.residual, cfg, parameter_dict(cfg, par))
+        feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [z], ["x", "u", *extra_names], ["z"], {"cse": True})
     else:
-        feat = ca.Function(f"{prefix}_feat", [x, u], [ca.SX.zeros(1, 1)], ["x", "u"], ["z"])
-    return StageFunctions(dyn, lin, feat, layout)
+        feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [ca.SX.zeros(1, 1)], ["x", "u", *extra_names], ["z"])
+    return StageFunctions(dyn, lin, feat, layout, npar)
 
 
 def feature_function(cfg: Config) -> ca.Function:
+    """z = phi(x, u) with the run-time parameters at their nominal values."""
     x = ca.SX.sym("x", cfg.nx)
     u = ca.SX.sym("u", cfg.nu)
     return ca.Function("phi", [x, u], [features(x, u, cfg.residual, cfg)])
 
 
 # ---------------------------------------------------------------------------------------------
+def _stage_values(cfg: Config, params) -> np.ndarray:
+    """Run-time parameter values per stage, (N, npar): ``params`` None (nominal), a dict name ->
+    value (every stage) or an (N, npar) array."""
+    N = cfg.ocp.N
+    base = nominal_parameters(cfg)
+    if params is None:
+        return np.tile(base, (N, 1))
+    if isinstance(params, dict):
+        out = base.copy()
+        for name, n, off, _ in cfg.runtime_parameters:
+            if name in params:
+                out[off:off + n] = np.asarray(params[name], dtype=float).ravel()
+        unknown = set(params) - {r[0] for r in cfg.runtime_parameters}
+        if unknown:
+            raise ValueError(f"params: unknown run-time parameter(s) {sorted(unknown)}")
+        return np.tile(out, (N, 1))
+    return np.asarray(params, dtype=float).reshape(N, cfg.npar)
+
+
 def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
-              residual: Callable | None = None):
+              residual: Callable | None = None, params=None, weights=None, bounds=None):
     """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
 
     Dynamics residual: none, the Taylor model with frozen ``slots`` (N x nslot, with ``layout``),
     or ``residual`` (a CasADi-callable exact network z -> y).  ``yref`` is (N+1) x (NX+NU); the
     cost is sum_k (y_k - yref_k)^T W (y_k - yref_k) + (x_N - xref_N)^T W_N (x_N - xref_N) with the
-    diagonal weights of the config, exactly as in the generated C.
+    diagonal weights of the config, exactly as in the generated C.  ``params``: the run-time
+    parameters (see :func:`_stage_values`); ``weights``: (Q, R, Q_terminal) replacing the config's
+    (None entries keep them); ``bounds``: (u_min, u_max) likewise.
     Returns (solver_dict, lbw, ubw, lbg, ubg, unpack) where unpack(w) -> (X (N+1,NX), U (N,NU)).
     """
     N, dt = cfg.ocp.N, cfg.ocp.dt
     NX, NU = cfg.nx, cfg.nu
-    W = np.concatenate([cfg.ocp.Q, cfg.ocp.R])
-    WN = np.asarray(cfg.ocp.Q_terminal)
+    Qw, Rw, QNw = weights if weights is not None else (None, None, None)
+    W = np.concatenate([cfg.ocp.Q if Qw is None else Qw, cfg.ocp.R if Rw is None else Rw]).astype(float)
+    WN = np.asarray(cfg.ocp.Q_terminal if QNw is None else QNw, dtype=float)
+    umin, umax = bounds if bounds is not None else (None, None)
+    umin = np.asarray(cfg.ocp.u_min if umin is None else umin, dtype=float)
+    umax = np.asarray(cfg.ocp.u_max if umax is None else umax, dtype=float)
+    npar = cfg.npar
+    PV = _stage_values(cfg, params)
+    Ps = ca.SX.sym("par", npar) if npar else None
+    pin = [Ps] if npar else []
     yref = np.asarray(yref, dtype=float).reshape(N + 1, NX + NU)
     xs = [ca.MX.sym(f"x{k}", NX) for k in range(N + 1)]
     us = [ca.MX.sym(f"u{k}", NU) for k in range(N)]
@@ -109,15 +162,15 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         P = ca.SX.sym("p", layout.nslot)
         xs_ = ca.SX.sym("x", NX)
         us_ = ca.SX.sym("u", NU)
-        fk = ca.Function("fk", [xs_, us_, P],
-                         [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout)), xs_, us_, dt)])
+        fk = ca.Function("fk", [xs_, us_, P, *pin],
+                         [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout), Ps), xs_, us_, dt)])
         slots = np.asarray(slots, dtype=float).reshape(N, layout.nslot)
-        step = lambda k, xk, uk: fk(xk, uk, slots[k])  # noqa: E731
+        step = lambda k, xk, uk: fk(xk, uk, slots[k], *([PV[k]] if npar else []))  # noqa: E731
     else:
         xs_ = ca.SX.sym("x", NX)
         us_ = ca.SX.sym("u", NU)
-        f1 = ca.Function("f1", [xs_, us_], [rk4(continuous_dynamics(cfg, residual), xs_, us_, dt)])
-        step = lambda k, xk, uk: f1(xk, uk)  # noqa: E731
+        f1 = ca.Function("f1", [xs_, us_, *pin], [rk4(continuous_dynamics(cfg, residual, Ps), xs_, us_, dt)])
+        step = lambda k, xk, uk: f1(xk, uk, *([PV[k]] if npar else []))  # noqa: E731
     J = 0
     g = [xs[0] - np.asarray(x0, dtype=float)]
     for k in range(N):
@@ -141,8 +194,8 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         ubw.append(hi)
         if k < N:
             w.append(us[k])
-            lbw.append(np.asarray(cfg.ocp.u_min))
-            ubw.append(np.asarray(cfg.ocp.u_max))
+            lbw.append(umin)
+            ubw.append(umax)
     wv = ca.vertcat(*w)
     gv = ca.vertcat(*g)
     nlp = {"x": wv, "f": J, "g": gv}

@@ -65,10 +65,11 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, codegen.sha256_bytes(raw), model)
 
 
-def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
+def generate(config, model=None, out_dir=None, backend: str = "taylor", tunable: bool = True) -> Path:
     """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
     TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``).  ``backend`` is one of
-    :data:`nmpcgen.codegen.BACKENDS`."""
+    :data:`nmpcgen.codegen.BACKENDS`.  ``tunable=False``: weights and bounds as compiled-in constants
+    (no set_weights / set_bounds; the benchmark's baseline)."""
     cfg = _config(config)
     if backend not in codegen.BACKENDS:
         raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(codegen.BACKENDS)}")
@@ -77,7 +78,7 @@ def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
     layout = layout_of(cfg, model is not None and backend != "casadi")
     if backend == "casadi":
         _check_casadi_size(cfg, net, model)
-    files = codegen.render(cfg, layout, backend, net)
+    files = codegen.render(cfg, layout, backend, net, tunable=tunable)
     files.update(model_files)
     manifest = codegen.make_manifest(cfg, layout, files, model_sha, backend=backend)
     if (out_dir / "manifest.json").is_file():
@@ -105,12 +106,13 @@ def _check_casadi_size(cfg: Config, net, model_path) -> None:
                          f"'taylor' or 'c-taylor'")
 
 
-def build(config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor") -> Path:
+def build(config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor",
+          tunable: bool = True) -> Path:
     """Generate, then compile the Python module and record the test vectors (``vectors.txt``, the
     Python runtime's commands over a short closed loop, see :mod:`nmpcgen.deploy`); returns the
     artefact folder."""
     cfg = _config(config)
-    out = generate(cfg, model, out_dir, backend)
+    out = generate(cfg, model, out_dir, backend, tunable=tunable)
     if compile:
         try:
             build_module(out, cfg.name)

@@ -80,11 +80,11 @@ def check_state(x, name: str = "x") -> np.ndarray:
     return arr
 
 
-def check_input(u, name: str = "u") -> np.ndarray:
-    """Return ``u`` as a float array of shape (4,); raise :class:`ValueError` naming ``name`` if it
-    has another shape or a non-finite entry.  The range is not checked here: plants saturate their
-    inputs to ``[0, 1]`` as real motors do."""
-    return _finite_vector(u, name, NU, "normalised rotor thrusts")
+def check_input(u, name: str = "u", n: int = NU) -> np.ndarray:
+    """Return ``u`` as a float array of shape (n,) (default 4 rotors); raise :class:`ValueError`
+    naming ``name`` if it has another shape or a non-finite entry.  The range is not checked here:
+    plants saturate their inputs to ``[0, 1]`` as real motors do."""
+    return _finite_vector(u, name, n, "normalised rotor thrusts")
 
 
 def _finite_vector(value, name: str, n: int, what: str) -> np.ndarray:

@@ -70,8 +70,9 @@ class _Consts:
     gravity: float
     max_thrust: float
     inertia: np.ndarray      # (3,) diagonal of J [kg m²]
-    torque_map: np.ndarray   # (3, 4): tau = torque_map @ T  [m]
+    torque_map: np.ndarray   # (3, n_rotors): tau = torque_map @ T  [m]
     gyro: tuple              # (kx, ky, kz): w'_i += -k_i * w_j * w_k
+    nu: int = NU             # number of rotors
 
 
 @functools.lru_cache(maxsize=32)
@@ -85,7 +86,7 @@ def _consts(airframe: Airframe) -> _Consts:
     inertia.setflags(write=False)
     return _Consts(mass=float(airframe.mass), gravity=float(airframe.gravity),
                    max_thrust=float(airframe.max_thrust), inertia=inertia, torque_map=torque_map,
-                   gyro=((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz))
+                   gyro=((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz), nu=len(airframe.rotor_x))
 
 
 def _airframe(airframe) -> Airframe:
@@ -156,7 +157,7 @@ def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:
         shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     except ValueError:
         raise ValueError(f"x and u: batch shapes {x.shape[:-1]} and {u.shape[:-1]} do not "
-                         f"broadcast; expected x (..., {NX}) and u (..., {NU}) with matching "
+                         f"broadcast; expected x (..., {NX}) and u (..., {c.nu}) with matching "
                          f"leading dimensions") from None
     thrusts = c.max_thrust * u
     alpha = (thrusts @ c.torque_map.T) / c.inertia
@@ -175,7 +176,7 @@ def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
     Parameters
     ----------
     x: array (..., 13) of states ``[p (m), q (unit, w-x-y-z), v (m/s, world), w (rad/s, body)]``.
-    u: array (..., 4) of normalised rotor thrusts (used as given, not saturated).
+    u: array (..., n_rotors) of normalised rotor thrusts (used as given, not saturated).
     airframe: the vehicle; default ``Airframe()`` (the paper's).
 
     Returns
@@ -183,8 +184,9 @@ def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
     array of the broadcast batch shape plus (13,): ``[p', q', v' (m/s²), w' (rad/s²)]``.
     """
     x = _batch(x, "x", NX, "states")
-    u = _batch(u, "u", NU, "normalised rotor thrusts")
-    return _batched_xdot(x, u, _consts(_airframe(airframe)), None)
+    c = _consts(_airframe(airframe))
+    u = _batch(u, "u", c.nu, "normalised rotor thrusts")
+    return _batched_xdot(x, u, c, None)
 
 
 def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
@@ -194,9 +196,9 @@ def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
     batches like :func:`nominal_dynamics`.
     """
     x = _batch(x, "x", NX, "states")
-    u = _batch(u, "u", NU, "normalised rotor thrusts")
-    dt = _positive(dt, "dt")
     c = _consts(_airframe(airframe))
+    u = _batch(u, "u", c.nu, "normalised rotor thrusts")
+    dt = _positive(dt, "dt")
     k1 = _batched_xdot(x, u, c, None)
     k2 = _batched_xdot(x + 0.5 * dt * k1, u, c, None)
     k3 = _batched_xdot(x + 0.5 * dt * k2, u, c, None)
@@ -242,7 +244,7 @@ class Disturbances:
 
     force: np.ndarray      #: (n, 3) body-frame force noise f_n [N]
     torque: np.ndarray     #: (n, 3) body torque noise tau_n [N m]
-    u_applied: np.ndarray  #: (n, 4) normalised thrusts after saturation and motor noise
+    u_applied: np.ndarray  #: (n, n_rotors) normalised thrusts after saturation and motor noise
 
 
 class SimplifiedSim:
@@ -314,16 +316,16 @@ class SimplifiedSim:
         return check_state(x0, "x0")
 
     def step(self, x, u, dt: float) -> np.ndarray:
-        """Integrate from state ``x`` (13,) with command ``u`` (4,) for ``dt`` seconds.
+        """Integrate from state ``x`` (13,) with command ``u`` (n_rotors,) for ``dt`` seconds.
 
         ``dt`` must be a whole number of substeps (within 1e-9 relative).  ``u`` is saturated to
         ``[0, 1]``; noise is drawn from :attr:`rng` for every substep.  Returns the new state.
         """
         x = check_state(x, "x")
-        u = np.clip(check_input(u, "u"), 0.0, 1.0)
+        c = self._c
+        u = np.clip(check_input(u, "u", c.nu), 0.0, 1.0)
         n = self._substeps(dt)
         h = self.substep
-        c = self._c
 
         if self.force_torque_noise:
             force = self.rng.normal(0.0, self.force_noise_std, size=(n, 3))
@@ -332,10 +334,10 @@ class SimplifiedSim:
             force = np.zeros((n, 3))
             torque = np.zeros((n, 3))
         if self.motor_noise:
-            err = self.rng.normal(0.1 * (u / 1.3) ** 2, 0.02 * np.sqrt(u), size=(n, NU))
+            err = self.rng.normal(0.1 * (u / 1.3) ** 2, 0.02 * np.sqrt(u), size=(n, c.nu))
             u_applied = np.clip(u - err, 0.0, 1.0)
         else:
-            u_applied = np.broadcast_to(u, (n, NU))
+            u_applied = np.broadcast_to(u, (n, c.nu))
         self.last_disturbances = Disturbances(force, torque, u_applied)
 
         thrusts = c.max_thrust * u_applied
@@ -351,7 +353,7 @@ class SimplifiedSim:
         plus drag if :attr:`drag` is on, with ``u`` saturated to ``[0, 1]`` and no noise.
         Vectorised: ``x`` (..., 13), ``u`` (..., 4)."""
         x = _batch(x, "x", NX, "states")
-        u = np.clip(_batch(u, "u", NU, "normalised rotor thrusts"), 0.0, 1.0)
+        u = np.clip(_batch(u, "u", self._c.nu, "normalised rotor thrusts"), 0.0, 1.0)
         return _batched_xdot(x, u, self._c, self._drag if self.drag else None)
 
     def _substeps(self, dt) -> int:
@@ -406,3 +408,94 @@ def _nonnegative(value, name: str) -> float:
             or not math.isfinite(value) or value < 0:
         raise ValueError(f"{name}: expected a non-negative finite number, got {value!r}")
     return float(value)
+
+
+# --------------------------------------------------------------------------------------------
+# Collective thrust + body rates through a flight controller's inner loop
+
+class CtbrSim:
+    """The simulator in CTBR mode: the same rigid body, drag and noise as :class:`SimplifiedSim`,
+    driven through a body-rate controller that runs faster than the MPC (as on a flight
+    controller).  Implements :class:`nmpcgen.plant.Plant` for model ``quadrotor_ctbr``.
+
+    Input ``u = [c, wx_cmd, wy_cmd, wz_cmd]``: collective thrust normalised to [0, 1] of
+    ``n_rotors * max_thrust``, body-rate commands [rad/s].  Every ``controller_dt`` seconds the
+    controller asks for the angular acceleration ``k (w_cmd - w)`` (``k = (1 - exp(-controller_dt /
+    rate_time_constant)) / controller_dt``, so that the sampled loop responds as the first order),
+    i.e. the torque ``tau = J k (w_cmd - w) + w x J w``, and allocates ``[c n T_max, tau]`` to the
+    rotors (matrix inverse for 4 rotors, minimum-norm for more); the rotor commands are saturated
+    to [0, 1] and pass through the motor noise.  With ``with_rates`` (the model with a rate state,
+    ``ctbr.rate_time_constant > 0``) the plant's state is the 13-state ``[p, q, v, w]``; without it
+    the 10-state ``[p, q, v]`` and the body rates stay inside the plant.
+
+    ``perfect=True``: no drag, no noise (the "Perfect" case)."""
+
+    def __init__(self, airframe: Airframe | None = None, rate_time_constant: float = 0.05, *,
+                 with_rates: bool = True, controller_dt: float = 1e-3, perfect: bool = False,
+                 seed: int | None = None, **sim_kwargs):
+        if perfect:
+            sim_kwargs.update(drag=False, force_torque_noise=False, motor_noise=False)
+        self.sim = SimplifiedSim(airframe, seed=seed, **sim_kwargs)
+        af = self.sim.airframe
+        tau = float(rate_time_constant)
+        if not math.isfinite(tau) or tau <= 0:
+            raise ValueError(f"rate_time_constant: expected a positive number of seconds (the inner loop's "
+                             f"rate response), got {rate_time_constant!r}")
+        self.with_rates = _flag(with_rates, "with_rates")
+        self.controller_dt = _positive(controller_dt, "controller_dt")
+        #: the rate loop's gain: chosen so that the sampled response (torque held over a controller
+        #: period) equals the continuous first-order one, w_cmd - w decaying as exp(-t / tau)
+        self.gain = -math.expm1(-self.controller_dt / tau) / self.controller_dt
+        self._nsub = self.sim._substeps(self.controller_dt)
+        n = len(af.rotor_x)
+        m = np.array([[1.0] * n, af.rotor_y, [-x for x in af.rotor_x], af.yaw_coeff], dtype=float)
+        self._alloc = np.linalg.inv(m) if n == 4 else np.linalg.pinv(m)
+        self._n = n
+        self._w = np.zeros(3)
+        self.nx = 13 if self.with_rates else 10
+
+    @property
+    def rng(self):
+        return self.sim.rng
+
+    def seed(self, seed: int | None) -> None:
+        self.sim.seed(seed)
+
+    @property
+    def is_perfect(self) -> bool:
+        return self.sim.is_perfect
+
+    def reset(self, x0) -> np.ndarray:
+        x = np.asarray(x0, dtype=float)
+        if x.shape != (self.nx,):
+            raise ValueError(f"x0: expected shape ({self.nx},) ([p, q, v{', w' if self.with_rates else ''}]), "
+                             f"got shape {x.shape}")
+        full = np.concatenate([x, np.zeros(3)]) if not self.with_rates else x
+        full = self.sim.reset(full)
+        self._w = full[10:13].copy()
+        return full[:self.nx]
+
+    def rotor_commands(self, x13: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The inner loop's rotor commands (saturated to [0, 1]) for state ``x13`` and CTBR input ``u``."""
+        c = self.sim._c
+        w = x13[10:13]
+        alpha = self.gain * (u[1:4] - w)
+        J = c.inertia
+        tau = J * alpha + np.cross(w, J * w)
+        wrench = np.concatenate([[np.clip(u[0], 0.0, 1.0) * self._n * c.max_thrust], tau])
+        return np.clip(self._alloc @ wrench / c.max_thrust, 0.0, 1.0)
+
+    def step(self, x, u, dt: float) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        u = check_input(u, "u", 4)
+        if x.shape != (self.nx,):
+            raise ValueError(f"x: expected shape ({self.nx},), got shape {x.shape}")
+        n = self.sim._substeps(dt)
+        if n % self._nsub:
+            raise ValueError(f"dt: {dt!r} s is not a whole multiple of the rate controller's period "
+                             f"{self.controller_dt!r} s")
+        s = np.concatenate([x, self._w]) if not self.with_rates else x.copy()
+        for _ in range(n // self._nsub):
+            s = self.sim.step(s, self.rotor_commands(s, u), self.controller_dt)
+        self._w = s[10:13].copy()
+        return s[:self.nx]

@@ -122,6 +122,13 @@ class Solver:
         self._x0 = np.zeros(self.nx)
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
+        params = man.get("parameters") or {"npar": 0, "runtime": []}
+        #: run-time parameters: name -> (offset, size) in one node's parameter vector
+        self.parameters = {r["name"]: (r["offset"], r["size"]) for r in params["runtime"]}
+        self.npar = int(params["npar"])
+        self._par = np.tile(np.array([v for r in params["runtime"] for v in r["nominal"]], dtype=float),
+                            (self.N, 1)).reshape(self.N, self.npar)
+        self.tunable = hasattr(self.lib, f"{self.name}_nmpc_set_weights")
         self.timings = {"network_us": 0.0, "prepare_us": 0.0, "feedback_us": 0.0}
         self.last_status = 0
 
@@ -174,6 +181,97 @@ class Solver:
         """Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate, (N, n_in)."""
         self._fn("features")(self._s, self._zp)
         return self._z.copy()
+
+    # run-time parameters, weights and bounds -------------------------------------------------
+    def set_parameters(self, stage: int | None = None, **values) -> None:
+        """Set run-time parameters by name (the config's ``[parameters] runtime``), e.g.
+        ``set_parameters(mass=1.3)``: every node, or only node ``stage`` (0 <= stage < N).  A value
+        is a number or an array of the parameter's size; for all nodes it may also be an (N, size)
+        array (one row per node, for time-varying parameters).  Parameters not named keep their
+        values.  Raises InputError for an unknown name, a wrong shape or a non-finite value, and
+        then changes nothing."""
+        if stage is not None and (isinstance(stage, bool) or not isinstance(stage, (int, np.integer))
+                                  or not 0 <= stage < self.N):
+            raise InputError(f"stage: expected a node index 0 <= stage < {self.N} or None (every node), got {stage!r}")
+        new = self._par.copy()
+        for name, value in values.items():
+            if name not in self.parameters:
+                allowed = sorted(self.parameters) or "none (the config's [parameters] runtime is empty)"
+                raise InputError(f"set_parameters: unknown run-time parameter {name!r}; this solver has {allowed}")
+            off, n = self.parameters[name]
+            try:
+                arr = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(f"{name}: expected a number or an array of {n}, got {type(value).__name__} "
+                                 f"{value!r}") from None
+            shapes = [(), (n,), (1, n)] if n == 1 else [(n,)]
+            per_node = stage is None and arr.shape in ((self.N, n),) + (((self.N,),) if n == 1 else ())
+            if arr.shape not in shapes and not per_node:
+                allowed = " or ".join(str(s) for s in shapes + ([(self.N, n)] if stage is None else []))
+                raise InputError(f"{name}: expected shape {allowed}, got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f"{name}: expected finite values, got {arr.tolist()!r}")
+            rows = slice(None) if stage is None else slice(stage, stage + 1)
+            new[rows, off:off + n] = arr.reshape(self.N, n) if per_node else arr.reshape(n)
+        for k in (range(self.N) if stage is None else (stage,)):
+            row = np.ascontiguousarray(new[k])
+            self._check(self._fn("set_stage_parameters")(self._s, k, self._ptr(row)), "set_stage_parameters")
+        self._par = new
+
+    def get_parameters(self) -> dict:
+        """The run-time parameters of every node: name -> (N, size) array."""
+        P = np.zeros((self.N, max(self.npar, 1)))
+        self._check(self._fn("get_parameters")(self._s, self._ptr(P)), "get_parameters")
+        return {name: P[:, off:off + n].copy() for name, (off, n) in self.parameters.items()}
+
+    def _tunable(self, what):
+        if not self.tunable:
+            raise InputError(f"{what}: this solver was generated with its weights and bounds compiled in "
+                             f"(tunable=False); regenerate it to set them at run time")
+
+    def _vec(self, value, n, name, positive=False, nonneg=False):
+        if value is None:
+            return None
+        arr = _as_array(value, (n,), name)
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"{name}: expected finite values, got {arr.tolist()!r}")
+        if positive and not np.all(arr > 0):
+            raise InputError(f"{name}: expected values > 0, got {arr.tolist()!r}")
+        if nonneg and not np.all(arr >= 0):
+            raise InputError(f"{name}: expected values >= 0, got {arr.tolist()!r}")
+        return arr
+
+    def set_weights(self, Q=None, R=None, Q_terminal=None) -> None:
+        """Set the cost weights at run time (diagonals: Q and Q_terminal of nx values >= 0, R of nu
+        values > 0); a part left None keeps its value."""
+        self._tunable("set_weights")
+        q = self._vec(Q, self.nx, "Q", nonneg=True)
+        r = self._vec(R, self.nu, "R", positive=True)
+        qn = self._vec(Q_terminal, self.nx, "Q_terminal", nonneg=True)
+        ptr = lambda a: self.ffi.NULL if a is None else self._ptr(a)  # noqa: E731
+        self._check(self._fn("set_weights")(self._s, ptr(q), ptr(r), ptr(qn)), "set_weights")
+
+    def set_bounds(self, u_min=None, u_max=None) -> None:
+        """Set the input bounds at run time (nu values each, u_min < u_max); None keeps a side."""
+        self._tunable("set_bounds")
+        lo = self._vec(u_min, self.nu, "u_min")
+        hi = self._vec(u_max, self.nu, "u_max")
+        cur = self.weights()
+        lo_ = cur["u_min"] if lo is None else lo
+        hi_ = cur["u_max"] if hi is None else hi
+        if not np.all(lo_ < hi_):
+            i = int(np.argmin(hi_ - lo_))
+            raise InputError(f"u_max[{i}]: value {float(hi_[i])!r} must be greater than u_min[{i}] = {float(lo_[i])!r}")
+        ptr = lambda a: self.ffi.NULL if a is None else self._ptr(a)  # noqa: E731
+        self._check(self._fn("set_bounds")(self._s, ptr(lo), ptr(hi)), "set_bounds")
+
+    def weights(self) -> dict:
+        """The current weights and bounds: Q, R, Q_terminal, u_min, u_max."""
+        self._tunable("weights")
+        out = {"Q": np.zeros(self.nx), "R": np.zeros(self.nu), "Q_terminal": np.zeros(self.nx),
+               "u_min": np.zeros(self.nu), "u_max": np.zeros(self.nu)}
+        self._fn("get_weights")(self._s, *(self._ptr(out[k]) for k in ("Q", "R", "Q_terminal", "u_min", "u_max")))
+        return out
 
     def set_slots(self, slots) -> None:
         """Write the network slots directly (N, nslot), e.g. from another runtime."""

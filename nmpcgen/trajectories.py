@@ -182,13 +182,15 @@ def _quaternion(r: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=32)
 def _allocation_inverse(airframe: Airframe) -> np.ndarray:
-    """Inverse of the map from rotor thrusts T (4,) [N] to [sum T, tau] (4,)."""
-    m = np.array([[1.0] * 4, airframe.rotor_y, [-x for x in airframe.rotor_x],
+    """Inverse of the map from rotor thrusts T (n,) [N] to [sum T, tau] (4,): the matrix inverse for
+    4 rotors, the minimum-norm right inverse (pseudo-inverse) for more."""
+    n = len(airframe.rotor_x)
+    m = np.array([[1.0] * n, airframe.rotor_y, [-x for x in airframe.rotor_x],
                   airframe.yaw_coeff], dtype=float)
     if np.linalg.cond(m) > 1e12:
         raise ValueError(f"airframe: the rotor allocation matrix {m.tolist()} is singular; "
                          f"collective thrust and torques cannot be assigned to the rotors")
-    inv = np.linalg.inv(m)
+    inv = np.linalg.inv(m) if n == 4 else np.linalg.pinv(m)
     inv.setflags(write=False)
     return inv
 
@@ -787,3 +789,38 @@ def hover(position: Sequence[float], duration: float, airframe: Airframe | None 
 def random_waypoints(n_waypoints: int = 10, seed: int | None = None, **kwargs) -> RandomWaypoints:
     """A :class:`RandomWaypoints` trajectory (keyword arguments as there)."""
     return RandomWaypoints(n_waypoints, seed, **kwargs)
+
+
+class CtbrReference:
+    """A trajectory's reference for model ``quadrotor_ctbr``: the state ``[p, q, v]`` (with
+    ``with_rates`` also ``w``) and the input ``[c, w_cmd]``: the collective thrust normalised to
+    ``n_rotors * max_thrust`` (the mean of the rotor thrusts) and the rate commands that make the
+    first-order rate response (time constant ``rate_time_constant``) follow the flat reference's
+    body rates, ``w_cmd = w + tau w'``.  Wraps any :class:`Trajectory`."""
+
+    _H = 1e-3  # finite-difference step of w' [s]
+
+    def __init__(self, traj: Trajectory, with_rates: bool = True, rate_time_constant: float = 0.0):
+        self.traj = traj
+        self.with_rates = bool(with_rates)
+        self.tau = float(rate_time_constant)
+        self.duration = traj.duration
+        self.airframe = traj.airframe
+
+    def sample_times(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        X, U = self.traj.sample_times(t)
+        nx = 13 if self.with_rates else 10
+        w = X[:, 10:13]
+        if self.tau > 0:
+            Xp, _ = self.traj.sample_times(t + self._H)
+            Xm, _ = self.traj.sample_times(t - self._H)
+            w = w + self.tau * (Xp[:, 10:13] - Xm[:, 10:13]) / (2 * self._H)
+        return X[:, :nx], np.concatenate([U.mean(axis=-1, keepdims=True), w], axis=-1)
+
+    def sample(self, t: float):
+        X, U = self.sample_times([t])
+        return X[0], U[0]
+
+    def sample_grid(self, t0: float, dt: float, n: int):
+        return self.sample_times(t0 + dt * np.arange(int(n)))

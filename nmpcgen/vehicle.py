@@ -390,8 +390,66 @@ def double_integrator() -> Model:
     )
 
 
+def ctbr_dynamics(x, u, p):
+    """x' of the collective-thrust + body-rate quadrotor: u = [c, w_cmd (3)], c the collective thrust
+    normalised to [0, 1] of ``max_collective``; with a rate state (nx = 13) the body rates follow
+    the commands with the first-order time constant ``rate_time_constant``, else w = w_cmd."""
+    q, v = x[3:7], x[7:10]
+    c, wc = u[0], u[1:4]
+    mass, g = p["mass"], p["gravity"]
+    dv = ca.mtimes(quat_to_rot(q), ca.vertcat(0, 0, p["max_collective"] * c / mass)) - ca.vertcat(0, 0, g)
+    if not _is_zero(p["f_ext"]):
+        dv = dv + p["f_ext"] / mass
+    if x.shape[0] == 13:
+        w = x[10:13]
+        return ca.vertcat(v, quat_rate(q, w), dv, (wc - w) / p["rate_time_constant"])
+    return ca.vertcat(v, quat_rate(q, wc), dv)
+
+
+def quadrotor_ctbr(airframe, ctbr) -> Model:
+    """Collective thrust + body rates (as PX4 / Betaflight take them) of a multirotor airframe;
+    ``ctbr``: :class:`nmpcgen.config.CtbrConfig` (rate time constant and rate bounds)."""
+    n = len(airframe.rotor_x)
+    tau = ctbr.rate_time_constant
+    with_w = tau > 0
+    states = (("p", 3), ("q", 4), ("v", 3)) + ((("w", 3),) if with_w else ())
+    nx = 13 if with_w else 10
+    rb = tuple(ctbr.rate_max)
+    params = dict(mass=airframe.mass, max_collective=n * airframe.max_thrust, gravity=airframe.gravity,
+                  f_ext=[0.0, 0.0, 0.0])
+    if with_w:
+        params["rate_time_constant"] = tau
+    feats = {
+        "v_body": Feature(3, lambda x, u, p: ca.mtimes(quat_to_rot(x[3:7]).T, x[7:10]), QUAD_FEATURES_DOC["v_body"]),
+        "v_world": Feature(3, lambda x, u, p: x[7:10], QUAD_FEATURES_DOC["v_world"]),
+        "q": Feature(4, lambda x, u, p: x[3:7], QUAD_FEATURES_DOC["q"]),
+        "u": Feature(4, lambda x, u, p: u, "the inputs: normalised collective thrust and body-rate commands"),
+    }
+    outs = {
+        "a_body": Output(3, "v", "body", "body-frame linear acceleration: v' += R(q) y"),
+        "a_world": Output(3, "v", "world", "world-frame linear acceleration: v' += y"),
+    }
+    if with_w:
+        feats["w"] = Feature(3, lambda x, u, p: x[10:13], QUAD_FEATURES_DOC["w"])
+        outs["alpha_body"] = Output(3, "w", "world", "angular acceleration: w' += y")
+    rate_doc = (f"w' = (w_cmd - w) / {tau:g} s" if with_w else "w = w_cmd")
+    return Model(
+        name="quadrotor_ctbr",
+        doc=f"x = [p, q (w,x,y,z), v (world){', w (body rates)' if with_w else ''}], u = [collective thrust "
+            f"normalised to [0, 1] of {n} x max_thrust, body-rate commands (3, rad/s)], {rate_doc}",
+        states=states, inputs=(("collective", 1), ("rates", 3)), dynamics=ctbr_dynamics, parameters=params,
+        features=feats, outputs=outs,
+        x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * (nx - 4),
+        u_rest=(airframe.mass * airframe.gravity / (n * airframe.max_thrust), 0.0, 0.0, 0.0),
+        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05) + ((0.05,) * 3 if with_w else ()),
+        R=(0.4, 0.2, 0.2, 0.2), u_min=(0.0,) + tuple(-r for r in rb), u_max=(1.0,) + rb,
+        residual=(("v_body",), ("a_body",)), quaternion="q", rates="w" if with_w else None, position="p",
+        velocity="v", rotation=_rot_of_state, rest_input="hover thrust, zero rates",
+    )
+
+
 #: Built-in model names -> does the model read the config's [airframe] table.
-BUILTIN = {"quadrotor": True, "double_integrator": False}
+BUILTIN = {"quadrotor": True, "quadrotor_ctbr": True, "double_integrator": False}
 FILE_PREFIX = "file:"
 
 
@@ -428,7 +486,7 @@ def load_model_file(path, where: str = "model") -> Model:
     return m
 
 
-def resolve(model: str, airframe, base_dir=None) -> Model:
+def resolve(model: str, airframe, base_dir=None, ctbr=None) -> Model:
     """The Model a config names: a built-in, or ``file:PATH`` (relative to ``base_dir``)."""
     if isinstance(model, str) and model.startswith(FILE_PREFIX):
         rel = model[len(FILE_PREFIX):]
@@ -442,5 +500,10 @@ def resolve(model: str, airframe, base_dir=None) -> Model:
         return quadrotor(airframe)
     if model == "double_integrator":
         return double_integrator()
+    if model == "quadrotor_ctbr":
+        if ctbr is None:
+            from .config import CtbrConfig
+            ctbr = CtbrConfig()
+        return quadrotor_ctbr(airframe, ctbr)
     raise ConfigError(f"model: unknown nominal model {model!r}; expected one of {sorted(BUILTIN)} or "
                       f"'file:PATH' (a Python model file relative to the config)")

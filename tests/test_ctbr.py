@@ -1,0 +1,133 @@
+"""Model quadrotor_ctbr: collective thrust + body rates, as flight controllers take them."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import nmpcgen
+from nmpcgen import trajectories as tr
+from nmpcgen.config import Config, CtbrConfig, from_dict, load_config
+from nmpcgen.errors import ConfigError
+from nmpcgen.experiment import fly
+from nmpcgen.ocp import continuous_dynamics, rk4, solve_ipopt
+from nmpcgen.sim import CtbrSim
+
+import models
+from helpers import rti_converge
+
+
+def _cfg(tau, name):
+    return Config(name=name, model="quadrotor_ctbr", ctbr=CtbrConfig(rate_time_constant=tau))
+
+
+def _x(nx, v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)):
+    x = np.zeros(nx)
+    x[3] = 1.0
+    x[7:10] = v
+    if nx == 13:
+        x[10:13] = w
+    return x
+
+
+def _reference(cfg, p):
+    y = np.zeros((cfg.ocp.N + 1, cfg.nx + cfg.nu))
+    y[:, 0:3] = p
+    y[:, 3] = 1.0
+    y[:, cfg.nx] = cfg.u_rest[0]
+    return y
+
+
+def test_ctbr_sizes_and_defaults(configs_dir):
+    cfg = load_config(configs_dir / "quad_ctbr.toml")
+    assert (cfg.nx, cfg.nu, cfg.spec.rates) == (13, 4, 10)
+    assert np.isclose(cfg.u_rest[0], 9.81 / 80.0) and cfg.u_rest[1:] == (0.0, 0.0, 0.0)
+    assert cfg.ocp.u_min[1:] == (-6.0, -6.0, -3.0)
+    c10 = _cfg(0.0, "c10")
+    assert (c10.nx, c10.spec.rates, c10.spec.features) == (10, None, ("v_body", "v_world", "q", "u"))
+    with pytest.raises(ConfigError, match=r"residual.outputs\[0\]: block 'alpha_body' is not available"):
+        from_dict({"name": "b", "model": "quadrotor_ctbr", "ctbr": {"rate_time_constant": 0.0},
+                   "residual": {"outputs": ["alpha_body"]}})
+    with pytest.raises(ConfigError, match=r"^ctbr: the collective-thrust model's table, but model is 'quadrotor'"):
+        from_dict({"name": "b", "ctbr": {"rate_time_constant": 0.1}})
+    with pytest.raises(ConfigError, match=r"^ctbr.rate_max\[1\]: value -1.0 is out of range"):
+        from_dict({"name": "b", "model": "quadrotor_ctbr", "ctbr": {"rate_max": [1.0, -1.0, 1.0]}})
+
+
+@pytest.mark.parametrize("tau,affine", [(0.05, False), (0.05, True), (0.0, False), (0.0, True)])
+def test_ctbr_oracle(tmp_path, tau, affine):
+    cfg = _cfg(tau, f"ctbr{int(tau * 100)}{int(affine)}")
+    exact, path = None, None
+    if affine:
+        model, exact = models.affine(3, 3, seed=6)
+        path = models.save(model, tmp_path / "a.pt")
+    s = nmpcgen.load(nmpcgen.build(cfg, path, out_dir=tmp_path / cfg.name))
+    x0 = _x(cfg.nx, v=(1.9, 0.0, 0.0), w=(0.2, -0.1, 0.0))
+    yref = _reference(cfg, (1.0, 0.0, 1.0))
+    s.reset(x0)
+    X, U, its = rti_converge(s, x0, yref)
+    Xi, Ui, st = solve_ipopt(cfg, x0, yref, residual=exact)
+    dx, du = np.abs(X - Xi).max(), np.abs(U - Ui).max()
+    print(f"\n  quadrotor_ctbr nx={cfg.nx}{' + affine' if affine else ''}: RTI {its} its, |dX| {dx:.1e} |dU| {du:.1e}")
+    assert st["success"] and dx < 1e-6 and du < 1e-6
+
+
+def test_nominal_matches_the_disturbance_free_simulator():
+    """The "perfect" case: one control period of the model (RK4 of the MPC's nominal) against the
+    CTBR simulator without drag and noise (inner rate loop at 1 kHz, rotor allocation)."""
+    cfg = load_config(Path_configs() / "quad_ctbr.toml")
+    plant = CtbrSim(cfg.airframe, cfg.ctbr.rate_time_constant, perfect=True)
+    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    h = 0.02
+    f = ca.Function("f", [x, u], [rk4(continuous_dynamics(cfg, None), x, u, h)])
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(20):
+        xs = _x(13, v=rng.normal(0, 3, 3), w=rng.normal(0, 1, 3))
+        q = rng.normal(0, 0.2, 4) + [1, 0, 0, 0]
+        xs[3:7] = q / np.linalg.norm(q)
+        # commands the rotors can follow without saturating (yaw authority is small)
+        us = np.concatenate([[rng.uniform(0.3, 0.5)], xs[10:13] + rng.normal(0, 1, 3) * (0.4, 0.4, 0.05)])
+        got = plant.step(plant.reset(xs), us, h)
+        want = np.asarray(f(xs, us)).ravel()
+        worst = max(worst, np.abs(got - want).max())
+    print(f"\n  one 20 ms step, model vs perfect CTBR simulator: max |dx| {worst:.1e}")
+    assert worst < 2e-3
+
+
+def Path_configs():
+    from pathlib import Path
+    return Path(__file__).resolve().parents[1] / "configs"
+
+
+@pytest.fixture(scope="module")
+def ctbr_solver(gen_dir):
+    cfg = load_config(Path_configs() / "quad_ctbr.toml")
+    return cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / "quad_ctbr"))
+
+
+def test_ctbr_closed_loop_perfect_and_with_drag(ctbr_solver):
+    cfg, s = ctbr_solver
+    tau = cfg.ctbr.rate_time_constant
+    traj = tr.CtbrReference(tr.circle(v_avg=2.0, airframe=cfg.airframe), rate_time_constant=tau)
+    f = fly(s, CtbrSim(cfg.airframe, tau, perfect=True), traj, duration=8.0)
+    print(f"\n  CTBR circle 2 m/s, 8 s, nominal in the perfect CTBR sim: {f.summary()}")
+    assert f.failures == 0 and f.mean_error < 0.01
+    fd = fly(s, CtbrSim(cfg.airframe, tau, seed=1), traj, duration=8.0)
+    print(f"  ... with drag and noise: {fd.summary()}")
+    assert fd.failures == 0 and fd.mean_error > 3 * f.mean_error  # drag is what a residual must learn
+    hover = tr.CtbrReference(tr.hover((0.0, 0.0, 1.0), 3.0, cfg.airframe), rate_time_constant=tau)
+    x0 = hover.sample(0.0)[0].copy()
+    x0[0:3] += (0.3, -0.2, -0.3)
+    fh = fly(s, CtbrSim(cfg.airframe, tau, perfect=True), hover, x0=x0)
+    assert fh.failures == 0 and fh.position_error[-1] < 0.01, fh.position_error[-1]
+
+
+def test_ctbr_plant_without_rate_state():
+    """The 10-state model flies the 10-state plant (the body rates stay inside the plant)."""
+    cfg = _cfg(0.0, "c10")
+    plant = CtbrSim(cfg.airframe, 0.02, with_rates=False, perfect=True)
+    x = plant.reset(_x(10))
+    assert x.shape == (10,)
+    xn = plant.step(x, np.array([cfg.u_rest[0], 0.0, 0.0, 0.0]), 0.02)
+    assert xn.shape == (10,) and np.abs(xn - x).max() < 1e-9
+    with pytest.raises(ValueError, match=r"x0: expected shape \(10,\)"):
+        plant.reset(np.zeros(13))
