@@ -1077,7 +1077,10 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
                     prof = profile_step(art, cfg.name, problems, work / f"harness{N}", callgrind=not quick)
                     if prof:
                         profiles.append(prof)
+        log("  vehicle models (side by side):")
+        models = bench_models(quick, log=log, work=work / "models")
         report = {
+            "models": models,
             "meta": {
                 "nmpcgen": __version__, "casadi": ca.__version__, "python": platform.python_version(),
                 "cpu": cpu_model(), "cpu_pinned": pin["cpu"], "threads": 1, "quick": quick, "repeats": repeats,
@@ -1133,6 +1136,109 @@ def _quality_notes(records: list[dict]) -> list[str]:
     return ["", "Solution quality: " + " ".join(notes)] if notes else []
 
 
+# ---------------------------------------------------------------------------------------------
+# Vehicle models: the step of the model variants side by side
+
+#: (label, config changes, build options) of the variants; "compiled-in" is the code path before
+#: run-time weights and bounds existed (tunable=False), the baseline of the no-regression target.
+MODEL_VARIANTS = (
+    ("quadrotor, weights compiled in", {}, {"tunable": False}),
+    ("quadrotor", {}, {}),
+    ("quadrotor, runtime mass + f_ext", {"parameters": {"runtime": ["mass", "f_ext"]}}, {}),
+    ("quadrotor_ctbr", {"model": "quadrotor_ctbr"}, {}),
+)
+
+
+def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path | None = None) -> dict:
+    """Whole RTI step (C prepare + feedback, timed around the calls) of every :data:`MODEL_VARIANTS`
+    entry on the same closed loop (the 5 m circle at 2 m/s in the simplified simulator; the CTBR
+    model in its CTBR mode), the variants taking turns round after round; per variant the median
+    over all steps, and per pair the median of the per-round ratios."""
+    from .config import from_dict
+    from .experiment import fly
+    from .pipeline import build
+    from .sim import CtbrSim, SimplifiedSim
+    from .solver import load
+    from . import trajectories as tr
+
+    pin_single_core()
+    rounds = 3 if quick else 7
+    duration = 2.0 if quick else 5.0
+    own = work is None
+    work = Path(tempfile.mkdtemp(prefix="nmpcgen_models_")) if own else Path(work)
+    out = {"rounds": rounds, "duration_s": duration, "rows": []}
+    try:
+        for N in horizons:
+            solvers = []
+            for label, changes, opts in MODEL_VARIANTS:
+                if changes.get("model") == "quadrotor_ctbr" and N != 10:
+                    continue
+                data = {"name": f"m{len(solvers)}n{N}", "ocp": {"N": N}, **changes}
+                cfg = from_dict(data)
+                art = build(cfg, out_dir=work / data["name"], **opts)
+                solvers.append((label, cfg, load(art, raise_on_error=False, threads=1)))
+            times = {label: [] for label, _, _ in solvers}
+            per_round = {label: [] for label, _, _ in solvers}
+            for r in range(rounds):
+                for label, cfg, s in solvers:
+                    if cfg.model == "quadrotor_ctbr":
+                        tau = cfg.ctbr.rate_time_constant
+                        plant = CtbrSim(cfg.airframe, tau, seed=r)
+                        traj = tr.CtbrReference(tr.circle(v_avg=2.0, airframe=cfg.airframe), rate_time_constant=tau)
+                    else:
+                        plant = SimplifiedSim(cfg.airframe, seed=r)
+                        traj = tr.circle(v_avg=2.0, airframe=cfg.airframe)
+                    f = fly(s, plant, traj, duration=duration)
+                    step = f.phase_us["prepare_us"] + f.phase_us["feedback_us"]
+                    times[label].append(step)
+                    per_round[label].append(float(np.median(step)))
+            base = solvers[0][0]
+            for label, cfg, s in solvers:
+                allt = np.concatenate(times[label])
+                ratio = float(np.median(np.array(per_round[label]) / np.array(per_round[base])))
+                row = {"N": N, "variant": label, "nx": cfg.nx, "nu": cfg.nu, "npar": cfg.npar,
+                       "step_median_us": float(np.median(allt)), "step_p90_us": float(np.percentile(allt, 90)),
+                       "ratio_to_compiled_in": ratio}
+                out["rows"].append(row)
+                log(f"  models N = {N}: {label:<34} step median {row['step_median_us']:.1f} µs "
+                    f"(p90 {row['step_p90_us']:.1f}), x{ratio:.3f} of '{base}'")
+    finally:
+        if own:
+            shutil.rmtree(work, ignore_errors=True)
+    return out
+
+
+def models_markdown(models: dict) -> list[str]:
+    rows = models["rows"]
+    lines = ["## Vehicle models", "",
+             f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s in the simplified simulator "
+             f"({models['duration_s']:g} s at 50 Hz), {models['rounds']} rounds with the variants taking turns; "
+             "medians over all steps; the ratio is the median of the per-round ratios to the variant with the "
+             "weights compiled in (the code path before run-time weights and bounds).", "",
+             "| N | variant | nx | nu | run-time parameters | step median (µs) | p90 (µs) | ratio |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['N']} | {r['variant']} | {r['nx']} | {r['nu']} | {r['npar']} | "
+                     f"{r['step_median_us']:.1f} | {r['step_p90_us']:.1f} | {r['ratio_to_compiled_in']:.3f} |")
+    get = {(r["N"], r["variant"]): r for r in rows}
+    lines += ["", "Targets:"]
+    for N in sorted({r["N"] for r in rows}):
+        q = get.get((N, "quadrotor"))
+        if q:
+            lines.append(f"- N = {N}: nominal quadrotor within 10 % of the compiled-in path: x{q['ratio_to_compiled_in']:.3f} "
+                         f"({'met' if q['ratio_to_compiled_in'] <= 1.10 else 'NOT met'})")
+        p = get.get((N, "quadrotor, runtime mass + f_ext"))
+        if q and p:
+            extra = p["ratio_to_compiled_in"] / q["ratio_to_compiled_in"] - 1
+            lines.append(f"- N = {N}: run-time parameters cost {100 * extra:+.1f} % of the step "
+                         f"({'met' if extra <= 0.05 else 'NOT met'}, target <= 5 %)")
+    c, q = get.get((10, "quadrotor_ctbr")), get.get((10, "quadrotor"))
+    if c and q:
+        lines.append(f"- N = 10: CTBR step {c['step_median_us']:.1f} µs vs rotor-thrust {q['step_median_us']:.1f} µs "
+                     f"({'met' if c['step_median_us'] <= q['step_median_us'] else 'NOT met'}, target <=)")
+    return lines
+
+
 def render_markdown(report: dict) -> str:
     m, b, records = report["meta"], report["build"], report["records"]
     lines = [
@@ -1185,6 +1291,8 @@ def render_markdown(report: dict) -> str:
             for p in cg:
                 lines.append(f"- N = {p['N']}: " + ", ".join(f"`{fn}` {100 * sh:.0f}%" for fn, sh in p["callgrind"]
                                                              if sh >= 0.005))
+    if report.get("models"):
+        lines += ["", *models_markdown(report["models"])]
     track = [r for r in records if r["solver"] == PY_ROW]
     if track:
         lines += ["", "Closed-loop tracking of the recorded flights (mean position error): "
@@ -1198,5 +1306,17 @@ def main(args) -> int:
     if getattr(args, "what", "qp") != "qp":
         from .errors import ConfigError
         raise ConfigError(f"bench: unknown benchmark {args.what!r}; expected 'qp'")
+    if getattr(args, "models_only", False):
+        models = bench_models(bool(args.quick))
+        md = "\n".join(["# RTI step of the vehicle models", "", f"`nmpcgen bench qp --models-only"
+                         f"{' --quick' if args.quick else ''}`; {cpu_model()}, one thread.", "",
+                         *models_markdown(models)]) + "\n"
+        out = Path(args.out or "benchmarks/results")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "models.md").write_text(md)
+        if args.json:
+            Path(args.json).write_text(json.dumps(models, indent=2) + "\n")
+        print(md)
+        return 0
     run(quick=bool(args.quick), out_dir=args.out or "benchmarks/results", json_path=args.json)
     return 0

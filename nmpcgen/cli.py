@@ -198,6 +198,9 @@ def make_parser() -> argparse.ArgumentParser:
     be.add_argument("what", choices=["qp", "scaling"], help="qp: RTI step against CasADi QP solvers; "
                                                             "scaling: control rate against network size")
     be.add_argument("--quick", action="store_true")
+    be.add_argument("--models-only", action="store_true",
+                    help="qp: only the vehicle models' step side by side (compiled-in weights, run-time "
+                         "parameters, CTBR); writes models.md")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")
     be.set_defaults(func=_cmd_bench)

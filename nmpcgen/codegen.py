@@ -265,13 +265,26 @@ def make_manifest(cfg: Config, layout: SlotLayout, files: dict, model_sha: str |
             {"name": n, "size": size, "offset": off, "nominal": vals} for n, size, off, vals in cfg.runtime_parameters]},
         "sources": c_sources(cfg.name, backend),
         "statuses": {name: value for name, value, _ in STATUSES},
-        "config": cfg.to_dict(),
+        "config": _portable_config(cfg),
         "sha256": {"config": cfg.sha256(), "model": model_sha,
                    "files": {k: sha256_bytes(v) for k, v in sorted(files.items())}},
     }
     if extra:
         man.update(extra)
     return man
+
+
+def model_file_name(cfg: Config) -> str | None:
+    """Name of the copy of a user's model file in the artefact (``model = "file:PATH"``)."""
+    return None if cfg.model_file is None else f"vehicle_{cfg.model_file.name}"
+
+
+def _portable_config(cfg: Config) -> dict:
+    """The config as the manifest records it: a user's model file names the artefact's copy."""
+    d = cfg.to_dict()
+    if cfg.model_file is not None:
+        d["model"] = "file:" + model_file_name(cfg)
+    return d
 
 
 def write_if_changed(path: Path, data: bytes) -> bool:

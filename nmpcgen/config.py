@@ -428,6 +428,11 @@ class Config:
     def npar(self) -> int:
         return sum(r[1] for r in self.runtime_parameters)
 
+    def __reduce__(self):
+        """Pickle the fields only (the model's CasADi functions are rebuilt), so that a Config can go
+        to worker processes."""
+        return (_config_from_fields, ({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},))
+
     @property
     def vehicle(self):
         """The nominal model (:class:`nmpcgen.vehicle.Model`): dynamics, features, outputs."""
@@ -457,6 +462,14 @@ class Config:
         return self.spec.u_rest
 
     @property
+    def model_file(self) -> Path | None:
+        """The user's model file of ``model = "file:PATH"`` (resolved against the config's folder)."""
+        if not self.model.startswith(vehicle.FILE_PREFIX):
+            return None
+        path = Path(self.model[len(vehicle.FILE_PREFIX):])
+        return path if path.is_absolute() or not self.source else Path(self.source).parent / path
+
+    @property
     def uses_airframe(self) -> bool:
         return vehicle.BUILTIN.get(self.model, False)
 
@@ -480,6 +493,10 @@ class Config:
 
     def replace(self, **changes) -> "Config":
         return dataclasses.replace(self, **changes)
+
+
+def _config_from_fields(fields: dict) -> "Config":
+    return Config(**fields)
 
 
 def check_name(name, where: str = "name") -> str:

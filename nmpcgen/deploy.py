@@ -194,7 +194,8 @@ def fly(solver, steps: int) -> Flight:
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     from .config import from_dict
-    cfg = from_dict(solver.manifest["config"])
+    # a user's model file is the artefact's copy (see nmpcgen.codegen.model_file_name)
+    cfg = from_dict(solver.manifest["config"], source=str(Path(solver.dir) / "manifest.json"))
     N, dt = solver.N, float(solver.dt)
     plant = _Plant(solver)
     nslot = solver.nslot

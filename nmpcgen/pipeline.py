@@ -80,6 +80,8 @@ def generate(config, model=None, out_dir=None, backend: str = "taylor", tunable:
         _check_casadi_size(cfg, net, model)
     files = codegen.render(cfg, layout, backend, net, tunable=tunable)
     files.update(model_files)
+    if cfg.model_file is not None:  # the user's model file travels with the artefact (self-contained)
+        files[codegen.model_file_name(cfg)] = cfg.model_file.read_bytes()
     manifest = codegen.make_manifest(cfg, layout, files, model_sha, backend=backend)
     if (out_dir / "manifest.json").is_file():
         (out_dir / "manifest.json").unlink()

@@ -85,3 +85,16 @@ def test_bad_dynamics_are_model_errors(dyn, needle):
         _dint(dynamics=dyn).check_expressions()
     assert needle in str(err.value), str(err.value)
     assert ModelError.exit_code == 3
+
+
+def test_configs_pickle_for_worker_processes():
+    """A Config carries its model's functions (lambdas); it still pickles (evaluate trains in
+    worker processes) and comes back equal, with its model rebuilt."""
+    import pickle
+    from pathlib import Path
+    from nmpcgen.config import load_config
+    root = Path(__file__).resolve().parents[1]
+    for cfg in (Config(), Config(name="d", model="double_integrator"), load_config(root / "configs" / "hexa.toml"),
+                load_config(root / "configs" / "quad_ctbr.toml"), load_config(root / "examples" / "car" / "car.toml")):
+        back = pickle.loads(pickle.dumps(cfg))
+        assert back == cfg and back.spec == cfg.spec and back.residual.n_in == cfg.residual.n_in
