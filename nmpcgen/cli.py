@@ -285,6 +285,9 @@ def make_parser() -> argparse.ArgumentParser:
                     help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
                          "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)")
     be.add_argument("--quick", action="store_true")
+    be.add_argument("--models-only", action="store_true",
+                    help="qp: only the vehicle models' step side by side (compiled-in weights, run-time "
+                         "parameters, CTBR); writes models.md")
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")
     be.add_argument("--work", default=None, help="robust: folder of the built solvers (default generated/robust)")

@@ -9,6 +9,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [residual]   inputs, outputs, order
     [qp]         max_iter, warm_start, quat_tol, fallback
     [[constraints]]  kind, its parameters, name, nodes, soft, l1, l2 (see nmpcgen.constraints)
+    [parameters] runtime: model parameters kept as symbols in the C, set at run time
 
 The state and input sizes, the feature and output blocks a residual may use and the defaults of
 ``[ocp]`` and ``[residual]`` come from the model (:data:`MODELS`).
@@ -28,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from . import vehicle
 from .errors import ConfigError
 
 #: State and input sizes of the quadrotor (the default model).
@@ -56,18 +58,19 @@ OUTPUT_BLOCKS = {
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """A nominal model's fixed facts: sizes, where position and world velocity sit in the state,
-    the rest state and input (the iterate after ``reset``, the ``hover`` fallback), the blocks a
-    residual may use, and the model's defaults for ``[ocp]`` and ``[residual]``."""
+    """A nominal model's fixed facts, derived from its :class:`nmpcgen.vehicle.Model`: sizes, where
+    position and world velocity sit in the state, the rest state and input (the iterate after
+    ``reset``, the ``hover`` fallback), the blocks a residual may use and their sizes, and the
+    model's defaults for ``[ocp]`` and ``[residual]``."""
 
     nx: int
     nu: int
     doc: str
-    p_index: int          # x[p_index : p_index + 3] = world position
-    v_index: int          # x[v_index : v_index + 3] = world velocity
+    p_index: int | None   # x[p_index : p_index + 3] = world position
+    v_index: int | None   # x[v_index : v_index + 3] = world velocity
     x_rest: tuple         # state at rest at the origin
-    features: tuple       # FEATURE_BLOCKS this model offers
-    outputs: tuple        # OUTPUT_BLOCKS this model offers
+    features: tuple       # feature blocks this model offers
+    outputs: tuple        # output blocks this model offers
     Q: tuple
     R: tuple
     u_min: tuple
@@ -75,23 +78,28 @@ class ModelSpec:
     residual: tuple       # default (inputs, outputs)
     quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
     rate_index: int | None = None  # x[rate_index : rate_index + 3] = body rates (ocp.rate_bound), if any
+    u_rest: tuple = ()
+    feature_sizes: tuple = ()      # (name, size) of every offered feature block
+    output_sizes: tuple = ()       # (name, size) of every offered output block
+    output_targets: tuple = ()     # (name, state block) of every offered output block
+    name: str = ""
+    rest_input: str = "the rest input"
+    parameters: tuple = ()         # (name, size) of the model's parameters, in order
+
+    @classmethod
+    def of(cls, m) -> "ModelSpec":
+        """The facts of a :class:`nmpcgen.vehicle.Model`."""
+        return cls(nx=m.nx, nu=m.nu, doc=m.doc, p_index=m.p_index, v_index=m.v_index, x_rest=tuple(m.x_rest),
+                   features=tuple(m.features), outputs=tuple(m.outputs), Q=tuple(m.Q), R=tuple(m.R),
+                   u_min=tuple(m.u_min), u_max=tuple(m.u_max),
+                   residual=(tuple(m.residual[0]), tuple(m.residual[1])), quaternion=m.quat_index,
+                   rate_index=m.rate_index, u_rest=tuple(float(v) for v in m.u_rest),
+                   feature_sizes=tuple((k, f.size) for k, f in m.features.items()),
+                   output_sizes=tuple((k, o.size) for k, o in m.outputs.items()),
+                   output_targets=tuple((k, o.state) for k, o in m.outputs.items()), name=m.name,
+                   rest_input=m.rest_input, parameters=tuple((k, m.parameter_size(k)) for k in m.parameters))
 
 
-MODELS = {
-    "quadrotor": ModelSpec(
-        nx=NX, nu=NU, doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts",
-        p_index=0, v_index=7, x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
-        features=("v_body", "v_world", "w", "q", "u"), outputs=("a_body", "a_world", "alpha_body"),
-        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * 4,
-        u_min=(0.0,) * 4, u_max=(1.0,) * 4, residual=(("v_body",), ("a_body",)), quaternion=3,
-        rate_index=10),
-    "double_integrator": ModelSpec(
-        nx=6, nu=3, doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
-        "(the paper's Table II model)", p_index=0, v_index=3, x_rest=(0.0,) * 6,
-        features=("p", "v_world", "a_cmd"), outputs=("a_world",),
-        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
-        residual=(("v_world",), ("a_world",))),
-}
 NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,31}\Z")  # \Z: "$" would accept a trailing newline
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
@@ -139,9 +147,10 @@ def _vector(value, where: str, n: int, **kw) -> tuple:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Airframe:
-    """Quadrotor parameters (docs/design.md, "The nominal models").  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
+    """Multirotor parameters (docs/design.md, "The nominal models").  Rotor i sits at (rotor_x[i], rotor_y[i]) in the body
     frame and produces ``max_thrust * u[i]`` newtons along body z and ``yaw_coeff[i]`` newton-metres
-    of yaw torque per newton."""
+    of yaw torque per newton.  Any number of rotors >= 4 (the three vectors of equal length); the
+    input size follows."""
 
     mass: float = 1.0
     inertia: tuple = (0.03, 0.03, 0.06)
@@ -155,24 +164,58 @@ class Airframe:
         p = "airframe"
         object.__setattr__(self, "mass", _number(self.mass, f"{p}.mass", lo=0, lo_open=True))
         object.__setattr__(self, "inertia", _vector(self.inertia, f"{p}.inertia", 3, lo=0, lo_open=True))
+        rx = self.rotor_x
+        if not isinstance(rx, (list, tuple)) or len(rx) < 4:
+            raise ConfigError(f"{p}.rotor_x: expected a list of at least 4 numbers (one per rotor), got {rx!r}")
+        n = len(rx)
         for k in ("rotor_x", "rotor_y", "yaw_coeff"):
-            object.__setattr__(self, k, _vector(getattr(self, k), f"{p}.{k}", 4))
+            v = getattr(self, k)
+            if isinstance(v, (list, tuple)) and len(v) != n:
+                raise ConfigError(f"{p}.{k}: expected {n} numbers (one per rotor, as {p}.rotor_x), got "
+                                  f"{len(v)}: {list(v)!r}")
+            object.__setattr__(self, k, _vector(v, f"{p}.{k}", n))
         object.__setattr__(self, "max_thrust", _number(self.max_thrust, f"{p}.max_thrust", lo=0, lo_open=True))
         object.__setattr__(self, "gravity", _number(self.gravity, f"{p}.gravity", lo=0))
-        if 4 * self.max_thrust <= self.mass * self.gravity:
+        if n * self.max_thrust <= self.mass * self.gravity:
             raise ConfigError(
                 f"airframe.max_thrust: value {self.max_thrust!r} cannot lift the vehicle; expected "
-                f"4 * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+                f"{n} * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+
+    @property
+    def n_rotors(self) -> int:
+        return len(self.rotor_x)
 
     @property
     def hover_thrust(self) -> float:
         """Normalised thrust per rotor that holds hover."""
-        return self.mass * self.gravity / (4.0 * self.max_thrust)
+        return self.mass * self.gravity / (self.n_rotors * self.max_thrust)
 
     @classmethod
     def paper(cls) -> "Airframe":
         """The simplified-simulation quadrotor of Salzmann et al. (2023)."""
         return cls()
+
+
+#: The built-in models' facts with their default parameters (the paper's airframe); a config's own
+#: model is :attr:`Config.vehicle` (the :class:`nmpcgen.vehicle.Model`) and :attr:`Config.spec`.
+#: Built on first use (module ``__getattr__``): building a model needs CasADi, which ``import
+#: nmpcgen`` and the runtime (``nmpcgen.load``) do not import.
+_MODELS: dict = {}
+
+
+def _models() -> dict:
+    if not _MODELS:
+        _MODELS.update({
+            "quadrotor": ModelSpec.of(vehicle.quadrotor(Airframe())),
+            "double_integrator": ModelSpec.of(vehicle.double_integrator()),
+        })
+    return _MODELS
+
+
+def __getattr__(name: str):
+    if name == "MODELS":
+        return _models()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -214,8 +257,8 @@ class OcpConfig:
             if not lo < hi:
                 raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
         if self.rate_bound is not None and spec.rate_index is None:
-            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which only "
-                              f"model 'quadrotor' has; remove it")
+            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which model "
+                              f"{spec.name!r} does not have in its state; remove it")
         out = dataclasses.replace(self)
         for k, v in vals.items():
             object.__setattr__(out, k, v)
@@ -235,7 +278,7 @@ class ResidualConfig:
 
     def __post_init__(self):
         p = "residual"
-        quad = MODELS["quadrotor"].residual
+        quad = _models()["quadrotor"].residual
         # which blocks were left out (an attribute, not a field: not compared, not serialised)
         object.__setattr__(self, "_left_out", (self.inputs is None, self.outputs is None))
         if self.inputs is None:
@@ -248,23 +291,72 @@ class ResidualConfig:
                 raise ConfigError(f"{p}.{key}: expected a non-empty list of names from "
                                   f"{sorted(blocks)}, got {val!r}")
             for i, name in enumerate(val):
-                if name not in blocks:
+                # a model's own blocks are checked by Config, which knows the model
+                if not isinstance(name, str) or not name.isidentifier():
                     raise ConfigError(f"{p}.{key}[{i}]: unknown block {name!r}; expected one of {sorted(blocks)}")
             if len(set(val)) != len(val):
                 raise ConfigError(f"{p}.{key}: blocks must not repeat, got {list(val)!r}")
             object.__setattr__(self, key, tuple(val))
-        if "a_body" in self.outputs and "a_world" in self.outputs:
-            raise ConfigError(f"{p}.outputs: 'a_body' and 'a_world' both target v'; choose one, got {list(self.outputs)!r}")
+        # block sizes: the built-in blocks' until a Config sets its model's (not a field)
+        object.__setattr__(self, "_sizes", {**FEATURE_BLOCKS, **{f"out:{k}": v for k, v in OUTPUT_BLOCKS.items()}})
         if isinstance(self.order, bool) or self.order not in (1, 2):
             raise ConfigError(f"{p}.order: expected 1 or 2, got {self.order!r}")
 
     @property
     def n_in(self) -> int:
-        return sum(FEATURE_BLOCKS[b] for b in self.inputs)
+        return sum(self._sizes[b] for b in self.inputs)
 
     @property
     def n_out(self) -> int:
-        return sum(OUTPUT_BLOCKS[b] for b in self.outputs)
+        return sum(self._sizes[f"out:{b}"] for b in self.outputs)
+
+    def sized(self, spec: ModelSpec) -> "ResidualConfig":
+        """This table with the block sizes of ``spec``'s model (checked by :class:`Config`)."""
+        out = ResidualConfig(inputs=self.inputs, outputs=self.outputs, order=self.order)
+        object.__setattr__(out, "_left_out", getattr(self, "_left_out", (False, False)))
+        object.__setattr__(out, "_sizes", {**dict(spec.feature_sizes),
+                                           **{f"out:{k}": v for k, v in spec.output_sizes}})
+        return out
+
+
+@dataclass(frozen=True)
+class CtbrConfig:
+    """Model ``quadrotor_ctbr`` (collective thrust + body rates): ``rate_time_constant`` [s] of the
+    first-order body-rate response of the flight controller's inner loop (0: the rates follow the
+    commands at once and w is not in the state; > 0 adds w to the state), ``rate_max`` [rad/s]: the
+    default bounds of the three rate commands."""
+
+    rate_time_constant: float = 0.05
+    rate_max: tuple = (6.0, 6.0, 3.0)
+
+    def __post_init__(self):
+        p = "ctbr"
+        object.__setattr__(self, "rate_time_constant",
+                           _number(self.rate_time_constant, f"{p}.rate_time_constant", lo=0, hi=10.0))
+        object.__setattr__(self, "rate_max", _vector(self.rate_max, f"{p}.rate_max", 3, lo=0, lo_open=True))
+
+
+@dataclass(frozen=True)
+class ParametersConfig:
+    """Model parameters that stay symbols in the generated C (``runtime``), set at run time with
+    ``Solver.set_parameters`` / ``<name>_nmpc_set_parameters``; their nominal values (the
+    ``[airframe]`` table's, or the model's) are the solver's initial values."""
+
+    runtime: tuple = ()
+
+    def __post_init__(self):
+        p = "parameters.runtime"
+        val = self.runtime
+        if isinstance(val, str) or not isinstance(val, (list, tuple)):
+            raise ConfigError(f"{p}: expected a list of parameter names, got {type(val).__name__} {val!r}")
+        seen = set()
+        for i, name in enumerate(val):
+            if not isinstance(name, str) or not name.isidentifier():
+                raise ConfigError(f"{p}[{i}]: expected a parameter name, got {name!r}")
+            if name in seen:
+                raise ConfigError(f"{p}[{i}]: duplicate parameter name {name!r}; name each parameter once")
+            seen.add(name)
+        object.__setattr__(self, "runtime", tuple(val))
 
 
 @dataclass(frozen=True)
@@ -296,24 +388,46 @@ class Config:
     model: str = "quadrotor"
     #: ``[[constraints]]``: state, tilt, speed and keep-out constraints (:mod:`nmpcgen.constraints`)
     constraints: tuple = ()
+    parameters: ParametersConfig = field(default_factory=ParametersConfig)
+    ctbr: CtbrConfig = field(default_factory=CtbrConfig)
 
     def __post_init__(self):
         check_name(self.name, "name")
-        if not isinstance(self.model, str) or self.model not in MODELS:
-            raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of {sorted(MODELS)}")
-        spec = MODELS[self.model]
+        if not isinstance(self.model, str) or not (self.model in vehicle.BUILTIN
+                                                   or self.model.startswith(vehicle.FILE_PREFIX)):
+            raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of "
+                              f"{sorted(vehicle.BUILTIN)} or 'file:PATH' (a Python model file relative to the config)")
+        base = Path(self.source).parent if self.source else None
+        veh = vehicle.resolve(self.model, self.airframe, base, self.ctbr)
+        spec = ModelSpec.of(veh)
+        object.__setattr__(self, "_vehicle", veh)
+        object.__setattr__(self, "_spec", spec)
         object.__setattr__(self, "ocp", self.ocp.resolved(spec))
         res = self.residual
         left_out = getattr(res, "_left_out", (False, False))
-        if self.model != "quadrotor" and any(left_out):  # blocks left out are the model's defaults
+        if any(left_out) and (res.inputs, res.outputs) != spec.residual:  # blocks left out: the model's defaults
             res = ResidualConfig(inputs=spec.residual[0] if left_out[0] else res.inputs,
                                  outputs=spec.residual[1] if left_out[1] else res.outputs, order=res.order)
-            object.__setattr__(self, "residual", res)
+            object.__setattr__(res, "_left_out", left_out)
         for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
             for i, name in enumerate(getattr(res, key)):
                 if name not in offered:
                     raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
                                       f"{self.model!r}; expected one of {list(offered)}")
+        targets = dict(spec.output_targets)
+        seen: dict = {}
+        for name in res.outputs:
+            if targets[name] in seen:
+                raise ConfigError(f"residual.outputs: {seen[targets[name]]!r} and {name!r} both target "
+                                  f"{targets[name]}'; choose one, got {list(res.outputs)!r}")
+            seen[targets[name]] = name
+        object.__setattr__(self, "residual", res.sized(spec))
+        known = [k for k, _ in spec.parameters]
+        for i, name in enumerate(self.parameters.runtime):
+            if name not in known:
+                raise ConfigError(f"parameters.runtime[{i}]: unknown parameter {name!r} of model {self.model!r}; "
+                                  f"expected one of {known}")
+
         check_physics(self)
         from .constraints import parse
         cons = parse(self.constraints, self.model, spec, self.ocp.N)
@@ -334,8 +448,35 @@ class Config:
         return alias + tuple(self.constraints)
 
     @property
+    def runtime_parameters(self) -> list:
+        """(name, size, offset, nominal values) of every run-time parameter, in config order: the
+        layout of the parameter vector of one stage (length :attr:`npar`)."""
+        sizes = dict(self.spec.parameters)
+        out, off = [], 0
+        for name in self.parameters.runtime:
+            v = self.vehicle.parameters[name]
+            vals = [float(v)] if isinstance(v, (int, float)) else [float(e) for e in v]
+            out.append((name, sizes[name], off, vals))
+            off += sizes[name]
+        return out
+
+    @property
+    def npar(self) -> int:
+        return sum(r[1] for r in self.runtime_parameters)
+
+    def __reduce__(self):
+        """Pickle the fields only (the model's CasADi functions are rebuilt), so that a Config can go
+        to worker processes."""
+        return (_config_from_fields, ({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},))
+
+    @property
+    def vehicle(self):
+        """The nominal model (:class:`nmpcgen.vehicle.Model`): dynamics, features, outputs."""
+        return self._vehicle
+
+    @property
     def spec(self) -> ModelSpec:
-        return MODELS[self.model]
+        return self._spec
 
     @property
     def nx(self) -> int:
@@ -354,9 +495,19 @@ class Config:
     def u_rest(self) -> tuple:
         """The input that holds ``x_rest``: hover thrust for the quadrotor, zero acceleration for the
         double integrator.  ``reset`` starts from it and ``qp.fallback = "hover"`` commands it."""
-        if self.model == "quadrotor":
-            return (self.airframe.hover_thrust,) * NU
-        return (0.0,) * self.nu
+        return self.spec.u_rest
+
+    @property
+    def model_file(self) -> Path | None:
+        """The user's model file of ``model = "file:PATH"`` (resolved against the config's folder)."""
+        if not self.model.startswith(vehicle.FILE_PREFIX):
+            return None
+        path = Path(self.model[len(vehicle.FILE_PREFIX):])
+        return path if path.is_absolute() or not self.source else Path(self.source).parent / path
+
+    @property
+    def uses_airframe(self) -> bool:
+        return vehicle.BUILTIN.get(self.model, False)
 
     # ---------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -365,8 +516,12 @@ class Config:
         d.pop("constraints")
         if self.constraints:
             d["constraints"] = [c.to_dict() for c in self.constraints]
-        if self.model != "quadrotor":
+        if not self.parameters.runtime:  # the table's default: configs without it hash as before
+            d.pop("parameters")
+        if not self.uses_airframe:
             d.pop("airframe")
+        if self.model != "quadrotor_ctbr":
+            d.pop("ctbr")
         return d
 
     def canonical_json(self) -> str:
@@ -405,7 +560,7 @@ def check_physics(cfg: "Config") -> None:
             if not lo < hover < hi:
                 raise ConfigError(f"ocp.u_{'max' if hi <= hover else 'min'}[{i}]: value "
                                   f"{hi if hi <= hover else lo!r} leaves no room for hover thrust {hover:.6g} "
-                                  f"(mass * gravity / (4 * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
+                                  f"(mass * gravity / (n_rotors * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
                                   f"u_max[{i}], or the vehicle cannot hover")
     lo_w, hi_w = WEIGHT_RANGE
     weights = []
@@ -426,6 +581,10 @@ def check_physics(cfg: "Config") -> None:
                           f"numerically singular)")
 
 
+def _config_from_fields(fields: dict) -> "Config":
+    return Config(**fields)
+
+
 def check_name(name, where: str = "name") -> str:
     """A solver name becomes C identifiers, file names and a Python module name: only lower-case
     letters, digits and underscores, starting with a letter, at most 32 characters."""
@@ -435,7 +594,8 @@ def check_name(name, where: str = "name") -> str:
     return name
 
 
-_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig}
+_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig,
+           "parameters": ParametersConfig, "ctbr": CtbrConfig}
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
@@ -444,7 +604,10 @@ def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
     for key in ("name", "model", "constraints"):
         if key in data:
             kwargs[key] = data[key]
-    if "airframe" in data and kwargs.get("model", "quadrotor") != "quadrotor":
+    if "ctbr" in data and kwargs.get("model", "quadrotor") != "quadrotor_ctbr":
+        raise ConfigError(f"ctbr: the collective-thrust model's table, but model is "
+                          f"{kwargs.get('model', 'quadrotor')!r}; remove [ctbr] or set model = 'quadrotor_ctbr'")
+    if "airframe" in data and not vehicle.BUILTIN.get(kwargs.get("model", "quadrotor"), False):
         raise ConfigError(f"airframe: a quadrotor's parameters, but model is {kwargs['model']!r}; remove [airframe]")
     for key, cls in _TABLES.items():
         if key in data:
