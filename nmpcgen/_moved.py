@@ -4,6 +4,7 @@
 module, two names), with a :class:`DeprecationWarning` naming the new path.  Only for code written
 against the flat layout; new code imports the new paths.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -14,8 +15,10 @@ import warnings
 
 #: old module name -> new module name
 MOVED = {
-    **{f"nmpcgen.{m}": f"nmpcgen.lab.{m}"
-       for m in ("sim", "plant", "trajectories", "experiment", "learn", "evaluate", "demo")},
+    **{
+        f"nmpcgen.{m}": f"nmpcgen.lab.{m}"
+        for m in ("sim", "plant", "trajectories", "experiment", "learn", "evaluate", "demo")
+    },
     "nmpcgen.scaling": "nmpcgen.bench.scaling",
 }
 
@@ -27,8 +30,9 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         return None
 
     def create_module(self, spec):
-        warnings.warn(f"{spec.name} moved to {MOVED[spec.name]}; import it from there",
-                      DeprecationWarning, stacklevel=2)
+        warnings.warn(
+            f"{spec.name} moved to {MOVED[spec.name]}; import it from there", DeprecationWarning, stacklevel=2
+        )
         module = importlib.import_module(MOVED[spec.name])
         spec.loader_state = module.__spec__  # the import machinery sets __spec__ to this alias spec
         return module

@@ -6,6 +6,7 @@ status codes, config and the sha256 of the model and of every file (see ``docs/d
 the runtime, ``deploy`` and ``inspect`` read it through :func:`read_manifest` and
 :func:`verify_artefact`.  Nothing here imports the compiler (CasADi, jinja2): the runtime uses it.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -30,8 +31,12 @@ _HEX64 = re.compile(r"[0-9a-f]{64}\Z")
 STATUSES = [
     ("OK", 0, "success"),
     ("QP_MAXITER", 1, "QP iteration cap reached; fallback command returned"),
-    ("QP_INFEASIBLE", 2, "a hard constraint cannot be met (e.g. already violated at x0 beyond what the inputs can "
-     "repair): the QP is infeasible; fallback command returned"),
+    (
+        "QP_INFEASIBLE",
+        2,
+        "a hard constraint cannot be met (e.g. already violated at x0 beyond what the inputs can "
+        "repair): the QP is infeasible; fallback command returned",
+    ),
     ("QP_NONCONVEX", 3, "condensed Hessian not positive definite"),
     ("NONFINITE_INPUT", 4, "NaN or Inf in x0, reference or iterate"),
     ("NONFINITE_SLOTS", 5, "NaN or Inf in the network slots"),
@@ -74,8 +79,12 @@ def write_if_changed(path: Path, data: bytes) -> bool:
 def c_sources(name: str, backend: str | None = "taylor") -> list[str]:
     """C sources of the solver library of backend ``backend`` (the cffi module and the example add
     their own)."""
-    return [f"{name}_nmpc.c", f"{name}_qp.c", f"{name}_casadi.c",
-            *(s.format(name=name) for s in backend_of(backend).extra_sources)]
+    return [
+        f"{name}_nmpc.c",
+        f"{name}_qp.c",
+        f"{name}_casadi.c",
+        *(s.format(name=name) for s in backend_of(backend).extra_sources),
+    ]
 
 
 def c_headers(name: str, sources: list[str]) -> list[str]:
@@ -112,26 +121,49 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
 
     from .constraints import layout as constraint_layout
     from .version import __version__
+
     return {
         "format": FORMAT,
         "name": cfg.name,
-        "versions": {"nmpcgen": __version__, "casadi": ca.__version__, "torch": torch.__version__,
-                     "numpy": np.__version__, "python": platform.python_version()},
+        "versions": {
+            "nmpcgen": __version__,
+            "casadi": ca.__version__,
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
         "model": cfg.model,
-        "dims": {"nx": cfg.nx, "nu": cfg.nu, "ny": cfg.nx + cfg.nu, "N": cfg.ocp.N, "dt": cfg.ocp.dt,
-                 "nv": cfg.ocp.N * cfg.nu, "ng": constraint_layout(cfg).ng, "ns": constraint_layout(cfg).ns,
-                 "ncp": constraint_layout(cfg).ncp},
+        "dims": {
+            "nx": cfg.nx,
+            "nu": cfg.nu,
+            "ny": cfg.nx + cfg.nu,
+            "N": cfg.ocp.N,
+            "dt": cfg.ocp.dt,
+            "nv": cfg.ocp.N * cfg.nu,
+            "ng": constraint_layout(cfg).ng,
+            "ns": constraint_layout(cfg).ns,
+            "ncp": constraint_layout(cfg).ncp,
+        },
         "constraints": constraint_layout(cfg).to_dict(),
-        "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs),
-                     **layout.to_dict()} if layout.order else None,
+        "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs), **layout.to_dict()}
+        if layout.order
+        else None,
         "backend": backend if model_sha else None,
-        "parameters": {"npar": cfg.npar, "runtime": [
-            {"name": n, "size": size, "offset": off, "nominal": vals} for n, size, off, vals in cfg.runtime_parameters]},
+        "parameters": {
+            "npar": cfg.npar,
+            "runtime": [
+                {"name": n, "size": size, "offset": off, "nominal": vals}
+                for n, size, off, vals in cfg.runtime_parameters
+            ],
+        },
         "sources": c_sources(cfg.name, backend),
         "statuses": {name: value for name, value, _ in STATUSES},
         "config": _portable_config(cfg),
-        "sha256": {"config": cfg.sha256(), "model": model_sha,
-                   "files": {k: sha256_bytes(v) for k, v in sorted(files.items())}},
+        "sha256": {
+            "config": cfg.sha256(),
+            "model": model_sha,
+            "files": {k: sha256_bytes(v) for k, v in sorted(files.items())},
+        },
     }
 
 
@@ -186,8 +218,11 @@ def read_manifest(art_dir) -> dict:
     if not art_dir.is_dir():
         raise ArtefactError(f"{art_dir}: artefact folder not found")
     if not mpath.is_file():
-        hint = (" (an interrupted build left it half-moved; run nmpcgen build again)"
-                if (art_dir / ".nmpcgen-build.json").is_file() else "")
+        hint = (
+            " (an interrupted build left it half-moved; run nmpcgen build again)"
+            if (art_dir / ".nmpcgen-build.json").is_file()
+            else ""
+        )
         raise ArtefactError(f"{mpath}: manifest not found; is {art_dir} a complete nmpcgen artefact?{hint}")
     try:
         man = json.loads(mpath.read_text())
@@ -213,8 +248,10 @@ def verify_artefact(art_dir, man: dict | None = None) -> dict:
             raise ArtefactError(f"{f}: listed in the manifest but missing")
         got = sha256_file(f)
         if got != digest:
-            raise ArtefactError(f"{f}: content changed since generation (sha256 {got[:12]}..., "
-                                f"manifest records {digest[:12]}...); regenerate with nmpcgen build")
+            raise ArtefactError(
+                f"{f}: content changed since generation (sha256 {got[:12]}..., "
+                f"manifest records {digest[:12]}...); regenerate with nmpcgen build"
+            )
     return man
 
 
@@ -236,6 +273,7 @@ def manifest_problem(man) -> str | None:
     needs to trust the file list: format 1, a solver name and ``sha256.files`` naming relative
     paths with sha256 digests."""
     from .config import NAME_RE
+
     if not isinstance(man, dict):
         return f"expected a JSON object, got {type(man).__name__}"
     if man.get("format") != 1:
@@ -254,7 +292,6 @@ def manifest_problem(man) -> str | None:
     return None
 
 
-
 def _is_int(v, lo=0) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= lo
 
@@ -266,8 +303,10 @@ def _is_num(v) -> bool:
 def schema_problem(man) -> str | None:
     """The first way ``man`` (parsed ``manifest.json``) breaks the manifest's schema, as
     "field: expected ..., got ...", or None."""
+
     def got(v):
         return f"got {type(v).__name__} {v!r}"[:120]
+
     problem = manifest_problem(man)
     if problem is not None:
         return problem
@@ -281,8 +320,10 @@ def schema_problem(man) -> str | None:
     d = man["dims"]
     for key in ("nx", "nu", "ny", "N", "nv"):
         if not _is_int(d.get(key), 1 if key in ("nx", "nu", "ny", "N") else 0):
-            return f"dims.{key}: expected a {'positive' if key in ('nx', 'nu', 'ny', 'N') else 'non-negative'} " \
-                   f"integer, {got(d.get(key))}"
+            return (
+                f"dims.{key}: expected a {'positive' if key in ('nx', 'nu', 'ny', 'N') else 'non-negative'} "
+                f"integer, {got(d.get(key))}"
+            )
     if not _is_num(d.get("dt")) or d["dt"] <= 0:
         return f"dims.dt: expected a positive number, {got(d.get('dt'))}"
     if not all(isinstance(k, str) and _is_int(v) for k, v in man["statuses"].items()):
@@ -318,8 +359,13 @@ def schema_problem(man) -> str | None:
         return f"backend: expected a backend name or null, {got(man['backend'])}"
     files = man["sha256"]["files"]
     for src in man["sources"]:
-        if not isinstance(src, str) or not safe_relative(src) or not src.endswith(".c") \
-                or not src.startswith(f"{name}_") or "/" in src:
+        if (
+            not isinstance(src, str)
+            or not safe_relative(src)
+            or not src.endswith(".c")
+            or not src.startswith(f"{name}_")
+            or "/" in src
+        ):
             return f"sources: {src!r} is not a C source of solver {name!r}"
         if src not in files:
             return f"sources: {src!r} is not listed in sha256.files"
@@ -338,6 +384,7 @@ def unlisted(art_dir, man: dict) -> list[str]:
     """Files in an artefact folder that its manifest does not list (besides the manifest): never
     verified and never compiled; ``inspect`` and ``load`` name them."""
     from .outdir import listing
+
     listed = set(man["sha256"]["files"]) | {MANIFEST}
     return [f for f in listing(art_dir) if f not in listed]
 

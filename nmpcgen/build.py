@@ -11,6 +11,7 @@ compiled there without any ``-I`` of a folder the artefact controls, so a header
 sources (a ``math.h`` with a constructor, say) is never seen, and the compiled module lives in the
 cache, not in the artefact folder, where someone else's prebuilt ``.so`` could wait.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -79,9 +80,11 @@ def cache_dir() -> Path:
     except OSError as exc:
         raise BuildError(f"module cache {d}: cannot create it ({exc.strerror}); set NMPCGEN_CACHE_DIR") from None
     if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
-        raise BuildError(f"module cache {d}: owned by another user or writable by others (mode "
-                         f"{stat.S_IMODE(st.st_mode):o}); expected a private folder (chmod 700) or set "
-                         f"NMPCGEN_CACHE_DIR")
+        raise BuildError(
+            f"module cache {d}: owned by another user or writable by others (mode "
+            f"{stat.S_IMODE(st.st_mode):o}); expected a private folder (chmod 700) or set "
+            f"NMPCGEN_CACHE_DIR"
+        )
     return d
 
 
@@ -97,11 +100,11 @@ def _sources(art_dir: Path, name: str, expected: dict | None) -> dict[str, bytes
             raise BuildError(f"{art_dir / f}: cannot read a source of solver {name!r} ({exc.strerror})") from None
         if expected is not None:
             from .errors import ArtefactError
+
             if f not in expected:
                 raise ArtefactError(f"{art_dir / f}: compiled into the module but not listed in the manifest")
             if hashlib.sha256(data).hexdigest() != expected[f]:
-                raise ArtefactError(f"{art_dir / f}: content changed since generation; regenerate with "
-                                    f"nmpcgen build")
+                raise ArtefactError(f"{art_dir / f}: content changed since generation; regenerate with nmpcgen build")
         out[f] = data
     return out
 
@@ -109,8 +112,24 @@ def _sources(art_dir: Path, name: str, expected: dict | None) -> dict[str, bytes
 #: What the module reports about itself (:func:`module_layout`): the values of these macros of the
 #: header it was compiled with, in this order (-1: not defined, e.g. the slot offsets of a nominal
 #: solver).
-LAYOUT_MACROS = ("NX", "NU", "NY", "N", "DT", "NG", "NS", "NCP", "RESIDUAL_ORDER", "NIN", "NOUT", "NSLOT",
-                 "SLOT_ZBAR", "SLOT_GBAR", "SLOT_J", "SLOT_H")
+LAYOUT_MACROS = (
+    "NX",
+    "NU",
+    "NY",
+    "N",
+    "DT",
+    "NG",
+    "NS",
+    "NCP",
+    "RESIDUAL_ORDER",
+    "NIN",
+    "NOUT",
+    "NSLOT",
+    "SLOT_ZBAR",
+    "SLOT_GBAR",
+    "SLOT_J",
+    "SLOT_H",
+)
 
 
 def _wrapper(name: str, headers: list[str]) -> tuple[str, str]:
@@ -120,9 +139,14 @@ def _wrapper(name: str, headers: list[str]) -> tuple[str, str]:
     is solver ``name``'s."""
     P = name.upper()
     lines = [f'#include "{h}"' for h in headers]
-    lines += [f"#ifndef {P}_NMPC_H", f'#error "{name}_nmpc.h is not the header of solver {name}"', "#endif",
-              f'static const char *_nmpcgen_name(void) {{ return "{name}"; }}',
-              "static void _nmpcgen_layout(double *out)", "{"]
+    lines += [
+        f"#ifndef {P}_NMPC_H",
+        f'#error "{name}_nmpc.h is not the header of solver {name}"',
+        "#endif",
+        f'static const char *_nmpcgen_name(void) {{ return "{name}"; }}',
+        "static void _nmpcgen_layout(double *out)",
+        "{",
+    ]
     for i, m in enumerate(LAYOUT_MACROS):
         lines += [f"#ifdef {P}_{m}", f"    out[{i}] = (double)({P}_{m});", "#else", f"    out[{i}] = -1.0;", "#endif"]
     lines.append("}")
@@ -197,15 +221,27 @@ def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
         inc = sysconfig.get_paths()["include"]
         tmp = work / (mod + suffix)
         # quoted includes resolve in the sources' own (private) folder; no -I of the artefact's
-        cmd = [compiler(), "-shared", "-fPIC", *flags, "-fvisibility=default", f"-I{inc}", csrc.name,
-               *artefact_sources(art_dir, name), "-o", tmp.name, "-lm"]
+        cmd = [
+            compiler(),
+            "-shared",
+            "-fPIC",
+            *flags,
+            "-fvisibility=default",
+            f"-I{inc}",
+            csrc.name,
+            *artefact_sources(art_dir, name),
+            "-o",
+            tmp.name,
+            "-lm",
+        ]
         try:
             res = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=work)
         except FileNotFoundError:
             raise BuildError(f"C compiler {compiler()!r} not found (set CC)", cmd) from None
         if res.returncode != 0:
-            raise BuildError(f"compiling solver {name!r} failed", cmd, res.returncode,
-                             (res.stdout + res.stderr).strip())
+            raise BuildError(
+                f"compiling solver {name!r} failed", cmd, res.returncode, (res.stdout + res.stderr).strip()
+            )
         os.replace(tmp, target)
     finally:
         shutil.rmtree(work, ignore_errors=True)

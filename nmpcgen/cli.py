@@ -4,6 +4,7 @@ Exit codes: 0 success, 2 bad config or arguments, 3 bad model, 4 bad artefact, 5
 6 solver failure, 1 anything unexpected.  Every error is one line on stderr; ``--debug`` (anywhere
 on the command line) adds the traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,6 +27,7 @@ def _cmd_build(a) -> int:
     from .pipeline import build
     from .config import load_config
     import time
+
     t0 = time.perf_counter()
     cfg = load_config(a.config)
     out = build(cfg, a.model, a.output, compile=not a.no_compile, backend=a.backend)
@@ -37,6 +39,7 @@ def _cmd_build(a) -> int:
 
 def _cmd_inspect(a) -> int:
     from .solver import read_manifest, verify_artefact
+
     man = read_manifest(a.dir)
     verify_artefact(a.dir, man)
     if a.json:
@@ -45,12 +48,16 @@ def _cmd_inspect(a) -> int:
     d = man["dims"]
     print(f"solver     {man['name']}  ({a.dir})")
     print(f"model      {man.get('model', 'quadrotor')}")
-    print(f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
-          f"constraint rows={d.get('ng', 0)} slacks={d.get('ns', 0)}")
+    print(
+        f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
+        f"constraint rows={d.get('ng', 0)} slacks={d.get('ns', 0)}"
+    )
     res = man.get("residual")
     if res:
-        print(f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "
-              f"order={res['order']} n_in={res['n_in']} n_out={res['n_out']} nslot={res['nslot']}")
+        print(
+            f"residual   inputs={','.join(res['inputs'])} outputs={','.join(res['outputs'])} "
+            f"order={res['order']} n_in={res['n_in']} n_out={res['n_out']} nslot={res['nslot']}"
+        )
         print(f"slots      {json.dumps(res['offsets'])}; {res.get('J_order', '')}")
     else:
         print("residual   none (nominal solver)")
@@ -58,6 +65,7 @@ def _cmd_inspect(a) -> int:
     print(f"model      sha256 {man['sha256']['model'] or '-'}")
     print(f"files      {len(man['sha256']['files'])} verified against the manifest")
     from .artefact import describe_unlisted, unlisted
+
     extra = unlisted(a.dir, man)
     if extra:
         print(f"unlisted   {describe_unlisted(extra)}")
@@ -66,6 +74,7 @@ def _cmd_inspect(a) -> int:
 
 def _cmd_pack(a) -> int:
     from . import deploy
+
     out = Path(a.output) if a.output else Path(f"{Path(a.dir).resolve().name}.tar.gz")
     deploy.check_bundle_path(a.dir, out)
     for note in deploy.pack_warnings(a.dir):
@@ -77,38 +86,46 @@ def _cmd_pack(a) -> int:
 
 def _cmd_demo(a) -> int:
     from .demo import run_demo
+
     return run_demo(a)
 
 
 def _cmd_bench(a) -> int:
     if a.what == "scaling":
         from . import scaling
+
         return scaling.main(a)
     if a.what == "robust":
         from . import robust
+
         return robust.main(a)
     from . import bench
+
     return bench.main(a)
 
 
 def _cmd_collect(a) -> int:
     from . import learn
+
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
     from . import learn
+
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
     from . import evaluate
+
     return evaluate.main(a)
 
 
 def _cmd_import(a) -> int:
     from .lab import logs
     from .lab.learn import _cli_config
+
     if not a.config:
         raise ConfigError("import: give --config, the config whose residual the dataset labels")
     cfg = _cli_config(a.config)
@@ -117,7 +134,9 @@ def _cmd_import(a) -> int:
         try:
             motors = [int(v) for v in a.motors.split(",")]
         except ValueError:
-            raise ConfigError(f"--motors: expected 4 comma-separated integers, e.g. 0,1,2,3, got {a.motors!r}") from None
+            raise ConfigError(
+                f"--motors: expected 4 comma-separated integers, e.g. 0,1,2,3, got {a.motors!r}"
+            ) from None
     opts = {"motors": motors}
     if a.format == "ulog":
         opts.update(pwm_min=a.pwm_min, pwm_max=a.pwm_max)
@@ -126,8 +145,10 @@ def _cmd_import(a) -> int:
     out = Path(a.output)
     ds = logs.import_logs(cfg, a.logs, a.format, out, control_dt=a.control_dt, window=a.window, **opts)
     p = ds.provenance
-    print(f"imported {len(ds)} samples ({len(ds) * a.control_dt:.1f} s of flight from {len(a.logs)} log(s), peak "
-          f"speed {p['speed_max']:.1f} m/s) -> {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    print(
+        f"imported {len(ds)} samples ({len(ds) * a.control_dt:.1f} s of flight from {len(a.logs)} log(s), peak "
+        f"speed {p['speed_max']:.1f} m/s) -> {out} ({out.stat().st_size / 1e6:.2f} MB)"
+    )
     return 0
 
 
@@ -137,132 +158,220 @@ def _add_import_parser(sub) -> None:
     m.add_argument("--format", required=True, choices=["ulog", "rosbag2", "csv"])
     m.add_argument("--config", help="TOML config whose residual (features, outputs, airframe) the labels are for")
     m.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
-    m.add_argument("--control-dt", type=float, default=0.02,
-                   help="control period of the labels [s] (default 0.02, as nmpcgen collect flies)")
-    m.add_argument("--window", type=float, default=0.05,
-                   help="Savitzky-Golay window [s] (default 0.05: longer smooths noisy logs more, and blurs the "
-                        "thrust steps of each control period)")
+    m.add_argument(
+        "--control-dt",
+        type=float,
+        default=0.02,
+        help="control period of the labels [s] (default 0.02, as nmpcgen collect flies)",
+    )
+    m.add_argument(
+        "--window",
+        type=float,
+        default=0.05,
+        help="Savitzky-Golay window [s] (default 0.05: longer smooths noisy logs more, and blurs the "
+        "thrust steps of each control period)",
+    )
     m.add_argument("--motors", metavar="I,J,K,L", help="the log's motor index of each of the config's rotors")
     m.add_argument("--pwm-min", type=float, default=1000.0, help="ulog actuator_outputs: PWM of zero thrust")
     m.add_argument("--pwm-max", type=float, default=2000.0, help="ulog actuator_outputs: PWM of full thrust")
     m.add_argument("--odom-topic", default="/odom", help="rosbag2: nav_msgs/msg/Odometry topic (default /odom)")
-    m.add_argument("--command-topic", default="/command",
-                   help="rosbag2: std_msgs/msg/Float32MultiArray or Float64MultiArray of normalised rotor "
-                        "thrusts (default /command)")
-    m.add_argument("--twist-frame", choices=["child", "world"], default="child",
-                   help="rosbag2: frame of the odometry twist (default child, the body, as REP 147)")
+    m.add_argument(
+        "--command-topic",
+        default="/command",
+        help="rosbag2: std_msgs/msg/Float32MultiArray or Float64MultiArray of normalised rotor "
+        "thrusts (default /command)",
+    )
+    m.add_argument(
+        "--twist-frame",
+        choices=["child", "world"],
+        default="child",
+        help="rosbag2: frame of the odometry twist (default child, the body, as REP 147)",
+    )
     m.set_defaults(func=_cmd_import)
 
 
 def _add_learning_parsers(sub) -> None:
     """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
-    c = sub.add_parser("collect", help="fly the nominal solver to random targets in the simulator; write a "
-                                       "labelled residual dataset (.npz)")
+    c = sub.add_parser(
+        "collect",
+        help="fly the nominal solver to random targets in the simulator; write a labelled residual dataset (.npz)",
+    )
     c.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
     c.add_argument("-o", "--output", default="generated/residual_data.npz", help="dataset file (.npz)")
     c.add_argument("--samples", type=int, default=20000, help="control steps to record (50 Hz; default 20000)")
     c.add_argument("--seed", type=int, default=0, help="seed of the targets and the plant's noise")
-    c.add_argument("--plant", default="simplified", metavar="PLANT",
-                   help="simplified: the built-in simulator with drag and noise (default); drag: drag only; "
-                        "perfect: neither; or your own plant: FILE.py:FACTORY or package.module:FACTORY, "
-                        "called as FACTORY(config, seed) (see examples/plants/rotor_lag.py)")
-    c.add_argument("--targets", choices=["pass", "stop"], default="pass",
-                   help="fly through the targets (default) or come to rest at each")
-    c.add_argument("--jobs", type=int, default=1, help="parts collected at once, one process each (default 1; "
-                                                       "needs --save-every); the dataset does not depend on it")
-    c.add_argument("--save-every", type=int, default=None, metavar="N",
-                   help="collect in parts of N samples, each flying its own targets and saved to <output>.parts/ "
-                        "as it completes (default: one part, the single flight of earlier versions)")
-    c.add_argument("--solver-dir", metavar="DIR",
-                   help="build the nominal solver here and keep it (a later collect reuses it when up to date); "
-                        "default: a temporary folder, removed at the end")
-    c.add_argument("--resume", action="store_true",
-                   help="keep the parts an interrupted collection left in <output>.parts/ and fly only the rest")
+    c.add_argument(
+        "--plant",
+        default="simplified",
+        metavar="PLANT",
+        help="simplified: the built-in simulator with drag and noise (default); drag: drag only; "
+        "perfect: neither; or your own plant: FILE.py:FACTORY or package.module:FACTORY, "
+        "called as FACTORY(config, seed) (see examples/plants/rotor_lag.py)",
+    )
+    c.add_argument(
+        "--targets",
+        choices=["pass", "stop"],
+        default="pass",
+        help="fly through the targets (default) or come to rest at each",
+    )
+    c.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="parts collected at once, one process each (default 1; "
+        "needs --save-every); the dataset does not depend on it",
+    )
+    c.add_argument(
+        "--save-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="collect in parts of N samples, each flying its own targets and saved to <output>.parts/ "
+        "as it completes (default: one part, the single flight of earlier versions)",
+    )
+    c.add_argument(
+        "--solver-dir",
+        metavar="DIR",
+        help="build the nominal solver here and keep it (a later collect reuses it when up to date); "
+        "default: a temporary folder, removed at the end",
+    )
+    c.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the parts an interrupted collection left in <output>.parts/ and fly only the rest",
+    )
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_collect)
-    t = sub.add_parser("train", help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a "
-                                     "dataset; export TorchScript")
+    t = sub.add_parser(
+        "train",
+        help="train a residual model (N-L-W tanh MLP, user factory, or sparse GP) on a dataset; export TorchScript",
+    )
     t.add_argument("data", nargs="+", help="dataset(s) from nmpcgen collect or nmpcgen import (several are merged)")
-    t.add_argument("--config", help="TOML config whose residual spec the model serves (default: the config the "
-                                    "datasets record)")
-    t.add_argument("--allow-other-config", action="store_true",
-                   help="train on datasets collected for another config than --config, relabelling their flights")
+    t.add_argument(
+        "--config", help="TOML config whose residual spec the model serves (default: the config the datasets record)"
+    )
+    t.add_argument(
+        "--allow-other-config",
+        action="store_true",
+        help="train on datasets collected for another config than --config, relabelling their flights",
+    )
     t.add_argument("-o", "--output", default="generated/residual.pt", help="model file (TorchScript)")
     t.add_argument("--layers", type=int, default=3, help="hidden layers L of an N-L-W MLP (default 3)")
     t.add_argument("--width", type=int, default=32, help="hidden width W (default 32)")
     t.add_argument("--activation", default="tanh")
     t.add_argument("--factory", help="module:function (or file.py:function) returning an nn.Module for (n_in, n_out)")
     t.add_argument("--gp", type=int, metavar="M", help="a sparse-GP baseline with M inducing points per output axis")
-    t.add_argument("--gp-inputs", choices=["axis", "all"], default="axis",
-                   help="GP i sees feature i only (default) or all features")
+    t.add_argument(
+        "--gp-inputs",
+        choices=["axis", "all"],
+        default="axis",
+        help="GP i sees feature i only (default) or all features",
+    )
     t.add_argument("--lr", type=float, default=1e-4)
     t.add_argument("--batch", type=int, default=64)
     t.add_argument("--max-epochs", type=int, default=1000)
     t.add_argument("--patience", type=int, default=50, help="epochs without validation improvement before stopping")
-    t.add_argument("--loss-weights", metavar="W,W,...",
-                   help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
-                        "weight a noisy body-z label down")
+    t.add_argument(
+        "--loss-weights",
+        metavar="W,W,...",
+        help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
+        "weight a noisy body-z label down",
+    )
     t.add_argument("--val-fraction", type=float, default=0.2)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     t.add_argument("--report", help="training report JSON (default <output>.json, plot beside it)")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
-    e = sub.add_parser("eval", help="closed-loop tracking error and step time (paper Table III); one configuration "
-                                    "or, with --table, the whole table")
-    e.add_argument("--model", action="append",
-                   help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
-                        "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
-                        "n4_64, n5_128, or a .pt file (repeat or comma-separate)")
+    e = sub.add_parser(
+        "eval",
+        help="closed-loop tracking error and step time (paper Table III); one configuration "
+        "or, with --table, the whole table",
+    )
+    e.add_argument(
+        "--model",
+        action="append",
+        help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
+        "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
+        "n4_64, n5_128, or a .pt file (repeat or comma-separate)",
+    )
     e.add_argument("--track", action="append", choices=["circle", "lemniscate"])
     e.add_argument("--speed", action="append", help="speed label(s) [m/s] (repeat or comma-separate)")
     e.add_argument("--table", action="store_true", help="all models, tracks and speeds; write eval.md/json/png")
     e.add_argument("--quick", action="store_true", help="a reduced table: less data and training, speeds 2, 7, 12")
-    e.add_argument("--speed-def", choices=["paper", "peak"], default="paper",
-                   help="paper: the paper's code's v_max (default); peak: the reference's true peak speed")
+    e.add_argument(
+        "--speed-def",
+        choices=["paper", "peak"],
+        default="paper",
+        help="paper: the paper's code's v_max (default); peak: the reference's true peak speed",
+    )
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
-    e.add_argument("--trajectory", metavar="FILE.csv",
-                   help="fly this tabulated reference instead of the circle/lemniscate: CSV with columns t,x,y,z "
-                        "and optionally vx,vy,vz, ax,ay,az, yaw (see nmpcgen.lab.tabulated)")
-    e.add_argument("--plant", default="simplified", metavar="PLANT",
-                   help="the plant every model flies (the 'perfect' row excepted) and named models' data is "
-                        "collected in: simplified (default), drag, or FILE.py:FACTORY / package.module:FACTORY "
-                        "called as FACTORY(config, seed)")
+    e.add_argument(
+        "--trajectory",
+        metavar="FILE.csv",
+        help="fly this tabulated reference instead of the circle/lemniscate: CSV with columns t,x,y,z "
+        "and optionally vx,vy,vz, ax,ay,az, yaw (see nmpcgen.lab.tabulated)",
+    )
+    e.add_argument(
+        "--plant",
+        default="simplified",
+        metavar="PLANT",
+        help="the plant every model flies (the 'perfect' row excepted) and named models' data is "
+        "collected in: simplified (default), drag, or FILE.py:FACTORY / package.module:FACTORY "
+        "called as FACTORY(config, seed)",
+    )
     e.add_argument("--config", help="TOML config (default configs/quad_paper.toml)")
     e.add_argument("--data", help="dataset for training named models (default <work>/data.npz, collected if missing)")
     e.add_argument("--work", help="folder for data, trained models and solvers (default generated/eval)")
     e.add_argument("--samples", type=int, help="samples to collect when the dataset is missing")
     e.add_argument("--max-epochs", type=int, help="training epochs at most for named MLPs")
     e.add_argument("--retrain", action="store_true", help="train named models again even if present")
-    e.add_argument("--mlp-inputs", metavar="F,F,...",
-                   help="residual inputs of the named MLPs (default: v_body,u where the config's residual is "
-                        "v_body -> a_body, as the paper's code; 'config': the config's inputs)")
-    e.add_argument("--jobs", type=int, help="models trained at once, one process and torch thread each "
-                                           "(default: 2, or 1 on a one-core machine); the results do not depend on it")
+    e.add_argument(
+        "--mlp-inputs",
+        metavar="F,F,...",
+        help="residual inputs of the named MLPs (default: v_body,u where the config's residual is "
+        "v_body -> a_body, as the paper's code; 'config': the config's inputs)",
+    )
+    e.add_argument(
+        "--jobs",
+        type=int,
+        help="models trained at once, one process and torch thread each "
+        "(default: 2, or 1 on a one-core machine); the results do not depend on it",
+    )
     e.add_argument("--seed", type=int, default=0, help="seed of data collection and training")
     e.add_argument("--out", default="benchmarks/results", help="folder of the table's files (with --table)")
     e.add_argument("--json", help="write every cell as JSON here")
     e.add_argument("--md", help="write the markdown table here")
     e.add_argument("--plot", help="folder for one top-view PNG per flight")
-    e.add_argument("--log-csv", metavar="DIR", help="folder for one CSV flight log per flight "
-                                                   "(eval_<model>_<track>_<speed>.csv)")
-    e.add_argument("--log-bag", metavar="DIR", help="folder for one ROS 2 bag per flight (eval_<model>_<track>_<speed>)")
+    e.add_argument(
+        "--log-csv", metavar="DIR", help="folder for one CSV flight log per flight (eval_<model>_<track>_<speed>.csv)"
+    )
+    e.add_argument(
+        "--log-bag", metavar="DIR", help="folder for one ROS 2 bag per flight (eval_<model>_<track>_<speed>)"
+    )
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_eval)
 
 
 def make_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="nmpcgen", description=__doc__.splitlines()[0],
-                epilog="--debug (any position): print the traceback of an error as well")
+    p = _Parser(
+        prog="nmpcgen",
+        description=__doc__.splitlines()[0],
+        epilog="--debug (any position): print the traceback of an error as well",
+    )
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     b = sub.add_parser("build", help="generate and compile a solver from a config and a TorchScript model")
     b.add_argument("config", help="TOML config file")
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
     b.add_argument("-o", "--output", help="output folder (default generated/<name>)")
     b.add_argument("--no-compile", action="store_true", help="only generate the C artefact")
-    b.add_argument("--backend", default="taylor", choices=["taylor", "c-taylor", "casadi"],
-                   help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
-                        "casadi: the exact MLP in every RK4 stage (the naive approach)")
+    b.add_argument(
+        "--backend",
+        default="taylor",
+        choices=["taylor", "c-taylor", "casadi"],
+        help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
+        "casadi: the exact MLP in every RK4 stage (the naive approach)",
+    )
     b.set_defaults(func=_cmd_build)
     i = sub.add_parser("inspect", help="print dims, slot layout and versions of a generated solver")
     i.add_argument("dir")
@@ -281,13 +390,19 @@ def make_parser() -> argparse.ArgumentParser:
     d.add_argument("--log-bag", metavar="DIR", help="write the flight as a ROS 2 bag (a new folder)")
     d.set_defaults(func=_cmd_demo)
     be = sub.add_parser("bench", help="benchmarks (see nmpcgen bench --help)")
-    be.add_argument("what", choices=["qp", "scaling", "robust"],
-                    help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
-                         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)")
+    be.add_argument(
+        "what",
+        choices=["qp", "scaling", "robust"],
+        help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
+        "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)",
+    )
     be.add_argument("--quick", action="store_true")
-    be.add_argument("--models-only", action="store_true",
-                    help="qp: only the vehicle models' step side by side (compiled-in weights, run-time "
-                         "parameters, CTBR); writes models.md")
+    be.add_argument(
+        "--models-only",
+        action="store_true",
+        help="qp: only the vehicle models' step side by side (compiled-in weights, run-time "
+        "parameters, CTBR); writes models.md",
+    )
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument("--out", default="benchmarks/results")
     be.add_argument("--work", default=None, help="robust: folder of the built solvers (default generated/robust)")
@@ -331,8 +446,11 @@ def main(argv=None) -> int:
             traceback.print_exc()
         first = (str(exc).strip().splitlines() or [""])[0]
         print(f"nmpcgen: internal error: {type(exc).__name__}: {first}", file=sys.stderr)
-        print("nmpcgen: hint: this is a bug in nmpcgen or an input it does not check yet; rerun with --debug "
-              "for the traceback and report it", file=sys.stderr)
+        print(
+            "nmpcgen: hint: this is a bug in nmpcgen or an input it does not check yet; rerun with --debug "
+            "for the traceback and report it",
+            file=sys.stderr,
+        )
         return 1
 
 

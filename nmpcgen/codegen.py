@@ -5,6 +5,7 @@ after the solver) plus the stage functions emitted from CasADi's graph and ``man
 Rendering is deterministic (sorted keys, no timestamps, no host paths) and a file is written only
 when its content changed, so ``make`` stays incremental.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -41,74 +42,133 @@ TEMPLATES = [
 #: The runner's variant by where the network runs: libtorch, the generated C, or none.
 RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 
+
 def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
     """(doc, prototype) of every exported function, in header order (``tunable``: with the run-time
     weights and bounds)."""
     s = f"{p}_nmpc_t"
-    tune = [
-        ("Set the cost weights at run time: the diagonals of Q (NX), R (NU) and Q_terminal (NX); a NULL "
-         "pointer keeps that part. Q, Q_terminal >= 0 and R > 0, else BAD_ARGUMENT (nothing changed).",
-         f"int {p}_nmpc_set_weights({s} *s, const double *q, const double *r, const double *q_terminal)"),
-        ("Set the input bounds at run time (NU each; NULL keeps that side); u_min < u_max, else "
-         "BAD_ARGUMENT (nothing changed). Clears the warm start.",
-         f"int {p}_nmpc_set_bounds({s} *s, const double *u_min, const double *u_max)"),
-        ("Copy out the current weights and bounds; any pointer may be NULL.",
-         f"int {p}_nmpc_get_weights(const {s} *s, double *q, double *r, double *q_terminal, double *u_min, "
-         f"double *u_max)"),
-    ] if tunable else []
+    tune = (
+        [
+            (
+                "Set the cost weights at run time: the diagonals of Q (NX), R (NU) and Q_terminal (NX); a NULL "
+                "pointer keeps that part. Q, Q_terminal >= 0 and R > 0, else BAD_ARGUMENT (nothing changed).",
+                f"int {p}_nmpc_set_weights({s} *s, const double *q, const double *r, const double *q_terminal)",
+            ),
+            (
+                "Set the input bounds at run time (NU each; NULL keeps that side); u_min < u_max, else "
+                "BAD_ARGUMENT (nothing changed). Clears the warm start.",
+                f"int {p}_nmpc_set_bounds({s} *s, const double *u_min, const double *u_max)",
+            ),
+            (
+                "Copy out the current weights and bounds; any pointer may be NULL.",
+                f"int {p}_nmpc_get_weights(const {s} *s, double *q, double *r, double *q_terminal, double *u_min, "
+                f"double *u_max)",
+            ),
+        ]
+        if tunable
+        else []
+    )
     return [
-        ("Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
-         f"int {p}_nmpc_create({s} **s)"),
+        (
+            "Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
+            f"int {p}_nmpc_create({s} **s)",
+        ),
         ("Release a solver created by create (NULL is allowed).", f"void {p}_nmpc_free({s} *s)"),
-        ("Reset the iterate to x0 at every node (NULL: at rest at the origin) and the rest input (hover thrust); "
-         "clears the warm start.",
-         f"int {p}_nmpc_reset({s} *s, const double *x0)"),
-        ("Set the iterate: x (N+1) x NX, u N x NU.", f"int {p}_nmpc_set_iterate({s} *s, const double *x, const double *u)"),
-        ("Copy out the iterate (predicted states and inputs); either pointer may be NULL.",
-         f"int {p}_nmpc_get_iterate(const {s} *s, double *x, double *u)"),
-        ("Set the reference: (N+1) x NY, row k = [xref_k, uref_k] (row N: only xref is used).",
-         f"int {p}_nmpc_set_reference({s} *s, const double *yref)"),
-        ("Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate: N x NIN.",
-         f"int {p}_nmpc_features(const {s} *s, double *z)"),
-        ("Copy the network slots of all nodes: N x NSLOT (see the slot macros).",
-         f"int {p}_nmpc_set_residual({s} *s, const double *slots)"),
-        ("Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
-         f"double *{p}_nmpc_residual_buffer({s} *s)"),
-        ("Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
-         f"int {p}_nmpc_set_parameters({s} *s, const double *par)"),
-        ("Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
-         f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)"),
-        ("Copy out the run-time parameters of all nodes: N x NPAR.",
-         f"int {p}_nmpc_get_parameters(const {s} *s, double *par)"),
+        (
+            "Reset the iterate to x0 at every node (NULL: at rest at the origin) and the rest input (hover thrust); "
+            "clears the warm start.",
+            f"int {p}_nmpc_reset({s} *s, const double *x0)",
+        ),
+        (
+            "Set the iterate: x (N+1) x NX, u N x NU.",
+            f"int {p}_nmpc_set_iterate({s} *s, const double *x, const double *u)",
+        ),
+        (
+            "Copy out the iterate (predicted states and inputs); either pointer may be NULL.",
+            f"int {p}_nmpc_get_iterate(const {s} *s, double *x, double *u)",
+        ),
+        (
+            "Set the reference: (N+1) x NY, row k = [xref_k, uref_k] (row N: only xref is used).",
+            f"int {p}_nmpc_set_reference({s} *s, const double *yref)",
+        ),
+        (
+            "Network inputs z_k = phi(xbar_k, ubar_k) of the current iterate: N x NIN.",
+            f"int {p}_nmpc_features(const {s} *s, double *z)",
+        ),
+        (
+            "Copy the network slots of all nodes: N x NSLOT (see the slot macros).",
+            f"int {p}_nmpc_set_residual({s} *s, const double *slots)",
+        ),
+        (
+            "Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
+            f"double *{p}_nmpc_residual_buffer({s} *s)",
+        ),
+        (
+            "Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
+            f"int {p}_nmpc_set_parameters({s} *s, const double *par)",
+        ),
+        (
+            "Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
+            f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)",
+        ),
+        (
+            "Copy out the run-time parameters of all nodes: N x NPAR.",
+            f"int {p}_nmpc_get_parameters(const {s} *s, double *par)",
+        ),
         *tune,
-        ("Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
-         "prepare_finish).", f"int {p}_nmpc_prepare({s} *s)"),
-        ("First part of prepare, independent of the network: checks the iterate and computes the cost "
-         "gradients. It may run while the network phase fills the slot buffer.",
-         f"int {p}_nmpc_prepare_start({s} *s)"),
-        ("Rest of prepare, once the slots are in: linearise, condense and factorise (runs prepare_start's "
-         "part itself if the iterate or reference changed since).", f"int {p}_nmpc_prepare_finish({s} *s)"),
-        ("Feedback phase: solve for the measured state x0 (NX), write the command u0 (NU).",
-         f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)"),
-        ("Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
-         f"int {p}_nmpc_shift({s} *s)"),
-        ("Status and QP statistics of the last feedback.",
-         f"int {p}_nmpc_get_info(const {s} *s, {p}_nmpc_info_t *info)"),
+        (
+            "Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
+            "prepare_finish).",
+            f"int {p}_nmpc_prepare({s} *s)",
+        ),
+        (
+            "First part of prepare, independent of the network: checks the iterate and computes the cost "
+            "gradients. It may run while the network phase fills the slot buffer.",
+            f"int {p}_nmpc_prepare_start({s} *s)",
+        ),
+        (
+            "Rest of prepare, once the slots are in: linearise, condense and factorise (runs prepare_start's "
+            "part itself if the iterate or reference changed since).",
+            f"int {p}_nmpc_prepare_finish({s} *s)",
+        ),
+        (
+            "Feedback phase: solve for the measured state x0 (NX), write the command u0 (NU).",
+            f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)",
+        ),
+        (
+            "Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
+            f"int {p}_nmpc_shift({s} *s)",
+        ),
+        (
+            "Status and QP statistics of the last feedback.",
+            f"int {p}_nmpc_get_info(const {s} *s, {p}_nmpc_info_t *info)",
+        ),
         ("Name of a status code.", f"const char *{p}_nmpc_status_string(int status)"),
-        ("Set the constraint parameters (NCP values, see the CP_ macros; e.g. an obstacle's centre and radius). "
-         "Takes effect at the next prepare; BAD_ARGUMENT (nothing changed) if a value is not finite or out of "
-         "its range (a negative radius, a cosine outside [-1, 1]).",
-         f"int {p}_nmpc_set_constraint_params({s} *s, const double *cp)"),
-        ("Copy out the constraint parameters (NCP values).",
-         f"int {p}_nmpc_get_constraint_params(const {s} *s, double *cp)"),
-        ("Slack values of the soft constraint rows (NS values, see the manifest's constraint layout) after the "
-         "last successful feedback: 0 where the constraint holds.",
-         f"int {p}_nmpc_get_slacks(const {s} *s, double *slack)"),
-        ("Active constraint rows after the last successful feedback (NG values): -1 at the lower bound, +1 at "
-         "the upper bound, 0 inactive.", f"int {p}_nmpc_get_active(const {s} *s, int *active)"),
-        ("Signed multipliers of the constraint rows (NG values: upper side minus lower side, in the units of "
-         "half the cost) as the next prepare uses them (after a shift: shifted).",
-         f"int {p}_nmpc_get_multipliers(const {s} *s, double *mu)"),
+        (
+            "Set the constraint parameters (NCP values, see the CP_ macros; e.g. an obstacle's centre and radius). "
+            "Takes effect at the next prepare; BAD_ARGUMENT (nothing changed) if a value is not finite or out of "
+            "its range (a negative radius, a cosine outside [-1, 1]).",
+            f"int {p}_nmpc_set_constraint_params({s} *s, const double *cp)",
+        ),
+        (
+            "Copy out the constraint parameters (NCP values).",
+            f"int {p}_nmpc_get_constraint_params(const {s} *s, double *cp)",
+        ),
+        (
+            "Slack values of the soft constraint rows (NS values, see the manifest's constraint layout) after the "
+            "last successful feedback: 0 where the constraint holds.",
+            f"int {p}_nmpc_get_slacks(const {s} *s, double *slack)",
+        ),
+        (
+            "Active constraint rows after the last successful feedback (NG values): -1 at the lower bound, +1 at "
+            "the upper bound, 0 inactive.",
+            f"int {p}_nmpc_get_active(const {s} *s, int *active)",
+        ),
+        (
+            "Signed multipliers of the constraint rows (NG values: upper side minus lower side, in the units of "
+            "half the cost) as the next prepare uses them (after a shift: shifted).",
+            f"int {p}_nmpc_get_multipliers(const {s} *s, double *mu)",
+        ),
     ]
 
 
@@ -123,9 +183,14 @@ def template_dir() -> Path:
 
 
 def _env() -> jinja2.Environment:
-    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
-                              undefined=jinja2.StrictUndefined, autoescape=False,
-                              keep_trailing_newline=True, trim_blocks=True, lstrip_blocks=True)
+    return jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(template_dir())),
+        undefined=jinja2.StrictUndefined,
+        autoescape=False,
+        keep_trailing_newline=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
 
 
 def render_template(template: str, **ctx) -> str:
@@ -147,23 +212,38 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
         (sf.feat, f"{p}_casadi_feat", "z = phi(x, u), the network's input features"),
     ]
     if sf.con is not None:
-        funcs.append((sf.con, f"{p}_casadi_con", "constraint rows at one node: rlo = lo - h, rhi = hi - h, "
-                      "Cx = dh/dx, Cu = dh/du (column-major)"))
+        funcs.append(
+            (
+                sf.con,
+                f"{p}_casadi_con",
+                "constraint rows at one node: rlo = lo - h, rhi = hi - h, Cx = dh/dx, Cu = dh/du (column-major)",
+            )
+        )
     if sf.con_hess is not None:
-        funcs.append((sf.con_hess, f"{p}_casadi_conhess", "M = d2/dx2 sum_r mu_r h_r over the rows of convex "
-                      "terms (tilt, speed): the multipliers' curvature"))
+        funcs.append(
+            (
+                sf.con_hess,
+                f"{p}_casadi_conhess",
+                "M = d2/dx2 sum_r mu_r h_r over the rows of convex terms (tilt, speed): the multipliers' curvature",
+            )
+        )
     for f, cname, doc in funcs:
         proto, d = emit_function(f, cname, doc)
         protos.append(proto)
         defs.append(d)
-    head = (f"/* {p}_casadi.h - per-node functions of solver \"{p}\", emitted by nmpcgen {__version__}\n"
-            f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
-            f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
-            f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
-            + "\n".join(protos) + f"\n\n#endif /* {p.upper()}_CASADI_H */\n")
-    body = (f"/* {p}_casadi.c - per-node functions of solver \"{p}\", emitted by nmpcgen {__version__}\n"
-            f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
-            f"#include \"{p}_casadi.h\"\n\n#include <math.h>\n\n" + "\n".join(defs))
+    head = (
+        f'/* {p}_casadi.h - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
+        f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
+        f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
+        f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
+        + "\n".join(protos)
+        + f"\n\n#endif /* {p.upper()}_CASADI_H */\n"
+    )
+    body = (
+        f'/* {p}_casadi.c - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
+        f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
+        f'#include "{p}_casadi.h"\n\n#include <math.h>\n\n' + "\n".join(defs)
+    )
     return head, body, protos
 
 
@@ -181,11 +261,13 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
     exact = None
     if desc.slots_in_c:  # c-taylor: the MLP's slots in C
         from . import ctaylor
+
         mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
         mlp_real = ctaylor.precision(model)
         mlp_files = {f"{p}_mlp.h": mh.encode(), f"{p}_mlp.c": mc.encode()}
     elif desc.network_in_c:  # casadi: the exact MLP in every RK4 stage
         from .residual import to_casadi
+
         exact = lambda z: to_casadi(model, z)  # noqa: E731
     ocp = cfg.ocp
     clay = constraint_layout(cfg)
@@ -201,33 +283,73 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         cname = f"{p.upper()}_CP_{clay.items[ci].name.upper()}_{fld.upper()}"
         cp_defines.append((cname, off, f"{clay.items[ci].kind} {clay.items[ci].name!r}: {fld} ({n})"))
     ctx = dict(
-        p=p, P=p.upper(), version=__version__, nx=cfg.nx, nu=cfg.nu, N=ocp.N, dt=_fmt(ocp.dt),
-        nv=ocp.N * cfg.nu + constraint_layout(cfg).ns, model=cfg.model, model_doc=cfg.spec.doc, x_rest=[_fmt(v) for v in cfg.x_rest],
-        u_rest=[_fmt(v) for v in cfg.u_rest], v_index=cfg.spec.v_index, quat_index=cfg.spec.quaternion,
+        p=p,
+        P=p.upper(),
+        version=__version__,
+        nx=cfg.nx,
+        nu=cfg.nu,
+        N=ocp.N,
+        dt=_fmt(ocp.dt),
+        nv=ocp.N * cfg.nu + constraint_layout(cfg).ns,
+        model=cfg.model,
+        model_doc=cfg.spec.doc,
+        x_rest=[_fmt(v) for v in cfg.x_rest],
+        u_rest=[_fmt(v) for v in cfg.u_rest],
+        v_index=cfg.spec.v_index,
+        quat_index=cfg.spec.quaternion,
         rate_index=cfg.spec.rate_index,
         rest_input=cfg.spec.rest_input,
-        ng=ng, ns=ns, nr=clay.nr, curved=clay.curved, ncp=clay.ncp, nvu=ocp.N * cfg.nu,
-        g_node=[r[0] for r in clay.rows], g_row=[r[1] for r in clay.rows], g_slack=[r[2] for r in clay.rows],
-        g_side=[r[3] for r in clay.rows], g_start=g_start, shift_row=shift_to, row_last=row_last,
+        ng=ng,
+        ns=ns,
+        nr=clay.nr,
+        curved=clay.curved,
+        ncp=clay.ncp,
+        nvu=ocp.N * cfg.nu,
+        g_node=[r[0] for r in clay.rows],
+        g_row=[r[1] for r in clay.rows],
+        g_slack=[r[2] for r in clay.rows],
+        g_side=[r[3] for r in clay.rows],
+        g_start=g_start,
+        shift_row=shift_to,
+        row_last=row_last,
         slack_row=[g for g, r in enumerate(clay.rows) if r[2] >= 0],
-        slack_l1=[_fmt(w[0] / 2.0) for w in clay.slack_weights()], slack_l2=[_fmt(w[1]) for w in clay.slack_weights()],
+        slack_l1=[_fmt(w[0] / 2.0) for w in clay.slack_weights()],
+        slack_l2=[_fmt(w[1]) for w in clay.slack_weights()],
         cp_default=[_fmt(v) for v in clay.cp_default()],
         cp_lo=[_fmt(max(p_[5][0], -1e300)) for p_ in clay.params for _ in range(p_[3])],
         cp_hi=[_fmt(min(p_[5][1], 1e300)) for p_ in clay.params for _ in range(p_[3])],
-        cp_defines=cp_defines, constraint_items=[(c.name, c.kind, c.soft, c.span(ocp.N)) for c in clay.items],
-        order=layout.order, nin=layout.n_in, nout=layout.n_out,
-        nslot=layout.nslot, slot_defines=layout.c_defines(p), statuses=STATUSES,
-        prototypes=prototypes(p, tunable), tunable=tunable, npar=cfg.npar,
-        runtime_parameters=cfg.runtime_parameters, par_names=[r[0] for r in cfg.runtime_parameters],
-        par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]], Q=[_fmt(v) for v in ocp.Q], R=[_fmt(v) for v in ocp.R],
-        QN=[_fmt(v) for v in ocp.Q_terminal], u_min=[_fmt(v) for v in ocp.u_min],
+        cp_defines=cp_defines,
+        constraint_items=[(c.name, c.kind, c.soft, c.span(ocp.N)) for c in clay.items],
+        order=layout.order,
+        nin=layout.n_in,
+        nout=layout.n_out,
+        nslot=layout.nslot,
+        slot_defines=layout.c_defines(p),
+        statuses=STATUSES,
+        prototypes=prototypes(p, tunable),
+        tunable=tunable,
+        npar=cfg.npar,
+        runtime_parameters=cfg.runtime_parameters,
+        par_names=[r[0] for r in cfg.runtime_parameters],
+        par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]],
+        Q=[_fmt(v) for v in ocp.Q],
+        R=[_fmt(v) for v in ocp.R],
+        QN=[_fmt(v) for v in ocp.Q_terminal],
+        u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         max_iter=cfg.qp.max_iter,
-        warm_start=cfg.qp.warm_start, quat_tol=_fmt(cfg.qp.quat_tol), fallback=cfg.qp.fallback,
-        sources=c_sources(p, backend), backend=backend, mlp_work=mlp_work, mlp_real=mlp_real,
-        residual=cfg.residual, layout=layout.to_dict(),
+        warm_start=cfg.qp.warm_start,
+        quat_tol=_fmt(cfg.qp.quat_tol),
+        fallback=cfg.qp.fallback,
+        sources=c_sources(p, backend),
+        backend=backend,
+        mlp_work=mlp_work,
+        mlp_real=mlp_real,
+        residual=cfg.residual,
+        layout=layout.to_dict(),
         # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none
-        torch_net=bool(layout.order) and desc.torch_at_runtime, c_net=desc.slots_in_c,
+        torch_net=bool(layout.order) and desc.torch_at_runtime,
+        c_net=desc.slots_in_c,
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),

@@ -17,6 +17,7 @@ The state and input sizes, the feature and output blocks a residual may use and 
 Every value is checked when the config is built; an error names the field (``ocp.N``), the value
 given and what is allowed.  Unknown keys are errors, never ignored.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,18 +41,18 @@ NU = 4
 #: state and input, kept symbolic and exact in CasADi (see :mod:`nmpcgen.model`); which blocks a
 #: model offers is in :data:`MODELS`.
 FEATURE_BLOCKS = {
-    "v_body": 3,   # body-frame linear velocity R(q)^T v
+    "v_body": 3,  # body-frame linear velocity R(q)^T v
     "v_world": 3,  # world-frame linear velocity v
-    "w": 3,        # body rates
-    "q": 4,        # attitude quaternion (w, x, y, z)
-    "u": 4,        # normalised rotor thrusts
-    "p": 3,        # world-frame position (double integrator)
-    "a_cmd": 3,    # commanded acceleration (the double integrator's input)
+    "w": 3,  # body rates
+    "q": 4,  # attitude quaternion (w, x, y, z)
+    "u": 4,  # normalised rotor thrusts
+    "p": 3,  # world-frame position (double integrator)
+    "a_cmd": 3,  # commanded acceleration (the double integrator's input)
 }
 #: Output targets of a residual and where they enter x'.
 OUTPUT_BLOCKS = {
-    "a_body": 3,      # body-frame linear acceleration: v' += R(q) y
-    "a_world": 3,     # world-frame linear acceleration: v' += y
+    "a_body": 3,  # body-frame linear acceleration: v' += R(q) y
+    "a_world": 3,  # world-frame linear acceleration: v' += y
     "alpha_body": 3,  # angular acceleration: w' += y
 }
 
@@ -66,46 +67,92 @@ class ModelSpec:
     nx: int
     nu: int
     doc: str
-    p_index: int | None   # x[p_index : p_index + 3] = world position
-    v_index: int | None   # x[v_index : v_index + 3] = world velocity
-    x_rest: tuple         # state at rest at the origin
-    features: tuple       # feature blocks this model offers
-    outputs: tuple        # output blocks this model offers
+    p_index: int | None  # x[p_index : p_index + 3] = world position
+    v_index: int | None  # x[v_index : v_index + 3] = world velocity
+    x_rest: tuple  # state at rest at the origin
+    features: tuple  # feature blocks this model offers
+    outputs: tuple  # output blocks this model offers
     Q: tuple
     R: tuple
     u_min: tuple
     u_max: tuple
-    residual: tuple       # default (inputs, outputs)
+    residual: tuple  # default (inputs, outputs)
     quaternion: int | None = None  # index of q_w of a unit quaternion in x, if any
     rate_index: int | None = None  # x[rate_index : rate_index + 3] = body rates (ocp.rate_bound), if any
     u_rest: tuple = ()
-    feature_sizes: tuple = ()      # (name, size) of every offered feature block
-    output_sizes: tuple = ()       # (name, size) of every offered output block
-    output_targets: tuple = ()     # (name, state block) of every offered output block
+    feature_sizes: tuple = ()  # (name, size) of every offered feature block
+    output_sizes: tuple = ()  # (name, size) of every offered output block
+    output_targets: tuple = ()  # (name, state block) of every offered output block
     name: str = ""
     rest_input: str = "the rest input"
-    parameters: tuple = ()         # (name, size) of the model's parameters, in order
+    parameters: tuple = ()  # (name, size) of the model's parameters, in order
 
     @classmethod
     def of(cls, m) -> "ModelSpec":
         """The facts of a :class:`nmpcgen.vehicle.Model`."""
-        return cls(nx=m.nx, nu=m.nu, doc=m.doc, p_index=m.p_index, v_index=m.v_index, x_rest=tuple(m.x_rest),
-                   features=tuple(m.features), outputs=tuple(m.outputs), Q=tuple(m.Q), R=tuple(m.R),
-                   u_min=tuple(m.u_min), u_max=tuple(m.u_max),
-                   residual=(tuple(m.residual[0]), tuple(m.residual[1])), quaternion=m.quat_index,
-                   rate_index=m.rate_index, u_rest=tuple(float(v) for v in m.u_rest),
-                   feature_sizes=tuple((k, f.size) for k, f in m.features.items()),
-                   output_sizes=tuple((k, o.size) for k, o in m.outputs.items()),
-                   output_targets=tuple((k, o.state) for k, o in m.outputs.items()), name=m.name,
-                   rest_input=m.rest_input, parameters=tuple((k, m.parameter_size(k)) for k in m.parameters))
+        return cls(
+            nx=m.nx,
+            nu=m.nu,
+            doc=m.doc,
+            p_index=m.p_index,
+            v_index=m.v_index,
+            x_rest=tuple(m.x_rest),
+            features=tuple(m.features),
+            outputs=tuple(m.outputs),
+            Q=tuple(m.Q),
+            R=tuple(m.R),
+            u_min=tuple(m.u_min),
+            u_max=tuple(m.u_max),
+            residual=(tuple(m.residual[0]), tuple(m.residual[1])),
+            quaternion=m.quat_index,
+            rate_index=m.rate_index,
+            u_rest=tuple(float(v) for v in m.u_rest),
+            feature_sizes=tuple((k, f.size) for k, f in m.features.items()),
+            output_sizes=tuple((k, o.size) for k, o in m.outputs.items()),
+            output_targets=tuple((k, o.state) for k, o in m.outputs.items()),
+            name=m.name,
+            rest_input=m.rest_input,
+            parameters=tuple((k, m.parameter_size(k)) for k in m.parameters),
+        )
 
 
 NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,31}\Z")  # \Z: "$" would accept a trailing newline
 C_KEYWORDS = {
-    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
-    "enum", "extern", "float", "for", "goto", "if", "inline", "int", "long", "register",
-    "restrict", "return", "short", "signed", "sizeof", "static", "struct", "switch", "typedef",
-    "union", "unsigned", "void", "volatile", "while", "main",
+    "auto",
+    "break",
+    "case",
+    "char",
+    "const",
+    "continue",
+    "default",
+    "do",
+    "double",
+    "else",
+    "enum",
+    "extern",
+    "float",
+    "for",
+    "goto",
+    "if",
+    "inline",
+    "int",
+    "long",
+    "register",
+    "restrict",
+    "return",
+    "short",
+    "signed",
+    "sizeof",
+    "static",
+    "struct",
+    "switch",
+    "typedef",
+    "union",
+    "unsigned",
+    "void",
+    "volatile",
+    "while",
+    "main",
 }
 
 
@@ -120,7 +167,8 @@ def _check_keys(table: Mapping[str, Any], allowed, prefix: str) -> None:
     if unknown:
         raise ConfigError(
             f"{_where(prefix, unknown[0])}: unknown key (value {table[unknown[0]]!r}); "
-            f"allowed keys in [{prefix or 'top level'}] are {', '.join(sorted(allowed))}")
+            f"allowed keys in [{prefix or 'top level'}] are {', '.join(sorted(allowed))}"
+        )
 
 
 def _number(value, where: str, *, lo=None, hi=None, lo_open=False, integer=False) -> float:
@@ -171,15 +219,17 @@ class Airframe:
         for k in ("rotor_x", "rotor_y", "yaw_coeff"):
             v = getattr(self, k)
             if isinstance(v, (list, tuple)) and len(v) != n:
-                raise ConfigError(f"{p}.{k}: expected {n} numbers (one per rotor, as {p}.rotor_x), got "
-                                  f"{len(v)}: {list(v)!r}")
+                raise ConfigError(
+                    f"{p}.{k}: expected {n} numbers (one per rotor, as {p}.rotor_x), got {len(v)}: {list(v)!r}"
+                )
             object.__setattr__(self, k, _vector(v, f"{p}.{k}", n))
         object.__setattr__(self, "max_thrust", _number(self.max_thrust, f"{p}.max_thrust", lo=0, lo_open=True))
         object.__setattr__(self, "gravity", _number(self.gravity, f"{p}.gravity", lo=0))
         if n * self.max_thrust <= self.mass * self.gravity:
             raise ConfigError(
                 f"airframe.max_thrust: value {self.max_thrust!r} cannot lift the vehicle; expected "
-                f"{n} * max_thrust > mass * gravity = {self.mass * self.gravity:g} N")
+                f"{n} * max_thrust > mass * gravity = {self.mass * self.gravity:g} N"
+            )
 
     @property
     def n_rotors(self) -> int:
@@ -205,10 +255,12 @@ _MODELS: dict = {}
 
 def _models() -> dict:
     if not _MODELS:
-        _MODELS.update({
-            "quadrotor": ModelSpec.of(vehicle.quadrotor(Airframe())),
-            "double_integrator": ModelSpec.of(vehicle.double_integrator()),
-        })
+        _MODELS.update(
+            {
+                "quadrotor": ModelSpec.of(vehicle.quadrotor(Airframe())),
+                "double_integrator": ModelSpec.of(vehicle.double_integrator()),
+            }
+        )
     return _MODELS
 
 
@@ -238,8 +290,7 @@ class OcpConfig:
         object.__setattr__(self, "N", _number(self.N, f"{p}.N", lo=1, hi=200, integer=True))
         object.__setattr__(self, "dt", _number(self.dt, f"{p}.dt", lo=0, hi=10.0, lo_open=True))
         if self.rate_bound is not None:
-            object.__setattr__(self, "rate_bound",
-                               _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
+            object.__setattr__(self, "rate_bound", _vector(self.rate_bound, f"{p}.rate_bound", 3, lo=0, lo_open=True))
 
     def resolved(self, spec: ModelSpec) -> "OcpConfig":
         """This table with the model's defaults filled in, every vector checked against its sizes."""
@@ -257,8 +308,10 @@ class OcpConfig:
             if not lo < hi:
                 raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} must be greater than ocp.u_min[{i}] = {lo!r}")
         if self.rate_bound is not None and spec.rate_index is None:
-            raise ConfigError(f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which model "
-                              f"{spec.name!r} does not have in its state; remove it")
+            raise ConfigError(
+                f"ocp.rate_bound: value {list(self.rate_bound)!r} bounds body rates, which model "
+                f"{spec.name!r} does not have in its state; remove it"
+            )
         out = dataclasses.replace(self)
         for k, v in vals.items():
             object.__setattr__(out, k, v)
@@ -288,8 +341,7 @@ class ResidualConfig:
         for key, blocks in (("inputs", FEATURE_BLOCKS), ("outputs", OUTPUT_BLOCKS)):
             val = getattr(self, key)
             if isinstance(val, str) or not isinstance(val, (list, tuple)) or not val:
-                raise ConfigError(f"{p}.{key}: expected a non-empty list of names from "
-                                  f"{sorted(blocks)}, got {val!r}")
+                raise ConfigError(f"{p}.{key}: expected a non-empty list of names from {sorted(blocks)}, got {val!r}")
             for i, name in enumerate(val):
                 # a model's own blocks are checked by Config, which knows the model
                 if not isinstance(name, str) or not name.isidentifier():
@@ -314,8 +366,7 @@ class ResidualConfig:
         """This table with the block sizes of ``spec``'s model (checked by :class:`Config`)."""
         out = ResidualConfig(inputs=self.inputs, outputs=self.outputs, order=self.order)
         object.__setattr__(out, "_left_out", getattr(self, "_left_out", (False, False)))
-        object.__setattr__(out, "_sizes", {**dict(spec.feature_sizes),
-                                           **{f"out:{k}": v for k, v in spec.output_sizes}})
+        object.__setattr__(out, "_sizes", {**dict(spec.feature_sizes), **{f"out:{k}": v for k, v in spec.output_sizes}})
         return out
 
 
@@ -331,8 +382,9 @@ class CtbrConfig:
 
     def __post_init__(self):
         p = "ctbr"
-        object.__setattr__(self, "rate_time_constant",
-                           _number(self.rate_time_constant, f"{p}.rate_time_constant", lo=0, hi=10.0))
+        object.__setattr__(
+            self, "rate_time_constant", _number(self.rate_time_constant, f"{p}.rate_time_constant", lo=0, hi=10.0)
+        )
         object.__setattr__(self, "rate_max", _vector(self.rate_max, f"{p}.rate_max", 3, lo=0, lo_open=True))
 
 
@@ -364,8 +416,8 @@ class QpConfig:
     """Options of the generated QP solver."""
 
     max_iter: int = 1000
-    warm_start: str = "shift"   # "shift": shift the iterate and active set in shift(); "keep": keep them
-    quat_tol: float = 0.05      # feedback rejects x0 whose quaternion norm differs from 1 by more
+    warm_start: str = "shift"  # "shift": shift the iterate and active set in shift(); "keep": keep them
+    quat_tol: float = 0.05  # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
 
     def __post_init__(self):
@@ -393,10 +445,13 @@ class Config:
 
     def __post_init__(self):
         check_name(self.name, "name")
-        if not isinstance(self.model, str) or not (self.model in vehicle.BUILTIN
-                                                   or self.model.startswith(vehicle.FILE_PREFIX)):
-            raise ConfigError(f"model: unknown nominal model {self.model!r}; expected one of "
-                              f"{sorted(vehicle.BUILTIN)} or 'file:PATH' (a Python model file relative to the config)")
+        if not isinstance(self.model, str) or not (
+            self.model in vehicle.BUILTIN or self.model.startswith(vehicle.FILE_PREFIX)
+        ):
+            raise ConfigError(
+                f"model: unknown nominal model {self.model!r}; expected one of "
+                f"{sorted(vehicle.BUILTIN)} or 'file:PATH' (a Python model file relative to the config)"
+            )
         base = Path(self.source).parent if self.source else None
         veh = vehicle.resolve(self.model, self.airframe, base, self.ctbr)
         spec = ModelSpec.of(veh)
@@ -406,45 +461,58 @@ class Config:
         res = self.residual
         left_out = getattr(res, "_left_out", (False, False))
         if any(left_out) and (res.inputs, res.outputs) != spec.residual:  # blocks left out: the model's defaults
-            res = ResidualConfig(inputs=spec.residual[0] if left_out[0] else res.inputs,
-                                 outputs=spec.residual[1] if left_out[1] else res.outputs, order=res.order)
+            res = ResidualConfig(
+                inputs=spec.residual[0] if left_out[0] else res.inputs,
+                outputs=spec.residual[1] if left_out[1] else res.outputs,
+                order=res.order,
+            )
             object.__setattr__(res, "_left_out", left_out)
         for key, offered in (("inputs", spec.features), ("outputs", spec.outputs)):
             for i, name in enumerate(getattr(res, key)):
                 if name not in offered:
-                    raise ConfigError(f"residual.{key}[{i}]: block {name!r} is not available with model "
-                                      f"{self.model!r}; expected one of {list(offered)}")
+                    raise ConfigError(
+                        f"residual.{key}[{i}]: block {name!r} is not available with model "
+                        f"{self.model!r}; expected one of {list(offered)}"
+                    )
         targets = dict(spec.output_targets)
         seen: dict = {}
         for name in res.outputs:
             if targets[name] in seen:
-                raise ConfigError(f"residual.outputs: {seen[targets[name]]!r} and {name!r} both target "
-                                  f"{targets[name]}'; choose one, got {list(res.outputs)!r}")
+                raise ConfigError(
+                    f"residual.outputs: {seen[targets[name]]!r} and {name!r} both target "
+                    f"{targets[name]}'; choose one, got {list(res.outputs)!r}"
+                )
             seen[targets[name]] = name
         object.__setattr__(self, "residual", res.sized(spec))
         known = [k for k, _ in spec.parameters]
         for i, name in enumerate(self.parameters.runtime):
             if name not in known:
-                raise ConfigError(f"parameters.runtime[{i}]: unknown parameter {name!r} of model {self.model!r}; "
-                                  f"expected one of {known}")
+                raise ConfigError(
+                    f"parameters.runtime[{i}]: unknown parameter {name!r} of model {self.model!r}; "
+                    f"expected one of {known}"
+                )
 
         check_physics(self)
         from .constraints import parse
+
         cons = parse(self.constraints, self.model, spec, self.ocp.N)
         if self.ocp.rate_bound is not None:
             for i, c in enumerate(cons):
                 if c.name == "rate_bound":
-                    raise ConfigError(f"constraints[{i}].name: 'rate_bound' is the name of ocp.rate_bound's "
-                                      f"constraint; choose another")
+                    raise ConfigError(
+                        f"constraints[{i}].name: 'rate_bound' is the name of ocp.rate_bound's "
+                        f"constraint; choose another"
+                    )
         object.__setattr__(self, "constraints", cons)
 
     def all_constraints(self) -> tuple:
         """``ocp.rate_bound`` (as the ``state`` constraint it stands for), then ``[[constraints]]``."""
         from .constraints import rate_bound_alias, state_names
+
         alias = ()
         if self.ocp.rate_bound is not None:
             r = self.spec.rate_index
-            alias = (rate_bound_alias(self.ocp.rate_bound, state_names(self.model, self.spec)[r:r + 3]),)
+            alias = (rate_bound_alias(self.ocp.rate_bound, state_names(self.model, self.spec)[r : r + 3]),)
         return alias + tuple(self.constraints)
 
     @property
@@ -502,7 +570,7 @@ class Config:
         """The user's model file of ``model = "file:PATH"`` (resolved against the config's folder)."""
         if not self.model.startswith(vehicle.FILE_PREFIX):
             return None
-        path = Path(self.model[len(vehicle.FILE_PREFIX):])
+        path = Path(self.model[len(vehicle.FILE_PREFIX) :])
         return path if path.is_absolute() or not self.source else Path(self.source).parent / path
 
     @property
@@ -551,17 +619,23 @@ def check_physics(cfg: "Config") -> None:
         hover = cfg.airframe.hover_thrust
         for i, (lo, hi) in enumerate(zip(ocp.u_min, ocp.u_max)):
             if lo < 0.0:
-                raise ConfigError(f"ocp.u_min[{i}]: value {lo!r} is a negative thrust; expected a normalised "
-                                  f"rotor thrust in [0, 1] (rotors push, they cannot pull)")
+                raise ConfigError(
+                    f"ocp.u_min[{i}]: value {lo!r} is a negative thrust; expected a normalised "
+                    f"rotor thrust in [0, 1] (rotors push, they cannot pull)"
+                )
             if hi > 1.0:
-                raise ConfigError(f"ocp.u_max[{i}]: value {hi!r} is {hi:g} x the rotor's maximum thrust "
-                                  f"(airframe.max_thrust = {cfg.airframe.max_thrust:g} N); expected a normalised "
-                                  f"rotor thrust in [0, 1]")
+                raise ConfigError(
+                    f"ocp.u_max[{i}]: value {hi!r} is {hi:g} x the rotor's maximum thrust "
+                    f"(airframe.max_thrust = {cfg.airframe.max_thrust:g} N); expected a normalised "
+                    f"rotor thrust in [0, 1]"
+                )
             if not lo < hover < hi:
-                raise ConfigError(f"ocp.u_{'max' if hi <= hover else 'min'}[{i}]: value "
-                                  f"{hi if hi <= hover else lo!r} leaves no room for hover thrust {hover:.6g} "
-                                  f"(mass * gravity / (n_rotors * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
-                                  f"u_max[{i}], or the vehicle cannot hover")
+                raise ConfigError(
+                    f"ocp.u_{'max' if hi <= hover else 'min'}[{i}]: value "
+                    f"{hi if hi <= hover else lo!r} leaves no room for hover thrust {hover:.6g} "
+                    f"(mass * gravity / (n_rotors * max_thrust)); expected u_min[{i}] < {hover:.6g} < "
+                    f"u_max[{i}], or the vehicle cannot hover"
+                )
     lo_w, hi_w = WEIGHT_RANGE
     weights = []
     for key in ("Q", "Q_terminal", "R"):
@@ -569,16 +643,21 @@ def check_physics(cfg: "Config") -> None:
             if w == 0.0 and key != "R":
                 continue
             if not lo_w <= w <= hi_w:
-                raise ConfigError(f"ocp.{key}[{i}]: weight {w!r} is out of range; expected a weight in "
-                                  f"[{lo_w:g}, {hi_w:g}]" + (" or 0" if key != "R" else "")
-                                  + " (beyond it the QP is numerically singular)")
+                raise ConfigError(
+                    f"ocp.{key}[{i}]: weight {w!r} is out of range; expected a weight in "
+                    f"[{lo_w:g}, {hi_w:g}]"
+                    + (" or 0" if key != "R" else "")
+                    + " (beyond it the QP is numerically singular)"
+                )
             weights.append((w, f"ocp.{key}[{i}]"))
     big = max(weights, key=lambda t: t[0])
     small = min((t for t in weights if t[1].startswith("ocp.R")), key=lambda t: t[0])
     if big[0] / small[0] > MAX_WEIGHT_RATIO:
-        raise ConfigError(f"{big[1]}: weight {big[0]!r} is {big[0] / small[0]:.3g} x {small[1]} = {small[0]!r}; "
-                          f"expected a ratio of at most {MAX_WEIGHT_RATIO:g} (beyond it the condensed QP is "
-                          f"numerically singular)")
+        raise ConfigError(
+            f"{big[1]}: weight {big[0]!r} is {big[0] / small[0]:.3g} x {small[1]} = {small[0]!r}; "
+            f"expected a ratio of at most {MAX_WEIGHT_RATIO:g} (beyond it the condensed QP is "
+            f"numerically singular)"
+        )
 
 
 def _config_from_fields(fields: dict) -> "Config":
@@ -589,13 +668,21 @@ def check_name(name, where: str = "name") -> str:
     """A solver name becomes C identifiers, file names and a Python module name: only lower-case
     letters, digits and underscores, starting with a letter, at most 32 characters."""
     if not isinstance(name, str) or not NAME_RE.match(name) or name in C_KEYWORDS:
-        raise ConfigError(f"{where}: invalid solver name {name!r}; expected lower-case letters, digits and "
-                          f"'_', starting with a letter, at most 32 characters, not a C keyword")
+        raise ConfigError(
+            f"{where}: invalid solver name {name!r}; expected lower-case letters, digits and "
+            f"'_', starting with a letter, at most 32 characters, not a C keyword"
+        )
     return name
 
 
-_TABLES = {"airframe": Airframe, "ocp": OcpConfig, "residual": ResidualConfig, "qp": QpConfig,
-           "parameters": ParametersConfig, "ctbr": CtbrConfig}
+_TABLES = {
+    "airframe": Airframe,
+    "ocp": OcpConfig,
+    "residual": ResidualConfig,
+    "qp": QpConfig,
+    "parameters": ParametersConfig,
+    "ctbr": CtbrConfig,
+}
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
@@ -605,8 +692,10 @@ def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
         if key in data:
             kwargs[key] = data[key]
     if "ctbr" in data and kwargs.get("model", "quadrotor") != "quadrotor_ctbr":
-        raise ConfigError(f"ctbr: the collective-thrust model's table, but model is "
-                          f"{kwargs.get('model', 'quadrotor')!r}; remove [ctbr] or set model = 'quadrotor_ctbr'")
+        raise ConfigError(
+            f"ctbr: the collective-thrust model's table, but model is "
+            f"{kwargs.get('model', 'quadrotor')!r}; remove [ctbr] or set model = 'quadrotor_ctbr'"
+        )
     if "airframe" in data and not vehicle.BUILTIN.get(kwargs.get("model", "quadrotor"), False):
         raise ConfigError(f"airframe: a quadrotor's parameters, but model is {kwargs['model']!r}; remove [airframe]")
     for key, cls in _TABLES.items():

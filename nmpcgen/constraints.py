@@ -28,6 +28,7 @@ can and ``l1`` exceeds its multiplier.  Input bounds (``ocp.u_min``, ``ocp.u_max
 ``ocp.rate_bound`` is an alias of a hard ``state`` constraint on ``wx, wy, wz`` named
 ``rate_bound``.
 """
+
 from __future__ import annotations
 
 import math
@@ -72,10 +73,13 @@ def _num(value, where, *, lo=None, hi=None, lo_open=False, hi_open=False) -> flo
         raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
     if not math.isfinite(value):
         raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-    if (lo is not None and (value <= lo if lo_open else value < lo)) or \
-            (hi is not None and (value >= hi if hi_open else value > hi)):
-        rng = (f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, "
-               f"{hi if hi is not None else 'inf'}{')' if hi_open else ']'}")
+    if (lo is not None and (value <= lo if lo_open else value < lo)) or (
+        hi is not None and (value >= hi if hi_open else value > hi)
+    ):
+        rng = (
+            f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, "
+            f"{hi if hi is not None else 'inf'}{')' if hi_open else ']'}"
+        )
         raise ConfigError(f"{where}: value {value!r} is out of range; expected a number in {rng}")
     return float(value)
 
@@ -94,8 +98,8 @@ class Constraint:
 
     kind: str
     name: str
-    params: tuple          # ((key, value), ...) sorted by key; vectors as tuples
-    nodes: tuple | None    # (first, last), inclusive; None: 1..N
+    params: tuple  # ((key, value), ...) sorted by key; vectors as tuples
+    nodes: tuple | None  # (first, last), inclusive; None: 1..N
     soft: bool = False
     l1: float = 0.0
     l2: float = 0.0
@@ -130,8 +134,10 @@ class Constraint:
             return [("cos_max", (math.cos(math.radians(self.param("max_deg"))),), (-1.0, 1.0))]
         if k == "speed":
             return [("max", (self.param("max"),), (0.0, math.inf))]
-        return [("centre", self.param("centre"), (-math.inf, math.inf)),
-                ("radius", (self.param("radius"),), (0.0, math.inf))]
+        return [
+            ("centre", self.param("centre"), (-math.inf, math.inf)),
+            ("radius", (self.param("radius"),), (0.0, math.inf)),
+        ]
 
     def n_rows(self) -> int:
         """Rows of the constraint function at one node (a soft two-sided state bound: two)."""
@@ -147,8 +153,9 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
     if value is None:
         return ()
     if isinstance(value, (Mapping, str)) or not isinstance(value, (list, tuple)):
-        raise ConfigError(f"{where}: expected an array of tables ([[constraints]]), got "
-                          f"{type(value).__name__} {value!r}")
+        raise ConfigError(
+            f"{where}: expected an array of tables ([[constraints]]), got {type(value).__name__} {value!r}"
+        )
     out, names = [], set()
     counts: dict[str, int] = {}
     for c in value:
@@ -169,17 +176,23 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
         allowed = COMMON_KEYS + tuple(k for k, _, _ in KINDS[kind])
         extra = sorted(set(c) - set(allowed))
         if extra:
-            raise ConfigError(f"{w}.{extra[0]}: unknown key (value {c[extra[0]]!r}) for kind {kind!r}; "
-                              f"allowed keys are {', '.join(sorted(allowed))}")
+            raise ConfigError(
+                f"{w}.{extra[0]}: unknown key (value {c[extra[0]]!r}) for kind {kind!r}; "
+                f"allowed keys are {', '.join(sorted(allowed))}"
+            )
         for key, _, req in KINDS[kind]:
             if req and key not in c:
-                raise ConfigError(f"{w}.{key}: missing parameter of kind {kind!r}; expected "
-                                  f"{', '.join(k for k, _, r in KINDS[kind] if r)}")
+                raise ConfigError(
+                    f"{w}.{key}: missing parameter of kind {kind!r}; expected "
+                    f"{', '.join(k for k, _, r in KINDS[kind] if r)}"
+                )
         seen[kind] = seen.get(kind, 0) + 1
         name = c.get("name", kind if counts[kind] == 1 else f"{kind}{seen[kind]}")
         if not isinstance(name, str) or not _NAME_RE.match(name):
-            raise ConfigError(f"{w}.name: invalid name {name!r}; expected lower-case letters, digits and '_', "
-                              f"starting with a letter, at most 32 characters")
+            raise ConfigError(
+                f"{w}.name: invalid name {name!r}; expected lower-case letters, digits and '_', "
+                f"starting with a letter, at most 32 characters"
+            )
         if name in names:
             raise ConfigError(f"{w}.name: {name!r} is used by another constraint; names must be unique")
         names.add(name)
@@ -191,25 +204,33 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
         if soft:
             for key in ("l1", "l2"):
                 if key not in c:
-                    raise ConfigError(f"{w}.{key}: missing; a soft constraint needs the slack weights l1 (exact "
-                                      f"L1 penalty) and l2 (quadratic), both > 0")
+                    raise ConfigError(
+                        f"{w}.{key}: missing; a soft constraint needs the slack weights l1 (exact "
+                        f"L1 penalty) and l2 (quadratic), both > 0"
+                    )
             l1 = _num(c["l1"], f"{w}.l1", lo=0, lo_open=True)
             l2 = _num(c["l2"], f"{w}.l2", lo=0, lo_open=True)
         else:
             for key in ("l1", "l2"):
                 if key in c:
-                    raise ConfigError(f"{w}.{key}: slack weight (value {c[key]!r}) of a hard constraint; set "
-                                      f"soft = true or remove it")
+                    raise ConfigError(
+                        f"{w}.{key}: slack weight (value {c[key]!r}) of a hard constraint; set soft = true or remove it"
+                    )
         nodes = c.get("nodes")
         if nodes is None:
             out.append(Constraint(kind, name, params, None, soft, l1, l2))
             continue
-        if not isinstance(nodes, (list, tuple)) or len(nodes) != 2 or \
-                not all(isinstance(v, int) and not isinstance(v, bool) for v in nodes):
+        if (
+            not isinstance(nodes, (list, tuple))
+            or len(nodes) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in nodes)
+        ):
             raise ConfigError(f"{w}.nodes: expected [first, last] (integers), got {nodes!r}")
         if not 1 <= nodes[0] <= nodes[1] <= N:
-            raise ConfigError(f"{w}.nodes: value {list(nodes)!r} is out of range; expected 1 <= first <= last "
-                              f"<= N = {N} (node 0 is the measured state)")
+            raise ConfigError(
+                f"{w}.nodes: value {list(nodes)!r} is out of range; expected 1 <= first <= last "
+                f"<= N = {N} (node 0 is the measured state)"
+            )
         out.append(Constraint(kind, name, params, tuple(nodes), soft, l1, l2))
     return tuple(out)
 
@@ -225,8 +246,9 @@ def _params(kind, c, w, model, spec) -> tuple:
             raise ConfigError(f"{w}.states: expected a non-empty list of state names from {list(names)}, got {st!r}")
         for j, s in enumerate(st):
             if s not in names:
-                raise ConfigError(f"{w}.states[{j}]: unknown state {s!r} of model {model!r}; expected one of "
-                                  f"{list(names)}")
+                raise ConfigError(
+                    f"{w}.states[{j}]: unknown state {s!r} of model {model!r}; expected one of {list(names)}"
+                )
         if len(set(st)) != len(st):
             raise ConfigError(f"{w}.states: states must not repeat, got {list(st)!r}")
         p["states"] = tuple(st)
@@ -241,8 +263,9 @@ def _params(kind, c, w, model, spec) -> tuple:
         if "min" in p and "max" in p:
             for j, (lo, hi) in enumerate(zip(p["min"], p["max"])):
                 if not lo < hi:
-                    raise ConfigError(f"{w}.max[{j}]: value {hi!r} must be greater than {w}.min[{j}] = {lo!r} "
-                                      f"(inverted bounds)")
+                    raise ConfigError(
+                        f"{w}.max[{j}]: value {hi!r} must be greater than {w}.min[{j}] = {lo!r} (inverted bounds)"
+                    )
     elif kind == "tilt":
         if getattr(spec, "quaternion", None) is None:
             raise ConfigError(f"{w}.kind: 'tilt' needs an attitude quaternion, which model {model!r} does not have")
@@ -258,8 +281,9 @@ def _params(kind, c, w, model, spec) -> tuple:
 def rate_bound_alias(rate_bound, names=("wx", "wy", "wz")) -> Constraint:
     """``ocp.rate_bound`` as the hard ``state`` constraint it stands for (nodes 1..N)."""
     rb = tuple(float(v) for v in rate_bound)
-    return Constraint("state", "rate_bound", (("max", rb), ("min", tuple(-v for v in rb)),
-                                              ("states", tuple(names))), None)
+    return Constraint(
+        "state", "rate_bound", (("max", rb), ("min", tuple(-v for v in rb)), ("states", tuple(names))), None
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -276,7 +300,7 @@ class ConstraintLayout:
     * slacks ``0..ns-1``: one per soft QP row, in QP-row order, with its weights;
     * parameters ``0..ncp-1``: each constraint's fields in order."""
 
-    items: tuple           # Constraint, config order
+    items: tuple  # Constraint, config order
     N: int
 
     @property
@@ -346,8 +370,11 @@ class ConstraintLayout:
         return [v for p in self.params for v in p[4]]
 
     def slack_weights(self) -> list[tuple[float, float]]:
-        return [(self.items[self.func_rows[r][0]].l1, self.items[self.func_rows[r][0]].l2)
-                for (_, r, s, _) in self.rows if s >= 0]
+        return [
+            (self.items[self.func_rows[r][0]].l1, self.items[self.func_rows[r][0]].l2)
+            for (_, r, s, _) in self.rows
+            if s >= 0
+        ]
 
     @property
     def curved(self) -> bool:
@@ -363,13 +390,24 @@ class ConstraintLayout:
 
     def to_dict(self) -> dict:
         return {
-            "ng": self.ng, "ns": self.ns, "ncp": self.ncp, "nr": self.nr,
+            "ng": self.ng,
+            "ns": self.ns,
+            "ncp": self.ncp,
+            "nr": self.nr,
             "items": [dict(c.to_dict(), soft=c.soft, nodes=list(c.span(self.N))) for c in self.items],
             "func_rows": [list(r) for r in self.func_rows],
             "rows": [list(r) for r in self.rows],
-            "params": [{"constraint": self.items[ci].name, "field": f, "offset": o, "size": n,
-                        "default": list(d), "range": [_json_num(rng[0]), _json_num(rng[1])]}
-                       for ci, f, o, n, d, rng in self.params],
+            "params": [
+                {
+                    "constraint": self.items[ci].name,
+                    "field": f,
+                    "offset": o,
+                    "size": n,
+                    "default": list(d),
+                    "range": [_json_num(rng[0]), _json_num(rng[1])],
+                }
+                for ci, f, o, n, d, rng in self.params
+            ],
         }
 
 
@@ -392,6 +430,7 @@ def expressions(cfg, lay: ConstraintLayout, x, u, cp):
 
     def P(ci, f, j=0):
         return cp[offs[(ci, f)][0] + j]
+
     hs, los, his = [], [], []
     for ci, j, side in lay.func_rows:
         c = lay.items[ci]

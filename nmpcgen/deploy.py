@@ -34,6 +34,7 @@ The closed loop (shared with the runner, which repeats it in C++ bit for bit on 
 with ``dyn`` = ``<name>_casadi_dyn``: the plant is the solver's model with the network evaluated
 at the true state and input (for a nominal solver, the nominal model).
 """
+
 from __future__ import annotations
 
 import gzip
@@ -86,9 +87,18 @@ _BUILD_DIRS = ("_build", "build", "__pycache__")
 # the reference and the closed loop
 
 
-def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index: int = 7, *,
-                     radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT,
-                     period: float = CIRCLE_PERIOD) -> np.ndarray:
+def circle_reference(
+    N: int,
+    dt: float,
+    u_rest,
+    step: int,
+    x_rest=None,
+    v_index: int = 7,
+    *,
+    radius: float = CIRCLE_RADIUS,
+    height: float = CIRCLE_HEIGHT,
+    period: float = CIRCLE_PERIOD,
+) -> np.ndarray:
     """(N+1, nx+nu) reference window of control step ``step``: row k = [x_ref, u_ref] at time
     (step + k) dt on the circle: the rest state ``x_rest`` (default: the quadrotor's, level and with
     zero body rates) with the circle's position and world velocity (at ``x[v_index:]``), and the rest
@@ -115,8 +125,9 @@ def circle_reference(N: int, dt: float, u_rest, step: int, x_rest=None, v_index:
     return y
 
 
-def initial_state(x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT,
-                  drop: float = START_DROP) -> np.ndarray:
+def initial_state(
+    x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT, drop: float = START_DROP
+) -> np.ndarray:
     """At rest (level, for the quadrotor), ``drop`` (0.2 m) below the circle's start point."""
     x = np.array(QUAD_X_REST if x_rest is None else x_rest, dtype=float)
     x[0] = radius
@@ -160,9 +171,10 @@ class _Plant:
         self._xn = np.zeros(solver.nx)
         self._z = np.zeros((1, max(solver.nin, 1)))
         self._p = np.zeros((1, max(solver.nslot, 1)))
-        self._ptr = {k: ffi.cast("double *", a.ctypes.data)
-                     for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z),
-                                  ("p", self._p))}
+        self._ptr = {
+            k: ffi.cast("double *", a.ctypes.data)
+            for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z), ("p", self._p))
+        }
         # run-time parameters: the plant flies with their nominal values
         self._par = (getattr(lib, f"{name}_nmpc_par_nominal"),) if solver.npar else ()
         self._mlp = None
@@ -172,7 +184,9 @@ class _Plant:
             self._zn = np.zeros((solver.N, solver.nin))
             self._pn = np.zeros((solver.N, solver.nslot))
             self._work = ffi.new(f"{name}_mlp_real[]", getattr(lib, f"{name.upper()}_MLP_WORK"))
-            self._ptr.update(zn=ffi.cast("double *", self._zn.ctypes.data), pn=ffi.cast("double *", self._pn.ctypes.data))
+            self._ptr.update(
+                zn=ffi.cast("double *", self._zn.ctypes.data), pn=ffi.cast("double *", self._pn.ctypes.data)
+            )
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         P = self._ptr
@@ -197,15 +211,22 @@ def fly_check(solver, steps: int) -> CheckFlight:
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     from .config import from_dict
+
     # a user's model file is the artefact's copy (see nmpcgen.codegen.model_file_name)
     cfg = from_dict(solver.manifest["config"], source=str(Path(solver.dir) / "manifest.json"))
     N, dt = solver.N, float(solver.dt)
     plant = _Plant(solver)
     nslot = solver.nslot
     x = initial_state(cfg.x_rest)
-    rec = CheckFlight(x_init=x.copy(), yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)), slots=np.zeros((steps, N, nslot)),
-                 x0=np.zeros((steps, cfg.nx)), u0=np.zeros((steps, cfg.nu)), status=np.zeros(steps, dtype=int),
-                 timings={k: np.zeros(steps) for k in ("network_us", "prepare_us", "feedback_us")})
+    rec = CheckFlight(
+        x_init=x.copy(),
+        yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)),
+        slots=np.zeros((steps, N, nslot)),
+        x0=np.zeros((steps, cfg.nx)),
+        u0=np.zeros((steps, cfg.nu)),
+        status=np.zeros(steps, dtype=int),
+        timings={k: np.zeros(steps) for k in ("network_us", "prepare_us", "feedback_us")},
+    )
     raise_on_error = solver.raise_on_error
     solver.raise_on_error = False  # record fallback commands instead of stopping the flight
     try:
@@ -264,8 +285,13 @@ def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Check
         raise ArtefactError(f"vector file: expected {nx + steps * per} numbers for {steps} steps, got {vals.size}")
     body = vals[nx:].reshape(steps, per)
     a, b, c = (N + 1) * ny, (N + 1) * ny + N * nslot, (N + 1) * ny + N * nslot + nx
-    return CheckFlight(x_init=vals[:nx].copy(), yref=body[:, :a].reshape(steps, N + 1, ny),
-                  slots=body[:, a:b].reshape(steps, N, nslot), x0=body[:, b:c].copy(), u0=body[:, c:].copy())
+    return CheckFlight(
+        x_init=vals[:nx].copy(),
+        yref=body[:, :a].reshape(steps, N + 1, ny),
+        slots=body[:, a:b].reshape(steps, N, nslot),
+        x0=body[:, b:c].copy(),
+        u0=body[:, c:].copy(),
+    )
 
 
 def vector_steps(N: int, nslot: int, nx: int = NX, nu: int = NU) -> int:
@@ -279,6 +305,7 @@ def write_vectors(art_dir, steps: int | None = None) -> Path:
     """Load the (compiled) artefact in ``art_dir``, fly :func:`fly_check` and write ``vectors.txt``, then
     record the file's sha256 in the manifest.  Returns the file's path."""
     from .solver import Solver
+
     art_dir = Path(art_dir)
     solver = Solver(art_dir)
     if steps is None:
@@ -341,7 +368,7 @@ def portable_torchscript(data: bytes) -> bytes:
         h.update(rel.encode() + b"\0" + hashlib.sha256(body).digest())
     had_id = f"{root}/.data/serialization_id" in names
     if had_id:  # 40 decimal digits, like torch's own ids
-        records.append((".data/serialization_id", str(int(h.hexdigest(), 16) % 10 ** 40).zfill(40).encode()))
+        records.append((".data/serialization_id", str(int(h.hexdigest(), 16) % 10**40).zfill(40).encode()))
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zout:
         for rel, body in records:
@@ -432,9 +459,12 @@ def check_bundle_path(art_dir, out) -> None:
     """Refuse (:class:`ConfigError`) a bundle path that is a folder, lies under a file, or lies inside the
     artefact folder (the bundle would overwrite or join what it packs)."""
     from .errors import ConfigError
+
     out, art = Path(out), Path(art_dir)
     if out.is_dir():
-        raise ConfigError(f"bundle {out}: is a folder; expected a file name such as {out / (art.resolve().name + '.tar.gz')}")
+        raise ConfigError(
+            f"bundle {out}: is a folder; expected a file name such as {out / (art.resolve().name + '.tar.gz')}"
+        )
     anc = out.parent
     while not anc.exists() and anc.parent != anc:
         anc = anc.parent
@@ -445,8 +475,10 @@ def check_bundle_path(art_dir, out) -> None:
     except OSError:
         inside = False
     if inside:
-        raise ConfigError(f"bundle {out}: inside the artefact folder {art_dir}; write it elsewhere (the bundle "
-                          f"must not replace or join the files it packs)")
+        raise ConfigError(
+            f"bundle {out}: inside the artefact folder {art_dir}; write it elsewhere (the bundle "
+            f"must not replace or join the files it packs)"
+        )
 
 
 def pack(art_dir, out, prefix: str | None = None) -> Path:
@@ -466,10 +498,14 @@ def pack_warnings(art_dir) -> list[str]:
     notes = []
     names = bundle_files(art_dir)
     if VECTORS not in names:
-        notes.append(f"{VECTORS} missing (artefact generated without compiling): `make check` in the "
-                     f"bundle cannot run; rebuild with `nmpcgen build` to record test vectors")
+        notes.append(
+            f"{VECTORS} missing (artefact generated without compiling): `make check` in the "
+            f"bundle cannot run; rebuild with `nmpcgen build` to record test vectors"
+        )
     for n in names:
         if n.endswith(".pt") and torchscript_debug_records((art_dir / n).read_bytes()):
-            notes.append(f"{n} holds TorchScript debug records, which may name paths of the host it was "
-                         f"saved on; it is packed as given (nmpcgen.deploy.portable_torchscript strips them)")
+            notes.append(
+                f"{n} holds TorchScript debug records, which may name paths of the host it was "
+                f"saved on; it is packed as given (nmpcgen.deploy.portable_torchscript strips them)"
+            )
     return notes

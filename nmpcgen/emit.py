@@ -7,6 +7,7 @@ writes one straight-line C function per graph: scalar locals for the work regist
 column-major outputs, no heap, no globals, ``-std=c99 -Wall -Wextra -Werror -pedantic`` clean.
 The graph (and its common-subexpression elimination) is CasADi's; only the printing is ours.
 """
+
 from __future__ import annotations
 
 import math
@@ -157,7 +158,7 @@ def emit_function(f: ca.Function, c_name: str, doc: str = "") -> tuple[str, str]
     if nreg:
         regs = [f"w{r}" for r in range(nreg)]
         for s in range(0, len(regs), 16):
-            lines.append("  double " + ", ".join(regs[s:s + 16]) + ";")
+            lines.append("  double " + ", ".join(regs[s : s + 16]) + ";")
     for i in range(f.n_in()):
         if i not in used_in:
             lines.append(f"  (void){in_names[i]};")

@@ -4,6 +4,7 @@ Every error raised on purpose by nmpcgen derives from :class:`NmpcgenError`.  Th
 class to its own exit code (see :data:`EXIT_CODES`), so scripts can tell bad input from a failed
 build from a solver that could not find a command.
 """
+
 from __future__ import annotations
 
 

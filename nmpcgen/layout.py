@@ -14,6 +14,7 @@ and the slots of one node are packed, in this order, into one vector of length `
 This object is the single source of these offsets: the Python packing, the C ``#define`` s and the
 manifest all read it.  Node k's slots start at ``k * nslot`` in the N x nslot slot buffer.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -74,34 +75,41 @@ class SlotLayout:
         N = zbar.shape[0]
         if out is None:
             out = np.empty((N, self.nslot))
-        out[:, self.off_zbar:self.off_gbar] = zbar
-        out[:, self.off_gbar:self.off_J] = np.asarray(gbar, dtype=float)
+        out[:, self.off_zbar : self.off_gbar] = zbar
+        out[:, self.off_gbar : self.off_J] = np.asarray(gbar, dtype=float)
         J = np.asarray(J, dtype=float)
-        out[:, self.off_J:self.off_H] = J.transpose(0, 2, 1).reshape(N, -1)  # column-major per node
+        out[:, self.off_J : self.off_H] = J.transpose(0, 2, 1).reshape(N, -1)  # column-major per node
         if self.order == 2:
             if H is None:
                 raise ValueError("order-2 layout needs H")
             H = np.asarray(H, dtype=float)
-            out[:, self.off_H:] = H.transpose(0, 1, 3, 2).reshape(N, -1)
+            out[:, self.off_H :] = H.transpose(0, 1, 3, 2).reshape(N, -1)
         return out
 
     def unpack(self, slots):
         """Inverse of :meth:`pack`: returns (zbar, gbar, J, H or None)."""
         s = np.asarray(slots, dtype=float).reshape(-1, self.nslot)
         N = s.shape[0]
-        zbar = s[:, self.off_zbar:self.off_gbar]
-        gbar = s[:, self.off_gbar:self.off_J]
-        J = s[:, self.off_J:self.off_H].reshape(N, self.n_in, self.n_out).transpose(0, 2, 1)
+        zbar = s[:, self.off_zbar : self.off_gbar]
+        gbar = s[:, self.off_gbar : self.off_J]
+        J = s[:, self.off_J : self.off_H].reshape(N, self.n_in, self.n_out).transpose(0, 2, 1)
         H = None
         if self.order == 2:
-            H = s[:, self.off_H:].reshape(N, self.n_out, self.n_in, self.n_in).transpose(0, 1, 3, 2)
+            H = s[:, self.off_H :].reshape(N, self.n_out, self.n_in, self.n_in).transpose(0, 1, 3, 2)
         return zbar, gbar, J, H
 
     def to_dict(self) -> dict:
         return {
-            "order": self.order, "n_in": self.n_in, "n_out": self.n_out, "nslot": self.nslot,
-            "offsets": {"zbar": self.off_zbar, "gbar": self.off_gbar, "J": self.off_J,
-                        "H": self.off_H if self.order == 2 else None},
+            "order": self.order,
+            "n_in": self.n_in,
+            "n_out": self.n_out,
+            "nslot": self.nslot,
+            "offsets": {
+                "zbar": self.off_zbar,
+                "gbar": self.off_gbar,
+                "J": self.off_J,
+                "H": self.off_H if self.order == 2 else None,
+            },
             "J_order": "column-major: J[i,j] at J + i + n_out*j",
             "H_order": "H[i,j,l] at H + i*n_in*n_in + j + n_in*l" if self.order == 2 else None,
         }
@@ -109,11 +117,14 @@ class SlotLayout:
     def c_defines(self, prefix: str) -> list[tuple[str, int]]:
         """(macro, value) pairs for the generated header."""
         P = prefix.upper()
-        out = [(f"{P}_RESIDUAL_ORDER", self.order), (f"{P}_NIN", self.n_in), (f"{P}_NOUT", self.n_out),
-               (f"{P}_NSLOT", self.nslot)]
+        out = [
+            (f"{P}_RESIDUAL_ORDER", self.order),
+            (f"{P}_NIN", self.n_in),
+            (f"{P}_NOUT", self.n_out),
+            (f"{P}_NSLOT", self.nslot),
+        ]
         if self.order:
-            out += [(f"{P}_SLOT_ZBAR", self.off_zbar), (f"{P}_SLOT_GBAR", self.off_gbar),
-                    (f"{P}_SLOT_J", self.off_J)]
+            out += [(f"{P}_SLOT_ZBAR", self.off_zbar), (f"{P}_SLOT_GBAR", self.off_gbar), (f"{P}_SLOT_J", self.off_J)]
             if self.order == 2:
                 out.append((f"{P}_SLOT_H", self.off_H))
         return out

@@ -13,6 +13,7 @@ with it); this module evaluates a config's model:
 Only the network ``g`` is approximated; the feature map ``phi`` and the output map stay exact and
 symbolic.
 """
+
 from __future__ import annotations
 
 import casadi as ca
@@ -68,16 +69,16 @@ def apply_output(xdot, x, y, res: ResidualConfig, model="quadrotor"):
 
 def taylor(z, slots, layout: SlotLayout):
     """The Taylor model of g around zbar, read from one node's slot vector (layout.nslot x 1)."""
-    zbar = slots[layout.off_zbar:layout.off_gbar]
-    gbar = slots[layout.off_gbar:layout.off_J]
-    J = ca.reshape(slots[layout.off_J:layout.off_H], layout.n_out, layout.n_in)  # column-major
+    zbar = slots[layout.off_zbar : layout.off_gbar]
+    gbar = slots[layout.off_gbar : layout.off_J]
+    J = ca.reshape(slots[layout.off_J : layout.off_H], layout.n_out, layout.n_in)  # column-major
     dz = z - zbar
     y = gbar + ca.mtimes(J, dz)
     if layout.order == 2:
         nn = layout.n_in * layout.n_in
         quad = []
         for i in range(layout.n_out):
-            Hi = ca.reshape(slots[layout.off_H + i * nn:layout.off_H + (i + 1) * nn], layout.n_in, layout.n_in)
+            Hi = ca.reshape(slots[layout.off_H + i * nn : layout.off_H + (i + 1) * nn], layout.n_in, layout.n_in)
             quad.append(0.5 * ca.mtimes(dz.T, ca.mtimes(Hi, dz)))
         y = y + ca.vertcat(*quad)
     return y

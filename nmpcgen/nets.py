@@ -9,6 +9,7 @@ solver's Taylor residual must then reproduce them everywhere, not only at the ex
 :func:`script` and :func:`save` turn any of them into TorchScript (``torch.jit.script`` / ``torch.jit.save``),
 the only format :func:`nmpcgen.residual.load_model` reads.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -44,8 +45,12 @@ class NormalisationMixin:
     def set_normalisation(self, x_mean, x_std, y_mean, y_std) -> None:
         """Set the input and output normalisation (array-likes of length n_in, n_in, n_out, n_out; the
         standard deviations must be positive).  Values are converted to the model's dtype and device."""
-        for name, value, size in (("x_mean", x_mean, self.n_in), ("x_std", x_std, self.n_in),
-                                  ("y_mean", y_mean, self.n_out), ("y_std", y_std, self.n_out)):
+        for name, value, size in (
+            ("x_mean", x_mean, self.n_in),
+            ("x_std", x_std, self.n_in),
+            ("y_mean", y_mean, self.n_out),
+            ("y_std", y_std, self.n_out),
+        ):
             buf = getattr(self, name)
             t = torch.as_tensor(value, dtype=buf.dtype).reshape(-1)
             if t.numel() != size:
@@ -88,8 +93,16 @@ class ResidualMLP(NormalisationMixin, nn.Module):
         return self.y_mean + self.y_std * self.net((z - self.x_mean) / self.x_std)
 
 
-def mlp(n_in: int, n_out: int, layers: int, width: int, activation: str = "tanh", seed: int = 0,
-        output_scale: float | None = None, dtype: torch.dtype = torch.float32) -> ResidualMLP:
+def mlp(
+    n_in: int,
+    n_out: int,
+    layers: int,
+    width: int,
+    activation: str = "tanh",
+    seed: int = 0,
+    output_scale: float | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> ResidualMLP:
     """A random (untrained) :class:`ResidualMLP` with PyTorch's default initialisation drawn from ``seed``
     (the global RNG is left untouched).
 

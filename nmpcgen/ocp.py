@@ -5,6 +5,7 @@
 * :func:`build_nlp` gives the same discretised problem as an NLP for IPOPT, with either the frozen
   Taylor slots or the exact network in the dynamics: the correctness oracle of the RTI solver.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ def parameter_dict(cfg: Config, par=None) -> dict:
     None: their nominal values too)."""
     if par is None or not cfg.npar:
         return cfg.vehicle.parameter_values()
-    runtime = {name: (par[off] if n == 1 else par[off:off + n]) for name, n, off, _ in cfg.runtime_parameters}
+    runtime = {name: (par[off] if n == 1 else par[off : off + n]) for name, n, off, _ in cfg.runtime_parameters}
     return cfg.vehicle.parameter_values(runtime)
 
 
@@ -51,6 +52,7 @@ def continuous_dynamics(cfg: Config, residual: Callable | None, par=None):
         if residual is not None:
             xd = apply_output(xd, x, residual(features(x, u, cfg.residual, cfg, params)), cfg.residual, cfg)
         return xd
+
     return f
 
 
@@ -64,11 +66,11 @@ def rk4(f, x, u, dt):
 
 @dataclass
 class StageFunctions:
-    dyn: ca.Function        # (x, u, p[, par]) -> x_next
-    lin: ca.Function        # (x, u, p[, par]) -> (x_next, A, B)
-    feat: ca.Function       # (x, u[, par]) -> z   (only with a residual)
+    dyn: ca.Function  # (x, u, p[, par]) -> x_next
+    lin: ca.Function  # (x, u, p[, par]) -> (x_next, A, B)
+    feat: ca.Function  # (x, u[, par]) -> z   (only with a residual)
     layout: SlotLayout
-    npar: int = 0           # run-time parameters: the functions take them as their last input
+    npar: int = 0  # run-time parameters: the functions take them as their last input
     con: ca.Function | None = None  # (x, u, cp) -> (rlo, rhi, Cx, Cu): the constraint rows, if any
     con_hess: ca.Function | None = None  # (x, u, cp, mu) -> M = d2/dx2 sum_r mu_r h_r (convex kinds)
 
@@ -114,8 +116,14 @@ def constraint_function(cfg: Config, prefix: str) -> ca.Function | None:
     h = ca.vertcat(*hs)
     rlo = ca.vertcat(*los) - h
     rhi = ca.vertcat(*his) - h
-    return ca.Function(f"{prefix}_con", [x, u, cp], [rlo, rhi, ca.jacobian(h, x), ca.jacobian(h, u)],
-                       ["x", "u", "cp"], ["rlo", "rhi", "Cx", "Cu"], {"cse": True})
+    return ca.Function(
+        f"{prefix}_con",
+        [x, u, cp],
+        [rlo, rhi, ca.jacobian(h, x), ca.jacobian(h, u)],
+        ["x", "u", "cp"],
+        ["rlo", "rhi", "Cx", "Cu"],
+        {"cse": True},
+    )
 
 
 def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None) -> StageFunctions:
@@ -140,10 +148,17 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     xn = rk4(continuous_dynamics(cfg, residual, par), x, u, cfg.ocp.dt)
     A = ca.jacobian(xn, x)
     B = ca.jacobian(xn, u)
-    dyn = ca.Function(f"{prefix}_dyn", [x, u, p, *extra], [xn], ["x", "u", "p", *extra_names], ["x_next"],
-                      {"cse": True})
-    lin = ca.Function(f"{prefix}_lin", [x, u, p, *extra], [xn, A, B], ["x", "u", "p", *extra_names],
-                      ["x_next", "A", "B"], {"cse": True})
+    dyn = ca.Function(
+        f"{prefix}_dyn", [x, u, p, *extra], [xn], ["x", "u", "p", *extra_names], ["x_next"], {"cse": True}
+    )
+    lin = ca.Function(
+        f"{prefix}_lin",
+        [x, u, p, *extra],
+        [xn, A, B],
+        ["x", "u", "p", *extra_names],
+        ["x_next", "A", "B"],
+        {"cse": True},
+    )
     if layout.order:
         z = features(x, u, cfg.residual, cfg, parameter_dict(cfg, par))
         feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [z], ["x", "u", *extra_names], ["z"], {"cse": True})
@@ -172,7 +187,7 @@ def _stage_values(cfg: Config, params) -> np.ndarray:
         out = base.copy()
         for name, n, off, _ in cfg.runtime_parameters:
             if name in params:
-                out[off:off + n] = np.asarray(params[name], dtype=float).ravel()
+                out[off : off + n] = np.asarray(params[name], dtype=float).ravel()
         unknown = set(params) - {r[0] for r in cfg.runtime_parameters}
         if unknown:
             raise ValueError(f"params: unknown run-time parameter(s) {sorted(unknown)}")
@@ -180,8 +195,19 @@ def _stage_values(cfg: Config, params) -> np.ndarray:
     return np.asarray(params, dtype=float).reshape(N, cfg.npar)
 
 
-def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = None,
-              residual: Callable | None = None, cp=None, params=None, weights=None, bounds=None):
+def build_nlp(
+    cfg: Config,
+    x0,
+    yref,
+    *,
+    slots=None,
+    layout: SlotLayout | None = None,
+    residual: Callable | None = None,
+    cp=None,
+    params=None,
+    weights=None,
+    bounds=None,
+):
     """The discretised OCP of the C solver as an NLP in w = [x_0, u_0, x_1, u_1, ..., x_N].
 
     Dynamics residual: none, the Taylor model with frozen ``slots`` (N x nslot, with ``layout``),
@@ -216,8 +242,9 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         P = ca.SX.sym("p", layout.nslot)
         xs_ = ca.SX.sym("x", NX)
         us_ = ca.SX.sym("u", NU)
-        fk = ca.Function("fk", [xs_, us_, P, *pin],
-                         [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout), Ps), xs_, us_, dt)])
+        fk = ca.Function(
+            "fk", [xs_, us_, P, *pin], [rk4(continuous_dynamics(cfg, lambda z: taylor(z, P, layout), Ps), xs_, us_, dt)]
+        )
         slots = np.asarray(slots, dtype=float).reshape(N, layout.nslot)
         step = lambda k, xk, uk: fk(xk, uk, slots[k], *([PV[k]] if npar else []))  # noqa: E731
     else:
@@ -288,10 +315,10 @@ def build_nlp(cfg: Config, x0, yref, *, slots=None, layout: SlotLayout | None = 
         U = np.zeros((N, NU))
         i = 0
         for k in range(N + 1):
-            X[k] = sol[i:i + NX]
+            X[k] = sol[i : i + NX]
             i += NX
             if k < N:
-                U[k] = sol[i:i + NU]
+                U[k] = sol[i : i + NU]
                 i += NU
         return X, U
 
@@ -313,9 +340,16 @@ def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **k
     also holds ``slacks`` (ns) and ``g`` / ``lam_g`` of the constraint rows (after the
     dynamics rows) as ``con_g``, ``con_lam``."""
     nlp, lbw, ubw, lbg, ubg, unpack, pack = build_nlp(cfg, x0, yref, **kw)
-    opts = {"ipopt.tol": tol, "ipopt.constr_viol_tol": tol, "ipopt.acceptable_tol": tol,
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 3000,
-            "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive"}
+    opts = {
+        "ipopt.tol": tol,
+        "ipopt.constr_viol_tol": tol,
+        "ipopt.acceptable_tol": tol,
+        "ipopt.print_level": 0,
+        "print_time": False,
+        "ipopt.max_iter": 3000,
+        "ipopt.bound_relax_factor": 0.0,
+        "ipopt.mu_strategy": "adaptive",
+    }
     solver = ca.nlpsol("oracle", "ipopt", nlp, opts)
     N = cfg.ocp.N
     if X0 is None:
@@ -327,7 +361,7 @@ def solve_ipopt(cfg: Config, x0, yref, X0=None, U0=None, tol: float = 1e-12, **k
     stats = dict(solver.stats())
     lay = cons.layout(cfg)
     nd = cfg.nx * (N + 1)
-    stats["slacks"] = np.asarray(res["x"]).ravel()[len(lbw) - lay.ns:] if lay.ns else np.zeros(0)
+    stats["slacks"] = np.asarray(res["x"]).ravel()[len(lbw) - lay.ns :] if lay.ns else np.zeros(0)
     stats["con_g"] = np.asarray(res["g"]).ravel()[nd:]
     stats["con_lam"] = np.asarray(res["lam_g"]).ravel()[nd:]
     stats["con_lbg"], stats["con_ubg"] = lbg[nd:], ubg[nd:]

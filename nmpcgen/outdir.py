@@ -19,6 +19,7 @@ manifest it lost and finishes the job.  Builds into one folder exclude each othe
 advisory lock (``flock``) on the folder itself: the second fails at once with a
 :class:`BuildError` that says so.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -59,8 +60,12 @@ def owned_files(out_dir) -> tuple[dict[str, str] | None, str]:
             continue
         if what == "journal":
             files = data.get("files") if isinstance(data, dict) else None
-            if isinstance(data, dict) and data.get("format") == 1 and isinstance(files, dict) \
-                    and all(safe_relative(f) and isinstance(d, str) and _HEX64.match(d) for f, d in files.items()):
+            if (
+                isinstance(data, dict)
+                and data.get("format") == 1
+                and isinstance(files, dict)
+                and all(safe_relative(f) and isinstance(d, str) and _HEX64.match(d) for f, d in files.items())
+            ):
                 return dict(files), ""
             reasons.append(f"{fname} is not an nmpcgen build journal")
             continue
@@ -125,8 +130,10 @@ def check_output(out_dir) -> dict[str, str]:
     if owned is None:
         if present:
             shown = ", ".join(present[:8]) + (f" and {len(present) - 8} more" if len(present) > 8 else "")
-            raise ConfigError(f"output folder {out}: not empty and not an nmpcgen artefact ({why}); refusing "
-                              f"to write into it; its files: {shown}. Choose an empty or new folder")
+            raise ConfigError(
+                f"output folder {out}: not empty and not an nmpcgen artefact ({why}); refusing "
+                f"to write into it; its files: {shown}. Choose an empty or new folder"
+            )
         return {}
     return owned
 
@@ -143,8 +150,10 @@ def _check_parents(out: Path, rel: str) -> None:
     for part in Path(rel).parts[:-1]:
         p = p / part
         if p.is_symlink() or (p.exists() and not p.is_dir()):
-            raise ConfigError(f"output folder {out}: {p} is a symbolic link or a file where the artefact "
-                              f"needs a folder; refusing to write through it")
+            raise ConfigError(
+                f"output folder {out}: {p} is a symbolic link or a file where the artefact "
+                f"needs a folder; refusing to write through it"
+            )
     target = out / rel
     if target.is_dir() and not target.is_symlink():
         raise ConfigError(f"output folder {out}: {target} is a folder where the artefact writes a file")
@@ -166,8 +175,10 @@ def build_lock(out_dir):
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise BuildError(f"output folder {out}: another nmpcgen build is writing it; wait for that "
-                                 f"build to finish and try again") from None
+                raise BuildError(
+                    f"output folder {out}: another nmpcgen build is writing it; wait for that "
+                    f"build to finish and try again"
+                ) from None
             raise
         yield created
     finally:
@@ -198,14 +209,19 @@ def _write_journal(out: Path, files: dict) -> None:
 
 def _same(a: Path, b: Path) -> bool:
     try:
-        return b.is_file() and not b.is_symlink() and a.stat().st_size == b.stat().st_size \
+        return (
+            b.is_file()
+            and not b.is_symlink()
+            and a.stat().st_size == b.stat().st_size
             and a.read_bytes() == b.read_bytes()
+        )
     except OSError:
         return False
 
 
 def _sha256(path: Path) -> str | None:
     import hashlib
+
     try:
         return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() and not path.is_symlink() else None
     except OSError:
@@ -222,11 +238,19 @@ def commit(out_dir, staging, owned: dict[str, str]) -> None:
     new = dict(man["sha256"]["files"])
     for rel in sorted(set(new) | set(owned)):
         _check_parents(out, rel)
-    clash = [rel for rel in sorted(new) if rel not in owned and rel != MANIFEST
-             and ((out / rel).exists() or (out / rel).is_symlink()) and _sha256(out / rel) != new[rel]]
+    clash = [
+        rel
+        for rel in sorted(new)
+        if rel not in owned
+        and rel != MANIFEST
+        and ((out / rel).exists() or (out / rel).is_symlink())
+        and _sha256(out / rel) != new[rel]
+    ]
     if clash:
-        raise ConfigError(f"output folder {out}: the artefact would overwrite {', '.join(clash)}, which its "
-                          f"manifest does not list (not nmpcgen's); move them away or choose another folder")
+        raise ConfigError(
+            f"output folder {out}: the artefact would overwrite {', '.join(clash)}, which its "
+            f"manifest does not list (not nmpcgen's); move them away or choose another folder"
+        )
     try:
         _write_journal(out, {**owned, **new})
         (out / MANIFEST).unlink(missing_ok=True)

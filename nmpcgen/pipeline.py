@@ -6,6 +6,7 @@ input (config, model) fails before anything is written; the rest happens in a st
 is moved into place at the end, manifest last (:mod:`nmpcgen.outdir`), so no failed or killed build
 leaves a folder looking like a valid artefact.
 """
+
 from __future__ import annotations
 
 import io
@@ -35,6 +36,7 @@ def probe_rows(cfg: Config) -> tuple[int, ...]:
     """The batch sizes the network sees: the solver's N nodes at once (the Python runtime and the
     C++ runner), one row (the runner's and the test vectors' plant) and the load-time probe."""
     from .residual import PROBE_BATCH
+
     return (1, PROBE_BATCH, cfg.ocp.N)
 
 
@@ -46,6 +48,7 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
             raise ConfigError(f"backend: {backend!r} needs a model (--model)")
         return {}, None, None
     from . import residual  # torch is only needed with a model
+
     model_path = Path(model_path)
     if not model_path.is_file():
         raise ModelError(f"{model_path}: model file not found")
@@ -64,6 +67,7 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
         raise ModelError(f"{what}: {exc}") from None
     buf = io.BytesIO()
     import torch
+
     torch.jit.save(lin, buf)
     lin_bytes = deploy.portable_torchscript(buf.getvalue())  # reproducible, no host paths
     # probe the file the artefact will hold, as the runtime loads it (and the saved bytes do not depend
@@ -77,6 +81,7 @@ def _render(cfg: Config, model, backend: str, tunable: bool = True) -> tuple[dic
     model run here, before anything is written."""
     from . import codegen  # the compiler (CasADi, jinja2): imported here, so `import nmpcgen` stays light
     from .ocp import layout_of
+
     desc = backends.get(backend)
     model_files, model_sha, net = _model_files(cfg, model, backend)
     layout = layout_of(cfg, model is not None and desc.slots)
@@ -91,9 +96,9 @@ def _render(cfg: Config, model, backend: str, tunable: bool = True) -> tuple[dic
 
 def _produce(config, model, out_dir, backend: str, compile: bool, tunable: bool = True) -> Path:
     cfg = _config(config)
-    backends.get(backend)                     # an unknown backend is a ConfigError before anything else
+    backends.get(backend)  # an unknown backend is a ConfigError before anything else
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name
-    outdir.check_output(out_dir)              # refuses foreign folders before any work
+    outdir.check_output(out_dir)  # refuses foreign folders before any work
     files, manifest = _render(cfg, model, backend, tunable)
     with outdir.build_lock(out_dir) as created:
         owned = outdir.check_output(out_dir)  # again, now that no other build can change it
@@ -127,13 +132,16 @@ def _check_casadi_size(cfg: Config, net, model_path) -> None:
     n_params = sum(p.numel() for p in net.parameters())
     est = 4 * 2 * (1 + 17) * n_params  # 4 RK4 stages, mult+add, value and 17 directions
     if est > CASADI_BACKEND_MAX_OPS:
-        raise ModelError(f"{model_path}: network too large for backend 'casadi' ({n_params} parameters, about "
-                         f"{est} operations per stage Jacobian, limit {CASADI_BACKEND_MAX_OPS}); use backend "
-                         f"'taylor' or 'c-taylor'")
+        raise ModelError(
+            f"{model_path}: network too large for backend 'casadi' ({n_params} parameters, about "
+            f"{est} operations per stage Jacobian, limit {CASADI_BACKEND_MAX_OPS}); use backend "
+            f"'taylor' or 'c-taylor'"
+        )
 
 
-def build(config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor",
-          tunable: bool = True) -> Path:
+def build(
+    config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor", tunable: bool = True
+) -> Path:
     """Generate, then compile the Python module and record the test vectors (``vectors.txt``, the
     Python runtime's commands over a short closed loop, see :mod:`nmpcgen.deploy`); returns the
     artefact folder.  All of it happens in a staging folder: a build that fails or is killed leaves

@@ -15,6 +15,7 @@ On a loaded machine the scheduler, not the solver, makes the tail: the soak benc
 this.  A ``SCHED_FIFO`` loop that never sleeps holds its CPU (Linux leaves others 5 % by default,
 ``/proc/sys/kernel/sched_rt_runtime_us``): a real loop sleeps until its next period.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -54,6 +55,7 @@ def realtime(cpu: int | None = None, priority: int | None = 10, threads: int | N
                 applied["policy"] = "unchanged (SCHED_FIFO not permitted: needs CAP_SYS_NICE or an rtprio limit)"
         if threads is not None:
             import torch
+
             old_threads = torch.get_num_threads()
             torch.set_num_threads(int(threads))
             applied["threads"] = int(threads)
@@ -70,6 +72,7 @@ def realtime(cpu: int | None = None, priority: int | None = 10, threads: int | N
                 gc.enable()
         if old_threads is not None:
             import torch
+
             torch.set_num_threads(old_threads)
         if old_policy is not None:
             with contextlib.suppress(OSError):

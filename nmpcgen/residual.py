@@ -24,6 +24,7 @@ into the solver's slot buffer in place.  Two formulations exist:
 Both treat the rows of a batch as independent (no batch statistics in the model) and snapshot the model's
 weights when the linearizer is made.
 """
+
 import contextlib
 import copy
 import functools
@@ -70,9 +71,11 @@ def load_model(path, n_in: int, n_out: int) -> torch.jit.ScriptModule:
     try:
         model = torch.jit.load(str(path), map_location="cpu")
     except Exception as err:  # torch raises RuntimeError / ValueError with reader messages
-        raise ModelError(f"model file {path} is not a TorchScript file: expected a module saved with "
-                         f"torch.jit.save (a torch.save'd state dict or eager model cannot be loaded safely); "
-                         f"torch.jit.load said: {_last_line(err)}") from err
+        raise ModelError(
+            f"model file {path} is not a TorchScript file: expected a module saved with "
+            f"torch.jit.save (a torch.save'd state dict or eager model cannot be loaded safely); "
+            f"torch.jit.load said: {_last_line(err)}"
+        ) from err
     model.eval()
     dtype = model_dtype(model, f"model file {path}")
     _probe(model, f"model file {path}", n_in, n_out, dtype)
@@ -87,8 +90,9 @@ def model_dtype(model: nn.Module, what: str = "model") -> torch.dtype:
     floating = {d for d in dtypes if d.is_floating_point or d.is_complex}
     if not floating:
         if dtypes:
-            raise ModelError(f"{what} has tensors of dtype {_names(dtypes)}; a residual model must be float32 or "
-                             f"float64")
+            raise ModelError(
+                f"{what} has tensors of dtype {_names(dtypes)}; a residual model must be float32 or float64"
+            )
         return torch.float32
     if len(floating) > 1:
         raise ModelError(f"{what} mixes dtypes {_names(floating)}; convert it to one of float32, float64")
@@ -105,11 +109,20 @@ def model_device(model: nn.Module) -> torch.device:
     return torch.device("cpu")
 
 
-def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype,
-           device: torch.device = torch.device("cpu"), rows: int = PROBE_BATCH) -> None:
+def _probe(
+    model,
+    what: str,
+    n_in: int,
+    n_out: int,
+    dtype: torch.dtype,
+    device: torch.device = torch.device("cpu"),
+    rows: int = PROBE_BATCH,
+) -> None:
     gen = torch.Generator().manual_seed(0)
-    batches = {"random": torch.randn(rows, n_in, generator=gen, dtype=dtype).to(device),
-               "zero": torch.zeros(rows, n_in, dtype=dtype, device=device)}
+    batches = {
+        "random": torch.randn(rows, n_in, generator=gen, dtype=dtype).to(device),
+        "zero": torch.zeros(rows, n_in, dtype=dtype, device=device),
+    }
     expected = (rows, n_out)
     for kind, z in batches.items():
         try:
@@ -117,18 +130,22 @@ def _probe(model, what: str, n_in: int, n_out: int, dtype: torch.dtype,
                 y = model(z)
         except Exception as err:
             hint = _input_size_hint(model, n_in)
-            raise ModelError(f"{what}: expected input size n_in={n_in}, the model fails on a {kind} "
-                             f"({rows}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}") from err
+            raise ModelError(
+                f"{what}: expected input size n_in={n_in}, the model fails on a {kind} "
+                f"({rows}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}"
+            ) from err
         if not isinstance(y, Tensor):
             raise ModelError(f"{what}: expected output of shape {expected}, got {type(y).__name__}")
         if tuple(y.shape) != expected:
-            raise ModelError(f"{what}: expected output of shape {expected}, got {tuple(y.shape)} for input "
-                             f"shape ({rows}, {n_in})")
+            raise ModelError(
+                f"{what}: expected output of shape {expected}, got {tuple(y.shape)} for input shape ({rows}, {n_in})"
+            )
         if not y.is_floating_point():
             raise ModelError(f"{what}: output dtype {_names([y.dtype])} is not floating point")
         if not bool(torch.isfinite(y).all()):
-            raise ModelError(f"{what}: the model returns non-finite values (NaN or Inf) on a {kind} "
-                             f"({rows}, {n_in}) batch")
+            raise ModelError(
+                f"{what}: the model returns non-finite values (NaN or Inf) on a {kind} ({rows}, {n_in}) batch"
+            )
 
 
 def probe_batches(model, what: str, n_in: int, n_out: int, rows) -> None:
@@ -152,14 +169,20 @@ def probe_linearizer(module, what: str, rows) -> None:
             try:
                 slots = lin(z)
             except Exception as err:
-                raise ModelError(f"{what}: the model fails inside the linearizer on a {kind} ({r}, {n_in}) batch, "
-                                 f"a batch size the solver uses: {_last_line(err)}") from err
+                raise ModelError(
+                    f"{what}: the model fails inside the linearizer on a {kind} ({r}, {n_in}) batch, "
+                    f"a batch size the solver uses: {_last_line(err)}"
+                ) from err
             if not isinstance(slots, np.ndarray) or slots.shape != (r, nslot):
-                raise ModelError(f"{what}: the linearizer returns shape {getattr(slots, 'shape', None)} on a {kind} "
-                                 f"({r}, {n_in}) batch; expected {(r, nslot)}")
+                raise ModelError(
+                    f"{what}: the linearizer returns shape {getattr(slots, 'shape', None)} on a {kind} "
+                    f"({r}, {n_in}) batch; expected {(r, nslot)}"
+                )
             if not np.all(np.isfinite(slots)):
-                raise ModelError(f"{what}: the model's Taylor slots are not finite (NaN or Inf) on a {kind} "
-                                 f"({r}, {n_in}) batch, a batch size the solver uses")
+                raise ModelError(
+                    f"{what}: the model's Taylor slots are not finite (NaN or Inf) on a {kind} "
+                    f"({r}, {n_in}) batch, a batch size the solver uses"
+                )
 
 
 def _input_size_hint(model, n_in: int) -> str:
@@ -195,8 +218,10 @@ _LAYER_KINDS = {
 }
 _SEQUENTIAL = "torch.nn.modules.container.Sequential"
 _RESIDUAL_MLP = f"{nets.ResidualMLP.__module__}.{nets.ResidualMLP.__qualname__}"
-SUPPORTED_LAYERS = ("Linear, Identity, Tanh, ReLU, Sigmoid, ELU, Softplus, SiLU, inside (nested) nn.Sequential, "
-                    "or a nmpcgen.nets.ResidualMLP")
+SUPPORTED_LAYERS = (
+    "Linear, Identity, Tanh, ReLU, Sigmoid, ELU, Softplus, SiLU, inside (nested) nn.Sequential, "
+    "or a nmpcgen.nets.ResidualMLP"
+)
 
 
 _AFFINE_KINDS = ("linear", "normalise", "denormalise")
@@ -230,9 +255,11 @@ def _chain(model: nn.Module) -> list[_Op]:
     """The model as a list of ops, or :class:`ModelError` naming the first layer that is not supported."""
     kind = _class_path(model)
     if kind == _RESIDUAL_MLP:
-        return ([_Op("normalise", (_f64(model.x_mean), _f64(model.x_std)))]
-                + _sequential_chain(model.net, "net")
-                + [_Op("denormalise", (_f64(model.y_mean), _f64(model.y_std)))])
+        return (
+            [_Op("normalise", (_f64(model.x_mean), _f64(model.x_std)))]
+            + _sequential_chain(model.net, "net")
+            + [_Op("denormalise", (_f64(model.y_mean), _f64(model.y_std)))]
+        )
     if kind == _SEQUENTIAL:
         return _sequential_chain(model, "")
     raise ModelError(f"cannot translate a model of type {kind}; supported are {SUPPORTED_LAYERS}")
@@ -358,7 +385,7 @@ class _TaylorTanh(_TaylorActivation):
         return torch.tanh(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.tanh_backward(g, s)                     # g (1 - s^2)
+        return torch.ops.aten.tanh_backward(g, s)  # g (1 - s^2)
 
     def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
         torch.ops.aten.tanh_backward(g, s, grad_input=out)
@@ -386,7 +413,7 @@ class _TaylorSigmoid(_TaylorActivation):
         return torch.sigmoid(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.sigmoid_backward(g, s)                  # g s (1 - s)
+        return torch.ops.aten.sigmoid_backward(g, s)  # g s (1 - s)
 
     def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
         torch.ops.aten.sigmoid_backward(g, s, grad_input=out)
@@ -415,7 +442,7 @@ class _TaylorReLU(_TaylorActivation):
         return torch.relu(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.threshold_backward(g, s, 0.0)           # g where h > 0, else 0
+        return torch.ops.aten.threshold_backward(g, s, 0.0)  # g where h > 0, else 0
 
     def scale_out(self, g: Tensor, h: Tensor, s: Tensor, out: Tensor) -> None:
         torch.ops.aten.threshold_backward(g, s, 0.0, grad_input=out)
@@ -425,7 +452,7 @@ class _TaylorReLU(_TaylorActivation):
         torch.ops.aten.threshold_backward(G, V, 0.0, grad_input=T)
 
     def forward2(self, V: Tensor, G: Tensor, T: Tensor, TT: Tensor, GS: Tensor, S: Tensor) -> None:
-        V.relu_()                                                     # no curvature term
+        V.relu_()  # no curvature term
         torch.ops.aten.threshold_backward(GS, V, 0.0, grad_input=S)
         torch.ops.aten.threshold_backward(G, V, 0.0, grad_input=T)
 
@@ -495,11 +522,17 @@ class _TaylorSiLU(_TaylorActivation):
 
     def curvature(self, h: Tensor, s: Tensor) -> Tensor:
         sig = torch.sigmoid(h)
-        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)   # s'(2 + h (1 - 2 sig))
+        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)  # s'(2 + h (1 - 2 sig))
 
 
-_TAYLOR_ACTIVATIONS = {"tanh": _TaylorTanh, "sigmoid": _TaylorSigmoid, "relu": _TaylorReLU, "elu": _TaylorELU,
-                       "softplus": _TaylorSoftplus, "silu": _TaylorSiLU}
+_TAYLOR_ACTIVATIONS = {
+    "tanh": _TaylorTanh,
+    "sigmoid": _TaylorSigmoid,
+    "relu": _TaylorReLU,
+    "elu": _TaylorELU,
+    "softplus": _TaylorSoftplus,
+    "silu": _TaylorSiLU,
+}
 
 
 def _compose(inner: tuple[Tensor, Tensor], outer: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
@@ -580,11 +613,11 @@ class _StackedHead(nn.Module):
         self.width = W.shape[0]
         pj, pl, _ = _pairs(n_in)
         Wt = W.t().contiguous()
-        self.register_buffer("weight_t", Wt)                                     # (n_in, w)
+        self.register_buffer("weight_t", Wt)  # (n_in, w)
         self.register_buffer("bias", b)
-        self.register_buffer("t0", Wt.unsqueeze(1))                              # (n_in, 1, w)
+        self.register_buffer("t0", Wt.unsqueeze(1))  # (n_in, 1, w)
         tt0 = Wt[pj] * Wt[pl] if order == 2 else Wt[:0]
-        self.register_buffer("tt0", tt0.unsqueeze(1))                            # (n_pair, 1, w)
+        self.register_buffer("tt0", tt0.unsqueeze(1))  # (n_pair, 1, w)
         self.register_buffer("s0", torch.zeros(self.n_pair, 1, 1, dtype=W.dtype, device=W.device))
         self.first = acts[0]
         self.acts = nn.ModuleList(acts[1:])
@@ -663,8 +696,8 @@ class _ReverseLayer(nn.Module):
 
     def __init__(self, W: Tensor, b: Tensor, act: nn.Module):
         super().__init__()
-        self.register_buffer("weight_t", W.t().contiguous())                   # for the values
-        self.register_buffer("weight", W.contiguous())                         # for the cotangents
+        self.register_buffer("weight_t", W.t().contiguous())  # for the values
+        self.register_buffer("weight", W.contiguous())  # for the cotangents
         self.register_buffer("bias", b)
         self.act = act
 
@@ -702,7 +735,7 @@ class _ChainLinearizer(nn.Module):
         self.n_in, self.n_out, self.order, self.nslot = layout.n_in, layout.n_out, layout.order, layout.nslot
         self.method = "chain"
         self.mode = mode
-        self.depth = len(layers) - 1                        # affine layers followed by activations
+        self.depth = len(layers) - 1  # affine layers followed by activations
         n_in, n_out = layout.n_in, layout.n_out
         n_pair = n_in * (n_in + 1) // 2 if layout.order == 2 else 0
         self.rows = 1 + n_in + n_pair
@@ -715,23 +748,28 @@ class _ChainLinearizer(nn.Module):
 
         (W_last, b_last), _ = layers[-1]
         W_last, b_last = cast(W_last), cast(b_last)
-        self.register_buffer("last_t", W_last.t().contiguous())                  # (w, n_out)
-        self.register_buffer("last_cot", W_last.unsqueeze(1).contiguous())       # (n_out, 1, w)
+        self.register_buffer("last_t", W_last.t().contiguous())  # (w, n_out)
+        self.register_buffer("last_cot", W_last.unsqueeze(1).contiguous())  # (n_out, 1, w)
         bias_rows = torch.zeros(1, self.rows, n_out, dtype=dtype, device=device)
         bias_rows[0, 0] = b_last
         self.register_buffer("last_bias", b_last)
-        self.register_buffer("last_bias_rows", bias_rows)                        # on the value block only
+        self.register_buffer("last_bias_rows", bias_rows)  # on the value block only
         # affine-only chain: J = W_last for every node (column-major), H = 0
-        self.register_buffer("affine_rest", torch.cat([W_last.t().reshape(-1),
-                                                       W_last.new_zeros(layout.size_H)]).unsqueeze(0))
+        self.register_buffer(
+            "affine_rest", torch.cat([W_last.t().reshape(-1), W_last.new_zeros(layout.size_H)]).unsqueeze(0)
+        )
         pj, pl, full = _pairs(n_in)
         self.register_buffer("pj", torch.tensor(pj, dtype=torch.long, device=device))
         self.register_buffer("pl", torch.tensor(pl, dtype=torch.long, device=device))
         # order 2: a node's output rows [g | T_j | S_(jl)] (n_out each) -> slot order [g | J | H]
         gather = list(range((1 + n_in) * n_out))
         if layout.order == 2:
-            gather += [(1 + n_in + full[j + n_in * l]) * n_out + i
-                       for i in range(n_out) for l in range(n_in) for j in range(n_in)]
+            gather += [
+                (1 + n_in + full[j + n_in * l]) * n_out + i
+                for i in range(n_out)
+                for l in range(n_in)
+                for j in range(n_in)
+            ]
         self.register_buffer("gather", torch.tensor(gather, dtype=torch.long, device=device))
 
         hidden = [((cast(W), cast(b)), acts_of(ops)) for (W, b), ops in layers[:-1]]
@@ -749,8 +787,9 @@ class _ChainLinearizer(nn.Module):
             self.reverse.extend(rev)
             self.reverse_back.extend(rev[::-1])
         # two or more layers after the first, all square and of its width: two work buffers serve them all
-        self.uniform = len(hidden) > 2 and all(tuple(W.shape) == (hidden[0][0][0].shape[0],) * 2
-                                               for (W, _), _ in hidden[1:])
+        self.uniform = len(hidden) > 2 and all(
+            tuple(W.shape) == (hidden[0][0][0].shape[0],) * 2 for (W, _), _ in hidden[1:]
+        )
 
     def _blocks(self, X: Tensor, N: int) -> List[Tensor]:
         if self.order == 1:
@@ -795,7 +834,7 @@ class _ChainLinearizer(nn.Module):
                 for layer in self.reverse_back:
                     k -= 1
                     G = layer.cotangents(G, keeps[k], k == self.depth - 1)
-            J = G.view(self.n_out, N, self.n_in).permute(1, 2, 0)                      # (N, n_in, n_out)
+            J = G.view(self.n_out, N, self.n_in).permute(1, 2, 0)  # (N, n_in, n_out)
             slots = torch.cat([g.unsqueeze(1), J], 1).view(N, (1 + self.n_in) * self.n_out)
         else:
             X = a
@@ -858,8 +897,10 @@ class _AutogradLinearizer(nn.Module):
 
     def forward(self, z: Tensor) -> Tensor:
         if not torch.is_grad_enabled():
-            raise RuntimeError("the autograd linearizer needs grad mode: do not call it under torch.no_grad(), "
-                               "NoGradGuard or InferenceMode")
+            raise RuntimeError(
+                "the autograd linearizer needs grad mode: do not call it under torch.no_grad(), "
+                "NoGradGuard or InferenceMode"
+            )
         zd = z.to(device=self.e_in.device, dtype=torch.float64)
         x = zd.to(self.e_in.dtype)
         N = x.shape[0]
@@ -875,9 +916,10 @@ class _AutogradLinearizer(nn.Module):
             G = _vjp(y, xr, self.e_out.repeat_interleave(self.n_in * N, 0), True)
             Hr = _vjp(G, xr, self.e_in.repeat_interleave(N, 0).repeat(self.n_out, 1), False)
             J = G.view(self.n_out, self.n_in, N, self.n_in)[:, 0].permute(1, 2, 0)
-            H = Hr.view(self.n_out, self.n_in, N, self.n_in).permute(2, 0, 3, 1)           # [k, i, l, j]
-            slots = torch.cat([y[:N], J.reshape(N, self.n_in * self.n_out),
-                               H.reshape(N, self.n_out * self.n_in * self.n_in)], 1)
+            H = Hr.view(self.n_out, self.n_in, N, self.n_in).permute(2, 0, 3, 1)  # [k, i, l, j]
+            slots = torch.cat(
+                [y[:N], J.reshape(N, self.n_in * self.n_out), H.reshape(N, self.n_out * self.n_in * self.n_in)], 1
+            )
         # detach: once the profiling executor has optimised the graph, results can carry requires_grad
         return torch.cat([zd, slots.to(torch.float64)], 1).detach().to(z.device)
 
@@ -886,8 +928,9 @@ class _AutogradLinearizer(nn.Module):
 # public linearizer API
 
 
-def make_linearizer(model: nn.Module, order: int, n_in: int, n_out: int,
-                    method: str = "auto", *, chain_mode: str = "auto") -> torch.jit.ScriptModule:
+def make_linearizer(
+    model: nn.Module, order: int, n_in: int, n_out: int, method: str = "auto", *, chain_mode: str = "auto"
+) -> torch.jit.ScriptModule:
     """A TorchScript module computing the Taylor slots of ``model`` at N points in one batched pass.
 
     ``forward(z: Tensor[N, n_in] float64) -> Tensor[N, nslot] float64``, packed as
@@ -942,6 +985,7 @@ def _fresh_script_state():
     bytes depended on what the process had scripted before (the artefact was not reproducible)."""
     import torch.jit._recursive as rec
     import torch.jit._state as state
+
     saved = (state._python_cu, rec.concrete_type_store)
     state._python_cu = torch._C.CompilationUnit()
     rec.concrete_type_store = rec.ConcreteTypeStore()
@@ -967,15 +1011,16 @@ class Linearizer:
     ``torch.inference_mode()``, an autograd one under ``torch.enable_grad()``.
     """
 
-    def __init__(self, module: torch.jit.ScriptModule, layout: SlotLayout | None = None,
-                 device: torch.device | str | None = None):
+    def __init__(
+        self, module: torch.jit.ScriptModule, layout: SlotLayout | None = None, device: torch.device | str | None = None
+    ):
         own = SlotLayout(int(module.n_in), int(module.n_out), int(module.order))
         if layout is not None and layout != own:
             raise ValueError(f"layout {layout} does not match the module's {own}")
         self.module = module
         self.layout = own
         self._chain = getattr(module, "method", None) == "chain"
-        self._z_cache = self._out_cache = None              # (array, its shape, torch view) of the last call
+        self._z_cache = self._out_cache = None  # (array, its shape, torch view) of the last call
         self.device = torch.device(device) if device is not None else model_device(module)
         if self.device != model_device(module):
             self.module = module.to(self.device)
@@ -1004,8 +1049,10 @@ class Linearizer:
             raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
         if out is not None:
             if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
-                raise ValueError(f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
-                                 f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}")
+                raise ValueError(
+                    f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
+                    f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
+                )
             if not (out.flags.c_contiguous and out.flags.writeable):
                 raise ValueError("out must be C-contiguous and writeable")
         # torch views of the arrays of the last call, reused when the caller passes the same arrays again (the
@@ -1017,7 +1064,7 @@ class Linearizer:
                 self._z_cache = zc
         # the chain module needs no autograd and runs fastest in inference mode (the dispatcher then skips the
         # autograd and view-tracking layers of every op); the autograd one needs grad mode
-        with (torch.inference_mode() if self._chain else torch.enable_grad()):
+        with torch.inference_mode() if self._chain else torch.enable_grad():
             slots = self.module(zc[2])
             if out is None:
                 return slots.numpy()

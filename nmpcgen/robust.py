@@ -23,6 +23,7 @@ failed steps by status.  A case succeeds when
 The quick form (:data:`QUICK`: the 2 m step, the upside-down start and the kicked circle) runs in
 the test suite (tests/test_robust.py).
 """
+
 from __future__ import annotations
 
 import json
@@ -37,11 +38,11 @@ import numpy as np
 from .sim import SimplifiedSim
 from .trajectories import Trajectory
 
-CONTROL_DT = 0.02          #: control period [s] (50 Hz)
-HOLD_S = 1.0               #: a target counts as reached once held this long [s]
-HOVER_TOL = 0.1            #: position tolerance of hover targets [m]
-YAW_TOL = 0.1              #: attitude tolerance of the yaw steps [rad]
-TRACK_TOL = 1.0            #: position tolerance on a tracked trajectory [m]
+CONTROL_DT = 0.02  #: control period [s] (50 Hz)
+HOLD_S = 1.0  #: a target counts as reached once held this long [s]
+HOVER_TOL = 0.1  #: position tolerance of hover targets [m]
+YAW_TOL = 0.1  #: attitude tolerance of the yaw steps [rad]
+TRACK_TOL = 1.0  #: position tolerance on a tracked trajectory [m]
 DEFAULT_TILT_LIMIT_DEG = 90.0  #: tilt limit when the config sets none [deg]: never past horizontal
 SEED = 1700
 
@@ -49,13 +50,17 @@ SEED = 1700
 def tilt_limit(cfg) -> float:
     """The tilt limit [deg] of ``cfg``: its ``[[constraints]]`` of kind ``tilt`` (the smallest
     ``max_deg``) when it has one, else :data:`DEFAULT_TILT_LIMIT_DEG`."""
-    limits = [float(c.param("max_deg")) for c in getattr(cfg, "constraints", ()) or ()
-              if getattr(c, "kind", None) == "tilt" and c.param("max_deg") is not None]
+    limits = [
+        float(c.param("max_deg"))
+        for c in getattr(cfg, "constraints", ()) or ()
+        if getattr(c, "kind", None) == "tilt" and c.param("max_deg") is not None
+    ]
     return min(limits) if limits else DEFAULT_TILT_LIMIT_DEG
 
 
 # --------------------------------------------------------------------------------------------
 # States and references
+
 
 def quat_axis_angle(axis, angle: float) -> np.ndarray:
     axis = np.asarray(axis, dtype=float)
@@ -84,8 +89,15 @@ class SteadyCircle(Trajectory):
     """A circle of radius ``radius`` at height ``z`` flown at constant speed ``speed`` from t = 0
     (no ramp: the reference starts at full speed), ``x = r sin(w t)``, ``y = r cos(w t)``."""
 
-    def __init__(self, speed: float, duration: float, radius: float = 5.0, z: float = 1.0,
-                 airframe=None, heading: str = "zero_rate"):
+    def __init__(
+        self,
+        speed: float,
+        duration: float,
+        radius: float = 5.0,
+        z: float = 1.0,
+        airframe=None,
+        heading: str = "zero_rate",
+    ):
         self.speed_ms, self.radius, self.z = float(speed), float(radius), float(z)
         self.omega = self.speed_ms / self.radius
         super().__init__(duration, airframe, heading)
@@ -96,31 +108,32 @@ class SteadyCircle(Trajectory):
         d = np.zeros((5, len(t), 3))
         d[0] = np.stack([r * s, r * c, np.full_like(t, self.z)], axis=-1)
         d[1] = np.stack([r * w * c, -r * w * s, 0 * t], axis=-1)
-        d[2] = np.stack([-r * w ** 2 * s, -r * w ** 2 * c, 0 * t], axis=-1)
-        d[3] = np.stack([-r * w ** 3 * c, r * w ** 3 * s, 0 * t], axis=-1)
-        d[4] = np.stack([r * w ** 4 * s, r * w ** 4 * c, 0 * t], axis=-1)
+        d[2] = np.stack([-r * w**2 * s, -r * w**2 * c, 0 * t], axis=-1)
+        d[3] = np.stack([-r * w**3 * c, r * w**3 * s, 0 * t], axis=-1)
+        d[4] = np.stack([r * w**4 * s, r * w**4 * c, 0 * t], axis=-1)
         return d
 
     def flat_outputs(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        return self._flat(np.maximum(t, 0.0))   # keeps going past `duration` (windows look ahead)
+        return self._flat(np.maximum(t, 0.0))  # keeps going past `duration` (windows look ahead)
 
 
 # --------------------------------------------------------------------------------------------
 # The matrix
 
+
 @dataclass
 class Case:
     name: str
-    what: str                       #: one line for the table
-    duration: float                 #: flight time [s]
+    what: str  #: one line for the table
+    duration: float  #: flight time [s]
     x0: np.ndarray
-    target: np.ndarray | None = None     #: hover target (p (3), yaw [rad]) or None (tracking)
-    track: Callable | None = None        #: airframe -> Trajectory (tracking cases)
-    kicks: tuple = ()                    #: (t, dv (3), dw (3)) impulses
+    target: np.ndarray | None = None  #: hover target (p (3), yaw [rad]) or None (tracking)
+    track: Callable | None = None  #: airframe -> Trajectory (tracking cases)
+    kicks: tuple = ()  #: (t, dv (3), dw (3)) impulses
     tol: float = HOVER_TOL
     yaw_check: bool = False
-    tilt_grace_s: float = 0.0            #: time allowed to come back inside the tilt limit
+    tilt_grace_s: float = 0.0  #: time allowed to come back inside the tilt limit
 
 
 def _random_start(seed: int) -> np.ndarray:
@@ -150,29 +163,75 @@ def _cases() -> list[Case]:
     diag = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
     for d in (1, 2, 5, 10):
         dur = 5.0 if d <= 2 else (6.0 if d == 5 else 8.0)
-        c.append(Case(f"step_x_{d}m", f"hover step {d} m along x", dur, state(),
-                      np.concatenate([home + [d, 0, 0], [0.0]])))
-        c.append(Case(f"step_xy_{d}m", f"hover step {d} m along the x-y diagonal", dur, state(),
-                      np.concatenate([home + d * diag, [0.0]])))
+        c.append(
+            Case(f"step_x_{d}m", f"hover step {d} m along x", dur, state(), np.concatenate([home + [d, 0, 0], [0.0]]))
+        )
+        c.append(
+            Case(
+                f"step_xy_{d}m",
+                f"hover step {d} m along the x-y diagonal",
+                dur,
+                state(),
+                np.concatenate([home + d * diag, [0.0]]),
+            )
+        )
     c.append(Case("step_up_3m", "hover step 3 m up", 5.0, state(), np.array([0, 0, 4.0, 0])))
-    c.append(Case("step_down_3m", "hover step 3 m down (from z = 4 m)", 5.0, state(p=(0, 0, 4.0)),
-                  np.array([0, 0, 1.0, 0])))
+    c.append(
+        Case("step_down_3m", "hover step 3 m down (from z = 4 m)", 5.0, state(p=(0, 0, 4.0)), np.array([0, 0, 1.0, 0]))
+    )
     for deg in (90, 180):
-        c.append(Case(f"yaw_{deg}", f"yaw step {deg} deg in place", 8.0, state(),
-                      np.array([0, 0, 1.0, math.radians(deg)]), yaw_check=True))
+        c.append(
+            Case(
+                f"yaw_{deg}",
+                f"yaw step {deg} deg in place",
+                8.0,
+                state(),
+                np.array([0, 0, 1.0, math.radians(deg)]),
+                yaw_check=True,
+            )
+        )
     for deg in (60, 120, 180):
-        c.append(Case(f"tilt_{deg}", f"start at rest tilted {deg} deg (roll), hold the start point", 5.0,
-                      state(q=quat_axis_angle((1, 0, 0), math.radians(deg))), np.array([0, 0, 1.0, 0]),
-                      tilt_grace_s=1.0 if deg > 60 else 0.0))
+        c.append(
+            Case(
+                f"tilt_{deg}",
+                f"start at rest tilted {deg} deg (roll), hold the start point",
+                5.0,
+                state(q=quat_axis_angle((1, 0, 0), math.radians(deg))),
+                np.array([0, 0, 1.0, 0]),
+                tilt_grace_s=1.0 if deg > 60 else 0.0,
+            )
+        )
     for s in (0, 1):
-        c.append(Case(f"spin_{s}", f"start at 5 m/s and 5 rad/s, random directions (seed {s})", 5.0,
-                      _random_start(SEED + s), np.array([0, 0, 1.0, 0])))
-    c.append(Case("circle_12", "12 m/s circle (r 5 m) entered from hover at full reference speed", 6.0,
-                  state(p=(0.0, 5.0, 1.0)),
-                  track=lambda af: SteadyCircle(12.0, 6.0, airframe=af), tol=TRACK_TOL))
-    c.append(Case("kicks_circle_7", "7 m/s circle, kicks of 3 m/s and 10 rad/s every 2 s", 10.0,
-                  None, track=lambda af: SteadyCircle(7.0, 10.0, airframe=af), kicks=_kicks(SEED + 7),
-                  tol=TRACK_TOL))
+        c.append(
+            Case(
+                f"spin_{s}",
+                f"start at 5 m/s and 5 rad/s, random directions (seed {s})",
+                5.0,
+                _random_start(SEED + s),
+                np.array([0, 0, 1.0, 0]),
+            )
+        )
+    c.append(
+        Case(
+            "circle_12",
+            "12 m/s circle (r 5 m) entered from hover at full reference speed",
+            6.0,
+            state(p=(0.0, 5.0, 1.0)),
+            track=lambda af: SteadyCircle(12.0, 6.0, airframe=af),
+            tol=TRACK_TOL,
+        )
+    )
+    c.append(
+        Case(
+            "kicks_circle_7",
+            "7 m/s circle, kicks of 3 m/s and 10 rad/s every 2 s",
+            10.0,
+            None,
+            track=lambda af: SteadyCircle(7.0, 10.0, airframe=af),
+            kicks=_kicks(SEED + 7),
+            tol=TRACK_TOL,
+        )
+    )
     return c
 
 
@@ -187,8 +246,8 @@ def cases(quick: bool = False, names: Sequence[str] | None = None) -> list[Case]
         missing = [n for n in names if n not in byname]
         if missing:
             from .errors import ConfigError
-            raise ConfigError(f"--cases: unknown case(s) {', '.join(missing)}; expected names from "
-                              f"{', '.join(byname)}")
+
+            raise ConfigError(f"--cases: unknown case(s) {', '.join(missing)}; expected names from {', '.join(byname)}")
         return [byname[n] for n in names]
     return [c for c in CASES if c.name in QUICK] if quick else list(CASES)
 
@@ -204,6 +263,7 @@ def hover_rows(cfg, target) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Flying one case
 
+
 @dataclass
 class Result:
     config: str
@@ -215,7 +275,7 @@ class Result:
     max_tilt_deg: float
     max_error_m: float
     final_error_m: float
-    failures: dict = field(default_factory=dict)   #: status name -> steps
+    failures: dict = field(default_factory=dict)  #: status name -> steps
     bad_commands: int = 0
     step_mean_us: float = 0.0
     step_max_us: float = 0.0
@@ -304,12 +364,14 @@ def fly_case(solver, cfg, case: Case, seed: int = SEED, plant=None, step: Callab
     reasons = []
     t_hit = _hold_time(ok, t, HOLD_S)
     if t_hit is None:
-        reasons.append(f"never within {case.tol} m" + (f" and {YAW_TOL} rad" if case.yaw_check else "")
-                       + f" for {HOLD_S:g} s")
+        reasons.append(
+            f"never within {case.tol} m" + (f" and {YAW_TOL} rad" if case.yaw_check else "") + f" for {HOLD_S:g} s"
+        )
     if not ok[-1]:
-        reasons.append(f"off target at the end ({err[-1]:.2f} m" + (f", {att[-1]:.2f} rad" if case.yaw_check else "")
-                       + ")")
-    for k in range(len(case.kicks)):   # after each kick: back on the reference before the next one
+        reasons.append(
+            f"off target at the end ({err[-1]:.2f} m" + (f", {att[-1]:.2f} rad" if case.yaw_check else "") + ")"
+        )
+    for k in range(len(case.kicks)):  # after each kick: back on the reference before the next one
         t_end = case.kicks[k + 1][0] if k + 1 < len(case.kicks) else case.duration
         win = (t > t_end - HOLD_S - 1e-9) & (t < t_end - 1e-9)
         if not ok[win].all():
@@ -322,18 +384,30 @@ def fly_case(solver, cfg, case: Case, seed: int = SEED, plant=None, step: Callab
     if len(ts) < steps + 1:
         reasons.append("state diverged")
     su = np.array(steps_us) if steps_us else np.zeros(1)
-    return Result(config=cfg.name, model="", case=case.name, success=not reasons, reason="; ".join(reasons),
-                  time_to_target_s=t_hit, max_tilt_deg=float(tilt.max()), max_error_m=float(err.max()),
-                  final_error_m=float(err[-1]), failures=failures, bad_commands=bad,
-                  step_mean_us=float(su.mean()), step_max_us=float(su.max()))
+    return Result(
+        config=cfg.name,
+        model="",
+        case=case.name,
+        success=not reasons,
+        reason="; ".join(reasons),
+        time_to_target_s=t_hit,
+        max_tilt_deg=float(tilt.max()),
+        max_error_m=float(err.max()),
+        final_error_m=float(err[-1]),
+        failures=failures,
+        bad_commands=bad,
+        step_mean_us=float(su.mean()),
+        step_max_us=float(su.max()),
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Solvers of the matrix
 
+
 @dataclass
 class Entry:
-    label: str          #: "quad_paper / nominal"
+    label: str  #: "quad_paper / nominal"
     config_path: str
     model_path: str | None
 
@@ -341,24 +415,27 @@ class Entry:
 def default_entries(root: Path) -> list[Entry]:
     """The shipped quadrotor configs, nominal, and quad_paper with the example residual."""
     root = Path(root)
-    out = [Entry("quad_paper / nominal", str(root / "configs/quad_paper.toml"), None),
-           Entry("quad_paper / N-3-32", str(root / "configs/quad_paper.toml"),
-                 str(root / "examples/residual_n3_32.pt")),
-           Entry("race_quad / nominal", str(root / "configs/race_quad.toml"), None)]
+    out = [
+        Entry("quad_paper / nominal", str(root / "configs/quad_paper.toml"), None),
+        Entry("quad_paper / N-3-32", str(root / "configs/quad_paper.toml"), str(root / "examples/residual_n3_32.pt")),
+        Entry("race_quad / nominal", str(root / "configs/race_quad.toml"), None),
+    ]
     return [e for e in out if Path(e.config_path).is_file() and (e.model_path is None or Path(e.model_path).is_file())]
 
 
 def build_entry(entry: Entry, work: Path):
     import nmpcgen
     from .config import load_config
+
     cfg = load_config(entry.config_path)
     tag = entry.label.replace(" / ", "_").replace("-", "").lower()
     out = nmpcgen.build(cfg, entry.model_path, out_dir=Path(work) / tag)
     return cfg, nmpcgen.load(out)
 
 
-def run_matrix(entries: Sequence[Entry], work: Path, quick: bool = False, names=None,
-               progress: bool = True) -> list[Result]:
+def run_matrix(
+    entries: Sequence[Entry], work: Path, quick: bool = False, names=None, progress: bool = True
+) -> list[Result]:
     results = []
     for e in entries:
         cfg, solver = build_entry(e, work)
@@ -374,30 +451,40 @@ def run_matrix(entries: Sequence[Entry], work: Path, quick: bool = False, names=
 def line(r: Result) -> str:
     ttt = f"{r.time_to_target_s:5.2f} s" if r.time_to_target_s is not None else "   -   "
     fails = ", ".join(f"{k} {v}" for k, v in sorted(r.failures.items())) or "-"
-    return (f"{r.model:<22} {r.case:<15} {'ok  ' if r.success else 'FAIL'} target {ttt} tilt "
-            f"{r.max_tilt_deg:5.1f} deg  max err {r.max_error_m:7.2f} m  failures {fails}"
-            + (f"  ({r.reason})" if r.reason else ""))
+    return (
+        f"{r.model:<22} {r.case:<15} {'ok  ' if r.success else 'FAIL'} target {ttt} tilt "
+        f"{r.max_tilt_deg:5.1f} deg  max err {r.max_error_m:7.2f} m  failures {fails}"
+        + (f"  ({r.reason})" if r.reason else "")
+    )
 
 
 def markdown(results: Sequence[Result], meta: dict) -> str:
-    out = ["# Closed-loop robustness matrix", "",
-           f"Generated by `{meta['command']}` with nmpcgen {meta['version']} ({meta['seconds']:.0f} s). "
-           f"Simulator: SimplifiedSim with drag, force/torque and motor noise; 50 Hz; every step "
-           f"`set_reference` (a hover at the target, or the trajectory's window), `prepare`, `feedback`. "
-           f"Success: within {HOVER_TOL} m of a hover target (yaw steps: also within {YAW_TOL} rad) or "
-           f"{TRACK_TOL} m of a tracked reference, held {HOLD_S:g} s (after every kick) and at the end; "
-           f"tilt within the config's limit; every command finite and inside its bounds.", ""]
+    out = [
+        "# Closed-loop robustness matrix",
+        "",
+        f"Generated by `{meta['command']}` with nmpcgen {meta['version']} ({meta['seconds']:.0f} s). "
+        f"Simulator: SimplifiedSim with drag, force/torque and motor noise; 50 Hz; every step "
+        f"`set_reference` (a hover at the target, or the trajectory's window), `prepare`, `feedback`. "
+        f"Success: within {HOVER_TOL} m of a hover target (yaw steps: also within {YAW_TOL} rad) or "
+        f"{TRACK_TOL} m of a tracked reference, held {HOLD_S:g} s (after every kick) and at the end; "
+        f"tilt within the config's limit; every command finite and inside its bounds.",
+        "",
+    ]
     ok = sum(r.success for r in results)
     out.append(f"**{ok} of {len(results)} cases succeed.**")
     out.append("")
-    out.append("| solver | case | success | time to target [s] | max tilt [deg] | max error [m] | "
-               "failed steps by status | why not |")
+    out.append(
+        "| solver | case | success | time to target [s] | max tilt [deg] | max error [m] | "
+        "failed steps by status | why not |"
+    )
     out.append("|---|---|---|---|---|---|---|---|")
     for r in results:
         ttt = f"{r.time_to_target_s:.2f}" if r.time_to_target_s is not None else "–"
         fails = ", ".join(f"{k} {v}" for k, v in sorted(r.failures.items())) or "–"
-        out.append(f"| {r.model} | {r.case} | {'yes' if r.success else '**no**'} | {ttt} | "
-                   f"{r.max_tilt_deg:.0f} | {r.max_error_m:.2f} | {fails} | {r.reason or '–'} |")
+        out.append(
+            f"| {r.model} | {r.case} | {'yes' if r.success else '**no**'} | {ttt} | "
+            f"{r.max_tilt_deg:.0f} | {r.max_error_m:.2f} | {fails} | {r.reason or '–'} |"
+        )
     out.append("")
     out.append("Cases:")
     for c in CASES:
@@ -408,6 +495,7 @@ def markdown(results: Sequence[Result], meta: dict) -> str:
 def main(a) -> int:
     import sys
     from . import __version__
+
     root = Path(__file__).resolve().parent.parent
     work = Path(getattr(a, "work", None) or "generated/robust")
     names = getattr(a, "cases", None)
@@ -434,8 +522,15 @@ def main(a) -> int:
 # What the safeguards cost
 
 #: the closed loop without any safeguard (nmpcgen before the [robust] table)
-PLAIN = dict(attitude_error="components", position_clamp=0.0, jump_iterations=0, attitude_first=None,
-             tilt_max=0.0, approach_speed=0.0, lm=0.0)
+PLAIN = dict(
+    attitude_error="components",
+    position_clamp=0.0,
+    jump_iterations=0,
+    attitude_first=None,
+    tilt_max=0.0,
+    approach_speed=0.0,
+    lm=0.0,
+)
 
 
 def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> list[dict]:
@@ -449,6 +544,7 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
 
     import nmpcgen
     from .config import RobustConfig, load_config
+
     base = load_config(config_path)
     variants = {
         "plain (no safeguards)": PLAIN,
@@ -471,7 +567,7 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
             t = i * CONTROL_DT
             X, U = circle.sample_grid(t, cfg.ocp.dt, N + 1)
             yref = np.hstack([X, U])
-            if kind == "tilt":   # a reference tilted 80 deg about x: the tilt penalty acts at every node
+            if kind == "tilt":  # a reference tilted 80 deg about x: the tilt penalty acts at every node
                 yref[:, 3:7] = quat_axis_angle((1, 0, 0), math.radians(80.0))
             xm = x.copy()
             if kind == "jump":
@@ -489,7 +585,7 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
     gc.disable()
     try:
         for _ in range(rounds):
-            for (label, kind) in rows:
+            for label, kind in rows:
                 cfg, s = solvers[label]
                 s.raise_on_error = False
                 rows[(label, kind)].append(flight(s, cfg, kind))
@@ -505,10 +601,10 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
 
 
 def costs_markdown(rows) -> str:
-    what = {"calm": "calm (2 m/s circle)", "jump": "x0 off by 1 m/s every step",
-            "tilt": "reference tilted 80 deg"}
+    what = {"calm": "calm (2 m/s circle)", "jump": "x0 off by 1 m/s every step", "tilt": "reference tilted 80 deg"}
     lines = ["| solver | flight | step median [us] | / plain, calm |", "|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['variant']} | {what[r['flight']]} | {r['step_median_us']:.1f} | "
-                     f"{r['ratio_to_plain_calm']:.2f} |")
+        lines.append(
+            f"| {r['variant']} | {what[r['flight']]} | {r['step_median_us']:.1f} | {r['ratio_to_plain_calm']:.2f} |"
+        )
     return "\n".join(lines) + "\n"

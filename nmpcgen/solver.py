@@ -9,6 +9,7 @@ Per control step::
 
 ``solver.timings`` holds the last step's per-phase wall times in microseconds.
 """
+
 from __future__ import annotations
 
 import functools
@@ -30,36 +31,68 @@ def check_module(lib, ffi, man: dict, art_dir) -> None:
     """Compare the compiled module's own name, dims and slot layout with the manifest's; a mismatch
     (an edited manifest: the C would read or write past its buffers) is an :class:`ArtefactError`."""
     from .build import module_layout
+
     got = module_layout(lib, ffi)
     d = man["dims"]
     res = man.get("residual") or {}
     offs = res.get("offsets") or {}
     cons = man.get("constraints") or {}
-    want = {"name": man["name"], "NX": d["nx"], "NU": d["nu"], "NY": d["ny"], "N": d["N"], "DT": d["dt"],
-            "NG": cons.get("ng", 0), "NS": cons.get("ns", 0), "NCP": cons.get("ncp", 0), "RESIDUAL_ORDER": res.get("order", 0),
-            "NIN": res.get("n_in", 0), "NOUT": res.get("n_out", 0), "NSLOT": res.get("nslot", 0)}
+    want = {
+        "name": man["name"],
+        "NX": d["nx"],
+        "NU": d["nu"],
+        "NY": d["ny"],
+        "N": d["N"],
+        "DT": d["dt"],
+        "NG": cons.get("ng", 0),
+        "NS": cons.get("ns", 0),
+        "NCP": cons.get("ncp", 0),
+        "RESIDUAL_ORDER": res.get("order", 0),
+        "NIN": res.get("n_in", 0),
+        "NOUT": res.get("n_out", 0),
+        "NSLOT": res.get("nslot", 0),
+    }
     for key, macro in (("zbar", "SLOT_ZBAR"), ("gbar", "SLOT_GBAR"), ("J", "SLOT_J"), ("H", "SLOT_H")):
         if res:
             want[macro] = -1 if offs.get(key) is None else offs[key]
-    names = {"name": "name", "NX": "dims.nx", "NU": "dims.nu", "NY": "dims.ny", "N": "dims.N", "DT": "dims.dt",
-             "NG": "constraints.ng", "NS": "constraints.ns", "NCP": "constraints.ncp", "RESIDUAL_ORDER": "residual.order", "NIN": "residual.n_in",
-             "NOUT": "residual.n_out", "NSLOT": "residual.nslot", "SLOT_ZBAR": "residual.offsets.zbar",
-             "SLOT_GBAR": "residual.offsets.gbar", "SLOT_J": "residual.offsets.J", "SLOT_H": "residual.offsets.H"}
+    names = {
+        "name": "name",
+        "NX": "dims.nx",
+        "NU": "dims.nu",
+        "NY": "dims.ny",
+        "N": "dims.N",
+        "DT": "dims.dt",
+        "NG": "constraints.ng",
+        "NS": "constraints.ns",
+        "NCP": "constraints.ncp",
+        "RESIDUAL_ORDER": "residual.order",
+        "NIN": "residual.n_in",
+        "NOUT": "residual.n_out",
+        "NSLOT": "residual.nslot",
+        "SLOT_ZBAR": "residual.offsets.zbar",
+        "SLOT_GBAR": "residual.offsets.gbar",
+        "SLOT_J": "residual.offsets.J",
+        "SLOT_H": "residual.offsets.H",
+    }
     for key, value in want.items():
         if got[key] != value:
             g = got[key]
             g = int(g) if isinstance(g, float) and g.is_integer() and key != "DT" else g
-            raise ArtefactError(f"{Path(art_dir) / 'manifest.json'}: {names[key]} is {value!r} but the compiled "
-                                f"solver has {g!r}; the manifest does not describe these sources "
-                                f"(regenerate with nmpcgen build)")
+            raise ArtefactError(
+                f"{Path(art_dir) / 'manifest.json'}: {names[key]} is {value!r} but the compiled "
+                f"solver has {g!r}; the manifest does not describe these sources "
+                f"(regenerate with nmpcgen build)"
+            )
 
 
 def _as_array(value, shape, name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a float array of shape {tuple(shape)}, got "
-                         f"{type(value).__name__} of {np.asarray(value).dtype}") from None
+        raise InputError(
+            f"{name}: expected a float array of shape {tuple(shape)}, got "
+            f"{type(value).__name__} of {np.asarray(value).dtype}"
+        ) from None
     if arr.shape != tuple(shape):
         raise InputError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     return np.ascontiguousarray(arr)
@@ -74,21 +107,25 @@ def _exclusive(method):
     solver raises :class:`ConcurrentUseError` instead of letting two threads share the C workspace
     (the C API is not re-entrant per solver instance).  Calls from within a method of the same thread
     (``step`` calls ``prepare``) pass."""
+
     @functools.wraps(method)
     def guarded(self, *args, **kwargs):
         me = threading.get_ident()
         if self._owner == me:
             return method(self, *args, **kwargs)
         if not self._busy.acquire(blocking=False):
-            raise ConcurrentUseError(f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
-                                     f"another thread is inside a call of the same solver; one Solver serves "
-                                     f"one thread at a time (load one solver per thread, or serialise the calls)")
+            raise ConcurrentUseError(
+                f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
+                f"another thread is inside a call of the same solver; one Solver serves "
+                f"one thread at a time (load one solver per thread, or serialise the calls)"
+            )
         self._owner = me
         try:
             return method(self, *args, **kwargs)
         finally:
             self._owner = None
             self._busy.release()
+
     return guarded
 
 
@@ -101,8 +138,16 @@ class Solver:
 
     _owner = None
 
-    def __init__(self, art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-                 verify: bool = True, overlap: bool | None = None, warmup: bool = True):
+    def __init__(
+        self,
+        art_dir,
+        device: str = "cpu",
+        raise_on_error: bool = True,
+        threads: int | None = None,
+        verify: bool = True,
+        overlap: bool | None = None,
+        warmup: bool = True,
+    ):
         self._busy = threading.Lock()
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
@@ -117,10 +162,12 @@ class Solver:
         self.ffi, self.lib = mod.ffi, mod.lib
         check_module(self.lib, self.ffi, man, self.dir)
         from .artefact import describe_unlisted, unlisted
+
         #: Files in the folder that the manifest does not list (never compiled or loaded; see inspect).
         self.unlisted = unlisted(self.dir, man)
         if self.unlisted:
             import warnings
+
             warnings.warn(f"{self.dir}: {describe_unlisted(self.unlisted)}", UnlistedFilesWarning, stacklevel=3)
         self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
@@ -134,27 +181,33 @@ class Solver:
         self.nin = 0
         if res:
             from .layout import SlotLayout
+
             self.layout = SlotLayout(res["n_in"], res["n_out"], res["order"])
             self.nslot, self.nin = self.layout.nslot, self.layout.n_in
             if backend_of(self.backend).torch_at_runtime:  # else the C computes the slots in prepare()
                 from .residual import Linearizer, set_threads
+
                 if threads is not None:
                     set_threads(threads)
                 lin_path = self.dir / f"{self.name}_linearizer.pt"
                 self.linearizer = Linearizer.load(lin_path, device=device)
                 if self.linearizer.layout != self.layout:
-                    raise ArtefactError(f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
-                                        f"match the manifest's {self.layout}")
+                    raise ArtefactError(
+                        f"{lin_path}: linearizer layout {self.linearizer.layout} does not "
+                        f"match the manifest's {self.layout}"
+                    )
             buf = self._fn("residual_buffer")(self._s)
-            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot),
-                                       dtype=np.float64).reshape(self.N, self.nslot)
+            self.slots = np.frombuffer(self.ffi.buffer(buf, 8 * self.N * self.nslot), dtype=np.float64).reshape(
+                self.N, self.nslot
+            )
             self._z = np.zeros((self.N, self.nin))
             self._zp = self.ffi.cast("double *", self._z.ctypes.data)
         self.device = device
         #: Run the network phase on a worker thread while the C computes the network-independent
         #: part of the preparation (see :meth:`prepare`); default: on when the network runs on a GPU.
-        self.overlap = (str(device).startswith("cuda") if overlap is None else bool(overlap)) \
-            and self.linearizer is not None
+        self.overlap = (
+            str(device).startswith("cuda") if overlap is None else bool(overlap)
+        ) and self.linearizer is not None
         self._worker = None
         self._u0 = np.zeros(self.nu)
         self._u0p = self.ffi.cast("double *", self._u0.ctypes.data)
@@ -162,8 +215,15 @@ class Solver:
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
         # constraints: the layout of rows, slacks and parameters (nmpcgen.constraints)
-        self.constraints = man.get("constraints") or {"ng": 0, "ns": 0, "ncp": 0, "items": [], "rows": [],
-                                                      "func_rows": [], "params": []}
+        self.constraints = man.get("constraints") or {
+            "ng": 0,
+            "ns": 0,
+            "ncp": 0,
+            "items": [],
+            "rows": [],
+            "func_rows": [],
+            "params": [],
+        }
         c = self.constraints
         self.ng, self.ns, self.ncp = c["ng"], c["ns"], c["ncp"]
         self._cp = np.zeros(max(self.ncp, 1))
@@ -173,8 +233,9 @@ class Solver:
         #: run-time parameters: name -> (offset, size) in one node's parameter vector
         self.parameters = {r["name"]: (r["offset"], r["size"]) for r in params["runtime"]}
         self.npar = int(params["npar"])
-        self._par = np.tile(np.array([v for r in params["runtime"] for v in r["nominal"]], dtype=float),
-                            (self.N, 1)).reshape(self.N, self.npar)
+        self._par = np.tile(
+            np.array([v for r in params["runtime"] for v in r["nominal"]], dtype=float), (self.N, 1)
+        ).reshape(self.N, self.npar)
         self.tunable = hasattr(self.lib, f"{self.name}_nmpc_set_weights")
         self.timings = {"network_us": 0.0, "prepare_us": 0.0, "feedback_us": 0.0}
         self.last_status = 0
@@ -204,8 +265,9 @@ class Solver:
         z = np.zeros((self.N, self.nin)) if self.nslot else None
         slots = None
         if self.linearizer is not None:
-            slots = np.frombuffer(self.ffi.buffer(self._fn("residual_buffer")(scratch), 8 * self.N * self.nslot),
-                                  dtype=np.float64).reshape(self.N, self.nslot)
+            slots = np.frombuffer(
+                self.ffi.buffer(self._fn("residual_buffer")(scratch), 8 * self.N * self.nslot), dtype=np.float64
+            ).reshape(self.N, self.nslot)
         for _ in range(self.WARMUP_STEPS):
             if slots is not None:
                 self._fn("features")(scratch, self._ptr(z))
@@ -215,6 +277,7 @@ class Solver:
             self._fn("shift")(scratch)
         if self.overlap:  # start the worker thread now rather than in the first step
             from concurrent.futures import ThreadPoolExecutor
+
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
             self._worker.submit(lambda: None).result()
         if self.linearizer is not None:  # the next call brings this solver's arrays back into the cache
@@ -293,8 +356,9 @@ class Solver:
         array (one row per node, for time-varying parameters).  Parameters not named keep their
         values.  Raises InputError for an unknown name, a wrong shape or a non-finite value, and
         then changes nothing."""
-        if stage is not None and (isinstance(stage, bool) or not isinstance(stage, (int, np.integer))
-                                  or not 0 <= stage < self.N):
+        if stage is not None and (
+            isinstance(stage, bool) or not isinstance(stage, (int, np.integer)) or not 0 <= stage < self.N
+        ):
             raise InputError(f"stage: expected a node index 0 <= stage < {self.N} or None (every node), got {stage!r}")
         new = self._par.copy()
         for name, value in values.items():
@@ -305,8 +369,9 @@ class Solver:
             try:
                 arr = np.asarray(value, dtype=np.float64)
             except (TypeError, ValueError):
-                raise InputError(f"{name}: expected a number or an array of {n}, got {type(value).__name__} "
-                                 f"{value!r}") from None
+                raise InputError(
+                    f"{name}: expected a number or an array of {n}, got {type(value).__name__} {value!r}"
+                ) from None
             shapes = [(), (n,), (1, n)] if n == 1 else [(n,)]
             per_node = stage is None and arr.shape in ((self.N, n),) + (((self.N,),) if n == 1 else ())
             if arr.shape not in shapes and not per_node:
@@ -315,8 +380,8 @@ class Solver:
             if not np.all(np.isfinite(arr)):
                 raise InputError(f"{name}: expected finite values, got {arr.tolist()!r}")
             rows = slice(None) if stage is None else slice(stage, stage + 1)
-            new[rows, off:off + n] = arr.reshape(self.N, n) if per_node else arr.reshape(n)
-        for k in (range(self.N) if stage is None else (stage,)):
+            new[rows, off : off + n] = arr.reshape(self.N, n) if per_node else arr.reshape(n)
+        for k in range(self.N) if stage is None else (stage,):
             row = np.ascontiguousarray(new[k])
             self._check(self._fn("set_stage_parameters")(self._s, k, self._ptr(row)), "set_stage_parameters")
         self._par = new
@@ -326,12 +391,14 @@ class Solver:
         """The run-time parameters of every node: name -> (N, size) array."""
         P = np.zeros((self.N, max(self.npar, 1)))
         self._check(self._fn("get_parameters")(self._s, self._ptr(P)), "get_parameters")
-        return {name: P[:, off:off + n].copy() for name, (off, n) in self.parameters.items()}
+        return {name: P[:, off : off + n].copy() for name, (off, n) in self.parameters.items()}
 
     def _tunable(self, what):
         if not self.tunable:
-            raise InputError(f"{what}: this solver was generated with its weights and bounds compiled in "
-                             f"(tunable=False); regenerate it to set them at run time")
+            raise InputError(
+                f"{what}: this solver was generated with its weights and bounds compiled in "
+                f"(tunable=False); regenerate it to set them at run time"
+            )
 
     def _vec(self, value, n, name, positive=False, nonneg=False):
         if value is None:
@@ -375,8 +442,13 @@ class Solver:
     def weights(self) -> dict:
         """The current weights and bounds: Q, R, Q_terminal, u_min, u_max."""
         self._tunable("weights")
-        out = {"Q": np.zeros(self.nx), "R": np.zeros(self.nu), "Q_terminal": np.zeros(self.nx),
-               "u_min": np.zeros(self.nu), "u_max": np.zeros(self.nu)}
+        out = {
+            "Q": np.zeros(self.nx),
+            "R": np.zeros(self.nu),
+            "Q_terminal": np.zeros(self.nx),
+            "u_min": np.zeros(self.nu),
+            "u_max": np.zeros(self.nu),
+        }
         self._fn("get_weights")(self._s, *(self._ptr(out[k]) for k in ("Q", "R", "Q_terminal", "u_min", "u_max")))
         return out
 
@@ -415,12 +487,13 @@ class Solver:
         else:
             if self._worker is None:
                 from concurrent.futures import ThreadPoolExecutor
+
                 self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
             t0 = time.perf_counter_ns()
             self._fn("features")(self._s, self._zp)
             pending = self._worker.submit(self.linearizer, self._z, self.slots)
             st = self._fn("prepare_start")(self._s)
-            pending.result()   # re-raises the network's error, if any
+            pending.result()  # re-raises the network's error, if any
             t1 = time.perf_counter_ns()
             if st == 0:
                 st = self._fn("prepare_finish")(self._s)
@@ -458,8 +531,12 @@ class Solver:
     @_exclusive
     def info(self) -> dict:
         self._fn("get_info")(self._s, self._info)
-        return {"status": self._info.status, "status_name": self.status_name(self._info.status),
-                "qp_iterations": self._info.qp_iterations, "n_active": self._info.n_active}
+        return {
+            "status": self._info.status,
+            "status_name": self.status_name(self._info.status),
+            "qp_iterations": self._info.qp_iterations,
+            "n_active": self._info.n_active,
+        }
 
     # ---------------------------------------------------------------------------------------
     # constraints
@@ -467,8 +544,10 @@ class Solver:
         for i, it in enumerate(self.constraints["items"]):
             if it["name"] == name:
                 return i, it
-        raise InputError(f"constraint {name!r}: no such constraint; the solver has "
-                         f"{[it['name'] for it in self.constraints['items']] or 'none'}")
+        raise InputError(
+            f"constraint {name!r}: no such constraint; the solver has "
+            f"{[it['name'] for it in self.constraints['items']] or 'none'}"
+        )
 
     def constraint_params(self, name: str | None = None) -> dict:
         """The run-time constraint parameters, per constraint name and field (a tilt limit as
@@ -476,7 +555,7 @@ class Solver:
         self._fn("get_constraint_params")(self._s, self._ptr(self._cp))
         out: dict = {}
         for p in self.constraints["params"]:
-            v = self._cp[p["offset"]:p["offset"] + p["size"]].copy()
+            v = self._cp[p["offset"] : p["offset"] + p["size"]].copy()
             d = out.setdefault(p["constraint"], {})
             d[p["field"]] = v
             if p["field"] == "cos_max":
@@ -499,8 +578,10 @@ class Solver:
             fields["cos_max"] = float(np.cos(np.radians(deg)))
         for fld, val in fields.items():
             if fld not in mine:
-                raise InputError(f"constraint {name!r} ({it['kind']}): no parameter {fld!r}; expected one of "
-                                 f"{sorted(mine) + (['max_deg'] if 'cos_max' in mine else [])}")
+                raise InputError(
+                    f"constraint {name!r} ({it['kind']}): no parameter {fld!r}; expected one of "
+                    f"{sorted(mine) + (['max_deg'] if 'cos_max' in mine else [])}"
+                )
             p = mine[fld]
             arr = np.atleast_1d(np.asarray(val, dtype=float)).ravel()
             if arr.size != p["size"]:
@@ -508,12 +589,14 @@ class Solver:
             lo = -np.inf if p["range"][0] is None else p["range"][0]
             hi = np.inf if p["range"][1] is None else p["range"][1]
             if not np.all(np.isfinite(arr)) or np.any(arr < lo) or np.any(arr > hi):
-                raise InputError(f"constraint {name!r}.{fld}: value {arr.tolist()} is out of range; expected "
-                                 f"finite values in [{lo}, {hi}]")
-            cp[p["offset"]:p["offset"] + p["size"]] = arr
+                raise InputError(
+                    f"constraint {name!r}.{fld}: value {arr.tolist()} is out of range; expected "
+                    f"finite values in [{lo}, {hi}]"
+                )
+            cp[p["offset"] : p["offset"] + p["size"]] = arr
         if "min" in mine and "max" in mine:
             a, b = mine["min"], mine["max"]
-            lo, hi = cp[a["offset"]:a["offset"] + a["size"]], cp[b["offset"]:b["offset"] + b["size"]]
+            lo, hi = cp[a["offset"] : a["offset"] + a["size"]], cp[b["offset"] : b["offset"] + b["size"]]
             if np.any(lo >= hi):
                 raise InputError(f"constraint {name!r}: min {lo.tolist()} must be below max {hi.tolist()}")
         self._check(self._fn("set_constraint_params")(self._s, self._ptr(cp)), "set_constraint_params")
@@ -539,8 +622,9 @@ class Solver:
                 continue
             name = c["items"][c["func_rows"][row[1]][0]]["name"]
             out.setdefault(name, {}).setdefault(row[0], []).append(v)
-        return {n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])}
-                for n, d in out.items()}
+        return {
+            n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])} for n, d in out.items()
+        }
 
     @_exclusive
     def step(self, x0, yref) -> np.ndarray:
@@ -552,12 +636,19 @@ class Solver:
         return u0
 
 
-def load(art_dir, device: str = "cpu", raise_on_error: bool = True, threads: int | None = None,
-         overlap: bool | None = None, warmup: bool = True) -> Solver:
+def load(
+    art_dir,
+    device: str = "cpu",
+    raise_on_error: bool = True,
+    threads: int | None = None,
+    overlap: bool | None = None,
+    warmup: bool = True,
+) -> Solver:
     """Load a generated solver folder: checks the manifest, builds the module if needed.  ``overlap``
     (default: on for a ``cuda`` device) runs the network phase beside the network-independent C
     preparation (:meth:`Solver.prepare`).  ``warmup`` (default on) runs a few steps on a scratch
     instance before returning, so that the first real control step is not slowed by TorchScript's
     graph compilation and first-touch page faults (``solver.warmup_ms`` says how long it took)."""
-    return Solver(art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap,
-                  warmup=warmup)
+    return Solver(
+        art_dir, device=device, raise_on_error=raise_on_error, threads=threads, overlap=overlap, warmup=warmup
+    )

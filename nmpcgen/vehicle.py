@@ -15,6 +15,7 @@ arrives as a Python float (a scalar) or a ``casadi.DM`` column (a vector); a run
 symbol in the generated C.  Write the dynamics with CasADi arithmetic and element access
 (``p["mass"]``, ``p["rotor_x"][i]``) and both work.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -32,6 +33,7 @@ class _LazyCasadi:
 
     def __getattr__(self, name):
         import casadi
+
         return getattr(casadi, name)
 
 
@@ -157,14 +159,14 @@ class Model:
         off = 0
         for n in names:
             o = self.outputs[n]
-            yb = y[off:off + o.size]
+            yb = y[off : off + o.size]
             off += o.size
             add = ca.mtimes(self.rotation(x), yb) if o.frame == "body" else yb
             parts[o.state] = add if o.state not in parts else parts[o.state] + add
         blocks = []
         start = 0
         for b, n in self.states:
-            seg = xdot[start:start + n]
+            seg = xdot[start : start + n]
             if b in parts:
                 seg = seg + parts[b]
             blocks.append(seg)
@@ -175,6 +177,7 @@ class Model:
     def check(self, where: str = "model") -> "Model":
         """Validate the description; raises :class:`ModelError` naming the part, the value and what
         is allowed."""
+
         def err(part, msg):
             raise ModelError(f"{where}: {part}: {msg}")
 
@@ -184,8 +187,14 @@ class Model:
                 err(key, f"expected a non-empty list of (name, size) pairs, got {blocks!r}")
             seen = set()
             for i, b in enumerate(blocks):
-                if (not isinstance(b, (tuple, list)) or len(b) != 2 or not isinstance(b[0], str)
-                        or isinstance(b[1], bool) or not isinstance(b[1], int) or b[1] < 1):
+                if (
+                    not isinstance(b, (tuple, list))
+                    or len(b) != 2
+                    or not isinstance(b[0], str)
+                    or isinstance(b[1], bool)
+                    or not isinstance(b[1], int)
+                    or b[1] < 1
+                ):
                     err(f"{key}[{i}]", f"expected a (name, size >= 1) pair, got {b!r}")
                 if b[0] in seen:
                     err(f"{key}[{i}]", f"block name {b[0]!r} repeats")
@@ -205,34 +214,49 @@ class Model:
         for key, size in (("quaternion", 4), ("rates", 3), ("position", 3), ("velocity", 3)):
             v = getattr(self, key)
             if v is not None and (v not in names or sizes[v] != size):
-                err(key, f"expected the name of a state block of size {size} or None, got {v!r}; "
-                         f"state blocks are {list(self.states)!r}")
+                err(
+                    key,
+                    f"expected the name of a state block of size {size} or None, got {v!r}; "
+                    f"state blocks are {list(self.states)!r}",
+                )
         if not isinstance(self.parameters, Mapping):
             err("parameters", f"expected a table name -> number or list, got {self.parameters!r}")
         for k, v in self.parameters.items():
             vals = [v] if isinstance(v, (int, float)) and not isinstance(v, bool) else v
-            if (not isinstance(k, str) or not k.isidentifier() or not isinstance(vals, (list, tuple)) or not vals
-                    or any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e)
-                           for e in vals)):
+            if (
+                not isinstance(k, str)
+                or not k.isidentifier()
+                or not isinstance(vals, (list, tuple))
+                or not vals
+                or any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in vals)
+            ):
                 err(f"parameters.{k}", f"expected a finite number or a non-empty list of them, got {v!r}")
         for k, f in self.features.items():
-            if not isinstance(f, Feature) or isinstance(f.size, bool) or not isinstance(f.size, int) \
-                    or f.size < 1 or not callable(f.fn):
+            if (
+                not isinstance(f, Feature)
+                or isinstance(f.size, bool)
+                or not isinstance(f.size, int)
+                or f.size < 1
+                or not callable(f.fn)
+            ):
                 err(f"features.{k}", f"expected nmpcgen.vehicle.Feature(size >= 1, fn), got {f!r}")
         for k, o in self.outputs.items():
             if not isinstance(o, Output) or isinstance(o.size, bool) or not isinstance(o.size, int) or o.size < 1:
                 err(f"outputs.{k}", f"expected nmpcgen.vehicle.Output(size >= 1, state, frame), got {o!r}")
             if o.state not in names or sizes[o.state] != o.size:
-                err(f"outputs.{k}.state", f"expected a state block of size {o.size}, got {o.state!r}; "
-                                          f"state blocks are {list(self.states)!r}")
+                err(
+                    f"outputs.{k}.state",
+                    f"expected a state block of size {o.size}, got {o.state!r}; state blocks are {list(self.states)!r}",
+                )
             if o.frame not in FRAMES:
                 err(f"outputs.{k}.frame", f"expected one of {list(FRAMES)}, got {o.frame!r}")
             if o.frame == "body" and self.rotation is None:
-                err(f"outputs.{k}.frame", "frame 'body' needs the model's rotation(x) (body-to-world), "
-                                          "which is None")
+                err(f"outputs.{k}.frame", "frame 'body' needs the model's rotation(x) (body-to-world), which is None")
         ins, outs = self.residual
-        for key, blocks, offered in (("residual[0] (inputs)", ins, self.features),
-                                     ("residual[1] (outputs)", outs, self.outputs)):
+        for key, blocks, offered in (
+            ("residual[0] (inputs)", ins, self.features),
+            ("residual[1] (outputs)", outs, self.outputs),
+        ):
             for b in blocks:
                 if b not in offered:
                     err(key, f"unknown block {b!r}; expected one of {sorted(offered)}")
@@ -249,31 +273,37 @@ class Model:
             raise ModelError(f"{where}: dynamics(x, u, p) raised {type(exc).__name__}: {exc}") from None
         if not isinstance(xd, (ca.SX, ca.MX, ca.DM)) or xd.shape != (self.nx, 1):
             shape = getattr(xd, "shape", type(xd).__name__)
-            raise ModelError(f"{where}: dynamics(x, u, p): expected a CasADi column of {self.nx} (nx), "
-                             f"got {shape}")
+            raise ModelError(f"{where}: dynamics(x, u, p): expected a CasADi column of {self.nx} (nx), got {shape}")
         f = ca.Function("f", [x, u], [xd])
         rest = f(ca.DM(list(self.x_rest)), ca.DM(list(self.u_rest)))
         bad = [i for i, v in enumerate(rest.full().ravel()) if not math.isfinite(v)]
         if bad:
-            raise ModelError(f"{where}: dynamics at rest (x_rest, u_rest): x'[{bad[0]}] is "
-                             f"{float(rest[bad[0]])!r}; expected finite values")
+            raise ModelError(
+                f"{where}: dynamics at rest (x_rest, u_rest): x'[{bad[0]}] is "
+                f"{float(rest[bad[0]])!r}; expected finite values"
+            )
         for k, feat in self.features.items():
             try:
                 z = feat.fn(x, u, p)
             except Exception as exc:
                 raise ModelError(f"{where}: features.{k}(x, u, p) raised {type(exc).__name__}: {exc}") from None
             if not isinstance(z, (ca.SX, ca.MX, ca.DM)) or z.shape != (feat.size, 1):
-                raise ModelError(f"{where}: features.{k}: expected a CasADi column of {feat.size}, got "
-                                 f"{getattr(z, 'shape', type(z).__name__)}")
+                raise ModelError(
+                    f"{where}: features.{k}: expected a CasADi column of {feat.size}, got "
+                    f"{getattr(z, 'shape', type(z).__name__)}"
+                )
         if self.rotation is not None and any(o.frame == "body" for o in self.outputs.values()):
             Rm = self.rotation(x)
             if getattr(Rm, "shape", None) != (3, 3):
-                raise ModelError(f"{where}: rotation(x): expected a 3 x 3 CasADi matrix, got "
-                                 f"{getattr(Rm, 'shape', type(Rm).__name__)}")
+                raise ModelError(
+                    f"{where}: rotation(x): expected a 3 x 3 CasADi matrix, got "
+                    f"{getattr(Rm, 'shape', type(Rm).__name__)}"
+                )
 
 
 # ---------------------------------------------------------------------------------------------
 # The built-in models
+
 
 def quat_to_rot(q):
     """Rotation matrix (body to world) of the unit quaternion q = (w, x, y, z)."""
@@ -351,15 +381,25 @@ def quadrotor(airframe) -> Model:
     return Model(
         name="quadrotor",
         doc="x = [p, q (w,x,y,z), v (world), w (body rates)], u = 4 normalised rotor thrusts"
-        if n == 4 else f"x = [p, q (w,x,y,z), v (world), w (body rates)], u = {n} normalised rotor thrusts",
+        if n == 4
+        else f"x = [p, q (w,x,y,z), v (world), w (body rates)], u = {n} normalised rotor thrusts",
         states=(("p", 3), ("q", 4), ("v", 3), ("w", 3)),
         inputs=(("thrust", n),),
         dynamics=quadrotor_dynamics,
-        parameters=dict(mass=airframe.mass, inertia=list(airframe.inertia), rotor_x=list(airframe.rotor_x),
-                        rotor_y=list(airframe.rotor_y), yaw_coeff=list(airframe.yaw_coeff),
-                        max_thrust=airframe.max_thrust, gravity=airframe.gravity, f_ext=[0.0, 0.0, 0.0]),
+        parameters=dict(
+            mass=airframe.mass,
+            inertia=list(airframe.inertia),
+            rotor_x=list(airframe.rotor_x),
+            rotor_y=list(airframe.rotor_y),
+            yaw_coeff=list(airframe.yaw_coeff),
+            max_thrust=airframe.max_thrust,
+            gravity=airframe.gravity,
+            f_ext=[0.0, 0.0, 0.0],
+        ),
         features={
-            "v_body": Feature(3, lambda x, u, p: ca.mtimes(quat_to_rot(x[3:7]).T, x[7:10]), QUAD_FEATURES_DOC["v_body"]),
+            "v_body": Feature(
+                3, lambda x, u, p: ca.mtimes(quat_to_rot(x[3:7]).T, x[7:10]), QUAD_FEATURES_DOC["v_body"]
+            ),
             "v_world": Feature(3, lambda x, u, p: x[7:10], QUAD_FEATURES_DOC["v_world"]),
             "w": Feature(3, lambda x, u, p: x[10:13], QUAD_FEATURES_DOC["w"]),
             "q": Feature(4, lambda x, u, p: x[3:7], QUAD_FEATURES_DOC["q"]),
@@ -372,9 +412,16 @@ def quadrotor(airframe) -> Model:
         },
         x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * 9,
         u_rest=(airframe.mass * airframe.gravity / (n * airframe.max_thrust),) * n,
-        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05), R=(0.1,) * n,
-        u_min=(0.0,) * n, u_max=(1.0,) * n, residual=(("v_body",), ("a_body",)),
-        quaternion="q", rates="w", position="p", velocity="v", rotation=_rot_of_state,
+        Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05),
+        R=(0.1,) * n,
+        u_min=(0.0,) * n,
+        u_max=(1.0,) * n,
+        residual=(("v_body",), ("a_body",)),
+        quaternion="q",
+        rates="w",
+        position="p",
+        velocity="v",
+        rotation=_rot_of_state,
         rest_input="hover thrust",
     )
 
@@ -383,9 +430,9 @@ def double_integrator() -> Model:
     """x = [p, v] (world), u = commanded acceleration: p' = v, v' = u (the paper's Table II model)."""
     return Model(
         name="double_integrator",
-        doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u "
-        "(the paper's Table II model)",
-        states=(("p", 3), ("v", 3)), inputs=(("a_cmd", 3),),
+        doc="x = [p, v] (world), u = commanded acceleration a_cmd (m/s^2): p' = v, v' = u (the paper's Table II model)",
+        states=(("p", 3), ("v", 3)),
+        inputs=(("a_cmd", 3),),
         dynamics=lambda x, u, p: ca.vertcat(x[3:6], u),
         features={
             "p": Feature(3, lambda x, u, p: x[0:3], "world-frame position"),
@@ -393,9 +440,16 @@ def double_integrator() -> Model:
             "a_cmd": Feature(3, lambda x, u, p: u, "commanded acceleration (the input)"),
         },
         outputs={"a_world": Output(3, "v", "world", "world-frame acceleration: v' += y")},
-        x_rest=(0.0,) * 6, u_rest=(0.0,) * 3,
-        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05), R=(0.1,) * 3, u_min=(-20.0,) * 3, u_max=(20.0,) * 3,
-        residual=(("v_world",), ("a_world",)), position="p", velocity="v", rest_input="zero acceleration",
+        x_rest=(0.0,) * 6,
+        u_rest=(0.0,) * 3,
+        Q=(10.0, 10.0, 10.0, 0.05, 0.05, 0.05),
+        R=(0.1,) * 3,
+        u_min=(-20.0,) * 3,
+        u_max=(20.0,) * 3,
+        residual=(("v_world",), ("a_world",)),
+        position="p",
+        velocity="v",
+        rest_input="zero acceleration",
     )
 
 
@@ -424,8 +478,9 @@ def quadrotor_ctbr(airframe, ctbr) -> Model:
     states = (("p", 3), ("q", 4), ("v", 3)) + ((("w", 3),) if with_w else ())
     nx = 13 if with_w else 10
     rb = tuple(ctbr.rate_max)
-    params = dict(mass=airframe.mass, max_collective=n * airframe.max_thrust, gravity=airframe.gravity,
-                  f_ext=[0.0, 0.0, 0.0])
+    params = dict(
+        mass=airframe.mass, max_collective=n * airframe.max_thrust, gravity=airframe.gravity, f_ext=[0.0, 0.0, 0.0]
+    )
     if with_w:
         params["rate_time_constant"] = tau
     feats = {
@@ -441,19 +496,30 @@ def quadrotor_ctbr(airframe, ctbr) -> Model:
     if with_w:
         feats["w"] = Feature(3, lambda x, u, p: x[10:13], QUAD_FEATURES_DOC["w"])
         outs["alpha_body"] = Output(3, "w", "world", "angular acceleration: w' += y")
-    rate_doc = (f"w' = (w_cmd - w) / {tau:g} s" if with_w else "w = w_cmd")
+    rate_doc = f"w' = (w_cmd - w) / {tau:g} s" if with_w else "w = w_cmd"
     return Model(
         name="quadrotor_ctbr",
         doc=f"x = [p, q (w,x,y,z), v (world){', w (body rates)' if with_w else ''}], u = [collective thrust "
-            f"normalised to [0, 1] of {n} x max_thrust, body-rate commands (3, rad/s)], {rate_doc}",
-        states=states, inputs=(("collective", 1), ("rates", 3)), dynamics=ctbr_dynamics, parameters=params,
-        features=feats, outputs=outs,
+        f"normalised to [0, 1] of {n} x max_thrust, body-rate commands (3, rad/s)], {rate_doc}",
+        states=states,
+        inputs=(("collective", 1), ("rates", 3)),
+        dynamics=ctbr_dynamics,
+        parameters=params,
+        features=feats,
+        outputs=outs,
         x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * (nx - 4),
         u_rest=(airframe.mass * airframe.gravity / (n * airframe.max_thrust), 0.0, 0.0, 0.0),
         Q=(10.0, 10.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05) + ((0.05,) * 3 if with_w else ()),
-        R=(0.4, 0.2, 0.2, 0.2), u_min=(0.0,) + tuple(-r for r in rb), u_max=(1.0,) + rb,
-        residual=(("v_body",), ("a_body",)), quaternion="q", rates="w" if with_w else None, position="p",
-        velocity="v", rotation=_rot_of_state, rest_input="hover thrust, zero rates",
+        R=(0.4, 0.2, 0.2, 0.2),
+        u_min=(0.0,) + tuple(-r for r in rb),
+        u_max=(1.0,) + rb,
+        residual=(("v_body",), ("a_body",)),
+        quaternion="q",
+        rates="w" if with_w else None,
+        position="p",
+        velocity="v",
+        rotation=_rot_of_state,
+        rest_input="hover thrust, zero rates",
     )
 
 
@@ -467,8 +533,10 @@ def load_model_file(path, where: str = "model") -> Model:
     attribute ``MODEL``).  Errors name the file and what is missing."""
     path = Path(path)
     if not path.is_file():
-        raise ModelError(f"{where}: model file {str(path)!r} not found; expected a Python file that defines "
-                         f"model() -> nmpcgen.vehicle.Model")
+        raise ModelError(
+            f"{where}: model file {str(path)!r} not found; expected a Python file that defines "
+            f"model() -> nmpcgen.vehicle.Model"
+        )
     mod_name = f"nmpcgen_user_model_{abs(hash(str(path.resolve())))}"
     spec = importlib.util.spec_from_file_location(mod_name, path)
     module = importlib.util.module_from_spec(spec)
@@ -486,8 +554,10 @@ def load_model_file(path, where: str = "model") -> Model:
     elif hasattr(module, "MODEL"):
         m = module.MODEL
     else:
-        raise ModelError(f"{where}: model file {str(path)!r} defines neither model() nor MODEL; expected "
-                         f"model() -> nmpcgen.vehicle.Model")
+        raise ModelError(
+            f"{where}: model file {str(path)!r} defines neither model() nor MODEL; expected "
+            f"model() -> nmpcgen.vehicle.Model"
+        )
     if not isinstance(m, Model):
         raise ModelError(f"{where}: {path}: model() returned {type(m).__name__}; expected nmpcgen.vehicle.Model")
     m.check(f"{where} ({path})")
@@ -498,7 +568,7 @@ def load_model_file(path, where: str = "model") -> Model:
 def resolve(model: str, airframe, base_dir=None, ctbr=None) -> Model:
     """The Model a config names: a built-in, or ``file:PATH`` (relative to ``base_dir``)."""
     if isinstance(model, str) and model.startswith(FILE_PREFIX):
-        rel = model[len(FILE_PREFIX):]
+        rel = model[len(FILE_PREFIX) :]
         if not rel:
             raise ConfigError(f"model: value {model!r} names no file; expected 'file:PATH' (relative to the config)")
         path = Path(rel)
@@ -512,7 +582,10 @@ def resolve(model: str, airframe, base_dir=None, ctbr=None) -> Model:
     if model == "quadrotor_ctbr":
         if ctbr is None:
             from .config import CtbrConfig
+
             ctbr = CtbrConfig()
         return quadrotor_ctbr(airframe, ctbr)
-    raise ConfigError(f"model: unknown nominal model {model!r}; expected one of {sorted(BUILTIN)} or "
-                      f"'file:PATH' (a Python model file relative to the config)")
+    raise ConfigError(
+        f"model: unknown nominal model {model!r}; expected one of {sorted(BUILTIN)} or "
+        f"'file:PATH' (a Python model file relative to the config)"
+    )

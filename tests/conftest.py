@@ -59,6 +59,7 @@ def pytest_runtest_makereport(item, call):
     outcome = yield
     rep = outcome.get_result()
     from matrix import drain
+
     cases = drain()
     if cases:
         rep.user_properties.append(("matrix", cases))

@@ -1,4 +1,5 @@
 """Shared helpers of the tests: RTI to convergence at a fixed x0."""
+
 import numpy as np
 
 

@@ -1,5 +1,6 @@
 """Counts the cases of the fault and bad-input matrix; conftest prints them at the end of the run
 (also under pytest-xdist: each report carries the cases its test recorded)."""
+
 CASES: list[tuple[str, str, bool]] = []
 
 

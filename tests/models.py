@@ -1,4 +1,5 @@
 """Residual models for the tests, saved as TorchScript, and their exact CasADi expressions."""
+
 import casadi as ca
 import numpy as np
 import torch
@@ -26,14 +27,20 @@ def quadratic(n_in, n_out, seed=0, scale=0.1):
     M = m.M.detach().numpy().copy()
 
     def exact(z):
-        return ca.vertcat(*[b[i] + ca.mtimes(ca.DM(a[i:i + 1]), z) + ca.mtimes(z.T, ca.mtimes(ca.DM(M[i]), z))
-                            for i in range(len(b))])
+        return ca.vertcat(
+            *[
+                b[i] + ca.mtimes(ca.DM(a[i : i + 1]), z) + ca.mtimes(z.T, ca.mtimes(ca.DM(M[i]), z))
+                for i in range(len(b))
+            ]
+        )
+
     return m, exact
 
 
 def tanh_mlp(n_in, n_out, width=16, layers=1, seed=0, output_scale=1.0):
-    m = nets.mlp(n_in, n_out, layers, width, activation="tanh", seed=seed, output_scale=output_scale,
-                 dtype=torch.float64)
+    m = nets.mlp(
+        n_in, n_out, layers, width, activation="tanh", seed=seed, output_scale=output_scale, dtype=torch.float64
+    )
     return m
 
 

@@ -1,5 +1,6 @@
 """The three ways the network reaches the C: taylor (torch slots), c-taylor (MLP slots computed in
 the C) and casadi (the exact MLP in every RK4 stage: the paper's naive approach)."""
+
 import copy
 import shutil
 import subprocess
@@ -103,19 +104,35 @@ int main(void)
 
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 #: the builds and which blocking of <name>_mlp.c each one takes (see the #if chain in ctaylor.render)
-BUILDS = {"native -O3 (AVX-512 here: 10 x 2 vectors)": (["gcc", "-O3", "-march=native"], None),
-          "x86-64-v3 -O3 (AVX2: 6 x 1)": (["gcc", "-O3", "-march=x86-64-v3"], None),
-          "x86-64 -O2 (plain C: 3 x 1)": (["gcc", "-O2"], None),
-          "aarch64 -O3 under qemu (NEON: 6 x 1)": (["aarch64-linux-gnu-gcc", "-O3"],
-                                                   ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"])}
+BUILDS = {
+    "native -O3 (AVX-512 here: 10 x 2 vectors)": (["gcc", "-O3", "-march=native"], None),
+    "x86-64-v3 -O3 (AVX2: 6 x 1)": (["gcc", "-O3", "-march=x86-64-v3"], None),
+    "x86-64 -O2 (plain C: 3 x 1)": (["gcc", "-O2"], None),
+    "aarch64 -O3 under qemu (NEON: 6 x 1)": (
+        ["aarch64-linux-gnu-gcc", "-O3"],
+        ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"],
+    ),
+}
 
 
 def _every_activation(dtype):
     nn = torch.nn
     torch.manual_seed(5)
-    m = nn.Sequential(nn.Linear(3, 40), nn.Tanh(), nn.Linear(40, 40), nn.SiLU(), nn.Linear(40, 24), nn.Sigmoid(),
-                      nn.Linear(24, 20), nn.ELU(0.7), nn.Linear(20, 20), nn.Softplus(beta=1.5), nn.Linear(20, 17),
-                      nn.ReLU(), nn.Linear(17, 3))
+    m = nn.Sequential(
+        nn.Linear(3, 40),
+        nn.Tanh(),
+        nn.Linear(40, 40),
+        nn.SiLU(),
+        nn.Linear(40, 24),
+        nn.Sigmoid(),
+        nn.Linear(24, 20),
+        nn.ELU(0.7),
+        nn.Linear(20, 20),
+        nn.Softplus(beta=1.5),
+        nn.Linear(20, 17),
+        nn.ReLU(),
+        nn.Linear(17, 3),
+    )
     return m.to(dtype).eval()
 
 
@@ -128,6 +145,7 @@ def test_c_taylor_kernels_on_every_blocking(tmp_path, dtype, order):
     slots do, within a factor of 2 (the C computes in float, its tanh a rational approximation)."""
     from nmpcgen.layout import SlotLayout
     from nmpcgen.residual import make_linearizer, Linearizer
+
     need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
     if need:
         pytest.fail(f"{', '.join(need)} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
@@ -148,30 +166,39 @@ def _c_slots(tmp_path, model, layout, z, cc, run=None, what=""):
     """Render ``model``'s c-taylor C, build it with C_MAIN by ``cc`` (strict flags), run it (under ``run``) and
     return its slots at ``z``."""
     from nmpcgen import ctaylor
+
     N = z.shape[0]
     head, src, _ = ctaylor.render("kt", model, layout, N)
     assert ("float" if next(model.parameters()).dtype == torch.float32 else "double") in head
     (tmp_path / "kt_mlp.h").write_text(head)
     (tmp_path / "kt_mlp.c").write_text(src)
-    main = (C_MAIN.replace("@p@", "kt").replace("@P@", "KT").replace("@NZ@", str(z.size))
-            .replace("@Z@", ", ".join(repr(float(v)) for v in z.ravel())).replace("@NS@", str(N * layout.nslot)))
+    main = (
+        C_MAIN.replace("@p@", "kt")
+        .replace("@P@", "KT")
+        .replace("@NZ@", str(z.size))
+        .replace("@Z@", ", ".join(repr(float(v)) for v in z.ravel()))
+        .replace("@NS@", str(N * layout.nslot))
+    )
     (tmp_path / "main.c").write_text(main)
     exe = tmp_path / f"main_{cc[0]}_{cc[-1].lstrip('-')}"
-    r = subprocess.run([*cc, *STRICT, str(tmp_path / "main.c"), str(tmp_path / "kt_mlp.c"), "-o", str(exe), "-lm"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [*cc, *STRICT, str(tmp_path / "main.c"), str(tmp_path / "kt_mlp.c"), "-o", str(exe), "-lm"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, f"{what}: {r.stderr}"
     out = subprocess.run([*(run or []), str(exe)], capture_output=True, text=True, check=True).stdout
     return np.array([float(v) for v in out.split()]).reshape(N, layout.nslot)
 
 
 _nn = torch.nn
-SHAPES = {"ends in an activation": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 3),
-                                                          _nn.Tanh()),
-          "starts with one": lambda: _nn.Sequential(_nn.Tanh(), _nn.Linear(3, 20), _nn.Sigmoid(), _nn.Linear(20, 3)),
-          "one affine map": lambda: _nn.Sequential(_nn.Linear(3, 3)),
-          "two activations in a row": lambda: _nn.Sequential(_nn.Linear(3, 33), _nn.Tanh(), _nn.ReLU(),
-                                                             _nn.Linear(33, 3)),
-          "a wide output layer": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 20))}
+SHAPES = {
+    "ends in an activation": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 3), _nn.Tanh()),
+    "starts with one": lambda: _nn.Sequential(_nn.Tanh(), _nn.Linear(3, 20), _nn.Sigmoid(), _nn.Linear(20, 3)),
+    "one affine map": lambda: _nn.Sequential(_nn.Linear(3, 3)),
+    "two activations in a row": lambda: _nn.Sequential(_nn.Linear(3, 33), _nn.Tanh(), _nn.ReLU(), _nn.Linear(33, 3)),
+    "a wide output layer": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 20)),
+}
 
 
 @pytest.mark.parametrize("shape", sorted(SHAPES))
@@ -180,6 +207,7 @@ def test_c_taylor_network_shapes(tmp_path, shape):
     an output layer too wide for the dot-product kernel), float and double, orders 1 and 2."""
     from nmpcgen.layout import SlotLayout
     from nmpcgen.residual import make_linearizer, Linearizer
+
     torch.manual_seed(0)
     base = SHAPES[shape]().eval()
     n_out = base[-1].out_features if isinstance(base[-1], _nn.Linear) else base[-2].out_features
@@ -197,6 +225,7 @@ def test_c_taylor_float_tanh_is_within_7_ulp(tmp_path):
     at most 7 ulp from tanh, odd, within [-1, 1], and exactly 0 at 0 and +-1 beyond the clamp."""
     from nmpcgen import ctaylor
     from nmpcgen.layout import SlotLayout
+
     m = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 3)).eval()
     head, src, _ = ctaylor.render("th", m, SlotLayout(3, 3, 1), 2)
     (tmp_path / "th_mlp.h").write_text(head)
@@ -221,9 +250,27 @@ int main(void)
 }
 """)
     exe = tmp_path / "t"
-    subprocess.run(["gcc", "-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-I", str(tmp_path), str(tmp_path / "t.c"),
-                    "-o", str(exe), "-lm"], check=True, capture_output=True, text=True)
-    worst, at, odd, bounded, t0, tbig, tneg = subprocess.run([str(exe)], capture_output=True, text=True,
-                                                             check=True).stdout.split()
+    subprocess.run(
+        [
+            "gcc",
+            "-O2",
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-I",
+            str(tmp_path),
+            str(tmp_path / "t.c"),
+            "-o",
+            str(exe),
+            "-lm",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    worst, at, odd, bounded, t0, tbig, tneg = subprocess.run(
+        [str(exe)], capture_output=True, text=True, check=True
+    ).stdout.split()
     assert float(worst) <= 7.0, f"{worst} ulp at x = {at}"
     assert odd == "1" and bounded == "1" and float(t0) == 0.0 and float(tbig) == 1.0 and float(tneg) == -1.0

@@ -1,5 +1,6 @@
 """CLI and bad input end to end: each failure has its own error and exit code, and no failed
 build leaves a folder that looks like a valid artefact."""
+
 import json
 import math
 import os
@@ -19,8 +20,13 @@ import models
 def run_cli(*args, env=None):
     e = dict(os.environ)
     e.update(env or {})
-    return subprocess.run([sys.executable, "-m", "nmpcgen", *map(str, args)], capture_output=True, text=True,
-                          env=e, cwd=os.path.dirname(os.path.dirname(__file__)))
+    return subprocess.run(
+        [sys.executable, "-m", "nmpcgen", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=e,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+    )
 
 
 def test_exit_codes_are_distinct():
@@ -90,8 +96,12 @@ def test_bad_models(tmp_path, configs_dir, case):
     out = tmp_path / "out"
     r = run_cli("build", configs_dir / "quad_paper.toml", "--model", path, "-o", out)
     from matrix import record
-    record("bad model (CLI)", case, r.returncode == ModelError.exit_code and needle in r.stderr
-           and not (out / "manifest.json").exists())
+
+    record(
+        "bad model (CLI)",
+        case,
+        r.returncode == ModelError.exit_code and needle in r.stderr and not (out / "manifest.json").exists(),
+    )
     assert r.returncode == ModelError.exit_code, (r.returncode, r.stderr)
     assert needle in r.stderr and str(path.name) in r.stderr, r.stderr
     assert not (out / "manifest.json").exists()

@@ -1,4 +1,5 @@
 """Closed loop with the nominal solver on the project's own simple plant."""
+
 import numpy as np
 import pytest
 

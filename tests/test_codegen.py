@@ -1,4 +1,5 @@
 """Generated C: strict C99, reproducible, prefixed, self-contained; the build and the loader."""
+
 import re
 import subprocess
 
@@ -23,8 +24,9 @@ def quad(gen_dir):
 
 def test_strict_c99(quad, configs_dir, gen_dir):
     compile_strict(quad, "quad")
-    race = nmpcgen.generate(load_config(configs_dir / "race_quad.toml").replace(name="racestrict"),
-                            out_dir=gen_dir / "racestrict")
+    race = nmpcgen.generate(
+        load_config(configs_dir / "race_quad.toml").replace(name="racestrict"), out_dir=gen_dir / "racestrict"
+    )
     compile_strict(race, "racestrict")
 
 
@@ -45,7 +47,7 @@ def test_regeneration_is_byte_identical(tmp_path):
 def test_no_host_paths_or_timestamps(quad):
     host = str(quad.resolve().parents[1])
     for f in quad.iterdir():
-        if f.is_file() and f.suffix in (".c", ".h", ".json", ".md", "") :
+        if f.is_file() and f.suffix in (".c", ".h", ".json", ".md", ""):
             text = f.read_text(errors="replace")
             assert host not in text, f
             assert "/root" not in text and "/home/" not in text and "/tmp/" not in text, f
@@ -54,8 +56,19 @@ def test_no_host_paths_or_timestamps(quad):
 
 def test_expected_files_and_manifest(quad):
     names = {p.name for p in quad.iterdir() if p.is_file()} | {f"runner/{p.name}" for p in (quad / "runner").iterdir()}
-    for want in ("quad_nmpc.h", "quad_nmpc.c", "quad_qp.h", "quad_qp.c", "quad_casadi.h", "quad_casadi.c",
-                 "quad_cffi.h", "Makefile", "main_quad.c", "README.md", "manifest.json"):
+    for want in (
+        "quad_nmpc.h",
+        "quad_nmpc.c",
+        "quad_qp.h",
+        "quad_qp.c",
+        "quad_casadi.h",
+        "quad_casadi.c",
+        "quad_cffi.h",
+        "Makefile",
+        "main_quad.c",
+        "README.md",
+        "manifest.json",
+    ):
         assert want in names
     man = nmpcgen.solver.verify_artefact(quad)
     assert man["dims"]["N"] == 10 and man["residual"] is None
@@ -64,8 +77,9 @@ def test_expected_files_and_manifest(quad):
 
 def test_exported_symbols_are_prefixed(quad):
     subprocess.run(["make", "-s", "-C", str(quad), "static"], check=True, capture_output=True)
-    out = subprocess.run(["nm", "-g", "--defined-only", str(quad / "libquad_nmpc.a")],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        ["nm", "-g", "--defined-only", str(quad / "libquad_nmpc.a")], capture_output=True, text=True, check=True
+    ).stdout
     syms = [ln.split()[-1] for ln in out.splitlines() if re.match(r"^[0-9a-f]+ [A-Z] ", ln)]
     assert syms and all(s.startswith("quad_") for s in syms), syms
 
@@ -83,12 +97,14 @@ def test_emitted_c_matches_casadi(gen_dir):
     two output blocks, rate bounds)."""
     import models
     from nmpcgen.config import ResidualConfig
+
     res = ResidualConfig(inputs=("v_body", "w"), outputs=("a_body", "alpha_body"), order=2)
     cfg = Config(name="emitchk", residual=res, ocp=OcpConfig(rate_bound=(2.0, 2.0, 1.0)))
     layout = layout_of(cfg, True)
     model, _ = models.quadratic(6, 6, seed=2)
     out = nmpcgen.build(cfg, models.save(model, gen_dir / "emitchk.pt"), out_dir=gen_dir / "emitchk")
     from nmpcgen.build import import_module
+
     mod = import_module(build_module(out, "emitchk"))
     sf = stage_functions(cfg, layout, "ref")
     rng = np.random.default_rng(1)
@@ -102,9 +118,14 @@ def test_emitted_c_matches_casadi(gen_dir):
         A = np.zeros(13 * 13)
         B = np.zeros(13 * 4)
         c = mod.ffi.cast
-        mod.lib.emitchk_casadi_lin(c("double *", x.ctypes.data), c("double *", u.ctypes.data),
-                                   c("double *", p.ctypes.data), c("double *", xn.ctypes.data),
-                                   c("double *", A.ctypes.data), c("double *", B.ctypes.data))
+        mod.lib.emitchk_casadi_lin(
+            c("double *", x.ctypes.data),
+            c("double *", u.ctypes.data),
+            c("double *", p.ctypes.data),
+            c("double *", xn.ctypes.data),
+            c("double *", A.ctypes.data),
+            c("double *", B.ctypes.data),
+        )
         rx, rA, rB = (np.asarray(v) for v in sf.lin(x, u, p))
         assert np.allclose(xn, rx.ravel(), rtol=1e-13, atol=1e-13)
         assert np.allclose(A, rA.ravel(order="F"), rtol=1e-12, atol=1e-12)
@@ -115,6 +136,7 @@ def test_two_solvers_one_process(gen_dir, configs_dir):
     a = nmpcgen.load(nmpcgen.build(Config(name="alpha"), out_dir=gen_dir / "alpha"))
     cfg_b = load_config(configs_dir / "race_quad.toml").replace(name="beta")
     from nmpcgen.config import ResidualConfig
+
     cfg_b = cfg_b.replace(residual=ResidualConfig())
     b = nmpcgen.load(nmpcgen.build(cfg_b, out_dir=gen_dir / "beta"))
     assert (a.N, b.N) == (10, 20)
@@ -153,6 +175,7 @@ def test_build_error_carries_compiler_output(tmp_path):
 def test_templates_are_packaged():
     import tomllib
     from pathlib import Path
+
     root = Path(__file__).resolve().parents[1]
     py = tomllib.loads((root / "pyproject.toml").read_text())
     assert py["tool"]["setuptools"]["package-dir"]["nmpcgen.templates"] == "templates"
@@ -161,6 +184,7 @@ def test_templates_are_packaged():
             assert (root / "templates" / name).is_file(), name
     # every template under templates/ (the benchmark harnesses too) goes into the wheel
     from fnmatch import fnmatch
+
     globs = [Path(g) for g in py["tool"]["setuptools"]["package-data"]["nmpcgen.templates"]]
     for f in (root / "templates").rglob("*.j2"):
         rel = f.relative_to(root / "templates")

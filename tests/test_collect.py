@@ -1,5 +1,6 @@
 """nmpcgen collect in parts (--jobs, --save-every, --resume), its temporary solver folder, and
 nmpcgen train on several datasets and against the config a dataset records."""
+
 import json
 import shutil
 import tempfile
@@ -62,19 +63,19 @@ def test_collect_in_parts_jobs_and_resume(tmp_path, private_tmp, monkeypatch, ca
     base = ["collect", "--plant", spec, "--samples", "130", "--save-every", "50", "--seed", "5", "--no-progress"]
     one, two = tmp_path / "one.npz", tmp_path / "two.npz"
     assert cli.main(base + ["-o", str(one)]) == 0
-    assert list(private_tmp.iterdir()) == []                # no temporary solver folders left behind
-    solvers = tmp_path / "solver"                           # the other runs share one solver: one build
+    assert list(private_tmp.iterdir()) == []  # no temporary solver folders left behind
+    solvers = tmp_path / "solver"  # the other runs share one solver: one build
     base += ["--solver-dir", str(solvers)]
     assert cli.main(base + ["-o", str(two), "--jobs", "2"]) == 0
     assert (solvers / "manifest.json").is_file()
     a, b = learn.Dataset.load(one), learn.Dataset.load(two)
-    for u, v in zip(_arrays(a), _arrays(b)):               # the result does not depend on --jobs
+    for u, v in zip(_arrays(a), _arrays(b)):  # the result does not depend on --jobs
         np.testing.assert_array_equal(u, v)
     p = a.provenance
     assert len(a) == 130 and p["samples"] == 130 and [q["samples"] for q in p["parts"]] == [50, 50, 30]
     assert [q["seed"] for q in p["parts"]] == [5, learn.part_seed(5, 1), learn.part_seed(5, 2)]
     assert p["plant"]["name"] == "Interrupted" and p["collection"]["save_every"] == 50
-    assert len(np.unique(a.segment)) >= 3                   # each part is its own flight
+    assert len(np.unique(a.segment)) >= 3  # each part is its own flight
     assert not (tmp_path / "one.npz.parts").exists()
 
     # interrupted in part 2: parts 0 and 1 are on disk, no dataset is written
@@ -115,6 +116,7 @@ def test_collect_bad_part_options(tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------------------
 # train: several datasets, and the config a dataset records
+
 
 def _recorded(ds, cfg_path):
     cfg = load_config(cfg_path)

@@ -1,4 +1,5 @@
 """Config loading and validation: every bad field gives a ConfigError naming it."""
+
 import pytest
 
 from nmpcgen.config import Config, from_dict, load_config
@@ -50,6 +51,7 @@ BAD = [
 @pytest.mark.parametrize("data,field", BAD, ids=[b[1] + f"#{i}" for i, b in enumerate(BAD)])
 def test_bad_field_names_field(data, field):
     from matrix import record
+
     with pytest.raises(ConfigError) as e:
         from_dict(data)
     msg = str(e.value)
@@ -62,7 +64,7 @@ def test_missing_and_malformed_files(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.toml")
     bad = tmp_path / "bad.toml"
-    bad.write_text("name = \"quad\"\n[ocp\nN = 3\n")
+    bad.write_text('name = "quad"\n[ocp\nN = 3\n')
     with pytest.raises(ConfigError, match="bad.toml: malformed TOML"):
         load_config(bad)
     unk = tmp_path / "unk.toml"

@@ -5,6 +5,7 @@ Oracle: RTI iterated at a fixed x0 (prepare/feedback, no shift) converges to the
 the same NLP (nmpcgen.ocp.build_nlp: the same rows, slacks and penalties) to 1e-6 in states,
 inputs and slacks, and the active rows agree (IPOPT: the row at its bound with a nonzero
 multiplier)."""
+
 import numpy as np
 import pytest
 
@@ -48,12 +49,14 @@ def oracle(s, cfg, x0, target, exact=None, cp=None):
     assert st["success"], st["return_status"]
     slack = np.zeros(max(s.ns, 1))
     s._fn("get_slacks")(s._s, s._ptr(slack))
-    ds = np.abs(slack[:s.ns] - st["slacks"]).max(initial=0.0)
+    ds = np.abs(slack[: s.ns] - st["slacks"]).max(initial=0.0)
     ar, ai = _rti_active(s), _ipopt_active(st)
     ex, eu = np.abs(X - Xi).max(), np.abs(U - Ui).max()
-    print(f"\n  {cfg.name} {target}: RTI {its} its, |dX| {ex:.1e} |dU| {eu:.1e} |ds| {ds:.1e}, active rows "
-          f"{int(np.count_nonzero(ar))} (IPOPT {int(np.count_nonzero(ai))}), max slack {slack[:s.ns].max(initial=0):.3g}")
-    return ex, eu, ds, ar, ai, X, slack[:s.ns]
+    print(
+        f"\n  {cfg.name} {target}: RTI {its} its, |dX| {ex:.1e} |dU| {eu:.1e} |ds| {ds:.1e}, active rows "
+        f"{int(np.count_nonzero(ar))} (IPOPT {int(np.count_nonzero(ai))}), max slack {slack[: s.ns].max(initial=0):.3g}"
+    )
+    return ex, eu, ds, ar, ai, X, slack[: s.ns]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,14 +87,16 @@ def test_oracle_tilt_speed_rate_hard(tilt_speed):
         tilt = np.degrees(np.arccos(np.clip(1 - 2 * (X[1:, 4] ** 2 + X[1:, 5] ** 2), -1, 1)))
         assert tilt.max() <= 30 + 1e-6 and np.linalg.norm(X[1:, 7:10], axis=1).max() <= vmax + 1e-6
     s.set_constraint_params("speed", max=2.0)
-    assert seen == {"rate_bound", "tilt", "speed"}, seen   # every kind was active in one of the cases
+    assert seen == {"rate_bound", "tilt", "speed"}, seen  # every kind was active in one of the cases
 
 
 @pytest.fixture(scope="module")
 def obstacles(tmp_path_factory):
-    cons = [{"kind": "state", "states": ["pz"], "min": 0.4, "name": "floor"},
-            {"kind": "sphere", "centre": [1.5, 0.0, 0.6], "radius": 0.5, "soft": True, "l1": 50.0, "l2": 1.0},
-            {"kind": "cylinder", "centre": [0.8, 1.2], "radius": 0.4, "nodes": [2, 10]}]
+    cons = [
+        {"kind": "state", "states": ["pz"], "min": 0.4, "name": "floor"},
+        {"kind": "sphere", "centre": [1.5, 0.0, 0.6], "radius": 0.5, "soft": True, "l1": 50.0, "l2": 1.0},
+        {"kind": "cylinder", "centre": [0.8, 1.2], "radius": 0.4, "nodes": [2, 10]},
+    ]
     cfg = Config(name="cobst", constraints=cons)
     return cfg, _build(tmp_path_factory.mktemp("co"), cfg)
 
@@ -111,7 +116,7 @@ def test_oracle_floor_sphere_cylinder(obstacles):
     s.set_constraint_params("sphere", centre=(5.0, 5.0, 5.0))
     cp = s._cp.copy()
     s._fn("get_constraint_params")(s._s, s._ptr(cp))
-    ex, eu, ds, ar, ai, X, slack = oracle(s, cfg, x0, (3.0, 0.0, 0.5), cp=cp[:s.ncp])
+    ex, eu, ds, ar, ai, X, slack = oracle(s, cfg, x0, (3.0, 0.0, 0.5), cp=cp[: s.ncp])
     assert ex < TOL and eu < TOL and ds < TOL
     np.testing.assert_array_equal(ar, ai)
     assert np.any(s.active_constraints()["cylinder"]["values"] == -1)
@@ -121,9 +126,19 @@ def test_oracle_floor_sphere_cylinder(obstacles):
 def test_oracle_soft_violated_affine_residual(tmp_path):
     """A soft sphere whose L1 weight is too small to hold it, a soft two-sided altitude band, and
     an affine residual: the slacks are positive and equal IPOPT's."""
-    cons = [{"kind": "sphere", "centre": [1.2, 0.0, 0.5], "radius": 0.4, "soft": True, "l1": 2.0, "l2": 5.0},
-            {"kind": "state", "states": ["pz"], "min": 0.45, "max": 0.9, "soft": True, "l1": 1.0, "l2": 20.0,
-             "name": "band"}]
+    cons = [
+        {"kind": "sphere", "centre": [1.2, 0.0, 0.5], "radius": 0.4, "soft": True, "l1": 2.0, "l2": 5.0},
+        {
+            "kind": "state",
+            "states": ["pz"],
+            "min": 0.45,
+            "max": 0.9,
+            "soft": True,
+            "l1": 1.0,
+            "l2": 20.0,
+            "name": "band",
+        },
+    ]
     res = ResidualConfig(inputs=("v_body",), outputs=("a_body",), order=1)
     cfg = Config(name="csoft", constraints=cons, residual=res)
     model, exact = models.affine(3, 3, seed=3)
@@ -172,11 +187,13 @@ def test_run_time_params_and_bad_values(obstacles):
     p = s.constraint_params()
     assert np.allclose(p["sphere"]["centre"], (1.5, 0.0, 0.6)) and np.isclose(p["floor"]["min"][0], 0.4)
     before = s.constraint_params()
-    for name, kw, match in [("sphere", {"radius": -1.0}, "out of range"),
-                            ("sphere", {"centre": (1, 2)}, "expected 3"),
-                            ("sphere", {"height": 1.0}, "no parameter 'height'"),
-                            ("ghost", {"radius": 1.0}, "no such constraint"),
-                            ("sphere", {"radius": np.nan}, "out of range")]:
+    for name, kw, match in [
+        ("sphere", {"radius": -1.0}, "out of range"),
+        ("sphere", {"centre": (1, 2)}, "expected 3"),
+        ("sphere", {"height": 1.0}, "no parameter 'height'"),
+        ("ghost", {"radius": 1.0}, "no such constraint"),
+        ("sphere", {"radius": np.nan}, "out of range"),
+    ]:
         with pytest.raises(InputError, match=match):
             s.set_constraint_params(name, **kw)
     after = s.constraint_params()
@@ -222,8 +239,11 @@ BAD = [
     ([{"kind": "speed", "max": 3, "nodes": [0, 10]}], "constraints[0].nodes", "out of range"),
     ([{"kind": "speed", "max": 3, "nodes": [3, 11]}], "constraints[0].nodes", "out of range"),
     ([{"kind": "speed", "max": 3, "nodes": [5, 2]}], "constraints[0].nodes", "out of range"),
-    ([{"kind": "speed", "max": 3, "name": "a"}, {"kind": "tilt", "max_deg": 9, "name": "a"}],
-     "constraints[1].name", "unique"),
+    (
+        [{"kind": "speed", "max": 3, "name": "a"}, {"kind": "tilt", "max_deg": 9, "name": "a"}],
+        "constraints[1].name",
+        "unique",
+    ),
     ({"kind": "speed", "max": 3}, "constraints", "array of tables"),
 ]
 
@@ -231,6 +251,7 @@ BAD = [
 @pytest.mark.parametrize("cons,field,what", BAD, ids=[f"{b[1]}#{i}" for i, b in enumerate(BAD)])
 def test_bad_constraints(cons, field, what):
     from matrix import record
+
     with pytest.raises(ConfigError) as e:
         from_dict({"constraints": cons})
     msg = str(e.value)
@@ -244,35 +265,41 @@ def test_model_specific_constraints():
         from_dict({"model": di, "constraints": [{"kind": "tilt", "max_deg": 30}]})
     with pytest.raises(ConfigError, match=r"constraints\[0\].states\[0\]: unknown state 'wx'"):
         from_dict({"model": di, "constraints": [{"kind": "state", "states": ["wx"], "max": 1}]})
-    cfg = from_dict({"model": di, "constraints": [{"kind": "speed", "max": 3}, {"kind": "state", "states": ["pz"],
-                                                                                 "min": 0.2}]})
+    cfg = from_dict(
+        {"model": di, "constraints": [{"kind": "speed", "max": 3}, {"kind": "state", "states": ["pz"], "min": 0.2}]}
+    )
     assert [c.kind for c in cfg.constraints] == ["speed", "state"]
 
 
 def test_toml_round_trip_and_rate_bound_alias(tmp_path):
-    text = ('name = "cfg1"\n[ocp]\nrate_bound = [3.0, 3.0, 2.0]\n'
-            '[[constraints]]\nkind = "tilt"\nmax_deg = 30\n'
-            '[[constraints]]\nkind = "sphere"\ncentre = [1, 2, 1]\nradius = 0.5\nsoft = true\nl1 = 100\nl2 = 1\n')
+    text = (
+        'name = "cfg1"\n[ocp]\nrate_bound = [3.0, 3.0, 2.0]\n'
+        '[[constraints]]\nkind = "tilt"\nmax_deg = 30\n'
+        '[[constraints]]\nkind = "sphere"\ncentre = [1, 2, 1]\nradius = 0.5\nsoft = true\nl1 = 100\nl2 = 1\n'
+    )
     (tmp_path / "c.toml").write_text(text)
     cfg = nmpcgen.config.load_config(tmp_path / "c.toml")
     assert from_dict(cfg.to_dict()) == cfg
     kinds = [(c.name, c.kind) for c in cfg.all_constraints()]
     assert kinds == [("rate_bound", "state"), ("tilt", "tilt"), ("sphere", "sphere")]
     with pytest.raises(ConfigError, match="rate_bound"):
-        from_dict({"ocp": {"rate_bound": [1, 1, 1]}, "constraints": [{"kind": "speed", "max": 2,
-                                                                       "name": "rate_bound"}]})
+        from_dict(
+            {"ocp": {"rate_bound": [1, 1, 1]}, "constraints": [{"kind": "speed", "max": 2, "name": "rate_bound"}]}
+        )
 
 
 def test_strict_c99_and_byte_identical(tmp_path):
     """Every kind, hard and soft, some on part of the horizon: the generated C
     compiles with -std=c99 -Wall -Wextra -Werror -pedantic and regenerates byte for byte."""
     from nmpcgen.build import compile_strict
-    cons = [{"kind": "tilt", "max_deg": 35, "soft": True, "l1": 1e3, "l2": 1.0},
-            {"kind": "speed", "max": 8.0, "nodes": [1, 9]},
-            {"kind": "sphere", "centre": [1, 2, 1], "radius": 0.5, "soft": True, "l1": 100, "l2": 1},
-            {"kind": "cylinder", "centre": [0, 0], "radius": 0.3},
-            {"kind": "state", "states": ["pz", "vz"], "min": [0.2, -3], "max": [5, 3], "soft": True,
-             "l1": 10, "l2": 1}]
+
+    cons = [
+        {"kind": "tilt", "max_deg": 35, "soft": True, "l1": 1e3, "l2": 1.0},
+        {"kind": "speed", "max": 8.0, "nodes": [1, 9]},
+        {"kind": "sphere", "centre": [1, 2, 1], "radius": 0.5, "soft": True, "l1": 100, "l2": 1},
+        {"kind": "cylinder", "centre": [0, 0], "radius": 0.3},
+        {"kind": "state", "states": ["pz", "vz"], "min": [0.2, -3], "max": [5, 3], "soft": True, "l1": 10, "l2": 1},
+    ]
     cfg = Config(name="cstrict", constraints=cons, ocp=OcpConfig(rate_bound=(3, 3, 2)))
     a = nmpcgen.generate(cfg, out_dir=tmp_path / "a")
     compile_strict(a, cfg.name)

@@ -1,6 +1,7 @@
 """Closed loop with constraints in the simplified simulator (drag and noise on): a tilt limit on
 the 12 m/s circle, a sphere across a straight reference, an altitude floor under a dipping
 reference.  Each test prints the figures it asserts."""
+
 import numpy as np
 import pytest
 
@@ -28,7 +29,7 @@ class Smooth(tr.Trajectory):
                 a, b, tau = self.p1, self.p0, tau - 1.0
             tau = min(tau, 1.0)
             for order in range(5):
-                d[order, i] = (self._s.deriv(order)(tau) if order else self._s(tau)) / self.leg ** order * (b - a)
+                d[order, i] = (self._s.deriv(order)(tau) if order else self._s(tau)) / self.leg**order * (b - a)
             d[0, i] += a
         return d
 
@@ -41,17 +42,21 @@ def tilt_deg(x):
 def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
     traj = tr.circle(v_max=12.0)
     free = nmpcgen.load(nmpcgen.build(Config(name="cfree"), out_dir=tmp_path / "cfree"))
-    cfg = Config(name="ctilt30", constraints=[{"kind": "tilt", "max_deg": 30.0}], ocp=OcpConfig(rate_bound=(2.0, 2.0, 2.0)))
+    cfg = Config(
+        name="ctilt30", constraints=[{"kind": "tilt", "max_deg": 30.0}], ocp=OcpConfig(rate_bound=(2.0, 2.0, 2.0))
+    )
     lim = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "ctilt30"))
     fu = fly(free, SimplifiedSim(seed=3), traj)
     fc = fly(lim, SimplifiedSim(seed=3), traj)
-    print(f"\n  12 m/s circle: unconstrained max tilt {tilt_deg(fu.x).max():.1f} deg, mean error "
-          f"{fu.mean_error:.3f} m; tilt <= 30 deg: max tilt {tilt_deg(fc.x).max():.2f} deg, mean error "
-          f"{fc.mean_error:.3f} m (RMSE {fc.rmse:.3f}), failures {fc.failures}")
-    assert tilt_deg(fu.x).max() > 40.0            # the limit matters on this track
+    print(
+        f"\n  12 m/s circle: unconstrained max tilt {tilt_deg(fu.x).max():.1f} deg, mean error "
+        f"{fu.mean_error:.3f} m; tilt <= 30 deg: max tilt {tilt_deg(fc.x).max():.2f} deg, mean error "
+        f"{fc.mean_error:.3f} m (RMSE {fc.rmse:.3f}), failures {fc.failures}"
+    )
+    assert tilt_deg(fu.x).max() > 40.0  # the limit matters on this track
     assert tilt_deg(fc.x).max() <= 30.5
     assert fc.failures == 0
-    assert fc.mean_error < 10 * fu.mean_error + 2.0   # degrades, but still follows the track
+    assert fc.mean_error < 10 * fu.mean_error + 2.0  # degrades, but still follows the track
 
 
 @pytest.mark.slow
@@ -62,10 +67,12 @@ def test_sphere_across_a_straight_reference(tmp_path):
     traj = Smooth((-3.0, 0.0, 1.0), (3.0, 0.0, 1.0), leg=6.0, hold=2.0)
     f = fly(s, SimplifiedSim(seed=4), traj)
     clear = np.linalg.norm(f.x[:, 0:3] - centre, axis=1)
-    print(f"\n  straight line through a 1 m sphere: min clearance {clear.min():.4f} m, final error "
-          f"{f.position_error[-1]:.4f} m, failures {f.failures}")
+    print(
+        f"\n  straight line through a 1 m sphere: min clearance {clear.min():.4f} m, final error "
+        f"{f.position_error[-1]:.4f} m, failures {f.failures}"
+    )
     assert clear.min() >= 1.0 - 0.02
-    assert f.position_error[-1] < 0.05       # back on the reference
+    assert f.position_error[-1] < 0.05  # back on the reference
     assert f.failures == 0
 
 
@@ -75,8 +82,10 @@ def test_altitude_floor_under_a_dipping_reference(tmp_path):
     s = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "cfloor"))
     traj = Smooth((0.0, 0.0, 1.0), (2.0, 0.0, 0.1), leg=2.5, back=True)
     f = fly(s, SimplifiedSim(seed=5), traj)
-    print(f"\n  floor 0.5 m, reference down to 0.1 m: min flown altitude {f.x[:, 2].min():.4f} m, "
-          f"min reference {f.x_ref[:, 2].min():.3f} m, failures {f.failures}")
+    print(
+        f"\n  floor 0.5 m, reference down to 0.1 m: min flown altitude {f.x[:, 2].min():.4f} m, "
+        f"min reference {f.x_ref[:, 2].min():.3f} m, failures {f.failures}"
+    )
     assert f.x_ref[:, 2].min() < 0.2
     assert f.x[:, 2].min() >= 0.5 - 0.01
     assert f.failures == 0

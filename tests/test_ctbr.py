@@ -1,4 +1,5 @@
 """Model quadrotor_ctbr: collective thrust + body rates, as flight controllers take them."""
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -44,8 +45,14 @@ def test_ctbr_sizes_and_defaults(configs_dir):
     c10 = _cfg(0.0, "c10")
     assert (c10.nx, c10.spec.rate_index, c10.spec.features) == (10, None, ("v_body", "v_world", "q", "u"))
     with pytest.raises(ConfigError, match=r"residual.outputs\[0\]: block 'alpha_body' is not available"):
-        from_dict({"name": "b", "model": "quadrotor_ctbr", "ctbr": {"rate_time_constant": 0.0},
-                   "residual": {"outputs": ["alpha_body"]}})
+        from_dict(
+            {
+                "name": "b",
+                "model": "quadrotor_ctbr",
+                "ctbr": {"rate_time_constant": 0.0},
+                "residual": {"outputs": ["alpha_body"]},
+            }
+        )
     with pytest.raises(ConfigError, match=r"^ctbr: the collective-thrust model's table, but model is 'quadrotor'"):
         from_dict({"name": "b", "ctbr": {"rate_time_constant": 0.1}})
     with pytest.raises(ConfigError, match=r"^ctbr.rate_max\[1\]: value -1.0 is out of range"):
@@ -95,6 +102,7 @@ def test_nominal_matches_the_disturbance_free_simulator():
 
 def Path_configs():
     from pathlib import Path
+
     return Path(__file__).resolve().parents[1] / "configs"
 
 

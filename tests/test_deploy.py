@@ -4,6 +4,7 @@ the libtorch C++ runner, source bundles and their reproducibility.
 The tools come from ``make setup`` (gcc-aarch64-linux-gnu, qemu-user, cmake, g++); a missing one
 fails the test with that hint instead of skipping it.
 """
+
 import io
 import json
 import os
@@ -34,15 +35,32 @@ QEMU = ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"]
 EM_AARCH64 = 183
 #: Variables of the calling environment (CI, an outer make) that would change what the artefact's
 #: Makefile or cmake build; the tests set what they need explicitly.
-_BUILD_VARS = ("CC", "CXX", "AR", "CFLAGS", "CXXFLAGS", "CPPFLAGS", "LDFLAGS", "ARCH_FLAGS", "CROSS_COMPILE",
-               "RUN", "MAKEFLAGS", "MFLAGS", "MAKELEVEL", "CMAKE_PREFIX_PATH", "NMPCGEN_ARCH_FLAGS")
+_BUILD_VARS = (
+    "CC",
+    "CXX",
+    "AR",
+    "CFLAGS",
+    "CXXFLAGS",
+    "CPPFLAGS",
+    "LDFLAGS",
+    "ARCH_FLAGS",
+    "CROSS_COMPILE",
+    "RUN",
+    "MAKEFLAGS",
+    "MFLAGS",
+    "MAKELEVEL",
+    "CMAKE_PREFIX_PATH",
+    "NMPCGEN_ARCH_FLAGS",
+)
 
 
 def need(tool: str) -> str:
     path = shutil.which(tool)
     if path is None:
-        pytest.fail(f"{tool} not found on PATH: run `make setup` (it installs gcc-aarch64-linux-gnu, "
-                    f"qemu-user, cmake and g++ with apt-get)")
+        pytest.fail(
+            f"{tool} not found on PATH: run `make setup` (it installs gcc-aarch64-linux-gnu, "
+            f"qemu-user, cmake and g++ with apt-get)"
+        )
     return path
 
 
@@ -230,8 +248,12 @@ def test_runner_matches_python_runtime(runner, art, tmp_path):
     print(out)
     # the built-in flight (same circle, computed in C++) printing its commands
     out = run([str(runner), "--steps", str(RUNNER_STEPS), "--print"], art)
-    u = np.array([[float(v) for v in m.groups()] for m in
-                  re.finditer(r"^step \d+ u0 (\S+) (\S+) (\S+) (\S+) status 0 ", out, re.M)])
+    u = np.array(
+        [
+            [float(v) for v in m.groups()]
+            for m in re.finditer(r"^step \d+ u0 (\S+) (\S+) (\S+) (\S+) status 0 ", out, re.M)
+        ]
+    )
     assert u.shape == (RUNNER_STEPS, 4), out[-2000:]
     assert np.abs(u - flight.u0).max() <= TOL
 
@@ -295,11 +317,21 @@ def test_bundle_is_sources_only_and_reproducible(art, bundle, tmp_path):
         members = tar.getmembers()
     names = [m.name for m in members]
     assert names == sorted(names)
-    files = {m.name[len(NAME) + 1:] for m in members if m.isfile()}
+    files = {m.name[len(NAME) + 1 :] for m in members if m.isfile()}
     assert files == set(deploy.bundle_files(art))
-    for want in ("Makefile", "README.md", "manifest.json", "vectors.txt", f"{NAME}_nmpc.c", f"{NAME}_nmpc.h",
-                 f"main_{NAME}.c", "runner/CMakeLists.txt", f"runner/runner_{NAME}.cpp", "model.pt",
-                 f"{NAME}_linearizer.pt"):
+    for want in (
+        "Makefile",
+        "README.md",
+        "manifest.json",
+        "vectors.txt",
+        f"{NAME}_nmpc.c",
+        f"{NAME}_nmpc.h",
+        f"main_{NAME}.c",
+        "runner/CMakeLists.txt",
+        f"runner/runner_{NAME}.cpp",
+        "model.pt",
+        f"{NAME}_linearizer.pt",
+    ):
         assert want in files, want
     for m in members:
         assert m.name == NAME or m.name.startswith(f"{NAME}/"), m.name
@@ -335,14 +367,23 @@ def test_bundle_builds_and_checks_without_nmpcgen(bundle, tmp_path):
 # ------------------------------------------------------------------------------------------------
 # no host paths, no timestamps
 
-_TIMESTAMPS = [re.compile(rb"(19|20)\d\d-[01]\d-[0-3]\d[ T][0-2]\d:[0-5]\d"),  # ISO 8601
-               re.compile(rb"\b(Jan|Feb|Mar|Apr|May|Jun|Jul|Aug|Sep|Oct|Nov|Dec) [ 0-3]\d (19|20)\d\d\b"),  # __DATE__
-               re.compile(rb"\b[0-2]\d:[0-5]\d:[0-5]\d\b")]  # __TIME__
+_TIMESTAMPS = [
+    re.compile(rb"(19|20)\d\d-[01]\d-[0-3]\d[ T][0-2]\d:[0-5]\d"),  # ISO 8601
+    re.compile(rb"\b(Jan|Feb|Mar|Apr|May|Jun|Jul|Aug|Sep|Oct|Nov|Dec) [ 0-3]\d (19|20)\d\d\b"),  # __DATE__
+    re.compile(rb"\b[0-2]\d:[0-5]\d:[0-5]\d\b"),
+]  # __TIME__
 
 
 def _host_strings(art: Path) -> list[bytes]:
-    strings = {str(art.resolve()), str(art.resolve().parent), str(ROOT), str(Path(sys.prefix).resolve()),
-               "/root", "/home", "/tmp"}
+    strings = {
+        str(art.resolve()),
+        str(art.resolve().parent),
+        str(ROOT),
+        str(Path(sys.prefix).resolve()),
+        "/root",
+        "/home",
+        "/tmp",
+    }
     home = str(Path.home())
     if home not in ("/", ""):
         strings.add(home)
@@ -378,6 +419,7 @@ _HOST_PATH = re.compile(rb"(?<![\w.<>-])/(root|home|tmp|work|usr|opt|var|mnt|srv
 def test_committed_results_hold_no_host_paths():
     """benchmarks/results/ is committed: paths in it are relative to the repository (or a name)."""
     from matrix import record
+
     results = ROOT / "benchmarks" / "results"
     files = sorted(f for f in results.rglob("*") if f.is_file() and f.suffix in (".json", ".md", ".txt", ".csv"))
     assert len(files) >= 4
@@ -389,7 +431,7 @@ def test_committed_results_hold_no_host_paths():
                 found.append(f"{f.name}: {s.decode()}")
         m = _HOST_PATH.search(data)
         if m:
-            found.append(f"{f.name}: {data[m.start():m.start() + 60]!r}")
+            found.append(f"{f.name}: {data[m.start() : m.start() + 60]!r}")
     record("hostile build/load/pack", "committed results: no host paths", not found)
     assert not found, found
 

@@ -5,6 +5,7 @@ same compiler path as the quadrotor: config validation, the generated C (strict 
 bytes for identical input, the artefact's own replay check), and the correctness oracle against
 IPOPT for every backend.
 """
+
 import subprocess
 
 import numpy as np
@@ -21,7 +22,7 @@ import models
 from helpers import rti_converge
 
 DI = "double_integrator"
-X0 = np.array([0.0, 0.0, 0.0, 2.5, -1.0, 0.0])   # moving fast, away from the target
+X0 = np.array([0.0, 0.0, 0.0, 2.5, -1.0, 0.0])  # moving fast, away from the target
 TARGET = (1.0, 0.5, 1.0)
 
 
@@ -63,18 +64,31 @@ def test_residual_blocks_left_out_are_the_models_defaults():
     assert ResidualConfig().inputs == ("v_body",) and ResidualConfig() == ResidualConfig(inputs=("v_body",))
 
 
-@pytest.mark.parametrize("data,field,needle", [
-    ({"model": "tricopter"}, "model", "'tricopter'"),
-    ({"model": DI, "airframe": {"mass": 1.0}}, "airframe", "remove [airframe]"),
-    ({"model": DI, "ocp": {"Q": [1.0] * 13}}, "ocp.Q", "expected a list of 6 numbers, got 13"),
-    ({"model": DI, "ocp": {"u_min": [0.0, 0.0, 0.0, 0.0]}}, "ocp.u_min", "expected a list of 3 numbers"),
-    ({"model": DI, "ocp": {"rate_bound": [1.0, 1.0, 1.0]}}, "ocp.rate_bound", "model 'double_integrator' does not have"),
-    ({"model": DI, "residual": {"inputs": ["v_body"], "outputs": ["a_world"]}}, "residual.inputs[0]",
-     "'v_body' is not available with model 'double_integrator'"),
-    ({"model": DI, "residual": {"inputs": ["v_world"], "outputs": ["a_body"]}}, "residual.outputs[0]",
-     "'a_body' is not available"),
-    ({"residual": {"inputs": ["a_cmd"]}}, "residual.inputs[0]", "not available with model 'quadrotor'"),
-])
+@pytest.mark.parametrize(
+    "data,field,needle",
+    [
+        ({"model": "tricopter"}, "model", "'tricopter'"),
+        ({"model": DI, "airframe": {"mass": 1.0}}, "airframe", "remove [airframe]"),
+        ({"model": DI, "ocp": {"Q": [1.0] * 13}}, "ocp.Q", "expected a list of 6 numbers, got 13"),
+        ({"model": DI, "ocp": {"u_min": [0.0, 0.0, 0.0, 0.0]}}, "ocp.u_min", "expected a list of 3 numbers"),
+        (
+            {"model": DI, "ocp": {"rate_bound": [1.0, 1.0, 1.0]}},
+            "ocp.rate_bound",
+            "model 'double_integrator' does not have",
+        ),
+        (
+            {"model": DI, "residual": {"inputs": ["v_body"], "outputs": ["a_world"]}},
+            "residual.inputs[0]",
+            "'v_body' is not available with model 'double_integrator'",
+        ),
+        (
+            {"model": DI, "residual": {"inputs": ["v_world"], "outputs": ["a_body"]}},
+            "residual.outputs[0]",
+            "'a_body' is not available",
+        ),
+        ({"residual": {"inputs": ["a_cmd"]}}, "residual.inputs[0]", "not available with model 'quadrotor'"),
+    ],
+)
 def test_bad_model_configs_name_the_field(data, field, needle):
     with pytest.raises(ConfigError) as err:
         from_dict({"name": "bad", **data})
@@ -84,6 +98,7 @@ def test_bad_model_configs_name_the_field(data, field, needle):
 
 def test_every_model_offers_only_known_blocks():
     from nmpcgen.config import FEATURE_BLOCKS, OUTPUT_BLOCKS
+
     for spec in MODELS.values():
         assert set(spec.features) <= set(FEATURE_BLOCKS) and set(spec.outputs) <= set(OUTPUT_BLOCKS)
         assert len(spec.x_rest) == spec.nx and len(spec.Q) == spec.nx and len(spec.R) == spec.nu
@@ -107,9 +122,11 @@ def _converged(gen_dir, cfg, path, backend="taylor"):
 def test_exact_residuals_reach_the_nlp_optimum(gen_dir, order):
     """No residual, or residuals the Taylor model of their order represents exactly, with input
     bounds active: RTI's fixed point is the NLP optimum."""
-    cfg = di(f"diexact{order or 0}", residual=ResidualConfig(inputs=("v_world", "a_cmd"), outputs=("a_world",),
-                                                             order=order or 1),
-             ocp=OcpConfig(u_min=(-3.0,) * 3, u_max=(3.0,) * 3))
+    cfg = di(
+        f"diexact{order or 0}",
+        residual=ResidualConfig(inputs=("v_world", "a_cmd"), outputs=("a_world",), order=order or 1),
+        ocp=OcpConfig(u_min=(-3.0,) * 3, u_max=(3.0,) * 3),
+    )
     model, exact, path = None, None, None
     if order == 1:
         model, exact = models.affine(6, 3, seed=2)

@@ -1,4 +1,5 @@
 """The closed-loop evaluation (nmpcgen.lab.evaluate, ``nmpcgen eval``)."""
+
 import json
 
 import numpy as np
@@ -18,7 +19,7 @@ def test_speed_labels():
     the true peak path speed."""
     c = evaluate.reference("circle", 7.0)
     assert abs(c.duration - 12.0) < 1e-9 and abs(c.profile.alpha * c.radius - 0.25 * 7.0) < 1e-12
-    assert abs(c.peak_speed() - 0.25 * (3 + 4 / np.pi) * 7.0) < 1e-6           # 1.07 v_max
+    assert abs(c.peak_speed() - 0.25 * (3 + 4 / np.pi) * 7.0) < 1e-6  # 1.07 v_max
     lem = evaluate.reference("lemniscate", 12.0)
     assert lem.peak_speed() > 1.4 * 12.0
     assert abs(evaluate.reference("circle", 7.0, "peak").peak_speed() - 7.0) < 1e-6
@@ -49,8 +50,16 @@ def test_perfect_residual_is_the_simulators_disturbance():
     y = perfect(torch.tensor(np.hstack([vb, u]))).numpy()
     # drag: the simulator's deterministic derivative minus the nominal one, in the body frame
     drag_world = sim.derivative(x, u)[:, 7:10] - nominal_dynamics(x, u)[:, 7:10]
-    loss_world = np.einsum("nij,nj->ni", R, np.hstack([np.zeros((n, 2)), y[:, 2:3] - (
-        -(np.array(sim.drag_quadratic[2]) * np.abs(vb[:, 2:3]) + sim.drag_linear[2]) * vb[:, 2:3])]))
+    loss_world = np.einsum(
+        "nij,nj->ni",
+        R,
+        np.hstack(
+            [
+                np.zeros((n, 2)),
+                y[:, 2:3] - (-(np.array(sim.drag_quadratic[2]) * np.abs(vb[:, 2:3]) + sim.drag_linear[2]) * vb[:, 2:3]),
+            ]
+        ),
+    )
     np.testing.assert_allclose(np.einsum("nij,nj->ni", R, y[:, 0:3]) - loss_world, drag_world, atol=1e-9)
     # motor loss: the mean of what the simulator's motor noise takes off each command
     u0 = np.array([0.2, 0.35, 0.5, 0.65])
@@ -69,9 +78,27 @@ def test_perfect_residual_is_the_simulators_disturbance():
 
 def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
     out = tmp_path / "results"
-    rc = cli.main(["eval", "--table", "--model", "nominal,perfect,exact", "--track", "circle", "--speed", "4.5",
-                   "--duration", "3", "--out", str(out), "--work", str(tmp_path / "work"), "--no-progress",
-                   "--config", str(configs_dir / "quad_paper.toml")])
+    rc = cli.main(
+        [
+            "eval",
+            "--table",
+            "--model",
+            "nominal,perfect,exact",
+            "--track",
+            "circle",
+            "--speed",
+            "4.5",
+            "--duration",
+            "3",
+            "--out",
+            str(out),
+            "--work",
+            str(tmp_path / "work"),
+            "--no-progress",
+            "--config",
+            str(configs_dir / "quad_paper.toml"),
+        ]
+    )
     assert rc == 0
     md = (out / "eval.md").read_text()
     data = json.loads((out / "eval.json").read_text())
@@ -101,8 +128,24 @@ def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
 
 def test_single_configuration(tmp_path, capsys):
     path = tmp_path / "cell.json"
-    rc = cli.main(["eval", "--model", "nominal", "--track", "lemniscate", "--speed", "2", "--duration", "2",
-                   "--work", str(tmp_path / "work"), "--json", str(path), "--no-progress"])
+    rc = cli.main(
+        [
+            "eval",
+            "--model",
+            "nominal",
+            "--track",
+            "lemniscate",
+            "--speed",
+            "2",
+            "--duration",
+            "2",
+            "--work",
+            str(tmp_path / "work"),
+            "--json",
+            str(path),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     assert "Nominal lemniscate" in capsys.readouterr().out
     (cell,) = json.loads(path.read_text())["cells"]
@@ -122,20 +165,38 @@ def test_bad_arguments(tmp_path, capsys):
 
 
 def _cell(model, track, speed, err):
-    return evaluate.Cell(model=model, track=track, speed=speed, v_avg=speed / 2, v_peak=speed, duration_s=12.0,
-                         mean_error_mm=err, rmse_mm=1.2 * err, max_error_mm=3 * err, step_mean_ms=0.3,
-                         step_median_ms=0.25, step_max_ms=1.0, network_mean_ms=0.1, failures=0, seed=1)
+    return evaluate.Cell(
+        model=model,
+        track=track,
+        speed=speed,
+        v_avg=speed / 2,
+        v_peak=speed,
+        duration_s=12.0,
+        mean_error_mm=err,
+        rmse_mm=1.2 * err,
+        max_error_mm=3 * err,
+        step_mean_ms=0.3,
+        step_median_ms=0.25,
+        step_max_ms=1.0,
+        network_mean_ms=0.1,
+        failures=0,
+        seed=1,
+    )
 
 
 def test_markdown_layout_and_target_checks():
     cells = []
     for t in evaluate.TRACKS:
         for s in evaluate.SPEEDS:
-            cells += [_cell("nominal", t, s, 30 * s), _cell("perfect", t, s, 1.0), _cell("gp20", t, s, 10.0),
-                      _cell("n3_32", t, s, 5.0 if s < 12 else 11.0)]
+            cells += [
+                _cell("nominal", t, s, 30 * s),
+                _cell("perfect", t, s, 1.0),
+                _cell("gp20", t, s, 10.0),
+                _cell("n3_32", t, s, 5.0 if s < 12 else 11.0),
+            ]
     md = evaluate.markdown(cells, {"notes": ["a note"], "wall_s": 1.0})
     header = next(line for line in md.splitlines() if line.startswith("| model |"))
-    assert header.count("|") == 15 + 1                              # model, 10 speeds, 4 step columns
+    assert header.count("|") == 15 + 1  # model, 10 speeds, 4 step columns
     assert "| N-3-32 |" in md and "| GP-20 |" in md and "n/a" in md and "- a note" in md
     checks = dict((text, ok) for ok, text in evaluate.target_checks(cells))
     assert any("N-3-32 on the circle at 12" in t and ok for t, ok in checks.items())
@@ -146,8 +207,16 @@ def test_markdown_layout_and_target_checks():
     assert margin["model"] == "n3_32" and margin["speed"] == 12.0 and abs(margin["mm"] + 1.0) < 1e-12
     assert "trail GP-20 by up to 1.000 mm" in evaluate._margin_note({"gp20_margin": margin})
     assert evaluate.gp_margin([c for c in cells if c.model != "gp20"]) is None
-    timed = evaluate.markdown(cells, {"notes": [], "wall_s": 9.0, "train_processes": 2, "flight_s": 2.0,
-                                      "timings": {"train_n3_32_s": 3.0, "train_gp20_s": 4.0, "train_wall_s": 4.6}})
+    timed = evaluate.markdown(
+        cells,
+        {
+            "notes": [],
+            "wall_s": 9.0,
+            "train_processes": 2,
+            "flight_s": 2.0,
+            "timings": {"train_n3_32_s": 3.0, "train_gp20_s": 4.0, "train_wall_s": 4.6},
+        },
+    )
     assert "(training 7 s of model time in 5 s wall in 2 processes, building and flying 2 s)" in timed
 
 
@@ -155,12 +224,20 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     """A model in the work folder is trained again when its report records another label pairing
     or training recipe than the current one."""
     from nmpcgen.lab import learn
+
     cfg = Config()
     ev = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None)
-    assert ev.loss_weights == evaluate.LOSS_WEIGHTS[("a_body",)]           # "auto" for the a_body residual
-    good = {"config_sha256": ev.mlp_cfg.sha256(), "max_epochs": evaluate.MAX_EPOCHS, "patience": 50, "seed": 0,
-            "average": learn.AVERAGE, "criterion": "geomean", "label_pairing": learn.LABEL_PAIRING,
-            "loss_weights": list(ev.loss_weights)}
+    assert ev.loss_weights == evaluate.LOSS_WEIGHTS[("a_body",)]  # "auto" for the a_body residual
+    good = {
+        "config_sha256": ev.mlp_cfg.sha256(),
+        "max_epochs": evaluate.MAX_EPOCHS,
+        "patience": 50,
+        "seed": 0,
+        "average": learn.AVERAGE,
+        "criterion": "geomean",
+        "label_pairing": learn.LABEL_PAIRING,
+        "loss_weights": list(ev.loss_weights),
+    }
     path = tmp_path / "r.json"
 
     def stale(**change):
@@ -169,13 +246,12 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
         return ev._stale(path, None)
 
     assert not stale()
-    assert stale(label_pairing=...)                  # a report from before the midpoint pairing
+    assert stale(label_pairing=...)  # a report from before the midpoint pairing
     assert stale(label_pairing="start")
     assert stale(average=None) and stale(criterion="mean") and stale(patience=10)
-    assert stale(loss_weights=None) and stale(loss_weights=[1.0, 1.0, 1.0])   # equal weights: another recipe
-    assert stale(config_sha256=cfg.sha256())        # an MLP trained on v_body alone (the MLP rows add u)
-    plain = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None, loss_weights=None,
-                                mlp_inputs=None)
+    assert stale(loss_weights=None) and stale(loss_weights=[1.0, 1.0, 1.0])  # equal weights: another recipe
+    assert stale(config_sha256=cfg.sha256())  # an MLP trained on v_body alone (the MLP rows add u)
+    plain = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None, loss_weights=None, mlp_inputs=None)
     path.write_text(json.dumps({**good, "loss_weights": None, "config_sha256": cfg.sha256()}))
     assert not plain._stale(path, None) and plain.mlp_cfg is cfg
     gp = {"config_sha256": cfg.sha256(), "iters": 300, "seed": 0, "label_pairing": learn.LABEL_PAIRING}
@@ -189,6 +265,7 @@ def test_parallel_training_gives_the_same_models(tmp_path):
     """train_missing trains in worker processes; the models do not depend on how many, and a
     model that is present and current is not trained again."""
     from test_learn import _synthetic_dataset
+
     cfg = Config()
     data = _synthetic_dataset(400).save(tmp_path / "d.npz")
     names = ["n1_4", "n2_8", "gp4"]
@@ -208,21 +285,31 @@ def test_parallel_training_gives_the_same_models(tmp_path):
     assert not any(par.needs_training(n) for n in names)
     again = evaluate.Evaluation(cfg, tmp_path / "par", **kw)
     again.train_missing(names, jobs=2)
-    assert again.timings == {}                                       # nothing trained twice
+    assert again.timings == {}  # nothing trained twice
     assert again.needs_training("n1_4") is False and again.needs_training("nominal") is False
 
 
 def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
     """drag_fit_rms measures a model against the simulator's drag law: zero for the drag itself."""
     from nmpcgen.lab import learn
+
     cfg = Config()
     rng = np.random.default_rng(3)
     n = 200
     x = _random_states(rng, n, 8.0)
     u = np.full((n, 4), 0.2)
     res = cfg.residual
-    ds = learn.Dataset(x, u, x, np.full(n, 0.02), learn.features(x, u, res), np.zeros((n, 3)),
-                       learn.feature_names(res), learn.target_names(res), {})
+    ds = learn.Dataset(
+        x,
+        u,
+        x,
+        np.full(n, 0.02),
+        learn.features(x, u, res),
+        np.zeros((n, 3)),
+        learn.feature_names(res),
+        learn.target_names(res),
+        {},
+    )
     sim = SimplifiedSim(cfg.airframe)
     drag = evaluate.PerfectResidual(cfg.airframe, sim.drag_quadratic, sim.drag_linear, motor_loss=False)
 
@@ -243,6 +330,7 @@ def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
     assert evaluate.drag_fit_rms(tmp_path / "d.pt", evaluate.perfect_config(cfg), ds) is None
     # the MLP rows' inputs v_body + u: the drag of the same states, the model gets the commands too
     from nmpcgen.config import ResidualConfig
+
     cfg_u = cfg.replace(residual=ResidualConfig(inputs=("v_body", "u"), outputs=("a_body",)))
     assert evaluate.Evaluation(cfg, tmp_path).mlp_cfg.residual.inputs == ("v_body", "u")
 
@@ -252,7 +340,7 @@ def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
             self.inner = drag
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
-            return self.inner(z)[:, 0:3] + 0.01 * z[:, 3:6]              # 0.002 m/s² from u = 0.2
+            return self.inner(z)[:, 0:3] + 0.01 * z[:, 3:6]  # 0.002 m/s² from u = 0.2
 
     fit = evaluate.drag_fit_rms(learn.save_model(DragU().eval(), tmp_path / "u.pt"), cfg_u, ds, sim)
     np.testing.assert_allclose(fit, 0.002, atol=1e-9)
@@ -260,8 +348,15 @@ def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
 
 def test_naive_timings_take_the_quadrotor_records(tmp_path):
     """bench scaling also times the double integrator; eval's naive column is the quadrotor's."""
-    rec = lambda plant, us: {"method": "naive", "status": "ok", "layers": 5, "width": 128,  # noqa: E731
-                             "variant": "mx-codegen", "step_us": us, "plant": plant}
+    rec = lambda plant, us: {
+        "method": "naive",
+        "status": "ok",
+        "layers": 5,
+        "width": 128,  # noqa: E731
+        "variant": "mx-codegen",
+        "step_us": us,
+        "plant": plant,
+    }
     path = tmp_path / "scaling.json"
     path.write_text(json.dumps({"records": [rec("quadrotor", 5000.0), rec("double_integrator", 2000.0)]}))
     assert evaluate.naive_timings(path, ["n5_128"]) == {"n5_128": {"ms": 5.0, "variant": "mx-codegen"}}

@@ -1,5 +1,6 @@
 """Flight logs out: Flight.to_csv / to_rosbag2 (eval and demo --log-csv / --log-bag), read back
 by rosbags and by nmpcgen import."""
+
 import csv
 from pathlib import Path
 
@@ -50,6 +51,7 @@ def test_flight_to_csv_and_back(tmp_path, flight):
 def test_flight_to_rosbag2_and_back(tmp_path, flight, capsys):
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
+
     f = flight
     bag = f.to_rosbag2(tmp_path / "bag", start_ns=1_700_000_000 * 10**9)
     store = get_typestore(Stores.ROS2_HUMBLE)
@@ -57,8 +59,13 @@ def test_flight_to_rosbag2_and_back(tmp_path, flight, capsys):
         counts = {c.topic: c.msgcount for c in r.connections}
         types = {c.topic: c.msgtype for c in r.connections}
         assert types == {k: v[0] for k, v in logs.BAG_TOPICS.items()}
-        assert counts == {"/nmpcgen/odometry": 101, "/nmpcgen/reference": 101, "/nmpcgen/command": 100,
-                          "/nmpcgen/reference_command": 100, "/nmpcgen/solver": 100}
+        assert counts == {
+            "/nmpcgen/odometry": 101,
+            "/nmpcgen/reference": 101,
+            "/nmpcgen/command": 100,
+            "/nmpcgen/reference_command": 100,
+            "/nmpcgen/solver": 100,
+        }
         conn = next(c for c in r.connections if c.topic == "/nmpcgen/odometry")
         msgs = [(t, store.deserialize_cdr(raw, conn.msgtype)) for _, t, raw in r.messages(connections=[conn])]
     t, m = msgs[40]
@@ -69,11 +76,28 @@ def test_flight_to_rosbag2_and_back(tmp_path, flight, capsys):
     vb = rotation_matrix(x[3:7]).T @ x[7:10]
     assert m.twist.twist.linear.y == pytest.approx(vb[1]) and m.twist.twist.angular.z == x[12]
     out = tmp_path / "back.npz"
-    assert cli.main(["import", str(bag), "--format", "rosbag2", "--odom-topic", "/nmpcgen/odometry",
-                     "--command-topic", "/nmpcgen/command", "--config", str(QUAD), "-o", str(out)]) == 0
+    assert (
+        cli.main(
+            [
+                "import",
+                str(bag),
+                "--format",
+                "rosbag2",
+                "--odom-topic",
+                "/nmpcgen/odometry",
+                "--command-topic",
+                "/nmpcgen/command",
+                "--config",
+                str(QUAD),
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     ds = learn.Dataset.load(out)
     np.testing.assert_allclose(ds.u, f.u, atol=1e-12)
-    np.testing.assert_allclose(ds.x[:, 7:10], f.x[:-1, 7:10], atol=2e-2)       # twist: body -> world
+    np.testing.assert_allclose(ds.x[:, 7:10], f.x[:-1, 7:10], atol=2e-2)  # twist: body -> world
     with pytest.raises(nmpcgen.ConfigError, match="exists; a flight log is written to a new folder"):
         f.to_rosbag2(bag)
 
@@ -86,7 +110,8 @@ def test_demo_writes_its_flight(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"flight log (CSV): {csv_path}" in out and f"flight log (ROS 2 bag): {bag}" in out
     ds = logs.import_logs(load_config(QUAD), [csv_path], "csv")
-    ds2 = logs.import_logs(load_config(QUAD), [bag], "rosbag2", odom_topic="/nmpcgen/odometry",
-                           command_topic="/nmpcgen/command")
-    assert len(ds) == len(ds2) >= 500                     # the lemniscate at 3 m/s: 10.2 s, 510 steps
+    ds2 = logs.import_logs(
+        load_config(QUAD), [bag], "rosbag2", odom_topic="/nmpcgen/odometry", command_topic="/nmpcgen/command"
+    )
+    assert len(ds) == len(ds2) >= 500  # the lemniscate at 3 m/s: 10.2 s, 510 steps
     np.testing.assert_allclose(ds.u, ds2.u)

@@ -1,6 +1,7 @@
 """Hardening: fault injection at run time (Python and C, the C under AddressSanitizer and
 UndefinedBehaviorSanitizer, the example under valgrind) and a bad-input matrix, part of it
 generated with hypothesis.  The matrix's figures are printed at the end of the run."""
+
 import math
 import shutil
 import subprocess
@@ -25,8 +26,7 @@ from matrix import record
 def mlp_solver(gen_dir):
     m = models.tanh_mlp(3, 3, seed=2)
     path = models.save(m, gen_dir / "faults.pt")
-    return nmpcgen.load(nmpcgen.build(Config(name="faults"), path, out_dir=gen_dir / "faults"),
-                        raise_on_error=False)
+    return nmpcgen.load(nmpcgen.build(Config(name="faults"), path, out_dir=gen_dir / "faults"), raise_on_error=False)
 
 
 def _ok_step(s, x0, cfg=Config()):
@@ -40,8 +40,19 @@ def _admissible(u):
     return np.all(np.isfinite(u)) and u.min() >= 0.0 and u.max() <= 1.0
 
 
-RUNTIME_FAULTS = ["x0_nan", "x0_inf", "x0_quaternion", "reference_nan", "slots_nan", "slots_inf_in_place",
-                  "network_nan_at_runtime", "not_prepared", "x0_shape", "x0_dtype", "reference_shape"]
+RUNTIME_FAULTS = [
+    "x0_nan",
+    "x0_inf",
+    "x0_quaternion",
+    "reference_nan",
+    "slots_nan",
+    "slots_inf_in_place",
+    "network_nan_at_runtime",
+    "not_prepared",
+    "x0_shape",
+    "x0_dtype",
+    "reference_shape",
+]
 
 
 @pytest.mark.parametrize("fault", RUNTIME_FAULTS)
@@ -82,15 +93,16 @@ def test_runtime_fault(mlp_solver, fault, tmp_path):
         got, expected, u = s.status_name(st), "NONFINITE_SLOTS", s.feedback(x0)
         assert s.status_name(s.last_status) == "NOT_PREPARED"
     elif fault == "network_nan_at_runtime":
+
         class Bad(torch.nn.Module):
             def forward(self, z):
                 y = torch.tanh(z) * 0.1
                 # NaN only far out (fast flight); the build's probes (batches near zero) see a finite model.
                 # (y * nan in the other branch would make every Jacobian NaN: 0 * nan in the backward pass)
                 return torch.where(z.abs().sum(dim=1, keepdim=True) > 20.0, torch.full_like(y, float("nan")), y)
+
         path = models.save(Bad(), tmp_path / "bad.pt")
-        b = nmpcgen.load(nmpcgen.build(Config(name="badnet"), path, out_dir=tmp_path / "badnet"),
-                         raise_on_error=False)
+        b = nmpcgen.load(nmpcgen.build(Config(name="badnet"), path, out_dir=tmp_path / "badnet"), raise_on_error=False)
         fast = hover_state(v=(25.0, 0.0, 0.0))
         b.reset(fast)
         b.set_reference(constant_reference(Config()))
@@ -128,8 +140,10 @@ def test_runtime_fault(mlp_solver, fault, tmp_path):
 
 def test_qp_failures_give_status_and_admissible_command(tmp_path):
     # infeasible: rate bounds that cannot be met from a fast spin
-    s = nmpcgen.load(nmpcgen.build(Config(name="infeas", ocp=OcpConfig(rate_bound=(0.1, 0.1, 0.1))),
-                                   out_dir=tmp_path / "i"), raise_on_error=False)
+    s = nmpcgen.load(
+        nmpcgen.build(Config(name="infeas", ocp=OcpConfig(rate_bound=(0.1, 0.1, 0.1))), out_dir=tmp_path / "i"),
+        raise_on_error=False,
+    )
     x0 = hover_state(w=(15.0, -15.0, 8.0))
     s.reset(x0)
     st, u = _ok_step(s, x0)
@@ -155,12 +169,29 @@ def test_qp_failures_give_status_and_admissible_command(tmp_path):
 
 def _c_build(art, name, out, flags, extra_src):
     harness = out / "harness.c"
-    text = (extra_src.read_text().replace("solver_", f"{name}_").replace("SOLVER_", f"{name.upper()}_")
-            .replace('"solver_nmpc.h"', f'"{name}_nmpc.h"'))
+    text = (
+        extra_src.read_text()
+        .replace("solver_", f"{name}_")
+        .replace("SOLVER_", f"{name.upper()}_")
+        .replace('"solver_nmpc.h"', f'"{name}_nmpc.h"')
+    )
     harness.write_text(text)
     exe = out / "harness"
-    cmd = ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-g", *flags, f"-I{art}", str(harness),
-           *[str(art / s) for s in c_sources(name)], "-o", str(exe), "-lm"]
+    cmd = [
+        "gcc",
+        "-std=c99",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-g",
+        *flags,
+        f"-I{art}",
+        str(harness),
+        *[str(art / s) for s in c_sources(name)],
+        "-o",
+        str(exe),
+        "-lm",
+    ]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     return exe
 
@@ -171,6 +202,7 @@ SAN = ["-O1", "-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno
 @pytest.mark.parametrize("with_model", [False, True], ids=["nominal", "mlp"])
 def test_c_fault_matrix_under_sanitizers(tmp_path, with_model):
     from pathlib import Path
+
     name = "sanm" if with_model else "sann"
     model = models.save(models.tanh_mlp(3, 3, seed=4), tmp_path / "m.pt") if with_model else None
     cfg = Config(name=name, ocp=OcpConfig(rate_bound=(4.0, 4.0, 3.0)))
@@ -182,11 +214,13 @@ def test_c_fault_matrix_under_sanitizers(tmp_path, with_model):
     f = int(r.stdout.split("faults ")[1].split()[2])
     for i in range(n):
         record("C fault (asan+ubsan)", f"{name}#{i}", i >= f)
-    assert r.returncode == 0 and "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr, \
+    assert r.returncode == 0 and "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr, (
         r.stdout + r.stderr
+    )
     # the generated closed-loop example, sanitized
-    subprocess.run(["make", "-s", "-C", str(art), "example", f"CFLAGS={' '.join(SAN)}"], check=True,
-                   capture_output=True)
+    subprocess.run(
+        ["make", "-s", "-C", str(art), "example", f"CFLAGS={' '.join(SAN)}"], check=True, capture_output=True
+    )
     r = subprocess.run([str(art / f"main_{name}")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "runtime error" not in r.stderr, r.stdout + r.stderr
     record("C example (asan+ubsan)", name, True)
@@ -197,8 +231,12 @@ def test_valgrind_clean_example(tmp_path):
         pytest.fail("valgrind not found: run `make setup`")
     art = nmpcgen.generate(Config(name="vg"), None, tmp_path / "vg")
     subprocess.run(["make", "-s", "-C", str(art), "example", "CFLAGS=-O1 -g"], check=True, capture_output=True)
-    r = subprocess.run(["valgrind", "--error-exitcode=1", "--leak-check=full", "--errors-for-leak-kinds=all",
-                        str(art / "main_vg")], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        ["valgrind", "--error-exitcode=1", "--leak-check=full", "--errors-for-leak-kinds=all", str(art / "main_vg")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     record("C example (valgrind)", "vg", r.returncode == 0)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "ERROR SUMMARY: 0 errors" in r.stderr
@@ -208,10 +246,14 @@ def test_valgrind_clean_example(tmp_path):
 # bad configs generated with hypothesis: every one gives a ConfigError naming a field
 _FIELDS = {
     ("airframe", "mass"): st.one_of(st.floats(max_value=0.0), st.text(max_size=3), st.just(float("inf"))),
-    ("airframe", "inertia"): st.one_of(st.lists(st.floats(0.01, 1), max_size=2), st.lists(st.floats(-1, 0), min_size=3, max_size=3)),
+    ("airframe", "inertia"): st.one_of(
+        st.lists(st.floats(0.01, 1), max_size=2), st.lists(st.floats(-1, 0), min_size=3, max_size=3)
+    ),
     ("airframe", "max_thrust"): st.floats(max_value=2.0),
     ("ocp", "N"): st.one_of(st.integers(max_value=0), st.integers(min_value=201, max_value=10**6), st.floats(0.5, 9.5)),
-    ("ocp", "dt"): st.one_of(st.floats(max_value=0.0), st.floats(min_value=10.01, max_value=1e9), st.just(float("nan"))),
+    ("ocp", "dt"): st.one_of(
+        st.floats(max_value=0.0), st.floats(min_value=10.01, max_value=1e9), st.just(float("nan"))
+    ),
     ("ocp", "Q"): st.lists(st.floats(0, 10), max_size=12),
     ("ocp", "R"): st.lists(st.floats(-10, 0), min_size=4, max_size=4),
     ("ocp", "rate_bound"): st.lists(st.floats(-5, 0), min_size=3, max_size=3),

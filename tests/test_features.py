@@ -1,5 +1,6 @@
 """The numpy feature map of the lab (labels, datasets) against the CasADi one the solver uses: every
 block the quadrotor offers (a block added to the model but not to the numpy map fails here)."""
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -27,4 +28,3 @@ def test_numpy_features_match_casadi(inputs):
     got = np_features(x, u, res)
     assert got.shape == want.shape == (50, res.n_in)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
-

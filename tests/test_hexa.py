@@ -1,4 +1,5 @@
 """Any rotor count: the shipped hexacopter builds, meets the oracle and flies hover and a circle."""
+
 import numpy as np
 import pytest
 
@@ -25,7 +26,7 @@ def _reference(cfg, p):
     y = np.zeros((cfg.ocp.N + 1, cfg.nx + cfg.nu))
     y[:, 0:3] = p
     y[:, 3] = 1.0
-    y[:, cfg.nx:] = cfg.airframe.hover_thrust
+    y[:, cfg.nx :] = cfg.airframe.hover_thrust
     return y
 
 
@@ -70,11 +71,18 @@ def test_hexa_closed_loop_hover_and_circle(hexa):
     assert f.position_error.max() < 0.5 and f.mean_error < 0.2
 
 
-@pytest.mark.parametrize("airframe,field,needle", [
-    ({"rotor_x": [0.1, -0.1, 0.1]}, "airframe.rotor_x", "at least 4 numbers"),
-    ({"rotor_x": [0.1] * 6}, "airframe.rotor_y", "expected 6 numbers (one per rotor, as airframe.rotor_x), got 4"),
-    ({"rotor_x": [0.1] * 6, "rotor_y": [0.1] * 6, "yaw_coeff": [0.01] * 5}, "airframe.yaw_coeff", "expected 6 numbers"),
-])
+@pytest.mark.parametrize(
+    "airframe,field,needle",
+    [
+        ({"rotor_x": [0.1, -0.1, 0.1]}, "airframe.rotor_x", "at least 4 numbers"),
+        ({"rotor_x": [0.1] * 6}, "airframe.rotor_y", "expected 6 numbers (one per rotor, as airframe.rotor_x), got 4"),
+        (
+            {"rotor_x": [0.1] * 6, "rotor_y": [0.1] * 6, "yaw_coeff": [0.01] * 5},
+            "airframe.yaw_coeff",
+            "expected 6 numbers",
+        ),
+    ],
+)
 def test_bad_rotor_lists(airframe, field, needle):
     with pytest.raises(ConfigError) as err:
         from_dict({"name": "bad", "airframe": airframe})
@@ -82,7 +90,11 @@ def test_bad_rotor_lists(airframe, field, needle):
 
 
 def test_rotor_count_sizes_the_ocp_vectors():
-    af = {"rotor_x": [0.1, -0.1, -0.1, 0.1, 0.0], "rotor_y": [-0.1, -0.1, 0.1, 0.1, 0.0], "yaw_coeff": [0.01, -0.01, 0.01, -0.01, 0.0]}
+    af = {
+        "rotor_x": [0.1, -0.1, -0.1, 0.1, 0.0],
+        "rotor_y": [-0.1, -0.1, 0.1, 0.1, 0.0],
+        "yaw_coeff": [0.01, -0.01, 0.01, -0.01, 0.0],
+    }
     with pytest.raises(ConfigError, match=r"ocp\.R: expected a list of 5 numbers, got 4"):
         from_dict({"name": "bad", "airframe": af, "ocp": {"R": [0.1] * 4}})
     assert from_dict({"name": "penta", "airframe": af}).nu == 5

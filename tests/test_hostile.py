@@ -1,6 +1,7 @@
 """The build, load and pack paths under hostile input: foreign output folders, killed and concurrent
 builds, models that misbehave at the solver's batch sizes, impossible configs, bad paths, bundles
 aimed at the artefact, a Solver shared by two threads.  Every case is part of the fault matrix."""
+
 import fcntl
 import json
 import os
@@ -31,8 +32,14 @@ GROUP = "hostile build/load/pack"
 
 def cli(*args, env=None, timeout=300):
     e = {**os.environ, **(env or {})}
-    return subprocess.run([sys.executable, "-m", "nmpcgen", *map(str, args)], capture_output=True, text=True,
-                          env=e, cwd=str(ROOT), timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "nmpcgen", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=e,
+        cwd=str(ROOT),
+        timeout=timeout,
+    )
 
 
 def snapshot(folder: Path) -> dict:
@@ -58,14 +65,20 @@ def one_line_error(r) -> bool:
 # --------------------------------------------------------------------------------------------
 # item 2: foreign files in the output folder
 
-FOREIGN = {"README.md": "my notes\n", "Makefile": "all:\n\techo mine\n", "model.pt": "not a model",
-           "vectors.txt": "1 2 3\n", "sub/data.csv": "a,b\n"}
+FOREIGN = {
+    "README.md": "my notes\n",
+    "Makefile": "all:\n\techo mine\n",
+    "model.pt": "not a model",
+    "vectors.txt": "1 2 3\n",
+    "sub/data.csv": "a,b\n",
+}
 MANIFEST_LIKE = {
     "no manifest": None,
     "foreign manifest.json": '{"name": "my-webapp", "version": "1.0", "files": ["index.html"]}\n',
     "nmpcgen-like manifest, files as a list": json.dumps({"format": 1, "name": "quad", "sha256": {"files": ["x"]}}),
-    "manifest listing ../ paths": json.dumps({"format": 1, "name": "quad",
-                                              "sha256": {"files": {"../outside.txt": "0" * 64}}}),
+    "manifest listing ../ paths": json.dumps(
+        {"format": 1, "name": "quad", "sha256": {"files": {"../outside.txt": "0" * 64}}}
+    ),
     "only a *_nmpc.h": None,
 }
 
@@ -97,8 +110,12 @@ def test_foreign_folder_message_names_the_files(tmp_path):
     for rel in ("manifest.json", "README.md", "model.pt"):
         (d / rel).write_text("mine")
     r = cli("build", CFG, "--no-compile", "-o", d)
-    ok = r.returncode == 2 and all(n in r.stderr for n in ("manifest.json", "README.md", "model.pt")) \
-        and "not an nmpcgen artefact" in r.stderr and one_line_error(r)
+    ok = (
+        r.returncode == 2
+        and all(n in r.stderr for n in ("manifest.json", "README.md", "model.pt"))
+        and "not an nmpcgen artefact" in r.stderr
+        and one_line_error(r)
+    )
     record(GROUP, "foreign folder: exit 2 naming its files", ok)
     assert ok, r.stderr
 
@@ -106,11 +123,11 @@ def test_foreign_folder_message_names_the_files(tmp_path):
 def test_rebuild_replaces_only_listed_files(tmp_path):
     d = tmp_path / "art"
     nmpcgen.generate(Config(), None, d)
-    (d / "notes.txt").write_text("mine")                       # a user's file beside the artefact
+    (d / "notes.txt").write_text("mine")  # a user's file beside the artefact
     (d / "runner" / "build").mkdir()
     (d / "runner" / "build" / "CMakeCache.txt").write_text("cmake's")
     man0 = json.loads((d / "manifest.json").read_text())
-    nmpcgen.generate(Config(ocp=OcpConfig(N=12)), None, d)     # a rebuild into the artefact
+    nmpcgen.generate(Config(ocp=OcpConfig(N=12)), None, d)  # a rebuild into the artefact
     man1 = json.loads((d / "manifest.json").read_text())
     kept = (d / "notes.txt").read_text() == "mine" and (d / "runner/build/CMakeCache.txt").read_text() == "cmake's"
     ok = kept and man1["dims"]["N"] == 12 and man0["dims"]["N"] == 10 and nmpcgen.solver.verify_artefact(d)
@@ -126,6 +143,7 @@ def test_rebuild_replaces_only_listed_files(tmp_path):
 
 def _tiny_model(tmp_path) -> Path:
     import models
+
     return models.save(models.tanh_mlp(3, 3, seed=1), tmp_path / "tiny.pt")
 
 
@@ -144,10 +162,16 @@ def _slow_build(tmp_path, out, cfg=CFG):
     cc.write_text(SLOW_CC)
     cc.chmod(0o755)
     mark = tmp_path / f"mark-{out.name}"
-    env = {**os.environ, "CC": str(cc), "NMPCGEN_TEST_MARK": str(mark),
-           "NMPCGEN_CACHE_DIR": str(tmp_path / "cache")}
-    p = subprocess.Popen([sys.executable, "-m", "nmpcgen", "build", str(cfg), "-o", str(out)], cwd=str(ROOT),
-                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    env = {**os.environ, "CC": str(cc), "NMPCGEN_TEST_MARK": str(mark), "NMPCGEN_CACHE_DIR": str(tmp_path / "cache")}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "nmpcgen", "build", str(cfg), "-o", str(out)],
+        cwd=str(ROOT),
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     t0 = time.time()
     while not mark.exists():
         assert p.poll() is None, p.communicate()
@@ -164,17 +188,18 @@ def _kill(p):
 def test_killed_build_leaves_nothing_accepted(tmp_path):
     out = tmp_path / "fresh"
     p = _slow_build(tmp_path, out)
-    second = cli("build", CFG, "--no-compile", "-o", out)           # item 9: a second build meanwhile
+    second = cli("build", CFG, "--no-compile", "-o", out)  # item 9: a second build meanwhile
     _kill(p)
     ins, pk = cli("inspect", out), cli("pack", out, "-o", tmp_path / "b.tar.gz")
     with pytest.raises(ArtefactError):
         nmpcgen.load(out)
-    ok_kill = ins.returncode == 4 and pk.returncode == 4 and not (tmp_path / "b.tar.gz").exists() \
-        and one_line_error(ins)
+    ok_kill = (
+        ins.returncode == 4 and pk.returncode == 4 and not (tmp_path / "b.tar.gz").exists() and one_line_error(ins)
+    )
     ok_lock = second.returncode == 5 and "another nmpcgen build" in second.stderr and one_line_error(second)
     record(GROUP, "SIGKILL during the compile: inspect/pack/load refuse", ok_kill)
     record(GROUP, "two builds into one folder: the second fails, naming the other", ok_lock)
-    again = cli("build", CFG, "--no-compile", "-o", out)             # a rebuild finishes the job
+    again = cli("build", CFG, "--no-compile", "-o", out)  # a rebuild finishes the job
     ok_again = again.returncode == 0 and cli("inspect", out).returncode == 0 and not (out / outdir.STAGING).exists()
     record(GROUP, "rebuild after a killed build", ok_again)
     assert ok_kill, (ins.stderr, pk.stderr)
@@ -209,6 +234,7 @@ def test_interrupted_commit_is_never_accepted(tmp_path, monkeypatch):
         if len(calls) == 3:
             raise KeyboardInterrupt  # the process stops between two files of the commit
         return real(a, b)
+
     monkeypatch.setattr(outdir.os, "replace", dies_midway)
     with pytest.raises(KeyboardInterrupt):
         nmpcgen.generate(Config(ocp=OcpConfig(N=12)), None, out)
@@ -216,9 +242,13 @@ def test_interrupted_commit_is_never_accepted(tmp_path, monkeypatch):
     refused = not (out / "manifest.json").exists() and (out / outdir.JOURNAL).is_file()
     with pytest.raises(ArtefactError):
         nmpcgen.solver.read_manifest(out)
-    nmpcgen.generate(Config(ocp=OcpConfig(N=12)), None, out)    # the journal lets the next build finish
-    ok = refused and json.loads((out / "manifest.json").read_text())["dims"]["N"] == 12 \
-        and not (out / outdir.JOURNAL).exists() and nmpcgen.solver.verify_artefact(out)
+    nmpcgen.generate(Config(ocp=OcpConfig(N=12)), None, out)  # the journal lets the next build finish
+    ok = (
+        refused
+        and json.loads((out / "manifest.json").read_text())["dims"]["N"] == 12
+        and not (out / outdir.JOURNAL).exists()
+        and nmpcgen.solver.verify_artefact(out)
+    )
     record(GROUP, "interrupted commit: no manifest until complete, next build finishes", ok)
     assert ok
 
@@ -254,7 +284,9 @@ def test_solver_shared_by_two_threads_raises(tmp_path):
             inside.set()
             release.wait(30)
             return f(handle)
+
         return blocking
+
     s._fn = slow_fn
     t = threading.Thread(target=s.prepare)
     t.start()
@@ -309,8 +341,7 @@ class NanInLinearizer(torch.nn.Module):  # fine at 1, 7 and N rows; the autograd
         return y * float("nan") if z.shape[0] > 20 else y
 
 
-@pytest.mark.parametrize("cls", [NanAtN, ShapeAtN, RaiseAtN, NanAtOneRow, NanInLinearizer],
-                         ids=lambda c: c.__name__)
+@pytest.mark.parametrize("cls", [NanAtN, ShapeAtN, RaiseAtN, NanAtOneRow, NanInLinearizer], ids=lambda c: c.__name__)
 def test_model_probed_at_the_solvers_batch_sizes(tmp_path, cls):
     path = tmp_path / f"{cls.__name__}.pt"
     torch.jit.save(torch.jit.script(cls()), str(path))
@@ -401,13 +432,22 @@ def test_pack_refuses_folders_and_the_artefact(packable, tmp_path):
     man = (packable / "manifest.json").read_bytes()
     existing = tmp_path / "existing"
     existing.mkdir()
-    cases = {"-o EXISTING_DIR": existing, "-o ART/manifest.json": packable / "manifest.json",
-             "-o ART/sub/b.tar.gz": packable / "sub" / "b.tar.gz", "-o ART": packable}
+    cases = {
+        "-o EXISTING_DIR": existing,
+        "-o ART/manifest.json": packable / "manifest.json",
+        "-o ART/sub/b.tar.gz": packable / "sub" / "b.tar.gz",
+        "-o ART": packable,
+    }
     for case, target in cases.items():
         before = snapshot(packable)
         r = cli("pack", packable, "-o", target)
-        ok = r.returncode == 2 and one_line_error(r) and snapshot(packable) == before \
-            and (packable / "manifest.json").read_bytes() == man and not any(existing.iterdir())
+        ok = (
+            r.returncode == 2
+            and one_line_error(r)
+            and snapshot(packable) == before
+            and (packable / "manifest.json").read_bytes() == man
+            and not any(existing.iterdir())
+        )
         record(GROUP, f"pack {case}: exit 2, artefact intact", ok)
         assert ok, (case, r.stderr)
 
@@ -417,13 +457,20 @@ def test_unexpected_error_is_one_line_with_a_hint(monkeypatch, capsys, packable)
 
     def broken(a):
         raise TypeError("something nobody checked")
+
     monkeypatch.setattr(cli_mod, "_cmd_inspect", broken)
     rc = main(["inspect", str(packable)])
     err = capsys.readouterr().err
     rc_debug = main(["inspect", str(packable), "--debug"])
     err_debug = capsys.readouterr().err
-    ok = rc == 1 and "Traceback" not in err and "--debug" in err and "TypeError: something nobody checked" in err \
-        and rc_debug == 1 and "Traceback" in err_debug
+    ok = (
+        rc == 1
+        and "Traceback" not in err
+        and "--debug" in err
+        and "TypeError: something nobody checked" in err
+        and rc_debug == 1
+        and "Traceback" in err_debug
+    )
     record(GROUP, "unexpected exception: one line and a hint, --debug shows the traceback", ok)
     assert ok, (err, err_debug)
 
@@ -450,8 +497,14 @@ def test_unlisted_header_is_never_compiled(tmp_path):
     with pytest.warns(nmpcgen.solver.UnlistedFilesWarning, match="math.h"):
         s = nmpcgen.load(art)
     ins = cli("inspect", art)
-    ok = not mark.exists() and "math.h" in s.unlisted and ins.returncode == 0 and "unlisted" in ins.stdout \
-        and "math.h" in ins.stdout and "_build/_nmpcgen_evil_000000000000.so" in ins.stdout
+    ok = (
+        not mark.exists()
+        and "math.h" in s.unlisted
+        and ins.returncode == 0
+        and "unlisted" in ins.stdout
+        and "math.h" in ins.stdout
+        and "_build/_nmpcgen_evil_000000000000.so" in ins.stdout
+    )
     record(GROUP, "math.h with a constructor beside the sources: never compiled, reported", ok)
     assert ok, ins.stdout
 
@@ -464,12 +517,14 @@ def test_unlisted_header_is_never_compiled(tmp_path):
 def compiled(tmp_path_factory):
     d = tmp_path_factory.mktemp("man") / "mm"
     import models
+
     m = models.save(models.tanh_mlp(3, 3, seed=1), d.parent / "m.pt")
     return nmpcgen.build(Config(name="mm"), m, d)
 
 
 def _edited(src: Path, dst: Path, edit) -> Path:
     import shutil
+
     shutil.copytree(src, dst)
     man = json.loads((dst / "manifest.json").read_text())
     edit(man)
@@ -489,8 +544,10 @@ DISAGREE = {
 @pytest.mark.parametrize("case", list(DISAGREE))
 def test_manifest_disagreeing_with_the_module_is_refused(compiled, tmp_path, case):
     bad = _edited(compiled, tmp_path / "bad", DISAGREE[case])
-    code = (f"import nmpcgen\ntry:\n    nmpcgen.load({str(bad)!r})\nexcept nmpcgen.errors.ArtefactError as e:\n"
-            f"    print('ArtefactError', e); raise SystemExit(4)\nprint('loaded')")
+    code = (
+        f"import nmpcgen\ntry:\n    nmpcgen.load({str(bad)!r})\nexcept nmpcgen.errors.ArtefactError as e:\n"
+        f"    print('ArtefactError', e); raise SystemExit(4)\nprint('loaded')"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT), timeout=300)
     ok = r.returncode == 4 and "compiled solver has" in r.stdout
     record(GROUP, f"manifest vs compiled C ({case}): ArtefactError, no crash", ok)
@@ -512,6 +569,7 @@ SCHEMA = {
 def test_manifest_schema(compiled, tmp_path, case):
     if SCHEMA[case] is None:
         import shutil
+
         bad = tmp_path / "bad"
         shutil.copytree(compiled, bad)
         (bad / "manifest.json").write_text("[1, 2, 3]\n")
@@ -531,10 +589,17 @@ def test_manifest_schema(compiled, tmp_path, case):
 
 def test_load_warms_up_the_first_step(compiled):
     from nmpcgen.bench.latency import FIRST_STEP_CHILD
+
     res = {}
     for warm in ("0", "1"):
-        r = subprocess.run([sys.executable, "-c", FIRST_STEP_CHILD, str(compiled), warm], capture_output=True,
-                           text=True, cwd=str(ROOT), timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        r = subprocess.run(
+            [sys.executable, "-c", FIRST_STEP_CHILD, str(compiled), warm],
+            capture_output=True,
+            text=True,
+            cwd=str(ROOT),
+            timeout=300,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         res[warm] = json.loads(r.stdout.strip().splitlines()[-1])
     cold, warm = res["0"]["steps_us"][0], res["1"]["steps_us"][0]
@@ -546,6 +611,7 @@ def test_load_warms_up_the_first_step(compiled):
 def test_latency_tails_and_realtime(compiled, tmp_path):
     import gc
     from nmpcgen.bench import latency
+
     exe, vec = latency.build_c_loop(compiled, tmp_path / "c")
     c = latency.stats(latency.c_loop(exe, vec, 300))
     s = nmpcgen.load(compiled, raise_on_error=False)
@@ -554,7 +620,14 @@ def test_latency_tails_and_realtime(compiled, tmp_path):
     with nmpcgen.realtime(priority=None, threads=1) as rt:
         inside = (os.sched_getaffinity(0) == {max(aff)}, gc.isenabled(), torch.get_num_threads())
     restored = (os.sched_getaffinity(0), gc.isenabled(), torch.get_num_threads()) == (aff, gc_on, threads)
-    ok = c["n"] == 300 and 0 < c["p50_us"] <= c["p99_us"] <= c["max_us"] and py["times"].size == 60 \
-        and sum(py["top1_blame"].values()) >= 1 and inside == (True, False, 1) and restored and rt["cpu"] == max(aff)
+    ok = (
+        c["n"] == 300
+        and 0 < c["p50_us"] <= c["p99_us"] <= c["max_us"]
+        and py["times"].size == 60
+        and sum(py["top1_blame"].values()) >= 1
+        and inside == (True, False, 1)
+        and restored
+        and rt["cpu"] == max(aff)
+    )
     record(GROUP, "step-time tails: C loop and Python runtime measured; realtime() applied and restored", ok)
     assert ok, (c, py["top1_blame"], inside, restored)

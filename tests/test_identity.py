@@ -11,6 +11,7 @@ new hashes deliberately and commits them with the change::
 
 and says in its commit message why the artefact changed.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -31,10 +32,14 @@ RECORD = "tests/test_identity.py --record"
 def artefact_hashes(kind: str, out_dir: Path) -> dict[str, str]:
     """Generate artefact ``kind`` into ``out_dir``; returns {relative path: sha256} of every file."""
     import nmpcgen
+
     model, backend = ARTEFACTS[kind]
     out = nmpcgen.generate(CONFIG, model, out_dir / kind, backend=backend)
-    return {p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(out.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(out.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _recorded() -> dict:
@@ -44,10 +49,13 @@ def _recorded() -> dict:
 def _check(kind: str, tmp_path: Path) -> None:
     want = _recorded()[kind]
     got = artefact_hashes(kind, tmp_path)
-    how = (f"if this change is meant to alter the generated artefact, record the new hashes with "
-           f"`.venv/bin/python {RECORD}` and commit tests/data/identity_hashes.json with it")
-    assert sorted(got) == sorted(want), (f"{kind}: files differ: extra {sorted(set(got) - set(want))}, "
-                                         f"missing {sorted(set(want) - set(got))}; {how}")
+    how = (
+        f"if this change is meant to alter the generated artefact, record the new hashes with "
+        f"`.venv/bin/python {RECORD}` and commit tests/data/identity_hashes.json with it"
+    )
+    assert sorted(got) == sorted(want), (
+        f"{kind}: files differ: extra {sorted(set(got) - set(want))}, missing {sorted(set(want) - set(got))}; {how}"
+    )
     changed = [name for name in want if got[name] != want[name]]
     assert not changed, f"{kind}: generated files changed: {changed}; {how}"
 
@@ -69,8 +77,10 @@ def record() -> None:
         data = {kind: artefact_hashes(kind, Path(tmp)) for kind in ARTEFACTS}
     HASHES.parent.mkdir(parents=True, exist_ok=True)
     HASHES.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    print(f"recorded {sum(len(v) for v in data.values())} file hashes of {len(data)} artefacts in "
-          f"{HASHES.relative_to(ROOT)}")
+    print(
+        f"recorded {sum(len(v) for v in data.values())} file hashes of {len(data)} artefacts in "
+        f"{HASHES.relative_to(ROOT)}"
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """Data collection, labels, datasets, training and the GP baseline (nmpcgen.lab.learn)."""
+
 import json
 
 import numpy as np
@@ -30,11 +31,17 @@ def nominal(cfg, gen_dir):
 # ------------------------------------------------------------------------------------------------
 # labels
 
+
 def _synthetic_body_accel(vb, w):
     """A known, nonlinear, non-separable body-frame acceleration [m/s²] (not a drag law)."""
-    return np.stack([-0.4 * vb[:, 0] + 0.3 * np.sin(vb[:, 1]),
-                     -0.2 * vb[:, 1] * np.abs(vb[:, 1]) * 0.1 + 0.2 * w[:, 2],
-                     0.5 * np.tanh(vb[:, 2]) - 0.05 * (vb[:, 0] ** 2)], axis=1)
+    return np.stack(
+        [
+            -0.4 * vb[:, 0] + 0.3 * np.sin(vb[:, 1]),
+            -0.2 * vb[:, 1] * np.abs(vb[:, 1]) * 0.1 + 0.2 * w[:, 2],
+            0.5 * np.tanh(vb[:, 2]) - 0.05 * (vb[:, 0] ** 2),
+        ],
+        axis=1,
+    )
 
 
 def _synthetic_alpha(w):
@@ -43,6 +50,7 @@ def _synthetic_alpha(w):
 
 def _plant_step(x, u, dt, substeps=40):
     """Nominal model + the synthetic residual, RK4 at dt / substeps, vectorised over the batch."""
+
     def f(s):
         d = nominal_dynamics(s, u)
         R = rotation_matrix(s[:, 3:7])
@@ -50,6 +58,7 @@ def _plant_step(x, u, dt, substeps=40):
         d[:, 7:10] += np.einsum("nij,nj->ni", R, _synthetic_body_accel(vb, s[:, 10:13]))
         d[:, 10:13] += _synthetic_alpha(s[:, 10:13])
         return d
+
     h = dt / substeps
     for _ in range(substeps):
         k1 = f(x)
@@ -77,7 +86,7 @@ def test_labels_recover_a_known_residual_in_its_own_frame():
     residual at the mid-step state, in its body frame (the default pairing), to second order in
     dt; paired with the step start they are only first-order accurate."""
     x, u = _random_states(400)
-    u = np.full_like(u, 0.1226)          # hover thrusts: no torques, so the body rates stay put
+    u = np.full_like(u, 0.1226)  # hover thrusts: no torques, so the body rates stay put
     x[:, 10:13] = 0.0
     dt = 0.02
     res = ResidualConfig(inputs=("v_body", "w"), outputs=("a_body", "alpha_body"))
@@ -119,6 +128,7 @@ def test_labels_recover_a_known_residual_in_its_own_frame():
     np.testing.assert_allclose(yw, np.einsum("nij,nj->ni", rotation_matrix(x[:, 3:7]), y_start[:, 0:3]), atol=1e-9)
     # with no residual at all the labels vanish (the nominal RK4 prediction is exact enough)
     from nmpcgen.lab.sim import rk4_step
+
     xs = x
     for _ in range(40):
         xs = rk4_step(xs, u, dt / 40)
@@ -131,20 +141,19 @@ def test_collected_labels_match_the_plants_drag(cfg, nominal):
     """Closed loop: the nominal solver flies targets in a noise-free plant whose only disturbance
     is a known (anisotropic) body drag; the labels match the drag law."""
     cq, cl = (0.05, 0.12, 0.02), (0.4, 0.2, 0.1)
-    plant = SimplifiedSim(cfg.airframe, drag_quadratic=cq, drag_linear=cl, force_torque_noise=False,
-                          motor_noise=False)
+    plant = SimplifiedSim(cfg.airframe, drag_quadratic=cq, drag_linear=cl, force_torque_noise=False, motor_noise=False)
     ds = learn.collect(cfg, plant, samples=800, seed=3, solver=nominal, progress=False)
     assert len(ds) == 800 and ds.provenance["restarts"] == 0
-    vb = ds.z                                    # body velocity at the mid-step states
+    vb = ds.z  # body velocity at the mid-step states
     truth = -(np.array(cq) * np.abs(vb) + np.array(cl)) * vb / cfg.airframe.mass
     err = ds.y - truth
-    assert np.sqrt(np.mean(err ** 2)) < 0.003 * np.sqrt(np.mean(truth ** 2)) + 1e-3
+    assert np.sqrt(np.mean(err**2)) < 0.003 * np.sqrt(np.mean(truth**2)) + 1e-3
     # paired with the step start (the earlier layout) the same labels scatter far more
     res = cfg.residual
     vb0 = learn.features(ds.x, ds.u, res)
     y0 = learn.labels(ds.x, ds.u, ds.x_next, ds.dt, res, cfg.airframe, pairing="start")
     truth0 = -(np.array(cq) * np.abs(vb0) + np.array(cl)) * vb0 / cfg.airframe.mass
-    assert np.sqrt(np.mean((y0 - truth0) ** 2)) > 3 * np.sqrt(np.mean(err ** 2))
+    assert np.sqrt(np.mean((y0 - truth0) ** 2)) > 3 * np.sqrt(np.mean(err**2))
     # the dataset records its pairing and hands its arrays out as they are ...
     assert ds.pairing == "midpoint" and ds.provenance["labels"]["pairing"] == "midpoint"
     z, y = ds.for_config(cfg)
@@ -152,14 +161,13 @@ def test_collected_labels_match_the_plants_drag(cfg, nominal):
     # ... while a dataset from before the pairing was recorded is relabelled from its raw tuples
     old_prov = json.loads(json.dumps(ds.provenance))
     del old_prov["labels"]["pairing"]
-    old = learn.Dataset(ds.x, ds.u, ds.x_next, ds.dt, vb0, y0, ds.feature_names, ds.target_names, old_prov,
-                        ds.segment)
+    old = learn.Dataset(ds.x, ds.u, ds.x_next, ds.dt, vb0, y0, ds.feature_names, ds.target_names, old_prov, ds.segment)
     assert old.pairing == "start"
     z, y = old.for_config(cfg)
     np.testing.assert_allclose(z, ds.z, atol=1e-12)
     np.testing.assert_allclose(y, ds.y, atol=1e-9)
     np.testing.assert_allclose(old.for_config(cfg, pairing="start")[1], y0, atol=1e-12)
-    assert np.linalg.norm(ds.x[:, 7:10], axis=1).max() > 2.0       # it really flew
+    assert np.linalg.norm(ds.x[:, 7:10], axis=1).max() > 2.0  # it really flew
     # consecutive tuples chain: x_next of one step is x of the next
     np.testing.assert_allclose(ds.x_next[:-1], ds.x[1:], atol=1e-12)
     p = ds.provenance
@@ -175,8 +183,8 @@ def test_target_flight_targets_and_feasibility():
     t = np.arange(0.0, traj.duration, 0.01)
     d = traj.flat_outputs(t)
     speed = np.linalg.norm(d[1], axis=1)
-    assert speed.max() > 10.0                                       # covers fast flight
-    assert np.linalg.norm(d[2], axis=1).max() <= 30.0 + 1e-6       # within the acceleration cap
+    assert speed.max() > 10.0  # covers fast flight
+    assert np.linalg.norm(d[2], axis=1).max() <= 30.0 + 1e-6  # within the acceleration cap
     X, U = traj.sample_times(t)
     assert np.all(np.isfinite(X)) and U.min() > -0.2 and U.max() < 1.2
     # continuity of position to jerk (also across chunk and segment boundaries)
@@ -193,6 +201,7 @@ def test_target_flight_targets_and_feasibility():
 # ------------------------------------------------------------------------------------------------
 # datasets
 
+
 def _synthetic_dataset(n=3000, seed=0, noise=0.01):
     """v_B uniform in [-8, 8]^3 at level attitude; y = a known drag-like function + noise."""
     rng = np.random.default_rng(seed)
@@ -204,8 +213,9 @@ def _synthetic_dataset(n=3000, seed=0, noise=0.01):
     y = -0.3 * z - 0.05 * z * np.abs(z) + np.array([0.0, 0.0, -0.2]) + noise * rng.normal(size=(n, 3))
     res = ResidualConfig()
     prov = {"airframe": None, "seed": seed, "kind": "synthetic"}
-    return learn.Dataset(x, u, x.copy(), np.full(n, 0.02), z, y, learn.feature_names(res),
-                         learn.target_names(res), prov)
+    return learn.Dataset(
+        x, u, x.copy(), np.full(n, 0.02), z, y, learn.feature_names(res), learn.target_names(res), prov
+    )
 
 
 def test_dataset_round_trip(tmp_path):
@@ -220,14 +230,17 @@ def test_dataset_round_trip(tmp_path):
     assert 0.15 < len(va_idx) / len(back) < 0.35
 
 
-@pytest.mark.parametrize("mutate, field, text", [
-    (lambda d: d.pop("y"), "y", "missing field"),
-    (lambda d: d.update(z=d["z"][:, :2]), "z", "expected shape"),
-    (lambda d: d.update(u=d["u"][:-1]), "u", "expected shape"),
-    (lambda d: d["x"].__setitem__((7, 8), np.nan), "x", "non-finite"),
-    (lambda d: d.update(dt=-d["dt"]), "dt", "positive"),
-    (lambda d: d.update(provenance=np.asarray("{not json")), "provenance", "not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "mutate, field, text",
+    [
+        (lambda d: d.pop("y"), "y", "missing field"),
+        (lambda d: d.update(z=d["z"][:, :2]), "z", "expected shape"),
+        (lambda d: d.update(u=d["u"][:-1]), "u", "expected shape"),
+        (lambda d: d["x"].__setitem__((7, 8), np.nan), "x", "non-finite"),
+        (lambda d: d.update(dt=-d["dt"]), "dt", "positive"),
+        (lambda d: d.update(provenance=np.asarray("{not json")), "provenance", "not valid JSON"),
+    ],
+)
 def test_dataset_validation_names_file_and_field(tmp_path, mutate, field, text):
     path = _synthetic_dataset(50).save(tmp_path / "good.npz")
     with np.load(path) as npz:
@@ -255,12 +268,12 @@ def test_dataset_not_a_dataset(tmp_path, capsys):
 # ------------------------------------------------------------------------------------------------
 # training
 
+
 def test_training_reaches_a_low_validation_loss(tmp_path):
     ds = _synthetic_dataset(3000)
     cfg = Config()
-    model, report = learn.train_mlp(ds, cfg, layers=2, width=16, lr=3e-3, max_epochs=40, patience=8,
-                                    progress=False)
-    assert report["best_val"] < 0.01, report["best_val"]     # normalised MSE; the noise floor is ~1e-5
+    model, report = learn.train_mlp(ds, cfg, layers=2, width=16, lr=3e-3, max_epochs=40, patience=8, progress=False)
+    assert report["best_val"] < 0.01, report["best_val"]  # normalised MSE; the noise floor is ~1e-5
     assert report["epochs"][0]["val"] > 10 * report["best_val"]
     # the normalisation lives inside the model: raw z in, raw y out
     z = torch.tensor([[5.0, -3.0, 1.0]])
@@ -269,6 +282,7 @@ def test_training_reaches_a_low_validation_loss(tmp_path):
     assert float(model.y_std[0]) > 1.0
     path = nets.save(model, tmp_path / "m.pt")
     from nmpcgen.residual import load_model, make_linearizer
+
     loaded = load_model(path, 3, 3)
     assert make_linearizer(loaded, 1, 3, 3).method == "chain"
     learn.plot_report(report, tmp_path / "r.png")
@@ -284,7 +298,7 @@ def test_weight_averaging_and_the_early_stopping_criterion():
     the raw iterate jitters); the criterion is the geometric mean of the per-output validation
     MSEs and the best epoch is where it is lowest."""
     ds = _synthetic_dataset(2000, noise=0.0)
-    ds.y[:, 2] += np.random.default_rng(7).normal(0.0, 1.0, len(ds))   # one output much noisier
+    ds.y[:, 2] += np.random.default_rng(7).normal(0.0, 1.0, len(ds))  # one output much noisier
     cfg = Config()
     common = dict(layers=2, width=16, lr=3e-3, max_epochs=30, patience=1000, min_delta=0.0, progress=False)
     _, raw = learn.train_mlp(ds, cfg, average=None, criterion="mean", **common)
@@ -313,7 +327,7 @@ def test_loss_weights_shift_the_fit_between_outputs_and_are_checked(tmp_path, co
     fit better in the same epochs and the weighted one worse; early stopping and the report's
     per-output validation MSEs stay unweighted; bad weights name the field and the outputs."""
     ds = _synthetic_dataset(2000, noise=0.0)
-    ds.y[:, 2] += np.random.default_rng(7).normal(0.0, 1.0, len(ds))   # z: much noisier than x, y
+    ds.y[:, 2] += np.random.default_rng(7).normal(0.0, 1.0, len(ds))  # z: much noisier than x, y
     cfg = Config()
     common = dict(layers=2, width=16, lr=1e-3, max_epochs=15, patience=1000, progress=False)
     _, equal = learn.train_mlp(ds, cfg, **common)
@@ -321,18 +335,31 @@ def test_loss_weights_shift_the_fit_between_outputs_and_are_checked(tmp_path, co
     assert equal["loss_weights"] is None and equal["loss"] == "MSE of normalised targets"
     assert down["loss_weights"] == [1.0, 1.0, 0.01] and down["loss"].startswith("weighted")
     e, d = np.array(equal["epochs"][-1]["val_outputs"]), np.array(down["epochs"][-1]["val_outputs"])
-    assert d[0] + d[1] < 0.95 * (e[0] + e[1]), (d, e)       # x, y fit better (here by 12 %)
-    assert d[2] > e[2], (d, e)                              # z worse (it is fitted less)
-    np.testing.assert_allclose(down["epochs"][-1]["val"], d.mean(), rtol=1e-6)   # unweighted report
-    for bad, text in [((1.0, 1.0), "expected 3 weights"), ((1.0, 0.0, 1.0), "a_body_y must be a finite"),
-                      ((1.0, float("nan"), 1.0), "a_body_y must be a finite"), ("abc", "expected 3")]:
+    assert d[0] + d[1] < 0.95 * (e[0] + e[1]), (d, e)  # x, y fit better (here by 12 %)
+    assert d[2] > e[2], (d, e)  # z worse (it is fitted less)
+    np.testing.assert_allclose(down["epochs"][-1]["val"], d.mean(), rtol=1e-6)  # unweighted report
+    for bad, text in [
+        ((1.0, 1.0), "expected 3 weights"),
+        ((1.0, 0.0, 1.0), "a_body_y must be a finite"),
+        ((1.0, float("nan"), 1.0), "a_body_y must be a finite"),
+        ("abc", "expected 3"),
+    ]:
         with pytest.raises(nmpcgen.ConfigError, match="loss_weights") as exc:
             learn.train_mlp(ds, cfg, loss_weights=bad, **common)
         assert text in str(exc.value), str(exc.value)
     data = ds.save(tmp_path / "d.npz")
     out = tmp_path / "w.pt"
-    base = ["train", str(data), "--max-epochs", "2", "-o", str(out), "--no-progress",
-            "--config", str(configs_dir / "quad_paper.toml")]
+    base = [
+        "train",
+        str(data),
+        "--max-epochs",
+        "2",
+        "-o",
+        str(out),
+        "--no-progress",
+        "--config",
+        str(configs_dir / "quad_paper.toml"),
+    ]
     assert cli.main(base + ["--loss-weights", "1,1,0.1"]) == 0
     assert json.loads(out.with_suffix(".json").read_text())["loss_weights"] == [1.0, 1.0, 0.1]
     assert cli.main(base + ["--loss-weights", "1,x,0.1"]) == 2
@@ -347,8 +374,21 @@ def test_train_cli_with_factory(tmp_path, configs_dir):
     data = _synthetic_dataset(600).save(tmp_path / "d.npz")
     out = tmp_path / "f.pt"
     spec = f"{__file__}:my_factory"
-    rc = cli.main(["train", str(data), "--factory", spec, "--max-epochs", "3", "-o", str(out), "--no-progress",
-                   "--config", str(configs_dir / "quad_paper.toml")])
+    rc = cli.main(
+        [
+            "train",
+            str(data),
+            "--factory",
+            spec,
+            "--max-epochs",
+            "3",
+            "-o",
+            str(out),
+            "--no-progress",
+            "--config",
+            str(configs_dir / "quad_paper.toml"),
+        ]
+    )
     assert rc == 0 and out.is_file()
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["factory"] == spec and len(report["epochs"]) == 3
@@ -383,12 +423,13 @@ def test_gp_exports_and_builds(tmp_path, gen_dir):
     assert np.all(np.isfinite(u)) and solver.last_status == 0
     # the slots hold the GP's value and Jacobian at their expansion points
     lay = solver.layout
-    zbar = torch.tensor(solver.slots[:, lay.off_zbar:lay.off_gbar].copy())
-    assert float(zbar[:, 0].abs().max()) > 1.0                     # the nodes fly at ~3 m/s
-    np.testing.assert_allclose(solver.slots[:, lay.off_gbar:lay.off_J], gp(zbar).numpy(), atol=1e-9)
+    zbar = torch.tensor(solver.slots[:, lay.off_zbar : lay.off_gbar].copy())
+    assert float(zbar[:, 0].abs().max()) > 1.0  # the nodes fly at ~3 m/s
+    np.testing.assert_allclose(solver.slots[:, lay.off_gbar : lay.off_J], gp(zbar).numpy(), atol=1e-9)
     jac = torch.autograd.functional.jacobian(lambda v: gp(v.unsqueeze(0))[0], zbar[0])
-    np.testing.assert_allclose(solver.slots[0, lay.off_J:lay.off_J + 9],
-                               jac.numpy().reshape(-1, order="F"), atol=1e-9)       # column-major J
+    np.testing.assert_allclose(
+        solver.slots[0, lay.off_J : lay.off_J + 9], jac.numpy().reshape(-1, order="F"), atol=1e-9
+    )  # column-major J
     with pytest.raises(nmpcgen.ConfigError, match="n_in == n_out"):
         learn.fit_gp(ds, cfg.replace(residual=ResidualConfig(inputs=("v_body", "w"))), iters=1, progress=False)
 
@@ -396,18 +437,40 @@ def test_gp_exports_and_builds(tmp_path, gen_dir):
 # ------------------------------------------------------------------------------------------------
 # end to end: collect and train through the CLI, fly against nominal
 
+
 def test_learned_model_beats_nominal_on_a_drag_plant(tmp_path, cfg, nominal, gen_dir):
     data = tmp_path / "drag.npz"
-    assert cli.main(["collect", "--samples", "2500", "--seed", "1", "--plant", "drag", "-o", str(data),
-                     "--no-progress"]) == 0
+    assert (
+        cli.main(["collect", "--samples", "2500", "--seed", "1", "--plant", "drag", "-o", str(data), "--no-progress"])
+        == 0
+    )
     ds = learn.Dataset.load(data)
     assert ds.provenance["plant"]["drag"] is True and ds.provenance["plant"]["force_torque_noise"] is False
     assert ds.provenance["samples"] == 2500
     model_path = tmp_path / "n2_16.pt"
-    assert cli.main(["train", str(data), "--layers", "2", "--width", "16", "--lr", "3e-3", "--max-epochs", "40",
-                     "--patience", "8", "-o", str(model_path), "--no-progress"]) == 0
-    learned = nmpcgen.load(nmpcgen.build(cfg.replace(name="learn_drag"), model_path, gen_dir / "learn_drag"),
-                           threads=1)
+    assert (
+        cli.main(
+            [
+                "train",
+                str(data),
+                "--layers",
+                "2",
+                "--width",
+                "16",
+                "--lr",
+                "3e-3",
+                "--max-epochs",
+                "40",
+                "--patience",
+                "8",
+                "-o",
+                str(model_path),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    learned = nmpcgen.load(nmpcgen.build(cfg.replace(name="learn_drag"), model_path, gen_dir / "learn_drag"), threads=1)
     traj = tr.circle(v_max=6.0, heading="zero_rate")
     plant = SimplifiedSim(cfg.airframe, force_torque_noise=False, motor_noise=False)
     f_nom = fly(nominal, plant, traj, duration=7.0)

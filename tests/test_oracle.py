@@ -8,6 +8,7 @@ fixed x0 against IPOPT on the same discretised NLP.
     of the method (RK4's inner stages evaluate the Taylor model away from its expansion point) and
     is measured and printed, not asserted away.
 """
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -140,9 +141,11 @@ def test_mlp_rti_equals_frozen_slot_fixed_point(tmp_path, order):
     ex, eu = np.abs(X - Xf).max(), np.abs(U - Uf).max()
     dxe, due = _exact_distance(cfg, model, x0, yref, X, U)
     n_bound = int(np.sum((U < 1e-7) | (U > 1 - 1e-7)))
-    print(f"\n  order {order}: RTI {its} its, frozen-slot IPOPT {outer} solves; RTI vs frozen fixed point "
-          f"|dX| {ex:.1e} |dU| {eu:.1e}; distance to the exact-network optimum |dX| {dxe:.2e} |dU| {due:.2e}; "
-          f"active input bounds {n_bound}")
+    print(
+        f"\n  order {order}: RTI {its} its, frozen-slot IPOPT {outer} solves; RTI vs frozen fixed point "
+        f"|dX| {ex:.1e} |dU| {eu:.1e}; distance to the exact-network optimum |dX| {dxe:.2e} |dU| {due:.2e}; "
+        f"active input bounds {n_bound}"
+    )
     assert ex < TOL and eu < TOL
     assert n_bound > 0
     assert dxe < 0.2  # the approximation is close, though not exact

@@ -5,6 +5,7 @@
 runtime runs the network on a worker thread during ``prepare_start``; the result must be exactly the
 sequential one.
 """
+
 import numpy as np
 import pytest
 import torch

@@ -1,4 +1,5 @@
 """The package's layout: subpackages in the wheel, the old flat import paths, the soak command."""
+
 import subprocess
 import sys
 import tomllib
@@ -19,16 +20,19 @@ def test_subpackages_are_in_the_wheel():
 def test_old_import_paths_alias_the_moved_modules():
     """``import nmpcgen.trajectories`` (the flat layout) is the very module nmpcgen.lab.trajectories,
     with a DeprecationWarning naming the new path (in a fresh process: nothing imported it yet)."""
-    code = ("import warnings, nmpcgen\n"
-            "with warnings.catch_warnings(record=True) as w:\n"
-            "    warnings.simplefilter('always')\n"
-            "    import nmpcgen.trajectories as old\n"
-            "import nmpcgen.lab.trajectories as new\n"
-            "print(old is new, new.__spec__.name, [str(x.message) for x in w if x.category is DeprecationWarning])\n")
+    code = (
+        "import warnings, nmpcgen\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    import nmpcgen.trajectories as old\n"
+        "import nmpcgen.lab.trajectories as new\n"
+        "print(old is new, new.__spec__.name, [str(x.message) for x in w if x.category is DeprecationWarning])\n"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == ("True nmpcgen.lab.trajectories ['nmpcgen.trajectories moved to "
-                                "nmpcgen.lab.trajectories; import it from there']")
+    assert r.stdout.strip() == (
+        "True nmpcgen.lab.trajectories ['nmpcgen.trajectories moved to nmpcgen.lab.trajectories; import it from there']"
+    )
     with pytest.raises(ImportError):
         import nmpcgen.no_such_module  # noqa: F401
 

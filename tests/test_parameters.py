@@ -1,4 +1,5 @@
 """Run-time parameters, weights and bounds: symbols in the generated C, set without a rebuild."""
+
 import subprocess
 
 import numpy as np
@@ -73,14 +74,17 @@ def test_stage_parameters(massquad):
     s.set_parameters(mass=1.0)
 
 
-@pytest.mark.parametrize("kw,needle", [
-    (dict(masss=1.2), "unknown run-time parameter 'masss'; this solver has ['f_ext', 'mass']"),
-    (dict(mass=(1.0, 2.0)), "mass: expected shape"),
-    (dict(f_ext=(1.0, 2.0)), "f_ext: expected shape (3,)"),
-    (dict(mass=float("nan")), "mass: expected finite values"),
-    (dict(f_ext=(0.0, np.inf, 0.0)), "f_ext: expected finite values"),
-    (dict(stage=10, mass=1.0), "stage: expected a node index 0 <= stage < 10"),
-])
+@pytest.mark.parametrize(
+    "kw,needle",
+    [
+        (dict(masss=1.2), "unknown run-time parameter 'masss'; this solver has ['f_ext', 'mass']"),
+        (dict(mass=(1.0, 2.0)), "mass: expected shape"),
+        (dict(f_ext=(1.0, 2.0)), "f_ext: expected shape (3,)"),
+        (dict(mass=float("nan")), "mass: expected finite values"),
+        (dict(f_ext=(0.0, np.inf, 0.0)), "f_ext: expected finite values"),
+        (dict(stage=10, mass=1.0), "stage: expected a node index 0 <= stage < 10"),
+    ],
+)
 def test_bad_parameters_change_nothing(massquad, kw, needle):
     cfg, s = massquad
     s.set_parameters(mass=1.0, f_ext=np.zeros(3))
@@ -93,13 +97,16 @@ def test_bad_parameters_change_nothing(massquad, kw, needle):
     assert all(np.array_equal(before[k], after[k]) for k in before)
 
 
-@pytest.mark.parametrize("call,needle", [
-    (lambda s: s.set_weights(Q=np.ones(12)), "Q: expected shape (13,)"),
-    (lambda s: s.set_weights(R=np.zeros(4)), "R: expected values > 0"),
-    (lambda s: s.set_weights(Q_terminal=np.full(13, np.nan)), "Q_terminal: expected finite values"),
-    (lambda s: s.set_bounds(u_min=np.full(4, 0.5), u_max=np.full(4, 0.4)), "u_max[0]: value 0.4 must be greater"),
-    (lambda s: s.set_bounds(u_max=np.full(4, -1.0)), "must be greater than u_min[0] = 0.0"),
-])
+@pytest.mark.parametrize(
+    "call,needle",
+    [
+        (lambda s: s.set_weights(Q=np.ones(12)), "Q: expected shape (13,)"),
+        (lambda s: s.set_weights(R=np.zeros(4)), "R: expected values > 0"),
+        (lambda s: s.set_weights(Q_terminal=np.full(13, np.nan)), "Q_terminal: expected finite values"),
+        (lambda s: s.set_bounds(u_min=np.full(4, 0.5), u_max=np.full(4, 0.4)), "u_max[0]: value 0.4 must be greater"),
+        (lambda s: s.set_bounds(u_max=np.full(4, -1.0)), "must be greater than u_min[0] = 0.0"),
+    ],
+)
 def test_bad_weights_and_bounds(massquad, call, needle):
     _, s = massquad
     before = s.weights()
@@ -110,15 +117,25 @@ def test_bad_weights_and_bounds(massquad, call, needle):
     assert all(np.array_equal(before[k], after[k]) for k in before)
 
 
-@pytest.mark.parametrize("data,field,needle", [
-    ({"parameters": {"runtime": ["mass", "mass"]}}, "parameters.runtime[1]", "duplicate parameter name 'mass'"),
-    ({"parameters": {"runtime": ["masss"]}}, "parameters.runtime[0]", "unknown parameter 'masss' of model 'quadrotor'"),
-    ({"parameters": {"runtime": "mass"}}, "parameters.runtime", "expected a list of parameter names"),
-    ({"parameters": {"runtime": [3]}}, "parameters.runtime[0]", "expected a parameter name"),
-    ({"parameters": {"runtime": ["mass"], "values": {}}}, "parameters.values", "unknown key"),
-    ({"model": "double_integrator", "parameters": {"runtime": ["mass"]}}, "parameters.runtime[0]",
-     "of model 'double_integrator'; expected one of []"),
-])
+@pytest.mark.parametrize(
+    "data,field,needle",
+    [
+        ({"parameters": {"runtime": ["mass", "mass"]}}, "parameters.runtime[1]", "duplicate parameter name 'mass'"),
+        (
+            {"parameters": {"runtime": ["masss"]}},
+            "parameters.runtime[0]",
+            "unknown parameter 'masss' of model 'quadrotor'",
+        ),
+        ({"parameters": {"runtime": "mass"}}, "parameters.runtime", "expected a list of parameter names"),
+        ({"parameters": {"runtime": [3]}}, "parameters.runtime[0]", "expected a parameter name"),
+        ({"parameters": {"runtime": ["mass"], "values": {}}}, "parameters.values", "unknown key"),
+        (
+            {"model": "double_integrator", "parameters": {"runtime": ["mass"]}},
+            "parameters.runtime[0]",
+            "of model 'double_integrator'; expected one of []",
+        ),
+    ],
+)
 def test_bad_parameter_configs(data, field, needle):
     with pytest.raises(ConfigError) as err:
         from_dict({"name": "bad", **data})
@@ -143,8 +160,11 @@ def test_c_example_with_parameters_builds_strict(massquad):
 # ---------------------------------------------------------------------------------------------
 # the oracle with changed parameters, weights and bounds
 def _weights(cfg, rng):
-    return (np.asarray(cfg.ocp.Q) * rng.uniform(0.5, 2.0, cfg.nx), np.asarray(cfg.ocp.R) * rng.uniform(0.5, 2.0, cfg.nu),
-            rng.uniform(0.0, 5.0, cfg.nx))
+    return (
+        np.asarray(cfg.ocp.Q) * rng.uniform(0.5, 2.0, cfg.nx),
+        np.asarray(cfg.ocp.R) * rng.uniform(0.5, 2.0, cfg.nu),
+        rng.uniform(0.0, 5.0, cfg.nx),
+    )
 
 
 def test_oracle_with_changed_parameters_weights_and_bounds(tmp_path):
@@ -162,8 +182,9 @@ def test_oracle_with_changed_parameters_weights_and_bounds(tmp_path):
     yref = constant_reference(cfg, (1.0, 0.0, 1.0))
     s.reset(x0)
     X, U, its = rti_converge(s, x0, yref)
-    Xi, Ui, st = solve_ipopt(cfg, x0, yref, residual=exact, params=params, weights=(Q, R, QN),
-                             bounds=(None, np.full(4, 0.45)))
+    Xi, Ui, st = solve_ipopt(
+        cfg, x0, yref, residual=exact, params=params, weights=(Q, R, QN), bounds=(None, np.full(4, 0.45))
+    )
     assert st["success"], st["return_status"]
     dx, du = np.abs(X - Xi).max(), np.abs(U - Ui).max()
     print(f"\n  quadrotor, changed mass/f_ext/inertia/weights/u_max: RTI {its} its, |dX| {dx:.1e} |dU| {du:.1e}")

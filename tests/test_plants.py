@@ -1,4 +1,5 @@
 """The plant protocol as closed-loop code uses it: reset before a flight, user plants."""
+
 import numpy as np
 import pytest
 
@@ -25,7 +26,7 @@ class MotorLagPlant:
         self.sim = SimplifiedSim.perfect(seed=seed)
         self.rng = self.sim.rng
         self.tau, self.offset = tau, offset
-        self.rotors = None          # hidden: the thrusts the rotors spin at now
+        self.rotors = None  # hidden: the thrusts the rotors spin at now
         self.resets = 0
 
     def seed(self, seed):
@@ -51,13 +52,13 @@ class MotorLagPlant:
 def test_fly_resets_the_plant_and_starts_from_what_reset_returns(nominal):
     plant = MotorLagPlant()
     traj = tr.hover((0.0, 0.0, 1.0), 1.0)
-    f = fly(nominal, plant, traj)                    # a fresh plant: steps only after reset
+    f = fly(nominal, plant, traj)  # a fresh plant: steps only after reset
     assert plant.resets == 1
     x_ref0 = traj.sample(0.0)[0]
-    assert f.x[0, 0] == pytest.approx(x_ref0[0] + plant.offset)       # the measured start, not x_ref0
+    assert f.x[0, 0] == pytest.approx(x_ref0[0] + plant.offset)  # the measured start, not x_ref0
     np.testing.assert_array_equal(f.x[0, 1:], x_ref0[1:])
     assert f.position_error[0] == pytest.approx(plant.offset)
-    assert f.position_error[-1] < 0.5 * plant.offset                   # and it flies back to the reference
+    assert f.position_error[-1] < 0.5 * plant.offset  # and it flies back to the reference
     assert f.failures == 0
 
 
@@ -79,6 +80,7 @@ def test_fly_rejects_a_reset_that_returns_no_state(nominal):
     class Bad(MotorLagPlant):
         def reset(self, x0):
             return None
+
     with pytest.raises(ValueError, match="plant.reset"):
         fly(nominal, Bad(), tr.hover((0.0, 0.0, 1.0), 0.2))
 
@@ -86,12 +88,12 @@ def test_fly_rejects_a_reset_that_returns_no_state(nominal):
 # ------------------------------------------------------------------------------------------------
 # user plants through the CLI: --plant FILE.py:FACTORY or package.module:FACTORY
 
-import json                                                       # noqa: E402
-import sys                                                        # noqa: E402
-from pathlib import Path                                          # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-from nmpcgen import cli                                    # noqa: E402
-from nmpcgen.lab import learn                                    # noqa: E402
+from nmpcgen import cli  # noqa: E402
+from nmpcgen.lab import learn  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "plants" / "rotor_lag.py"
@@ -101,8 +103,9 @@ EXAMPLE = ROOT / "examples" / "plants" / "rotor_lag.py"
 def test_collect_and_eval_fly_the_example_plant_through_the_cli(tmp_path, capsys):
     spec = f"{EXAMPLE}:make_plant"
     data = tmp_path / "lag.npz"
-    assert cli.main(["collect", "--plant", spec, "--samples", "150", "--seed", "2", "-o", str(data),
-                     "--no-progress"]) == 0
+    assert (
+        cli.main(["collect", "--plant", spec, "--samples", "150", "--seed", "2", "-o", str(data), "--no-progress"]) == 0
+    )
     ds = learn.Dataset.load(data)
     assert ds.provenance["plant"]["name"] == "RotorLagQuad"
     assert ds.provenance["plant"]["spec"] == spec
@@ -110,12 +113,33 @@ def test_collect_and_eval_fly_the_example_plant_through_the_cli(tmp_path, capsys
     # the rotor lag and the plant's drag are in the labels: the nominal model does not know them
     assert np.sqrt(np.mean(ds.y[:, :2] ** 2)) > 1e-3
     out = tmp_path / "eval.json"
-    assert cli.main(["eval", "--plant", spec, "--model", "nominal,perfect", "--track", "circle", "--speed", "2",
-                     "--duration", "1.5", "--work", str(tmp_path / "w"), "--json", str(out), "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "eval",
+                "--plant",
+                spec,
+                "--model",
+                "nominal,perfect",
+                "--track",
+                "circle",
+                "--speed",
+                "2",
+                "--duration",
+                "1.5",
+                "--work",
+                str(tmp_path / "w"),
+                "--json",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     meta = json.loads(out.read_text())["meta"]
     assert meta["plant"]["name"] == "RotorLagQuad" and meta["plant"]["spec"] == spec
     assert meta["models"]["nominal"]["plant"]["name"] == "RotorLagQuad"
-    assert meta["models"]["perfect"]["plant"]["name"] == "SimplifiedSim"      # the paper's Perfect row
+    assert meta["models"]["perfect"]["plant"]["name"] == "SimplifiedSim"  # the paper's Perfect row
     cells = {c["model"]: c for c in json.loads(out.read_text())["cells"]}
     # the lagging, dragged plant is flown, not the ideal one
     assert cells["nominal"]["mean_error_mm"] > cells["perfect"]["mean_error_mm"]
@@ -134,23 +158,40 @@ def test_a_plant_factory_from_a_module(tmp_path, monkeypatch, capsys):
         "def not_a_plant(config, seed):\n"
         "    return 42\n"
         "def broken(config, seed):\n"
-        "    raise RuntimeError('no hardware attached')\n")
+        "    raise RuntimeError('no hardware attached')\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     data = tmp_path / "d.npz"
-    assert cli.main(["collect", "--plant", "myplants.quad:factory", "--samples", "50", "-o", str(data),
-                     "--no-progress"]) == 0
+    assert (
+        cli.main(["collect", "--plant", "myplants.quad:factory", "--samples", "50", "-o", str(data), "--no-progress"])
+        == 0
+    )
     assert learn.Dataset.load(data).provenance["plant"]["name"] == "MyQuad"
     capsys.readouterr()
-    for spec, text in (("myplants.quad:not_a_plant", "not a plant: it lacks seed, reset, step, rng"),
-                       ("myplants.quad:broken", "raised RuntimeError: no hardware attached"),
-                       ("myplants.quad:nothing", "has no callable 'nothing'"),
-                       ("myplants.nowhere:factory", "cannot import 'myplants.nowhere'"),
-                       (f"{tmp_path / 'missing.py'}:make_plant", "missing.py not found"),
-                       ("rotorlag", "expected one of simplified, drag, perfect or a factory")):
+    for spec, text in (
+        ("myplants.quad:not_a_plant", "not a plant: it lacks seed, reset, step, rng"),
+        ("myplants.quad:broken", "raised RuntimeError: no hardware attached"),
+        ("myplants.quad:nothing", "has no callable 'nothing'"),
+        ("myplants.nowhere:factory", "cannot import 'myplants.nowhere'"),
+        (f"{tmp_path / 'missing.py'}:make_plant", "missing.py not found"),
+        ("rotorlag", "expected one of simplified, drag, perfect or a factory"),
+    ):
         out = tmp_path / "never.npz"
-        for cmd in (["collect", "--plant", spec, "--samples", "20", "-o", str(out), "--no-progress"],
-                    ["eval", "--plant", spec, "--model", "nominal", "--duration", "0.2", "--work",
-                     str(tmp_path / "w"), "--no-progress"]):
+        for cmd in (
+            ["collect", "--plant", spec, "--samples", "20", "-o", str(out), "--no-progress"],
+            [
+                "eval",
+                "--plant",
+                spec,
+                "--model",
+                "nominal",
+                "--duration",
+                "0.2",
+                "--work",
+                str(tmp_path / "w"),
+                "--no-progress",
+            ],
+        ):
             assert cli.main(cmd) == 2, (spec, cmd[0])
             err = capsys.readouterr().err
             assert text in err and spec in err, (spec, err)

@@ -26,6 +26,7 @@ built here from the CasADi stage function (A_k, B_k, c_k at the iterate).  Two r
 Also here: the error statuses (QP_INFEASIBLE, NONFINITE_INPUT, NOT_PREPARED) and a C harness that
 counts heap allocations around prepare/feedback/shift on the artefact's static library.
 """
+
 from __future__ import annotations
 
 import os
@@ -47,12 +48,12 @@ from nmpcgen.errors import SolverError
 from nmpcgen.ocp import layout_of, stage_functions
 
 NZ = NX + NU
-RATE = (0.6, 0.6, 0.6)      # rad/s: tight enough to be active in many of the random QPs
-QPS_PER_SOLVER = 130        # 4 solvers -> 520 QPs
-PRIMAL_TOL = 1e-7           # our step against the exact reference: du absolute, the whole step
-                            # relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
-HPIPM_TOL = 1e-6            # against HPIPM where its result passes the KKT check (interior point)
-KKT_TOL = 1e-8              # our step's own KKT residuals
+RATE = (0.6, 0.6, 0.6)  # rad/s: tight enough to be active in many of the random QPs
+QPS_PER_SOLVER = 130  # 4 solvers -> 520 QPs
+PRIMAL_TOL = 1e-7  # our step against the exact reference: du absolute, the whole step
+# relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
+HPIPM_TOL = 1e-6  # against HPIPM where its result passes the KKT check (interior point)
+KKT_TOL = 1e-8  # our step's own KKT residuals
 #: The test solvers allow more QP iterations than the default config: cold starts of random QPs
 #: with 70+ active constraints (N = 20 with rate bounds) need up to about 350.
 MAX_ITER = 1000
@@ -82,7 +83,7 @@ class SparseQP:
     beq: np.ndarray
     lbx: np.ndarray
     ubx: np.ndarray
-    a_nz: np.ndarray = field(repr=False)   # Aeq's nonzeros in the fixed CCS pattern of the conic
+    a_nz: np.ndarray = field(repr=False)  # Aeq's nonzeros in the fixed CCS pattern of the conic
 
     @property
     def fixed(self) -> np.ndarray:
@@ -137,10 +138,21 @@ class ReferenceQP:
         colind = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=self.nw))])
         self.a_sp = ca.Sparsity(N * NX, self.nw, colind.tolist(), rows[self._order].tolist())
         self.h_sp = ca.Sparsity.diag(self.nw)
-        opts = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1),
-                "error_on_fail": False,
-                "hpipm": {"mode": "robust", "iter_max": 100, "res_g_max": 1e-10, "res_b_max": 1e-10,
-                          "res_d_max": 1e-10, "res_m_max": 1e-10}}
+        opts = {
+            "N": N,
+            "nx": [NX] * (N + 1),
+            "nu": [NU] * N + [0],
+            "ng": [0] * (N + 1),
+            "error_on_fail": False,
+            "hpipm": {
+                "mode": "robust",
+                "iter_max": 100,
+                "res_g_max": 1e-10,
+                "res_b_max": 1e-10,
+                "res_d_max": 1e-10,
+                "res_m_max": 1e-10,
+            },
+        }
         with _quiet_stdout():  # the HPIPM interface prints its detected structure
             self.hpipm = ca.conic(f"hpipm_{cfg.name}", "hpipm", {"h": self.h_sp, "a": self.a_sp}, opts)
 
@@ -156,31 +168,38 @@ class ReferenceQP:
         for k in range(N):
             xn, A, B = (np.asarray(v) for v in self.lin(X[k], U[k], p))
             ix, iu = k * NZ, k * NZ + NX
-            h[ix:ix + NX] = self.Q
-            g[ix:ix + NX] = self.Q * (X[k] - yref[k, :NX])
-            h[iu:iu + NU] = self.R
-            g[iu:iu + NU] = self.R * (U[k] - yref[k, NX:])
-            vals.append(np.hstack([A, B]).T.ravel())   # column by column, as the pattern
+            h[ix : ix + NX] = self.Q
+            g[ix : ix + NX] = self.Q * (X[k] - yref[k, :NX])
+            h[iu : iu + NU] = self.R
+            g[iu : iu + NU] = self.R * (U[k] - yref[k, NX:])
+            vals.append(np.hstack([A, B]).T.ravel())  # column by column, as the pattern
             vals.append(-np.ones(NX))
-            beq[k * NX:(k + 1) * NX] = X[k + 1] - xn.ravel()   # -c_k
-            lbx[iu:iu + NU] = np.asarray(ocp.u_min) - U[k]
-            ubx[iu:iu + NU] = np.asarray(ocp.u_max) - U[k]
-        h[N * NZ:] = self.QN
-        g[N * NZ:] = self.QN * (X[N] - yref[N, :NX])
+            beq[k * NX : (k + 1) * NX] = X[k + 1] - xn.ravel()  # -c_k
+            lbx[iu : iu + NU] = np.asarray(ocp.u_min) - U[k]
+            ubx[iu : iu + NU] = np.asarray(ocp.u_max) - U[k]
+        h[N * NZ :] = self.QN
+        g[N * NZ :] = self.QN * (X[N] - yref[N, :NX])
         lbx[:NX] = ubx[:NX] = x0 - X[0]
         if ocp.rate_bound is not None:
             rb = np.asarray(ocp.rate_bound)
             for k in range(1, N + 1):
-                lbx[k * NZ + 10:k * NZ + 13] = -rb - X[k, 10:13]
-                ubx[k * NZ + 10:k * NZ + 13] = rb - X[k, 10:13]
+                lbx[k * NZ + 10 : k * NZ + 13] = -rb - X[k, 10:13]
+                ubx[k * NZ + 10 : k * NZ + 13] = rb - X[k, 10:13]
         vals = np.concatenate(vals)
         Aeq = sp.csc_matrix((vals, (self._rows, self._cols)), shape=(N * NX, self.nw))
         return SparseQP(h, g, Aeq, beq, lbx, ubx, vals[self._order])
 
     def hpipm_solve(self, qp: SparseQP):
         """HPIPM's primal solution and whether it reports convergence."""
-        r = self.hpipm(h=ca.DM(self.h_sp, qp.h), g=qp.g, a=ca.DM(self.a_sp, qp.a_nz), lba=qp.beq,
-                       uba=qp.beq, lbx=qp.lbx, ubx=qp.ubx)
+        r = self.hpipm(
+            h=ca.DM(self.h_sp, qp.h),
+            g=qp.g,
+            a=ca.DM(self.a_sp, qp.a_nz),
+            lba=qp.beq,
+            uba=qp.beq,
+            lbx=qp.lbx,
+            ubx=qp.ubx,
+        )
         return np.asarray(r["x"]).ravel(), self.hpipm.stats()["return_status"] == 0
 
     @staticmethod
@@ -210,9 +229,9 @@ class ReferenceQP:
         d = np.concatenate([w_p[lo_idx] - qp.lbx[lo_idx], qp.ubx[hi_idx] - w_p[hi_idx]])
         n = Z.shape[1]
         L = np.linalg.cholesky(Hr)
-        Gh = scipy.linalg.solve_triangular(L, G.T, lower=True).T        # G L^-T
-        c = scipy.linalg.solve_triangular(L, gr, lower=True)            # L^-1 gr
-        e = d + Gh @ c                                                   # Gh u <= e
+        Gh = scipy.linalg.solve_triangular(L, G.T, lower=True).T  # G L^-T
+        c = scipy.linalg.solve_triangular(L, gr, lower=True)  # L^-1 gr
+        e = d + Gh @ c  # Gh u <= e
         # least distance: min |u| s.t. -Gh u >= -e  <=>  NNLS min |[-Gh^T; -e^T] y - e_{n+1}|
         A_nnls = np.vstack([-Gh.T, -e[None, :]])
         rhs = np.zeros(n + 1)
@@ -222,14 +241,15 @@ class ReferenceQP:
         if not r[n] < 0.0:
             raise AssertionError("reference: the QP's bounds are inconsistent (infeasible QP)")
         v = scipy.linalg.solve_triangular(L.T, -r[:n] / r[n] - c, lower=False)
-        lam = y / -r[n]                                                  # multipliers of G v <= d
+        lam = y / -r[n]  # multipliers of G v <= d
         S = np.flatnonzero(lam > 1e-12 * max(1.0, lam.max(initial=0.0)))
         if S.size:
             S = S[_independent_rows(G[S])]
             K = np.block([[Hr, G[S].T], [G[S], np.zeros((S.size, S.size))]])
             sol = np.linalg.solve(K, np.concatenate([-gr, d[S]]))
-            if (np.max(G @ sol[:n] - d, initial=0.0) <= max(np.max(G @ v - d, initial=0.0), 1e-12)
-                    and np.min(sol[n:], initial=0.0) >= -1e-9 * max(1.0, np.abs(sol[n:]).max())):
+            if np.max(G @ sol[:n] - d, initial=0.0) <= max(np.max(G @ v - d, initial=0.0), 1e-12) and np.min(
+                sol[n:], initial=0.0
+            ) >= -1e-9 * max(1.0, np.abs(sol[n:]).max()):
                 v = sol[:n]
         return w_p + Z @ v
 
@@ -240,7 +260,7 @@ def _independent_rows(M, rtol=1e-10) -> np.ndarray:
     diag = np.abs(np.diag(R))
     if diag.size == 0 or diag[0] == 0.0:
         return np.zeros(0, dtype=int)
-    return np.sort(piv[:int(np.sum(diag > rtol * diag[0]))])
+    return np.sort(piv[: int(np.sum(diag > rtol * diag[0]))])
 
 
 def kkt_residuals(qp: SparseQP, w, act_tol=1e-9) -> dict:
@@ -256,9 +276,12 @@ def kkt_residuals(qp: SparseQP, w, act_tol=1e-9) -> dict:
         y = lsq_linear(M, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
     stat = np.abs(M @ y + grad).max()
     scale = 1.0 + np.abs(qp.g).max()
-    return {"stationarity": stat / scale, "feasibility": qp.feasibility(w),
-            "min_multiplier": float(y[ne:].min()) if y.size > ne else 0.0,
-            "n_active": int(lo.sum() + hi.sum())}
+    return {
+        "stationarity": stat / scale,
+        "feasibility": qp.feasibility(w),
+        "min_multiplier": float(y[ne:].min()) if y.size > ne else 0.0,
+        "n_active": int(lo.sum() + hi.sum()),
+    }
 
 
 class _quiet_stdout:
@@ -287,10 +310,10 @@ def random_quaternion(rng, max_tilt):
 def random_state(rng, cfg, gentle=False):
     x = np.zeros(NX)
     x[0:3] = rng.uniform(-2, 2, 3)
-    x[3:7] = random_quaternion(rng, 0.05 if gentle else 0.5)   # near level: up to ~30 degrees
+    x[3:7] = random_quaternion(rng, 0.05 if gentle else 0.5)  # near level: up to ~30 degrees
     x[7:10] = rng.uniform(-1, 1, 3) * (0.1 if gentle else 4.0)  # several m/s
     w_max = np.array([1.0, 1.0, 0.3]) * (0.1 if gentle else 1.0)
-    if cfg.ocp.rate_bound is not None:              # node 0 is not bounded, but keep it reachable
+    if cfg.ocp.rate_bound is not None:  # node 0 is not bounded, but keep it reachable
         w_max = np.minimum(w_max, 0.9 * np.asarray(cfg.ocp.rate_bound))
     x[10:13] = rng.uniform(-1, 1, 3) * w_max
     return x
@@ -331,6 +354,7 @@ def random_iterate(rng, cfg, x0, noise=1.0):
         X = np.tile(x0, (N + 1, 1))
     else:
         from nmpcgen.lab.sim import rk4_step
+
         X = np.empty((N + 1, NX))
         X[0] = x0
         for k in range(N):
@@ -352,7 +376,7 @@ def shift_reference(yref):
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def solvers(gen_dir):
-    limit_blas_threads(1)   # the reference's dense linear algebra is small: threads only cost here
+    limit_blas_threads(1)  # the reference's dense linear algebra is small: threads only cost here
     out = []
     for name, N, rb in CASES:
         cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER))
@@ -374,9 +398,23 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
     """Run ``per_solver`` random QPs on each (cfg, solver, reference) and compare every feedback
     step with the exact reference.  Returns (stats, failures)."""
     from nmpcgen.lab.sim import rk4_step
-    stats = {"compared": 0, "input_active": 0, "rate_active": 0, "cold": 0, "chained": 0,
-             "max_err": 0.0, "max_stat": 0.0, "max_iter": 0, "over_default_max_iter": 0,
-             "max_rel_err": 0.0, "max_du_err": 0.0, "hpipm_runs": 0, "hpipm_converged": 0, "hpipm_err": 0.0}
+
+    stats = {
+        "compared": 0,
+        "input_active": 0,
+        "rate_active": 0,
+        "cold": 0,
+        "chained": 0,
+        "max_err": 0.0,
+        "max_stat": 0.0,
+        "max_iter": 0,
+        "over_default_max_iter": 0,
+        "max_rel_err": 0.0,
+        "max_du_err": 0.0,
+        "hpipm_runs": 0,
+        "hpipm_converged": 0,
+        "hpipm_err": 0.0,
+    }
     failures = []
     for cfg, s, ref in solvers:
         N = cfg.ocp.N
@@ -389,7 +427,7 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
             if rng.random() < 0.25:  # cold start (clears the working set guess) ...
                 s.reset(x0)
                 stats["cold"] += 1
-            s.set_iterate(X, U)      # ... else warm-started from an unrelated QP's working set
+            s.set_iterate(X, U)  # ... else warm-started from an unrelated QP's working set
             chain = int(rng.integers(1, 4))  # then a few closed-loop steps on shifted iterates
             for step in range(min(chain, per_solver - n)):
                 s.set_reference(yref)
@@ -406,7 +444,7 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
                 kkt = kkt_residuals(qp, w)
                 lo, hi = qp.active(w_ref, 1e-9)
                 act = lo | hi
-                n_u = sum(int(act[k * NZ + NX:(k + 1) * NZ].sum()) for k in range(N))
+                n_u = sum(int(act[k * NZ + NX : (k + 1) * NZ].sum()) for k in range(N))
                 stats["compared"] += 1
                 stats["input_active"] += int(n_u > 0)
                 stats["rate_active"] += int(act.sum() > n_u)
@@ -416,7 +454,7 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
                 stats["max_stat"] = max(stats["max_stat"], kkt["stationarity"])
                 stats["max_iter"] = max(stats["max_iter"], info["qp_iterations"])
                 stats["over_default_max_iter"] += int(info["qp_iterations"] > QpConfig().max_iter)
-                du_err = max(np.abs(w - w_ref)[k * NZ + NX:(k + 1) * NZ].max() for k in range(N))
+                du_err = max(np.abs(w - w_ref)[k * NZ + NX : (k + 1) * NZ].max() for k in range(N))
                 stats["max_du_err"] = max(stats["max_du_err"], du_err)
                 hpipm_bad = False
                 if stats["compared"] % hpipm_every == 0:
@@ -430,13 +468,21 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
                         e_h = np.abs(w - w_h).max() / scale
                         stats["hpipm_err"] = max(stats["hpipm_err"], e_h)
                         hpipm_bad = e_h > HPIPM_TOL
-                bad = (err > PRIMAL_TOL * scale or du_err > PRIMAL_TOL or hpipm_bad or kkt["stationarity"] > KKT_TOL
-                       or kkt["feasibility"] > KKT_TOL or kkt["min_multiplier"] < -KKT_TOL)
+                bad = (
+                    err > PRIMAL_TOL * scale
+                    or du_err > PRIMAL_TOL
+                    or hpipm_bad
+                    or kkt["stationarity"] > KKT_TOL
+                    or kkt["feasibility"] > KKT_TOL
+                    or kkt["min_multiplier"] < -KKT_TOL
+                )
                 if bad:
-                    failures.append(f"{cfg.name} QP {n} (step {step} of a chain, {info['qp_iterations']} QP "
-                                    f"iterations, {info['n_active']} active): |dw - ref| = {err:.2e} (du: {du_err:.2e}) with "
-                                    f"|ref| = {scale - 1:.3g}; our KKT residuals {kkt}; the reference's "
-                                    f"{kkt_residuals(qp, w_ref)}")
+                    failures.append(
+                        f"{cfg.name} QP {n} (step {step} of a chain, {info['qp_iterations']} QP "
+                        f"iterations, {info['n_active']} active): |dw - ref| = {err:.2e} (du: {du_err:.2e}) with "
+                        f"|ref| = {scale - 1:.3g}; our KKT residuals {kkt}; the reference's "
+                        f"{kkt_residuals(qp, w_ref)}"
+                    )
                 n += 1
                 # the next closed-loop step: nominal plant, shifted reference and iterate
                 x0 = rk4_step(x0, U1[0], cfg.ocp.dt, cfg.airframe)
@@ -448,22 +494,25 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
 def test_feedback_step_matches_sparse_qp(solvers, capsys):
     """>= 500 QPs: the primal step of one feedback equals the exact solution of the sparse QP."""
     stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), QPS_PER_SOLVER)
-    summary = (f"test_qp: compared {stats['compared']} QPs (N = 10 and 20, with and without rate bounds; "
-               f"{stats['cold']} cold starts, {stats['chained']} after a shift): {stats['input_active']} with "
-               f"active input bounds, {stats['rate_active']} with active rate bounds; max |dw - ref| = "
-               f"{stats['max_err']:.1e} ({stats['max_rel_err']:.1e} relative to 1 + |ref|; du alone "
-               f"{stats['max_du_err']:.1e}), max stationarity {stats['max_stat']:.1e}; HPIPM's result passed "
-               f"the KKT check on {stats['hpipm_converged']} of {stats['hpipm_runs']} and we agree with it "
-               f"there to {stats['hpipm_err']:.1e} relative; QP iterations up to "
-               f"{stats['max_iter']} "
-               f"({stats['over_default_max_iter']} above the default cap {QpConfig().max_iter})")
-    with capsys.disabled():      # shown in a serial run ...
+    summary = (
+        f"test_qp: compared {stats['compared']} QPs (N = 10 and 20, with and without rate bounds; "
+        f"{stats['cold']} cold starts, {stats['chained']} after a shift): {stats['input_active']} with "
+        f"active input bounds, {stats['rate_active']} with active rate bounds; max |dw - ref| = "
+        f"{stats['max_err']:.1e} ({stats['max_rel_err']:.1e} relative to 1 + |ref|; du alone "
+        f"{stats['max_du_err']:.1e}), max stationarity {stats['max_stat']:.1e}; HPIPM's result passed "
+        f"the KKT check on {stats['hpipm_converged']} of {stats['hpipm_runs']} and we agree with it "
+        f"there to {stats['hpipm_err']:.1e} relative; QP iterations up to "
+        f"{stats['max_iter']} "
+        f"({stats['over_default_max_iter']} above the default cap {QpConfig().max_iter})"
+    )
+    with capsys.disabled():  # shown in a serial run ...
         print("\n" + summary)
-    warnings.warn(QpSummary(summary))   # ... and, through the warnings summary, under pytest-xdist
+    warnings.warn(QpSummary(summary))  # ... and, through the warnings summary, under pytest-xdist
     assert stats["compared"] >= 500
     assert stats["input_active"] >= 150 and stats["rate_active"] >= 50, summary
-    assert not failures, f"{len(failures)} of {stats['compared']} QPs disagree:\n" + "\n".join(failures[:20]) \
-        + "\n" + summary
+    assert not failures, (
+        f"{len(failures)} of {stats['compared']} QPs disagree:\n" + "\n".join(failures[:20]) + "\n" + summary
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -508,7 +557,7 @@ def test_infeasible_qp_fallback(tight):
     x0, yref = _spinning(cfg)
     s.reset(x0)
     X, U = s.iterate()
-    U = U + np.linspace(-0.3, 1.2, U.size).reshape(U.shape)   # partly outside the bounds
+    U = U + np.linspace(-0.3, 1.2, U.size).reshape(U.shape)  # partly outside the bounds
     s.set_iterate(X, U)
     s.set_reference(yref)
     s.prepare()
@@ -538,19 +587,19 @@ def test_nonfinite_x0_and_not_prepared(tight):
         with pytest.raises(SolverError) as exc:
             s.feedback(x)
         assert exc.value.status_name == "NONFINITE_INPUT"
-        for a, b in zip(s.iterate(), before):   # an invalid x0 leaves the iterate alone
+        for a, b in zip(s.iterate(), before):  # an invalid x0 leaves the iterate alone
             np.testing.assert_array_equal(a, b)
-    s.feedback(x0)                     # still prepared: the bad calls changed nothing
+    s.feedback(x0)  # still prepared: the bad calls changed nothing
     with pytest.raises(SolverError) as exc:
-        s.feedback(x0)                 # a second feedback needs a new prepare
+        s.feedback(x0)  # a second feedback needs a new prepare
     assert exc.value.status_name == "NOT_PREPARED"
     s.prepare()
     s.set_reference(np.tile(np.r_[x0, [cfg.airframe.hover_thrust] * NU], (cfg.ocp.N + 1, 1)))
     with pytest.raises(SolverError) as exc:
-        s.feedback(x0)                 # a new reference also needs a new prepare
+        s.feedback(x0)  # a new reference also needs a new prepare
     assert exc.value.status_name == "NOT_PREPARED"
     fresh = nmpcgen.load(art, raise_on_error=False)
-    u0 = fresh.feedback(x0)            # never prepared
+    u0 = fresh.feedback(x0)  # never prepared
     assert fresh.status_name(fresh.last_status) == "NOT_PREPARED"
     assert np.all(np.isfinite(u0))
 
@@ -652,9 +701,12 @@ int main(int argc, char **argv)
 def alloc_harness(gen_dir, tmp_path_factory):
     # rate bounds, and soft and hard constraints of every other kind (far away / loose: the rate and
     # thrust bounds stay what the loop hits; the rows are condensed and checked all the same)
-    cons = [{"kind": "tilt", "max_deg": 170}, {"kind": "speed", "max": 1000.0},
-            {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
-            {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1}]
+    cons = [
+        {"kind": "tilt", "max_deg": 170},
+        {"kind": "speed", "max": 1000.0},
+        {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
+        {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
+    ]
     cfg = Config(name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)), constraints=cons)
     art = nmpcgen.generate(cfg, out_dir=gen_dir / "qpalloc")
     r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
@@ -663,11 +715,22 @@ def alloc_harness(gen_dir, tmp_path_factory):
     src = tmp / "alloc.c"
     src.write_text(HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
     exe = tmp / "alloc"
-    wrap = ",".join(f"--wrap={f}" for f in ("malloc", "calloc", "realloc", "free", "posix_memalign",
-                                             "aligned_alloc"))
-    cmd = [os.environ.get("CC", "gcc"), "-std=c99", "-O2", "-Wall", "-fno-builtin-malloc", "-fno-builtin-free",
-           f"-I{art}", str(src),
-           str(art / "libqpalloc_nmpc.a"), f"-Wl,{wrap}", "-lm", "-o", str(exe)]
+    wrap = ",".join(f"--wrap={f}" for f in ("malloc", "calloc", "realloc", "free", "posix_memalign", "aligned_alloc"))
+    cmd = [
+        os.environ.get("CC", "gcc"),
+        "-std=c99",
+        "-O2",
+        "-Wall",
+        "-fno-builtin-malloc",
+        "-fno-builtin-free",
+        f"-I{art}",
+        str(src),
+        str(art / "libqpalloc_nmpc.a"),
+        f"-Wl,{wrap}",
+        "-lm",
+        "-o",
+        str(exe),
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, " ".join(cmd) + "\n" + r.stdout + r.stderr
     return exe
@@ -682,10 +745,10 @@ def _run_harness(exe, *args) -> dict:
 
 def test_no_heap_allocation_after_create(alloc_harness):
     res = _run_harness(alloc_harness, 400, 0)
-    assert res["create"] == 1, res      # the counter sees create's one allocation ...
-    assert res["free"] == 1, res        # ... and free's release
-    assert res["loop"] == 0, res        # prepare / feedback / shift / reset: none
-    assert res["active"] > 50 and res["ok"] > 300, res   # the loop did hit active constraints
+    assert res["create"] == 1, res  # the counter sees create's one allocation ...
+    assert res["free"] == 1, res  # ... and free's release
+    assert res["loop"] == 0, res  # prepare / feedback / shift / reset: none
+    assert res["active"] > 50 and res["ok"] > 300, res  # the loop did hit active constraints
     # the counter is not blind: one malloc/free per step inside the loop is seen
     leak = _run_harness(alloc_harness, 50, 1)
     assert leak["loop"] == 100, leak
@@ -694,14 +757,36 @@ def test_no_heap_allocation_after_create(alloc_harness):
 # ---------------------------------------------------------------------------------------------
 # General inequalities: the [[constraints]] rows (hard and soft) in the same reference QP
 GENERAL_CASES = [  # (name, N, constraints, rate_bound)
-    ("qpg10", 10, [{"kind": "tilt", "max_deg": 25.0}, {"kind": "speed", "max": 2.5},
-                   {"kind": "state", "states": ["pz"], "min": -1.5, "name": "floor"},
-                   {"kind": "sphere", "centre": [0.5, 0.5, 0.0], "radius": 1.0, "soft": True, "l1": 20.0,
-                    "l2": 2.0}], RATE),
-    ("qpg20", 20, [{"kind": "tilt", "max_deg": 30.0, "nodes": [2, 20]},
-                   {"kind": "cylinder", "centre": [0.0, 0.0], "radius": 1.2, "soft": True, "l1": 5.0, "l2": 1.0},
-                   {"kind": "state", "states": ["vz", "pz"], "min": [-2.0, -1.5], "max": [2.0, 3.0], "soft": True,
-                    "l1": 10.0, "l2": 1.0, "name": "band"}], None),
+    (
+        "qpg10",
+        10,
+        [
+            {"kind": "tilt", "max_deg": 25.0},
+            {"kind": "speed", "max": 2.5},
+            {"kind": "state", "states": ["pz"], "min": -1.5, "name": "floor"},
+            {"kind": "sphere", "centre": [0.5, 0.5, 0.0], "radius": 1.0, "soft": True, "l1": 20.0, "l2": 2.0},
+        ],
+        RATE,
+    ),
+    (
+        "qpg20",
+        20,
+        [
+            {"kind": "tilt", "max_deg": 30.0, "nodes": [2, 20]},
+            {"kind": "cylinder", "centre": [0.0, 0.0], "radius": 1.2, "soft": True, "l1": 5.0, "l2": 1.0},
+            {
+                "kind": "state",
+                "states": ["vz", "pz"],
+                "min": [-2.0, -1.5],
+                "max": [2.0, 3.0],
+                "soft": True,
+                "l1": 10.0,
+                "l2": 1.0,
+                "name": "band",
+            },
+        ],
+        None,
+    ),
 ]
 BIG_BOUND = 1e299
 
@@ -723,8 +808,9 @@ class GeneralQP:
 
     def feasibility(self, w) -> float:
         r = self.Cg @ w
-        viol = np.concatenate([np.where(self.glo > -BIG_BOUND, self.glo - r, 0.0),
-                               np.where(self.ghi < BIG_BOUND, r - self.ghi, 0.0)])
+        viol = np.concatenate(
+            [np.where(self.glo > -BIG_BOUND, self.glo - r, 0.0), np.where(self.ghi < BIG_BOUND, r - self.ghi, 0.0)]
+        )
         return max(self.base.feasibility(w), np.max(viol, initial=0.0))
 
 
@@ -735,6 +821,7 @@ class GeneralReferenceQP(ReferenceQP):
     def __init__(self, cfg: Config):
         super().__init__(cfg)
         from nmpcgen.constraints import layout as constraint_layout
+
         sf = stage_functions(cfg, layout_of(cfg, False), "gref")
         self.con, self.hess = sf.con, sf.con_hess
         self.lay = constraint_layout(cfg)
@@ -755,21 +842,21 @@ class GeneralReferenceQP(ReferenceQP):
         for k in range(1, N + 1):
             uk = U[k] if k < N else np.zeros(NU)
             lin[k] = [np.asarray(v) for v in self.con(X[k], uk, cp)]
-            if self.hess is not None:   # the multipliers' curvature on x_k (diagonal for tilt and speed)
+            if self.hess is not None:  # the multipliers' curvature on x_k (diagonal for tilt and speed)
                 mur = np.zeros(lay.nr)
                 for gi, (kk, r, _, _) in enumerate(lay.rows):
                     if kk == k:
                         mur[r] = mu[gi]
                 M = np.asarray(self.hess(X[k], uk, cp, mur))
                 assert np.abs(M - np.diag(np.diag(M))).max() == 0.0
-                h[k * NZ:k * NZ + NX] += np.diag(M)
+                h[k * NZ : k * NZ + NX] += np.diag(M)
         Cg = np.zeros((lay.ng, nw0 + ns))
         glo, ghi = np.zeros(lay.ng), np.zeros(lay.ng)
         for gi, (k, r, si, side) in enumerate(lay.rows):
             rlo, rhi, Cx, Cu = lin[k]
-            Cg[gi, k * NZ:k * NZ + NX] = Cx[r]
+            Cg[gi, k * NZ : k * NZ + NX] = Cx[r]
             if k < N:
-                Cg[gi, k * NZ + NX:(k + 1) * NZ] = Cu[r]
+                Cg[gi, k * NZ + NX : (k + 1) * NZ] = Cu[r]
             if si >= 0:
                 Cg[gi, nw0 + si] = 1.0 if side > 0 else -1.0
             glo[gi], ghi[gi] = rlo[r, 0], rhi[r, 0]
@@ -793,8 +880,9 @@ def exact_general(q: GeneralQP) -> np.ndarray:
     CZ, Cw = q.Cg @ Z, q.Cg @ w_p
     glo_i, ghi_i = np.flatnonzero(q.glo > -BIG_BOUND), np.flatnonzero(q.ghi < BIG_BOUND)
     G = np.vstack([-Z[lo_idx], Z[hi_idx], -CZ[glo_i], CZ[ghi_i]])
-    d = np.concatenate([w_p[lo_idx] - qp.lbx[lo_idx], qp.ubx[hi_idx] - w_p[hi_idx], Cw[glo_i] - q.glo[glo_i],
-                        q.ghi[ghi_i] - Cw[ghi_i]])
+    d = np.concatenate(
+        [w_p[lo_idx] - qp.lbx[lo_idx], qp.ubx[hi_idx] - w_p[hi_idx], Cw[glo_i] - q.glo[glo_i], q.ghi[ghi_i] - Cw[ghi_i]]
+    )
     n = Z.shape[1]
     L = np.linalg.cholesky(Hr)
     Gh = scipy.linalg.solve_triangular(L, G.T, lower=True).T
@@ -814,8 +902,9 @@ def exact_general(q: GeneralQP) -> np.ndarray:
         S = S[_independent_rows(G[S])]
         K = np.block([[Hr, G[S].T], [G[S], np.zeros((S.size, S.size))]])
         sol = np.linalg.solve(K, np.concatenate([-gr, d[S]]))
-        if (np.max(G @ sol[:n] - d, initial=0.0) <= max(np.max(G @ v - d, initial=0.0), 1e-12)
-                and np.min(sol[n:], initial=0.0) >= -1e-9 * max(1.0, np.abs(sol[n:]).max())):
+        if np.max(G @ sol[:n] - d, initial=0.0) <= max(np.max(G @ v - d, initial=0.0), 1e-12) and np.min(
+            sol[n:], initial=0.0
+        ) >= -1e-9 * max(1.0, np.abs(sol[n:]).max()):
             v = sol[:n]
     return w_p + Z @ v
 
@@ -831,9 +920,12 @@ def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
     if y.size > ne and y[ne:].min() < -KKT_TOL:
         lb = np.r_[np.full(ne, -np.inf), np.zeros(M.shape[1] - ne)]
         y = lsq_linear(M, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
-    return {"stationarity": np.abs(M @ y + grad).max() / (1.0 + np.abs(qp.g).max()),
-            "feasibility": q.feasibility(w), "min_multiplier": float(y[ne:].min()) if y.size > ne else 0.0,
-            "n_rows_active": int(rlo.sum() + rhi.sum())}
+    return {
+        "stationarity": np.abs(M @ y + grad).max() / (1.0 + np.abs(qp.g).max()),
+        "feasibility": q.feasibility(w),
+        "min_multiplier": float(y[ne:].min()) if y.size > ne else 0.0,
+        "n_rows_active": int(rlo.sum() + rhi.sum()),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -852,6 +944,7 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     two-sided band, on part of the horizon too; the step (slacks included) equals the exact
     reference to 1e-7 and passes the KKT check to 1e-8."""
     from nmpcgen.sim import rk4_step
+
     rng = np.random.default_rng(7)
     n_total, n_rows_active, n_soft_active, worst, worst_kkt, failures = 0, 0, 0, 0.0, 0.0, []
     n_infeasible = 0
@@ -874,13 +967,13 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
                 mu = np.zeros(max(s.ng, 1))
                 s._fn("get_multipliers")(s._s, s._ptr(mu))
                 st = s._fn("feedback")(s._s, s._ptr(np.ascontiguousarray(x0)), s._u0p)
-                q = ref.assemble_general(X0, U0, yref, x0, mu[:s.ng], cp)
+                q = ref.assemble_general(X0, U0, yref, x0, mu[: s.ng], cp)
                 try:
                     w_ref = exact_general(q)
                     feasible = q.feasibility(w_ref) <= 1e-6
                 except AssertionError:
                     feasible = False
-                if not feasible:   # hard rows that cannot be met: the solver must say so
+                if not feasible:  # hard rows that cannot be met: the solver must say so
                     assert s.status_name(st) == "QP_INFEASIBLE", (cfg.name, n, s.status_name(st))
                     n_infeasible += 1
                     break
@@ -888,22 +981,28 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
                 X1, U1 = s.iterate()
                 slack = np.zeros(max(s.ns, 1))
                 s._fn("get_slacks")(s._s, s._ptr(slack))
-                w = np.concatenate([_step_vector(X0, U0, X1, U1), slack[:s.ns]])
+                w = np.concatenate([_step_vector(X0, U0, X1, U1), slack[: s.ns]])
                 scale = 1.0 + np.abs(w_ref).max()
                 err = np.abs(w - w_ref).max()
                 kkt = kkt_general(q, w)
                 n_total += 1
                 n_rows_active += int(kkt["n_rows_active"] > 0)
-                n_soft_active += int(slack[:s.ns].max(initial=0.0) > 1e-9)
+                n_soft_active += int(slack[: s.ns].max(initial=0.0) > 1e-9)
                 worst = max(worst, err / scale)
                 worst_kkt = max(worst_kkt, kkt["stationarity"])
-                if err > PRIMAL_TOL * scale or kkt["stationarity"] > KKT_TOL or kkt["feasibility"] > KKT_TOL \
-                        or kkt["min_multiplier"] < -KKT_TOL:
+                if (
+                    err > PRIMAL_TOL * scale
+                    or kkt["stationarity"] > KKT_TOL
+                    or kkt["feasibility"] > KKT_TOL
+                    or kkt["min_multiplier"] < -KKT_TOL
+                ):
                     failures.append(f"{cfg.name} QP {n}.{step}: |dw - ref| {err:.2e} (|ref| {scale - 1:.3g}), {kkt}")
                 x0 = rk4_step(x0, U1[0], cfg.ocp.dt, cfg.airframe)
                 yref = shift_reference(yref)
                 s.shift()
-    print(f"\n  general rows: {n_total} QPs, {n_rows_active} with active constraint rows, {n_soft_active} with "
-          f"positive slacks, {n_infeasible} infeasible (both agree); max |dw - ref| / (1 + |ref|) {worst:.1e}, max stationarity {worst_kkt:.1e}")
+    print(
+        f"\n  general rows: {n_total} QPs, {n_rows_active} with active constraint rows, {n_soft_active} with "
+        f"positive slacks, {n_infeasible} infeasible (both agree); max |dw - ref| / (1 + |ref|) {worst:.1e}, max stationarity {worst_kkt:.1e}"
+    )
     assert n_total >= 150 and n_rows_active >= 50 and n_soft_active >= 10, (n_total, n_rows_active, n_soft_active)
     assert not failures, f"{len(failures)} of {n_total} disagree:\n" + "\n".join(failures[:10])

@@ -1,4 +1,5 @@
 """Tests of the torch side of the residual: nets, loading checks, batched Taylor slots, CasADi translation."""
+
 import subprocess
 import sys
 import textwrap
@@ -30,8 +31,12 @@ def normalised_mlp(n_in, n_out, activation="tanh", layers=2, width=16, seed=0, d
     """A random MLP with a non-trivial normalisation, so that its folding into the layers is tested too."""
     model = nets.mlp(n_in, n_out, layers, width, activation, seed=seed, dtype=dtype)
     gen = torch.Generator().manual_seed(seed + 100)
-    model.set_normalisation(torch.randn(n_in, generator=gen), 0.5 + torch.rand(n_in, generator=gen),
-                            torch.randn(n_out, generator=gen), 0.5 + torch.rand(n_out, generator=gen))
+    model.set_normalisation(
+        torch.randn(n_in, generator=gen),
+        0.5 + torch.rand(n_in, generator=gen),
+        torch.randn(n_out, generator=gen),
+        0.5 + torch.rand(n_out, generator=gen),
+    )
     return model
 
 
@@ -43,8 +48,9 @@ def per_node_reference(model, z):
     """(g, J, H) at every row of z from torch.autograd.functional, one node at a time."""
     g = model(z).detach()
     J = torch.stack([jacobian(lambda x: model(x[None])[0], zk) for zk in z])
-    H = torch.stack([torch.stack([hessian(lambda x, i=i: model(x[None])[0, i], zk) for i in range(g.shape[1])])
-                     for zk in z])
+    H = torch.stack(
+        [torch.stack([hessian(lambda x, i=i: model(x[None])[0, i], zk) for i in range(g.shape[1])]) for zk in z]
+    )
     return g.numpy(), J.numpy(), H.numpy()
 
 
@@ -52,8 +58,8 @@ def taylor_from_flat_slots(slots, layout, z):
     """Evaluate the Taylor model at z from ONE node's flat slot vector, reading the offsets the C code uses
     (SlotLayout's docstring) element by element: independent of SlotLayout.pack / unpack."""
     n_in, n_out = layout.n_in, layout.n_out
-    dz = z - slots[layout.off_zbar:layout.off_zbar + n_in]
-    y = np.array(slots[layout.off_gbar:layout.off_gbar + n_out], dtype=float)
+    dz = z - slots[layout.off_zbar : layout.off_zbar + n_in]
+    y = np.array(slots[layout.off_gbar : layout.off_gbar + n_out], dtype=float)
     for i in range(n_out):
         for j in range(n_in):
             y[i] += slots[layout.off_J + i + n_out * j] * dz[j]
@@ -65,6 +71,7 @@ def taylor_from_flat_slots(slots, layout, z):
 
 def torch_expansion(model, zbar, dz, order):
     """g(zbar) + g'(zbar) dz [+ 1/2 g''(zbar)[dz, dz]] by nested forward-mode directional derivatives."""
+
     def f(x):
         return model(x[None])[0]
 
@@ -104,8 +111,9 @@ def test_residual_mlp_normalisation_and_scripting():
     z = points(5, 2)
     raw = model.net(z)
     model.set_normalisation([1.0, -1.0], [2.0, 4.0], [0.5, 0.0], [3.0, 0.1])
-    expected = torch.tensor([0.5, 0.0]) + torch.tensor([3.0, 0.1]) * model.net((z - torch.tensor([1.0, -1.0]))
-                                                                              / torch.tensor([2.0, 4.0]))
+    expected = torch.tensor([0.5, 0.0]) + torch.tensor([3.0, 0.1]) * model.net(
+        (z - torch.tensor([1.0, -1.0])) / torch.tensor([2.0, 4.0])
+    )
     assert torch.allclose(model(z), expected.double())
     assert not torch.allclose(model(z), raw)
     assert torch.equal(nets.script(model)(z), model(z))
@@ -143,8 +151,9 @@ def test_slots_equal_per_node_jacobian_and_hessian(method, order, n_in, n_out):
         np.testing.assert_allclose(Hs, H, rtol=0, atol=1e-10)
     else:
         assert Hs is None
-    np.testing.assert_allclose(slots.numpy(), layout.pack(z.numpy(), g, J, H if order == 2 else None),
-                               rtol=0, atol=1e-10)
+    np.testing.assert_allclose(
+        slots.numpy(), layout.pack(z.numpy(), g, J, H if order == 2 else None), rtol=0, atol=1e-10
+    )
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -161,7 +170,7 @@ def test_taylor_model_away_from_zbar_matches_torch_expansion(method, order, n_in
         got = taylor_from_flat_slots(slots[k], layout, (zbar[k] + dz[k]).numpy())
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-10)
         # the point is away from zbar: the expansion differs from the value there
-        assert np.abs(expected - slots[k, layout.off_gbar:layout.off_J]).max() > 1e-2
+        assert np.abs(expected - slots[k, layout.off_gbar : layout.off_J]).max() > 1e-2
 
 
 @pytest.mark.parametrize("activation", ACTIVATIONS)
@@ -169,7 +178,8 @@ def test_chain_formulas_of_every_activation(activation):
     """The chain path's hand-written derivatives against autograd, inputs wide enough to reach ELU's negative
     branch, ReLU's kinks being away from the points, and Softplus' linear region (beta 2, threshold 3)."""
     act = {"elu": nn.ELU(alpha=0.7), "softplus": nn.Softplus(beta=2.0, threshold=3.0)}.get(
-        activation, nets.ACTIVATIONS[activation]())
+        activation, nets.ACTIVATIONS[activation]()
+    )
     torch.manual_seed(7)
     model = nn.Sequential(nn.Linear(3, 12), act, nn.Linear(12, 12), act, nn.Linear(12, 2)).double()
     z = points(10, 3, seed=8, scale=3.0)
@@ -186,8 +196,14 @@ def test_chain_formulas_of_every_activation(activation):
 
 
 @settings(max_examples=12, deadline=None)
-@given(n_in=st.integers(1, 4), n_out=st.integers(1, 4), N=st.integers(1, 12), order=st.sampled_from((1, 2)),
-       layers=st.integers(0, 2), seed=st.integers(0, 1000))
+@given(
+    n_in=st.integers(1, 4),
+    n_out=st.integers(1, 4),
+    N=st.integers(1, 12),
+    order=st.sampled_from((1, 2)),
+    layers=st.integers(0, 2),
+    seed=st.integers(0, 1000),
+)
 def test_chain_and_autograd_agree(n_in, n_out, N, order, layers, seed):
     model = normalised_mlp(n_in, n_out, layers=layers, width=5, seed=seed)
     z = points(N, n_in, seed=seed)
@@ -205,15 +221,50 @@ def _irregular_chains():
 
 
 def _irregular_chain_models():
-    yield "deep-uniform", nn.Sequential(nn.Linear(4, 6), nn.Tanh(), *[m for _ in range(3) for m in
-                                        (nn.Linear(6, 6), nn.SiLU())], nn.Linear(6, 2)).double(), 4, 2
-    yield "widths-differ", nn.Sequential(nn.Linear(4, 7), nn.ELU(0.5), nn.Linear(7, 5), nn.Sigmoid(),
-                                         nn.Linear(5, 5, bias=False), nn.Softplus(2.0, 3.0),
-                                         nn.Linear(5, 2)).double(), 4, 2
-    yield "two-activations", nn.Sequential(nn.Linear(4, 6), nn.Tanh(), nn.SiLU(), nn.Linear(6, 6), nn.ReLU(),
-                                           nn.Sigmoid(), nn.Linear(6, 6), nn.Tanh(), nn.Linear(6, 1)).double(), 4, 1
-    yield "starts-with-activation", nn.Sequential(nn.Tanh(), nn.Linear(3, 5), nn.Sigmoid(),
-                                                  nn.Linear(5, 2)).double(), 3, 2
+    yield (
+        "deep-uniform",
+        nn.Sequential(
+            nn.Linear(4, 6), nn.Tanh(), *[m for _ in range(3) for m in (nn.Linear(6, 6), nn.SiLU())], nn.Linear(6, 2)
+        ).double(),
+        4,
+        2,
+    )
+    yield (
+        "widths-differ",
+        nn.Sequential(
+            nn.Linear(4, 7),
+            nn.ELU(0.5),
+            nn.Linear(7, 5),
+            nn.Sigmoid(),
+            nn.Linear(5, 5, bias=False),
+            nn.Softplus(2.0, 3.0),
+            nn.Linear(5, 2),
+        ).double(),
+        4,
+        2,
+    )
+    yield (
+        "two-activations",
+        nn.Sequential(
+            nn.Linear(4, 6),
+            nn.Tanh(),
+            nn.SiLU(),
+            nn.Linear(6, 6),
+            nn.ReLU(),
+            nn.Sigmoid(),
+            nn.Linear(6, 6),
+            nn.Tanh(),
+            nn.Linear(6, 1),
+        ).double(),
+        4,
+        1,
+    )
+    yield (
+        "starts-with-activation",
+        nn.Sequential(nn.Tanh(), nn.Linear(3, 5), nn.Sigmoid(), nn.Linear(5, 2)).double(),
+        3,
+        2,
+    )
     yield "ends-with-activation", nn.Sequential(nn.Linear(4, 5), nn.Tanh(), nn.Linear(5, 2), nn.Tanh()).double(), 4, 2
     yield "activation-only", nn.Sequential(nn.Softplus()).double(), 3, 3
     yield "empty", nn.Sequential().double(), 2, 2
@@ -242,7 +293,7 @@ def test_chain_modes_of_irregular_chains(name, model, n_in, n_out, order):
 @pytest.mark.parametrize("N", (1, 2, 37))
 @pytest.mark.parametrize("mode", CHAIN_MODES)
 def test_chain_modes_for_any_batch_size(N, mode):
-    model = normalised_mlp(5, 2, layers=4, width=8, seed=4)        # several equal layers: shared work buffers
+    model = normalised_mlp(5, 2, layers=4, width=8, seed=4)  # several equal layers: shared work buffers
     z = points(N, 5, seed=N)
     lin = make_linearizer(model, 1, 5, 2, method="chain", chain_mode=mode)
     auto = make_linearizer(model, 1, 5, 2, method="autograd")
@@ -251,8 +302,9 @@ def test_chain_modes_for_any_batch_size(N, mode):
 
 
 def test_chain_mode_choice_and_errors():
-    """"auto" picks reverse mode only where the cost model expects it to pay: fewer outputs than inputs and
+    """ "auto" picks reverse mode only where the cost model expects it to pay: fewer outputs than inputs and
     enough arithmetic saved (not for tiny networks), never for order 2."""
+
     def mode(n_in, layers, width, order=1):
         return make_linearizer(nets.mlp(n_in, 3, layers, width), order, n_in, 3).mode
 
@@ -298,8 +350,12 @@ def test_affine_residual_is_reproduced_exactly_away_from_zbar():
     zbar, far = points(5, 3, seed=2), points(5, 3, seed=3, scale=10.0)
     slots = make_linearizer(model, 1, 3, 2)(zbar).numpy()
     for k in range(5):
-        np.testing.assert_allclose(taylor_from_flat_slots(slots[k], layout, far[k].numpy()),
-                                   model(far[k:k + 1])[0].detach().numpy(), rtol=1e-12, atol=1e-11)
+        np.testing.assert_allclose(
+            taylor_from_flat_slots(slots[k], layout, far[k].numpy()),
+            model(far[k : k + 1])[0].detach().numpy(),
+            rtol=1e-12,
+            atol=1e-11,
+        )
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -309,10 +365,14 @@ def test_affine_chain_is_reproduced_exactly(method):
     layout = SlotLayout(4, 2, 2)
     zbar, far = points(3, 4, seed=2), points(3, 4, seed=3, scale=10.0)
     slots = make_linearizer(model, 2, 4, 2, method=method)(zbar).numpy()
-    assert np.abs(slots[:, layout.off_H:]).max() == 0
+    assert np.abs(slots[:, layout.off_H :]).max() == 0
     for k in range(3):
-        np.testing.assert_allclose(taylor_from_flat_slots(slots[k], layout, far[k].numpy()),
-                                   model(far[k:k + 1])[0].detach().numpy(), rtol=1e-12, atol=1e-11)
+        np.testing.assert_allclose(
+            taylor_from_flat_slots(slots[k], layout, far[k].numpy()),
+            model(far[k : k + 1])[0].detach().numpy(),
+            rtol=1e-12,
+            atol=1e-11,
+        )
 
 
 def test_quadratic_residual_is_reproduced_exactly_away_from_zbar():
@@ -323,12 +383,20 @@ def test_quadratic_residual_is_reproduced_exactly_away_from_zbar():
     assert lin.method == "autograd"
     slots = lin(zbar).numpy()
     for k in range(5):
-        np.testing.assert_allclose(taylor_from_flat_slots(slots[k], layout, far[k].numpy()),
-                                   model(far[k:k + 1])[0].detach().numpy(), rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(
+            taylor_from_flat_slots(slots[k], layout, far[k].numpy()),
+            model(far[k : k + 1])[0].detach().numpy(),
+            rtol=1e-12,
+            atol=1e-10,
+        )
     # first order only is not exact for it
     first = make_linearizer(model, 1, 4, 3)(zbar).numpy()
-    assert np.abs(taylor_from_flat_slots(first[0], SlotLayout(4, 3, 1), far[0].numpy())
-                  - model(far[:1])[0].detach().numpy()).max() > 1e-2
+    assert (
+        np.abs(
+            taylor_from_flat_slots(first[0], SlotLayout(4, 3, 1), far[0].numpy()) - model(far[:1])[0].detach().numpy()
+        ).max()
+        > 1e-2
+    )
 
 
 def test_linearizer_snapshots_the_model():
@@ -368,11 +436,11 @@ def test_linearizer_writes_into_a_buffer_view(method):
     lin = Linearizer(make_linearizer(model, 2, 3, 2, method=method))
     assert lin.layout == SlotLayout(3, 2, 2) and lin.device == torch.device("cpu")
     z = points(10, 3).numpy()
-    raw = bytearray(10 * lin.nslot * 8)                 # stands in for the C solver's slot buffer
+    raw = bytearray(10 * lin.nslot * 8)  # stands in for the C solver's slot buffer
     out = np.frombuffer(raw, dtype=np.float64).reshape(10, lin.nslot)
     for _ in range(2):  # TorchScript's profiling runs of the autograd graph may round differently in the last bit
         lin(z)
-    with torch.no_grad():                               # the wrapper works under no_grad, even for autograd
+    with torch.no_grad():  # the wrapper works under no_grad, even for autograd
         result = lin(z, out=out)
     assert result is out
     np.testing.assert_array_equal(np.frombuffer(raw, dtype=np.float64).reshape(10, -1), lin(z))
@@ -391,14 +459,15 @@ def test_linearizer_follows_changes_of_the_same_arrays(method):
         z[:] = points(6, 3, seed=10 + k).numpy()
         lin(z, out=out)
         np.testing.assert_allclose(out, module(torch.from_numpy(z)).numpy(), rtol=0, atol=1e-14)
-    wide = np.zeros((6, 6))                             # wide[:, ::2]: a non-contiguous z
+    wide = np.zeros((6, 6))  # wide[:, ::2]: a non-contiguous z
     for k in range(2):
         wide[:, ::2] = points(6, 3, seed=20 + k).numpy()
-        np.testing.assert_allclose(lin(wide[:, ::2]), module(torch.from_numpy(wide[:, ::2].copy())).numpy(),
-                                   rtol=0, atol=1e-14)
+        np.testing.assert_allclose(
+            lin(wide[:, ::2]), module(torch.from_numpy(wide[:, ::2].copy())).numpy(), rtol=0, atol=1e-14
+        )
     other = np.empty_like(out)
     assert lin(z, out=other) is other and np.array_equal(other, out)
-    z.shape = (3, 6)                                    # same array, new shape: refused, not misread
+    z.shape = (3, 6)  # same array, new shape: refused, not misread
     with pytest.raises(ValueError, match=r"z must have shape \(N, 3\)"):
         lin(z)
 
@@ -449,8 +518,9 @@ def test_saved_linearizer_needs_neither_nmpcgen_nor_python_code(tmp_path):
     interpreter that never imports nmpcgen)."""
     z = points(10, 3)
     expected = []
-    for k, (method, order, mode) in enumerate((("chain", 2, "forward"), ("chain", 1, "reverse"),
-                                               ("autograd", 2, "forward"))):
+    for k, (method, order, mode) in enumerate(
+        (("chain", 2, "forward"), ("chain", 1, "reverse"), ("autograd", 2, "forward"))
+    ):
         lin = make_linearizer(normalised_mlp(3, 3), order, 3, 3, method=method, chain_mode=mode)
         torch.jit.save(lin, str(tmp_path / f"lin{k}.pt"))
         lin(z)
@@ -458,7 +528,7 @@ def test_saved_linearizer_needs_neither_nmpcgen_nor_python_code(tmp_path):
     torch.save({"z": z, "expected": expected}, str(tmp_path / "data.pt"))
     script = textwrap.dedent(f"""
         import sys, torch
-        data = torch.load({str(tmp_path / 'data.pt')!r})
+        data = torch.load({str(tmp_path / "data.pt")!r})
         for k, want in enumerate(data["expected"]):
             m = torch.jit.load({str(tmp_path)!r} + f"/lin{{k}}.pt")
             first = m.forward(data["z"])            # the profiling run may round differently in the last bit
@@ -511,8 +581,11 @@ def test_load_model_refuses_state_dict_and_eager_pickles(tmp_path):
     model = normalised_mlp(3, 3)
     for name, obj in (("state.pt", model.state_dict()), ("eager.pt", model)):
         torch.save(obj, str(tmp_path / name))
-        with pytest.raises(ModelError, match=rf"{name} is not a TorchScript file: expected a module saved with "
-                                             r"torch\.jit\.save"):
+        with pytest.raises(
+            ModelError,
+            match=rf"{name} is not a TorchScript file: expected a module saved with "
+            r"torch\.jit\.save",
+        ):
             load_model(tmp_path / name, 3, 3)
 
 
@@ -524,8 +597,11 @@ def test_load_model_refuses_garbage(tmp_path):
 
 def test_load_model_wrong_input_size(tmp_path):
     path = nets.save(normalised_mlp(4, 3), tmp_path / "four.pt")
-    with pytest.raises(ModelError, match=r"four\.pt: expected input size n_in=3, the model fails .*"
-                                         r"first weight matrix takes 4 inputs"):
+    with pytest.raises(
+        ModelError,
+        match=r"four\.pt: expected input size n_in=3, the model fails .*"
+        r"first weight matrix takes 4 inputs",
+    ):
         load_model(path, 3, 3)
 
 
@@ -571,13 +647,17 @@ class _IntModel(nn.Module):
         return z @ self.w.to(z.dtype)
 
 
-@pytest.mark.parametrize("model,message", [
-    (_NaNModel(), r"bad\.pt: the model returns non-finite values \(NaN or Inf\)"),
-    (_TupleModel(), r"bad\.pt: expected output of shape \(7, 3\), got tuple"),
-    (_IntOutputModel(), r"bad\.pt: output dtype int64 is not floating point"),
-    (_IntModel(), r"bad\.pt has tensors of dtype int64; a residual model must be float32 or float64"),
-    (nets.mlp(3, 3, 1, 4).half(), r"bad\.pt has dtype float16; supported are float32 and float64"),
-], ids=["nan", "tuple", "int-output", "int-dtype", "float16"])
+@pytest.mark.parametrize(
+    "model,message",
+    [
+        (_NaNModel(), r"bad\.pt: the model returns non-finite values \(NaN or Inf\)"),
+        (_TupleModel(), r"bad\.pt: expected output of shape \(7, 3\), got tuple"),
+        (_IntOutputModel(), r"bad\.pt: output dtype int64 is not floating point"),
+        (_IntModel(), r"bad\.pt has tensors of dtype int64; a residual model must be float32 or float64"),
+        (nets.mlp(3, 3, 1, 4).half(), r"bad\.pt has dtype float16; supported are float32 and float64"),
+    ],
+    ids=["nan", "tuple", "int-output", "int-dtype", "float16"],
+)
 def test_load_model_rejects_bad_models(tmp_path, model, message):
     path = nets.save(model, tmp_path / "bad.pt")
     with pytest.raises(ModelError, match=message):
@@ -609,8 +689,13 @@ def test_to_casadi_sequential_with_module_parameters(symbol, tmp_path):
     """ELU's alpha and Softplus' beta/threshold come from the modules; also a reloaded TorchScript file, a
     nested Sequential, an Identity and a Linear without bias."""
     torch.manual_seed(3)
-    model = nn.Sequential(nn.Linear(2, 8), nn.ELU(alpha=0.4), nn.Sequential(nn.Linear(8, 8, bias=False),
-                          nn.Softplus(beta=3.0, threshold=2.0)), nn.Identity(), nn.Linear(8, 2)).double()
+    model = nn.Sequential(
+        nn.Linear(2, 8),
+        nn.ELU(alpha=0.4),
+        nn.Sequential(nn.Linear(8, 8, bias=False), nn.Softplus(beta=3.0, threshold=2.0)),
+        nn.Identity(),
+        nn.Linear(8, 2),
+    ).double()
     reloaded = load_model(nets.save(model, tmp_path / "seq.pt"), 2, 2)
     z = points(30, 2, seed=4, scale=4.0).numpy()
     h = 3.0 * model[2][0](model[1](model[0](torch.from_numpy(z))))
@@ -633,11 +718,14 @@ def test_to_casadi_softplus_is_safe_for_large_inputs():
 
 
 @pytest.mark.parametrize("scripted", (False, True), ids=("eager", "scripted"))
-@pytest.mark.parametrize("layer,name,kind", [
-    (nn.Conv1d(1, 1, 1), "1", "Conv1d"),
-    (nn.LayerNorm(4), "1", "LayerNorm"),
-    (nn.Sequential(nn.Tanh(), nn.Dropout(0.1)), r"1\.1", "Dropout"),
-])
+@pytest.mark.parametrize(
+    "layer,name,kind",
+    [
+        (nn.Conv1d(1, 1, 1), "1", "Conv1d"),
+        (nn.LayerNorm(4), "1", "LayerNorm"),
+        (nn.Sequential(nn.Tanh(), nn.Dropout(0.1)), r"1\.1", "Dropout"),
+    ],
+)
 def test_unsupported_layers_raise_model_error_naming_them(layer, name, kind, scripted):
     model = nn.Sequential(nn.Linear(3, 4), layer, nn.Linear(4, 3))
     if scripted:
@@ -680,7 +768,7 @@ def test_cuda_linearizer_matches_cpu(method, mode, order, tmp_path):
     z = points(10, 3)
     cpu = make_linearizer(model, order, 3, 2, method=method, chain_mode=mode)(z)
     gpu_module = make_linearizer(model.to("cuda"), order, 3, 2, method=method, chain_mode=mode)
-    out = gpu_module(z)                       # CPU input, computed on the GPU, returned on the CPU
+    out = gpu_module(z)  # CPU input, computed on the GPU, returned on the CPU
     assert out.device.type == "cpu"
     torch.testing.assert_close(out, cpu, rtol=0, atol=1e-10)
     torch.testing.assert_close(gpu_module(z.cuda()).cpu(), cpu, rtol=0, atol=1e-10)

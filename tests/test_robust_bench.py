@@ -1,4 +1,5 @@
 """`nmpcgen bench robust`: the matrix runner's criteria on short flights."""
+
 import numpy as np
 
 import nmpcgen
@@ -22,6 +23,7 @@ def test_runner_reports_a_hover_step_and_catches_a_lost_vehicle(tmp_path):
 
 def test_case_names_are_checked():
     import pytest
+
     with pytest.raises(nmpcgen.ConfigError, match="unknown case"):
         robust.cases(names=["step_x_3m"])
     assert [c.name for c in robust.cases(quick=True)] == list(robust.QUICK)
@@ -30,6 +32,7 @@ def test_case_names_are_checked():
 
 def test_tilt_limit_is_the_configs_tilt_constraint():
     from nmpcgen.config import from_dict
+
     assert robust.tilt_limit(from_dict({})) == robust.DEFAULT_TILT_LIMIT_DEG
     cfg = from_dict({"constraints": [{"kind": "tilt", "max_deg": 60.0}]})
     assert robust.tilt_limit(cfg) == 60.0

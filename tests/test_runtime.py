@@ -1,5 +1,6 @@
 """The runtime stands apart from the compiler: loading a built artefact and flying a few control
 steps imports neither CasADi nor jinja2 (a board-side user does not pay for the compiler)."""
+
 import json
 import subprocess
 import sys
@@ -40,8 +41,9 @@ print(json.dumps({"after_import": after_import, "loaded": sorted(m for m in ("ca
 @pytest.mark.parametrize("backend", ["taylor", "c-taylor"])
 def test_runtime_imports_no_compiler(tmp_path, backend):
     art = nmpcgen.build(CONFIG, MODEL, tmp_path / "art", backend=backend)
-    res = subprocess.run([sys.executable, "-c", _CHILD, str(art)], capture_output=True, text=True,
-                         cwd=str(tmp_path), timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(art)], capture_output=True, text=True, cwd=str(tmp_path), timeout=300
+    )
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["after_import"] == []

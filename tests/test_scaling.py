@@ -7,6 +7,7 @@ from the nominal solver's), that the plant (``ExactDynamics``) is the compiled s
 RK4 node and Jacobians, that the CasADi MX naive linearisation matches it, the target and
 "largest model" bookkeeping per plant, the report files and the CLI hook.
 """
+
 import json
 import os
 
@@ -22,12 +23,23 @@ from nmpcgen.cli import make_parser
 
 DI, QUAD = "double_integrator", "quadrotor"
 # the same name on both plants: records are told apart by plant
-TINY = {DI: scaling_spec.NetworkSpec("t2x8", 2, 8, source="test"),
-        QUAD: scaling_spec.NetworkSpec("t2x8", 2, 8, source="test", plant=QUAD)}
+TINY = {
+    DI: scaling_spec.NetworkSpec("t2x8", 2, 8, source="test"),
+    QUAD: scaling_spec.NetworkSpec("t2x8", 2, 8, source="test", plant=QUAD),
+}
 PHASES = ("step_us", "step_p90_us", "network_us", "prepare_us", "feedback_us")
 SCALE = 0.3  # a clearly visible network, so that agreeing commands mean the same network
-ST = scaling_spec.Settings(rounds=2, steps=15, warmup=5, naive_budget_s=0.05, naive_min_reps=3,
-                      naive_max_reps=10, naive_mx_always=True, naive_casadi_order=("t2x8",), mm_repeats=3)
+ST = scaling_spec.Settings(
+    rounds=2,
+    steps=15,
+    warmup=5,
+    naive_budget_s=0.05,
+    naive_min_reps=3,
+    naive_max_reps=10,
+    naive_mx_always=True,
+    naive_casadi_order=("t2x8",),
+    mm_repeats=3,
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +47,7 @@ def run(tmp_path_factory):
     """The benchmark on both tiny models, run once per test session: under pytest-xdist the first
     worker runs it in the session's shared temporary folder and the others read its JSON."""
     import fcntl
+
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         base = base.parent  # shared by the workers of this session
@@ -47,8 +60,15 @@ def run(tmp_path_factory):
             return json.loads((tmp / "out" / "scaling.json").read_text()), tmp
         affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
         threads = torch.get_num_threads()
-        report = scaling.run(models=[TINY[DI], TINY[QUAD]], st=ST, work_dir=tmp / "work", out_dir=tmp / "out",
-                             json_path=tmp / "out" / "scaling.json", output_scale=SCALE, naive_cflags=["-O1"])
+        report = scaling.run(
+            models=[TINY[DI], TINY[QUAD]],
+            st=ST,
+            work_dir=tmp / "work",
+            out_dir=tmp / "out",
+            json_path=tmp / "out" / "scaling.json",
+            output_scale=SCALE,
+            naive_cflags=["-O1"],
+        )
         if affinity is not None:
             assert os.sched_getaffinity(0) == affinity  # the pinning is undone
         assert torch.get_num_threads() == threads
@@ -57,8 +77,11 @@ def run(tmp_path_factory):
 
 
 def _rec(report, plant, method, variant=None):
-    rs = [r for r in report["records"] if r["plant"] == plant and r["method"] == method
-          and (variant is None or r["variant"] == variant)]
+    rs = [
+        r
+        for r in report["records"]
+        if r["plant"] == plant and r["method"] == method and (variant is None or r["variant"] == variant)
+    ]
     assert len(rs) == 1, (plant, method, variant, rs)
     return rs[0]
 
@@ -69,9 +92,14 @@ def test_records_structure(run):
     got = {(r["plant"], r["model"], r["method"], r["variant"]) for r in recs}
     want = set()
     for p in (DI, QUAD):
-        want |= {(p, "nominal", "nominal", "backend taylor, no network"), (p, "t2x8", "ours-torch", "backend taylor"),
-                 (p, "t2x8", "c-taylor", "backend c-taylor"), (p, "t2x8", "naive", "casadi-backend"),
-                 (p, "t2x8", "naive", "mx-codegen"), (p, "t2x8", "naive", "mx-codegen, CasADi loop order")}
+        want |= {
+            (p, "nominal", "nominal", "backend taylor, no network"),
+            (p, "t2x8", "ours-torch", "backend taylor"),
+            (p, "t2x8", "c-taylor", "backend c-taylor"),
+            (p, "t2x8", "naive", "casadi-backend"),
+            (p, "t2x8", "naive", "mx-codegen"),
+            (p, "t2x8", "naive", "mx-codegen, CasADi loop order"),
+        }
     assert got == want
     assert [r["plant"] for r in recs] == sorted((r["plant"] for r in recs), key=scaling_spec.NOMINAL_MODELS.index)
     for r in recs:
@@ -98,8 +126,12 @@ def test_records_structure(run):
         assert mx["lin_check"] == casadi_order["lin_check"]
         # the primary naive record: the casadi backend's, then the stride-1 mx-codegen
         assert scaling_report.find(report["records"], "t2x8", "naive", plant=p)["variant"] == "casadi-backend"
-        assert scaling_report.find([r for r in report["records"] if r["variant"] != "casadi-backend"], "t2x8", "naive",
-                            plant=p)["variant"] == "mx-codegen"
+        assert (
+            scaling_report.find(
+                [r for r in report["records"] if r["variant"] != "casadi-backend"], "t2x8", "naive", plant=p
+            )["variant"]
+            == "mx-codegen"
+        )
         nom = _rec(report, p, "nominal")
         # mx-codegen: linearisation from the harness plus the same plant's nominal solver's QP part
         assert mx["prepare_us"] == nom["prepare_us"] and mx["feedback_us"] == nom["feedback_us"]
@@ -107,7 +139,9 @@ def test_records_structure(run):
         # the torch phase is measured for ours only
         assert _rec(report, p, "ours-torch")["network_us"] > _rec(report, p, "c-taylor")["network_us"]
     # the naive linearisation of 13 states costs more than that of 6 (same network)
-    assert _rec(report, QUAD, "naive", "mx-codegen")["network_us"] > _rec(report, DI, "naive", "mx-codegen")["network_us"]
+    assert (
+        _rec(report, QUAD, "naive", "mx-codegen")["network_us"] > _rec(report, DI, "naive", "mx-codegen")["network_us"]
+    )
     meta = report["meta"]
     assert meta["mm_rate_gflops"] > 0 and meta["torch_threads"] == 1
     assert "none available" in meta["gpu"]
@@ -150,6 +184,7 @@ def test_exact_dynamics_is_the_compiled_exact_node(run, plant):
     """The plant (numpy/torch RK4 of the exact network) against the casadi backend's own compiled
     RK4 node and its Jacobians (the exact network in every stage, float64)."""
     import nmpcgen
+
     _, tmp = run
     cfg = scaling_spec.plant_config(plant)
     mdir = tmp / "work" / plant / "t2x8"
@@ -198,8 +233,10 @@ def test_double_integrator_nominal_plant_is_exact():
     r, height, period, drop = (*scaling_spec.CIRCLE.values(), scaling_spec.START_DROP)
     om = 2 * np.pi / period
     t = 7 * dt
-    assert np.allclose(y[0], [r * np.cos(om * t), r * np.sin(om * t), height, -r * om * np.sin(om * t),
-                              r * om * np.cos(om * t), 0, 0, 0, 0])
+    assert np.allclose(
+        y[0],
+        [r * np.cos(om * t), r * np.sin(om * t), height, -r * om * np.sin(om * t), r * om * np.cos(om * t), 0, 0, 0, 0],
+    )
     assert np.allclose(scaling_spec.start_state(cfg.x_rest), [r, 0, height - drop, 0, 0, 0])
     q = scaling_spec.plant_config(QUAD)
     yq = deploy.circle_reference(q.ocp.N, dt, q.u_rest, 7, q.x_rest, q.spec.v_index, **scaling_spec.CIRCLE)
@@ -208,19 +245,46 @@ def test_double_integrator_nominal_plant_is_exact():
 
 
 def _fake(plant, model, method, params, step_us, variant="v", **kw):
-    return {"plant": plant, "model": model, "aliases": [], "method": method, "variant": variant, "params": params,
-            "status": "ok", "step_us": step_us, "hz": 1e6 / step_us, "network_us": 1.0, "prepare_us": 1.0,
-            "feedback_us": 1.0, **kw}
+    return {
+        "plant": plant,
+        "model": model,
+        "aliases": [],
+        "method": method,
+        "variant": variant,
+        "params": params,
+        "status": "ok",
+        "step_us": step_us,
+        "hz": 1e6 / step_us,
+        "network_us": 1.0,
+        "prepare_us": 1.0,
+        "feedback_us": 1.0,
+        **kw,
+    }
 
 
 def test_targets_and_largest_take_the_right_plant():
-    recs = [_fake(DI, "5x128", "ours-torch", 66947, 100.0), _fake(DI, "5x128", "naive", 66947, 6000.0, "mx-codegen"),
-            # a quadrotor model of the same shape must not enter the double integrator's figures
-            _fake(QUAD, "N-5-128", "ours-torch", 66947, 250.0), _fake(QUAD, "N-5-128", "naive", 66947, 9e3),
-            _fake(QUAD, "N-3-32", "ours-torch", 2339, 150.0), _fake(QUAD, "N-3-32", "c-taylor", 2339, 90.0),
-            _fake(QUAD, "21x512", "ours-torch", 5_256_707, 5000.0, network_vs_min=9.0),
-            _fake(DI, "20x512", "ours-torch", 4_994_051, 15000.0, network_vs_min=1.5, network_vs_min_rounds=[1.5],
-                  network_min_us=3000.0, matmul_separate_us=1.0, matmul_fused_us=1.0)]
+    recs = [
+        _fake(DI, "5x128", "ours-torch", 66947, 100.0),
+        _fake(DI, "5x128", "naive", 66947, 6000.0, "mx-codegen"),
+        # a quadrotor model of the same shape must not enter the double integrator's figures
+        _fake(QUAD, "N-5-128", "ours-torch", 66947, 250.0),
+        _fake(QUAD, "N-5-128", "naive", 66947, 9e3),
+        _fake(QUAD, "N-3-32", "ours-torch", 2339, 150.0),
+        _fake(QUAD, "N-3-32", "c-taylor", 2339, 90.0),
+        _fake(QUAD, "21x512", "ours-torch", 5_256_707, 5000.0, network_vs_min=9.0),
+        _fake(
+            DI,
+            "20x512",
+            "ours-torch",
+            4_994_051,
+            15000.0,
+            network_vs_min=1.5,
+            network_vs_min_rounds=[1.5],
+            network_min_us=3000.0,
+            matmul_separate_us=1.0,
+            matmul_fused_us=1.0,
+        ),
+    ]
     t = {x["target"].split(":")[0]: x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0})}
     assert t["5x128 (double integrator)"]["measured"] == pytest.approx(60.0)
     assert t["5x128 (double integrator)"]["ok"] is True
@@ -228,19 +292,27 @@ def test_targets_and_largest_take_the_right_plant():
     for ct_us, ratio, ok in ((200.0, 30.0, False), (75.0, 80.0, True)):
         five = [r for r in recs if r["model"] == "5x128"]
         slow = [dict(five[0], step_us=500.0, hz=2e3), five[1], _fake(DI, "5x128", "c-taylor", 66947, ct_us)]
-        (x,) = [x for x in scaling_report.target_checks(slow + recs[2:], {"mm_rate_gflops": 100.0})
-                if x["target"].startswith("5x128")]
+        (x,) = [
+            x
+            for x in scaling_report.target_checks(slow + recs[2:], {"mm_rate_gflops": 100.0})
+            if x["target"].startswith("5x128")
+        ]
         assert x["measured"] == pytest.approx(ratio) and x["ok"] is ok
         assert "ours-torch 12.0x (500 µs)" in x["note"] and f"c-taylor {6000 / ct_us:.1f}x" in x["note"]
     # with rounds (every round times ours and naive side by side) the median of the rounds' ratios counts
     five = [dict(r, round_step_us=v) for r, v in zip(recs[:2], ([90.0, 100.0, 150.0], [6300.0, 6000.0, 6000.0]))]
-    (x,) = [x for x in scaling_report.target_checks(five + recs[2:], {"mm_rate_gflops": 100.0})
-            if x["target"].startswith("5x128")]
+    (x,) = [
+        x
+        for x in scaling_report.target_checks(five + recs[2:], {"mm_rate_gflops": 100.0})
+        if x["target"].startswith("5x128")
+    ]
     assert x["measured"] == pytest.approx(60.0) and "70.0x / 60.0x / 40.0x" in x["note"]
     assert t["N-5-128 (quadrotor)"]["measured"] == 250.0 and t["N-5-128 (quadrotor)"]["ok"] is True
     n3 = [x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if x["target"].startswith("N-3-32")]
     assert [(x["measured"], x["ok"]) for x in n3] == [(150.0, True), (90.0, False)]
-    eff = [x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if "minimal arithmetic" in x["target"]]
+    eff = [
+        x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if "minimal arithmetic" in x["target"]
+    ]
     assert len(eff) == 1 and eff[0]["target"].startswith("20x512") and eff[0]["ok"] is True
     big = scaling_report.largest_at(recs)
     assert big["ours-torch"]["50"]["model"] == "20x512" and big["ours-torch"]["100"]["model"] == "5x128"
@@ -255,8 +327,19 @@ def test_outputs_written(run):
     data = json.loads((out / "scaling.json").read_text())
     assert len(data["records"]) == len(report["records"])
     for r in data["records"]:
-        assert {"model", "plant", "method", "variant", "params", "step_us", "network_us", "prepare_us",
-                "feedback_us", "hz", "status"} <= set(r)
+        assert {
+            "model",
+            "plant",
+            "method",
+            "variant",
+            "params",
+            "step_us",
+            "network_us",
+            "prepare_us",
+            "feedback_us",
+            "hz",
+            "status",
+        } <= set(r)
     md = (out / "scaling.md").read_text()
     assert "No GPU was available" in md and "Deviation" not in md
     assert "## Table II: double integrator" in md and "## Table III: quadrotor" in md

@@ -1,5 +1,6 @@
 """Tests of nmpcgen.lab.sim (the simplified simulator and the numpy nominal model) and of the Plant
 protocol it implements."""
+
 from __future__ import annotations
 
 import math
@@ -12,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from nmpcgen.config import Airframe
 from nmpcgen.lab.plant import Plant, check_state
-from nmpcgen.lab.sim import (SimplifiedSim, nominal_dynamics, rk4_step, rotation_matrix)
+from nmpcgen.lab.sim import SimplifiedSim, nominal_dynamics, rk4_step, rotation_matrix
 
 AF = Airframe()
 H = 5e-4  # default substep
@@ -28,20 +29,20 @@ def make_state(p=(0.0, 0.0, 1.0), q=(1.0, 0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), w=(
 def random_states(rng, n):
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return np.concatenate([rng.normal(size=(n, 3)), q, 3.0 * rng.normal(size=(n, 3)),
-                           2.0 * rng.normal(size=(n, 3))], axis=1)
+    return np.concatenate(
+        [rng.normal(size=(n, 3)), q, 3.0 * rng.normal(size=(n, 3)), 2.0 * rng.normal(size=(n, 3))], axis=1
+    )
 
 
 def reference_xdot(x, u, af=AF):
     """Independent, matrix-form implementation of docs/design.md, "The nominal models" (scipy's rotation, explicit Lambda,
     np.cross), for one state."""
     q = x[3:7]
-    r = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()   # scipy wants x-y-z-w
+    r = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()  # scipy wants x-y-z-w
     wx, wy, wz = x[10:13]
     lam = np.array([[0, -wx, -wy, -wz], [wx, 0, wz, -wy], [wy, -wz, 0, wx], [wz, wy, -wx, 0]])
     thrust = af.max_thrust * u
-    tau = np.array([np.dot(thrust, af.rotor_y), -np.dot(thrust, af.rotor_x),
-                    np.dot(thrust, af.yaw_coeff)])
+    tau = np.array([np.dot(thrust, af.rotor_y), -np.dot(thrust, af.rotor_x), np.dot(thrust, af.yaw_coeff)])
     j = np.diag(af.inertia)
     w = x[10:13]
     vdot = r @ np.array([0, 0, thrust.sum() / af.mass]) - np.array([0, 0, af.gravity])
@@ -55,8 +56,7 @@ def integrate_nominal(x0, inputs, dt, af=AF):
     x = np.array(x0, dtype=float)
     out = []
     for u in inputs:
-        sol = solve_ivp(lambda t, y: nominal_dynamics(y, u, af), (0.0, dt), x, method="DOP853",
-                        rtol=1e-13, atol=1e-13)
+        sol = solve_ivp(lambda t, y: nominal_dynamics(y, u, af), (0.0, dt), x, method="DOP853", rtol=1e-13, atol=1e-13)
         x = sol.y[:, -1]
         out.append(x)
     return np.array(out)
@@ -64,6 +64,7 @@ def integrate_nominal(x0, inputs, dt, af=AF):
 
 # --------------------------------------------------------------------------------------------
 # nominal model
+
 
 def test_nominal_dynamics_matches_independent_matrix_form():
     rng = np.random.default_rng(0)
@@ -77,12 +78,11 @@ def test_nominal_dynamics_matches_independent_matrix_form():
 
 
 def test_nominal_dynamics_other_airframe_and_broadcasting():
-    af = Airframe(mass=0.75, inertia=(0.0025, 0.0021, 0.0043), max_thrust=8.5,
-                  yaw_coeff=(-0.022, 0.022, -0.022, 0.022))
+    af = Airframe(mass=0.75, inertia=(0.0025, 0.0021, 0.0043), max_thrust=8.5, yaw_coeff=(-0.022, 0.022, -0.022, 0.022))
     rng = np.random.default_rng(1)
     xs = random_states(rng, 5)
     u = np.array([0.3, 0.5, 0.2, 0.9])
-    got = nominal_dynamics(xs, u, af)       # one input broadcast over five states
+    got = nominal_dynamics(xs, u, af)  # one input broadcast over five states
     for x, row in zip(xs, got):
         np.testing.assert_allclose(row, reference_xdot(x, u, af), rtol=0, atol=1e-10)
 
@@ -120,12 +120,12 @@ def test_rk4_step_is_fourth_order():
 # --------------------------------------------------------------------------------------------
 # the perfect simulator equals the nominal model
 
+
 def test_perfect_sim_equals_nominal_model():
     sim = SimplifiedSim.perfect()
     assert sim.is_perfect
     rng = np.random.default_rng(3)
-    x0 = make_state(p=(0.5, -1.0, 2.0), q=(0.9, 0.2, -0.3, 0.25), v=(3.0, -2.0, 1.0),
-                    w=(1.0, -0.7, 0.4))
+    x0 = make_state(p=(0.5, -1.0, 2.0), q=(0.9, 0.2, -0.3, 0.25), v=(3.0, -2.0, 1.0), w=(1.0, -0.7, 0.4))
     inputs = rng.uniform(0.05, 0.4, size=(15, 4))
     expect = integrate_nominal(x0, inputs, DT)
     x = sim.reset(x0)
@@ -150,8 +150,9 @@ def test_step_over_several_periods_equals_repeated_steps():
 # --------------------------------------------------------------------------------------------
 # drag
 
+
 def drag_expected(v_body, mass=AF.mass):
-    return (-0.08 * v_body ** 2 * np.sign(v_body) - np.array([0.3, 0.3, 0.0]) * v_body) / mass
+    return (-0.08 * v_body**2 * np.sign(v_body) - np.array([0.3, 0.3, 0.0]) * v_body) / mass
 
 
 def test_drag_direction_and_magnitude():
@@ -166,7 +167,7 @@ def test_drag_direction_and_magnitude():
         a_drag = sim.derivative(x, u) - nominal_dynamics(x, u)
         np.testing.assert_allclose(a_drag[7:10], r @ drag_expected(v_body), atol=1e-13)
         a_body = r.T @ a_drag[7:10]
-        assert np.all(a_body * v_body <= 0.0)          # opposes the body velocity, per axis
+        assert np.all(a_body * v_body <= 0.0)  # opposes the body velocity, per axis
         np.testing.assert_array_equal(np.delete(a_drag, [7, 8, 9]), 0.0)  # only v' changes
     # known magnitude: v_B = (2, 0, 0) m/s -> 0.08 * 4 + 0.3 * 2 = 0.92 m/s² backwards
     x = make_state(q=q, v=r @ np.array([2.0, 0.0, 0.0]))
@@ -188,6 +189,7 @@ def test_drag_enters_the_integration():
 
 # --------------------------------------------------------------------------------------------
 # noise statistics
+
 
 def assert_gaussian_stats(samples, mean, std, what):
     """Sample mean and std within 5 standard errors (computed from the sample size)."""
@@ -214,7 +216,7 @@ def test_force_torque_noise_statistics_and_injection():
     assert_gaussian_stats(forces, 0.0, 0.005, "force noise [N]")
     assert_gaussian_stats(torques, 0.0, 0.005, "torque noise [N m]")
     corr = np.corrcoef(np.hstack([forces, torques]).T) - np.eye(6)
-    assert np.abs(corr).max() < 5.0 / math.sqrt(forces.shape[0])   # axes independent
+    assert np.abs(corr).max() < 5.0 / math.sqrt(forces.shape[0])  # axes independent
 
     # 2) what the state sees: zero thrust, at rest, one substep -> v' = f/m - g, w' = tau/J
     x = make_state()
@@ -222,8 +224,7 @@ def test_force_torque_noise_statistics_and_injection():
     for _ in range(2000):
         x1 = sim.step(x, np.zeros(4), H)
         seen.append(np.concatenate([x1[7:10] - x[7:10], x1[10:13] - x[10:13]]))
-        drawn.append(np.concatenate([sim.last_disturbances.force[0],
-                                     sim.last_disturbances.torque[0]]))
+        drawn.append(np.concatenate([sim.last_disturbances.force[0], sim.last_disturbances.torque[0]]))
     seen = np.array(seen) / H
     f_seen = AF.mass * (seen[:, :3] + [0.0, 0.0, AF.gravity])
     t_seen = np.array(AF.inertia) * seen[:, 3:]
@@ -234,7 +235,7 @@ def test_force_torque_noise_statistics_and_injection():
 
 def test_motor_noise_statistics_and_injection():
     sim = SimplifiedSim(drag=False, force_torque_noise=False, motor_noise=True, seed=12)
-    u = np.array([0.2, 0.5, 0.8, 0.35])          # no clipping at these levels
+    u = np.array([0.2, 0.5, 0.8, 0.35])  # no clipping at these levels
     x = make_state()
     errs = []
     for _ in range(500):
@@ -255,8 +256,7 @@ def test_motor_noise_statistics_and_injection():
         collective = AF.mass * ((x1[9] - x[9]) / H + AF.gravity)
         torque = np.array(AF.inertia) * (x1[10:13] - x[10:13]) / H
         thrusts = np.linalg.solve(alloc, np.concatenate([[collective], torque]))
-        np.testing.assert_allclose(thrusts / AF.max_thrust, sim.last_disturbances.u_applied[0],
-                                   atol=1e-8)
+        np.testing.assert_allclose(thrusts / AF.max_thrust, sim.last_disturbances.u_applied[0], atol=1e-8)
 
 
 def test_motor_noise_is_clipped_and_commands_saturate():
@@ -268,8 +268,8 @@ def test_motor_noise_is_clipped_and_commands_saturate():
         applied.append(sim.last_disturbances.u_applied)
     applied = np.concatenate(applied)
     assert applied.min() >= 0.0 and applied.max() <= 1.0
-    np.testing.assert_array_equal(applied[:, 0], 0.0)          # u = 0: zero mean and zero std
-    assert 0.3 < np.mean(applied[:, 1] == 0.0) < 0.7           # half the draws push it below 0
+    np.testing.assert_array_equal(applied[:, 0], 0.0)  # u = 0: zero mean and zero std
+    assert 0.3 < np.mean(applied[:, 1] == 0.0) < 0.7  # half the draws push it below 0
     # a command above 1 saturates to 1 before the noise: same statistics as u = 1
     assert abs(applied[:, 3].mean() - applied[:, 2].mean()) < 5 * 0.02 * math.sqrt(2 / 4000)
 
@@ -284,13 +284,13 @@ def test_disturbance_switches_are_independent():
         flags[name] = True
         a = SimplifiedSim(seed=1, **flags).step(x, u, DT)
         b = SimplifiedSim(seed=2, **flags).step(x, u, DT)
-        assert np.abs(a - perfect).max() > 1e-9, name       # the switch does something
+        assert np.abs(a - perfect).max() > 1e-9, name  # the switch does something
         results[name] = (a, b)
-    np.testing.assert_array_equal(*results["drag"])             # drag is deterministic
+    np.testing.assert_array_equal(*results["drag"])  # drag is deterministic
     assert np.abs(np.subtract(*results["force_torque_noise"])).max() > 1e-9
     assert np.abs(np.subtract(*results["motor_noise"])).max() > 1e-9
     sim = SimplifiedSim(seed=1)
-    sim.drag = sim.force_torque_noise = sim.motor_noise = False   # switchable at run time
+    sim.drag = sim.force_torque_noise = sim.motor_noise = False  # switchable at run time
     assert sim.is_perfect
     np.testing.assert_allclose(sim.step(x, u, DT), perfect, atol=0)
 
@@ -298,10 +298,11 @@ def test_disturbance_switches_are_independent():
 # --------------------------------------------------------------------------------------------
 # quaternion, seeding, protocol
 
+
 def test_quaternion_stays_unit():
     sim = SimplifiedSim(seed=5)
     x = sim.reset(make_state(q=(0.7, 0.1, 0.6, -0.2), v=(6.0, 0.0, -1.0), w=(4.0, -6.0, 8.0)))
-    u = np.array([0.9, 0.05, 0.7, 0.3])        # strong torques: fast tumbling
+    u = np.array([0.9, 0.05, 0.7, 0.3])  # strong torques: fast tumbling
     for _ in range(100):
         x = sim.step(x, u, DT)
         assert abs(np.linalg.norm(x[3:7]) - 1.0) < 1e-13
@@ -340,7 +341,7 @@ def test_sim_is_a_plant_and_reset_normalises():
     assert isinstance(sim, Plant)
     assert isinstance(sim.rng, np.random.Generator)
     x0 = make_state()
-    x0[3:7] = [1.0004, 0.0, 0.0, 0.0]       # slightly off unit: normalised
+    x0[3:7] = [1.0004, 0.0, 0.0, 0.0]  # slightly off unit: normalised
     x = sim.reset(x0)
     assert x is not x0 and np.linalg.norm(x[3:7]) == pytest.approx(1.0, abs=1e-15)
 
@@ -360,25 +361,30 @@ def test_control_step_is_fast():
 # --------------------------------------------------------------------------------------------
 # validation
 
-@pytest.mark.parametrize("x, match", [
-    (np.zeros(12), r"x: expected shape \(13,\).*got shape \(12,\)"),
-    (np.zeros((1, 13)), r"x: expected shape \(13,\).*got shape \(1, 13\)"),
-    ("abc", r"x: expected"),
-    (np.r_[0, 0, 1, 1, 0, 0, 0, np.nan, 0, 0, 0, 0, 0],
-     r"x: expected finite values, got nan at index 7"),
-    (np.r_[0, 0, 1, 0.5, 0, 0, 0, 0, 0, 0, 0, 0, 0],
-     r"x: quaternion part .* norm 0.5.*unit quaternion"),
-])
+
+@pytest.mark.parametrize(
+    "x, match",
+    [
+        (np.zeros(12), r"x: expected shape \(13,\).*got shape \(12,\)"),
+        (np.zeros((1, 13)), r"x: expected shape \(13,\).*got shape \(1, 13\)"),
+        ("abc", r"x: expected"),
+        (np.r_[0, 0, 1, 1, 0, 0, 0, np.nan, 0, 0, 0, 0, 0], r"x: expected finite values, got nan at index 7"),
+        (np.r_[0, 0, 1, 0.5, 0, 0, 0, 0, 0, 0, 0, 0, 0], r"x: quaternion part .* norm 0.5.*unit quaternion"),
+    ],
+)
 def test_step_rejects_bad_states(x, match):
     with pytest.raises(ValueError, match=match):
         SimplifiedSim().step(x, np.zeros(4), DT)
 
 
-@pytest.mark.parametrize("u, match", [
-    (np.zeros(3), r"u: expected shape \(4,\).*got shape \(3,\)"),
-    (np.array([0.1, np.inf, 0.1, 0.1]), r"u: expected finite values, got inf at index 1"),
-    (None, r"u: expected"),
-])
+@pytest.mark.parametrize(
+    "u, match",
+    [
+        (np.zeros(3), r"u: expected shape \(4,\).*got shape \(3,\)"),
+        (np.array([0.1, np.inf, 0.1, 0.1]), r"u: expected finite values, got inf at index 1"),
+        (None, r"u: expected"),
+    ],
+)
 def test_step_rejects_bad_inputs(u, match):
     with pytest.raises(ValueError, match=match):
         SimplifiedSim().step(make_state(), u, DT)
@@ -386,16 +392,18 @@ def test_step_rejects_bad_inputs(u, match):
 
 @pytest.mark.parametrize("dt", [0.0203, 0.00025, 1e-3 + 1e-11])
 def test_step_rejects_dt_off_the_substep_grid(dt):
-    with pytest.raises(ValueError, match=rf"dt: {dt!r} s is not a whole multiple of the simulator "
-                                         rf"substep 0.0005 s"):
+    with pytest.raises(
+        ValueError,
+        match=rf"dt: {dt!r} s is not a whole multiple of the simulator "
+        rf"substep 0.0005 s",
+    ):
         SimplifiedSim().step(make_state(), np.zeros(4), dt)
 
 
 def test_step_accepts_dt_within_tolerance():
     sim = SimplifiedSim.perfect()
     x = make_state()
-    np.testing.assert_allclose(sim.step(x, np.zeros(4), 0.02 * (1 + 1e-12)),
-                               sim.step(x, np.zeros(4), 0.02), atol=0)
+    np.testing.assert_allclose(sim.step(x, np.zeros(4), 0.02 * (1 + 1e-12)), sim.step(x, np.zeros(4), 0.02), atol=0)
 
 
 @pytest.mark.parametrize("dt", [0.0, -0.02, float("nan"), "0.02", True])

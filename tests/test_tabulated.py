@@ -1,4 +1,5 @@
 """Tabulated references from CSV (nmpcgen.tabulated, nmpcgen eval --trajectory)."""
+
 import json
 
 import numpy as np
@@ -13,8 +14,13 @@ from nmpcgen.lab.tabulated import TabulatedTrajectory, read_trajectory_csv
 def write_csv(path, cols: dict, header=None):
     header = header or list(cols)
     rows = np.stack([cols[h] for h in header], axis=1)
-    path.write_text("# a comment line\n" + ",".join(header) + "\n"
-                    + "\n".join(",".join(f"{v:.12g}" for v in r) for r in rows) + "\n")
+    path.write_text(
+        "# a comment line\n"
+        + ",".join(header)
+        + "\n"
+        + "\n".join(",".join(f"{v:.12g}" for v in r) for r in rows)
+        + "\n"
+    )
     return path
 
 
@@ -30,12 +36,13 @@ def circle_table(dt=0.02, v_avg=3.0, with_v=False, with_a=False, t0=0.0):
     return c, cols
 
 
-@pytest.mark.parametrize("with_v,with_a,tol_x,tol_u", [(False, False, 1e-3, 1e-3), (True, False, 1e-3, 1e-3),
-                                                        (True, True, 5e-4, 5e-4)])
+@pytest.mark.parametrize(
+    "with_v,with_a,tol_x,tol_u", [(False, False, 1e-3, 1e-3), (True, False, 1e-3, 1e-3), (True, True, 5e-4, 5e-4)]
+)
 def test_a_tabulated_circle_reproduces_the_analytic_reference(tmp_path, with_v, with_a, tol_x, tol_u):
     """50 Hz samples of the 3 m/s circle, read back: every state and input of the reference
     (attitude, body rates and rotor thrusts from flatness) within 1e-3 of the analytic one."""
-    c, cols = circle_table(with_v=with_v, with_a=with_a, t0=100.0)      # the time is shifted to start at 0
+    c, cols = circle_table(with_v=with_v, with_a=with_a, t0=100.0)  # the time is shifted to start at 0
     traj = read_trajectory_csv(write_csv(tmp_path / "c.csv", cols))
     assert traj.t0 == 100.0 and traj.duration == pytest.approx(cols["t"][-1] - 100.0)
     tt = np.linspace(0.3, traj.duration - 0.3, 401)
@@ -49,9 +56,9 @@ def test_a_tabulated_circle_reproduces_the_analytic_reference(tmp_path, with_v, 
 def test_yaw_column_sets_the_heading_and_the_inputs_fly_the_path(tmp_path):
     c, cols = circle_table(v_avg=2.0, with_v=True)
     t = cols["t"]
-    cols["yaw"] = 0.4 * np.sin(0.5 * t) + 3.0 * (t > 5) * 2 * np.pi         # a 2 pi jump: unwrapped
+    cols["yaw"] = 0.4 * np.sin(0.5 * t) + 3.0 * (t > 5) * 2 * np.pi  # a 2 pi jump: unwrapped
     traj = read_trajectory_csv(write_csv(tmp_path / "y.csv", cols))
-    tt = t[25:-25:3] + 0.01               # between the samples: jerk and snap are those of each piece
+    tt = t[25:-25:3] + 0.01  # between the samples: jerk and snap are those of each piece
     X, U = traj.sample_times(tt)
     R = rotation_matrix(X[:, 3:7])
     yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
@@ -84,9 +91,31 @@ def test_eval_flies_a_csv_trajectory(tmp_path, capsys):
     _, cols = circle_table(v_avg=2.0)
     path = write_csv(tmp_path / "my_track.csv", cols)
     out = tmp_path / "cell.json"
-    assert cli.main(["eval", "--model", "nominal", "--trajectory", str(path), "--duration", "3", "--work",
-                     str(tmp_path / "w"), "--json", str(out), "--md", str(tmp_path / "cell.md"),
-                     "--log-csv", str(tmp_path / "logs"), "--log-bag", str(tmp_path / "bags"), "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "eval",
+                "--model",
+                "nominal",
+                "--trajectory",
+                str(path),
+                "--duration",
+                "3",
+                "--work",
+                str(tmp_path / "w"),
+                "--json",
+                str(out),
+                "--md",
+                str(tmp_path / "cell.md"),
+                "--log-csv",
+                str(tmp_path / "logs"),
+                "--log-bag",
+                str(tmp_path / "bags"),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     # the flight as logs (nmpcgen.logs): one CSV and one bag folder per flight
     stem = f"eval_nominal_my_track.csv_{json.loads(out.read_text())['cells'][0]['speed']:g}"
     assert (tmp_path / "logs" / f"{stem}.csv").is_file()
@@ -113,29 +142,45 @@ def _bad(tmp_path, name, text):
     return p
 
 
-@pytest.mark.parametrize("name,text,expect", [
-    ("nopos.csv", "t,x,y\n" + "".join(f"{i},0,0\n" for i in range(8)), "missing column(s) z"),
-    ("back.csv", "t,x,y,z\n" + "".join(f"{t},0,0,1\n" for t in (0, 1, 2, 3, 2.5, 4, 5, 6)),
-     "column 't': time must increase strictly, but row 6 has t = 2.5 after t = 3.0"),
-    ("dup.csv", "t,x,y,z\n" + "".join(f"{t},0,0,1\n" for t in (0, 1, 1, 2, 3, 4, 5)), "t = 1.0 after t = 1.0"),
-    ("nan.csv", "t,x,y,z\n" + "".join(f"{i},{'nan' if i == 3 else 0},0,1\n" for i in range(8)),
-     "row 5, column 'x': expected a finite number, got 'nan'"),
-    ("word.csv", "t,x,y,z\n" + "".join(f"{i},0,{'up' if i == 2 else 0},1\n" for i in range(8)),
-     "row 4, column 'y': expected a number, got 'up'"),
-    ("few.csv", "t,x,y,z\n" + "".join(f"{i},0,0,1\n" for i in range(4)), "4 samples; expected at least 6"),
-    ("extra.csv", "t,x,y,z,speed\n" + "".join(f"{i},0,0,1,0\n" for i in range(8)), "unknown column(s) 'speed'"),
-    ("partv.csv", "t,x,y,z,vx\n" + "".join(f"{i},0,0,1,0\n" for i in range(8)),
-     "column(s) vy, vz missing; give all of vx, vy, vz or none"),
-    ("short.csv", "t,x,y,z\n0,0,0,1\n1,0,0\n", "row 3 has 3 fields; expected 4"),
-    ("empty.csv", "", "empty; expected a header row"),
-])
+@pytest.mark.parametrize(
+    "name,text,expect",
+    [
+        ("nopos.csv", "t,x,y\n" + "".join(f"{i},0,0\n" for i in range(8)), "missing column(s) z"),
+        (
+            "back.csv",
+            "t,x,y,z\n" + "".join(f"{t},0,0,1\n" for t in (0, 1, 2, 3, 2.5, 4, 5, 6)),
+            "column 't': time must increase strictly, but row 6 has t = 2.5 after t = 3.0",
+        ),
+        ("dup.csv", "t,x,y,z\n" + "".join(f"{t},0,0,1\n" for t in (0, 1, 1, 2, 3, 4, 5)), "t = 1.0 after t = 1.0"),
+        (
+            "nan.csv",
+            "t,x,y,z\n" + "".join(f"{i},{'nan' if i == 3 else 0},0,1\n" for i in range(8)),
+            "row 5, column 'x': expected a finite number, got 'nan'",
+        ),
+        (
+            "word.csv",
+            "t,x,y,z\n" + "".join(f"{i},0,{'up' if i == 2 else 0},1\n" for i in range(8)),
+            "row 4, column 'y': expected a number, got 'up'",
+        ),
+        ("few.csv", "t,x,y,z\n" + "".join(f"{i},0,0,1\n" for i in range(4)), "4 samples; expected at least 6"),
+        ("extra.csv", "t,x,y,z,speed\n" + "".join(f"{i},0,0,1,0\n" for i in range(8)), "unknown column(s) 'speed'"),
+        (
+            "partv.csv",
+            "t,x,y,z,vx\n" + "".join(f"{i},0,0,1,0\n" for i in range(8)),
+            "column(s) vy, vz missing; give all of vx, vy, vz or none",
+        ),
+        ("short.csv", "t,x,y,z\n0,0,0,1\n1,0,0\n", "row 3 has 3 fields; expected 4"),
+        ("empty.csv", "", "empty; expected a header row"),
+    ],
+)
 def test_bad_trajectory_files_name_file_and_field(tmp_path, capsys, name, text, expect):
     path = _bad(tmp_path, name, text)
-    rc = cli.main(["eval", "--model", "nominal", "--trajectory", str(path), "--work", str(tmp_path / "w"),
-                   "--no-progress"])
+    rc = cli.main(
+        ["eval", "--model", "nominal", "--trajectory", str(path), "--work", str(tmp_path / "w"), "--no-progress"]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and expect in err and str(path) in err, err
-    assert not (tmp_path / "w").exists()                    # nothing built or written
+    assert not (tmp_path / "w").exists()  # nothing built or written
 
 
 def test_trajectory_excludes_the_table_options(tmp_path, capsys):

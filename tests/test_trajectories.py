@@ -1,5 +1,6 @@
 """Tests of nmpcgen.lab.trajectories: the speed profile, the flatness references (checked against the
 nominal model of nmpcgen.lab.sim), the v_avg constructor, hover and random waypoints."""
+
 from __future__ import annotations
 
 import functools
@@ -10,18 +11,28 @@ import pytest
 
 from nmpcgen.config import Airframe
 from nmpcgen.lab.sim import nominal_dynamics
-from nmpcgen.lab.trajectories import (HEADINGS, AngleProfile, Circle, Hover, Lemniscate,
-                                  RandomWaypoints, circle, flat_reference, hover, lemniscate,
-                                  random_waypoints)
+from nmpcgen.lab.trajectories import (
+    HEADINGS,
+    AngleProfile,
+    Circle,
+    Hover,
+    Lemniscate,
+    RandomWaypoints,
+    circle,
+    flat_reference,
+    hover,
+    lemniscate,
+    random_waypoints,
+)
 
 AF = Airframe()
-SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)          # the paper's v_avg values [m/s]
+SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)  # the paper's v_avg values [m/s]
 SHAPES = {"circle": Circle, "lemniscate": Lemniscate}
 
 
 @functools.lru_cache(maxsize=None)
 def by_v_avg(shape: str, v_avg: float, heading: str = "yaw0"):
-    if heading != "yaw0":       # same v_max, other heading
+    if heading != "yaw0":  # same v_max, other heading
         return SHAPES[shape](by_v_avg(shape, v_avg).v_max, heading=heading)
     return SHAPES[shape].from_v_avg(v_avg)
 
@@ -30,7 +41,7 @@ def rk4_follow(traj, t_start: float, span: float = 0.1, h: float = 1e-3) -> np.n
     """Integrate nominal_dynamics from the reference state at t_start with the (time-varying)
     reference inputs, sampled at every RK4 stage time; return the state at t_start + span."""
     n = int(round(span / h))
-    _, u = traj.sample_grid(t_start, 0.5 * h, 2 * n + 1)       # inputs at every half step
+    _, u = traj.sample_grid(t_start, 0.5 * h, 2 * n + 1)  # inputs at every half step
     x, _ = traj.sample(t_start)
     for k in range(n):
         u0, u1, u2 = u[2 * k], u[2 * k + 1], u[2 * k + 2]
@@ -43,12 +54,17 @@ def rk4_follow(traj, t_start: float, span: float = 0.1, h: float = 1e-3) -> np.n
 
 
 def all_trajectories(heading):
-    return [Circle(12.0, heading=heading), Lemniscate(12.0, heading=heading),
-            RandomWaypoints(4, seed=7, heading=heading), Hover((1.0, -2.0, 3.0), 2.0)]
+    return [
+        Circle(12.0, heading=heading),
+        Lemniscate(12.0, heading=heading),
+        RandomWaypoints(4, seed=7, heading=heading),
+        Hover((1.0, -2.0, 3.0), 2.0),
+    ]
 
 
 # --------------------------------------------------------------------------------------------
 # speed profile
+
 
 def test_angle_profile_phases_and_derivatives():
     prof = AngleProfile(alpha=0.6, coast=1.5)
@@ -67,7 +83,7 @@ def test_angle_profile_phases_and_derivatives():
     eps = 1e-9
     jump = prof.derivatives(bounds + eps) - prof.derivatives(bounds - eps)
     assert np.abs(jump[:4]).max() < 1e-7
-    assert np.abs(jump[4, 1:-1]).min() > 0.1             # the snap does jump (as in the paper)
+    assert np.abs(jump[4, 1:-1]).min() > 0.1  # the snap does jump (as in the paper)
     # at rest before and after, never going backwards, accelerating at alpha in the coast phase
     assert np.all(th[1:, t < 0] == 0) and np.all(th[1:, t > prof.duration] == 0)
     assert abs(prof.derivatives(prof.duration)[1, 0]) < 1e-12
@@ -117,6 +133,7 @@ def test_convenience_constructors():
 # --------------------------------------------------------------------------------------------
 # flatness references are consistent with the nominal model
 
+
 @pytest.mark.parametrize("heading", HEADINGS)
 @pytest.mark.parametrize("shape", SHAPES)
 def test_reference_inputs_reproduce_the_reference_states(shape, heading):
@@ -139,8 +156,7 @@ def test_reference_derivative_matches_nominal_dynamics(heading):
         fd = (xp - xm) / (2 * h)
         xdot = nominal_dynamics(x, u)
         scale = 1.0 + np.abs(xdot).max(axis=0)
-        assert np.all(np.abs(fd - xdot) < 1e-6 * scale), (type(traj).__name__,
-                                                         np.abs(fd - xdot).max(axis=0))
+        assert np.all(np.abs(fd - xdot) < 1e-6 * scale), (type(traj).__name__, np.abs(fd - xdot).max(axis=0))
 
 
 @pytest.mark.parametrize("heading", HEADINGS)
@@ -155,10 +171,10 @@ def test_heading_conventions():
     traj = Circle(8.0)
     x, _ = traj.sample_grid(0.0, 0.01, 1100)
     qw, qx, qy, qz = x[:, 3:7].T
-    yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy ** 2 + qz ** 2))    # ZYX yaw
+    yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))  # ZYX yaw
     np.testing.assert_allclose(yaw, 0.0, atol=1e-12)
     x, _ = Circle(8.0, heading="zero_rate").sample_grid(0.0, 0.01, 1100)
-    np.testing.assert_array_equal(x[:, 12], 0.0)          # no body z rate
+    np.testing.assert_array_equal(x[:, 12], 0.0)  # no body z rate
     with pytest.raises(ValueError, match="heading: expected one of"):
         Circle(8.0, heading="north")
     with pytest.raises(ValueError, match="twist"):
@@ -183,6 +199,7 @@ def test_sample_grid_matches_sample_and_end_is_hover():
 # --------------------------------------------------------------------------------------------
 # feasibility of the reference inputs for the paper's airframe
 
+
 @pytest.mark.parametrize("heading", HEADINGS)
 @pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("v_avg", SPEEDS)
@@ -195,9 +212,14 @@ def test_reference_inputs_are_finite(shape, v_avg, heading):
 # Where the reference thrusts stay within [0, 1] (see the module docstring of trajectories: the
 # "yaw0" heading needs large yaw torques at speed, and above these speeds even the collective
 # thrust exceeds what four 20 N rotors give).
-FEASIBLE = [("circle", 2.0, "yaw0"), ("lemniscate", 2.0, "yaw0"),
-            ("circle", 2.0, "zero_rate"), ("circle", 4.5, "zero_rate"),
-            ("circle", 7.0, "zero_rate"), ("lemniscate", 2.0, "zero_rate")]
+FEASIBLE = [
+    ("circle", 2.0, "yaw0"),
+    ("lemniscate", 2.0, "yaw0"),
+    ("circle", 2.0, "zero_rate"),
+    ("circle", 4.5, "zero_rate"),
+    ("circle", 7.0, "zero_rate"),
+    ("lemniscate", 2.0, "zero_rate"),
+]
 
 
 @pytest.mark.parametrize("shape, v_avg, heading", FEASIBLE)
@@ -207,8 +229,7 @@ def test_reference_thrusts_within_limits(shape, v_avg, heading):
     assert 0.0 <= u.min() and u.max() <= 1.0, (u.min(), u.max())
 
 
-@pytest.mark.parametrize("shape, v_avg", [("circle", 12.0), ("lemniscate", 7.0),
-                                          ("lemniscate", 12.0)])
+@pytest.mark.parametrize("shape, v_avg", [("circle", 12.0), ("lemniscate", 7.0), ("lemniscate", 12.0)])
 def test_fastest_runs_exceed_the_thrust_limit_for_any_attitude(shape, v_avg):
     """Not a defect of the references: the collective thrust alone, m |a + g|, exceeds 4 x 20 N,
     whatever the attitude, so the inputs must leave [0, 1]."""
@@ -224,6 +245,7 @@ def test_fastest_runs_exceed_the_thrust_limit_for_any_attitude(shape, v_avg):
 
 # --------------------------------------------------------------------------------------------
 # hover and random waypoints
+
 
 def test_hover():
     traj = hover((1.0, -2.0, 3.0), 4.0)
@@ -264,15 +286,15 @@ def test_random_waypoints_are_seeded_and_within_spec():
 def test_random_waypoints_dwell_and_options():
     traj = RandomWaypoints(3, seed=0, dwell=1.0, peak_speed=2.0, start=(1.0, 1.0, 2.0))
     assert traj.duration == pytest.approx(traj.leg_durations.sum() + 3.0)
-    x, _ = traj.sample(traj.leg_durations[0] + 0.5)            # hovering at the first target
+    x, _ = traj.sample(traj.leg_durations[0] + 0.5)  # hovering at the first target
     np.testing.assert_allclose(x[:3], traj.waypoints[1], atol=1e-12)
     with pytest.raises(ValueError, match="bounds: found no target"):
-        RandomWaypoints(2, seed=0, bounds=((-0.5, 0.5), (-0.5, 0.5), (0.5, 1.5)),
-                        start=(0, 0, 1))
+        RandomWaypoints(2, seed=0, bounds=((-0.5, 0.5), (-0.5, 0.5), (0.5, 1.5)), start=(0, 0, 1))
 
 
 # --------------------------------------------------------------------------------------------
 # validation
+
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="v_max: expected a positive number, got -1.0"):
@@ -301,5 +323,8 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match=r"derivs: expected shape \(5, n, 3\)"):
         flat_reference(np.zeros((4, 2, 3)))
     with pytest.raises(ValueError, match="free fall"):
-        flat_reference(np.stack([np.zeros((1, 3))] * 2 + [[[0.0, 0.0, -AF.gravity]]]
-                                + [np.zeros((1, 3))] * 2), AF, times=np.array([1.5]))
+        flat_reference(
+            np.stack([np.zeros((1, 3))] * 2 + [[[0.0, 0.0, -AF.gravity]]] + [np.zeros((1, 3))] * 2),
+            AF,
+            times=np.array([1.5]),
+        )

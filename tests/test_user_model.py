@@ -1,5 +1,6 @@
 """A user's own nominal model (model = "file:PATH"): the example car through the public interface,
 the oracle, a closed loop, and every way a model file can be wrong."""
+
 import shutil
 import subprocess
 import sys
@@ -57,8 +58,10 @@ def test_car_oracle(car, tmp_path, affine):
     X, U, its = rti_converge(s, x0, yref)
     Xi, Ui, st = solve_ipopt(cfg, x0, yref, residual=exact, params={"mass": 3.5, "cf": 50.0})
     dx, du = np.abs(X - Xi).max(), np.abs(U - Ui).max()
-    print(f"\n  car (file model){' + affine residual' if affine else ''}, mass 3.5, cf 50: RTI {its} its, "
-          f"|dX| {dx:.1e} |dU| {du:.1e}")
+    print(
+        f"\n  car (file model){' + affine residual' if affine else ''}, mass 3.5, cf 50: RTI {its} its, "
+        f"|dX| {dx:.1e} |dU| {du:.1e}"
+    )
     assert st["success"] and dx < 1e-6 and du < 1e-6
     s.set_parameters(mass=3.0, cf=60.0)
 
@@ -84,22 +87,45 @@ GOOD = (CAR / "car.py").read_text()
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "nmpcgen", *map(str, args)], capture_output=True, text=True,
-                          cwd=str(ROOT))
+    return subprocess.run(
+        [sys.executable, "-m", "nmpcgen", *map(str, args)], capture_output=True, text=True, cwd=str(ROOT)
+    )
 
 
-@pytest.mark.parametrize("source,model,needle,code", [
-    (None, "file:missing.py", "model file", 3),
-    ("x = 1\n", "file:m.py", "defines neither model() nor MODEL", 3),
-    (GOOD.replace("x_rest=(0.0,) * 6", "x_rest=(0.0,) * 5"), "file:m.py", "x_rest: expected a list of 6 numbers", 3),
-    (GOOD.replace("        r,\n        a - ff", "        a - ff"), "file:m.py", "expected a CasADi column of 6 (nx), got (5, 1)", 3),
-    (GOOD.replace("V0 = 0.5", "V0 = 0.0"), "file:m.py", "dynamics at rest (x_rest, u_rest): x'[3] is nan", 3),
-    (GOOD.replace('"v_body": Feature(3', '"v_body": Feature(4'), "file:m.py", "features.v_body: expected a CasADi column of 4", 3),
-    (GOOD.replace("def model()", "def modell()"), "file:m.py", "defines neither model() nor MODEL", 3),
-    (GOOD.replace('import casadi as ca', 'import casadi as ca\nraise RuntimeError("broken")'), "file:m.py",
-     "failed to import: RuntimeError: broken", 3),
-    (GOOD, "file:", "names no file", 2),
-])
+@pytest.mark.parametrize(
+    "source,model,needle,code",
+    [
+        (None, "file:missing.py", "model file", 3),
+        ("x = 1\n", "file:m.py", "defines neither model() nor MODEL", 3),
+        (
+            GOOD.replace("x_rest=(0.0,) * 6", "x_rest=(0.0,) * 5"),
+            "file:m.py",
+            "x_rest: expected a list of 6 numbers",
+            3,
+        ),
+        (
+            GOOD.replace("        r,\n        a - ff", "        a - ff"),
+            "file:m.py",
+            "expected a CasADi column of 6 (nx), got (5, 1)",
+            3,
+        ),
+        (GOOD.replace("V0 = 0.5", "V0 = 0.0"), "file:m.py", "dynamics at rest (x_rest, u_rest): x'[3] is nan", 3),
+        (
+            GOOD.replace('"v_body": Feature(3', '"v_body": Feature(4'),
+            "file:m.py",
+            "features.v_body: expected a CasADi column of 4",
+            3,
+        ),
+        (GOOD.replace("def model()", "def modell()"), "file:m.py", "defines neither model() nor MODEL", 3),
+        (
+            GOOD.replace("import casadi as ca", 'import casadi as ca\nraise RuntimeError("broken")'),
+            "file:m.py",
+            "failed to import: RuntimeError: broken",
+            3,
+        ),
+        (GOOD, "file:", "names no file", 2),
+    ],
+)
 def test_bad_model_files(tmp_path, source, model, needle, code):
     if source is not None:
         (tmp_path / "m.py").write_text(source)
@@ -119,8 +145,10 @@ def test_unknown_blocks_of_a_model_file(tmp_path):
     cfgp = tmp_path / "c.toml"
     cfgp.write_text('name = "bad"\nmodel = "file:car.py"\n[residual]\ninputs = ["v_world"]\n')
     r = _cli("build", cfgp, "-o", tmp_path / "out")
-    assert r.returncode == 2 and "residual.inputs[0]: block 'v_world' is not available with model 'file:car.py'" \
-        in r.stderr, r.stderr
+    assert (
+        r.returncode == 2
+        and "residual.inputs[0]: block 'v_world' is not available with model 'file:car.py'" in r.stderr
+    ), r.stderr
     cfgp.write_text('name = "bad"\nmodel = "file:car.py"\n[residual]\noutputs = ["alpha_body"]\n')
     r = _cli("build", cfgp, "-o", tmp_path / "out")
     assert r.returncode == 2 and "residual.outputs[0]" in r.stderr and "expected one of ['a_body']" in r.stderr

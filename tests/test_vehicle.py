@@ -1,5 +1,6 @@
 """The public model interface (nmpcgen.vehicle): the built-in models are written with it, and a
 description that breaks it is a ModelError naming the part, the value and what is allowed."""
+
 import dataclasses
 
 import casadi as ca
@@ -56,31 +57,37 @@ def _dint(**changes):
     return dataclasses.replace(vehicle.double_integrator(), **changes)
 
 
-@pytest.mark.parametrize("changes,needle", [
-    (dict(states=()), "states: expected a non-empty list"),
-    (dict(states=(("p", 3), ("p", 3))), "states[1]: block name 'p' repeats"),
-    (dict(inputs=(("a", 0),)), "inputs[0]: expected a (name, size >= 1) pair"),
-    (dict(Q=(1.0,) * 5), "Q: expected a list of 6 numbers"),
-    (dict(u_max=(1.0, float("nan"), 1.0)), "u_max[1]: expected a finite number"),
-    (dict(quaternion="p"), "quaternion: expected the name of a state block of size 4"),
-    (dict(outputs={"a": vehicle.Output(3, "speed")}), "outputs.a.state: expected a state block of size 3"),
-    (dict(outputs={"a": vehicle.Output(3, "v", "sideways")}), "outputs.a.frame: expected one of"),
-    (dict(outputs={"a": vehicle.Output(3, "v", "body")}), "frame 'body' needs the model's rotation"),
-    (dict(residual=(("speed",), ("a_world",))), "unknown block 'speed'"),
-    (dict(parameters={"mass": "heavy"}), "parameters.mass: expected a finite number"),
-    (dict(dynamics=None), "dynamics: expected a function"),
-])
+@pytest.mark.parametrize(
+    "changes,needle",
+    [
+        (dict(states=()), "states: expected a non-empty list"),
+        (dict(states=(("p", 3), ("p", 3))), "states[1]: block name 'p' repeats"),
+        (dict(inputs=(("a", 0),)), "inputs[0]: expected a (name, size >= 1) pair"),
+        (dict(Q=(1.0,) * 5), "Q: expected a list of 6 numbers"),
+        (dict(u_max=(1.0, float("nan"), 1.0)), "u_max[1]: expected a finite number"),
+        (dict(quaternion="p"), "quaternion: expected the name of a state block of size 4"),
+        (dict(outputs={"a": vehicle.Output(3, "speed")}), "outputs.a.state: expected a state block of size 3"),
+        (dict(outputs={"a": vehicle.Output(3, "v", "sideways")}), "outputs.a.frame: expected one of"),
+        (dict(outputs={"a": vehicle.Output(3, "v", "body")}), "frame 'body' needs the model's rotation"),
+        (dict(residual=(("speed",), ("a_world",))), "unknown block 'speed'"),
+        (dict(parameters={"mass": "heavy"}), "parameters.mass: expected a finite number"),
+        (dict(dynamics=None), "dynamics: expected a function"),
+    ],
+)
 def test_bad_model_descriptions_name_the_part(changes, needle):
     with pytest.raises(ModelError) as err:
         _dint(**changes).check("model (test)")
     assert needle in str(err.value) and str(err.value).startswith("model (test): "), str(err.value)
 
 
-@pytest.mark.parametrize("dyn,needle", [
-    (lambda x, u, p: x[0:3], "expected a CasADi column of 6 (nx), got (3, 1)"),
-    (lambda x, u, p: ca.vertcat(x[3:6], u / x[0:3]), "dynamics at rest (x_rest, u_rest): x'[3] is nan"),
-    (lambda x, u, p: p["missing"], "dynamics(x, u, p) raised KeyError"),
-])
+@pytest.mark.parametrize(
+    "dyn,needle",
+    [
+        (lambda x, u, p: x[0:3], "expected a CasADi column of 6 (nx), got (3, 1)"),
+        (lambda x, u, p: ca.vertcat(x[3:6], u / x[0:3]), "dynamics at rest (x_rest, u_rest): x'[3] is nan"),
+        (lambda x, u, p: p["missing"], "dynamics(x, u, p) raised KeyError"),
+    ],
+)
 def test_bad_dynamics_are_model_errors(dyn, needle):
     with pytest.raises(ModelError) as err:
         _dint(dynamics=dyn).check_expressions()
@@ -94,8 +101,14 @@ def test_configs_pickle_for_worker_processes():
     import pickle
     from pathlib import Path
     from nmpcgen.config import load_config
+
     root = Path(__file__).resolve().parents[1]
-    for cfg in (Config(), Config(name="d", model="double_integrator"), load_config(root / "configs" / "hexa.toml"),
-                load_config(root / "configs" / "quad_ctbr.toml"), load_config(root / "examples" / "car" / "car.toml")):
+    for cfg in (
+        Config(),
+        Config(name="d", model="double_integrator"),
+        load_config(root / "configs" / "hexa.toml"),
+        load_config(root / "configs" / "quad_ctbr.toml"),
+        load_config(root / "examples" / "car" / "car.toml"),
+    ):
         back = pickle.loads(pickle.dumps(cfg))
         assert back == cfg and back.spec == cfg.spec and back.residual.n_in == cfg.residual.n_in

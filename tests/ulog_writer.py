@@ -3,6 +3,7 @@
 start timestamp), the flag-bits message, one format and one subscription message per topic,
 then the data messages in time order (a topic's rows in the order given).  Message framing: uint16 size (little endian, without the
 3-byte header), uint8 type, payload."""
+
 import struct
 
 MAGIC = b"ULog\x01\x12\x35"
@@ -26,7 +27,7 @@ def write_ulog(path, topics: dict, start_us: int = 0) -> None:
     ``("uint64_t", "timestamp")``, e.g. ``("float[4]", "q")``; ``rows`` tuples of flattened values
     in field order, timestamps in microseconds."""
     out = bytearray(MAGIC + bytes([1]) + struct.pack("<Q", start_us))
-    out += _msg("B", bytes(8) + bytes(8) + struct.pack("<3Q", 0, 0, 0))       # flag bits: nothing set
+    out += _msg("B", bytes(8) + bytes(8) + struct.pack("<3Q", 0, 0, 0))  # flag bits: nothing set
     out += _msg("I", bytes([len("char[7] sys_name")]) + b"char[7] sys_name" + b"nmpcgen")
     for name, (fields, _) in topics.items():
         out += _msg("F", (name + ":" + "".join(f"{t} {n};" for t, n in fields)).encode())
@@ -36,7 +37,7 @@ def write_ulog(path, topics: dict, start_us: int = 0) -> None:
     for msg_id, (name, (fields, rows)) in enumerate(topics.items()):
         code = _codes(fields)
         latest = 0
-        for i, row in enumerate(rows):         # interleaved by time, each topic kept in its own order
+        for i, row in enumerate(rows):  # interleaved by time, each topic kept in its own order
             latest = max(latest, int(row[0]))
             records.append((latest, msg_id, i, struct.pack("<H", msg_id) + struct.pack(code, *row)))
     for *_, payload in sorted(records, key=lambda r: r[:3]):

@@ -9,6 +9,7 @@ Tyres: lateral force F = C alpha with the slip angles alpha_f = delta - (vy + lf
 alpha_r = -(vy - lr r) / v_e, where v_e = sqrt(vx^2 + v0^2) keeps the slip finite and smooth at a
 standstill (v0 = 0.5 m/s).
 """
+
 import casadi as ca
 
 from nmpcgen.vehicle import Feature, Model, Output
@@ -21,8 +22,8 @@ def dynamics(x, u, p):
     delta, a = u[0], u[1]
     m, Iz, lf, lr = p["mass"], p["yaw_inertia"], p["lf"], p["lr"]
     ve = ca.sqrt(vx * vx + V0 * V0)
-    ff = p["cf"] * (delta - (vy + lf * r) / ve)   # front lateral tyre force (N)
-    fr = p["cr"] * (-(vy - lr * r) / ve)          # rear lateral tyre force (N)
+    ff = p["cf"] * (delta - (vy + lf * r) / ve)  # front lateral tyre force (N)
+    fr = p["cr"] * (-(vy - lr * r) / ve)  # rear lateral tyre force (N)
     return ca.vertcat(
         vx * ca.cos(psi) - vy * ca.sin(psi),
         vx * ca.sin(psi) + vy * ca.cos(psi),
@@ -46,10 +47,14 @@ def model() -> Model:
             "u": Feature(2, lambda x, u, p: u, "steering angle and acceleration"),
         },
         outputs={"a_body": Output(3, "v", "world", "residual of [vx', vy', r'] (the state's own frame)")},
-        x_rest=(0.0,) * 6, u_rest=(0.0, 0.0),
-        Q=(5.0, 5.0, 1.0, 1.0, 0.1, 0.1), R=(1.0, 0.1),
-        u_min=(-0.4, -4.0), u_max=(0.4, 4.0),
+        x_rest=(0.0,) * 6,
+        u_rest=(0.0, 0.0),
+        Q=(5.0, 5.0, 1.0, 1.0, 0.1, 0.1),
+        R=(1.0, 0.1),
+        u_min=(-0.4, -4.0),
+        u_max=(0.4, 4.0),
         residual=(("v_body", "u"), ("a_body",)),
-        position="pose", velocity="v",
+        position="pose",
+        velocity="v",
         rest_input="standstill, wheels straight",
     )

@@ -3,6 +3,7 @@
 (a Pacejka-like F = D sin(C atan(B alpha)), so grip runs out at large slip where car.py's linear
 tyres do not), rolling and air drag, integrated with RK4 at 1 ms; the inputs are clipped to the
 car's limits as the actuators would."""
+
 import math
 
 import numpy as np
@@ -11,8 +12,9 @@ from car import V0
 
 
 class CarSim:
-    def __init__(self, mass=3.0, yaw_inertia=0.06, lf=0.14, lr=0.16, cf=60.0, cr=70.0, mu_g=0.9 * 9.81,
-                 drag=0.15, substep=1e-3):
+    def __init__(
+        self, mass=3.0, yaw_inertia=0.06, lf=0.14, lr=0.16, cf=60.0, cr=70.0, mu_g=0.9 * 9.81, drag=0.15, substep=1e-3
+    ):
         self.m, self.Iz, self.lf, self.lr = mass, yaw_inertia, lf, lr
         self.cf, self.cr, self.drag, self.substep = cf, cr, drag, substep
         # peak lateral forces: the axle's share of the weight times the friction coefficient
@@ -29,10 +31,14 @@ class CarSim:
         ve = math.sqrt(vx * vx + V0 * V0)
         ff = self._tyre(self.cf, self.df, delta - (vy + self.lf * r) / ve)
         fr = self._tyre(self.cr, self.dr, -(vy - self.lr * r) / ve)
-        return [vx * math.cos(psi) - vy * math.sin(psi), vx * math.sin(psi) + vy * math.cos(psi), r,
-                a - ff * math.sin(delta) / self.m + vy * r - self.drag * vx * abs(vx) / self.m,
-                (fr + ff * math.cos(delta)) / self.m - vx * r,
-                (self.lf * ff * math.cos(delta) - self.lr * fr) / self.Iz]
+        return [
+            vx * math.cos(psi) - vy * math.sin(psi),
+            vx * math.sin(psi) + vy * math.cos(psi),
+            r,
+            a - ff * math.sin(delta) / self.m + vy * r - self.drag * vx * abs(vx) / self.m,
+            (fr + ff * math.cos(delta)) / self.m - vx * r,
+            (self.lf * ff * math.cos(delta) - self.lr * fr) / self.Iz,
+        ]
 
     def reset(self, x0):
         return np.array(x0, dtype=float)

@@ -1,7 +1,8 @@
 """Build the car's solver, load it and drive a 4 m circle at 2 m/s in car_sim.py's simulator.
 
-    python examples/car/fly.py          (from the repository root)
+python examples/car/fly.py          (from the repository root)
 """
+
 import sys
 from pathlib import Path
 

@@ -9,6 +9,7 @@ written against the plant protocol only (:class:`nmpcgen.lab.plant.Plant`): ``rn
 Use it from the command line as ``examples/plants/rotor_lag.py:make_plant``: nmpcgen calls
 ``make_plant(config, seed)`` with the loaded :class:`nmpcgen.config.Config` and an integer seed.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,8 +23,16 @@ class RotorLagQuad:
 
     name = "RotorLagQuad"
 
-    def __init__(self, airframe, seed=None, tau=0.02, drag_linear=(0.25, 0.25, 0.05),
-                 drag_quadratic=(0.05, 0.05, 0.02), force_noise=0.002, substep=1e-3):
+    def __init__(
+        self,
+        airframe,
+        seed=None,
+        tau=0.02,
+        drag_linear=(0.25, 0.25, 0.05),
+        drag_quadratic=(0.05, 0.05, 0.02),
+        force_noise=0.002,
+        substep=1e-3,
+    ):
         self.airframe = airframe
         self.tau = float(tau)
         self.drag_linear = np.asarray(drag_linear, dtype=float)
@@ -31,11 +40,13 @@ class RotorLagQuad:
         self.force_noise = float(force_noise)
         self.substep = float(substep)
         self.rng = np.random.default_rng(seed)
-        self.rotors = None               # hidden state: the normalised thrust each rotor gives now
+        self.rotors = None  # hidden state: the normalised thrust each rotor gives now
 
     def __repr__(self):
-        return (f"RotorLagQuad(tau={self.tau}, drag_linear={self.drag_linear.tolist()}, "
-                f"drag_quadratic={self.drag_quadratic.tolist()}, force_noise={self.force_noise})")
+        return (
+            f"RotorLagQuad(tau={self.tau}, drag_linear={self.drag_linear.tolist()}, "
+            f"drag_quadratic={self.drag_quadratic.tolist()}, force_noise={self.force_noise})"
+        )
 
     # -- the plant protocol ----------------------------------------------------------------
     def seed(self, seed):
@@ -57,7 +68,7 @@ class RotorLagQuad:
         m = self.airframe.mass
         for _ in range(n):
             rotors = a * self.rotors + (1.0 - a) * u
-            applied = 0.5 * (self.rotors + rotors)     # the mean thrust over the substep
+            applied = 0.5 * (self.rotors + rotors)  # the mean thrust over the substep
             self.rotors = rotors
             noise = self.rng.normal(0.0, self.force_noise, 3)
 

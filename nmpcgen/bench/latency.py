@@ -20,6 +20,7 @@ load started here).  The machine's load average is recorded beside every figure:
 speed than the absolute figures.  For every Python step in the top 1 % the phase that overran most
 (reference, network, prepare, feedback, or a garbage collection inside the step) is counted.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -106,8 +107,14 @@ def stats(times_us) -> dict:
     t = np.asarray(times_us, dtype=np.float64)
     p50 = float(np.percentile(t, 50))
     p99 = float(np.percentile(t, 99))
-    return {"n": int(t.size), "p50_us": p50, "p99_us": p99, "p999_us": float(np.percentile(t, 99.9)),
-            "max_us": float(t.max()), "p99_over_p50": p99 / p50}
+    return {
+        "n": int(t.size),
+        "p50_us": p50,
+        "p99_us": p99,
+        "p999_us": float(np.percentile(t, 99.9)),
+        "max_us": float(t.max()),
+        "p99_over_p50": p99 / p50,
+    }
 
 
 def loadavg() -> float:
@@ -133,6 +140,7 @@ def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
     """Compile the harness against the artefact's sources; returns (executable, binary vectors)."""
     from .. import deploy
     from ..solver import read_manifest
+
     man = read_manifest(art_dir)
     name, d = man["name"], man["dims"]
     nslot = man["residual"]["nslot"] if man.get("residual") else 0
@@ -149,8 +157,20 @@ def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
     src.write_text(C_HARNESS.replace("@P@", name).replace("@U@", name.upper()))
     exe = work / "soak_loop"
     from ..build import MODULE_FP_FLAGS, _arch_flags, compiler
-    cmd = [compiler(), "-std=c99", "-O3", *MODULE_FP_FLAGS, *_arch_flags(), f"-I{art_dir}", str(src),
-           *[str(art_dir / s) for s in man["sources"]], "-o", str(exe), "-lm"]
+
+    cmd = [
+        compiler(),
+        "-std=c99",
+        "-O3",
+        *MODULE_FP_FLAGS,
+        *_arch_flags(),
+        f"-I{art_dir}",
+        str(src),
+        *[str(art_dir / s) for s in man["sources"]],
+        "-o",
+        str(exe),
+        "-lm",
+    ]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     return exe, vec
 
@@ -175,12 +195,14 @@ def python_loop(solver, steps: int, seed: int = 0, realtime: bool = False, rt_cp
     ``rt_cpu``: the loop inside :func:`nmpcgen.realtime.realtime` on that CPU (SCHED_FIFO 10)."""
     if rt_cpu is not None:
         from ..realtime import realtime as rt
+
         with rt(cpu=rt_cpu, priority=10, threads=1, gc_off=False) as applied:
             out = python_loop(solver, steps, seed, realtime=True)
         out["applied"] = applied
         return out
     from ..config import Config
     from ..lab.sim import SimplifiedSim
+
     cfg = Config(name=solver.name)
     plant = SimplifiedSim(cfg.airframe, seed=seed)
     rng = np.random.default_rng(seed)
@@ -233,9 +255,13 @@ def python_loop(solver, steps: int, seed: int = 0, realtime: bool = False, rt_cp
     blame = {n: 0 for n in names + ["gc"]}
     for j, row in enumerate(np.flatnonzero(top)):
         blame["gc" if gc_in_step[row] else names[int(np.argmax(excess[j]))]] += 1
-    return {"times": times, "top1_blame": blame, "gc_steps": int(gc_in_step.sum()),
-            "phase_p50_us": dict(zip(names, map(float, med))),
-            "phase_p99_us": dict(zip(names, map(float, np.percentile(phases, 99, axis=0))))}
+    return {
+        "times": times,
+        "top1_blame": blame,
+        "gc_steps": int(gc_in_step.sum()),
+        "phase_p50_us": dict(zip(names, map(float, med))),
+        "phase_p99_us": dict(zip(names, map(float, np.percentile(phases, 99, axis=0)))),
+    }
 
 
 FIRST_STEP_CHILD = r"""
@@ -265,23 +291,36 @@ def first_steps(art_dir: Path, warmup: bool, repeats: int = 3) -> dict:
     the median of steps 100-300; the figures are the medians over the repeats."""
     runs = []
     for _ in range(repeats):
-        r = subprocess.run([sys.executable, "-c", FIRST_STEP_CHILD, str(art_dir), "1" if warmup else "0"],
-                           capture_output=True, text=True, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        r = subprocess.run(
+            [sys.executable, "-c", FIRST_STEP_CHILD, str(art_dir), "1" if warmup else "0"],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
         runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
     steps = np.array([r["steps_us"] for r in runs])
-    return {"warmup": warmup, "repeats": repeats, "load_ms": float(np.median([r["load_ms"] for r in runs])),
-            "warmup_ms": float(np.median([r["warmup_ms"] for r in runs])),
-            "step1_us": float(np.median(steps[:, 0])), "step2_us": float(np.median(steps[:, 1])),
-            "step3_us": float(np.median(steps[:, 2])), "median_us": float(np.median(steps[:, 100:])),
-            "step1_over_median": float(np.median(steps[:, 0]) / np.median(steps[:, 100:]))}
+    return {
+        "warmup": warmup,
+        "repeats": repeats,
+        "load_ms": float(np.median([r["load_ms"] for r in runs])),
+        "warmup_ms": float(np.median([r["warmup_ms"] for r in runs])),
+        "step1_us": float(np.median(steps[:, 0])),
+        "step2_us": float(np.median(steps[:, 1])),
+        "step3_us": float(np.median(steps[:, 2])),
+        "median_us": float(np.median(steps[:, 100:])),
+        "step1_over_median": float(np.median(steps[:, 0]) / np.median(steps[:, 100:])),
+    }
 
 
-def run(art_dir, steps: int = 10_000, load: int = 2, work=None, pin: int | None = None,
-        py_steps: int | None = None) -> dict:
+def run(
+    art_dir, steps: int = 10_000, load: int = 2, work=None, pin: int | None = None, py_steps: int | None = None
+) -> dict:
     """All three measurements on the artefact ``art_dir`` (built with test vectors).  ``pin``: the CPU
     of the real-time rows (default: the last one this process may use); ``py_steps``: steps of the
     Python rows (default ``steps``)."""
     from ..solver import load as load_solver
+
     art_dir = Path(art_dir)
     work = Path(work or tempfile.mkdtemp(prefix="nmpcgen-latency-"))
     py_steps = py_steps or steps
@@ -291,44 +330,84 @@ def run(art_dir, steps: int = 10_000, load: int = 2, work=None, pin: int | None 
     rows = []
     first = [first_steps(art_dir, False), first_steps(art_dir, True)]
     solver = load_solver(art_dir, raise_on_error=False, threads=1)
-    c_loop(exe, vec, min(steps, 2000))     # warm the caches and the CPU's clock
+    c_loop(exe, vec, min(steps, 2000))  # warm the caches and the CPU's clock
     python_loop(solver, min(py_steps, 500))
     for k in (0, load):
         with competing_load(k):
             c_variants = [("example loop", None)] + ([(f"example loop, {' '.join(prefix)}", prefix)] if prefix else [])
             for variant, pre in c_variants:
                 la0 = loadavg()
-                rows.append({"loop": "C", "variant": variant, "added_load": k, "loadavg": la0,
-                             **stats(c_loop(exe, vec, steps, pre))})
-            for variant, kw in (("gc as is", {}), ("gc.freeze + gc off", {"realtime": True}),
-                                (f"nmpcgen.realtime(cpu={cpu}, priority=10)", {"rt_cpu": cpu})):
+                rows.append(
+                    {
+                        "loop": "C",
+                        "variant": variant,
+                        "added_load": k,
+                        "loadavg": la0,
+                        **stats(c_loop(exe, vec, steps, pre)),
+                    }
+                )
+            for variant, kw in (
+                ("gc as is", {}),
+                ("gc.freeze + gc off", {"realtime": True}),
+                (f"nmpcgen.realtime(cpu={cpu}, priority=10)", {"rt_cpu": cpu}),
+            ):
                 la0 = loadavg()
                 r = python_loop(solver, py_steps, **kw)
-                rows.append({"loop": "Python", "variant": variant, "added_load": k, "loadavg": la0,
-                             **stats(r["times"]), "gc_steps": r["gc_steps"], "top1_blame": r["top1_blame"],
-                             "phase_p50_us": r["phase_p50_us"], "phase_p99_us": r["phase_p99_us"],
-                             **({"applied": r["applied"]} if "applied" in r else {})})
-    return {"steps": steps, "py_steps": py_steps, "added_load_processes": load, "cpus": os.cpu_count(),
-            "rt_cpu": cpu, "rows": rows, "first_steps": first}
+                rows.append(
+                    {
+                        "loop": "Python",
+                        "variant": variant,
+                        "added_load": k,
+                        "loadavg": la0,
+                        **stats(r["times"]),
+                        "gc_steps": r["gc_steps"],
+                        "top1_blame": r["top1_blame"],
+                        "phase_p50_us": r["phase_p50_us"],
+                        "phase_p99_us": r["phase_p99_us"],
+                        **({"applied": r["applied"]} if "applied" in r else {}),
+                    }
+                )
+    return {
+        "steps": steps,
+        "py_steps": py_steps,
+        "added_load_processes": load,
+        "cpus": os.cpu_count(),
+        "rt_cpu": cpu,
+        "rows": rows,
+        "first_steps": first,
+    }
 
 
 def table(res: dict) -> str:
     """Markdown tables of :func:`run`'s result."""
-    lines = ["| loop | variant | added load | load avg | p50 us | p99 us | p99.9 us | max us | p99/p50 | top-1 % blame |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| loop | variant | added load | load avg | p50 us | p99 us | p99.9 us | max us | p99/p50 | top-1 % blame |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["rows"]:
         blame = ", ".join(f"{k} {v}" for k, v in r.get("top1_blame", {}).items() if v) or "-"
-        lines.append(f"| {r['loop']} | {r['variant']} | {r['added_load']} busy | {r['loadavg']:.1f} | "
-                     f"{r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} | {r['max_us']:.0f} | "
-                     f"{r['p99_over_p50']:.2f} | {blame} |")
-    lines += ["", "| first steps after load | load ms | warm-up ms | step 1 us | step 2 us | step 3 us | median us | "
-                  "step 1 / median |", "|---|---|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {r['loop']} | {r['variant']} | {r['added_load']} busy | {r['loadavg']:.1f} | "
+            f"{r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} | {r['max_us']:.0f} | "
+            f"{r['p99_over_p50']:.2f} | {blame} |"
+        )
+    lines += [
+        "",
+        "| first steps after load | load ms | warm-up ms | step 1 us | step 2 us | step 3 us | median us | "
+        "step 1 / median |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for f in res["first_steps"]:
-        lines.append(f"| warmup={'on' if f['warmup'] else 'off'} | {f['load_ms']:.0f} | {f['warmup_ms']:.1f} | "
-                     f"{f['step1_us']:.0f} | {f['step2_us']:.0f} | {f['step3_us']:.0f} | {f['median_us']:.0f} | "
-                     f"{f['step1_over_median']:.1f} |")
-    lines += ["", f"{res['cpus']} CPUs; load avg: the 1-minute load average when the row started (every process on "
-                  f"the machine, the added busy ones included); real-time rows on CPU {res['rt_cpu']}; C rows "
-                  f"{res['steps']} steps, Python rows {res['py_steps']} steps; top-1 % blame: the phase that overran "
-                  f"its median most in each step above p99 (gc: a collection ran in the step)."]
+        lines.append(
+            f"| warmup={'on' if f['warmup'] else 'off'} | {f['load_ms']:.0f} | {f['warmup_ms']:.1f} | "
+            f"{f['step1_us']:.0f} | {f['step2_us']:.0f} | {f['step3_us']:.0f} | {f['median_us']:.0f} | "
+            f"{f['step1_over_median']:.1f} |"
+        )
+    lines += [
+        "",
+        f"{res['cpus']} CPUs; load avg: the 1-minute load average when the row started (every process on "
+        f"the machine, the added busy ones included); real-time rows on CPU {res['rt_cpu']}; C rows "
+        f"{res['steps']} steps, Python rows {res['py_steps']} steps; top-1 % blame: the phase that overran "
+        f"its median most in each step above p99 (gc: a collection ran in the step).",
+    ]
     return "\n".join(lines) + "\n"

@@ -24,6 +24,7 @@ through every weight matrix at the best single-thread float32 ``torch.mm`` rate 
 product measured in the same run (only for models of at least 1 M parameters, as in ``bench scaling``).
 ``max |new-old|``: the largest difference of the slots (float32 models; 0 where the arithmetic is the same).
 """
+
 import argparse
 import contextlib
 import functools
@@ -42,8 +43,7 @@ from torch import Tensor, nn
 
 from .. import nets
 from ..layout import SlotLayout
-from ..residual import (_AFFINE_KINDS, Linearizer, _Op, _affine, _chain, make_linearizer, model_device,
-                        model_dtype)
+from ..residual import _AFFINE_KINDS, Linearizer, _Op, _affine, _chain, make_linearizer, model_device, model_dtype
 
 SIZES = ((2, 16), (3, 32), (5, 128), (12, 128), (20, 512))
 RESULTS = Path("benchmarks") / "results" / "linearizer.md"
@@ -67,8 +67,11 @@ class _OldTaylorAffine(nn.Module):
         return torch.addmm(self.bias, a, self.weight_t), torch.matmul(T, self.weight_t)
 
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        return (torch.addmm(self.bias, a, self.weight_t), torch.matmul(T, self.weight_t),
-                torch.matmul(S, self.weight_t))
+        return (
+            torch.addmm(self.bias, a, self.weight_t),
+            torch.matmul(T, self.weight_t),
+            torch.matmul(S, self.weight_t),
+        )
 
 
 class _OldTaylorActivation(nn.Module):
@@ -102,7 +105,7 @@ class _OldTaylorTanh(_OldTaylorActivation):
         return torch.tanh(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.tanh_backward(g, s)                     # g (1 - s^2)
+        return torch.ops.aten.tanh_backward(g, s)  # g (1 - s^2)
 
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         # f'' = -2 s f', so f' S + f'' TT = f' (S - 2 s TT): fewer kernels than the generic form
@@ -116,7 +119,7 @@ class _OldTaylorSigmoid(_OldTaylorActivation):
         return torch.sigmoid(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.sigmoid_backward(g, s)                  # g s (1 - s)
+        return torch.ops.aten.sigmoid_backward(g, s)  # g s (1 - s)
 
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         # f'' = (1 - 2 s) f', so f' S + f'' TT = f' (S + (1 - 2 s) TT)
@@ -130,10 +133,10 @@ class _OldTaylorReLU(_OldTaylorActivation):
         return torch.relu(h)
 
     def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.threshold_backward(g, h, 0.0)           # g where h > 0, else 0
+        return torch.ops.aten.threshold_backward(g, h, 0.0)  # g where h > 0, else 0
 
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)                                             # no curvature term
+        s = self.value(a)  # no curvature term
         return s, self.scale(T, a, s), self.scale(S, a, s)
 
 
@@ -185,11 +188,17 @@ class _OldTaylorSiLU(_OldTaylorActivation):
 
     def curvature(self, h: Tensor, s: Tensor) -> Tensor:
         sig = torch.sigmoid(h)
-        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)   # s'(2 + h (1 - 2 sig))
+        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)  # s'(2 + h (1 - 2 sig))
 
 
-_OLD_TAYLOR_ACTIVATIONS = {"tanh": _OldTaylorTanh, "sigmoid": _OldTaylorSigmoid, "relu": _OldTaylorReLU,
-                           "elu": _OldTaylorELU, "softplus": _OldTaylorSoftplus, "silu": _OldTaylorSiLU}
+_OLD_TAYLOR_ACTIVATIONS = {
+    "tanh": _OldTaylorTanh,
+    "sigmoid": _OldTaylorSigmoid,
+    "relu": _OldTaylorReLU,
+    "elu": _OldTaylorELU,
+    "softplus": _OldTaylorSoftplus,
+    "silu": _OldTaylorSiLU,
+}
 
 
 def _old_compose(inner: tuple[Tensor, Tensor], outer: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
@@ -234,7 +243,7 @@ class _OldChainLinearizer(nn.Module):
         self.ops = nn.ModuleList(modules)
         pj, pl, full = _old_pairs(layout.n_in)
         eye = torch.eye(layout.n_in, dtype=dtype, device=device)
-        self.register_buffer("t0", eye.unsqueeze(1))                                    # (n_in, 1, n_in)
+        self.register_buffer("t0", eye.unsqueeze(1))  # (n_in, 1, n_in)
         self.register_buffer("s0", torch.zeros(len(pj), 1, layout.n_in, dtype=dtype, device=device))
         self.register_buffer("pj", torch.tensor(pj, dtype=torch.long, device=device))
         self.register_buffer("pl", torch.tensor(pl, dtype=torch.long, device=device))
@@ -255,11 +264,9 @@ class _OldChainLinearizer(nn.Module):
             for op in self.ops:
                 a, T, S = op.second(a, T, S, self.pj, self.pl)
             J = T.expand(self.n_in, N, self.n_out).transpose(0, 1).reshape(N, self.n_in * self.n_out)
-            H = S.expand(S.shape[0], N, self.n_out).index_select(0, self.h_index)       # (n_in^2, N, n_out)
+            H = S.expand(S.shape[0], N, self.n_out).index_select(0, self.h_index)  # (n_in^2, N, n_out)
             slots = torch.cat([a, J, H.permute(1, 2, 0).reshape(N, self.n_out * self.n_in * self.n_in)], 1)
         return torch.cat([zd, slots.to(torch.float64)], 1).to(z.device)
-
-
 
 
 def old_linearizer(model: nn.Module, order: int, n_in: int, n_out: int) -> torch.jit.ScriptModule:
@@ -282,8 +289,10 @@ class _OldLinearizer:
             raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
         if out is not None:
             if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
-                raise ValueError(f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
-                                 f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}")
+                raise ValueError(
+                    f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
+                    f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
+                )
             if not (out.flags.c_contiguous and out.flags.writeable):
                 raise ValueError("out must be C-contiguous and writeable")
         with torch.enable_grad():
@@ -319,7 +328,7 @@ def interleaved(variants: dict, reps: int, target_s: float, clock) -> tuple[dict
     inner = max(1, int(target_s / per_call))
     times = {k: [] for k in names}
     for r in range(reps):
-        for k in (names if r % 2 == 0 else names[::-1]):
+        for k in names if r % 2 == 0 else names[::-1]:
             fn, ctx = variants[k]
             with ctx():
                 t0 = clock()
@@ -347,8 +356,7 @@ def mm_rate(clock, repeats: int = 15, inner: int = 20) -> float:
     return 2.0 * 40 * 512 * 512 / (best * 1e-9)
 
 
-def run(sizes, n_ins, n_out: int, N: int, reps: int, target_s: float, clock_kind: str, activation: str,
-        order: int = 1):
+def run(sizes, n_ins, n_out: int, N: int, reps: int, target_s: float, clock_kind: str, activation: str, order: int = 1):
     clock = _clock(clock_kind)
     rate = mm_rate(clock)
     rows = []
@@ -377,28 +385,38 @@ def run(sizes, n_ins, n_out: int, N: int, reps: int, target_s: float, clock_kind
             med, times = interleaved(variants, r, target_s, clock)
             np.testing.assert_allclose(buf_old, buf_new, rtol=0, atol=1e-5)
             minimal = 2.0 * N * (1 + min(n_in, n_out)) * weights / rate * 1e6
-            row = dict(model=f"{layers}x{width}", n_in=n_in, params=params, mode=new.mode, med=med,
-                       r_grad=paired_ratio(times, "old grad", "new grad"),
-                       r_inf=paired_ratio(times, "old grad", "new inf"),
-                       r_lin=paired_ratio(times, "lin old", "lin new"),
-                       vs_min=med["new inf"] / minimal if params >= 1_000_000 and order == 1 else None,
-                       diff=diff)
+            row = dict(
+                model=f"{layers}x{width}",
+                n_in=n_in,
+                params=params,
+                mode=new.mode,
+                med=med,
+                r_grad=paired_ratio(times, "old grad", "new grad"),
+                r_inf=paired_ratio(times, "old grad", "new inf"),
+                r_lin=paired_ratio(times, "lin old", "lin new"),
+                vs_min=med["new inf"] / minimal if params >= 1_000_000 and order == 1 else None,
+                diff=diff,
+            )
             rows.append(row)
             print(format_row(row), flush=True)
     return rows, rate
 
 
-HEADER = ("| model | n_in | mode | old grad µs | new grad µs | old/new | new inf µs | old grad/new inf | "
-          "old inf µs | Linearizer old µs | new µs | old/new | new inf vs min | max abs(new-old) |\n"
-          "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+HEADER = (
+    "| model | n_in | mode | old grad µs | new grad µs | old/new | new inf µs | old grad/new inf | "
+    "old inf µs | Linearizer old µs | new µs | old/new | new inf vs min | max abs(new-old) |\n"
+    "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+)
 
 
 def format_row(row) -> str:
     m = row["med"]
     vs_min = f"{row['vs_min']:.2f}x" if row["vs_min"] is not None else ""
-    return (f"| {row['model']} | {row['n_in']} | {row['mode']} | {m['old grad']:.1f} | {m['new grad']:.1f} | "
-            f"{row['r_grad']:.2f} | {m['new inf']:.1f} | **{row['r_inf']:.2f}** | {m['old inf']:.1f} | "
-            f"{m['lin old']:.1f} | {m['lin new']:.1f} | **{row['r_lin']:.2f}** | {vs_min} | {row['diff']:.1e} |")
+    return (
+        f"| {row['model']} | {row['n_in']} | {row['mode']} | {m['old grad']:.1f} | {m['new grad']:.1f} | "
+        f"{row['r_grad']:.2f} | {m['new inf']:.1f} | **{row['r_inf']:.2f}** | {m['old inf']:.1f} | "
+        f"{m['lin old']:.1f} | {m['lin new']:.1f} | **{row['r_lin']:.2f}** | {vs_min} | {row['diff']:.1e} |"
+    )
 
 
 def main(argv=None):
@@ -410,9 +428,13 @@ def main(argv=None):
     ap.add_argument("--activation", default="tanh")
     ap.add_argument("--order", type=int, choices=(1, 2), default=1)
     ap.add_argument("--reps", type=int, default=151, help="repetitions per variant (a third at width 512)")
-    ap.add_argument("--clock", choices=("wall", "cpu"), default="cpu",
-                    help="cpu (default): this thread's CPU time, which leaves out the time other processes hold "
-                         "the core (a shared machine); wall: perf_counter")
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="cpu",
+        help="cpu (default): this thread's CPU time, which leaves out the time other processes hold "
+        "the core (a shared machine); wall: perf_counter",
+    )
     ap.add_argument("--quick", action="store_true", help="21 repetitions, results not written")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)

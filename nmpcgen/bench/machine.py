@@ -1,4 +1,5 @@
 """The machine under a benchmark: one core, one thread, and what the report says about it."""
+
 from __future__ import annotations
 
 import ctypes
@@ -9,8 +10,14 @@ import time
 from pathlib import Path
 
 #: Environment variables that cap the thread pools of OpenMP, OpenBLAS, MKL and friends.
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
 
 
 def single_thread_env() -> None:
@@ -37,8 +44,12 @@ def limit_blas_threads(n: int = 1) -> list[str]:
             lib = ctypes.CDLL(path)
         except OSError:
             continue
-        for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                    "openblas_set_num_threads64_", "openblas_set_num_threads"):
+        for sym in (
+            "scipy_openblas_set_num_threads64_",
+            "scipy_openblas_set_num_threads",
+            "openblas_set_num_threads64_",
+            "openblas_set_num_threads",
+        ):
             fn = getattr(lib, sym, None)
             if fn is not None:
                 fn(ctypes.c_int(n))
@@ -69,6 +80,7 @@ def pin_single_core() -> dict:
 def idlest_cpu(cpus, window_s: float = 0.3) -> int:
     """The CPU of ``cpus`` with the least busy time over ``window_s`` (from /proc/stat; on a shared
     machine other processes may be pinned to a core); the last one where that cannot be read."""
+
     def busy() -> dict:
         out = {}
         for line in Path("/proc/stat").read_text().splitlines():
@@ -77,6 +89,7 @@ def idlest_cpu(cpus, window_s: float = 0.3) -> int:
                 vals = list(map(int, f[1:]))
                 out[int(f[0][3:])] = sum(vals) - vals[3] - (vals[4] if len(vals) > 4 else 0)  # minus idle, iowait
         return out
+
     try:
         b0 = busy()
         time.sleep(window_s)

@@ -34,6 +34,7 @@ step of every replay is kept in the JSON as ``replay_step_medians_us``), then th
 99th percentile over the steps.  Threads: BLAS, OpenMP and torch are
 pinned to one thread and the process (and the harness) to one CPU core.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,8 +57,8 @@ from .machine import cpu_model, pin_single_core
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
 PY_ROW = "nmpcgen (Python API)"
 SCENARIOS = ("hover", "circle")
-CIRCLE_V_AVG = 7.0     # m/s
-TARGETS = {            # the issue's targets (nominal solver)
+CIRCLE_V_AVG = 7.0  # m/s
+TARGETS = {  # the issue's targets (nominal solver)
     "step_median_N10_us": 60.0,
     "step_median_N20_us": 150.0,
     "feedback_median_N10_us": 20.0,
@@ -66,10 +67,15 @@ TARGETS = {            # the issue's targets (nominal solver)
 
 # QP solver options of the CasADi pipelines: tolerances that reach about the accuracy of the
 # dense active-set solve (see the max |du| column of the report), warm starts where supported.
-QRQP_OPTS = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
-             "max_iter": 1000}
-HPIPM_OPTS = {"mode": "robust", "iter_max": 100, "res_g_max": 1e-8, "res_b_max": 1e-8, "res_d_max": 1e-8,
-              "res_m_max": 1e-8}
+QRQP_OPTS = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False, "max_iter": 1000}
+HPIPM_OPTS = {
+    "mode": "robust",
+    "iter_max": 100,
+    "res_g_max": 1e-8,
+    "res_b_max": 1e-8,
+    "res_d_max": 1e-8,
+    "res_m_max": 1e-8,
+}
 OSQP_OPTS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polish": False, "verbose": False}
 
 
@@ -81,12 +87,12 @@ OSQP_OPTS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polish": Fals
 class Problems:
     """The QPs of one closed loop: iterate (X, U) before prepare, reference Y, measured x0."""
 
-    X: np.ndarray   # (P, N+1, 13)
-    U: np.ndarray   # (P, N, 4)
-    Y: np.ndarray   # (P, N+1, 17)
+    X: np.ndarray  # (P, N+1, 13)
+    U: np.ndarray  # (P, N, 4)
+    Y: np.ndarray  # (P, N+1, 17)
     x0: np.ndarray  # (P, 13)
-    python_us: dict = field(default_factory=dict)   # nmpcgen Python API timings, (P,) each
-    tracking_mm: float = float("nan")               # mean position error of the loop
+    python_us: dict = field(default_factory=dict)  # nmpcgen Python API timings, (P,) each
+    tracking_mm: float = float("nan")  # mean position error of the loop
     failures: int = 0
 
     def __len__(self) -> int:
@@ -97,14 +103,16 @@ class Problems:
         P, N1, _ = self.X.shape
         with open(path, "wb") as fh:
             np.array([N1 - 1, P], dtype=np.int32).tofile(fh)
-            flat = np.concatenate([self.X.reshape(P, -1), self.U.reshape(P, -1), self.Y.reshape(P, -1),
-                                   self.x0], axis=1)
+            flat = np.concatenate(
+                [self.X.reshape(P, -1), self.U.reshape(P, -1), self.Y.reshape(P, -1), self.x0], axis=1
+            )
             np.ascontiguousarray(flat, dtype=np.float64).tofile(fh)
 
 
 def _plant(cfg):
     """The simplified simulator (drag and noise)."""
     from ..lab.sim import SimplifiedSim
+
     return SimplifiedSim(cfg.airframe, seed=0)
 
 
@@ -113,9 +121,11 @@ def scenario_reference(name: str, cfg, quick: bool):
     if name == "hover":
         duration = 1.0 if quick else 4.0
         from ..lab.trajectories import hover
+
         ref = hover((0.0, 0.0, 1.0), duration, cfg.airframe)
     elif name == "circle":
         from ..lab.trajectories import circle
+
         ref = circle(v_avg=CIRCLE_V_AVG, airframe=cfg.airframe)
         duration = 3.0 if quick else ref.duration
     else:
@@ -155,9 +165,15 @@ def record_closed_loop(solver, cfg, scenario: str, quick: bool) -> Problems:
     finally:
         solver.raise_on_error = raise_before
     prep, fb = np.array(prep), np.array(fb)
-    return Problems(np.array(Xs), np.array(Us), np.array(Ys), np.array(x0s),
-                    {"prepare": prep, "feedback": fb, "step": prep + fb}, 1000.0 * float(np.mean(err)),
-                    failures)
+    return Problems(
+        np.array(Xs),
+        np.array(Us),
+        np.array(Ys),
+        np.array(x0s),
+        {"prepare": prep, "feedback": fb, "step": prep + fb},
+        1000.0 * float(np.mean(err)),
+        failures,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,6 +189,7 @@ def casadi_pipeline(cfg, prefix: str = "bench"):
 
     from ..config import NU, NX
     from ..ocp import layout_of, stage_functions
+
     N = cfg.ocp.N
     NZ = NX + NU
     nw = (N + 1) * NX + N * NU
@@ -185,7 +202,7 @@ def casadi_pipeline(cfg, prefix: str = "bench"):
     rows = []
     for k in range(N):
         blocks = [ca.MX(NX, k * NZ)] if k else []
-        blocks += [A[:, k * NX:(k + 1) * NX], B[:, k * NU:(k + 1) * NU], -eye]
+        blocks += [A[:, k * NX : (k + 1) * NX], B[:, k * NU : (k + 1) * NU], -eye]
         rest = nw - (k + 1) * NZ - NX
         if rest:
             blocks.append(ca.MX(NX, rest))
@@ -203,14 +220,20 @@ def casadi_pipeline(cfg, prefix: str = "bench"):
     lbx.append(-inf)
     ubx.append(inf)
     b = ca.vec(X[:, 1:] - xn)
-    prep = ca.Function(f"{prefix}_prep", [X, U, Y], [ca.vertcat(*g), a, b, ca.vertcat(*lbx), ca.vertcat(*ubx)],
-                       ["X", "U", "Y"], ["g", "a", "b", "lbx", "ubx"])
+    prep = ca.Function(
+        f"{prefix}_prep",
+        [X, U, Y],
+        [ca.vertcat(*g), a, b, ca.vertcat(*lbx), ca.vertcat(*ubx)],
+        ["X", "U", "Y"],
+        ["g", "a", "b", "lbx", "ubx"],
+    )
     st = {"h": ca.Sparsity.diag(nw), "a": a.sparsity()}
     qrqp = ca.conic(f"{prefix}_qrqp", "qrqp", st, dict(QRQP_OPTS))
     structure = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1)}
     with _quiet_fd(1):  # the HPIPM interface prints the structure it was given
-        hpipm = ca.conic(f"{prefix}_hpipm", "hpipm", st, {**structure, "error_on_fail": False,
-                                                          "hpipm": dict(HPIPM_OPTS)})
+        hpipm = ca.conic(
+            f"{prefix}_hpipm", "hpipm", st, {**structure, "error_on_fail": False, "hpipm": dict(HPIPM_OPTS)}
+        )
     osqp = ca.conic(f"{prefix}_osqp", "osqp", st, {"error_on_fail": False, "osqp": dict(OSQP_OPTS)})
     return prep, qrqp, hpipm, osqp
 
@@ -266,6 +289,7 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     from ..build import DEFAULT_CFLAGS, _arch_flags, compiler
     from ..artefact import c_sources
     from ..config import NU, NX
+
     prep, qrqp, _, _ = casadi_pipeline(cfg, prefix)
     work.mkdir(parents=True, exist_ok=True)
     cg = ca.CodeGenerator(f"{prefix}_casadi.c", {"with_header": True})
@@ -277,11 +301,19 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     fmt = lambda v: ", ".join(repr(float(x)) for x in v)  # noqa: E731
     structure = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1)}
     src = render_template(
-        "bench/qp_harness.cpp.j2", p=cfg.name, P=cfg.name.upper(), prefix=prefix, nnz=str(a_sp.nnz()),
-        Q=fmt(cfg.ocp.Q), R=fmt(cfg.ocp.R), QN=fmt(cfg.ocp.Q_terminal),
-        a_colind=", ".join(map(str, a_sp.colind())), a_row=", ".join(map(str, a_sp.row())),
+        "bench/qp_harness.cpp.j2",
+        p=cfg.name,
+        P=cfg.name.upper(),
+        prefix=prefix,
+        nnz=str(a_sp.nnz()),
+        Q=fmt(cfg.ocp.Q),
+        R=fmt(cfg.ocp.R),
+        QN=fmt(cfg.ocp.Q_terminal),
+        a_colind=", ".join(map(str, a_sp.colind())),
+        a_row=", ".join(map(str, a_sp.row())),
         hpipm_opts=_cpp({**structure, "error_on_fail": False, "hpipm": HPIPM_OPTS}),
-        osqp_opts=_cpp({"error_on_fail": False, "osqp": OSQP_OPTS}))
+        osqp_opts=_cpp({"error_on_fail": False, "osqp": OSQP_OPTS}),
+    )
     (work / "harness.cpp").write_text(src)
     cdir = Path(ca.__file__).resolve().parent
     flags = [*DEFAULT_CFLAGS, *_arch_flags()]
@@ -292,9 +324,28 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
         _run([compiler(), *flags, "-I", str(art_dir), "-c", str(c), "-o", str(o)])
         objs.append(str(o))
     exe = work / "harness"
-    _run([os.environ.get("CXX", "g++"), *flags, "-std=c++17", "-I", str(art_dir), "-I", str(work),
-          "-I", str(cdir / "include"), str(work / "harness.cpp"), *objs, "-L", str(cdir), "-lcasadi",
-          f"-Wl,-rpath,{cdir}", "-lm", "-o", str(exe)])
+    _run(
+        [
+            os.environ.get("CXX", "g++"),
+            *flags,
+            "-std=c++17",
+            "-I",
+            str(art_dir),
+            "-I",
+            str(work),
+            "-I",
+            str(cdir / "include"),
+            str(work / "harness.cpp"),
+            *objs,
+            "-L",
+            str(cdir),
+            "-lcasadi",
+            f"-Wl,-rpath,{cdir}",
+            "-lm",
+            "-o",
+            str(exe),
+        ]
+    )
     return Harness(exe, N, time.perf_counter() - t0)
 
 
@@ -302,8 +353,10 @@ def _run(cmd) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         from ..errors import BuildError
-        raise BuildError("compiling the benchmark harness failed", cmd, res.returncode,
-                         (res.stdout + res.stderr)[-4000:])
+
+        raise BuildError(
+            "compiling the benchmark harness failed", cmd, res.returncode, (res.stdout + res.stderr)[-4000:]
+        )
 
 
 def run_harness(h: Harness, problems: Problems, work: Path, repeats: int) -> dict:
@@ -313,8 +366,7 @@ def run_harness(h: Harness, problems: Problems, work: Path, repeats: int) -> dic
     pfile, rfile = work / "problems.bin", work / "results.bin"
     problems.write(pfile)
     env = dict(os.environ)
-    res = subprocess.run([str(h.exe), str(pfile), str(rfile), str(repeats)], capture_output=True, text=True,
-                         env=env)
+    res = subprocess.run([str(h.exe), str(pfile), str(rfile), str(repeats)], capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise RuntimeError(f"benchmark harness failed ({res.returncode}):\n{res.stdout}\n{res.stderr}")
     S, R, P, NV = len(SOLVERS), repeats, len(problems), h.N * 4
@@ -326,9 +378,14 @@ def run_harness(h: Harness, problems: Problems, work: Path, repeats: int) -> dic
     out = {}
     for i, name in enumerate(SOLVERS):
         step = (t_prep[i] + t_fb[i]) * 1e-3
-        out[name] = {"prepare": t_prep[i].min(axis=0) * 1e-3, "feedback": t_fb[i].min(axis=0) * 1e-3,
-                     "step": step.min(axis=0), "replay_step_medians": np.median(step, axis=1).tolist(),
-                     "status": status[i, -1], "du": du[i]}
+        out[name] = {
+            "prepare": t_prep[i].min(axis=0) * 1e-3,
+            "feedback": t_fb[i].min(axis=0) * 1e-3,
+            "step": step.min(axis=0),
+            "replay_step_medians": np.median(step, axis=1).tolist(),
+            "status": status[i, -1],
+            "du": du[i],
+        }
     return out
 
 
@@ -345,21 +402,39 @@ def summarize(results: dict, problems: Problems, scenario: str, N: int) -> list[
     for name in SOLVERS:
         r = results[name]
         diff = np.abs(r["du"] - ours["du"]).max(axis=1)
-        records.append({
-            "solver": name, "scenario": scenario, "N": N, "problems": len(problems),
-            "prepare_us": _stats(r["prepare"]), "feedback_us": _stats(r["feedback"]), "step_us": _stats(r["step"]),
-            "failures": int(np.count_nonzero(r["status"])),
-            "max_du_diff": float(diff.max()), "median_du_diff": float(np.median(diff)),
-            "off_1e-4": int(np.count_nonzero(diff > 1e-4)),
-            "replay_step_medians_us": [float(v) for v in r["replay_step_medians"]],
-        })
+        records.append(
+            {
+                "solver": name,
+                "scenario": scenario,
+                "N": N,
+                "problems": len(problems),
+                "prepare_us": _stats(r["prepare"]),
+                "feedback_us": _stats(r["feedback"]),
+                "step_us": _stats(r["step"]),
+                "failures": int(np.count_nonzero(r["status"])),
+                "max_du_diff": float(diff.max()),
+                "median_du_diff": float(np.median(diff)),
+                "off_1e-4": int(np.count_nonzero(diff > 1e-4)),
+                "replay_step_medians_us": [float(v) for v in r["replay_step_medians"]],
+            }
+        )
     py = problems.python_us
-    records.append({
-        "solver": PY_ROW, "scenario": scenario, "N": N, "problems": len(problems),
-        "prepare_us": _stats(py["prepare"]), "feedback_us": _stats(py["feedback"]), "step_us": _stats(py["step"]),
-        "failures": problems.failures, "max_du_diff": 0.0, "median_du_diff": 0.0, "off_1e-4": 0,
-        "tracking_mm": problems.tracking_mm,
-    })
+    records.append(
+        {
+            "solver": PY_ROW,
+            "scenario": scenario,
+            "N": N,
+            "problems": len(problems),
+            "prepare_us": _stats(py["prepare"]),
+            "feedback_us": _stats(py["feedback"]),
+            "step_us": _stats(py["step"]),
+            "failures": problems.failures,
+            "max_du_diff": 0.0,
+            "median_du_diff": 0.0,
+            "off_1e-4": 0,
+            "tracking_mm": problems.tracking_mm,
+        }
+    )
     return records
 
 
@@ -378,8 +453,9 @@ def targets_table(records: list[dict]) -> list[str]:
         if any(v is None for v in vals):
             return
         got = [v[key]["median"] for v in vals]
-        lines.append(f"| {label} | " + " | ".join(fmt.format(g) for g in got)
-                     + f" | {'yes' if max(got) <= limit else 'no'} |")
+        lines.append(
+            f"| {label} | " + " | ".join(fmt.format(g) for g in got) + f" | {'yes' if max(got) <= limit else 'no'} |"
+        )
 
     row("whole RTI step, median, N = 10: ≤ 60 µs", "step_us", 10, TARGETS["step_median_N10_us"])
     row("whole RTI step, median, N = 20: ≤ 150 µs", "step_us", 20, TARGETS["step_median_N20_us"])
@@ -392,15 +468,20 @@ def targets_table(records: list[dict]) -> list[str]:
             if a and b:
                 sp.append(b["step_us"]["median"] / a["step_us"]["median"])
         if len(sp) == len(SCENARIOS):
-            lines.append(f"| ≥ 3x faster than CasADi + HPIPM (whole step, median), N = {N} | "
-                         + " | ".join(f"{v:.1f}x" for v in sp) + f" | {'yes' if min(sp) >= 3 else 'no'} |")
+            lines.append(
+                f"| ≥ 3x faster than CasADi + HPIPM (whole step, median), N = {N} | "
+                + " | ".join(f"{v:.1f}x" for v in sp)
+                + f" | {'yes' if min(sp) >= 3 else 'no'} |"
+            )
     return lines
 
 
 def results_table(records: list[dict]) -> list[str]:
-    lines = ["| scenario | N | solver | prepare med | prepare p99 | feedback med | feedback p99 | step med "
-             "| step p99 | step vs nmpcgen | max \\|Δdu\\| vs nmpcgen | steps off > 1e-4 | failed |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scenario | N | solver | prepare med | prepare p99 | feedback med | feedback p99 | step med "
+        "| step p99 | step vs nmpcgen | max \\|Δdu\\| vs nmpcgen | steps off > 1e-4 | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for sc in SCENARIOS:
         for N in sorted({r["N"] for r in records}):
             ours = _find(records, "nmpcgen", sc, N)
@@ -416,14 +497,17 @@ def results_table(records: list[dict]) -> list[str]:
                     f"| {sc} | {N} | {name} | {r['prepare_us']['median']:.1f} | {r['prepare_us']['p99']:.1f} | "
                     f"{r['feedback_us']['median']:.1f} | {r['feedback_us']['p99']:.1f} | "
                     f"{r['step_us']['median']:.1f} | {r['step_us']['p99']:.1f} | {ratio_s} | {diff} | {off} | "
-                    f"{r['failures']}/{r['problems']} |")
+                    f"{r['failures']}/{r['problems']} |"
+                )
     return lines
 
 
 def write_plot(records: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(11, 4.2), sharey=True)
     colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3"}
     for ax, sc in zip(axes, SCENARIOS):
@@ -434,8 +518,13 @@ def write_plot(records: list[dict], path: Path) -> None:
             Ns = [r["N"] for r in rs]
             ax.plot(Ns, [r["step_us"]["median"] for r in rs], "o-", color=colors[name], label=f"{name} median")
             ax.plot(Ns, [r["step_us"]["p99"] for r in rs], "x--", color=colors[name], alpha=0.6, label=f"{name} p99")
-        ax.plot([10, 20], [TARGETS["step_median_N10_us"], TARGETS["step_median_N20_us"]], "k*", ms=10,
-                label="target (median)")
+        ax.plot(
+            [10, 20],
+            [TARGETS["step_median_N10_us"], TARGETS["step_median_N20_us"]],
+            "k*",
+            ms=10,
+            label="target (median)",
+        )
         ax.set_yscale("log")
         ax.set_xticks(sorted({r["N"] for r in records}))
         ax.set_xlabel("horizon N")
@@ -459,8 +548,13 @@ def time_cli_build(N: int, work: Path) -> dict:
     shutil.rmtree(cache, ignore_errors=True)
     env = {**os.environ, "NMPCGEN_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
-                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[2]), env=env)
+    res = subprocess.run(
+        [sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=str(Path(__file__).resolve().parents[2]),
+        env=env,
+    )
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise RuntimeError(f"nmpcgen build failed:\n{res.stdout}\n{res.stderr}")
@@ -476,12 +570,24 @@ def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callg
     function (self cost) over a few steps."""
     from ..build import DEFAULT_CFLAGS, _arch_flags, compiler
     from ..artefact import c_sources
+
     N = problems.X.shape[1] - 1
     src = work / "prof.c"
     src.write_text(render_template("bench/qp_profile.c.j2", p=name, P=name.upper()))
     exe = work / "prof"
-    cmd = [compiler(), *DEFAULT_CFLAGS, *_arch_flags(), "-g", "-I", str(art_dir), str(src),
-           *[str(art_dir / s) for s in c_sources(name)], "-lm", "-o", str(exe)]
+    cmd = [
+        compiler(),
+        *DEFAULT_CFLAGS,
+        *_arch_flags(),
+        "-g",
+        "-I",
+        str(art_dir),
+        str(src),
+        *[str(art_dir / s) for s in c_sources(name)],
+        "-lm",
+        "-o",
+        str(exe),
+    ]
     if subprocess.run(cmd, capture_output=True).returncode != 0:
         return None
     pfile = work / "prof_problems.bin"
@@ -495,15 +601,39 @@ def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callg
         # valgrind does not decode AVX-512: the callgrind build targets AVX2 on x86-64
         cg_exe = work / "prof_cg"
         arch = ["-march=x86-64-v3"] if platform.machine() in ("x86_64", "AMD64") else _arch_flags()
-        cmd_cg = [compiler(), *DEFAULT_CFLAGS, *arch, "-g", "-I", str(art_dir), str(src),
-                  *[str(art_dir / s) for s in c_sources(name)], "-lm", "-o", str(cg_exe)]
+        cmd_cg = [
+            compiler(),
+            *DEFAULT_CFLAGS,
+            *arch,
+            "-g",
+            "-I",
+            str(art_dir),
+            str(src),
+            *[str(art_dir / s) for s in c_sources(name)],
+            "-lm",
+            "-o",
+            str(cg_exe),
+        ]
         cg_out = work / "callgrind.out"
         n = min(len(problems), 40)
         r = subprocess.run(cmd_cg, capture_output=True)
         if r.returncode == 0:
-            r = subprocess.run(["valgrind", "--tool=callgrind", "--compress-strings=no", "--compress-pos=no",
-                                f"--callgrind-out-file={cg_out}", str(cg_exe), str(pfile), "1", str(n), "0"],
-                               capture_output=True, text=True)
+            r = subprocess.run(
+                [
+                    "valgrind",
+                    "--tool=callgrind",
+                    "--compress-strings=no",
+                    "--compress-pos=no",
+                    f"--callgrind-out-file={cg_out}",
+                    str(cg_exe),
+                    str(pfile),
+                    "1",
+                    str(n),
+                    "0",
+                ],
+                capture_output=True,
+                text=True,
+            )
         if r.returncode == 0:
             out["callgrind"] = callgrind_breakdown(cg_out, art_dir, name)
     return out
@@ -547,10 +677,12 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
     marks = {}
     for i, ln in enumerate(src, start=1):
         t = ln.strip()
-        for key, label in (("/* 1.", "prepare: linearise loop, defects, gradients"),
-                           ("/* 2.", "prepare: backward recursion (P_k, W_k)"),
-                           ("/* 3.", "prepare: condensed Hessian (G propagation)"),
-                           ("/* 4.", "prepare: factorise call")):
+        for key, label in (
+            ("/* 1.", "prepare: linearise loop, defects, gradients"),
+            ("/* 2.", "prepare: backward recursion (P_k, W_k)"),
+            ("/* 3.", "prepare: condensed Hessian (G propagation)"),
+            ("/* 4.", "prepare: factorise call"),
+        ):
             if t.startswith(key) and key not in marks:
                 marks[key] = (i, label)
         if t.startswith("static void fallback") and "end" not in marks:
@@ -569,7 +701,9 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
         if fn is None:
             continue
         if fn == f"{name}_casadi_lin":
-            parts["stage function (CasADi C, RK4 + Jacobians)"] = parts.get("stage function (CasADi C, RK4 + Jacobians)", 0) + ir
+            parts["stage function (CasADi C, RK4 + Jacobians)"] = (
+                parts.get("stage function (CasADi C, RK4 + Jacobians)", 0) + ir
+            )
         elif fn == f"{name}_qp_factor":
             parts["qp_factor (Cholesky, L^-1)"] = parts.get("qp_factor (Cholesky, L^-1)", 0) + ir
         elif fn == f"{name}_qp_warm_factor":
@@ -577,7 +711,9 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
         elif fn == f"{name}_qp_solve":
             parts["qp_solve (dual active set)"] = parts.get("qp_solve (dual active set)", 0) + ir
         elif fn == f"{name}_nmpc_feedback":
-            parts["feedback: recursions, bounds, expansion"] = parts.get("feedback: recursions, bounds, expansion", 0) + ir
+            parts["feedback: recursions, bounds, expansion"] = (
+                parts.get("feedback: recursions, bounds, expansion", 0) + ir
+            )
         elif fn.startswith(("__memset", "__memcpy", "__memmove", "memset", "memcpy", "memmove")):
             parts["libc memset/memcpy"] = parts.get("libc memset/memcpy", 0) + ir
     total = sum(parts.values()) or 1.0
@@ -585,8 +721,14 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
 
 
 # ---------------------------------------------------------------------------------------------
-def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repeats: int | None = None,
-        horizons=None, log=print) -> dict:
+def run(
+    quick: bool = False,
+    out_dir="benchmarks/results",
+    json_path=None,
+    repeats: int | None = None,
+    horizons=None,
+    log=print,
+) -> dict:
     """The whole benchmark; returns the report as a dict (also written to ``out_dir``)."""
     from .. import __version__
     from ..config import Config, OcpConfig
@@ -603,8 +745,10 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
     records, profiles = [], []
     t_start = time.perf_counter()
     try:
-        log(f"nmpcgen bench qp: {'quick' if quick else 'full'} run, N = {horizons}, {repeats} repeats, "
-            f"CPU {pin['cpu']} of {os.cpu_count()}, work folder {work}")
+        log(
+            f"nmpcgen bench qp: {'quick' if quick else 'full'} run, N = {horizons}, {repeats} repeats, "
+            f"CPU {pin['cpu']} of {os.cpu_count()}, work folder {work}"
+        )
         build_info = time_cli_build(20, work)
         log(f"  nmpcgen build (N = 20, fresh process and folder, compile included): {build_info['wall_s']:.2f} s")
         for N in horizons:
@@ -620,10 +764,12 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
                 recs = summarize(results, problems, sc, N)
                 records += recs
                 ours = recs[0]
-                log(f"    {sc:<6} {len(problems)} steps (tracking {problems.tracking_mm:.0f} mm, "
+                log(
+                    f"    {sc:<6} {len(problems)} steps (tracking {problems.tracking_mm:.0f} mm, "
                     f"{problems.failures} failed): nmpcgen step median {ours['step_us']['median']:.1f} µs; "
                     + ", ".join(f"{r['solver']} {r['step_us']['median']:.0f} µs" for r in recs[1:4])
-                    + f" [{time.perf_counter() - t0:.1f} s]")
+                    + f" [{time.perf_counter() - t0:.1f} s]"
+                )
                 if sc == "circle":
                     prof = profile_step(art, cfg.name, problems, work / f"harness{N}", callgrind=not quick)
                     if prof:
@@ -635,10 +781,20 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
             "constraints": constrained,
             "models": models,
             "meta": {
-                "nmpcgen": __version__, "casadi": ca.__version__, "python": platform.python_version(),
-                "cpu": cpu_model(), "cpu_pinned": pin["cpu"], "threads": 1, "quick": quick, "repeats": repeats,
-                "compiler_flags": _flags_string(), "control_dt": CONTROL_DT, "circle_v_avg": CIRCLE_V_AVG,
-                "hpipm_options": HPIPM_OPTS, "osqp_options": OSQP_OPTS, "qrqp_options": QRQP_OPTS,
+                "nmpcgen": __version__,
+                "casadi": ca.__version__,
+                "python": platform.python_version(),
+                "cpu": cpu_model(),
+                "cpu_pinned": pin["cpu"],
+                "threads": 1,
+                "quick": quick,
+                "repeats": repeats,
+                "compiler_flags": _flags_string(),
+                "control_dt": CONTROL_DT,
+                "circle_v_avg": CIRCLE_V_AVG,
+                "hpipm_options": HPIPM_OPTS,
+                "osqp_options": OSQP_OPTS,
+                "qrqp_options": QRQP_OPTS,
                 "qrqp_mode": "CasADi-generated C, gcc " + " ".join(_flags_list()),
                 "hpipm_mode": "CasADi plugin (the casadi wheel's HPIPM), called from C++ (Function::call)",
                 "osqp_mode": "CasADi plugin (the casadi wheel's OSQP), called from C++ (FunctionBuffer)",
@@ -669,12 +825,26 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, repea
 BENCH_CONSTRAINTS = [
     {"kind": "tilt", "max_deg": 30.0},
     {"kind": "speed", "max": 6.0},
-    {"kind": "sphere", "centre": [5.0, 0.0, 1.0], "radius": 0.6, "soft": True, "l1": 1000.0, "l2": 10.0,
-     "name": "obstacle1"},
-    {"kind": "sphere", "centre": [0.0, -5.0, 1.0], "radius": 0.6, "soft": True, "l1": 1000.0, "l2": 10.0,
-     "name": "obstacle2"},
+    {
+        "kind": "sphere",
+        "centre": [5.0, 0.0, 1.0],
+        "radius": 0.6,
+        "soft": True,
+        "l1": 1000.0,
+        "l2": 10.0,
+        "name": "obstacle1",
+    },
+    {
+        "kind": "sphere",
+        "centre": [0.0, -5.0, 1.0],
+        "radius": 0.6,
+        "soft": True,
+        "l1": 1000.0,
+        "l2": 10.0,
+        "name": "obstacle2",
+    },
 ]
-CONSTRAINT_TARGET = 2.0   # constrained RTI step / unconstrained RTI step, same run
+CONSTRAINT_TARGET = 2.0  # constrained RTI step / unconstrained RTI step, same run
 
 
 def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
@@ -685,6 +855,7 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
     from ..config import Config, OcpConfig
     from ..pipeline import build
     from ..solver import load
+
     out = []
     for N in horizons:
         free_cfg = Config(name=f"cfree{N}", ocp=OcpConfig(N=N))
@@ -705,30 +876,48 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
                 if best[key] is None or step < best[key]["step_us"]:
                     best[key] = dict(prof, step_us=step)
         ratio = best["con"]["step_us"] / best["free"]["step_us"]
-        rec = {"N": N, "problems": len(problems), "failures": problems.failures, "tracking_mm": problems.tracking_mm,
-               "rows": con.ng, "slacks": con.ns, "active_rows_last_step": act,
-               "unconstrained": best["free"], "constrained": best["con"], "ratio": ratio,
-               "target": CONSTRAINT_TARGET, "met": ratio <= CONSTRAINT_TARGET}
-        log(f"  constraints N = {N}: {con.ng} rows ({con.ns} soft), step {best['con']['step_us']:.1f} µs vs "
+        rec = {
+            "N": N,
+            "problems": len(problems),
+            "failures": problems.failures,
+            "tracking_mm": problems.tracking_mm,
+            "rows": con.ng,
+            "slacks": con.ns,
+            "active_rows_last_step": act,
+            "unconstrained": best["free"],
+            "constrained": best["con"],
+            "ratio": ratio,
+            "target": CONSTRAINT_TARGET,
+            "met": ratio <= CONSTRAINT_TARGET,
+        }
+        log(
+            f"  constraints N = {N}: {con.ng} rows ({con.ns} soft), step {best['con']['step_us']:.1f} µs vs "
             f"unconstrained {best['free']['step_us']:.1f} µs: {ratio:.2f}x (target <= {CONSTRAINT_TARGET:g}x), "
-            f"{problems.failures} failed steps")
+            f"{problems.failures} failed steps"
+        )
         out.append(rec)
     return out
 
 
 def constraints_table(recs: list[dict]) -> list[str]:
-    lines = ["| N | rows (soft) | unconstrained step | prepare / feedback | constrained step | prepare / feedback "
-             "| ratio | target |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| N | rows (soft) | unconstrained step | prepare / feedback | constrained step | prepare / feedback "
+        "| ratio | target |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in recs:
         f, c = r["unconstrained"], r["constrained"]
-        lines.append(f"| {r['N']} | {r['rows']} ({r['slacks']}) | {f['step_us']:.1f} µs | {f['prepare_us']:.1f} / "
-                     f"{f['feedback_us']:.1f} | {c['step_us']:.1f} µs | {c['prepare_us']:.1f} / {c['feedback_us']:.1f} "
-                     f"| {r['ratio']:.2f}x | <= {r['target']:g}x {'met' if r['met'] else 'MISSED'} |")
+        lines.append(
+            f"| {r['N']} | {r['rows']} ({r['slacks']}) | {f['step_us']:.1f} µs | {f['prepare_us']:.1f} / "
+            f"{f['feedback_us']:.1f} | {c['step_us']:.1f} µs | {c['prepare_us']:.1f} / {c['feedback_us']:.1f} "
+            f"| {r['ratio']:.2f}x | <= {r['target']:g}x {'met' if r['met'] else 'MISSED'} |"
+        )
     return lines
 
 
 def _flags_list() -> list[str]:
     from ..build import DEFAULT_CFLAGS, _arch_flags
+
     return [*DEFAULT_CFLAGS, *_arch_flags()]
 
 
@@ -746,9 +935,11 @@ def _quality_notes(records: list[dict]) -> list[str]:
         steps = sum(r["problems"] for r in rs)
         if off or fail:
             worst = max(rs, key=lambda r: r["max_du_diff"])
-            notes.append(f"{name}: {fail} of {steps} steps reported no success, {off} differ from nmpcgen's "
-                         f"input increments by more than 1e-4 (worst {worst['max_du_diff']:.2g}, "
-                         f"{worst['scenario']} N = {worst['N']}).")
+            notes.append(
+                f"{name}: {fail} of {steps} steps reported no success, {off} differ from nmpcgen's "
+                f"input increments by more than 1e-4 (worst {worst['max_du_diff']:.2g}, "
+                f"{worst['scenario']} N = {worst['N']})."
+            )
     return ["", "Solution quality: " + " ".join(notes)] if notes else []
 
 
@@ -812,12 +1003,21 @@ def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path |
             for label, cfg, s in solvers:
                 allt = np.concatenate(times[label])
                 ratio = float(np.median(np.array(per_round[label]) / np.array(per_round[base])))
-                row = {"N": N, "variant": label, "nx": cfg.nx, "nu": cfg.nu, "npar": cfg.npar,
-                       "step_median_us": float(np.median(allt)), "step_p90_us": float(np.percentile(allt, 90)),
-                       "ratio_to_compiled_in": ratio}
+                row = {
+                    "N": N,
+                    "variant": label,
+                    "nx": cfg.nx,
+                    "nu": cfg.nu,
+                    "npar": cfg.npar,
+                    "step_median_us": float(np.median(allt)),
+                    "step_p90_us": float(np.percentile(allt, 90)),
+                    "ratio_to_compiled_in": ratio,
+                }
                 out["rows"].append(row)
-                log(f"  models N = {N}: {label:<34} step median {row['step_median_us']:.1f} µs "
-                    f"(p90 {row['step_p90_us']:.1f}), x{ratio:.3f} of '{base}'")
+                log(
+                    f"  models N = {N}: {label:<34} step median {row['step_median_us']:.1f} µs "
+                    f"(p90 {row['step_p90_us']:.1f}), x{ratio:.3f} of '{base}'"
+                )
     finally:
         if own:
             shutil.rmtree(work, ignore_errors=True)
@@ -826,32 +1026,44 @@ def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path |
 
 def models_markdown(models: dict) -> list[str]:
     rows = models["rows"]
-    lines = ["## Vehicle models", "",
-             f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s in the simplified simulator "
-             f"({models['duration_s']:g} s at 50 Hz), {models['rounds']} rounds with the variants taking turns; "
-             "medians over all steps; the ratio is the median of the per-round ratios to the variant with the "
-             "weights compiled in (the code path before run-time weights and bounds).", "",
-             "| N | variant | nx | nu | run-time parameters | step median (µs) | p90 (µs) | ratio |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Vehicle models",
+        "",
+        f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s in the simplified simulator "
+        f"({models['duration_s']:g} s at 50 Hz), {models['rounds']} rounds with the variants taking turns; "
+        "medians over all steps; the ratio is the median of the per-round ratios to the variant with the "
+        "weights compiled in (the code path before run-time weights and bounds).",
+        "",
+        "| N | variant | nx | nu | run-time parameters | step median (µs) | p90 (µs) | ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['N']} | {r['variant']} | {r['nx']} | {r['nu']} | {r['npar']} | "
-                     f"{r['step_median_us']:.1f} | {r['step_p90_us']:.1f} | {r['ratio_to_compiled_in']:.3f} |")
+        lines.append(
+            f"| {r['N']} | {r['variant']} | {r['nx']} | {r['nu']} | {r['npar']} | "
+            f"{r['step_median_us']:.1f} | {r['step_p90_us']:.1f} | {r['ratio_to_compiled_in']:.3f} |"
+        )
     get = {(r["N"], r["variant"]): r for r in rows}
     lines += ["", "Targets:"]
     for N in sorted({r["N"] for r in rows}):
         q = get.get((N, "quadrotor"))
         if q:
-            lines.append(f"- N = {N}: nominal quadrotor within 10 % of the compiled-in path: x{q['ratio_to_compiled_in']:.3f} "
-                         f"({'met' if q['ratio_to_compiled_in'] <= 1.10 else 'NOT met'})")
+            lines.append(
+                f"- N = {N}: nominal quadrotor within 10 % of the compiled-in path: x{q['ratio_to_compiled_in']:.3f} "
+                f"({'met' if q['ratio_to_compiled_in'] <= 1.10 else 'NOT met'})"
+            )
         p = get.get((N, "quadrotor, runtime mass + f_ext"))
         if q and p:
             extra = p["ratio_to_compiled_in"] / q["ratio_to_compiled_in"] - 1
-            lines.append(f"- N = {N}: run-time parameters cost {100 * extra:+.1f} % of the step "
-                         f"({'met' if extra <= 0.05 else 'NOT met'}, target <= 5 %)")
+            lines.append(
+                f"- N = {N}: run-time parameters cost {100 * extra:+.1f} % of the step "
+                f"({'met' if extra <= 0.05 else 'NOT met'}, target <= 5 %)"
+            )
     c, q = get.get((10, "quadrotor_ctbr")), get.get((10, "quadrotor"))
     if c and q:
-        lines.append(f"- N = 10: CTBR step {c['step_median_us']:.1f} µs vs rotor-thrust {q['step_median_us']:.1f} µs "
-                     f"({'met' if c['step_median_us'] <= q['step_median_us'] else 'NOT met'}, target <=)")
+        lines.append(
+            f"- N = 10: CTBR step {c['step_median_us']:.1f} µs vs rotor-thrust {q['step_median_us']:.1f} µs "
+            f"({'met' if c['step_median_us'] <= q['step_median_us'] else 'NOT met'}, target <=)"
+        )
     return lines
 
 
@@ -890,35 +1102,59 @@ def render_markdown(report: dict) -> str:
         f"({b['c_kib']:.0f} KiB of C). CLI output: `{b['cli_output']}`",
     ]
     if report.get("prepare_profile"):
-        lines += ["", "## Where the time goes (nmpcgen, circle problems)", "",
-                  "Medians from a separate C profile program on the same problems; the stage function is "
-                  "timed alone, called N times as prepare does.", "",
-                  "| N | stage function x N (linearisation) | whole prepare | rest of prepare (condensing, "
-                  "Cholesky, L^-1, warm working set) | feedback |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Where the time goes (nmpcgen, circle problems)",
+            "",
+            "Medians from a separate C profile program on the same problems; the stage function is "
+            "timed alone, called N times as prepare does.",
+            "",
+            "| N | stage function x N (linearisation) | whole prepare | rest of prepare (condensing, "
+            "Cholesky, L^-1, warm working set) | feedback |",
+            "|---|---|---|---|---|",
+        ]
         for p in report["prepare_profile"]:
-            lines.append(f"| {p['N']} | {p['linearise_us']:.1f} µs | {p['prepare_us']:.1f} µs | "
-                         f"{p['prepare_us'] - p['linearise_us']:.1f} µs | {p['feedback_us']:.1f} µs |")
+            lines.append(
+                f"| {p['N']} | {p['linearise_us']:.1f} µs | {p['prepare_us']:.1f} µs | "
+                f"{p['prepare_us'] - p['linearise_us']:.1f} µs | {p['feedback_us']:.1f} µs |"
+            )
         cg = [p for p in report["prepare_profile"] if p.get("callgrind")]
         if cg:
-            lines += ["", "callgrind (valgrind; the same C built with `-O3 -march=x86-64-v3`, since valgrind "
-                      "does not decode AVX-512): share of the instructions of prepare + feedback over the "
-                      "first 40 circle problems, by part (prepare's own loops split at the numbered "
-                      "comments of the generated C):", ""]
+            lines += [
+                "",
+                "callgrind (valgrind; the same C built with `-O3 -march=x86-64-v3`, since valgrind "
+                "does not decode AVX-512): share of the instructions of prepare + feedback over the "
+                "first 40 circle problems, by part (prepare's own loops split at the numbered "
+                "comments of the generated C):",
+                "",
+            ]
             for p in cg:
-                lines.append(f"- N = {p['N']}: " + ", ".join(f"`{fn}` {100 * sh:.0f}%" for fn, sh in p["callgrind"]
-                                                             if sh >= 0.005))
+                lines.append(
+                    f"- N = {p['N']}: "
+                    + ", ".join(f"`{fn}` {100 * sh:.0f}%" for fn, sh in p["callgrind"] if sh >= 0.005)
+                )
     if report.get("constraints"):
-        lines += ["", "## Constraints", "",
-                  "Nominal solver with a 30° tilt limit, a 6 m/s speed limit and two soft spheres (radius 0.6 m, "
-                  "l1 = 1000, l2 = 10) on the circle: 4 rows a node. Both solvers replay the same problems (the "
-                  "circle flown with the constrained one) in the C profile program, taking turns; step = median "
-                  "prepare + median feedback, best of the rounds.", "", *constraints_table(report["constraints"])]
+        lines += [
+            "",
+            "## Constraints",
+            "",
+            "Nominal solver with a 30° tilt limit, a 6 m/s speed limit and two soft spheres (radius 0.6 m, "
+            "l1 = 1000, l2 = 10) on the circle: 4 rows a node. Both solvers replay the same problems (the "
+            "circle flown with the constrained one) in the C profile program, taking turns; step = median "
+            "prepare + median feedback, best of the rounds.",
+            "",
+            *constraints_table(report["constraints"]),
+        ]
     if report.get("models"):
         lines += ["", *models_markdown(report["models"])]
     track = [r for r in records if r["solver"] == PY_ROW]
     if track:
-        lines += ["", "Closed-loop tracking of the recorded flights (mean position error): "
-                  + ", ".join(f"{r['scenario']} N = {r['N']}: {r['tracking_mm']:.0f} mm" for r in track) + "."]
+        lines += [
+            "",
+            "Closed-loop tracking of the recorded flights (mean position error): "
+            + ", ".join(f"{r['scenario']} N = {r['N']}: {r['tracking_mm']:.0f} mm" for r in track)
+            + ".",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -927,12 +1163,22 @@ def main(args) -> int:
     ``args.out``."""
     if getattr(args, "what", "qp") != "qp":
         from ..errors import ConfigError
+
         raise ConfigError(f"bench: unknown benchmark {args.what!r}; expected 'qp'")
     if getattr(args, "models_only", False):
         models = bench_models(bool(args.quick))
-        md = "\n".join(["# RTI step of the vehicle models", "", f"`nmpcgen bench qp --models-only"
-                         f"{' --quick' if args.quick else ''}`; {cpu_model()}, one thread.", "",
-                         *models_markdown(models)]) + "\n"
+        md = (
+            "\n".join(
+                [
+                    "# RTI step of the vehicle models",
+                    "",
+                    f"`nmpcgen bench qp --models-only{' --quick' if args.quick else ''}`; {cpu_model()}, one thread.",
+                    "",
+                    *models_markdown(models),
+                ]
+            )
+            + "\n"
+        )
         out = Path(args.out or "benchmarks/results")
         out.mkdir(parents=True, exist_ok=True)
         (out / "models.md").write_text(md)

@@ -9,6 +9,7 @@ every 4 s.  Every ~1000 steps a fault is injected (NaN state, non-unit quaternio
 slots): that step must fail with its status and a finite, admissible command, and the next
 fault-free step must succeed again ("recovered").  Any other non-OK step counts as unrecovered.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,8 +63,14 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None, realtime_cpu: int | N
     yref[:, 3] = 1.0
     yref[:, 13:] = cfg.airframe.hover_thrust
     target = np.array([0.0, 0.0, 1.0])
-    stats = {"steps": steps, "fault_steps": 0, "faults_handled": 0, "failures_unrecovered": 0,
-             "nonfinite_commands": 0, "inadmissible_commands": 0}
+    stats = {
+        "steps": steps,
+        "fault_steps": 0,
+        "faults_handled": 0,
+        "failures_unrecovered": 0,
+        "nonfinite_commands": 0,
+        "inadmissible_commands": 0,
+    }
     times = np.empty(steps)
     pending_fault = False
     rss0 = None
@@ -112,14 +119,19 @@ def run(steps: int = 100_000, seed: int = 0, out_dir=None, realtime_cpu: int | N
             x[10:13] += rng.normal(0, 0.05, 3)
             if i == 1000:
                 rss0 = rss_kib()
-    stats.update({
-        "pending_fault_at_end": pending_fault,
-        "wall_s": round(time.perf_counter() - t_start, 1),
-        "step_us_median": float(np.median(times)), "step_us_p99": float(np.percentile(times, 99)),
-        "step_us_p999": float(np.percentile(times, 99.9)), "step_us_max": float(times.max()),
-        "rss_kib_after_1000_steps": rss0, "rss_kib_end": rss_kib(),
-        "realtime": applied or None,
-    })
+    stats.update(
+        {
+            "pending_fault_at_end": pending_fault,
+            "wall_s": round(time.perf_counter() - t_start, 1),
+            "step_us_median": float(np.median(times)),
+            "step_us_p99": float(np.percentile(times, 99)),
+            "step_us_p999": float(np.percentile(times, 99.9)),
+            "step_us_max": float(times.max()),
+            "rss_kib_after_1000_steps": rss0,
+            "rss_kib_end": rss_kib(),
+            "realtime": applied or None,
+        }
+    )
     return stats
 
 
@@ -128,40 +140,63 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=100_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
-    p.add_argument("--realtime", action="store_true",
-                   help="run the soak loop inside nmpcgen.realtime() (pinned to --pin or the last CPU, SCHED_FIFO "
-                        "10 where permitted, gc off)")
-    p.add_argument("--latency", action="store_true",
-                   help="also measure step-time tails (C loop, Python runtime, first steps; nmpcgen.bench.latency)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run the soak loop inside nmpcgen.realtime() (pinned to --pin or the last CPU, SCHED_FIFO "
+        "10 where permitted, gc off)",
+    )
+    p.add_argument(
+        "--latency",
+        action="store_true",
+        help="also measure step-time tails (C loop, Python runtime, first steps; nmpcgen.bench.latency)",
+    )
     p.add_argument("--latency-steps", type=int, default=10_000, help="steps per latency row (default 10000)")
     p.add_argument("--load", type=int, default=2, help="busy processes of the competing load (default 2)")
-    p.add_argument("--latency-py-steps", type=int, default=None, help="steps per Python latency row (default: "
-                                                                     "--latency-steps)")
+    p.add_argument(
+        "--latency-py-steps", type=int, default=None, help="steps per Python latency row (default: --latency-steps)"
+    )
     p.add_argument("--pin", type=int, default=None, help="CPU of the real-time rows (default: the last one)")
     p.add_argument("--md", default=None, help="write the latency tables (markdown) here")
     a = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     work = Path(tempfile.mkdtemp(prefix="nmpcgen-soak-"))
-    r = run(a.steps, a.seed, out_dir=work,
-            realtime_cpu=(max(os.sched_getaffinity(0)) if a.pin is None else a.pin) if a.realtime else None)
+    r = run(
+        a.steps,
+        a.seed,
+        out_dir=work,
+        realtime_cpu=(max(os.sched_getaffinity(0)) if a.pin is None else a.pin) if a.realtime else None,
+    )
     for k, v in r.items():
         print(f"{k:<26} {v}")
     if a.latency:
         from . import latency
-        lat = latency.run(work / "soak", steps=a.latency_steps, load=a.load, work=work / "latency", pin=a.pin,
-                          py_steps=a.latency_py_steps)
+
+        lat = latency.run(
+            work / "soak",
+            steps=a.latency_steps,
+            load=a.load,
+            work=work / "latency",
+            pin=a.pin,
+            py_steps=a.latency_py_steps,
+        )
         md = latency.table(lat)
         print(md)
         r["latency"] = lat
         if a.md:
             Path(a.md).parent.mkdir(parents=True, exist_ok=True)
-            Path(a.md).write_text(f"# Soak: step-time tails\n\n`{' '.join(['python -m nmpcgen.soak', *(argv or sys.argv[1:])])}`"
-                                  f"\n\n{md}")
+            Path(a.md).write_text(
+                f"# Soak: step-time tails\n\n`{' '.join(['python -m nmpcgen.soak', *(argv or sys.argv[1:])])}`\n\n{md}"
+            )
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(r, indent=2) + "\n")
-    ok = r["failures_unrecovered"] == 0 and r["nonfinite_commands"] == 0 and r["inadmissible_commands"] == 0 \
+    ok = (
+        r["failures_unrecovered"] == 0
+        and r["nonfinite_commands"] == 0
+        and r["inadmissible_commands"] == 0
         and r["faults_handled"] == r["fault_steps"]
+    )
     return 0 if ok else 6
 
 

@@ -7,6 +7,7 @@ simulator (drag and noise on) at 50 Hz, prints the tracking error and the per-ph
 writes a top-view plot; ``--log-csv FILE`` / ``--log-bag DIR`` also write the flight as a log
 (:mod:`nmpcgen.lab.logs`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,8 +36,10 @@ def run_demo(args) -> int:
     solver = load(out, threads=1)
     traj = tr.lemniscate(v_avg=3.0, heading="zero_rate")  # feasible thrusts; see trajectories
     plant = SimplifiedSim(seed=0)
-    print(f"flying a lemniscate (r = 5 m, v_avg = {traj.v_avg:.1f} m/s, {traj.duration:.0f} s) at 50 Hz "
-          f"in the simplified simulator with drag and noise ...")
+    print(
+        f"flying a lemniscate (r = 5 m, v_avg = {traj.v_avg:.1f} m/s, {traj.duration:.0f} s) at 50 Hz "
+        f"in the simplified simulator with drag and noise ..."
+    )
     f = fly(solver, plant, traj)
     print(f"  {f.summary()}")
     for k, v in f.phase_us.items():

@@ -51,6 +51,7 @@ position error over the run (what the paper's tables report, and call RMSE) and 
 of the Euclidean position error (RMSE), in mm; step time = network + QP preparation + feedback per control step, mean
 and max over the flight, in ms, with torch pinned to one thread.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -78,9 +79,21 @@ from .experiment import CONTROL_DT
 from .sim import SimplifiedSim
 
 __all__ = [
-    "SPEEDS", "TRACKS", "PAPER_TABLE_III", "PaperCircle", "PaperLemniscate", "reference",
-    "PerfectResidual", "perfect_config", "perfect_model", "exact_model", "Cell", "fly_cell", "Evaluation",
-    "markdown", "main",
+    "SPEEDS",
+    "TRACKS",
+    "PAPER_TABLE_III",
+    "PaperCircle",
+    "PaperLemniscate",
+    "reference",
+    "PerfectResidual",
+    "perfect_config",
+    "perfect_model",
+    "exact_model",
+    "Cell",
+    "fly_cell",
+    "Evaluation",
+    "markdown",
+    "main",
 ]
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -98,12 +111,14 @@ def repo_path(path) -> str | None:
         if p.is_relative_to(base):
             return p.relative_to(base).as_posix()
     return p.name
-SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)          #: the paper's speed labels [m/s]
+
+
+SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)  #: the paper's speed labels [m/s]
 QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
 TABLE_MODELS = ("nominal", "perfect", "exact", "gp20", "gp20_all", "n3_32", "n4_64", "n5_128")
-PAPER_COAST = 2.0                            #: coasting time of the paper's code [s]
-SEED = 2023                                  #: base seed of the plants' noise
+PAPER_COAST = 2.0  #: coasting time of the paper's code [s]
+SEED = 2023  #: base seed of the plants' noise
 
 #: The paper's Table III (simplified simulation): mean error [mm] per speed, circle and
 #: lemniscate, and the optimisation time per step [ms] (RTN; "naive" in brackets in the notes).
@@ -157,6 +172,7 @@ def display_name(name: str) -> str:
 # ================================================================================================
 # References
 
+
 class PaperCircle(tr.Circle):
     """The circle as the paper's code builds it: ``alpha = 0.25 v_max / r`` and 2 s coasting
     phases; the path speed peaks at ``r max theta' = 1.07 v_max``."""
@@ -173,8 +189,9 @@ class PaperLemniscate(tr.Lemniscate):
         return PAPER_COAST
 
 
-def reference(track: str, speed: float, speed_def: str = "paper", airframe=None,
-              heading: str = "zero_rate") -> tr.Trajectory:
+def reference(
+    track: str, speed: float, speed_def: str = "paper", airframe=None, heading: str = "zero_rate"
+) -> tr.Trajectory:
     """The reference of one column (see the module docstring for ``speed_def``)."""
     if track not in TRACKS:
         raise ConfigError(f"track: expected one of {', '.join(TRACKS)}, got {track!r}")
@@ -217,8 +234,9 @@ class PerfectResidual(nn.Module):
         self.register_buffer("cq", on_drag * torch.tensor(drag_quadratic, dtype=f64) / m)
         self.register_buffer("cl", on_drag * torch.tensor(drag_linear, dtype=f64) / m)
         self.register_buffer("loss_force", torch.tensor(on_loss * airframe.max_thrust / m, dtype=f64))
-        self.register_buffer("loss_alpha", torch.tensor(-on_loss * airframe.max_thrust * tmap / inertia[:, None],
-                                                        dtype=f64))           # (3, 4)
+        self.register_buffer(
+            "loss_alpha", torch.tensor(-on_loss * airframe.max_thrust * tmap / inertia[:, None], dtype=f64)
+        )  # (3, 4)
         self.gain = MOTOR_LOSS_GAIN
         self.scale = MOTOR_LOSS_SCALE
 
@@ -226,7 +244,7 @@ class PerfectResidual(nn.Module):
         v = z[:, 0:3]
         u = z[:, 3:7]
         a = -(self.cq * torch.abs(v) + self.cl) * v
-        e = self.gain * (u / self.scale) ** 2                        # (B, 4) mean loss per rotor
+        e = self.gain * (u / self.scale) ** 2  # (B, 4) mean loss per rotor
         az = a[:, 2:3] - self.loss_force * e.sum(dim=1, keepdim=True)
         alpha = e @ self.loss_alpha.t()
         return torch.cat([a[:, 0:2], az, alpha], dim=1)
@@ -235,16 +253,18 @@ class PerfectResidual(nn.Module):
 def perfect_config(cfg: Config) -> Config:
     """``cfg`` with the residual spec the Perfect model needs: v_body and u in, a_body and
     alpha_body out (first order)."""
-    return cfg.replace(residual=ResidualConfig(inputs=("v_body", "u"), outputs=("a_body", "alpha_body"),
-                                               order=cfg.residual.order))
+    return cfg.replace(
+        residual=ResidualConfig(inputs=("v_body", "u"), outputs=("a_body", "alpha_body"), order=cfg.residual.order)
+    )
 
 
 def perfect_model(cfg: Config, plant: SimplifiedSim | None = None) -> PerfectResidual:
     """The exact residual of ``plant`` (default: the simulator with its default coefficients):
     the ``exact`` row's model."""
     plant = plant if plant is not None else SimplifiedSim(cfg.airframe)
-    return PerfectResidual(cfg.airframe, plant.drag_quadratic, plant.drag_linear, drag=plant.drag,
-                           motor_loss=plant.motor_noise).eval()
+    return PerfectResidual(
+        cfg.airframe, plant.drag_quadratic, plant.drag_linear, drag=plant.drag, motor_loss=plant.motor_noise
+    ).eval()
 
 
 exact_model = perfect_model
@@ -256,6 +276,7 @@ def drag_fit_rms(path, cfg: Config, ds, plant: SimplifiedSim | None = None) -> l
     residual maps v_body, optionally with more features after it, to a_body).  The z axis also
     carries the motor noise's thrust loss, which depends on the commands; x and y are pure drag."""
     from . import learn
+
     res = cfg.residual
     if tuple(res.inputs)[:1] != ("v_body",) or tuple(res.outputs) != ("a_body",):
         return None
@@ -273,6 +294,7 @@ def drag_fit_rms(path, cfg: Config, ds, plant: SimplifiedSim | None = None) -> l
 # ================================================================================================
 # One cell
 
+
 @dataclass
 class Cell:
     """One flight: a model on a track at a speed label."""
@@ -280,8 +302,8 @@ class Cell:
     model: str
     track: str
     speed: float
-    v_avg: float              #: measured average speed of the reference [m/s]
-    v_peak: float             #: measured peak path speed of the reference [m/s]
+    v_avg: float  #: measured average speed of the reference [m/s]
+    v_peak: float  #: measured peak path speed of the reference [m/s]
     duration_s: float
     mean_error_mm: float
     rmse_mm: float
@@ -294,10 +316,12 @@ class Cell:
     seed: int
 
     def line(self) -> str:
-        return (f"{display_name(self.model):>9} {self.track:<10} {self.speed:>4g} m/s "
-                f"(v_avg {self.v_avg:.2f}, peak {self.v_peak:.2f}): mean Euclidean error {self.mean_error_mm:7.1f} mm, "
-                f"RMSE {self.rmse_mm:7.1f} mm, step mean {self.step_mean_ms:.3f} / max {self.step_max_ms:.3f} ms"
-                + (f", {self.failures} solver failures" if self.failures else ""))
+        return (
+            f"{display_name(self.model):>9} {self.track:<10} {self.speed:>4g} m/s "
+            f"(v_avg {self.v_avg:.2f}, peak {self.v_peak:.2f}): mean Euclidean error {self.mean_error_mm:7.1f} mm, "
+            f"RMSE {self.rmse_mm:7.1f} mm, step mean {self.step_mean_ms:.3f} / max {self.step_max_ms:.3f} ms"
+            + (f", {self.failures} solver failures" if self.failures else "")
+        )
 
 
 def cell_seed(track: str, speed: float, base: int = SEED) -> int:
@@ -305,11 +329,23 @@ def cell_seed(track: str, speed: float, base: int = SEED) -> int:
     return base + 1000 * TRACKS.index(track) + int(round(10 * speed))
 
 
-def fly_cell(solver, model: str, track: str, speed: float, *, speed_def: str = "paper",
-             duration: float | None = None, seed: int | None = None, airframe=None, plant=None, traj=None):
+def fly_cell(
+    solver,
+    model: str,
+    track: str,
+    speed: float,
+    *,
+    speed_def: str = "paper",
+    duration: float | None = None,
+    seed: int | None = None,
+    airframe=None,
+    plant=None,
+    traj=None,
+):
     """Fly one configuration; returns ``(Cell, Flight)``.  ``traj``: fly this reference instead of
     the track's (``track`` and ``speed`` then only label the cell; give ``seed``)."""
     from .experiment import fly
+
     if traj is None:
         traj = reference(track, speed, speed_def, airframe)
     elif seed is None:
@@ -319,25 +355,36 @@ def fly_cell(solver, model: str, track: str, speed: float, *, speed_def: str = "
     plant.seed(seed)
     f = fly(solver, plant, traj, duration=duration, control_dt=CONTROL_DT)
     err = f.position_error
-    cell = Cell(model=model, track=track, speed=float(speed), v_avg=float(traj.v_avg),
-                v_peak=float(traj.peak_speed()), duration_s=float(len(f.t) * CONTROL_DT),
-                mean_error_mm=1e3 * f.mean_error, rmse_mm=1e3 * f.rmse, max_error_mm=1e3 * float(err.max()),
-                step_mean_ms=1e-3 * float(f.step_us.mean()), step_median_ms=1e-3 * float(np.median(f.step_us)),
-                step_max_ms=1e-3 * float(f.step_us.max()),
-                network_mean_ms=1e-3 * float(f.phase_us["network_us"].mean()), failures=int(f.failures),
-                seed=int(seed))
+    cell = Cell(
+        model=model,
+        track=track,
+        speed=float(speed),
+        v_avg=float(traj.v_avg),
+        v_peak=float(traj.peak_speed()),
+        duration_s=float(len(f.t) * CONTROL_DT),
+        mean_error_mm=1e3 * f.mean_error,
+        rmse_mm=1e3 * f.rmse,
+        max_error_mm=1e3 * float(err.max()),
+        step_mean_ms=1e-3 * float(f.step_us.mean()),
+        step_median_ms=1e-3 * float(np.median(f.step_us)),
+        step_max_ms=1e-3 * float(f.step_us.max()),
+        network_mean_ms=1e-3 * float(f.phase_us["network_us"].mean()),
+        failures=int(f.failures),
+        seed=int(seed),
+    )
     return cell, f
 
 
 # ================================================================================================
 # Models: resolve names, train on demand, build solvers
 
+
 @dataclass
 class ModelEntry:
     name: str
     config: Config
-    path: Path | None          #: TorchScript file, None for the nominal solver
-    info: dict                 #: what went into it (training report summary, provenance)
+    path: Path | None  #: TorchScript file, None for the nominal solver
+    info: dict  #: what went into it (training report summary, provenance)
     plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.lab.learn.make_plant` kinds)
 
 
@@ -348,10 +395,24 @@ class Evaluation:
     dataset is ``data`` if given, else ``work/data.npz`` (collected with ``collect``'s defaults
     when missing)."""
 
-    def __init__(self, cfg: Config, work, *, data=None, samples: int = SAMPLES, max_epochs: int = MAX_EPOCHS,
-                 patience: int = 50, gp_iters: int = 300, seed: int = 0, retrain: bool = False,
-                 progress: bool = True, log=print, loss_weights="auto", mlp_inputs="auto",
-                 plant: str = "simplified"):
+    def __init__(
+        self,
+        cfg: Config,
+        work,
+        *,
+        data=None,
+        samples: int = SAMPLES,
+        max_epochs: int = MAX_EPOCHS,
+        patience: int = 50,
+        gp_iters: int = 300,
+        seed: int = 0,
+        retrain: bool = False,
+        progress: bool = True,
+        log=print,
+        loss_weights="auto",
+        mlp_inputs="auto",
+        plant: str = "simplified",
+    ):
         self.cfg = cfg
         #: the plant spec (:func:`nmpcgen.lab.learn.load_plant`) that the data is collected in
         self.plant = plant
@@ -359,15 +420,25 @@ class Evaluation:
         res = cfg.residual
         if mlp_inputs == "auto":
             mlp_inputs = MLP_INPUTS if (tuple(res.inputs), tuple(res.outputs)) == (("v_body",), ("a_body",)) else None
-        self.mlp_cfg = (cfg if mlp_inputs is None else
-                        cfg.replace(residual=ResidualConfig(inputs=tuple(mlp_inputs), outputs=res.outputs,
-                                                            order=res.order)))
+        self.mlp_cfg = (
+            cfg
+            if mlp_inputs is None
+            else cfg.replace(residual=ResidualConfig(inputs=tuple(mlp_inputs), outputs=res.outputs, order=res.order))
+        )
         #: the MLPs' loss weights: "auto" = :data:`LOSS_WEIGHTS` for the config's outputs (else equal)
-        self.loss_weights = (LOSS_WEIGHTS.get(tuple(cfg.residual.outputs)) if loss_weights == "auto"
-                             else loss_weights)
-        self._init_args = dict(data=data, samples=samples, max_epochs=max_epochs, patience=patience,
-                               gp_iters=gp_iters, seed=seed, retrain=retrain, loss_weights=loss_weights,
-                               mlp_inputs=mlp_inputs, plant=plant)
+        self.loss_weights = LOSS_WEIGHTS.get(tuple(cfg.residual.outputs)) if loss_weights == "auto" else loss_weights
+        self._init_args = dict(
+            data=data,
+            samples=samples,
+            max_epochs=max_epochs,
+            patience=patience,
+            gp_iters=gp_iters,
+            seed=seed,
+            retrain=retrain,
+            loss_weights=loss_weights,
+            mlp_inputs=mlp_inputs,
+            plant=plant,
+        )
         self.work = Path(work)
         self.data_path = Path(data) if data is not None else self.work / "data.npz"
         self.data_given = data is not None
@@ -380,6 +451,7 @@ class Evaluation:
     # -- data --------------------------------------------------------------------------------
     def dataset(self):
         from . import learn
+
         if self._dataset is None:
             if not self.data_path.is_file():
                 if self.data_given:
@@ -387,44 +459,80 @@ class Evaluation:
                 self.log(f"collecting {self.samples} samples into {self.data_path} ...")
                 t0 = time.perf_counter()
                 plant = learn.load_plant(self.plant, self.cfg, self.seed)
-                ds = learn.collect(self.cfg, plant, samples=self.samples, seed=self.seed, progress=self.progress,
-                                   solver_dir=self.work / "solvers" / "collect")
+                ds = learn.collect(
+                    self.cfg,
+                    plant,
+                    samples=self.samples,
+                    seed=self.seed,
+                    progress=self.progress,
+                    solver_dir=self.work / "solvers" / "collect",
+                )
                 ds.provenance["plant"]["spec"] = self.plant
                 ds.save(self.data_path)
                 self.timings["collect_s"] = round(time.perf_counter() - t0, 1)
             ds = learn.Dataset.load(self.data_path)
             recorded = ds.provenance.get("plant", {}).get("spec", "simplified")
             if not self.data_given and recorded != self.plant:
-                raise ConfigError(f"dataset {self.data_path}: collected in plant {recorded!r}, but this evaluation "
-                                  f"flies plant {self.plant!r}; give another --work folder (or --data to use it)")
+                raise ConfigError(
+                    f"dataset {self.data_path}: collected in plant {recorded!r}, but this evaluation "
+                    f"flies plant {self.plant!r}; give another --work folder (or --data to use it)"
+                )
             self._dataset = ds
         return self._dataset
 
     # -- models ------------------------------------------------------------------------------
     def resolve(self, name: str) -> ModelEntry:
         from . import learn
+
         models = self.work / "models"
         if name == "nominal":
             return ModelEntry(name, self.cfg, None, {"description": "nominal model, no residual"})
         if name == "perfect":
-            return ModelEntry(name, self.cfg, None,
-                              {"description": "the paper's Perfect: nominal model, no residual, flown in the "
-                                              "disturbance-free simulator (no drag, no noise)"}, plant="perfect")
+            return ModelEntry(
+                name,
+                self.cfg,
+                None,
+                {
+                    "description": "the paper's Perfect: nominal model, no residual, flown in the "
+                    "disturbance-free simulator (no drag, no noise)"
+                },
+                plant="perfect",
+            )
         if name == "exact":
             path = models / "exact.pt"
             path.parent.mkdir(parents=True, exist_ok=True)
             learn.save_model(perfect_model(self.cfg), path)
-            return ModelEntry(name, perfect_config(self.cfg), path,
-                              {"description": "simulator drag + mean motor-thrust loss (exact, analytic) as a "
-                                              "residual, flown in the disturbed simulator"})
+            return ModelEntry(
+                name,
+                perfect_config(self.cfg),
+                path,
+                {
+                    "description": "simulator drag + mean motor-thrust loss (exact, analytic) as a "
+                    "residual, flown in the disturbed simulator"
+                },
+            )
         mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
         if mlp or gp:
             path, report_path = self._files(name)
             if self.needs_training(name):
                 self.timings[f"train_{name}_s"] = self.train(name)
             report = json.loads(report_path.read_text())
-            info = {k: report.get(k) for k in ("name", "kind", "best_epoch", "best_val", "stopped", "seconds",
-                                               "val_rmse", "n_params", "inducing", "inputs", "loss_weights")}
+            info = {
+                k: report.get(k)
+                for k in (
+                    "name",
+                    "kind",
+                    "best_epoch",
+                    "best_val",
+                    "stopped",
+                    "seconds",
+                    "val_rmse",
+                    "n_params",
+                    "inducing",
+                    "inputs",
+                    "loss_weights",
+                )
+            }
             info["dataset"] = report.get("dataset")
             cfg = self.mlp_cfg if mlp else self.cfg
             info["drag_fit_rms"] = drag_fit_rms(path, cfg, self.dataset())
@@ -434,8 +542,10 @@ class Evaluation:
             if not path.is_file():
                 raise ModelError(f"model file {path} not found")
             return ModelEntry(path.stem, self.cfg, path, {"file": str(path)})
-        raise ConfigError(f"model: {name!r} is neither a file nor one of nominal, perfect, exact, gp<M> (e.g. gp20; "
-                          f"gp20_all: every GP sees all features), n<L>_<W> (e.g. n3_32)")
+        raise ConfigError(
+            f"model: {name!r} is neither a file nor one of nominal, perfect, exact, gp<M> (e.g. gp20; "
+            f"gp20_all: every GP sees all features), n<L>_<W> (e.g. n3_32)"
+        )
 
     def needs_training(self, name: str) -> bool:
         """True for a named learned model (gp<M>, n<L>_<W>) that the work folder lacks, or holds
@@ -450,6 +560,7 @@ class Evaluation:
         """Train the named model into ``work/models`` (TorchScript, report JSON, loss plot); returns
         the seconds it took."""
         from . import learn
+
         mlp, gp = _MLP_RE.match(name), _GP_RE.match(name)
         path, report_path = self._files(name)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -457,14 +568,29 @@ class Evaluation:
         t0 = time.perf_counter()
         self.log(f"training {display_name(name)} on {self.data_path} ({len(ds)} samples) ...")
         if mlp:
-            model, report = learn.train_mlp(ds, self.mlp_cfg, int(mlp[1]), int(mlp[2]), seed=self.seed,
-                                            max_epochs=self.max_epochs, patience=self.patience,
-                                            progress=self.progress, dataset_path=self.data_path,
-                                            loss_weights=self.loss_weights)
+            model, report = learn.train_mlp(
+                ds,
+                self.mlp_cfg,
+                int(mlp[1]),
+                int(mlp[2]),
+                seed=self.seed,
+                max_epochs=self.max_epochs,
+                patience=self.patience,
+                progress=self.progress,
+                dataset_path=self.data_path,
+                loss_weights=self.loss_weights,
+            )
         else:
-            model, report = learn.fit_gp(ds, self.cfg, int(gp[1]), inputs="all" if gp[2] else "axis",
-                                         seed=self.seed, iters=self.gp_iters, progress=self.progress,
-                                         dataset_path=self.data_path)
+            model, report = learn.fit_gp(
+                ds,
+                self.cfg,
+                int(gp[1]),
+                inputs="all" if gp[2] else "axis",
+                seed=self.seed,
+                iters=self.gp_iters,
+                progress=self.progress,
+                dataset_path=self.data_path,
+            )
         learn.save_model(model, path)
         report_path.write_text(json.dumps(report, indent=1))
         learn.plot_report(report, path.with_suffix(".png"))
@@ -490,9 +616,10 @@ class Evaluation:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        def cost(n):                      # longest first: layers x width² for an MLP; the GPs are short
+        def cost(n):  # longest first: layers x width² for an MLP; the GPs are short
             m = _MLP_RE.match(n)
             return int(m[1]) * int(m[2]) ** 2 if m else 0
+
         todo.sort(key=cost, reverse=True)
         self.log(f"training {', '.join(display_name(n) for n in todo)} in {min(jobs, len(todo))} processes ...")
         t0 = time.perf_counter()
@@ -511,6 +638,7 @@ class Evaluation:
         label pairing or training recipe than this evaluation asks for (it is then trained
         again)."""
         from . import learn
+
         try:
             report = json.loads(report_path.read_text())
         except ValueError:
@@ -521,12 +649,16 @@ class Evaluation:
             budget = report.get("iters") == self.gp_iters
         else:
             weights = list(self.loss_weights) if self.loss_weights is not None else None
-            budget = (report.get("max_epochs") == self.max_epochs and report.get("patience") == self.patience
-                      and report.get("average") == learn.AVERAGE and report.get("criterion") == "geomean"
-                      and report.get("loss_weights") == weights)
+            budget = (
+                report.get("max_epochs") == self.max_epochs
+                and report.get("patience") == self.patience
+                and report.get("average") == learn.AVERAGE
+                and report.get("criterion") == "geomean"
+                and report.get("loss_weights") == weights
+            )
         if not budget or report.get("seed") != self.seed:
             return True
-        if report.get("label_pairing", "start") not in (learn.LABEL_PAIRING, None):   # None: data without a record
+        if report.get("label_pairing", "start") not in (learn.LABEL_PAIRING, None):  # None: data without a record
             return True
         if self.data_path.is_file():
             return (report.get("dataset") or {}).get("sha256") != self.dataset().sha256()
@@ -536,6 +668,7 @@ class Evaluation:
         """Build (cached by the compiler) and load the solver of ``entry``."""
         from ..pipeline import build
         from ..solver import load
+
         cname = "ev_" + re.sub(r"[^a-z0-9_]", "_", entry.name.lower())[:29]
         cfg = entry.config.replace(name=cname)
         out = build(cfg, entry.path, self.work / "solvers" / cname)
@@ -546,14 +679,20 @@ def cell_plant(entry: ModelEntry, spec: str, cfg: Config, seed: int):
     """The plant a model flies: the disturbance-free simulator for the ``perfect`` row, else the
     plant ``spec`` (:func:`nmpcgen.lab.learn.load_plant`) made for the cell's ``seed``."""
     from .learn import load_plant
+
     return load_plant("perfect" if entry.plant == "perfect" else spec, cfg, seed)
 
 
 def plant_description(plant, spec: str) -> dict:
     """Metadata of a plant: its own name, the spec it came from, its class and repr."""
     from .learn import plant_name
-    return {"name": plant_name(plant), "spec": spec, "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
-            "repr": repr(plant)}
+
+    return {
+        "name": plant_name(plant),
+        "spec": spec,
+        "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
+        "repr": repr(plant),
+    }
 
 
 def _train_job(cfg: Config, work, args: dict, name: str) -> float:
@@ -564,6 +703,7 @@ def _train_job(cfg: Config, work, args: dict, name: str) -> float:
 
 # ================================================================================================
 # Tables, JSON, plots
+
 
 def _fmt(v: float | None) -> str:
     if v is None or not math.isfinite(v):
@@ -577,14 +717,13 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
     against the targets and the notes."""
     models = list(dict.fromkeys(c.model for c in cells))
     tracks = [t for t in TRACKS if any(c.track == t for c in cells)]
-    tracks += [t for t in dict.fromkeys(c.track for c in cells) if t not in TRACKS]     # --trajectory files
+    tracks += [t for t in dict.fromkeys(c.track for c in cells) if t not in TRACKS]  # --trajectory files
     speeds = {t: sorted({c.speed for c in cells if c.track == t}) for t in tracks}
     by = {(c.model, c.track, c.speed): c for c in cells}
     head = ["model"] + [f"{t[:4]}. {s:g}" if i else f"{t} {s:g}" for t in tracks for i, s in enumerate(speeds[t])]
 
     def table(value, extra_head=(), extra=lambda m: []):
-        rows = ["| " + " | ".join(head + list(extra_head)) + " |",
-                "|" + "---|" * (len(head) + len(extra_head))]
+        rows = ["| " + " | ".join(head + list(extra_head)) + " |", "|" + "---|" * (len(head) + len(extra_head))]
         for m in models:
             vals = [_fmt(value(by[(m, t, s)])) if (m, t, s) in by else "–" for t in tracks for s in speeds[t]]
             rows.append("| " + " | ".join([display_name(m)] + vals + list(extra(m))) + " |")
@@ -601,47 +740,91 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
 
     out = ["# Closed-loop tracking in the simplified simulator (paper Table III layout)", ""]
     t = meta.get("timings", {})
-    parts = ([f"collecting the data {t['collect_s']:.0f} s"] if "collect_s" in t else []) + \
-        ([f"training {sum(v for k, v in t.items() if k.startswith('train_') and k != 'train_wall_s'):.0f} s"
-          + (f" of model time in {t['train_wall_s']:.0f} s wall in {meta.get('train_processes', 1)} processes"
-             if "train_wall_s" in t else "")]
-         if any(k.startswith("train_") for k in t) else []) + \
-        ([f"building and flying {meta['flight_s']:.0f} s"] if "flight_s" in meta else [])
-    out += [f"Generated by `{meta.get('command', 'nmpcgen eval --table')}` with nmpcgen {__version__} "
-            f"on {meta.get('machine', '?')}; {meta.get('wall_s', 0):.0f} s in all"
-            + (f" ({', '.join(parts)})" if parts else "") + ".", ""]
-    out += ["## Mean Euclidean position error [mm] (the paper's metric)", "",
-            table(lambda c: c.mean_error_mm, ("step mean [ms]", "step median [ms]", "step max [ms]", "naive [ms]"),
-                  steps), ""]
-    naive_note = ("The naive column (the exact network in every RK4 stage, as in the paper's naive approach) is "
-                  f"the median whole step that `nmpcgen bench scaling` measured for networks of the same depth and width "
-                  "(there with v_body alone as input) "
-                  f"({meta.get('naive_source', 'benchmarks/results/scaling.json')}; variant "
-                  f"{', '.join(sorted({v['variant'] for v in naive_ms.values()}))}); it is not flown here."
-                  if naive_ms else "No naive timings were found (run `nmpcgen bench scaling`): the column is n/a.")
-    out += ["Speed labels follow the paper's code (see notes); step = network + QP preparation + feedback "
-            "per 20 ms control step, over all flights of the row (median: the mean of the flights' medians). "
-            + naive_note, ""]
+    parts = (
+        ([f"collecting the data {t['collect_s']:.0f} s"] if "collect_s" in t else [])
+        + (
+            [
+                f"training {sum(v for k, v in t.items() if k.startswith('train_') and k != 'train_wall_s'):.0f} s"
+                + (
+                    f" of model time in {t['train_wall_s']:.0f} s wall in {meta.get('train_processes', 1)} processes"
+                    if "train_wall_s" in t
+                    else ""
+                )
+            ]
+            if any(k.startswith("train_") for k in t)
+            else []
+        )
+        + ([f"building and flying {meta['flight_s']:.0f} s"] if "flight_s" in meta else [])
+    )
+    out += [
+        f"Generated by `{meta.get('command', 'nmpcgen eval --table')}` with nmpcgen {__version__} "
+        f"on {meta.get('machine', '?')}; {meta.get('wall_s', 0):.0f} s in all"
+        + (f" ({', '.join(parts)})" if parts else "")
+        + ".",
+        "",
+    ]
+    out += [
+        "## Mean Euclidean position error [mm] (the paper's metric)",
+        "",
+        table(lambda c: c.mean_error_mm, ("step mean [ms]", "step median [ms]", "step max [ms]", "naive [ms]"), steps),
+        "",
+    ]
+    naive_note = (
+        "The naive column (the exact network in every RK4 stage, as in the paper's naive approach) is "
+        f"the median whole step that `nmpcgen bench scaling` measured for networks of the same depth and width "
+        "(there with v_body alone as input) "
+        f"({meta.get('naive_source', 'benchmarks/results/scaling.json')}; variant "
+        f"{', '.join(sorted({v['variant'] for v in naive_ms.values()}))}); it is not flown here."
+        if naive_ms
+        else "No naive timings were found (run `nmpcgen bench scaling`): the column is n/a."
+    )
+    out += [
+        "Speed labels follow the paper's code (see notes); step = network + QP preparation + feedback "
+        "per 20 ms control step, over all flights of the row (median: the mean of the flights' medians). " + naive_note,
+        "",
+    ]
     out += ["## RMSE (root mean square) of the Euclidean position error [mm]", "", table(lambda c: c.rmse_mm), ""]
     nominal = [m for m in models if m == "nominal"]
     if nominal:
-        out += ["## Reduction of the mean Euclidean position error against Nominal [%]", "",
-                table(lambda c: 100.0 * (1.0 - c.mean_error_mm / by[("nominal", c.track, c.speed)].mean_error_mm)
-                      if ("nominal", c.track, c.speed) in by else float("nan")), ""]
-    out += ["## Measured reference speeds", "",
-            "| track | label [m/s] | v_avg [m/s] | peak speed [m/s] | duration [s] | plant seed |",
-            "|---|---|---|---|---|---|"]
+        out += [
+            "## Reduction of the mean Euclidean position error against Nominal [%]",
+            "",
+            table(
+                lambda c: (
+                    100.0 * (1.0 - c.mean_error_mm / by[("nominal", c.track, c.speed)].mean_error_mm)
+                    if ("nominal", c.track, c.speed) in by
+                    else float("nan")
+                )
+            ),
+            "",
+        ]
+    out += [
+        "## Measured reference speeds",
+        "",
+        "| track | label [m/s] | v_avg [m/s] | peak speed [m/s] | duration [s] | plant seed |",
+        "|---|---|---|---|---|---|",
+    ]
     for t in tracks:
         for s in speeds[t]:
             c = next(c for c in cells if c.track == t and c.speed == s)
             out.append(f"| {t} | {s:g} | {c.v_avg:.2f} | {c.v_peak:.2f} | {c.duration_s:.2f} | {c.seed} |")
-    out += ["", "## The paper's Table III (its 'RMSE' [mm], which is the mean Euclidean position error; RTN step "
-                "time [ms])", ""]
+    out += [
+        "",
+        "## The paper's Table III (its 'RMSE' [mm], which is the mean Euclidean position error; RTN step time [ms])",
+        "",
+    ]
     p_head = ["model"] + [f"{t[:4]}. {s:g}" if i else f"{t} {s:g}" for t in TRACKS for i, s in enumerate(SPEEDS)]
     out += ["| " + " | ".join(p_head + ["ms", "naive ms"]) + " |", "|" + "---|" * (len(p_head) + 2)]
     for m, row in PAPER_TABLE_III.items():
-        out.append("| " + " | ".join([display_name(m)] + [str(v) for t in TRACKS for v in row[t]]
-                                     + [f"{row['ms']}", f"{row.get('naive_ms', '–')}"]) + " |")
+        out.append(
+            "| "
+            + " | ".join(
+                [display_name(m)]
+                + [str(v) for t in TRACKS for v in row[t]]
+                + [f"{row['ms']}", f"{row.get('naive_ms', '–')}"]
+            )
+            + " |"
+        )
     checks = target_checks(cells)
     if checks:
         out += ["", "## Targets", ""] + [f"- {'PASS' if ok else 'MISS'}: {text}" for ok, text in checks]
@@ -653,8 +836,11 @@ def gp_margin(cells: Sequence[Cell]) -> dict | None:
     """The smallest margin of an MLP row below GP-20 over the cells (negative: it trails):
     {"mm", "model", "track", "speed"}, or None without both rows."""
     by = {(c.model, c.track, c.speed): c for c in cells}
-    margins = [(by[("gp20", c.track, c.speed)].mean_error_mm - c.mean_error_mm, c) for c in cells
-               if _MLP_RE.match(c.model) and ("gp20", c.track, c.speed) in by]
+    margins = [
+        (by[("gp20", c.track, c.speed)].mean_error_mm - c.mean_error_mm, c)
+        for c in cells
+        if _MLP_RE.match(c.model) and ("gp20", c.track, c.speed) in by
+    ]
     if not margins:
         return None
     mm, c = min(margins, key=lambda mc: mc[0])
@@ -669,8 +855,13 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
         n, m = by.get(("nominal", "circle", s)), by.get(("n3_32", "circle", s))
         if n and m:
             red = 100.0 * (1.0 - m.mean_error_mm / n.mean_error_mm)
-            checks.append((red >= 85.0, f"N-3-32 on the circle at {s:g} m/s: {m.mean_error_mm:.1f} mm vs Nominal "
-                                        f"{n.mean_error_mm:.1f} mm, {red:.1f} % lower (target >= 85 %)"))
+            checks.append(
+                (
+                    red >= 85.0,
+                    f"N-3-32 on the circle at {s:g} m/s: {m.mean_error_mm:.1f} mm vs Nominal "
+                    f"{n.mean_error_mm:.1f} mm, {red:.1f} % lower (target >= 85 %)",
+                )
+            )
     for base in ("gp20", "gp20_all"):
         for t in TRACKS:
             for s in sorted({c.speed for c in cells if c.track == t}):
@@ -680,18 +871,26 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                 for m in ("n3_32", "n4_64", "n5_128"):
                     c = by.get((m, t, s))
                     if c:
-                        checks.append((c.mean_error_mm <= gp.mean_error_mm,
-                                       f"{display_name(m)} <= {display_name(base)} on the {t} at {s:g} m/s: "
-                                       f"{c.mean_error_mm:.2f} vs {gp.mean_error_mm:.2f} mm (margin "
-                                       f"{gp.mean_error_mm - c.mean_error_mm:+.3f} mm)"
-                                       + (" (context, not a target)" if base != "gp20" else "")))
+                        checks.append(
+                            (
+                                c.mean_error_mm <= gp.mean_error_mm,
+                                f"{display_name(m)} <= {display_name(base)} on the {t} at {s:g} m/s: "
+                                f"{c.mean_error_mm:.2f} vs {gp.mean_error_mm:.2f} mm (margin "
+                                f"{gp.mean_error_mm - c.mean_error_mm:+.3f} mm)"
+                                + (" (context, not a target)" if base != "gp20" else ""),
+                            )
+                        )
     for name, limit in (("perfect", "target <= 5 mm"), ("exact", "<= 5 mm; context, not a target")):
         for t in TRACKS:
             for s in sorted({c.speed for c in cells if c.track == t and c.speed <= 7.0}):
                 c = by.get((name, t, s))
                 if c:
-                    checks.append((c.mean_error_mm <= 5.0, f"{display_name(name)} on the {t} at {s:g} m/s: "
-                                                           f"{c.mean_error_mm:.1f} mm ({limit})"))
+                    checks.append(
+                        (
+                            c.mean_error_mm <= 5.0,
+                            f"{display_name(name)} on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm ({limit})",
+                        )
+                    )
     return checks
 
 
@@ -699,8 +898,10 @@ def plot_tracks(flights: dict, out_dir, prefix: str = "eval") -> list[Path]:
     """One PNG per track: top views (reference and every model) per speed, and the position error
     over time below."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     out_dir = Path(out_dir)
     paths = []
     for t in TRACKS:
@@ -739,6 +940,7 @@ def plot_tracks(flights: dict, out_dir, prefix: str = "eval") -> list[Path]:
 # ================================================================================================
 # CLI entry
 
+
 def _speeds(values) -> list[float]:
     out = []
     for v in values:
@@ -761,7 +963,8 @@ def main(a) -> int:
     torch.set_num_threads(1)
     cfg = load_config(a.config or ROOT / "configs" / "quad_paper.toml")
     from .learn import load_plant
-    plant_meta = plant_description(load_plant(a.plant, cfg, SEED), a.plant)    # a bad --plant fails here
+
+    plant_meta = plant_description(load_plant(a.plant, cfg, SEED), a.plant)  # a bad --plant fails here
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
     if not models:
@@ -771,25 +974,42 @@ def main(a) -> int:
         if t not in TRACKS:
             raise ConfigError(f"track: expected one of {', '.join(TRACKS)}, got {t!r}")
     speeds = _speeds(a.speed) if a.speed else (list(QUICK_SPEEDS if a.quick else SPEEDS) if table else [7.0])
-    custom = None                                  # --trajectory: (track name, reference)
+    custom = None  # --trajectory: (track name, reference)
     if getattr(a, "trajectory", None):
         if table or a.track or a.speed:
-            raise ConfigError("eval: --trajectory flies the one reference of its file; give it without --table, "
-                              "--quick, --track and --speed")
+            raise ConfigError(
+                "eval: --trajectory flies the one reference of its file; give it without --table, "
+                "--quick, --track and --speed"
+            )
         from .tabulated import read_trajectory_csv
+
         traj = read_trajectory_csv(a.trajectory, cfg.airframe)
         custom = (Path(a.trajectory).name, traj)
         tracks, speeds = [custom[0]], [round(float(traj.v_avg), 3)]
     quick = bool(a.quick)
     work = Path(a.work) if a.work else Path("generated") / ("eval_quick" if quick else "eval")
-    mlp_inputs = ("auto" if a.mlp_inputs is None else None if a.mlp_inputs == "config"
-                  else tuple(p.strip() for p in a.mlp_inputs.split(",") if p.strip()))
-    ev = Evaluation(cfg, work, data=a.data, samples=a.samples or (6000 if quick else SAMPLES),
-                    max_epochs=a.max_epochs or (40 if quick else MAX_EPOCHS), patience=10 if quick else 50,
-                    mlp_inputs=mlp_inputs,
-                    gp_iters=150 if quick else 300, seed=a.seed, retrain=a.retrain, progress=not a.no_progress,
-                    plant=a.plant,
-                    log=lambda s: print(s, file=sys.stderr))
+    mlp_inputs = (
+        "auto"
+        if a.mlp_inputs is None
+        else None
+        if a.mlp_inputs == "config"
+        else tuple(p.strip() for p in a.mlp_inputs.split(",") if p.strip())
+    )
+    ev = Evaluation(
+        cfg,
+        work,
+        data=a.data,
+        samples=a.samples or (6000 if quick else SAMPLES),
+        max_epochs=a.max_epochs or (40 if quick else MAX_EPOCHS),
+        patience=10 if quick else 50,
+        mlp_inputs=mlp_inputs,
+        gp_iters=150 if quick else 300,
+        seed=a.seed,
+        retrain=a.retrain,
+        progress=not a.no_progress,
+        plant=a.plant,
+        log=lambda s: print(s, file=sys.stderr),
+    )
     workers = a.jobs if a.jobs is not None else min(2, os.cpu_count() or 1)
     if workers < 1:
         raise ConfigError(f"jobs: expected a number of processes >= 1, got {workers}")
@@ -801,6 +1021,7 @@ def main(a) -> int:
     t_fly = time.perf_counter()
     cells, flights, plants = [], {}, {}
     from tqdm import tqdm
+
     jobs = [(n, t, s) for n in entries for t in tracks for s in speeds]
     bar = tqdm(total=len(jobs), desc="eval", unit="flight", disable=a.no_progress, leave=False, file=sys.stderr)
     for name, e in entries.items():
@@ -810,9 +1031,18 @@ def main(a) -> int:
                 seed = SEED if custom else cell_seed(t, s)
                 plant = cell_plant(e, a.plant, cfg, seed)
                 plants[name] = plant_description(plant, "perfect" if e.plant == "perfect" else a.plant)
-                cell, f = fly_cell(solver, name, t, s, speed_def=a.speed_def, duration=a.duration,
-                                   airframe=cfg.airframe, plant=plant, seed=seed,
-                                   traj=custom[1] if custom else None)
+                cell, f = fly_cell(
+                    solver,
+                    name,
+                    t,
+                    s,
+                    speed_def=a.speed_def,
+                    duration=a.duration,
+                    airframe=cfg.airframe,
+                    plant=plant,
+                    seed=seed,
+                    traj=custom[1] if custom else None,
+                )
                 cells.append(cell)
                 flights[(name, t, s)] = f
                 bar.update(1)
@@ -827,28 +1057,54 @@ def main(a) -> int:
                     f.to_rosbag2(Path(a.log_bag) / stem, CONTROL_DT)
                 if a.plot:
                     from .experiment import plot_flight
+
                     Path(a.plot).mkdir(parents=True, exist_ok=True)
-                    plot_flight(f, Path(a.plot) / f"eval_{name}_{t}_{s:g}.png",
-                                title=f"{display_name(name)}: {t} {s:g} m/s")
+                    plot_flight(
+                        f, Path(a.plot) / f"eval_{name}_{t}_{s:g}.png", title=f"{display_name(name)}: {t} {s:g} m/s"
+                    )
     bar.close()
     wall = time.perf_counter() - t_start
     meta = {
         "command": command_line() or "nmpcgen eval (from Python)",
-        "nmpcgen_version": __version__, "torch": torch.__version__, "machine": _machine(),
-        "config": {"source": repo_path(cfg.source), "sha256": cfg.sha256()}, "speed_def": a.speed_def, "heading": "zero_rate",
-        "trajectory": ({"file": repo_path(a.trajectory), "repr": repr(custom[1]), "columns": custom[1].columns,
-                        "speed": "the column's speed is the reference's measured v_avg [m/s]"} if custom else None),
-        "control_dt": CONTROL_DT, "plant": plant_meta,
-        "wall_s": wall, "flight_s": time.perf_counter() - t_fly, "timings": ev.timings, "quick": quick,
-        "train_processes": workers, "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
-        "models": {n: {"display": display_name(n), "path": repo_path(e.path),
-                       "plant": plants.get(n),
-                       "residual": {"inputs": list(e.config.residual.inputs),
-                                    "outputs": list(e.config.residual.outputs)}, **e.info}
-                   for n, e in entries.items()},
+        "nmpcgen_version": __version__,
+        "torch": torch.__version__,
+        "machine": _machine(),
+        "config": {"source": repo_path(cfg.source), "sha256": cfg.sha256()},
+        "speed_def": a.speed_def,
+        "heading": "zero_rate",
+        "trajectory": (
+            {
+                "file": repo_path(a.trajectory),
+                "repr": repr(custom[1]),
+                "columns": custom[1].columns,
+                "speed": "the column's speed is the reference's measured v_avg [m/s]",
+            }
+            if custom
+            else None
+        ),
+        "control_dt": CONTROL_DT,
+        "plant": plant_meta,
+        "wall_s": wall,
+        "flight_s": time.perf_counter() - t_fly,
+        "timings": ev.timings,
+        "quick": quick,
+        "train_processes": workers,
+        "loss_weights": list(ev.loss_weights) if ev.loss_weights is not None else None,
+        "models": {
+            n: {
+                "display": display_name(n),
+                "path": repo_path(e.path),
+                "plant": plants.get(n),
+                "residual": {"inputs": list(e.config.residual.inputs), "outputs": list(e.config.residual.outputs)},
+                **e.info,
+            }
+            for n, e in entries.items()
+        },
     }
-    naive_path = next((p for p in (Path(a.out) / "scaling.json", ROOT / "benchmarks" / "results" / "scaling.json")
-                       if p.is_file()), None)
+    naive_path = next(
+        (p for p in (Path(a.out) / "scaling.json", ROOT / "benchmarks" / "results" / "scaling.json") if p.is_file()),
+        None,
+    )
     if naive_path is not None:
         meta["naive_ms"] = naive_timings(naive_path, entries)
         meta["naive_source"] = repo_path(naive_path)
@@ -890,10 +1146,16 @@ def naive_timings(path, entries) -> dict:
         m = _MLP_RE.match(name)
         if not m:
             continue
-        found = {r.get("variant"): r for r in records
-                 if r.get("method") == "naive" and r.get("status") == "ok" and r.get("layers") == int(m[1])
-                 and r.get("plant", "quadrotor") == "quadrotor"
-                 and r.get("width") == int(m[2]) and isinstance(r.get("step_us"), (int, float))}
+        found = {
+            r.get("variant"): r
+            for r in records
+            if r.get("method") == "naive"
+            and r.get("status") == "ok"
+            and r.get("layers") == int(m[1])
+            and r.get("plant", "quadrotor") == "quadrotor"
+            and r.get("width") == int(m[2])
+            and isinstance(r.get("step_us"), (int, float))
+        }
         for variant in ("casadi-backend", "mx-codegen"):
             if variant in found:
                 out[name] = {"ms": 1e-3 * float(found[variant]["step_us"]), "variant": variant}
@@ -904,7 +1166,7 @@ def naive_timings(path, entries) -> dict:
 #: What each error field of a cell (JSON ``cells``) measures; written beside them as ``metrics``.
 METRICS = {
     "mean_error_mm": "mean Euclidean position error over the flight, mean_t |p(t) - p_ref(t)| [mm]; what the "
-                     "paper's tables report and call RMSE",
+    "paper's tables report and call RMSE",
     "rmse_mm": "root mean square of the Euclidean position error, sqrt(mean_t |p(t) - p_ref(t)|^2) [mm]",
     "max_error_mm": "largest Euclidean position error of the flight [mm]",
     "step_mean_ms": "mean solver step (network + QP preparation + feedback) [ms]",
@@ -913,15 +1175,25 @@ METRICS = {
 
 def _write_json(path: Path, cells, meta) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"meta": meta, "metrics": METRICS, "cells": [dataclasses.asdict(c) for c in cells],
-                                "paper_table_iii": PAPER_TABLE_III,
-                                "targets": [{"pass": ok, "check": text} for ok, text in target_checks(cells)]},
-                               indent=1, default=str))
+    path.write_text(
+        json.dumps(
+            {
+                "meta": meta,
+                "metrics": METRICS,
+                "cells": [dataclasses.asdict(c) for c in cells],
+                "paper_table_iii": PAPER_TABLE_III,
+                "targets": [{"pass": ok, "check": text} for ok, text in target_checks(cells)],
+            },
+            indent=1,
+            default=str,
+        )
+    )
 
 
 def _machine() -> str:
     try:
         import os
+
         cpus = os.cpu_count()
     except Exception:  # pragma: no cover
         cpus = "?"
@@ -941,8 +1213,10 @@ def _margin_note(meta: dict) -> str:
         return ""
     where = f"{display_name(m['model'])} on the {m['speed']:g} m/s {m['track']}"
     if m["mm"] >= 0:
-        return (f"The smallest margin below GP-20 is {m['mm']:.3f} mm ({where}); margins under the spread over "
-                "plant seeds (0.1-0.2 mm) are ties, not wins. ")
+        return (
+            f"The smallest margin below GP-20 is {m['mm']:.3f} mm ({where}); margins under the spread over "
+            "plant seeds (0.1-0.2 mm) are ties, not wins. "
+        )
     return f"The MLPs trail GP-20 by up to {-m['mm']:.3f} mm ({where}). "
 
 
@@ -958,22 +1232,30 @@ def _fit_note(meta: dict) -> str:
 
 def _notes(meta: dict, ev: Evaluation) -> list[str]:
     notes = [
-        "Speed labels: " + ("the paper's code's nominal v_max (angular acceleration 0.25 v_max / r, 2 s "
-                            "coasting phases; the circle peaks at 1.07 v_max), not v_avg: a 5 m circle at v_avg = 12 m/s would need ~25 m/s peak speed and "
-                            "~127 m/s² of centripetal acceleration, beyond the airframe's 80 N. With this reading "
-                            "our Nominal row matches the paper's to within a few mm, so it is what the paper's "
-                            "numbers were measured on. The measured v_avg and peak speed of every column are in "
-                            "the speeds table; on the lemniscate the peak reaches 1.5x the label, and from 9.5 m/s "
-                            "on its reference rotor thrusts leave [0, 1] (hence Perfect's larger errors there, "
-                            "as in the paper)." if meta["speed_def"] == "paper" else
-                            "the true peak path speed of the reference (trajectories.circle/lemniscate with "
-                            "v_max); the paper's code uses them as a nominal v_max with 2 s coasting phases."),
+        "Speed labels: "
+        + (
+            "the paper's code's nominal v_max (angular acceleration 0.25 v_max / r, 2 s "
+            "coasting phases; the circle peaks at 1.07 v_max), not v_avg: a 5 m circle at v_avg = 12 m/s would need ~25 m/s peak speed and "
+            "~127 m/s² of centripetal acceleration, beyond the airframe's 80 N. With this reading "
+            "our Nominal row matches the paper's to within a few mm, so it is what the paper's "
+            "numbers were measured on. The measured v_avg and peak speed of every column are in "
+            "the speeds table; on the lemniscate the peak reaches 1.5x the label, and from 9.5 m/s "
+            "on its reference rotor thrusts leave [0, 1] (hence Perfect's larger errors there, "
+            "as in the paper)."
+            if meta["speed_def"] == "paper"
+            else "the true peak path speed of the reference (trajectories.circle/lemniscate with "
+            "v_max); the paper's code uses them as a nominal v_max with 2 s coasting phases."
+        ),
         "Heading 'zero_rate' (no rotation about body z, as the paper's code does): with 'yaw0' the reference "
         "thrusts leave [0, 1] from about v_avg = 4.5 m/s.",
-        ("Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
-         "none of them)" if meta["plant"]["spec"] == "simplified" else
-         f"Plant: {meta['plant']['name']} ({meta['plant']['spec']}: {meta['plant']['repr']}; the Perfect row: "
-         "the disturbance-free simulator)") + "; controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
+        (
+            "Plant: SimplifiedSim with drag, force/torque noise and motor noise, RK4 at 0.5 ms (the Perfect row: "
+            "none of them)"
+            if meta["plant"]["spec"] == "simplified"
+            else f"Plant: {meta['plant']['name']} ({meta['plant']['spec']}: {meta['plant']['repr']}; the Perfect row: "
+            "the disturbance-free simulator)"
+        )
+        + "; controller at 50 Hz (one RTI step per control period, N = 10, dt = 0.1 s); every model "
         "flies the same seeded plant noise per column.",
         "Perfect: as the paper's code builds its Perfect entry (comparative_experiment.py: perfect_sim_options "
         "switch drag, noise, motor noise and payload off, and no model is loaded): the nominal controller in the "
@@ -992,17 +1274,26 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "three RTI iterations per control step give 9.1 / 9.1 mm, so neither saturation nor the RTI lag is "
         "the cause.",
         "Learned models: residual outputs a_body; inputs v_body for the GPs (configs/quad_paper.toml), "
-        + ", ".join(ev.mlp_cfg.residual.inputs) + " for the MLPs"
-        + (" (the rotor commands as well, as the paper's code gives its MLPs: u_inp; `nmpcgen eval "
-           "--mlp-inputs config` keeps the config's)" if ev.mlp_cfg is not ev.cfg else "")
+        + ", ".join(ev.mlp_cfg.residual.inputs)
+        + " for the MLPs"
+        + (
+            " (the rotor commands as well, as the paper's code gives its MLPs: u_inp; `nmpcgen eval "
+            "--mlp-inputs config` keeps the config's)"
+            if ev.mlp_cfg is not ev.cfg
+            else ""
+        )
         + f"; data from `nmpcgen collect` ({ev.data_path}{_samples(ev)}): the nominal solver flying through "
         "random targets 1.5-4.5 m apart at cruise speeds of 1.5-18 m/s; each label (the disturbance averaged over "
         "a 20 ms step) paired with the mid-step state, in its body frame (paired with the step start, as before, "
         "the body frame's rotation during the step scatters the labels by 0.06 m/s² RMS per horizontal axis "
         "around the true drag, against 0.002 m/s² now). MLPs: Adam (lr 1e-4, batch 64), MSE of the normalised "
         "targets "
-        + (f"weighted {' / '.join(f'{w:g}' for w in ev.loss_weights)} per output x / y / z (`nmpcgen train "
-           "--loss-weights`; see the next note)" if ev.loss_weights is not None else "(equal weights)")
+        + (
+            f"weighted {' / '.join(f'{w:g}' for w in ev.loss_weights)} per output x / y / z (`nmpcgen train "
+            "--loss-weights`; see the next note)"
+            if ev.loss_weights is not None
+            else "(equal weights)"
+        )
         + f", early stopping (patience {ev.patience}, at most {ev.max_epochs} epochs) on the geometric mean of the "
         "per-output validation MSEs, weights averaged (exponential moving average, decay 0.999 per step; validated "
         "and kept). GP-20 = one sparse GP per output axis on its own velocity axis (the literature's per-axis GPs), "
@@ -1010,7 +1301,10 @@ def _notes(meta: dict, ev: Evaluation) -> list[str]:
         "every GP's input (ARD length scales).",
         "GP-20 and the MLPs. The simulator's drag is separable per body axis, which is exactly the per-axis GP's "
         "structure. RMS model error against the simulator's true drag on the dataset's states (x, y) [m/s²]: "
-        + _fit_note(meta) + ". " + _margin_note(meta) + "Three departures from the paper's recipe "
+        + _fit_note(meta)
+        + ". "
+        + _margin_note(meta)
+        + "Three departures from the paper's recipe "
         "bring the MLPs to or below GP-20, each measured on this task. (1) The commands as inputs. The body-z label carries the motor noise's "
         "thrust loss, which depends on u: with v_body alone it differs from the true drag by 0.24 m/s² RMS "
         "(x and y: 0.002), and the MLPs learn it as the training flights' average over the commands. With v_body "

@@ -4,6 +4,7 @@
 returns what a person would look at: the flown and reference positions, the commands, the
 tracking error and the per-phase step times.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -16,25 +17,27 @@ CONTROL_DT = 0.02
 
 @dataclass
 class Flight:
-    t: np.ndarray            # (T,) time of each control step [s]
-    x: np.ndarray            # (T+1, 13) flown states
-    u: np.ndarray            # (T, 4) commands
-    x_ref: np.ndarray        # (T+1, 13) reference states at the same times
-    step_us: np.ndarray      # (T,) solver step: network + prepare + feedback [us]
+    t: np.ndarray  # (T,) time of each control step [s]
+    x: np.ndarray  # (T+1, 13) flown states
+    u: np.ndarray  # (T, 4) commands
+    x_ref: np.ndarray  # (T+1, 13) reference states at the same times
+    step_us: np.ndarray  # (T,) solver step: network + prepare + feedback [us]
     phase_us: dict = field(default_factory=dict)  # name -> (T,) [us]
-    failures: int = 0        # feedback steps that returned a non-OK status
-    status: np.ndarray | None = None   # (T,) the solver's status of each step (0: OK)
-    u_ref: np.ndarray | None = None    # (T, 4) the reference's inputs at each step
+    failures: int = 0  # feedback steps that returned a non-OK status
+    status: np.ndarray | None = None  # (T,) the solver's status of each step (0: OK)
+    u_ref: np.ndarray | None = None  # (T, 4) the reference's inputs at each step
 
     def to_csv(self, path, control_dt: float | None = None):
         """Write the flight as CSV (columns: :data:`nmpcgen.lab.logs.CSV_COLUMNS` and
         :data:`nmpcgen.lab.logs.CSV_EXPORT_EXTRA`); returns the path."""
         from .logs import write_flight_csv
+
         return write_flight_csv(self, path, control_dt)
 
     def to_rosbag2(self, path, control_dt: float | None = None, start_ns: int = 0):
         """Write the flight as a ROS 2 bag (topics: :data:`nmpcgen.lab.logs.BAG_TOPICS`); returns the path."""
         from .logs import write_flight_rosbag2
+
         return write_flight_rosbag2(self, path, control_dt, start_ns)
 
     @property
@@ -49,12 +52,14 @@ class Flight:
     @property
     def rmse(self) -> float:
         """Root-mean-square Euclidean position error [m]."""
-        return float(np.sqrt(np.mean(self.position_error ** 2)))
+        return float(np.sqrt(np.mean(self.position_error**2)))
 
     def summary(self) -> str:
-        return (f"mean Euclidean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
-                f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
-                f"failures {self.failures}")
+        return (
+            f"mean Euclidean error {1000 * self.mean_error:.1f} mm, RMSE {1000 * self.rmse:.1f} mm, step "
+            f"median {np.median(self.step_us):.0f} us / max {self.step_us.max():.0f} us, "
+            f"failures {self.failures}"
+        )
 
 
 def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
@@ -63,8 +68,9 @@ def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
     return np.hstack([X, U])
 
 
-def fly(solver, plant, traj, duration: float | None = None, control_dt: float = CONTROL_DT,
-        x0=None, warmup: int = 0) -> Flight:
+def fly(
+    solver, plant, traj, duration: float | None = None, control_dt: float = CONTROL_DT, x0=None, warmup: int = 0
+) -> Flight:
     """Fly ``traj`` with ``solver`` in ``plant`` for ``duration`` seconds (default: the
     trajectory's), commanding every ``control_dt`` seconds.
 
@@ -79,8 +85,9 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
     xr0, _ = traj.sample(0.0)
     x = np.array(plant.reset(np.array(xr0 if x0 is None else x0, dtype=float)), dtype=float)
     if x.shape != (13,) or not np.all(np.isfinite(x)):
-        raise ValueError(f"plant.reset: expected the start state, a finite array of shape (13,), got "
-                         f"shape {x.shape}: {x.tolist()}")
+        raise ValueError(
+            f"plant.reset: expected the start state, a finite array of shape (13,), got shape {x.shape}: {x.tolist()}"
+        )
     solver.reset(x)
     for _ in range(warmup):
         solver.set_reference(reference_window(traj, 0.0, solver.dt, solver.N))
@@ -115,16 +122,26 @@ def fly(solver, plant, traj, duration: float | None = None, control_dt: float = 
             ts.append(t)
     finally:
         solver.raise_on_error = raise_before
-    return Flight(np.array(ts), np.array(xs), np.array(us), np.array(refs), np.array(step_us),
-                  {k: np.array(v) for k, v in phases.items()}, failures, np.array(statuses, dtype=np.int64),
-                  np.array(u_refs).reshape(-1, 4))
+    return Flight(
+        np.array(ts),
+        np.array(xs),
+        np.array(us),
+        np.array(refs),
+        np.array(step_us),
+        {k: np.array(v) for k, v in phases.items()},
+        failures,
+        np.array(statuses, dtype=np.int64),
+        np.array(u_refs).reshape(-1, 4),
+    )
 
 
 def plot_flight(flight: Flight, path, title: str = "") -> None:
     """Top view of reference and flown path, and the error over time, as a PNG."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
     a.plot(flight.x_ref[:, 0], flight.x_ref[:, 1], "k--", lw=1, label="reference")
     a.plot(flight.x[:, 0], flight.x[:, 1], "C0", lw=1.5, label="flown")

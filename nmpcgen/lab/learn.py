@@ -50,6 +50,7 @@ Training (:func:`train_mlp`, :func:`train_module`, :func:`fit_gp`)
     points from k-means, hyperparameters and inducing points fit with torch), exported as the
     TorchScript module :class:`SparseGPResidual`, which the compiler linearises with autograd.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -78,21 +79,52 @@ from .sim import SimplifiedSim, nominal_dynamics, rotation_matrix
 from .trajectories import Trajectory
 
 __all__ = [
-    "DatasetError", "Dataset", "TargetFlight", "feature_names", "target_names", "features", "labels",
-    "collect", "plant_settings", "train_mlp", "train_module", "load_factory", "fit_gp",
-    "SparseGPResidual", "Normalised", "plot_report", "save_model", "LABEL_SUBSTEPS", "DATASET_FORMAT",
-    "LABEL_PAIRING", "PAIRINGS", "midpoint_states", "training_features", "load_plant", "check_plant",
-    "plant_name", "make_plant", "PLANT_KINDS",
+    "DatasetError",
+    "Dataset",
+    "TargetFlight",
+    "feature_names",
+    "target_names",
+    "features",
+    "labels",
+    "collect",
+    "plant_settings",
+    "train_mlp",
+    "train_module",
+    "load_factory",
+    "fit_gp",
+    "SparseGPResidual",
+    "Normalised",
+    "plot_report",
+    "save_model",
+    "LABEL_SUBSTEPS",
+    "DATASET_FORMAT",
+    "LABEL_PAIRING",
+    "PAIRINGS",
+    "midpoint_states",
+    "training_features",
+    "load_plant",
+    "check_plant",
+    "plant_name",
+    "make_plant",
+    "PLANT_KINDS",
 ]
 
-LABEL_SUBSTEPS = 4        #: RK4 substeps of the nominal prediction over one control step
-DATASET_FORMAT = 1        #: version of the .npz layout written by :meth:`Dataset.save`
-BLOCK_SECONDS = 1.0       #: length of the flight blocks that the validation split draws [s]
-PAIRINGS = ("midpoint", "start")   #: which state of a step its label is paired with (see the module docstring)
-LABEL_PAIRING = "midpoint"         #: the pairing of new datasets and of relabelling
+LABEL_SUBSTEPS = 4  #: RK4 substeps of the nominal prediction over one control step
+DATASET_FORMAT = 1  #: version of the .npz layout written by :meth:`Dataset.save`
+BLOCK_SECONDS = 1.0  #: length of the flight blocks that the validation split draws [s]
+PAIRINGS = ("midpoint", "start")  #: which state of a step its label is paired with (see the module docstring)
+LABEL_PAIRING = "midpoint"  #: the pairing of new datasets and of relabelling
 
-_AXES = {"v_body": "xyz", "v_world": "xyz", "w": "xyz", "q": "wxyz", "u": "0123",
-         "a_body": "xyz", "a_world": "xyz", "alpha_body": "xyz"}
+_AXES = {
+    "v_body": "xyz",
+    "v_world": "xyz",
+    "w": "xyz",
+    "q": "wxyz",
+    "u": "0123",
+    "a_body": "xyz",
+    "a_world": "xyz",
+    "alpha_body": "xyz",
+}
 
 
 class DatasetError(ConfigError):
@@ -102,6 +134,7 @@ class DatasetError(ConfigError):
 
 # ================================================================================================
 # Features and labels
+
 
 def feature_names(res: ResidualConfig) -> list[str]:
     """Names of the network inputs, e.g. ``['v_body_x', 'v_body_y', 'v_body_z']``."""
@@ -161,8 +194,16 @@ def training_features(x, u, x_next, res: ResidualConfig, pairing: str = LABEL_PA
     return features(midpoint_states(x, x_next) if pairing == "midpoint" else x, u, res)
 
 
-def labels(x, u, x_next, dt, res: ResidualConfig, airframe: Airframe | None = None,
-           substeps: int = LABEL_SUBSTEPS, pairing: str = LABEL_PAIRING) -> np.ndarray:
+def labels(
+    x,
+    u,
+    x_next,
+    dt,
+    res: ResidualConfig,
+    airframe: Airframe | None = None,
+    substeps: int = LABEL_SUBSTEPS,
+    pairing: str = LABEL_PAIRING,
+) -> np.ndarray:
     """Residual labels (n, n_out): ``(x_next - x_pred) / dt`` in each output block's frame, with
     ``x_pred`` the nominal RK4 prediction over ``dt``; body-frame blocks in the frame of the
     mid-step state (``pairing="midpoint"``) or of the step start (``"start"``), see the module
@@ -207,15 +248,17 @@ def _rk4_batch(x, u, h, airframe):
 # ================================================================================================
 # Target flights for collection
 
+
 def _bspline_matrix(p: int = 5) -> np.ndarray:
     """(p+1, p+1) matrix M of the uniform B-spline of degree p: on a segment with local time
     tau in [0, 1), ``point = sum_n tau^n (M @ P)[n]`` for its p+1 control points P."""
     M = np.zeros((p + 1, p + 1))
     for j in range(p + 1):
-        m = p - j                      # B_j(tau) = N(tau + p - j), N the cardinal B-spline
+        m = p - j  # B_j(tau) = N(tau + p - j), N the cardinal B-spline
         for k in range(m + 1):
-            M[:, j] += ((-1) ** k * math.comb(p + 1, k) / math.factorial(p)
-                        * np.polynomial.polynomial.polypow([m - k, 1.0], p))
+            M[:, j] += (
+                (-1) ** k * math.comb(p + 1, k) / math.factorial(p) * np.polynomial.polynomial.polypow([m - k, 1.0], p)
+            )
     return M
 
 
@@ -246,12 +289,22 @@ class TargetFlight(Trajectory):
     :func:`collect`.
     """
 
-    def __init__(self, duration: float, seed: int | None = None, *,
-                 speed_range: Sequence[float] = (1.5, 18.0), chunk_seconds: Sequence[float] = (4.0, 10.0),
-                 targets_per_chunk: Sequence[int] = (1, 60),
-                 min_distance: float = 1.5, max_distance: float = 4.5, max_acceleration: float = 30.0,
-                 start: Sequence[float] = (0.0, 0.0, 1.0), radius: float = 30.0,
-                 airframe: Airframe | None = None, heading: str = "zero_rate"):
+    def __init__(
+        self,
+        duration: float,
+        seed: int | None = None,
+        *,
+        speed_range: Sequence[float] = (1.5, 18.0),
+        chunk_seconds: Sequence[float] = (4.0, 10.0),
+        targets_per_chunk: Sequence[int] = (1, 60),
+        min_distance: float = 1.5,
+        max_distance: float = 4.5,
+        max_acceleration: float = 30.0,
+        start: Sequence[float] = (0.0, 0.0, 1.0),
+        radius: float = 30.0,
+        airframe: Airframe | None = None,
+        heading: str = "zero_rate",
+    ):
         duration = float(duration)
         if not duration > 0:
             raise ValueError(f"duration: expected a positive number of seconds, got {duration!r}")
@@ -262,17 +315,24 @@ class TargetFlight(Trajectory):
         if not 1 <= n_lo <= n_hi:
             raise ValueError(f"targets_per_chunk: expected 1 <= low <= high, got {tuple(targets_per_chunk)!r}")
         if not 0 < min_distance <= max_distance:
-            raise ValueError(f"min_distance, max_distance: expected 0 < min <= max, got "
-                             f"{min_distance!r}, {max_distance!r}")
+            raise ValueError(
+                f"min_distance, max_distance: expected 0 < min <= max, got {min_distance!r}, {max_distance!r}"
+            )
         self.seed = seed
         c_lo, c_hi = (float(v) for v in chunk_seconds)
         if not 0 < c_lo <= c_hi:
             raise ValueError(f"chunk_seconds: expected 0 < low <= high [s], got {tuple(chunk_seconds)!r}")
-        self.settings = {"speed_range": [lo, hi], "chunk_seconds": [c_lo, c_hi],
-                         "targets_per_chunk": [n_lo, n_hi],
-                         "min_distance": float(min_distance), "max_distance": float(max_distance),
-                         "max_acceleration": float(max_acceleration), "start": [float(s) for s in start],
-                         "radius": float(radius), "heading": heading}
+        self.settings = {
+            "speed_range": [lo, hi],
+            "chunk_seconds": [c_lo, c_hi],
+            "targets_per_chunk": [n_lo, n_hi],
+            "min_distance": float(min_distance),
+            "max_distance": float(max_distance),
+            "max_acceleration": float(max_acceleration),
+            "start": [float(s) for s in start],
+            "radius": float(radius),
+            "heading": heading,
+        }
         rng = np.random.default_rng(seed)
         home = np.asarray(start, dtype=float)
         point = home.copy()
@@ -290,14 +350,12 @@ class TargetFlight(Trajectory):
             for _ in range(n):
                 # the spacing wanders slowly: a jump from 1.5 to 4.5 m at 0.2 s per target would
                 # ask for a 75 m/s² change of speed
-                d = float(np.clip(d + rng.normal(0.0, 0.1 * (max_distance - min_distance)),
-                                  min_distance, max_distance))
+                d = float(np.clip(d + rng.normal(0.0, 0.1 * (max_distance - min_distance)), min_distance, max_distance))
                 turn = min(math.pi, max_acceleration * h * h / max(d, 1e-9))
                 direction = self._direction(rng, direction, pts[-1], home, radius, turn)
                 pts.append(pts[-1] + d * direction)
-            ctrl = np.array([pts[0]] * 5 + pts + [pts[-1]] * 5)       # rest at both ends
-            seg = np.einsum("nj,sjk->snk", _BSPLINE,
-                            np.stack([ctrl[i:i + 6] for i in range(len(ctrl) - 5)]))
+            ctrl = np.array([pts[0]] * 5 + pts + [pts[-1]] * 5)  # rest at both ends
+            seg = np.einsum("nj,sjk->snk", _BSPLINE, np.stack([ctrl[i : i + 6] for i in range(len(ctrl) - 5)]))
             h = self._feasible_step(seg, h, max_acceleration, airframe)
             coeffs.append(seg)
             starts.append(t + h * np.arange(len(seg)))
@@ -305,9 +363,9 @@ class TargetFlight(Trajectory):
             t += h * len(seg)
             self.targets.extend(pts[1:])
             point = pts[-1]
-        self._coeffs = np.concatenate(coeffs)            # (S, 6, 3) polynomial coefficients in tau
-        self._seg_start = np.concatenate(starts)         # (S,)
-        self._seg_h = np.concatenate(steps)              # (S,)
+        self._coeffs = np.concatenate(coeffs)  # (S, 6, 3) polynomial coefficients in tau
+        self._seg_start = np.concatenate(starts)  # (S,)
+        self._seg_h = np.concatenate(steps)  # (S,)
         self.n_chunks = len(coeffs)
         super().__init__(t, airframe, heading)
 
@@ -324,10 +382,10 @@ class TargetFlight(Trajectory):
             perp /= np.linalg.norm(perp) + 1e-12
             angle = rng.uniform(0.0, turn)
             d = math.cos(angle) * previous + math.sin(angle) * perp
-            d[2] *= 0.5                                   # damp climbs and dives
+            d[2] *= 0.5  # damp climbs and dives
             away = point - home
             dist = float(np.linalg.norm(away))
-            if dist > radius:                             # bend towards home, within the turn limit
+            if dist > radius:  # bend towards home, within the turn limit
                 d = d - min(turn, 0.5) * away / dist
         return d / np.linalg.norm(d)
 
@@ -338,9 +396,10 @@ class TargetFlight(Trajectory):
         h = np.broadcast_to(np.asarray(h, dtype=float), tau.shape)
         out = np.empty((5, len(tau), 3))
         for k in range(5):
-            powers = np.stack([_FALLING[k, n] * (tau ** (n - k) if n >= k else np.zeros_like(tau))
-                               for n in range(6)], axis=-1)                  # (n, 6)
-            out[k] = np.einsum("tn,tnk->tk", powers, coeffs) / (h ** k)[:, None]
+            powers = np.stack(
+                [_FALLING[k, n] * (tau ** (n - k) if n >= k else np.zeros_like(tau)) for n in range(6)], axis=-1
+            )  # (n, 6)
+            out[k] = np.einsum("tn,tnk->tk", powers, coeffs) / (h**k)[:, None]
         return out
 
     def _feasible_step(self, seg: np.ndarray, h: float, max_acceleration: float, airframe) -> float:
@@ -349,6 +408,7 @@ class TargetFlight(Trajectory):
         no twist) within [-0.1, 1.1]; a reference far outside leaves the nominal controller
         tumbling instead of collecting data."""
         from .trajectories import flat_reference
+
         tau = np.tile(np.linspace(0.0, 1.0, 12), len(seg))
         c = np.repeat(seg, 12, axis=0)
         for _ in range(60):
@@ -358,7 +418,7 @@ class TargetFlight(Trajectory):
                     _, u = flat_reference(d, airframe, heading="zero_rate", twist=np.zeros(len(tau)))
                     if u.min() >= -0.1 and u.max() <= 1.1:
                         return h
-                except ValueError:      # thrust vanishes somewhere: slow down
+                except ValueError:  # thrust vanishes somewhere: slow down
                     pass
             h *= 1.1
         return h
@@ -370,8 +430,10 @@ class TargetFlight(Trajectory):
         return self._derivatives(self._coeffs[i], h, tau)
 
     def __repr__(self) -> str:
-        return (f"TargetFlight(seed={self.seed!r}, {len(self.targets)} targets in {self.n_chunks} chunks; "
-                f"duration={self.duration:.4g} s)")
+        return (
+            f"TargetFlight(seed={self.seed!r}, {len(self.targets)} targets in {self.n_chunks} chunks; "
+            f"duration={self.duration:.4g} s)"
+        )
 
 
 # ================================================================================================
@@ -412,9 +474,17 @@ class Dataset:
         return len(self.x)
 
     def _fields(self) -> dict:
-        return {"x": self.x, "u": self.u, "x_next": self.x_next, "dt": self.dt, "z": self.z, "y": self.y,
-                "segment": self.segment, "feature_names": np.asarray(self.feature_names, dtype=str),
-                "target_names": np.asarray(self.target_names, dtype=str)}
+        return {
+            "x": self.x,
+            "u": self.u,
+            "x_next": self.x_next,
+            "dt": self.dt,
+            "z": self.z,
+            "y": self.y,
+            "segment": self.segment,
+            "feature_names": np.asarray(self.feature_names, dtype=str),
+            "target_names": np.asarray(self.target_names, dtype=str),
+        }
 
     # -- files ---------------------------------------------------------------------------------
     def save(self, path) -> Path:
@@ -440,14 +510,20 @@ class Dataset:
                 data = {k: npz[k] for k in npz.files}
         except Exception as exc:  # zipfile, pickle refusal, truncated file ...
             raise DatasetError(f"{where}: not a readable .npz dataset ({type(exc).__name__}: {exc})") from None
-        missing = [k for k in ("x", "u", "x_next", "dt", "z", "y", "feature_names", "target_names",
-                               "provenance") if k not in data]
+        missing = [
+            k
+            for k in ("x", "u", "x_next", "dt", "z", "y", "feature_names", "target_names", "provenance")
+            if k not in data
+        ]
         if missing:
-            raise DatasetError(f"{where}: missing field(s) {', '.join(missing)}; found {sorted(data)}. "
-                               f"Write datasets with nmpcgen collect or Dataset.save")
+            raise DatasetError(
+                f"{where}: missing field(s) {', '.join(missing)}; found {sorted(data)}. "
+                f"Write datasets with nmpcgen collect or Dataset.save"
+            )
         if "format" in data and int(data["format"]) > DATASET_FORMAT:
-            raise DatasetError(f"{where}: field 'format' is {int(data['format'])}; this nmpcgen reads up to "
-                               f"{DATASET_FORMAT}")
+            raise DatasetError(
+                f"{where}: field 'format' is {int(data['format'])}; this nmpcgen reads up to {DATASET_FORMAT}"
+            )
         _validate(data, where)
         try:
             prov = json.loads(str(data["provenance"]))
@@ -456,11 +532,18 @@ class Dataset:
         if not isinstance(prov, dict):
             raise DatasetError(f"{where}: field 'provenance': expected a JSON object, got {type(prov).__name__}")
         seg = data.get("segment")
-        return cls(x=data["x"].astype(float), u=data["u"].astype(float), x_next=data["x_next"].astype(float),
-                   dt=data["dt"].astype(float), z=data["z"].astype(float), y=data["y"].astype(float),
-                   feature_names=[str(s) for s in data["feature_names"]],
-                   target_names=[str(s) for s in data["target_names"]], provenance=prov,
-                   segment=None if seg is None else seg.astype(np.int64))
+        return cls(
+            x=data["x"].astype(float),
+            u=data["u"].astype(float),
+            x_next=data["x_next"].astype(float),
+            dt=data["dt"].astype(float),
+            z=data["z"].astype(float),
+            y=data["y"].astype(float),
+            feature_names=[str(s) for s in data["feature_names"]],
+            target_names=[str(s) for s in data["target_names"]],
+            provenance=prov,
+            segment=None if seg is None else seg.astype(np.int64),
+        )
 
     def sha256(self) -> str:
         """Digest of the arrays (not the provenance), to name a dataset in training reports."""
@@ -486,16 +569,19 @@ class Dataset:
         from the raw tuples."""
         res = cfg.residual
         same_names = self.feature_names == feature_names(res) and self.target_names == target_names(res)
-        recorded = self.provenance.get("airframe")   # None: not recorded (e.g. synthetic data)
+        recorded = self.provenance.get("airframe")  # None: not recorded (e.g. synthetic data)
         same_airframe = recorded is None or recorded == _jsonable(dataclasses.asdict(cfg.airframe))
         same_pairing = self.pairing in (None, pairing)
         if same_names and same_airframe and same_pairing:
             return self.z, self.y
-        return (training_features(self.x, self.u, self.x_next, res, pairing),
-                labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe, pairing=pairing))
+        return (
+            training_features(self.x, self.u, self.x_next, res, pairing),
+            labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe, pairing=pairing),
+        )
 
-    def split(self, val_fraction: float = 0.2, seed: int = 0,
-              block: float = BLOCK_SECONDS) -> tuple[np.ndarray, np.ndarray]:
+    def split(
+        self, val_fraction: float = 0.2, seed: int = 0, block: float = BLOCK_SECONDS
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Indices (train, validation): whole blocks of ``block`` seconds of flight go to the
         validation set, drawn at random, until it holds ``val_fraction`` of the samples."""
         if not 0.0 < val_fraction < 1.0:
@@ -524,16 +610,28 @@ def concatenate(datasets: Sequence[Dataset], provenance: dict) -> Dataset:
     first = datasets[0]
     for d in datasets[1:]:
         if d.feature_names != first.feature_names or d.target_names != first.target_names:
-            raise DatasetError(f"concatenate: features/targets {d.feature_names}/{d.target_names} differ from "
-                               f"{first.feature_names}/{first.target_names}")
+            raise DatasetError(
+                f"concatenate: features/targets {d.feature_names}/{d.target_names} differ from "
+                f"{first.feature_names}/{first.target_names}"
+            )
     segs, offset = [], 0
     for d in datasets:
         seg = d.segment - d.segment.min() + offset
         segs.append(seg)
         offset = int(seg.max()) + 1
-    cat = lambda k: np.concatenate([getattr(d, k) for d in datasets])       # noqa: E731
-    return Dataset(cat("x"), cat("u"), cat("x_next"), cat("dt"), cat("z"), cat("y"), list(first.feature_names),
-                   list(first.target_names), provenance, np.concatenate(segs))
+    cat = lambda k: np.concatenate([getattr(d, k) for d in datasets])  # noqa: E731
+    return Dataset(
+        cat("x"),
+        cat("u"),
+        cat("x_next"),
+        cat("dt"),
+        cat("z"),
+        cat("y"),
+        list(first.feature_names),
+        list(first.target_names),
+        provenance,
+        np.concatenate(segs),
+    )
 
 
 def _jsonable(value):
@@ -543,6 +641,7 @@ def _jsonable(value):
 
 def _validate(data: dict, where: str) -> None:
     """Shapes, dtypes and finiteness of the dataset fields in ``data``."""
+
     def fail(name, msg):
         raise DatasetError(f"{where}: field '{name}': {msg}")
 
@@ -551,8 +650,11 @@ def _validate(data: dict, where: str) -> None:
         if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "US":
             fail(name, f"expected a non-empty 1-D array of strings, got dtype {arr.dtype} shape {arr.shape}")
     n = None
-    for name, width in list(_ARRAYS.items()) + [("z", len(data["feature_names"])),
-                                                 ("y", len(data["target_names"])), ("dt", None)]:
+    for name, width in list(_ARRAYS.items()) + [
+        ("z", len(data["feature_names"])),
+        ("y", len(data["target_names"])),
+        ("dt", None),
+    ]:
         arr = np.asarray(data[name])
         if arr.dtype.kind not in "fiu":
             fail(name, f"expected numbers, got dtype {arr.dtype}")
@@ -579,15 +681,25 @@ def _validate(data: dict, where: str) -> None:
 # ================================================================================================
 # Collection
 
+
 def plant_settings(plant) -> dict:
     """A JSON-serialisable description of ``plant`` for the provenance."""
-    out = {"name": plant_name(plant), "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
-           "repr": repr(plant)}
+    out = {
+        "name": plant_name(plant),
+        "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
+        "repr": repr(plant),
+    }
     if isinstance(plant, SimplifiedSim):
-        out.update(substep=plant.substep, drag=plant.drag, force_torque_noise=plant.force_torque_noise,
-                   motor_noise=plant.motor_noise, drag_quadratic=list(plant.drag_quadratic),
-                   drag_linear=list(plant.drag_linear), force_noise_std=plant.force_noise_std,
-                   torque_noise_std=plant.torque_noise_std)
+        out.update(
+            substep=plant.substep,
+            drag=plant.drag,
+            force_torque_noise=plant.force_torque_noise,
+            motor_noise=plant.motor_noise,
+            drag_quadratic=list(plant.drag_quadratic),
+            drag_linear=list(plant.drag_linear),
+            force_noise_std=plant.force_noise_std,
+            torque_noise_std=plant.torque_noise_std,
+        )
     else:
         for k, v in sorted(vars(plant).items()):
             if not k.startswith("_") and isinstance(v, (bool, int, float, str)):
@@ -601,6 +713,7 @@ def _nominal_solver(cfg: Config, solver_dir):
     from ..pipeline import build
     from ..solver import load
     import tempfile
+
     tmp = None
     if solver_dir is None:
         tmp = Path(tempfile.mkdtemp(prefix="nmpcgen_collect_"))
@@ -613,9 +726,19 @@ def _nominal_solver(cfg: Config, solver_dir):
         raise
 
 
-def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: int = 0,
-            targets: str = "pass", control_dt: float = 0.02, solver=None, solver_dir=None,
-            progress: bool = True, max_error: float = 3.0, **target_kwargs) -> Dataset:
+def collect(
+    cfg: Config | str | Path,
+    plant=None,
+    samples: int = 20000,
+    seed: int = 0,
+    targets: str = "pass",
+    control_dt: float = 0.02,
+    solver=None,
+    solver_dir=None,
+    progress: bool = True,
+    max_error: float = 3.0,
+    **target_kwargs,
+) -> Dataset:
     """Fly the nominal solver of ``cfg`` through a :class:`TargetFlight` in ``plant`` and return
     ``samples`` labelled tuples.
 
@@ -639,16 +762,18 @@ def collect(cfg: Config | str | Path, plant=None, samples: int = 20000, seed: in
     if solver is None:
         solver, tmp = _nominal_solver(cfg, solver_dir)
     try:
-        return _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, max_error, t_start,
-                        target_kwargs)
+        return _collect(
+            cfg, plant, samples, seed, targets, control_dt, solver, progress, max_error, t_start, target_kwargs
+        )
     finally:
-        if tmp is not None:                 # the temporary solver folder goes with the collection
+        if tmp is not None:  # the temporary solver folder goes with the collection
             del solver
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, max_error, t_start,
-             target_kwargs) -> Dataset:
+def _collect(
+    cfg, plant, samples, seed, targets, control_dt, solver, progress, max_error, t_start, target_kwargs
+) -> Dataset:
     ratio = solver.dt / control_dt
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ConfigError(f"control_dt: {control_dt!r} s must divide the solver's node spacing {solver.dt!r} s")
@@ -685,7 +810,7 @@ def _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, m
             except (FloatingPointError, ValueError):
                 x_next = None
             xs[k], us[k], seg[k] = x, u, segment
-            if x_next is None:                      # diverged: restart on the reference, drop the step
+            if x_next is None:  # diverged: restart on the reference, drop the step
                 xn[k] = np.nan
             else:
                 xn[k] = x_next
@@ -718,13 +843,20 @@ def _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, m
         "requested_samples": int(samples),
         "control_dt": float(control_dt),
         "controller": {"kind": "nominal RTI solver (no residual)", "N": solver.N, "dt": solver.dt},
-        "targets": {"kind": targets, "class": "nmpcgen.lab.learn.TargetFlight", **traj.settings,
-                    "n_targets": len(traj.targets), "n_chunks": traj.n_chunks},
-        "labels": {"method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt", "substeps": LABEL_SUBSTEPS,
-                   "pairing": LABEL_PAIRING,
-                   "frame": {"a_body": "R(q_mid)^T, q_mid the mid-step attitude", "a_world": "world",
-                             "alpha_body": "body"},
-                   "features": "phi(x_mid, u), x_mid = mean of x and x_next (quaternion renormalised)"},
+        "targets": {
+            "kind": targets,
+            "class": "nmpcgen.lab.learn.TargetFlight",
+            **traj.settings,
+            "n_targets": len(traj.targets),
+            "n_chunks": traj.n_chunks,
+        },
+        "labels": {
+            "method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt",
+            "substeps": LABEL_SUBSTEPS,
+            "pairing": LABEL_PAIRING,
+            "frame": {"a_body": "R(q_mid)^T, q_mid the mid-step attitude", "a_world": "world", "alpha_body": "body"},
+            "features": "phi(x_mid, u), x_mid = mean of x and x_next (quaternion renormalised)",
+        },
         "feature_names": feature_names(res),
         "target_names": target_names(res),
         "failures": int(failures),
@@ -733,8 +865,18 @@ def _collect(cfg, plant, samples, seed, targets, control_dt, solver, progress, m
         "speed_max": float(np.linalg.norm(xs[:, 7:10], axis=1).max()),
         "wall_s": round(time.perf_counter() - t_start, 2),
     }
-    return Dataset(xs, us, xn, dts, training_features(xs, us, xn, res), labels(xs, us, xn, dts, res, cfg.airframe),
-                   feature_names(res), target_names(res), prov, seg)
+    return Dataset(
+        xs,
+        us,
+        xn,
+        dts,
+        training_features(xs, us, xn, res),
+        labels(xs, us, xn, dts, res, cfg.airframe),
+        feature_names(res),
+        target_names(res),
+        prov,
+        seg,
+    )
 
 
 def command_line() -> str | None:
@@ -748,12 +890,13 @@ def command_line() -> str | None:
 
 def _progress(total: int, desc: str, enabled: bool):
     from tqdm import tqdm
-    return tqdm(total=total, desc=desc, unit="it", disable=not enabled, leave=False, file=sys.stderr,
-                mininterval=0.5)
+
+    return tqdm(total=total, desc=desc, unit="it", disable=not enabled, leave=False, file=sys.stderr, mininterval=0.5)
 
 
 # ================================================================================================
 # Training
+
 
 def load_factory(spec: str) -> Callable:
     """``"package.module:function"`` or ``"path/to/file.py:function"`` -> the function."""
@@ -784,6 +927,7 @@ def _normalisation(z: np.ndarray, y: np.ndarray):
     def stats(a):
         mean, std = a.mean(axis=0), a.std(axis=0)
         return mean, np.where(std > 1e-8 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+
     return stats(z) + stats(y)
 
 
@@ -823,9 +967,14 @@ class Normalised(NormalisationMixin, nn.Module):
 
 def _dataset_summary(ds: Dataset, path=None) -> dict:
     p = ds.provenance
-    return {"path": str(path) if path is not None else None, "sha256": ds.sha256(), "samples": len(ds),
-            "plant": p.get("plant", {}).get("repr"), "seed": p.get("seed"),
-            "config_sha256": p.get("config", {}).get("sha256")}
+    return {
+        "path": str(path) if path is not None else None,
+        "sha256": ds.sha256(),
+        "samples": len(ds),
+        "plant": p.get("plant", {}).get("repr"),
+        "seed": p.get("seed"),
+        "config_sha256": p.get("config", {}).get("sha256"),
+    }
 
 
 def _sig(value: float) -> float:
@@ -834,14 +983,29 @@ def _sig(value: float) -> float:
 
 
 #: Defaults of :func:`train_module` beyond the paper's recipe (see its docstring).
-AVERAGE = 0.999             #: decay per step of the moving average of the weights
+AVERAGE = 0.999  #: decay per step of the moving average of the weights
 CRITERIA = ("geomean", "mean")
 
 
-def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: int = 64,
-                 max_epochs: int = 1000, patience: int = 50, val_fraction: float = 0.2, seed: int = 0,
-                 progress: bool = True, dataset_path=None, name: str = "model", min_delta: float = 1e-4,
-                 average: float | None = AVERAGE, criterion: str = "geomean", loss_weights=None):
+def train_module(
+    module,
+    ds: Dataset,
+    cfg: Config,
+    *,
+    lr: float = 1e-4,
+    batch: int = 64,
+    max_epochs: int = 1000,
+    patience: int = 50,
+    val_fraction: float = 0.2,
+    seed: int = 0,
+    progress: bool = True,
+    dataset_path=None,
+    name: str = "model",
+    min_delta: float = 1e-4,
+    average: float | None = AVERAGE,
+    criterion: str = "geomean",
+    loss_weights=None,
+):
     """Train ``module`` (raw z -> raw y, see :func:`_as_residual_module`) on ``ds`` relabelled for
     ``cfg``: Adam(lr), minibatches of ``batch``, MSE on the normalised targets, early stopping when
     the validation ``criterion`` has not improved by ``min_delta`` (relative) for ``patience``
@@ -883,7 +1047,7 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
     xm, xs, ym, ys = _normalisation(z[train_idx], y[train_idx])
     module.set_normalisation(xm, xs, ym, ys)
     Z = torch.as_tensor(z, dtype=dtype)
-    Y = torch.as_tensor((y - ym) / ys, dtype=dtype)        # losses in normalised target units
+    Y = torch.as_tensor((y - ym) / ys, dtype=dtype)  # losses in normalised target units
     y_mean = torch.as_tensor(ym, dtype=dtype)
     y_std = torch.as_tensor(ys, dtype=dtype)
     tr, va = torch.as_tensor(train_idx), torch.as_tensor(val_idx)
@@ -915,15 +1079,22 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
         opt = torch.optim.Adam(module.parameters(), lr=lr)
         best, best_epoch, best_state, stale = math.inf, 0, None, 0
         from tqdm import tqdm
-        bar = tqdm(range(1, max_epochs + 1), desc=f"train {name}", unit="epoch", disable=not progress,
-                   leave=False, file=sys.stderr)
+
+        bar = tqdm(
+            range(1, max_epochs + 1),
+            desc=f"train {name}",
+            unit="epoch",
+            disable=not progress,
+            leave=False,
+            file=sys.stderr,
+        )
         stopped = "max_epochs"
         for epoch in bar:
             module.train()
             perm = tr[torch.randperm(len(tr), generator=gen)]
             total = 0.0
             for start in range(0, len(perm), batch):
-                idx = perm[start:start + batch]
+                idx = perm[start : start + batch]
                 opt.zero_grad(set_to_none=True)
                 sq = ((module(Z[idx]) - y_mean) / y_std - Y[idx]) ** 2
                 loss = torch.mean(sq) if weights is None else torch.mean(sq, 0).mul(w_loss).sum()
@@ -932,15 +1103,22 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
                 total += float(loss.detach()) * len(idx)
                 if shadow is not None:
                     steps += 1
-                    d = min(decay, (1.0 + steps) / (10.0 + steps))      # short warm-up of the average
+                    d = min(decay, (1.0 + steps) / (10.0 + steps))  # short warm-up of the average
                     with torch.no_grad():
                         torch._foreach_lerp_(shadow, [p.detach() for p in params], 1.0 - d)
             module.eval()
-            swap()                                          # validate (and keep) the averaged weights
+            swap()  # validate (and keep) the averaged weights
             train_loss, (val_loss, val_parts) = total / len(perm), loss_on(va)
             score = val_loss if criterion == "mean" else math.exp(np.mean(np.log(np.maximum(val_parts, 1e-300))))
-            history.append({"epoch": epoch, "train": _sig(train_loss), "val": _sig(val_loss),
-                            "val_outputs": [_sig(v) for v in val_parts], "criterion": _sig(score)})
+            history.append(
+                {
+                    "epoch": epoch,
+                    "train": _sig(train_loss),
+                    "val": _sig(val_loss),
+                    "val_outputs": [_sig(v) for v in val_parts],
+                    "criterion": _sig(score),
+                }
+            )
             if score < best * (1.0 - min_delta):
                 best, best_epoch, stale = score, epoch, 0
                 best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
@@ -958,23 +1136,40 @@ def train_module(module, ds: Dataset, cfg: Config, *, lr: float = 1e-4, batch: i
         pred = module(Z[va]).double().numpy()
     rmse = np.sqrt(np.mean((pred - y[val_idx]) ** 2, axis=0))
     report = {
-        "name": name, "kind": "module", "n_params": int(sum(p.numel() for p in module.parameters())),
-        "inputs": feature_names(res), "outputs": target_names(res),
+        "name": name,
+        "kind": "module",
+        "n_params": int(sum(p.numel() for p in module.parameters())),
+        "inputs": feature_names(res),
+        "outputs": target_names(res),
         "optimizer": {"name": "adam", "lr": lr, "batch": batch},
         "loss": "MSE of normalised targets" if weights is None else "weighted MSE of normalised targets",
         "loss_weights": None if weights is None else list(weights),
-        "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta, "seed": seed,
-        "average": decay or None, "criterion": criterion, "dtype": str(dtype).replace("torch.", ""),
+        "max_epochs": max_epochs,
+        "patience": patience,
+        "min_delta": min_delta,
+        "seed": seed,
+        "average": decay or None,
+        "criterion": criterion,
+        "dtype": str(dtype).replace("torch.", ""),
         "label_pairing": LABEL_PAIRING if ds.pairing is not None else None,
-        "split": {"val_fraction": val_fraction, "block_s": BLOCK_SECONDS, "train": int(len(train_idx)),
-                  "val": int(len(val_idx))},
+        "split": {
+            "val_fraction": val_fraction,
+            "block_s": BLOCK_SECONDS,
+            "train": int(len(train_idx)),
+            "val": int(len(val_idx)),
+        },
         "normalisation": {"x_mean": xm.tolist(), "x_std": xs.tolist(), "y_mean": ym.tolist(), "y_std": ys.tolist()},
-        "epochs": history, "best_epoch": best_epoch, "best_val": history[best_epoch - 1]["val"],
-        "best_criterion": best, "stopped": stopped,
+        "epochs": history,
+        "best_epoch": best_epoch,
+        "best_val": history[best_epoch - 1]["val"],
+        "best_criterion": best,
+        "stopped": stopped,
         "val_rmse": dict(zip(target_names(res), rmse.tolist())),
         "val_rmse_nominal": dict(zip(target_names(res), np.sqrt(np.mean(y[val_idx] ** 2, axis=0)).tolist())),
-        "dataset": _dataset_summary(ds, dataset_path), "config_sha256": cfg.sha256(),
-        "nmpcgen_version": __version__, "seconds": round(time.perf_counter() - t0, 2),
+        "dataset": _dataset_summary(ds, dataset_path),
+        "config_sha256": cfg.sha256(),
+        "nmpcgen_version": __version__,
+        "seconds": round(time.perf_counter() - t0, 2),
     }
     return module, report
 
@@ -986,19 +1181,30 @@ def _loss_weights(weights, names: list[str]) -> list[float] | None:
     try:
         w = [float(v) for v in weights]
     except (TypeError, ValueError):
-        raise ConfigError(f"loss_weights: expected {len(names)} numbers (one per output: {', '.join(names)}), "
-                          f"got {weights!r}") from None
+        raise ConfigError(
+            f"loss_weights: expected {len(names)} numbers (one per output: {', '.join(names)}), got {weights!r}"
+        ) from None
     if len(w) != len(names):
-        raise ConfigError(f"loss_weights: expected {len(names)} weights (one per output: {', '.join(names)}), "
-                          f"got {len(w)}: {weights!r}")
+        raise ConfigError(
+            f"loss_weights: expected {len(names)} weights (one per output: {', '.join(names)}), "
+            f"got {len(w)}: {weights!r}"
+        )
     for name, v in zip(names, w):
         if not math.isfinite(v) or v <= 0:
             raise ConfigError(f"loss_weights: the weight of {name} must be a finite number > 0, got {v!r}")
     return w
 
 
-def train_mlp(ds: Dataset, cfg: Config, layers: int = 3, width: int = 32, activation: str = "tanh",
-              seed: int = 0, dtype: str = "float32", **kwargs):
+def train_mlp(
+    ds: Dataset,
+    cfg: Config,
+    layers: int = 3,
+    width: int = 32,
+    activation: str = "tanh",
+    seed: int = 0,
+    dtype: str = "float32",
+    **kwargs,
+):
     """An N-``layers``-``width`` MLP (:class:`nmpcgen.nets.ResidualMLP`, ``dtype`` float32 or
     float64) trained with :func:`train_module`; returns ``(model, report)``."""
     dtypes = {"float32": torch.float32, "float64": torch.float64}
@@ -1016,8 +1222,10 @@ def train_mlp(ds: Dataset, cfg: Config, layers: int = 3, width: int = 32, activa
 def plot_report(report: dict, path) -> Path:
     """Training and validation loss per epoch (log scale) as a PNG."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     path = Path(path)
     fig, ax = plt.subplots(figsize=(6, 4))
     ep = report.get("epochs", [])
@@ -1046,6 +1254,7 @@ def plot_report(report: dict, path) -> Path:
 # ================================================================================================
 # Sparse GP baseline
 
+
 class SparseGPResidual(nn.Module):
     """Posterior mean of one sparse GP per output: ``y_i = y_mean_i + y_std_i * sum_m alpha_im
     exp(-1/2 |(x - Z_im) * inv_ls_i|^2)`` with ``x = (z - x_mean) / x_std``.  An inverse length
@@ -1065,9 +1274,9 @@ class SparseGPResidual(nn.Module):
         self.register_buffer("alpha", torch.zeros(n_out, m, dtype=f64))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        x = (z - self.x_mean) / self.x_std                                        # (B, n_in)
+        x = (z - self.x_mean) / self.x_std  # (B, n_in)
         d = (x.unsqueeze(1).unsqueeze(2) - self.inducing.unsqueeze(0)) * self.inv_ls.unsqueeze(1)
-        k = torch.exp(-0.5 * (d * d).sum(-1))                                     # (B, n_out, m)
+        k = torch.exp(-0.5 * (d * d).sum(-1))  # (B, n_out, m)
         return self.y_mean + self.y_std * (k * self.alpha.unsqueeze(0)).sum(-1)
 
 
@@ -1122,9 +1331,14 @@ def _sgpr_fit(x: np.ndarray, y: np.ndarray, m: int, seed: int, iters: int, fit_p
 
     def neg_bound():
         sf2, sn2, Lu, A, Lb, c = parts()
-        bound = (-0.5 * n * math.log(2 * math.pi) - torch.log(torch.diagonal(Lb)).sum()
-                 - 0.5 * n * torch.log(sn2) - 0.5 * (Yt @ Yt) / sn2 + 0.5 * (c @ c)
-                 - 0.5 * (n * sf2 / sn2 - (A * A).sum()))
+        bound = (
+            -0.5 * n * math.log(2 * math.pi)
+            - torch.log(torch.diagonal(Lb)).sum()
+            - 0.5 * n * torch.log(sn2)
+            - 0.5 * (Yt @ Yt) / sn2
+            + 0.5 * (c @ c)
+            - 0.5 * (n * sf2 / sn2 - (A * A).sum())
+        )
         return -bound / n
 
     opt = torch.optim.Adam([Zi, log_ls, log_sf2, log_sn2], lr=0.03)
@@ -1139,27 +1353,44 @@ def _sgpr_fit(x: np.ndarray, y: np.ndarray, m: int, seed: int, iters: int, fit_p
         sf2, sn2, Lu, A, Lb, c = parts()
         v = torch.linalg.solve_triangular(Lb.T, c.unsqueeze(1), upper=True)
         alpha = torch.linalg.solve_triangular(Lu.T, v, upper=True).squeeze(1) * sf2
-    return (Zi.detach().numpy(), (1.0 / log_ls.exp()).detach().numpy(), alpha.numpy(), history,
-            {"lengthscales": log_ls.exp().tolist(), "signal_var": float(sf2), "noise_var": float(sn2)})
+    return (
+        Zi.detach().numpy(),
+        (1.0 / log_ls.exp()).detach().numpy(),
+        alpha.numpy(),
+        history,
+        {"lengthscales": log_ls.exp().tolist(), "signal_var": float(sf2), "noise_var": float(sn2)},
+    )
 
 
-def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", seed: int = 0,
-           iters: int = 300, fit_points: int = 8000, val_fraction: float = 0.2, progress: bool = True,
-           dataset_path=None):
+def fit_gp(
+    ds: Dataset,
+    cfg: Config,
+    inducing: int = 20,
+    inputs: str = "axis",
+    seed: int = 0,
+    iters: int = 300,
+    fit_points: int = 8000,
+    val_fraction: float = 0.2,
+    progress: bool = True,
+    dataset_path=None,
+):
     """The GP-``inducing`` baseline: one sparse GP per output axis, RBF kernel.  ``inputs="axis"``:
     GP i sees only feature i (the literature's per-velocity-axis GPs; needs n_in == n_out);
     ``"all"``: every GP sees all features (ARD length scales).  Hyperparameters and inducing
     points maximise Titsias' collapsed variational bound on up to ``fit_points`` training
     samples.  Returns ``(SparseGPResidual, report)``."""
     from tqdm import tqdm
+
     res = cfg.residual
     z, y = ds.for_config(cfg)
     n_in, n_out = res.n_in, res.n_out
     if inputs not in ("axis", "all"):
         raise ConfigError(f"gp inputs: expected 'axis' or 'all', got {inputs!r}")
     if inputs == "axis" and n_in != n_out:
-        raise ConfigError(f"gp inputs 'axis' pairs feature i with output i and needs n_in == n_out; the config's "
-                          f"residual has n_in={n_in}, n_out={n_out}; use inputs='all'")
+        raise ConfigError(
+            f"gp inputs 'axis' pairs feature i with output i and needs n_in == n_out; the config's "
+            f"residual has n_in={n_in}, n_out={n_out}; use inputs='all'"
+        )
     if isinstance(inducing, bool) or not isinstance(inducing, int) or inducing < 1:
         raise ConfigError(f"gp: expected a positive number of inducing points, got {inducing!r}")
     t0 = time.perf_counter()
@@ -1174,34 +1405,57 @@ def fit_gp(ds: Dataset, cfg: Config, inducing: int = 20, inputs: str = "axis", s
     names = target_names(res)
     for i in tqdm(range(n_out), desc="fit GP", unit="axis", disable=not progress, leave=False, file=sys.stderr):
         cols = [i] if inputs == "axis" else list(range(n_in))
-        Zi, inv_i, a_i, h, hp = _sgpr_fit(xn[train_idx][:, cols], yn[train_idx, i], inducing, seed + i, iters,
-                                          fit_points)
+        Zi, inv_i, a_i, h, hp = _sgpr_fit(
+            xn[train_idx][:, cols], yn[train_idx, i], inducing, seed + i, iters, fit_points
+        )
         Zall[i][:, cols] = Zi
         inv[i, cols] = inv_i
         alpha[i] = a_i
         hist[names[i]] = h
         hyper[names[i]] = hp
     with torch.no_grad():
-        for name, v in (("x_mean", xm), ("x_std", xs), ("y_mean", ym), ("y_std", ys), ("inducing", Zall),
-                        ("inv_ls", inv), ("alpha", alpha)):
+        for name, v in (
+            ("x_mean", xm),
+            ("x_std", xs),
+            ("y_mean", ym),
+            ("y_std", ys),
+            ("inducing", Zall),
+            ("inv_ls", inv),
+            ("alpha", alpha),
+        ):
             getattr(model, name).copy_(torch.as_tensor(v, dtype=torch.float64))
         pred = model(torch.as_tensor(z[val_idx], dtype=torch.float64)).numpy()
     model.eval()
     val = float(np.mean(((pred - y[val_idx]) / ys) ** 2))
     rmse = np.sqrt(np.mean((pred - y[val_idx]) ** 2, axis=0))
     report = {
-        "name": f"GP-{inducing}", "kind": "sparse_gp", "inducing": inducing, "inputs": inputs,
-        "features": feature_names(res), "outputs": names, "kernel": "RBF (squared exponential)",
+        "name": f"GP-{inducing}",
+        "kind": "sparse_gp",
+        "inducing": inducing,
+        "inputs": inputs,
+        "features": feature_names(res),
+        "outputs": names,
+        "kernel": "RBF (squared exponential)",
         "objective": "Titsias collapsed variational bound (SGPR), Adam lr 0.03",
-        "iters": iters, "fit_points": min(fit_points, len(train_idx)), "seed": seed,
+        "iters": iters,
+        "fit_points": min(fit_points, len(train_idx)),
+        "seed": seed,
         "label_pairing": LABEL_PAIRING if ds.pairing is not None else None,
-        "split": {"val_fraction": val_fraction, "block_s": BLOCK_SECONDS, "train": int(len(train_idx)),
-                  "val": int(len(val_idx))},
-        "hyperparameters": hyper, "iterations": hist, "best_val": val,
+        "split": {
+            "val_fraction": val_fraction,
+            "block_s": BLOCK_SECONDS,
+            "train": int(len(train_idx)),
+            "val": int(len(val_idx)),
+        },
+        "hyperparameters": hyper,
+        "iterations": hist,
+        "best_val": val,
         "val_rmse": dict(zip(names, rmse.tolist())),
         "val_rmse_nominal": dict(zip(names, np.sqrt(np.mean(y[val_idx] ** 2, axis=0)).tolist())),
-        "dataset": _dataset_summary(ds, dataset_path), "config_sha256": cfg.sha256(),
-        "nmpcgen_version": __version__, "seconds": round(time.perf_counter() - t0, 2),
+        "dataset": _dataset_summary(ds, dataset_path),
+        "config_sha256": cfg.sha256(),
+        "nmpcgen_version": __version__,
+        "seconds": round(time.perf_counter() - t0, 2),
     }
     return model, report
 
@@ -1243,9 +1497,11 @@ def check_plant(plant, where: str):
     if not hasattr(plant, "rng"):
         missing.append("rng (attribute)")
     if missing:
-        raise ConfigError(f"{where}: returned {type(plant).__name__} {plant!r:.80}, which is not a plant: it lacks "
-                          f"{', '.join(missing)}; expected an object with seed(seed), reset(x0) -> x, "
-                          f"step(x, u, dt) -> x and an rng attribute (see nmpcgen.lab.plant.Plant)")
+        raise ConfigError(
+            f"{where}: returned {type(plant).__name__} {plant!r:.80}, which is not a plant: it lacks "
+            f"{', '.join(missing)}; expected an object with seed(seed), reset(x0) -> x, "
+            f"step(x, u, dt) -> x and an rng attribute (see nmpcgen.lab.plant.Plant)"
+        )
     return plant
 
 
@@ -1258,8 +1514,10 @@ def load_plant(spec: str, cfg: Config, seed: int | None):
     if spec in PLANT_KINDS:
         return make_plant(spec, cfg.airframe, seed)
     if not isinstance(spec, str) or ":" not in spec:
-        raise ConfigError(f"plant: expected one of {', '.join(PLANT_KINDS)} or a factory 'file.py:FACTORY' / "
-                          f"'package.module:FACTORY', got {spec!r}")
+        raise ConfigError(
+            f"plant: expected one of {', '.join(PLANT_KINDS)} or a factory 'file.py:FACTORY' / "
+            f"'package.module:FACTORY', got {spec!r}"
+        )
     try:
         factory = load_factory(spec)
     except ConfigError as exc:
@@ -1267,8 +1525,9 @@ def load_plant(spec: str, cfg: Config, seed: int | None):
     try:
         plant = factory(cfg, seed)
     except Exception as exc:
-        raise ConfigError(f"plant factory {spec!r}: calling it with (config, seed={seed!r}) raised "
-                          f"{type(exc).__name__}: {exc}") from None
+        raise ConfigError(
+            f"plant factory {spec!r}: calling it with (config, seed={seed!r}) raised {type(exc).__name__}: {exc}"
+        ) from None
     return check_plant(plant, f"plant factory {spec!r}")
 
 
@@ -1287,15 +1546,18 @@ def _part_plan(samples: int, every: int) -> list[int]:
     return [min(every, samples - k * every) for k in range(n)]
 
 
-def _collect_part(cfg: Config, spec: str, samples: int, seed: int, targets: str, progress: bool,
-                  path: Path, solver_dir) -> Path:
+def _collect_part(
+    cfg: Config, spec: str, samples: int, seed: int, targets: str, progress: bool, path: Path, solver_dir
+) -> Path:
     """One part of :func:`collect_parts`, written to ``path`` (atomically: a temporary file renamed),
     flown by the nominal solver built in ``solver_dir``."""
     from ..solver import load
+
     torch.set_num_threads(1)
     plant = load_plant(spec, cfg, seed)
-    ds = collect(cfg, plant, samples=samples, seed=seed, targets=targets, progress=progress,
-                 solver=load(solver_dir, threads=1))
+    ds = collect(
+        cfg, plant, samples=samples, seed=seed, targets=targets, progress=progress, solver=load(solver_dir, threads=1)
+    )
     ds.provenance["plant"]["spec"] = spec
     tmp = path.with_name(path.name + ".tmp")
     ds.save(tmp)
@@ -1311,19 +1573,34 @@ def _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, solv
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
+
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
-        futures = {pool.submit(_collect_part, cfg, spec, plan[k], part_seed(seed, k), targets, False,
-                               files[k], solver_dir): k for k in todo}
+        futures = {
+            pool.submit(_collect_part, cfg, spec, plan[k], part_seed(seed, k), targets, False, files[k], solver_dir): k
+            for k in todo
+        }
         for fut in as_completed(futures):
             k = futures[fut]
             fut.result()
             log(f"collect: part {k + 1}/{len(plan)} saved ({plan[k]} samples) -> {files[k]}")
 
 
-def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0, targets: str = "pass",
-                  jobs: int = 1, save_every: int | None = None, resume: bool = False, progress: bool = True,
-                  log=print, solver_dir=None) -> Dataset:
+def collect_parts(
+    cfg: Config,
+    spec: str,
+    output,
+    *,
+    samples: int,
+    seed: int = 0,
+    targets: str = "pass",
+    jobs: int = 1,
+    save_every: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log=print,
+    solver_dir=None,
+) -> Dataset:
     """``nmpcgen collect``: :func:`collect` in parts of ``save_every`` samples (part ``k`` flies its
     own target flight with :func:`part_seed`; None: one part, the flight :func:`collect` flies for
     ``seed``, so the default reproduces earlier datasets), ``jobs`` parts at a time in worker processes; each
@@ -1333,10 +1610,11 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
     ``jobs``.  The nominal solver is built once, into ``solver_dir`` (kept, and reused by a later
     collection when up to date) or a temporary folder (removed at the end)."""
     output = Path(output)
-    if save_every is None:                # one part: exactly collect's flight for this seed
+    if save_every is None:  # one part: exactly collect's flight for this seed
         if not isinstance(jobs, bool) and isinstance(jobs, (int, np.integer)) and jobs > 1:
-            raise ConfigError(f"jobs: {jobs} processes need parts to share; give --save-every N (samples per part) "
-                              f"as well")
+            raise ConfigError(
+                f"jobs: {jobs} processes need parts to share; give --save-every N (samples per part) as well"
+            )
         save_every = samples
     for name, v, lo in (("samples", samples, 1), ("jobs", jobs, 1), ("save_every", save_every, 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -1345,8 +1623,10 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
     plan = _part_plan(samples, save_every)
     files = [parts_dir / f"part_{k:04d}.npz" for k in range(len(plan))]
     if parts_dir.exists() and not resume:
-        raise ConfigError(f"collect: {parts_dir} holds the parts of an unfinished collection; give --resume to "
-                          f"continue it (same config, plant, seed, --samples and --save-every), or remove it")
+        raise ConfigError(
+            f"collect: {parts_dir} holds the parts of an unfinished collection; give --resume to "
+            f"continue it (same config, plant, seed, --samples and --save-every), or remove it"
+        )
     if resume and not parts_dir.exists():
         log(f"collect: nothing to resume in {parts_dir}; collecting from the start")
     parts_dir.mkdir(parents=True, exist_ok=True)
@@ -1355,13 +1635,20 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
         if f.is_file():
             p = Dataset.load(f).provenance
             want = {"config": cfg.sha256(), "plant": spec, "seed": part_seed(seed, k), "samples": n}
-            got = {"config": p.get("config", {}).get("sha256"), "plant": p.get("plant", {}).get("spec"),
-                   "seed": p.get("seed"), "samples": p.get("requested_samples")}
+            got = {
+                "config": p.get("config", {}).get("sha256"),
+                "plant": p.get("plant", {}).get("spec"),
+                "seed": p.get("seed"),
+                "samples": p.get("requested_samples"),
+            }
             if got != want:
-                diff = ", ".join(f"{key} {got[key]!r} (this collection: {want[key]!r})" for key in want
-                                 if got[key] != want[key])
-                raise ConfigError(f"collect --resume: part {f} is of another collection: {diff}; remove "
-                                  f"{parts_dir} or collect with the same options")
+                diff = ", ".join(
+                    f"{key} {got[key]!r} (this collection: {want[key]!r})" for key in want if got[key] != want[key]
+                )
+                raise ConfigError(
+                    f"collect --resume: part {f} is of another collection: {diff}; remove "
+                    f"{parts_dir} or collect with the same options"
+                )
             done.append(k)
     todo = [k for k in range(len(plan)) if k not in done]
     if done:
@@ -1370,9 +1657,10 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
     if todo:
         import tempfile
         from ..pipeline import build
+
         tmp = None if solver_dir is not None else Path(tempfile.mkdtemp(prefix="nmpcgen_collect_"))
         try:
-            built = build(cfg, None, solver_dir if tmp is None else tmp / cfg.name)   # one solver for every part
+            built = build(cfg, None, solver_dir if tmp is None else tmp / cfg.name)  # one solver for every part
             _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, built, log)
         finally:
             if tmp is not None:
@@ -1380,15 +1668,21 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
     parts = [Dataset.load(f) for f in files]
     prov = dict(parts[0].provenance)
     prov.update(
-        seed=int(seed), samples=int(sum(len(d) for d in parts)), requested_samples=int(samples),
+        seed=int(seed),
+        samples=int(sum(len(d) for d in parts)),
+        requested_samples=int(samples),
         restarts=int(sum(d.provenance["restarts"] for d in parts)),
         failures=int(sum(d.provenance["failures"] for d in parts)),
         dropped=int(sum(d.provenance["dropped"] for d in parts)),
         speed_max=float(max(d.provenance["speed_max"] for d in parts)),
-        wall_s=round(time.perf_counter() - t0, 2), command=command_line(),
-        parts=[{"seed": d.provenance["seed"], "samples": len(d), "targets": d.provenance["targets"]["n_targets"]}
-               for d in parts],
-        collection={"save_every": int(save_every), "jobs": int(jobs), "resumed_parts": len(done)})
+        wall_s=round(time.perf_counter() - t0, 2),
+        command=command_line(),
+        parts=[
+            {"seed": d.provenance["seed"], "samples": len(d), "targets": d.provenance["targets"]["n_targets"]}
+            for d in parts
+        ],
+        collection={"save_every": int(save_every), "jobs": int(jobs), "resumed_parts": len(done)},
+    )
     ds = concatenate(parts, prov)
     tmp = output.with_name(output.name + ".tmp")
     ds.save(tmp)
@@ -1400,15 +1694,28 @@ def collect_parts(cfg: Config, spec: str, output, *, samples: int, seed: int = 0
 def main_collect(a) -> int:
     torch.set_num_threads(1)
     cfg = _cli_config(a.config)
-    load_plant(a.plant, cfg, a.seed)                # a bad --plant fails here, before any flight
-    ds = collect_parts(cfg, a.plant, a.output, samples=a.samples, seed=a.seed, targets=a.targets, jobs=a.jobs,
-                       save_every=a.save_every, resume=a.resume, progress=not a.no_progress,
-                       log=lambda m: print(m, file=sys.stderr), solver_dir=a.solver_dir)
+    load_plant(a.plant, cfg, a.seed)  # a bad --plant fails here, before any flight
+    ds = collect_parts(
+        cfg,
+        a.plant,
+        a.output,
+        samples=a.samples,
+        seed=a.seed,
+        targets=a.targets,
+        jobs=a.jobs,
+        save_every=a.save_every,
+        resume=a.resume,
+        progress=not a.no_progress,
+        log=lambda m: print(m, file=sys.stderr),
+        solver_dir=a.solver_dir,
+    )
     out = Path(a.output)
     p = ds.provenance
-    print(f"collected {len(ds)} samples ({len(ds) * p['control_dt']:.0f} s of flight in {len(p['parts'])} "
-          f"part(s), peak speed {p['speed_max']:.1f} m/s, {p['restarts']} restarts, {p['failures']} solver "
-          f"failures) in {p['wall_s']:.1f} s -> {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    print(
+        f"collected {len(ds)} samples ({len(ds) * p['control_dt']:.0f} s of flight in {len(p['parts'])} "
+        f"part(s), peak speed {p['speed_max']:.1f} m/s, {p['restarts']} restarts, {p['failures']} solver "
+        f"failures) in {p['wall_s']:.1f} s -> {out} ({out.stat().st_size / 1e6:.1f} MB)"
+    )
     return 0
 
 
@@ -1417,6 +1724,7 @@ def save_model(model: nn.Module, path) -> Path:
     bytes: :func:`nmpcgen.deploy.portable_torchscript`); returns the path."""
     import io
     from .. import deploy, nets
+
     buf = io.BytesIO()
     torch.jit.save(nets.script(model), buf)
     path = Path(path)
@@ -1441,36 +1749,42 @@ def train_config(datasets: Sequence[Dataset], paths: Sequence, config=None, allo
     A dataset collected for another config (its recorded sha256 differs) is refused unless
     ``allow_other``, which relabels its flights for the chosen config.  :class:`ConfigError`
     names the dataset file and both configs."""
-    recs = [ds.provenance.get("config") if isinstance(ds.provenance.get("config"), dict) else None
-            for ds in datasets]
+    recs = [ds.provenance.get("config") if isinstance(ds.provenance.get("config"), dict) else None for ds in datasets]
     hint = "--allow-other-config relabels its flights for the given config"
     if config is not None:
         cfg = load_config(config)
         for rec, path in zip(recs, paths):
             if rec is not None and rec.get("sha256") != cfg.sha256() and not allow_other:
-                raise ConfigError(f"dataset {path}: collected for config {rec.get('source') or rec.get('name')!r} "
-                                  f"(sha256 {str(rec.get('sha256'))[:12]}), not for --config {config} (sha256 "
-                                  f"{cfg.sha256()[:12]}); {hint}")
+                raise ConfigError(
+                    f"dataset {path}: collected for config {rec.get('source') or rec.get('name')!r} "
+                    f"(sha256 {str(rec.get('sha256'))[:12]}), not for --config {config} (sha256 "
+                    f"{cfg.sha256()[:12]}); {hint}"
+                )
         return cfg
     for rec, path in zip(recs, paths):
         if rec is None:
             raise ConfigError(f"dataset {path}: records no config it was collected for; give --config")
     shas = {rec.get("sha256") for rec in recs}
     if len(shas) > 1 and not allow_other:
-        listing = "; ".join(f"{p}: {r.get('source') or r.get('name')!r} ({str(r.get('sha256'))[:12]})"
-                            for r, p in zip(recs, paths))
-        raise ConfigError(f"train: the datasets were collected for different configs ({listing}); give --config "
-                          f"and {hint}")
+        listing = "; ".join(
+            f"{p}: {r.get('source') or r.get('name')!r} ({str(r.get('sha256'))[:12]})" for r, p in zip(recs, paths)
+        )
+        raise ConfigError(
+            f"train: the datasets were collected for different configs ({listing}); give --config and {hint}"
+        )
     rec, path = recs[0], paths[0]
     source = rec.get("source")
     if not source or not Path(source).is_file():
-        raise ConfigError(f"dataset {path}: collected for config {source or rec.get('name')!r}, which is not "
-                          f"there now; give --config")
+        raise ConfigError(
+            f"dataset {path}: collected for config {source or rec.get('name')!r}, which is not there now; give --config"
+        )
     cfg = load_config(source)
     if cfg.sha256() != rec.get("sha256"):
-        raise ConfigError(f"dataset {path}: config {source} has changed since the dataset was collected (sha256 "
-                          f"{str(rec.get('sha256'))[:12]}, now {cfg.sha256()[:12]}); give --config (with "
-                          f"--allow-other-config to relabel for it)")
+        raise ConfigError(
+            f"dataset {path}: config {source} has changed since the dataset was collected (sha256 "
+            f"{str(rec.get('sha256'))[:12]}, now {cfg.sha256()[:12]}); give --config (with "
+            f"--allow-other-config to relabel for it)"
+        )
     return cfg
 
 
@@ -1482,18 +1796,39 @@ def merge_for_config(datasets: Sequence[Dataset], paths: Sequence, cfg: Config) 
     parts = []
     for ds in datasets:
         z, y = ds.for_config(cfg)
-        parts.append(Dataset(ds.x, ds.u, ds.x_next, ds.dt, z, y, feature_names(cfg.residual),
-                             target_names(cfg.residual), {}, ds.segment))
+        parts.append(
+            Dataset(
+                ds.x,
+                ds.u,
+                ds.x_next,
+                ds.dt,
+                z,
+                y,
+                feature_names(cfg.residual),
+                target_names(cfg.residual),
+                {},
+                ds.segment,
+            )
+        )
     pairings = {ds.pairing for ds in datasets}
-    prov = {"kind": "nmpcgen dataset (merged)", "nmpcgen_version": __version__,
-            "config": {"name": cfg.name, "source": cfg.source, "sha256": cfg.sha256()},
-            "airframe": _jsonable(dataclasses.asdict(cfg.airframe)),
-            "sources": [{"path": str(p), "samples": len(ds), "sha256": ds.sha256(),
-                         "plant": (ds.provenance.get("plant") or {}).get("name"),
-                         "source": ds.provenance.get("source"),
-                         "config_sha256": (ds.provenance.get("config") or {}).get("sha256")}
-                        for ds, p in zip(datasets, paths)],
-            "samples": int(sum(len(d) for d in datasets))}
+    prov = {
+        "kind": "nmpcgen dataset (merged)",
+        "nmpcgen_version": __version__,
+        "config": {"name": cfg.name, "source": cfg.source, "sha256": cfg.sha256()},
+        "airframe": _jsonable(dataclasses.asdict(cfg.airframe)),
+        "sources": [
+            {
+                "path": str(p),
+                "samples": len(ds),
+                "sha256": ds.sha256(),
+                "plant": (ds.provenance.get("plant") or {}).get("name"),
+                "source": ds.provenance.get("source"),
+                "config_sha256": (ds.provenance.get("config") or {}).get("sha256"),
+            }
+            for ds, p in zip(datasets, paths)
+        ],
+        "samples": int(sum(len(d) for d in datasets)),
+    }
     if None not in pairings:
         prov["labels"] = {"pairing": LABEL_PAIRING}
     return concatenate(parts, prov)
@@ -1512,8 +1847,15 @@ def main_train(a) -> int:
     if a.gp is not None:
         model, report = fit_gp(ds, cfg, a.gp, inputs=a.gp_inputs, val_fraction=a.val_fraction, **common)
     else:
-        opts = dict(lr=a.lr, batch=a.batch, max_epochs=a.max_epochs, patience=a.patience,
-                    val_fraction=a.val_fraction, loss_weights=_parse_weights(a.loss_weights), **common)
+        opts = dict(
+            lr=a.lr,
+            batch=a.batch,
+            max_epochs=a.max_epochs,
+            patience=a.patience,
+            val_fraction=a.val_fraction,
+            loss_weights=_parse_weights(a.loss_weights),
+            **common,
+        )
         if a.factory:
             module = load_factory(a.factory)(cfg.residual.n_in, cfg.residual.n_out)
             with torch.random.fork_rng(devices=[]):
@@ -1525,7 +1867,8 @@ def main_train(a) -> int:
             model, report = train_mlp(ds, cfg, a.layers, a.width, a.activation, **opts)
     out = save_model(model, a.output)
     from ..residual import load_model
-    load_model(out, cfg.residual.n_in, cfg.residual.n_out)      # the file the compiler will read
+
+    load_model(out, cfg.residual.n_in, cfg.residual.n_out)  # the file the compiler will read
     report["command"] = command_line()
     report["output"] = str(out)
     report["datasets"] = [_dataset_summary(d, p) for d, p in zip(datasets, paths)]
@@ -1533,8 +1876,13 @@ def main_train(a) -> int:
     rpath.write_text(json.dumps(report, indent=1))
     png = plot_report(report, rpath.with_suffix(".png"))
     rmse = ", ".join(f"{k} {v:.3f}" for k, v in report["val_rmse"].items())
-    extra = (f"best epoch {report['best_epoch']} ({report['stopped']})" if "best_epoch" in report
-             else f"{report['iters']} iterations")
-    print(f"trained {report['name']} in {report['seconds']:.1f} s, {extra}; validation loss {report['best_val']:.4g}, "
-          f"RMSE [m/s²] {rmse} -> {out} ({out.stat().st_size / 1024:.0f} KiB), report {rpath}, plot {png}")
+    extra = (
+        f"best epoch {report['best_epoch']} ({report['stopped']})"
+        if "best_epoch" in report
+        else f"{report['iters']} iterations"
+    )
+    print(
+        f"trained {report['name']} in {report['seconds']:.1f} s, {extra}; validation loss {report['best_val']:.4g}, "
+        f"RMSE [m/s²] {rmse} -> {out} ({out.stat().st_size / 1024:.0f} KiB), report {rpath}, plot {png}"
+    )
     return 0

@@ -56,6 +56,7 @@ Export (:func:`write_flight_csv`, :func:`write_flight_rosbag2`)
     and step times, as the CSV above (which ``nmpcgen import --format csv`` reads back) or as a
     ROS 2 bag with the topics of :data:`BAG_TOPICS`.
 """
+
 from __future__ import annotations
 
 import csv
@@ -74,21 +75,39 @@ from .. import __version__
 from ..config import Config
 from ..errors import ConfigError
 
-__all__ = ["Signal", "FlightLog", "LogError", "read_log", "read_csv_log", "read_ulog", "read_rosbag2",
-           "log_dataset", "import_logs", "write_flight_csv", "write_flight_rosbag2", "FORMATS", "WINDOW",
-           "CSV_COLUMNS", "BAG_TOPICS", "MAX_GAP"]
+__all__ = [
+    "Signal",
+    "FlightLog",
+    "LogError",
+    "read_log",
+    "read_csv_log",
+    "read_ulog",
+    "read_rosbag2",
+    "log_dataset",
+    "import_logs",
+    "write_flight_csv",
+    "write_flight_rosbag2",
+    "FORMATS",
+    "WINDOW",
+    "CSV_COLUMNS",
+    "BAG_TOPICS",
+    "MAX_GAP",
+]
 
 FORMATS = ("ulog", "rosbag2", "csv")
-WINDOW = 0.05           #: default Savitzky–Golay window [s] (2.5 control periods at 50 Hz)
-POLYORDER = 3           #: Savitzky–Golay polynomial order
-MAX_GAP = 5             #: the longest gap between two samples of a signal, in control periods
-MIN_STEPS = 10          #: control steps a log must span at least
+WINDOW = 0.05  #: default Savitzky–Golay window [s] (2.5 control periods at 50 Hz)
+POLYORDER = 3  #: Savitzky–Golay polynomial order
+MAX_GAP = 5  #: the longest gap between two samples of a signal, in control periods
+MIN_STEPS = 10  #: control steps a log must span at least
 
 CSV_STATE = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz")
 CSV_COMMAND = ("u0", "u1", "u2", "u3")
 CSV_COLUMNS = CSV_STATE + CSV_COMMAND
-CSV_EXPORT_EXTRA = tuple(f"ref_{c}" for c in CSV_STATE[1:]) + tuple(f"ref_{c}" for c in CSV_COMMAND) + (
-    "status", "step_us", "network_us", "prepare_us", "feedback_us")
+CSV_EXPORT_EXTRA = (
+    tuple(f"ref_{c}" for c in CSV_STATE[1:])
+    + tuple(f"ref_{c}" for c in CSV_COMMAND)
+    + ("status", "step_us", "network_us", "prepare_us", "feedback_us")
+)
 CSV_OPTIONAL = ("vx", "vy", "vz")
 
 #: Topics of :func:`write_flight_rosbag2`.
@@ -97,8 +116,10 @@ BAG_TOPICS = {
     "/nmpcgen/reference": ("nav_msgs/msg/Odometry", "reference state, same frames"),
     "/nmpcgen/command": ("std_msgs/msg/Float64MultiArray", "the 4 normalised rotor thrusts commanded at that time"),
     "/nmpcgen/reference_command": ("std_msgs/msg/Float64MultiArray", "the reference's 4 rotor thrusts"),
-    "/nmpcgen/solver": ("std_msgs/msg/Float64MultiArray",
-                        "[status, step_us, network_us, prepare_us, feedback_us] of the step at that time"),
+    "/nmpcgen/solver": (
+        "std_msgs/msg/Float64MultiArray",
+        "[status, step_us, network_us, prepare_us, feedback_us] of the step at that time",
+    ),
 }
 
 
@@ -112,6 +133,7 @@ class LogError(ConfigError):
 class Signal:
     """Time-stamped samples: ``t`` (n,) [s], ``values`` (n, k); ``name`` says where they came from
     (``topic.field`` or CSV columns) for messages."""
+
     name: str
     t: np.ndarray
     values: np.ndarray
@@ -120,6 +142,7 @@ class Signal:
 @dataclass
 class FlightLog:
     """The signals of one recorded flight in nmpcgen's frames (see the module docstring)."""
+
     source: str
     format: str
     position: Signal
@@ -133,44 +156,58 @@ class FlightLog:
 # ================================================================================================
 # Checks
 
+
 def check_signal(sig: Signal, where: str, control_dt: float) -> None:
     """Timestamps strictly increasing and finite values; a median sample interval at most
     ``control_dt`` and no gap above :data:`MAX_GAP` control periods.  :class:`LogError` names
     ``where`` (the file), the signal and what was expected."""
     t, v = np.asarray(sig.t, dtype=float), np.asarray(sig.values, dtype=float)
     if len(t) < 2:
-        raise LogError(f"{where}: {sig.name}: {len(t)} sample(s); expected a recorded flight (at least 2, "
-                       f"spanning {MIN_STEPS} control periods)")
+        raise LogError(
+            f"{where}: {sig.name}: {len(t)} sample(s); expected a recorded flight (at least 2, "
+            f"spanning {MIN_STEPS} control periods)"
+        )
     if not np.all(np.isfinite(t)):
         i = int(np.flatnonzero(~np.isfinite(t))[0])
         raise LogError(f"{where}: {sig.name}: timestamp of sample {i} is {t[i]!r}; expected finite times")
     d = np.diff(t)
     if np.any(d == 0):
         i = int(np.flatnonzero(d == 0)[0])
-        raise LogError(f"{where}: {sig.name}: duplicate timestamp t = {t[i]:.6f} s (samples {i} and {i + 1}); "
-                       f"expected strictly increasing times")
+        raise LogError(
+            f"{where}: {sig.name}: duplicate timestamp t = {t[i]:.6f} s (samples {i} and {i + 1}); "
+            f"expected strictly increasing times"
+        )
     if np.any(d < 0):
         i = int(np.flatnonzero(d < 0)[0])
-        raise LogError(f"{where}: {sig.name}: timestamps go back from t = {t[i]:.6f} s to {t[i + 1]:.6f} s "
-                       f"(sample {i + 1}); expected strictly increasing times")
+        raise LogError(
+            f"{where}: {sig.name}: timestamps go back from t = {t[i]:.6f} s to {t[i + 1]:.6f} s "
+            f"(sample {i + 1}); expected strictly increasing times"
+        )
     bad = ~np.isfinite(v.reshape(len(v), -1)).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise LogError(f"{where}: {sig.name}: non-finite value {v[i].tolist()} at t = {t[i]:.6f} s (sample {i}); "
-                       f"expected finite numbers")
+        raise LogError(
+            f"{where}: {sig.name}: non-finite value {v[i].tolist()} at t = {t[i]:.6f} s (sample {i}); "
+            f"expected finite numbers"
+        )
     med = float(np.median(d))
     if med > control_dt * (1 + 1e-6):
-        raise LogError(f"{where}: {sig.name}: logged at {1 / med:.1f} Hz (median interval {1e3 * med:.2f} ms); "
-                       f"expected at least the control rate {1 / control_dt:.1f} Hz (control period "
-                       f"{1e3 * control_dt:.1f} ms)")
+        raise LogError(
+            f"{where}: {sig.name}: logged at {1 / med:.1f} Hz (median interval {1e3 * med:.2f} ms); "
+            f"expected at least the control rate {1 / control_dt:.1f} Hz (control period "
+            f"{1e3 * control_dt:.1f} ms)"
+        )
     if d.max() > MAX_GAP * control_dt:
         i = int(np.argmax(d))
-        raise LogError(f"{where}: {sig.name}: no sample for {1e3 * d[i]:.1f} ms after t = {t[i]:.6f} s; expected "
-                       f"gaps of at most {MAX_GAP} control periods ({1e3 * MAX_GAP * control_dt:.0f} ms)")
+        raise LogError(
+            f"{where}: {sig.name}: no sample for {1e3 * d[i]:.1f} ms after t = {t[i]:.6f} s; expected "
+            f"gaps of at most {MAX_GAP} control periods ({1e3 * MAX_GAP * control_dt:.0f} ms)"
+        )
 
 
 # ================================================================================================
 # Readers
+
 
 def _motors(motors, n_available: int, where: str, what: str) -> list[int]:
     idx = list(range(4)) if motors is None else list(motors)
@@ -196,28 +233,32 @@ def read_csv_log(path, *, motors=None) -> FlightLog:
     header = [h.strip() for h in rows[0]]
     unknown = [h for h in header if h not in CSV_COLUMNS + CSV_EXPORT_EXTRA]
     if unknown:
-        raise LogError(f"{where}: unknown column(s) {', '.join(map(repr, unknown))}; expected {', '.join(CSV_COLUMNS)} "
-                       f"(vx, vy, vz optional)")
+        raise LogError(
+            f"{where}: unknown column(s) {', '.join(map(repr, unknown))}; expected {', '.join(CSV_COLUMNS)} "
+            f"(vx, vy, vz optional)"
+        )
     missing = [c for c in CSV_COLUMNS if c not in header and c not in CSV_OPTIONAL]
     if missing:
-        raise LogError(f"{where}: missing column(s) {', '.join(missing)}; expected {', '.join(CSV_COLUMNS)} "
-                       f"(vx, vy, vz optional)")
+        raise LogError(
+            f"{where}: missing column(s) {', '.join(missing)}; expected {', '.join(CSV_COLUMNS)} (vx, vy, vz optional)"
+        )
     have_v = [c for c in CSV_OPTIONAL if c in header]
     if have_v and len(have_v) < 3:
-        raise LogError(f"{where}: column(s) {', '.join(c for c in CSV_OPTIONAL if c not in header)} missing; give "
-                       f"all of vx, vy, vz or none")
+        raise LogError(
+            f"{where}: column(s) {', '.join(c for c in CSV_OPTIONAL if c not in header)} missing; give "
+            f"all of vx, vy, vz or none"
+        )
     used = [c for c in CSV_COLUMNS if c in header]
     col = {c: header.index(c) for c in used}
     n = len(rows) - 1
     data = np.full((n, len(used)), np.nan)
     for i, row in enumerate(rows[1:]):
         if len(row) != len(header):
-            raise LogError(f"{where}: row {i + 2} has {len(row)} fields; expected {len(header)} "
-                           f"(a truncated file?)")
+            raise LogError(f"{where}: row {i + 2} has {len(row)} fields; expected {len(header)} (a truncated file?)")
         for j, c in enumerate(used):
             cell = row[col[c]].strip()
             if cell == "" and c in CSV_COMMAND and i == n - 1:
-                continue                       # the last state has no command after it
+                continue  # the last state has no command after it
             try:
                 data[i, j] = float(cell)
             except ValueError:
@@ -238,14 +279,21 @@ def read_csv_log(path, *, motors=None) -> FlightLog:
         change = np.ones(ncmd, dtype=bool)
         change[1:] = np.any(cmd.values[1:] != cmd.values[:-1], axis=1) | ~np.isfinite(cmd.values[1:]).all(axis=1)
         cmd = Signal(cmd.name, cmd.t[change], cmd.values[change])
-        cmd_end = float(t[min(ncmd, n - 1)])          # held until the next row's state
+        cmd_end = float(t[min(ncmd, n - 1)])  # held until the next row's state
     else:
         cmd_end = float("nan")
     idx = _motors(motors, 4, where, "u0..u3")
     cmd = Signal(cmd.name, cmd.t, cmd.values[:, idx])
-    log = FlightLog(str(path), "csv", sig(("x", "y", "z")), sig(("vx", "vy", "vz")) if have_v else None,
-                    sig(("qw", "qx", "qy", "qz")), sig(("wx", "wy", "wz")), cmd,
-                    {"columns": header, "command_held_until": cmd_end})
+    log = FlightLog(
+        str(path),
+        "csv",
+        sig(("x", "y", "z")),
+        sig(("vx", "vy", "vz")) if have_v else None,
+        sig(("qw", "qx", "qy", "qz")),
+        sig(("wx", "wy", "wz")),
+        cmd,
+        {"columns": header, "command_held_until": cmd_end},
+    )
     return log
 
 
@@ -268,8 +316,10 @@ def _truncated_ulog(path: Path) -> str | None:
             head = fh.read(3)
             msg_size = int.from_bytes(head[:2], "little")
             if pos + 3 + msg_size > size:
-                return (f"the message at byte {pos} (type {chr(head[2]) if 32 <= head[2] < 127 else head[2]!r}, "
-                        f"{msg_size} bytes) runs past the end of the file ({size} bytes)")
+                return (
+                    f"the message at byte {pos} (type {chr(head[2]) if 32 <= head[2] < 127 else head[2]!r}, "
+                    f"{msg_size} bytes) runs past the end of the file ({size} bytes)"
+                )
             fh.seek(msg_size, 1)
             pos += 3 + msg_size
         if pos != size:
@@ -277,13 +327,17 @@ def _truncated_ulog(path: Path) -> str | None:
     return None
 
 
-ULOG_TOPICS = {"position": "vehicle_local_position", "attitude": "vehicle_attitude",
-               "rates": "vehicle_angular_velocity"}
+ULOG_TOPICS = {
+    "position": "vehicle_local_position",
+    "attitude": "vehicle_attitude",
+    "rates": "vehicle_angular_velocity",
+}
 
 
 def read_ulog(path, *, motors=None, pwm_min: float = 1000.0, pwm_max: float = 2000.0) -> FlightLog:
     """A PX4 ULog file (topics and frames in the module docstring), read with pyulog."""
     from pyulog import ULog
+
     path = Path(path)
     where = f"log {path}"
     try:
@@ -317,8 +371,7 @@ def read_ulog(path, *, motors=None, pwm_min: float = 1000.0, pwm_max: float = 20
         data = topic(name)
         miss = [f for f in names if f not in data]
         if miss:
-            raise LogError(f"{where}: topic {name!r} lacks field(s) {', '.join(miss)}; found "
-                           f"{', '.join(sorted(data))}")
+            raise LogError(f"{where}: topic {name!r} lacks field(s) {', '.join(miss)}; found {', '.join(sorted(data))}")
         if "timestamp" not in data:
             raise LogError(f"{where}: topic {name!r} lacks field 'timestamp'")
         return data["timestamp"].astype(float) * 1e-6, np.stack([data[f].astype(float) for f in names], axis=1)
@@ -344,20 +397,30 @@ def read_ulog(path, *, motors=None, pwm_min: float = 1000.0, pwm_max: float = 20
         u = (u - pwm_min) / (pwm_max - pwm_min)
         cmd_name = f"{name}.output[{','.join(map(str, idx))}] (PWM {pwm_min:g}..{pwm_max:g} -> 0..1)"
     else:
-        raise LogError(f"{where}: topic 'actuator_motors' (or 'actuator_outputs') missing; expected the motor "
-                       f"commands (found: {available}). Rate and thrust setpoints are not imported: the config's "
-                       f"model has rotor-thrust inputs")
-    return FlightLog(str(path), "ulog", Signal(f"{lp}.x,y,z", t, _ned(p)), Signal(f"{lp}.vx,vy,vz", t, _ned(v)),
-                     Signal(f"{ULOG_TOPICS['attitude']}.q", ta, _ned_quaternion(q)),
-                     Signal(f"{ULOG_TOPICS['rates']}.xyz", tw, _ned(w)), Signal(cmd_name, tu, u),
-                     {"topics": sorted(topics), "frames": "NED/FRD converted to z-up (x, -y, -z)"})
+        raise LogError(
+            f"{where}: topic 'actuator_motors' (or 'actuator_outputs') missing; expected the motor "
+            f"commands (found: {available}). Rate and thrust setpoints are not imported: the config's "
+            f"model has rotor-thrust inputs"
+        )
+    return FlightLog(
+        str(path),
+        "ulog",
+        Signal(f"{lp}.x,y,z", t, _ned(p)),
+        Signal(f"{lp}.vx,vy,vz", t, _ned(v)),
+        Signal(f"{ULOG_TOPICS['attitude']}.q", ta, _ned_quaternion(q)),
+        Signal(f"{ULOG_TOPICS['rates']}.xyz", tw, _ned(w)),
+        Signal(cmd_name, tu, u),
+        {"topics": sorted(topics), "frames": "NED/FRD converted to z-up (x, -y, -z)"},
+    )
 
 
-def read_rosbag2(path, *, odom_topic: str = "/odom", command_topic: str = "/command", motors=None,
-                 twist_frame: str = "child") -> FlightLog:
+def read_rosbag2(
+    path, *, odom_topic: str = "/odom", command_topic: str = "/command", motors=None, twist_frame: str = "child"
+) -> FlightLog:
     """A ROS 2 bag folder (topics and frames in the module docstring), read with rosbags."""
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
+
     path = Path(path)
     where = f"log {path}"
     if twist_frame not in ("child", "world"):
@@ -370,20 +433,38 @@ def read_rosbag2(path, *, odom_topic: str = "/odom", command_topic: str = "/comm
         with Reader(path) as reader:
             conns = {c.topic: c for c in reader.connections}
             found = ", ".join(f"{k} ({c.msgtype})" for k, c in sorted(conns.items())) or "none"
-            for topic, want in ((odom_topic, ("nav_msgs/msg/Odometry",)),
-                                (command_topic, ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray"))):
+            for topic, want in (
+                (odom_topic, ("nav_msgs/msg/Odometry",)),
+                (command_topic, ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray")),
+            ):
                 if topic not in conns:
-                    raise LogError(f"{where}: topic {topic!r} missing; expected a {' or '.join(want)} topic "
-                                   f"(found: {found})")
+                    raise LogError(
+                        f"{where}: topic {topic!r} missing; expected a {' or '.join(want)} topic (found: {found})"
+                    )
                 if conns[topic].msgtype not in want:
                     raise LogError(f"{where}: topic {topic!r} is {conns[topic].msgtype}; expected {' or '.join(want)}")
             for conn, stamp, raw in reader.messages(connections=[conns[odom_topic], conns[command_topic]]):
                 msg = store.deserialize_cdr(raw, conn.msgtype)
                 if conn.topic == odom_topic:
                     po, tw = msg.pose.pose, msg.twist.twist
-                    odom.append([stamp, po.position.x, po.position.y, po.position.z, po.orientation.w,
-                                 po.orientation.x, po.orientation.y, po.orientation.z, tw.linear.x, tw.linear.y,
-                                 tw.linear.z, tw.angular.x, tw.angular.y, tw.angular.z])
+                    odom.append(
+                        [
+                            stamp,
+                            po.position.x,
+                            po.position.y,
+                            po.position.z,
+                            po.orientation.w,
+                            po.orientation.x,
+                            po.orientation.y,
+                            po.orientation.z,
+                            tw.linear.x,
+                            tw.linear.y,
+                            tw.linear.z,
+                            tw.angular.x,
+                            tw.angular.y,
+                            tw.angular.z,
+                        ]
+                    )
                 else:
                     cmd.append((stamp, np.asarray(msg.data, dtype=float)))
     except LogError:
@@ -396,7 +477,7 @@ def read_rosbag2(path, *, odom_topic: str = "/odom", command_topic: str = "/comm
     if len(widths) != 1:
         raise LogError(f"{where}: topic {command_topic!r}: messages of {sorted(widths)} entries; expected one length")
     idx = _motors(motors, widths.pop(), where, f"{command_topic}.data")
-    t_ref = min(odom[0][0], cmd[0][0])       # integer ns: relative times keep their precision
+    t_ref = min(odom[0][0], cmd[0][0])  # integer ns: relative times keep their precision
     t_odom = np.array([(r[0] - t_ref) * 1e-9 for r in odom])
     t_cmd = np.array([(c[0] - t_ref) * 1e-9 for c in cmd])
     o = np.array([r[1:] for r in odom], dtype=float)
@@ -405,16 +486,25 @@ def read_rosbag2(path, *, odom_topic: str = "/odom", command_topic: str = "/comm
     v = o[:, 8:11]
     if twist_frame == "child":
         from .sim import rotation_matrix
+
         nq = np.linalg.norm(q, axis=1, keepdims=True)
         v = np.einsum("nij,nj->ni", rotation_matrix(q / np.where(nq > 0, nq, 1.0)), v)
-    return FlightLog(str(path), "rosbag2", Signal(f"{odom_topic}.pose.position", o[:, 0], o[:, 1:4]),
-                     Signal(f"{odom_topic}.twist.linear", o[:, 0], v),
-                     Signal(f"{odom_topic}.pose.orientation", o[:, 0], q),
-                     Signal(f"{odom_topic}.twist.angular", o[:, 0], o[:, 11:14]),
-                     Signal(f"{command_topic}.data[{','.join(map(str, idx))}]", t_cmd,
-                            np.array([c[1][idx] for c in cmd])),
-                     {"topics": sorted(conns), "odom_topic": odom_topic, "command_topic": command_topic,
-                      "twist_frame": twist_frame, "t0_ns": int(t_ref)})
+    return FlightLog(
+        str(path),
+        "rosbag2",
+        Signal(f"{odom_topic}.pose.position", o[:, 0], o[:, 1:4]),
+        Signal(f"{odom_topic}.twist.linear", o[:, 0], v),
+        Signal(f"{odom_topic}.pose.orientation", o[:, 0], q),
+        Signal(f"{odom_topic}.twist.angular", o[:, 0], o[:, 11:14]),
+        Signal(f"{command_topic}.data[{','.join(map(str, idx))}]", t_cmd, np.array([c[1][idx] for c in cmd])),
+        {
+            "topics": sorted(conns),
+            "odom_topic": odom_topic,
+            "command_topic": command_topic,
+            "twist_frame": twist_frame,
+            "t0_ns": int(t_ref),
+        },
+    )
 
 
 def read_log(path, fmt: str, **options) -> FlightLog:
@@ -428,18 +518,21 @@ def read_log(path, fmt: str, **options) -> FlightLog:
         return read_csv_log(path, motors=options.get("motors"))
     if fmt == "ulog":
         return read_ulog(path, **{k: v for k, v in options.items() if k in ("motors", "pwm_min", "pwm_max")})
-    return read_rosbag2(path, **{k: v for k, v in options.items()
-                                 if k in ("motors", "odom_topic", "command_topic", "twist_frame")})
+    return read_rosbag2(
+        path, **{k: v for k, v in options.items() if k in ("motors", "odom_topic", "command_topic", "twist_frame")}
+    )
 
 
 # ================================================================================================
 # Resampling, smoothing, labelling
+
 
 def _savgol(t: np.ndarray, values: np.ndarray, t_out: np.ndarray, window: float, deriv: int = 0) -> np.ndarray:
     """Savitzky–Golay smoothing (``deriv`` 0) or derivative (1) of samples at times ``t``,
     evaluated at ``t_out``: resampled to a uniform grid at the median interval, filtered with a
     cubic over ``window`` seconds, interpolated linearly."""
     from scipy.signal import savgol_filter
+
     h = float(np.median(np.diff(t)))
     grid = t[0] + h * np.arange(int(math.floor((t[-1] - t[0]) / h + 1e-6)) + 1)
     uni = np.stack([np.interp(grid, t, values[:, j]) for j in range(values.shape[1])], axis=1)
@@ -460,14 +553,15 @@ def _mean_command(sig: Signal, t_grid: np.ndarray, dt: float) -> np.ndarray:
     def integral(s):
         k = np.clip(np.searchsorted(t, s, side="right") - 1, 0, len(t) - 1)
         return cum[k] + u[k] * (s - t[k])[:, None]
+
     return (integral(t_grid + dt) - integral(t_grid)) / dt
 
 
-def log_dataset(cfg: Config, log: FlightLog, *, control_dt: float = 0.02, window: float = WINDOW,
-                segment: int = 0):
+def log_dataset(cfg: Config, log: FlightLog, *, control_dt: float = 0.02, window: float = WINDOW, segment: int = 0):
     """The labelled steps of one flight log (a :class:`nmpcgen.lab.learn.Dataset` with a provenance of
     its own; :func:`import_logs` merges logs)."""
     from . import learn
+
     where = f"log {log.source}"
     ratio = cfg.ocp.dt / control_dt
     if not (control_dt > 0 and abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1):
@@ -483,13 +577,14 @@ def log_dataset(cfg: Config, log: FlightLog, *, control_dt: float = 0.02, window
     hi = min(hi, float(held) if held is not None and math.isfinite(held) else hi)
     starts = log.command.t[log.command.t >= lo - 1e-9]
     if not len(starts):
-        raise LogError(f"{where}: {log.command.name}: no command inside the states' time span "
-                       f"[{lo:.3f}, {hi:.3f}] s")
+        raise LogError(f"{where}: {log.command.name}: no command inside the states' time span [{lo:.3f}, {hi:.3f}] s")
     t0 = float(starts[0])
     steps = int(math.floor((hi - t0) / control_dt + 1e-9))
     if steps < MIN_STEPS:
-        raise LogError(f"{where}: the signals overlap for {max(hi - t0, 0.0):.3f} s from the first command; expected "
-                       f"at least {MIN_STEPS} control periods ({MIN_STEPS * control_dt:.2f} s) (a truncated log?)")
+        raise LogError(
+            f"{where}: the signals overlap for {max(hi - t0, 0.0):.3f} s from the first command; expected "
+            f"at least {MIN_STEPS} control periods ({MIN_STEPS * control_dt:.2f} s) (a truncated log?)"
+        )
     grid = t0 + control_dt * np.arange(steps + 1)
     p = _savgol(log.position.t, log.position.values, grid, window)
     if log.velocity is not None:
@@ -500,11 +595,13 @@ def log_dataset(cfg: Config, log: FlightLog, *, control_dt: float = 0.02, window
     norm = np.linalg.norm(q, axis=1)
     if np.any(np.abs(norm - 1.0) > 0.05):
         i = int(np.flatnonzero(np.abs(norm - 1.0) > 0.05)[0])
-        raise LogError(f"{where}: {log.attitude.name}: quaternion {q[i].tolist()} at t = {log.attitude.t[i]:.6f} s "
-                       f"has norm {norm[i]:.4f}; expected unit quaternions")
+        raise LogError(
+            f"{where}: {log.attitude.name}: quaternion {q[i].tolist()} at t = {log.attitude.t[i]:.6f} s "
+            f"has norm {norm[i]:.4f}; expected unit quaternions"
+        )
     q /= norm[:, None]
     flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1.0, 1.0))
-    q[1:] *= flip[:, None]                            # one hemisphere: a continuous signal to smooth
+    q[1:] *= flip[:, None]  # one hemisphere: a continuous signal to smooth
     q = _savgol(log.attitude.t, q, grid, window)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     w = _savgol(log.rates.t, log.rates.values, grid, window)
@@ -513,17 +610,38 @@ def log_dataset(cfg: Config, log: FlightLog, *, control_dt: float = 0.02, window
     x, xn = X[:-1], X[1:]
     dts = np.full(len(x), float(control_dt))
     res = cfg.residual
-    ds = learn.Dataset(x, U, xn, dts, learn.training_features(x, U, xn, res),
-                       learn.labels(x, U, xn, dts, res, cfg.airframe), learn.feature_names(res),
-                       learn.target_names(res), {}, np.full(len(x), segment, dtype=np.int64))
-    info = {"file": str(log.source), "format": log.format, "sha256": _file_sha256(Path(log.source)),
-            "steps": int(len(x)), "t_start": t0, "t_end": float(grid[-1]),
-            "signals": {k: {"name": s.name, "samples": int(len(s.t)),
-                            "rate_hz": round(1.0 / float(np.median(np.diff(s.t))), 3)}
-                        for k, s in (("position", log.position), ("velocity", log.velocity),
-                                     ("attitude", log.attitude), ("rates", log.rates), ("command", log.command))
-                        if s is not None},
-            **log.info}
+    ds = learn.Dataset(
+        x,
+        U,
+        xn,
+        dts,
+        learn.training_features(x, U, xn, res),
+        learn.labels(x, U, xn, dts, res, cfg.airframe),
+        learn.feature_names(res),
+        learn.target_names(res),
+        {},
+        np.full(len(x), segment, dtype=np.int64),
+    )
+    info = {
+        "file": str(log.source),
+        "format": log.format,
+        "sha256": _file_sha256(Path(log.source)),
+        "steps": int(len(x)),
+        "t_start": t0,
+        "t_end": float(grid[-1]),
+        "signals": {
+            k: {"name": s.name, "samples": int(len(s.t)), "rate_hz": round(1.0 / float(np.median(np.diff(s.t))), 3)}
+            for k, s in (
+                ("position", log.position),
+                ("velocity", log.velocity),
+                ("attitude", log.attitude),
+                ("rates", log.rates),
+                ("command", log.command),
+            )
+            if s is not None
+        },
+        **log.info,
+    }
     return ds, info
 
 
@@ -535,12 +653,14 @@ def _file_sha256(path: Path) -> str | None:
     return h.hexdigest()
 
 
-def import_logs(cfg: Config, paths: Sequence, fmt: str, output=None, *, control_dt: float = 0.02,
-                window: float = WINDOW, **options):
+def import_logs(
+    cfg: Config, paths: Sequence, fmt: str, output=None, *, control_dt: float = 0.02, window: float = WINDOW, **options
+):
     """``nmpcgen import``: read every log in ``paths`` (format ``fmt``, reader ``options``), label
     it (:func:`log_dataset`) and return one :class:`nmpcgen.lab.learn.Dataset` of all, each log its
     own segment; written to ``output`` when given, only after every log was read."""
     from . import learn
+
     t_start = time.perf_counter()
     if not paths:
         raise LogError("import: no log given")
@@ -560,23 +680,34 @@ def import_logs(cfg: Config, paths: Sequence, fmt: str, output=None, *, control_
         "config": {"name": cfg.name, "source": cfg.source, "sha256": cfg.sha256()},
         "airframe": learn._jsonable(dataclasses.asdict(cfg.airframe)),
         "plant": {"name": f"flight log ({fmt})", "class": None, "repr": ", ".join(str(p) for p in paths)},
-        "source": {"kind": "flight log", "format": fmt, "logs": infos,
-                   "options": {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in options.items()}},
+        "source": {
+            "kind": "flight log",
+            "format": fmt,
+            "logs": infos,
+            "options": {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in options.items()},
+        },
         "samples": int(len(xs)),
         "control_dt": float(control_dt),
-        "import": {"grid": "t_k = t_0 + k control_dt from the first command inside the signals' common span",
-                   "filter": f"Savitzky-Golay, cubic, window {window} s, on a uniform grid at each signal's "
-                             f"median rate, then linear interpolation",
-                   "window_s": float(window), "polyorder": POLYORDER,
-                   "command": "time average of the held command over [t_k, t_k + control_dt)"},
-        "labels": {"method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt", "substeps": learn.LABEL_SUBSTEPS,
-                   "pairing": learn.LABEL_PAIRING,
-                   "frame": {"a_body": "R(q_mid)^T, q_mid the mid-step attitude", "a_world": "world",
-                             "alpha_body": "body"},
-                   "features": "phi(x_mid, u), x_mid = mean of x and x_next (quaternion renormalised)"},
+        "import": {
+            "grid": "t_k = t_0 + k control_dt from the first command inside the signals' common span",
+            "filter": f"Savitzky-Golay, cubic, window {window} s, on a uniform grid at each signal's "
+            f"median rate, then linear interpolation",
+            "window_s": float(window),
+            "polyorder": POLYORDER,
+            "command": "time average of the held command over [t_k, t_k + control_dt)",
+        },
+        "labels": {
+            "method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt",
+            "substeps": learn.LABEL_SUBSTEPS,
+            "pairing": learn.LABEL_PAIRING,
+            "frame": {"a_body": "R(q_mid)^T, q_mid the mid-step attitude", "a_world": "world", "alpha_body": "body"},
+            "features": "phi(x_mid, u), x_mid = mean of x and x_next (quaternion renormalised)",
+        },
         "feature_names": learn.feature_names(res),
         "target_names": learn.target_names(res),
-        "restarts": len(paths) - 1, "failures": 0, "dropped": 0,
+        "restarts": len(paths) - 1,
+        "failures": 0,
+        "dropped": 0,
         "speed_max": float(np.linalg.norm(xs[:, 7:10], axis=1).max()),
         "wall_s": round(time.perf_counter() - t_start, 2),
     }
@@ -595,6 +726,7 @@ def import_logs(cfg: Config, paths: Sequence, fmt: str, output=None, *, control_
 
 # ================================================================================================
 # Export
+
 
 def _flight_rows(flight, control_dt: float | None = None):
     """Per state row k = 0..T: time, state, reference, and (k < T) command, reference command,
@@ -628,8 +760,11 @@ def write_flight_csv(flight, path, control_dt: float | None = None) -> Path:
             row += [""] * 4 if last or ur is None else [repr(float(v)) for v in ur[k]]
             row += [""] if last or not np.isfinite(status[k]) else [str(int(status[k]))]
             row += [""] if last else [repr(float(flight.step_us[k]))]
-            row += [""] * 3 if last else [repr(float(ph[n][k])) if n in ph else ""
-                                          for n in ("network_us", "prepare_us", "feedback_us")]
+            row += (
+                [""] * 3
+                if last
+                else [repr(float(ph[n][k])) if n in ph else "" for n in ("network_us", "prepare_us", "feedback_us")]
+            )
             wr.writerow(row)
     return path
 
@@ -641,13 +776,17 @@ def write_flight_rosbag2(flight, path, control_dt: float | None = None, start_ns
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
     from .sim import rotation_matrix
+
     store = get_typestore(Stores.ROS2_HUMBLE)
     T_ = store.types
     Odometry, Header, Time = T_["nav_msgs/msg/Odometry"], T_["std_msgs/msg/Header"], T_["builtin_interfaces/msg/Time"]
     PoseWC, Pose = T_["geometry_msgs/msg/PoseWithCovariance"], T_["geometry_msgs/msg/Pose"]
     Point, Quat = T_["geometry_msgs/msg/Point"], T_["geometry_msgs/msg/Quaternion"]
-    TwistWC, Twist, Vec = (T_["geometry_msgs/msg/TwistWithCovariance"], T_["geometry_msgs/msg/Twist"],
-                           T_["geometry_msgs/msg/Vector3"])
+    TwistWC, Twist, Vec = (
+        T_["geometry_msgs/msg/TwistWithCovariance"],
+        T_["geometry_msgs/msg/Twist"],
+        T_["geometry_msgs/msg/Vector3"],
+    )
     F64, Layout = T_["std_msgs/msg/Float64MultiArray"], T_["std_msgs/msg/MultiArrayLayout"]
     path = Path(path)
     if path.exists():
@@ -659,13 +798,24 @@ def write_flight_rosbag2(flight, path, control_dt: float | None = None, start_ns
     def odom(x, ns):
         vb = rotation_matrix(x[3:7]).T @ x[7:10]
         hdr = Header(stamp=Time(sec=int(ns // 10**9), nanosec=int(ns % 10**9)), frame_id="world")
-        return Odometry(header=hdr, child_frame_id="body",
-                        pose=PoseWC(pose=Pose(position=Point(x=float(x[0]), y=float(x[1]), z=float(x[2])),
-                                              orientation=Quat(x=float(x[4]), y=float(x[5]), z=float(x[6]),
-                                                               w=float(x[3]))), covariance=zeros36),
-                        twist=TwistWC(twist=Twist(linear=Vec(x=float(vb[0]), y=float(vb[1]), z=float(vb[2])),
-                                                  angular=Vec(x=float(x[10]), y=float(x[11]), z=float(x[12]))),
-                                      covariance=zeros36))
+        return Odometry(
+            header=hdr,
+            child_frame_id="body",
+            pose=PoseWC(
+                pose=Pose(
+                    position=Point(x=float(x[0]), y=float(x[1]), z=float(x[2])),
+                    orientation=Quat(x=float(x[4]), y=float(x[5]), z=float(x[6]), w=float(x[3])),
+                ),
+                covariance=zeros36,
+            ),
+            twist=TwistWC(
+                twist=Twist(
+                    linear=Vec(x=float(vb[0]), y=float(vb[1]), z=float(vb[2])),
+                    angular=Vec(x=float(x[10]), y=float(x[11]), z=float(x[12])),
+                ),
+                covariance=zeros36,
+            ),
+        )
 
     def arr(values):
         return F64(layout=Layout(dim=[], data_offset=0), data=np.asarray(values, dtype=np.float64))
@@ -674,15 +824,25 @@ def write_flight_rosbag2(flight, path, control_dt: float | None = None, start_ns
         conns = {name: wr.add_connection(name, msgtype, typestore=store) for name, (msgtype, _) in BAG_TOPICS.items()}
         for k in range(T + 1):
             ns = int(start_ns + round(t[k] * 1e9))
-            for name, msg in (("/nmpcgen/odometry", odom(flight.x[k], ns)),
-                              ("/nmpcgen/reference", odom(flight.x_ref[k], ns))):
+            for name, msg in (
+                ("/nmpcgen/odometry", odom(flight.x[k], ns)),
+                ("/nmpcgen/reference", odom(flight.x_ref[k], ns)),
+            ):
                 wr.write(conns[name], ns, store.serialize_cdr(msg, BAG_TOPICS[name][0]))
             if k < T:
-                wr.write(conns["/nmpcgen/command"], ns, store.serialize_cdr(arr(flight.u[k]), BAG_TOPICS["/nmpcgen/command"][0]))
+                wr.write(
+                    conns["/nmpcgen/command"],
+                    ns,
+                    store.serialize_cdr(arr(flight.u[k]), BAG_TOPICS["/nmpcgen/command"][0]),
+                )
                 if ur is not None:
-                    wr.write(conns["/nmpcgen/reference_command"], ns,
-                             store.serialize_cdr(arr(ur[k]), "std_msgs/msg/Float64MultiArray"))
-                row = [status[k], flight.step_us[k]] + [ph[n][k] if n in ph else np.nan
-                                                        for n in ("network_us", "prepare_us", "feedback_us")]
+                    wr.write(
+                        conns["/nmpcgen/reference_command"],
+                        ns,
+                        store.serialize_cdr(arr(ur[k]), "std_msgs/msg/Float64MultiArray"),
+                    )
+                row = [status[k], flight.step_us[k]] + [
+                    ph[n][k] if n in ph else np.nan for n in ("network_us", "prepare_us", "feedback_us")
+                ]
                 wr.write(conns["/nmpcgen/solver"], ns, store.serialize_cdr(arr(row), "std_msgs/msg/Float64MultiArray"))
     return path

@@ -22,6 +22,7 @@ wall-clock time and return the state it measures.
 The helpers :func:`check_state` and :func:`check_input` validate arrays the same way everywhere, so
 that a wrong shape or a NaN fails early with a message naming the argument.
 """
+
 from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
@@ -29,7 +30,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 NX = 13  #: length of the state vector
-NU = 4   #: number of rotor inputs
+NU = 4  #: number of rotor inputs
 
 #: Slices of the state vector.
 POS = slice(0, 3)
@@ -77,7 +78,8 @@ def check_state(x, name: str = "x") -> np.ndarray:
     if abs(norm - 1.0) > 1e-3:
         raise ValueError(
             f"{name}: quaternion part x[3:7] = {arr[QUAT].tolist()} has norm {norm:.6g}; "
-            f"expected a unit quaternion (norm 1 within 1e-3)")
+            f"expected a unit quaternion (norm 1 within 1e-3)"
+        )
     arr[QUAT] /= norm
     return arr
 
@@ -93,12 +95,14 @@ def _finite_vector(value, name: str, n: int, what: str) -> np.ndarray:
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected an array of shape ({n},) ({what}), got "
-                         f"{type(value).__name__} {value!r}") from None
+        raise ValueError(
+            f"{name}: expected an array of shape ({n},) ({what}), got {type(value).__name__} {value!r}"
+        ) from None
     if arr.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},) ({what}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = np.flatnonzero(~np.isfinite(arr))
-        raise ValueError(f"{name}: expected finite values, got {float(arr[bad[0]])!r} at index "
-                         f"{bad[0]} of {arr.tolist()}")
+        raise ValueError(
+            f"{name}: expected finite values, got {float(arr[bad[0]])!r} at index {bad[0]} of {arr.tolist()}"
+        )
     return arr

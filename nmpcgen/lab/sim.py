@@ -37,6 +37,7 @@ drawn for all substeps of a step at once.  The same component-wise derivative fu
 vectorised numpy entry points (:func:`nominal_dynamics`, :meth:`SimplifiedSim.derivative`), which
 accept any batch of states.
 """
+
 from __future__ import annotations
 
 import functools
@@ -50,51 +51,63 @@ from ..config import Airframe
 from .plant import NU, NX, check_input, check_state
 
 __all__ = [
-    "SimplifiedSim", "Disturbances", "nominal_dynamics", "rk4_step", "rotation_matrix",
-    "DEFAULT_SUBSTEP", "DRAG_QUADRATIC", "DRAG_LINEAR", "FORCE_NOISE_STD", "TORQUE_NOISE_STD",
+    "SimplifiedSim",
+    "Disturbances",
+    "nominal_dynamics",
+    "rk4_step",
+    "rotation_matrix",
+    "DEFAULT_SUBSTEP",
+    "DRAG_QUADRATIC",
+    "DRAG_LINEAR",
+    "FORCE_NOISE_STD",
+    "TORQUE_NOISE_STD",
 ]
 
-DEFAULT_SUBSTEP = 5e-4               #: integration substep of the simulator [s]
-DRAG_QUADRATIC = 0.08                #: body-frame quadratic drag coefficient c_q [kg/m]
-DRAG_LINEAR = (0.3, 0.3, 0.0)        #: body-frame linear (rotor) drag coefficients c_l [kg/s]
-FORCE_NOISE_STD = 0.005              #: std of the body-frame force noise per axis and substep [N]
-TORQUE_NOISE_STD = 0.005             #: std of the body torque noise per axis and substep [N m]
+DEFAULT_SUBSTEP = 5e-4  #: integration substep of the simulator [s]
+DRAG_QUADRATIC = 0.08  #: body-frame quadratic drag coefficient c_q [kg/m]
+DRAG_LINEAR = (0.3, 0.3, 0.0)  #: body-frame linear (rotor) drag coefficients c_l [kg/s]
+FORCE_NOISE_STD = 0.005  #: std of the body-frame force noise per axis and substep [N]
+TORQUE_NOISE_STD = 0.005  #: std of the body torque noise per axis and substep [N m]
 
 
 # --------------------------------------------------------------------------------------------
 # Airframe constants and the component-wise derivative
+
 
 @dataclass(frozen=True)
 class _Consts:
     mass: float
     gravity: float
     max_thrust: float
-    inertia: np.ndarray      # (3,) diagonal of J [kg m²]
-    torque_map: np.ndarray   # (3, n_rotors): tau = torque_map @ T  [m]
-    gyro: tuple              # (kx, ky, kz): w'_i += -k_i * w_j * w_k
-    nu: int = NU             # number of rotors
+    inertia: np.ndarray  # (3,) diagonal of J [kg m²]
+    torque_map: np.ndarray  # (3, n_rotors): tau = torque_map @ T  [m]
+    gyro: tuple  # (kx, ky, kz): w'_i += -k_i * w_j * w_k
+    nu: int = NU  # number of rotors
 
 
 @functools.lru_cache(maxsize=32)
 def _consts(airframe: Airframe) -> _Consts:
     jx, jy, jz = (float(j) for j in airframe.inertia)
-    torque_map = np.array([airframe.rotor_y,
-                           [-r for r in airframe.rotor_x],
-                           airframe.yaw_coeff], dtype=float)
+    torque_map = np.array([airframe.rotor_y, [-r for r in airframe.rotor_x], airframe.yaw_coeff], dtype=float)
     torque_map.setflags(write=False)
     inertia = np.array([jx, jy, jz])
     inertia.setflags(write=False)
-    return _Consts(mass=float(airframe.mass), gravity=float(airframe.gravity),
-                   max_thrust=float(airframe.max_thrust), inertia=inertia, torque_map=torque_map,
-                   gyro=((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz), nu=len(airframe.rotor_x))
+    return _Consts(
+        mass=float(airframe.mass),
+        gravity=float(airframe.gravity),
+        max_thrust=float(airframe.max_thrust),
+        inertia=inertia,
+        torque_map=torque_map,
+        gyro=((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz),
+        nu=len(airframe.rotor_x),
+    )
 
 
 def _airframe(airframe) -> Airframe:
     if airframe is None:
         return Airframe()
     if not isinstance(airframe, Airframe):
-        raise ValueError(f"airframe: expected an nmpcgen.config.Airframe, got "
-                         f"{type(airframe).__name__} {airframe!r}")
+        raise ValueError(f"airframe: expected an nmpcgen.config.Airframe, got {type(airframe).__name__} {airframe!r}")
     return airframe
 
 
@@ -124,7 +137,9 @@ def _xdot(s, thrust, ax, ay, az, fx, fy, fz, drag, gyro, g):
         bz = bz - (cqz * abs(vbz) + clz) * vbz
     kx, ky, kz = gyro
     return (
-        vx, vy, vz,
+        vx,
+        vy,
+        vz,
         -0.5 * (wx * qx + wy * qy + wz * qz),
         0.5 * (wx * qw + wz * qy - wy * qz),
         0.5 * (wy * qw - wz * qx + wx * qz),
@@ -142,13 +157,16 @@ def _batch(value, name: str, n: int, what: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected an array of shape (..., {n}) ({what}), got "
-                         f"{type(value).__name__} {value!r}") from None
+        raise ValueError(
+            f"{name}: expected an array of shape (..., {n}) ({what}), got {type(value).__name__} {value!r}"
+        ) from None
     if arr.ndim == 0 or arr.shape[-1] != n:
         raise ValueError(f"{name}: expected shape (..., {n}) ({what}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
-                         f"non-finite entries, e.g. {float(arr[~np.isfinite(arr)].flat[0])!r}")
+        raise ValueError(
+            f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
+            f"non-finite entries, e.g. {float(arr[~np.isfinite(arr)].flat[0])!r}"
+        )
     return arr
 
 
@@ -156,19 +174,32 @@ def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:
     try:
         shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     except ValueError:
-        raise ValueError(f"x and u: batch shapes {x.shape[:-1]} and {u.shape[:-1]} do not "
-                         f"broadcast; expected x (..., {NX}) and u (..., {c.nu}) with matching "
-                         f"leading dimensions") from None
+        raise ValueError(
+            f"x and u: batch shapes {x.shape[:-1]} and {u.shape[:-1]} do not "
+            f"broadcast; expected x (..., {NX}) and u (..., {c.nu}) with matching "
+            f"leading dimensions"
+        ) from None
     thrusts = c.max_thrust * u
     alpha = (thrusts @ c.torque_map.T) / c.inertia
-    comps = _xdot(tuple(np.broadcast_to(x[..., i], shape) for i in range(NX)),
-                  thrusts.sum(axis=-1) / c.mass, alpha[..., 0], alpha[..., 1], alpha[..., 2],
-                  0.0, 0.0, 0.0, drag, c.gyro, c.gravity)
+    comps = _xdot(
+        tuple(np.broadcast_to(x[..., i], shape) for i in range(NX)),
+        thrusts.sum(axis=-1) / c.mass,
+        alpha[..., 0],
+        alpha[..., 1],
+        alpha[..., 2],
+        0.0,
+        0.0,
+        0.0,
+        drag,
+        c.gyro,
+        c.gravity,
+    )
     return np.stack(np.broadcast_arrays(*comps), axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
 # Public numpy helpers
+
 
 def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
     """State derivative ``x'`` of the nominal model (docs/design.md, "The nominal models").
@@ -211,17 +242,19 @@ def rotation_matrix(q) -> np.ndarray:
     polynomial formula of the module docstring (exact rotation for unit quaternions)."""
     q = _batch(q, "q", 4, "quaternions w-x-y-z")
     w, x, y, z = (q[..., i] for i in range(4))
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=-2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
 
 
 def _positive(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name}: expected a positive number of seconds, got "
-                         f"{type(value).__name__} {value!r}")
+        raise ValueError(f"{name}: expected a positive number of seconds, got {type(value).__name__} {value!r}")
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name}: expected a positive finite number of seconds, got {value!r}")
@@ -237,13 +270,14 @@ def _flag(value, name: str) -> bool:
 # --------------------------------------------------------------------------------------------
 # The simulator
 
+
 @dataclass(frozen=True)
 class Disturbances:
     """What the simulator injected during its last :meth:`SimplifiedSim.step`, one row per
     substep (zeros, or the saturated command, where a disturbance was switched off)."""
 
-    force: np.ndarray      #: (n, 3) body-frame force noise f_n [N]
-    torque: np.ndarray     #: (n, 3) body torque noise tau_n [N m]
+    force: np.ndarray  #: (n, 3) body-frame force noise f_n [N]
+    torque: np.ndarray  #: (n, 3) body torque noise tau_n [N m]
     u_applied: np.ndarray  #: (n, n_rotors) normalised thrusts after saturation and motor noise
 
 
@@ -267,12 +301,20 @@ class SimplifiedSim:
     tables): exactly the nominal model, integrated at the fine substep.
     """
 
-    def __init__(self, airframe: Airframe | None = None, *, substep: float = DEFAULT_SUBSTEP,
-                 drag: bool = True, force_torque_noise: bool = True, motor_noise: bool = True,
-                 seed: int | None = None, drag_quadratic: float | Sequence[float] = DRAG_QUADRATIC,
-                 drag_linear: Sequence[float] = DRAG_LINEAR,
-                 force_noise_std: float = FORCE_NOISE_STD,
-                 torque_noise_std: float = TORQUE_NOISE_STD):
+    def __init__(
+        self,
+        airframe: Airframe | None = None,
+        *,
+        substep: float = DEFAULT_SUBSTEP,
+        drag: bool = True,
+        force_torque_noise: bool = True,
+        motor_noise: bool = True,
+        seed: int | None = None,
+        drag_quadratic: float | Sequence[float] = DRAG_QUADRATIC,
+        drag_linear: Sequence[float] = DRAG_LINEAR,
+        force_noise_std: float = FORCE_NOISE_STD,
+        torque_noise_std: float = TORQUE_NOISE_STD,
+    ):
         self.airframe = _airframe(airframe)
         self.substep = _positive(substep, "substep")
         self.drag = _flag(drag, "drag")
@@ -290,11 +332,11 @@ class SimplifiedSim:
         self.last_disturbances: Disturbances | None = None
 
     @classmethod
-    def perfect(cls, airframe: Airframe | None = None, *, substep: float = DEFAULT_SUBSTEP,
-                seed: int | None = None) -> "SimplifiedSim":
+    def perfect(
+        cls, airframe: Airframe | None = None, *, substep: float = DEFAULT_SUBSTEP, seed: int | None = None
+    ) -> "SimplifiedSim":
         """The disturbance-free simulator: no drag, no noise."""
-        return cls(airframe, substep=substep, drag=False, force_torque_noise=False,
-                   motor_noise=False, seed=seed)
+        return cls(airframe, substep=substep, drag=False, force_torque_noise=False, motor_noise=False, seed=seed)
 
     @property
     def is_perfect(self) -> bool:
@@ -302,8 +344,10 @@ class SimplifiedSim:
         return not (self.drag or self.force_torque_noise or self.motor_noise)
 
     def __repr__(self) -> str:
-        return (f"SimplifiedSim(substep={self.substep!r}, drag={self.drag}, "
-                f"force_torque_noise={self.force_torque_noise}, motor_noise={self.motor_noise})")
+        return (
+            f"SimplifiedSim(substep={self.substep!r}, drag={self.drag}, "
+            f"force_torque_noise={self.force_torque_noise}, motor_noise={self.motor_noise})"
+        )
 
     # -- Plant protocol ------------------------------------------------------------------------
     def seed(self, seed: int | None) -> None:
@@ -360,8 +404,10 @@ class SimplifiedSim:
         dt = _positive(dt, "dt")
         n = round(dt / self.substep)
         if n < 1 or abs(n * self.substep - dt) > 1e-9 * dt:
-            raise ValueError(f"dt: {dt!r} s is not a whole multiple of the simulator substep "
-                             f"{self.substep!r} s (within 1e-9 relative)")
+            raise ValueError(
+                f"dt: {dt!r} s is not a whole multiple of the simulator substep "
+                f"{self.substep!r} s (within 1e-9 relative)"
+            )
         return n
 
     def _integrate(self, x: np.ndarray, per_sub: list, h: float) -> np.ndarray:
@@ -377,8 +423,7 @@ class SimplifiedSim:
             k2 = f([a + hh * b for a, b in zip(s, k1)], th, ax, ay, az, fx, fy, fz, drag, gyro, g)
             k3 = f([a + hh * b for a, b in zip(s, k2)], th, ax, ay, az, fx, fy, fz, drag, gyro, g)
             k4 = f([a + h * b for a, b in zip(s, k3)], th, ax, ay, az, fx, fy, fz, drag, gyro, g)
-            s = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
-                 for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+            s = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
             inv = 1.0 / math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5] + s[6] * s[6])
             s[3] *= inv
             s[4] *= inv
@@ -398,20 +443,26 @@ def _coeffs(value, name: str) -> tuple:
     except (TypeError, ValueError):
         arr = None
     if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-        raise ValueError(f"{name}: expected a non-negative number or 3 non-negative numbers "
-                         f"(one per body axis), got {value!r}")
+        raise ValueError(
+            f"{name}: expected a non-negative number or 3 non-negative numbers (one per body axis), got {value!r}"
+        )
     return tuple(arr.tolist())
 
 
 def _nonnegative(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(value) or value < 0:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float, np.integer, np.floating))
+        or not math.isfinite(value)
+        or value < 0
+    ):
         raise ValueError(f"{name}: expected a non-negative finite number, got {value!r}")
     return float(value)
 
 
 # --------------------------------------------------------------------------------------------
 # Collective thrust + body rates through a flight controller's inner loop
+
 
 class CtbrSim:
     """The simulator in CTBR mode: the same rigid body, drag and noise as :class:`SimplifiedSim`,
@@ -430,17 +481,27 @@ class CtbrSim:
 
     ``perfect=True``: no drag, no noise (the "Perfect" case)."""
 
-    def __init__(self, airframe: Airframe | None = None, rate_time_constant: float = 0.05, *,
-                 with_rates: bool = True, controller_dt: float = 1e-3, perfect: bool = False,
-                 seed: int | None = None, **sim_kwargs):
+    def __init__(
+        self,
+        airframe: Airframe | None = None,
+        rate_time_constant: float = 0.05,
+        *,
+        with_rates: bool = True,
+        controller_dt: float = 1e-3,
+        perfect: bool = False,
+        seed: int | None = None,
+        **sim_kwargs,
+    ):
         if perfect:
             sim_kwargs.update(drag=False, force_torque_noise=False, motor_noise=False)
         self.sim = SimplifiedSim(airframe, seed=seed, **sim_kwargs)
         af = self.sim.airframe
         tau = float(rate_time_constant)
         if not math.isfinite(tau) or tau <= 0:
-            raise ValueError(f"rate_time_constant: expected a positive number of seconds (the inner loop's "
-                             f"rate response), got {rate_time_constant!r}")
+            raise ValueError(
+                f"rate_time_constant: expected a positive number of seconds (the inner loop's "
+                f"rate response), got {rate_time_constant!r}"
+            )
         self.with_rates = _flag(with_rates, "with_rates")
         self.controller_dt = _positive(controller_dt, "controller_dt")
         #: the rate loop's gain: chosen so that the sampled response (torque held over a controller
@@ -468,12 +529,13 @@ class CtbrSim:
     def reset(self, x0) -> np.ndarray:
         x = np.asarray(x0, dtype=float)
         if x.shape != (self.nx,):
-            raise ValueError(f"x0: expected shape ({self.nx},) ([p, q, v{', w' if self.with_rates else ''}]), "
-                             f"got shape {x.shape}")
+            raise ValueError(
+                f"x0: expected shape ({self.nx},) ([p, q, v{', w' if self.with_rates else ''}]), got shape {x.shape}"
+            )
         full = np.concatenate([x, np.zeros(3)]) if not self.with_rates else x
         full = self.sim.reset(full)
         self._w = full[10:13].copy()
-        return full[:self.nx]
+        return full[: self.nx]
 
     def rotor_commands(self, x13: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The inner loop's rotor commands (saturated to [0, 1]) for state ``x13`` and CTBR input ``u``."""
@@ -492,10 +554,11 @@ class CtbrSim:
             raise ValueError(f"x: expected shape ({self.nx},), got shape {x.shape}")
         n = self.sim._substeps(dt)
         if n % self._nsub:
-            raise ValueError(f"dt: {dt!r} s is not a whole multiple of the rate controller's period "
-                             f"{self.controller_dt!r} s")
+            raise ValueError(
+                f"dt: {dt!r} s is not a whole multiple of the rate controller's period {self.controller_dt!r} s"
+            )
         s = np.concatenate([x, self._w]) if not self.with_rates else x.copy()
         for _ in range(n // self._nsub):
             s = self.sim.step(s, self.rotor_commands(s, u), self.controller_dt)
         self._w = s[10:13].copy()
-        return s[:self.nx]
+        return s[: self.nx]

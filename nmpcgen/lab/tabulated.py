@@ -39,6 +39,7 @@ position.
 Bad files raise :class:`nmpcgen.errors.ConfigError` (exit code 2) naming the file, the column or
 row and what was expected.
 """
+
 from __future__ import annotations
 
 import csv
@@ -55,7 +56,7 @@ __all__ = ["TabulatedTrajectory", "read_trajectory_csv", "COLUMNS", "REQUIRED", 
 
 REQUIRED = ("t", "x", "y", "z")
 COLUMNS = REQUIRED + ("vx", "vy", "vz", "ax", "ay", "az", "yaw")
-MIN_ROWS = 6            #: a quintic spline needs six samples
+MIN_ROWS = 6  #: a quintic spline needs six samples
 
 
 class TabulatedTrajectory(tr.Trajectory):
@@ -66,19 +67,33 @@ class TabulatedTrajectory(tr.Trajectory):
     (``"zero_rate"`` or ``"yaw0"``).  ``source`` names the table in messages.
     """
 
-    def __init__(self, t, position, velocity=None, acceleration=None, yaw=None, *,
-                 airframe: Airframe | None = None, heading: str = "zero_rate", source: str = "table"):
+    def __init__(
+        self,
+        t,
+        position,
+        velocity=None,
+        acceleration=None,
+        yaw=None,
+        *,
+        airframe: Airframe | None = None,
+        heading: str = "zero_rate",
+        source: str = "table",
+    ):
         from scipy.interpolate import BPoly, make_interp_spline
+
         self.source = str(source)
         t = self._column(t, "t", 1)
         if len(t) < MIN_ROWS:
-            raise ConfigError(f"{self.source}: {len(t)} samples; expected at least {MIN_ROWS} (a quintic spline "
-                              f"needs six)")
+            raise ConfigError(
+                f"{self.source}: {len(t)} samples; expected at least {MIN_ROWS} (a quintic spline needs six)"
+            )
         dt = np.diff(t)
         if np.any(dt <= 0):
             i = int(np.flatnonzero(dt <= 0)[0])
-            raise ConfigError(f"{self.source}: column 't': time must increase strictly, but sample {i + 1} has "
-                              f"t = {float(t[i + 1])!r} after t = {float(t[i])!r}")
+            raise ConfigError(
+                f"{self.source}: column 't': time must increase strictly, but sample {i + 1} has "
+                f"t = {float(t[i + 1])!r} after t = {float(t[i])!r}"
+            )
         self.t0 = float(t[0])
         t = t - t[0]
         p = self._column(position, "x, y, z", 3, len(t))
@@ -86,8 +101,12 @@ class TabulatedTrajectory(tr.Trajectory):
         a = None if acceleration is None else self._column(acceleration, "ax, ay, az", 3, len(t))
         if a is not None and v is None:
             raise ConfigError(f"{self.source}: columns ax, ay, az need the velocity columns vx, vy, vz too")
-        self.columns = ["t", "x", "y", "z"] + (["vx", "vy", "vz"] if v is not None else []) + \
-            (["ax", "ay", "az"] if a is not None else []) + (["yaw"] if yaw is not None else [])
+        self.columns = (
+            ["t", "x", "y", "z"]
+            + (["vx", "vy", "vz"] if v is not None else [])
+            + (["ax", "ay", "az"] if a is not None else [])
+            + (["yaw"] if yaw is not None else [])
+        )
         self.times, self.positions = t, p
         if v is None:
             spline = make_interp_spline(t, p, k=5)
@@ -97,8 +116,9 @@ class TabulatedTrajectory(tr.Trajectory):
                 a = make_interp_spline(t, v, k=5).derivative()(t)
             axes = [BPoly.from_derivatives(t, np.stack([p[:, i], v[:, i], a[:, i]], axis=1)) for i in range(3)]
             per_k = [[ax] + [ax.derivative(k) for k in range(1, 5)] for ax in axes]
-            self._derivs = [(lambda tt, fs=tuple(f[k] for f in per_k): np.stack([f(tt) for f in fs], axis=-1))
-                            for k in range(5)]
+            self._derivs = [
+                (lambda tt, fs=tuple(f[k] for f in per_k): np.stack([f(tt) for f in fs], axis=-1)) for k in range(5)
+            ]
         self._yaw = None
         if yaw is not None:
             psi = np.unwrap(self._column(yaw, "yaw", 1, len(t)))
@@ -114,8 +134,9 @@ class TabulatedTrajectory(tr.Trajectory):
         bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise ConfigError(f"{self.source}: column(s) {name}: expected finite numbers, got "
-                              f"{arr[i].tolist()!r} in sample {i}")
+            raise ConfigError(
+                f"{self.source}: column(s) {name}: expected finite numbers, got {arr[i].tolist()!r} in sample {i}"
+            )
         return arr
 
     def _flat(self, t: np.ndarray) -> np.ndarray:
@@ -138,8 +159,10 @@ class TabulatedTrajectory(tr.Trajectory):
         return yaw_reference(self.flat_outputs(t), psi, self.airframe, t)
 
     def __repr__(self) -> str:
-        return (f"TabulatedTrajectory({self.source}, {len(self.times)} samples, columns {','.join(self.columns)}, "
-                f"duration={self.duration:.4g} s)")
+        return (
+            f"TabulatedTrajectory({self.source}, {len(self.times)} samples, columns {','.join(self.columns)}, "
+            f"duration={self.duration:.4g} s)"
+        )
 
 
 def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
@@ -155,12 +178,15 @@ def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
     c, s = np.cos(p0), np.sin(p0)
     y0 = np.stack([-s, c, zero], axis=-1)
     y1 = p1[:, None] * np.stack([-c, -s, zero], axis=-1)
-    y2 = p2[:, None] * np.stack([-c, -s, zero], axis=-1) + (p1 ** 2)[:, None] * np.stack([s, -c, zero], axis=-1)
+    y2 = p2[:, None] * np.stack([-c, -s, zero], axis=-1) + (p1**2)[:, None] * np.stack([s, -c, zero], axis=-1)
     h0 = np.cross(y0, z0)
     h1 = np.cross(y1, z0) + np.cross(y0, z1)
     h2 = np.cross(y2, z0) + 2.0 * np.cross(y1, z1) + np.cross(y0, z2)
-    tr._check_nonzero(np.linalg.norm(h0, axis=-1), "the thrust axis is horizontal along the yaw's y axis; "
-                      "the heading is undefined", times)
+    tr._check_nonzero(
+        np.linalg.norm(h0, axis=-1),
+        "the thrust axis is horizontal along the yaw's y axis; the heading is undefined",
+        times,
+    )
     _, (x0, x1, x2) = tr._normalise(h0, h1, h2)
     yb0 = np.cross(z0, x0)
     yb1 = np.cross(z1, x0) + np.cross(z0, x1)
@@ -189,48 +215,68 @@ def read_trajectory_csv(path, airframe: Airframe | None = None, heading: str = "
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ConfigError(f"{where}: not a readable CSV file ({type(exc).__name__}: {exc})") from None
     if not rows:
-        raise ConfigError(f"{where}: empty; expected a header row with columns {', '.join(REQUIRED)} "
-                          f"(optional: {', '.join(COLUMNS[4:])})")
+        raise ConfigError(
+            f"{where}: empty; expected a header row with columns {', '.join(REQUIRED)} "
+            f"(optional: {', '.join(COLUMNS[4:])})"
+        )
     header = [h.strip() for h in rows[0]]
     unknown = [h for h in header if h not in COLUMNS]
     if unknown:
-        raise ConfigError(f"{where}: unknown column(s) {', '.join(map(repr, unknown))}; expected columns "
-                          f"{', '.join(REQUIRED)} and optionally {', '.join(COLUMNS[4:])}")
+        raise ConfigError(
+            f"{where}: unknown column(s) {', '.join(map(repr, unknown))}; expected columns "
+            f"{', '.join(REQUIRED)} and optionally {', '.join(COLUMNS[4:])}"
+        )
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
         raise ConfigError(f"{where}: column(s) {', '.join(dup)} appear more than once")
     missing = [c for c in REQUIRED if c not in header]
     if missing:
-        raise ConfigError(f"{where}: missing column(s) {', '.join(missing)}; expected at least "
-                          f"{', '.join(REQUIRED)} (found {', '.join(header)})")
+        raise ConfigError(
+            f"{where}: missing column(s) {', '.join(missing)}; expected at least "
+            f"{', '.join(REQUIRED)} (found {', '.join(header)})"
+        )
     for group in (("vx", "vy", "vz"), ("ax", "ay", "az")):
         have = [c for c in group if c in header]
         if have and len(have) < 3:
-            raise ConfigError(f"{where}: column(s) {', '.join(c for c in group if c not in header)} missing; "
-                              f"give all of {', '.join(group)} or none")
+            raise ConfigError(
+                f"{where}: column(s) {', '.join(c for c in group if c not in header)} missing; "
+                f"give all of {', '.join(group)} or none"
+            )
     data = np.empty((len(rows) - 1, len(header)))
     for i, row in enumerate(rows[1:]):
         if len(row) != len(header):
-            raise ConfigError(f"{where}: row {i + 2} has {len(row)} fields; expected {len(header)} ({', '.join(header)})")
+            raise ConfigError(
+                f"{where}: row {i + 2} has {len(row)} fields; expected {len(header)} ({', '.join(header)})"
+            )
         for j, cell in enumerate(row):
             try:
                 data[i, j] = float(cell)
             except ValueError:
-                raise ConfigError(f"{where}: row {i + 2}, column {header[j]!r}: expected a number, got "
-                                  f"{cell!r}") from None
+                raise ConfigError(
+                    f"{where}: row {i + 2}, column {header[j]!r}: expected a number, got {cell!r}"
+                ) from None
             if not math.isfinite(data[i, j]):
-                raise ConfigError(f"{where}: row {i + 2}, column {header[j]!r}: expected a finite number, got "
-                                  f"{cell!r}")
+                raise ConfigError(f"{where}: row {i + 2}, column {header[j]!r}: expected a finite number, got {cell!r}")
     col = {h: data[:, j] for j, h in enumerate(header)}
     t = col["t"]
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = int(bad[0])
-        raise ConfigError(f"{where}: column 't': time must increase strictly, but row {i + 3} has t = {float(t[i + 1])!r} "
-                          f"after t = {float(t[i])!r} in row {i + 2}")
+        raise ConfigError(
+            f"{where}: column 't': time must increase strictly, but row {i + 3} has t = {float(t[i + 1])!r} "
+            f"after t = {float(t[i])!r} in row {i + 2}"
+        )
 
     def stack(names):
         return np.stack([col[n] for n in names], axis=1) if names[0] in col else None
 
-    return TabulatedTrajectory(t, stack(("x", "y", "z")), stack(("vx", "vy", "vz")), stack(("ax", "ay", "az")),
-                               col.get("yaw"), airframe=airframe, heading=heading, source=where)
+    return TabulatedTrajectory(
+        t,
+        stack(("x", "y", "z")),
+        stack(("vx", "vy", "vz")),
+        stack(("ax", "ay", "az")),
+        col.get("yaw"),
+        airframe=airframe,
+        heading=heading,
+        source=where,
+    )

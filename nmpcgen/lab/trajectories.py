@@ -48,6 +48,7 @@ acceleration, beyond the 80 N of the paper's airframe whatever the attitude.
 
 Outside ``[0, duration]`` every trajectory is hover at its first / last point.  Units: m, s, rad.
 """
+
 from __future__ import annotations
 
 import functools
@@ -62,20 +63,35 @@ from ..config import Airframe
 from .sim import _airframe
 
 __all__ = [
-    "Trajectory", "AngleProfile", "AngleTrajectory", "Circle", "Lemniscate", "Hover",
-    "RandomWaypoints", "circle", "lemniscate", "hover", "random_waypoints", "flat_reference",
-    "tilt_yaw_rate", "HEADINGS", "RAMP_TIME", "TRANSITION_TIME", "ACCEL_FACTOR",
+    "Trajectory",
+    "AngleProfile",
+    "AngleTrajectory",
+    "Circle",
+    "Lemniscate",
+    "Hover",
+    "RandomWaypoints",
+    "circle",
+    "lemniscate",
+    "hover",
+    "random_waypoints",
+    "flat_reference",
+    "tilt_yaw_rate",
+    "HEADINGS",
+    "RAMP_TIME",
+    "TRANSITION_TIME",
+    "ACCEL_FACTOR",
 ]
 
-RAMP_TIME = 2.0         #: duration of the sin² ramps at start and end [s]
-TRANSITION_TIME = 4.0   #: duration of the cosine transition from +alpha to -alpha [s]
-ACCEL_FACTOR = 0.25     #: tangential acceleration a = ACCEL_FACTOR * v_max [1/s]
+RAMP_TIME = 2.0  #: duration of the sin² ramps at start and end [s]
+TRANSITION_TIME = 4.0  #: duration of the cosine transition from +alpha to -alpha [s]
+ACCEL_FACTOR = 0.25  #: tangential acceleration a = ACCEL_FACTOR * v_max [1/s]
 
-_GRID_DT = 1e-3         # time grid used to measure speeds and path lengths [s]
+_GRID_DT = 1e-3  # time grid used to measure speeds and path lengths [s]
 
 
 # --------------------------------------------------------------------------------------------
 # Validation helpers
+
 
 def _real(value, name: str, *, positive: bool = False, nonnegative: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
@@ -136,14 +152,14 @@ def _root(f, a: float, b: float, rtol: float = 1e-12) -> float:
 # --------------------------------------------------------------------------------------------
 # Differential flatness
 
+
 def _normalise(v0, v1, v2):
     """Unit vector u = v / |v| and its first two time derivatives, from v and its derivatives.
     Arrays (n, k).  From v = n u: v' = n' u + n u', v'' = n'' u + 2 n' u' + n u''."""
     n0 = np.linalg.norm(v0, axis=-1, keepdims=True)
     u0 = v0 / n0
     n1 = np.sum(u0 * v1, axis=-1, keepdims=True)
-    n2 = (np.sum(v1 * v1, axis=-1, keepdims=True) + np.sum(v0 * v2, axis=-1, keepdims=True)
-          - n1 * n1) / n0
+    n2 = (np.sum(v1 * v1, axis=-1, keepdims=True) + np.sum(v0 * v2, axis=-1, keepdims=True) - n1 * n1) / n0
     u1 = (v1 - u0 * n1) / n0
     u2 = (v2 - 2.0 * u1 * n1 - u0 * n2) / n0
     return n0[..., 0], (u0, u1, u2)
@@ -151,8 +167,7 @@ def _normalise(v0, v1, v2):
 
 def _vee(m: np.ndarray) -> np.ndarray:
     """Vector of the antisymmetric part of (n, 3, 3) matrices."""
-    return 0.5 * np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
-                           m[:, 1, 0] - m[:, 0, 1]], axis=-1)
+    return 0.5 * np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], axis=-1)
 
 
 def _quaternion(r: np.ndarray) -> np.ndarray:
@@ -164,8 +179,9 @@ def _quaternion(r: np.ndarray) -> np.ndarray:
     case = np.where(tr > diag.max(axis=-1), 3, diag.argmax(axis=-1))
     m = case == 3
     s = 2.0 * np.sqrt(1.0 + tr[m])
-    q[m] = np.stack([0.25 * s, (r[m, 2, 1] - r[m, 1, 2]) / s, (r[m, 0, 2] - r[m, 2, 0]) / s,
-                     (r[m, 1, 0] - r[m, 0, 1]) / s], axis=-1)
+    q[m] = np.stack(
+        [0.25 * s, (r[m, 2, 1] - r[m, 1, 2]) / s, (r[m, 0, 2] - r[m, 2, 0]) / s, (r[m, 1, 0] - r[m, 0, 1]) / s], axis=-1
+    )
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
         m = case == i
@@ -185,11 +201,12 @@ def _allocation_inverse(airframe: Airframe) -> np.ndarray:
     """Inverse of the map from rotor thrusts T (n,) [N] to [sum T, tau] (4,): the matrix inverse for
     4 rotors, the minimum-norm right inverse (pseudo-inverse) for more."""
     n = len(airframe.rotor_x)
-    m = np.array([[1.0] * n, airframe.rotor_y, [-x for x in airframe.rotor_x],
-                  airframe.yaw_coeff], dtype=float)
+    m = np.array([[1.0] * n, airframe.rotor_y, [-x for x in airframe.rotor_x], airframe.yaw_coeff], dtype=float)
     if np.linalg.cond(m) > 1e12:
-        raise ValueError(f"airframe: the rotor allocation matrix {m.tolist()} is singular; "
-                         f"collective thrust and torques cannot be assigned to the rotors")
+        raise ValueError(
+            f"airframe: the rotor allocation matrix {m.tolist()} is singular; "
+            f"collective thrust and torques cannot be assigned to the rotors"
+        )
     inv = np.linalg.inv(m) if n == 4 else np.linalg.pinv(m)
     inv.setflags(write=False)
     return inv
@@ -202,27 +219,33 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of quaternions (..., 4), w-x-y-z."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def _thrust_axis(derivs: np.ndarray, gravity: float, times):
     """Mass-normalised thrust (n,) and the thrust axis z_B with two derivatives."""
     t0 = derivs[2] + np.array([0.0, 0.0, gravity])
-    _check_nonzero(np.linalg.norm(t0, axis=-1),
-                   "the thrust vanishes (free fall); attitude undefined", times)
+    _check_nonzero(np.linalg.norm(t0, axis=-1), "the thrust vanishes (free fall); attitude undefined", times)
     return _normalise(t0, derivs[3], derivs[4])
 
 
 def _attitude_yaw0(z0, z1, z2, times):
     """ZYX yaw 0: x_B ∝ e_y × z_B.  Returns q (w >= 0), body rates, angular accelerations."""
+
     def heading(z):  # e_y × z is linear in z, so it maps derivatives to derivatives
         return np.stack([z[:, 2], np.zeros(len(z)), -z[:, 0]], axis=-1)
 
-    _check_nonzero(np.linalg.norm(heading(z0), axis=-1),
-                   "the thrust axis points along world y; yaw 0 is undefined", times)
+    _check_nonzero(
+        np.linalg.norm(heading(z0), axis=-1), "the thrust axis points along world y; yaw 0 is undefined", times
+    )
     _, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
     y0 = np.cross(z0, x0)
     y1 = np.cross(z1, x0) + np.cross(z0, x1)
@@ -237,6 +260,7 @@ def _attitude_yaw0(z0, z1, z2, times):
 def _attitude_tilt(z0, z1, z2):
     """Shortest-arc rotation from e_z to z_B, q_t = [1 + z_z, -z_y, z_x, 0] / norm: quaternion,
     body rates ``2 vec(q_t* q_t')`` and angular accelerations ``2 vec(q_t* q_t'')``."""
+
     def raw(z, one):
         return np.stack([z[:, 2] + one, -z[:, 1], z[:, 0], np.zeros(len(z))], axis=-1)
 
@@ -251,8 +275,7 @@ def _attitude_zero_rate(z0, z1, z2, twist):
     qt, wt, wt_dot = _attitude_tilt(z0, z1, z2)
     c, s = np.cos(twist), np.sin(twist)
     ch, sh = np.cos(0.5 * twist), np.sin(0.5 * twist)
-    q = np.stack([qt[:, 0] * ch, qt[:, 1] * ch + qt[:, 2] * sh,
-                  qt[:, 2] * ch - qt[:, 1] * sh, qt[:, 0] * sh], axis=-1)
+    q = np.stack([qt[:, 0] * ch, qt[:, 1] * ch + qt[:, 2] * sh, qt[:, 2] * ch - qt[:, 1] * sh, qt[:, 0] * sh], axis=-1)
 
     def rz_inv(v):  # Rz(-twist) v
         return np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]], axis=-1)
@@ -263,8 +286,7 @@ def _attitude_zero_rate(z0, z1, z2, twist):
     psi_dot = -wt[:, 2]
     a = rz_inv(wt_dot)
     w = np.stack([v[:, 0], v[:, 1], np.zeros(len(v))], axis=-1)
-    w_dot = np.stack([a[:, 0] + psi_dot * v[:, 1], a[:, 1] - psi_dot * v[:, 0],
-                      np.zeros(len(v))], axis=-1)
+    w_dot = np.stack([a[:, 0] + psi_dot * v[:, 1], a[:, 1] - psi_dot * v[:, 0], np.zeros(len(v))], axis=-1)
     return q, w, w_dot
 
 
@@ -276,8 +298,9 @@ def tilt_yaw_rate(derivs, gravity: float = 9.81) -> np.ndarray:
     return _attitude_tilt(z0, z1, z2)[1][:, 2]
 
 
-def flat_reference(derivs, airframe: Airframe | None = None, *, heading: str = "yaw0",
-                   twist=None, times=None) -> tuple[np.ndarray, np.ndarray]:
+def flat_reference(
+    derivs, airframe: Airframe | None = None, *, heading: str = "yaw0", twist=None, times=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Full reference state and input from the flat output (position and a heading rule).
 
     Parameters
@@ -308,8 +331,7 @@ def flat_reference(derivs, airframe: Airframe | None = None, *, heading: str = "
         q, w, w_dot = _attitude_yaw0(z0, z1, z2, times)
     elif heading == "zero_rate":
         if twist is None:
-            raise ValueError("twist: the 'zero_rate' heading needs the accumulated twist angle, "
-                             "an array (n,) [rad]")
+            raise ValueError("twist: the 'zero_rate' heading needs the accumulated twist angle, an array (n,) [rad]")
         twist = np.broadcast_to(np.asarray(twist, dtype=float), thrust_acc.shape)
         q, w, w_dot = _attitude_zero_rate(z0, z1, z2, twist)
     else:
@@ -332,6 +354,7 @@ def _check_nonzero(values: np.ndarray, what: str, times) -> None:
 
 # --------------------------------------------------------------------------------------------
 # Trajectory base
+
 
 class Trajectory(ABC):
     """A reference for the quadrotor: state (13,) and input (4,) as functions of time.
@@ -373,8 +396,7 @@ class Trajectory(ABC):
         """Reference states (n, 13) and inputs (n, 4) at the times ``t`` (n,) [s]."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         twist = self.twist(t) if self.heading == "zero_rate" else None
-        return flat_reference(self.flat_outputs(t), self.airframe, heading=self.heading,
-                              twist=twist, times=t)
+        return flat_reference(self.flat_outputs(t), self.airframe, heading=self.heading, twist=twist, times=t)
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference state (13,) and input (4,) at time ``t`` [s]."""
@@ -462,6 +484,7 @@ def _peak(speed, duration: float) -> float:
 # --------------------------------------------------------------------------------------------
 # Angle profile and the two closed shapes
 
+
 class AngleProfile:
     """The paper's angle profile ``theta(t)`` (module docstring), with ``theta(0) = 0``.
 
@@ -504,8 +527,8 @@ class AngleProfile:
         """∫ and ∫∫ of a0 + a1 cos(k s) over [0, tau] (a1 = 0 wherever k = 0)."""
         ks = np.where(k > 0.0, k, 1.0)
         s1 = np.where(k > 0.0, np.sin(ks * tau) / ks, tau)
-        c2 = np.where(k > 0.0, (1.0 - np.cos(ks * tau)) / ks ** 2, 0.5 * tau ** 2)
-        return a0 * tau + a1 * s1, 0.5 * a0 * tau ** 2 + a1 * c2
+        c2 = np.where(k > 0.0, (1.0 - np.cos(ks * tau)) / ks**2, 0.5 * tau**2)
+        return a0 * tau + a1 * s1, 0.5 * a0 * tau**2 + a1 * c2
 
     def derivatives(self, t) -> np.ndarray:
         """``[theta, theta', theta'', theta''', theta'''']`` (5, n) at times ``t`` (n,) [s];
@@ -517,13 +540,15 @@ class AngleProfile:
         a0, a1, k = self._a0[i], self._a1[i], self._k[i]
         w, th = self._integrals(tau, a0, a1, k)
         cos, sin = np.cos(k * tau), np.sin(k * tau)
-        out = np.stack([
-            self._theta0[i] + self._omega0[i] * tau + th,
-            self._omega0[i] + w,
-            a0 + a1 * cos,
-            -a1 * k * sin,
-            -a1 * k * k * cos,
-        ])
+        out = np.stack(
+            [
+                self._theta0[i] + self._omega0[i] * tau + th,
+                self._omega0[i] + w,
+                a0 + a1 * cos,
+                -a1 * k * sin,
+                -a1 * k * k * cos,
+            ]
+        )
         out[1:, (t < 0.0) | (t > self.duration)] = 0.0
         return out
 
@@ -532,8 +557,9 @@ class AngleTrajectory(Trajectory):
     """A closed planar curve ``f(theta)`` at height ``z`` flown with an :class:`AngleProfile`
     chosen so that the peak path speed is ``v_max``.  Subclasses give the shape."""
 
-    def __init__(self, v_max: float, radius: float = 5.0, z: float = 1.0,
-                 airframe: Airframe | None = None, heading: str = "yaw0"):
+    def __init__(
+        self, v_max: float, radius: float = 5.0, z: float = 1.0, airframe: Airframe | None = None, heading: str = "yaw0"
+    ):
         self.v_max = _real(v_max, "v_max", positive=True)
         self.radius = _real(radius, "radius", positive=True)
         self.z = _real(z, "z")
@@ -542,8 +568,9 @@ class AngleTrajectory(Trajectory):
         super().__init__(self.profile.duration, airframe, heading)
 
     @classmethod
-    def from_v_avg(cls, v_avg: float, radius: float = 5.0, z: float = 1.0,
-                   airframe: Airframe | None = None, heading: str = "yaw0") -> "AngleTrajectory":
+    def from_v_avg(
+        cls, v_avg: float, radius: float = 5.0, z: float = 1.0, airframe: Airframe | None = None, heading: str = "yaw0"
+    ) -> "AngleTrajectory":
         """The trajectory whose measured :attr:`v_avg` is ``v_avg`` [m/s] (``v_max`` solved for
         numerically to 1e-9 relative)."""
         target = _real(v_avg, "v_avg", positive=True)
@@ -583,11 +610,14 @@ class AngleTrajectory(Trajectory):
             def speed(t):
                 th = prof.derivatives(t)
                 return th[1] * self._speed_factor(th[0])
+
             return _peak(speed, prof.duration) - self.v_max
 
         if gap(0.0) >= 0.0:
-            raise ValueError(f"{type(self).__name__}: the speed profile with a = {ACCEL_FACTOR} "
-                             f"v_max already exceeds v_max = {self.v_max} without coasting")
+            raise ValueError(
+                f"{type(self).__name__}: the speed profile with a = {ACCEL_FACTOR} "
+                f"v_max already exceeds v_max = {self.v_max} without coasting"
+            )
         hi = c_circle
         while gap(hi) < 0.0:
             hi *= 2.0
@@ -597,18 +627,21 @@ class AngleTrajectory(Trajectory):
         th = self.profile.derivatives(t)
         f = self._shape(th[0])
         t1, t2, t3, t4 = (d[:, None] for d in th[1:])
-        return np.stack([
-            f[0],
-            f[1] * t1,
-            f[2] * t1 ** 2 + f[1] * t2,
-            f[3] * t1 ** 3 + 3.0 * f[2] * t1 * t2 + f[1] * t3,
-            f[4] * t1 ** 4 + 6.0 * f[3] * t1 ** 2 * t2 + f[2] * (3.0 * t2 ** 2 + 4.0 * t1 * t3)
-            + f[1] * t4,
-        ])
+        return np.stack(
+            [
+                f[0],
+                f[1] * t1,
+                f[2] * t1**2 + f[1] * t2,
+                f[3] * t1**3 + 3.0 * f[2] * t1 * t2 + f[1] * t3,
+                f[4] * t1**4 + 6.0 * f[3] * t1**2 * t2 + f[2] * (3.0 * t2**2 + 4.0 * t1 * t3) + f[1] * t4,
+            ]
+        )
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(v_max={self.v_max:.6g}, radius={self.radius:g}, "
-                f"z={self.z:g}; duration={self.duration:.4g} s, v_avg={self.v_avg:.4g} m/s)")
+        return (
+            f"{type(self).__name__}(v_max={self.v_max:.6g}, radius={self.radius:g}, "
+            f"z={self.z:g}; duration={self.duration:.4g} s, v_avg={self.v_avg:.4g} m/s)"
+        )
 
 
 class Circle(AngleTrajectory):
@@ -618,13 +651,15 @@ class Circle(AngleTrajectory):
     def _shape(self, theta):
         r, s, c = self.radius, np.sin(theta), np.cos(theta)
         zero = np.zeros_like(theta)
-        return np.stack([
-            np.stack([r * s, r * c, zero + self.z], axis=-1),
-            np.stack([r * c, -r * s, zero], axis=-1),
-            np.stack([-r * s, -r * c, zero], axis=-1),
-            np.stack([-r * c, r * s, zero], axis=-1),
-            np.stack([r * s, r * c, zero], axis=-1),
-        ])
+        return np.stack(
+            [
+                np.stack([r * s, r * c, zero + self.z], axis=-1),
+                np.stack([r * c, -r * s, zero], axis=-1),
+                np.stack([-r * s, -r * c, zero], axis=-1),
+                np.stack([-r * c, r * s, zero], axis=-1),
+                np.stack([r * s, r * c, zero], axis=-1),
+            ]
+        )
 
     def _coast(self, alpha: float) -> float:
         # r theta' peaks at r * omega_max = v_max: closed form.
@@ -639,23 +674,27 @@ class Lemniscate(AngleTrajectory):
         r, s, c = self.radius, np.sin(theta), np.cos(theta)
         s2, c2 = np.sin(2.0 * theta), np.cos(2.0 * theta)
         zero = np.zeros_like(theta)
-        return np.stack([
-            np.stack([r * c, 0.5 * r * s2, zero + self.z], axis=-1),
-            np.stack([-r * s, r * c2, zero], axis=-1),
-            np.stack([-r * c, -2.0 * r * s2, zero], axis=-1),
-            np.stack([r * s, -4.0 * r * c2, zero], axis=-1),
-            np.stack([r * c, 8.0 * r * s2, zero], axis=-1),
-        ])
+        return np.stack(
+            [
+                np.stack([r * c, 0.5 * r * s2, zero + self.z], axis=-1),
+                np.stack([-r * s, r * c2, zero], axis=-1),
+                np.stack([-r * c, -2.0 * r * s2, zero], axis=-1),
+                np.stack([r * s, -4.0 * r * c2, zero], axis=-1),
+                np.stack([r * c, 8.0 * r * s2, zero], axis=-1),
+            ]
+        )
 
 
 # --------------------------------------------------------------------------------------------
 # Hover and random waypoints
 
+
 class Hover(Trajectory):
     """Hold ``position`` (3,) [m] with yaw 0 for ``duration`` seconds."""
 
-    def __init__(self, position: Sequence[float], duration: float,
-                 airframe: Airframe | None = None, heading: str = "yaw0"):
+    def __init__(
+        self, position: Sequence[float], duration: float, airframe: Airframe | None = None, heading: str = "yaw0"
+    ):
         self.position = _point(position, "position")
         super().__init__(_real(duration, "duration", positive=True), airframe, heading)
 
@@ -671,7 +710,7 @@ class Hover(Trajectory):
 # C4 "smoothstep": s(0) = 0, s(1) = 1, derivatives 1..4 zero at both ends.
 _SMOOTH = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
 _SMOOTH_D = [_SMOOTH] + [P.polyder(_SMOOTH, k) for k in range(1, 5)]
-_SMOOTH_PEAK_D1 = 630.0 / 256.0                                                   # s'(1/2)
+_SMOOTH_PEAK_D1 = 630.0 / 256.0  # s'(1/2)
 _SMOOTH_PEAK_D2 = float(np.max(np.abs(P.polyval(np.linspace(0, 1, 20001), _SMOOTH_D[2]))))
 
 
@@ -687,14 +726,22 @@ class RandomWaypoints(Trajectory):
     vehicle then hovers ``dwell`` seconds at the target.  ``seed`` makes it reproducible.
     """
 
-    def __init__(self, n_waypoints: int = 10, seed: int | None = None, *,
-                 start: Sequence[float] = (0.0, 0.0, 1.0), min_distance: float = 1.5,
-                 max_distance: float = 4.5, peak_speed: float = 4.0,
-                 max_acceleration: float = 3.0, dwell: float = 0.0,
-                 bounds: Sequence[Sequence[float]] = ((-5.0, 5.0), (-5.0, 5.0), (0.5, 4.0)),
-                 airframe: Airframe | None = None, heading: str = "yaw0"):
-        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, (int, np.integer)) \
-                or n_waypoints < 1:
+    def __init__(
+        self,
+        n_waypoints: int = 10,
+        seed: int | None = None,
+        *,
+        start: Sequence[float] = (0.0, 0.0, 1.0),
+        min_distance: float = 1.5,
+        max_distance: float = 4.5,
+        peak_speed: float = 4.0,
+        max_acceleration: float = 3.0,
+        dwell: float = 0.0,
+        bounds: Sequence[Sequence[float]] = ((-5.0, 5.0), (-5.0, 5.0), (0.5, 4.0)),
+        airframe: Airframe | None = None,
+        heading: str = "yaw0",
+    ):
+        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, (int, np.integer)) or n_waypoints < 1:
             raise ValueError(f"n_waypoints: expected a positive integer, got {n_waypoints!r}")
         self.seed = seed
         d_min = _real(min_distance, "min_distance", positive=True)
@@ -708,10 +755,10 @@ class RandomWaypoints(Trajectory):
             box = np.array(bounds, dtype=float)
         except (TypeError, ValueError):
             box = None
-        if box is None or box.shape != (3, 2) or not np.all(np.isfinite(box)) \
-                or np.any(box[:, 1] <= box[:, 0]):
-            raise ValueError(f"bounds: expected ((xmin, xmax), (ymin, ymax), (zmin, zmax)) with "
-                             f"min < max, got {bounds!r}")
+        if box is None or box.shape != (3, 2) or not np.all(np.isfinite(box)) or np.any(box[:, 1] <= box[:, 0]):
+            raise ValueError(
+                f"bounds: expected ((xmin, xmax), (ymin, ymax), (zmin, zmax)) with min < max, got {bounds!r}"
+            )
         self.bounds = box
         start = _point(start, "start")
         if np.any(start < box[:, 0]) or np.any(start > box[:, 1]):
@@ -727,22 +774,23 @@ class RandomWaypoints(Trajectory):
                 if np.all(cand >= box[:, 0]) and np.all(cand <= box[:, 1]):
                     break
             else:
-                raise ValueError(f"bounds: found no target {d_min}-{d_max} m from waypoint {i} "
-                                 f"{points[-1].tolist()} inside {box.tolist()}")
+                raise ValueError(
+                    f"bounds: found no target {d_min}-{d_max} m from waypoint {i} "
+                    f"{points[-1].tolist()} inside {box.tolist()}"
+                )
             points.append(cand)
         #: (n_waypoints + 1, 3): the start and the targets [m].
         self.waypoints = np.array(points)
         dist = np.linalg.norm(np.diff(self.waypoints, axis=0), axis=-1)
         #: (n_waypoints,): duration of each leg, without the dwell [s].
-        self.leg_durations = np.maximum(dist * _SMOOTH_PEAK_D1 / v_peak,
-                                        np.sqrt(dist * _SMOOTH_PEAK_D2 / a_max))
+        self.leg_durations = np.maximum(dist * _SMOOTH_PEAK_D1 / v_peak, np.sqrt(dist * _SMOOTH_PEAK_D2 / a_max))
         self._start = np.concatenate([[0.0], np.cumsum(self.leg_durations + self.dwell)[:-1]])
         super().__init__(float(np.sum(self.leg_durations + self.dwell)), airframe, heading)
 
     def _flat(self, t):
         legs = self.leg_durations
         i = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, len(legs) - 1)
-        tau = np.clip((t - self._start[i]) / legs[i], 0.0, 1.0)   # 1 during the dwell
+        tau = np.clip((t - self._start[i]) / legs[i], 0.0, 1.0)  # 1 during the dwell
         delta = self.waypoints[i + 1] - self.waypoints[i]
         d = np.empty((5, len(t), 3))
         d[0] = self.waypoints[i] + P.polyval(tau, _SMOOTH)[:, None] * delta
@@ -751,37 +799,53 @@ class RandomWaypoints(Trajectory):
         return d
 
     def __repr__(self) -> str:
-        return (f"RandomWaypoints(n_waypoints={len(self.waypoints) - 1}, seed={self.seed!r}; "
-                f"duration={self.duration:.4g} s)")
+        return (
+            f"RandomWaypoints(n_waypoints={len(self.waypoints) - 1}, seed={self.seed!r}; "
+            f"duration={self.duration:.4g} s)"
+        )
 
 
 # --------------------------------------------------------------------------------------------
 # Convenience constructors
 
+
 def _angle_trajectory(cls, v_max, v_avg, radius, z, airframe, heading):
     if (v_max is None) == (v_avg is None):
-        raise ValueError(f"{cls.__name__.lower()}: give exactly one of v_max and v_avg, got "
-                         f"v_max={v_max!r}, v_avg={v_avg!r}")
+        raise ValueError(
+            f"{cls.__name__.lower()}: give exactly one of v_max and v_avg, got v_max={v_max!r}, v_avg={v_avg!r}"
+        )
     if v_avg is not None:
         return cls.from_v_avg(v_avg, radius, z, airframe, heading)
     return cls(v_max, radius, z, airframe, heading)
 
 
-def circle(v_max: float | None = None, *, v_avg: float | None = None, radius: float = 5.0,
-           z: float = 1.0, airframe: Airframe | None = None, heading: str = "yaw0") -> Circle:
+def circle(
+    v_max: float | None = None,
+    *,
+    v_avg: float | None = None,
+    radius: float = 5.0,
+    z: float = 1.0,
+    airframe: Airframe | None = None,
+    heading: str = "yaw0",
+) -> Circle:
     """A :class:`Circle` by peak speed ``v_max`` or by measured average speed ``v_avg`` [m/s]."""
     return _angle_trajectory(Circle, v_max, v_avg, radius, z, airframe, heading)
 
 
-def lemniscate(v_max: float | None = None, *, v_avg: float | None = None, radius: float = 5.0,
-               z: float = 1.0, airframe: Airframe | None = None,
-               heading: str = "yaw0") -> Lemniscate:
+def lemniscate(
+    v_max: float | None = None,
+    *,
+    v_avg: float | None = None,
+    radius: float = 5.0,
+    z: float = 1.0,
+    airframe: Airframe | None = None,
+    heading: str = "yaw0",
+) -> Lemniscate:
     """A :class:`Lemniscate` by peak speed ``v_max`` or by average speed ``v_avg`` [m/s]."""
     return _angle_trajectory(Lemniscate, v_max, v_avg, radius, z, airframe, heading)
 
 
-def hover(position: Sequence[float], duration: float, airframe: Airframe | None = None,
-          heading: str = "yaw0") -> Hover:
+def hover(position: Sequence[float], duration: float, airframe: Airframe | None = None, heading: str = "yaw0") -> Hover:
     """Hold ``position`` [m] for ``duration`` [s]."""
     return Hover(position, duration, airframe, heading)
 

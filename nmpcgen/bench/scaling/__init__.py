@@ -6,4 +6,5 @@ linearisation), ``efficiency`` (the network against the least arithmetic), ``job
 ``run`` (timing and records, the command), ``report`` (targets, markdown, plot).  What each step time
 contains: ``benchmarks/README.md``.
 """
+
 from .run import main, run  # noqa: F401

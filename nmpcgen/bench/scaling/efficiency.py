@@ -1,6 +1,7 @@
 """The network phase against the least arithmetic the slots need (the machine's single-core
 float32 matrix-multiply rate, the per-layer profile of a network) and the solver's idle call cost.
 """
+
 from __future__ import annotations
 
 import time
@@ -12,9 +13,11 @@ from .spec import MM_ROWS, MM_WIDTH, NetworkSpec
 # ------------------------------------------------------------------------------------------------
 # one core, one thread
 
+
 def matmul_rate(rows: int = MM_ROWS, width: int = MM_WIDTH, repeats: int = 15, inner: int = 40) -> float:
     """Best single-thread float32 ``torch.mm`` rate in flop/s for (rows x width) @ (width x width)."""
     import torch
+
     gen = torch.Generator().manual_seed(0)
     a = torch.randn(rows, width, generator=gen)
     b = torch.randn(width, width, generator=gen)
@@ -32,6 +35,7 @@ def matmul_rate(rows: int = MM_ROWS, width: int = MM_WIDTH, repeats: int = 15, i
 
 def idle_probe(solver, calls: int = 200, sleep_us: float = 50.0) -> dict:
     """Median network phase (``solver.update_slots()``) back to back and after a short sleep."""
+
     def median(gap: float) -> float:
         ts = []
         for _ in range(calls):
@@ -40,7 +44,8 @@ def idle_probe(solver, calls: int = 200, sleep_us: float = 50.0) -> dict:
             t0 = time.perf_counter_ns()
             solver.update_slots()
             ts.append((time.perf_counter_ns() - t0) * 1e-3)
-        return float(np.median(ts[calls // 10:]))
+        return float(np.median(ts[calls // 10 :]))
+
     return {"back_to_back_us": median(0.0), "after_sleep_us": median(sleep_us * 1e-6), "sleep_us": sleep_us}
 
 
@@ -58,10 +63,17 @@ def matmul_profile(spec: NetworkSpec, N: int, repeats: int = 7) -> dict:
     product per weight (``fused_us``: (N (1 + n_in)) x in), as the chain linearizer does.  Distinct weight matrices, as in the network,
     so weights that do not fit the caches are streamed like in the real call."""
     import torch
+
     gen = torch.Generator().manual_seed(1)
-    mats = [(torch.randn(N, i, generator=gen), torch.randn(spec.n_in * N, i, generator=gen),
-             torch.randn((1 + spec.n_in) * N, i, generator=gen), torch.randn(i, o, generator=gen))
-            for i, o in spec.weight_shapes()]
+    mats = [
+        (
+            torch.randn(N, i, generator=gen),
+            torch.randn(spec.n_in * N, i, generator=gen),
+            torch.randn((1 + spec.n_in) * N, i, generator=gen),
+            torch.randn(i, o, generator=gen),
+        )
+        for i, o in spec.weight_shapes()
+    ]
 
     def best(fn) -> float:
         b = float("inf")
@@ -79,6 +91,5 @@ def matmul_profile(spec: NetworkSpec, N: int, repeats: int = 7) -> dict:
     def fused():
         for _, _, X, W in mats:
             torch.mm(X, W)
+
     return {"separate_us": best(separate), "fused_us": best(fused)}
-
-

@@ -1,6 +1,7 @@
 """The exact dynamics in numpy and torch: the benchmark's plant (the nominal model plus the exact
 network) and the check of the naive linearisation.
 """
+
 from __future__ import annotations
 
 import copy
@@ -40,29 +41,34 @@ class ExactDynamics:
             bad = [b for b in self.inputs if b not in self._FEATURES[self.kind]]
             bad += [b for b in self.outputs if b not in self._OUTPUTS[self.kind]]
             if bad:
-                raise ValueError(f"the scaling benchmark's plant supports the residual blocks "
-                                 f"{self._FEATURES[self.kind]} -> {self._OUTPUTS[self.kind]} of model "
-                                 f"{self.kind!r}, got {cfg.residual.inputs} -> {cfg.residual.outputs}")
+                raise ValueError(
+                    f"the scaling benchmark's plant supports the residual blocks "
+                    f"{self._FEATURES[self.kind]} -> {self._OUTPUTS[self.kind]} of model "
+                    f"{self.kind!r}, got {cfg.residual.inputs} -> {cfg.residual.outputs}"
+                )
         self.model = copy.deepcopy(model).double().eval() if model is not None else None
 
     def nominal(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         if self.kind == "quadrotor":
             from ...lab import sim
+
             return sim.nominal_dynamics(x, u, self.cfg.airframe)
-        v = x[..., self.vi:self.vi + 3]
+        v = x[..., self.vi : self.vi + 3]
         return np.concatenate(np.broadcast_arrays(v, u), axis=-1)
 
     def _rot(self, x: np.ndarray) -> np.ndarray:
         from ...lab import sim
-        return sim.rotation_matrix(x[..., self.qi:self.qi + 4])
+
+        return sim.rotation_matrix(x[..., self.qi : self.qi + 4])
 
     def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         xd = self.nominal(x, u)
         if self.model is None:
             return xd
         import torch
+
         R = self._rot(x) if self.qi is not None else None
-        v = x[..., self.vi:self.vi + 3]
+        v = x[..., self.vi : self.vi + 3]
         parts = []
         for name in self.inputs:
             if name == "v_world":
@@ -70,7 +76,7 @@ class ExactDynamics:
             elif name == "v_body":
                 parts.append(np.einsum("...ji,...j->...i", R, v))
             elif name == "p":
-                parts.append(x[..., self.pi:self.pi + 3])
+                parts.append(x[..., self.pi : self.pi + 3])
             else:  # a_cmd
                 parts.append(np.broadcast_to(u, x.shape[:-1] + (self.nu,)))
         z = np.concatenate(parts, axis=-1)
@@ -79,9 +85,9 @@ class ExactDynamics:
         y = y.reshape(z.shape[:-1] + (y.shape[-1],))
         off = 0
         for name in self.outputs:
-            yb = y[..., off:off + 3]
+            yb = y[..., off : off + 3]
             off += 3
-            xd[..., self.vi:self.vi + 3] += yb if name == "a_world" else np.einsum("...ij,...j->...i", R, yb)
+            xd[..., self.vi : self.vi + 3] += yb if name == "a_world" else np.einsum("...ij,...j->...i", R, yb)
         return xd
 
     def rk4(self, x: np.ndarray, u: np.ndarray, dt: float | None = None) -> np.ndarray:
@@ -96,7 +102,7 @@ class ExactDynamics:
         """One node step of the plant: :meth:`rk4`, the quaternion (if any) renormalised."""
         xn = self.rk4(x, u)
         if self.qi is not None:
-            xn[..., self.qi:self.qi + 4] /= np.linalg.norm(xn[..., self.qi:self.qi + 4], axis=-1, keepdims=True)
+            xn[..., self.qi : self.qi + 4] /= np.linalg.norm(xn[..., self.qi : self.qi + 4], axis=-1, keepdims=True)
         return xn
 
     def jacobians(self, x: np.ndarray, u: np.ndarray, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
@@ -108,5 +114,3 @@ class ExactDynamics:
         M = xu - E
         D = (self.rk4(P[:, :nx], P[:, nx:]) - self.rk4(M[:, :nx], M[:, nx:])) / (2 * h)  # (nx+nu, nx)
         return D.T[:, :nx], D.T[:, nx:]
-
-

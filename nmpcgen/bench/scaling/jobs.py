@@ -1,5 +1,5 @@
-"""Building every solver and naive harness of a run, in parallel, before anything is timed.
-"""
+"""Building every solver and naive harness of a run, in parallel, before anything is timed."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +12,7 @@ from pathlib import Path
 from ...config import Config
 from .loop import LoopRunner
 from .naive import NaiveBuild, compile_naive, generate_naive
-from .spec import (C_TAYLOR_MAX_PARAMS, METHODS, MX, MX_CASADI, NOMINAL, NOMINAL_MODELS, NetworkSpec, Settings,
-                   _log)
+from .spec import C_TAYLOR_MAX_PARAMS, METHODS, MX, MX_CASADI, NOMINAL, NOMINAL_MODELS, NetworkSpec, Settings, _log
 
 # ------------------------------------------------------------------------------------------------
 # building everything
@@ -35,9 +34,9 @@ class Job:
     naive: NaiveBuild | None = None
     solver: object = None
     runner: LoopRunner | None = None
-    record: dict = field(default_factory=dict)    # the mx-codegen naive's timings
-    extra: dict = field(default_factory=dict)     # profiles measured in the timing phase
-    cfg: Config | None = None                     # the plant's config
+    record: dict = field(default_factory=dict)  # the mx-codegen naive's timings
+    extra: dict = field(default_factory=dict)  # profiles measured in the timing phase
+    cfg: Config | None = None  # the plant's config
 
     @property
     def plant(self) -> str:
@@ -54,6 +53,7 @@ def _timed_build(art_dir: Path, name: str) -> tuple[float | None, bool]:
     inputs; nothing compiles in under half a second) keeps the compile time recorded beside its
     folder when it was built (None if there is no record)."""
     from ...build import build_module
+
     t0 = time.perf_counter()
     build_module(art_dir, name)
     dt = time.perf_counter() - t0
@@ -68,8 +68,16 @@ def _timed_naive_compile(nb: NaiveBuild, cflags) -> NaiveBuild:
     return compile_naive(nb, cflags)
 
 
-def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: ThreadPoolExecutor,
-                 output_scale: float, naive_cflags=None) -> tuple[list[Job], dict]:
+def prepare_jobs(
+    cfgs: dict,
+    specs,
+    methods,
+    work: Path,
+    st: Settings,
+    pool: ThreadPoolExecutor,
+    output_scale: float,
+    naive_cflags=None,
+) -> tuple[list[Job], dict]:
     """Generate every artefact (here, serially) and queue its compilation in ``pool``; returns the
     jobs (the nominal solvers first, in :data:`NOMINAL_MODELS` order) and {(plant, model name): torch
     model}.  ``cfgs``: {plant: config} of the plants of ``specs``; artefacts go to
@@ -98,10 +106,19 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
                 jobs.append(_solver_job(cfg, spec, method, "backend taylor", "taylor", pt, mdir, pool))
             elif method == "c-taylor":
                 if spec.params > C_TAYLOR_MAX_PARAMS:
-                    jobs.append(Job(spec, method, "backend c-taylor", cfg=cfg, error=(
-                        f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
-                        f"as a literal into the C (about {spec.params * 24 / 1e6:.0f} MB here), and gcc's time and "
-                        f"memory on it grow with the network")))
+                    jobs.append(
+                        Job(
+                            spec,
+                            method,
+                            "backend c-taylor",
+                            cfg=cfg,
+                            error=(
+                                f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
+                                f"as a literal into the C (about {spec.params * 24 / 1e6:.0f} MB here), and gcc's time and "
+                                f"memory on it grow with the network"
+                            ),
+                        )
+                    )
                 else:
                     jobs.append(_solver_job(cfg, spec, method, "backend c-taylor", "c-taylor", pt, mdir, pool))
             elif method == "naive":
@@ -128,6 +145,7 @@ def prepare_jobs(cfgs: dict, specs, methods, work: Path, st: Settings, pool: Thr
 
 def _solver_job(cfg, spec, method, variant, backend, pt, mdir, pool) -> Job:
     from ...pipeline import generate
+
     job = Job(spec, method, variant, mdir / backend, cfg=cfg)
     t0 = time.perf_counter()
     generate(cfg, pt, job.dir, backend=backend)
@@ -152,5 +170,3 @@ def finish_builds(jobs: list[Job]) -> None:
                 job.error = res.error
         else:
             job.build_s, job.build_cached = res
-
-

@@ -1,5 +1,5 @@
-"""The closed loop every solver-based method flies: the reference circle, the flight and its replay.
-"""
+"""The closed loop every solver-based method flies: the reference circle, the flight and its replay."""
+
 from __future__ import annotations
 
 import time
@@ -31,14 +31,14 @@ class LoopRunner:
         self.N, self.dt = cfg.ocp.N, cfg.ocp.dt
         self.x_rest, self.u_rest, self.v_index = cfg.x_rest, cfg.u_rest, cfg.spec.v_index
         self.s.raise_on_error = False
-        self.xs: list[np.ndarray] = []       # measured state of every step
-        self.u: list[np.ndarray] = []        # the flight's commands
-        self.loop_rows: list[tuple] = []     # flight: (step_us, network_us, prepare_us, feedback_us)
-        self.rows: list[tuple] = []          # replay: the same
+        self.xs: list[np.ndarray] = []  # measured state of every step
+        self.u: list[np.ndarray] = []  # the flight's commands
+        self.loop_rows: list[tuple] = []  # flight: (step_us, network_us, prepare_us, feedback_us)
+        self.rows: list[tuple] = []  # replay: the same
         self.replay_u: list[np.ndarray] = []
-        self.iterate = None                  # (X, U) of the flight's sampled step
+        self.iterate = None  # (X, U) of the flight's sampled step
         self.failures = 0
-        self._t = 0                          # next step of the replay
+        self._t = 0  # next step of the replay
 
     def _step(self, t: int, x: np.ndarray):
         s = self.s
@@ -83,15 +83,19 @@ class LoopRunner:
     @staticmethod
     def _medians(rows) -> dict:
         a = np.asarray(rows)
-        return {"step_us": float(np.median(a[:, 0])), "step_p90_us": float(np.percentile(a[:, 0], 90)),
-                "network_us": float(np.median(a[:, 1])), "prepare_us": float(np.median(a[:, 2])),
-                "feedback_us": float(np.median(a[:, 3]))}
+        return {
+            "step_us": float(np.median(a[:, 0])),
+            "step_p90_us": float(np.percentile(a[:, 0], 90)),
+            "network_us": float(np.median(a[:, 1])),
+            "prepare_us": float(np.median(a[:, 2])),
+            "feedback_us": float(np.median(a[:, 3])),
+        }
 
     def stats(self, rounds: int = 1) -> dict:
         out = {"steps": len(self.rows), **self._medians(self.rows), "failures": self.failures}
         per = len(self.rows) // max(rounds, 1)
         if rounds > 1 and per:
-            chunks = [np.asarray(self.rows[i * per:(i + 1) * per]) for i in range(rounds)]
+            chunks = [np.asarray(self.rows[i * per : (i + 1) * per]) for i in range(rounds)]
             out["round_step_us"] = [float(np.median(c[:, 0])) for c in chunks]
             out["round_network_us"] = [float(np.median(c[:, 1])) for c in chunks]
         loop = self._medians(self.loop_rows)
@@ -99,5 +103,3 @@ class LoopRunner:
         n = len(self.replay_u)
         out["replay_du"] = float(np.abs(np.asarray(self.replay_u) - np.asarray(self.u[:n])).max())
         return out
-
-

@@ -1,6 +1,7 @@
 """The paper's "naive" approach for networks the ``casadi`` backend refuses: the exact network's
 linearisation as CasADi MX code, compiled with a C timing harness (``templates/bench/naive_harness.c.j2``).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -31,6 +32,7 @@ def naive_function(cfg: Config, model, name: str = "naive_lin"):
     import casadi as ca
     from ...ocp import continuous_dynamics, rk4
     from ...residual import to_casadi
+
     N, NX, NU = cfg.ocp.N, cfg.nx, cfg.nu
     x = ca.MX.sym("x", NX)
     u = ca.MX.sym("u", NU)
@@ -49,7 +51,7 @@ class NaiveBuild:
 
     dir: Path
     name: str
-    function: object = None          # the CasADi Function (sparsities of the outputs)
+    function: object = None  # the CasADi Function (sparsities of the outputs)
     exe: Path | None = None
     gen_s: float = 0.0
     compile_s: float | None = None
@@ -57,11 +59,12 @@ class NaiveBuild:
     c_bytes: int = 0
     cached: bool = False
     error: str | None = None
-    stride1: bool = False            # casadi_mtimes_dense's loops interchanged (generate_naive)
+    stride1: bool = False  # casadi_mtimes_dense's loops interchanged (generate_naive)
 
 
 def _naive_cflags() -> list[str]:
     from ...build import DEFAULT_ARCH_FLAGS, DEFAULT_CFLAGS
+
     arch = os.environ.get("NMPCGEN_ARCH_FLAGS")
     return list(DEFAULT_CFLAGS) + (arch.split() if arch is not None else list(DEFAULT_ARCH_FLAGS))
 
@@ -97,6 +100,7 @@ def generate_naive(cfg: Config, model, out_dir: Path, name: str = "naive_lin", s
     integrator's: 6x slower at 5x128), so without the patch the naive baseline would depend on a
     compiler heuristic.  ``nb.stride1`` tells whether the helper was found and patched."""
     import casadi as ca
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -124,19 +128,22 @@ _LIMITED = 'ulimit -t "$1"; shift; "$@"; rc=$?; times >&2; exit $rc'
 def _children_cpu_s(stderr: str) -> float | None:
     """User + system seconds of the children from the last line of ``times`` output."""
     import re
+
     lines = [ln for ln in stderr.strip().splitlines() if re.fullmatch(r"\s*\d+m[\d.]+s\s+\d+m[\d.]+s\s*", ln)]
     if not lines:
         return None
     return sum(int(m) * 60 + float(sec) for m, sec in re.findall(r"(\d+)m([\d.]+)s", lines[-1]))
 
 
-def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
-                  limit_s: float = NAIVE_COMPILE_LIMIT_S) -> NaiveBuild:
+def compile_naive(
+    nb: NaiveBuild, cflags: list[str] | None = None, limit_s: float = NAIVE_COMPILE_LIMIT_S
+) -> NaiveBuild:
     """gcc the generated C and the harness into one program (cached by the hash of sources and
     flags); sets ``exe``, ``compile_s`` (wall) and ``compile_cpu_s``, or ``error`` when gcc fails
     or needs more than ``limit_s`` of CPU time (a CPU-time limit, ``ulimit -t``: on a shared
     machine the wall time of a compile depends on the other processes)."""
     import signal
+
     flags = list(cflags) if cflags is not None else _naive_cflags()
     srcs = [nb.dir / f"{nb.name}.c", nb.dir / "harness.c"]
     h = hashlib.sha256(" ".join(flags).encode())
@@ -153,13 +160,25 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
     if shutil.which(cc) is None:
         nb.error = f"not run: C compiler {cc!r} not found"
         return nb
-    cmd = ["sh", "-c", _LIMITED, "sh", str(int(limit_s)), cc, *flags, f"-I{nb.dir}", *map(str, srcs),
-           "-o", str(exe) + ".tmp", "-lm"]
+    cmd = [
+        "sh",
+        "-c",
+        _LIMITED,
+        "sh",
+        str(int(limit_s)),
+        cc,
+        *flags,
+        f"-I{nb.dir}",
+        *map(str, srcs),
+        "-o",
+        str(exe) + ".tmp",
+        "-lm",
+    ]
     t0 = time.perf_counter()
     # own process group: on a timeout the compiler proper (cc1) is killed too, not only the driver
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        out, err = proc.communicate(timeout=8 * limit_s)   # a safety net; the CPU limit acts first
+        out, err = proc.communicate(timeout=8 * limit_s)  # a safety net; the CPU limit acts first
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
@@ -168,8 +187,10 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
     nb.compile_cpu_s = cpu
     if proc.returncode != 0:
         if (cpu is not None and cpu >= 0.95 * limit_s) or proc.returncode < 0:
-            nb.error = (f"not run: gcc {' '.join(flags)} needed more than {limit_s:.0f} s of CPU time on "
-                        f"{nb.c_bytes / 1e6:.0f} MB of CasADi-generated C (stopped after {wall:.0f} s)")
+            nb.error = (
+                f"not run: gcc {' '.join(flags)} needed more than {limit_s:.0f} s of CPU time on "
+                f"{nb.c_bytes / 1e6:.0f} MB of CasADi-generated C (stopped after {wall:.0f} s)"
+            )
         else:
             nb.error = f"not run: gcc failed ({proc.returncode}): {(out + err).strip()[-500:]}"
         Path(str(exe) + ".tmp").unlink(missing_ok=True)
@@ -184,8 +205,9 @@ def compile_naive(nb: NaiveBuild, cflags: list[str] | None = None,
     return nb
 
 
-def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_reps: int,
-              budget_s: float) -> tuple[np.ndarray, dict]:
+def run_naive(
+    nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_reps: int, budget_s: float
+) -> tuple[np.ndarray, dict]:
     """Run the harness at the iterate (X (N, nx), U (N, nu)): a first call, then at least
     ``min_reps`` and at most ``max_reps`` more, until ``budget_s`` has passed.  Returns (times,
     outputs): times (calls, 2) of [wall µs, thread CPU µs] per call, outputs {"X_next" (N, nx),
@@ -195,20 +217,32 @@ def run_naive(nb: NaiveBuild, X: np.ndarray, U: np.ndarray, min_reps: int, max_r
     # column-major X (nx x N) and U (nu x N): node k's state is contiguous, i.e. X (N, nx) row by row
     data = [np.asarray(X, dtype=np.float64).ravel(), np.asarray(U, dtype=np.float64).ravel()]
     np.concatenate(data).tofile(d / "in.bin")
-    res = subprocess.run([str(nb.exe), str(d / "in.bin"), str(d / "out.bin"), str(d / "times.txt"),
-                          str(min_reps), str(max_reps), repr(float(budget_s))], capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            str(nb.exe),
+            str(d / "in.bin"),
+            str(d / "out.bin"),
+            str(d / "times.txt"),
+            str(min_reps),
+            str(max_reps),
+            repr(float(budget_s)),
+        ],
+        capture_output=True,
+        text=True,
+    )
     if res.returncode != 0:
         raise RuntimeError(f"naive harness failed ({res.returncode}): {res.stderr.strip()}")
     times = np.loadtxt(d / "times.txt", ndmin=2)
     times = times if times[0, 0] > 1e6 or times.shape[0] == 1 else times[1:]
     raw = np.fromfile(d / "out.bin", dtype=np.float64)
     import casadi as ca
+
     F = nb.function
     outs, off = {}, 0
     for i, key in enumerate(("X_next", "A", "B")):
         sp = F.sparsity_out(i)
         n = sp.nnz()
-        outs[key] = np.asarray(ca.DM(sp, raw[off:off + n]).full())
+        outs[key] = np.asarray(ca.DM(sp, raw[off : off + n]).full())
         off += n
     N, NX, NU = X.shape[0], X.shape[1], U.shape[1]
     outs["X_next"] = outs["X_next"].T
@@ -227,5 +261,3 @@ def check_naive(outs: dict, exact: ExactDynamics, X: np.ndarray, U: np.ndarray) 
         errA = max(errA, float(np.abs(outs["A"][k] - A).max()))
         errB = max(errB, float(np.abs(outs["B"][k] - B).max()))
     return {"x_next": float(np.abs(outs["X_next"] - xn).max()), "A": errA, "B": errB}
-
-

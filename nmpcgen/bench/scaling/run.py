@@ -1,5 +1,5 @@
-"""``nmpcgen bench scaling``: the run (build, time, record) and the command.
-"""
+"""``nmpcgen bench scaling``: the run (build, time, record) and the command."""
+
 from __future__ import annotations
 
 import gc
@@ -22,8 +22,22 @@ from .jobs import Job, finish_builds, prepare_jobs
 from .loop import LoopRunner
 from .naive import _naive_cflags, check_naive, run_naive
 from .report import largest_at, render_markdown, target_checks, write_plot
-from .spec import (EFFICIENCY_MIN_PARAMS, METHODS, MM_ROWS, MM_WIDTH, NETWORKS, NOMINAL, NOMINAL_MODELS,
-                   OUTPUT_SCALE, PLANT_LABEL, QUICK_NETWORKS, Settings, _log, plant_config, settings)
+from .spec import (
+    EFFICIENCY_MIN_PARAMS,
+    METHODS,
+    MM_ROWS,
+    MM_WIDTH,
+    NETWORKS,
+    NOMINAL,
+    NOMINAL_MODELS,
+    OUTPUT_SCALE,
+    PLANT_LABEL,
+    QUICK_NETWORKS,
+    Settings,
+    _log,
+    plant_config,
+    settings,
+)
 
 # ------------------------------------------------------------------------------------------------
 # the run
@@ -37,14 +51,37 @@ def _residual_label(cfg: Config) -> str:
 def plant_meta(cfg: Config) -> dict:
     """The facts of one plant's config that the report states."""
     o = cfg.ocp
-    return {"model": cfg.model, "name": cfg.name, "nx": cfg.nx, "nu": cfg.nu, "N": o.N, "dt": o.dt,
-            "integrator": "RK4", "residual": _residual_label(cfg), "Q": list(o.Q), "R": list(o.R),
-            "u_min": list(o.u_min), "u_max": list(o.u_max), "x_rest": list(cfg.x_rest), "u_rest": list(cfg.u_rest)}
+    return {
+        "model": cfg.model,
+        "name": cfg.name,
+        "nx": cfg.nx,
+        "nu": cfg.nu,
+        "N": o.N,
+        "dt": o.dt,
+        "integrator": "RK4",
+        "residual": _residual_label(cfg),
+        "Q": list(o.Q),
+        "R": list(o.R),
+        "u_min": list(o.u_min),
+        "u_max": list(o.u_max),
+        "x_rest": list(cfg.x_rest),
+        "u_rest": list(cfg.u_rest),
+    }
 
 
-def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_dir=None, models=None,
-        methods=METHODS, st: Settings | None = None, output_scale: float = OUTPUT_SCALE, naive_cflags=None,
-        write: bool = True, jobs_parallel: int = 2) -> dict:
+def run(
+    quick: bool = False,
+    out_dir="benchmarks/results",
+    json_path=None,
+    work_dir=None,
+    models=None,
+    methods=METHODS,
+    st: Settings | None = None,
+    output_scale: float = OUTPUT_SCALE,
+    naive_cflags=None,
+    write: bool = True,
+    jobs_parallel: int = 2,
+) -> dict:
     """Build, time and report; returns the report {"meta", "records", "targets", "largest"}.
 
     ``models``: ModelSpecs or names of :data:`NETWORKS` (default all, or :data:`QUICK_NETWORKS` with
@@ -55,6 +92,7 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
     ``out_dir`` (``scaling.md`` and ``scaling.png``, or ``scaling_quick.*``) and, if given, the
     JSON to ``json_path``."""
     import torch
+
     t_start = time.perf_counter()
     single_thread_env()
     torch.set_num_threads(1)
@@ -95,25 +133,44 @@ def run(quick: bool = False, out_dir="benchmarks/results", json_path=None, work_
         if gc_was_enabled:
             gc.enable()
         unpin(pin)
-    records = make_records(jobs, meta["mm_rate_gflops"] * 1e9, st.rounds,
-                           [v * 1e9 for v in meta["mm_rate_rounds_gflops"]])
+    records = make_records(
+        jobs, meta["mm_rate_gflops"] * 1e9, st.rounds, [v * 1e9 for v in meta["mm_rate_rounds_gflops"]]
+    )
     order = {m: i for i, m in enumerate((NOMINAL,) + METHODS)}
     records.sort(key=lambda r: (NOMINAL_MODELS.index(r["plant"]), r["params"], order[r["method"]], r["variant"]))
     for job in jobs:  # free the solvers (the large ones hold tens of MB)
         job.solver = job.runner = None
 
     first = next(iter(cfgs.values()))
-    meta.update({"quick": quick, "custom": custom, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": cpu_model(),
-                 "machine": platform.machine(), "python": platform.python_version(), "torch": torch.__version__,
-                 "casadi": _casadi_version(), "gcc": _gcc_version(), "pinned_cpu": pin["cpu"],
-                 "torch_threads": pin["torch_threads"], "plants": {p: plant_meta(c) for p, c in cfgs.items()},
-                 "residual_py_sha256": lin_src,
-                 "N": first.ocp.N, "dt": first.ocp.dt, "n_in": 3, "n_out": 3,
-                 "output_scale": output_scale, "settings": dict(st.__dict__),
-                 "naive_cflags": list(naive_cflags or _naive_cflags()), "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
-                 "gpu": "none available in this run (the runtime's cuda path is untested here)",
-                 "build_s": t_built - t_start, "builds": sum(1 for j in jobs if j.build is not None),
-                 "builds_cached": sum(1 for j in jobs if j.build_cached)})
+    meta.update(
+        {
+            "quick": quick,
+            "custom": custom,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "cpu": cpu_model(),
+            "machine": platform.machine(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "casadi": _casadi_version(),
+            "gcc": _gcc_version(),
+            "pinned_cpu": pin["cpu"],
+            "torch_threads": pin["torch_threads"],
+            "plants": {p: plant_meta(c) for p, c in cfgs.items()},
+            "residual_py_sha256": lin_src,
+            "N": first.ocp.N,
+            "dt": first.ocp.dt,
+            "n_in": 3,
+            "n_out": 3,
+            "output_scale": output_scale,
+            "settings": dict(st.__dict__),
+            "naive_cflags": list(naive_cflags or _naive_cflags()),
+            "mm_shape": [MM_ROWS, MM_WIDTH, MM_WIDTH],
+            "gpu": "none available in this run (the runtime's cuda path is untested here)",
+            "build_s": t_built - t_start,
+            "builds": sum(1 for j in jobs if j.build is not None),
+            "builds_cached": sum(1 for j in jobs if j.build_cached),
+        }
+    )
     report = {"meta": meta, "records": records}
     report["targets"] = target_checks(records, meta)
     report["largest"] = largest_at(records)
@@ -138,6 +195,7 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     ``job.runner`` / ``job.record``; returns the run's measured metadata.  ``torch_models``:
     {(plant, name): model}."""
     import nmpcgen
+
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     rate_before = matmul_rate(repeats=st.mm_repeats)
     nominals = {j.plant: j for j in jobs if j.spec is None}
@@ -154,7 +212,7 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     for job in loopers:
         job.runner.replay(st.warmup, record=False)
     ours = {j.key: j for j in loopers if j.method == "ours-torch"}
-    naive: dict[int, tuple] = {}                                 # id(job) -> (job, X, U, [times per round])
+    naive: dict[int, tuple] = {}  # id(job) -> (job, X, U, [times per round])
     for job in jobs:
         if job.naive is None or job.error:
             continue
@@ -162,25 +220,30 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
             job.error = "not run: the nominal solver of this plant did not run (its QP part is missing)"
             continue
         ref = ours.get(job.key)
-        if ref is not None and ref.runner.iterate is not None:   # an iterate of ours' closed loop
+        if ref is not None and ref.runner.iterate is not None:  # an iterate of ours' closed loop
             Xs, Us = ref.runner.iterate
-            X, U = Xs[:job.cfg.ocp.N], Us
+            X, U = Xs[: job.cfg.ocp.N], Us
         else:
             X = np.tile(start_state(job.cfg.x_rest), (job.cfg.ocp.N, 1))
             U = np.tile(np.asarray(job.cfg.u_rest, dtype=float), (job.cfg.ocp.N, 1))
         naive[id(job)] = (job, X, U, [])
     round_rates, outputs = [], {}
     for r in range(st.rounds):
-        _log(f"round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps, {len(naive)} naive "
-             "linearisations")
+        _log(f"round {r + 1}/{st.rounds}: {len(loopers)} solvers x {st.steps} steps, {len(naive)} naive linearisations")
         # the reference rate next to every round: the core's speed drifts on a shared machine
         round_rates.append(matmul_rate(repeats=st.mm_repeats))
         for job in loopers:
             job.runner.replay(st.steps)
         for key, (job, X, U, per_round) in list(naive.items()):
             try:
-                times, outputs[key] = run_naive(job.naive, X, U, -(-st.naive_min_reps // st.rounds),
-                                                max(1, st.naive_max_reps // st.rounds), st.naive_budget_s / st.rounds)
+                times, outputs[key] = run_naive(
+                    job.naive,
+                    X,
+                    U,
+                    -(-st.naive_min_reps // st.rounds),
+                    max(1, st.naive_max_reps // st.rounds),
+                    st.naive_budget_s / st.rounds,
+                )
             except RuntimeError as exc:
                 job.error = f"not run: {exc}"
                 del naive[key]
@@ -190,33 +253,47 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     for job in ours.values():
         job.extra["matmul"] = matmul_profile(job.spec, job.cfg.ocp.N, repeats=7 if job.spec.params > 1e6 else 15)
     for key, (job, X, U, per_round) in naive.items():
-        _log(f"{job.plant}/{job.spec.name}: the naive linearisation, {job.variant} ({job.naive.c_bytes / 1e6:.1f} MB "
-             "of C): checking its outputs")
+        _log(
+            f"{job.plant}/{job.spec.name}: the naive linearisation, {job.variant} ({job.naive.c_bytes / 1e6:.1f} MB "
+            "of C): checking its outputs"
+        )
         outs, times = outputs[key], np.concatenate(per_round)
         # thread CPU time: a call of milliseconds spans scheduler slices on a shared core, and its
         # wall time would then count other processes' time (which flatters ours)
         lin = float(np.median(times[:, 1]))
         nom = nom_stats[job.plant]
         nom_rounds = nom.get("round_step_us") or [nom["step_us"]] * len(per_round)
-        job.record = {"steps": int(times.shape[0]), "step_us": lin + nom["step_us"],
-                      "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom["step_us"],
-                      "round_step_us": [float(np.median(t[:, 1])) + n for t, n in zip(per_round, nom_rounds)],
-                      "network_us": lin, "network_wall_us": float(np.median(times[:, 0])),
-                      "prepare_us": nom["prepare_us"],
-                      "feedback_us": nom["feedback_us"], "failures": 0,
-                      "lin_check": check_naive(outs, plants[job.key], X, U), "stride1": job.naive.stride1,
-                      "outputs_sha256": hashlib.sha256(b"".join(np.ascontiguousarray(outs[k]).tobytes()
-                                                                for k in ("X_next", "A", "B"))).hexdigest()[:16],
-                      "qp_from": f"nominal {PLANT_LABEL[job.plant]} solver (same run, same closed loop)"}
+        job.record = {
+            "steps": int(times.shape[0]),
+            "step_us": lin + nom["step_us"],
+            "step_p90_us": float(np.percentile(times[:, 1], 90)) + nom["step_us"],
+            "round_step_us": [float(np.median(t[:, 1])) + n for t, n in zip(per_round, nom_rounds)],
+            "network_us": lin,
+            "network_wall_us": float(np.median(times[:, 0])),
+            "prepare_us": nom["prepare_us"],
+            "feedback_us": nom["feedback_us"],
+            "failures": 0,
+            "lin_check": check_naive(outs, plants[job.key], X, U),
+            "stride1": job.naive.stride1,
+            "outputs_sha256": hashlib.sha256(
+                b"".join(np.ascontiguousarray(outs[k]).tobytes() for k in ("X_next", "A", "B"))
+            ).hexdigest()[:16],
+            "qp_from": f"nominal {PLANT_LABEL[job.plant]} solver (same run, same closed loop)",
+        }
     probe = None
     if ours:
         first = min(ours.values(), key=lambda j: (j.spec.params, NOMINAL_MODELS.index(j.plant)))
         probe = {"model": first.spec.name, "plant": first.plant, **idle_probe(first.solver)}
     rate_after = matmul_rate(repeats=st.mm_repeats)
-    return {"idle_probe": probe, "mm_rate_gflops": float(np.median(round_rates)) / 1e9,
-            "mm_rate_rounds_gflops": [v / 1e9 for v in round_rates], "mm_rate_before_gflops": rate_before / 1e9,
-            "mm_rate_after_gflops": rate_after / 1e9, "loadavg_before_timing": load_before,
-            "loadavg_after_timing": os.getloadavg() if load_before is not None else None}
+    return {
+        "idle_probe": probe,
+        "mm_rate_gflops": float(np.median(round_rates)) / 1e9,
+        "mm_rate_rounds_gflops": [v / 1e9 for v in round_rates],
+        "mm_rate_before_gflops": rate_before / 1e9,
+        "mm_rate_after_gflops": rate_after / 1e9,
+        "loadavg_before_timing": load_before,
+        "loadavg_after_timing": os.getloadavg() if load_before is not None else None,
+    }
 
 
 def make_records(jobs: list[Job], rate: float, rounds: int = 1, round_rates=None) -> list[dict]:
@@ -229,11 +306,21 @@ def make_records(jobs: list[Job], rate: float, rounds: int = 1, round_rates=None
     for job in jobs:
         spec, N = job.spec, job.cfg.ocp.N
         nominal = nominals.get(job.plant)
-        rec = {"model": spec.name if spec else NOMINAL, "plant": job.plant, "aliases": list(spec.aliases) if spec else [],
-               "layers": spec.layers if spec else 0, "width": spec.width if spec else 0,
-               "params": spec.params if spec else 0, "method": job.method, "variant": job.variant,
-               "status": "ok", "reason": None, "gen_s": round(job.gen_s, 3),
-               "build_s": None if job.build_s is None else round(job.build_s, 3), "build_cached": job.build_cached}
+        rec = {
+            "model": spec.name if spec else NOMINAL,
+            "plant": job.plant,
+            "aliases": list(spec.aliases) if spec else [],
+            "layers": spec.layers if spec else 0,
+            "width": spec.width if spec else 0,
+            "params": spec.params if spec else 0,
+            "method": job.method,
+            "variant": job.variant,
+            "status": "ok",
+            "reason": None,
+            "gen_s": round(job.gen_s, 3),
+            "build_s": None if job.build_s is None else round(job.build_s, 3),
+            "build_cached": job.build_cached,
+        }
         if job.naive is not None:
             rec["c_mb"] = round(job.naive.c_bytes / 1e6, 2)
             cpu = job.naive.compile_cpu_s
@@ -287,6 +374,7 @@ def _json_default(o):
 
 def _casadi_version() -> str:
     import casadi
+
     return casadi.__version__
 
 
@@ -311,8 +399,11 @@ def summary_lines(report: dict) -> list[str]:
 
 def main(args) -> int:
     """``nmpcgen bench scaling [--quick] [--json PATH] [--out DIR]``."""
-    report = run(quick=bool(getattr(args, "quick", False)), out_dir=getattr(args, "out", "benchmarks/results"),
-                 json_path=getattr(args, "json", None))
+    report = run(
+        quick=bool(getattr(args, "quick", False)),
+        out_dir=getattr(args, "out", "benchmarks/results"),
+        json_path=getattr(args, "json", None),
+    )
     stem = "scaling_quick" if report["meta"]["quick"] else "scaling"
     for line in summary_lines(report):
         print(line)

@@ -1,6 +1,7 @@
 """What ``nmpcgen bench scaling`` measures: the nominal models, the networks, the methods, the targets
 and the run's settings.
 """
+
 from __future__ import annotations
 
 import sys
@@ -102,18 +103,23 @@ MM_ROWS, MM_WIDTH = 40, 512
 
 #: The issue's targets.
 TARGETS = {
-    "speedup_5x128": 50.0,           # ours (fastest backend) / naive control rate at 5x128 (double integrator), at least
-    "ours_step_N-3-32_us": 200.0,    # ours-torch median step (quadrotor), at most
+    "speedup_5x128": 50.0,  # ours (fastest backend) / naive control rate at 5x128 (double integrator), at least
+    "ours_step_N-3-32_us": 200.0,  # ours-torch median step (quadrotor), at most
     "ours_step_N-5-128_us": 300.0,
     "c-taylor_step_N-3-32_us": 80.0,
-    "network_vs_min": 2.0,           # network phase / minimal arithmetic, models >= 1 M parameters (d. i.)
+    "network_vs_min": 2.0,  # network phase / minimal arithmetic, models >= 1 M parameters (d. i.)
 }
 
 #: The paper's Table II (double integrator, i7 laptop CPU, Hz) and Table III (quadrotor, ms per step).
-PAPER_TABLE2_HZ = {"naive": {"none": 4262, "2x16": 2228, "2x128": 116, "5x16": 1139, "5x128": 31},
-                   "rtn": {"none": 1096, "2x16": 1071, "2x128": 885, "5x16": 784, "5x128": 588, "20x512": 39}}
-PAPER_TABLE3_MS = {"naive": {"N-3-32": 8.2, "N-4-64": 35.9, "N-5-128": 178.7},
-                   "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2}, "nominal": 1.0}
+PAPER_TABLE2_HZ = {
+    "naive": {"none": 4262, "2x16": 2228, "2x128": 116, "5x16": 1139, "5x128": 31},
+    "rtn": {"none": 1096, "2x16": 1071, "2x128": 885, "5x16": 784, "5x128": 588, "20x512": 39},
+}
+PAPER_TABLE3_MS = {
+    "naive": {"N-3-32": 8.2, "N-4-64": 35.9, "N-5-128": 178.7},
+    "rtn": {"N-3-32": 2.2, "N-4-64": 2.3, "N-5-128": 3.2},
+    "nominal": 1.0,
+}
 
 #: The closed loop's circle, gentler than the build-time check flight's: the keywords of
 #: :func:`nmpcgen.deploy.circle_reference` (radius m, height m, period s), and how far below its start
@@ -133,12 +139,12 @@ class Settings:
     """Sizes of one run; :func:`settings` gives the full and the quick ones."""
 
     rounds: int = 3
-    steps: int = 200               # counted steps per round and runner
+    steps: int = 200  # counted steps per round and runner
     warmup: int = 30
-    naive_budget_s: float = 3.0    # time per mx-codegen naive model (after the first call)
+    naive_budget_s: float = 3.0  # time per mx-codegen naive model (after the first call)
     naive_min_reps: int = 3
     naive_max_reps: int = 200
-    naive_mx_always: bool = True   # also time the mx-codegen variant where the casadi backend runs
+    naive_mx_always: bool = True  # also time the mx-codegen variant where the casadi backend runs
     #: models (names) whose mx-codegen naive is also timed unpatched, in CasADi's own loop order
     naive_casadi_order: tuple = ("5x128", "N-5-128")
     mm_repeats: int = 15
@@ -146,12 +152,18 @@ class Settings:
 
 def settings(quick: bool) -> Settings:
     if quick:
-        return Settings(rounds=3, steps=40, warmup=10, naive_budget_s=0.5, naive_min_reps=3,
-                        naive_max_reps=50, naive_mx_always=False, mm_repeats=7)
+        return Settings(
+            rounds=3,
+            steps=40,
+            warmup=10,
+            naive_budget_s=0.5,
+            naive_min_reps=3,
+            naive_max_reps=50,
+            naive_mx_always=False,
+            mm_repeats=7,
+        )
     return Settings()
 
 
 def _log(msg: str) -> None:
     print(f"[scaling {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
