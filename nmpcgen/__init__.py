@@ -14,9 +14,11 @@ from .config import Config, load_config  # noqa: E402
 from .errors import (
     ArtefactError,
     BuildError,
+    ConcurrentUseError,
     ConfigError,
+    InputError,  # noqa: E402
     ModelError,
-    NmpcgenError,  # noqa: E402
+    NmpcgenError,
     SolverError,
 )
 from .pipeline import build, generate  # noqa: E402
@@ -36,5 +38,7 @@ __all__ = [
     "BuildError",
     "SolverError",
     "ArtefactError",
+    "InputError",
+    "ConcurrentUseError",
     "realtime",
 ]

@@ -1,4 +1,4 @@
-"""Command line: ``nmpcgen build | inspect | pack | demo | bench | collect | train | eval ...`` (also ``python -m nmpcgen``).
+"""Command line: ``nmpcgen init | build | inspect | pack | demo | bench | collect | train | eval`` (also ``python -m nmpcgen``).
 
 Exit codes: 0 success, 2 bad config or arguments, 3 bad model, 4 bad artefact, 5 build failure,
 6 solver failure, 1 anything unexpected.  Every error is one line on stderr; ``--debug`` (anywhere
@@ -21,6 +21,17 @@ class _Parser(argparse.ArgumentParser):
         self.print_usage(sys.stderr)
         print(f"nmpcgen: error: {message}", file=sys.stderr)
         raise SystemExit(ConfigError.exit_code)
+
+
+def _cmd_init(a) -> int:
+    from . import resources
+
+    files = resources.init_project(a.dir, config=a.config, with_model=not a.no_model)
+    print(f"wrote {', '.join(str(f) for f in files)}")
+    cfg = files[0]
+    model = f" --model {files[1]}" if len(files) > 1 else ""
+    print(f"next: edit {cfg}, then  nmpcgen build {cfg}{model} -o {Path(a.dir) / 'generated'}")
+    return 0
 
 
 def _cmd_build(a) -> int:
@@ -62,7 +73,7 @@ def _cmd_inspect(a) -> int:
     else:
         print("residual   none (nominal solver)")
     print("versions   " + " ".join(f"{k}={v}" for k, v in sorted(man["versions"].items())))
-    print(f"model      sha256 {man['sha256']['model'] or '-'}")
+    print(f"model.pt   sha256 {man['sha256']['model'] or '- (no residual model)'}")
     print(f"files      {len(man['sha256']['files'])} verified against the manifest")
     from .artefact import describe_unlisted, unlisted
 
@@ -91,17 +102,19 @@ def _cmd_demo(a) -> int:
 
 
 def _cmd_bench(a) -> int:
+    if a.out is None:
+        a.out = f"bench_{a.what}"
     if a.what == "scaling":
-        from . import scaling
+        from .bench import scaling
 
         return scaling.main(a)
     if a.what == "robust":
         from . import robust
 
         return robust.main(a)
-    from . import bench
+    from .bench import qp
 
-    return bench.main(a)
+    return qp.main(a)
 
 
 def _cmd_collect(a) -> int:
@@ -155,7 +168,12 @@ def _cmd_import(a) -> int:
 def _add_import_parser(sub) -> None:
     m = sub.add_parser("import", help="a residual dataset (.npz) from recorded flight logs (PX4 ULog, ROS 2 bag, CSV)")
     m.add_argument("logs", nargs="+", metavar="LOG", help="log file(s) (a ROS 2 bag: its folder); each is a segment")
-    m.add_argument("--format", required=True, choices=["ulog", "rosbag2", "csv"])
+    m.add_argument(
+        "--format",
+        required=True,
+        choices=["ulog", "rosbag2", "csv"],
+        help="log format: ulog (PX4), rosbag2 (a ROS 2 bag folder) or csv",
+    )
     m.add_argument("--config", help="TOML config whose residual (features, outputs, airframe) the labels are for")
     m.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
     m.add_argument(
@@ -240,7 +258,7 @@ def _add_learning_parsers(sub) -> None:
         action="store_true",
         help="keep the parts an interrupted collection left in <output>.parts/ and fly only the rest",
     )
-    c.add_argument("--no-progress", action="store_true")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     c.set_defaults(func=_cmd_collect)
     t = sub.add_parser(
         "train",
@@ -258,7 +276,7 @@ def _add_learning_parsers(sub) -> None:
     t.add_argument("-o", "--output", default="generated/residual.pt", help="model file (TorchScript)")
     t.add_argument("--layers", type=int, default=3, help="hidden layers L of an N-L-W MLP (default 3)")
     t.add_argument("--width", type=int, default=32, help="hidden width W (default 32)")
-    t.add_argument("--activation", default="tanh")
+    t.add_argument("--activation", default="tanh", help="hidden activation of the MLP (default tanh)")
     t.add_argument("--factory", help="module:function (or file.py:function) returning an nn.Module for (n_in, n_out)")
     t.add_argument("--gp", type=int, metavar="M", help="a sparse-GP baseline with M inducing points per output axis")
     t.add_argument(
@@ -267,9 +285,9 @@ def _add_learning_parsers(sub) -> None:
         default="axis",
         help="GP i sees feature i only (default) or all features",
     )
-    t.add_argument("--lr", type=float, default=1e-4)
-    t.add_argument("--batch", type=int, default=64)
-    t.add_argument("--max-epochs", type=int, default=1000)
+    t.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    t.add_argument("--batch", type=int, default=64, help="minibatch size (default 64)")
+    t.add_argument("--max-epochs", type=int, default=1000, help="training epochs at most (default 1000)")
     t.add_argument("--patience", type=int, default=50, help="epochs without validation improvement before stopping")
     t.add_argument(
         "--loss-weights",
@@ -277,11 +295,16 @@ def _add_learning_parsers(sub) -> None:
         help="one weight per output for its term of the MSE (default: equal), e.g. 1,1,0.1 to "
         "weight a noisy body-z label down",
     )
-    t.add_argument("--val-fraction", type=float, default=0.2)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.2,
+        help="share of the dataset held out for validation, in whole blocks of flight (default 0.2)",
+    )
+    t.add_argument("--seed", type=int, default=0, help="seed of the split, the initial weights and the batches")
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     t.add_argument("--report", help="training report JSON (default <output>.json, plot beside it)")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser(
         "eval",
@@ -295,7 +318,12 @@ def _add_learning_parsers(sub) -> None:
         "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
         "n4_64, n5_128, or a .pt file (repeat or comma-separate)",
     )
-    e.add_argument("--track", action="append", choices=["circle", "lemniscate"])
+    e.add_argument(
+        "--track",
+        action="append",
+        choices=["circle", "lemniscate"],
+        help="reference track(s) (repeat; default circle, with --table both)",
+    )
     e.add_argument("--speed", action="append", help="speed label(s) [m/s] (repeat or comma-separate)")
     e.add_argument("--table", action="store_true", help="all models, tracks and speeds; write eval.md/json/png")
     e.add_argument("--quick", action="store_true", help="a reduced table: less data and training, speeds 2, 7, 12")
@@ -339,7 +367,7 @@ def _add_learning_parsers(sub) -> None:
         "(default: 2, or 1 on a one-core machine); the results do not depend on it",
     )
     e.add_argument("--seed", type=int, default=0, help="seed of data collection and training")
-    e.add_argument("--out", default="benchmarks/results", help="folder of the table's files (with --table)")
+    e.add_argument("--out", default="eval", help="folder of the table's files (with --table; default ./eval)")
     e.add_argument("--json", help="write every cell as JSON here")
     e.add_argument("--md", help="write the markdown table here")
     e.add_argument("--plot", help="folder for one top-view PNG per flight")
@@ -349,17 +377,44 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument(
         "--log-bag", metavar="DIR", help="folder for one ROS 2 bag per flight (eval_<model>_<track>_<speed>)"
     )
-    e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     e.set_defaults(func=_cmd_eval)
 
 
+DESCRIPTION = (
+    "Compile a trained residual network (TorchScript) and a vehicle config (TOML)\n"
+    "into an embedded real-time-iteration NMPC solver in C."
+)
+EPILOG = """\
+start here:
+  nmpcgen init myquad                       a starter config and the example model in ./myquad
+  nmpcgen build myquad/quad_paper.toml --model myquad/residual_n3_32.pt -o myquad/generated
+  nmpcgen demo                              nominal and learned controller on a lemniscate
+
+exit codes: 0 success, 1 unexpected error, 2 bad config or arguments, 3 bad model,
+4 bad artefact, 5 build failure, 6 solver failure.
+--debug (any position): print the traceback of an error as well.
+"nmpcgen COMMAND --help" describes each command's options."""
+
+
 def make_parser() -> argparse.ArgumentParser:
+    """The argparse parser of every command (used by :func:`main` and by the docs)."""
+    from . import __version__
+
     p = _Parser(
-        prog="nmpcgen",
-        description=__doc__.splitlines()[0],
-        epilog="--debug (any position): print the traceback of an error as well",
+        prog="nmpcgen", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    p.add_argument("--version", action="version", version=f"nmpcgen {__version__}", help="print the version and exit")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser, metavar="COMMAND")
+    n = sub.add_parser("init", help="copy a starter config and the example residual model into a folder")
+    n.add_argument("dir", help="folder to write into (created if missing; existing files are never overwritten)")
+    n.add_argument(
+        "--config",
+        default="quad_paper",
+        help="which shipped config: quad_paper (default; the example model fits it), race_quad, double_integrator",
+    )
+    n.add_argument("--no-model", action="store_true", help="copy only the config, not the example model")
+    n.set_defaults(func=_cmd_init)
     b = sub.add_parser("build", help="generate and compile a solver from a config and a TorchScript model")
     b.add_argument("config", help="TOML config file")
     b.add_argument("--model", help="TorchScript residual model (torch.jit.save); without it a nominal solver")
@@ -374,7 +429,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     b.set_defaults(func=_cmd_build)
     i = sub.add_parser("inspect", help="print dims, slot layout and versions of a generated solver")
-    i.add_argument("dir")
+    i.add_argument("dir", help="artefact folder (from nmpcgen build)")
     i.add_argument("--json", action="store_true", help="print the whole manifest")
     i.set_defaults(func=_cmd_inspect)
     pk = sub.add_parser("pack", help="bundle an artefact's sources (C, Makefile, runner, vectors, models) as a .tar.gz")
@@ -382,10 +437,20 @@ def make_parser() -> argparse.ArgumentParser:
     pk.add_argument("-o", "--output", help="bundle file (default <dir name>.tar.gz)")
     pk.add_argument("--prefix", help="top folder inside the bundle (default: the solver's name)")
     pk.set_defaults(func=_cmd_pack)
-    d = sub.add_parser("demo", help="build the default example solver and fly it")
-    d.add_argument("--config", default=None)
-    d.add_argument("--model", default=None)
-    d.add_argument("-o", "--output", default=None)
+    d = sub.add_parser(
+        "demo",
+        help="build the nominal and the learned example solver and fly both on a lemniscate; plot the comparison",
+    )
+    d.add_argument("--config", default=None, help="TOML config (default: the shipped quad_paper.toml)")
+    d.add_argument(
+        "--model",
+        default=None,
+        help="TorchScript residual for the learned controller (default: the shipped example model)",
+    )
+    d.add_argument("--nominal", action="store_true", help="fly only the nominal controller (no residual model)")
+    d.add_argument(
+        "-o", "--output", default=None, help="folder of the two solvers and the plot (default generated/demo)"
+    )
     d.add_argument("--log-csv", metavar="FILE.csv", help="write the flight as CSV (see nmpcgen.lab.logs)")
     d.add_argument("--log-bag", metavar="DIR", help="write the flight as a ROS 2 bag (a new folder)")
     d.set_defaults(func=_cmd_demo)
@@ -396,6 +461,7 @@ def make_parser() -> argparse.ArgumentParser:
         help="qp: RTI step against CasADi QP solvers; scaling: control rate against network size; "
         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)",
     )
+    be.add_argument("--quick", action="store_true", help="a shorter run: fewer horizons, repeats, models or cases")
     be.add_argument("--quick", action="store_true")
     be.add_argument(
         "--models-only",
@@ -404,13 +470,26 @@ def make_parser() -> argparse.ArgumentParser:
         "parameters, CTBR); writes models.md",
     )
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
-    be.add_argument("--out", default="benchmarks/results")
-    be.add_argument("--work", default=None, help="robust: folder of the built solvers (default generated/robust)")
+    be.add_argument(
+        "--out",
+        default=None,
+        help="folder of the results (markdown table, plot; default ./bench_qp, ./bench_scaling or ./bench_robust)",
+    )
+    be.add_argument(
+        "--work",
+        default=None,
+        help="scaling, robust: folder of the solver builds (default generated/scaling, generated/robust); "
+        "bench qp builds in a temporary folder it removes",
+    )
     be.add_argument("--cases", default=None, help="robust: comma-separated case names (default: all)")
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
     _add_import_parser(sub)
     return p
+
+
+#: Packages of the optional extras (pyproject.toml), so a missing one names the extra to install.
+_EXTRAS = {"matplotlib": "experiments", "tqdm": "experiments"}
 
 
 #: Operating-system errors the CLI reports as bad input (exit 2): a path that is not what the
@@ -433,6 +512,16 @@ def main(argv=None) -> int:
             traceback.print_exc()
         print(f"nmpcgen: {type(exc).__name__}: {exc}", file=sys.stderr)
         return exc.exit_code
+    except ModuleNotFoundError as exc:
+        extra = _EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"nmpcgen: {args.cmd} needs the Python package {exc.name!r}, which is not installed; install "
+            f"the extra: pip install 'nmpcgen[{extra}]'",
+            file=sys.stderr,
+        )
+        return 1
     except KeyboardInterrupt:
         return 130
     except _INPUT_OS_ERRORS as exc:

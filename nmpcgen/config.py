@@ -356,10 +356,12 @@ class ResidualConfig:
 
     @property
     def n_in(self) -> int:
+        """Width of the network input z (the sum of the input blocks' sizes)."""
         return sum(self._sizes[b] for b in self.inputs)
 
     @property
     def n_out(self) -> int:
+        """Width of the network output (the sum of the output blocks' sizes)."""
         return sum(self._sizes[f"out:{b}"] for b in self.outputs)
 
     def sized(self, spec: ModelSpec) -> "ResidualConfig":
@@ -431,6 +433,13 @@ class QpConfig:
 
 @dataclass(frozen=True)
 class Config:
+    """One solver's validated configuration: ``name``, the nominal ``model`` and the tables
+    ``airframe``, ``ocp``, ``residual`` and ``qp``.  Read one from TOML with :func:`load_config`,
+    or build it in Python from the table dataclasses (every value is checked on construction)::
+
+        cfg = Config(name="quad20", ocp=OcpConfig(N=20, dt=0.05), residual=ResidualConfig(order=2))
+    """
+
     name: str = "quad"
     airframe: Airframe = field(default_factory=Airframe)
     ocp: OcpConfig = field(default_factory=OcpConfig)
@@ -544,14 +553,17 @@ class Config:
 
     @property
     def spec(self) -> ModelSpec:
+        """The nominal model's description (sizes, defaults, allowed blocks)."""
         return self._spec
 
     @property
     def nx(self) -> int:
+        """Number of states of the nominal model."""
         return self.spec.nx
 
     @property
     def nu(self) -> int:
+        """Number of inputs of the nominal model."""
         return self.spec.nu
 
     @property
@@ -579,6 +591,7 @@ class Config:
 
     # ---------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        """The config as plain nested dicts and lists (the TOML's tables; without ``source``)."""
         d = dataclasses.asdict(self)
         d.pop("source", None)
         d.pop("constraints")
@@ -593,12 +606,15 @@ class Config:
         return d
 
     def canonical_json(self) -> str:
+        """:meth:`to_dict` as compact JSON with sorted keys: the same text for equal configs."""
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
     def sha256(self) -> str:
+        """sha256 of :meth:`canonical_json` (recorded in the manifest)."""
         return hashlib.sha256(self.canonical_json().encode()).hexdigest()
 
     def replace(self, **changes) -> "Config":
+        """A copy with the given top-level fields replaced (``cfg.replace(name="other")``)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -686,6 +702,8 @@ _TABLES = {
 
 
 def from_dict(data: Mapping[str, Any], source: str | None = None) -> Config:
+    """Build a validated :class:`Config` from the nested dict of a TOML file (``source`` names it in
+    errors); :class:`ConfigError` naming the field on bad input."""
     _check_keys(data, {"name", "model", "constraints", *_TABLES}, "")
     kwargs: dict[str, Any] = {}
     for key in ("name", "model", "constraints"):

@@ -153,6 +153,7 @@ class CheckFlight:
 
     @property
     def steps(self) -> int:
+        """Number of recorded control steps."""
         return int(self.u0.shape[0])
 
 

@@ -151,4 +151,5 @@ def build(
 
 
 def clean(out_dir) -> None:
+    """Remove an output folder and everything in it (no error if it is absent)."""
     shutil.rmtree(out_dir, ignore_errors=True)

@@ -543,7 +543,7 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
     import gc
 
     import nmpcgen
-    from .config import RobustConfig, load_config
+    from .config import load_config
 
     base = load_config(config_path)
     variants = {
@@ -575,7 +575,7 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
             t0 = time.perf_counter_ns()
             solver.set_reference(yref)
             solver.prepare()
-            u = solver.feedback(xm)
+            solver.feedback(xm)
             ts.append((time.perf_counter_ns() - t0) * 1e-3)
             x = solver.iterate()[0][1] if kind == "jump" else X[1]
         return float(np.median(ts))

@@ -12,6 +12,7 @@ Per control step::
 
 from __future__ import annotations
 
+import re
 import functools
 import threading
 import time
@@ -25,6 +26,35 @@ from .build import build_module, import_module
 from .errors import ArtefactError, ConcurrentUseError, InputError, SolverError
 
 _NS = 1e-3  # ns -> us
+
+
+def check_device(device) -> str:
+    """Validate a torch device string (``"cpu"``, ``"cuda"``, ``"cuda:N"``, or another type torch
+    parses) and return it; :class:`InputError` naming the value otherwise.  A CUDA device that torch
+    cannot see is an error too (checked only then, so nominal solvers never import torch)."""
+    if not isinstance(device, str):
+        device = str(device)  # a torch.device
+    if re.fullmatch(r"cpu|cuda(:\d+)?", device) is None:
+        try:
+            import torch
+
+            torch.device(device)
+        except (RuntimeError, ValueError, ImportError):
+            raise InputError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}") from None
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InputError(
+                f"device {device!r}: torch {torch.__version__} sees no CUDA device on this machine; use device='cpu'"
+            )
+        idx = int(device.split(":")[1]) if ":" in device else 0
+        if idx >= torch.cuda.device_count():
+            raise InputError(
+                f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) "
+                f"(cuda:0 ... cuda:{torch.cuda.device_count() - 1})"
+            )
+    return device
 
 
 def check_module(lib, ffi, man: dict, art_dir) -> None:
@@ -130,7 +160,19 @@ def _exclusive(method):
 
 
 class Solver:
-    """A loaded solver.  Use :func:`nmpcgen.load`.
+    """A loaded solver: the compiled C module of one artefact and, for the ``taylor`` backend, its
+    TorchScript linearizer.  Create it with :func:`nmpcgen.load`.
+
+    Attributes: ``name``, ``nx``, ``nu``, ``ny`` (= nx + nu), ``N``, ``dt``, ``backend``, ``device``,
+    ``manifest`` (the artefact's manifest as a dict), ``timings`` (per-phase wall times of the last
+    step in microseconds), ``last_status`` (status of the last C call), ``slots`` (the C's network
+    slot buffer as an (N, nslot) array; valid until :meth:`close`).
+
+    The C memory is freed by :meth:`close`, at the end of a ``with`` block, or when the object is
+    collected::
+
+        with nmpcgen.load("generated/quad") as solver:
+            u0 = solver.step(x0, yref)
 
     Not thread-safe, but guarded: a Solver is used by one thread at a time, and a call that overlaps
     another thread's call on the same solver raises :class:`~nmpcgen.errors.ConcurrentUseError`
@@ -148,6 +190,7 @@ class Solver:
         overlap: bool | None = None,
         warmup: bool = True,
     ):
+        device = check_device(device)
         self._busy = threading.Lock()
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
@@ -293,7 +336,26 @@ class Solver:
         return X, U
 
     # ---------------------------------------------------------------------------------------
+    def __repr__(self) -> str:
+        state = ", closed" if self.closed else ""
+        return (
+            f"<nmpcgen.Solver {self.name!r} nx={self.nx} nu={self.nu} N={self.N} dt={self.dt} "
+            f"backend={self.backend or 'nominal'} device={self.device!r}{state}>"
+        )
+
+    def __enter__(self) -> "Solver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` has freed the C memory."""
+        return getattr(self, "_s", None) is None
+
     def status_name(self, status: int) -> str:
+        """Symbolic name of a C status code (``"OK"``, ``"QP_MAXITER"``, ...; ``"UNKNOWN"`` if not one)."""
         return self.statuses.get(int(status), "UNKNOWN")
 
     def _check(self, status: int, what: str) -> int:
@@ -316,11 +378,15 @@ class Solver:
 
     @_exclusive
     def set_reference(self, yref) -> None:
+        """Set the reference of every node: ``yref`` is (N+1, nx+nu), rows ``[x_ref, u_ref]`` (the
+        last row's ``u_ref`` is unused)."""
         y = _as_array(yref, (self.N + 1, self.ny), "yref")
         self._check(self._fn("set_reference")(self._s, self._ptr(y)), "set_reference")
 
     @_exclusive
     def set_iterate(self, X, U) -> None:
+        """Replace the iterate (the linearisation point of the next :meth:`prepare`): states ``X``
+        (N+1, nx) and inputs ``U`` (N, nu), e.g. a warm start from another solver or a plan."""
         Xa = _as_array(X, (self.N + 1, self.nx), "X")
         Ua = _as_array(U, (self.N, self.nu), "U")
         self._check(self._fn("set_iterate")(self._s, self._ptr(Xa), self._ptr(Ua)), "set_iterate")
@@ -335,10 +401,12 @@ class Solver:
 
     @property
     def x_pred(self) -> np.ndarray:
+        """Predicted states (N+1, nx) of the current iterate (a copy)."""
         return self.iterate()[0]
 
     @property
     def u_pred(self) -> np.ndarray:
+        """Predicted inputs (N, nu) of the current iterate (a copy)."""
         return self.iterate()[1]
 
     @_exclusive
@@ -503,10 +571,29 @@ class Solver:
         return self._check(st, "prepare")
 
     def close(self) -> None:
-        """Stop the overlap worker thread, if one was started (also done when the solver is collected)."""
+        """Stop the overlap worker thread and free the C memory now (also done at the end of a
+        ``with`` block, or when the solver is collected).  Any later call raises
+        :class:`SolverError`; arrays taken from :attr:`slots` before must not be used after.
+        Closing twice is harmless."""
         if self._worker is not None:
             self._worker.shutdown(wait=True)
             self._worker = None
+        if getattr(self, "_s", None) is not None:
+            name = self.name
+
+            def closed(n):
+                raise SolverError(
+                    f"{name}_nmpc_{n}: the solver is closed (close() or a with block freed "
+                    f"its C memory); load it again",
+                    -1,
+                    "CLOSED",
+                )
+
+            self._fn = closed
+            if getattr(self, "slots", None) is not None:
+                self.slots = self.slots.copy()  # the C buffer it viewed goes away
+            self.ffi.release(self._s)
+            self._s = None
 
     def __del__(self):
         worker = getattr(self, "_worker", None)
@@ -526,10 +613,14 @@ class Solver:
 
     @_exclusive
     def shift(self) -> None:
+        """Move the iterate one node ahead (node k takes node k+1's values, the last node is kept):
+        the warm start of the next step."""
         self._check(self._fn("shift")(self._s), "shift")
 
     @_exclusive
     def info(self) -> dict:
+        """Status and QP statistics of the last feedback: ``{"status", "status_name",
+        "qp_iterations", "n_active"}``."""
         self._fn("get_info")(self._s, self._info)
         return {
             "status": self._info.status,
@@ -644,9 +735,13 @@ def load(
     overlap: bool | None = None,
     warmup: bool = True,
 ) -> Solver:
-    """Load a generated solver folder: checks the manifest, builds the module if needed.  ``overlap``
-    (default: on for a ``cuda`` device) runs the network phase beside the network-independent C
-    preparation (:meth:`Solver.prepare`).  ``warmup`` (default on) runs a few steps on a scratch
+    """Load a generated solver folder: checks the manifest, builds the module if needed.
+
+    ``device``: where the network runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``; checked first, an
+    :class:`InputError` names a bad one).  ``raise_on_error``: raise :class:`SolverError` on a failed
+    step (default) or return the fallback command and set ``last_status``.  ``threads``: torch's
+    intra-op threads.  ``overlap`` (default: on for a ``cuda`` device) runs the network phase beside
+    the network-independent C preparation (:meth:`Solver.prepare`).  ``warmup`` (default on) runs a few steps on a scratch
     instance before returning, so that the first real control step is not slowed by TorchScript's
     graph compilation and first-touch page faults (``solver.warmup_ms`` says how long it took)."""
     return Solver(

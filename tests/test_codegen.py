@@ -3,7 +3,6 @@
 import re
 import subprocess
 
-import casadi as ca
 import numpy as np
 import pytest
 

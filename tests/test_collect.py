@@ -56,7 +56,6 @@ def _arrays(ds):
     return [ds.x, ds.u, ds.x_next, ds.z, ds.y, ds.segment]
 
 
-@pytest.mark.slow
 def test_collect_in_parts_jobs_and_resume(tmp_path, private_tmp, monkeypatch, capsys):
     spec = str(tmp_path / "plant.py") + ":make"
     (tmp_path / "plant.py").write_text(PLANT)

@@ -102,7 +102,6 @@ def test_flight_to_rosbag2_and_back(tmp_path, flight, capsys):
         f.to_rosbag2(bag)
 
 
-@pytest.mark.slow
 def test_demo_writes_its_flight(tmp_path, capsys):
     csv_path, bag = tmp_path / "demo.csv", tmp_path / "demo_bag"
     rc = cli.main(["demo", "-o", str(tmp_path / "demo"), "--log-csv", str(csv_path), "--log-bag", str(bag)])

@@ -949,7 +949,6 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     n_total, n_rows_active, n_soft_active, worst, worst_kkt, failures = 0, 0, 0, 0.0, 0.0, []
     n_infeasible = 0
     for cfg, s, ref in general_solvers:
-        N = cfg.ocp.N
         cp = np.asarray(ref.lay.cp_default())
         for n in range(60):
             x0 = random_state(rng, cfg)

@@ -86,7 +86,6 @@ def test_yaw_zero_column_equals_the_yaw0_heading(tmp_path):
     assert np.abs(X1 - X2).max() < 1e-3 and np.abs(U1 - U2).max() < 1e-3
 
 
-@pytest.mark.slow
 def test_eval_flies_a_csv_trajectory(tmp_path, capsys):
     _, cols = circle_table(v_avg=2.0)
     path = write_csv(tmp_path / "my_track.csv", cols)

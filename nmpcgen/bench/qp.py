@@ -552,7 +552,7 @@ def time_cli_build(N: int, work: Path) -> dict:
         [sys.executable, "-m", "nmpcgen", "build", str(cfg_file), "-o", str(out)],
         capture_output=True,
         text=True,
-        cwd=str(Path(__file__).resolve().parents[2]),
+        cwd=str(work),
         env=env,
     )
     wall = time.perf_counter() - t0

@@ -961,7 +961,9 @@ def main(a) -> int:
     """``nmpcgen eval`` (arguments from :func:`nmpcgen.cli.make_parser`)."""
     t_start = time.perf_counter()
     torch.set_num_threads(1)
-    cfg = load_config(a.config or ROOT / "configs" / "quad_paper.toml")
+    from ..resources import config_file
+
+    cfg = load_config(a.config or config_file())
     from .learn import load_plant
 
     plant_meta = plant_description(load_plant(a.plant, cfg, SEED), a.plant)  # a bad --plant fails here

@@ -1220,13 +1220,25 @@ def train_mlp(
 
 
 def plot_report(report: dict, path) -> Path:
-    """Training and validation loss per epoch (log scale) as a PNG."""
+    """Training and validation loss per epoch (an MLP) or the bound per iteration (a GP) as a PNG."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig = report_figure(report)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def report_figure(report: dict):
+    """The figure of :func:`plot_report`; its y axis always labels several ticks (linear below a
+    decade of range, log with 1-2-5 ticks above)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
     fig, ax = plt.subplots(figsize=(6, 4))
     ep = report.get("epochs", [])
     if ep:
@@ -1235,20 +1247,33 @@ def plot_report(report: dict, path) -> Path:
         ax.semilogy(e, [r["val"] for r in ep], label="validation")
         ax.axvline(report["best_epoch"], color="k", ls=":", lw=1, label=f"best ({report['best_epoch']})")
         ax.set_xlabel("epoch")
-    else:  # GP: optimiser iterations of the negative bound
+    else:  # GP: optimiser iterations of the negative bound, as the excess over each axis's best value
         it = report.get("iterations", [])
         for axis, hist in it.items() if isinstance(it, dict) else []:
-            ax.plot(hist, label=axis)
+            h = np.asarray(hist, dtype=float)
+            if h.size:
+                excess = h - h.min()
+                floor = max(1e-6 * (np.abs(h).max() or 1.0), 1e-12)
+                ax.semilogy(np.maximum(excess, floor), label=f"{axis} (best {h.min():.4g})")
         ax.set_xlabel("iteration")
-        ax.set_yscale("symlog")
-    ax.set_ylabel("loss (normalised MSE)" if ep else "negative ELBO per sample")
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    lo, hi = ax.get_ylim()
+    decades = np.log10(hi / lo) if lo > 0 and hi > lo else 1.0
+    if decades < 1.0:  # less than a decade: a log axis would label one or two ticks
+        ax.set_yscale("linear")
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
+    else:  # several labelled ticks per decade where there are few decades
+        subs = (1.0, 2.0, 5.0) if decades < 4 else (1.0,)
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=subs, numticks=15))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.grid(True, which="major", alpha=0.3)
+    ax.set_ylabel("loss (normalised MSE)" if ep else "negative ELBO per sample, above its best")
     ax.set_title(report.get("name", ""))
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return fig
 
 
 # ================================================================================================
@@ -1463,7 +1488,6 @@ def fit_gp(
 # ================================================================================================
 # CLI entry points (``nmpcgen collect``, ``nmpcgen train``; parsers in :mod:`nmpcgen.cli`)
 
-_ROOT = Path(__file__).resolve().parents[2]
 PLANT_KINDS = ("simplified", "drag", "perfect")
 
 
@@ -1532,7 +1556,9 @@ def load_plant(spec: str, cfg: Config, seed: int | None):
 
 
 def _cli_config(path) -> Config:
-    return load_config(path if path else _ROOT / "configs" / "quad_paper.toml")
+    from ..resources import config_file
+
+    return load_config(path if path else config_file())
 
 
 def part_seed(seed: int, k: int) -> int:

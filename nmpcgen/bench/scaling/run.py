@@ -37,6 +37,7 @@ from .spec import (
     _log,
     plant_config,
     settings,
+    start_state,
 )
 
 # ------------------------------------------------------------------------------------------------
@@ -403,6 +404,7 @@ def main(args) -> int:
         quick=bool(getattr(args, "quick", False)),
         out_dir=getattr(args, "out", "benchmarks/results"),
         json_path=getattr(args, "json", None),
+        work_dir=getattr(args, "work", None),
     )
     stem = "scaling_quick" if report["meta"]["quick"] else "scaling"
     for line in summary_lines(report):
