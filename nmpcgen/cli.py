@@ -462,7 +462,6 @@ def make_parser() -> argparse.ArgumentParser:
         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)",
     )
     be.add_argument("--quick", action="store_true", help="a shorter run: fewer horizons, repeats, models or cases")
-    be.add_argument("--quick", action="store_true")
     be.add_argument(
         "--models-only",
         action="store_true",
