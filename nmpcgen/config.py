@@ -233,6 +233,7 @@ class Airframe:
 
     @property
     def n_rotors(self) -> int:
+        """Number of rotors (the length of ``rotor_x``, ``rotor_y`` and ``yaw_coeff``)."""
         return len(self.rotor_x)
 
     @property
@@ -539,6 +540,7 @@ class Config:
 
     @property
     def npar(self) -> int:
+        """Number of run-time parameter values (the sum of the ``[parameters] runtime`` sizes)."""
         return sum(r[1] for r in self.runtime_parameters)
 
     def __reduce__(self):
@@ -587,6 +589,7 @@ class Config:
 
     @property
     def uses_airframe(self) -> bool:
+        """True when the model reads the ``[airframe]`` table (the built-in multirotor models)."""
         return vehicle.BUILTIN.get(self.model, False)
 
     # ---------------------------------------------------------------------------------------

@@ -36,13 +36,14 @@ __all__ = [
 FIELD_DOCS = {
     "name": "solver name: the prefix of every C symbol (`<name>_nmpc_*`) and file; lower case letters, "
     "digits and `_`, at most 32 characters, not a C keyword",
-    "model": "nominal model whose dynamics the network corrects",
+    "model": "nominal model whose dynamics the network corrects: a built-in name, or `file:PATH` (a Python "
+    "file relative to the config that describes the model through `nmpcgen.vehicle`)",
     "airframe.mass": "vehicle mass [kg]",
     "airframe.inertia": "diagonal of the inertia matrix [kg m²]",
-    "airframe.rotor_x": "body-frame x of each rotor [m]",
+    "airframe.rotor_x": "body-frame x of each rotor [m]; any number of rotors ≥ 4 (the input size follows)",
     "airframe.rotor_y": "body-frame y of each rotor [m]",
     "airframe.yaw_coeff": "yaw torque per newton of each rotor's thrust [m]",
-    "airframe.max_thrust": "thrust of one rotor at u = 1 [N]; 4 max_thrust must exceed mass × gravity",
+    "airframe.max_thrust": "thrust of one rotor at u = 1 [N]; n_rotors × max_thrust must exceed mass × gravity",
     "airframe.gravity": "gravitational acceleration [m/s²]",
     "ocp.N": "shooting intervals of the horizon (1 to 200)",
     "ocp.dt": "interval length [s]; the horizon is N dt",
@@ -55,6 +56,11 @@ FIELD_DOCS = {
     "residual.outputs": "output blocks the network returns, in order, and where each enters x'",
     "residual.order": "order of the Taylor model of the network at each node: 1 (value and Jacobian) or 2 "
     "(also the Hessian)",
+    "parameters.runtime": "model parameters that stay symbols in the generated C (e.g. `mass`, `f_ext`), set at "
+    "run time with `Solver.set_parameters` / `<name>_nmpc_set_parameters`; their nominal values are the start",
+    "ctbr.rate_time_constant": "first-order time constant of the inner loop's body-rate response [s] (model "
+    "`quadrotor_ctbr`); 0: the rates follow the commands at once and w leaves the state",
+    "ctbr.rate_max": "bounds ±rate_max of the three body-rate commands [rad/s] (model `quadrotor_ctbr`)",
     "qp.max_iter": "active-set iterations of one QP solve at most (1 to 100000)",
 }
 
