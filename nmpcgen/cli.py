@@ -462,6 +462,12 @@ def make_parser() -> argparse.ArgumentParser:
         "robust: closed-loop robustness matrix (waypoint steps, large errors, kicks)",
     )
     be.add_argument("--quick", action="store_true", help="a shorter run: fewer horizons, repeats, models or cases")
+    be.add_argument(
+        "--models-only",
+        action="store_true",
+        help="qp: only the vehicle models' step side by side (compiled-in weights, run-time "
+        "parameters, CTBR); writes models.md",
+    )
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument(
         "--out",

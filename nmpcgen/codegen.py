@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import casadi as ca
 
+from . import artefact
 from .artefact import STATUSES, c_sources
 from .backends import get as get_backend
 from .checkflight import template_context as check_flight_context
@@ -39,9 +40,31 @@ TEMPLATES = [
 RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 
 
-def prototypes(p: str) -> list[tuple[str, str]]:
-    """(doc, prototype) of every exported function, in header order."""
+def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
+    """(doc, prototype) of every exported function, in header order (``tunable``: with the run-time
+    weights and bounds)."""
     s = f"{p}_nmpc_t"
+    tune = (
+        [
+            (
+                "Set the cost weights at run time: the diagonals of Q (NX), R (NU) and Q_terminal (NX); a NULL "
+                "pointer keeps that part. Q, Q_terminal >= 0 and R > 0, else BAD_ARGUMENT (nothing changed).",
+                f"int {p}_nmpc_set_weights({s} *s, const double *q, const double *r, const double *q_terminal)",
+            ),
+            (
+                "Set the input bounds at run time (NU each; NULL keeps that side); u_min < u_max, else "
+                "BAD_ARGUMENT (nothing changed). Clears the warm start.",
+                f"int {p}_nmpc_set_bounds({s} *s, const double *u_min, const double *u_max)",
+            ),
+            (
+                "Copy out the current weights and bounds; any pointer may be NULL.",
+                f"int {p}_nmpc_get_weights(const {s} *s, double *q, double *r, double *q_terminal, double *u_min, "
+                f"double *u_max)",
+            ),
+        ]
+        if tunable
+        else []
+    )
     return [
         (
             "Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
@@ -77,6 +100,19 @@ def prototypes(p: str) -> list[tuple[str, str]]:
             "Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
             f"double *{p}_nmpc_residual_buffer({s} *s)",
         ),
+        (
+            "Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
+            f"int {p}_nmpc_set_parameters({s} *s, const double *par)",
+        ),
+        (
+            "Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
+            f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)",
+        ),
+        (
+            "Copy out the run-time parameters of all nodes: N x NPAR.",
+            f"int {p}_nmpc_get_parameters(const {s} *s, double *par)",
+        ),
+        *tune,
         (
             "Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
             "prepare_finish).",
@@ -168,11 +204,13 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
     return head, body, list(protos)
 
 
-def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
+def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None, tunable: bool = True) -> dict:
     """Render every file of the artefact in memory: returns {relative name: bytes}.
 
     ``model`` (a loaded TorchScript module) is needed by the ``c-taylor`` and ``casadi`` backends,
-    which put the network itself into the C."""
+    which put the network itself into the C.  ``tunable=False`` compiles the weights and bounds in as
+    constants, without set_weights / set_bounds (the code path before they existed, kept for the
+    benchmark's comparison)."""
     desc = get_backend(backend)
     p = cfg.name
     mlp_files: dict[str, bytes] = {}
@@ -217,7 +255,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         v_index=cfg.spec.v_index,
         quat_index=cfg.spec.quaternion,
         rate_index=cfg.spec.rate_index,
-        rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
+        rest_input=cfg.spec.rest_input,
         ng=ng,
         ns=ns,
         nr=clay.nr,
@@ -245,7 +283,12 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         nslot=layout.nslot,
         slot_defines=layout.c_defines(p),
         statuses=STATUSES,
-        prototypes=prototypes(p),
+        prototypes=prototypes(p, tunable),
+        tunable=tunable,
+        npar=cfg.npar,
+        runtime_parameters=cfg.runtime_parameters,
+        par_names=[r[0] for r in cfg.runtime_parameters],
+        par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]],
         Q=[_fmt(v) for v in ocp.Q],
         R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal],
@@ -280,3 +323,9 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     files[f"{p}_casadi.c"] = c.encode()
     files.update(mlp_files)
     return files
+
+
+def model_file_name(cfg: Config) -> str | None:
+    """Name of the copy of a user's model file in the artefact (``model = "file:PATH"``); see
+    :func:`nmpcgen.artefact.model_file_name`."""
+    return artefact.model_file_name(cfg)

@@ -70,10 +70,11 @@ _BYTES_PER_NUMBER = 24
 
 from .checkflight import CIRCLE_HEIGHT, CIRCLE_PERIOD, CIRCLE_RADIUS, START_DROP, template_context  # noqa: F401
 
-from .config import MODELS
-
-#: The quadrotor's sizes: the defaults of the functions below that take nx, nu.
-NX, NU = MODELS["quadrotor"].nx, MODELS["quadrotor"].nu
+#: The quadrotor's sizes (x = [p, q, v, w], u = 4 rotor thrusts): the defaults of the functions below
+#: that take nx, nu (constants: the runtime imports no CasADi, which building the model needs).
+NX, NU = 13, 4
+#: The quadrotor at rest at the origin (level attitude).
+QUAD_X_REST = (0.0, 0.0, 0.0, 1.0) + (0.0,) * 9
 
 #: mtime of every member of a bundle (1 January 2000, UTC): fixed, so bundles are reproducible.
 PACK_MTIME = 946684800
@@ -105,7 +106,7 @@ def circle_reference(
 
     The runner (``runner/runner_<name>.cpp``) evaluates the same expressions in the same order for
     the default circle (:mod:`nmpcgen.checkflight`); other circles are for the benchmarks."""
-    x_rest = np.asarray(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
+    x_rest = np.asarray(QUAD_X_REST if x_rest is None else x_rest, dtype=float)
     u_rest = np.broadcast_to(np.asarray(u_rest, dtype=float), (NU,) if np.ndim(u_rest) == 0 else np.shape(u_rest))
     nx = x_rest.size
     omega = 2.0 * math.pi / period
@@ -128,7 +129,7 @@ def initial_state(
     x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT, drop: float = START_DROP
 ) -> np.ndarray:
     """At rest (level, for the quadrotor), ``drop`` (0.2 m) below the circle's start point."""
-    x = np.array(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
+    x = np.array(QUAD_X_REST if x_rest is None else x_rest, dtype=float)
     x[0] = radius
     x[2] = height - drop
     return x
@@ -175,6 +176,8 @@ class _Plant:
             k: ffi.cast("double *", a.ctypes.data)
             for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z), ("p", self._p))
         }
+        # run-time parameters: the plant flies with their nominal values
+        self._par = (getattr(lib, f"{name}_nmpc_par_nominal"),) if solver.npar else ()
         self._mlp = None
         if backend_of(solver.backend).slots_in_c:
             # the C function fills all N nodes: every row gets the same z, row 0's slots are taken
@@ -191,14 +194,14 @@ class _Plant:
         self._x[:] = x
         self._u[:] = u
         if self.s.linearizer is not None:
-            self._feat(P["x"], P["u"], P["z"])
+            self._feat(P["x"], P["u"], *self._par, P["z"])
             self.s.linearizer(self._z, out=self._p)
         elif self._mlp is not None:
-            self._feat(P["x"], P["u"], P["z"])
+            self._feat(P["x"], P["u"], *self._par, P["z"])
             self._zn[:] = self._z
             self._mlp(P["zn"], P["pn"], self._work)
             self._p[0] = self._pn[0]
-        self._dyn(P["x"], P["u"], P["p"], P["xn"])
+        self._dyn(P["x"], P["u"], P["p"], *self._par, P["xn"])
         return self._xn.copy()
 
 
@@ -210,7 +213,8 @@ def fly_check(solver, steps: int) -> CheckFlight:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     from .config import from_dict
 
-    cfg = from_dict(solver.manifest["config"])
+    # a user's model file is the artefact's copy (see nmpcgen.codegen.model_file_name)
+    cfg = from_dict(solver.manifest["config"], source=str(Path(solver.dir) / "manifest.json"))
     N, dt = solver.N, float(solver.dt)
     plant = _Plant(solver)
     nslot = solver.nslot
