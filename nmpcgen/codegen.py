@@ -9,20 +9,19 @@ when its content changed, so ``make`` stays incremental.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import casadi as ca
-import jinja2
 
+from . import artefact
 from .artefact import STATUSES, c_sources
 from .backends import get as get_backend
 from .checkflight import template_context as check_flight_context
 from .config import Config
 from .constraints import layout as constraint_layout
 from .emit import emit_function
-from .errors import ArtefactError
 from .layout import SlotLayout
 from .ocp import stage_functions
+from .templating import environment, render_template
 from .version import __version__
 
 #: (template, output name pattern): the declarative list of rendered files.
@@ -43,9 +42,31 @@ TEMPLATES = [
 RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 
 
-def prototypes(p: str) -> list[tuple[str, str]]:
-    """(doc, prototype) of every exported function, in header order."""
+def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
+    """(doc, prototype) of every exported function, in header order (``tunable``: with the run-time
+    weights and bounds)."""
     s = f"{p}_nmpc_t"
+    tune = (
+        [
+            (
+                "Set the cost weights at run time: the diagonals of Q (NX), R (NU) and Q_terminal (NX); a NULL "
+                "pointer keeps that part. Q, Q_terminal >= 0 and R > 0, else BAD_ARGUMENT (nothing changed).",
+                f"int {p}_nmpc_set_weights({s} *s, const double *q, const double *r, const double *q_terminal)",
+            ),
+            (
+                "Set the input bounds at run time (NU each; NULL keeps that side); u_min < u_max, else "
+                "BAD_ARGUMENT (nothing changed). Clears the warm start.",
+                f"int {p}_nmpc_set_bounds({s} *s, const double *u_min, const double *u_max)",
+            ),
+            (
+                "Copy out the current weights and bounds; any pointer may be NULL.",
+                f"int {p}_nmpc_get_weights(const {s} *s, double *q, double *r, double *q_terminal, double *u_min, "
+                f"double *u_max)",
+            ),
+        ]
+        if tunable
+        else []
+    )
     return [
         (
             "Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
@@ -81,6 +102,19 @@ def prototypes(p: str) -> list[tuple[str, str]]:
             "Pointer to the N x NSLOT slot buffer, to be filled in place before prepare.",
             f"double *{p}_nmpc_residual_buffer({s} *s)",
         ),
+        (
+            "Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
+            f"int {p}_nmpc_set_parameters({s} *s, const double *par)",
+        ),
+        (
+            "Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
+            f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)",
+        ),
+        (
+            "Copy out the run-time parameters of all nodes: N x NPAR.",
+            f"int {p}_nmpc_get_parameters(const {s} *s, double *par)",
+        ),
+        *tune,
         (
             "Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
             "prepare_finish).",
@@ -144,32 +178,6 @@ def prototypes(p: str) -> list[tuple[str, str]]:
     ]
 
 
-def template_dir() -> Path:
-    """Templates live in ``templates/`` at the repository top; the wheel maps them into
-    ``nmpcgen/templates``."""
-    here = Path(__file__).resolve().parent
-    for cand in (here / "templates", here.parent / "templates"):
-        if (cand / "nmpc.c.j2").is_file():
-            return cand
-    raise ArtefactError(f"nmpcgen templates not found next to {here}")
-
-
-def _env() -> jinja2.Environment:
-    return jinja2.Environment(
-        loader=jinja2.FileSystemLoader(str(template_dir())),
-        undefined=jinja2.StrictUndefined,
-        autoescape=False,
-        keep_trailing_newline=True,
-        trim_blocks=True,
-        lstrip_blocks=True,
-    )
-
-
-def render_template(template: str, **ctx) -> str:
-    """Render one template of ``templates/`` (e.g. a benchmark harness under ``templates/bench/``)."""
-    return _env().get_template(template).render(**ctx)
-
-
 def _fmt(v: float) -> str:
     return repr(float(v))
 
@@ -177,7 +185,6 @@ def _fmt(v: float) -> str:
 def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, str, list[str]]:
     p = cfg.name
     sf = stage_functions(cfg, layout, p, exact=exact)
-    protos, defs = [], []
     funcs = [
         (sf.dyn, f"{p}_casadi_dyn", "x_next = RK4(x, u; slots p)"),
         (sf.lin, f"{p}_casadi_lin", "x_next, A = dx_next/dx, B = dx_next/du (column-major)"),
@@ -199,24 +206,11 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
                 "M = d2/dx2 sum_r mu_r h_r over the rows of convex terms (tilt, speed): the multipliers' curvature",
             )
         )
-    for f, cname, doc in funcs:
-        proto, d = emit_function(f, cname, doc)
-        protos.append(proto)
-        defs.append(d)
-    head = (
-        f'/* {p}_casadi.h - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
-        f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
-        f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
-        f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
-        + "\n".join(protos)
-        + f"\n\n#endif /* {p.upper()}_CASADI_H */\n"
-    )
-    body = (
-        f'/* {p}_casadi.c - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
-        f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
-        f'#include "{p}_casadi.h"\n\n#include <math.h>\n\n' + "\n".join(defs)
-    )
-    return head, body, protos
+    protos, defs = zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs))
+    ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
+    head = render_template("casadi.h.j2", prototypes=protos, **ctx)
+    body = render_template("casadi.c.j2", definitions=defs, **ctx)
+    return head, body, list(protos)
 
 
 def robust_context(cfg: Config) -> dict:
@@ -248,11 +242,13 @@ def robust_context(cfg: Config) -> dict:
     )
 
 
-def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
+def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None, tunable: bool = True) -> dict:
     """Render every file of the artefact in memory: returns {relative name: bytes}.
 
     ``model`` (a loaded TorchScript module) is needed by the ``c-taylor`` and ``casadi`` backends,
-    which put the network itself into the C."""
+    which put the network itself into the C.  ``tunable=False`` compiles the weights and bounds in as
+    constants, without set_weights / set_bounds (the code path before they existed, kept for the
+    benchmark's comparison)."""
     desc = get_backend(backend)
     p = cfg.name
     mlp_files: dict[str, bytes] = {}
@@ -297,7 +293,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         v_index=cfg.spec.v_index,
         quat_index=cfg.spec.quaternion,
         rate_index=cfg.spec.rate_index,
-        rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
+        rest_input=cfg.spec.rest_input,
         ng=ng,
         ns=ns,
         nr=clay.nr,
@@ -325,7 +321,12 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         nslot=layout.nslot,
         slot_defines=layout.c_defines(p),
         statuses=STATUSES,
-        prototypes=prototypes(p),
+        prototypes=prototypes(p, tunable),
+        tunable=tunable,
+        npar=cfg.npar,
+        runtime_parameters=cfg.runtime_parameters,
+        par_names=[r[0] for r in cfg.runtime_parameters],
+        par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]],
         Q=[_fmt(v) for v in ocp.Q],
         R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal],
@@ -352,7 +353,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     )
     h, c, casadi_protos = _casadi_source(cfg, layout, exact)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
-    env = _env()
+    env = environment()
     files: dict[str, bytes] = {}
     runner = RUNNERS["torch" if ctx["torch_net"] else "c" if ctx["c_net"] else "none"]
     for tmpl, pattern in TEMPLATES:
@@ -361,3 +362,9 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     files[f"{p}_casadi.c"] = c.encode()
     files.update(mlp_files)
     return files
+
+
+def model_file_name(cfg: Config) -> str | None:
+    """Name of the copy of a user's model file in the artefact (``model = "file:PATH"``); see
+    :func:`nmpcgen.artefact.model_file_name`."""
+    return artefact.model_file_name(cfg)

@@ -76,7 +76,7 @@ def _model_files(cfg: Config, model_path, backend: str = "taylor"):
     return ({"model.pt": raw, f"{cfg.name}_linearizer.pt": lin_bytes}, artefact.sha256_bytes(raw), model)
 
 
-def _render(cfg: Config, model, backend: str) -> tuple[dict, dict]:
+def _render(cfg: Config, model, backend: str, tunable: bool = True) -> tuple[dict, dict]:
     """Every file of the artefact and its manifest, in memory: all checks of the config and the
     model run here, before anything is written."""
     from . import codegen  # the compiler (CasADi, jinja2): imported here, so `import nmpcgen` stays light
@@ -87,17 +87,19 @@ def _render(cfg: Config, model, backend: str) -> tuple[dict, dict]:
     layout = layout_of(cfg, model is not None and desc.slots)
     if desc.network_in_c and not desc.slots:  # the exact network in every RK4 stage
         _check_casadi_size(cfg, net, model)
-    files = codegen.render(cfg, layout, backend, net)
+    files = codegen.render(cfg, layout, backend, net, tunable=tunable)
     files.update(model_files)
+    if cfg.model_file is not None:  # the user's model file travels with the artefact (self-contained)
+        files[artefact.model_file_name(cfg)] = cfg.model_file.read_bytes()
     return files, artefact.make_manifest(cfg, layout, files, model_sha, backend=backend)
 
 
-def _produce(config, model, out_dir, backend: str, compile: bool) -> Path:
+def _produce(config, model, out_dir, backend: str, compile: bool, tunable: bool = True) -> Path:
     cfg = _config(config)
     backends.get(backend)  # an unknown backend is a ConfigError before anything else
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_OUT / cfg.name
     outdir.check_output(out_dir)  # refuses foreign folders before any work
-    files, manifest = _render(cfg, model, backend)
+    files, manifest = _render(cfg, model, backend, tunable)
     with outdir.build_lock(out_dir) as created:
         owned = outdir.check_output(out_dir)  # again, now that no other build can change it
         staging = outdir.new_staging(out_dir)
@@ -114,12 +116,14 @@ def _produce(config, model, out_dir, backend: str, compile: bool) -> Path:
     return out_dir
 
 
-def generate(config, model=None, out_dir=None, backend: str = "taylor") -> Path:
+def generate(config, model=None, out_dir=None, backend: str = "taylor", tunable: bool = True) -> Path:
     """Render the artefact of ``config`` (a path or a :class:`Config`) with the optional
     TorchScript ``model`` into ``out_dir`` (default ``generated/<name>``).  ``backend`` is one of
     :data:`nmpcgen.backends.BACKENDS`.  The folder must be new, empty or an nmpcgen artefact
-    (:mod:`nmpcgen.outdir`); the artefact is staged and moved into place with its manifest last."""
-    return _produce(config, model, out_dir, backend, compile=False)
+    (:mod:`nmpcgen.outdir`); the artefact is staged and moved into place with its manifest last.
+    ``tunable=False``: weights and bounds as compiled-in constants (no set_weights / set_bounds;
+    the benchmark's baseline)."""
+    return _produce(config, model, out_dir, backend, compile=False, tunable=tunable)
 
 
 def _check_casadi_size(cfg: Config, net, model_path) -> None:
@@ -135,13 +139,15 @@ def _check_casadi_size(cfg: Config, net, model_path) -> None:
         )
 
 
-def build(config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor") -> Path:
+def build(
+    config, model=None, out_dir=None, compile: bool = True, backend: str = "taylor", tunable: bool = True
+) -> Path:
     """Generate, then compile the Python module and record the test vectors (``vectors.txt``, the
     Python runtime's commands over a short closed loop, see :mod:`nmpcgen.deploy`); returns the
     artefact folder.  All of it happens in a staging folder: a build that fails or is killed leaves
     no artefact that ``inspect``, ``load`` or ``pack`` would accept, and an earlier artefact in the
     folder stays as it was until the new one is complete."""
-    return _produce(config, model, out_dir, backend, compile=compile)
+    return _produce(config, model, out_dir, backend, compile=compile, tunable=tunable)
 
 
 def clean(out_dir) -> None:
