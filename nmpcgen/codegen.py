@@ -217,17 +217,10 @@ def robust_context(cfg: Config) -> dict:
     """Template values of the ``[robust]`` safeguards (see :class:`nmpcgen.config.RobustConfig`)."""
     rb = cfg.robust
     pi = cfg.spec.p_index
-    wp = [float(v) for v in cfg.ocp.Q[pi : pi + 3]]
-    wpn = [float(v) for v in cfg.ocp.Q_terminal[pi : pi + 3]]
-    # the clamp acts on the weighted distance sqrt(e^T W_p e); for isotropic weights its radius is
-    # exactly position_clamp metres
-    clamp = rb.position_clamp * math.sqrt(sum(wp) / 3.0) if rb.position_clamp > 0 else 0.0
-    clamp_n = rb.position_clamp * math.sqrt(sum(wpn) / 3.0) if rb.position_clamp > 0 else 0.0
     return dict(
         double_cover=cfg.spec.quaternion is not None and rb.attitude_error == "double_cover",
         p_index=pi,
-        pos_clamp=_fmt(clamp) if clamp > 0 else None,
-        pos_clamp_n=_fmt(clamp_n) if clamp_n > 0 else None,
+        pos_clamp=_fmt(rb.position_clamp) if rb.position_clamp > 0 else None,
         lm=_fmt(rb.lm) if rb.lm > 0 else None,
         jump_iterations=rb.jump_iterations,
         jump_threshold=_fmt(rb.jump_threshold),

@@ -4,7 +4,7 @@ import numpy as np
 
 import nmpcgen
 from nmpcgen import robust
-from nmpcgen.config import load_config
+from nmpcgen.config import RobustConfig, load_config
 
 from conftest import ROOT
 
@@ -16,8 +16,11 @@ def test_runner_reports_a_hover_step_and_catches_a_lost_vehicle(tmp_path):
     assert ok.success, ok.reason
     assert 0.3 < ok.time_to_target_s < 3.0 and 5.0 < ok.max_tilt_deg < robust.tilt_limit(cfg)
     assert abs(ok.max_error_m - 1.0) < 1e-9 and ok.bad_commands == 0
-    # upside down at rest: this solver's plan keeps the thrust at zero and the vehicle falls
-    lost = robust.fly_case(solver, cfg, robust.cases(names=["tilt_180"])[0])
+    # upside down at rest, without the [robust] safeguards: the plan keeps the thrust at zero and the
+    # vehicle falls (the criteria catch it)
+    plain = cfg.replace(name="plainquad", robust=RobustConfig(**robust.PLAIN))
+    bare = nmpcgen.load(nmpcgen.build(plain, None, out_dir=tmp_path / "plain"))
+    lost = robust.fly_case(bare, plain, robust.cases(names=["tilt_180"])[0])
     assert not lost.success and lost.max_error_m > 5.0 and "never within" in lost.reason
 
 
