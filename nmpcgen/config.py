@@ -463,18 +463,17 @@ class RobustConfig:
       a reference closer than that is left alone.  0 turns it off.
     """
 
-    attitude_error: str = (
-        "double_cover"  #: "double_cover": the error against the nearer of q_ref, -q_ref; "components": plain difference
-    )
-    position_clamp: float = 1.0  #: [m] beyond it the position cost grows linearly (Huber); 0: off
-    lm: float = 0.0  #: Levenberg-Marquardt term added to the condensed Hessian's diagonal; 0: off
-    jump_iterations: int = 3  #: extra SQP iterations in feedback when x0 jumps away from the prediction
-    jump_threshold: float = 0.5  #: [SI units] a component of x0 this far from the iterate's first node is a jump
-    attitude_first: tuple | None = (80.0, 140.0)  #: [deg] tilts between which position and velocity errors fade out
-    tilt_max: float = 85.0  #: [deg] soft tilt limit in the cost; 0: off
-    tilt_weight: float = 30000.0  #: weight of the soft tilt limit's penalty
-    approach_speed: float = 4.0  #: [m/s] a far waypoint is approached at this speed; 0: off
-    approach_radius: float = 0.5  #: [m] the tracking error node 0 is asked to close at most
+    #: "double_cover": the error against the nearer of q_ref, -q_ref; "components": plain difference
+    attitude_error: str = "double_cover"
+    position_clamp: float = 1.0  # [m] beyond it the position cost grows linearly (Huber); 0: off
+    lm: float = 0.0  # Levenberg-Marquardt term added to the condensed Hessian's diagonal; 0: off
+    jump_iterations: int = 3  # extra SQP iterations in feedback when x0 jumps away from the prediction
+    jump_threshold: float = 0.5  # [SI units] a component of x0 this far from the iterate's first node is a jump
+    attitude_first: tuple | None = (80.0, 140.0)  # [deg] tilts between which position and velocity errors fade out
+    tilt_max: float = 85.0  # [deg] soft tilt limit in the cost; 0: off
+    tilt_weight: float = 30000.0  # weight of the soft tilt limit's penalty
+    approach_speed: float = 4.0  # [m/s] a far waypoint is approached at this speed; 0: off
+    approach_radius: float = 0.5  # [m] the tracking error node 0 is asked to close at most
 
     def __post_init__(self):
         p = "robust"
