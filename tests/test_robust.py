@@ -196,3 +196,14 @@ def test_solve_reports_and_refuses(tmp_path):
     assert np.all(np.isfinite(u)) and np.all((u >= 0) & (u <= 1))
     u = solver.solve(x0, max_iter=500, tol=1e-9)
     assert solver.last_status == 0 and solver.info()["step"] < 1e-9
+
+
+def test_the_one_call_step_flies_the_2m_waypoint(quick_solvers):
+    """The loop a user writes first, `u = solver.step(x, yref)` with a hover at the target every
+    20 ms step: the 2 m waypoint is reached (step used to shift the iterate a whole node, 0.1 s, per
+    20 ms step, and this case flipped)."""
+    cfg, solver = quick_solvers["quad_paper / nominal"]
+    r = robust.fly_case(solver, cfg, robust.cases(names=["step_x_2m"])[0], step=lambda s, x, y: s.step(x, y))
+    print("\n  " + robust.line(r))
+    assert r.success, r.reason
+    assert r.max_tilt_deg < 75.0
