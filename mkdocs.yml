@@ -18,6 +18,7 @@ nav:
   - Python API: python-api.md
   - C API: c-api.md
   - Deployment: deployment.md
+  - Robust closed loop: robust.md
   - Experiments: experiments.md
   - Benchmarks: benchmarks.md
   - Changelog: changelog.md
