@@ -257,6 +257,7 @@ class Solver:
         self._x0 = np.zeros(self.nx)
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
+        self._sqp_iterations = None  # a taylor artefact's solve: the iterations of its Python loop
         # constraints: the layout of rows, slacks and parameters (nmpcgen.constraints)
         self.constraints = man.get("constraints") or {
             "ng": 0,
@@ -627,13 +628,15 @@ class Solver:
             raise InputError(f"solve: tol must be a finite number > 0, got {tol!r}")
         it = self.ffi.new("int *")
         fn = self._fn("solve")
+        self._sqp_iterations = None
         if self.linearizer is None:  # the C holds or computes everything the iterations need
             st = fn(self._s, self._x0p, int(max_iter), float(tol), self._u0p, it)
         else:  # the network phase at every iterate, then one C iteration
             st = 0
-            for _ in range(int(max_iter)):
+            for n in range(1, int(max_iter) + 1):
                 self.update_slots()
                 st = fn(self._s, self._x0p, 1, float(tol), self._u0p, it)
+                self._sqp_iterations = n
                 if self.status_name(st) != "NOT_CONVERGED":  # converged (OK) or failed
                     break
         self._check(st, "solve")
@@ -656,7 +659,7 @@ class Solver:
             "status_name": self.status_name(self._info.status),
             "qp_iterations": self._info.qp_iterations,
             "n_active": self._info.n_active,
-            "sqp_iterations": self._info.sqp_iterations,
+            "sqp_iterations": self._info.sqp_iterations if self._sqp_iterations is None else self._sqp_iterations,
             "step": self._info.step,
             "alpha": self._info.alpha,
         }

@@ -10,13 +10,18 @@ import numpy as np
 import pytest
 
 import nmpcgen
-from nmpcgen.config import Config, OcpConfig, ResidualConfig, from_dict
+from nmpcgen.config import Config, OcpConfig, ResidualConfig, from_dict, RobustConfig
+from nmpcgen.robust import PLAIN as _PLAIN
 from nmpcgen.errors import ConfigError, InputError, SolverError
 from nmpcgen.ocp import solve_ipopt
 
 import models
 from conftest import constant_reference, hover_state
 from helpers import rti_converge
+
+#: these tests check the QP and the constraint rows against references of the plain cost; the
+#: [robust] safeguards' terms have their own oracle (tests/test_robust.py)
+PLAIN_ROBUST = RobustConfig(**_PLAIN)
 
 TOL = 1e-6
 
@@ -65,7 +70,7 @@ HARD = [{"kind": "tilt", "max_deg": 30}, {"kind": "speed", "max": 2.0}]
 
 @pytest.fixture(scope="module")
 def tilt_speed(tmp_path_factory):
-    cfg = Config(name="ctilt", constraints=HARD, ocp=OcpConfig(rate_bound=(2.0, 2.0, 2.0)))
+    cfg = Config(robust=PLAIN_ROBUST, name="ctilt", constraints=HARD, ocp=OcpConfig(rate_bound=(2.0, 2.0, 2.0)))
     return cfg, _build(tmp_path_factory.mktemp("ct"), cfg)
 
 
@@ -97,7 +102,7 @@ def obstacles(tmp_path_factory):
         {"kind": "sphere", "centre": [1.5, 0.0, 0.6], "radius": 0.5, "soft": True, "l1": 50.0, "l2": 1.0},
         {"kind": "cylinder", "centre": [0.8, 1.2], "radius": 0.4, "nodes": [2, 10]},
     ]
-    cfg = Config(name="cobst", constraints=cons)
+    cfg = Config(robust=PLAIN_ROBUST, name="cobst", constraints=cons)
     return cfg, _build(tmp_path_factory.mktemp("co"), cfg)
 
 
@@ -140,7 +145,7 @@ def test_oracle_soft_violated_affine_residual(tmp_path):
         },
     ]
     res = ResidualConfig(inputs=("v_body",), outputs=("a_body",), order=1)
-    cfg = Config(name="csoft", constraints=cons, residual=res)
+    cfg = Config(robust=PLAIN_ROBUST, name="csoft", constraints=cons, residual=res)
     model, exact = models.affine(3, 3, seed=3)
     s = _build(tmp_path, cfg, model)
     assert s.ns == 30
@@ -157,10 +162,12 @@ def test_violated_at_x0_hard_status_soft_recovers(tmp_path):
     status) with the fallback command and the iterate restarted from x0; the same floor soft: OK,
     a positive slack at node 1 and none once the vehicle can be above it."""
     floor = {"kind": "state", "states": ["pz"], "min": 1.0, "name": "floor"}
-    hard = _build(tmp_path, Config(name="cfloorh", constraints=[floor]))
-    soft = _build(tmp_path, Config(name="cfloors", constraints=[dict(floor, soft=True, l1=1e3, l2=10.0)]))
+    hard = _build(tmp_path, Config(robust=PLAIN_ROBUST, name="cfloorh", constraints=[floor]))
+    soft = _build(
+        tmp_path, Config(robust=PLAIN_ROBUST, name="cfloors", constraints=[dict(floor, soft=True, l1=1e3, l2=10.0)])
+    )
     x0 = hover_state(p=(0, 0, 0.0))
-    cfg = Config(name="cfloorh", constraints=[floor])
+    cfg = Config(robust=PLAIN_ROBUST, name="cfloorh", constraints=[floor])
     yref = constant_reference(cfg, (0, 0, 1.5))
     hard.reset(x0)
     hard.set_reference(yref)
@@ -300,7 +307,7 @@ def test_strict_c99_and_byte_identical(tmp_path):
         {"kind": "cylinder", "centre": [0, 0], "radius": 0.3},
         {"kind": "state", "states": ["pz", "vz"], "min": [0.2, -3], "max": [5, 3], "soft": True, "l1": 10, "l2": 1},
     ]
-    cfg = Config(name="cstrict", constraints=cons, ocp=OcpConfig(rate_bound=(3, 3, 2)))
+    cfg = Config(robust=PLAIN_ROBUST, name="cstrict", constraints=cons, ocp=OcpConfig(rate_bound=(3, 3, 2)))
     a = nmpcgen.generate(cfg, out_dir=tmp_path / "a")
     compile_strict(a, cfg.name)
     b = nmpcgen.generate(cfg, out_dir=tmp_path / "b")

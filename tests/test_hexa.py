@@ -13,7 +13,6 @@ from nmpcgen.lab.sim import SimplifiedSim, nominal_dynamics
 
 import models
 from conftest import hover_state
-from helpers import rti_converge
 
 
 @pytest.fixture(scope="module")
@@ -49,10 +48,14 @@ def test_hexa_oracle(hexa, tmp_path, affine):
     x0 = hover_state(v=(1.5, -0.5, 0.0), w=(0.3, 0.0, -0.2))
     yref = _reference(cfg, (1.0, 0.5, 1.0))
     s.reset(x0)
-    X, U, its = rti_converge(s, x0, yref)
+    # Solver.solve: with the shipped [robust] safeguards undamped RTI at a fixed x0 may cycle here
+    s.set_reference(yref)
+    s.solve(x0, max_iter=3000, tol=1e-10)
+    X, U = s.iterate()
+    its = s.info()["sqp_iterations"]
     Xi, Ui, st = solve_ipopt(cfg, x0, yref, residual=exact)
     dx, du = np.abs(X - Xi).max(), np.abs(U - Ui).max()
-    print(f"\n  hexacopter{' + affine residual' if affine else ''}: RTI {its} its, |dX| {dx:.1e} |dU| {du:.1e}")
+    print(f"\n  hexacopter{' + affine residual' if affine else ''}: solve {its} its, |dX| {dx:.1e} |dU| {du:.1e}")
     assert st["success"] and dx < 1e-6 and du < 1e-6
 
 

@@ -43,9 +43,14 @@ from scipy.optimize import lsq_linear, nnls
 
 import nmpcgen
 from nmpcgen.bench.machine import limit_blas_threads
-from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig
+from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig, RobustConfig
+from nmpcgen.robust import PLAIN as _PLAIN
 from nmpcgen.errors import SolverError
 from nmpcgen.ocp import layout_of, stage_functions
+
+#: these tests check the QP and the constraint rows against references of the plain cost; the
+#: [robust] safeguards' terms have their own oracle (tests/test_robust.py)
+PLAIN_ROBUST = RobustConfig(**_PLAIN)
 
 NZ = NX + NU
 RATE = (0.6, 0.6, 0.6)  # rad/s: tight enough to be active in many of the random QPs
@@ -379,7 +384,7 @@ def solvers(gen_dir):
     limit_blas_threads(1)  # the reference's dense linear algebra is small: threads only cost here
     out = []
     for name, N, rb in CASES:
-        cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER))
+        cfg = Config(robust=PLAIN_ROBUST, name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER))
         art = nmpcgen.build(cfg, out_dir=gen_dir / name)
         out.append((cfg, nmpcgen.load(art), ReferenceQP(cfg)))
     return out
@@ -519,7 +524,7 @@ def test_feedback_step_matches_sparse_qp(solvers, capsys):
 # Error statuses
 @pytest.fixture(scope="module")
 def tight(gen_dir):
-    cfg = Config(name="qptight", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)))
+    cfg = Config(robust=PLAIN_ROBUST, name="qptight", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)))
     return cfg, nmpcgen.build(cfg, out_dir=gen_dir / "qptight")
 
 
@@ -707,7 +712,7 @@ def alloc_harness(gen_dir, tmp_path_factory):
         {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
         {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
     ]
-    cfg = Config(name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)), constraints=cons)
+    cfg = Config(robust=PLAIN_ROBUST, name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)), constraints=cons)
     art = nmpcgen.generate(cfg, out_dir=gen_dir / "qpalloc")
     r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -933,7 +938,13 @@ def general_solvers(gen_dir):
     limit_blas_threads(1)
     out = []
     for name, N, cons, rb in GENERAL_CASES:
-        cfg = Config(name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER), constraints=cons)
+        cfg = Config(
+            robust=PLAIN_ROBUST,
+            name=name,
+            ocp=OcpConfig(N=N, rate_bound=rb),
+            qp=QpConfig(max_iter=MAX_ITER),
+            constraints=cons,
+        )
         out.append((cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / name)), GeneralReferenceQP(cfg)))
     return out
 
