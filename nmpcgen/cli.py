@@ -208,6 +208,15 @@ def _add_import_parser(sub) -> None:
     m.set_defaults(func=_cmd_import)
 
 
+#: help of collect's and eval's --heading (the reference generators' yaw profile)
+_HEADING_HELP = (
+    "the references' yaw: zero_rate (default; no rotation about body z), yaw0 (yaw 0), velocity "
+    "(facing the direction of travel), a constant yaw in degrees (e.g. 90), or your yaw function "
+    "FILE.py:FUNC / package.module:FUNC of the time t [s] (an array) returning the yaw [rad], or "
+    "(yaw, yaw', yaw'')"
+)
+
+
 def _add_learning_parsers(sub) -> None:
     """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
     c = sub.add_parser(
@@ -232,6 +241,7 @@ def _add_learning_parsers(sub) -> None:
         default="pass",
         help="fly through the targets (default) or come to rest at each",
     )
+    c.add_argument("--heading", default="zero_rate", metavar="YAW", help=_HEADING_HELP)
     c.add_argument(
         "--jobs",
         type=int,
@@ -333,6 +343,7 @@ def _add_learning_parsers(sub) -> None:
         default="paper",
         help="paper: the paper's code's v_max (default); peak: the reference's true peak speed",
     )
+    e.add_argument("--heading", default="zero_rate", metavar="YAW", help=_HEADING_HELP)
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
     e.add_argument(
         "--trajectory",

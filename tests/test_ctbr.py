@@ -139,3 +139,120 @@ def test_ctbr_plant_without_rate_state():
     assert xn.shape == (10,) and np.abs(xn - x).max() < 1e-9
     with pytest.raises(ValueError, match=r"x0: expected shape \(10,\)"):
         plant.reset(np.zeros(13))
+
+
+def test_numpy_ctbr_dynamics_match_the_model():
+    """The labels' numpy CTBR nominal (nmpcgen.lab.sim.ctbr_dynamics) is the compiled model's."""
+    from nmpcgen.lab.sim import ctbr_dynamics
+
+    cfg = load_config(Path_configs() / "quad_ctbr.toml")
+    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    f = ca.Function("f", [x, u], [continuous_dynamics(cfg, None)(x, u)])
+    rng = np.random.default_rng(0)
+    X, U = rng.normal(size=(40, 13)), rng.normal(size=(40, 4))
+    got = ctbr_dynamics(X, U, cfg.airframe, cfg.ctbr.rate_time_constant)
+    want = np.array([np.asarray(f(X[i], U[i])).ravel() for i in range(len(X))])
+    assert np.abs(got - want).max() < 1e-12
+
+
+def test_mixer_gives_up_yaw_first():
+    """Where the rotors saturate, the rate loop's mixer keeps the collective thrust and the roll
+    and pitch torques and scales the yaw torque down (as flight controllers do), instead of
+    clipping every rotor (which also loses thrust and tilt)."""
+    cfg = load_config(Path_configs() / "quad_ctbr.toml")
+    plant = CtbrSim(cfg.airframe, cfg.ctbr.rate_time_constant, perfect=True)
+    x = _x(13)
+    af = cfg.airframe
+    m = np.array([[1.0] * 4, af.rotor_y, [-r for r in af.rotor_x], af.yaw_coeff])
+    for u in ([0.3, 0.0, 0.0, 3.0], [0.3, 3.0, -2.0, -3.0], [0.5, 0.0, 0.0, 0.5]):
+        u = np.array(u)
+        r = plant.rotor_commands(x, u)
+        assert r.min() >= 0.0 and r.max() <= 1.0
+        wrench = m @ (r * af.max_thrust)
+        want = plant.sim._c.inertia * plant.gain * (u[1:4] - x[10:13])
+        assert np.isclose(wrench[0], u[0] * 4 * af.max_thrust)  # thrust kept
+        assert np.allclose(wrench[1:3], want[0:2])  # roll and pitch kept
+        assert 0.0 <= wrench[3] / want[2] <= 1.0 + 1e-12  # yaw: what fits, same sign
+    # 0.5 rad/s of yaw-rate error asks for 0.6 N m; at half thrust the rotors give 4 x 0.5 x 20 N x 0.013 m
+    r = plant.rotor_commands(x, np.array([0.5, 0, 0, 0.5]))
+    assert np.isclose(m[3] @ (r * af.max_thrust), 4 * 0.5 * 20 * 0.013) and np.allclose(r, [0, 1, 0, 1])
+
+
+def test_ctbr_collect_train_fly_small(tmp_path):
+    """collect + train + fly for CTBR on the simulator with drag (a small version of the committed
+    benchmarks/results/eval_ctbr.md): the labels are the drag the CTBR nominal lacks, and a small
+    GP trained on them cuts the nominal's error on the 7 m/s circle."""
+    from nmpcgen.lab import learn
+    from nmpcgen.lab.evaluate import reference
+
+    cfg = load_config(Path_configs() / "quad_ctbr.toml").replace(name="ctbr_small")
+    plant = learn.load_plant("drag", cfg, 0)
+    assert isinstance(plant, CtbrSim) and not plant.is_perfect
+    solver = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "nominal"))
+    ds = learn.collect(cfg, plant, samples=1500, seed=0, solver=solver, progress=False)
+    assert ds.provenance["labels"]["model"] == "quadrotor_ctbr" and ds.provenance["plant"]["rigid_body"]["drag"]
+    z, y = ds.for_config(cfg)
+    vb = z[:, :3]
+    drag = -(0.08 * np.abs(vb) + np.array([0.3, 0.3, 0.0])) * vb / cfg.airframe.mass
+    err = np.sqrt(np.mean((y - drag)[:, :2] ** 2, axis=0))
+    print(f"\n  CTBR labels: {len(ds)} samples, |label - drag| RMS x, y {err} m/s^2")
+    assert err.max() < 0.05 and np.sqrt(np.mean(y[:, :2] ** 2)) > 1.0
+    with pytest.raises(learn.DatasetError, match=r"flown with model 'quadrotor_ctbr'.*has model 'quadrotor'"):
+        ds.for_config(Config(name="q"))
+    gp, _ = learn.fit_gp(ds, cfg, 10, iters=60, progress=False)
+    learned = nmpcgen.load(nmpcgen.build(cfg, learn.save_model(gp, tmp_path / "gp.pt"), out_dir=tmp_path / "gp"))
+    traj = learn.lab_reference(reference("circle", 7.0, airframe=cfg.airframe), cfg)
+    errs = {}
+    for name, s in (("nominal", solver), ("gp10", learned)):
+        f = fly(s, learn.load_plant("drag", cfg, 1), traj, duration=6.0)
+        assert f.failures == 0
+        errs[name] = f.mean_error
+    print(f"  7 m/s circle, 6 s: nominal {1e3 * errs['nominal']:.0f} mm, GP-10 {1e3 * errs['gp10']:.0f} mm")
+    assert errs["gp10"] < 0.3 * errs["nominal"]
+
+
+def test_lab_commands_name_the_models_they_fly(tmp_path):
+    from nmpcgen.lab import learn
+
+    with pytest.raises(ConfigError, match=r"^model: collect flies .* model 'double_integrator'"):
+        learn.collect(Config(name="di", model="double_integrator"), samples=10)
+    with pytest.raises(ConfigError, match=r"^ctbr.rate_time_constant: eval flies the 13-state CTBR model.*got 0.0"):
+        learn.check_lab_model(_cfg(0.0, "c10"), "eval")
+    cfg = load_config(Path_configs() / "quad_ctbr.toml")
+    from nmpcgen.lab.evaluate import Evaluation
+
+    with pytest.raises(ConfigError, match=r"^model: 'exact' .* has model 'quadrotor_ctbr'"):
+        Evaluation(cfg, tmp_path, progress=False).resolve("exact")
+
+
+def test_cli_heading_and_ctbr(tmp_path):
+    """collect and eval fly CTBR from the command line with a chosen yaw profile (--heading)."""
+    import json
+    import subprocess
+    import sys
+
+    from nmpcgen.lab.learn import Dataset
+
+    cfg = str(Path_configs() / "quad_ctbr.toml")
+
+    def cli(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "nmpcgen", *args], cwd=tmp_path, capture_output=True, text=True, timeout=600
+        )
+
+    r = cli("collect", "--config", cfg, "--samples", "60", "--heading", "velocity", "-o", "d.npz", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    p = Dataset.load(tmp_path / "d.npz").provenance
+    assert p["targets"]["heading"] == "velocity" and p["labels"]["model"] == "quadrotor_ctbr"
+    r = cli(
+        "eval", "--config", cfg, "--model", "nominal", "--speed", "4", "--duration", "3", "--heading", "30",
+        "--json", "e.json", "--work", "w", "--no-progress",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = json.loads((tmp_path / "e.json").read_text())
+    cell = out["cells"][0]
+    assert out["meta"]["heading"] == "30" and out["meta"]["model"] == "quadrotor_ctbr"
+    assert cell["failures"] == 0 and cell["mean_error_mm"] < 100, cell
+    for cmd in ("collect", "eval"):
+        r = cli(cmd, "--config", cfg, "--heading", "north", "--no-progress")
+        assert r.returncode == 2 and "heading: expected one of yaw0, zero_rate, velocity" in r.stderr, r.stderr

@@ -328,3 +328,100 @@ def test_bad_arguments():
             AF,
             times=np.array([1.5]),
         )
+
+
+# --------------------------------------------------------------------------------------------
+# yaw profiles: constant, facing the direction of travel, the user's function
+
+
+def _zyx_yaw(x):
+    qw, qx, qy, qz = x[:, 3:7].T
+    return np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
+
+
+def _wrapped(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+def _consistent(traj, tol=1e-6):
+    """The reference's state derivative (central differences) is the nominal model's x'(x, u)."""
+    h = 1e-5
+    t = np.linspace(0.05, traj.duration - 0.05, 31)
+    xp, _ = traj.sample_times(t + h)
+    xm, _ = traj.sample_times(t - h)
+    x, u = traj.sample_times(t)
+    err = np.abs((xp - xm) / (2 * h) - nominal_dynamics(x, u)) / (1.0 + np.abs(nominal_dynamics(x, u)).max(axis=0))
+    return err.max()
+
+
+def test_constant_and_user_yaw_profiles():
+    x, _ = Circle(8.0, heading=0.7).sample_grid(0.0, 0.01, 1100)
+    np.testing.assert_allclose(_zyx_yaw(x), 0.7, atol=1e-12)
+    exact = Lemniscate(6.0, heading=lambda t: (0.4 * np.sin(t), 0.4 * np.cos(t), -0.4 * np.sin(t)))
+    differenced = Lemniscate(6.0, heading=lambda t: 0.4 * np.sin(t))
+    t = np.linspace(0.0, exact.duration, 300)
+    xe, ue = exact.sample_times(t)
+    xd, ud = differenced.sample_times(t)
+    np.testing.assert_allclose(_zyx_yaw(xe), 0.4 * np.sin(t), atol=1e-12)
+    assert np.abs(xe - xd).max() < 1e-6 and np.abs(ue - ud).max() < 1e-5
+    assert _consistent(exact) < 1e-6 and _consistent(Circle(8.0, heading=-2.5)) < 1e-6
+    # a yaw that turns past +-pi: the quaternion stays continuous (no sign flip)
+    x, _ = Circle(8.0, heading=lambda t: 0.8 * t).sample_grid(0.0, 2e-3, 5000)
+    assert np.abs(np.diff(x[:, 3:7], axis=0)).max() < 0.01
+    for bad, msg in (
+        ("north", r"heading: expected one of \('yaw0', 'zero_rate', 'velocity'\)"),
+        (float("nan"), "heading: expected one of"),
+        (True, "heading: expected one of"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            Circle(8.0, heading=bad)
+    with pytest.raises(ValueError, match=r"heading: the yaw function .* returned \(2,\) values; expected"):
+        Circle(8.0, heading=lambda t: np.zeros(2)).sample_times([0.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"heading: the yaw function .* returned \(3,\) values \(not finite\)"):
+        Circle(8.0, heading=lambda t: np.full(len(t), np.nan)).sample_times([0.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"heading: the yaw function .* failed at t = .*: boom"):
+        Circle(8.0, heading=lambda t: (_ for _ in ()).throw(RuntimeError("boom"))).sample_times([1.0])
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_velocity_heading_faces_the_direction_of_travel(shape):
+    traj = SHAPES[shape](8.0, heading="velocity")
+    t = np.linspace(-1.0, traj.duration + 1.0, 4000)
+    x, u = traj.sample_times(t)
+    v = x[:, 7:9]
+    fast = np.hypot(v[:, 0], v[:, 1]) >= 1.0
+    assert fast.mean() > 0.5
+    np.testing.assert_allclose(_wrapped(_zyx_yaw(x[fast]) - np.arctan2(v[fast, 1], v[fast, 0])), 0.0, atol=1e-9)
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(u))
+    assert _consistent(traj) < 1e-6
+    # at rest (before the start, after the end) the heading is the one held, not a jump
+    yaw = np.unwrap(_zyx_yaw(x))
+    assert np.abs(np.diff(yaw)).max() < 0.05
+    # the CTBR form of the reference carries the yaw rate as the body z rate command
+    from nmpcgen.lab.trajectories import CtbrReference
+
+    xc, uc = CtbrReference(traj).sample_times(t)
+    np.testing.assert_allclose(uc[:, 1:4], x[:, 10:13], atol=1e-12)
+    assert np.abs(uc[fast, 3]).max() > 0.5
+
+
+def test_parse_heading(tmp_path):
+    from nmpcgen.errors import ConfigError
+    from nmpcgen.lab.trajectories import parse_heading
+
+    assert parse_heading("velocity") == "velocity" and parse_heading("zero_rate") == "zero_rate"
+    assert parse_heading("90") == pytest.approx(math.pi / 2) and parse_heading(" -45.5 ") == pytest.approx(
+        math.radians(-45.5)
+    )
+    f = tmp_path / "yaw.py"
+    f.write_text("import numpy as np\ndef spin(t):\n    return 0.1 * np.asarray(t)\n")
+    fn = parse_heading(f"{f}:spin")
+    np.testing.assert_allclose(fn(np.array([1.0, 2.0])), [0.1, 0.2])
+    for bad, msg in (
+        ("north", r"^heading: expected one of yaw0, zero_rate, velocity, a constant yaw in degrees .* got 'north'"),
+        ("inf", r"^heading: expected a finite yaw in degrees, got 'inf'"),
+        (f"{tmp_path}/missing.py:f", r"^heading .*missing.py"),
+        (f"{f}:nothere", r"^heading .*nothere"),
+    ):
+        with pytest.raises(ConfigError, match=msg):
+            parse_heading(bad)

@@ -499,6 +499,11 @@ class Evaluation:
                 plant="perfect",
             )
         if name == "exact":
+            if self.cfg.model != "quadrotor":
+                raise ConfigError(
+                    f"model: 'exact' is the rotor-thrust simulator's disturbance as a residual (model "
+                    f"quadrotor); the config has model {self.cfg.model!r}; leave it out of --model"
+                )
             path = models / "exact.pt"
             path.parent.mkdir(parents=True, exist_ok=True)
             learn.save_model(perfect_model(self.cfg), path)
@@ -738,7 +743,12 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
         naive = f"{naive_ms[m]['ms']:.2f}" if m in naive_ms else ("n/a" if _MLP_RE.match(m) else "–")
         return [f"{mean:.2f}", f"{median:.2f}", f"{max(c.step_max_ms for c in mc):.2f}", naive]
 
-    out = ["# Closed-loop tracking in the simplified simulator (paper Table III layout)", ""]
+    where = (
+        "the simplified simulator"
+        if meta.get("model", "quadrotor") == "quadrotor"
+        else f"the simplified simulator behind a 1 kHz body-rate loop (model {meta['model']})"
+    )
+    out = [f"# Closed-loop tracking in {where} (paper Table III layout)", ""]
     t = meta.get("timings", {})
     parts = (
         ([f"collecting the data {t['collect_s']:.0f} s"] if "collect_s" in t else [])
@@ -964,8 +974,11 @@ def main(a) -> int:
     from ..resources import config_file
 
     cfg = load_config(a.config or config_file())
-    from .learn import load_plant
+    from .learn import check_lab_model, lab_reference, load_plant
 
+    check_lab_model(cfg, "eval")
+    heading_spec = getattr(a, "heading", None) or "zero_rate"
+    heading = tr.parse_heading(heading_spec)
     plant_meta = plant_description(load_plant(a.plant, cfg, SEED), a.plant)  # a bad --plant fails here
     table = a.table or a.quick
     models = _models(a.model) if a.model else (list(TABLE_MODELS) if table else None)
@@ -985,7 +998,7 @@ def main(a) -> int:
             )
         from .tabulated import read_trajectory_csv
 
-        traj = read_trajectory_csv(a.trajectory, cfg.airframe)
+        traj = read_trajectory_csv(a.trajectory, cfg.airframe, heading=heading)
         custom = (Path(a.trajectory).name, traj)
         tracks, speeds = [custom[0]], [round(float(traj.v_avg), 3)]
     quick = bool(a.quick)
@@ -1033,6 +1046,7 @@ def main(a) -> int:
                 seed = SEED if custom else cell_seed(t, s)
                 plant = cell_plant(e, a.plant, cfg, seed)
                 plants[name] = plant_description(plant, "perfect" if e.plant == "perfect" else a.plant)
+                traj = custom[1] if custom else reference(t, s, a.speed_def, cfg.airframe, heading)
                 cell, f = fly_cell(
                     solver,
                     name,
@@ -1043,7 +1057,7 @@ def main(a) -> int:
                     airframe=cfg.airframe,
                     plant=plant,
                     seed=seed,
-                    traj=custom[1] if custom else None,
+                    traj=lab_reference(traj, cfg),
                 )
                 cells.append(cell)
                 flights[(name, t, s)] = f
@@ -1072,8 +1086,9 @@ def main(a) -> int:
         "torch": torch.__version__,
         "machine": _machine(),
         "config": {"source": repo_path(cfg.source), "sha256": cfg.sha256()},
+        "model": cfg.model,
         "speed_def": a.speed_def,
-        "heading": "zero_rate",
+        "heading": heading_spec,
         "trajectory": (
             {
                 "file": repo_path(a.trajectory),

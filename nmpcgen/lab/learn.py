@@ -75,8 +75,8 @@ from ..config import Airframe, Config, ResidualConfig, load_config
 from ..errors import ConfigError, ModelError
 from .plant import NU, NX
 from ..nets import NormalisationMixin, ResidualMLP
-from .sim import SimplifiedSim, nominal_dynamics, rotation_matrix
-from .trajectories import Trajectory
+from .sim import CtbrSim, SimplifiedSim, ctbr_dynamics, nominal_dynamics, rotation_matrix
+from .trajectories import CtbrReference, Trajectory, parse_heading
 
 __all__ = [
     "DatasetError",
@@ -107,7 +107,47 @@ __all__ = [
     "plant_name",
     "make_plant",
     "PLANT_KINDS",
+    "LAB_MODELS",
+    "check_lab_model",
 ]
+
+#: The nominal models that collect, train, eval and demo fly (the lab's simulators and labels).
+LAB_MODELS = ("quadrotor", "quadrotor_ctbr")
+
+
+def check_lab_model(cfg: Config, what: str) -> None:
+    """ConfigError unless the lab (``what``: collect, eval, ...) can fly ``cfg``'s model: the rotor-thrust
+    quadrotor, or ``quadrotor_ctbr`` with its rate state (``ctbr.rate_time_constant > 0``)."""
+    if cfg.model not in LAB_MODELS:
+        raise ConfigError(
+            f"model: {what} flies the lab's multirotor simulators, which take model {' or '.join(LAB_MODELS)}; "
+            f"the config {cfg.source or cfg.name!r} has model {cfg.model!r} (fly another vehicle through "
+            f"its own plant and nmpcgen.lab.experiment.fly)"
+        )
+    if cfg.model == "quadrotor_ctbr" and cfg.nx != NX:
+        raise ConfigError(
+            f"ctbr.rate_time_constant: {what} flies the 13-state CTBR model (body rates in the state); "
+            f"got {cfg.ctbr.rate_time_constant!r}, expected a time constant > 0"
+        )
+
+
+def _nominal(cfg: Config | None, airframe):
+    """``(derivative(x, u), clip(u))`` of the nominal model the labels subtract: the rotor-thrust
+    quadrotor of ``airframe`` (commands clipped to [0, 1], as the motors do), or ``cfg``'s CTBR
+    model (the collective thrust clipped to [0, 1], as the rate loop does; the rate commands as
+    given)."""
+    if cfg is not None and cfg.model == "quadrotor_ctbr":
+        tau, af = cfg.ctbr.rate_time_constant, cfg.airframe
+
+        def clip_ctbr(u):
+            u = u.copy()
+            u[:, 0] = np.clip(u[:, 0], 0.0, 1.0)
+            return u
+
+        return (lambda x, u: ctbr_dynamics(x, u, af, tau)), clip_ctbr
+    af = cfg.airframe if cfg is not None else airframe
+    return (lambda x, u: nominal_dynamics(x, u, af)), (lambda u: np.clip(u, 0.0, 1.0))
+
 
 LABEL_SUBSTEPS = 4  #: RK4 substeps of the nominal prediction over one control step
 DATASET_FORMAT = 1  #: version of the .npz layout written by :meth:`Dataset.save`
@@ -203,14 +243,18 @@ def labels(
     airframe: Airframe | None = None,
     substeps: int = LABEL_SUBSTEPS,
     pairing: str = LABEL_PAIRING,
+    *,
+    cfg: Config | None = None,
 ) -> np.ndarray:
     """Residual labels (n, n_out): ``(x_next - x_pred) / dt`` in each output block's frame, with
     ``x_pred`` the nominal RK4 prediction over ``dt``; body-frame blocks in the frame of the
     mid-step state (``pairing="midpoint"``) or of the step start (``"start"``), see the module
-    docstring.  ``dt`` is a number or one per sample."""
+    docstring.  ``dt`` is a number or one per sample.  The nominal model is ``cfg``'s
+    (``quadrotor`` or ``quadrotor_ctbr``) when given, else the rotor-thrust quadrotor of ``airframe``."""
     _check_pairing(pairing)
+    derivative, clip = _nominal(cfg, airframe)
     x = np.asarray(x, dtype=float).reshape(-1, NX)
-    u = np.clip(np.asarray(u, dtype=float).reshape(-1, NU), 0.0, 1.0)
+    u = clip(np.asarray(u, dtype=float).reshape(-1, NU))
     x_next = np.asarray(x_next, dtype=float).reshape(-1, NX)
     dt = np.broadcast_to(np.asarray(dt, dtype=float), (len(x),))
     if substeps < 1:
@@ -218,7 +262,7 @@ def labels(
     pred = x.copy()
     h = (dt / substeps)[:, None]
     for _ in range(substeps):
-        pred = _rk4_batch(pred, u, h, airframe)
+        pred = _rk4_batch(pred, u, h, derivative)
     r = (x_next - pred) / dt[:, None]
     frame = midpoint_states(x, x_next) if pairing == "midpoint" else x
     parts = []
@@ -235,13 +279,13 @@ def labels(
     return np.concatenate(parts, axis=1)
 
 
-def _rk4_batch(x, u, h, airframe):
-    """One RK4 step with a per-sample step ``h`` (n, 1); :func:`nmpcgen.lab.sim.rk4_step` takes a
-    scalar step, so the stages are written out here with the same derivative."""
-    k1 = nominal_dynamics(x, u, airframe)
-    k2 = nominal_dynamics(x + 0.5 * h * k1, u, airframe)
-    k3 = nominal_dynamics(x + 0.5 * h * k2, u, airframe)
-    k4 = nominal_dynamics(x + h * k3, u, airframe)
+def _rk4_batch(x, u, h, derivative):
+    """One RK4 step of ``derivative(x, u)`` with a per-sample step ``h`` (n, 1);
+    :func:`nmpcgen.lab.sim.rk4_step` takes a scalar step, so the stages are written out here."""
+    k1 = derivative(x, u)
+    k2 = derivative(x + 0.5 * h * k1, u)
+    k3 = derivative(x + 0.5 * h * k2, u)
+    k4 = derivative(x + h * k3, u)
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
@@ -331,7 +375,7 @@ class TargetFlight(Trajectory):
             "max_acceleration": float(max_acceleration),
             "start": [float(s) for s in start],
             "radius": float(radius),
-            "heading": heading,
+            "heading": heading if isinstance(heading, (str, float, int)) else repr(heading),
         }
         rng = np.random.default_rng(seed)
         home = np.asarray(start, dtype=float)
@@ -568,6 +612,13 @@ class Dataset:
         airframe and label pairing (or the provenance records none of them), otherwise recomputed
         from the raw tuples."""
         res = cfg.residual
+        lab = self.provenance.get("labels")
+        flown = lab.get("model", "quadrotor") if isinstance(lab, dict) else None  # None: not recorded
+        if flown is not None and flown != cfg.model:
+            raise DatasetError(
+                f"dataset: flown with model {flown!r} (its inputs are that model's), but the config "
+                f"{cfg.source or cfg.name!r} has model {cfg.model!r}; collect data with this config"
+            )
         same_names = self.feature_names == feature_names(res) and self.target_names == target_names(res)
         recorded = self.provenance.get("airframe")  # None: not recorded (e.g. synthetic data)
         same_airframe = recorded is None or recorded == _jsonable(dataclasses.asdict(cfg.airframe))
@@ -576,7 +627,7 @@ class Dataset:
             return self.z, self.y
         return (
             training_features(self.x, self.u, self.x_next, res, pairing),
-            labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe, pairing=pairing),
+            labels(self.x, self.u, self.x_next, self.dt, res, cfg.airframe, pairing=pairing, cfg=cfg),
         )
 
     def split(
@@ -689,7 +740,14 @@ def plant_settings(plant) -> dict:
         "class": f"{type(plant).__module__}.{type(plant).__qualname__}",
         "repr": repr(plant),
     }
-    if isinstance(plant, SimplifiedSim):
+    if isinstance(plant, CtbrSim):
+        out.update(
+            rate_time_constant=plant.rate_time_constant,
+            controller_dt=plant.controller_dt,
+            with_rates=plant.with_rates,
+            rigid_body=plant_settings(plant.sim),
+        )
+    elif isinstance(plant, SimplifiedSim):
         out.update(
             substep=plant.substep,
             drag=plant.drag,
@@ -755,8 +813,9 @@ def collect(
         raise ConfigError(f"targets: expected 'pass' or 'stop', got {targets!r}")
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
         raise ConfigError(f"samples: expected a positive integer, got {samples!r}")
+    check_lab_model(cfg, "collect")
     t_start = time.perf_counter()
-    plant = SimplifiedSim(cfg.airframe, seed=seed) if plant is None else plant
+    plant = make_plant("simplified", cfg.airframe, seed, cfg=cfg) if plant is None else plant
     plant.seed(seed)
     tmp = None
     if solver is None:
@@ -781,10 +840,11 @@ def _collect(
     if targets == "stop":
         target_kwargs.setdefault("targets_per_chunk", (1, 1))
     traj = TargetFlight(samples * control_dt + 1.0, seed=seed, airframe=cfg.airframe, **target_kwargs)
+    flown = lab_reference(traj, cfg)
 
     # The reference on the control grid, once: window k is rows k, k + ratio, ..., k + N * ratio.
     n_grid = samples + ratio * solver.N + 1
-    X_ref, U_ref = traj.sample_times(control_dt * np.arange(n_grid))
+    X_ref, U_ref = flown.sample_times(control_dt * np.arange(n_grid))
     Y_ref = np.hstack([X_ref, U_ref])
     window = ratio * np.arange(solver.N + 1)
 
@@ -851,7 +911,10 @@ def _collect(
             "n_chunks": traj.n_chunks,
         },
         "labels": {
-            "method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt",
+            "method": "(x_next - RK4_nominal(x, clip(u, 0, 1), dt)) / dt"
+            if cfg.model == "quadrotor"
+            else "(x_next - RK4_nominal(x, [clip(c, 0, 1), w_cmd], dt)) / dt",
+            "model": cfg.model,
             "substeps": LABEL_SUBSTEPS,
             "pairing": LABEL_PAIRING,
             "frame": {"a_body": "R(q_mid)^T, q_mid the mid-step attitude", "a_world": "world", "alpha_body": "body"},
@@ -871,7 +934,7 @@ def _collect(
         xn,
         dts,
         training_features(xs, us, xn, res),
-        labels(xs, us, xn, dts, res, cfg.airframe),
+        labels(xs, us, xn, dts, res, cfg.airframe, cfg=cfg),
         feature_names(res),
         target_names(res),
         prov,
@@ -1491,16 +1554,28 @@ def fit_gp(
 PLANT_KINDS = ("simplified", "drag", "perfect")
 
 
-def make_plant(kind: str, airframe: Airframe, seed: int) -> SimplifiedSim:
+def make_plant(kind: str, airframe: Airframe, seed: int, cfg: Config | None = None):
     """``"simplified"``: drag and noise (the paper's simulator); ``"drag"``: drag only, no noise;
-    ``"perfect"``: neither."""
-    if kind == "simplified":
-        return SimplifiedSim(airframe, seed=seed)
-    if kind == "drag":
-        return SimplifiedSim(airframe, force_torque_noise=False, motor_noise=False, seed=seed)
+    ``"perfect"``: neither.  For a ``cfg`` of model ``quadrotor_ctbr`` the same rigid body behind
+    a body-rate loop (:class:`~nmpcgen.lab.sim.CtbrSim`, the config's rate time constant)."""
+    if kind not in PLANT_KINDS:
+        raise ConfigError(f"plant: expected one of {', '.join(PLANT_KINDS)}, got {kind!r}")
+    noise = {} if kind == "simplified" else dict(force_torque_noise=False, motor_noise=False)
     if kind == "perfect":
-        return SimplifiedSim.perfect(airframe, seed=seed)
-    raise ConfigError(f"plant: expected one of {', '.join(PLANT_KINDS)}, got {kind!r}")
+        noise["drag"] = False
+    if cfg is not None and cfg.model == "quadrotor_ctbr":
+        check_lab_model(cfg, "the CTBR plant")
+        return CtbrSim(airframe, cfg.ctbr.rate_time_constant, seed=seed, **noise)
+    return SimplifiedSim(airframe, seed=seed, **noise)
+
+
+def lab_reference(traj, cfg: Config):
+    """The reference that ``cfg``'s solver flies along ``traj``: the trajectory itself for the
+    rotor-thrust quadrotor, its collective-thrust + body-rate form (:class:`CtbrReference`) for
+    model ``quadrotor_ctbr``."""
+    if cfg.model == "quadrotor_ctbr":
+        return CtbrReference(traj, rate_time_constant=cfg.ctbr.rate_time_constant)
+    return traj
 
 
 def plant_name(plant) -> str:
@@ -1536,7 +1611,7 @@ def load_plant(spec: str, cfg: Config, seed: int | None):
     Bad specs, a factory that fails and a result that is no plant raise :class:`ConfigError`
     (exit code 2) naming the spec."""
     if spec in PLANT_KINDS:
-        return make_plant(spec, cfg.airframe, seed)
+        return make_plant(spec, cfg.airframe, seed, cfg=cfg)
     if not isinstance(spec, str) or ":" not in spec:
         raise ConfigError(
             f"plant: expected one of {', '.join(PLANT_KINDS)} or a factory 'file.py:FACTORY' / "
@@ -1573,7 +1648,15 @@ def _part_plan(samples: int, every: int) -> list[int]:
 
 
 def _collect_part(
-    cfg: Config, spec: str, samples: int, seed: int, targets: str, progress: bool, path: Path, solver_dir
+    cfg: Config,
+    spec: str,
+    samples: int,
+    seed: int,
+    targets: str,
+    progress: bool,
+    path: Path,
+    solver_dir,
+    heading: str = "zero_rate",
 ) -> Path:
     """One part of :func:`collect_parts`, written to ``path`` (atomically: a temporary file renamed),
     flown by the nominal solver built in ``solver_dir``."""
@@ -1582,19 +1665,27 @@ def _collect_part(
     torch.set_num_threads(1)
     plant = load_plant(spec, cfg, seed)
     ds = collect(
-        cfg, plant, samples=samples, seed=seed, targets=targets, progress=progress, solver=load(solver_dir, threads=1)
+        cfg,
+        plant,
+        samples=samples,
+        seed=seed,
+        targets=targets,
+        progress=progress,
+        solver=load(solver_dir, threads=1),
+        heading=parse_heading(heading),
     )
     ds.provenance["plant"]["spec"] = spec
+    ds.provenance["targets"]["heading_spec"] = heading
     tmp = path.with_name(path.name + ".tmp")
     ds.save(tmp)
     tmp.replace(path)
     return path
 
 
-def _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, solver_dir, log) -> None:
+def _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, solver_dir, log, heading) -> None:
     if jobs <= 1 or len(todo) <= 1:
         for k in todo:
-            _collect_part(cfg, spec, plan[k], part_seed(seed, k), targets, progress, files[k], solver_dir)
+            _collect_part(cfg, spec, plan[k], part_seed(seed, k), targets, progress, files[k], solver_dir, heading)
             log(f"collect: part {k + 1}/{len(plan)} saved ({plan[k]} samples) -> {files[k]}")
         return
     import multiprocessing
@@ -1603,7 +1694,9 @@ def _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, solv
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
         futures = {
-            pool.submit(_collect_part, cfg, spec, plan[k], part_seed(seed, k), targets, False, files[k], solver_dir): k
+            pool.submit(
+                _collect_part, cfg, spec, plan[k], part_seed(seed, k), targets, False, files[k], solver_dir, heading
+            ): k
             for k in todo
         }
         for fut in as_completed(futures):
@@ -1626,6 +1719,7 @@ def collect_parts(
     progress: bool = True,
     log=print,
     solver_dir=None,
+    heading: str = "zero_rate",
 ) -> Dataset:
     """``nmpcgen collect``: :func:`collect` in parts of ``save_every`` samples (part ``k`` flies its
     own target flight with :func:`part_seed`; None: one part, the flight :func:`collect` flies for
@@ -1636,6 +1730,7 @@ def collect_parts(
     ``jobs``.  The nominal solver is built once, into ``solver_dir`` (kept, and reused by a later
     collection when up to date) or a temporary folder (removed at the end)."""
     output = Path(output)
+    parse_heading(heading)  # a bad heading fails here, before any flight
     if save_every is None:  # one part: exactly collect's flight for this seed
         if not isinstance(jobs, bool) and isinstance(jobs, (int, np.integer)) and jobs > 1:
             raise ConfigError(
@@ -1660,12 +1755,13 @@ def collect_parts(
     for k, (f, n) in enumerate(zip(files, plan)):
         if f.is_file():
             p = Dataset.load(f).provenance
-            want = {"config": cfg.sha256(), "plant": spec, "seed": part_seed(seed, k), "samples": n}
+            want = {"config": cfg.sha256(), "plant": spec, "seed": part_seed(seed, k), "samples": n, "heading": heading}
             got = {
                 "config": p.get("config", {}).get("sha256"),
                 "plant": p.get("plant", {}).get("spec"),
                 "seed": p.get("seed"),
                 "samples": p.get("requested_samples"),
+                "heading": p.get("targets", {}).get("heading_spec", "zero_rate"),
             }
             if got != want:
                 diff = ", ".join(
@@ -1687,7 +1783,7 @@ def collect_parts(
         tmp = None if solver_dir is not None else Path(tempfile.mkdtemp(prefix="nmpcgen_collect_"))
         try:
             built = build(cfg, None, solver_dir if tmp is None else tmp / cfg.name)  # one solver for every part
-            _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, built, log)
+            _run_parts(cfg, spec, plan, files, todo, seed, targets, progress, jobs, built, log, heading)
         finally:
             if tmp is not None:
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -1734,6 +1830,7 @@ def main_collect(a) -> int:
         progress=not a.no_progress,
         log=lambda m: print(m, file=sys.stderr),
         solver_dir=a.solver_dir,
+        heading=a.heading,
     )
     out = Path(a.output)
     p = ds.provenance

@@ -54,6 +54,8 @@ __all__ = [
     "SimplifiedSim",
     "Disturbances",
     "nominal_dynamics",
+    "ctbr_dynamics",
+    "CtbrSim",
     "rk4_step",
     "rotation_matrix",
     "DEFAULT_SUBSTEP",
@@ -218,6 +220,36 @@ def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
     c = _consts(_airframe(airframe))
     u = _batch(u, "u", c.nu, "normalised rotor thrusts")
     return _batched_xdot(x, u, c, None)
+
+
+def ctbr_dynamics(x, u, airframe: Airframe | None = None, rate_time_constant: float = 0.05) -> np.ndarray:
+    """State derivative ``x'`` of the nominal collective-thrust + body-rate model
+    (``quadrotor_ctbr`` with a rate state), the numpy twin of :func:`nmpcgen.vehicle.ctbr_dynamics`.
+
+    ``x`` (..., 13) ``[p, q, v, w]``; ``u`` (..., 4) ``[c, w_cmd]``: the collective thrust
+    normalised to ``n_rotors * max_thrust`` (used as given) and the body-rate commands [rad/s],
+    which the rates follow with the first-order ``rate_time_constant`` [s]."""
+    af = _airframe(airframe)
+    x = _batch(x, "x", NX, "states")
+    u = _batch(u, "u", 4, "CTBR inputs [c, w_cmd]")
+    tau = _positive(rate_time_constant, "rate_time_constant")
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    x = np.broadcast_to(x, shape + (NX,))
+    u = np.broadcast_to(u, shape + (4,))
+    qw, qx, qy, qz = (x[..., i] for i in range(3, 7))
+    wx, wy, wz = (x[..., i] for i in range(10, 13))
+    acc = u[..., 0] * len(af.rotor_x) * af.max_thrust / af.mass
+    out = np.empty(shape + (NX,))
+    out[..., 0:3] = x[..., 7:10]
+    out[..., 3] = 0.5 * (-wx * qx - wy * qy - wz * qz)
+    out[..., 4] = 0.5 * (wx * qw + wz * qy - wy * qz)
+    out[..., 5] = 0.5 * (wy * qw - wz * qx + wx * qz)
+    out[..., 6] = 0.5 * (wz * qw + wy * qx - wx * qy)
+    out[..., 7] = acc * 2.0 * (qx * qz + qw * qy)
+    out[..., 8] = acc * 2.0 * (qy * qz - qw * qx)
+    out[..., 9] = acc * (1.0 - 2.0 * (qx * qx + qy * qy)) - af.gravity
+    out[..., 10:13] = (u[..., 1:4] - x[..., 10:13]) / tau
+    return out
 
 
 def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
@@ -464,6 +496,18 @@ def _nonnegative(value, name: str) -> float:
 # Collective thrust + body rates through a flight controller's inner loop
 
 
+def _fit(base: np.ndarray, extra: np.ndarray) -> float:
+    """The largest s in [0, 1] that keeps ``base + s extra`` inside [0, 1] (rotors whose ``base``
+    is already outside do not limit it)."""
+    s = 1.0
+    for b, e in zip(base.tolist(), extra.tolist()):
+        if e > 0.0 and b + e > 1.0:
+            s = min(s, max(1.0 - b, 0.0) / e)
+        elif e < 0.0 and b + e < 0.0:
+            s = min(s, max(b, 0.0) / -e)
+    return s
+
+
 class CtbrSim:
     """The simulator in CTBR mode: the same rigid body, drag and noise as :class:`SimplifiedSim`,
     driven through a body-rate controller that runs faster than the MPC (as on a flight
@@ -474,8 +518,11 @@ class CtbrSim:
     controller asks for the angular acceleration ``k (w_cmd - w)`` (``k = (1 - exp(-controller_dt /
     rate_time_constant)) / controller_dt``, so that the sampled loop responds as the first order),
     i.e. the torque ``tau = J k (w_cmd - w) + w x J w``, and allocates ``[c n T_max, tau]`` to the
-    rotors (matrix inverse for 4 rotors, minimum-norm for more); the rotor commands are saturated
-    to [0, 1] and pass through the motor noise.  With ``with_rates`` (the model with a rate state,
+    rotors (matrix inverse for 4 rotors, minimum-norm for more).  Where that leaves [0, 1], the
+    mixer gives up yaw first, then roll and pitch, as flight controllers' mixers do: the yaw
+    torque is scaled down until the rotors fit, then (yaw gone) the roll and pitch torques; the
+    collective thrust is kept (clipping to [0, 1] touches it only where it alone does not fit).
+    The rotor commands then pass through the motor noise.  With ``with_rates`` (the model with a rate state,
     ``ctbr.rate_time_constant > 0``) the plant's state is the 13-state ``[p, q, v, w]``; without it
     the 10-state ``[p, q, v]`` and the body rates stay inside the plant.
 
@@ -511,6 +558,8 @@ class CtbrSim:
         n = len(af.rotor_x)
         m = np.array([[1.0] * n, af.rotor_y, [-x for x in af.rotor_x], af.yaw_coeff], dtype=float)
         self._alloc = np.linalg.inv(m) if n == 4 else np.linalg.pinv(m)
+        self._mix = self._alloc / af.max_thrust  # [sum T, tau] -> normalised rotor commands
+        self.rate_time_constant = tau
         self._n = n
         self._w = np.zeros(3)
         self.nx = 13 if self.with_rates else 10
@@ -537,15 +586,27 @@ class CtbrSim:
         self._w = full[10:13].copy()
         return full[: self.nx]
 
+    def __repr__(self) -> str:
+        return (
+            f"CtbrSim(rate_time_constant={self.rate_time_constant!r}, controller_dt={self.controller_dt!r}, "
+            f"with_rates={self.with_rates}, drag={self.sim.drag}, force_torque_noise={self.sim.force_torque_noise}, "
+            f"motor_noise={self.sim.motor_noise})"
+        )
+
     def rotor_commands(self, x13: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The inner loop's rotor commands (saturated to [0, 1]) for state ``x13`` and CTBR input ``u``."""
+        """The inner loop's rotor commands in [0, 1] for state ``x13`` and CTBR input ``u`` (yaw,
+        then roll and pitch, given up where the rotors saturate; see the class docstring)."""
         c = self.sim._c
         w = x13[10:13]
         alpha = self.gain * (u[1:4] - w)
         J = c.inertia
         tau = J * alpha + np.cross(w, J * w)
-        wrench = np.concatenate([[np.clip(u[0], 0.0, 1.0) * self._n * c.max_thrust], tau])
-        return np.clip(self._alloc @ wrench / c.max_thrust, 0.0, 1.0)
+        base = self._mix[:, 0] * (np.clip(u[0], 0.0, 1.0) * self._n * c.max_thrust)
+        rp = self._mix[:, 1:3] @ tau[0:2]
+        yaw = self._mix[:, 3] * tau[2]
+        s_rp = _fit(base, rp)
+        s_yaw = _fit(base + rp, yaw) if s_rp == 1.0 else 0.0
+        return np.clip(base + s_rp * rp + s_yaw * yaw, 0.0, 1.0)
 
     def step(self, x, u, dt: float) -> np.ndarray:
         x = np.asarray(x, dtype=float)

@@ -165,42 +165,8 @@ class TabulatedTrajectory(tr.Trajectory):
         )
 
 
-def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
-    """Reference states (n, 13) and inputs (n, 4) from the flat output: position derivatives
-    ``derivs`` (5, n, 3) and the yaw with two derivatives ``psi`` (3, n).  The body x axis is
-    ``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)`` (ZYX yaw ψ), so ψ = 0 gives
-    :func:`nmpcgen.lab.trajectories.flat_reference`'s ``"yaw0"`` attitude."""
-    airframe = tr._airframe(airframe)
-    d = np.asarray(derivs, dtype=float)
-    thrust_acc, (z0, z1, z2) = tr._thrust_axis(d, airframe.gravity, times)
-    p0, p1, p2 = (np.asarray(v, dtype=float) for v in psi)
-    zero = np.zeros_like(p0)
-    c, s = np.cos(p0), np.sin(p0)
-    y0 = np.stack([-s, c, zero], axis=-1)
-    y1 = p1[:, None] * np.stack([-c, -s, zero], axis=-1)
-    y2 = p2[:, None] * np.stack([-c, -s, zero], axis=-1) + (p1**2)[:, None] * np.stack([s, -c, zero], axis=-1)
-    h0 = np.cross(y0, z0)
-    h1 = np.cross(y1, z0) + np.cross(y0, z1)
-    h2 = np.cross(y2, z0) + 2.0 * np.cross(y1, z1) + np.cross(y0, z2)
-    tr._check_nonzero(
-        np.linalg.norm(h0, axis=-1),
-        "the thrust axis is horizontal along the yaw's y axis; the heading is undefined",
-        times,
-    )
-    _, (x0, x1, x2) = tr._normalise(h0, h1, h2)
-    yb0 = np.cross(z0, x0)
-    yb1 = np.cross(z1, x0) + np.cross(z0, x1)
-    yb2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
-    r0 = np.stack([x0, yb0, z0], axis=-1)
-    rt = np.swapaxes(r0, 1, 2)
-    w = tr._vee(rt @ np.stack([x1, yb1, z1], axis=-1))
-    w_dot = tr._vee(rt @ np.stack([x2, yb2, z2], axis=-1))
-    q = tr._quaternion(r0)
-    inertia = np.array(airframe.inertia, dtype=float)
-    tau = inertia * w_dot + np.cross(w, inertia * w)
-    wrench = np.concatenate([(airframe.mass * thrust_acc)[:, None], tau], axis=-1)
-    u = wrench @ tr._allocation_inverse(airframe).T / airframe.max_thrust
-    return np.concatenate([d[0], q, d[1], w], axis=-1), u
+#: the reference of a yaw profile (moved to :mod:`nmpcgen.lab.trajectories`)
+yaw_reference = tr.yaw_reference
 
 
 def read_trajectory_csv(path, airframe: Airframe | None = None, heading: str = "zero_rate") -> TabulatedTrajectory:

@@ -11,6 +11,12 @@ up to snap, plus a heading rule, from which :func:`flat_reference` computes the 
     code for its non-yawing references: the shortest-arc tilt from vertical, then a twist about
     body z by ``psi(t) = -∫ w_tilt,z dt`` (so the heading drifts over a run);
 
+  - ``heading="velocity"``: facing the direction of travel, ZYX yaw ``psi = atan2(v_y, v_x)``;
+    below :data:`VELOCITY_HEADING_SPEEDS` (1 m/s horizontal) it blends (C2, in the speed) into
+    the heading last held above it, so that starts, stops and hover keep a heading;
+  - a number: a constant ZYX yaw [rad]; a callable ``f(t)``: the user's yaw profile, returning
+    ``psi`` (n,) or ``(psi, psi', psi'')`` (without derivatives they come from central differences);
+
   Holding yaw at 0 while the thrust axis sweeps round at large tilt needs a body z rate that
   oscillates, and the yaw torque ``yaw_coeff`` provides is small: with the paper's airframe the
   ``"yaw0"`` reference inputs leave [0, 1] on the 5 m circle from about v_avg = 4.5 m/s, where the
@@ -74,9 +80,13 @@ __all__ = [
     "lemniscate",
     "hover",
     "random_waypoints",
+    "CtbrReference",
     "flat_reference",
     "tilt_yaw_rate",
     "HEADINGS",
+    "VELOCITY_HEADING_SPEEDS",
+    "yaw_reference",
+    "parse_heading",
     "RAMP_TIME",
     "TRANSITION_TIME",
     "ACCEL_FACTOR",
@@ -212,7 +222,109 @@ def _allocation_inverse(airframe: Airframe) -> np.ndarray:
     return inv
 
 
-HEADINGS = ("yaw0", "zero_rate")
+HEADINGS = ("yaw0", "zero_rate", "velocity")  #: the named heading rules (besides a number or a function)
+#: horizontal speeds [m/s] between which the "velocity" heading blends from the held heading
+#: (below the first) into the direction of travel (above the second)
+VELOCITY_HEADING_SPEEDS = (0.2, 1.0)
+_YAW_FD = 1e-4  # central-difference step of a user yaw function without derivatives [s]
+
+
+def _check_heading(heading):
+    """``heading`` if it is a heading rule: a name of :data:`HEADINGS`, a finite number (constant
+    yaw [rad]) or a callable yaw profile; else ValueError naming what is allowed."""
+    if isinstance(heading, str):
+        if heading in HEADINGS:
+            return heading
+    elif callable(heading):
+        return heading
+    elif isinstance(heading, (int, float, np.integer, np.floating)) and not isinstance(heading, bool):
+        if math.isfinite(heading):
+            return float(heading)
+    raise ValueError(
+        f"heading: expected one of {HEADINGS}, a constant yaw [rad] or a function of t returning the yaw, "
+        f"got {heading!r}"
+    )
+
+
+def parse_heading(text: str):
+    """The heading rule of a command-line value: ``zero_rate``, ``yaw0``, ``velocity``, a constant
+    yaw in degrees (``90``), or a yaw function ``FILE.py:FUNC`` / ``package.module:FUNC`` of the
+    time [s] returning the yaw [rad].  Raises :class:`~nmpcgen.errors.ConfigError` naming the value."""
+    from ..errors import ConfigError
+
+    text = str(text).strip()
+    if text in HEADINGS:
+        return text
+    try:
+        deg = float(text)
+    except ValueError:
+        deg = None
+    if deg is not None:
+        if not math.isfinite(deg):
+            raise ConfigError(f"heading: expected a finite yaw in degrees, got {text!r}")
+        return math.radians(deg)
+    if ":" in text:
+        from .learn import load_factory
+
+        try:
+            return load_factory(text)
+        except ConfigError as exc:
+            raise ConfigError(f"heading {exc}") from None
+    raise ConfigError(
+        f"heading: expected one of {', '.join(HEADINGS)}, a constant yaw in degrees or a yaw function "
+        f"FILE.py:FUNC, got {text!r}"
+    )
+
+
+def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
+    """Reference states (n, 13) and inputs (n, 4) from the flat output: position derivatives
+    ``derivs`` (5, n, 3) and the yaw with two derivatives ``psi`` (3, n).  The body x axis is
+    ``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)`` (ZYX yaw ψ), so ψ = 0 gives
+    :func:`flat_reference`'s ``"yaw0"`` attitude.  The quaternion's sign follows ψ (the one
+    nearer ``[cos ψ/2, 0, 0, sin ψ/2]``), so that a continuous yaw gives a continuous quaternion,
+    also past ±π."""
+    airframe = _airframe(airframe)
+    d = np.asarray(derivs, dtype=float)
+    thrust_acc, (z0, z1, z2) = _thrust_axis(d, airframe.gravity, times)
+    p0, p1, p2 = (np.asarray(v, dtype=float) for v in psi)
+    zero = np.zeros_like(p0)
+    c, s = np.cos(p0), np.sin(p0)
+    y0 = np.stack([-s, c, zero], axis=-1)
+    y1 = p1[:, None] * np.stack([-c, -s, zero], axis=-1)
+    y2 = p2[:, None] * np.stack([-c, -s, zero], axis=-1) + (p1**2)[:, None] * np.stack([s, -c, zero], axis=-1)
+    h0 = np.cross(y0, z0)
+    h1 = np.cross(y1, z0) + np.cross(y0, z1)
+    h2 = np.cross(y2, z0) + 2.0 * np.cross(y1, z1) + np.cross(y0, z2)
+    _check_nonzero(
+        np.linalg.norm(h0, axis=-1),
+        "the thrust axis is horizontal along the yaw's y axis; the heading is undefined",
+        times,
+    )
+    _, (x0, x1, x2) = _normalise(h0, h1, h2)
+    yb0 = np.cross(z0, x0)
+    yb1 = np.cross(z1, x0) + np.cross(z0, x1)
+    yb2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
+    r0 = np.stack([x0, yb0, z0], axis=-1)
+    rt = np.swapaxes(r0, 1, 2)
+    w = _vee(rt @ np.stack([x1, yb1, z1], axis=-1))
+    w_dot = _vee(rt @ np.stack([x2, yb2, z2], axis=-1))
+    q = _quaternion(r0)
+    near = q[:, 0] * np.cos(0.5 * p0) + q[:, 3] * np.sin(0.5 * p0)
+    q *= np.where(near < 0.0, -1.0, 1.0)[:, None]
+    inertia = np.array(airframe.inertia, dtype=float)
+    tau = inertia * w_dot + np.cross(w, inertia * w)
+    wrench = np.concatenate([(airframe.mass * thrust_acc)[:, None], tau], axis=-1)
+    u = wrench @ _allocation_inverse(airframe).T / airframe.max_thrust
+    return np.concatenate([d[0], q, d[1], w], axis=-1), u
+
+
+def _smoothstep(s, lo, hi):
+    """C2 blend w(s) from 0 (s <= lo) to 1 (s >= hi) with dw/ds and d²w/ds²."""
+    u = np.clip((s - lo) / (hi - lo), 0.0, 1.0)
+    w = u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
+    w1 = 30.0 * u * u * (1.0 - u) ** 2 / (hi - lo)
+    w2 = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u) / (hi - lo) ** 2
+    return w, w1, w2
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -369,12 +481,10 @@ class Trajectory(ABC):
     _TWIST_DT = 2e-3
     _GAUSS = np.polynomial.legendre.leggauss(4)
 
-    def __init__(self, duration: float, airframe: Airframe | None, heading: str = "yaw0"):
+    def __init__(self, duration: float, airframe: Airframe | None, heading="yaw0"):
         self.duration = _real(duration, "duration", nonnegative=True)
         self.airframe = _airframe(airframe)
-        if heading not in HEADINGS:
-            raise ValueError(f"heading: expected one of {HEADINGS}, got {heading!r}")
-        self.heading = heading
+        self.heading = _check_heading(heading)
         _allocation_inverse(self.airframe)  # fail early on an airframe that cannot allocate
 
     @abstractmethod
@@ -395,8 +505,66 @@ class Trajectory(ABC):
     def sample_times(self, t) -> tuple[np.ndarray, np.ndarray]:
         """Reference states (n, 13) and inputs (n, 4) at the times ``t`` (n,) [s]."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        twist = self.twist(t) if self.heading == "zero_rate" else None
-        return flat_reference(self.flat_outputs(t), self.airframe, heading=self.heading, twist=twist, times=t)
+        if isinstance(self.heading, str) and self.heading != "velocity":
+            twist = self.twist(t) if self.heading == "zero_rate" else None
+            return flat_reference(self.flat_outputs(t), self.airframe, heading=self.heading, twist=twist, times=t)
+        return yaw_reference(self.flat_outputs(t), self.yaw(t), self.airframe, t)
+
+    # -- yaw profiles (a number, a function, "velocity") ----------------------------------------
+    def yaw(self, t) -> np.ndarray:
+        """The yaw profile ``(psi, psi', psi'')`` (3, n) [rad, rad/s, rad/s²] at times ``t`` of a
+        constant, user-function or ``"velocity"`` heading."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        h = self.heading
+        if h == "velocity":
+            return self._velocity_yaw(t)
+        if callable(h):
+            return _user_yaw(h, t)
+        if isinstance(h, float):
+            return np.stack([np.full(t.shape, h), np.zeros(t.shape), np.zeros(t.shape)])
+        raise ValueError(f"yaw: the {h!r} heading has no yaw profile of its own")
+
+    @functools.cached_property
+    def _velocity_table(self):
+        """1 ms grid: times, unwrapped travel direction where the horizontal speed reaches the
+        blend's upper end, and for every node the index of the last such node (else the first)."""
+        n = max(int(math.ceil(self.duration / _GRID_DT)), 1) + 1
+        g = np.linspace(0.0, self.duration, n)
+        v = self.flat_outputs(g)[1][:, :2]
+        fast = np.hypot(v[:, 0], v[:, 1]) >= VELOCITY_HEADING_SPEEDS[1]
+        psi = np.zeros(n)
+        idx = np.flatnonzero(fast)
+        if idx.size:
+            psi[idx] = np.unwrap(np.arctan2(v[idx, 1], v[idx, 0]))
+            last = np.maximum.accumulate(np.where(fast, np.arange(n), -1))
+            hold = np.where(last < 0, idx[0], last)
+        else:
+            hold = np.zeros(n, dtype=int)
+        return g, psi, hold
+
+    def _velocity_yaw(self, t: np.ndarray) -> np.ndarray:
+        g, table, hold = self._velocity_table
+        k = np.clip(np.rint(t / _GRID_DT).astype(int), 0, len(g) - 1) if self.duration > 0 else np.zeros(len(t), int)
+        held = table[hold[k]]
+        d = self.flat_outputs(t)
+        v, a, j = d[1][:, :2], d[2][:, :2], d[3][:, :2]
+        s2 = np.maximum(np.sum(v * v, axis=1), 1e-12)  # masked below where the blend is 0
+        sp = np.sqrt(s2)
+        cross = v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]
+        dot = np.sum(v * a, axis=1)
+        r1 = cross / s2  # psi_v'
+        r2 = ((v[:, 0] * j[:, 1] - v[:, 1] * j[:, 0]) * s2 - 2.0 * cross * dot) / (s2 * s2)
+        s1 = dot / sp  # speed'
+        s_2 = (np.sum(a * a, axis=1) + np.sum(v * j, axis=1) - s1 * s1) / sp
+        w, w1, w2 = _smoothstep(sp, *VELOCITY_HEADING_SPEEDS)
+        delta = np.arctan2(v[:, 1], v[:, 0]) - held
+        delta = (delta + math.pi) % (2.0 * math.pi) - math.pi
+        moving = w > 0.0
+        delta, r1, r2, s1, s_2 = (np.where(moving, x, 0.0) for x in (delta, r1, r2, s1, s_2))
+        psi = held + w * delta
+        psi1 = w1 * s1 * delta + w * r1
+        psi2 = (w2 * s1 * s1 + w1 * s_2) * delta + 2.0 * w1 * s1 * r1 + w * r2
+        return np.stack([psi, psi1, psi2])
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference state (13,) and input (4,) at time ``t`` [s]."""
@@ -460,6 +628,30 @@ class Trajectory(ABC):
     def peak_speed(self) -> float:
         """Largest path speed over the run [m/s] (1 ms grid, refined around its maximum)."""
         return _peak(self.speed, self.duration)
+
+
+def _user_yaw(f, t: np.ndarray) -> np.ndarray:
+    """``(psi, psi', psi'')`` (3, n) of a user yaw function ``f(t)``: what it returns when that is
+    three arrays, else central differences of its values."""
+
+    def call(tt):
+        try:
+            out = np.asarray(f(tt), dtype=float)
+        except Exception as exc:
+            raise ValueError(f"heading: the yaw function {f!r} failed at t = {tt[:3]}...: {exc}") from None
+        if out.shape not in ((len(tt),), (3, len(tt))) or not np.all(np.isfinite(out)):
+            raise ValueError(
+                f"heading: the yaw function {f!r} returned {out.shape} values{'' if np.all(np.isfinite(out)) else ' (not finite)'}"
+                f"; expected finite psi (n,) or (psi, psi', psi'') (3, n) for n = {len(tt)} times"
+            )
+        return out
+
+    out = call(t)
+    if out.ndim == 2:
+        return out
+    h = _YAW_FD
+    p, m = call(t + h), call(t - h)
+    return np.stack([out, (p - m) / (2 * h), (p - 2 * out + m) / (h * h)])
 
 
 def _peak(speed, duration: float) -> float:
@@ -870,6 +1062,15 @@ class CtbrReference:
         self.tau = float(rate_time_constant)
         self.duration = traj.duration
         self.airframe = traj.airframe
+
+    def __getattr__(self, name):
+        # speeds, path length, heading ...: the wrapped trajectory's (not the private state)
+        if name.startswith("_") or name == "traj":
+            raise AttributeError(name)
+        return getattr(self.traj, name)
+
+    def __repr__(self) -> str:
+        return f"CtbrReference({self.traj!r}, rate_time_constant={self.tau!r})"
 
     def sample_times(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
