@@ -159,3 +159,26 @@ def test_unknown_blocks_of_a_model_file(tmp_path):
     r = _cli("build", cfgp, "-o", tmp_path / "out")
     assert r.returncode == 2 and "unknown parameter 'grip'" in r.stderr and "'cf'" in r.stderr, r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_car_readme_from_a_fresh_folder(tmp_path):
+    """examples/car/README.md as a user follows it: the folder copied elsewhere, the build command
+    run inside it, then the README's Python block (load, closed loop, run-time parameters)."""
+    import re
+
+    fresh = tmp_path / "my_car"
+    shutil.copytree(CAR, fresh, ignore=shutil.ignore_patterns("generated", "__pycache__"))
+    readme = (CAR / "README.md").read_text()
+    cmds = re.search(r"## Build\n\n```\n(.*?)```", readme, re.S)[1].split("\n")
+    assert cmds[0] == "nmpcgen build car.toml -o gen/car"
+    for cmd in filter(None, cmds):
+        r = subprocess.run(
+            [sys.executable, "-m", "nmpcgen", *cmd.split()[1:]], cwd=fresh, capture_output=True, text=True
+        )
+        assert r.returncode == 0, (cmd, r.stderr)
+    assert (fresh / "gen" / "car" / "vehicle_car.py").is_file()
+    (fresh / "snippet.py").write_text(re.search(r"```python\n(.*?)```", readme, re.S)[1])
+    r = subprocess.run([sys.executable, "snippet.py"], cwd=fresh, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    x = np.array(re.search(r"after 3 s: \[(.*?)\]", r.stdout)[1].split(), dtype=float)
+    assert abs(x[0] - 5.96) < 0.05 and abs(x[3] - 2.0) < 0.02 and np.abs(x[[1, 2, 4, 5]]).max() < 0.01, r.stdout
