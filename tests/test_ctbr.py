@@ -156,8 +156,8 @@ def test_numpy_ctbr_dynamics_match_the_model():
 
 
 def test_mixer_gives_up_yaw_first():
-    """Where the rotors saturate, the rate loop's mixer keeps the collective thrust and the roll
-    and pitch torques and scales the yaw torque down (as flight controllers do), instead of
+    """Where the rotors saturate, the rate loop's mixer keeps the roll and pitch torques, then the
+    collective thrust, and scales the yaw torque down (as flight controllers do), instead of
     clipping every rotor (which also loses thrust and tilt)."""
     cfg = load_config(Path_configs() / "quad_ctbr.toml")
     plant = CtbrSim(cfg.airframe, cfg.ctbr.rate_time_constant, perfect=True)
@@ -173,6 +173,11 @@ def test_mixer_gives_up_yaw_first():
         assert np.isclose(wrench[0], u[0] * 4 * af.max_thrust)  # thrust kept
         assert np.allclose(wrench[1:3], want[0:2])  # roll and pitch kept
         assert 0.0 <= wrench[3] / want[2] <= 1.0 + 1e-12  # yaw: what fits, same sign
+    # full collective thrust: the thrust gives way so that roll and pitch stay controlled
+    u = np.array([1.0, 2.0, 0.0, 0.0])
+    wrench = m @ (plant.rotor_commands(x, u) * af.max_thrust)
+    want = plant.sim._c.inertia * plant.gain * (u[1:4] - x[10:13])
+    assert np.allclose(wrench[1:3], want[0:2]) and 0.8 * 4 * af.max_thrust < wrench[0] < 4 * af.max_thrust
     # 0.5 rad/s of yaw-rate error asks for 0.6 N m; at half thrust the rotors give 4 x 0.5 x 20 N x 0.013 m
     r = plant.rotor_commands(x, np.array([0.5, 0, 0, 0.5]))
     assert np.isclose(m[3] @ (r * af.max_thrust), 4 * 0.5 * 20 * 0.013) and np.allclose(r, [0, 1, 0, 1])

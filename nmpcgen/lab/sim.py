@@ -519,10 +519,10 @@ class CtbrSim:
     rate_time_constant)) / controller_dt``, so that the sampled loop responds as the first order),
     i.e. the torque ``tau = J k (w_cmd - w) + w x J w``, and allocates ``[c n T_max, tau]`` to the
     rotors (matrix inverse for 4 rotors, minimum-norm for more).  Where that leaves [0, 1], the
-    mixer gives up yaw first, then roll and pitch, as flight controllers' mixers do: the yaw
-    torque is scaled down until the rotors fit, then (yaw gone) the roll and pitch torques; the
-    collective thrust is kept (clipping to [0, 1] touches it only where it alone does not fit).
-    The rotor commands then pass through the motor noise.  With ``with_rates`` (the model with a rate state,
+    mixer keeps attitude control as flight controllers' mixers do: roll and pitch first (scaled
+    down only where they alone span more than the rotors' range), the collective thrust shifted
+    by what they need to fit (thrust gives way to attitude), then as much of the yaw torque as
+    still fits.  The rotor commands then pass through the motor noise.  With ``with_rates`` (the model with a rate state,
     ``ctbr.rate_time_constant > 0``) the plant's state is the 13-state ``[p, q, v, w]``; without it
     the 10-state ``[p, q, v]`` and the body rates stay inside the plant.
 
@@ -604,9 +604,14 @@ class CtbrSim:
         base = self._mix[:, 0] * (np.clip(u[0], 0.0, 1.0) * self._n * c.max_thrust)
         rp = self._mix[:, 1:3] @ tau[0:2]
         yaw = self._mix[:, 3] * tau[2]
-        s_rp = _fit(base, rp)
-        s_yaw = _fit(base + rp, yaw) if s_rp == 1.0 else 0.0
-        return np.clip(base + s_rp * rp + s_yaw * yaw, 0.0, 1.0)
+        att = base + rp
+        lo, hi = float(att.min()), float(att.max())
+        if hi - lo > 1.0:  # roll and pitch alone span more than the rotors' range: scale them down
+            k = 1.0 / (hi - lo)
+            att = base + k * rp
+            lo, hi = float(att.min()), float(att.max())
+        att = att + (-lo if lo < 0.0 else (1.0 - hi if hi > 1.0 else 0.0))  # thrust gives way to attitude
+        return np.clip(att + _fit(att, yaw) * yaw, 0.0, 1.0)
 
     def step(self, x, u, dt: float) -> np.ndarray:
         x = np.asarray(x, dtype=float)
