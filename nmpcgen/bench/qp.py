@@ -958,8 +958,8 @@ MODEL_VARIANTS = (
 
 def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path | None = None) -> dict:
     """Whole RTI step (C prepare + feedback, timed around the calls) of every :data:`MODEL_VARIANTS`
-    entry on the same closed loop (the 5 m circle at 2 m/s in the simplified simulator; the CTBR
-    model in its CTBR mode), the variants taking turns round after round; per variant the median
+    entry on the same closed loop (the 5 m circle at 2 m/s with eval's ``"zero_rate"`` heading in
+    the simplified simulator; the CTBR model in its CTBR mode), the variants taking turns round after round; per variant the median
     over all steps, and per pair the median of the per-round ratios."""
     from ..config import from_dict
     from ..lab.experiment import fly
@@ -991,10 +991,12 @@ def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path |
                     if cfg.model == "quadrotor_ctbr":
                         tau = cfg.ctbr.rate_time_constant
                         plant = CtbrSim(cfg.airframe, tau, seed=r)
-                        traj = tr.CtbrReference(tr.circle(v_avg=2.0, airframe=cfg.airframe), rate_time_constant=tau)
+                        traj = tr.CtbrReference(
+                            tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate"), rate_time_constant=tau
+                        )
                     else:
                         plant = SimplifiedSim(cfg.airframe, seed=r)
-                        traj = tr.circle(v_avg=2.0, airframe=cfg.airframe)
+                        traj = tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate")
                     f = fly(s, plant, traj, duration=duration)
                     step = f.phase_us["prepare_us"] + f.phase_us["feedback_us"]
                     times[label].append(step)
@@ -1029,7 +1031,7 @@ def models_markdown(models: dict) -> list[str]:
     lines = [
         "## Vehicle models",
         "",
-        f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s in the simplified simulator "
+        f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s (heading zero_rate) in the simplified simulator "
         f"({models['duration_s']:g} s at 50 Hz), {models['rounds']} rounds with the variants taking turns; "
         "medians over all steps; the ratio is the median of the per-round ratios to the variant with the "
         "weights compiled in (the code path before run-time weights and bounds).",
