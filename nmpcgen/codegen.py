@@ -299,14 +299,13 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         quat_tol=_fmt(cfg.qp.quat_tol),
         fallback=cfg.qp.fallback,
         sources=c_sources(p, backend),
-        backend=backend,
+        backend=desc,  # the templates read its flags (nmpcgen.backends.Backend), never its name
         mlp_work=mlp_work,
         mlp_real=mlp_real,
         residual=cfg.residual,
         layout=layout.to_dict(),
         # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none
         torch_net=bool(layout.order) and desc.torch_at_runtime,
-        c_net=desc.slots_in_c,
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
@@ -316,7 +315,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
     env = environment()
     files: dict[str, bytes] = {}
-    runner = RUNNERS["torch" if ctx["torch_net"] else "c" if ctx["c_net"] else "none"]
+    runner = RUNNERS["torch" if ctx["torch_net"] else "c" if desc.slots_in_c else "none"]
     for tmpl, pattern in TEMPLATES:
         files[pattern.format(name=p)] = env.get_template(tmpl.format(runner=runner)).render(**ctx).encode()
     files[f"{p}_casadi.h"] = h.encode()

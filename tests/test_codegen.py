@@ -188,3 +188,18 @@ def test_templates_are_packaged():
     for f in (root / "templates").rglob("*.j2"):
         rel = f.relative_to(root / "templates")
         assert any(rel.parent == g.parent and fnmatch(rel.name, g.name) for g in globs), rel
+
+
+def test_templates_branch_on_backend_flags_not_names():
+    """The templates read the backend description's flags (``backend.slots_in_c``, ...: nmpcgen.backends), never
+    compare a backend's name: a new backend is one more entry in BACKENDS, not an edit of every template."""
+    from nmpcgen.backends import BACKENDS
+    from nmpcgen.templating import template_dir
+
+    tags = 0
+    for t in sorted(template_dir().rglob("*.j2")):
+        for tag in re.findall(r"{%.*?%}|{{.*?}}", t.read_text(), re.S):
+            tags += 1
+            named = [n for n in BACKENDS if f'"{n}"' in tag or f"'{n}'" in tag]
+            assert not named, f"{t.name}: {tag!r} compares the backend's name {named}; read a flag of backends.Backend"
+    assert tags > 500  # the templates were read
