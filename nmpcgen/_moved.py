@@ -20,6 +20,7 @@ MOVED = {
         for m in ("sim", "plant", "trajectories", "experiment", "learn", "evaluate", "demo")
     },
     "nmpcgen.scaling": "nmpcgen.bench.scaling",
+    "nmpcgen.robust": "nmpcgen.bench.robust",
 }
 
 

@@ -96,7 +96,7 @@ def _cmd_pack(a) -> int:
 
 
 def _cmd_demo(a) -> int:
-    from .demo import run_demo
+    from .lab.demo import run_demo
 
     return run_demo(a)
 
@@ -109,7 +109,7 @@ def _cmd_bench(a) -> int:
 
         return scaling.main(a)
     if a.what == "robust":
-        from . import robust
+        from .bench import robust
 
         return robust.main(a)
     from .bench import qp
@@ -118,19 +118,19 @@ def _cmd_bench(a) -> int:
 
 
 def _cmd_collect(a) -> int:
-    from . import learn
+    from .lab import learn
 
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
-    from . import learn
+    from .lab import learn
 
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
-    from . import evaluate
+    from .lab import evaluate
 
     return evaluate.main(a)
 
@@ -209,7 +209,7 @@ def _add_import_parser(sub) -> None:
 
 
 def _add_learning_parsers(sub) -> None:
-    """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
+    """collect / train / eval (nmpcgen.lab.learn, nmpcgen.lab.evaluate)."""
     c = sub.add_parser(
         "collect",
         help="fly the nominal solver to random targets in the simulator; write a labelled residual dataset (.npz)",

@@ -5,10 +5,10 @@ reference.  Each test prints the figures it asserts."""
 import numpy as np
 
 import nmpcgen
-from nmpcgen import trajectories as tr
+from nmpcgen.lab import trajectories as tr
 from nmpcgen.config import Config, OcpConfig
-from nmpcgen.experiment import fly
-from nmpcgen.sim import SimplifiedSim
+from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.sim import SimplifiedSim
 
 
 class Smooth(tr.Trajectory):

@@ -40,3 +40,34 @@ def test_old_import_paths_alias_the_moved_modules():
 def test_soak_command_still_runs():
     r = subprocess.run([sys.executable, "-m", "nmpcgen.soak", "--help"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0 and "usage: python -m nmpcgen.soak" in r.stdout, r.stderr
+
+
+def test_internal_imports_use_the_new_paths():
+    """Every import the CLI's verbs make (each ``from . import ...`` of cli.py, run as written) and every module of
+    the package (nmpcgen.lab.*, nmpcgen.bench.*, the compiler's) imports without a DeprecationWarning: nothing inside the package goes through
+    the old flat paths of nmpcgen._moved (in a fresh process, so that nothing is imported yet).  torch's own
+    deprecation of TorchScript, which nmpcgen relies on, is the one warning left out (as in pyproject's pytest
+    filterwarnings)."""
+    code = (
+        "import ast, importlib, pkgutil, re, warnings\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    import nmpcgen, nmpcgen.cli, nmpcgen.lab, nmpcgen.bench\n"
+        "    n = 0\n"
+        "    for node in ast.walk(ast.parse(open(nmpcgen.cli.__file__).read())):\n"
+        "        if isinstance(node, ast.ImportFrom) and node.level == 1:\n"
+        "            mod = 'nmpcgen' + ('.' + node.module if node.module else '')\n"
+        "            exec(f\"from {mod} import {', '.join(a.name for a in node.names)}\", {})\n"
+        "            n += 1\n"
+        "    for m in pkgutil.walk_packages(nmpcgen.__path__, 'nmpcgen.'):\n"
+        "        if not m.name.endswith('__main__'):\n"
+        "            importlib.import_module(m.name)\n"
+        "            n += 1\n"
+        "torch_jit = re.compile(r'`torch\\.jit\\..*` is deprecated')\n"
+        "print(n, [f'{x.filename}:{x.lineno}: {x.message}' for x in w\n"
+        "          if issubclass(x.category, DeprecationWarning) and not torch_jit.match(str(x.message))])\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    n, warned = r.stdout.strip().split(" ", 1)
+    assert int(n) > 60 and warned == "[]", r.stdout

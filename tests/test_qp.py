@@ -943,7 +943,7 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     """The same check with constraint rows: tilt, speed, floor, soft sphere, soft cylinder, a soft
     two-sided band, on part of the horizon too; the step (slacks included) equals the exact
     reference to 1e-7 and passes the KKT check to 1e-8."""
-    from nmpcgen.sim import rk4_step
+    from nmpcgen.lab.sim import rk4_step
 
     rng = np.random.default_rng(7)
     n_total, n_rows_active, n_soft_active, worst, worst_kkt, failures = 0, 0, 0, 0.0, 0.0, []

@@ -3,7 +3,7 @@
 import numpy as np
 
 import nmpcgen
-from nmpcgen import robust
+from nmpcgen.bench import robust
 from nmpcgen.config import load_config
 
 from conftest import ROOT

@@ -20,7 +20,7 @@ import numpy as np
 
 def plot_comparison(flights: dict, path, title: str = "") -> Path:
     """One PNG: the reference and every flown path (top view), and every flight's position error
-    over time.  ``flights`` maps a label to a :class:`nmpcgen.experiment.Flight` (same reference)."""
+    over time.  ``flights`` maps a label to a :class:`nmpcgen.lab.experiment.Flight` (same reference)."""
     import matplotlib
 
     matplotlib.use("Agg")

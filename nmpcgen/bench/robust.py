@@ -5,7 +5,7 @@ simplified simulator (drag, force/torque and motor noise on) with the solvers of
 configs, the nominal one and one with a learned residual, at 50 Hz, the way a user writes a
 closed loop first: every control step ``set_reference`` with the target (a hover at the target
 point, or the tracked trajectory's window), ``prepare``, ``feedback`` -- the loop of
-:func:`nmpcgen.experiment.fly`.  (No ``shift``: it moves the iterate a whole node, 0.1 s with the
+:func:`nmpcgen.lab.experiment.fly`.  (No ``shift``: it moves the iterate a whole node, 0.1 s with the
 shipped configs, ahead, while a 50 Hz step lasts 0.02 s.)
 
 Per case it reports: success, time to target, maximum tilt, maximum position error and the
@@ -21,7 +21,7 @@ failed steps by status.  A case succeeds when
 * every command is finite and inside the input bounds.
 
 The quick form (:data:`QUICK`: the 2 m step, the upside-down start and the kicked circle) runs in
-the test suite (tests/test_robust.py).
+the test suite (tests/test_robust_bench.py).
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .sim import SimplifiedSim
-from .trajectories import Trajectory
+from ..lab.sim import SimplifiedSim
+from ..lab.trajectories import Trajectory
 
 CONTROL_DT = 0.02  #: control period [s] (50 Hz)
 HOLD_S = 1.0  #: a target counts as reached once held this long [s]
@@ -245,7 +245,7 @@ def cases(quick: bool = False, names: Sequence[str] | None = None) -> list[Case]
         byname = {c.name: c for c in CASES}
         missing = [n for n in names if n not in byname]
         if missing:
-            from .errors import ConfigError
+            from ..errors import ConfigError
 
             raise ConfigError(f"--cases: unknown case(s) {', '.join(missing)}; expected names from {', '.join(byname)}")
         return [byname[n] for n in names]
@@ -294,7 +294,7 @@ def _hold_time(ok: np.ndarray, t: np.ndarray, hold: float) -> float | None:
 
 def fly_case(solver, cfg, case: Case, seed: int = SEED, plant=None, step: Callable | None = None) -> Result:
     """Fly one case with ``solver`` (built for ``cfg``); ``step(solver, x, yref)`` overrides the
-    control step (default: set_reference, prepare, feedback, as :func:`nmpcgen.experiment.fly`)."""
+    control step (default: set_reference, prepare, feedback, as :func:`nmpcgen.lab.experiment.fly`)."""
     plant = plant if plant is not None else SimplifiedSim(cfg.airframe, seed=seed)
     plant.seed(seed)
     traj = case.track(cfg.airframe) if case.track is not None else None
@@ -425,7 +425,7 @@ def default_entries(root: Path) -> list[Entry]:
 
 def build_entry(entry: Entry, work: Path):
     import nmpcgen
-    from .config import load_config
+    from ..config import load_config
 
     cfg = load_config(entry.config_path)
     tag = entry.label.replace(" / ", "_").replace("-", "").lower()
@@ -494,7 +494,7 @@ def markdown(results: Sequence[Result], meta: dict) -> str:
 
 def main(a) -> int:
     import sys
-    from . import __version__
+    from ..version import __version__
 
     root = Path(__file__).resolve().parent.parent
     work = Path(getattr(a, "work", None) or "generated/robust")
@@ -543,7 +543,7 @@ def step_costs(config_path, work: Path, rounds: int = 5, steps: int = 150) -> li
     import gc
 
     import nmpcgen
-    from .config import load_config
+    from ..config import load_config
 
     base = load_config(config_path)
     variants = {
