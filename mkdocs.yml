@@ -19,6 +19,7 @@ nav:
   - C API: c-api.md
   - Deployment: deployment.md
   - Experiments: experiments.md
+  - The lab: lab.md
   - Benchmarks: benchmarks.md
   - Changelog: changelog.md
 markdown_extensions:

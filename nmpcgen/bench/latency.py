@@ -1,24 +1,6 @@
-"""Step-time tails of a generated solver, for the soak benchmark (``python -m nmpcgen.soak --latency``, :mod:`nmpcgen.bench.soak`).
-
-Three measurements, each printed and written as a table:
-
-* the **C control loop**: the artefact's sources compiled with a small timing harness (the C example's
-  replay loop: set_reference, set_residual, prepare, feedback per step over the recorded test vectors,
-  ``clock_gettime`` around each step), no Python and no network;
-* the **Python runtime**: ``set_reference``, ``prepare`` (the batched torch network and the C) and
-  ``feedback`` of :class:`nmpcgen.solver.Solver` in a closed loop with the simulator as plant (the
-  plant's step is not timed), once with Python's garbage collector as it comes and once as a control
-  loop should run it (``gc.freeze()`` after loading, collector off inside the loop);
-* the **first steps** after ``nmpcgen.load`` in a fresh process, with and without its warm-up.
-
-The C loop runs as it comes and under ``chrt -f 10 taskset -c CPU`` (where SCHED_FIFO is permitted);
-the Python loop also inside :func:`nmpcgen.realtime.realtime` (pinned, SCHED_FIFO, gc off).
-
-Each loop runs on its own ("no added load") and beside ``--load K`` busy processes (a competing CPU
-load started here).  The machine's load average is recorded beside every figure: on a shared machine
-"no added load" is not "quiet", so the tables give p99 / p50 ratios, which drift less with the machine's
-speed than the absolute figures.  For every Python step in the top 1 % the phase that overran most
-(reference, network, prepare, feedback, or a garbage collection inside the step) is counted.
+"""Step-time tails of a generated solver for the soak benchmark (``python -m nmpcgen.soak --latency``): the
+C control loop, the Python runtime and the first steps after ``nmpcgen.load``, with and without an added CPU
+load.  What each measurement does: benchmarks/README.md.
 """
 
 from __future__ import annotations

@@ -1,28 +1,6 @@
-"""Micro-benchmark of the chain linearizer (issue 4): the implementation before the issue (a verbatim copy
-below, classes renamed ``_Old*``) against the current ``nmpcgen.residual.make_linearizer``, side by side in one
-process, one thread, float32 models, N nodes (default 10).
-
-    .venv/bin/python -m nmpcgen.bench.linearizer             # writes benchmarks/results/linearizer.md
-    .venv/bin/python -m nmpcgen.bench.linearizer --quick     # fewer repetitions, no file
-    .venv/bin/python -m nmpcgen.bench.linearizer --n-in 3,6,9 --clock wall
-
-Columns, per model (tanh MLP ``layers x width``, n_in -> n_out = 3), each the median time of one module call:
-
-* ``old grad``: the old module in grad mode, as the old :class:`~nmpcgen.residual.Linearizer` called it (and
-  as a libtorch caller without ``InferenceMode`` does);
-* ``new grad``: the new module, same conditions;
-* ``new inf``: the new module under ``torch.inference_mode()``, as :class:`Linearizer` calls it now;
-* ``old inf``: the old module under ``torch.inference_mode()``, to separate the two effects;
-* ``Linearizer old/new``: the whole numpy front end (``lin(z, out=buffer)``, the same arrays every call, as
-  the solver does), the old module and ``Linearizer.__call__`` against the new ones: what the controller's
-  network phase pays per step.
-
-Ratios are old/new: medians, over the repetitions, of the ratio of adjacent old and new timings (each
-repetition times every variant in turn, in alternating order, so a load change on the shared machine reaches
-all of them alike).  Times are this thread's CPU time by default (``--clock wall`` for wall-clock time).  ``vs min`` relates ``new inf`` to the least arithmetic, N (1 + min(n_in, n_out)) rows
-through every weight matrix at the best single-thread float32 ``torch.mm`` rate of a (40 x 512) @ (512 x 512)
-product measured in the same run (only for models of at least 1 M parameters, as in ``bench scaling``).
-``max |new-old|``: the largest difference of the slots (float32 models; 0 where the arithmetic is the same).
+"""Micro-benchmark of the chain linearizer: the implementation it replaced (a copy, classes ``_Old*``) against
+:func:`nmpcgen.residual.make_linearizer`, side by side in one process (``python -m nmpcgen.bench.linearizer
+[--quick]`` writes benchmarks/results/linearizer.md).  The columns and the ratios: benchmarks/README.md.
 """
 
 import argparse

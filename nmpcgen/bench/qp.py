@@ -1,38 +1,6 @@
-"""``nmpcgen bench qp``: one RTI step of the generated solver against CasADi-based RTI steps.
-
-What is timed, on the same machine, in one run, on exactly the same sequence of QPs:
-
-* ``nmpcgen``: the generated C solver: ``prepare()`` (linearise every node, condense, factorise)
-  and ``feedback()`` (gradient recursions, dual active-set solve, expansion, iterate update).
-* ``casadi+qrqp``, ``casadi+hpipm``, ``casadi+osqp``: the same sparse multiple-shooting QP in
-  CasADi's ``conic`` form.  Their "prepare" is one CasADi function that maps the same stage
-  function ``lin(x, u, p) -> (x_next, A, B)`` over the nodes and assembles the QP's gradient,
-  constraint matrix, defects and bounds; their "feedback" sets the x0 bound, solves the QP and
-  adds the step to the iterate.  The prepare function is CasADi-generated C compiled with
-  ``gcc -O3`` (plus the architecture flags of the nmpcgen build); qrqp is CasADi-generated C as
-  well; HPIPM and OSQP run as CasADi's plugins (the casadi wheel's HPIPM / OSQP libraries),
-  constructed and called from the same C++ program (OSQP through ``casadi::FunctionBuffer``,
-  HPIPM through ``Function::call``: CasADi 3.8.2's FunctionBuffer keeps returning HPIPM's first
-  solution).
-
-Everything is timed in one C++ harness (``std::chrono::steady_clock``) that replays the recorded
-problems, so no Python or cffi overhead enters any figure except the extra
-``nmpcgen (Python API)`` row, which is what :attr:`nmpcgen.Solver.timings` measured during the
-recording.
-
-The problems come from closed loops flown with the nmpcgen solver at 50 Hz (no shift: the
-iterate of the last step is the next step's linearisation point): ``hover`` (hold a point in the
-simplified simulator with drag and noise) and ``circle`` (the 5 m circle at 7 m/s average speed).
-Each step's iterate, reference and measured state are recorded; every solver then starts from
-the same iterate at every step, warm-started from its own previous solution where that helps
-(nmpcgen: working set; qrqp and OSQP: previous multipliers; HPIPM: cold, because CasADi's HPIPM
-interface starts the interior point from the given multipliers and then stalls, up to 1e-3 off).
-
-Statistics: each sequence is replayed ``repeats`` times, the solvers taking turns replay by replay;
-per step the best of the replays (this VM-friendly choice filters out other processes; the median
-step of every replay is kept in the JSON as ``replay_step_medians_us``), then the median and the
-99th percentile over the steps.  Threads: BLAS, OpenMP and torch are
-pinned to one thread and the process (and the harness) to one CPU core.
+"""``nmpcgen bench qp``: one RTI step of the generated solver against CasADi-based RTI steps (qrqp, HPIPM,
+OSQP) on the same recorded sequence of QPs, all timed in one C++ harness.  What is timed, the problems and the
+statistics: benchmarks/README.md.
 """
 
 from __future__ import annotations

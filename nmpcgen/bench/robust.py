@@ -1,27 +1,6 @@
-"""Closed-loop robustness matrix: waypoint steps, large initial errors, recovery and kicks.
-
-``nmpcgen bench robust [--quick] [--json PATH]`` flies every case of :data:`CASES` in the
-simplified simulator (drag, force/torque and motor noise on) with the solvers of the shipped
-configs, the nominal one and one with a learned residual, at 50 Hz, the way a user writes a
-closed loop first: every control step ``set_reference`` with the target (a hover at the target
-point, or the tracked trajectory's window), ``prepare``, ``feedback`` -- the loop of
-:func:`nmpcgen.lab.experiment.fly`.  (No ``shift``: it moves the iterate a whole node, 0.1 s with the
-shipped configs, ahead, while a 50 Hz step lasts 0.02 s.)
-
-Per case it reports: success, time to target, maximum tilt, maximum position error and the
-failed steps by status.  A case succeeds when
-
-* the vehicle comes within ``tol`` of the target (0.1 m for a hover target, and for the yaw steps
-  also within 0.1 rad of the target attitude; 1 m of the moving reference on a tracked
-  trajectory, whose steady error with the nominal model and the simulator's drag is ~0.7 m on
-  the 12 m/s circle) and stays there for 1 s (on the kicked circle: in the last second before every next
-  kick and at the end), and is still there at the end of the flight;
-* the tilt (the angle between body z and world z) never exceeds the limit the config sets
-  (:func:`tilt_limit`), after the first second of the cases that start beyond it;
-* every command is finite and inside the input bounds.
-
-The quick form (:data:`QUICK`: the 2 m step, the upside-down start and the kicked circle) runs in
-the test suite (tests/test_robust_bench.py).
+"""``nmpcgen bench robust``: the closed-loop robustness matrix (waypoint steps, large initial errors,
+recovery, kicks) flown by the shipped configs' solvers in the simplified simulator.  The loop and when a case
+succeeds: benchmarks/README.md.
 """
 
 from __future__ import annotations

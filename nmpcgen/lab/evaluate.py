@@ -1,55 +1,6 @@
-"""``nmpcgen eval``: the paper's closed-loop experiment (docs/design.md, "The experiments"; the paper's Table III).
-
-Models (rows): ``nominal`` (no residual), ``perfect`` (the paper's Perfect row: the nominal
-controller flying in the disturbance-free simulator, see below), ``exact`` (the simulator's exact
-deterministic disturbance as a residual, flown in the disturbed simulator like the learned
-models, see :class:`PerfectResidual`), ``gp<M>`` (the sparse-GP baseline with M inducing
-points), ``n<L>_<W>`` (N-L-W tanh MLPs), or any TorchScript file.  Named learned models are
-trained on demand into a work folder (``generated/eval``: the dataset from ``nmpcgen collect``'s
-defaults, the models and their training reports, the built solvers) and reused on later runs.
-Every model goes through the same compiler (:func:`nmpcgen.build`) and runtime.
-
-Flights (columns): the circle and the lemniscate of radius 5 m at z = 1 m, speeds
-{2, 4.5, 7, 9.5, 12} m/s, heading ``"zero_rate"``, flown at 50 Hz in
-:class:`~nmpcgen.lab.sim.SimplifiedSim` (drag and noise on, RK4 at 0.5 ms), one seed per track and
-speed shared by all models.
-
-How the speed labels are read (``speed_def``)
-    The paper's table heads say v_avg, but a 5 m circle at v_avg = 12 m/s needs about 25 m/s of
-    peak speed and 127 m/s² of centripetal acceleration, beyond the 80 N of the airframe (see
-    :mod:`nmpcgen.lab.trajectories`); the paper's own code instead parameterises its references by
-    v_max, a nominal speed that enters only through the angular acceleration
-    ``alpha = 0.25 v_max / r``, with coasting phases of a fixed 2 s.  ``"paper"`` (the default)
-    rebuilds exactly that profile
-    (:class:`PaperCircle`, :class:`PaperLemniscate`): with it our Nominal row reproduces the
-    paper's Nominal row to within 1–2 mm in every column, which is the evidence that this is what
-    the table's numbers were measured on.  The circle then peaks at ``r max theta' = 0.25 (1 + 2 +
-    4/pi) v_max = 1.07 v_max``, and the lemniscate, whose path speed is ``r theta' sqrt(sin² theta
-    + cos² 2 theta)``, at up to 1.5 v_max (18 m/s in the last column, where the reference's rotor
-    thrusts leave [0, 1]).  ``"peak"``
-    reads the label as the true peak path speed (:func:`nmpcgen.lab.trajectories.circle` with
-    ``v_max``).  Either way the measured v_avg and peak speed of every column are reported.  The
-    heading is ``"zero_rate"``: with ``"yaw0"`` the reference thrusts leave [0, 1] from about
-    v_avg = 4.5 m/s.
-
-The two "perfect" rows
-    The paper's code (``comparative_experiment.py`` of its repository) builds its ``perfect``
-    entry as the controller WITHOUT a learned model in a simulator with drag, noise, motor noise
-    and payload all switched off (``perfect_sim_options``): perfect knowledge because there is
-    nothing to know.  Our ``perfect`` row is exactly that, and reproduces the paper's row to
-    within 1 mm in every column.  It is not an upper bound for the learned models, which fly in
-    the disturbed simulator; ``exact`` is: the simulator's deterministic disturbance compiled as
-    a residual.  Under drag the references (flatness of the drag-free model, docs/design.md, "The experiments") ask for
-    body rates and attitudes that are not the ones that fly the path, and the cost's rate weights
-    pull the vehicle off it, so ``exact`` tracks the fast lemniscate a few mm worse than
-    ``perfect`` (8.9 mm at 7 m/s in a noise-free drag plant; 3.8 mm with the rate weights zeroed,
-    3.0 mm with only the position weighted; no input saturates there, and two or three RTI
-    iterations per step change nothing).
-
-Metrics (named in every table and in the JSON's ``metrics``, :data:`METRICS`): the mean Euclidean
-position error over the run (what the paper's tables report, and call RMSE) and the root mean square
-of the Euclidean position error (RMSE), in mm; step time = network + QP preparation + feedback per control step, mean
-and max over the flight, in ms, with torch pinned to one thread.
+"""``nmpcgen eval``: the paper's closed-loop experiment (its Table III): every model of the rows flown on
+every track and speed of the columns in the simplified simulator, through the same compiler and runtime; tables,
+plots and target checks.  The models, the flights, the speed labels and the metrics: docs/lab.md.
 """
 
 from __future__ import annotations

@@ -1,54 +1,5 @@
-"""Learning the residual from flight data: collection, datasets, training, and a sparse-GP baseline
-(docs/design.md, "The residual" and "The experiments").  Behind ``nmpcgen collect`` and ``nmpcgen train``.
-
-Collection (:func:`collect`)
-    The nominal solver (the config built without a model) flies a :class:`TargetFlight`, a random
-    sequence of targets 1.5–4.5 m apart, in a plant (default: :class:`~nmpcgen.lab.sim.SimplifiedSim`
-    with drag and noise, seeded).  Every control step gives one tuple ``(x, u, x_next, dt)``.
-
-Labels (:func:`labels`)
-    ``r = (x_next - x_pred) / dt``, where ``x_pred`` is the NOMINAL model integrated from ``x`` with
-    the command ``u`` (saturated to [0, 1], as the plant applies it) over the control step ``dt``
-    with classic RK4 (:data:`LABEL_SUBSTEPS` substeps).  Not the OCP's node integrator: that one
-    spans 0.1 s, five control steps, and its discretisation error would be learned as if it were a
-    disturbance.  The RK4 error over 20 ms is below 1e-6 m/s² for the paper's airframe, far
-    under any residual worth learning.  The label is the disturbance averaged over the step, so
-    (:data:`LABEL_PAIRING` ``"midpoint"``, the default) it is paired with the features of the
-    mid-step state ``x_mid`` (:func:`midpoint_states`: the mean of ``x`` and ``x_next``, quaternion
-    renormalised) and expressed in the body frame of ``x_mid``: both are then the instantaneous
-    residual to second order in ``dt``.  Pairing it with the step START instead (``"start"``, the
-    layout of datasets from nmpcgen <= 0.1.0) is only first-order accurate: in a turn the body
-    frame rotates by ``w dt`` during the step, which rotates a 10 m/s² drag by ~0.3 m/s² in the
-    start frame, and the labels of the paper's data scatter by 0.06 m/s² (RMS, per horizontal
-    axis) around the true drag, against 0.002 m/s² with the midpoint (both measured on the
-    default 20k-sample dataset against the simulator's noise-free drag; the plant's force and
-    motor noise add 0.001 m/s²).  Each output block is expressed in its own frame, consistent
-    with the solver's output map (:func:`nmpcgen.model.apply_output`):
-
-    * ``a_body``: ``R(q)^T r_v`` with ``q`` the attitude of the paired state (the solver adds
-      ``R(q) y`` to ``v'``);
-    * ``a_world``: ``r_v``;
-    * ``alpha_body``: ``r_w`` (body rates are already in the body frame).
-
-Datasets (:class:`Dataset`)
-    ``.npz`` files with the raw tuples, the features ``z`` and labels ``y`` of the config they were
-    collected for, their names, and the provenance (plant and its settings, seed, config sha256,
-    nmpcgen version, ...).  :meth:`Dataset.load` validates every field and names the file and the
-    field in its :class:`DatasetError`.  :meth:`Dataset.for_config` relabels the raw tuples for
-    another residual spec.
-
-Training (:func:`train_mlp`, :func:`train_module`, :func:`fit_gp`)
-    The paper's recipe: N-L-W tanh MLPs, Adam with lr 1e-4, batch 64, MSE on normalised targets,
-    early stopping on a validation split (whole one-second blocks of flight, so that neighbouring,
-    nearly identical samples do not straddle the split).  Two choices the recipe leaves open are
-    made for the small fixed learning rate and the data's unexplained z variance (see
-    :func:`train_module`): the weights are averaged over the steps (moving average, validated and
-    kept), and early stopping watches the geometric mean of the per-output validation MSEs.  The
-    input/output normalisation is set
-    inside the exported model (:meth:`nmpcgen.nets.ResidualMLP.set_normalisation`).  The GP
-    baseline is one sparse GP per output axis (Titsias' variational bound, RBF kernel, inducing
-    points from k-means, hyperparameters and inducing points fit with torch), exported as the
-    TorchScript module :class:`SparseGPResidual`, which the compiler linearises with autograd.
+"""Learning the residual from flight data: collection, labels, datasets and training (MLPs and a sparse-GP
+baseline); behind ``nmpcgen collect`` and ``nmpcgen train``.  How each step works and why: docs/lab.md.
 """
 
 from __future__ import annotations

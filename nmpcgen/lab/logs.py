@@ -1,60 +1,6 @@
-"""Flight logs in and out: residual datasets from recorded flights (``nmpcgen import``), and
-flights written for plotting tools (CSV, ROS 2 bags).
-
-Import (:func:`import_logs`)
-    A log gives time-stamped signals, each at its own rate: position, velocity (optional: then
-    differentiated from the position), attitude, body rates and the rotor commands.  The import
-
-    1. checks every signal (timestamps strictly increasing, no duplicates, finite values, a
-       sample interval at most the control period, no gap longer than :data:`MAX_GAP` control
-       periods) and names the file, topic and field of the first fault;
-    2. aligns time: the common window of all signals, and a control grid ``t_k = t_0 + k dt``
-       that starts at the first command inside it (``dt``: ``--control-dt``, default 0.02 s, the
-       period ``nmpcgen collect`` flies at; it must divide the config's node spacing);
-    3. smooths (and differentiates) the states with a Savitzky–Golay filter (scipy
-       ``savgol_filter``, cubic, window ``--window`` seconds, default :data:`WINDOW`) on a uniform
-       grid at the signal's own median rate, then interpolates them onto the control grid; the
-       quaternion is sign-aligned before and renormalised after;
-    4. takes as the command of step k its time average over ``[t_k, t_k + dt)`` (commands are
-       held from one message to the next), which is the command itself when commands are logged
-       once per control period on the grid;
-    5. labels each step exactly as :func:`nmpcgen.lab.learn.collect` labels simulated flights
-       (:func:`nmpcgen.lab.learn.labels`: the measured state at ``t_{k+1}`` minus the nominal RK4
-       prediction from ``t_k``, over ``dt``, in the residual's output frames, paired with the
-       mid-step features).
-
-    Every log file becomes its own segment of one dataset, which records its config and its
-    source (file names, sha256, format, topics and the filter); the dataset is written only when
-    every file was read (to a temporary name, then renamed).
-
-Formats and frames
-    * ``csv``: a header row and one row per state sample; columns ``t`` [s], ``x, y, z`` [m],
-      ``qw, qx, qy, qz`` (body to world), ``vx, vy, vz`` [m/s] (optional), ``wx, wy, wz`` [rad/s,
-      body], ``u0..u3`` (normalised rotor thrusts in the config's rotor order, the command in
-      effect at that time; empty only in the last row).  nmpcgen's frames: world z up, body z
-      along the thrust.  The columns that :func:`write_flight_csv` adds (``ref_*``, ``status``,
-      ``*_us``) are allowed and not used.
-    * ``ulog`` (PX4, read with pyulog): ``vehicle_local_position`` (``x, y, z, vx, vy, vz``, NED),
-      ``vehicle_attitude`` (``q[0..3]``, FRD body to NED), ``vehicle_angular_velocity``
-      (``xyz[0..2]``, FRD) and ``actuator_motors`` (``control[i]``, normalised thrust) or
-      ``actuator_outputs`` (``output[i]``, PWM, mapped to [0, 1] by ``--pwm-min/--pwm-max``), all
-      by their ``timestamp`` [us].  NED/FRD become nmpcgen's frames by the 180° turn about x:
-      ``(x, y, z) -> (x, -y, -z)``, ``q -> (qw, qx, -qy, -qz)``.  ``--motors i,j,k,l`` picks the
-      log's motor index of each of the config's rotors (default 0,1,2,3).
-    * ``rosbag2`` (read with rosbags): an odometry topic (``nav_msgs/msg/Odometry``, ``--odom-topic``,
-      default ``/odom``; pose in the world frame, twist in the child (body) frame as REP 147 has
-      it, or ``--twist-frame world``) and a command topic (``std_msgs/msg/Float32MultiArray`` or
-      ``Float64MultiArray``, ``--command-topic``, default ``/command``: normalised rotor thrusts,
-      ``--motors`` as above); times are the bag's receive stamps.  ROS's ENU world and FLU body
-      are nmpcgen's frames.
-
-    Rate and thrust setpoints (a collective-thrust-and-body-rates model) are not imported: the
-    config's model must have rotor-thrust inputs.
-
-Export (:func:`write_flight_csv`, :func:`write_flight_rosbag2`)
-    A flown :class:`nmpcgen.lab.experiment.Flight`: states, references, commands, solver statuses
-    and step times, as the CSV above (which ``nmpcgen import --format csv`` reads back) or as a
-    ROS 2 bag with the topics of :data:`BAG_TOPICS`.
+"""Flight logs in and out: residual datasets from recorded flights (``nmpcgen import``: CSV, PX4 ULog,
+ROS 2 bags), and flown flights written as CSV or ROS 2 bags.  The import's steps, the formats and their frames:
+docs/lab.md.
 """
 
 from __future__ import annotations

@@ -1,26 +1,6 @@
-"""The interface between a controller and the thing it controls.
-
-Every simulator in nmpcgen implements :class:`Plant`, and so can a user's own simulator or a
-bridge to real hardware: closed-loop code (:func:`nmpcgen.lab.experiment.fly`, ``nmpcgen collect``,
-``nmpcgen eval``, ``nmpcgen demo``) needs only the three methods below and the ``rng`` attribute.
-Every flight begins with ``reset(x0)`` and continues from the state it returns; each later step
-starts from what the previous ``step`` returned.
-
-Conventions (docs/design.md, "The nominal models"), shared by every plant:
-
-* state ``x`` in R^13: ``[p (3, m, world), q (4, unit quaternion w-x-y-z, body to world),
-  v (3, m/s, world), w (3, rad/s, body rates)]``;
-* input ``u`` in R^4: the four rotor thrusts normalised to ``[0, 1]`` of the airframe's
-  ``max_thrust``, in the rotor order of :class:`nmpcgen.config.Airframe`;
-* times in seconds.
-
-A plant's ``step`` is written in the functional style ``x_next = step(x, u, dt)``: ``x`` is the
-state the caller believes the plant is in (the last value ``reset`` or ``step`` returned).  A
-simulator integrates from it; a hardware bridge may ignore it, apply ``u`` for ``dt`` seconds of
-wall-clock time and return the state it measures.
-
-The helpers :func:`check_state` and :func:`check_input` validate arrays the same way everywhere, so
-that a wrong shape or a NaN fails early with a message naming the argument.
+"""The interface between a controller and the thing it controls: :class:`Plant` (``reset``, ``step``,
+``rng``), which every simulator, a user's own simulator or a hardware bridge implements, and the state and
+input checks every plant shares.  The conventions: docs/lab.md.
 """
 
 from __future__ import annotations

@@ -1,41 +1,5 @@
-"""The paper's simplified quadrotor simulator, and the nominal model in plain numpy.
-
-Model (docs/design.md, "The nominal models" and "The experiments").  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`), input ``u`` =
-normalised rotor thrusts, ``T = max_thrust * u`` [N]:
-
-* ``p' = v``
-* ``q' = 1/2 Lambda(w) q``,
-  ``Lambda(w) = [[0,-wx,-wy,-wz],[wx,0,wz,-wy],[wy,-wz,0,wx],[wz,wy,-wx,0]]``
-* ``v' = R(q) (f_T + f_d + f_n) / m - [0, 0, g]`` with the body-frame thrust
-  ``f_T = [0, 0, sum(T)]``
-* ``w' = J^-1 (tau + tau_n - w x J w)``,
-  ``tau = [sum(T * rotor_y), -sum(T * rotor_x), sum(T * yaw_coeff)]``
-
-``R(q)`` is evaluated with the polynomial ``R = [[1-2(y²+z²), 2(xy-wz), 2(xz+wy)], [2(xy+wz),
-1-2(x²+z²), 2(yz-wx)], [2(xz-wy), 2(yz+wx), 1-2(x²+y²)]]``: the body-to-world rotation for a unit
-quaternion (and the same formula the paper's code uses for the non-unit quaternions of the inner
-RK4 stages).
-
-The nominal model (:func:`nominal_dynamics`) has no ``f_d``, ``f_n``, ``tau_n``.  The simulator
-(:class:`SimplifiedSim`) adds, each switchable on its own:
-
-* **drag**: body-frame force ``f_d = -c_q * v_B * |v_B| - diag(c_l) v_B`` with ``v_B = R(q)^T v``,
-  ``c_q = 0.08`` kg/m and ``c_l = (0.3, 0.3, 0)`` kg/s (so ``a_d = f_d / m``, rotated to world);
-* **force and torque noise**: ``f_n``, ``tau_n`` drawn from ``N(0, 0.005²)`` [N], [N m] per axis,
-  once per integration substep, in the body frame (isotropic, so the world-frame distribution is
-  the same);
-* **motor noise**: once per substep and rotor, ``u_applied = clip(u - e, 0, 1)`` with
-  ``e ~ N(0.1 (u / 1.3)², (0.02 sqrt(u))²)``.
-
-Integration: classic RK4 with substep 0.5 ms (configurable), inputs and noise held over a
-substep, quaternion renormalised after every substep.  Commands are saturated to ``[0, 1]``
-before the motor noise is applied, as real motors would.
-
-The inner loop runs on Python floats: for a 13-dimensional state that is several times faster than
-numpy on tiny arrays (a 20 ms control step, 40 substeps, takes well under 2 ms), while the noise is
-drawn for all substeps of a step at once.  The same component-wise derivative function serves the
-vectorised numpy entry points (:func:`nominal_dynamics`, :meth:`SimplifiedSim.derivative`), which
-accept any batch of states.
+"""The paper's simplified quadrotor simulator (:class:`SimplifiedSim`: drag, force and torque noise, motor
+noise, RK4 substeps) and the nominal model in plain numpy.  The equations and the disturbances: docs/lab.md.
 """
 
 from __future__ import annotations

@@ -1,43 +1,6 @@
 """A reference given as a table: :class:`TabulatedTrajectory`, read from CSV by
-:func:`read_trajectory_csv` (``nmpcgen eval --trajectory FILE.csv``).
-
-CSV columns (a header row names them; the order is free; one row per sample; SI units):
-
-=================  ==========================================================  ========
-column             meaning                                                     needed
-=================  ==========================================================  ========
-``t``              time [s], strictly increasing (shifted so the first is 0)   yes
-``x, y, z``        position [m], world frame (z up)                            yes
-``vx, vy, vz``     velocity [m/s], world frame                                 optional (all three)
-``ax, ay, az``     acceleration [m/s²], world frame (needs the velocity)       optional (all three)
-``yaw``            heading [rad], ZYX yaw of the body x axis                   optional
-=================  ==========================================================  ========
-
-At least 6 rows.  Lines starting with ``#`` are comments.  Any other column is an error (nothing
-in a file is silently ignored).
-
-Smooth derivatives (scipy splines):
-
-* position only: the quintic interpolating B-spline through the positions
-  (``scipy.interpolate.make_interp_spline``, k = 5, not-a-knot ends), four times continuously
-  differentiable, so velocity to snap come from the spline analytically;
-* with velocity (and acceleration): the piecewise quintic Hermite polynomial
-  (``scipy.interpolate.BPoly.from_derivatives``) that matches position, velocity and acceleration
-  at every sample; a missing acceleration column is the derivative of the quintic interpolating
-  spline of the velocities.  Position to acceleration are then continuous, and jerk and snap
-  (which set the reference body rates and torques) are those of each piece;
-* ``yaw``: unwrapped, then its quintic interpolating spline gives yaw rate and acceleration.
-
-Attitude and inputs come from differential flatness as for every other reference
-(:func:`nmpcgen.lab.trajectories.flat_reference`): without a ``yaw`` column the heading rule
-``heading`` (default ``"zero_rate"``, no rotation about body z); with one, the body x axis is
-kept in the vertical plane at that yaw (``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)``),
-and body rates, angular accelerations and rotor thrusts follow from ψ, ψ', ψ'' and the position
-derivatives in closed form.  Outside ``[0, duration]`` the reference hovers at the first / last
-position.
-
-Bad files raise :class:`nmpcgen.errors.ConfigError` (exit code 2) naming the file, the column or
-row and what was expected.
+:func:`read_trajectory_csv` (``nmpcgen eval --trajectory FILE.csv``).  The columns, the derivatives and the
+heading: docs/lab.md.
 """
 
 from __future__ import annotations

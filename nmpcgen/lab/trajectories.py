@@ -1,52 +1,6 @@
-"""Reference trajectories with full state and input references from differential flatness.
-
-Every trajectory is a :class:`Trajectory`: a flat output (the position) with analytic derivatives
-up to snap, plus a heading rule, from which :func:`flat_reference` computes the whole reference:
-
-* attitude: thrust direction ``z_B = (a + g e_z) / |a + g e_z|``, and about it
-
-  - ``heading="yaw0"`` (default): ZYX yaw exactly 0, i.e. the body x axis in the world x-z plane
-    (``x_B ∝ e_y × z_B``, ``y_B = z_B × x_B``); quaternion from ``R = [x_B y_B z_B]``, ``q_w >= 0``;
-  - ``heading="zero_rate"``: no rotation about the body z axis (``w_z = 0``), as in the paper's
-    code for its non-yawing references: the shortest-arc tilt from vertical, then a twist about
-    body z by ``psi(t) = -∫ w_tilt,z dt`` (so the heading drifts over a run);
-
-  Holding yaw at 0 while the thrust axis sweeps round at large tilt needs a body z rate that
-  oscillates, and the yaw torque ``yaw_coeff`` provides is small: with the paper's airframe the
-  ``"yaw0"`` reference inputs leave [0, 1] on the 5 m circle from about v_avg = 4.5 m/s, where the
-  ``"zero_rate"`` ones stay inside up to the collective-thrust limit.
-* body rates and angular accelerations: ``[w]x = R^T R'`` and ``[w']x = antisym(R^T R'')``, with
-  ``R'``, ``R''`` propagated analytically from jerk and snap (no finite differences);
-* inputs: collective thrust ``m |a + g e_z|`` and torques ``tau = J w' + w x J w``, turned into
-  the four rotor thrusts by solving the 4x4 allocation, normalised by ``max_thrust``.  They are
-  NOT clipped to [0, 1]: a reference that asks for more than the motors give shows it.
-
-Shapes (radius ``r``, height ``z``, angle ``theta(t)``, docs/design.md, "The experiments"):
-
-* :class:`Circle`: ``x = r sin(theta), y = r cos(theta)``, starting at ``(0, r, z)``;
-* :class:`Lemniscate`: ``x = r cos(theta), y = r sin(theta) cos(theta)``, starting at ``(r, 0, z)``.
-
-Speed profile (:class:`AngleProfile`), the angular acceleration ``theta''(t)`` in five phases with
-``alpha = a / r`` and ``a = 0.25 v_max``:
-
-1. ``RAMP_TIME`` = 2 s ramp ``alpha sin²(pi tau / (2 RAMP_TIME))`` from 0 up to ``alpha``;
-2. constant ``alpha`` for ``coast`` seconds;
-3. ``TRANSITION_TIME`` = 4 s transition ``alpha cos(pi tau / TRANSITION_TIME)`` down to ``-alpha``;
-4. constant ``-alpha`` for ``coast`` seconds;
-5. 2 s ramp ``-alpha cos²(pi tau / (2 RAMP_TIME))`` back to 0, which leaves the vehicle at rest.
-
-``coast`` is chosen so that the peak *path* speed ``max_t |p'(t)|`` equals ``v_max``: on the circle
-that is ``r max theta' = v_max``, which gives ``coast = 1/0.25 - RAMP_TIME/2 - TRANSITION_TIME/pi``
-= 3 - 4/pi ≈ 1.727 s for every ``v_max`` (total 14 - 8/pi ≈ 11.45 s).  On the lemniscate the path
-speed is ``r theta' sqrt(sin²theta + cos²2theta)``, so ``coast`` is found numerically (the paper's
-code instead fixes ``coast`` = 2 s and reads ``v_max`` as ``r max theta'``; its circle then peaks at
-1.07 ``v_max``).  Each trajectory reports its measured average speed :attr:`Trajectory.v_avg` =
-path length / duration; :meth:`AngleTrajectory.from_v_avg` finds the ``v_max`` that gives a
-requested ``v_avg`` (the paper's tables are indexed by ``v_avg``).  On the 5 m circle
-``v_avg = 0.475 v_max``; at v_avg = 12 m/s that asks for 25 m/s and 127 m/s² of centripetal
-acceleration, beyond the 80 N of the paper's airframe whatever the attitude.
-
-Outside ``[0, duration]`` every trajectory is hover at its first / last point.  Units: m, s, rad.
+"""Reference trajectories (circle, lemniscate and their speed profile) with full state and input references
+from differential flatness (:func:`flat_reference`).  The flatness map, the shapes and the speed profile:
+docs/lab.md.
 """
 
 from __future__ import annotations
