@@ -71,3 +71,35 @@ def test_internal_imports_use_the_new_paths():
     assert r.returncode == 0, r.stderr
     n, warned = r.stdout.strip().split(" ", 1)
     assert int(n) > 60 and warned == "[]", r.stdout
+
+
+def test_readme_layout_table_matches_the_tree():
+    """README's layout table names every tracked top-level folder, every module of the package (the top-level ones
+    by file, the subpackages' in their folder's row) and nothing that is not there."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    table = text[text.index("## Layout\n") : text.index("## The generated artefact\n")]
+    rows = {}
+    for line in table.splitlines():
+        if line.startswith("| `"):
+            path = line.split("|")[1]
+            rows[path] = line
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if tracked.returncode != 0:
+        pytest.skip("needs the git checkout to list the tracked files")
+    folders = {f.split("/")[0] for f in tracked.stdout.splitlines() if "/" in f}
+    for folder in sorted(folders):
+        assert any(f"`{folder}/" in path for path in rows), f"README's layout table lacks {folder}/"
+    named = " ".join(rows)
+    for mod in sorted((ROOT / "nmpcgen").glob("*.py")):
+        assert f"`nmpcgen/{mod.name}`" in named or f"`{mod.name}`" in named, f"README's layout table lacks {mod.name}"
+    for sub in ("lab", "bench", "bench/scaling"):
+        row = next(r for p, r in rows.items() if f"`nmpcgen/{sub.split('/')[0]}/`" in p)
+        for mod in sorted((ROOT / "nmpcgen" / sub).glob("*.py")):
+            if mod.stem != "__init__":
+                assert re.search(rf"`{mod.stem}`", row), f"README's nmpcgen/{sub.split('/')[0]}/ row lacks {mod.stem}"
+    for path in rows:
+        for name in re.findall(r"`([^`]+)`", path):  # `nmpcgen/x.py`, then its neighbours by file name
+            there = (ROOT / name.rstrip("/")).exists() or (ROOT / "nmpcgen" / name).exists()
+            assert there, f"README's layout table names {name}, which is not in the tree"
