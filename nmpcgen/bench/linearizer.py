@@ -16,12 +16,22 @@ from typing import Final, Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .. import nets
 from ..layout import SlotLayout
-from ..residual import _AFFINE_KINDS, Linearizer, _Op, _affine, _chain, make_linearizer, model_device, model_dtype
+from ..residual import (
+    _AFFINE_KINDS,
+    _TAYLOR_ACTIVATIONS,
+    Linearizer,
+    _Op,
+    _affine,
+    _chain,
+    _compose,
+    make_linearizer,
+    model_device,
+    model_dtype,
+)
 
 SIZES = ((2, 16), (3, 32), (5, 128), (12, 128), (20, 512))
 RESULTS = Path("benchmarks") / "results" / "linearizer.md"
@@ -30,7 +40,8 @@ TARGET_S = 0.001
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# the old implementation: nmpcgen/residual.py at commit a79f9ea, verbatim but for the class names
+# the old implementation: nmpcgen/residual.py at commit a79f9ea, but for the class names and the activations'
+# functions (f, f', f''), which are nmpcgen.residual's (the same functions)
 
 
 class _OldTaylorAffine(nn.Module):
@@ -53,135 +64,48 @@ class _OldTaylorAffine(nn.Module):
 
 
 class _OldTaylorActivation(nn.Module):
-    """Elementwise s = f(h): T' = f'(h) T and S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l.
+    """Elementwise s = f(h): T' = f'(h) T and S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l, the old updates (new
+    tensors per op) around the activation ``act`` of :mod:`nmpcgen.residual`, whose ``value``, ``scale`` and
+    ``curvature`` (f, g f', f'') are the same functions the old classes had."""
 
-    Subclasses define ``value(h) = f(h)``, ``scale(g, h, s) = g * f'(h)`` (torch's fused backward kernels, one
-    op instead of three; they match autograd's derivative conventions, e.g. relu'(0) = 0) and
-    ``curvature(h, s) = f''(h)``, where ``s = f(h)``."""
-
-    def value(self, h: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        raise NotImplementedError
+    def __init__(self, act: nn.Module):
+        super().__init__()
+        self.act = act
 
     def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
-        s = self.value(a)
-        return s, self.scale(T, a, s)
+        s = self.act.value(a)
+        return s, self.act.scale(T, a, s)
 
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)
+        s = self.act.value(a)
         TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), torch.addcmul(self.scale(S, a, s), self.curvature(a, s), TT)
+        return s, self.act.scale(T, a, s), torch.addcmul(self.act.scale(S, a, s), self.act.curvature(a, s), TT)
 
 
 class _OldTaylorTanh(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return torch.tanh(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.tanh_backward(g, s)  # g (1 - s^2)
-
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         # f'' = -2 s f', so f' S + f'' TT = f' (S - 2 s TT): fewer kernels than the generic form
         s = torch.tanh(a)
         TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, s, TT, value=-2.0), a, s)
+        return s, self.act.scale(T, a, s), self.act.scale(torch.addcmul(S, s, TT, value=-2.0), a, s)
 
 
 class _OldTaylorSigmoid(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return torch.sigmoid(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.sigmoid_backward(g, s)  # g s (1 - s)
-
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         # f'' = (1 - 2 s) f', so f' S + f'' TT = f' (S + (1 - 2 s) TT)
         s = torch.sigmoid(a)
         TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, 1.0 - 2.0 * s, TT), a, s)
+        return s, self.act.scale(T, a, s), self.act.scale(torch.addcmul(S, 1.0 - 2.0 * s, TT), a, s)
 
 
 class _OldTaylorReLU(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return torch.relu(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.threshold_backward(g, h, 0.0)  # g where h > 0, else 0
-
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)  # no curvature term
-        return s, self.scale(T, a, s), self.scale(S, a, s)
+        s = self.act.value(a)  # no curvature term
+        return s, self.act.scale(T, a, s), self.act.scale(S, a, s)
 
 
-class _OldTaylorELU(_OldTaylorActivation):
-    alpha: Final[float]
-
-    def __init__(self, alpha: float):
-        super().__init__()
-        self.alpha = alpha
-
-    def value(self, h: Tensor) -> Tensor:
-        return F.elu(h, self.alpha)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.elu_backward(g, self.alpha, 1.0, 1.0, False, h)
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        return torch.where(h > 0, torch.zeros_like(h), self.alpha * torch.exp(h))
-
-
-class _OldTaylorSoftplus(_OldTaylorActivation):
-    # torch's Softplus is the identity where beta * h > threshold: there f' = 1 and f'' = 0
-    beta: Final[float]
-    threshold: Final[float]
-
-    def __init__(self, beta: float, threshold: float):
-        super().__init__()
-        self.beta = beta
-        self.threshold = threshold
-
-    def value(self, h: Tensor) -> Tensor:
-        return F.softplus(h, self.beta, self.threshold)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.softplus_backward(g, h, self.beta, self.threshold)
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        bh = self.beta * h
-        sig = torch.sigmoid(bh)
-        return torch.where(bh > self.threshold, torch.zeros_like(h), self.beta * sig * (1.0 - sig))
-
-
-class _OldTaylorSiLU(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return F.silu(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.silu_backward(g, h)
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        sig = torch.sigmoid(h)
-        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)  # s'(2 + h (1 - 2 sig))
-
-
-_OLD_TAYLOR_ACTIVATIONS = {
-    "tanh": _OldTaylorTanh,
-    "sigmoid": _OldTaylorSigmoid,
-    "relu": _OldTaylorReLU,
-    "elu": _OldTaylorELU,
-    "softplus": _OldTaylorSoftplus,
-    "silu": _OldTaylorSiLU,
-}
-
-
-def _old_compose(inner: tuple[Tensor, Tensor], outer: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-    """outer(inner(x)) of two affine maps (W, b)."""
-    return outer[0] @ inner[0], outer[0] @ inner[1] + outer[1]
+#: the old update of each activation (tanh, sigmoid and ReLU had their own second-order forms)
+_OLD_UPDATES = {"tanh": _OldTaylorTanh, "sigmoid": _OldTaylorSigmoid, "relu": _OldTaylorReLU}
 
 
 def _old_taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device) -> list[nn.Module]:
@@ -190,10 +114,13 @@ def _old_taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device
     modules: list[nn.Module] = []
     for affine, group in itertools.groupby(ops, key=lambda op: op.kind in _AFFINE_KINDS):
         if affine:
-            W, b = functools.reduce(_old_compose, map(_affine, group))
+            W, b = functools.reduce(_compose, map(_affine, group))
             modules.append(_OldTaylorAffine(W.to(device, dtype), b.to(device, dtype)))
         else:
-            modules += [_OLD_TAYLOR_ACTIVATIONS[op.kind](**op.params) for op in group]
+            modules += [
+                _OLD_UPDATES.get(op.kind, _OldTaylorActivation)(_TAYLOR_ACTIVATIONS[op.kind](**op.params))
+                for op in group
+            ]
     return modules
 
 
