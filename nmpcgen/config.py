@@ -171,15 +171,22 @@ def _check_keys(table: Mapping[str, Any], allowed, prefix: str) -> None:
         )
 
 
-def _number(value, where: str, *, lo=None, hi=None, lo_open=False, integer=False) -> float:
+def _number(value, where: str, *, lo=None, hi=None, lo_open=False, hi_open=False, integer=False) -> float:
+    """``value`` as a finite float (or int) in the range; ConfigError naming ``where`` otherwise (the config's and
+    the ``[[constraints]]`` tables' one check of a number)."""
     kind = "an integer" if integer else "a number"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
         raise ConfigError(f"{where}: expected {kind}, got {type(value).__name__} {value!r}")
     if not math.isfinite(value):
         raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-    bad = (lo is not None and (value <= lo if lo_open else value < lo)) or (hi is not None and value > hi)
+    bad = (lo is not None and (value <= lo if lo_open else value < lo)) or (
+        hi is not None and (value >= hi if hi_open else value > hi)
+    )
     if bad:
-        rng = f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+        rng = (
+            f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, "
+            f"{hi if hi is not None else 'inf'}{')' if hi_open else ']'}"
+        )
         raise ConfigError(f"{where}: value {value!r} is out of range; expected {kind} in {rng}")
     return int(value) if integer else float(value)
 

@@ -36,6 +36,7 @@ import re
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from .config import _number, _vector
 from .errors import ConfigError
 
 #: Stands in for an absent bound in the generated C (finite, so no inf - inf can arise).
@@ -66,30 +67,6 @@ def state_names(model: str, spec=None) -> tuple:
     if names:
         return tuple(names)
     return STATE_NAMES.get(model) or tuple(f"x{i}" for i in range(spec.nx))
-
-
-def _num(value, where, *, lo=None, hi=None, lo_open=False, hi_open=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-    if (lo is not None and (value <= lo if lo_open else value < lo)) or (
-        hi is not None and (value >= hi if hi_open else value > hi)
-    ):
-        rng = (
-            f"{'(' if lo_open else '['}{lo if lo is not None else '-inf'}, "
-            f"{hi if hi is not None else 'inf'}{')' if hi_open else ']'}"
-        )
-        raise ConfigError(f"{where}: value {value!r} is out of range; expected a number in {rng}")
-    return float(value)
-
-
-def _vec(value, where, n, **kw) -> tuple:
-    if not isinstance(value, (list, tuple)):
-        raise ConfigError(f"{where}: expected a list of {n} numbers, got {type(value).__name__} {value!r}")
-    if len(value) != n:
-        raise ConfigError(f"{where}: expected a list of {n} numbers, got {len(value)}: {list(value)!r}")
-    return tuple(_num(v, f"{where}[{i}]", **kw) for i, v in enumerate(value))
 
 
 @dataclass(frozen=True)
@@ -208,8 +185,8 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
                         f"{w}.{key}: missing; a soft constraint needs the slack weights l1 (exact "
                         f"L1 penalty) and l2 (quadratic), both > 0"
                     )
-            l1 = _num(c["l1"], f"{w}.l1", lo=0, lo_open=True)
-            l2 = _num(c["l2"], f"{w}.l2", lo=0, lo_open=True)
+            l1 = _number(c["l1"], f"{w}.l1", lo=0, lo_open=True)
+            l2 = _number(c["l2"], f"{w}.l2", lo=0, lo_open=True)
         else:
             for key in ("l1", "l2"):
                 if key in c:
@@ -259,7 +236,7 @@ def _params(kind, c, w, model, spec) -> tuple:
                 v = c[side]
                 if isinstance(v, (int, float)) and not isinstance(v, bool) and len(st) == 1:
                     v = [v]
-                p[side] = _vec(v, f"{w}.{side}", len(st))
+                p[side] = _vector(v, f"{w}.{side}", len(st))
         if "min" in p and "max" in p:
             for j, (lo, hi) in enumerate(zip(p["min"], p["max"])):
                 if not lo < hi:
@@ -269,12 +246,12 @@ def _params(kind, c, w, model, spec) -> tuple:
     elif kind == "tilt":
         if getattr(spec, "quaternion", None) is None:
             raise ConfigError(f"{w}.kind: 'tilt' needs an attitude quaternion, which model {model!r} does not have")
-        p["max_deg"] = _num(c["max_deg"], f"{w}.max_deg", lo=0, hi=180, lo_open=True, hi_open=True)
+        p["max_deg"] = _number(c["max_deg"], f"{w}.max_deg", lo=0, hi=180, lo_open=True, hi_open=True)
     elif kind == "speed":
-        p["max"] = _num(c["max"], f"{w}.max", lo=0, lo_open=True)
+        p["max"] = _number(c["max"], f"{w}.max", lo=0, lo_open=True)
     else:
-        p["centre"] = _vec(c["centre"], f"{w}.centre", 3 if kind == "sphere" else 2)
-        p["radius"] = _num(c["radius"], f"{w}.radius", lo=0, lo_open=True)
+        p["centre"] = _vector(c["centre"], f"{w}.centre", 3 if kind == "sphere" else 2)
+        p["radius"] = _number(c["radius"], f"{w}.radius", lo=0, lo_open=True)
     return tuple(sorted(p.items()))
 
 
@@ -404,14 +381,14 @@ class ConstraintLayout:
                     "offset": o,
                     "size": n,
                     "default": list(d),
-                    "range": [_json_num(rng[0]), _json_num(rng[1])],
+                    "range": [_json_number(rng[0]), _json_number(rng[1])],
                 }
                 for ci, f, o, n, d, rng in self.params
             ],
         }
 
 
-def _json_num(v):
+def _json_number(v):
     return None if math.isinf(v) else v
 
 
