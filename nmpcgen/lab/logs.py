@@ -20,6 +20,7 @@ import numpy as np
 from .. import __version__
 from ..config import Config
 from ..errors import ConfigError
+from .tabulated import csv_rows
 
 __all__ = [
     "Signal",
@@ -169,11 +170,7 @@ def read_csv_log(path, *, motors=None) -> FlightLog:
     """A CSV flight log (columns in the module docstring)."""
     path = Path(path)
     where = f"log {path}"
-    try:
-        with open(path, newline="") as fh:
-            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise LogError(f"{where}: not a readable CSV file ({type(exc).__name__}: {exc})") from None
+    rows = csv_rows(path, where, LogError)
     if not rows:
         raise LogError(f"{where}: empty; expected a header row with columns {', '.join(CSV_COLUMNS)}")
     header = [h.strip() for h in rows[0]]

@@ -53,7 +53,7 @@ def check_state(x, name: str = "x") -> np.ndarray:
     """Return ``x`` as a float array of shape (13,); raise :class:`ValueError` naming ``name`` if
     it has another shape or a non-finite entry, or if its quaternion part is far from unit norm
     (more than 1e-3 off).  The returned copy has its quaternion normalised."""
-    arr = _finite_vector(x, name, NX, "[p(3), q(4, w-x-y-z), v(3), w(3)]")
+    arr = finite_array(x, name, NX, "[p(3), q(4, w-x-y-z), v(3), w(3)]")
     norm = float(np.linalg.norm(arr[QUAT]))
     if abs(norm - 1.0) > 1e-3:
         raise ValueError(
@@ -68,19 +68,28 @@ def check_input(u, name: str = "u", n: int = NU) -> np.ndarray:
     """Return ``u`` as a float array of shape (n,) (default 4 rotors); raise :class:`ValueError`
     naming ``name`` if it has another shape or a non-finite entry.  The range is not checked here:
     plants saturate their inputs to ``[0, 1]`` as real motors do."""
-    return _finite_vector(u, name, n, "normalised rotor thrusts")
+    return finite_array(u, name, n, "normalised rotor thrusts")
 
 
-def _finite_vector(value, name: str, n: int, what: str) -> np.ndarray:
+def finite_array(value, name: str, n: int, what: str, batch: bool = False) -> np.ndarray:
+    """``value`` as a float array of shape (n,) (a copy), or with ``batch`` of shape (..., n) (no copy where it
+    already is one); :class:`ValueError` naming ``name`` and ``what`` for another shape or a non-finite entry.
+    Every plant's and the simulator's array check."""
+    shape = f"(..., {n})" if batch else f"({n},)"
     try:
-        arr = np.array(value, dtype=float)
+        arr = np.asarray(value, dtype=float) if batch else np.array(value, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(
-            f"{name}: expected an array of shape ({n},) ({what}), got {type(value).__name__} {value!r}"
+            f"{name}: expected an array of shape {shape} ({what}), got {type(value).__name__} {value!r}"
         ) from None
-    if arr.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},) ({what}), got shape {arr.shape}")
+    if (arr.ndim == 0 or arr.shape[-1] != n) if batch else arr.shape != (n,):
+        raise ValueError(f"{name}: expected shape {shape} ({what}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
+        if batch:
+            raise ValueError(
+                f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
+                f"non-finite entries, e.g. {float(arr[~np.isfinite(arr)].flat[0])!r}"
+            )
         bad = np.flatnonzero(~np.isfinite(arr))
         raise ValueError(
             f"{name}: expected finite values, got {float(arr[bad[0]])!r} at index {bad[0]} of {arr.tolist()}"

@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from ..config import Airframe
-from .plant import NU, NX, check_input, check_state
+from .plant import NU, NX, check_input, check_state, finite_array
 
 __all__ = [
     "SimplifiedSim",
@@ -118,20 +118,7 @@ def _xdot(s, thrust, ax, ay, az, fx, fy, fz, drag, gyro, g):
 
 
 def _batch(value, name: str, n: int, what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"{name}: expected an array of shape (..., {n}) ({what}), got {type(value).__name__} {value!r}"
-        ) from None
-    if arr.ndim == 0 or arr.shape[-1] != n:
-        raise ValueError(f"{name}: expected shape (..., {n}) ({what}), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(
-            f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
-            f"non-finite entries, e.g. {float(arr[~np.isfinite(arr)].flat[0])!r}"
-        )
-    return arr
+    return finite_array(value, name, n, what, batch=True)
 
 
 def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:

@@ -166,17 +166,23 @@ def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
     return np.concatenate([d[0], q, d[1], w], axis=-1), u
 
 
+def csv_rows(path, where: str, error: type[ConfigError] = ConfigError) -> list[list[str]]:
+    """The rows of a CSV file (a reference here, a flight log in :mod:`nmpcgen.lab.logs`) but the empty ones and the
+    comments (``#``); ``error`` naming ``where`` if the file cannot be read as CSV."""
+    try:
+        with open(path, newline="") as fh:
+            return [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise error(f"{where}: not a readable CSV file ({type(exc).__name__}: {exc})") from None
+
+
 def read_trajectory_csv(path, airframe: Airframe | None = None, heading: str = "zero_rate") -> TabulatedTrajectory:
     """Read a CSV reference (columns in the module docstring) into a :class:`TabulatedTrajectory`."""
     path = Path(path)
     where = f"trajectory {path}"
     if not path.is_file():
         raise ConfigError(f"{where}: file not found")
-    try:
-        with open(path, newline="") as fh:
-            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ConfigError(f"{where}: not a readable CSV file ({type(exc).__name__}: {exc})") from None
+    rows = csv_rows(path, where)
     if not rows:
         raise ConfigError(
             f"{where}: empty; expected a header row with columns {', '.join(REQUIRED)} "
