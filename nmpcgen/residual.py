@@ -1002,6 +1002,23 @@ def set_threads(n: int) -> None:
     torch.set_num_threads(int(n))
 
 
+def checked_call(z, out, n_in: int, nslot: int) -> np.ndarray:
+    """The arguments of a linearizer call: ``z`` as float64 (N, n_in), ``out`` None or a writeable C-contiguous
+    float64 (N, nslot) array; :class:`ValueError` naming the argument otherwise."""
+    z = np.asarray(z, dtype=np.float64)
+    if z.ndim != 2 or z.shape[1] != n_in:
+        raise ValueError(f"z must have shape (N, {n_in}), got {z.shape}")
+    if out is not None:
+        if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], nslot):
+            raise ValueError(
+                f"out must be a float64 array of shape {(z.shape[0], nslot)}, got "
+                f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
+            )
+        if not (out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError("out must be C-contiguous and writeable")
+    return z
+
+
 class Linearizer:
     """numpy front end of a linearizer module from :func:`make_linearizer` (or a file it was saved to).
 
@@ -1044,17 +1061,7 @@ class Linearizer:
         return self.layout.nslot
 
     def __call__(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        z = np.asarray(z, dtype=np.float64)
-        if z.ndim != 2 or z.shape[1] != self.layout.n_in:
-            raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
-        if out is not None:
-            if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
-                raise ValueError(
-                    f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
-                    f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
-                )
-            if not (out.flags.c_contiguous and out.flags.writeable):
-                raise ValueError("out must be C-contiguous and writeable")
+        z = checked_call(z, out, self.layout.n_in, self.nslot)
         # torch views of the arrays of the last call, reused when the caller passes the same arrays again (the
         # solver does, every step): only for a contiguous z, whose view then sees its new contents
         zc = self._z_cache

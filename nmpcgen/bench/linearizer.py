@@ -28,6 +28,7 @@ from ..residual import (
     _affine,
     _chain,
     _compose,
+    checked_call,
     make_linearizer,
     model_device,
     model_dtype,
@@ -182,24 +183,14 @@ def old_linearizer(model: nn.Module, order: int, n_in: int, n_out: int) -> torch
 
 
 class _OldLinearizer:
-    """The old ``Linearizer.__call__`` (verbatim, checks included): the module in grad mode, new torch views of
+    """The old ``Linearizer.__call__`` (its checks are nmpcgen.residual's, the same code): the module in grad mode, new torch views of
     the arrays every call."""
 
     def __init__(self, module, layout: SlotLayout):
         self.module, self.layout, self.nslot = module, layout, layout.nslot
 
     def __call__(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        z = np.asarray(z, dtype=np.float64)
-        if z.ndim != 2 or z.shape[1] != self.layout.n_in:
-            raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
-        if out is not None:
-            if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
-                raise ValueError(
-                    f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
-                    f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
-                )
-            if not (out.flags.c_contiguous and out.flags.writeable):
-                raise ValueError("out must be C-contiguous and writeable")
+        z = checked_call(z, out, self.layout.n_in, self.nslot)
         with torch.enable_grad():
             slots = self.module(torch.from_numpy(np.ascontiguousarray(z)))
         if out is None:
