@@ -19,70 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-C_HARNESS = r"""/* timing harness of the soak benchmark: the C example's replay loop with a clock around each step */
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-#include "@P@_nmpc.h"
-
-static double now_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
-}
-
-int main(int argc, char **argv)
-{
-    FILE *f;
-    int hdr[2], T, steps, i;
-    long per;
-    double *data, *times, u0[@U@_NU], x0[@U@_NX];
-    @P@_nmpc_t *s = NULL;
-    if (argc != 4 || !(f = fopen(argv[1], "rb")))
-        return 2;
-    if (fread(hdr, sizeof(int), 2, f) != 2)
-        return 2;
-    T = hdr[0];
-    steps = atoi(argv[2]);
-    per = (long)(@U@_N + 1) * @U@_NY + (long)@U@_N * @U@_NSLOT + @U@_NX;
-    data = malloc(sizeof(double) * (size_t)(@U@_NX + T * per));
-    times = malloc(sizeof(double) * (size_t)steps);
-    if (!data || !times || fread(data, sizeof(double), (size_t)(@U@_NX + T * per), f) != (size_t)(@U@_NX + T * per))
-        return 2;
-    fclose(f);
-    if (@P@_nmpc_create(&s) != 0)
-        return 2;
-    for (i = 0; i < steps; ++i) {
-        const int t = i % T;
-        const double *row = data + @U@_NX + (long)t * per;
-        double t0, t1;
-        int k;
-        if (t == 0)
-            @P@_nmpc_reset(s, data);
-        for (k = 0; k < @U@_NX; ++k)
-            x0[k] = row[per - @U@_NX + k];
-        t0 = now_ns();
-        @P@_nmpc_set_reference(s, row);
-        if (@U@_NSLOT > 0)
-            @P@_nmpc_set_residual(s, row + (@U@_N + 1) * @U@_NY);
-        @P@_nmpc_prepare(s);
-        @P@_nmpc_feedback(s, x0, u0);
-        t1 = now_ns();
-        @P@_nmpc_shift(s);
-        times[i] = (t1 - t0) * 1e-3;
-    }
-    f = fopen(argv[3], "wb");
-    if (!f || fwrite(times, sizeof(double), (size_t)steps, f) != (size_t)steps)
-        return 2;
-    fclose(f);
-    @P@_nmpc_free(s);
-    free(data);
-    free(times);
-    return 0;
-}
-"""
+from ..templating import render_template
 
 
 def stats(times_us) -> dict:
@@ -136,7 +73,7 @@ def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
             parts += [flight.yref[t].ravel(), flight.slots[t].ravel(), flight.x0[t]]
         np.concatenate(parts).astype(np.float64).tofile(f)
     src = work / "soak_loop.c"
-    src.write_text(C_HARNESS.replace("@P@", name).replace("@U@", name.upper()))
+    src.write_text(render_template("bench/latency_harness.c.j2", p=name, P=name.upper()))
     exe = work / "soak_loop"
     from ..build import MODULE_FP_FLAGS, _arch_flags, compiler
 
