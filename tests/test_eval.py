@@ -198,7 +198,7 @@ def test_markdown_layout_and_target_checks():
     header = next(line for line in md.splitlines() if line.startswith("| model |"))
     assert header.count("|") == 15 + 1  # model, 10 speeds, 4 step columns
     assert "| N-3-32 |" in md and "| GP-20 |" in md and "n/a" in md and "- a note" in md
-    checks = dict((text, ok) for ok, text in evaluate.target_checks(cells))
+    checks = {c.target: c.ok for c in evaluate.target_checks(cells)}
     assert any("N-3-32 on the circle at 12" in t and ok for t, ok in checks.items())
     assert any("N-3-32 <= GP-20 on the circle at 12" in t and not ok for t, ok in checks.items())
     assert all(ok for t, ok in checks.items() if t.startswith("Perfect"))

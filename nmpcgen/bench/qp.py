@@ -20,6 +20,7 @@ import numpy as np
 
 from ..lab.experiment import CONTROL_DT
 from ..templating import render_template
+from .reporting import pyplot, save_figure
 from .machine import cpu_model, pin_single_core
 
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
@@ -471,10 +472,7 @@ def results_table(records: list[dict]) -> list[str]:
 
 
 def write_plot(records: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(11, 4.2), sharey=True)
     colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3"}
@@ -501,8 +499,7 @@ def write_plot(records: list[dict], path: Path) -> None:
     axes[0].set_ylabel("time per step [µs]")
     axes[-1].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def time_cli_build(N: int, work: Path) -> dict:

@@ -21,10 +21,9 @@ import numpy as np
 def plot_comparison(flights: dict, path, title: str = "") -> Path:
     """One PNG: the reference and every flown path (top view), and every flight's position error
     over time.  ``flights`` maps a label to a :class:`nmpcgen.lab.experiment.Flight` (same reference)."""
-    import matplotlib
+    from ..bench.reporting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
     first = next(iter(flights.values()))
@@ -52,10 +51,7 @@ def plot_comparison(flights: dict, path, title: str = "") -> Path:
     b.legend(fontsize=8)
     b.set_title("position error over time")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    path = save_figure(fig, path, dpi=90)
     return path
 
 

@@ -28,6 +28,7 @@ from ..errors import ConfigError, ModelError
 from .learn import command_line
 from .experiment import CONTROL_DT
 from .sim import SimplifiedSim
+from ..bench.reporting import TargetCheck
 
 __all__ = [
     "SPEEDS",
@@ -778,7 +779,7 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
         )
     checks = target_checks(cells)
     if checks:
-        out += ["", "## Targets", ""] + [f"- {'PASS' if ok else 'MISS'}: {text}" for ok, text in checks]
+        out += ["", "## Targets", ""] + [f"- {'PASS' if c.ok else 'MISS'}: {c.target}" for c in checks]
     out += ["", "## Notes", ""] + [f"- {n}" for n in meta.get("notes", [])]
     return "\n".join(out) + "\n"
 
@@ -798,8 +799,9 @@ def gp_margin(cells: Sequence[Cell]) -> dict | None:
     return {"mm": mm, "model": c.model, "track": c.track, "speed": c.speed}
 
 
-def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
-    """(passed, description) for the targets of the issue that the cells allow to check."""
+def target_checks(cells: Sequence[Cell]) -> list[TargetCheck]:
+    """The targets of the paper's table that the cells allow to check (each a :class:`TargetCheck`: met or
+    missed, the description with the figures)."""
     by = {(c.model, c.track, c.speed): c for c in cells}
     checks = []
     for s in (7.0, 9.5, 12.0):
@@ -807,10 +809,12 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
         if n and m:
             red = 100.0 * (1.0 - m.mean_error_mm / n.mean_error_mm)
             checks.append(
-                (
-                    red >= 85.0,
+                TargetCheck(
                     f"N-3-32 on the circle at {s:g} m/s: {m.mean_error_mm:.1f} mm vs Nominal "
                     f"{n.mean_error_mm:.1f} mm, {red:.1f} % lower (target >= 85 %)",
+                    red >= 85.0,
+                    measured=red,
+                    limit=">= 85 %",
                 )
             )
     for base in ("gp20", "gp20_all"):
@@ -823,12 +827,14 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                     c = by.get((m, t, s))
                     if c:
                         checks.append(
-                            (
-                                c.mean_error_mm <= gp.mean_error_mm,
+                            TargetCheck(
                                 f"{display_name(m)} <= {display_name(base)} on the {t} at {s:g} m/s: "
                                 f"{c.mean_error_mm:.2f} vs {gp.mean_error_mm:.2f} mm (margin "
                                 f"{gp.mean_error_mm - c.mean_error_mm:+.3f} mm)"
                                 + (" (context, not a target)" if base != "gp20" else ""),
+                                c.mean_error_mm <= gp.mean_error_mm,
+                                measured=c.mean_error_mm,
+                                limit=f"<= {gp.mean_error_mm:.2f} mm",
                             )
                         )
     for name, limit in (("perfect", "target <= 5 mm"), ("exact", "<= 5 mm; context, not a target")):
@@ -837,9 +843,11 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                 c = by.get((name, t, s))
                 if c:
                     checks.append(
-                        (
-                            c.mean_error_mm <= 5.0,
+                        TargetCheck(
                             f"{display_name(name)} on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm ({limit})",
+                            c.mean_error_mm <= 5.0,
+                            measured=c.mean_error_mm,
+                            limit="<= 5 mm",
                         )
                     )
     return checks
@@ -848,10 +856,9 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
 def plot_tracks(flights: dict, out_dir, prefix: str = "eval") -> list[Path]:
     """One PNG per track: top views (reference and every model) per speed, and the position error
     over time below."""
-    import matplotlib
+    from ..bench.reporting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out_dir = Path(out_dir)
     paths = []
@@ -882,8 +889,7 @@ def plot_tracks(flights: dict, out_dir, prefix: str = "eval") -> list[Path]:
         axes[0, 0].legend(fontsize=7, loc="best")
         fig.tight_layout()
         path = out_dir / f"{prefix}_{t}.png"
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
+        save_figure(fig, path, dpi=90)
         paths.append(path)
     return paths
 
@@ -1135,7 +1141,7 @@ def _write_json(path: Path, cells, meta) -> None:
                 "metrics": METRICS,
                 "cells": [dataclasses.asdict(c) for c in cells],
                 "paper_table_iii": PAPER_TABLE_III,
-                "targets": [{"pass": ok, "check": text} for ok, text in target_checks(cells)],
+                "targets": [{"pass": c.ok, "check": c.target} for c in target_checks(cells)],
             },
             indent=1,
             default=str,

@@ -137,10 +137,9 @@ def fly(
 
 def plot_flight(flight: Flight, path, title: str = "") -> None:
     """Top view of reference and flown path, and the error over time, as a PNG."""
-    import matplotlib
+    from ..bench.reporting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
     a.plot(flight.x_ref[:, 0], flight.x_ref[:, 1], "k--", lw=1, label="reference")
@@ -156,5 +155,4 @@ def plot_flight(flight: Flight, path, title: str = "") -> None:
     b.set_ylabel("position error [mm]")
     b.set_title(f"mean Euclidean error {1000 * flight.mean_error:.0f} mm, RMSE {1000 * flight.rmse:.0f} mm")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

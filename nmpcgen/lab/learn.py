@@ -1172,23 +1172,17 @@ def train_mlp(
 
 def plot_report(report: dict, path) -> Path:
     """Training and validation loss per epoch (an MLP) or the bound per iteration (a GP) as a PNG."""
-    import matplotlib.pyplot as plt
+    from ..bench.reporting import save_figure
 
-    path = Path(path)
-    fig = report_figure(report)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(report_figure(report), path, dpi=100)
 
 
 def report_figure(report: dict):
     """The figure of :func:`plot_report`; its y axis always labels several ticks (linear below a
     decade of range, log with 1-2-5 ticks above)."""
-    import matplotlib
+    from ..bench.reporting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4))
     ep = report.get("epochs", [])

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..reporting import TargetCheck, pyplot, save_figure, table
 from .spec import (
     START_DROP,
     CIRCLE,
@@ -58,7 +59,7 @@ def target_checks(records, meta) -> list[dict]:
     DI, QUAD = "double_integrator", "quadrotor"
 
     def add(target, measured, limit, ok, note=""):
-        out.append({"target": target, "measured": measured, "limit": limit, "ok": ok, "note": note})
+        out.append(TargetCheck(target, ok, measured, limit, note).to_dict())
 
     n = find(records, "5x128", "naive", plant=DI)
     found = {m: find(records, "5x128", m, plant=DI) for m in ("ours-torch", "c-taylor")}
@@ -420,13 +421,13 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
         L.append("")
 
     L.append("## Targets\n")
-    L.append("| target | measured | limit | result | note |")
-    L.append("|---|---:|---|---|---|")
+    rows = []
     for t in report["targets"]:
         v = t["measured"]
         meas = "–" if v is None else (f"{v:.2f}x" if "x" in t["limit"] else f"{v:.1f} µs")
         res = "not measured" if t["ok"] is None else ("**met**" if t["ok"] else "**missed**")
-        L.append(f"| {t['target']} | {meas} | {t['limit']} | {res} | {t['note']} |")
+        rows.append((t["target"], meas, t["limit"], res, t["note"]))
+    L += table(["target", "measured", "limit", "result", "note"], rows, "lrlll")
     L.append("")
 
     L.append("## Largest model that still runs at 50 Hz and at 100 Hz (double integrator)\n")
@@ -586,10 +587,7 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
 def write_plot(report: dict, path: Path) -> None:
     """Log-log control rate against parameters per method and nominal model (like the paper's
     Fig. 3): the double integrator solid, the quadrotor dashed, the paper's Table II hollow."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     recs = report["records"]
     fig, ax = plt.subplots(figsize=(10.5, 5.8))
@@ -652,5 +650,4 @@ def write_plot(report: dict, path: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
