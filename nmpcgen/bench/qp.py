@@ -20,7 +20,7 @@ import numpy as np
 
 from ..lab.experiment import CONTROL_DT
 from ..templating import render_template
-from .reporting import pyplot, save_figure
+from .reporting import pyplot, save_figure, table
 from .machine import cpu_model, pin_single_core
 
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
@@ -415,7 +415,7 @@ def _find(records, solver, scenario, N):
 
 
 def targets_table(records: list[dict]) -> list[str]:
-    lines = ["| target | hover | circle | met |", "|---|---|---|---|"]
+    lines = table(["target", "hover", "circle", "met"], [])
 
     def row(label, key, N, limit, solver="nmpcgen", fmt="{:.1f} µs"):
         vals = [_find(records, solver, sc, N) for sc in SCENARIOS]
@@ -446,11 +446,11 @@ def targets_table(records: list[dict]) -> list[str]:
 
 
 def results_table(records: list[dict]) -> list[str]:
-    lines = [
-        "| scenario | N | solver | prepare med | prepare p99 | feedback med | feedback p99 | step med "
-        "| step p99 | step vs nmpcgen | max \\|Δdu\\| vs nmpcgen | steps off > 1e-4 | failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    lines = table(
+        ["scenario", "N", "solver", "prepare med", "prepare p99", "feedback med", "feedback p99", "step med"]
+        + ["step p99", "step vs nmpcgen", "max \\|Δdu\\| vs nmpcgen", "steps off > 1e-4", "failed"],
+        [],
+    )
     for sc in SCENARIOS:
         for N in sorted({r["N"] for r in records}):
             ours = _find(records, "nmpcgen", sc, N)
@@ -865,11 +865,11 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
 
 
 def constraints_table(recs: list[dict]) -> list[str]:
-    lines = [
-        "| N | rows (soft) | unconstrained step | prepare / feedback | constrained step | prepare / feedback "
-        "| ratio | target |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    lines = table(
+        ["N", "rows (soft)", "unconstrained step", "prepare / feedback", "constrained step", "prepare / feedback"]
+        + ["ratio", "target"],
+        [],
+    )
     for r in recs:
         f, c = r["unconstrained"], r["constrained"]
         lines.append(

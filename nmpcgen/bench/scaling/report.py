@@ -227,6 +227,14 @@ def _vs_naive(rs: dict) -> str:
     return " | ".join(cells)
 
 
+def _model_rows(records, plant: str):
+    """(model, {method: its record or None}, any record of the model) for every model of the plant, in the
+    tables' order."""
+    for m in _model_names(records, plant):
+        rs = {meth: find(records, m, meth, plant=plant) for meth in METHODS}
+        yield m, rs, next(r for r in records if r["model"] == m and r.get("plant") == plant)
+
+
 def _table2(records) -> list[str]:
     """The double integrator's rows, in Hz like the paper's Table II."""
     P = "double_integrator"
@@ -247,9 +255,7 @@ def _table2(records) -> list[str]:
             f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | | "
             f"{paper('none')} |"
         )
-    for m in _model_names(records, P):
-        rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
-        any_r = next(r for r in records if r["model"] == m and r.get("plant") == P)
+    for m, rs, any_r in _model_rows(records, P):
         cells = []
         for meth in METHODS:
             r = rs[meth]
@@ -281,9 +287,7 @@ def _table3(records) -> list[str]:
             f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | | "
             f"{PAPER_TABLE3_MS['nominal']} ms |"
         )
-    for m in _model_names(records, P):
-        rs = {meth: find(records, m, meth, plant=P) for meth in METHODS}
-        any_r = next(r for r in records if r["model"] == m and r.get("plant") == P)
+    for m, rs, any_r in _model_rows(records, P):
         cells = []
         for meth in METHODS:
             r = rs[meth]
