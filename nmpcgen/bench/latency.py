@@ -1,24 +1,6 @@
-"""Step-time tails of a generated solver, for the soak benchmark (``python -m nmpcgen.soak --latency``, :mod:`nmpcgen.bench.soak`).
-
-Three measurements, each printed and written as a table:
-
-* the **C control loop**: the artefact's sources compiled with a small timing harness (the C example's
-  replay loop: set_reference, set_residual, prepare, feedback per step over the recorded test vectors,
-  ``clock_gettime`` around each step), no Python and no network;
-* the **Python runtime**: ``set_reference``, ``prepare`` (the batched torch network and the C) and
-  ``feedback`` of :class:`nmpcgen.solver.Solver` in a closed loop with the simulator as plant (the
-  plant's step is not timed), once with Python's garbage collector as it comes and once as a control
-  loop should run it (``gc.freeze()`` after loading, collector off inside the loop);
-* the **first steps** after ``nmpcgen.load`` in a fresh process, with and without its warm-up.
-
-The C loop runs as it comes and under ``chrt -f 10 taskset -c CPU`` (where SCHED_FIFO is permitted);
-the Python loop also inside :func:`nmpcgen.realtime.realtime` (pinned, SCHED_FIFO, gc off).
-
-Each loop runs on its own ("no added load") and beside ``--load K`` busy processes (a competing CPU
-load started here).  The machine's load average is recorded beside every figure: on a shared machine
-"no added load" is not "quiet", so the tables give p99 / p50 ratios, which drift less with the machine's
-speed than the absolute figures.  For every Python step in the top 1 % the phase that overran most
-(reference, network, prepare, feedback, or a garbage collection inside the step) is counted.
+"""Step-time tails of a generated solver for the soak benchmark (``python -m nmpcgen.soak --latency``): the
+C control loop, the Python runtime and the first steps after ``nmpcgen.load``, with and without an added CPU
+load.  What each measurement does: benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -37,70 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-C_HARNESS = r"""/* timing harness of the soak benchmark: the C example's replay loop with a clock around each step */
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-#include "@P@_nmpc.h"
-
-static double now_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
-}
-
-int main(int argc, char **argv)
-{
-    FILE *f;
-    int hdr[2], T, steps, i;
-    long per;
-    double *data, *times, u0[@U@_NU], x0[@U@_NX];
-    @P@_nmpc_t *s = NULL;
-    if (argc != 4 || !(f = fopen(argv[1], "rb")))
-        return 2;
-    if (fread(hdr, sizeof(int), 2, f) != 2)
-        return 2;
-    T = hdr[0];
-    steps = atoi(argv[2]);
-    per = (long)(@U@_N + 1) * @U@_NY + (long)@U@_N * @U@_NSLOT + @U@_NX;
-    data = malloc(sizeof(double) * (size_t)(@U@_NX + T * per));
-    times = malloc(sizeof(double) * (size_t)steps);
-    if (!data || !times || fread(data, sizeof(double), (size_t)(@U@_NX + T * per), f) != (size_t)(@U@_NX + T * per))
-        return 2;
-    fclose(f);
-    if (@P@_nmpc_create(&s) != 0)
-        return 2;
-    for (i = 0; i < steps; ++i) {
-        const int t = i % T;
-        const double *row = data + @U@_NX + (long)t * per;
-        double t0, t1;
-        int k;
-        if (t == 0)
-            @P@_nmpc_reset(s, data);
-        for (k = 0; k < @U@_NX; ++k)
-            x0[k] = row[per - @U@_NX + k];
-        t0 = now_ns();
-        @P@_nmpc_set_reference(s, row);
-        if (@U@_NSLOT > 0)
-            @P@_nmpc_set_residual(s, row + (@U@_N + 1) * @U@_NY);
-        @P@_nmpc_prepare(s);
-        @P@_nmpc_feedback(s, x0, u0);
-        t1 = now_ns();
-        @P@_nmpc_shift(s);
-        times[i] = (t1 - t0) * 1e-3;
-    }
-    f = fopen(argv[3], "wb");
-    if (!f || fwrite(times, sizeof(double), (size_t)steps, f) != (size_t)steps)
-        return 2;
-    fclose(f);
-    @P@_nmpc_free(s);
-    free(data);
-    free(times);
-    return 0;
-}
-"""
+from ..templating import render_template
 
 
 def stats(times_us) -> dict:
@@ -154,7 +73,7 @@ def build_c_loop(art_dir: Path, work: Path) -> tuple[Path, Path]:
             parts += [flight.yref[t].ravel(), flight.slots[t].ravel(), flight.x0[t]]
         np.concatenate(parts).astype(np.float64).tofile(f)
     src = work / "soak_loop.c"
-    src.write_text(C_HARNESS.replace("@P@", name).replace("@U@", name.upper()))
+    src.write_text(render_template("bench/latency_harness.c.j2", p=name, P=name.upper()))
     exe = work / "soak_loop"
     from ..build import MODULE_FP_FLAGS, _arch_flags, compiler
 

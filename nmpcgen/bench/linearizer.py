@@ -1,28 +1,6 @@
-"""Micro-benchmark of the chain linearizer (issue 4): the implementation before the issue (a verbatim copy
-below, classes renamed ``_Old*``) against the current ``nmpcgen.residual.make_linearizer``, side by side in one
-process, one thread, float32 models, N nodes (default 10).
-
-    .venv/bin/python -m nmpcgen.bench.linearizer             # writes benchmarks/results/linearizer.md
-    .venv/bin/python -m nmpcgen.bench.linearizer --quick     # fewer repetitions, no file
-    .venv/bin/python -m nmpcgen.bench.linearizer --n-in 3,6,9 --clock wall
-
-Columns, per model (tanh MLP ``layers x width``, n_in -> n_out = 3), each the median time of one module call:
-
-* ``old grad``: the old module in grad mode, as the old :class:`~nmpcgen.residual.Linearizer` called it (and
-  as a libtorch caller without ``InferenceMode`` does);
-* ``new grad``: the new module, same conditions;
-* ``new inf``: the new module under ``torch.inference_mode()``, as :class:`Linearizer` calls it now;
-* ``old inf``: the old module under ``torch.inference_mode()``, to separate the two effects;
-* ``Linearizer old/new``: the whole numpy front end (``lin(z, out=buffer)``, the same arrays every call, as
-  the solver does), the old module and ``Linearizer.__call__`` against the new ones: what the controller's
-  network phase pays per step.
-
-Ratios are old/new: medians, over the repetitions, of the ratio of adjacent old and new timings (each
-repetition times every variant in turn, in alternating order, so a load change on the shared machine reaches
-all of them alike).  Times are this thread's CPU time by default (``--clock wall`` for wall-clock time).  ``vs min`` relates ``new inf`` to the least arithmetic, N (1 + min(n_in, n_out)) rows
-through every weight matrix at the best single-thread float32 ``torch.mm`` rate of a (40 x 512) @ (512 x 512)
-product measured in the same run (only for models of at least 1 M parameters, as in ``bench scaling``).
-``max |new-old|``: the largest difference of the slots (float32 models; 0 where the arithmetic is the same).
+"""Micro-benchmark of the chain linearizer: the implementation it replaced (a copy, classes ``_Old*``) against
+:func:`nmpcgen.residual.make_linearizer`, side by side in one process (``python -m nmpcgen.bench.linearizer
+[--quick]`` writes benchmarks/results/linearizer.md).  The columns and the ratios: benchmarks/README.md.
 """
 
 import argparse
@@ -38,12 +16,23 @@ from typing import Final, Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .. import nets
 from ..layout import SlotLayout
-from ..residual import _AFFINE_KINDS, Linearizer, _Op, _affine, _chain, make_linearizer, model_device, model_dtype
+from ..residual import (
+    _AFFINE_KINDS,
+    _TAYLOR_ACTIVATIONS,
+    Linearizer,
+    _Op,
+    _affine,
+    _chain,
+    _compose,
+    checked_call,
+    make_linearizer,
+    model_device,
+    model_dtype,
+)
 
 SIZES = ((2, 16), (3, 32), (5, 128), (12, 128), (20, 512))
 RESULTS = Path("benchmarks") / "results" / "linearizer.md"
@@ -52,7 +41,8 @@ TARGET_S = 0.001
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# the old implementation: nmpcgen/residual.py at commit a79f9ea, verbatim but for the class names
+# the old implementation: nmpcgen/residual.py at commit a79f9ea, but for the class names and the activations'
+# functions (f, f', f''), which are nmpcgen.residual's (the same functions)
 
 
 class _OldTaylorAffine(nn.Module):
@@ -75,135 +65,48 @@ class _OldTaylorAffine(nn.Module):
 
 
 class _OldTaylorActivation(nn.Module):
-    """Elementwise s = f(h): T' = f'(h) T and S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l.
+    """Elementwise s = f(h): T' = f'(h) T and S'_(jl) = f'(h) S_(jl) + f''(h) T_j T_l, the old updates (new
+    tensors per op) around the activation ``act`` of :mod:`nmpcgen.residual`, whose ``value``, ``scale`` and
+    ``curvature`` (f, g f', f'') are the same functions the old classes had."""
 
-    Subclasses define ``value(h) = f(h)``, ``scale(g, h, s) = g * f'(h)`` (torch's fused backward kernels, one
-    op instead of three; they match autograd's derivative conventions, e.g. relu'(0) = 0) and
-    ``curvature(h, s) = f''(h)``, where ``s = f(h)``."""
-
-    def value(self, h: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        raise NotImplementedError
+    def __init__(self, act: nn.Module):
+        super().__init__()
+        self.act = act
 
     def first(self, a: Tensor, T: Tensor) -> Tuple[Tensor, Tensor]:
-        s = self.value(a)
-        return s, self.scale(T, a, s)
+        s = self.act.value(a)
+        return s, self.act.scale(T, a, s)
 
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)
+        s = self.act.value(a)
         TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), torch.addcmul(self.scale(S, a, s), self.curvature(a, s), TT)
+        return s, self.act.scale(T, a, s), torch.addcmul(self.act.scale(S, a, s), self.act.curvature(a, s), TT)
 
 
 class _OldTaylorTanh(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return torch.tanh(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.tanh_backward(g, s)  # g (1 - s^2)
-
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         # f'' = -2 s f', so f' S + f'' TT = f' (S - 2 s TT): fewer kernels than the generic form
         s = torch.tanh(a)
         TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, s, TT, value=-2.0), a, s)
+        return s, self.act.scale(T, a, s), self.act.scale(torch.addcmul(S, s, TT, value=-2.0), a, s)
 
 
 class _OldTaylorSigmoid(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return torch.sigmoid(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.sigmoid_backward(g, s)  # g s (1 - s)
-
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         # f'' = (1 - 2 s) f', so f' S + f'' TT = f' (S + (1 - 2 s) TT)
         s = torch.sigmoid(a)
         TT = T.index_select(0, pj) * T.index_select(0, pl)
-        return s, self.scale(T, a, s), self.scale(torch.addcmul(S, 1.0 - 2.0 * s, TT), a, s)
+        return s, self.act.scale(T, a, s), self.act.scale(torch.addcmul(S, 1.0 - 2.0 * s, TT), a, s)
 
 
 class _OldTaylorReLU(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return torch.relu(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.threshold_backward(g, h, 0.0)  # g where h > 0, else 0
-
     def second(self, a: Tensor, T: Tensor, S: Tensor, pj: Tensor, pl: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        s = self.value(a)  # no curvature term
-        return s, self.scale(T, a, s), self.scale(S, a, s)
+        s = self.act.value(a)  # no curvature term
+        return s, self.act.scale(T, a, s), self.act.scale(S, a, s)
 
 
-class _OldTaylorELU(_OldTaylorActivation):
-    alpha: Final[float]
-
-    def __init__(self, alpha: float):
-        super().__init__()
-        self.alpha = alpha
-
-    def value(self, h: Tensor) -> Tensor:
-        return F.elu(h, self.alpha)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.elu_backward(g, self.alpha, 1.0, 1.0, False, h)
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        return torch.where(h > 0, torch.zeros_like(h), self.alpha * torch.exp(h))
-
-
-class _OldTaylorSoftplus(_OldTaylorActivation):
-    # torch's Softplus is the identity where beta * h > threshold: there f' = 1 and f'' = 0
-    beta: Final[float]
-    threshold: Final[float]
-
-    def __init__(self, beta: float, threshold: float):
-        super().__init__()
-        self.beta = beta
-        self.threshold = threshold
-
-    def value(self, h: Tensor) -> Tensor:
-        return F.softplus(h, self.beta, self.threshold)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.softplus_backward(g, h, self.beta, self.threshold)
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        bh = self.beta * h
-        sig = torch.sigmoid(bh)
-        return torch.where(bh > self.threshold, torch.zeros_like(h), self.beta * sig * (1.0 - sig))
-
-
-class _OldTaylorSiLU(_OldTaylorActivation):
-    def value(self, h: Tensor) -> Tensor:
-        return F.silu(h)
-
-    def scale(self, g: Tensor, h: Tensor, s: Tensor) -> Tensor:
-        return torch.ops.aten.silu_backward(g, h)
-
-    def curvature(self, h: Tensor, s: Tensor) -> Tensor:
-        sig = torch.sigmoid(h)
-        return torch.ops.aten.sigmoid_backward(2.0 + h * (1.0 - 2.0 * sig), sig)  # s'(2 + h (1 - 2 sig))
-
-
-_OLD_TAYLOR_ACTIVATIONS = {
-    "tanh": _OldTaylorTanh,
-    "sigmoid": _OldTaylorSigmoid,
-    "relu": _OldTaylorReLU,
-    "elu": _OldTaylorELU,
-    "softplus": _OldTaylorSoftplus,
-    "silu": _OldTaylorSiLU,
-}
-
-
-def _old_compose(inner: tuple[Tensor, Tensor], outer: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-    """outer(inner(x)) of two affine maps (W, b)."""
-    return outer[0] @ inner[0], outer[0] @ inner[1] + outer[1]
+#: the old update of each activation (tanh, sigmoid and ReLU had their own second-order forms)
+_OLD_UPDATES = {"tanh": _OldTaylorTanh, "sigmoid": _OldTaylorSigmoid, "relu": _OldTaylorReLU}
 
 
 def _old_taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device) -> list[nn.Module]:
@@ -212,10 +115,13 @@ def _old_taylor_modules(ops: list[_Op], dtype: torch.dtype, device: torch.device
     modules: list[nn.Module] = []
     for affine, group in itertools.groupby(ops, key=lambda op: op.kind in _AFFINE_KINDS):
         if affine:
-            W, b = functools.reduce(_old_compose, map(_affine, group))
+            W, b = functools.reduce(_compose, map(_affine, group))
             modules.append(_OldTaylorAffine(W.to(device, dtype), b.to(device, dtype)))
         else:
-            modules += [_OLD_TAYLOR_ACTIVATIONS[op.kind](**op.params) for op in group]
+            modules += [
+                _OLD_UPDATES.get(op.kind, _OldTaylorActivation)(_TAYLOR_ACTIVATIONS[op.kind](**op.params))
+                for op in group
+            ]
     return modules
 
 
@@ -277,24 +183,14 @@ def old_linearizer(model: nn.Module, order: int, n_in: int, n_out: int) -> torch
 
 
 class _OldLinearizer:
-    """The old ``Linearizer.__call__`` (verbatim, checks included): the module in grad mode, new torch views of
+    """The old ``Linearizer.__call__`` (its checks are nmpcgen.residual's, the same code): the module in grad mode, new torch views of
     the arrays every call."""
 
     def __init__(self, module, layout: SlotLayout):
         self.module, self.layout, self.nslot = module, layout, layout.nslot
 
     def __call__(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        z = np.asarray(z, dtype=np.float64)
-        if z.ndim != 2 or z.shape[1] != self.layout.n_in:
-            raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
-        if out is not None:
-            if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
-                raise ValueError(
-                    f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
-                    f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
-                )
-            if not (out.flags.c_contiguous and out.flags.writeable):
-                raise ValueError("out must be C-contiguous and writeable")
+        z = checked_call(z, out, self.layout.n_in, self.nslot)
         with torch.enable_grad():
             slots = self.module(torch.from_numpy(np.ascontiguousarray(z)))
         if out is None:

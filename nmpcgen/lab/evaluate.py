@@ -1,55 +1,6 @@
-"""``nmpcgen eval``: the paper's closed-loop experiment (docs/design.md, "The experiments"; the paper's Table III).
-
-Models (rows): ``nominal`` (no residual), ``perfect`` (the paper's Perfect row: the nominal
-controller flying in the disturbance-free simulator, see below), ``exact`` (the simulator's exact
-deterministic disturbance as a residual, flown in the disturbed simulator like the learned
-models, see :class:`PerfectResidual`), ``gp<M>`` (the sparse-GP baseline with M inducing
-points), ``n<L>_<W>`` (N-L-W tanh MLPs), or any TorchScript file.  Named learned models are
-trained on demand into a work folder (``generated/eval``: the dataset from ``nmpcgen collect``'s
-defaults, the models and their training reports, the built solvers) and reused on later runs.
-Every model goes through the same compiler (:func:`nmpcgen.build`) and runtime.
-
-Flights (columns): the circle and the lemniscate of radius 5 m at z = 1 m, speeds
-{2, 4.5, 7, 9.5, 12} m/s, heading ``"zero_rate"``, flown at 50 Hz in
-:class:`~nmpcgen.lab.sim.SimplifiedSim` (drag and noise on, RK4 at 0.5 ms), one seed per track and
-speed shared by all models.
-
-How the speed labels are read (``speed_def``)
-    The paper's table heads say v_avg, but a 5 m circle at v_avg = 12 m/s needs about 25 m/s of
-    peak speed and 127 m/s² of centripetal acceleration, beyond the 80 N of the airframe (see
-    :mod:`nmpcgen.lab.trajectories`); the paper's own code instead parameterises its references by
-    v_max, a nominal speed that enters only through the angular acceleration
-    ``alpha = 0.25 v_max / r``, with coasting phases of a fixed 2 s.  ``"paper"`` (the default)
-    rebuilds exactly that profile
-    (:class:`PaperCircle`, :class:`PaperLemniscate`): with it our Nominal row reproduces the
-    paper's Nominal row to within 1–2 mm in every column, which is the evidence that this is what
-    the table's numbers were measured on.  The circle then peaks at ``r max theta' = 0.25 (1 + 2 +
-    4/pi) v_max = 1.07 v_max``, and the lemniscate, whose path speed is ``r theta' sqrt(sin² theta
-    + cos² 2 theta)``, at up to 1.5 v_max (18 m/s in the last column, where the reference's rotor
-    thrusts leave [0, 1]).  ``"peak"``
-    reads the label as the true peak path speed (:func:`nmpcgen.lab.trajectories.circle` with
-    ``v_max``).  Either way the measured v_avg and peak speed of every column are reported.  The
-    heading is ``"zero_rate"``: with ``"yaw0"`` the reference thrusts leave [0, 1] from about
-    v_avg = 4.5 m/s.
-
-The two "perfect" rows
-    The paper's code (``comparative_experiment.py`` of its repository) builds its ``perfect``
-    entry as the controller WITHOUT a learned model in a simulator with drag, noise, motor noise
-    and payload all switched off (``perfect_sim_options``): perfect knowledge because there is
-    nothing to know.  Our ``perfect`` row is exactly that, and reproduces the paper's row to
-    within 1 mm in every column.  It is not an upper bound for the learned models, which fly in
-    the disturbed simulator; ``exact`` is: the simulator's deterministic disturbance compiled as
-    a residual.  Under drag the references (flatness of the drag-free model, docs/design.md, "The experiments") ask for
-    body rates and attitudes that are not the ones that fly the path, and the cost's rate weights
-    pull the vehicle off it, so ``exact`` tracks the fast lemniscate a few mm worse than
-    ``perfect`` (8.9 mm at 7 m/s in a noise-free drag plant; 3.8 mm with the rate weights zeroed,
-    3.0 mm with only the position weighted; no input saturates there, and two or three RTI
-    iterations per step change nothing).
-
-Metrics (named in every table and in the JSON's ``metrics``, :data:`METRICS`): the mean Euclidean
-position error over the run (what the paper's tables report, and call RMSE) and the root mean square
-of the Euclidean position error (RMSE), in mm; step time = network + QP preparation + feedback per control step, mean
-and max over the flight, in ms, with torch pinned to one thread.
+"""``nmpcgen eval``: the paper's closed-loop experiment (its Table III): every model of the rows flown on
+every track and speed of the columns in the simplified simulator, through the same compiler and runtime; tables,
+plots and target checks.  The models, the flights, the speed labels and the metrics: docs/lab.md.
 """
 
 from __future__ import annotations
@@ -77,6 +28,7 @@ from ..errors import ConfigError, ModelError
 from .learn import command_line
 from .experiment import CONTROL_DT
 from .sim import SimplifiedSim
+from ..bench.reporting import TargetCheck
 
 __all__ = [
     "SPEEDS",
@@ -837,7 +789,7 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
         )
     checks = target_checks(cells)
     if checks:
-        out += ["", "## Targets", ""] + [f"- {'PASS' if ok else 'MISS'}: {text}" for ok, text in checks]
+        out += ["", "## Targets", ""] + [f"- {'PASS' if c.ok else 'MISS'}: {c.target}" for c in checks]
     out += ["", "## Notes", ""] + [f"- {n}" for n in meta.get("notes", [])]
     return "\n".join(out) + "\n"
 
@@ -857,8 +809,9 @@ def gp_margin(cells: Sequence[Cell]) -> dict | None:
     return {"mm": mm, "model": c.model, "track": c.track, "speed": c.speed}
 
 
-def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
-    """(passed, description) for the targets of the issue that the cells allow to check."""
+def target_checks(cells: Sequence[Cell]) -> list[TargetCheck]:
+    """The targets of the paper's table that the cells allow to check (each a :class:`TargetCheck`: met or
+    missed, the description with the figures)."""
     by = {(c.model, c.track, c.speed): c for c in cells}
     checks = []
     for s in (7.0, 9.5, 12.0):
@@ -866,10 +819,12 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
         if n and m:
             red = 100.0 * (1.0 - m.mean_error_mm / n.mean_error_mm)
             checks.append(
-                (
-                    red >= 85.0,
+                TargetCheck(
                     f"N-3-32 on the circle at {s:g} m/s: {m.mean_error_mm:.1f} mm vs Nominal "
                     f"{n.mean_error_mm:.1f} mm, {red:.1f} % lower (target >= 85 %)",
+                    red >= 85.0,
+                    measured=red,
+                    limit=">= 85 %",
                 )
             )
     for base in ("gp20", "gp20_all"):
@@ -882,12 +837,14 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                     c = by.get((m, t, s))
                     if c:
                         checks.append(
-                            (
-                                c.mean_error_mm <= gp.mean_error_mm,
+                            TargetCheck(
                                 f"{display_name(m)} <= {display_name(base)} on the {t} at {s:g} m/s: "
                                 f"{c.mean_error_mm:.2f} vs {gp.mean_error_mm:.2f} mm (margin "
                                 f"{gp.mean_error_mm - c.mean_error_mm:+.3f} mm)"
                                 + (" (context, not a target)" if base != "gp20" else ""),
+                                c.mean_error_mm <= gp.mean_error_mm,
+                                measured=c.mean_error_mm,
+                                limit=f"<= {gp.mean_error_mm:.2f} mm",
                             )
                         )
     for name, limit in (("perfect", "target <= 5 mm"), ("exact", "<= 5 mm; context, not a target")):
@@ -896,9 +853,11 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
                 c = by.get((name, t, s))
                 if c:
                     checks.append(
-                        (
-                            c.mean_error_mm <= 5.0,
+                        TargetCheck(
                             f"{display_name(name)} on the {t} at {s:g} m/s: {c.mean_error_mm:.1f} mm ({limit})",
+                            c.mean_error_mm <= 5.0,
+                            measured=c.mean_error_mm,
+                            limit="<= 5 mm",
                         )
                     )
     return checks
@@ -907,10 +866,9 @@ def target_checks(cells: Sequence[Cell]) -> list[tuple[bool, str]]:
 def plot_tracks(flights: dict, out_dir, prefix: str = "eval") -> list[Path]:
     """One PNG per track: top views (reference and every model) per speed, and the position error
     over time below."""
-    import matplotlib
+    from ..bench.reporting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out_dir = Path(out_dir)
     paths = []
@@ -941,8 +899,7 @@ def plot_tracks(flights: dict, out_dir, prefix: str = "eval") -> list[Path]:
         axes[0, 0].legend(fontsize=7, loc="best")
         fig.tight_layout()
         path = out_dir / f"{prefix}_{t}.png"
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
+        save_figure(fig, path, dpi=90)
         paths.append(path)
     return paths
 
@@ -1199,7 +1156,7 @@ def _write_json(path: Path, cells, meta) -> None:
                 "metrics": METRICS,
                 "cells": [dataclasses.asdict(c) for c in cells],
                 "paper_table_iii": PAPER_TABLE_III,
-                "targets": [{"pass": ok, "check": text} for ok, text in target_checks(cells)],
+                "targets": [{"pass": c.ok, "check": c.target} for c in target_checks(cells)],
             },
             indent=1,
             default=str,
