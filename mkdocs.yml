@@ -20,6 +20,7 @@ nav:
   - Deployment: deployment.md
   - Robust closed loop: robust.md
   - Experiments: experiments.md
+  - The lab: lab.md
   - Benchmarks: benchmarks.md
   - Changelog: changelog.md
 markdown_extensions:

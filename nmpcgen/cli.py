@@ -96,7 +96,7 @@ def _cmd_pack(a) -> int:
 
 
 def _cmd_demo(a) -> int:
-    from .demo import run_demo
+    from .lab.demo import run_demo
 
     return run_demo(a)
 
@@ -109,7 +109,7 @@ def _cmd_bench(a) -> int:
 
         return scaling.main(a)
     if a.what == "robust":
-        from . import robust
+        from .bench import robust
 
         return robust.main(a)
     from .bench import qp
@@ -118,19 +118,19 @@ def _cmd_bench(a) -> int:
 
 
 def _cmd_collect(a) -> int:
-    from . import learn
+    from .lab import learn
 
     return learn.main_collect(a)
 
 
 def _cmd_train(a) -> int:
-    from . import learn
+    from .lab import learn
 
     return learn.main_train(a)
 
 
 def _cmd_eval(a) -> int:
-    from . import evaluate
+    from .lab import evaluate
 
     return evaluate.main(a)
 
@@ -208,8 +208,17 @@ def _add_import_parser(sub) -> None:
     m.set_defaults(func=_cmd_import)
 
 
+#: help of collect's and eval's --heading (the reference generators' yaw profile)
+_HEADING_HELP = (
+    "the references' yaw: zero_rate (default; no rotation about body z), yaw0 (yaw 0), velocity "
+    "(facing the direction of travel), a constant yaw in degrees (e.g. 90), or your yaw function "
+    "FILE.py:FUNC / package.module:FUNC of the time t [s] (an array) returning the yaw [rad], or "
+    "(yaw, yaw', yaw'')"
+)
+
+
 def _add_learning_parsers(sub) -> None:
-    """collect / train / eval (nmpcgen.learn, nmpcgen.evaluate)."""
+    """collect / train / eval (nmpcgen.lab.learn, nmpcgen.lab.evaluate)."""
     c = sub.add_parser(
         "collect",
         help="fly the nominal solver to random targets in the simulator; write a labelled residual dataset (.npz)",
@@ -232,6 +241,7 @@ def _add_learning_parsers(sub) -> None:
         default="pass",
         help="fly through the targets (default) or come to rest at each",
     )
+    c.add_argument("--heading", default="zero_rate", metavar="YAW", help=_HEADING_HELP)
     c.add_argument(
         "--jobs",
         type=int,
@@ -333,6 +343,7 @@ def _add_learning_parsers(sub) -> None:
         default="paper",
         help="paper: the paper's code's v_max (default); peak: the reference's true peak speed",
     )
+    e.add_argument("--heading", default="zero_rate", metavar="YAW", help=_HEADING_HELP)
     e.add_argument("--duration", type=float, help="fly only the first seconds of each reference")
     e.add_argument(
         "--trajectory",

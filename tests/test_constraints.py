@@ -11,7 +11,7 @@ import pytest
 
 import nmpcgen
 from nmpcgen.config import Config, OcpConfig, ResidualConfig, from_dict, RobustConfig
-from nmpcgen.robust import PLAIN as _PLAIN
+from nmpcgen.bench.robust import PLAIN as _PLAIN
 from nmpcgen.errors import ConfigError, InputError, SolverError
 from nmpcgen.ocp import solve_ipopt
 

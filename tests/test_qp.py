@@ -44,7 +44,7 @@ from scipy.optimize import lsq_linear, nnls
 import nmpcgen
 from nmpcgen.bench.machine import limit_blas_threads
 from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig, RobustConfig
-from nmpcgen.robust import PLAIN as _PLAIN
+from nmpcgen.bench.robust import PLAIN as _PLAIN
 from nmpcgen.errors import SolverError
 from nmpcgen.ocp import layout_of, stage_functions
 
@@ -954,7 +954,7 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     """The same check with constraint rows: tilt, speed, floor, soft sphere, soft cylinder, a soft
     two-sided band, on part of the horizon too; the step (slacks included) equals the exact
     reference to 1e-7 and passes the KKT check to 1e-8."""
-    from nmpcgen.sim import rk4_step
+    from nmpcgen.lab.sim import rk4_step
 
     rng = np.random.default_rng(7)
     n_total, n_rows_active, n_soft_active, worst, worst_kkt, failures = 0, 0, 0, 0.0, 0.0, []

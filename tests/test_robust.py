@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import nmpcgen
-from nmpcgen import robust
+from nmpcgen.bench import robust
 from nmpcgen.config import Config, ConfigError, RobustConfig, from_dict, load_config
 from nmpcgen.ocp import solve_ipopt
 

@@ -1,38 +1,6 @@
-"""``nmpcgen bench qp``: one RTI step of the generated solver against CasADi-based RTI steps.
-
-What is timed, on the same machine, in one run, on exactly the same sequence of QPs:
-
-* ``nmpcgen``: the generated C solver: ``prepare()`` (linearise every node, condense, factorise)
-  and ``feedback()`` (gradient recursions, dual active-set solve, expansion, iterate update).
-* ``casadi+qrqp``, ``casadi+hpipm``, ``casadi+osqp``: the same sparse multiple-shooting QP in
-  CasADi's ``conic`` form.  Their "prepare" is one CasADi function that maps the same stage
-  function ``lin(x, u, p) -> (x_next, A, B)`` over the nodes and assembles the QP's gradient,
-  constraint matrix, defects and bounds; their "feedback" sets the x0 bound, solves the QP and
-  adds the step to the iterate.  The prepare function is CasADi-generated C compiled with
-  ``gcc -O3`` (plus the architecture flags of the nmpcgen build); qrqp is CasADi-generated C as
-  well; HPIPM and OSQP run as CasADi's plugins (the casadi wheel's HPIPM / OSQP libraries),
-  constructed and called from the same C++ program (OSQP through ``casadi::FunctionBuffer``,
-  HPIPM through ``Function::call``: CasADi 3.8.2's FunctionBuffer keeps returning HPIPM's first
-  solution).
-
-Everything is timed in one C++ harness (``std::chrono::steady_clock``) that replays the recorded
-problems, so no Python or cffi overhead enters any figure except the extra
-``nmpcgen (Python API)`` row, which is what :attr:`nmpcgen.Solver.timings` measured during the
-recording.
-
-The problems come from closed loops flown with the nmpcgen solver at 50 Hz (no shift: the
-iterate of the last step is the next step's linearisation point): ``hover`` (hold a point in the
-simplified simulator with drag and noise) and ``circle`` (the 5 m circle at 7 m/s average speed).
-Each step's iterate, reference and measured state are recorded; every solver then starts from
-the same iterate at every step, warm-started from its own previous solution where that helps
-(nmpcgen: working set; qrqp and OSQP: previous multipliers; HPIPM: cold, because CasADi's HPIPM
-interface starts the interior point from the given multipliers and then stalls, up to 1e-3 off).
-
-Statistics: each sequence is replayed ``repeats`` times, the solvers taking turns replay by replay;
-per step the best of the replays (this VM-friendly choice filters out other processes; the median
-step of every replay is kept in the JSON as ``replay_step_medians_us``), then the median and the
-99th percentile over the steps.  Threads: BLAS, OpenMP and torch are
-pinned to one thread and the process (and the harness) to one CPU core.
+"""``nmpcgen bench qp``: one RTI step of the generated solver against CasADi-based RTI steps (qrqp, HPIPM,
+OSQP) on the same recorded sequence of QPs, all timed in one C++ harness.  What is timed, the problems and the
+statistics: benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -52,6 +20,7 @@ import numpy as np
 
 from ..lab.experiment import CONTROL_DT
 from ..templating import render_template
+from .reporting import pyplot, save_figure, table
 from .machine import cpu_model, pin_single_core
 
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
@@ -446,7 +415,7 @@ def _find(records, solver, scenario, N):
 
 
 def targets_table(records: list[dict]) -> list[str]:
-    lines = ["| target | hover | circle | met |", "|---|---|---|---|"]
+    lines = table(["target", "hover", "circle", "met"], [])
 
     def row(label, key, N, limit, solver="nmpcgen", fmt="{:.1f} µs"):
         vals = [_find(records, solver, sc, N) for sc in SCENARIOS]
@@ -477,11 +446,11 @@ def targets_table(records: list[dict]) -> list[str]:
 
 
 def results_table(records: list[dict]) -> list[str]:
-    lines = [
-        "| scenario | N | solver | prepare med | prepare p99 | feedback med | feedback p99 | step med "
-        "| step p99 | step vs nmpcgen | max \\|Δdu\\| vs nmpcgen | steps off > 1e-4 | failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    lines = table(
+        ["scenario", "N", "solver", "prepare med", "prepare p99", "feedback med", "feedback p99", "step med"]
+        + ["step p99", "step vs nmpcgen", "max \\|Δdu\\| vs nmpcgen", "steps off > 1e-4", "failed"],
+        [],
+    )
     for sc in SCENARIOS:
         for N in sorted({r["N"] for r in records}):
             ours = _find(records, "nmpcgen", sc, N)
@@ -503,10 +472,7 @@ def results_table(records: list[dict]) -> list[str]:
 
 
 def write_plot(records: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(11, 4.2), sharey=True)
     colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3"}
@@ -533,8 +499,7 @@ def write_plot(records: list[dict], path: Path) -> None:
     axes[0].set_ylabel("time per step [µs]")
     axes[-1].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def time_cli_build(N: int, work: Path) -> dict:
@@ -900,11 +865,11 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
 
 
 def constraints_table(recs: list[dict]) -> list[str]:
-    lines = [
-        "| N | rows (soft) | unconstrained step | prepare / feedback | constrained step | prepare / feedback "
-        "| ratio | target |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    lines = table(
+        ["N", "rows (soft)", "unconstrained step", "prepare / feedback", "constrained step", "prepare / feedback"]
+        + ["ratio", "target"],
+        [],
+    )
     for r in recs:
         f, c = r["unconstrained"], r["constrained"]
         lines.append(
@@ -958,8 +923,8 @@ MODEL_VARIANTS = (
 
 def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path | None = None) -> dict:
     """Whole RTI step (C prepare + feedback, timed around the calls) of every :data:`MODEL_VARIANTS`
-    entry on the same closed loop (the 5 m circle at 2 m/s in the simplified simulator; the CTBR
-    model in its CTBR mode), the variants taking turns round after round; per variant the median
+    entry on the same closed loop (the 5 m circle at 2 m/s with eval's ``"zero_rate"`` heading in
+    the simplified simulator; the CTBR model in its CTBR mode), the variants taking turns round after round; per variant the median
     over all steps, and per pair the median of the per-round ratios."""
     from ..config import from_dict
     from ..lab.experiment import fly
@@ -991,10 +956,12 @@ def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path |
                     if cfg.model == "quadrotor_ctbr":
                         tau = cfg.ctbr.rate_time_constant
                         plant = CtbrSim(cfg.airframe, tau, seed=r)
-                        traj = tr.CtbrReference(tr.circle(v_avg=2.0, airframe=cfg.airframe), rate_time_constant=tau)
+                        traj = tr.CtbrReference(
+                            tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate"), rate_time_constant=tau
+                        )
                     else:
                         plant = SimplifiedSim(cfg.airframe, seed=r)
-                        traj = tr.circle(v_avg=2.0, airframe=cfg.airframe)
+                        traj = tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate")
                     f = fly(s, plant, traj, duration=duration)
                     step = f.phase_us["prepare_us"] + f.phase_us["feedback_us"]
                     times[label].append(step)
@@ -1029,7 +996,7 @@ def models_markdown(models: dict) -> list[str]:
     lines = [
         "## Vehicle models",
         "",
-        f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s in the simplified simulator "
+        f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s (heading zero_rate) in the simplified simulator "
         f"({models['duration_s']:g} s at 50 Hz), {models['rounds']} rounds with the variants taking turns; "
         "medians over all steps; the ratio is the median of the per-round ratios to the variant with the "
         "weights compiled in (the code path before run-time weights and bounds).",

@@ -1,41 +1,5 @@
-"""The paper's simplified quadrotor simulator, and the nominal model in plain numpy.
-
-Model (docs/design.md, "The nominal models" and "The experiments").  State ``x = [p, q, v, w]`` (see :mod:`nmpcgen.lab.plant`), input ``u`` =
-normalised rotor thrusts, ``T = max_thrust * u`` [N]:
-
-* ``p' = v``
-* ``q' = 1/2 Lambda(w) q``,
-  ``Lambda(w) = [[0,-wx,-wy,-wz],[wx,0,wz,-wy],[wy,-wz,0,wx],[wz,wy,-wx,0]]``
-* ``v' = R(q) (f_T + f_d + f_n) / m - [0, 0, g]`` with the body-frame thrust
-  ``f_T = [0, 0, sum(T)]``
-* ``w' = J^-1 (tau + tau_n - w x J w)``,
-  ``tau = [sum(T * rotor_y), -sum(T * rotor_x), sum(T * yaw_coeff)]``
-
-``R(q)`` is evaluated with the polynomial ``R = [[1-2(y²+z²), 2(xy-wz), 2(xz+wy)], [2(xy+wz),
-1-2(x²+z²), 2(yz-wx)], [2(xz-wy), 2(yz+wx), 1-2(x²+y²)]]``: the body-to-world rotation for a unit
-quaternion (and the same formula the paper's code uses for the non-unit quaternions of the inner
-RK4 stages).
-
-The nominal model (:func:`nominal_dynamics`) has no ``f_d``, ``f_n``, ``tau_n``.  The simulator
-(:class:`SimplifiedSim`) adds, each switchable on its own:
-
-* **drag**: body-frame force ``f_d = -c_q * v_B * |v_B| - diag(c_l) v_B`` with ``v_B = R(q)^T v``,
-  ``c_q = 0.08`` kg/m and ``c_l = (0.3, 0.3, 0)`` kg/s (so ``a_d = f_d / m``, rotated to world);
-* **force and torque noise**: ``f_n``, ``tau_n`` drawn from ``N(0, 0.005²)`` [N], [N m] per axis,
-  once per integration substep, in the body frame (isotropic, so the world-frame distribution is
-  the same);
-* **motor noise**: once per substep and rotor, ``u_applied = clip(u - e, 0, 1)`` with
-  ``e ~ N(0.1 (u / 1.3)², (0.02 sqrt(u))²)``.
-
-Integration: classic RK4 with substep 0.5 ms (configurable), inputs and noise held over a
-substep, quaternion renormalised after every substep.  Commands are saturated to ``[0, 1]``
-before the motor noise is applied, as real motors would.
-
-The inner loop runs on Python floats: for a 13-dimensional state that is several times faster than
-numpy on tiny arrays (a 20 ms control step, 40 substeps, takes well under 2 ms), while the noise is
-drawn for all substeps of a step at once.  The same component-wise derivative function serves the
-vectorised numpy entry points (:func:`nominal_dynamics`, :meth:`SimplifiedSim.derivative`), which
-accept any batch of states.
+"""The paper's simplified quadrotor simulator (:class:`SimplifiedSim`: drag, force and torque noise, motor
+noise, RK4 substeps) and the nominal model in plain numpy.  The equations and the disturbances: docs/lab.md.
 """
 
 from __future__ import annotations
@@ -48,12 +12,14 @@ from typing import Sequence
 import numpy as np
 
 from ..config import Airframe
-from .plant import NU, NX, check_input, check_state
+from .plant import NU, NX, check_input, check_state, finite_array
 
 __all__ = [
     "SimplifiedSim",
     "Disturbances",
     "nominal_dynamics",
+    "ctbr_dynamics",
+    "CtbrSim",
     "rk4_step",
     "rotation_matrix",
     "DEFAULT_SUBSTEP",
@@ -154,20 +120,7 @@ def _xdot(s, thrust, ax, ay, az, fx, fy, fz, drag, gyro, g):
 
 
 def _batch(value, name: str, n: int, what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"{name}: expected an array of shape (..., {n}) ({what}), got {type(value).__name__} {value!r}"
-        ) from None
-    if arr.ndim == 0 or arr.shape[-1] != n:
-        raise ValueError(f"{name}: expected shape (..., {n}) ({what}), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(
-            f"{name}: expected finite values, got {arr.size - np.isfinite(arr).sum()} "
-            f"non-finite entries, e.g. {float(arr[~np.isfinite(arr)].flat[0])!r}"
-        )
-    return arr
+    return finite_array(value, name, n, what, batch=True)
 
 
 def _batched_xdot(x: np.ndarray, u: np.ndarray, c: _Consts, drag) -> np.ndarray:
@@ -218,6 +171,36 @@ def nominal_dynamics(x, u, airframe: Airframe | None = None) -> np.ndarray:
     c = _consts(_airframe(airframe))
     u = _batch(u, "u", c.nu, "normalised rotor thrusts")
     return _batched_xdot(x, u, c, None)
+
+
+def ctbr_dynamics(x, u, airframe: Airframe | None = None, rate_time_constant: float = 0.05) -> np.ndarray:
+    """State derivative ``x'`` of the nominal collective-thrust + body-rate model
+    (``quadrotor_ctbr`` with a rate state), the numpy twin of :func:`nmpcgen.vehicle.ctbr_dynamics`.
+
+    ``x`` (..., 13) ``[p, q, v, w]``; ``u`` (..., 4) ``[c, w_cmd]``: the collective thrust
+    normalised to ``n_rotors * max_thrust`` (used as given) and the body-rate commands [rad/s],
+    which the rates follow with the first-order ``rate_time_constant`` [s]."""
+    af = _airframe(airframe)
+    x = _batch(x, "x", NX, "states")
+    u = _batch(u, "u", 4, "CTBR inputs [c, w_cmd]")
+    tau = _positive(rate_time_constant, "rate_time_constant")
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    x = np.broadcast_to(x, shape + (NX,))
+    u = np.broadcast_to(u, shape + (4,))
+    qw, qx, qy, qz = (x[..., i] for i in range(3, 7))
+    wx, wy, wz = (x[..., i] for i in range(10, 13))
+    acc = u[..., 0] * len(af.rotor_x) * af.max_thrust / af.mass
+    out = np.empty(shape + (NX,))
+    out[..., 0:3] = x[..., 7:10]
+    out[..., 3] = 0.5 * (-wx * qx - wy * qy - wz * qz)
+    out[..., 4] = 0.5 * (wx * qw + wz * qy - wy * qz)
+    out[..., 5] = 0.5 * (wy * qw - wz * qx + wx * qz)
+    out[..., 6] = 0.5 * (wz * qw + wy * qx - wx * qy)
+    out[..., 7] = acc * 2.0 * (qx * qz + qw * qy)
+    out[..., 8] = acc * 2.0 * (qy * qz - qw * qx)
+    out[..., 9] = acc * (1.0 - 2.0 * (qx * qx + qy * qy)) - af.gravity
+    out[..., 10:13] = (u[..., 1:4] - x[..., 10:13]) / tau
+    return out
 
 
 def rk4_step(x, u, dt: float, airframe: Airframe | None = None) -> np.ndarray:
@@ -464,6 +447,18 @@ def _nonnegative(value, name: str) -> float:
 # Collective thrust + body rates through a flight controller's inner loop
 
 
+def _fit(base: np.ndarray, extra: np.ndarray) -> float:
+    """The largest s in [0, 1] that keeps ``base + s extra`` inside [0, 1] (rotors whose ``base``
+    is already outside do not limit it)."""
+    s = 1.0
+    for b, e in zip(base.tolist(), extra.tolist()):
+        if e > 0.0 and b + e > 1.0:
+            s = min(s, max(1.0 - b, 0.0) / e)
+        elif e < 0.0 and b + e < 0.0:
+            s = min(s, max(b, 0.0) / -e)
+    return s
+
+
 class CtbrSim:
     """The simulator in CTBR mode: the same rigid body, drag and noise as :class:`SimplifiedSim`,
     driven through a body-rate controller that runs faster than the MPC (as on a flight
@@ -474,8 +469,11 @@ class CtbrSim:
     controller asks for the angular acceleration ``k (w_cmd - w)`` (``k = (1 - exp(-controller_dt /
     rate_time_constant)) / controller_dt``, so that the sampled loop responds as the first order),
     i.e. the torque ``tau = J k (w_cmd - w) + w x J w``, and allocates ``[c n T_max, tau]`` to the
-    rotors (matrix inverse for 4 rotors, minimum-norm for more); the rotor commands are saturated
-    to [0, 1] and pass through the motor noise.  With ``with_rates`` (the model with a rate state,
+    rotors (matrix inverse for 4 rotors, minimum-norm for more).  Where that leaves [0, 1], the
+    mixer keeps attitude control as flight controllers' mixers do: roll and pitch first (scaled
+    down only where they alone span more than the rotors' range), the collective thrust shifted
+    by what they need to fit (thrust gives way to attitude), then as much of the yaw torque as
+    still fits.  The rotor commands then pass through the motor noise.  With ``with_rates`` (the model with a rate state,
     ``ctbr.rate_time_constant > 0``) the plant's state is the 13-state ``[p, q, v, w]``; without it
     the 10-state ``[p, q, v]`` and the body rates stay inside the plant.
 
@@ -511,6 +509,8 @@ class CtbrSim:
         n = len(af.rotor_x)
         m = np.array([[1.0] * n, af.rotor_y, [-x for x in af.rotor_x], af.yaw_coeff], dtype=float)
         self._alloc = np.linalg.inv(m) if n == 4 else np.linalg.pinv(m)
+        self._mix = self._alloc / af.max_thrust  # [sum T, tau] -> normalised rotor commands
+        self.rate_time_constant = tau
         self._n = n
         self._w = np.zeros(3)
         self.nx = 13 if self.with_rates else 10
@@ -537,15 +537,32 @@ class CtbrSim:
         self._w = full[10:13].copy()
         return full[: self.nx]
 
+    def __repr__(self) -> str:
+        return (
+            f"CtbrSim(rate_time_constant={self.rate_time_constant!r}, controller_dt={self.controller_dt!r}, "
+            f"with_rates={self.with_rates}, drag={self.sim.drag}, force_torque_noise={self.sim.force_torque_noise}, "
+            f"motor_noise={self.sim.motor_noise})"
+        )
+
     def rotor_commands(self, x13: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The inner loop's rotor commands (saturated to [0, 1]) for state ``x13`` and CTBR input ``u``."""
+        """The inner loop's rotor commands in [0, 1] for state ``x13`` and CTBR input ``u`` (yaw,
+        then roll and pitch, given up where the rotors saturate; see the class docstring)."""
         c = self.sim._c
         w = x13[10:13]
         alpha = self.gain * (u[1:4] - w)
         J = c.inertia
         tau = J * alpha + np.cross(w, J * w)
-        wrench = np.concatenate([[np.clip(u[0], 0.0, 1.0) * self._n * c.max_thrust], tau])
-        return np.clip(self._alloc @ wrench / c.max_thrust, 0.0, 1.0)
+        base = self._mix[:, 0] * (np.clip(u[0], 0.0, 1.0) * self._n * c.max_thrust)
+        rp = self._mix[:, 1:3] @ tau[0:2]
+        yaw = self._mix[:, 3] * tau[2]
+        att = base + rp
+        lo, hi = float(att.min()), float(att.max())
+        if hi - lo > 1.0:  # roll and pitch alone span more than the rotors' range: scale them down
+            k = 1.0 / (hi - lo)
+            att = base + k * rp
+            lo, hi = float(att.min()), float(att.max())
+        att = att + (-lo if lo < 0.0 else (1.0 - hi if hi > 1.0 else 0.0))  # thrust gives way to attitude
+        return np.clip(att + _fit(att, yaw) * yaw, 0.0, 1.0)
 
     def step(self, x, u, dt: float) -> np.ndarray:
         x = np.asarray(x, dtype=float)

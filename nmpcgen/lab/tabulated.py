@@ -1,43 +1,6 @@
 """A reference given as a table: :class:`TabulatedTrajectory`, read from CSV by
-:func:`read_trajectory_csv` (``nmpcgen eval --trajectory FILE.csv``).
-
-CSV columns (a header row names them; the order is free; one row per sample; SI units):
-
-=================  ==========================================================  ========
-column             meaning                                                     needed
-=================  ==========================================================  ========
-``t``              time [s], strictly increasing (shifted so the first is 0)   yes
-``x, y, z``        position [m], world frame (z up)                            yes
-``vx, vy, vz``     velocity [m/s], world frame                                 optional (all three)
-``ax, ay, az``     acceleration [m/s²], world frame (needs the velocity)       optional (all three)
-``yaw``            heading [rad], ZYX yaw of the body x axis                   optional
-=================  ==========================================================  ========
-
-At least 6 rows.  Lines starting with ``#`` are comments.  Any other column is an error (nothing
-in a file is silently ignored).
-
-Smooth derivatives (scipy splines):
-
-* position only: the quintic interpolating B-spline through the positions
-  (``scipy.interpolate.make_interp_spline``, k = 5, not-a-knot ends), four times continuously
-  differentiable, so velocity to snap come from the spline analytically;
-* with velocity (and acceleration): the piecewise quintic Hermite polynomial
-  (``scipy.interpolate.BPoly.from_derivatives``) that matches position, velocity and acceleration
-  at every sample; a missing acceleration column is the derivative of the quintic interpolating
-  spline of the velocities.  Position to acceleration are then continuous, and jerk and snap
-  (which set the reference body rates and torques) are those of each piece;
-* ``yaw``: unwrapped, then its quintic interpolating spline gives yaw rate and acceleration.
-
-Attitude and inputs come from differential flatness as for every other reference
-(:func:`nmpcgen.lab.trajectories.flat_reference`): without a ``yaw`` column the heading rule
-``heading`` (default ``"zero_rate"``, no rotation about body z); with one, the body x axis is
-kept in the vertical plane at that yaw (``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)``),
-and body rates, angular accelerations and rotor thrusts follow from ψ, ψ', ψ'' and the position
-derivatives in closed form.  Outside ``[0, duration]`` the reference hovers at the first / last
-position.
-
-Bad files raise :class:`nmpcgen.errors.ConfigError` (exit code 2) naming the file, the column or
-row and what was expected.
+:func:`read_trajectory_csv` (``nmpcgen eval --trajectory FILE.csv``).  The columns, the derivatives and the
+heading: docs/lab.md.
 """
 
 from __future__ import annotations
@@ -165,42 +128,18 @@ class TabulatedTrajectory(tr.Trajectory):
         )
 
 
-def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
-    """Reference states (n, 13) and inputs (n, 4) from the flat output: position derivatives
-    ``derivs`` (5, n, 3) and the yaw with two derivatives ``psi`` (3, n).  The body x axis is
-    ``x_B ∝ y_C × z_B`` with ``y_C = (-sin ψ, cos ψ, 0)`` (ZYX yaw ψ), so ψ = 0 gives
-    :func:`nmpcgen.lab.trajectories.flat_reference`'s ``"yaw0"`` attitude."""
-    airframe = tr._airframe(airframe)
-    d = np.asarray(derivs, dtype=float)
-    thrust_acc, (z0, z1, z2) = tr._thrust_axis(d, airframe.gravity, times)
-    p0, p1, p2 = (np.asarray(v, dtype=float) for v in psi)
-    zero = np.zeros_like(p0)
-    c, s = np.cos(p0), np.sin(p0)
-    y0 = np.stack([-s, c, zero], axis=-1)
-    y1 = p1[:, None] * np.stack([-c, -s, zero], axis=-1)
-    y2 = p2[:, None] * np.stack([-c, -s, zero], axis=-1) + (p1**2)[:, None] * np.stack([s, -c, zero], axis=-1)
-    h0 = np.cross(y0, z0)
-    h1 = np.cross(y1, z0) + np.cross(y0, z1)
-    h2 = np.cross(y2, z0) + 2.0 * np.cross(y1, z1) + np.cross(y0, z2)
-    tr._check_nonzero(
-        np.linalg.norm(h0, axis=-1),
-        "the thrust axis is horizontal along the yaw's y axis; the heading is undefined",
-        times,
-    )
-    _, (x0, x1, x2) = tr._normalise(h0, h1, h2)
-    yb0 = np.cross(z0, x0)
-    yb1 = np.cross(z1, x0) + np.cross(z0, x1)
-    yb2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
-    r0 = np.stack([x0, yb0, z0], axis=-1)
-    rt = np.swapaxes(r0, 1, 2)
-    w = tr._vee(rt @ np.stack([x1, yb1, z1], axis=-1))
-    w_dot = tr._vee(rt @ np.stack([x2, yb2, z2], axis=-1))
-    q = tr._quaternion(r0)
-    inertia = np.array(airframe.inertia, dtype=float)
-    tau = inertia * w_dot + np.cross(w, inertia * w)
-    wrench = np.concatenate([(airframe.mass * thrust_acc)[:, None], tau], axis=-1)
-    u = wrench @ tr._allocation_inverse(airframe).T / airframe.max_thrust
-    return np.concatenate([d[0], q, d[1], w], axis=-1), u
+#: the reference of a yaw profile (moved to :mod:`nmpcgen.lab.trajectories`)
+yaw_reference = tr.yaw_reference
+
+
+def csv_rows(path, where: str, error: type[ConfigError] = ConfigError) -> list[list[str]]:
+    """The rows of a CSV file (a reference here, a flight log in :mod:`nmpcgen.lab.logs`) but the empty ones and the
+    comments (``#``); ``error`` naming ``where`` if the file cannot be read as CSV."""
+    try:
+        with open(path, newline="") as fh:
+            return [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise error(f"{where}: not a readable CSV file ({type(exc).__name__}: {exc})") from None
 
 
 def read_trajectory_csv(path, airframe: Airframe | None = None, heading: str = "zero_rate") -> TabulatedTrajectory:
@@ -209,11 +148,7 @@ def read_trajectory_csv(path, airframe: Airframe | None = None, heading: str = "
     where = f"trajectory {path}"
     if not path.is_file():
         raise ConfigError(f"{where}: file not found")
-    try:
-        with open(path, newline="") as fh:
-            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ConfigError(f"{where}: not a readable CSV file ({type(exc).__name__}: {exc})") from None
+    rows = csv_rows(path, where)
     if not rows:
         raise ConfigError(
             f"{where}: empty; expected a header row with columns {', '.join(REQUIRED)} "
