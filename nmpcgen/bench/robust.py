@@ -392,12 +392,15 @@ class Entry:
 
 
 def default_entries(root: Path) -> list[Entry]:
-    """The shipped quadrotor configs, nominal, and quad_paper with the example residual."""
+    """The shipped multirotor configs with rotor-thrust inputs, nominal, and quad_paper with the
+    example residual (quad_ctbr's collective-thrust + body-rate inputs need another plant and
+    reference: not in the matrix yet)."""
     root = Path(root)
     out = [
         Entry("quad_paper / nominal", str(root / "configs/quad_paper.toml"), None),
         Entry("quad_paper / N-3-32", str(root / "configs/quad_paper.toml"), str(root / "examples/residual_n3_32.pt")),
         Entry("race_quad / nominal", str(root / "configs/race_quad.toml"), None),
+        Entry("hexa / nominal", str(root / "configs/hexa.toml"), None),
     ]
     return [e for e in out if Path(e.config_path).is_file() and (e.model_path is None or Path(e.model_path).is_file())]
 
