@@ -540,20 +540,16 @@ def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callg
     src = work / "prof.c"
     src.write_text(render_template("bench/qp_profile.c.j2", p=name, P=name.upper()))
     exe = work / "prof"
-    cmd = [
-        compiler(),
-        *DEFAULT_CFLAGS,
-        *_arch_flags(),
-        "-g",
-        "-I",
-        str(art_dir),
-        str(src),
-        *[str(art_dir / s) for s in c_sources(name)],
-        "-lm",
-        "-o",
-        str(exe),
-    ]
-    if subprocess.run(cmd, capture_output=True).returncode != 0:
+
+    def gcc(arch: list[str], out: Path) -> list[str]:  # the profile program with the artefact's sources
+        return [compiler(), *DEFAULT_CFLAGS, *arch, "-g", "-I", str(art_dir), str(src)] + [
+            *[str(art_dir / s) for s in c_sources(name)],
+            "-lm",
+            "-o",
+            str(out),
+        ]
+
+    if subprocess.run(gcc(_arch_flags(), exe), capture_output=True).returncode != 0:
         return None
     pfile = work / "prof_problems.bin"
     problems.write(pfile)
@@ -566,22 +562,9 @@ def profile_step(art_dir: Path, name: str, problems: Problems, work: Path, callg
         # valgrind does not decode AVX-512: the callgrind build targets AVX2 on x86-64
         cg_exe = work / "prof_cg"
         arch = ["-march=x86-64-v3"] if platform.machine() in ("x86_64", "AMD64") else _arch_flags()
-        cmd_cg = [
-            compiler(),
-            *DEFAULT_CFLAGS,
-            *arch,
-            "-g",
-            "-I",
-            str(art_dir),
-            str(src),
-            *[str(art_dir / s) for s in c_sources(name)],
-            "-lm",
-            "-o",
-            str(cg_exe),
-        ]
         cg_out = work / "callgrind.out"
         n = min(len(problems), 40)
-        r = subprocess.run(cmd_cg, capture_output=True)
+        r = subprocess.run(gcc(arch, cg_exe), capture_output=True)
         if r.returncode == 0:
             r = subprocess.run(
                 [
