@@ -12,6 +12,8 @@ from nmpcgen.lab.experiment import fly
 from nmpcgen.ocp import continuous_dynamics, rk4, solve_ipopt
 from nmpcgen.lab.sim import CtbrSim
 
+from conftest import ROOT
+
 import models
 from helpers import rti_converge
 
@@ -261,3 +263,27 @@ def test_cli_heading_and_ctbr(tmp_path):
     for cmd in ("collect", "eval"):
         r = cli(cmd, "--config", cfg, "--heading", "north", "--no-progress")
         assert r.returncode == 2 and "heading: expected one of yaw0, zero_rate, velocity" in r.stderr, r.stderr
+
+
+def test_demo_flies_the_ctbr_config(tmp_path, capsys):
+    """nmpcgen demo --config configs/quad_ctbr.toml: the CTBR solver in the CTBR plant along the CTBR
+    reference (it once flew the rotor-thrust simulator and lost the vehicle: 47 m mean error)."""
+    from nmpcgen import cli
+
+    rc = cli.main(
+        ["demo", "--config", str(ROOT / "configs" / "quad_ctbr.toml"), "--nominal", "-o", str(tmp_path / "d")]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    mean_mm = float(out.split("mean Euclidean error ")[1].split(" mm")[0])
+    assert mean_mm < 1000.0, out
+
+
+def test_demo_refuses_a_model_the_lab_cannot_fly(tmp_path, capsys):
+    from nmpcgen import cli
+
+    rc = cli.main(
+        ["demo", "--config", str(ROOT / "configs" / "double_integrator.toml"), "--nominal", "-o", str(tmp_path / "d")]
+    )
+    assert rc == 2 and "double_integrator" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

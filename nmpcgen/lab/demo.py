@@ -61,7 +61,7 @@ def run_demo(args) -> int:
     from ..config import load_config
     from .experiment import fly
     from ..pipeline import build
-    from .sim import SimplifiedSim
+    from .learn import check_lab_model, lab_reference, make_plant
     from ..solver import load
 
     cfg_path = Path(args.config) if args.config else resources.config_file()
@@ -73,6 +73,7 @@ def run_demo(args) -> int:
     model = None if nominal_only else (Path(args.model) if args.model else resources.example_model())
     out = Path(args.output) if args.output else Path("generated") / "demo"
     cfg = load_config(cfg_path)
+    check_lab_model(cfg, "demo")
     variants = {"nominal": None} if nominal_only else {"nominal": None, "learned": model}
     traj = tr.lemniscate(v_avg=3.0, heading="zero_rate")  # feasible thrusts; see trajectories
     flights, failures = {}, 0
@@ -81,12 +82,12 @@ def run_demo(args) -> int:
         print(f"building {cfg_path.name} {'with ' + str(m) if m else '(nominal, no residual model)'} -> {folder}")
         build(cfg, m, folder)
         solver = load(folder, threads=1)
-        plant = SimplifiedSim(cfg.airframe, seed=0)
+        plant = make_plant("simplified", cfg.airframe, 0, cfg)  # a CTBR config: the body-rate loop too
         print(
             f"flying a lemniscate (r = 5 m, v_avg = {traj.v_avg:.1f} m/s, {traj.duration:.0f} s) at 50 Hz "
             f"in the simplified simulator with drag and noise, {label} controller ..."
         )
-        f = fly(solver, plant, traj)
+        f = fly(solver, plant, lab_reference(traj, cfg))
         print(f"  {label}: {f.summary()}")
         for k, v in f.phase_us.items():
             print(f"  {k:<12} median {np.median(v):7.1f} us   p99 {np.percentile(v, 99):7.1f} us")
