@@ -17,14 +17,7 @@ from helpers import rti_converge
 
 TOL = 1e-6
 #: the closed loop of nmpcgen before the [robust] table existed
-PLAIN = RobustConfig(
-    attitude_error="components",
-    position_clamp=0.0,
-    jump_iterations=0,
-    attitude_first=None,
-    tilt_max=0.0,
-    approach_speed=0.0,
-)
+PLAIN = RobustConfig(**robust.PLAIN)
 
 
 def _solver(tmp_path, cfg, model=None):

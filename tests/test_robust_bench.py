@@ -39,3 +39,14 @@ def test_tilt_limit_is_the_configs_tilt_constraint():
     assert robust.tilt_limit(from_dict({})) == robust.DEFAULT_TILT_LIMIT_DEG
     cfg = from_dict({"constraints": [{"kind": "tilt", "max_deg": 60.0}]})
     assert robust.tilt_limit(cfg) == 60.0
+
+
+def test_runner_flies_a_ctbr_config_through_its_own_plant(tmp_path):
+    """A quadrotor_ctbr config: the runner's plant is the body-rate loop and the hover rows hold the
+    model's rest input (collective thrust, zero rates), so a waypoint step is flown as for the
+    rotor-thrust model."""
+    cfg = load_config(ROOT / "configs" / "quad_ctbr.toml")
+    solver = nmpcgen.load(nmpcgen.build(cfg, None, out_dir=tmp_path / "ctbr"))
+    r = robust.fly_case(solver, cfg, robust.cases(names=["step_x_2m"])[0])
+    assert r.success, r.reason
+    assert r.bad_commands == 0 and r.max_tilt_deg < 60.0

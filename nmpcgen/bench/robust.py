@@ -14,7 +14,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..lab.sim import SimplifiedSim
 from ..lab.trajectories import Trajectory
 
 CONTROL_DT = 0.02  #: control period [s] (50 Hz)
@@ -235,7 +234,7 @@ def hover_rows(cfg, target) -> np.ndarray:
     """(N+1, 17) reference: hover at target (p (3), yaw) with the hover thrust."""
     q = quat_axis_angle((0, 0, 1), float(target[3]))
     x = np.concatenate([target[:3], q, np.zeros(6)])
-    u = np.full(cfg.nu, cfg.airframe.hover_thrust)
+    u = np.asarray(cfg.u_rest, dtype=float)  # the model's rest input: hover thrust, or CTBR's thrust and zero rates
     return np.tile(np.concatenate([x, u]), (cfg.ocp.N + 1, 1))
 
 
@@ -274,9 +273,13 @@ def _hold_time(ok: np.ndarray, t: np.ndarray, hold: float) -> float | None:
 def fly_case(solver, cfg, case: Case, seed: int = SEED, plant=None, step: Callable | None = None) -> Result:
     """Fly one case with ``solver`` (built for ``cfg``); ``step(solver, x, yref)`` overrides the
     control step (default: set_reference, prepare, feedback, as :func:`nmpcgen.lab.experiment.fly`)."""
-    plant = plant if plant is not None else SimplifiedSim(cfg.airframe, seed=seed)
+    from ..lab.learn import lab_reference, make_plant
+
+    # the simulator with drag and noise; for a CTBR config behind its body-rate loop, along the CTBR
+    # form of the reference
+    plant = plant if plant is not None else make_plant("simplified", cfg.airframe, seed, cfg)
     plant.seed(seed)
-    traj = case.track(cfg.airframe) if case.track is not None else None
+    traj = lab_reference(case.track(cfg.airframe), cfg) if case.track is not None else None
     N, dtn = solver.N, solver.dt
     if case.x0 is None:
         xr, _ = traj.sample(0.0)
@@ -401,6 +404,7 @@ def default_entries(root: Path) -> list[Entry]:
         Entry("quad_paper / N-3-32", str(root / "configs/quad_paper.toml"), str(root / "examples/residual_n3_32.pt")),
         Entry("race_quad / nominal", str(root / "configs/race_quad.toml"), None),
         Entry("hexa / nominal", str(root / "configs/hexa.toml"), None),
+        Entry("quad_ctbr / nominal", str(root / "configs/quad_ctbr.toml"), None),
     ]
     return [e for e in out if Path(e.config_path).is_file() and (e.model_path is None or Path(e.model_path).is_file())]
 
