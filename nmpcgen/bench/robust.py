@@ -496,9 +496,7 @@ def main(a) -> int:
     meta = {"command": cmd, "version": __version__, "seconds": secs}
     ok = sum(r.success for r in results)
     print(f"robustness matrix: {ok} of {len(results)} cases succeed ({secs:.0f} s)")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"meta": meta, "results": [asdict(r) for r in results]}, indent=1) + "\n")
+    data = {"meta": meta, "results": [asdict(r) for r in results]}
     if not a.quick and not names:
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -523,11 +521,11 @@ def main(a) -> int:
         )
         (out / "robust_tracking.md").write_text(head + tracking_markdown(cells))
         print(f"wrote {out / 'robust_tracking.md'}", file=sys.stderr)
-        if a.json:
-            data = json.loads(Path(a.json).read_text())
-            data["tracking_cells"] = cells
-            data["step_costs"] = costs
-            Path(a.json).write_text(json.dumps(data, indent=1) + "\n")
+        data["tracking_cells"] = cells
+        data["step_costs"] = costs
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(data, indent=1) + "\n")
     return 0 if ok == len(results) else 1
 
 
