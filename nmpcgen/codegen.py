@@ -1,4 +1,4 @@
-"""Render a solver's self-contained C artefact (DESIGN §6).
+"""Render a solver's self-contained C artefact (docs/design.md, "The artefact").
 
 The artefact is the list of files in :data:`TEMPLATES` (template -> output, every output named
 after the solver) plus the stage functions emitted from CasADi's graph and ``manifest.json``.
@@ -8,26 +8,21 @@ when its content changed, so ``make`` stays incremental.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
-import platform
-import shutil
-import tempfile
-from dataclasses import dataclass
-from pathlib import Path
+import math
 
 import casadi as ca
-import jinja2
-import numpy as np
 
-from . import __version__
+from . import artefact
+from .artefact import STATUSES, c_sources
+from .backends import get as get_backend
 from .checkflight import template_context as check_flight_context
 from .config import Config
+from .constraints import layout as constraint_layout
 from .emit import emit_function
-from .errors import ArtefactError, BuildError, ConfigError
 from .layout import SlotLayout
-from .ocp import layout_of, stage_functions
+from .ocp import stage_functions
+from .templating import environment, render_template
+from .version import __version__
 
 #: (template, output name pattern): the declarative list of rendered files.
 TEMPLATES = [
@@ -41,55 +36,48 @@ TEMPLATES = [
     ("README.md.j2", "README.md"),
     # the libtorch C++ runner (nmpcgen.deploy; README "Deploying on the board")
     ("runner/CMakeLists.txt.j2", "runner/CMakeLists.txt"),
-    ("runner/runner.cpp.j2", "runner/runner_{name}.cpp"),
+    ("runner/{runner}.cpp.j2", "runner/runner_{name}.cpp"),  # one variant of runner/runner.cpp.j2
 ]
+#: The runner's variant by where the network runs: libtorch, the generated C, or none.
+RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 #: The QP solver's templates (``qp.solver``): rendered into the same {name}_qp.h/.c.
 QP_TEMPLATES = {"dense": {}, "riccati": {"qp.h.j2": "riccati.h.j2", "qp.c.j2": "riccati.c.j2"}}
 #: Changes of the Riccati solver's base working set (released or added input bounds) that it
 #: absorbs through its Schur complement before it refactorises the base.
 RICCATI_REFACTOR = 8
-#: How the residual network reaches the C solver.
-BACKENDS = {
-    "taylor": "Taylor slots filled by torch (the linearizer) before prepare; any TorchScript model",
-    "c-taylor": "Taylor slots of an MLP computed in the generated C inside prepare; no torch at run time",
-    "casadi": "the exact MLP inside every RK4 stage (the 'naive' approach); no slots, no torch at run time",
-}
-
-
-def general_rows(cfg: Config) -> int:
-    """Rows of the QP's general inequalities (the rate bounds: three per node 1..N)."""
-    return 3 * cfg.ocp.N if cfg.ocp.rate_bound is not None else 0
 
 
 def qp_solver_of(cfg: Config) -> str:
-    """The QP solver generated for ``cfg`` (``qp.solver``, "auto" resolved)."""
-    return cfg.qp.solver_for(cfg.ocp.N, general_rows(cfg))
+    """The QP solver generated for ``cfg`` (``qp.solver``, "auto" resolved by the horizon and the
+    number of constraint rows; see :class:`nmpcgen.config.QpConfig`)."""
+    return cfg.qp.solver_for(cfg.ocp.N, constraint_layout(cfg).ng)
 
 
-def c_sources(name: str, backend: str = "taylor") -> list[str]:
-    """C sources of the solver library (the cffi module and the example add their own)."""
-    extra = [f"{name}_mlp.c"] if backend == "c-taylor" else []
-    return [f"{name}_nmpc.c", f"{name}_qp.c", f"{name}_casadi.c", *extra]
-
-
-STATUSES = [
-    ("OK", 0, "success"),
-    ("QP_MAXITER", 1, "QP iteration cap reached; fallback command returned"),
-    ("QP_INFEASIBLE", 2, "QP infeasible (state bounds cannot be met); fallback command returned"),
-    ("QP_NONCONVEX", 3, "condensed Hessian not positive definite"),
-    ("NONFINITE_INPUT", 4, "NaN or Inf in x0, reference or iterate"),
-    ("NONFINITE_SLOTS", 5, "NaN or Inf in the network slots"),
-    ("NONFINITE_RESULT", 6, "NaN or Inf produced by linearisation or solve"),
-    ("BAD_QUATERNION", 7, "x0's quaternion norm differs from 1 by more than the tolerance"),
-    ("NOT_PREPARED", 8, "feedback called without a prepare since the last change"),
-    ("BAD_ARGUMENT", 9, "NULL pointer argument"),
-    ("NOMEM", 10, "allocation failed in create"),
-]
-
-
-def prototypes(p: str) -> list[tuple[str, str]]:
-    """(doc, prototype) of every exported function, in header order."""
+def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
+    """(doc, prototype) of every exported function, in header order (``tunable``: with the run-time
+    weights and bounds)."""
     s = f"{p}_nmpc_t"
+    tune = (
+        [
+            (
+                "Set the cost weights at run time: the diagonals of Q (NX), R (NU) and Q_terminal (NX); a NULL "
+                "pointer keeps that part. Q, Q_terminal >= 0 and R > 0, else BAD_ARGUMENT (nothing changed).",
+                f"int {p}_nmpc_set_weights({s} *s, const double *q, const double *r, const double *q_terminal)",
+            ),
+            (
+                "Set the input bounds at run time (NU each; NULL keeps that side); u_min < u_max, else "
+                "BAD_ARGUMENT (nothing changed). Clears the warm start.",
+                f"int {p}_nmpc_set_bounds({s} *s, const double *u_min, const double *u_max)",
+            ),
+            (
+                "Copy out the current weights and bounds; any pointer may be NULL.",
+                f"int {p}_nmpc_get_weights(const {s} *s, double *q, double *r, double *q_terminal, double *u_min, "
+                f"double *u_max)",
+            ),
+        ]
+        if tunable
+        else []
+    )
     return [
         (
             "Allocate and initialise a solver (iterate: at rest at the origin). The only allocation.",
@@ -126,6 +114,19 @@ def prototypes(p: str) -> list[tuple[str, str]]:
             f"double *{p}_nmpc_residual_buffer({s} *s)",
         ),
         (
+            "Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
+            f"int {p}_nmpc_set_parameters({s} *s, const double *par)",
+        ),
+        (
+            "Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
+            f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)",
+        ),
+        (
+            "Copy out the run-time parameters of all nodes: N x NPAR.",
+            f"int {p}_nmpc_get_parameters(const {s} *s, double *par)",
+        ),
+        *tune,
+        (
             "Preparation phase: linearise, condense and factorise at the current iterate (prepare_start, then "
             "prepare_finish).",
             f"int {p}_nmpc_prepare({s} *s)",
@@ -145,6 +146,13 @@ def prototypes(p: str) -> list[tuple[str, str]]:
             f"int {p}_nmpc_feedback({s} *s, const double *x0, double *u0)",
         ),
         (
+            "Solve to convergence (initialisation, replanning): SQP iterations at x0 (NX), each a prepare and a "
+            "feedback with a merit line search on the step (slots held; a taylor artefact's network phase is the "
+            "caller's), until the full step is below tol in every component or max_iter iterations; u0 (NU) gets "
+            "the first input.  NOT_CONVERGED when max_iter ran out; *iterations (may be NULL) the iterations run.",
+            f"int {p}_nmpc_solve({s} *s, const double *x0, int max_iter, double tol, double *u0, int *iterations)",
+        ),
+        (
             "Shift the iterate (and, with warm_start = shift, the working set) one node ahead.",
             f"int {p}_nmpc_shift({s} *s)",
         ),
@@ -153,102 +161,126 @@ def prototypes(p: str) -> list[tuple[str, str]]:
             f"int {p}_nmpc_get_info(const {s} *s, {p}_nmpc_info_t *info)",
         ),
         ("Name of a status code.", f"const char *{p}_nmpc_status_string(int status)"),
+        (
+            "Set the constraint parameters (NCP values, see the CP_ macros; e.g. an obstacle's centre and radius). "
+            "Takes effect at the next prepare; BAD_ARGUMENT (nothing changed) if a value is not finite or out of "
+            "its range (a negative radius, a cosine outside [-1, 1]).",
+            f"int {p}_nmpc_set_constraint_params({s} *s, const double *cp)",
+        ),
+        (
+            "Copy out the constraint parameters (NCP values).",
+            f"int {p}_nmpc_get_constraint_params(const {s} *s, double *cp)",
+        ),
+        (
+            "Slack values of the soft constraint rows (NS values, see the manifest's constraint layout) after the "
+            "last successful feedback: 0 where the constraint holds.",
+            f"int {p}_nmpc_get_slacks(const {s} *s, double *slack)",
+        ),
+        (
+            "Active constraint rows after the last successful feedback (NG values): -1 at the lower bound, +1 at "
+            "the upper bound, 0 inactive.",
+            f"int {p}_nmpc_get_active(const {s} *s, int *active)",
+        ),
+        (
+            "Signed multipliers of the constraint rows (NG values: upper side minus lower side, in the units of "
+            "half the cost) as the next prepare uses them (after a shift: shifted).",
+            f"int {p}_nmpc_get_multipliers(const {s} *s, double *mu)",
+        ),
     ]
-
-
-def template_dir() -> Path:
-    """Templates live in ``templates/`` at the repository top; the wheel maps them into
-    ``nmpcgen/templates``."""
-    here = Path(__file__).resolve().parent
-    for cand in (here / "templates", here.parent / "templates"):
-        if (cand / "nmpc.c.j2").is_file():
-            return cand
-    raise ArtefactError(f"nmpcgen templates not found next to {here}")
-
-
-def _env() -> jinja2.Environment:
-    return jinja2.Environment(
-        loader=jinja2.FileSystemLoader(str(template_dir())),
-        undefined=jinja2.StrictUndefined,
-        autoescape=False,
-        keep_trailing_newline=True,
-        trim_blocks=True,
-        lstrip_blocks=True,
-    )
 
 
 def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def sha256_bytes(b: bytes) -> str:
-    return hashlib.sha256(b).hexdigest()
-
-
-def sha256_file(path) -> str:
-    return sha256_bytes(Path(path).read_bytes())
-
-
-@dataclass
-class Artefact:
-    """What :func:`generate` produced: the folder, the files and the manifest."""
-
-    out_dir: Path
-    files: dict  # relative name -> bytes
-    manifest: dict
-
-
 def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, str, list[str]]:
     p = cfg.name
     sf = stage_functions(cfg, layout, p, exact=exact)
-    protos, defs = [], []
-    for f, cname, doc in (
+    funcs = [
         (sf.dyn, f"{p}_casadi_dyn", "x_next = RK4(x, u; slots p)"),
         (sf.lin, f"{p}_casadi_lin", "x_next, A = dx_next/dx, B = dx_next/du (column-major)"),
         (sf.feat, f"{p}_casadi_feat", "z = phi(x, u), the network's input features"),
-    ):
-        proto, d = emit_function(f, cname, doc)
-        protos.append(proto)
-        defs.append(d)
-    head = (
-        f'/* {p}_casadi.h - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
-        f" * from CasADi {ca.__version__} SX graphs (RK4 with the Taylor residual, its Jacobians, the\n"
-        f" * feature map).  Inputs and outputs are dense column-major arrays. */\n"
-        f"#ifndef {p.upper()}_CASADI_H\n#define {p.upper()}_CASADI_H\n\n"
-        + "\n".join(protos)
-        + f"\n\n#endif /* {p.upper()}_CASADI_H */\n"
-    )
-    body = (
-        f'/* {p}_casadi.c - per-node functions of solver "{p}", emitted by nmpcgen {__version__}\n'
-        f" * from CasADi {ca.__version__} SX graphs with common-subexpression elimination. */\n"
-        f'#include "{p}_casadi.h"\n\n#include <math.h>\n\n' + "\n".join(defs)
-    )
-    return head, body, protos
+    ]
+    if sf.con is not None:
+        funcs.append(
+            (
+                sf.con,
+                f"{p}_casadi_con",
+                "constraint rows at one node: rlo = lo - h, rhi = hi - h, Cx = dh/dx, Cu = dh/du (column-major)",
+            )
+        )
+    if sf.con_hess is not None:
+        funcs.append(
+            (
+                sf.con_hess,
+                f"{p}_casadi_conhess",
+                "M = d2/dx2 sum_r mu_r h_r over the rows of convex terms (tilt, speed): the multipliers' curvature",
+            )
+        )
+    protos, defs = zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs))
+    ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
+    head = render_template("casadi.h.j2", prototypes=protos, **ctx)
+    body = render_template("casadi.c.j2", definitions=defs, **ctx)
+    return head, body, list(protos)
 
 
-def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None) -> dict:
+def robust_context(cfg: Config) -> dict:
+    """Template values of the ``[robust]`` safeguards (see :class:`nmpcgen.config.RobustConfig`)."""
+    rb = cfg.robust
+    pi = cfg.spec.p_index
+    return dict(
+        double_cover=cfg.spec.quaternion is not None and rb.attitude_error == "double_cover",
+        p_index=pi,
+        pos_clamp=_fmt(rb.position_clamp) if rb.position_clamp > 0 else None,
+        lm=_fmt(rb.lm) if rb.lm > 0 else None,
+        jump_iterations=rb.jump_iterations,
+        jump_threshold=_fmt(rb.jump_threshold),
+        attitude_first=[_fmt(math.cos(math.radians(a))) for a in rb.attitude_first]
+        if rb.attitude_first is not None and cfg.spec.quaternion is not None
+        else None,
+        approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
+        approach_r0=_fmt(rb.approach_radius),
+        tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
+        if rb.tilt_max > 0 and cfg.spec.quaternion is not None
+        else None,
+    )
+
+
+def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None, tunable: bool = True) -> dict:
     """Render every file of the artefact in memory: returns {relative name: bytes}.
 
     ``model`` (a loaded TorchScript module) is needed by the ``c-taylor`` and ``casadi`` backends,
-    which put the network itself into the C."""
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend: unknown backend {backend!r}; expected one of {sorted(BACKENDS)}")
+    which put the network itself into the C.  ``tunable=False`` compiles the weights and bounds in as
+    constants, without set_weights / set_bounds (the code path before they existed, kept for the
+    benchmark's comparison)."""
+    desc = get_backend(backend)
     p = cfg.name
     mlp_files: dict[str, bytes] = {}
     mlp_work, mlp_real = 0, None
     exact = None
-    if backend == "c-taylor":
+    if desc.slots_in_c:  # c-taylor: the MLP's slots in C
         from . import ctaylor
 
         mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
         mlp_real = ctaylor.precision(model)
         mlp_files = {f"{p}_mlp.h": mh.encode(), f"{p}_mlp.c": mc.encode()}
-    elif backend == "casadi":
+    elif desc.network_in_c:  # casadi: the exact MLP in every RK4 stage
         from .residual import to_casadi
 
         exact = lambda z: to_casadi(model, z)  # noqa: E731
     ocp = cfg.ocp
-    ng = 3 * ocp.N if ocp.rate_bound is not None else 0
+    clay = constraint_layout(cfg)
+    ng, ns = clay.ng, clay.ns
+    shift_to, row_last = clay.shift_tables()
+    g_start = [0] * (ocp.N + 2)
+    for k, *_ in clay.rows:
+        g_start[k + 1] += 1
+    for k in range(1, ocp.N + 2):
+        g_start[k] += g_start[k - 1]
+    cp_defines = []
+    for ci, fld, off, n, _, _ in clay.params:
+        cname = f"{p.upper()}_CP_{clay.items[ci].name.upper()}_{fld.upper()}"
+        cp_defines.append((cname, off, f"{clay.items[ci].kind} {clay.items[ci].name!r}: {fld} ({n})"))
     ctx = dict(
         p=p,
         P=p.upper(),
@@ -257,43 +289,68 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
         nu=cfg.nu,
         N=ocp.N,
         dt=_fmt(ocp.dt),
-        nv=ocp.N * cfg.nu,
+        nv=ocp.N * cfg.nu + constraint_layout(cfg).ns,
         model=cfg.model,
         model_doc=cfg.spec.doc,
         x_rest=[_fmt(v) for v in cfg.x_rest],
         u_rest=[_fmt(v) for v in cfg.u_rest],
         v_index=cfg.spec.v_index,
         quat_index=cfg.spec.quaternion,
-        rest_input="hover thrust" if cfg.model == "quadrotor" else "zero acceleration",
+        rate_index=cfg.spec.rate_index,
+        rest_input=cfg.spec.rest_input,
         ng=ng,
+        ns=ns,
+        nr=clay.nr,
+        curved=clay.curved,
+        ncp=clay.ncp,
+        nvu=ocp.N * cfg.nu,
+        g_node=[r[0] for r in clay.rows],
+        g_row=[r[1] for r in clay.rows],
+        g_slack=[r[2] for r in clay.rows],
+        g_side=[r[3] for r in clay.rows],
+        g_start=g_start,
+        shift_row=shift_to,
+        row_last=row_last,
+        slack_row=[g for g, r in enumerate(clay.rows) if r[2] >= 0],
+        slack_l1=[_fmt(w[0] / 2.0) for w in clay.slack_weights()],
+        slack_l2=[_fmt(w[1]) for w in clay.slack_weights()],
+        cp_default=[_fmt(v) for v in clay.cp_default()],
+        cp_lo=[_fmt(max(p_[5][0], -1e300)) for p_ in clay.params for _ in range(p_[3])],
+        cp_hi=[_fmt(min(p_[5][1], 1e300)) for p_ in clay.params for _ in range(p_[3])],
+        cp_defines=cp_defines,
+        constraint_items=[(c.name, c.kind, c.soft, c.span(ocp.N)) for c in clay.items],
         order=layout.order,
         nin=layout.n_in,
         nout=layout.n_out,
         nslot=layout.nslot,
         slot_defines=layout.c_defines(p),
         statuses=STATUSES,
-        prototypes=prototypes(p),
+        prototypes=prototypes(p, tunable),
+        tunable=tunable,
+        npar=cfg.npar,
+        runtime_parameters=cfg.runtime_parameters,
+        par_names=[r[0] for r in cfg.runtime_parameters],
+        par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]],
         Q=[_fmt(v) for v in ocp.Q],
         R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal],
         u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
-        rate_bound=[_fmt(v) for v in ocp.rate_bound] if ocp.rate_bound is not None else [],
         max_iter=cfg.qp.max_iter,
         qp_solver=qp_solver_of(cfg),
         refactor=RICCATI_REFACTOR,
+        **robust_context(cfg),
         warm_start=cfg.qp.warm_start,
         quat_tol=_fmt(cfg.qp.quat_tol),
         fallback=cfg.qp.fallback,
         sources=c_sources(p, backend),
-        backend=backend,
+        backend=desc,  # the templates read its flags (nmpcgen.backends.Backend), never its name
         mlp_work=mlp_work,
         mlp_real=mlp_real,
         residual=cfg.residual,
         layout=layout.to_dict(),
         # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none
-        torch_net=bool(layout.order) and backend != "c-taylor",
-        c_net=backend == "c-taylor",
+        torch_net=bool(layout.order) and desc.torch_at_runtime,
         inputs=list(cfg.residual.inputs) if layout.order else [],
         outputs=list(cfg.residual.outputs) if layout.order else [],
         has_model=bool(layout.order),
@@ -301,80 +358,19 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None)
     )
     h, c, casadi_protos = _casadi_source(cfg, layout, exact)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
-    env = _env()
+    env = environment()
     files: dict[str, bytes] = {}
+    runner = RUNNERS["torch" if ctx["torch_net"] else "c" if desc.slots_in_c else "none"]
     for tmpl, pattern in TEMPLATES:
         tmpl = QP_TEMPLATES[ctx["qp_solver"]].get(tmpl, tmpl)
-        files[pattern.format(name=p)] = env.get_template(tmpl).render(**ctx).encode()
+        files[pattern.format(name=p)] = env.get_template(tmpl.format(runner=runner)).render(**ctx).encode()
     files[f"{p}_casadi.h"] = h.encode()
     files[f"{p}_casadi.c"] = c.encode()
     files.update(mlp_files)
     return files
 
 
-def make_manifest(
-    cfg: Config,
-    layout: SlotLayout,
-    files: dict,
-    model_sha: str | None,
-    extra: dict | None = None,
-    backend: str = "taylor",
-) -> dict:
-    import torch  # versions only
-
-    man = {
-        "format": 1,
-        "name": cfg.name,
-        "versions": {
-            "nmpcgen": __version__,
-            "casadi": ca.__version__,
-            "torch": torch.__version__,
-            "numpy": np.__version__,
-            "python": platform.python_version(),
-        },
-        "model": cfg.model,
-        "dims": {
-            "nx": cfg.nx,
-            "nu": cfg.nu,
-            "ny": cfg.nx + cfg.nu,
-            "N": cfg.ocp.N,
-            "dt": cfg.ocp.dt,
-            "nv": cfg.ocp.N * cfg.nu,
-            "n_rate_bounds": 3 * cfg.ocp.N if cfg.ocp.rate_bound else 0,
-        },
-        "qp_solver": qp_solver_of(cfg),
-        "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs), **layout.to_dict()}
-        if layout.order
-        else None,
-        "backend": backend if model_sha else None,
-        "sources": c_sources(cfg.name, backend),
-        "statuses": {name: value for name, value, _ in STATUSES},
-        "config": cfg.to_dict(),
-        "sha256": {
-            "config": cfg.sha256(),
-            "model": model_sha,
-            "files": {k: sha256_bytes(v) for k, v in sorted(files.items())},
-        },
-    }
-    if extra:
-        man.update(extra)
-    return man
-
-
-def write_if_changed(path: Path, data: bytes) -> bool:
-    if path.is_file() and path.read_bytes() == data:
-        return False
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return True
-
-
-def write_artefact(out_dir: Path, files: dict, manifest: dict) -> None:
-    """Write all files; the manifest last, so a folder without a valid manifest is never taken
-    for a finished artefact."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name, data in sorted(files.items()):
-        (out_dir / name).parent.mkdir(parents=True, exist_ok=True)  # runner/
-        write_if_changed(out_dir / name, data)
-    write_if_changed(out_dir / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+def model_file_name(cfg: Config) -> str | None:
+    """Name of the copy of a user's model file in the artefact (``model = "file:PATH"``); see
+    :func:`nmpcgen.artefact.model_file_name`."""
+    return artefact.model_file_name(cfg)

@@ -3,7 +3,7 @@
 Three pieces let a generated solver be checked away from the build host:
 
 ``vectors.txt``
-    At build time the Python runtime flies a short, deterministic closed loop (:func:`fly`) and
+    At build time the Python runtime flies a short, deterministic closed loop (:func:`fly_check`) and
     :func:`write_vectors` records, per step, the reference, the network slots it used, the measured
     state and the command it returned (``%.17g``, so every double round-trips exactly).  The C
     example replays the file (``make check``) and the libtorch runner flies the same loop against
@@ -50,6 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .artefact import MANIFEST, add_file, verify_artefact, write_if_changed
+from .backends import backend_of
 from .errors import ArtefactError
 
 #: Name of the test-vector file in the artefact.
@@ -68,10 +70,11 @@ _BYTES_PER_NUMBER = 24
 
 from .checkflight import CIRCLE_HEIGHT, CIRCLE_PERIOD, CIRCLE_RADIUS, START_DROP, template_context  # noqa: F401
 
-from .config import MODELS
-
-#: The quadrotor's sizes: the defaults of the functions below that take nx, nu.
-NX, NU = MODELS["quadrotor"].nx, MODELS["quadrotor"].nu
+#: The quadrotor's sizes (x = [p, q, v, w], u = 4 rotor thrusts): the defaults of the functions below
+#: that take nx, nu (constants: the runtime imports no CasADi, which building the model needs).
+NX, NU = 13, 4
+#: The quadrotor at rest at the origin (level attitude).
+QUAD_X_REST = (0.0, 0.0, 0.0, 1.0) + (0.0,) * 9
 
 #: mtime of every member of a bundle (1 January 2000, UTC): fixed, so bundles are reproducible.
 PACK_MTIME = 946684800
@@ -103,7 +106,7 @@ def circle_reference(
 
     The runner (``runner/runner_<name>.cpp``) evaluates the same expressions in the same order for
     the default circle (:mod:`nmpcgen.checkflight`); other circles are for the benchmarks."""
-    x_rest = np.asarray(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
+    x_rest = np.asarray(QUAD_X_REST if x_rest is None else x_rest, dtype=float)
     u_rest = np.broadcast_to(np.asarray(u_rest, dtype=float), (NU,) if np.ndim(u_rest) == 0 else np.shape(u_rest))
     nx = x_rest.size
     omega = 2.0 * math.pi / period
@@ -126,14 +129,14 @@ def initial_state(
     x_rest=None, *, radius: float = CIRCLE_RADIUS, height: float = CIRCLE_HEIGHT, drop: float = START_DROP
 ) -> np.ndarray:
     """At rest (level, for the quadrotor), ``drop`` (0.2 m) below the circle's start point."""
-    x = np.array(MODELS["quadrotor"].x_rest if x_rest is None else x_rest, dtype=float)
+    x = np.array(QUAD_X_REST if x_rest is None else x_rest, dtype=float)
     x[0] = radius
     x[2] = height - drop
     return x
 
 
 @dataclass
-class Flight:
+class CheckFlight:
     """A recorded closed loop: what :func:`format_vectors` writes and :func:`parse_vectors` reads.
 
     ``yref`` (T, N+1, 17), ``slots`` (T, N, nslot), ``x0`` (T, 13) the measured states, ``u0``
@@ -150,6 +153,7 @@ class Flight:
 
     @property
     def steps(self) -> int:
+        """Number of recorded control steps."""
         return int(self.u0.shape[0])
 
 
@@ -172,8 +176,10 @@ class _Plant:
             k: ffi.cast("double *", a.ctypes.data)
             for k, a in (("x", self._x), ("u", self._u), ("xn", self._xn), ("z", self._z), ("p", self._p))
         }
+        # run-time parameters: the plant flies with their nominal values
+        self._par = (getattr(lib, f"{name}_nmpc_par_nominal"),) if solver.npar else ()
         self._mlp = None
-        if solver.backend == "c-taylor":
+        if backend_of(solver.backend).slots_in_c:
             # the C function fills all N nodes: every row gets the same z, row 0's slots are taken
             self._mlp = getattr(lib, f"{name}_mlp_slots")
             self._zn = np.zeros((solver.N, solver.nin))
@@ -188,18 +194,18 @@ class _Plant:
         self._x[:] = x
         self._u[:] = u
         if self.s.linearizer is not None:
-            self._feat(P["x"], P["u"], P["z"])
+            self._feat(P["x"], P["u"], *self._par, P["z"])
             self.s.linearizer(self._z, out=self._p)
         elif self._mlp is not None:
-            self._feat(P["x"], P["u"], P["z"])
+            self._feat(P["x"], P["u"], *self._par, P["z"])
             self._zn[:] = self._z
             self._mlp(P["zn"], P["pn"], self._work)
             self._p[0] = self._pn[0]
-        self._dyn(P["x"], P["u"], P["p"], P["xn"])
+        self._dyn(P["x"], P["u"], P["p"], *self._par, P["xn"])
         return self._xn.copy()
 
 
-def fly(solver, steps: int) -> Flight:
+def fly_check(solver, steps: int) -> CheckFlight:
     """Fly the module docstring's closed loop with a loaded :class:`nmpcgen.solver.Solver` for
     ``steps`` control steps, from a fresh ``reset``; the recorded slots are the ones the solver's
     linearizer wrote before each ``prepare``."""
@@ -207,12 +213,13 @@ def fly(solver, steps: int) -> Flight:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     from .config import from_dict
 
-    cfg = from_dict(solver.manifest["config"])
+    # a user's model file is the artefact's copy (see nmpcgen.codegen.model_file_name)
+    cfg = from_dict(solver.manifest["config"], source=str(Path(solver.dir) / "manifest.json"))
     N, dt = solver.N, float(solver.dt)
     plant = _Plant(solver)
     nslot = solver.nslot
     x = initial_state(cfg.x_rest)
-    rec = Flight(
+    rec = CheckFlight(
         x_init=x.copy(),
         yref=np.zeros((steps, N + 1, cfg.nx + cfg.nu)),
         slots=np.zeros((steps, N, nslot)),
@@ -251,7 +258,7 @@ def _line(values) -> str:
     return " ".join("%.17g" % v for v in np.asarray(values, dtype=np.float64).ravel())
 
 
-def format_vectors(flight: Flight) -> bytes:
+def format_vectors(flight: CheckFlight) -> bytes:
     """The ``nmpcgen-vectors 1`` text of a flight: header, x_init, then per step the (N+1) rows of
     the reference, the N rows of slots, x0 and the expected u0; one row per line, ``%.17g``."""
     out = [f"{MAGIC} {FORMAT} {flight.steps}", _line(flight.x_init)]
@@ -262,7 +269,7 @@ def format_vectors(flight: Flight) -> bytes:
     return ("\n".join(out) + "\n").encode()
 
 
-def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Flight:
+def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> CheckFlight:
     """Read back a vector file (bytes, str or path) for a solver of N nodes, nslot slots, nx states
     and nu inputs."""
     if isinstance(data, (str, Path)) and Path(data).is_file():
@@ -279,7 +286,7 @@ def parse_vectors(data, N: int, nslot: int, nx: int = NX, nu: int = NU) -> Fligh
         raise ArtefactError(f"vector file: expected {nx + steps * per} numbers for {steps} steps, got {vals.size}")
     body = vals[nx:].reshape(steps, per)
     a, b, c = (N + 1) * ny, (N + 1) * ny + N * nslot, (N + 1) * ny + N * nslot + nx
-    return Flight(
+    return CheckFlight(
         x_init=vals[:nx].copy(),
         yref=body[:, :a].reshape(steps, N + 1, ny),
         slots=body[:, a:b].reshape(steps, N, nslot),
@@ -295,29 +302,16 @@ def vector_steps(N: int, nslot: int, nx: int = NX, nu: int = NU) -> int:
     return max(MIN_STEPS, min(DEFAULT_STEPS, VECTOR_BUDGET // per))
 
 
-def manifest_bytes(manifest: dict) -> bytes:
-    """The manifest as written to ``manifest.json`` (the format :mod:`nmpcgen.codegen` writes)."""
-    return (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
-
-
 def write_vectors(art_dir, steps: int | None = None) -> Path:
-    """Load the (compiled) artefact in ``art_dir``, fly :func:`fly` and write ``vectors.txt``, then
+    """Load the (compiled) artefact in ``art_dir``, fly :func:`fly_check` and write ``vectors.txt``, then
     record the file's sha256 in the manifest.  Returns the file's path."""
-    from . import codegen
     from .solver import Solver
 
     art_dir = Path(art_dir)
     solver = Solver(art_dir)
     if steps is None:
         steps = vector_steps(solver.N, solver.nslot, solver.nx, solver.nu)
-    data = format_vectors(fly(solver, steps))
-    path = art_dir / VECTORS
-    codegen.write_if_changed(path, data)
-    man = json.loads((art_dir / "manifest.json").read_text())
-    man["sha256"]["files"][VECTORS] = codegen.sha256_bytes(data)
-    man["sha256"]["files"] = dict(sorted(man["sha256"]["files"].items()))
-    codegen.write_if_changed(art_dir / "manifest.json", manifest_bytes(man))
-    return path
+    return add_file(art_dir, VECTORS, format_vectors(fly_check(solver, steps)))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -406,10 +400,8 @@ def bundle_files(art_dir) -> list[str]:
     """Relative paths of what :func:`pack` puts into a bundle: every file the manifest lists, and
     the manifest; sorted.  Raises :class:`ArtefactError` when the artefact does not verify or the
     manifest lists a build product."""
-    from .solver import verify_artefact
-
     man = verify_artefact(art_dir)
-    names = sorted(set(man["sha256"]["files"]) | {"manifest.json"})
+    names = sorted(set(man["sha256"]["files"]) | {MANIFEST})
     for n in names:
         p = Path(n)
         if p.is_absolute() or ".." in p.parts:
@@ -439,7 +431,7 @@ def pack_bytes(art_dir, prefix: str | None = None) -> bytes:
     art_dir = Path(art_dir)
     names = bundle_files(art_dir)
     if prefix is None:
-        prefix = json.loads((art_dir / "manifest.json").read_text())["name"]
+        prefix = json.loads((art_dir / MANIFEST).read_text())["name"]
     prefix = prefix.strip("/")
     if not prefix or "/" in prefix or prefix in (".", ".."):
         raise ArtefactError(f"bundle prefix {prefix!r}: expected one folder name")
@@ -464,14 +456,40 @@ def pack_bytes(art_dir, prefix: str | None = None) -> bytes:
     return gz.getvalue()
 
 
-def pack(art_dir, out, prefix: str | None = None) -> Path:
-    """Write the source bundle of ``art_dir`` to ``out`` (a ``.tar.gz``); see :func:`pack_bytes`."""
-    from . import codegen
+def check_bundle_path(art_dir, out) -> None:
+    """Refuse (:class:`ConfigError`) a bundle path that is a folder, lies under a file, or lies inside the
+    artefact folder (the bundle would overwrite or join what it packs)."""
+    from .errors import ConfigError
 
+    out, art = Path(out), Path(art_dir)
+    if out.is_dir():
+        raise ConfigError(
+            f"bundle {out}: is a folder; expected a file name such as {out / (art.resolve().name + '.tar.gz')}"
+        )
+    anc = out.parent
+    while not anc.exists() and anc.parent != anc:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ConfigError(f"bundle {out}: {anc} is a file, not a folder")
+    try:
+        inside = art.is_dir() and out.resolve().is_relative_to(art.resolve())
+    except OSError:
+        inside = False
+    if inside:
+        raise ConfigError(
+            f"bundle {out}: inside the artefact folder {art_dir}; write it elsewhere (the bundle "
+            f"must not replace or join the files it packs)"
+        )
+
+
+def pack(art_dir, out, prefix: str | None = None) -> Path:
+    """Write the source bundle of ``art_dir`` to ``out`` (a ``.tar.gz``); see :func:`pack_bytes`.
+    ``out`` must not be a folder nor lie inside the artefact (:func:`check_bundle_path`)."""
     out = Path(out)
+    check_bundle_path(art_dir, out)
     data = pack_bytes(art_dir, prefix)
     out.parent.mkdir(parents=True, exist_ok=True)
-    codegen.write_if_changed(out, data)
+    write_if_changed(out, data)
     return out
 
 

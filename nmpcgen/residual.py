@@ -1,5 +1,5 @@
 """The torch side of the residual: loading and checking TorchScript models, batched Taylor linearisation into
-parameter slots, and translation into CasADi (DESIGN §3).
+parameter slots, and translation into CasADi (docs/design.md, "The residual").
 
 At run time the solver replaces the network ``y = g(z)`` at node ``k`` by its Taylor model around ``zbar_k``.
 :func:`make_linearizer` builds a TorchScript module that computes the slots of all N nodes in one batched pass
@@ -25,6 +25,7 @@ Both treat the rows of a batch as independent (no batch statistics in the model)
 weights when the linearizer is made.
 """
 
+import contextlib
 import copy
 import functools
 import itertools
@@ -32,7 +33,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, List, Optional, Tuple
 
-import casadi as ca
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -110,14 +110,20 @@ def model_device(model: nn.Module) -> torch.device:
 
 
 def _probe(
-    model, what: str, n_in: int, n_out: int, dtype: torch.dtype, device: torch.device = torch.device("cpu")
+    model,
+    what: str,
+    n_in: int,
+    n_out: int,
+    dtype: torch.dtype,
+    device: torch.device = torch.device("cpu"),
+    rows: int = PROBE_BATCH,
 ) -> None:
     gen = torch.Generator().manual_seed(0)
     batches = {
-        "random": torch.randn(PROBE_BATCH, n_in, generator=gen, dtype=dtype).to(device),
-        "zero": torch.zeros(PROBE_BATCH, n_in, dtype=dtype, device=device),
+        "random": torch.randn(rows, n_in, generator=gen, dtype=dtype).to(device),
+        "zero": torch.zeros(rows, n_in, dtype=dtype, device=device),
     }
-    expected = (PROBE_BATCH, n_out)
+    expected = (rows, n_out)
     for kind, z in batches.items():
         try:
             with torch.no_grad():
@@ -126,21 +132,57 @@ def _probe(
             hint = _input_size_hint(model, n_in)
             raise ModelError(
                 f"{what}: expected input size n_in={n_in}, the model fails on a {kind} "
-                f"({PROBE_BATCH}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}"
+                f"({rows}, {n_in}) {_names([dtype])} batch{hint}: {_last_line(err)}"
             ) from err
         if not isinstance(y, Tensor):
             raise ModelError(f"{what}: expected output of shape {expected}, got {type(y).__name__}")
         if tuple(y.shape) != expected:
             raise ModelError(
-                f"{what}: expected output of shape {expected}, got {tuple(y.shape)} for input "
-                f"shape ({PROBE_BATCH}, {n_in})"
+                f"{what}: expected output of shape {expected}, got {tuple(y.shape)} for input shape ({rows}, {n_in})"
             )
         if not y.is_floating_point():
             raise ModelError(f"{what}: output dtype {_names([y.dtype])} is not floating point")
         if not bool(torch.isfinite(y).all()):
             raise ModelError(
-                f"{what}: the model returns non-finite values (NaN or Inf) on a {kind} ({PROBE_BATCH}, {n_in}) batch"
+                f"{what}: the model returns non-finite values (NaN or Inf) on a {kind} ({rows}, {n_in}) batch"
             )
+
+
+def probe_batches(model, what: str, n_in: int, n_out: int, rows) -> None:
+    """:func:`load_model`'s probe at every batch size in ``rows`` (those the runtime and the C++ runner
+    will use: N nodes at once, one row for the runner's plant)."""
+    dtype, device = model_dtype(model, what), model_device(model)
+    for r in sorted(set(int(r) for r in rows)):
+        _probe(model, what, n_in, n_out, dtype, device, rows=r)
+
+
+def probe_linearizer(module, what: str, rows) -> None:
+    """Call a linearizer module from :func:`make_linearizer` through :class:`Linearizer` (the runtime's
+    own path: inference mode for a chain, grad mode for autograd) on a random and a zero float64 batch
+    of every size in ``rows``; it must return finite slots of shape (rows, nslot).  Raises
+    :class:`ModelError` naming ``what`` and the batch."""
+    lin = Linearizer(module)
+    n_in, nslot = lin.layout.n_in, lin.nslot
+    gen = np.random.default_rng(0)
+    for r in sorted(set(int(r) for r in rows)):
+        for kind, z in (("random", gen.standard_normal((r, n_in))), ("zero", np.zeros((r, n_in)))):
+            try:
+                slots = lin(z)
+            except Exception as err:
+                raise ModelError(
+                    f"{what}: the model fails inside the linearizer on a {kind} ({r}, {n_in}) batch, "
+                    f"a batch size the solver uses: {_last_line(err)}"
+                ) from err
+            if not isinstance(slots, np.ndarray) or slots.shape != (r, nslot):
+                raise ModelError(
+                    f"{what}: the linearizer returns shape {getattr(slots, 'shape', None)} on a {kind} "
+                    f"({r}, {n_in}) batch; expected {(r, nslot)}"
+                )
+            if not np.all(np.isfinite(slots)):
+                raise ModelError(
+                    f"{what}: the model's Taylor slots are not finite (NaN or Inf) on a {kind} "
+                    f"({r}, {n_in}) batch, a batch size the solver uses"
+                )
 
 
 def _input_size_hint(model, n_in: int) -> str:
@@ -930,15 +972,51 @@ def make_linearizer(
         mode = auto if chain_mode == "auto" else chain_mode
         if mode == "reverse" and not _reverse_possible(layers, order):
             raise ValueError("chain_mode 'reverse' needs order 1 and one activation after every hidden layer")
-        return torch.jit.script(_ChainLinearizer(layers, layout, dtype, device, mode))
-    return torch.jit.script(_AutogradLinearizer(nets.script(copy.deepcopy(model)).eval(), layout, dtype, device))
+        with _fresh_script_state():
+            return torch.jit.script(_ChainLinearizer(layers, layout, dtype, device, mode))
+    with _fresh_script_state():
+        return torch.jit.script(_AutogradLinearizer(nets.script(copy.deepcopy(model)).eval(), layout, dtype, device))
+
+
+@contextlib.contextmanager
+def _fresh_script_state():
+    """Script in a compilation unit and type store of its own: TorchScript numbers the variants of a
+    class it compiles (``___torch_mangle_N``) per process, so without this the saved linearizer's
+    bytes depended on what the process had scripted before (the artefact was not reproducible)."""
+    import torch.jit._recursive as rec
+    import torch.jit._state as state
+
+    saved = (state._python_cu, rec.concrete_type_store)
+    state._python_cu = torch._C.CompilationUnit()
+    rec.concrete_type_store = rec.ConcreteTypeStore()
+    try:
+        yield
+    finally:
+        state._python_cu, rec.concrete_type_store = saved
 
 
 def set_threads(n: int) -> None:
-    """Set torch's intra-op thread count (1 for single-core timings, DESIGN §7)."""
+    """Set torch's intra-op thread count (1 for single-core timings)."""
     if int(n) < 1:
         raise ValueError(f"thread count must be >= 1, got {n!r}")
     torch.set_num_threads(int(n))
+
+
+def checked_call(z, out, n_in: int, nslot: int) -> np.ndarray:
+    """The arguments of a linearizer call: ``z`` as float64 (N, n_in), ``out`` None or a writeable C-contiguous
+    float64 (N, nslot) array; :class:`ValueError` naming the argument otherwise."""
+    z = np.asarray(z, dtype=np.float64)
+    if z.ndim != 2 or z.shape[1] != n_in:
+        raise ValueError(f"z must have shape (N, {n_in}), got {z.shape}")
+    if out is not None:
+        if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], nslot):
+            raise ValueError(
+                f"out must be a float64 array of shape {(z.shape[0], nslot)}, got "
+                f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
+            )
+        if not (out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError("out must be C-contiguous and writeable")
+    return z
 
 
 class Linearizer:
@@ -983,17 +1061,7 @@ class Linearizer:
         return self.layout.nslot
 
     def __call__(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        z = np.asarray(z, dtype=np.float64)
-        if z.ndim != 2 or z.shape[1] != self.layout.n_in:
-            raise ValueError(f"z must have shape (N, {self.layout.n_in}), got {z.shape}")
-        if out is not None:
-            if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.shape != (z.shape[0], self.nslot):
-                raise ValueError(
-                    f"out must be a float64 array of shape {(z.shape[0], self.nslot)}, got "
-                    f"{getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
-                )
-            if not (out.flags.c_contiguous and out.flags.writeable):
-                raise ValueError("out must be C-contiguous and writeable")
+        z = checked_call(z, out, self.layout.n_in, self.nslot)
         # torch views of the arrays of the last call, reused when the caller passes the same arrays again (the
         # solver does, every step): only for a contiguous z, whose view then sees its new contents
         zc = self._z_cache
@@ -1036,6 +1104,8 @@ def to_casadi(model: nn.Module, z):
     derivatives.  Sigmoid and SiLU use ``1 / (1 + exp(-x))``.  Raises :class:`ModelError` naming a layer it
     cannot translate.
     """
+    import casadi as ca  # the compiler's side only: the runtime's linearizer never needs CasADi
+
     ops = _chain(model)
     n_in, _ = _chain_sizes(ops)
     if n_in is not None and tuple(z.shape) != (n_in, 1):

@@ -3,7 +3,6 @@
 import re
 import subprocess
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -157,7 +156,8 @@ def test_rebuild_only_when_inputs_change(tmp_path):
     assert build_module(out, "cache") == m1 and m1.stat().st_mtime_ns == t1
     nmpcgen.build(Config(name="cache", ocp=OcpConfig(N=12)), out_dir=tmp_path / "c")
     m2 = build_module(out, "cache")
-    assert m2 != m1 and m2.is_file() and not m1.exists()
+    assert m2 != m1 and m2.is_file() and m1.is_file()  # both cached (pruned after 30 days unused)
+    assert not (out / "_build").exists() and m2.parent != out  # the module lives in the private cache
 
 
 def test_build_error_carries_compiler_output(tmp_path):
@@ -179,4 +179,27 @@ def test_templates_are_packaged():
     py = tomllib.loads((root / "pyproject.toml").read_text())
     assert py["tool"]["setuptools"]["package-dir"]["nmpcgen.templates"] == "templates"
     for t, _ in codegen.TEMPLATES:
-        assert (root / "templates" / t).is_file()
+        for name in {t.format(runner=r) for r in codegen.RUNNERS.values()}:  # the runner's variants
+            assert (root / "templates" / name).is_file(), name
+    # every template under templates/ (the benchmark harnesses too) goes into the wheel
+    from fnmatch import fnmatch
+
+    globs = [Path(g) for g in py["tool"]["setuptools"]["package-data"]["nmpcgen.templates"]]
+    for f in (root / "templates").rglob("*.j2"):
+        rel = f.relative_to(root / "templates")
+        assert any(rel.parent == g.parent and fnmatch(rel.name, g.name) for g in globs), rel
+
+
+def test_templates_branch_on_backend_flags_not_names():
+    """The templates read the backend description's flags (``backend.slots_in_c``, ...: nmpcgen.backends), never
+    compare a backend's name: a new backend is one more entry in BACKENDS, not an edit of every template."""
+    from nmpcgen.backends import BACKENDS
+    from nmpcgen.templating import template_dir
+
+    tags = 0
+    for t in sorted(template_dir().rglob("*.j2")):
+        for tag in re.findall(r"{%.*?%}|{{.*?}}", t.read_text(), re.S):
+            tags += 1
+            named = [n for n in BACKENDS if f'"{n}"' in tag or f"'{n}'" in tag]
+            assert not named, f"{t.name}: {tag!r} compares the backend's name {named}; read a flag of backends.Backend"
+    assert tags > 500  # the templates were read

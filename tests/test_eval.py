@@ -1,4 +1,4 @@
-"""The closed-loop evaluation (nmpcgen.evaluate, ``nmpcgen eval``)."""
+"""The closed-loop evaluation (nmpcgen.lab.evaluate, ``nmpcgen eval``)."""
 
 import json
 
@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from nmpcgen import cli, evaluate
+from nmpcgen import cli
+from nmpcgen.lab import evaluate
 from nmpcgen.config import Config
-from nmpcgen.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
+from nmpcgen.lab.sim import SimplifiedSim, nominal_dynamics, rotation_matrix
 
 torch.set_num_threads(1)
 
@@ -117,8 +118,11 @@ def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
     assert cells["perfect"]["mean_error_mm"] < 0.5 * cells["exact"]["mean_error_mm"]
     assert data["meta"]["speed_def"] == "paper"
     models = data["meta"]["models"]
-    assert models["exact"]["residual"]["inputs"] == ["v_body", "u"] and models["exact"]["plant"] == "simplified"
-    assert models["perfect"]["path"] is None and models["perfect"]["plant"] == "perfect"
+    assert models["exact"]["residual"]["inputs"] == ["v_body", "u"]
+    assert models["exact"]["plant"]["spec"] == "simplified" and models["exact"]["plant"]["name"] == "SimplifiedSim"
+    assert "drag=True" in models["exact"]["plant"]["repr"] and "drag=False" in models["perfect"]["plant"]["repr"]
+    assert models["perfect"]["path"] is None and models["perfect"]["plant"]["spec"] == "perfect"
+    assert data["meta"]["plant"]["spec"] == "simplified"
     assert any("Exact on the circle at 4.5" in t["check"] for t in data["targets"])
 
 
@@ -194,7 +198,7 @@ def test_markdown_layout_and_target_checks():
     header = next(line for line in md.splitlines() if line.startswith("| model |"))
     assert header.count("|") == 15 + 1  # model, 10 speeds, 4 step columns
     assert "| N-3-32 |" in md and "| GP-20 |" in md and "n/a" in md and "- a note" in md
-    checks = dict((text, ok) for ok, text in evaluate.target_checks(cells))
+    checks = {c.target: c.ok for c in evaluate.target_checks(cells)}
     assert any("N-3-32 on the circle at 12" in t and ok for t, ok in checks.items())
     assert any("N-3-32 <= GP-20 on the circle at 12" in t and not ok for t, ok in checks.items())
     assert all(ok for t, ok in checks.items() if t.startswith("Perfect"))
@@ -219,7 +223,7 @@ def test_markdown_layout_and_target_checks():
 def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     """A model in the work folder is trained again when its report records another label pairing
     or training recipe than the current one."""
-    from nmpcgen import learn
+    from nmpcgen.lab import learn
 
     cfg = Config()
     ev = evaluate.Evaluation(cfg, tmp_path, progress=False, log=lambda s: None)
@@ -287,7 +291,7 @@ def test_parallel_training_gives_the_same_models(tmp_path):
 
 def test_drag_fit_of_the_exact_drag_is_zero(tmp_path):
     """drag_fit_rms measures a model against the simulator's drag law: zero for the drag itself."""
-    from nmpcgen import learn
+    from nmpcgen.lab import learn
 
     cfg = Config()
     rng = np.random.default_rng(3)
