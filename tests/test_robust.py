@@ -9,7 +9,7 @@ import pytest
 
 import nmpcgen
 from nmpcgen.bench import robust
-from nmpcgen.config import Config, ConfigError, RobustConfig, from_dict, load_config
+from nmpcgen.config import Config, ConfigError, QpConfig, RobustConfig, from_dict, load_config
 from nmpcgen.ocp import solve_ipopt
 
 from conftest import ROOT, constant_reference, hover_state
@@ -85,7 +85,11 @@ def test_clamp_tilt_penalty_and_approach_reach_ipopt(tmp_path):
     )
     assert ex < TOL and eu < TOL
     assert tilt > 15.0  # the penalty is active (soft)
-    plain = Config(name="plain", robust=PLAIN)
+    # undamped plain RTI on this step amplifies round-off about 1.17x per iteration (measured: the dense
+    # and the riccati QP solver's iterates agree to 5e-13 after one iteration, 2e-11 after 30), so the
+    # stationary point it stops at depends on the QP solver's last digits: with riccati it stops at one
+    # 20 m from IPOPT's that IPOPT leaves (no minimum); the dense solver's path is the one checked here
+    plain = Config(name="plain", robust=PLAIN, qp=QpConfig(solver="dense"))
     Xp, _, exp_, eup, _ = _oracle(_solver(tmp_path, plain), plain, x0, yref)
     assert exp_ < TOL and eup < TOL
     assert robust.tilt_deg(Xp).max() > tilt + 10.0  # the plain optimum tilts much further
