@@ -23,15 +23,17 @@ from ..templating import render_template
 from .reporting import pyplot, save_figure, table
 from .machine import cpu_model, pin_single_core
 
-SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp")
+SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp", "nmpcgen (dense)")
+DENSE_ROW = "nmpcgen (dense)"
 PY_ROW = "nmpcgen (Python API)"
 SCENARIOS = ("hover", "circle")
 CIRCLE_V_AVG = 7.0  # m/s
-TARGETS = {  # the issue's targets (nominal solver)
-    "step_median_N10_us": 60.0,
-    "step_median_N20_us": 150.0,
-    "feedback_median_N10_us": 20.0,
+TARGETS = {  # the targets (nominal solver, the default qp.solver)
+    "step_median_us": {10: 25.0, 20: 60.0, 40: 130.0, 80: 300.0},
+    "feedback_median_us": {10: 20.0, 40: 10.0},
+    "step_ratio_N80_N20": 6.0,  # linear growth: the N = 80 step at most 6x the N = 20 step
     "speedup_vs_hpipm": 3.0,
+    "regression_vs_dense": 1.10,  # the default solver's step at most 1.1x the dense path's
 }
 
 # QP solver options of the CasADi pipelines: tolerances that reach about the accuracy of the
@@ -249,9 +251,10 @@ class Harness:
     compile_s: float
 
 
-def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harness:
+def build_harness(cfg, art_dir: Path, work: Path, dense_cfg, dense_dir: Path, prefix: str = "bench") -> Harness:
     """Generate the CasADi pipelines' C (prepare and qrqp), write the C++ harness that also
-    builds the HPIPM and OSQP plugins, and compile it with the nmpcgen solver's sources, all with
+    builds the HPIPM and OSQP plugins, and compile it with the nmpcgen solvers' sources (the
+    default one, ``art_dir``, and the same problem with qp.solver = dense, ``dense_dir``), all with
     the same optimisation and architecture flags."""
     import casadi as ca
 
@@ -273,6 +276,8 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
         "bench/qp_harness.cpp.j2",
         p=cfg.name,
         P=cfg.name.upper(),
+        dp=dense_cfg.name,
+        DP=dense_cfg.name.upper(),
         prefix=prefix,
         nnz=str(a_sp.nnz()),
         Q=fmt(cfg.ocp.Q),
@@ -288,9 +293,13 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
     flags = [*DEFAULT_CFLAGS, *_arch_flags()]
     t0 = time.perf_counter()
     objs = []
-    for c in [work / f"{prefix}_casadi.c", *[art_dir / s for s in c_sources(cfg.name)]]:
+    for c in [
+        work / f"{prefix}_casadi.c",
+        *[art_dir / s for s in c_sources(cfg.name)],
+        *[dense_dir / s for s in c_sources(dense_cfg.name)],
+    ]:
         o = work / (c.stem + ".o")
-        _run([compiler(), *flags, "-I", str(art_dir), "-c", str(c), "-o", str(o)])
+        _run([compiler(), *flags, "-I", str(c.parent), "-c", str(c), "-o", str(o)])
         objs.append(str(o))
     exe = work / "harness"
     _run(
@@ -300,6 +309,8 @@ def build_harness(cfg, art_dir: Path, work: Path, prefix: str = "bench") -> Harn
             "-std=c++17",
             "-I",
             str(art_dir),
+            "-I",
+            str(dense_dir),
             "-I",
             str(work),
             "-I",
@@ -426,9 +437,22 @@ def targets_table(records: list[dict]) -> list[str]:
             f"| {label} | " + " | ".join(fmt.format(g) for g in got) + f" | {'yes' if max(got) <= limit else 'no'} |"
         )
 
-    row("whole RTI step, median, N = 10: ≤ 60 µs", "step_us", 10, TARGETS["step_median_N10_us"])
-    row("whole RTI step, median, N = 20: ≤ 150 µs", "step_us", 20, TARGETS["step_median_N20_us"])
-    row("feedback alone, median, N = 10: ≤ 20 µs", "feedback_us", 10, TARGETS["feedback_median_N10_us"])
+    for N, limit in TARGETS["step_median_us"].items():
+        row(f"whole RTI step, median, N = {N}: ≤ {limit:g} µs", "step_us", N, limit)
+    for N, limit in TARGETS["feedback_median_us"].items():
+        row(f"feedback alone, median, N = {N}: ≤ {limit:g} µs", "feedback_us", N, limit)
+    ratio = []
+    for sc in SCENARIOS:
+        a, b = _find(records, "nmpcgen", sc, 80), _find(records, "nmpcgen", sc, 20)
+        if a and b:
+            ratio.append(a["step_us"]["median"] / b["step_us"]["median"])
+    if len(ratio) == len(SCENARIOS):
+        lim = TARGETS["step_ratio_N80_N20"]
+        lines.append(
+            f"| step at N = 80 / step at N = 20 (same run): ≤ {lim:g} | "
+            + " | ".join(f"{v:.2f}" for v in ratio)
+            + f" | {'yes' if max(ratio) <= lim else 'no'} |"
+        )
     Ns = sorted({r["N"] for r in records})
     for N in Ns:
         sp = []
@@ -441,6 +465,19 @@ def targets_table(records: list[dict]) -> list[str]:
                 f"| ≥ 3x faster than CasADi + HPIPM (whole step, median), N = {N} | "
                 + " | ".join(f"{v:.1f}x" for v in sp)
                 + f" | {'yes' if min(sp) >= 3 else 'no'} |"
+            )
+    lim = TARGETS["regression_vs_dense"]
+    for N in Ns:
+        sp = []
+        for sc in SCENARIOS:
+            a, b = _find(records, "nmpcgen", sc, N), _find(records, DENSE_ROW, sc, N)
+            if a and b:
+                sp.append(a["step_us"]["median"] / b["step_us"]["median"])
+        if len(sp) == len(SCENARIOS):
+            lines.append(
+                f"| not regressed against qp.solver = dense (step / dense step, same run): ≤ {lim:g}, N = {N} | "
+                + " | ".join(f"{v:.2f}x" for v in sp)
+                + f" | {'yes' if max(sp) <= lim else 'no'} |"
             )
     return lines
 
@@ -475,7 +512,7 @@ def write_plot(records: list[dict], path: Path) -> None:
     plt = pyplot()
 
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(11, 4.2), sharey=True)
-    colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3"}
+    colors = {"nmpcgen": "C0", "casadi+qrqp": "C1", "casadi+hpipm": "C2", "casadi+osqp": "C3", DENSE_ROW: "C4"}
     for ax, sc in zip(axes, SCENARIOS):
         for name in SOLVERS:
             rs = sorted((r for r in records if r["solver"] == name and r["scenario"] == sc), key=lambda r: r["N"])
@@ -484,13 +521,8 @@ def write_plot(records: list[dict], path: Path) -> None:
             Ns = [r["N"] for r in rs]
             ax.plot(Ns, [r["step_us"]["median"] for r in rs], "o-", color=colors[name], label=f"{name} median")
             ax.plot(Ns, [r["step_us"]["p99"] for r in rs], "x--", color=colors[name], alpha=0.6, label=f"{name} p99")
-        ax.plot(
-            [10, 20],
-            [TARGETS["step_median_N10_us"], TARGETS["step_median_N20_us"]],
-            "k*",
-            ms=10,
-            label="target (median)",
-        )
+        tN = sorted(TARGETS["step_median_us"])
+        ax.plot(tN, [TARGETS["step_median_us"][n] for n in tN], "k*", ms=10, label="target (median)")
         ax.set_yscale("log")
         ax.set_xticks(sorted({r["N"] for r in records}))
         ax.set_xlabel("horizon N")
@@ -615,6 +647,26 @@ def _callgrind_self_costs(path: Path) -> tuple[dict, dict]:
     return by_line, by_fn
 
 
+#: Static functions of the riccati QP solver (templates/riccati.c.j2) -> the part they belong to.
+RICCATI_PARTS = {
+    "factor": "factorisation",
+    "backward": "backward passes",
+    "forward": "forward passes",
+    "column": "working-set change solves",
+    "schur_correct": "Schur complement",
+    "schur_factor": "Schur complement",
+    "add_column": "Schur complement",
+    "remove_column": "Schur complement",
+    "multipliers": "active-set logic",
+    "working_point": "active-set logic",
+    "direction": "active-set logic",
+    "drop_entry": "active-set logic",
+    "add_entry": "active-set logic",
+    "refactor": "active-set logic",
+    "con_val": "active-set logic",
+}
+
+
 def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str, float]]:
     """Share of the instructions of one RTI step by part: prepare's sections (the numbered
     comments of the generated <name>_nmpc.c: linearisation, backward recursion, condensing,
@@ -664,6 +716,9 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
             )
         elif fn.startswith(("__memset", "__memcpy", "__memmove", "memset", "memcpy", "memmove")):
             parts["libc memset/memcpy"] = parts.get("libc memset/memcpy", 0) + ir
+        elif fn.split(".")[0] in RICCATI_PARTS or fn == f"{name}_qp_prepare":
+            lab = "qp (riccati): " + RICCATI_PARTS.get(fn.split(".")[0], "active-set logic")
+            parts[lab] = parts.get(lab, 0) + ir
     total = sum(parts.values()) or 1.0
     return sorted(((k, v / total) for k, v in parts.items()), key=lambda kv: -kv[1])
 
@@ -679,18 +734,19 @@ def run(
 ) -> dict:
     """The whole benchmark; returns the report as a dict (also written to ``out_dir``)."""
     from .. import __version__
-    from ..config import Config, OcpConfig
-    from ..pipeline import build
+    from ..codegen import qp_solver_of
+    from ..config import Config, OcpConfig, QpConfig
+    from ..pipeline import build, generate
     from ..solver import load
     import casadi as ca
 
     pin = pin_single_core()
-    horizons = tuple(horizons or ((10, 20) if quick else (10, 20, 40)))
+    horizons = tuple(horizons or ((10, 20, 40) if quick else (10, 20, 40, 80)))
     repeats = repeats or (2 if quick else 5)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="nmpcgen_bench_"))
-    records, profiles = [], []
+    records, profiles, qp_solvers = [], [], {}
     t_start = time.perf_counter()
     try:
         log(
@@ -702,8 +758,11 @@ def run(
         for N in horizons:
             cfg = Config(name=f"bench{N}", ocp=OcpConfig(N=N))
             art = build(cfg, out_dir=work / f"bench{N}")
+            dcfg = Config(name=f"bench{N}d", ocp=OcpConfig(N=N), qp=QpConfig(solver="dense"))
+            dart = generate(dcfg, out_dir=work / f"bench{N}d")
             solver = load(art, raise_on_error=False, threads=1)
-            harness = build_harness(cfg, art, work / f"harness{N}")
+            qp_solvers[N] = qp_solver_of(cfg)
+            harness = build_harness(cfg, art, work / f"harness{N}", dcfg, dart)
             log(f"  N = {N}: built; harness compiled in {harness.compile_s:.1f} s")
             for sc in SCENARIOS:
                 problems = record_closed_loop(solver, cfg, sc, quick)
@@ -715,7 +774,7 @@ def run(
                 log(
                     f"    {sc:<6} {len(problems)} steps (tracking {problems.tracking_mm:.0f} mm, "
                     f"{problems.failures} failed): nmpcgen step median {ours['step_us']['median']:.1f} µs; "
-                    + ", ".join(f"{r['solver']} {r['step_us']['median']:.0f} µs" for r in recs[1:4])
+                    + ", ".join(f"{r['solver']} {r['step_us']['median']:.0f} µs" for r in recs[1:5])
                     + f" [{time.perf_counter() - t0:.1f} s]"
                 )
                 if sc == "circle":
@@ -747,6 +806,7 @@ def run(
                 "hpipm_mode": "CasADi plugin (the casadi wheel's HPIPM), called from C++ (Function::call)",
                 "osqp_mode": "CasADi plugin (the casadi wheel's OSQP), called from C++ (FunctionBuffer)",
                 "wall_s": time.perf_counter() - t_start,
+                "qp_solver": qp_solvers,
             },
             "build": build_info,
             "prepare_profile": profiles,
@@ -800,13 +860,14 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
     solver with and without :data:`BENCH_CONSTRAINTS`, on the same recorded problems (the circle
     flown with the constrained solver); the two take turns for ``rounds`` rounds, the best round of
     each counts."""
-    from ..config import Config, OcpConfig
+    from ..config import Config, OcpConfig, QpConfig
     from ..pipeline import build
     from ..solver import load
 
     out = []
     for N in horizons:
-        free_cfg = Config(name=f"cfree{N}", ocp=OcpConfig(N=N))
+        # the same QP solver on both sides (auto takes dense with constraint rows): the overhead of the rows
+        free_cfg = Config(name=f"cfree{N}", ocp=OcpConfig(N=N), qp=QpConfig(solver="dense"))
         con_cfg = Config(name=f"ccon{N}", ocp=OcpConfig(N=N), constraints=BENCH_CONSTRAINTS)
         free_art = build(free_cfg, out_dir=work / free_cfg.name)
         con_art = build(con_cfg, out_dir=work / con_cfg.name)
@@ -878,6 +939,8 @@ def _quality_notes(records: list[dict]) -> list[str]:
     notes = []
     for name in SOLVERS[1:]:
         rs = [r for r in records if r["solver"] == name]
+        if not rs:
+            continue
         off = sum(r["off_1e-4"] for r in rs)
         fail = sum(r["failures"] for r in rs)
         steps = sum(r["problems"] for r in rs)
@@ -1031,7 +1094,10 @@ def render_markdown(report: dict) -> str:
         "Problems: closed loops at 50 Hz with the nmpcgen solver in the simplified simulator (drag and "
         f"noise): `hover` holds (0, 0, 1); `circle` flies the 5 m circle at {m['circle_v_avg']:g} m/s average "
         "speed. Every solver is timed on the same recorded sequence of iterates, references and states. "
-        "Times in µs. See benchmarks/README.md for the columns.",
+        "Times in µs. See benchmarks/README.md for the columns. `nmpcgen` is the default generated solver "
+        "(qp.solver = auto: "
+        + ", ".join(f"N = {n}: {v}" for n, v in sorted((int(k), v) for k, v in m.get("qp_solver", {}).items()))
+        + f"); `{DENSE_ROW}` the same problem with qp.solver = dense (condensing and the dense dual active set).",
         "",
         "## Targets",
         "",
@@ -1059,8 +1125,8 @@ def render_markdown(report: dict) -> str:
             "Medians from a separate C profile program on the same problems; the stage function is "
             "timed alone, called N times as prepare does.",
             "",
-            "| N | stage function x N (linearisation) | whole prepare | rest of prepare (condensing, "
-            "Cholesky, L^-1, warm working set) | feedback |",
+            "| N | stage function x N (linearisation) | whole prepare | rest of prepare (the QP's preparation: "
+            "condensing and factorisation, or the Riccati factorisation; warm working set) | feedback |",
             "|---|---|---|---|---|",
         ]
         for p in report["prepare_profile"]:
