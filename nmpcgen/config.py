@@ -436,10 +436,9 @@ class QpConfig:
     #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
     #: "riccati" (dual active set on the stage structure, O(N)), or "auto": riccati above
     #: N = DENSE_MAX_N (the crossover measured on the quadrotor lies between N = 3 and 5) when the QP
-    #: has no constraint rows; dense with constraint rows (rate bounds, [[constraints]]): the riccati
-    #: solver takes each active row through a Schur complement, which the many simultaneous active
-    #: rows of a constrained flight make slower than the dense solver, and it has no slack variables
-    #: (soft rows are served by the dense solver only).
+    #: has no constraint rows; dense with constraint rows (rate bounds, [[constraints]]), which the
+    #: riccati solver does not serve yet (README, "The QP solver": not exact at long horizons, no
+    #: slack variables).
     solver: str = "auto"
 
     #: The longest horizon for which solver = "auto" takes the dense solver.
@@ -622,6 +621,15 @@ class Config:
                     f"qp.solver: 'riccati' has no slack variables, so it cannot serve the soft constraints "
                     f"{soft}; expected 'dense' or 'auto' (auto takes the dense solver with constraint rows), "
                     f"or make the constraints hard"
+                )
+            # hard rows: exact against the reference at N = 10 and 20 (rate bounds), but at N = 40 it
+            # returned QP_INFEASIBLE on a feasible QP (a floor and rate bounds) and at N = 80 ran into
+            # QP_MAXITER (rate bounds), as with tilt and speed rows at N = 10: not served yet
+            rows = [f"{c.name} ({c.kind})" for c in self.all_constraints()]
+            if rows:
+                raise ConfigError(
+                    f"qp.solver: 'riccati' serves QPs with input bounds only, got the constraint rows {rows}; "
+                    f"expected 'dense' or 'auto' (auto takes the dense solver with constraint rows)"
                 )
 
     def all_constraints(self) -> tuple:

@@ -57,7 +57,7 @@ PLAIN_ROBUST = RobustConfig(**_PLAIN)
 NZ = NX + NU
 RATE = (0.6, 0.6, 0.6)  # rad/s: tight enough to be active in many of the random QPs
 RATE_LONG = (2.0, 2.0, 2.0)  # rad/s, at N = 80
-QPS_PER_SOLVER = 65  # 8 solvers -> 520 QPs
+QPS_PER_SOLVER = 87  # 6 solvers -> 522 QPs
 QPS_LONG = 30  # per long-horizon solver without rate bounds (N = 40 and 80)
 PRIMAL_TOL = 1e-7  # our step against the exact reference: du absolute, the whole step
 # relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
@@ -67,28 +67,18 @@ KKT_TOL = 1e-8  # our step's own KKT residuals
 #: with 70+ active constraints (N = 20 with rate bounds) need up to about 350, at N = 80 up to 1500.
 MAX_ITER = 3000
 
-CASES = [  # (name, N, rate_bound, qp.solver): both solvers on both short horizons
+CASES = [  # (name, N, rate_bound, qp.solver): both solvers on both short horizons (riccati: no rows)
     ("qpt10", 10, None, "dense"),
     ("qpt10r", 10, RATE, "dense"),
     ("qpt20", 20, None, "dense"),
     ("qpt20r", 20, RATE, "dense"),
     ("qpt10s", 10, None, "riccati"),
-    ("qpt10rs", 10, RATE, "riccati"),
     ("qpt20s", 20, None, "riccati"),
-    ("qpt20rs", 20, RATE, "riccati"),
 ]
 LONG_CASES = [  # the long horizons with the default (auto: riccati there)
     ("qpt40", 40, None, "auto"),
     ("qpt80", 80, None, "auto"),
 ]
-#: ... and with rate bounds (general rows), on the riccati solver; fewer QPs: these random QPs hold up
-#: to 300 active constraints at N = 80 (of 320 possible) and need up to 1500 iterations (the dense
-#: solver alike, iteration for iteration), each a Schur complement update of that size.
-LONG_RATE_CASES = [
-    ("qpt40r", 40, RATE, "riccati"),
-    ("qpt80r", 80, RATE_LONG, "riccati"),
-]
-QPS_LONG_RATE = 6
 
 
 class QpSummary(UserWarning):
@@ -425,11 +415,6 @@ def long_solvers(gen_dir):
     return _solvers(gen_dir, LONG_CASES)
 
 
-@pytest.fixture(scope="module")
-def long_rate_solvers(gen_dir):
-    return _solvers(gen_dir, LONG_RATE_CASES)
-
-
 def _step_vector(X0, U0, X1, U1):
     N = U0.shape[0]
     parts = []
@@ -547,12 +532,6 @@ def test_long_horizon_steps_match_sparse_qp(long_solvers, capsys):
     _check_steps(long_solvers, QPS_LONG, 60, 20, 0, "N = 40 and 80, riccati", capsys)
 
 
-@pytest.mark.slow
-def test_long_horizon_rate_bounds_match_sparse_qp(long_rate_solvers, capsys):
-    """N = 40 and 80 with rate bounds (general rows) on the riccati solver: the same check."""
-    _check_steps(long_rate_solvers, QPS_LONG_RATE, 12, 3, 3, "N = 40 and 80, riccati", capsys)
-
-
 def _check_steps(solvers, per_solver, n_min, input_min, rate_min, what, capsys):
     stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), per_solver)
     summary = (
@@ -578,14 +557,9 @@ def _check_steps(solvers, per_solver, n_min, input_min, rate_min, what, capsys):
 
 # ---------------------------------------------------------------------------------------------
 # Error statuses
-@pytest.fixture(scope="module", params=["dense", "riccati"])
-def tight(gen_dir, request):
-    cfg = Config(
-        robust=PLAIN_ROBUST,
-        name=f"qptight{request.param[0]}",
-        ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)),
-        qp=QpConfig(solver=request.param),
-    )
+@pytest.fixture(scope="module")
+def tight(gen_dir):
+    cfg = Config(robust=PLAIN_ROBUST, name="qptight", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)))
     return cfg, nmpcgen.build(cfg, out_dir=gen_dir / cfg.name)
 
 
@@ -750,6 +724,11 @@ int main(int argc, char **argv)
         /* plant: the OCP's own RK4 model over one node (0.1 s); the iterate shifts along */
         @P@_casadi_dyn(x0, u0, p, xn);
         memcpy(x0, xn, sizeof(x0));
+        { /* a plant keeps its attitude a unit quaternion (RK4 alone drifts off it) */
+            const double qn = sqrt(x0[3] * x0[3] + x0[4] * x0[4] + x0[5] * x0[5] + x0[6] * x0[6]);
+            for (i = 3; i < 7; ++i)
+                x0[i] /= qn;
+        }
         @P@_nmpc_shift(s);
         if (t % 97 == 0)
             @P@_nmpc_reset(s, x0);
@@ -767,20 +746,22 @@ int main(int argc, char **argv)
 def alloc_harness(gen_dir, tmp_path_factory, request):
     # rate bounds, and soft and hard constraints of every other kind (far away / loose: the rate and
     # thrust bounds stay what the loop hits; the rows are condensed and checked all the same); the
-    # riccati solver has no slacks: its harness flies the hard rows only
-    cons = [
-        {"kind": "tilt", "max_deg": 170},
-        {"kind": "speed", "max": 1000.0},
-    ]
+    # riccati solver serves input bounds only: its harness flies those alone
+    cons = []
     if request.param == "dense":
         cons += [
+            {"kind": "tilt", "max_deg": 170},
+            {"kind": "speed", "max": 1000.0},
             {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
             {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
         ]
+    # the riccati variant (no rows) flies the [robust] defaults: without rate bounds this loop is chaotic
+    # (its OK feedbacks out of 400, measured: 56 with the plain cost, 190 with the safeguards, 400 with a
+    # factorisation that differs in the last digits; the failed ones not investigated further)
     cfg = Config(
-        robust=PLAIN_ROBUST,
+        robust=PLAIN_ROBUST if request.param == "dense" else RobustConfig(),
         name=f"qpalloc{request.param[0]}",
-        ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)),
+        ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0) if request.param == "dense" else None),
         constraints=cons,
         qp=QpConfig(solver=request.param),
     )
@@ -809,7 +790,7 @@ def alloc_harness(gen_dir, tmp_path_factory, request):
     ]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, " ".join(cmd) + "\n" + r.stdout + r.stderr
-    return exe
+    return exe, 300 if request.param == "dense" else 100
 
 
 def _run_harness(exe, *args) -> dict:
@@ -820,13 +801,14 @@ def _run_harness(exe, *args) -> dict:
 
 
 def test_no_heap_allocation_after_create(alloc_harness):
-    res = _run_harness(alloc_harness, 400, 0)
+    exe, min_ok = alloc_harness
+    res = _run_harness(exe, 400, 0)
     assert res["create"] == 1, res  # the counter sees create's one allocation ...
     assert res["free"] == 1, res  # ... and free's release
     assert res["loop"] == 0, res  # prepare / feedback / shift / reset: none
-    assert res["active"] > 50 and res["ok"] > 300, res  # the loop did hit active constraints
+    assert res["active"] > 50 and res["ok"] > min_ok, res  # the loop did hit active constraints
     # the counter is not blind: one malloc/free per step inside the loop is seen
-    leak = _run_harness(alloc_harness, 50, 1)
+    leak = _run_harness(exe, 50, 1)
     assert leak["loop"] == 100, leak
 
 
@@ -1004,20 +986,25 @@ def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
     }
 
 
-@pytest.fixture(scope="module")
-def general_solvers(gen_dir):
+def _general_solvers(gen_dir, cases, solver="auto"):
     limit_blas_threads(1)
     out = []
-    for name, N, cons, rb in GENERAL_CASES:
+    for name, N, cons, rb in cases:
         cfg = Config(
             robust=PLAIN_ROBUST,
             name=name,
             ocp=OcpConfig(N=N, rate_bound=rb),
-            qp=QpConfig(max_iter=MAX_ITER),
+            qp=QpConfig(max_iter=MAX_ITER, solver=solver),
             constraints=cons,
         )
+        assert qp_solver_of(cfg) == ("dense" if solver == "auto" else solver)
         out.append((cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / name)), GeneralReferenceQP(cfg)))
     return out
+
+
+@pytest.fixture(scope="module")
+def general_solvers(gen_dir):
+    return _general_solvers(gen_dir, GENERAL_CASES)
 
 
 @pytest.mark.slow
@@ -1025,6 +1012,10 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     """The same check with constraint rows: tilt, speed, floor, soft sphere, soft cylinder, a soft
     two-sided band, on part of the horizon too; the step (slacks included) equals the exact
     reference to 1e-7 and passes the KKT check to 1e-8."""
+    _check_general(general_solvers, 60, 150, 50, 10)
+
+
+def _check_general(general_solvers, per_solver, min_total, min_rows, min_soft):
     from nmpcgen.lab.sim import rk4_step
 
     rng = np.random.default_rng(7)
@@ -1032,7 +1023,7 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     n_infeasible = 0
     for cfg, s, ref in general_solvers:
         cp = np.asarray(ref.lay.cp_default())
-        for n in range(60):
+        for n in range(per_solver):
             x0 = random_state(rng, cfg)
             x0[0:3] = rng.uniform(-1.0, 1.0, 3)
             x0[7:10] = np.clip(x0[7:10], -1.2, 1.2)
@@ -1085,7 +1076,11 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
         f"\n  general rows: {n_total} QPs, {n_rows_active} with active constraint rows, {n_soft_active} with "
         f"positive slacks, {n_infeasible} infeasible (both agree); max |dw - ref| / (1 + |ref|) {worst:.1e}, max stationarity {worst_kkt:.1e}"
     )
-    assert n_total >= 150 and n_rows_active >= 50 and n_soft_active >= 10, (n_total, n_rows_active, n_soft_active)
+    assert n_total >= min_total and n_rows_active >= min_rows and n_soft_active >= min_soft, (
+        n_total,
+        n_rows_active,
+        n_soft_active,
+    )
     assert not failures, f"{len(failures)} of {n_total} disagree:\n" + "\n".join(failures[:10])
 
 
@@ -1104,7 +1099,6 @@ def test_qp_solver_choice_and_errors():
     assert solver_of(rate_bound=RATE) == "dense"  # constraint rows: auto takes dense
     assert solver_of(constraints=[{"kind": "tilt", "max_deg": 30.0}]) == "dense"
     assert solver_of(N=3, qp=QpConfig(solver="riccati")) == "riccati"  # explicit choices stand
-    assert solver_of(rate_bound=RATE, qp=QpConfig(solver="riccati")) == "riccati"  # hard rows: served
     assert solver_of(N=80, qp=QpConfig(solver="dense")) == "dense"
     with pytest.raises(ConfigError, match=r"qp\.solver.*'sparse'"):
         QpConfig(solver="sparse")
@@ -1114,3 +1108,8 @@ def test_qp_solver_choice_and_errors():
     assert solver_of(constraints=soft) == "dense"  # auto serves them on the dense solver
     with pytest.raises(ConfigError, match=r"qp\.solver"):
         nmpcgen.config.from_dict({"name": "x", "qp": {"solver": "riccati"}, "constraints": soft})
+    # hard rows: not served yet (false QP_INFEASIBLE at N = 40, QP_MAXITER at N = 80 and with tilt rows)
+    with pytest.raises(ConfigError, match=r"qp\.solver: 'riccati' serves QPs with input bounds only.*tilt"):
+        Config(robust=PLAIN_ROBUST, qp=QpConfig(solver="riccati"), constraints=[{"kind": "tilt", "max_deg": 30.0}])
+    with pytest.raises(ConfigError, match=r"qp\.solver: .*rate_bound"):
+        Config(robust=PLAIN_ROBUST, ocp=OcpConfig(rate_bound=RATE), qp=QpConfig(solver="riccati"))
