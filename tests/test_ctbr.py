@@ -79,12 +79,16 @@ def test_ctbr_oracle(tmp_path, tau, affine):
     assert st["success"] and dx < 1e-6 and du < 1e-6
 
 
-def test_nominal_matches_the_disturbance_free_simulator():
+@pytest.mark.parametrize("tau", [0.05, 0.0])
+def test_nominal_matches_the_disturbance_free_simulator(tau):
     """The "perfect" case: one control period of the model (RK4 of the MPC's nominal) against the
-    CTBR simulator without drag and noise (inner rate loop at 1 kHz, rotor allocation)."""
+    CTBR simulator without drag and noise (inner rate loop at 1 kHz, rotor allocation).  Without a
+    rate state (tau = 0) the plant's loop is deadbeat and the model's [p, q, v] is compared."""
     cfg = load_config(Path_configs() / "quad_ctbr.toml")
+    if tau == 0:
+        cfg = _cfg(0.0, "c10")
     plant = CtbrSim(cfg.airframe, cfg.ctbr.rate_time_constant, perfect=True)
-    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    x, u = ca.SX.sym("x", cfg.nx), ca.SX.sym("u", 4)
     h = 0.02
     f = ca.Function("f", [x, u], [rk4(continuous_dynamics(cfg, None), x, u, h)])
     rng = np.random.default_rng(3)
@@ -95,10 +99,12 @@ def test_nominal_matches_the_disturbance_free_simulator():
         xs[3:7] = q / np.linalg.norm(q)
         # commands the rotors can follow without saturating (yaw authority is small)
         us = np.concatenate([[rng.uniform(0.3, 0.5)], xs[10:13] + rng.normal(0, 1, 3) * (0.4, 0.4, 0.05)])
-        got = plant.step(plant.reset(xs), us, h)
-        want = np.asarray(f(xs, us)).ravel()
+        if tau == 0:  # the model's rates are its commands: start the plant at them
+            us[1:4] = xs[10:13]
+        got = plant.step(plant.reset(xs), us, h)[: cfg.nx]
+        want = np.asarray(f(xs[: cfg.nx], us)).ravel()
         worst = max(worst, np.abs(got - want).max())
-    print(f"\n  one 20 ms step, model vs perfect CTBR simulator: max |dx| {worst:.1e}")
+    print(f"\n  one 20 ms step, nx = {cfg.nx} model vs perfect CTBR simulator: max |dx| {worst:.1e}")
     assert worst < 2e-3
 
 
@@ -223,8 +229,7 @@ def test_lab_commands_name_the_models_they_fly(tmp_path):
 
     with pytest.raises(ConfigError, match=r"^model: collect flies .* model 'double_integrator'"):
         learn.collect(Config(name="di", model="double_integrator"), samples=10)
-    with pytest.raises(ConfigError, match=r"^ctbr.rate_time_constant: eval flies the 13-state CTBR model.*got 0.0"):
-        learn.check_lab_model(_cfg(0.0, "c10"), "eval")
+    learn.check_lab_model(_cfg(0.0, "c10"), "eval")  # the 10-state CTBR model flies too (test below)
     cfg = load_config(Path_configs() / "quad_ctbr.toml")
     from nmpcgen.lab.evaluate import Evaluation
 
@@ -287,3 +292,55 @@ def test_demo_refuses_a_model_the_lab_cannot_fly(tmp_path, capsys):
     )
     assert rc == 2 and "double_integrator" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def _c10_toml(path):
+    """configs/quad_ctbr.toml without the rate state: rate_time_constant = 0, Q of the 10 states."""
+    text = (Path_configs() / "quad_ctbr.toml").read_text()
+    text = text.replace('name = "quad_ctbr"', 'name = "c10"')
+    text = text.replace("rate_time_constant = 0.05", "rate_time_constant = 0.0")
+    text = text.replace(
+        "Q = [10, 10, 10, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05]",
+        "Q = [10, 10, 10, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05]",
+    )
+    path.write_text(text)
+    cfg = load_config(path)
+    assert (cfg.nx, cfg.ctbr.rate_time_constant) == (10, 0.0)
+    return cfg
+
+
+def test_ctbr_without_rate_state_in_the_lab(tmp_path, capsys):
+    """The 10-state CTBR model (no rate state) in collect, train, fly and demo: the plant (its rate
+    loop deadbeat) measures and records all 13 states, the solver takes [p, q, v]; a GP trained on
+    what collect labels cuts the nominal's error on the 7 m/s circle with drag."""
+    from nmpcgen import cli
+    from nmpcgen.lab import learn
+    from nmpcgen.lab.evaluate import reference
+
+    cfg = _c10_toml(tmp_path / "c10.toml")
+    solver = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "nominal"))
+    ds = learn.collect(cfg, samples=1500, seed=0, solver=solver, progress=False)
+    assert ds.x.shape[1] == 13 and ds.provenance["labels"]["model"] == "quadrotor_ctbr"
+    gp, _ = learn.fit_gp(ds, cfg, 10, iters=60, progress=False)
+    learned = nmpcgen.load(nmpcgen.build(cfg, learn.save_model(gp, tmp_path / "gp.pt"), out_dir=tmp_path / "gp"))
+    traj = learn.lab_reference(reference("circle", 7.0, airframe=cfg.airframe), cfg)
+    errs = {}
+    for name, s in (("nominal", solver), ("gp10", learned)):
+        f = fly(s, learn.load_plant("drag", cfg, 1), traj, duration=6.0)
+        assert f.failures == 0 and f.x.shape == (301, 13) and f.u.shape == (300, 4)
+        assert np.all(f.u >= np.array(cfg.ocp.u_min) - 1e-9) and np.all(f.u <= np.array(cfg.ocp.u_max) + 1e-9)
+        errs[name] = f.mean_error
+    with capsys.disabled():
+        print(
+            f"\n  10-state CTBR, 7 m/s circle, 6 s: nominal {1e3 * errs['nominal']:.0f} mm, GP-10 {1e3 * errs['gp10']:.0f} mm"
+        )
+    assert errs["gp10"] < 0.3 * errs["nominal"]
+    # a 13-state solver on a 10-state plant: a clear error before the flight
+    c13 = nmpcgen.load(nmpcgen.build(load_config(Path_configs() / "quad_ctbr.toml"), out_dir=tmp_path / "c13"))
+    ten = tr.CtbrReference(tr.hover((0.0, 0.0, 1.0), 1.0, cfg.airframe), with_rates=False)
+    with pytest.raises(ValueError, match=r"plant state: shape \(10,\) does not fit solver 'quad_ctbr' with nx = 13"):
+        fly(c13, CtbrSim(cfg.airframe, 0.0, with_rates=False), ten)
+    rc = cli.main(["demo", "--config", str(tmp_path / "c10.toml"), "--nominal", "-o", str(tmp_path / "d")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert float(out.split("mean Euclidean error ")[1].split(" mm")[0]) < 1000.0, out

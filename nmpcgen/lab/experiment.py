@@ -18,14 +18,14 @@ CONTROL_DT = 0.02
 @dataclass
 class Flight:
     t: np.ndarray  # (T,) time of each control step [s]
-    x: np.ndarray  # (T+1, 13) flown states
-    u: np.ndarray  # (T, 4) commands
-    x_ref: np.ndarray  # (T+1, 13) reference states at the same times
+    x: np.ndarray  # (T+1, nx) flown states (the plant's: 13 for the multirotors)
+    u: np.ndarray  # (T, nu) commands
+    x_ref: np.ndarray  # (T+1, nx) reference states at the same times
     step_us: np.ndarray  # (T,) solver step: network + prepare + feedback [us]
     phase_us: dict = field(default_factory=dict)  # name -> (T,) [us]
     failures: int = 0  # feedback steps that returned a non-OK status
     status: np.ndarray | None = None  # (T,) the solver's status of each step (0: OK)
-    u_ref: np.ndarray | None = None  # (T, 4) the reference's inputs at each step
+    u_ref: np.ndarray | None = None  # (T, nu) the reference's inputs at each step
 
     def to_csv(self, path, control_dt: float | None = None):
         """Write the flight as CSV (columns: :data:`nmpcgen.lab.logs.CSV_COLUMNS` and
@@ -62,10 +62,32 @@ class Flight:
         )
 
 
-def reference_window(traj, t: float, dt: float, N: int) -> np.ndarray:
-    """(N+1, 17) reference rows [x_ref, u_ref] at t, t+dt, ..., t+N dt."""
+def reference_window(traj, t: float, dt: float, N: int, nx: int | None = None) -> np.ndarray:
+    """(N+1, nx+nu) reference rows [x_ref, u_ref] at t, t+dt, ..., t+N dt; ``nx``: the solver's state
+    size when it is smaller than the reference's (see :func:`solver_state`)."""
     X, U = traj.sample_grid(t, dt, N + 1)
-    return np.hstack([X, U])
+    return np.hstack([X if nx is None else X[:, :nx], U])
+
+
+#: The multirotor state ``[p, q, v, w]`` that the lab's plants measure, and the 10-state
+#: ``[p, q, v]`` of a model without a rate state (``quadrotor_ctbr`` with ``rate_time_constant = 0``).
+MULTIROTOR_NX, NO_RATE_NX = 13, 10
+
+
+def solver_state(solver, x: np.ndarray) -> np.ndarray:
+    """The solver's state from the plant's: the same array when the sizes agree; the leading
+    ``[p, q, v]`` of a multirotor plant's 13-state ``[p, q, v, w]`` for a 10-state model (the plant
+    measures its body rates, as a gyro does, and keeps them in the record; the model takes the
+    rates as its commands).  Any other pair of sizes is a ValueError naming both."""
+    n = solver.nx
+    if x.shape == (n,):
+        return x
+    if x.shape == (MULTIROTOR_NX,) and n == NO_RATE_NX:
+        return x[:NO_RATE_NX]
+    raise ValueError(
+        f"plant state: shape {x.shape} does not fit solver {solver.name!r} with nx = {n} (expected ({n},), "
+        f"or ({MULTIROTOR_NX},) [p, q, v, w] for a {NO_RATE_NX}-state [p, q, v] model)"
+    )
 
 
 def fly(
@@ -78,21 +100,24 @@ def fly(
     from the state that call returns (for a simulator the validated ``x0``; for a plant with
     hidden state or hardware, what it measures after resetting): the solver, the first command
     and the recorded ``x[0]`` all see that state, as every later step sees what ``plant.step``
-    returned.  ``warmup`` RTI iterations at the start state settle the iterate before the clock
-    starts."""
+    returned (through :func:`solver_state`: a 10-state model sees the leading ``[p, q, v]`` of a
+    multirotor plant's state, while the flight records all of it).  ``warmup`` RTI iterations at
+    the start state settle the iterate before the clock starts."""
     duration = traj.duration if duration is None else duration
     steps = int(round(duration / control_dt))
     xr0, _ = traj.sample(0.0)
     x = np.array(plant.reset(np.array(xr0 if x0 is None else x0, dtype=float)), dtype=float)
-    if x.shape != (13,) or not np.all(np.isfinite(x)):
+    if x.shape != xr0.shape or not np.all(np.isfinite(x)):
         raise ValueError(
-            f"plant.reset: expected the start state, a finite array of shape (13,), got shape {x.shape}: {x.tolist()}"
+            f"plant.reset: expected the start state, a finite array of shape {xr0.shape} (the reference's), "
+            f"got shape {x.shape}: {x.tolist()}"
         )
-    solver.reset(x)
+    nx = solver.nx if x.shape != (solver.nx,) else None
+    solver.reset(solver_state(solver, x))  # the sizes fit, or a ValueError before the flight
     for _ in range(warmup):
-        solver.set_reference(reference_window(traj, 0.0, solver.dt, solver.N))
+        solver.set_reference(reference_window(traj, 0.0, solver.dt, solver.N, nx))
         solver.prepare()
-        solver.feedback(x)
+        solver.feedback(solver_state(solver, x))
     xs = [x.copy()]
     refs = [xr0.copy()]
     ur = traj.sample(0.0)[1]
@@ -104,9 +129,9 @@ def fly(
     try:
         for i in range(steps):
             t = i * control_dt
-            solver.set_reference(reference_window(traj, t, solver.dt, solver.N))
+            solver.set_reference(reference_window(traj, t, solver.dt, solver.N, nx))
             solver.prepare()
-            u = solver.feedback(x)
+            u = solver.feedback(solver_state(solver, x))
             step_us.append(sum(solver.timings[k] for k in phases))
             statuses.append(int(solver.last_status))
             u_refs.append(ur)
@@ -131,7 +156,7 @@ def fly(
         {k: np.array(v) for k, v in phases.items()},
         failures,
         np.array(statuses, dtype=np.int64),
-        np.array(u_refs).reshape(-1, 4),
+        np.array(u_refs).reshape(-1, solver.nu),
     )
 
 

@@ -25,6 +25,7 @@ from .. import __version__
 from ..config import Airframe, Config, ResidualConfig, load_config
 from ..errors import ConfigError, ModelError
 from .plant import NU, NX
+from .experiment import solver_state
 from ..nets import NormalisationMixin, ResidualMLP
 from .sim import CtbrSim, SimplifiedSim, ctbr_dynamics, nominal_dynamics, rotation_matrix
 from .trajectories import CtbrReference, Trajectory, parse_heading
@@ -68,17 +69,13 @@ LAB_MODELS = ("quadrotor", "quadrotor_ctbr")
 
 def check_lab_model(cfg: Config, what: str) -> None:
     """ConfigError unless the lab (``what``: collect, eval, ...) can fly ``cfg``'s model: the rotor-thrust
-    quadrotor, or ``quadrotor_ctbr`` with its rate state (``ctbr.rate_time_constant > 0``)."""
+    quadrotor, or ``quadrotor_ctbr`` (with its rate state, or without it: the plant then measures the
+    rates and the solver takes ``[p, q, v]``, see :func:`nmpcgen.lab.experiment.solver_state`)."""
     if cfg.model not in LAB_MODELS:
         raise ConfigError(
             f"model: {what} flies the lab's multirotor simulators, which take model {' or '.join(LAB_MODELS)}; "
             f"the config {cfg.source or cfg.name!r} has model {cfg.model!r} (fly another vehicle through "
             f"its own plant and nmpcgen.lab.experiment.fly)"
-        )
-    if cfg.model == "quadrotor_ctbr" and cfg.nx != NX:
-        raise ConfigError(
-            f"ctbr.rate_time_constant: {what} flies the 13-state CTBR model (body rates in the state); "
-            f"got {cfg.ctbr.rate_time_constant!r}, expected a time constant > 0"
         )
 
 
@@ -796,7 +793,7 @@ def _collect(
     # The reference on the control grid, once: window k is rows k, k + ratio, ..., k + N * ratio.
     n_grid = samples + ratio * solver.N + 1
     X_ref, U_ref = flown.sample_times(control_dt * np.arange(n_grid))
-    Y_ref = np.hstack([X_ref, U_ref])
+    Y_ref = np.hstack([X_ref[:, : solver.nx], U_ref])  # a 10-state model: its [p, q, v] (solver_state)
     window = ratio * np.arange(solver.N + 1)
 
     xs = np.empty((samples, NX))
@@ -806,7 +803,7 @@ def _collect(
     failures = restarts = 0
     segment = 0
     x = plant.reset(X_ref[0])
-    solver.reset(x)
+    solver.reset(solver_state(solver, x))
     raise_before = solver.raise_on_error
     solver.raise_on_error = False
     bar = _progress(samples, "collect", progress)
@@ -814,7 +811,7 @@ def _collect(
         for k in range(samples):
             solver.set_reference(Y_ref[k + window])
             solver.prepare()
-            u = solver.feedback(x)
+            u = solver.feedback(solver_state(solver, x))
             failures += solver.last_status != 0
             try:
                 x_next = plant.step(x, u, control_dt)
@@ -830,7 +827,7 @@ def _collect(
                 restarts += 1
                 segment += 1
                 x = plant.reset(X_ref[k + 1])
-                solver.reset(x)
+                solver.reset(solver_state(solver, x))
             else:
                 x = x_next
             bar.update(1)

@@ -179,16 +179,20 @@ def ctbr_dynamics(x, u, airframe: Airframe | None = None, rate_time_constant: fl
 
     ``x`` (..., 13) ``[p, q, v, w]``; ``u`` (..., 4) ``[c, w_cmd]``: the collective thrust
     normalised to ``n_rotors * max_thrust`` (used as given) and the body-rate commands [rad/s],
-    which the rates follow with the first-order ``rate_time_constant`` [s]."""
+    which the rates follow with the first-order ``rate_time_constant`` [s].  ``rate_time_constant = 0``
+    is the model without a rate state: the rates are the commands (the state's ``w`` is not read and
+    its derivative is zero), so the first 10 entries are the 10-state model's ``[p, q, v]'``."""
     af = _airframe(airframe)
     x = _batch(x, "x", NX, "states")
     u = _batch(u, "u", 4, "CTBR inputs [c, w_cmd]")
-    tau = _positive(rate_time_constant, "rate_time_constant")
+    tau = float(rate_time_constant)
+    if not math.isfinite(tau) or tau < 0:
+        raise ValueError(f"rate_time_constant: expected a number of seconds >= 0, got {rate_time_constant!r}")
     shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     x = np.broadcast_to(x, shape + (NX,))
     u = np.broadcast_to(u, shape + (4,))
     qw, qx, qy, qz = (x[..., i] for i in range(3, 7))
-    wx, wy, wz = (x[..., i] for i in range(10, 13))
+    wx, wy, wz = (u[..., i] for i in range(1, 4)) if tau == 0 else (x[..., i] for i in range(10, 13))
     acc = u[..., 0] * len(af.rotor_x) * af.max_thrust / af.mass
     out = np.empty(shape + (NX,))
     out[..., 0:3] = x[..., 7:10]
@@ -199,7 +203,7 @@ def ctbr_dynamics(x, u, airframe: Airframe | None = None, rate_time_constant: fl
     out[..., 7] = acc * 2.0 * (qx * qz + qw * qy)
     out[..., 8] = acc * 2.0 * (qy * qz - qw * qx)
     out[..., 9] = acc * (1.0 - 2.0 * (qx * qx + qy * qy)) - af.gravity
-    out[..., 10:13] = (u[..., 1:4] - x[..., 10:13]) / tau
+    out[..., 10:13] = 0.0 if tau == 0 else (u[..., 1:4] - x[..., 10:13]) / tau
     return out
 
 
@@ -495,16 +499,18 @@ class CtbrSim:
         self.sim = SimplifiedSim(airframe, seed=seed, **sim_kwargs)
         af = self.sim.airframe
         tau = float(rate_time_constant)
-        if not math.isfinite(tau) or tau <= 0:
+        if not math.isfinite(tau) or tau < 0:
             raise ValueError(
-                f"rate_time_constant: expected a positive number of seconds (the inner loop's "
-                f"rate response), got {rate_time_constant!r}"
+                f"rate_time_constant: expected a number of seconds >= 0 (the inner loop's "
+                f"rate response; 0: as fast as the rotors allow), got {rate_time_constant!r}"
             )
         self.with_rates = _flag(with_rates, "with_rates")
         self.controller_dt = _positive(controller_dt, "controller_dt")
         #: the rate loop's gain: chosen so that the sampled response (torque held over a controller
         #: period) equals the continuous first-order one, w_cmd - w decaying as exp(-t / tau)
-        self.gain = -math.expm1(-self.controller_dt / tau) / self.controller_dt
+        #: (``rate_time_constant = 0``: deadbeat, the whole rate error in one controller period, as far
+        #: as the rotors reach)
+        self.gain = (-math.expm1(-self.controller_dt / tau) if tau > 0 else 1.0) / self.controller_dt
         self._nsub = self.sim._substeps(self.controller_dt)
         n = len(af.rotor_x)
         m = np.array([[1.0] * n, af.rotor_y, [-x for x in af.rotor_x], af.yaw_coeff], dtype=float)
