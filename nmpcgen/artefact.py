@@ -157,7 +157,7 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
         "parameters": {
             "npar": cfg.npar,
             "runtime": [
-                {"name": n, "size": size, "offset": off, "nominal": vals}
+                {"name": n, "size": size, "offset": off, "nominal": vals, "positive": n in cfg.positive_parameters}
                 for n, size, off, vals in cfg.runtime_parameters
             ],
         },

@@ -103,11 +103,14 @@ def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
             f"double *{p}_nmpc_residual_buffer({s} *s)",
         ),
         (
-            "Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout).",
+            "Set the run-time parameters of every node: NPAR values (see the NPAR macro for their layout); "
+            "NONFINITE_INPUT for a non-finite value, BAD_ARGUMENT for a value <= 0 of a positive parameter "
+            "(mass, inertia, ...); either changes nothing.",
             f"int {p}_nmpc_set_parameters({s} *s, const double *par)",
         ),
         (
-            "Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones.",
+            "Set the run-time parameters of node k (0 <= k < N): NPAR values, for time-varying ones "
+            "(the same checks as set_parameters).",
             f"int {p}_nmpc_set_stage_parameters({s} *s, int k, const double *par)",
         ),
         (
@@ -320,6 +323,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         runtime_parameters=cfg.runtime_parameters,
         par_names=[r[0] for r in cfg.runtime_parameters],
         par_nominal=[_fmt(v) for r in cfg.runtime_parameters for v in r[3]],
+        par_positive=[int(r[0] in cfg.positive_parameters) for r in cfg.runtime_parameters for _ in r[3]],
         Q=[_fmt(v) for v in ocp.Q],
         R=[_fmt(v) for v in ocp.R],
         QN=[_fmt(v) for v in ocp.Q_terminal],

@@ -617,6 +617,12 @@ class Config:
         return out
 
     @property
+    def positive_parameters(self) -> tuple:
+        """The run-time parameters whose values must be > 0 (the model's ``positive``), in config order."""
+        pos = set(self.vehicle.positive)
+        return tuple(n for n in self.parameters.runtime if n in pos)
+
+    @property
     def npar(self) -> int:
         """Number of run-time parameter values (the sum of the ``[parameters] runtime`` sizes)."""
         return sum(r[1] for r in self.runtime_parameters)

@@ -276,6 +276,8 @@ class Solver:
         params = man.get("parameters") or {"npar": 0, "runtime": []}
         #: run-time parameters: name -> (offset, size) in one node's parameter vector
         self.parameters = {r["name"]: (r["offset"], r["size"]) for r in params["runtime"]}
+        #: run-time parameters whose values must be > 0 (a mass, an inertia, a time constant)
+        self.positive_parameters = tuple(r["name"] for r in params["runtime"] if r.get("positive"))
         self.npar = int(params["npar"])
         self._par = np.tile(
             np.array([v for r in params["runtime"] for v in r["nominal"]], dtype=float), (self.N, 1)
@@ -423,8 +425,9 @@ class Solver:
         ``set_parameters(mass=1.3)``: every node, or only node ``stage`` (0 <= stage < N).  A value
         is a number or an array of the parameter's size; for all nodes it may also be an (N, size)
         array (one row per node, for time-varying parameters).  Parameters not named keep their
-        values.  Raises InputError for an unknown name, a wrong shape or a non-finite value, and
-        then changes nothing."""
+        values.  Raises InputError for an unknown name, a wrong shape, a non-finite value or a value
+        <= 0 of a positive parameter (the model's ``positive``: mass, inertia, ...), and then changes
+        nothing."""
         if stage is not None and (
             isinstance(stage, bool) or not isinstance(stage, (int, np.integer)) or not 0 <= stage < self.N
         ):
@@ -448,6 +451,8 @@ class Solver:
                 raise InputError(f"{name}: expected shape {allowed}, got {arr.shape}")
             if not np.all(np.isfinite(arr)):
                 raise InputError(f"{name}: expected finite values, got {arr.tolist()!r}")
+            if name in self.positive_parameters and not np.all(arr > 0):
+                raise InputError(f"{name}: expected values > 0 (a positive model parameter), got {arr.tolist()!r}")
             rows = slice(None) if stage is None else slice(stage, stage + 1)
             new[rows, off : off + n] = arr.reshape(self.N, n) if per_node else arr.reshape(n)
         for k in range(self.N) if stage is None else (stage,):

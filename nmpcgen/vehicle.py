@@ -69,7 +69,9 @@ class Model:
 
     ``states`` and ``inputs``: sequences of ``(name, size)`` blocks in order.  ``dynamics(x, u, p)``
     returns ``x'`` (an ``nx`` column).  ``parameters``: name -> nominal value (a number or a list
-    of numbers).  ``quaternion``, ``rates``, ``position``, ``velocity``: names of state blocks (sizes
+    of numbers); ``positive``: the names among them whose values must be > 0 (a mass, an inertia, a
+    time constant: checked on the nominal values and on every run-time ``set_parameters``, in Python and
+    in the generated C).  ``quaternion``, ``rates``, ``position``, ``velocity``: names of state blocks (sizes
     4, 3, 3, 3) or None.  ``rotation(x)``: the 3 x 3 body-to-world rotation, needed by outputs in
     frame ``body``.  ``residual``: the default ``(inputs, outputs)`` block names."""
 
@@ -84,6 +86,7 @@ class Model:
     u_min: Sequence
     u_max: Sequence
     parameters: Mapping[str, Any] = field(default_factory=dict)
+    positive: Sequence[str] = ()
     features: Mapping[str, Feature] = field(default_factory=dict)
     outputs: Mapping[str, Output] = field(default_factory=dict)
     residual: tuple = ((), ())
@@ -231,6 +234,14 @@ class Model:
                 or any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in vals)
             ):
                 err(f"parameters.{k}", f"expected a finite number or a non-empty list of them, got {v!r}")
+        if isinstance(self.positive, str) or not isinstance(self.positive, (list, tuple)):
+            err("positive", f"expected a list of parameter names, got {self.positive!r}")
+        for k in self.positive:
+            if k not in self.parameters:
+                err("positive", f"{k!r} is not a parameter; parameters are {sorted(self.parameters)!r}")
+            v = self.parameters[k]
+            if any(e <= 0 for e in ([v] if isinstance(v, (int, float)) else v)):
+                err(f"parameters.{k}", f"expected values > 0 (it is listed in positive), got {v!r}")
         for k, f in self.features.items():
             if (
                 not isinstance(f, Feature)
@@ -396,6 +407,7 @@ def quadrotor(airframe) -> Model:
             gravity=airframe.gravity,
             f_ext=[0.0, 0.0, 0.0],
         ),
+        positive=("mass", "inertia", "max_thrust"),
         features={
             "v_body": Feature(
                 3, lambda x, u, p: ca.mtimes(quat_to_rot(x[3:7]).T, x[7:10]), QUAD_FEATURES_DOC["v_body"]
@@ -505,6 +517,7 @@ def quadrotor_ctbr(airframe, ctbr) -> Model:
         inputs=(("collective", 1), ("rates", 3)),
         dynamics=ctbr_dynamics,
         parameters=params,
+        positive=("mass", "max_collective") + (("rate_time_constant",) if with_w else ()),
         features=feats,
         outputs=outs,
         x_rest=(0.0, 0.0, 0.0, 1.0) + (0.0,) * (nx - 4),

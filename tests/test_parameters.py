@@ -81,6 +81,8 @@ def test_stage_parameters(massquad):
         (dict(mass=(1.0, 2.0)), "mass: expected shape"),
         (dict(f_ext=(1.0, 2.0)), "f_ext: expected shape (3,)"),
         (dict(mass=float("nan")), "mass: expected finite values"),
+        (dict(mass=0.0), "mass: expected values > 0 (a positive model parameter), got 0.0"),
+        (dict(mass=np.array([1.0] * 9 + [-1.3])), "mass: expected values > 0"),
         (dict(f_ext=(0.0, np.inf, 0.0)), "f_ext: expected finite values"),
         (dict(stage=10, mass=1.0), "stage: expected a node index 0 <= stage < 10"),
     ],
@@ -145,6 +147,37 @@ def test_bad_parameter_configs(data, field, needle):
 def test_config_without_parameters_hashes_as_before():
     assert "parameters" not in Config().to_dict()
     assert list(Config(parameters=ParametersConfig(runtime=("mass",))).to_dict()["parameters"]["runtime"]) == ["mass"]
+
+
+def test_c_set_parameters_refuses_nan_and_nonpositive_values(massquad):
+    """The C twin of set_parameters checks what the Python one does: a NaN is NONFINITE_INPUT, a mass
+    <= 0 BAD_ARGUMENT (the model lists mass as positive), for all nodes and for one; either leaves the
+    parameters as they were.  f_ext may be negative."""
+    _, s = massquad
+    s.set_parameters(mass=1.0, f_ext=np.zeros(3))
+    lib, ffi = s.lib, s.ffi
+    st = s.statuses
+    inv = {v: k for k, v in st.items()}
+
+    def par(*v):
+        return ffi.new("double[]", list(v))
+
+    def params():
+        out = ffi.new("double[]", s.N * s.npar)
+        assert lib.massquad_nmpc_get_parameters(s._s, out) == inv["OK"]
+        return list(out)
+
+    before = params()
+    assert st[lib.massquad_nmpc_set_parameters(s._s, par(float("nan"), 0, 0, 0))] == "NONFINITE_INPUT"
+    assert st[lib.massquad_nmpc_set_parameters(s._s, par(-1.3, 0, 0, 0))] == "BAD_ARGUMENT"
+    assert st[lib.massquad_nmpc_set_parameters(s._s, par(0.0, 0, 0, 0))] == "BAD_ARGUMENT"
+    assert st[lib.massquad_nmpc_set_stage_parameters(s._s, 3, par(-1.0, 0, 0, 0))] == "BAD_ARGUMENT"
+    assert st[lib.massquad_nmpc_set_stage_parameters(s._s, 3, par(1.0, 0, float("inf"), 0))] == "NONFINITE_INPUT"
+    assert params() == before
+    assert st[lib.massquad_nmpc_set_parameters(s._s, par(1.3, -2.0, 0, 0))] == "OK"
+    assert params()[: s.npar] == [1.3, -2.0, 0.0, 0.0]
+    s.set_parameters(mass=1.0, f_ext=np.zeros(3))
+    assert s.positive_parameters == ("mass",) and s.manifest["parameters"]["runtime"][1]["positive"] is False
 
 
 def test_c_example_with_parameters_builds_strict(massquad):

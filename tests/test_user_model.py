@@ -124,6 +124,18 @@ def _cli(*args):
             3,
         ),
         (GOOD, "file:", "names no file", 2),
+        (
+            GOOD.replace('positive=("mass",', 'positive=("masss",'),
+            "file:m.py",
+            "positive: 'masss' is not a parameter",
+            3,
+        ),
+        (
+            GOOD.replace('"mass": 3.0,', '"mass": -3.0,'),
+            "file:m.py",
+            "parameters.mass: expected values > 0 (it is listed in positive), got -3.0",
+            3,
+        ),
     ],
 )
 def test_bad_model_files(tmp_path, source, model, needle, code):

@@ -42,6 +42,7 @@ def model() -> Model:
         inputs=(("delta", 1), ("a", 1)),
         dynamics=dynamics,
         parameters={"mass": 3.0, "yaw_inertia": 0.06, "lf": 0.14, "lr": 0.16, "cf": 60.0, "cr": 70.0},
+        positive=("mass", "yaw_inertia", "lf", "lr", "cf", "cr"),
         features={
             "v_body": Feature(3, lambda x, u, p: x[3:6], "body velocity and yaw rate [vx, vy, r]"),
             "u": Feature(2, lambda x, u, p: u, "steering angle and acceleration"),
