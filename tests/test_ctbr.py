@@ -1,5 +1,7 @@
 """Model quadrotor_ctbr: collective thrust + body rates, as flight controllers take them."""
 
+import re
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -299,10 +301,8 @@ def _c10_toml(path):
     text = (Path_configs() / "quad_ctbr.toml").read_text()
     text = text.replace('name = "quad_ctbr"', 'name = "c10"')
     text = text.replace("rate_time_constant = 0.05", "rate_time_constant = 0.0")
-    text = text.replace(
-        "Q = [10, 10, 10, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05]",
-        "Q = [10, 10, 10, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05]",
-    )
+    q13 = load_config(Path_configs() / "quad_ctbr.toml").ocp.Q
+    text = re.sub(r"^Q = .*$", f"Q = {list(q13[:10])}", text, flags=re.M)
     path.write_text(text)
     cfg = load_config(path)
     assert (cfg.nx, cfg.ctbr.rate_time_constant) == (10, 0.0)
