@@ -40,6 +40,17 @@ TEMPLATES = [
 ]
 #: The runner's variant by where the network runs: libtorch, the generated C, or none.
 RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
+#: The QP solver's templates (``qp.solver``): rendered into the same {name}_qp.h/.c.
+QP_TEMPLATES = {"dense": {}, "riccati": {"qp.h.j2": "riccati.h.j2", "qp.c.j2": "riccati.c.j2"}}
+#: Changes of the Riccati solver's base working set (released or added input bounds) that it
+#: absorbs through its Schur complement before it refactorises the base.
+RICCATI_REFACTOR = 8
+
+
+def qp_solver_of(cfg: Config) -> str:
+    """The QP solver generated for ``cfg`` (``qp.solver``, "auto" resolved by the horizon and the
+    number of constraint rows; see :class:`nmpcgen.config.QpConfig`)."""
+    return cfg.qp.solver_for(cfg.ocp.N, constraint_layout(cfg).ng)
 
 
 def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
@@ -330,6 +341,8 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         u_min=[_fmt(v) for v in ocp.u_min],
         u_max=[_fmt(v) for v in ocp.u_max],
         max_iter=cfg.qp.max_iter,
+        qp_solver=qp_solver_of(cfg),
+        refactor=RICCATI_REFACTOR,
         **robust_context(cfg),
         warm_start=cfg.qp.warm_start,
         quat_tol=_fmt(cfg.qp.quat_tol),
@@ -353,6 +366,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
     files: dict[str, bytes] = {}
     runner = RUNNERS["torch" if ctx["torch_net"] else "c" if desc.slots_in_c else "none"]
     for tmpl, pattern in TEMPLATES:
+        tmpl = QP_TEMPLATES[ctx["qp_solver"]].get(tmpl, tmpl)
         files[pattern.format(name=p)] = env.get_template(tmpl.format(runner=runner)).render(**ctx).encode()
     files[f"{p}_casadi.h"] = h.encode()
     files[f"{p}_casadi.c"] = c.encode()

@@ -29,6 +29,7 @@ counts heap allocations around prepare/feedback/shift on the artefact's static l
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import warnings
@@ -43,6 +44,7 @@ from scipy.optimize import lsq_linear, nnls
 
 import nmpcgen
 from nmpcgen.bench.machine import limit_blas_threads
+from nmpcgen.codegen import qp_solver_of
 from nmpcgen.config import NU, NX, Config, OcpConfig, QpConfig, RobustConfig
 from nmpcgen.bench.robust import PLAIN as _PLAIN
 from nmpcgen.errors import SolverError
@@ -54,21 +56,39 @@ PLAIN_ROBUST = RobustConfig(**_PLAIN)
 
 NZ = NX + NU
 RATE = (0.6, 0.6, 0.6)  # rad/s: tight enough to be active in many of the random QPs
-QPS_PER_SOLVER = 130  # 4 solvers -> 520 QPs
+RATE_LONG = (2.0, 2.0, 2.0)  # rad/s, at N = 80
+QPS_PER_SOLVER = 65  # 8 solvers -> 520 QPs
+QPS_LONG = 30  # per long-horizon solver without rate bounds (N = 40 and 80)
 PRIMAL_TOL = 1e-7  # our step against the exact reference: du absolute, the whole step
 # relative to 1 + |step| (dx_N moves by up to ~1000 per unit of du)
 HPIPM_TOL = 1e-6  # against HPIPM where its result passes the KKT check (interior point)
 KKT_TOL = 1e-8  # our step's own KKT residuals
 #: The test solvers allow more QP iterations than the default config: cold starts of random QPs
-#: with 70+ active constraints (N = 20 with rate bounds) need up to about 350.
-MAX_ITER = 1000
+#: with 70+ active constraints (N = 20 with rate bounds) need up to about 350, at N = 80 up to 1500.
+MAX_ITER = 3000
 
-CASES = [  # (name, N, rate_bound)
-    ("qpt10", 10, None),
-    ("qpt10r", 10, RATE),
-    ("qpt20", 20, None),
-    ("qpt20r", 20, RATE),
+CASES = [  # (name, N, rate_bound, qp.solver): both solvers on both short horizons
+    ("qpt10", 10, None, "dense"),
+    ("qpt10r", 10, RATE, "dense"),
+    ("qpt20", 20, None, "dense"),
+    ("qpt20r", 20, RATE, "dense"),
+    ("qpt10s", 10, None, "riccati"),
+    ("qpt10rs", 10, RATE, "riccati"),
+    ("qpt20s", 20, None, "riccati"),
+    ("qpt20rs", 20, RATE, "riccati"),
 ]
+LONG_CASES = [  # the long horizons with the default (auto: riccati there)
+    ("qpt40", 40, None, "auto"),
+    ("qpt80", 80, None, "auto"),
+]
+#: ... and with rate bounds (general rows), on the riccati solver; fewer QPs: these random QPs hold up
+#: to 300 active constraints at N = 80 (of 320 possible) and need up to 1500 iterations (the dense
+#: solver alike, iteration for iteration), each a Schur complement update of that size.
+LONG_RATE_CASES = [
+    ("qpt40r", 40, RATE, "riccati"),
+    ("qpt80r", 80, RATE_LONG, "riccati"),
+]
+QPS_LONG_RATE = 6
 
 
 class QpSummary(UserWarning):
@@ -379,15 +399,35 @@ def shift_reference(yref):
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def solvers(gen_dir):
+def _solvers(gen_dir, cases):
     limit_blas_threads(1)  # the reference's dense linear algebra is small: threads only cost here
     out = []
-    for name, N, rb in CASES:
-        cfg = Config(robust=PLAIN_ROBUST, name=name, ocp=OcpConfig(N=N, rate_bound=rb), qp=QpConfig(max_iter=MAX_ITER))
+    for name, N, rb, qp_solver in cases:
+        cfg = Config(
+            robust=PLAIN_ROBUST,
+            name=name,
+            ocp=OcpConfig(N=N, rate_bound=rb),
+            qp=QpConfig(max_iter=MAX_ITER, solver=qp_solver),
+        )
         art = nmpcgen.build(cfg, out_dir=gen_dir / name)
+        assert json.loads((art / "manifest.json").read_text())["qp_solver"] == qp_solver_of(cfg)
         out.append((cfg, nmpcgen.load(art), ReferenceQP(cfg)))
     return out
+
+
+@pytest.fixture(scope="module")
+def solvers(gen_dir):
+    return _solvers(gen_dir, CASES)
+
+
+@pytest.fixture(scope="module")
+def long_solvers(gen_dir):
+    return _solvers(gen_dir, LONG_CASES)
+
+
+@pytest.fixture(scope="module")
+def long_rate_solvers(gen_dir):
+    return _solvers(gen_dir, LONG_RATE_CASES)
 
 
 def _step_vector(X0, U0, X1, U1):
@@ -497,10 +537,26 @@ def compare_feedback_steps(solvers, rng, per_solver: int, hpipm_every: int = 4):
 
 
 def test_feedback_step_matches_sparse_qp(solvers, capsys):
-    """>= 500 QPs: the primal step of one feedback equals the exact solution of the sparse QP."""
-    stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), QPS_PER_SOLVER)
+    """>= 500 QPs: the primal step of one feedback equals the exact solution of the sparse QP, for
+    both QP solvers (dense and riccati) at N = 10 and 20."""
+    _check_steps(solvers, QPS_PER_SOLVER, 500, 150, 50, "N = 10 and 20, dense and riccati", capsys)
+
+
+def test_long_horizon_steps_match_sparse_qp(long_solvers, capsys):
+    """N = 40 and 80 (the default solver there: riccati): the same check, the same tolerances."""
+    _check_steps(long_solvers, QPS_LONG, 60, 20, 0, "N = 40 and 80, riccati", capsys)
+
+
+@pytest.mark.slow
+def test_long_horizon_rate_bounds_match_sparse_qp(long_rate_solvers, capsys):
+    """N = 40 and 80 with rate bounds (general rows) on the riccati solver: the same check."""
+    _check_steps(long_rate_solvers, QPS_LONG_RATE, 12, 3, 3, "N = 40 and 80, riccati", capsys)
+
+
+def _check_steps(solvers, per_solver, n_min, input_min, rate_min, what, capsys):
+    stats, failures = compare_feedback_steps(solvers, np.random.default_rng(20240611), per_solver)
     summary = (
-        f"test_qp: compared {stats['compared']} QPs (N = 10 and 20, with and without rate bounds; "
+        f"test_qp: compared {stats['compared']} QPs ({what}, with and without rate bounds; "
         f"{stats['cold']} cold starts, {stats['chained']} after a shift): {stats['input_active']} with "
         f"active input bounds, {stats['rate_active']} with active rate bounds; max |dw - ref| = "
         f"{stats['max_err']:.1e} ({stats['max_rel_err']:.1e} relative to 1 + |ref|; du alone "
@@ -513,8 +569,8 @@ def test_feedback_step_matches_sparse_qp(solvers, capsys):
     with capsys.disabled():  # shown in a serial run ...
         print("\n" + summary)
     warnings.warn(QpSummary(summary))  # ... and, through the warnings summary, under pytest-xdist
-    assert stats["compared"] >= 500
-    assert stats["input_active"] >= 150 and stats["rate_active"] >= 50, summary
+    assert stats["compared"] >= n_min
+    assert stats["input_active"] >= input_min and stats["rate_active"] >= rate_min, summary
     assert not failures, (
         f"{len(failures)} of {stats['compared']} QPs disagree:\n" + "\n".join(failures[:20]) + "\n" + summary
     )
@@ -522,10 +578,15 @@ def test_feedback_step_matches_sparse_qp(solvers, capsys):
 
 # ---------------------------------------------------------------------------------------------
 # Error statuses
-@pytest.fixture(scope="module")
-def tight(gen_dir):
-    cfg = Config(robust=PLAIN_ROBUST, name="qptight", ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)))
-    return cfg, nmpcgen.build(cfg, out_dir=gen_dir / "qptight")
+@pytest.fixture(scope="module", params=["dense", "riccati"])
+def tight(gen_dir, request):
+    cfg = Config(
+        robust=PLAIN_ROBUST,
+        name=f"qptight{request.param[0]}",
+        ocp=OcpConfig(N=10, rate_bound=(0.1, 0.1, 0.1)),
+        qp=QpConfig(solver=request.param),
+    )
+    return cfg, nmpcgen.build(cfg, out_dir=gen_dir / cfg.name)
 
 
 def _spinning(cfg):
@@ -702,18 +763,28 @@ int main(int argc, char **argv)
 """
 
 
-@pytest.fixture(scope="module")
-def alloc_harness(gen_dir, tmp_path_factory):
+@pytest.fixture(scope="module", params=["dense", "riccati"])
+def alloc_harness(gen_dir, tmp_path_factory, request):
     # rate bounds, and soft and hard constraints of every other kind (far away / loose: the rate and
-    # thrust bounds stay what the loop hits; the rows are condensed and checked all the same)
+    # thrust bounds stay what the loop hits; the rows are condensed and checked all the same); the
+    # riccati solver has no slacks: its harness flies the hard rows only
     cons = [
         {"kind": "tilt", "max_deg": 170},
         {"kind": "speed", "max": 1000.0},
-        {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
-        {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
     ]
-    cfg = Config(robust=PLAIN_ROBUST, name="qpalloc", ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)), constraints=cons)
-    art = nmpcgen.generate(cfg, out_dir=gen_dir / "qpalloc")
+    if request.param == "dense":
+        cons += [
+            {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
+            {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
+        ]
+    cfg = Config(
+        robust=PLAIN_ROBUST,
+        name=f"qpalloc{request.param[0]}",
+        ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)),
+        constraints=cons,
+        qp=QpConfig(solver=request.param),
+    )
+    art = nmpcgen.generate(cfg, out_dir=gen_dir / cfg.name)
     r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     tmp = tmp_path_factory.mktemp("alloc")
@@ -730,7 +801,7 @@ def alloc_harness(gen_dir, tmp_path_factory):
         "-fno-builtin-free",
         f"-I{art}",
         str(src),
-        str(art / "libqpalloc_nmpc.a"),
+        str(art / f"lib{cfg.name}_nmpc.a"),
         f"-Wl,{wrap}",
         "-lm",
         "-o",
@@ -1016,3 +1087,30 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     )
     assert n_total >= 150 and n_rows_active >= 50 and n_soft_active >= 10, (n_total, n_rows_active, n_soft_active)
     assert not failures, f"{len(failures)} of {n_total} disagree:\n" + "\n".join(failures[:10])
+
+
+# ---------------------------------------------------------------------------------------------
+# qp.solver: the choice and its errors
+def test_qp_solver_choice_and_errors():
+    from nmpcgen.errors import ConfigError
+
+    def solver_of(**kw):
+        ocp = OcpConfig(N=kw.pop("N", 10), rate_bound=kw.pop("rate_bound", None))
+        return qp_solver_of(Config(robust=PLAIN_ROBUST, ocp=ocp, **kw))
+
+    assert solver_of() == "riccati"  # auto, N = 10, no rows
+    assert solver_of(N=QpConfig.DENSE_MAX_N) == "dense"  # short horizons: dense
+    assert solver_of(N=QpConfig.DENSE_MAX_N + 1) == "riccati"
+    assert solver_of(rate_bound=RATE) == "dense"  # constraint rows: auto takes dense
+    assert solver_of(constraints=[{"kind": "tilt", "max_deg": 30.0}]) == "dense"
+    assert solver_of(N=3, qp=QpConfig(solver="riccati")) == "riccati"  # explicit choices stand
+    assert solver_of(rate_bound=RATE, qp=QpConfig(solver="riccati")) == "riccati"  # hard rows: served
+    assert solver_of(N=80, qp=QpConfig(solver="dense")) == "dense"
+    with pytest.raises(ConfigError, match=r"qp\.solver.*'sparse'"):
+        QpConfig(solver="sparse")
+    soft = [{"kind": "sphere", "centre": [1, 1, 0], "radius": 0.5, "soft": True, "l1": 10.0, "l2": 1.0}]
+    with pytest.raises(ConfigError, match=r"qp\.solver: 'riccati' has no slack variables.*sphere"):
+        Config(robust=PLAIN_ROBUST, qp=QpConfig(solver="riccati"), constraints=soft)
+    assert solver_of(constraints=soft) == "dense"  # auto serves them on the dense solver
+    with pytest.raises(ConfigError, match=r"qp\.solver"):
+        nmpcgen.config.from_dict({"name": "x", "qp": {"solver": "riccati"}, "constraints": soft})
