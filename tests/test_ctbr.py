@@ -344,3 +344,36 @@ def test_ctbr_without_rate_state_in_the_lab(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert float(out.split("mean Euclidean error ")[1].split(" mm")[0]) < 1000.0, out
+
+
+@pytest.mark.parametrize("tau", [0.05, 0.0])
+def test_ctbr_oracle_with_changed_parameters_and_weights(tmp_path, tau):
+    """The CTBR model with run-time mass and f_ext and an affine residual: after set_parameters and
+    set_weights (no rebuild), RTI at a fixed x0 converges to IPOPT's optimum of the changed NLP."""
+    from nmpcgen.config import ParametersConfig, ResidualConfig
+
+    cfg = _cfg(tau, f"ctbrpar{int(tau * 100)}").replace(
+        parameters=ParametersConfig(runtime=("mass", "f_ext")),
+        residual=ResidualConfig(inputs=("v_body",), outputs=("a_body",), order=1),
+    )
+    model, exact = models.affine(3, 3, seed=5)
+    s = nmpcgen.load(nmpcgen.build(cfg, models.save(model, tmp_path / "a.pt"), out_dir=tmp_path / cfg.name))
+    rng = np.random.default_rng(3)  # (undamped RTI at a fixed x0 cycles for some weights, e.g. seeds 0, 1)
+    Q = np.asarray(cfg.ocp.Q) * rng.uniform(0.5, 2.0, cfg.nx)
+    R = np.asarray(cfg.ocp.R) * rng.uniform(0.5, 2.0, cfg.nu)
+    QN = rng.uniform(0.0, 5.0, cfg.nx)
+    params = {"mass": 1.3, "f_ext": np.array([0.5, -0.4, 0.6])}
+    s.set_parameters(**params)
+    s.set_weights(Q=Q, R=R, Q_terminal=QN)
+    x0 = _x(cfg.nx, v=(1.9, 0.0, 0.0), w=(0.2, -0.1, 0.0))
+    yref = _reference(cfg, (1.0, 0.0, 1.0))
+    s.reset(x0)
+    X, U, its = rti_converge(s, x0, yref)
+    Xi, Ui, st = solve_ipopt(cfg, x0, yref, residual=exact, params=params, weights=(Q, R, QN))
+    dx, du = np.abs(X - Xi).max(), np.abs(U - Ui).max()
+    print(
+        f"\n  quadrotor_ctbr nx={cfg.nx}, mass 1.3, f_ext, weights changed: RTI {its} its, |dX| {dx:.1e} |dU| {du:.1e}"
+    )
+    assert st["success"] and dx < 1e-6 and du < 1e-6
+    Xn, _, _ = solve_ipopt(cfg, x0, yref, residual=exact)  # the unchanged NLP is another optimum
+    assert np.abs(Xn - X).max() > 1e-3
