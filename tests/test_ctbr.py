@@ -193,12 +193,27 @@ def test_mixer_gives_up_yaw_first():
     assert np.isclose(m[3] @ (r * af.max_thrust), 4 * 0.5 * 20 * 0.013) and np.allclose(r, [0, 1, 0, 1])
 
 
+def _nominal_and_gp_flights(cfg, solver, ds, tmp_path):
+    """A small GP (10 inducing points per axis) trained on ``ds``, and 6 s of the 7 m/s circle in the
+    CTBR plant with drag flown by ``solver`` (nominal) and by the GP's solver: name -> Flight."""
+    from nmpcgen.lab import learn
+    from nmpcgen.lab.evaluate import reference
+
+    gp, _ = learn.fit_gp(ds, cfg, 10, iters=60, progress=False)
+    learned = nmpcgen.load(nmpcgen.build(cfg, learn.save_model(gp, tmp_path / "gp.pt"), out_dir=tmp_path / "gp"))
+    traj = learn.lab_reference(reference("circle", 7.0, airframe=cfg.airframe), cfg)
+    out = {}
+    for name, s in (("nominal", solver), ("gp10", learned)):
+        out[name] = fly(s, learn.load_plant("drag", cfg, 1), traj, duration=6.0)
+        assert out[name].failures == 0
+    return out
+
+
 def test_ctbr_collect_train_fly_small(tmp_path):
     """collect + train + fly for CTBR on the simulator with drag (a small version of the committed
     benchmarks/results/eval_ctbr.md): the labels are the drag the CTBR nominal lacks, and a small
     GP trained on them cuts the nominal's error on the 7 m/s circle."""
     from nmpcgen.lab import learn
-    from nmpcgen.lab.evaluate import reference
 
     cfg = load_config(Path_configs() / "quad_ctbr.toml").replace(name="ctbr_small")
     plant = learn.load_plant("drag", cfg, 0)
@@ -214,14 +229,7 @@ def test_ctbr_collect_train_fly_small(tmp_path):
     assert err.max() < 0.05 and np.sqrt(np.mean(y[:, :2] ** 2)) > 1.0
     with pytest.raises(learn.DatasetError, match=r"flown with model 'quadrotor_ctbr'.*has model 'quadrotor'"):
         ds.for_config(Config(name="q"))
-    gp, _ = learn.fit_gp(ds, cfg, 10, iters=60, progress=False)
-    learned = nmpcgen.load(nmpcgen.build(cfg, learn.save_model(gp, tmp_path / "gp.pt"), out_dir=tmp_path / "gp"))
-    traj = learn.lab_reference(reference("circle", 7.0, airframe=cfg.airframe), cfg)
-    errs = {}
-    for name, s in (("nominal", solver), ("gp10", learned)):
-        f = fly(s, learn.load_plant("drag", cfg, 1), traj, duration=6.0)
-        assert f.failures == 0
-        errs[name] = f.mean_error
+    errs = {k: f.mean_error for k, f in _nominal_and_gp_flights(cfg, solver, ds, tmp_path).items()}
     print(f"  7 m/s circle, 6 s: nominal {1e3 * errs['nominal']:.0f} mm, GP-10 {1e3 * errs['gp10']:.0f} mm")
     assert errs["gp10"] < 0.3 * errs["nominal"]
 
@@ -315,19 +323,14 @@ def test_ctbr_without_rate_state_in_the_lab(tmp_path, capsys):
     what collect labels cuts the nominal's error on the 7 m/s circle with drag."""
     from nmpcgen import cli
     from nmpcgen.lab import learn
-    from nmpcgen.lab.evaluate import reference
 
     cfg = _c10_toml(tmp_path / "c10.toml")
     solver = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "nominal"))
     ds = learn.collect(cfg, samples=1500, seed=0, solver=solver, progress=False)
     assert ds.x.shape[1] == 13 and ds.provenance["labels"]["model"] == "quadrotor_ctbr"
-    gp, _ = learn.fit_gp(ds, cfg, 10, iters=60, progress=False)
-    learned = nmpcgen.load(nmpcgen.build(cfg, learn.save_model(gp, tmp_path / "gp.pt"), out_dir=tmp_path / "gp"))
-    traj = learn.lab_reference(reference("circle", 7.0, airframe=cfg.airframe), cfg)
     errs = {}
-    for name, s in (("nominal", solver), ("gp10", learned)):
-        f = fly(s, learn.load_plant("drag", cfg, 1), traj, duration=6.0)
-        assert f.failures == 0 and f.x.shape == (301, 13) and f.u.shape == (300, 4)
+    for name, f in _nominal_and_gp_flights(cfg, solver, ds, tmp_path).items():
+        assert f.x.shape == (301, 13) and f.u.shape == (300, 4)
         assert np.all(f.u >= np.array(cfg.ocp.u_min) - 1e-9) and np.all(f.u <= np.array(cfg.ocp.u_max) + 1e-9)
         errs[name] = f.mean_error
     with capsys.disabled():
