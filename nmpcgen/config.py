@@ -526,7 +526,7 @@ class Config:
     robust: RobustConfig = field(default_factory=RobustConfig)
     source: str | None = field(default=None, compare=False)
     model: str = "quadrotor"
-    #: ``[[constraints]]``: state, tilt, speed and keep-out constraints (:mod:`nmpcgen.constraints`)
+    #: ``[[constraints]]``: state, tilt, speed, keep-out and expression constraints (:mod:`nmpcgen.constraints`)
     constraints: tuple = ()
     parameters: ParametersConfig = field(default_factory=ParametersConfig)
     ctbr: CtbrConfig = field(default_factory=CtbrConfig)
@@ -583,7 +583,7 @@ class Config:
         check_physics(self)
         from .constraints import parse
 
-        cons = parse(self.constraints, self.model, spec, self.ocp.N)
+        cons = parse(self.constraints, self.model, spec, self.ocp.N, vehicle=veh)
         if self.ocp.rate_bound is not None:
             for i, c in enumerate(cons):
                 if c.name == "rate_bound":

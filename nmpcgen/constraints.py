@@ -17,6 +17,18 @@ Kinds (parameters):
 ``sphere``   ``centre`` (3), ``radius``: keep out of the ball, ``|p - c|^2 >= r^2``.
 ``cylinder`` ``centre`` (x, y), ``radius``: keep out of the vertical cylinder,
              ``(px - cx)^2 + (py - cy)^2 >= r^2``.
+``expression`` ``function``: the name of one of the model's own constraints
+             (:class:`nmpcgen.vehicle.Expression` in ``Model.constraints``, e.g. in a
+             ``model = "file:..."`` model file), ``h(x, u, p, c) <= 0`` row by row; ``params``
+             (optional table) overrides the defaults of its parameters ``c``, each a run-time
+             parameter of the same name.  At node N the input is 0 (``nodes = [1, N - 1]``
+             leaves the terminal node out).
+
+``tilt`` also takes ``between`` (default 0): the tilt limit holds at that many evenly spaced
+instants inside every interval after a node (k dt, (k + 1) dt) as well, the state there predicted
+from ``(x_k, u_k)`` by one RK4 step of the nominal model (nominal parameters, no residual); a
+node's limit alone lets the attitude swing past the limit between nodes.  These rows are not
+applied at node N (no interval follows it).
 
 Common keys: ``name`` (default: the kind, numbered if it repeats), ``nodes = [first, last]``
 (inclusive, within 1..N; ``last = N - 1`` leaves the terminal node out), ``soft`` (default
@@ -55,7 +67,10 @@ KINDS = {
     "speed": (("max", 1, True),),
     "sphere": (("centre", 3, True), ("radius", 1, True)),
     "cylinder": (("centre", 2, True), ("radius", 1, True)),
+    "expression": (("function", 1, True), ("params", None, False)),
 }
+#: Keys of a kind that take no run-time parameter (structure: changing them needs a rebuild).
+STRUCTURAL = {"tilt": (("between", 1, False),)}
 #: Kinds whose multiplier-weighted curvature is positive semidefinite (added to the QP's Hessian).
 CURVED_KINDS = ("tilt", "speed")
 COMMON_KEYS = ("kind", "name", "soft", "l1", "l2", "nodes")
@@ -93,6 +108,12 @@ class Constraint:
         if self.nodes is not None:
             d["nodes"] = list(self.nodes)
         for k, v in self.params:
+            if self.kind == "expression":
+                if k == "function":
+                    d[k] = v
+                elif k == "params" and v:
+                    d[k] = {pk: list(pv) for pk, pv in v}
+                continue
             d[k] = list(v) if isinstance(v, tuple) else v
         if self.soft:
             d.update(soft=True, l1=self.l1, l2=self.l2)
@@ -111,6 +132,8 @@ class Constraint:
             return [("cos_max", (math.cos(math.radians(self.param("max_deg"))),), (-1.0, 1.0))]
         if k == "speed":
             return [("max", (self.param("max"),), (0.0, math.inf))]
+        if k == "expression":
+            return [(pk, pv, (-math.inf, math.inf)) for pk, pv in self.param("params")]
         return [
             ("centre", self.param("centre"), (-math.inf, math.inf)),
             ("radius", (self.param("radius"),), (0.0, math.inf)),
@@ -122,11 +145,24 @@ class Constraint:
             n = len(self.param("states"))
             both = self.param("min") is not None and self.param("max") is not None
             return 2 * n if (self.soft and both) else n
+        if self.kind == "tilt":
+            return 1 + self.param("between", 0)
+        if self.kind == "expression":
+            return self.param("size")
         return 1
 
+    def interval_row(self, j: int) -> bool:
+        """Row j constrains a point inside the interval after its node (tilt ``between``): not at node N."""
+        return self.kind == "tilt" and j >= 1
 
-def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
-    """Validate the ``constraints`` array (tables or :class:`Constraint` objects)."""
+    def curved_row(self, j: int) -> bool:
+        """Row j's multiplier-weighted curvature is positive semidefinite (joins the QP's Hessian)."""
+        return self.kind in CURVED_KINDS and not self.interval_row(j)
+
+
+def parse(value, model: str, spec, N: int, where: str = "constraints", vehicle=None) -> tuple:
+    """Validate the ``constraints`` array (tables or :class:`Constraint` objects); ``vehicle``: the
+    :class:`nmpcgen.vehicle.Model` (its own constraints, for kind ``expression``)."""
     if value is None:
         return ()
     if isinstance(value, (Mapping, str)) or not isinstance(value, (list, tuple)):
@@ -150,7 +186,7 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
         kind = c["kind"]
         if not isinstance(kind, str) or kind not in KINDS:
             raise ConfigError(f"{w}.kind: unknown constraint kind {kind!r}; expected one of {sorted(KINDS)}")
-        allowed = COMMON_KEYS + tuple(k for k, _, _ in KINDS[kind])
+        allowed = COMMON_KEYS + tuple(k for k, _, _ in KINDS[kind] + STRUCTURAL.get(kind, ()))
         extra = sorted(set(c) - set(allowed))
         if extra:
             raise ConfigError(
@@ -173,7 +209,7 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
         if name in names:
             raise ConfigError(f"{w}.name: {name!r} is used by another constraint; names must be unique")
         names.add(name)
-        params = _params(kind, c, w, model, spec)
+        params = _params(kind, c, w, model, spec, vehicle)
         soft = c.get("soft", False)
         if not isinstance(soft, bool):
             raise ConfigError(f"{w}.soft: expected true or false, got {soft!r}")
@@ -212,7 +248,7 @@ def parse(value, model: str, spec, N: int, where: str = "constraints") -> tuple:
     return tuple(out)
 
 
-def _params(kind, c, w, model, spec) -> tuple:
+def _params(kind, c, w, model, spec, vehicle=None) -> tuple:
     p: dict[str, Any] = {}
     if kind == "state":
         names = state_names(model, spec)
@@ -247,12 +283,46 @@ def _params(kind, c, w, model, spec) -> tuple:
         if getattr(spec, "quaternion", None) is None:
             raise ConfigError(f"{w}.kind: 'tilt' needs an attitude quaternion, which model {model!r} does not have")
         p["max_deg"] = _number(c["max_deg"], f"{w}.max_deg", lo=0, hi=180, lo_open=True, hi_open=True)
+        if "between" in c:
+            b = _number(c["between"], f"{w}.between", lo=0, hi=9, integer=True)
+            if b:
+                p["between"] = int(b)
     elif kind == "speed":
         p["max"] = _number(c["max"], f"{w}.max", lo=0, lo_open=True)
+    elif kind == "expression":
+        p.update(_expression_params(c, w, model, vehicle))
     else:
         p["centre"] = _vector(c["centre"], f"{w}.centre", 3 if kind == "sphere" else 2)
         p["radius"] = _number(c["radius"], f"{w}.radius", lo=0, lo_open=True)
     return tuple(sorted(p.items()))
+
+
+def _expression_params(c, w, model, vehicle) -> dict:
+    offered = dict(getattr(vehicle, "constraints", None) or {})
+    fn = c["function"]
+    if not isinstance(fn, str) or fn not in offered:
+        raise ConfigError(
+            f"{w}.function: model {model!r} has no constraint expression {fn!r}; expected one of "
+            f"{sorted(offered) or 'none (a model file defines them in Model.constraints)'}"
+        )
+    e = offered[fn]
+    given = c.get("params", {})
+    if not isinstance(given, Mapping):
+        raise ConfigError(f"{w}.params: expected a table name -> number or list, got {given!r}")
+    for k in given:
+        if k not in e.params:
+            raise ConfigError(
+                f"{w}.params.{k}: unknown parameter (value {given[k]!r}) of expression {fn!r}; expected "
+                f"{sorted(e.params) or 'none'}"
+            )
+    vals = []
+    for k, default in e.params.items():
+        n = 1 if isinstance(default, (int, float)) else len(default)
+        v = given.get(k, default)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and n == 1:
+            v = [v]
+        vals.append((k, _vector(v, f"{w}.params.{k}", n)))
+    return {"function": fn, "params": tuple(vals), "size": e.size}
 
 
 def rate_bound_alias(rate_bound, names=("wx", "wy", "wz")) -> Constraint:
@@ -297,8 +367,9 @@ class ConstraintLayout:
                     else:
                         out.append((ci, j, 0))
             else:
-                side = -1 if c.kind == "speed" else +1
-                out.append((ci, 0, side))
+                side = -1 if c.kind in ("speed", "expression") else +1
+                for j in range(n):
+                    out.append((ci, j, side))
         return out
 
     @property
@@ -310,10 +381,10 @@ class ConstraintLayout:
         out, ns = [], 0
         fr = self.func_rows
         for k in range(1, self.N + 1):
-            for r, (ci, _, side) in enumerate(fr):
+            for r, (ci, j, side) in enumerate(fr):
                 c = self.items[ci]
                 first, last = c.span(self.N)
-                if first <= k <= last:
+                if first <= k <= last and not (k == self.N and c.interval_row(j)):
                     if c.soft:
                         out.append((k, r, ns, side))
                         ns += 1
@@ -398,9 +469,26 @@ def layout(cfg) -> ConstraintLayout:
 
 
 # --------------------------------------------------------------------------------------------
+def _nominal_rk4(cfg, x, u, tau):
+    """The state ``tau`` after (x, u) by one RK4 step of the nominal model at nominal parameters."""
+    m = cfg.vehicle
+    p = m.parameter_values()
+
+    def f(xx):
+        return m.dynamics(xx, u, p)
+
+    k1 = f(x)
+    k2 = f(x + 0.5 * tau * k1)
+    k3 = f(x + 0.5 * tau * k2)
+    k4 = f(x + tau * k3)
+    return x + tau / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def expressions(cfg, lay: ConstraintLayout, x, u, cp):
     """CasADi expressions of the function rows at one node: (h, lo, hi) lists, lo/hi of an absent
-    side = -BIG / +BIG.  ``x``, ``u``, ``cp`` are SX or MX vectors."""
+    side = -BIG / +BIG.  ``x``, ``u``, ``cp`` are SX vectors."""
+    import casadi as ca
+
     spec = cfg.spec
     names = state_names(cfg.model, spec)
     offs = {(ci, f): (o, n) for ci, f, o, n, _, _ in lay.params}
@@ -409,6 +497,7 @@ def expressions(cfg, lay: ConstraintLayout, x, u, cp):
         return cp[offs[(ci, f)][0] + j]
 
     hs, los, his = [], [], []
+    user: dict = {}
     for ci, j, side in lay.func_rows:
         c = lay.items[ci]
         if c.kind == "state":
@@ -423,8 +512,18 @@ def expressions(cfg, lay: ConstraintLayout, x, u, cp):
                 lo = -BIG
         elif c.kind == "tilt":
             qi = spec.quaternion
-            h = 1 - 2 * (x[qi + 1] ** 2 + x[qi + 2] ** 2)
+            xt = x if j == 0 else _nominal_rk4(cfg, x, u, j * cfg.ocp.dt / (1 + c.param("between", 0)))
+            h = 1 - 2 * (xt[qi + 1] ** 2 + xt[qi + 2] ** 2)
             lo, hi = P(ci, "cos_max"), BIG
+        elif c.kind == "expression":
+            if ci not in user:
+                cd = {}
+                for pk, pv in c.param("params"):
+                    o = offs[(ci, pk)][0]
+                    cd[pk] = cp[o] if len(pv) == 1 else ca.vertcat(*[cp[o + i] for i in range(len(pv))])
+                user[ci] = cfg.vehicle.constraint_expr(c.param("function"), x, u, cd, where=f"constraint {c.name!r}")
+            h = user[ci][j]
+            lo, hi = -BIG, 0.0
         elif c.kind == "speed":
             vi = spec.v_index
             h = x[vi] ** 2 + x[vi + 1] ** 2 + x[vi + 2] ** 2

@@ -88,7 +88,7 @@ def constraint_functions(cfg: Config, prefix: str):
     if con is None:
         return None, None
     lay = cons.layout(cfg)
-    curv = [r for r, (ci, _, _) in enumerate(lay.func_rows) if lay.items[ci].kind in cons.CURVED_KINDS]
+    curv = [r for r, (ci, j, _) in enumerate(lay.func_rows) if lay.items[ci].curved_row(j)]
     if not curv:
         return con, None
     x = ca.SX.sym("x", cfg.nx)

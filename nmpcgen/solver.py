@@ -748,9 +748,12 @@ class Solver:
                 continue
             name = c["items"][c["func_rows"][row[1]][0]]["name"]
             out.setdefault(name, {}).setdefault(row[0], []).append(v)
-        return {
-            n: {"nodes": np.array(sorted(d)), "values": np.array([d[k] for k in sorted(d)])} for n, d in out.items()
-        }
+        res = {}
+        for n, d in out.items():  # a row a node lacks (a tilt's ``between`` rows at node N) reads 0
+            width = max(len(v) for v in d.values())
+            vals = np.array([list(d[k]) + [0] * (width - len(d[k])) for k in sorted(d)])
+            res[n] = {"nodes": np.array(sorted(d)), "values": vals}
+        return res
 
     @_exclusive
     def step(self, x0, yref, shift: bool = False) -> np.ndarray:

@@ -63,6 +63,20 @@ class Output:
     doc: str = ""
 
 
+@dataclass(frozen=True)
+class Expression:
+    """A path constraint of the model's own, ``fn(x, u, p, c) <= 0`` (``size`` rows), that a config
+    switches on with ``[[constraints]] kind = "expression"``, ``function = "<its name>"``.  ``c``
+    is a dict of the constraint's parameters (``params``: name -> default number or list; each
+    becomes a run-time constraint parameter, so it can move without a rebuild); ``p`` holds the
+    model's parameters at their nominal values.  At node N the input is 0."""
+
+    size: int
+    fn: Callable
+    params: Mapping[str, Any] = field(default_factory=dict)
+    doc: str = ""
+
+
 @dataclass
 class Model:
     """A nominal vehicle model (see the module docstring).
@@ -71,7 +85,8 @@ class Model:
     returns ``x'`` (an ``nx`` column).  ``parameters``: name -> nominal value (a number or a list
     of numbers).  ``quaternion``, ``rates``, ``position``, ``velocity``: names of state blocks (sizes
     4, 3, 3, 3) or None.  ``rotation(x)``: the 3 x 3 body-to-world rotation, needed by outputs in
-    frame ``body``.  ``residual``: the default ``(inputs, outputs)`` block names."""
+    frame ``body``.  ``residual``: the default ``(inputs, outputs)`` block names.  ``constraints``:
+    name -> :class:`Expression`, the model's own path constraints a config may name."""
 
     name: str
     states: Sequence
@@ -94,6 +109,7 @@ class Model:
     rotation: Callable | None = None
     doc: str = ""
     rest_input: str = "the rest input"
+    constraints: Mapping[str, Expression] = field(default_factory=dict)
 
     # sizes and indices ------------------------------------------------------------------------
     @property
@@ -172,6 +188,47 @@ class Model:
             blocks.append(seg)
             start += n
         return ca.vertcat(*blocks)
+
+    def constraint_expr(self, name: str, x, u, c: Mapping[str, Any] | None = None, where: str = "model"):
+        """h = constraints[name].fn(x, u, p, c) (p: nominal parameters; c: the expression's parameter
+        dict, default its defaults), checked: a CasADi column of the declared size, no run-time
+        symbol other than x, u and c, finite at rest (x_rest, u_rest, default c)."""
+        e = self.constraints[name]
+        c0 = {
+            k: ca.DM([float(v)] if isinstance(v, (int, float)) else [float(t) for t in v]) for k, v in e.params.items()
+        }
+        cc = c0 if c is None else c
+        try:
+            h = e.fn(x, u, self.parameter_values(), cc)
+        except Exception as exc:  # the user's code: report what it raised
+            raise ModelError(
+                f"{where}: constraints.{name}(x, u, p, c) raised {type(exc).__name__}: {exc} (c has "
+                f"{sorted(e.params) or 'no keys'})"
+            ) from None
+        if isinstance(h, (int, float)) and not isinstance(h, bool):
+            h = ca.DM([float(h)])
+        if not isinstance(h, (ca.SX, ca.MX, ca.DM)) or h.shape != (e.size, 1):
+            raise ModelError(
+                f"{where}: constraints.{name}: expected a CasADi column of {e.size} (its size), got "
+                f"{getattr(h, 'shape', type(h).__name__)}"
+            )
+        if isinstance(h, ca.SX):
+            allowed = ca.vertcat(*[ca.vec(v) for v in [x, u, *cc.values()] if isinstance(v, ca.SX)])
+            free = [str(v) for v in ca.symvar(h) if not ca.depends_on(v, allowed)]
+            if free:
+                raise ModelError(
+                    f"{where}: constraints.{name}: depends on symbols other than x, u and its parameters c: {free}"
+                )
+        if c is None:
+            hf = ca.Function("h0", [x, u], [h])
+            rest = hf(ca.DM(list(self.x_rest)), ca.DM(list(self.u_rest))).full().ravel()
+            bad = [i for i, v in enumerate(rest) if not math.isfinite(v)]
+            if bad:
+                raise ModelError(
+                    f"{where}: constraints.{name} at rest (x_rest, u_rest, default parameters): h[{bad[0]}] is "
+                    f"{float(rest[bad[0]])!r}; expected finite values"
+                )
+        return h
 
     # checks -------------------------------------------------------------------------------------
     def check(self, where: str = "model") -> "Model":
@@ -252,6 +309,32 @@ class Model:
                 err(f"outputs.{k}.frame", f"expected one of {list(FRAMES)}, got {o.frame!r}")
             if o.frame == "body" and self.rotation is None:
                 err(f"outputs.{k}.frame", "frame 'body' needs the model's rotation(x) (body-to-world), which is None")
+        if not isinstance(self.constraints, Mapping):
+            err("constraints", f"expected a table name -> nmpcgen.vehicle.Expression, got {self.constraints!r}")
+        for k, e in self.constraints.items():
+            if (
+                not isinstance(k, str)
+                or not isinstance(e, Expression)
+                or isinstance(e.size, bool)
+                or not isinstance(e.size, int)
+                or e.size < 1
+                or not callable(e.fn)
+                or not isinstance(e.params, Mapping)
+            ):
+                err(f"constraints.{k}", f"expected nmpcgen.vehicle.Expression(size >= 1, fn, params), got {e!r}")
+            for pk, pv in e.params.items():
+                vals = [pv] if isinstance(pv, (int, float)) and not isinstance(pv, bool) else pv
+                if (
+                    not isinstance(pk, str)
+                    or not pk.isidentifier()
+                    or not isinstance(vals, (list, tuple))
+                    or not vals
+                    or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in vals)
+                ):
+                    err(
+                        f"constraints.{k}.params.{pk}",
+                        f"expected a finite number or a non-empty list of them, got {pv!r}",
+                    )
         ins, outs = self.residual
         for key, blocks, offered in (
             ("residual[0] (inputs)", ins, self.features),
@@ -292,6 +375,8 @@ class Model:
                     f"{where}: features.{k}: expected a CasADi column of {feat.size}, got "
                     f"{getattr(z, 'shape', type(z).__name__)}"
                 )
+        for k in self.constraints:
+            self.constraint_expr(k, x, u, where=where)
         if self.rotation is not None and any(o.frame == "body" for o in self.outputs.values()):
             Rm = self.rotation(x)
             if getattr(Rm, "shape", None) != (3, 3):

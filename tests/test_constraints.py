@@ -6,13 +6,15 @@ the same NLP (nmpcgen.ocp.build_nlp: the same rows, slacks and penalties) to 1e-
 inputs and slacks, and the active rows agree (IPOPT: the row at its bound with a nonzero
 multiplier)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import nmpcgen
 from nmpcgen.config import Config, OcpConfig, ResidualConfig, from_dict, RobustConfig
 from nmpcgen.bench.robust import PLAIN as _PLAIN
-from nmpcgen.errors import ConfigError, InputError, SolverError
+from nmpcgen.errors import ConfigError, InputError, ModelError, SolverError
 from nmpcgen.ocp import solve_ipopt
 
 import models
@@ -95,6 +97,32 @@ def test_oracle_tilt_speed_rate_hard(tilt_speed):
     assert seen == {"rate_bound", "tilt", "speed"}, seen  # every kind was active in one of the cases
 
 
+def test_tilt_between_nodes_settles(tmp_path):
+    """A tilt limit alone (no rate bound) at the nodes only: full-step RTI at this x0 2-cycles
+    (the body rates swing between iterates; the Gauss-Newton fixed point is unstable, see
+    nmpcgen.constraints).  With ``between = 1`` the limit also holds at each interval's midpoint
+    (the nominal model's RK4 prediction from x_k, u_k; not after node N): RTI settles on IPOPT's
+    optimum, and the midpoints keep the limit."""
+    from nmpcgen.constraints import _nominal_rk4
+    import casadi as ca
+
+    cfg = Config(robust=PLAIN_ROBUST, name="ctiltb", constraints=[{"kind": "tilt", "max_deg": 30, "between": 1}])
+    s = _build(tmp_path, cfg)
+    assert s.ng == 2 * cfg.ocp.N - 1 and s.constraints["items"][0]["between"] == 1
+    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    mid = ca.Function("mid", [x, u], [_nominal_rk4(cfg, x, u, cfg.ocp.dt / 2)])
+    for target in ((1.5, 0.0, 0.5), (0.0, 2.0, 0.5)):
+        ex, eu, ds, ar, ai, X, _ = oracle(s, cfg, hover_state(p=(0, 0, 0.5)), target)
+        assert ex < TOL and eu < TOL
+        np.testing.assert_array_equal(ar, ai)
+        _, U = s.iterate()
+        xm = np.array([np.asarray(mid(X[k], U[k])).ravel() for k in range(1, cfg.ocp.N)])
+        act = s.active_constraints()["tilt"]["values"]
+        assert np.any(act[:-1, 1] == -1)  # a midpoint row is active
+        for Z in (X[1:], xm):
+            assert np.degrees(np.arccos(np.clip(1 - 2 * (Z[:, 4] ** 2 + Z[:, 5] ** 2), -1, 1))).max() <= 30 + 1e-6
+
+
 @pytest.fixture(scope="module")
 def obstacles(tmp_path_factory):
     cons = [
@@ -154,6 +182,89 @@ def test_oracle_soft_violated_affine_residual(tmp_path):
     np.testing.assert_array_equal(ar, ai)
     sl = s.slacks()
     assert sl["sphere"]["values"].max() > 1e-3 and sl["band"]["values"].max() > 1e-3, sl
+
+
+# ---------------------------------------------------------------------------------------------
+QUAD_EXPR = Path(__file__).resolve().parent / "data" / "quad_expr.py"
+
+
+def _expr_cfg(name, **con):
+    c = dict({"kind": "expression", "function": "corridor", "params": {"thrust_max": 22.0}}, **con)
+    return from_dict({"name": name, "model": f"file:{QUAD_EXPR}", "robust": _PLAIN, "constraints": [c]})
+
+
+def test_oracle_expression_hard(tmp_path):
+    """The model's own h(x, u, p, c) <= 0 (a wall, a sloped ceiling, a total-thrust limit through the
+    model parameter max_thrust): every row active somewhere, RTI = IPOPT, the rows hold."""
+    cfg = _expr_cfg("cexprh")
+    s = _build(tmp_path, cfg)
+    assert (s.ng, s.ns, s.ncp) == (30, 0, 4)
+    ex, eu, ds, ar, ai, X, _ = oracle(s, cfg, hover_state(p=(0, 0, 0.5)), (1.0, 0.6, 1.2))
+    assert ex < TOL and eu < TOL
+    np.testing.assert_array_equal(ar, ai)
+    act = s.active_constraints()["expression"]["values"]
+    assert np.all(np.any(act == 1, axis=0)), act  # each of the three rows is active at some node
+    _, U = s.iterate()
+    assert X[1:, 1].max() <= 0.3 + 1e-9 and np.all(X[1:, 2] <= 1.0 - 0.1 * X[1:, 0] + 1e-9)
+    assert (U[1:].sum(axis=1) * cfg.airframe.max_thrust).max() <= 22.0 + 1e-9
+    # its parameters are run-time constraint parameters: the wall moves without a rebuild
+    s.set_constraint_params("expression", y_max=0.1, ceiling=(0.9, 0.0))
+    p = s.constraint_params("expression")
+    assert np.allclose(p["y_max"], 0.1) and np.allclose(p["ceiling"], (0.9, 0.0))
+    cp = np.zeros(s.ncp)
+    s._fn("get_constraint_params")(s._s, s._ptr(cp))
+    ex, eu, ds, ar, ai, X, _ = oracle(s, cfg, hover_state(p=(0, 0, 0.5)), (1.0, 0.6, 1.2), cp=cp)
+    assert ex < TOL and eu < TOL and X[1:, 1].max() <= 0.1 + 1e-9 and X[1:, 2].max() <= 0.9 + 1e-9
+    np.testing.assert_array_equal(ar, ai)
+
+
+def test_oracle_expression_soft_affine_residual(tmp_path):
+    """The same rows soft with an L1 weight too small to hold the wall, and an affine residual:
+    positive slacks equal to IPOPT's."""
+    res = {"inputs": ["v_body"], "outputs": ["a_body"], "order": 1}
+    d = _expr_cfg("cexprs", soft=True, l1=0.5, l2=2.0, nodes=[1, 9]).to_dict()
+    cfg = from_dict(dict(d, residual=res, model=f"file:{QUAD_EXPR}"))
+    model, exact = models.affine(3, 3, seed=5)
+    s = _build(tmp_path, cfg, model)
+    assert s.ns == 27
+    ex, eu, ds, ar, ai, X, slack = oracle(s, cfg, hover_state(p=(0, 0, 0.5)), (1.0, 0.6, 1.2), exact=exact)
+    assert ex < TOL and eu < TOL and ds < TOL
+    np.testing.assert_array_equal(ar, ai)
+    assert s.slacks()["expression"]["values"][:, 0].max() > 1e-2  # the wall gives way
+
+
+BAD_EXPR = [
+    ({"function": "lane"}, None, "constraints[0].function", "has no constraint expression 'lane'"),
+    ({"function": "corridor", "params": {"y_min": 1}}, None, "constraints[0].params.y_min", "unknown parameter"),
+    ({"function": "corridor", "params": {"ceiling": 1.0}}, None, "constraints[0].params.ceiling", "list of 2"),
+    ({"function": "corridor", "params": 3}, None, "constraints[0].params", "expected a table"),
+    ({}, None, "constraints[0].function", "missing parameter"),
+    ({"function": "corridor", "size": 3}, None, "constraints[0].size", "unknown key"),
+    ({"function": "corridor"}, ("Expression(\n            3,", "Expression(\n            4,"), "", "column of 4"),
+    ({"function": "corridor"}, ('x[1] - c["y_max"]', 'ca.sqrt(x[1] - 1.0) - c["y_max"]'), "", "h[0] is nan"),
+    ({"function": "corridor"}, ('c["y_max"]', 'c["ymax"]'), "", "raised KeyError"),
+    ({"function": "corridor"}, ('x[1] - c["y_max"]', 'x[1] - c["y_max"] + ca.SX.sym("t")'), "", "symbols other than"),
+]
+
+
+@pytest.mark.parametrize("con,edit,field,what", BAD_EXPR, ids=[f"{b[3]}#{i}" for i, b in enumerate(BAD_EXPR)])
+def test_bad_expression_constraints(tmp_path, con, edit, field, what):
+    """The config's mistakes are ConfigErrors naming the field; the model file's (wrong size, not
+    finite at rest, raising, unknown symbols) ModelErrors naming the expression."""
+    src = QUAD_EXPR.read_text()
+    if edit is not None:
+        assert edit[0] in src
+        src = src.replace(*edit)
+    (tmp_path / "m.py").write_text(src)
+    with pytest.raises(ConfigError if field else ModelError) as e:
+        from_dict({"model": f"file:{tmp_path / 'm.py'}", "constraints": [dict({"kind": "expression"}, **con)]})
+    msg = str(e.value)
+    assert msg.startswith(field) and what in msg, msg
+    if not field:
+        assert "constraints.corridor" in msg, msg
+    if edit is None:
+        with pytest.raises(ConfigError, match="kind: unknown|has no constraint expression"):
+            from_dict({"constraints": [{"kind": "expression", "function": "corridor"}]})  # a built-in model: none
 
 
 # ---------------------------------------------------------------------------------------------
@@ -240,6 +351,10 @@ BAD = [
     ([{"kind": "state", "states": ["pz", "vz"], "min": [0]}], "constraints[0].min", "expected a list of 2"),
     ([{"kind": "speed", "max": 0}], "constraints[0].max", "out of range"),
     ([{"kind": "tilt", "max_deg": 190}], "constraints[0].max_deg", "out of range"),
+    ([{"kind": "tilt", "max_deg": 30, "between": 1.5}], "constraints[0].between", "expected an integer"),
+    ([{"kind": "tilt", "max_deg": 30, "between": 10}], "constraints[0].between", "out of range"),
+    ([{"kind": "speed", "max": 3, "between": 1}], "constraints[0].between", "unknown key"),
+    ([{"kind": "expression", "function": "f"}], "constraints[0].function", "no constraint expression"),
     ([{"kind": "speed", "max": 3, "soft": True}], "constraints[0].l1", "missing"),
     ([{"kind": "speed", "max": 3, "soft": True, "l1": 1, "l2": 0}], "constraints[0].l2", "out of range"),
     ([{"kind": "speed", "max": 3, "l1": 1}], "constraints[0].l1", "hard constraint"),

@@ -57,6 +57,20 @@ def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
     assert fc.mean_error < 10 * fu.mean_error + 2.0  # degrades, but still follows the track
 
 
+def test_tilt_limit_alone_between_nodes_on_the_12_m_s_circle(tmp_path):
+    """The 30 deg limit without a rate bound: at the nodes only the attitude swings past it between
+    them (30.74 deg flown when measured); with ``between = 1`` (the interval midpoints too) it holds."""
+    cfg = Config(name="ctiltb", constraints=[{"kind": "tilt", "max_deg": 30.0, "between": 1}])
+    s = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "ctiltb"))
+    f = fly(s, SimplifiedSim(seed=3), tr.circle(v_max=12.0))
+    print(
+        f"\n  12 m/s circle, tilt <= 30 deg alone, between = 1: max tilt {tilt_deg(f.x).max():.2f} deg, mean error "
+        f"{f.mean_error:.3f} m, failures {f.failures}"
+    )
+    assert tilt_deg(f.x).max() <= 30.5
+    assert f.failures == 0
+
+
 def test_sphere_across_a_straight_reference(tmp_path):
     centre = np.array([0.0, 0.05, 1.0])
     cfg = Config(name="csph", constraints=[{"kind": "sphere", "centre": centre.tolist(), "radius": 1.0}])
