@@ -124,6 +124,7 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
     import numpy as np
     import torch
 
+    from .codegen import qp_solver_of
     from .constraints import layout as constraint_layout
     from .version import __version__
 
@@ -149,6 +150,7 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
             "ns": constraint_layout(cfg).ns,
             "ncp": constraint_layout(cfg).ncp,
         },
+        "qp_solver": qp_solver_of(cfg),
         "constraints": constraint_layout(cfg).to_dict(),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs), **layout.to_dict()}
         if layout.order
@@ -157,7 +159,7 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
         "parameters": {
             "npar": cfg.npar,
             "runtime": [
-                {"name": n, "size": size, "offset": off, "nominal": vals}
+                {"name": n, "size": size, "offset": off, "nominal": vals, "positive": n in cfg.positive_parameters}
                 for n, size, off, vals in cfg.runtime_parameters
             ],
         },

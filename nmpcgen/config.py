@@ -7,7 +7,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [airframe]   mass, inertia, rotor_x, rotor_y, yaw_coeff, max_thrust, gravity  (quadrotor only)
     [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional, quadrotor only)
     [residual]   inputs, outputs, order
-    [qp]         max_iter, warm_start, quat_tol, fallback
+    [qp]         max_iter, warm_start, quat_tol, fallback, solver
     [[constraints]]  kind, its parameters, name, nodes, soft, l1, l2 (see nmpcgen.constraints)
     [parameters] runtime: model parameters kept as symbols in the C, set at run time
     [robust]     attitude_error, position_clamp, lm, jump_iterations, jump_threshold (safeguards)
@@ -422,6 +422,9 @@ class ParametersConfig:
         object.__setattr__(self, "runtime", tuple(val))
 
 
+QP_SOLVERS = ("auto", "dense", "riccati")
+
+
 @dataclass(frozen=True)
 class QpConfig:
     """Options of the generated QP solver."""
@@ -430,14 +433,34 @@ class QpConfig:
     warm_start: str = "shift"  # "shift": shift the iterate and active set in shift(); "keep": keep them
     quat_tol: float = 0.05  # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
+    #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
+    #: "riccati" (dual active set on the stage structure, O(N)), or "auto": riccati above
+    #: N = DENSE_MAX_N (the crossover measured on the quadrotor lies between N = 3 and 5) when the QP
+    #: has no constraint rows; dense with constraint rows (rate bounds, [[constraints]]): the riccati
+    #: solver takes each active row through a Schur complement, which the many simultaneous active
+    #: rows of a constrained flight make slower than the dense solver, and it has no slack variables
+    #: (soft rows are served by the dense solver only).
+    solver: str = "auto"
+
+    #: The longest horizon for which solver = "auto" takes the dense solver.
+    DENSE_MAX_N = 4
 
     def __post_init__(self):
+        if self.solver not in QP_SOLVERS:
+            raise ConfigError(f"qp.solver: expected one of {list(QP_SOLVERS)}, got {self.solver!r}")
         object.__setattr__(self, "max_iter", _number(self.max_iter, "qp.max_iter", lo=1, hi=100000, integer=True))
         object.__setattr__(self, "quat_tol", _number(self.quat_tol, "qp.quat_tol", lo=0, hi=1.0, lo_open=True))
         if self.fallback not in ("previous", "hover"):
             raise ConfigError(f"qp.fallback: expected 'previous' or 'hover', got {self.fallback!r}")
         if self.warm_start not in ("shift", "keep"):
             raise ConfigError(f"qp.warm_start: expected 'shift' or 'keep', got {self.warm_start!r}")
+
+    def solver_for(self, N: int, general_rows: int = 0) -> str:
+        """The QP solver generated for horizon N and that many constraint rows: ``solver`` unless it
+        is "auto"."""
+        if self.solver != "auto":
+            return self.solver
+        return "dense" if N <= self.DENSE_MAX_N or general_rows > 0 else "riccati"
 
 
 @dataclass(frozen=True)
@@ -592,6 +615,14 @@ class Config:
                         f"constraint; choose another"
                     )
         object.__setattr__(self, "constraints", cons)
+        if self.qp.solver == "riccati":
+            soft = [c.name for c in self.all_constraints() if c.soft]
+            if soft:
+                raise ConfigError(
+                    f"qp.solver: 'riccati' has no slack variables, so it cannot serve the soft constraints "
+                    f"{soft}; expected 'dense' or 'auto' (auto takes the dense solver with constraint rows), "
+                    f"or make the constraints hard"
+                )
 
     def all_constraints(self) -> tuple:
         """``ocp.rate_bound`` (as the ``state`` constraint it stands for), then ``[[constraints]]``."""
@@ -615,6 +646,12 @@ class Config:
             out.append((name, sizes[name], off, vals))
             off += sizes[name]
         return out
+
+    @property
+    def positive_parameters(self) -> tuple:
+        """The run-time parameters whose values must be > 0 (the model's ``positive``), in config order."""
+        pos = set(self.vehicle.positive)
+        return tuple(n for n in self.parameters.runtime if n in pos)
 
     @property
     def npar(self) -> int:
