@@ -973,7 +973,7 @@ def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path |
     the simplified simulator; the CTBR model in its CTBR mode), the variants taking turns round after round; per variant the median
     over all steps, and per pair the median of the per-round ratios."""
     from ..config import from_dict
-    from ..lab.experiment import fly
+    from ..lab.experiment import fly, reference_window
     from ..pipeline import build
     from ..lab.sim import CtbrSim, SimplifiedSim
     from ..solver import load
@@ -997,19 +997,34 @@ def bench_models(quick: bool = False, horizons=(10, 20), log=print, work: Path |
                 solvers.append((label, cfg, load(art, raise_on_error=False, threads=1)))
             times = {label: [] for label, _, _ in solvers}
             per_round = {label: [] for label, _, _ in solvers}
+            # each variant's closed loop is flown once and recorded (states, reference windows); the
+            # rounds replay the recordings, so that no plant runs between the timed calls (the CTBR
+            # plant's 1 kHz Python rate loop between steps cost the CTBR solver about 9 µs of cold
+            # caches per step, 41 against 32 µs of prepare in the closed loop, 26 against 30 µs replayed)
+            recorded = {}
+            for label, cfg, s in solvers:
+                if cfg.model == "quadrotor_ctbr":
+                    tau = cfg.ctbr.rate_time_constant
+                    plant = CtbrSim(cfg.airframe, tau, seed=0)
+                    traj = tr.CtbrReference(
+                        tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate"), rate_time_constant=tau
+                    )
+                else:
+                    plant = SimplifiedSim(cfg.airframe, seed=0)
+                    traj = tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate")
+                f = fly(s, plant, traj, duration=duration)
+                windows = [reference_window(traj, t, s.dt, s.N) for t in f.t]
+                recorded[label] = (f.x, windows)
             for r in range(rounds):
                 for label, cfg, s in solvers:
-                    if cfg.model == "quadrotor_ctbr":
-                        tau = cfg.ctbr.rate_time_constant
-                        plant = CtbrSim(cfg.airframe, tau, seed=r)
-                        traj = tr.CtbrReference(
-                            tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate"), rate_time_constant=tau
-                        )
-                    else:
-                        plant = SimplifiedSim(cfg.airframe, seed=r)
-                        traj = tr.circle(v_avg=2.0, airframe=cfg.airframe, heading="zero_rate")
-                    f = fly(s, plant, traj, duration=duration)
-                    step = f.phase_us["prepare_us"] + f.phase_us["feedback_us"]
+                    xs, windows = recorded[label]
+                    s.reset(xs[0])
+                    step = np.empty(len(windows))
+                    for k, yref in enumerate(windows):
+                        s.set_reference(yref)
+                        s.prepare()
+                        s.feedback(xs[k])
+                        step[k] = s.timings["prepare_us"] + s.timings["feedback_us"]
                     times[label].append(step)
                     per_round[label].append(float(np.median(step)))
             base = solvers[0][0]
@@ -1043,7 +1058,8 @@ def models_markdown(models: dict) -> list[str]:
         "## Vehicle models",
         "",
         f"Whole RTI step (prepare + feedback, C) on the 5 m circle at 2 m/s (heading zero_rate) in the simplified simulator "
-        f"({models['duration_s']:g} s at 50 Hz), {models['rounds']} rounds with the variants taking turns; "
+        f"({models['duration_s']:g} s at 50 Hz; each variant's closed loop flown once and recorded, then replayed "
+        f"without the plant between the calls), {models['rounds']} rounds with the variants taking turns; "
         "medians over all steps; the ratio is the median of the per-round ratios to the variant with the "
         "weights compiled in (the code path before run-time weights and bounds).",
         "",
