@@ -10,7 +10,7 @@ import nmpcgen
 from nmpcgen.lab import trajectories as tr
 from nmpcgen.config import Config, CtbrConfig, from_dict, load_config
 from nmpcgen.errors import ConfigError
-from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.experiment import fly, solver_state
 from nmpcgen.ocp import continuous_dynamics, rk4, solve_ipopt
 from nmpcgen.lab.sim import CtbrSim
 
@@ -343,6 +343,10 @@ def test_ctbr_without_rate_state_in_the_lab(tmp_path, capsys):
     ten = tr.CtbrReference(tr.hover((0.0, 0.0, 1.0), 1.0, cfg.airframe), with_rates=False)
     with pytest.raises(ValueError, match=r"plant state: shape \(10,\) does not fit solver 'quad_ctbr' with nx = 13"):
         fly(c13, CtbrSim(cfg.airframe, 0.0, with_rates=False), ten)
+    other = type("Other", (), {"nx": 10, "name": "car10", "manifest": {"model": "file:car.py"}})()
+    with pytest.raises(ValueError, match=r"shape \(13,\) does not fit solver 'car10' with nx = 10"):
+        solver_state(other, np.zeros(13))  # only the CTBR model takes [p, q, v] of a multirotor state
+    assert solver_state(solver, np.arange(13.0)).tolist() == list(range(10))
     rc = cli.main(["demo", "--config", str(tmp_path / "c10.toml"), "--nominal", "-o", str(tmp_path / "d")])
     out = capsys.readouterr().out
     assert rc == 0, out

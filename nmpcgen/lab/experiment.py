@@ -78,11 +78,13 @@ def solver_state(solver, x: np.ndarray) -> np.ndarray:
     """The solver's state from the plant's: the same array when the sizes agree; the leading
     ``[p, q, v]`` of a multirotor plant's 13-state ``[p, q, v, w]`` for a 10-state model (the plant
     measures its body rates, as a gyro does, and keeps them in the record; the model takes the
-    rates as its commands).  Any other pair of sizes is a ValueError naming both."""
+    rates as its commands).  Any other pair of sizes (or a 10-state solver of another model) is a
+    ValueError naming both."""
     n = solver.nx
     if x.shape == (n,):
         return x
-    if x.shape == (MULTIROTOR_NX,) and n == NO_RATE_NX:
+    model = (getattr(solver, "manifest", None) or {}).get("model")
+    if x.shape == (MULTIROTOR_NX,) and n == NO_RATE_NX and model == "quadrotor_ctbr":
         return x[:NO_RATE_NX]
     raise ValueError(
         f"plant state: shape {x.shape} does not fit solver {solver.name!r} with nx = {n} (expected ({n},), "
