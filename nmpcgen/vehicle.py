@@ -282,23 +282,15 @@ class Model:
         if not isinstance(self.parameters, Mapping):
             err("parameters", f"expected a table name -> number or list, got {self.parameters!r}")
         for k, v in self.parameters.items():
-            vals = [v] if isinstance(v, (int, float)) and not isinstance(v, bool) else v
-            if (
-                not isinstance(k, str)
-                or not k.isidentifier()
-                or not isinstance(vals, (list, tuple))
-                or not vals
-                or any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in vals)
-            ):
+            if not isinstance(k, str) or not k.isidentifier() or _finite_numbers(v) is None:
                 err(f"parameters.{k}", f"expected a finite number or a non-empty list of them, got {v!r}")
         if isinstance(self.positive, str) or not isinstance(self.positive, (list, tuple)):
             err("positive", f"expected a list of parameter names, got {self.positive!r}")
         for k in self.positive:
             if k not in self.parameters:
                 err("positive", f"{k!r} is not a parameter; parameters are {sorted(self.parameters)!r}")
-            v = self.parameters[k]
-            if any(e <= 0 for e in ([v] if isinstance(v, (int, float)) else v)):
-                err(f"parameters.{k}", f"expected values > 0 (it is listed in positive), got {v!r}")
+            if any(e <= 0 for e in _finite_numbers(self.parameters[k])):
+                err(f"parameters.{k}", f"expected values > 0 (it is listed in positive), got {self.parameters[k]!r}")
         for k, f in self.features.items():
             if (
                 not isinstance(f, Feature)
@@ -334,14 +326,7 @@ class Model:
             ):
                 err(f"constraints.{k}", f"expected nmpcgen.vehicle.Expression(size >= 1, fn, params), got {e!r}")
             for pk, pv in e.params.items():
-                vals = [pv] if isinstance(pv, (int, float)) and not isinstance(pv, bool) else pv
-                if (
-                    not isinstance(pk, str)
-                    or not pk.isidentifier()
-                    or not isinstance(vals, (list, tuple))
-                    or not vals
-                    or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in vals)
-                ):
+                if not isinstance(pk, str) or not pk.isidentifier() or _finite_numbers(pv) is None:
                     err(
                         f"constraints.{k}.params.{pk}",
                         f"expected a finite number or a non-empty list of them, got {pv!r}",
@@ -399,6 +384,19 @@ class Model:
 
 # ---------------------------------------------------------------------------------------------
 # The built-in models
+
+
+def _finite_numbers(v) -> list | None:
+    """The values of a parameter (a finite number, or a non-empty list or tuple of them) as a list, or
+    None when ``v`` is not one (a bool is not a number here)."""
+    vals = [v] if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+    if (
+        not isinstance(vals, (list, tuple))
+        or not vals
+        or any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in vals)
+    ):
+        return None
+    return list(vals)
 
 
 def quat_to_rot(q):
