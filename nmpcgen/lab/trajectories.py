@@ -248,14 +248,8 @@ def yaw_reference(derivs, psi, airframe: Airframe | None = None, times=None):
         "the thrust axis is horizontal along the yaw's y axis; the heading is undefined",
         times,
     )
-    _, (x0, x1, x2) = _normalise(h0, h1, h2)
-    yb0 = np.cross(z0, x0)
-    yb1 = np.cross(z1, x0) + np.cross(z0, x1)
-    yb2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
-    r0 = np.stack([x0, yb0, z0], axis=-1)
-    rt = np.swapaxes(r0, 1, 2)
-    w = _vee(rt @ np.stack([x1, yb1, z1], axis=-1))
-    w_dot = _vee(rt @ np.stack([x2, yb2, z2], axis=-1))
+    _, xs = _normalise(h0, h1, h2)
+    r0, w, w_dot = _frame_rates(xs, (z0, z1, z2))
     q = _quaternion(r0)
     near = q[:, 0] * np.cos(0.5 * p0) + q[:, 3] * np.sin(0.5 * p0)
     q *= np.where(near < 0.0, -1.0, 1.0)[:, None]
@@ -306,7 +300,17 @@ def _attitude_yaw0(z0, z1, z2, times):
     _check_nonzero(
         np.linalg.norm(heading(z0), axis=-1), "the thrust axis points along world y; yaw 0 is undefined", times
     )
-    _, (x0, x1, x2) = _normalise(heading(z0), heading(z1), heading(z2))
+    _, xs = _normalise(heading(z0), heading(z1), heading(z2))
+    r0, w, w_dot = _frame_rates(xs, (z0, z1, z2))
+    return _quaternion(r0), w, w_dot
+
+
+def _frame_rates(xs, zs):
+    """The body frame ``[x_B, y_B = z_B × x_B, z_B]`` (n, 3, 3) from the body x and z axes with two
+    time derivatives each, and its body rates and angular accelerations (n, 3):
+    ``[w]x = R^T R'`` and ``[w']x = R^T R''`` (R^T R' is skew, and the R'^T R' term of the second
+    derivative is symmetric, so the vee of each gives the vector)."""
+    (x0, x1, x2), (z0, z1, z2) = xs, zs
     y0 = np.cross(z0, x0)
     y1 = np.cross(z1, x0) + np.cross(z0, x1)
     y2 = np.cross(z2, x0) + 2.0 * np.cross(z1, x1) + np.cross(z0, x2)
@@ -314,7 +318,7 @@ def _attitude_yaw0(z0, z1, z2, times):
     rt = np.swapaxes(r0, 1, 2)
     w = _vee(rt @ np.stack([x1, y1, z1], axis=-1))
     w_dot = _vee(rt @ np.stack([x2, y2, z2], axis=-1))
-    return _quaternion(r0), w, w_dot
+    return r0, w, w_dot
 
 
 def _attitude_tilt(z0, z1, z2):
