@@ -454,32 +454,35 @@ def targets_table(records: list[dict]) -> list[str]:
             + f" | {'yes' if max(ratio) <= lim else 'no'} |"
         )
     Ns = sorted({r["N"] for r in records})
+    lim = TARGETS["regression_vs_dense"]
     for N in Ns:
-        sp = []
-        for sc in SCENARIOS:
-            a, b = _find(records, "nmpcgen", sc, N), _find(records, "casadi+hpipm", sc, N)
-            if a and b:
-                sp.append(b["step_us"]["median"] / a["step_us"]["median"])
-        if len(sp) == len(SCENARIOS):
+        sp = _step_ratios(records, "casadi+hpipm", "nmpcgen", N)
+        if sp:
             lines.append(
                 f"| ≥ 3x faster than CasADi + HPIPM (whole step, median), N = {N} | "
                 + " | ".join(f"{v:.1f}x" for v in sp)
                 + f" | {'yes' if min(sp) >= 3 else 'no'} |"
             )
-    lim = TARGETS["regression_vs_dense"]
     for N in Ns:
-        sp = []
-        for sc in SCENARIOS:
-            a, b = _find(records, "nmpcgen", sc, N), _find(records, DENSE_ROW, sc, N)
-            if a and b:
-                sp.append(a["step_us"]["median"] / b["step_us"]["median"])
-        if len(sp) == len(SCENARIOS):
+        sp = _step_ratios(records, "nmpcgen", DENSE_ROW, N)
+        if sp:
             lines.append(
                 f"| not regressed against qp.solver = dense (step / dense step, same run): ≤ {lim:g}, N = {N} | "
                 + " | ".join(f"{v:.2f}x" for v in sp)
                 + f" | {'yes' if max(sp) <= lim else 'no'} |"
             )
     return lines
+
+
+def _step_ratios(records, num: str, den: str, N: int) -> list | None:
+    """Median whole step of solver ``num`` over solver ``den``'s at horizon N, one per scenario, or
+    None unless both were measured in every scenario."""
+    sp = []
+    for sc in SCENARIOS:
+        a, b = _find(records, num, sc, N), _find(records, den, sc, N)
+        if a and b:
+            sp.append(a["step_us"]["median"] / b["step_us"]["median"])
+    return sp if len(sp) == len(SCENARIOS) else None
 
 
 def results_table(records: list[dict]) -> list[str]:
