@@ -185,9 +185,7 @@ def ctbr_dynamics(x, u, airframe: Airframe | None = None, rate_time_constant: fl
     af = _airframe(airframe)
     x = _batch(x, "x", NX, "states")
     u = _batch(u, "u", 4, "CTBR inputs [c, w_cmd]")
-    tau = float(rate_time_constant)
-    if not math.isfinite(tau) or tau < 0:
-        raise ValueError(f"rate_time_constant: expected a number of seconds >= 0, got {rate_time_constant!r}")
+    tau = _rate_time_constant(rate_time_constant)
     shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     x = np.broadcast_to(x, shape + (NX,))
     u = np.broadcast_to(u, shape + (4,))
@@ -245,6 +243,18 @@ def _positive(value, name: str) -> float:
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name}: expected a positive finite number of seconds, got {value!r}")
+    return value
+
+
+def _rate_time_constant(value) -> float:
+    """The inner loop's rate time constant [s] as a float: finite and >= 0 (0: the rates follow the
+    commands at once, as far as the rotors allow); anything else is a ValueError naming it."""
+    what = "a number of seconds >= 0 (the inner loop's rate response; 0: as fast as the rotors allow)"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"rate_time_constant: expected {what}, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0.0:
+        raise ValueError(f"rate_time_constant: expected {what}, got {value!r}")
     return value
 
 
@@ -498,12 +508,7 @@ class CtbrSim:
             sim_kwargs.update(drag=False, force_torque_noise=False, motor_noise=False)
         self.sim = SimplifiedSim(airframe, seed=seed, **sim_kwargs)
         af = self.sim.airframe
-        tau = float(rate_time_constant)
-        if not math.isfinite(tau) or tau < 0:
-            raise ValueError(
-                f"rate_time_constant: expected a number of seconds >= 0 (the inner loop's "
-                f"rate response; 0: as fast as the rotors allow), got {rate_time_constant!r}"
-            )
+        tau = _rate_time_constant(rate_time_constant)
         self.with_rates = _flag(with_rates, "with_rates")
         self.controller_dt = _positive(controller_dt, "controller_dt")
         #: the rate loop's gain: chosen so that the sampled response (torque held over a controller
