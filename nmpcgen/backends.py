@@ -20,6 +20,9 @@ class Backend:
     torch_at_runtime: bool  #: the runtime fills the slots with torch (the exported linearizer)
     network_in_c: bool  #: the network itself is translated into C (it must be a plain chain)
     extra_sources: tuple[str, ...] = ()  #: C sources beyond nmpc/qp/casadi, ``{name}`` = the solver's name
+    #: the network is evaluated at every RK4 stage point (value and Jacobian, order-1 slots per stage): the
+    #: linearisation is the exact network's, the config's Taylor order is not used
+    stage_points: bool = False
 
     @property
     def slots_in_c(self) -> bool:
@@ -46,6 +49,17 @@ BACKENDS: dict[str, Backend] = {
             torch_at_runtime=False,
             network_in_c=True,
             extra_sources=("{name}_mlp.c",),
+        ),
+        Backend(
+            "c-exact",
+            "the exact MLP (value and Jacobian) at every RK4 stage point, batched over the nodes in the generated C; "
+            "no Taylor order, no torch at run time",
+            needs_model=True,
+            slots=True,
+            torch_at_runtime=False,
+            network_in_c=True,
+            extra_sources=("{name}_mlp.c",),
+            stage_points=True,
         ),
         Backend(
             "casadi",

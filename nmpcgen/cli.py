@@ -434,8 +434,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--backend",
         default="taylor",
-        choices=["taylor", "c-taylor", "casadi"],
+        choices=["taylor", "c-taylor", "c-exact", "casadi"],
         help="taylor: slots from torch (default); c-taylor: MLP slots computed in the C; "
+        "c-exact: the MLP's value and Jacobian at every RK4 stage point, in the C (exact, no Taylor order); "
         "casadi: the exact MLP in every RK4 stage (the naive approach)",
     )
     b.set_defaults(func=_cmd_build)

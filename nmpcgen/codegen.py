@@ -196,13 +196,27 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, str, list[str]]:
+def _casadi_source(cfg: Config, layout: SlotLayout, exact=None, stages: bool = False) -> tuple[str, str, list[str]]:
     p = cfg.name
-    sf = stage_functions(cfg, layout, p, exact=exact)
+    sf = stage_functions(cfg, layout, p, exact=exact, stages=stages)
+    lin_doc = (
+        "x_next, A = dx_next/dx, B = dx_next/du (column-major); p, p2, p3, p4: the network's value and Jacobian "
+        "at the four RK4 stage points"
+        if stages
+        else "x_next, A = dx_next/dx, B = dx_next/du (column-major)"
+    )
     funcs = [
         (sf.dyn, f"{p}_casadi_dyn", "x_next = RK4(x, u; slots p)"),
-        (sf.lin, f"{p}_casadi_lin", "x_next, A = dx_next/dx, B = dx_next/du (column-major)"),
+        (sf.lin, f"{p}_casadi_lin", lin_doc),
         (sf.feat, f"{p}_casadi_feat", "z = phi(x, u), the network's input features"),
+    ]
+    funcs += [
+        (
+            f,
+            f"{p}_casadi_zstage{i}",
+            f"z = phi(X_{i}, u), the network's input at RK4 stage point {i} (slots of the earlier stages)",
+        )
+        for i, f in zip((2, 3, 4), sf.zstage)
     ]
     if sf.con is not None:
         funcs.append(
@@ -261,7 +275,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
     mlp_files: dict[str, bytes] = {}
     mlp_work, mlp_real = 0, None
     exact = None
-    if desc.slots_in_c:  # c-taylor: the MLP's slots in C
+    if desc.slots_in_c:  # c-taylor, c-exact: the MLP's slots in C
         from . import ctaylor
 
         mh, mc, mlp_work = ctaylor.render(p, model, layout, cfg.ocp.N)
@@ -360,7 +374,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         has_model=bool(layout.order),
         deploy=check_flight_context(),  # the runner's reference flight
     )
-    h, c, casadi_protos = _casadi_source(cfg, layout, exact)
+    h, c, casadi_protos = _casadi_source(cfg, layout, exact, stages=desc.stage_points)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
     env = environment()
     files: dict[str, bytes] = {}

@@ -73,6 +73,23 @@ class StageFunctions:
     npar: int = 0  # run-time parameters: the functions take them as their last input
     con: ca.Function | None = None  # (x, u, cp) -> (rlo, rhi, Cx, Cu): the constraint rows, if any
     con_hess: ca.Function | None = None  # (x, u, cp, mu) -> M = d2/dx2 sum_r mu_r h_r (convex kinds)
+    #: c-exact: (x, u, p1[, p2[, p3]][, par]) -> z_i, the network input at RK4 stage point i = 2, 3, 4; lin then
+    #: takes the slots of all four stage points (x, u, p1, p2, p3, p4[, par])
+    zstage: tuple[ca.Function, ...] = ()
+
+
+def rk4_stage_points(fs, x, u, dt):
+    """RK4 with its own right-hand side per stage (``fs``: four functions of (x, u)): (x_next, [X_1..X_4]), X_i
+    the state at which stage i evaluates (X_1 = x, X_2 = x + dt/2 k_1, X_3 = x + dt/2 k_2, X_4 = x + dt k_3)."""
+    X1 = x
+    k1 = fs[0](X1, u)
+    X2 = x + 0.5 * dt * k1
+    k2 = fs[1](X2, u)
+    X3 = x + 0.5 * dt * k2
+    k3 = fs[2](X3, u)
+    X4 = x + dt * k3
+    k4 = fs[3](X4, u)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), [X1, X2, X3, X4]
 
 
 def constraint_functions(cfg: Config, prefix: str):
@@ -126,12 +143,20 @@ def constraint_function(cfg: Config, prefix: str) -> ca.Function | None:
     )
 
 
-def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None) -> StageFunctions:
+def stage_functions(
+    cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None, stages: bool = False
+) -> StageFunctions:
     """Per-node CasADi functions, named ``<prefix>_dyn``, ``<prefix>_lin``, ``<prefix>_feat``.
 
     With ``exact`` (a CasADi-callable network z -> y, the "casadi" backend) the exact network sits
     in every RK4 stage and there are no slots; otherwise the Taylor model of ``layout``.  With
-    run-time parameters (``cfg.npar > 0``) every function takes the parameter vector ``par`` last."""
+    run-time parameters (``cfg.npar > 0``) every function takes the parameter vector ``par`` last.
+
+    ``stages`` (the "c-exact" backend, an order-1 ``layout``): ``lin`` takes one slot vector per RK4 stage,
+    each the network's value and Jacobian at that stage's own point (``zstage`` gives the points' network
+    inputs, stage by stage); an order-1 Taylor model evaluated at its expansion point is the network's value,
+    and its derivative the network's Jacobian, so x_next, A and B are the exact network's.  ``dyn`` keeps one
+    slot vector (the test vectors' plant)."""
     NX, NU = cfg.nx, cfg.nu
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
@@ -164,8 +189,36 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
         feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [z], ["x", "u", *extra_names], ["z"], {"cse": True})
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [ca.SX.zeros(1, 1)], ["x", "u", *extra_names], ["z"])
+    zstage: tuple[ca.Function, ...] = ()
+    if stages:
+        if layout.order != 1:
+            raise ValueError("the stage-point backend takes an order-1 slot layout")
+        ps = [p] + [ca.SX.sym(f"p{i}", layout.nslot) for i in (2, 3, 4)]
+        fs = [continuous_dynamics(cfg, lambda z, q=q: taylor(z, q, layout), par) for q in ps]
+        xn, points = rk4_stage_points(fs, x, u, cfg.ocp.dt)
+        pnames = ["p", "p2", "p3", "p4"]
+        lin = ca.Function(
+            f"{prefix}_lin",
+            [x, u, *ps, *extra],
+            [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)],
+            ["x", "u", *pnames, *extra_names],
+            ["x_next", "A", "B"],
+            {"cse": True},
+        )
+        params = parameter_dict(cfg, par)
+        zstage = tuple(
+            ca.Function(
+                f"{prefix}_zstage{i + 1}",
+                [x, u, *ps[:i], *extra],
+                [features(points[i], u, cfg.residual, cfg, params)],
+                ["x", "u", *pnames[:i], *extra_names],
+                ["z"],
+                {"cse": True},
+            )
+            for i in (1, 2, 3)
+        )
     con, con_hess = constraint_functions(cfg, prefix)
-    return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess)
+    return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess, zstage=zstage)
 
 
 def feature_function(cfg: Config) -> ca.Function:

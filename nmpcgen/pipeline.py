@@ -85,6 +85,12 @@ def _render(cfg: Config, model, backend: str, tunable: bool = True) -> tuple[dic
     desc = backends.get(backend)
     model_files, model_sha, net = _model_files(cfg, model, backend)
     layout = layout_of(cfg, model is not None and desc.slots)
+    if (
+        desc.stage_points
+    ):  # c-exact: order-1 slots (value and Jacobian) at each stage point, whatever the config's order
+        from .layout import SlotLayout
+
+        layout = SlotLayout(layout.n_in, layout.n_out, 1)
     if desc.network_in_c and not desc.slots:  # the exact network in every RK4 stage
         _check_casadi_size(cfg, net, model)
     files = codegen.render(cfg, layout, backend, net, tunable=tunable)

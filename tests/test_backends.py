@@ -1,5 +1,6 @@
-"""The three ways the network reaches the C: taylor (torch slots), c-taylor (MLP slots computed in
-the C) and casadi (the exact MLP in every RK4 stage: the paper's naive approach)."""
+"""The ways the network reaches the C: taylor (torch slots), c-taylor (MLP slots computed in the C),
+c-exact (the MLP's value and Jacobian at every RK4 stage point, in the C) and casadi (the exact MLP in
+every RK4 stage: the paper's naive approach)."""
 
 import copy
 import shutil
@@ -11,8 +12,8 @@ import torch
 
 import nmpcgen
 from nmpcgen.build import compile_strict
-from nmpcgen.config import Config, ResidualConfig
-from nmpcgen.errors import ModelError
+from nmpcgen.config import Config, OcpConfig, ResidualConfig
+from nmpcgen.errors import ConfigError, ModelError
 from nmpcgen.ocp import solve_ipopt
 from nmpcgen.residual import to_casadi
 
@@ -68,7 +69,59 @@ def test_c_taylor_equals_torch_slots(gen_dir, net, order):
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-@pytest.mark.parametrize("backend", ["c-taylor", "casadi"])
+@pytest.mark.parametrize(
+    "inputs,order", [(("v_body",), 2), (("v_body", "u"), 1)], ids=["v_body-order2", "v_body,u-order1"]
+)
+def test_c_exact_reaches_the_exact_network_point(gen_dir, inputs, order):
+    """c-exact's RTI fixed point is the casadi backend's (the exact-network optimum) in float64, on an
+    aggressive start with active input bounds, where c-taylor's frozen-slot point lies measurably away; the
+    config's Taylor order does not reach c-exact (its slots are order 1 at every stage point)."""
+    n_in = 3 + 4 * ("u" in inputs)
+    model = models.tanh_mlp(n_in, 3, width=16, layers=2, seed=11, output_scale=2.0)
+    tag = "".join(b[0] for b in inputs) + str(order)
+    path = models.save(model, gen_dir / f"exact_{tag}.pt")
+    cfg = Config(name=f"cx{tag}", residual=ResidualConfig(inputs=inputs, order=order), ocp=OcpConfig(N=8))
+    got = {b: _converged(gen_dir, cfg, path, b) for b in ("c-exact", "casadi", "c-taylor")}
+    s, X, U = got["c-exact"]
+    _, Xe, Ue = got["casadi"]
+    _, Xt, Ut = got["c-taylor"]
+    dz = np.abs(np.diff(s.features()[:, :3], axis=0)).max()
+    n_bound = int(np.sum((U < 1e-7) | (U > 1 - 1e-7)))
+    d_exact = max(np.abs(X - Xe).max(), np.abs(U - Ue).max())
+    d_taylor = max(np.abs(Xt - Xe).max(), np.abs(Ut - Ue).max())
+    print(
+        f"\n  {inputs} (config order {order}): c-exact vs casadi {d_exact:.1e}, c-taylor vs casadi {d_taylor:.1e}; "
+        f"max |dv_body| between nodes {dz:.2f} m/s; active input bounds {n_bound}"
+    )
+    assert s.linearizer is None and s.manifest["backend"] == "c-exact" and s.manifest["residual"]["order"] == 1
+    assert n_bound > 0 and dz > 0.5
+    assert d_exact < 1e-8
+    assert d_taylor > 1e-4  # the Taylor backends' frozen-slot point is another one
+    if order == 2:
+        compile_strict(s.dir, cfg.name)
+        r = subprocess.run(["make", "-s", "-C", str(s.dir), "check"], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_c_exact_needs_an_mlp_model(tmp_path):
+    with pytest.raises(ConfigError, match="'c-exact' needs a model"):
+        nmpcgen.build(Config(name="nomodel"), None, tmp_path / "nomodel", backend="c-exact")
+    assert not (tmp_path / "nomodel").exists()
+
+
+def test_c_exact_output_is_byte_identical(gen_dir, net):
+    from nmpcgen import pipeline
+
+    _, path = net
+    cfg = Config(name="cxid", ocp=OcpConfig(N=5))
+    a, _ = pipeline._render(cfg, path, "c-exact")
+    b, _ = pipeline._render(cfg, path, "c-exact")
+    assert a == b and {"cxid_mlp.c", "cxid_mlp.h"} <= set(a)
+    c = a["cxid_casadi.c"].decode()
+    assert all(f"cxid_casadi_zstage{i}(" in c for i in (2, 3, 4)) and "/tmp" not in c and "/work" not in c
+
+
+@pytest.mark.parametrize("backend", ["c-taylor", "c-exact", "casadi"])
 def test_untranslatable_model_names_the_layer(tmp_path, backend):
     odd = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.LayerNorm(8), torch.nn.Linear(8, 3))
     path = models.save(odd, tmp_path / "odd.pt")
