@@ -326,7 +326,8 @@ def _add_learning_parsers(sub) -> None:
         action="append",
         help="nominal, perfect (the nominal controller in the disturbance-free simulator, as in the "
         "paper), exact (the simulator's exact disturbance as the residual), gp20, gp20_all, n3_32, "
-        "n4_64, n5_128, or a .pt file (repeat or comma-separate)",
+        "n4_64, n5_128, or a .pt file (repeat or comma-separate); NAME@BACKEND builds that model's solver "
+        "with another backend (e.g. n3_32@c-exact: the exact network's linearisation)",
     )
     e.add_argument(
         "--track",
@@ -493,6 +494,12 @@ def make_parser() -> argparse.ArgumentParser:
         "bench qp builds in a temporary folder it removes",
     )
     be.add_argument("--cases", default=None, help="robust: comma-separated case names (default: all)")
+    be.add_argument(
+        "--models",
+        default=None,
+        help="scaling: comma-separated network names of the study (e.g. N-3-32,N-4-64,N-5-128; default: all, or "
+        "the quick set with --quick)",
+    )
     be.set_defaults(func=_cmd_bench)
     _add_learning_parsers(sub)
     _add_import_parser(sub)

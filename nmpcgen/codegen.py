@@ -192,6 +192,18 @@ def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:
     ]
 
 
+def network_prototype(p: str) -> list[tuple[str, str]]:
+    """(doc, prototype) of the network phase alone, exported by the backends whose network is C (c-taylor,
+    c-exact): what prepare_finish runs first, for timing it on its own."""
+    return [
+        (
+            "Network phase alone (c-taylor, c-exact): the MLP in C at the current iterate, into the slot buffer "
+            "(c-exact: and the stage points' slots). prepare_finish runs it itself; for timing and inspection.",
+            f"int {p}_nmpc_network({p}_nmpc_t *s)",
+        )
+    ]
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
 
@@ -342,7 +354,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         nslot=layout.nslot,
         slot_defines=layout.c_defines(p),
         statuses=STATUSES,
-        prototypes=prototypes(p, tunable),
+        prototypes=prototypes(p, tunable) + (network_prototype(p) if desc.slots_in_c else []),
         tunable=tunable,
         npar=cfg.npar,
         runtime_parameters=cfg.runtime_parameters,

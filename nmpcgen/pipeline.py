@@ -141,7 +141,7 @@ def _check_casadi_size(cfg: Config, net, model_path) -> None:
         raise ModelError(
             f"{model_path}: network too large for backend 'casadi' ({n_params} parameters, about "
             f"{est} operations per stage Jacobian, limit {CASADI_BACKEND_MAX_OPS}); use backend "
-            f"'taylor' or 'c-taylor'"
+            f"'c-exact' (the exact network's linearisation, in C), 'taylor' or 'c-taylor'"
         )
 
 

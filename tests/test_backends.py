@@ -97,10 +97,35 @@ def test_c_exact_reaches_the_exact_network_point(gen_dir, inputs, order):
     assert n_bound > 0 and dz > 0.5
     assert d_exact < 1e-8
     assert d_taylor > 1e-4  # the Taylor backends' frozen-slot point is another one
+    # the network phase alone (what the benchmark times) recomputes the slots prepare computed at this iterate
+    before = s.slots.copy()
+    s.slots[:] = 0.0
+    assert getattr(s.lib, f"{cfg.name}_nmpc_network")(s._s) == 0
+    assert np.array_equal(s.slots, before) and np.abs(before).max() > 0
     if order == 2:
         compile_strict(s.dir, cfg.name)
         r = subprocess.run(["make", "-s", "-C", str(s.dir), "check"], capture_output=True, text=True)
         assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_c_exact_with_runtime_parameters_reaches_the_ipopt_optimum(gen_dir, net):
+    """c-exact with run-time parameters (mass, f_ext: the stage-point functions take them too) against IPOPT on
+    the exact-network NLP with the same parameters."""
+    from nmpcgen.config import ParametersConfig
+
+    model, path = net
+    cfg = Config(name="cxpar", parameters=ParametersConfig(runtime=("mass", "f_ext")), ocp=OcpConfig(N=6))
+    s = nmpcgen.load(nmpcgen.build(cfg, path, gen_dir / "cxpar", backend="c-exact"))
+    params = {"mass": 1.2, "f_ext": np.array([0.3, -0.2, 0.4])}
+    s.set_parameters(**params)
+    yref = constant_reference(cfg, TARGET)
+    s.reset(X0)
+    X, U, _ = rti_converge(s, X0, yref)
+    Xi, Ui, st = solve_ipopt(cfg, X0, yref, X0=X, U0=U, residual=lambda z: to_casadi(model, z), params=params)
+    assert st["success"], st["return_status"]
+    d = max(np.abs(X - Xi).max(), np.abs(U - Ui).max())
+    print(f"\n  c-exact with mass 1.2, f_ext: |RTI - IPOPT (exact network)| {d:.1e}")
+    assert d < 1e-7
 
 
 def test_c_exact_needs_an_mlp_model(tmp_path):
@@ -327,3 +352,64 @@ int main(void)
     ).stdout.split()
     assert float(worst) <= 7.0, f"{worst} ulp at x = {at}"
     assert odd == "1" and bounded == "1" and float(t0) == 0.0 and float(tbig) == 1.0 and float(tneg) == -1.0
+
+
+def test_order2_sits_farther_from_the_exact_optimum_than_order1(gen_dir, net):
+    """Why the Taylor backends' order 2 lies farther from the exact-network optimum than order 1 on an aggressive
+    start (docs/design.md, "c-exact"): along the exact optimum, the Taylor model of node k (expanded at its RK4
+    stage 1, z_1) is evaluated at the other stage points z_2..z_4.  Near z_1 the quadratic term helps, but the
+    tanh network flattens away from it while a quadratic keeps growing with |dz|^2 (and its derivative,
+    J + H dz, with |dz|), so at the stage points far from the expansion point order 2 errs more than order 1, and
+    those points decide the fixed point's distance.  Prints the measurement."""
+    import casadi as ca
+
+    from nmpcgen.model import features
+    from nmpcgen.ocp import continuous_dynamics, parameter_dict, rk4_stage_points
+
+    model, path = net
+    got = {}
+    for be, order in (("casadi", 1), ("c-taylor", 1), ("c-taylor", 2)):
+        cfg = Config(name=f"far{order}{be[2]}", residual=ResidualConfig(order=order), ocp=OcpConfig(N=8))
+        _, X, U = _converged(gen_dir, cfg, path, be)
+        got[(be, order)] = (X, U)
+    Xe, Ue = got[("casadi", 1)]
+    dist = {
+        o: max(np.abs(got[("c-taylor", o)][0] - Xe).max(), np.abs(got[("c-taylor", o)][1] - Ue).max()) for o in (1, 2)
+    }
+    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    f = continuous_dynamics(cfg, lambda z: to_casadi(model, z))
+    _, points = rk4_stage_points([f] * 4, x, u, cfg.ocp.dt)
+    par = parameter_dict(cfg)
+    zf = ca.Function("z", [x, u], [ca.horzcat(*[features(P, u, cfg.residual, cfg, par) for P in points])])
+    g = lambda v: model(v[None])[0]  # noqa: E731
+    rows = []  # |dz|, value error order 1 and 2, Jacobian error order 1 and 2
+    for k in range(cfg.ocp.N):
+        Z = torch.tensor(np.asarray(zf(Xe[k], Ue[k])))
+        z1 = Z[:, 0]
+        J = torch.autograd.functional.jacobian(g, z1)
+        H = torch.stack([torch.autograd.functional.hessian(lambda v: g(v)[i], z1) for i in range(3)])
+        for i in (1, 2, 3):
+            dz = Z[:, i] - z1
+            lin = g(z1) + J @ dz
+            quad = lin + 0.5 * torch.einsum("ijl,j,l->i", H, dz, dz)
+            exact, Jx = g(Z[:, i]), torch.autograd.functional.jacobian(g, Z[:, i])
+            J2 = J + torch.einsum("ijl,l->ij", H, dz)
+            rows.append(
+                [float(dz.norm()), *(float((t - exact).detach().abs().max()) for t in (lin, quad))]
+                + [float((Jt - Jx).detach().abs().max()) for Jt in (J, J2)]
+            )
+    r = np.array(rows)
+    print(f"\n  distance of the RTI fixed point to the exact optimum: order 1 {dist[1]:.2e}, order 2 {dist[2]:.2e}")
+    print("  |z_i - z_1| [m/s]   stage points   max value error o1 / o2   max Jacobian error o1 / o2")
+    bins = ((0.0, 1.0), (1.0, 2.0), (2.0, np.inf))
+    for lo, hi in bins:
+        sel = (r[:, 0] >= lo) & (r[:, 0] < hi)
+        if sel.any():
+            e = r[sel].max(axis=0)
+            print(
+                f"  [{lo:g}, {hi:g})            {sel.sum():>3}            {e[1]:.1e} / {e[2]:.1e}          {e[3]:.1e} / {e[4]:.1e}"
+            )
+    near, far = r[r[:, 0] < 1.0], r[np.argmax(r[:, 0])]
+    assert dist[2] > dist[1] > 1e-3
+    assert near[:, 2].max() < near[:, 1].max()  # near the expansion point order 2 is the better model
+    assert far[0] > 2.0 and far[2] > far[1] and far[4] > far[3]  # at the farthest stage point it is the worse one

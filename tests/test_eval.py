@@ -152,6 +152,34 @@ def test_single_configuration(tmp_path, capsys):
     assert cell["model"] == "nominal" and cell["speed"] == 2.0 and cell["mean_error_mm"] > 1.0
 
 
+def test_c_exact_row_flies_beside_taylor(tmp_path, capsys):
+    """NAME@BACKEND: the same network flown with a solver of another backend (the table's N-3-32 (c-exact)
+    row); a backend that needs a network refuses a model without one, an unknown backend is named."""
+    import models as test_models
+
+    net = test_models.save(test_models.tanh_mlp(3, 3, width=8, layers=1, seed=3, output_scale=0.5), tmp_path / "net.pt")
+    out = tmp_path / "results"
+    args = ["eval", "--table", "--track", "circle", "--speed", "4.5", "--duration", "2", "--no-progress"]
+    args += ["--out", str(out), "--work", str(tmp_path / "work"), "--model", f"{net},{net}@c-exact"]
+    assert cli.main(args) == 0
+    data = json.loads((out / "eval.json").read_text())
+    cells = {c["model"]: c for c in data["cells"]}
+    assert set(cells) == {"net", "net@c-exact"} and all(c["failures"] == 0 for c in cells.values())
+    assert data["meta"]["models"]["net@c-exact"]["backend"] == "c-exact"
+    assert (tmp_path / "work" / "solvers" / "ev_net_c_exact" / "ev_net_c_exact_mlp.c").is_file()
+    # the same network, an exact linearisation instead of the Taylor slots: close, not the same flight
+    a, b = cells["net"]["mean_error_mm"], cells["net@c-exact"]["mean_error_mm"]
+    assert a != b and abs(a - b) < 0.2 * a
+    md = (out / "eval.md").read_text()
+    assert "| net (c-exact) |" in md and "`c-exact`" in md
+    assert evaluate.display_name("n3_32@c-exact") == "N-3-32 (c-exact)"
+    assert "n3_32@c-exact" in evaluate.TABLE_MODELS
+    capsys.readouterr()
+    for bad, word in (("nominal@c-exact", "has none"), (f"{net}@nope", "unknown backend 'nope'")):
+        assert cli.main(["eval", "--model", bad, "--work", str(tmp_path / "work"), "--no-progress"]) == 2
+        assert word in capsys.readouterr().err
+
+
 def test_bad_arguments(tmp_path, capsys):
     assert cli.main(["eval", "--model", "no_such_model", "--work", str(tmp_path)]) == 2
     assert "no_such_model" in capsys.readouterr().err

@@ -106,6 +106,7 @@ def test_records_structure(run):
             (p, "nominal", "nominal", "backend taylor, no network"),
             (p, "t2x8", "ours-torch", "backend taylor"),
             (p, "t2x8", "c-taylor", "backend c-taylor"),
+            (p, "t2x8", "c-exact", "backend c-exact"),
             (p, "t2x8", "naive", "casadi-backend"),
             (p, "t2x8", "naive", "mx-codegen"),
             (p, "t2x8", "naive", "mx-codegen, CasADi loop order"),
@@ -148,6 +149,10 @@ def test_records_structure(run):
         assert mx["step_us"] == pytest.approx(mx["network_us"] + nom["step_us"])
         # the torch phase is measured for ours only
         assert _rec(report, p, "ours-torch")["network_us"] > _rec(report, p, "c-taylor")["network_us"]
+        # the C network phase alone, per round: c-exact evaluates the network at four stage points, c-taylor once
+        ct, ce = _rec(report, p, "c-taylor"), _rec(report, p, "c-exact")
+        assert len(ct["network_c_rounds_us"]) == len(ce["network_c_rounds_us"]) == 2
+        assert 0 < ct["network_c_us"] < ce["network_c_us"]
     # the naive linearisation of 13 states costs more than that of 6 (same network)
     assert (
         _rec(report, QUAD, "naive", "mx-codegen")["network_us"] > _rec(report, DI, "naive", "mx-codegen")["network_us"]
@@ -176,6 +181,10 @@ def test_naive_and_ours_fly_the_same_network(run, plant):
     assert naive["max_du_vs_ours"] < 0.02 * net_effect
     # c-taylor evaluates the same Taylor model in C as torch, both in float32 (their own rounding and tanh)
     assert _rec(report, plant, "c-taylor")["max_du_vs_ours"] < 1e-5
+    # c-exact flies the exact network like the casadi backend (the network in float32 against float64)
+    ce = _rec(report, plant, "c-exact")
+    print(f"\n  {plant}: c-exact vs casadi backend {ce['max_du_vs_casadi']:.1e}, vs ours {ce['max_du_vs_ours']:.1e}")
+    assert ce["max_du_vs_casadi"] < 1e-4 and ce["max_du_vs_casadi"] < 0.1 * ce["max_du_vs_ours"]
     lin = _rec(report, plant, "naive", "mx-codegen")["lin_check"]
     assert lin["x_next"] < 1e-12
     assert lin["A"] < 1e-7 and lin["B"] < 1e-7
@@ -318,7 +327,11 @@ def test_targets_and_largest_take_the_right_plant():
     ]
     assert x["measured"] == pytest.approx(60.0) and "70.0x / 60.0x / 40.0x" in x["note"]
     assert t["N-5-128 (quadrotor)"]["measured"] == 250.0 and t["N-5-128 (quadrotor)"]["ok"] is True
-    n3 = [x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if x["target"].startswith("N-3-32")]
+    n3 = [
+        x
+        for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0})
+        if x["target"].startswith("N-3-32") and "c-exact" not in x["target"]
+    ]
     assert [(x["measured"], x["ok"]) for x in n3] == [(150.0, True), (90.0, False)]
     eff = [
         x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0}) if "minimal arithmetic" in x["target"]
@@ -329,6 +342,33 @@ def test_targets_and_largest_take_the_right_plant():
     assert big["c-taylor"]["50"] is None  # N-3-32 is the quadrotor's
     assert scaling_report.largest_at(recs, plant=QUAD)["ours-torch"]["100"]["model"] == "21x512"
     assert scaling_report.find(recs, "5x128", "naive", plant=QUAD) is None
+
+
+def test_c_exact_targets():
+    """c-exact's rows: network phase and step against c-taylor's at N-3-32, step against the naive's at every
+    quadrotor size; a missing record is 'not measured', never a pass."""
+    recs = [
+        _fake(QUAD, "N-3-32", "c-taylor", 2339, 40.0, network_c_us=5.0, network_c_rounds_us=[5.0, 5.0]),
+        _fake(QUAD, "N-3-32", "c-exact", 2339, 60.0, network_c_us=21.0, network_c_rounds_us=[20.0, 22.0]),
+        _fake(QUAD, "N-3-32", "naive", 2339, 280.0, "mx-codegen"),
+        _fake(QUAD, "N-4-64", "c-exact", 12931, 300.0),
+        _fake(QUAD, "N-4-64", "naive", 12931, 1200.0, "mx-codegen"),
+        _fake(QUAD, "N-5-128", "c-exact", 66947, 100.0),
+    ]
+    t = {x["target"]: x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0})}
+    net = t["N-3-32 (quadrotor): c-exact network phase / c-taylor's"]
+    assert net["measured"] == pytest.approx(4.2) and net["ok"] is True and "4.00 / 4.40" in net["note"]
+    step = t["N-3-32 (quadrotor): c-exact median full step / c-taylor's"]
+    assert step["measured"] == pytest.approx(1.5) and step["ok"] is True
+    vs = {k.split(" ")[0]: v for k, v in t.items() if "c-exact median full step / the naive's" in k}
+    assert vs["N-3-32"]["measured"] == pytest.approx(60 / 280) and vs["N-3-32"]["ok"] is False
+    assert vs["N-4-64"]["measured"] == pytest.approx(0.25) and vs["N-4-64"]["ok"] is False
+    assert vs["N-5-128"]["ok"] is None and vs["N-5-128"]["measured"] is None
+    recs[1] = dict(recs[1], network_c_us=30.0)
+    t = {x["target"]: x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0})}
+    assert t["N-3-32 (quadrotor): c-exact network phase / c-taylor's"]["ok"] is False
+    t = {x["target"]: x for x in scaling_report.target_checks(recs[2:], {"mm_rate_gflops": 100.0})}
+    assert t["N-3-32 (quadrotor): c-exact network phase / c-taylor's"]["ok"] is None
 
 
 def test_outputs_written(run):
@@ -384,6 +424,12 @@ def test_model_sizes_and_minimal_arithmetic():
 def test_cli_hook():
     args = make_parser().parse_args(["bench", "scaling", "--quick", "--json", "x.json"])
     assert args.what == "scaling" and args.quick and args.json == "x.json"
+    # --models selects networks of the study; an unknown name is refused before anything is built
+    from nmpcgen.errors import ConfigError
+
+    args = make_parser().parse_args(["bench", "scaling", "--models", "N-3-32,N-9-9", "--out", "nowhere"])
+    with pytest.raises(ConfigError, match="unknown network 'N-9-9'"):
+        scaling.main(args)
 
 
 def test_naive_patch_interchanges_casadis_product_loops(tmp_path):

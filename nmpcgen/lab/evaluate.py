@@ -68,7 +68,7 @@ def repo_path(path) -> str | None:
 SPEEDS = (2.0, 4.5, 7.0, 9.5, 12.0)  #: the paper's speed labels [m/s]
 QUICK_SPEEDS = (2.0, 7.0, 12.0)
 TRACKS = ("circle", "lemniscate")
-TABLE_MODELS = ("nominal", "perfect", "exact", "gp20", "gp20_all", "n3_32", "n4_64", "n5_128")
+TABLE_MODELS = ("nominal", "perfect", "exact", "gp20", "gp20_all", "n3_32", "n3_32@c-exact", "n4_64", "n5_128")
 PAPER_COAST = 2.0  #: coasting time of the paper's code [s]
 SEED = 2023  #: base seed of the plants' noise
 
@@ -112,8 +112,19 @@ _MLP_RE = re.compile(r"^n(\d+)_(\d+)$")
 _GP_RE = re.compile(r"^gp(\d+)(_all)?$")
 
 
+def split_backend(name: str) -> tuple[str, str | None]:
+    """'n3_32@c-exact' -> ('n3_32', 'c-exact'): a model name with the backend its solver is built with
+    (:data:`nmpcgen.backends.BACKENDS`; without one, the default); 'n3_32' -> ('n3_32', None)."""
+    base, sep, backend = name.rpartition("@")
+    return (base, backend) if sep else (name, None)
+
+
 def display_name(name: str) -> str:
-    """'n3_32' -> 'N-3-32', 'gp20' -> 'GP-20', 'gp20_all' -> 'GP-20 (3-D in)', 'nominal' -> 'Nominal'."""
+    """'n3_32' -> 'N-3-32', 'gp20' -> 'GP-20', 'gp20_all' -> 'GP-20 (3-D in)', 'nominal' -> 'Nominal',
+    'n3_32@c-exact' -> 'N-3-32 (c-exact)'."""
+    base, backend = split_backend(name)
+    if backend is not None:
+        return f"{display_name(base)} ({backend})"
     if m := _MLP_RE.match(name):
         return f"N-{m[1]}-{m[2]}"
     if m := _GP_RE.match(name):
@@ -338,6 +349,7 @@ class ModelEntry:
     path: Path | None  #: TorchScript file, None for the nominal solver
     info: dict  #: what went into it (training report summary, provenance)
     plant: str = "simplified"  #: the plant it flies (:func:`nmpcgen.lab.learn.make_plant` kinds)
+    backend: str | None = None  #: the solver's backend (None: the default)
 
 
 class Evaluation:
@@ -434,6 +446,25 @@ class Evaluation:
 
     # -- models ------------------------------------------------------------------------------
     def resolve(self, name: str) -> ModelEntry:
+        base, backend = split_backend(name)
+        if backend is None:
+            return self._resolve(name)
+        from ..backends import get as get_backend
+
+        try:
+            desc = get_backend(backend)
+        except ConfigError as exc:
+            raise ConfigError(f"model {name!r}: {exc}") from None
+        entry = self._resolve(base)
+        if desc.needs_model and entry.path is None:
+            raise ConfigError(
+                f"model {name!r}: backend {backend!r} builds the solver with a network, and {base!r} has none"
+            )
+        return dataclasses.replace(
+            entry, name=f"{entry.name}@{backend}", backend=backend, info={**entry.info, "backend": backend}
+        )
+
+    def _resolve(self, name: str) -> ModelEntry:
         from . import learn
 
         models = self.work / "models"
@@ -501,7 +532,8 @@ class Evaluation:
             return ModelEntry(path.stem, self.cfg, path, {"file": str(path)})
         raise ConfigError(
             f"model: {name!r} is neither a file nor one of nominal, perfect, exact, gp<M> (e.g. gp20; "
-            f"gp20_all: every GP sees all features), n<L>_<W> (e.g. n3_32)"
+            f"gp20_all: every GP sees all features), n<L>_<W> (e.g. n3_32), each optionally with @BACKEND "
+            f"(e.g. n3_32@c-exact)"
         )
 
     def needs_training(self, name: str) -> bool:
@@ -562,7 +594,7 @@ class Evaluation:
         """Train every model of ``names`` that :meth:`needs_training`, ``jobs`` at a time in worker
         processes (one torch thread each; the models and their reports do not depend on ``jobs``).
         The dataset is collected first, here, if it is missing."""
-        todo = [n for n in dict.fromkeys(names) if self.needs_training(n)]
+        todo = [n for n in dict.fromkeys(split_backend(n)[0] for n in names) if self.needs_training(n)]
         if not todo:
             return
         self.dataset()
@@ -628,7 +660,9 @@ class Evaluation:
 
         cname = "ev_" + re.sub(r"[^a-z0-9_]", "_", entry.name.lower())[:29]
         cfg = entry.config.replace(name=cname)
-        out = build(cfg, entry.path, self.work / "solvers" / cname)
+        out = build(
+            cfg, entry.path, self.work / "solvers" / cname, **({"backend": entry.backend} if entry.backend else {})
+        )
         return load(out, threads=1)
 
 
@@ -692,7 +726,7 @@ def markdown(cells: Sequence[Cell], meta: dict) -> str:
         mc = [c for c in cells if c.model == m]
         mean = sum(c.step_mean_ms * c.duration_s for c in mc) / sum(c.duration_s for c in mc)
         median = float(np.mean([c.step_median_ms for c in mc]))
-        naive = f"{naive_ms[m]['ms']:.2f}" if m in naive_ms else ("n/a" if _MLP_RE.match(m) else "–")
+        naive = f"{naive_ms[m]['ms']:.2f}" if m in naive_ms else ("n/a" if _MLP_RE.match(split_backend(m)[0]) else "–")
         return [f"{mean:.2f}", f"{median:.2f}", f"{max(c.step_max_ms for c in mc):.2f}", naive]
 
     where = (
@@ -1117,7 +1151,7 @@ def naive_timings(path, entries) -> dict:
         return {}
     out = {}
     for name in entries:
-        m = _MLP_RE.match(name)
+        m = _MLP_RE.match(split_backend(name)[0])
         if not m:
             continue
         found = {
@@ -1205,7 +1239,20 @@ def _fit_note(meta: dict) -> str:
 
 
 def _notes(meta: dict, ev: Evaluation) -> list[str]:
+    other = [n for n in meta.get("models", {}) if split_backend(n)[1] is not None]
     notes = [
+        *(
+            [
+                "Backends: every solver is built with `taylor` (the network's Taylor slots per node, torch at run "
+                "time) except "
+                + ", ".join(f"{display_name(n)} (`{split_backend(n)[1]}`)" for n in other)
+                + ": the same trained network, its solver built with that backend (`c-exact`: the network's value "
+                "and Jacobian at every RK4 stage point, in C, so that the solver's linearisation is the exact "
+                "network's, as the naive approach's)."
+            ]
+            if other
+            else []
+        ),
         "Speed labels: "
         + (
             "the paper's code's nominal v_max (angular acceleration 0.25 v_max / r, 2 s "

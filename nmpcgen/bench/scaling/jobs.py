@@ -104,23 +104,23 @@ def prepare_jobs(
         for method in methods:
             if method == "ours-torch":
                 jobs.append(_solver_job(cfg, spec, method, "backend taylor", "taylor", pt, mdir, pool))
-            elif method == "c-taylor":
+            elif method in ("c-taylor", "c-exact"):
                 if spec.params > C_TAYLOR_MAX_PARAMS:
                     jobs.append(
                         Job(
                             spec,
                             method,
-                            "backend c-taylor",
+                            f"backend {method}",
                             cfg=cfg,
                             error=(
-                                f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; c-taylor prints every weight "
+                                f"skipped: {spec.params} parameters > {C_TAYLOR_MAX_PARAMS}; {method} prints every weight "
                                 f"as a literal into the C (about {spec.params * 24 / 1e6:.0f} MB here), and gcc's time and "
                                 f"memory on it grow with the network"
                             ),
                         )
                     )
                 else:
-                    jobs.append(_solver_job(cfg, spec, method, "backend c-taylor", "c-taylor", pt, mdir, pool))
+                    jobs.append(_solver_job(cfg, spec, method, f"backend {method}", method, pt, mdir, pool))
             elif method == "naive":
                 mx = True
                 try:

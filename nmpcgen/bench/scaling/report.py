@@ -10,6 +10,7 @@ from ..reporting import TargetCheck, pyplot, save_figure, table
 from .spec import (
     START_DROP,
     CIRCLE,
+    C_NETWORK,
     C_TAYLOR_MAX_PARAMS,
     EFFICIENCY_MIN_PARAMS,
     METHODS,
@@ -116,6 +117,7 @@ def target_checks(records, meta) -> list[dict]:
             add(label, r["step_us"], f"<= {TARGETS[key]:.0f} µs", r["step_us"] <= TARGETS[key], note)
         else:
             add(label, None, f"<= {TARGETS[key]:.0f} µs", None, "not measured")
+    _c_exact_targets(records, add)
     big = [
         r
         for r in records
@@ -143,6 +145,59 @@ def target_checks(records, meta) -> list[dict]:
             "no such model in this run",
         )
     return out
+
+
+def _c_exact_targets(records, add) -> None:
+    """c-exact's targets: its network phase against c-taylor's (N-3-32, quadrotor), its step against c-taylor's
+    (N-3-32) and against the exact-network naive's at every quadrotor size (Table III)."""
+    QUAD = "quadrotor"
+    ok = lambda r: r is not None and r["status"] == "ok"  # noqa: E731
+    ce, ct = find(records, "N-3-32", "c-exact", plant=QUAD), find(records, "N-3-32", "c-taylor", plant=QUAD)
+    lim = TARGETS["c-exact_network_vs_c-taylor"]
+    label = "N-3-32 (quadrotor): c-exact network phase / c-taylor's"
+    if ok(ce) and ok(ct) and ce.get("network_c_us") and ct.get("network_c_us"):
+        rounds = [a / b for a, b in zip(ce.get("network_c_rounds_us", []), ct.get("network_c_rounds_us", []))]
+        v = ce["network_c_us"] / ct["network_c_us"]
+        add(
+            label,
+            v,
+            f"<= {lim:g}x",
+            v <= lim,
+            f"{ce['network_c_us']:.1f} against {ct['network_c_us']:.1f} µs (<name>_nmpc_network alone); rounds "
+            + " / ".join(f"{x:.2f}" for x in rounds),
+        )
+    else:
+        add(label, None, f"<= {lim:g}x", None, "not measured")
+    lim = TARGETS["c-exact_step_vs_c-taylor_N-3-32"]
+    label = "N-3-32 (quadrotor): c-exact median full step / c-taylor's"
+    if ok(ce) and ok(ct):
+        v = ce["step_us"] / ct["step_us"]
+        note = f"{ce['step_us']:.1f} against {ct['step_us']:.1f} µs"
+        if ce.get("round_step_us") and ct.get("round_step_us"):
+            note += "; rounds " + " / ".join(f"{a / b:.2f}" for a, b in zip(ce["round_step_us"], ct["round_step_us"]))
+        add(label, v, f"<= {lim:g}x", v <= lim, note)
+    else:
+        add(label, None, f"<= {lim:g}x", None, "not measured")
+    lim = TARGETS["c-exact_step_vs_naive"]
+    for m in (m for m in _model_names(records, QUAD) if m in PAPER_TABLE3_MS["naive"]):  # Table III's sizes
+        ce, nv = find(records, m, "c-exact", plant=QUAD), find(records, m, "naive", plant=QUAD)
+        if not ok(ce):
+            continue
+        label = f"{m} (quadrotor): c-exact median full step / the naive's (exact network in every RK4 stage)"
+        if ok(nv):
+            v = ce["step_us"] / nv["step_us"]
+            add(
+                label,
+                v,
+                f"<= {lim:g}x",
+                v <= lim,
+                f"{ce['step_us']:.1f} µs against {nv['step_us']:.1f} µs ({nv['variant']}; the casadi backend refuses "
+                "this size)"
+                if nv["variant"] != "casadi-backend"
+                else f"{ce['step_us']:.1f} µs against {nv['step_us']:.1f} µs (casadi backend)",
+            )
+        else:
+            add(label, None, f"<= {lim:g}x", None, "naive not measured")
 
 
 def largest_at(records, rates=(50.0, 100.0), plant: str = "double_integrator") -> dict:
@@ -216,11 +271,11 @@ def _model_names(records, plant: str) -> list[str]:
 
 
 def _vs_naive(rs: dict) -> str:
-    """The cells ours-torch/naive and c-taylor/naive: how many times longer the naive step takes (= the ratio
-    of the control rates)."""
+    """The cells ours-torch/naive, c-taylor/naive and c-exact/naive: how many times longer the naive step takes
+    (= the ratio of the control rates)."""
     n = rs.get("naive")
     cells = []
-    for meth in ("ours-torch", "c-taylor"):
+    for meth in ("ours-torch", "c-taylor", "c-exact"):
         o = rs.get(meth)
         ok = o and n and o["status"] == n["status"] == "ok"
         cells.append(_fmt_ratio(n["step_us"] / o["step_us"]) if ok else "")
@@ -239,9 +294,9 @@ def _table2(records) -> list[str]:
     """The double integrator's rows, in Hz like the paper's Table II."""
     P = "double_integrator"
     L = [
-        "| model | params | ours-torch µs | Hz | c-taylor µs | Hz | naive µs | Hz | ours-torch/naive | "
-        "c-taylor/naive | paper naive Hz | paper RTN Hz | paper RTN/naive |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| model | params | ours-torch µs | Hz | c-taylor µs | Hz | c-exact µs | Hz | naive µs | Hz | ours-torch/naive | "
+        "c-taylor/naive | c-exact/naive | paper naive Hz | paper RTN Hz | paper RTN/naive |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
 
     def paper(k):
@@ -252,8 +307,8 @@ def _table2(records) -> list[str]:
     nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
         L.append(
-            f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | | "
-            f"{paper('none')} |"
+            f"| no network (nominal solver) | 0 | {_fmt_us(nom['step_us'])} | {_fmt_hz(nom['hz'])} | | | | | | | | | "
+            f"| {paper('none')} |"
         )
     for m, rs, any_r in _model_rows(records, P):
         cells = []
@@ -277,14 +332,14 @@ def _table3(records) -> list[str]:
     """The quadrotor's rows, as times per step like the paper's Table III."""
     P = "quadrotor"
     L = [
-        "| model | params | ours-torch | c-taylor | naive | ours-torch/naive | c-taylor/naive | paper naive | "
-        "paper RTN |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| model | params | ours-torch | c-taylor | c-exact | naive | ours-torch/naive | c-taylor/naive | c-exact/naive "
+        "| paper naive | paper RTN |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     nom = find(records, NOMINAL, NOMINAL, plant=P)
     if nom and nom["status"] == "ok":
         L.append(
-            f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | | "
+            f"| no network (nominal solver) | 0 | {_fmt_time(nom['step_us'])} | | | | | | | | "
             f"{PAPER_TABLE3_MS['nominal']} ms |"
         )
     for m, rs, any_r in _model_rows(records, P):
@@ -299,6 +354,40 @@ def _table3(records) -> list[str]:
             + f" | {_vs_naive(rs)} | {'' if pn is None else f'{pn} ms'} | {'' if pr is None else f'{pr} ms'} |"
         )
     return L
+
+
+def _c_exact_rows(records) -> list[str]:
+    """One row per model with a c-exact record: its network phase and step against c-taylor's and the naive's."""
+    rows = []
+    for plant in NOMINAL_MODELS:
+        for m, rs, any_r in _model_rows(records, plant):
+            ce, ct, nv = rs.get("c-exact"), rs.get("c-taylor"), rs.get("naive")
+            if not ce or ce["status"] != "ok":
+                continue
+            ok = lambda r: r is not None and r["status"] == "ok"  # noqa: E731
+            net = lambda r: r.get("network_c_us") if ok(r) else None  # noqa: E731
+            cells = [
+                f"{m} ({PLANT_LABEL[plant]})",
+                _n(any_r["params"]),
+                _fmt_us(net(ct)),
+                _fmt_us(net(ce)),
+                _fmt_ratio(net(ce) / net(ct)) if net(ct) and net(ce) else "",
+                _fmt_us(ct["step_us"]) if ok(ct) else "",
+                _fmt_us(ce["step_us"]),
+                _fmt_ratio(ce["step_us"] / ct["step_us"]) if ok(ct) else "",
+                f"{_fmt_us(nv['step_us'])} ({nv['variant']})" if ok(nv) else "",
+                f"{ce['step_us'] / nv['step_us']:.3f}" if ok(nv) else "",
+                f"{ce['max_du_vs_casadi']:.1e}" if ce.get("max_du_vs_casadi") is not None else "",
+            ]
+            rows.append("| " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    return [
+        "| model | params | c-taylor network (C) | c-exact network (C) | ratio | c-taylor step | c-exact step | ratio "
+        "| naive step | c-exact / naive | max \\|Δu\\| c-exact vs casadi backend |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *rows,
+    ]
 
 
 def _phase_rows(records, plant: str) -> list[str]:
@@ -334,8 +423,13 @@ def _phase_rows(records, plant: str) -> list[str]:
                 f"{r.get('c_mb', 0):.1f} MB of C; prepare/feedback from the nominal solver"
                 + ("; stride-1 product" if r.get("stride1") else "; CasADi's product loops, as printed")
             )
-        if r["method"] in ("c-taylor",) or r["variant"] == "casadi-backend":
-            note.append("network inside prepare")
+        if r["method"] in C_NETWORK or r["variant"] == "casadi-backend":
+            note.append(
+                "network inside prepare"
+                + (f" (alone: {_fmt_us(r['network_c_us'])})" if r.get("network_c_us") is not None else "")
+            )
+        if r.get("max_du_vs_casadi") is not None:
+            note.append(f"max |Δu| from the casadi backend's {r['max_du_vs_casadi']:.1e}")
         loop = (
             f"{_fmt_us(r['loop_step_us'])} ({_fmt_us(r['loop_network_us'])})"
             if r.get("loop_step_us") is not None
@@ -423,6 +517,18 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
         )
         L += _table3(records)
         L.append("")
+    exact_rows = _c_exact_rows(records)
+    if exact_rows:
+        L.append("## c-exact against c-taylor and the exact-network naive\n")
+        L.append(
+            "c-exact evaluates the network (value and Jacobian) at the four RK4 stage points where c-taylor evaluates "
+            "it (value, Jacobian, Hessians at the config's order; order 1 here) once per node: four times the network "
+            "arithmetic, and the exact network's linearisation, like the naive solver's. `network (C)`: the network "
+            "phase alone (µs); `naive`: the primary naive record (the casadi backend where it builds, else "
+            "mx-codegen).\n"
+        )
+        L += exact_rows
+        L.append("")
 
     L.append("## Targets\n")
     rows = []
@@ -469,7 +575,13 @@ def render_markdown(report: dict, plot_name: str = "scaling.png") -> str:
         "runtime: the batched torch linearizer (float32, one thread; `network`), the C QP preparation "
         "(`prepare`) and the QP solve (`feedback`)."
     )
-    L.append("- **c-taylor**: the same calls; the generated C computes the MLP's Taylor slots inside `prepare`.")
+    L.append(
+        "- **c-taylor**: the same calls; the generated C computes the MLP's Taylor slots inside `prepare`. "
+        "**c-exact**: the same, with the MLP's value and Jacobian at all four RK4 stage points (four batched "
+        "evaluations) and the exact network's linearisation. Their network phase alone (`network (C)` below) "
+        "is `<name>_nmpc_network`, the first part of `prepare_finish`, called back to back at the replay's "
+        "iterate after every round (median of the rounds' medians)."
+    )
     L.append(
         "- **naive, casadi-backend**: a complete solver whose RK4 stages contain the exact network, printed "
         "as straight-line C; the exact network's linearisation is part of `prepare`."
@@ -595,7 +707,7 @@ def write_plot(report: dict, path: Path) -> None:
 
     recs = report["records"]
     fig, ax = plt.subplots(figsize=(10.5, 5.8))
-    styles = {"ours-torch": ("C0", "o"), "c-taylor": ("C2", "s"), "naive": ("C3", "^")}
+    styles = {"ours-torch": ("C0", "o"), "c-taylor": ("C2", "s"), "c-exact": ("C1", "D"), "naive": ("C3", "^")}
     lines = {"double_integrator": ("-", 1.8), "quadrotor": ("--", 1.0)}
     short = {"double_integrator": "double int.", "quadrotor": "quadrotor"}
     for plant in NOMINAL_MODELS:

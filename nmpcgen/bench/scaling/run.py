@@ -23,6 +23,7 @@ from .loop import LoopRunner
 from .naive import _naive_cflags, check_naive, run_naive
 from .report import largest_at, render_markdown, target_checks, write_plot
 from .spec import (
+    C_NETWORK,
     EFFICIENCY_MIN_PARAMS,
     METHODS,
     MM_ROWS,
@@ -189,6 +190,21 @@ def run(
     return report
 
 
+def time_c_network(solver, reps: int) -> float:
+    """Median wall time (µs) of ``<name>_nmpc_network`` at the solver's current iterate: the network phase that
+    prepare_finish of a c-taylor or c-exact solver runs first (the MLP in C), called back to back ``reps``
+    times."""
+    fn, s = getattr(solver.lib, f"{solver.name}_nmpc_network"), solver._s
+    times = np.empty(reps)
+    for i in range(reps):
+        t0 = time.perf_counter_ns()
+        st = fn(s)
+        times[i] = (time.perf_counter_ns() - t0) * 1e-3
+        if st != 0:
+            raise RuntimeError(f"{solver.name}_nmpc_network returned {st}")
+    return float(np.median(times))
+
+
 def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
     """The timing phase (call it pinned to one core): the matrix-multiply rate, the closed loops of
     every solver, then interleaved rounds of their replays and of the naive harnesses (every round
@@ -235,6 +251,8 @@ def time_jobs(jobs: list[Job], torch_models: dict, st: Settings) -> dict:
         round_rates.append(matmul_rate(repeats=st.mm_repeats))
         for job in loopers:
             job.runner.replay(st.steps)
+            if job.method in C_NETWORK:
+                job.extra.setdefault("network_c", []).append(time_c_network(job.solver, st.steps))
         for key, (job, X, U, per_round) in list(naive.items()):
             try:
                 times, outputs[key] = run_naive(
@@ -343,6 +361,18 @@ def make_records(jobs: list[Job], rate: float, rounds: int = 1, round_rates=None
                     rec["max_du_vs_nominal"] = float(np.abs(u_me - np.asarray(nominal.runner.u)).max())
                 if job.method != "ours-torch" and job.key in ours:
                     rec["max_du_vs_ours"] = float(np.abs(u_me - np.asarray(ours[job.key].runner.u)).max())
+            if job.extra.get("network_c"):
+                # the network phase inside prepare, timed on its own (per round; the median of the rounds)
+                rec["network_c_rounds_us"] = job.extra["network_c"]
+                rec["network_c_us"] = float(np.median(job.extra["network_c"]))
+            if job.method == "c-exact" and job.runner is not None:
+                u_me = np.asarray(job.runner.u)
+                naive_be = next(
+                    (j for j in jobs if j.key == job.key and j.variant == "casadi-backend" and j.runner is not None),
+                    None,
+                )
+                if naive_be is not None:  # both fly the exact network: the same commands up to rounding
+                    rec["max_du_vs_casadi"] = float(np.abs(u_me - np.asarray(naive_be.runner.u)).max())
             if "matmul" in job.extra:
                 rec["matmul_separate_us"] = job.extra["matmul"]["separate_us"]
                 rec["matmul_fused_us"] = job.extra["matmul"]["fused_us"]
@@ -400,11 +430,23 @@ def summary_lines(report: dict) -> list[str]:
 
 def main(args) -> int:
     """``nmpcgen bench scaling [--quick] [--json PATH] [--out DIR]``."""
+    models = None
+    if getattr(args, "models", None):
+        from ...errors import ConfigError
+
+        models = [m.strip() for m in args.models.split(",") if m.strip()]
+        known = [m.name for m in NETWORKS]
+        bad = [m for m in models if m not in known]
+        if bad or not models:
+            raise ConfigError(
+                f"models: unknown network {', '.join(map(repr, bad)) or '(none)'}; expected some of {known}"
+            )
     report = run(
         quick=bool(getattr(args, "quick", False)),
         out_dir=getattr(args, "out", "benchmarks/results"),
         json_path=getattr(args, "json", None),
         work_dir=getattr(args, "work", None),
+        models=models,
     )
     stem = "scaling_quick" if report["meta"]["quick"] else "scaling"
     for line in summary_lines(report):

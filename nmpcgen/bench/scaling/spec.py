@@ -83,7 +83,9 @@ NETWORKS = (
 )
 #: One model of each plant at least; 5x128 for the speed-up target.
 QUICK_NETWORKS = ("2x16", "5x128", "N-3-32")
-METHODS = ("ours-torch", "c-taylor", "naive")
+METHODS = ("ours-torch", "c-taylor", "c-exact", "naive")
+#: the backends whose network phase is C inside prepare (timed on its own: ``<name>_nmpc_network``)
+C_NETWORK = ("c-taylor", "c-exact")
 NOMINAL = "nominal"
 
 #: c-taylor prints every weight as a literal into the C (``static const float`` for these float32
@@ -107,6 +109,9 @@ TARGETS = {
     "ours_step_N-3-32_us": 200.0,  # ours-torch median step (quadrotor), at most
     "ours_step_N-5-128_us": 300.0,
     "c-taylor_step_N-3-32_us": 80.0,
+    "c-exact_network_vs_c-taylor": 4.5,  # c-exact's network phase / c-taylor's (four evaluations against one), at most
+    "c-exact_step_vs_c-taylor_N-3-32": 2.0,  # whole step, at most
+    "c-exact_step_vs_naive": 0.2,  # whole step / the exact-network naive's, at every size, at most
     "network_vs_min": 2.0,  # network phase / minimal arithmetic, models >= 1 M parameters (d. i.)
 }
 
