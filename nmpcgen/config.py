@@ -7,7 +7,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [airframe]   mass, inertia, rotor_x, rotor_y, yaw_coeff, max_thrust, gravity  (quadrotor only)
     [ocp]        N, dt, Q, R, Q_terminal, u_min, u_max, rate_bound (optional, quadrotor only)
     [residual]   inputs, outputs, order
-    [qp]         max_iter, warm_start, quat_tol, fallback, solver
+    [qp]         max_iter, warm_start, quat_tol, fallback, solver, presolve
     [[constraints]]  kind, its parameters, name, nodes, soft, l1, l2 (see nmpcgen.constraints)
     [parameters] runtime: model parameters kept as symbols in the C, set at run time
     [robust]     attitude_error, position_clamp, lm, jump_iterations, jump_threshold (safeguards)
@@ -440,9 +440,17 @@ class QpConfig:
     #: riccati solver does not serve yet (README, "The QP solver": not exact at long horizons, no
     #: slack variables).
     solver: str = "auto"
+    #: Riccati solver: "on" makes prepare solve the QP for the predicted state (dx0 = 0) whenever the
+    #: last QP changed its working set, so that feedback starts from that working set and, when the
+    #: measurement matches the prediction, only runs the forward pass (working-set changes move from
+    #: feedback to prepare); "off" leaves them to feedback; "auto": on from N = PRESOLVE_MIN_N, where
+    #: the changes dominate feedback (benchmarks/README.md, "Pre-solve").
+    presolve: str = "auto"
 
     #: The longest horizon for which solver = "auto" takes the dense solver.
     DENSE_MAX_N = 4
+    #: The shortest horizon for which presolve = "auto" is on.
+    PRESOLVE_MIN_N = 40
 
     def __post_init__(self):
         if self.solver not in QP_SOLVERS:
@@ -453,6 +461,8 @@ class QpConfig:
             raise ConfigError(f"qp.fallback: expected 'previous' or 'hover', got {self.fallback!r}")
         if self.warm_start not in ("shift", "keep"):
             raise ConfigError(f"qp.warm_start: expected 'shift' or 'keep', got {self.warm_start!r}")
+        if self.presolve not in ("auto", "on", "off"):
+            raise ConfigError(f"qp.presolve: expected 'auto', 'on' or 'off', got {self.presolve!r}")
 
     def solver_for(self, N: int, general_rows: int = 0) -> str:
         """The QP solver generated for horizon N and that many constraint rows: ``solver`` unless it
@@ -460,6 +470,12 @@ class QpConfig:
         if self.solver != "auto":
             return self.solver
         return "dense" if N <= self.DENSE_MAX_N or general_rows > 0 else "riccati"
+
+    def presolve_for(self, N: int, solver: str) -> bool:
+        """Whether the generated prepare solves for the predicted state (the riccati solver only)."""
+        if solver != "riccati" or self.presolve == "off":
+            return False
+        return self.presolve == "on" or N >= self.PRESOLVE_MIN_N
 
 
 @dataclass(frozen=True)

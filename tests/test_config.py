@@ -43,6 +43,7 @@ BAD = [
     ({"residual": {"outputs": ["a_body", "a_world"]}}, "residual.outputs"),
     ({"residual": {"order": 3}}, "residual.order"),
     ({"qp": {"warm_start": "always"}}, "qp.warm_start"),
+    ({"qp": {"presolve": True}}, "qp.presolve"),
     ({"qp": {"max_iter": 0}}, "qp.max_iter"),
     ({"ocp": []}, "ocp"),
 ]

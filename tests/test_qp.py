@@ -846,6 +846,20 @@ GENERAL_CASES = [  # (name, N, constraints, rate_bound)
         None,
     ),
 ]
+#: A long horizon with constraint rows (auto: the dense solver there).  N = 80 with rows is left out:
+#: measured, the condensed QP is not exact there (README, "The QP solver").
+GENERAL_LONG_CASES = [
+    (
+        "qpg40",
+        40,
+        [
+            {"kind": "tilt", "max_deg": 25.0},
+            {"kind": "state", "states": ["pz"], "min": -1.5, "name": "floor"},
+            {"kind": "sphere", "centre": [0.5, 0.5, 0.0], "radius": 1.0, "soft": True, "l1": 20.0, "l2": 2.0},
+        ],
+        RATE_LONG,
+    ),
+]
 BIG_BOUND = 1e299
 
 
@@ -1015,6 +1029,11 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     _check_general(general_solvers, 60, 150, 50, 10)
 
 
+def test_long_horizon_steps_match_sparse_qp_general_rows(gen_dir):
+    """N = 40 with constraint rows (hard and soft) and rate bounds: the same check, the same tolerances."""
+    _check_general(_general_solvers(gen_dir, GENERAL_LONG_CASES), 20, 16, 12, 4)
+
+
 def _check_general(general_solvers, per_solver, min_total, min_rows, min_soft):
     from nmpcgen.lab.sim import rk4_step
 
@@ -1113,3 +1132,45 @@ def test_qp_solver_choice_and_errors():
         Config(robust=PLAIN_ROBUST, qp=QpConfig(solver="riccati"), constraints=[{"kind": "tilt", "max_deg": 30.0}])
     with pytest.raises(ConfigError, match=r"qp\.solver: .*rate_bound"):
         Config(robust=PLAIN_ROBUST, ocp=OcpConfig(rate_bound=RATE), qp=QpConfig(solver="riccati"))
+
+
+# ---------------------------------------------------------------------------------------------
+# qp.presolve: prepare solves for the predicted state
+def test_presolve_choice():
+    assert not QpConfig().presolve_for(QpConfig.PRESOLVE_MIN_N - 1, "riccati")  # auto: short horizons off
+    assert QpConfig().presolve_for(QpConfig.PRESOLVE_MIN_N, "riccati")
+    assert not QpConfig(presolve="on").presolve_for(80, "dense")  # the dense solver has none
+    assert QpConfig(presolve="on").presolve_for(10, "riccati")
+    assert not QpConfig(presolve="off").presolve_for(80, "riccati")
+
+
+def test_presolve_moves_the_working_set_changes_to_prepare(gen_dir):
+    """With presolve on, a measurement equal to the prediction (x0 = node 0 of the prepared iterate)
+    after a working-set change needs no active-set iteration in feedback; the step equals the one
+    without presolve (the same QP, solved exactly by both)."""
+    rng = np.random.default_rng(11)
+    sol = {}
+    for pre in ("on", "off"):
+        cfg = Config(robust=PLAIN_ROBUST, name=f"qpp{pre}", ocp=OcpConfig(N=12), qp=QpConfig(presolve=pre))
+        sol[pre] = nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / cfg.name))
+    fb_iters = {"on": 0, "off": 0}
+    for n in range(30):
+        x0 = random_state(rng, cfg)
+        yref = random_reference(rng, cfg, x0)
+        X, U = random_iterate(rng, cfg, x0, 0.5)
+        steps = {}
+        for pre, s in sol.items():
+            if n == 0:
+                s.reset(x0)
+            s.set_iterate(X, U)
+            s.set_reference(yref)
+            s.prepare()
+            s.feedback(x0)  # a first QP: its working-set changes switch the presolve on
+            s.set_reference(shift_reference(yref))
+            s.prepare()
+            X1, U1 = s.iterate()
+            s.feedback(X1[0])  # the measurement is the prediction
+            fb_iters[pre] += s.info()["qp_iterations"]
+            steps[pre] = s.iterate()[1]
+        assert np.abs(steps["on"] - steps["off"]).max() < 1e-8, n
+    assert fb_iters["on"] == 0 and fb_iters["off"] > 0, fb_iters

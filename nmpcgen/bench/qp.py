@@ -785,10 +785,12 @@ def run(
                     if prof:
                         profiles.append(prof)
         constrained = constraint_overhead(tuple(n for n in horizons if n in (10, 20)), quick, work, log=log)
+        presolve = presolve_effect(tuple(n for n in horizons if n >= 40), quick, work / "presolve", log=log)
         log("  vehicle models (side by side):")
         models = bench_models(quick, log=log, work=work / "models")
         report = {
             "constraints": constrained,
+            "presolve": presolve,
             "models": models,
             "meta": {
                 "nmpcgen": __version__,
@@ -858,6 +860,60 @@ BENCH_CONSTRAINTS = [
 CONSTRAINT_TARGET = 2.0  # constrained RTI step / unconstrained RTI step, same run
 
 
+def _best_of_rounds(variants: dict, problems: Problems, work: Path, rounds: int) -> dict:
+    """{key: (artefact, cfg)} timed by the C profile program on the same problems, taking turns for
+    ``rounds`` rounds: per key the profile of its best round (smallest prepare + feedback, ``step_us``)."""
+    best = dict.fromkeys(variants)
+    for _ in range(rounds):
+        for key, (art, cfg) in variants.items():
+            (work / f"prof_{cfg.name}").mkdir(parents=True, exist_ok=True)
+            prof = profile_step(art, cfg.name, problems, work / f"prof_{cfg.name}", callgrind=False)
+            if prof is None:
+                raise RuntimeError(f"bench: the profile program of {cfg.name} failed")
+            step = prof["prepare_us"] + prof["feedback_us"]
+            if best[key] is None or step < best[key]["step_us"]:
+                best[key] = dict(prof, step_us=step)
+    return best
+
+
+def presolve_effect(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
+    """The nominal Riccati solver with ``qp.presolve`` on and off, timed on the same recorded circle
+    problems (flown with the presolve off), taking turns for ``rounds`` rounds."""
+    from ..config import Config, OcpConfig, QpConfig
+    from ..pipeline import build
+    from ..solver import load
+
+    out = []
+    for N in horizons:
+        arts = {}
+        for pre in ("off", "on"):
+            cfg = Config(name=f"pre{pre}{N}", ocp=OcpConfig(N=N), qp=QpConfig(solver="riccati", presolve=pre))
+            arts[pre] = (build(cfg, out_dir=work / cfg.name), cfg)
+        problems = record_closed_loop(
+            load(arts["off"][0], raise_on_error=False, threads=1), arts["off"][1], "circle", quick
+        )
+        best = _best_of_rounds(arts, problems, work, rounds)
+        rec = {"N": N, "problems": len(problems), "off": best["off"], "on": best["on"]}
+        log(
+            f"  presolve N = {N}: feedback {best['off']['feedback_us']:.1f} -> {best['on']['feedback_us']:.1f} µs, "
+            f"step {best['off']['step_us']:.1f} -> {best['on']['step_us']:.1f} µs"
+        )
+        out.append(rec)
+    return out
+
+
+def presolve_table(recs: list[dict]) -> list[str]:
+    lines = table(["N", "presolve", "prepare", "feedback", "step", "step / off"], [])
+    for r in recs:
+        for key in ("off", "on"):
+            b = r[key]
+            lines.append(
+                f"| {r['N']} | {key} | {b['prepare_us']:.1f} µs | {b['feedback_us']:.1f} µs | {b['step_us']:.1f} µs "
+                f"| {b['step_us'] / r['off']['step_us']:.2f}x |"
+            )
+    return lines
+
+
 def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
     """Whole RTI step (prepare + feedback, medians over the steps, C profile program) of the nominal
     solver with and without :data:`BENCH_CONSTRAINTS`, on the same recorded problems (the circle
@@ -877,16 +933,7 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
         con = load(con_art, raise_on_error=False, threads=1)
         problems = record_closed_loop(con, con_cfg, "circle", quick)
         act = int(sum(np.count_nonzero(v["values"]) for v in con.active_constraints().values()))
-        best = {"free": None, "con": None}
-        for _ in range(rounds):
-            for key, art, cfg in (("free", free_art, free_cfg), ("con", con_art, con_cfg)):
-                (work / f"prof_{cfg.name}").mkdir(parents=True, exist_ok=True)
-                prof = profile_step(art, cfg.name, problems, work / f"prof_{cfg.name}", callgrind=False)
-                if prof is None:
-                    raise RuntimeError(f"bench: the profile program of {cfg.name} failed")
-                step = prof["prepare_us"] + prof["feedback_us"]
-                if best[key] is None or step < best[key]["step_us"]:
-                    best[key] = dict(prof, step_us=step)
+        best = _best_of_rounds({"free": (free_art, free_cfg), "con": (con_art, con_cfg)}, problems, work, rounds)
         ratio = best["con"]["step_us"] / best["free"]["step_us"]
         rec = {
             "N": N,
@@ -1179,6 +1226,18 @@ def render_markdown(report: dict) -> str:
             "prepare + median feedback, best of the rounds.",
             "",
             *constraints_table(report["constraints"]),
+        ]
+    if report.get("presolve"):
+        lines += [
+            "",
+            "## Pre-solve",
+            "",
+            'The Riccati solver with `qp.presolve` off and on (`"auto"` is on from N = 40) on the same '
+            "recorded circle problems in the C profile program, taking turns; medians, best of the rounds. "
+            "With it prepare solves for node 0 of the iterate (dx0 = 0) when the last QP changed its working "
+            "set, and feedback starts from that working set.",
+            "",
+            *presolve_table(report["presolve"]),
         ]
     if report.get("models"):
         lines += ["", *models_markdown(report["models"])]
