@@ -97,7 +97,8 @@ def test_c_exact_reaches_the_exact_network_point(gen_dir, inputs, order):
     assert n_bound > 0 and dz > 0.5
     assert d_exact < 1e-8
     assert d_taylor > 1e-4  # the Taylor backends' frozen-slot point is another one
-    # the network phase alone (what the benchmark times) recomputes the slots prepare computed at this iterate
+    # the network phase alone (what the benchmark times) recomputes the slots prepare computes at this iterate
+    s.prepare()
     before = s.slots.copy()
     s.slots[:] = 0.0
     assert getattr(s.lib, f"{cfg.name}_nmpc_network")(s._s) == 0
