@@ -444,7 +444,7 @@ class QpConfig:
     #: last QP changed its working set, so that feedback starts from that working set and, when the
     #: measurement matches the prediction, only runs the forward pass (working-set changes move from
     #: feedback to prepare); "off" leaves them to feedback; "auto": on from N = PRESOLVE_MIN_N, where
-    #: the changes dominate feedback (benchmarks/README.md, "Pre-solve").
+    #: the changes dominate feedback (benchmarks/results/qp.md, "Pre-solve").
     presolve: str = "auto"
 
     #: The longest horizon for which solver = "auto" takes the dense solver.
