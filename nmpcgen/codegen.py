@@ -50,7 +50,8 @@ RICCATI_REFACTOR = 8
 def qp_solver_of(cfg: Config) -> str:
     """The QP solver generated for ``cfg`` (``qp.solver``, "auto" resolved by the horizon and the
     number of constraint rows; see :class:`nmpcgen.config.QpConfig`)."""
-    return cfg.qp.solver_for(cfg.ocp.N, constraint_layout(cfg).ng)
+    lay = constraint_layout(cfg)
+    return cfg.qp.solver_for(cfg.ocp.N, lay.ng, lay.ns)
 
 
 def prototypes(p: str, tunable: bool = True) -> list[tuple[str, str]]:

@@ -434,11 +434,10 @@ class QpConfig:
     quat_tol: float = 0.05  # feedback rejects x0 whose quaternion norm differs from 1 by more
     fallback: str = "previous"  # command on a failed step: "previous" plan's input or "hover" thrust
     #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
-    #: "riccati" (dual active set on the stage structure, O(N)), or "auto": riccati above
-    #: N = DENSE_MAX_N (the crossover measured on the quadrotor lies between N = 3 and 5) when the QP
-    #: has no constraint rows; dense with constraint rows (rate bounds, [[constraints]]), which the
-    #: riccati solver does not serve yet (README, "The QP solver": not exact at long horizons, no
-    #: slack variables).
+    #: "riccati" (dual active set on the stage structure, O(N); hard constraint rows only: it has no
+    #: slack variables), or "auto": riccati above N = DENSE_MAX_N (the crossover measured on the
+    #: quadrotor lies between N = 3 and 5) when the QP has no constraint rows, and from
+    #: N = RICCATI_ROWS_MIN_N when its rows are all hard; dense otherwise (README, "The QP solver").
     solver: str = "auto"
     #: Riccati solver: "on" makes prepare solve the QP for the predicted state (dx0 = 0) whenever the
     #: last QP changed its working set, so that feedback starts from that working set and, when the
@@ -451,6 +450,9 @@ class QpConfig:
     DENSE_MAX_N = 4
     #: The shortest horizon for which presolve = "auto" is on.
     PRESOLVE_MIN_N = 40
+    #: The shortest horizon for which solver = "auto" takes riccati for hard constraint rows (there the
+    #: dense solver is about 10x slower, and at N = 80 not exact with rows).
+    RICCATI_ROWS_MIN_N = 40
 
     def __post_init__(self):
         if self.solver not in QP_SOLVERS:
@@ -464,12 +466,14 @@ class QpConfig:
         if self.presolve not in ("auto", "on", "off"):
             raise ConfigError(f"qp.presolve: expected 'auto', 'on' or 'off', got {self.presolve!r}")
 
-    def solver_for(self, N: int, general_rows: int = 0) -> str:
-        """The QP solver generated for horizon N and that many constraint rows: ``solver`` unless it
-        is "auto"."""
+    def solver_for(self, N: int, general_rows: int = 0, soft_rows: int = 0) -> str:
+        """The QP solver generated for horizon N and that many constraint rows (of them soft):
+        ``solver`` unless it is "auto"."""
         if self.solver != "auto":
             return self.solver
-        return "dense" if N <= self.DENSE_MAX_N or general_rows > 0 else "riccati"
+        if N <= self.DENSE_MAX_N or soft_rows > 0:
+            return "dense"
+        return "riccati" if general_rows == 0 or N >= self.RICCATI_ROWS_MIN_N else "dense"
 
     def presolve_for(self, N: int, solver: str) -> bool:
         """Whether the generated prepare solves for the predicted state (the riccati solver only)."""
@@ -635,17 +639,8 @@ class Config:
             if soft:
                 raise ConfigError(
                     f"qp.solver: 'riccati' has no slack variables, so it cannot serve the soft constraints "
-                    f"{soft}; expected 'dense' or 'auto' (auto takes the dense solver with constraint rows), "
+                    f"{soft}; expected 'dense' or 'auto' (auto takes the dense solver with soft rows), "
                     f"or make the constraints hard"
-                )
-            # hard rows: exact against the reference at N = 10 and 20 (rate bounds), but at N = 40 it
-            # returned QP_INFEASIBLE on a feasible QP (a floor and rate bounds) and at N = 80 ran into
-            # QP_MAXITER (rate bounds), as with tilt and speed rows at N = 10: not served yet
-            rows = [f"{c.name} ({c.kind})" for c in self.all_constraints()]
-            if rows:
-                raise ConfigError(
-                    f"qp.solver: 'riccati' serves QPs with input bounds only, got the constraint rows {rows}; "
-                    f"expected 'dense' or 'auto' (auto takes the dense solver with constraint rows)"
                 )
 
     def all_constraints(self) -> tuple:

@@ -1000,7 +1000,7 @@ def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
     }
 
 
-def _general_solvers(gen_dir, cases, solver="auto"):
+def _general_solvers(gen_dir, cases, solver="auto", expect="dense"):
     limit_blas_threads(1)
     out = []
     for name, N, cons, rb in cases:
@@ -1011,7 +1011,7 @@ def _general_solvers(gen_dir, cases, solver="auto"):
             qp=QpConfig(max_iter=MAX_ITER, solver=solver),
             constraints=cons,
         )
-        assert qp_solver_of(cfg) == ("dense" if solver == "auto" else solver)
+        assert qp_solver_of(cfg) == (expect if solver == "auto" else solver)
         out.append((cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / name)), GeneralReferenceQP(cfg)))
     return out
 
@@ -1027,6 +1027,31 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     two-sided band, on part of the horizon too; the step (slacks included) equals the exact
     reference to 1e-7 and passes the KKT check to 1e-8."""
     _check_general(general_solvers, 60, 150, 50, 10)
+
+
+#: Hard constraint rows on the riccati solver: asked for at N = 10, auto's choice at N = 40.
+RICCATI_ROW_CASES = [
+    (
+        "qpr10",
+        10,
+        [
+            {"kind": "tilt", "max_deg": 25.0},
+            {"kind": "speed", "max": 2.5},
+            {"kind": "state", "states": ["pz"], "min": -1.5, "name": "floor"},
+        ],
+        RATE,
+    ),
+]
+RICCATI_ROW_LONG = [("qpr40", 40, [{"kind": "state", "states": ["pz"], "min": -1.5, "name": "floor"}], RATE_LONG)]
+
+
+def test_riccati_steps_match_sparse_qp_hard_rows(gen_dir):
+    """The riccati solver with hard rows (tilt, speed, floor, rate bounds) at N = 10 and, auto's
+    choice, a floor and rate bounds at N = 40: the same check, the same tolerances."""
+    solvers = _general_solvers(gen_dir, RICCATI_ROW_CASES, solver="riccati") + _general_solvers(
+        gen_dir, RICCATI_ROW_LONG, expect="riccati"
+    )
+    _check_general(solvers, 24, 30, 20, 0)
 
 
 def test_long_horizon_steps_match_sparse_qp_general_rows(gen_dir):
@@ -1075,7 +1100,7 @@ def _check_general(general_solvers, per_solver, min_total, min_rows, min_soft):
                 w = np.concatenate([_step_vector(X0, U0, X1, U1), slack[: s.ns]])
                 scale = 1.0 + np.abs(w_ref).max()
                 err = np.abs(w - w_ref).max()
-                kkt = kkt_general(q, w)
+                kkt = kkt_general(q, w, act_tol=1e-9 * scale)  # activity on the solution's scale, as the step check
                 n_total += 1
                 n_rows_active += int(kkt["n_rows_active"] > 0)
                 n_soft_active += int(slack[: s.ns].max(initial=0.0) > 1e-9)
@@ -1127,11 +1152,12 @@ def test_qp_solver_choice_and_errors():
     assert solver_of(constraints=soft) == "dense"  # auto serves them on the dense solver
     with pytest.raises(ConfigError, match=r"qp\.solver"):
         nmpcgen.config.from_dict({"name": "x", "qp": {"solver": "riccati"}, "constraints": soft})
-    # hard rows: not served yet (false QP_INFEASIBLE at N = 40, QP_MAXITER at N = 80 and with tilt rows)
-    with pytest.raises(ConfigError, match=r"qp\.solver: 'riccati' serves QPs with input bounds only.*tilt"):
-        Config(robust=PLAIN_ROBUST, qp=QpConfig(solver="riccati"), constraints=[{"kind": "tilt", "max_deg": 30.0}])
-    with pytest.raises(ConfigError, match=r"qp\.solver: .*rate_bound"):
-        Config(robust=PLAIN_ROBUST, ocp=OcpConfig(rate_bound=RATE), qp=QpConfig(solver="riccati"))
+    # hard rows: riccati when asked for, and auto's choice from N = RICCATI_ROWS_MIN_N
+    tilt = [{"kind": "tilt", "max_deg": 30.0}]
+    assert solver_of(qp=QpConfig(solver="riccati"), constraints=tilt) == "riccati"
+    assert solver_of(N=QpConfig.RICCATI_ROWS_MIN_N, constraints=tilt) == "riccati"
+    assert solver_of(N=QpConfig.RICCATI_ROWS_MIN_N - 1, rate_bound=RATE) == "dense"
+    assert solver_of(N=80, constraints=tilt + soft) == "dense"  # any soft row: dense
 
 
 # ---------------------------------------------------------------------------------------------
