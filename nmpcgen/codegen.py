@@ -18,7 +18,7 @@ from .backends import get as get_backend
 from .checkflight import template_context as check_flight_context
 from .config import Config
 from .constraints import layout as constraint_layout
-from .emit import emit_function
+from .emit import _c_const, emit_function, prototype
 from .layout import SlotLayout
 from .ocp import stage_functions
 from .templating import environment, render_template
@@ -204,6 +204,13 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
         (sf.lin, f"{p}_casadi_lin", "x_next, A = dx_next/dx, B = dx_next/du (column-major)"),
         (sf.feat, f"{p}_casadi_feat", "z = phi(x, u), the network's input features"),
     ]
+    if sf.stages is not None:  # order 2: the node as a stage loop, the Taylor model contracted in C
+        st = sf.stages
+        funcs[:2] = [
+            (st.z, f"{p}_casadi_stage_z", "one RK4 stage point: z = phi(x, u), dz = dz/d(node's x, u) from dx"),
+            (st.k, f"{p}_casadi_stage_k", "one RK4 stage: k = f(x, u) + output map of y, dk from dx and dy"),
+            (st.f, f"{p}_casadi_stage_f", "one RK4 stage: k = f(x, u) + output map of y"),
+        ]
     if sf.con is not None:
         funcs.append(
             (
@@ -220,11 +227,40 @@ def _casadi_source(cfg: Config, layout: SlotLayout, exact=None) -> tuple[str, st
                 "M = d2/dx2 sum_r mu_r h_r over the rows of convex terms (tilt, speed): the multipliers' curvature",
             )
         )
-    protos, defs = zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs))
+    protos, defs = (list(v) for v in zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs)))
+    if sf.stages is not None:
+        loop = _stage_loop(cfg, layout, p, prototype(sf.dyn, f"{p}_casadi_dyn"), prototype(sf.lin, f"{p}_casadi_lin"))
+        protos = [prototype(sf.dyn, f"{p}_casadi_dyn") + ";", prototype(sf.lin, f"{p}_casadi_lin") + ";", *protos]
+        defs.append(loop)
     ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
     head = render_template("casadi.h.j2", prototypes=protos, **ctx)
     body = render_template("casadi.c.j2", definitions=defs, **ctx)
     return head, body, list(protos)
+
+
+def _stage_loop(cfg: Config, layout: SlotLayout, p: str, dyn_proto: str, lin_proto: str) -> str:
+    """``<p>_casadi_dyn`` and ``<p>_casadi_lin`` of an order-2 node as the stage loop of
+    ``templates/casadi_rk4_stages.c.j2`` (see :class:`nmpcgen.ocp.StagePieces`)."""
+    dt = cfg.ocp.dt
+    return render_template(
+        "casadi_rk4_stages.c.j2",
+        p=p,
+        nx=cfg.nx,
+        nu=cfg.nu,
+        nxu=cfg.nx + cfg.nu,
+        nin=layout.n_in,
+        nout=layout.n_out,
+        off_zbar=layout.off_zbar,
+        off_gbar=layout.off_gbar,
+        off_j=layout.off_J,
+        off_h=layout.off_H,
+        h2=_c_const(0.5 * dt),
+        dt=_c_const(dt),
+        dt6=_c_const(dt / 6.0),
+        par=", in_par" if cfg.npar else "",
+        dyn_proto=dyn_proto,
+        lin_proto=lin_proto,
+    )
 
 
 def robust_context(cfg: Config) -> dict:

@@ -98,6 +98,14 @@ def _op_table():
 _OPS = _op_table()
 
 
+def prototype(f: ca.Function, c_name: str) -> str:
+    """The C prototype (without ``;``) of :func:`emit_function`'s function for ``f``: ``const double *``
+    ``in_<name>`` per input, ``double *out_<name>`` per output, all ``restrict``."""
+    ins = [f"const double *restrict in_{f.name_in(i)}" for i in range(f.n_in())]
+    outs = [f"double *restrict out_{f.name_out(i)}" for i in range(f.n_out())]
+    return f"void {c_name}({', '.join(ins + outs)})"
+
+
 def emit_function(f: ca.Function, c_name: str, doc: str = "") -> tuple[str, str]:
     """Return (prototype, definition) of a C function computing the SX function ``f``
     (``templates/casadi_function.c.j2``; the statements, one per instruction of CasADi's graph, are printed here).
@@ -106,9 +114,7 @@ def emit_function(f: ca.Function, c_name: str, doc: str = "") -> tuple[str, str]
     ``double *`` per output (dense, column-major; structural zeros are written too)."""
     if not f.is_a("SXFunction"):
         raise BuildError(f"emit_function: {f.name()} is not an SX function")
-    ins = [f"const double *restrict in_{f.name_in(i)}" for i in range(f.n_in())]
-    outs = [f"double *restrict out_{f.name_out(i)}" for i in range(f.n_out())]
-    proto = f"void {c_name}({', '.join(ins + outs)})"
+    proto = prototype(f, c_name)
     in_names = [f"in_{f.name_in(i)}" for i in range(f.n_in())]
     out_names = [f"out_{f.name_out(i)}" for i in range(f.n_out())]
     # dense positions of each input/output nonzero

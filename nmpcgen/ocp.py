@@ -73,6 +73,25 @@ class StageFunctions:
     npar: int = 0  # run-time parameters: the functions take them as their last input
     con: ca.Function | None = None  # (x, u, cp) -> (rlo, rhi, Cx, Cu): the constraint rows, if any
     con_hess: ca.Function | None = None  # (x, u, cp, mu) -> M = d2/dx2 sum_r mu_r h_r (convex kinds)
+    stages: "StagePieces | None" = None  # order 2: the pieces of one RK4 stage (see StagePieces)
+
+
+@dataclass
+class StagePieces:
+    """One RK4 stage of an order-2 Taylor node without the network, for the generated C's stage
+    loop (``templates/casadi_rk4_stages.c.j2``): there the Taylor model's value y and Jacobian
+    M = dy/dz are contracted in loops at each stage point, so the Hessian slots never enter an SX
+    graph (expanded, they made the straight-line Jacobian of the node about 60k operations).
+
+    The tangents are dense column-major (rows, NX + NU) matrices: d/d(x, u) of the node's inputs.
+
+    * ``z``: (x_s, dx_s, u[, par]) -> (z, dz): the features at the stage point, dz = dphi/d(x, u)
+    * ``k``: (x_s, dx_s, u, y, dy[, par]) -> (k, dk): k = f(x_s, u) + output map of y, its tangent
+    * ``f``: (x_s, u, y[, par]) -> k, the same without tangents (the node's value)"""
+
+    z: ca.Function
+    k: ca.Function
+    f: ca.Function
 
 
 def constraint_functions(cfg: Config, prefix: str):
@@ -165,7 +184,51 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [ca.SX.zeros(1, 1)], ["x", "u", *extra_names], ["z"])
     con, con_hess = constraint_functions(cfg, prefix)
-    return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess)
+    stages = stage_pieces(cfg, layout, prefix) if exact is None and layout.order == 2 else None
+    return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess, stages=stages)
+
+
+def stage_pieces(cfg: Config, layout: SlotLayout, prefix: str) -> StagePieces:
+    """The :class:`StagePieces` of ``cfg``'s node, named ``<prefix>_stage_z``, ``_stage_k``, ``_stage_f``
+    (run-time parameters, if any, last)."""
+    NX, NU = cfg.nx, cfg.nu
+    xs = ca.SX.sym("x", NX)
+    dxs = ca.SX.sym("dx", NX, NX + NU)
+    u = ca.SX.sym("u", NU)
+    y = ca.SX.sym("y", layout.n_out)
+    dy = ca.SX.sym("dy", layout.n_out, NX + NU)
+    par = ca.SX.sym("par", cfg.npar) if cfg.npar else None
+    extra, extra_names = ([par], ["par"]) if cfg.npar else ([], [])
+
+    def tangent(e, ins):  # d e / d(x, u) through the stage point: sum of jacobian(e, a) @ da
+        d = ca.mtimes(ca.jacobian(e, xs), dxs)
+        du = ca.jacobian(e, u)
+        d = ca.horzcat(d[:, :NX], d[:, NX:] + du)
+        for a, da in ins:
+            d = d + ca.mtimes(ca.jacobian(e, a), da)
+        return d
+
+    z = features(xs, u, cfg.residual, cfg, parameter_dict(cfg, par))
+    k = continuous_dynamics(cfg, lambda _z: y, par)(xs, u)
+    opts = {"cse": True}
+    fz = ca.Function(
+        f"{prefix}_stage_z",
+        [xs, dxs, u, *extra],
+        [z, tangent(z, [])],
+        ["x", "dx", "u", *extra_names],
+        ["z", "dz"],
+        opts,
+    )
+    fk = ca.Function(
+        f"{prefix}_stage_k",
+        [xs, dxs, u, y, dy, *extra],
+        [k, tangent(k, [(y, dy)])],
+        ["x", "dx", "u", "y", "dy", *extra_names],
+        ["k", "dk"],
+        opts,
+    )
+    ff = ca.Function(f"{prefix}_stage_f", [xs, u, y, *extra], [k], ["x", "u", "y", *extra_names], ["k"], opts)
+    return StagePieces(fz, fk, ff)
 
 
 def feature_function(cfg: Config) -> ca.Function:
