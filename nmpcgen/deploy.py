@@ -61,10 +61,12 @@ MAGIC = "nmpcgen-vectors"
 FORMAT = 1
 
 #: Steps of the build-time flight, unless the file would exceed :data:`VECTOR_BUDGET` bytes; never
-#: fewer than :data:`MIN_STEPS`.
+#: fewer than :data:`MIN_STEPS` (the first step from the reset, then steps from a shifted iterate and
+#: working set).  A wide order-2 layout (race_quad: 10 inputs, 6 outputs, N = 20, 13 520 slots a
+#: step) gets the fewest.
 DEFAULT_STEPS = 60
-MIN_STEPS = 30
-VECTOR_BUDGET = 2_000_000
+MIN_STEPS = 3
+VECTOR_BUDGET = 1_000_000
 #: Rough size of one ``%.17g`` number with its separator, for the budget.
 _BYTES_PER_NUMBER = 24
 
