@@ -250,6 +250,7 @@ def _stage_loop(cfg: Config, layout: SlotLayout, p: str, dyn_proto: str, lin_pro
         nxu=cfg.nx + cfg.nu,
         nin=layout.n_in,
         nout=layout.n_out,
+        order=layout.order,
         off_zbar=layout.off_zbar,
         off_gbar=layout.off_gbar,
         off_j=layout.off_J,

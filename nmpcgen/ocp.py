@@ -64,6 +64,10 @@ def rk4(f, x, u, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+#: Taylor orders whose node the generated C evaluates as a stage loop (:class:`StagePieces`).
+STAGE_LOOP_ORDERS = (2,)
+
+
 @dataclass
 class StageFunctions:
     dyn: ca.Function  # (x, u, p[, par]) -> x_next
@@ -184,7 +188,7 @@ def stage_functions(cfg: Config, layout: SlotLayout, prefix: str, exact: Callabl
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [ca.SX.zeros(1, 1)], ["x", "u", *extra_names], ["z"])
     con, con_hess = constraint_functions(cfg, prefix)
-    stages = stage_pieces(cfg, layout, prefix) if exact is None and layout.order == 2 else None
+    stages = stage_pieces(cfg, layout, prefix) if exact is None and layout.order in STAGE_LOOP_ORDERS else None
     return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess, stages=stages)
 
 
