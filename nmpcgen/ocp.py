@@ -64,6 +64,10 @@ def rk4(f, x, u, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+#: Taylor orders whose node the generated C evaluates as a stage loop (:class:`StagePieces`).
+STAGE_LOOP_ORDERS = (2,)
+
+
 @dataclass
 class StageFunctions:
     dyn: ca.Function  # (x, u, p[, par]) -> x_next
@@ -76,6 +80,7 @@ class StageFunctions:
     #: c-exact: (x, u, p1[, p2[, p3]][, par]) -> z_i, the network input at RK4 stage point i = 2, 3, 4; lin then
     #: takes the slots of all four stage points (x, u, p1, p2, p3, p4[, par])
     zstage: tuple[ca.Function, ...] = ()
+    stages: "StagePieces | None" = None  # order 2: the pieces of one RK4 stage (see StagePieces)
 
 
 def rk4_stage_points(fs, x, u, dt):
@@ -90,6 +95,24 @@ def rk4_stage_points(fs, x, u, dt):
     X4 = x + dt * k3
     k4 = fs[3](X4, u)
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), [X1, X2, X3, X4]
+
+
+@dataclass
+class StagePieces:
+    """One RK4 stage of an order-2 Taylor node without the network, for the generated C's stage
+    loop (``templates/casadi_rk4_stages.c.j2``): there the Taylor model's value y and Jacobian
+    M = dy/dz are contracted in loops at each stage point, so the Hessian slots never enter an SX
+    graph (expanded, they made the straight-line Jacobian of the node about 60k operations).
+
+    The tangents are dense column-major (rows, NX + NU) matrices: d/d(x, u) of the node's inputs.
+
+    * ``z``: (x_s, dx_s, u[, par]) -> (z, dz): the features at the stage point, dz = dphi/d(x, u)
+    * ``k``: (x_s, dx_s, u, y, dy[, par]) -> (k, dk): k = f(x_s, u) + output map of y, its tangent
+    * ``f``: (x_s, u, y[, par]) -> k, the same without tangents (the node's value)"""
+
+    z: ca.Function
+    k: ca.Function
+    f: ca.Function
 
 
 def constraint_functions(cfg: Config, prefix: str):
@@ -144,7 +167,7 @@ def constraint_function(cfg: Config, prefix: str) -> ca.Function | None:
 
 
 def stage_functions(
-    cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None, stages: bool = False
+    cfg: Config, layout: SlotLayout, prefix: str, exact: Callable | None = None, stage_points: bool = False
 ) -> StageFunctions:
     """Per-node CasADi functions, named ``<prefix>_dyn``, ``<prefix>_lin``, ``<prefix>_feat``.
 
@@ -152,7 +175,7 @@ def stage_functions(
     in every RK4 stage and there are no slots; otherwise the Taylor model of ``layout``.  With
     run-time parameters (``cfg.npar > 0``) every function takes the parameter vector ``par`` last.
 
-    ``stages`` (the "c-exact" backend, an order-1 ``layout``): ``lin`` takes one slot vector per RK4 stage,
+    ``stage_points`` (the "c-exact" backend, an order-1 ``layout``): ``lin`` takes one slot vector per RK4 stage,
     each the network's value and Jacobian at that stage's own point (``zstage`` gives the points' network
     inputs, stage by stage); an order-1 Taylor model evaluated at its expansion point is the network's value,
     and its derivative the network's Jacobian, so x_next, A and B are the exact network's.  ``dyn`` keeps one
@@ -190,7 +213,7 @@ def stage_functions(
     else:
         feat = ca.Function(f"{prefix}_feat", [x, u, *extra], [ca.SX.zeros(1, 1)], ["x", "u", *extra_names], ["z"])
     zstage: tuple[ca.Function, ...] = ()
-    if stages:
+    if stage_points:
         if layout.order != 1:
             raise ValueError("the stage-point backend takes an order-1 slot layout")
         ps = [p] + [ca.SX.sym(f"p{i}", layout.nslot) for i in (2, 3, 4)]
@@ -218,7 +241,51 @@ def stage_functions(
             for i in (1, 2, 3)
         )
     con, con_hess = constraint_functions(cfg, prefix)
-    return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess, zstage=zstage)
+    stages = stage_pieces(cfg, layout, prefix) if exact is None and layout.order in STAGE_LOOP_ORDERS else None
+    return StageFunctions(dyn, lin, feat, layout, npar=npar, con=con, con_hess=con_hess, stages=stages, zstage=zstage)
+
+
+def stage_pieces(cfg: Config, layout: SlotLayout, prefix: str) -> StagePieces:
+    """The :class:`StagePieces` of ``cfg``'s node, named ``<prefix>_stage_z``, ``_stage_k``, ``_stage_f``
+    (run-time parameters, if any, last)."""
+    NX, NU = cfg.nx, cfg.nu
+    xs = ca.SX.sym("x", NX)
+    dxs = ca.SX.sym("dx", NX, NX + NU)
+    u = ca.SX.sym("u", NU)
+    y = ca.SX.sym("y", layout.n_out)
+    dy = ca.SX.sym("dy", layout.n_out, NX + NU)
+    par = ca.SX.sym("par", cfg.npar) if cfg.npar else None
+    extra, extra_names = ([par], ["par"]) if cfg.npar else ([], [])
+
+    def tangent(e, ins):  # d e / d(x, u) through the stage point: sum of jacobian(e, a) @ da
+        d = ca.mtimes(ca.jacobian(e, xs), dxs)
+        du = ca.jacobian(e, u)
+        d = ca.horzcat(d[:, :NX], d[:, NX:] + du)
+        for a, da in ins:
+            d = d + ca.mtimes(ca.jacobian(e, a), da)
+        return d
+
+    z = features(xs, u, cfg.residual, cfg, parameter_dict(cfg, par))
+    k = continuous_dynamics(cfg, lambda _z: y, par)(xs, u)
+    opts = {"cse": True}
+    fz = ca.Function(
+        f"{prefix}_stage_z",
+        [xs, dxs, u, *extra],
+        [z, tangent(z, [])],
+        ["x", "dx", "u", *extra_names],
+        ["z", "dz"],
+        opts,
+    )
+    fk = ca.Function(
+        f"{prefix}_stage_k",
+        [xs, dxs, u, y, dy, *extra],
+        [k, tangent(k, [(y, dy)])],
+        ["x", "dx", "u", "y", "dy", *extra_names],
+        ["k", "dk"],
+        opts,
+    )
+    ff = ca.Function(f"{prefix}_stage_f", [xs, u, y, *extra], [k], ["x", "u", "y", *extra_names], ["k"], opts)
+    return StagePieces(fz, fk, ff)
 
 
 def feature_function(cfg: Config) -> ca.Function:
