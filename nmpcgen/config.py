@@ -450,9 +450,10 @@ class QpConfig:
     DENSE_MAX_N = 4
     #: The shortest horizon for which presolve = "auto" is on.
     PRESOLVE_MIN_N = 40
-    #: The shortest horizon for which solver = "auto" takes riccati for hard constraint rows (there the
-    #: dense solver is about 10x slower, and at N = 80 not exact with rows).
-    RICCATI_ROWS_MIN_N = 40
+    #: The shortest horizon for which solver = "auto" takes riccati for hard constraint rows: measured,
+    #: the dense solver is not exact with rows at N = 80 and exact at N = 40, where it was also the
+    #: faster of the two (a tilt and a speed limit on the 7 m/s circle: 5.0 against 6.2 ms a step).
+    RICCATI_ROWS_MIN_N = 80
 
     def __post_init__(self):
         if self.solver not in QP_SOLVERS:

@@ -1000,7 +1000,7 @@ def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
     }
 
 
-def _general_solvers(gen_dir, cases, solver="auto", expect="dense"):
+def _general_solvers(gen_dir, cases, solver="auto"):
     limit_blas_threads(1)
     out = []
     for name, N, cons, rb in cases:
@@ -1011,7 +1011,7 @@ def _general_solvers(gen_dir, cases, solver="auto", expect="dense"):
             qp=QpConfig(max_iter=MAX_ITER, solver=solver),
             constraints=cons,
         )
-        assert qp_solver_of(cfg) == (expect if solver == "auto" else solver)
+        assert qp_solver_of(cfg) == ("dense" if solver == "auto" else solver)
         out.append((cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / name)), GeneralReferenceQP(cfg)))
     return out
 
@@ -1029,7 +1029,7 @@ def test_feedback_step_matches_sparse_qp_general_rows(general_solvers):
     _check_general(general_solvers, 60, 150, 50, 10)
 
 
-#: Hard constraint rows on the riccati solver: asked for at N = 10, auto's choice at N = 40.
+#: Hard constraint rows on the riccati solver (asked for) at N = 10 and 40.
 RICCATI_ROW_CASES = [
     (
         "qpr10",
@@ -1046,11 +1046,9 @@ RICCATI_ROW_LONG = [("qpr40", 40, [{"kind": "state", "states": ["pz"], "min": -1
 
 
 def test_riccati_steps_match_sparse_qp_hard_rows(gen_dir):
-    """The riccati solver with hard rows (tilt, speed, floor, rate bounds) at N = 10 and, auto's
-    choice, a floor and rate bounds at N = 40: the same check, the same tolerances."""
-    solvers = _general_solvers(gen_dir, RICCATI_ROW_CASES, solver="riccati") + _general_solvers(
-        gen_dir, RICCATI_ROW_LONG, expect="riccati"
-    )
+    """The riccati solver with hard rows (tilt, speed, floor, rate bounds) at N = 10 and a floor and
+    rate bounds at N = 40: the same check, the same tolerances."""
+    solvers = _general_solvers(gen_dir, RICCATI_ROW_CASES + RICCATI_ROW_LONG, solver="riccati")
     _check_general(solvers, 24, 30, 20, 0)
 
 
