@@ -43,8 +43,10 @@ RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 #: The QP solver's templates (``qp.solver``): rendered into the same {name}_qp.h/.c.
 QP_TEMPLATES = {"dense": {}, "riccati": {"qp.h.j2": "riccati.h.j2", "qp.c.j2": "riccati.c.j2"}}
 #: Changes of the Riccati solver's base working set (released or added input bounds) that it
-#: absorbs through its Schur complement before it refactorises the base.
-RICCATI_REFACTOR = 8
+#: absorbs through its Schur complement before it refactorises the base.  16: on the recorded 7 m/s
+#: circle at N = 80 (C profile program, 3 interleaved rounds) the median step took 0.97x and its 75th
+#: percentile 0.92x of 8's, 4 took 1.28x; 32 was no better at the median; N = 20 the same for all.
+RICCATI_REFACTOR = 16
 
 
 def qp_solver_of(cfg: Config) -> str:
@@ -209,9 +211,38 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+#: Unrolled Riccati products over the structural nonzeros of A and B up to this many nonzeros (the
+#: code grows with them); above it the generic register-blocked loops.
+RICCATI_PATTERN_MAX_NNZ = 600
+
+
+def jacobian_pattern(lin, stage_loop: bool) -> dict:
+    """The structural nonzeros of the stage function's A and B (``a_cols[j]``: the rows of column j),
+    for the Riccati solver's unrolled products, or ``None`` each where the generic loops serve: a
+    larger model, or the order-2 stage loop, whose C computes A and B as dense products (its zeros
+    are not written as literals)."""
+    out = {"a_cols": None, "b_cols": None, "a_nnz": 0, "b_nnz": 0}
+    if stage_loop:
+        return out
+    cols = {}
+    for name in ("A", "B"):
+        sp = lin.sparsity_out(name)
+        ci, row = sp.colind(), sp.row()
+        cols[name] = [list(row[ci[j] : ci[j + 1]]) for j in range(sp.size2())]
+    nnz = sum(len(c) for c in cols["A"]) + sum(len(c) for c in cols["B"])
+    if nnz > RICCATI_PATTERN_MAX_NNZ:
+        return out
+    return {
+        "a_cols": cols["A"],
+        "b_cols": cols["B"],
+        "a_nnz": sum(map(len, cols["A"])),
+        "b_nnz": sum(map(len, cols["B"])),
+    }
+
+
 def _casadi_source(
     cfg: Config, layout: SlotLayout, exact=None, stage_points: bool = False
-) -> tuple[str, str, list[str]]:
+) -> tuple[str, str, list[str], dict]:
     p = cfg.name
     sf = stage_functions(cfg, layout, p, exact=exact, stage_points=stage_points)
     lin_doc = (
@@ -264,7 +295,7 @@ def _casadi_source(
     ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
     head = render_template("casadi.h.j2", prototypes=protos, **ctx)
     body = render_template("casadi.c.j2", definitions=defs, **ctx)
-    return head, body, list(protos)
+    return head, body, list(protos), jacobian_pattern(sf.lin, sf.stages is not None)
 
 
 def _stage_loop(cfg: Config, layout: SlotLayout, p: str, dyn_proto: str, lin_proto: str) -> str:
@@ -427,8 +458,9 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         has_model=bool(layout.order),
         deploy=check_flight_context(),  # the runner's reference flight
     )
-    h, c, casadi_protos = _casadi_source(cfg, layout, exact, stage_points=desc.stage_points)
+    h, c, casadi_protos, pattern = _casadi_source(cfg, layout, exact, stage_points=desc.stage_points)
     ctx["casadi_prototypes"] = [pr.replace("restrict ", "") for pr in casadi_protos]
+    ctx.update(pattern)
     env = environment()
     files: dict[str, bytes] = {}
     runner = RUNNERS["torch" if ctx["torch_net"] else "c" if desc.slots_in_c else "none"]
