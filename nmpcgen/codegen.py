@@ -340,6 +340,9 @@ def robust_context(cfg: Config) -> dict:
         else None,
         approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
         approach_r0=_fmt(rb.approach_radius),
+        replan_tilt=[_fmt((1.0 - math.cos(math.radians(a))) / 2.0) for a in rb.replan_tilt]
+        if rb.replan_tilt is not None and cfg.spec.quaternion is not None
+        else None,
         tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
         if rb.tilt_max > 0 and cfg.spec.quaternion is not None
         else None,

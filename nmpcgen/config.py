@@ -511,6 +511,11 @@ class RobustConfig:
       * k dt`` of the iterate's first position (the waypoint becomes a point moving towards it at
       ``approach_speed``) and its velocity reference gains ``approach_speed`` towards the target;
       a reference closer than that is left alone.  0 turns it off.
+    * ``replan_tilt`` = [upright, astray] degrees: when, after ``feedback``, the vehicle is tilted less
+      than ``upright`` and the plan tilts some node beyond ``astray`` where the reference at that node
+      is tilted less than ``upright``, the RTI iterate has settled in a plan that flips the vehicle
+      (a local minimum left over from a recovery): the iterate restarts from the measured state with
+      the rest input, as after a reset.  None (TOML: ``[]``) turns it off.
     """
 
     #: "double_cover": the error against the nearer of q_ref, -q_ref; "components": plain difference
@@ -524,6 +529,7 @@ class RobustConfig:
     tilt_weight: float = 30000.0  # weight of the soft tilt limit's penalty
     approach_speed: float = 4.0  # [m/s] a far waypoint is approached at this speed; 0: off
     approach_radius: float = 0.5  # [m] the tracking error node 0 is asked to close at most
+    replan_tilt: tuple | None = (45.0, 80.0)  # [deg] upright, astray: a plan that flips an upright vehicle restarts
 
     def __post_init__(self):
         p = "robust"
@@ -538,6 +544,17 @@ class RobustConfig:
                     f"{p}.attitude_first: expected [start, end] degrees with start < end, got {list(af)!r}"
                 )
             object.__setattr__(self, "attitude_first", af)
+        if self.replan_tilt is not None:
+            if isinstance(self.replan_tilt, (list, tuple)) and len(self.replan_tilt) == 0:
+                object.__setattr__(self, "replan_tilt", None)
+            else:
+                rt = _vector(self.replan_tilt, f"{p}.replan_tilt", 2, lo=0, hi=180)
+                if not 0 < rt[0] < rt[1]:
+                    raise ConfigError(
+                        f"{p}.replan_tilt: expected [upright, astray] degrees with 0 < upright < astray, "
+                        f"or [] (off), got {list(rt)!r}"
+                    )
+                object.__setattr__(self, "replan_tilt", rt)
         if self.attitude_error not in ("double_cover", "components"):
             raise ConfigError(
                 f"{p}.attitude_error: expected 'double_cover' or 'components', got {self.attitude_error!r}"

@@ -656,7 +656,8 @@ class Solver:
     @_exclusive
     def info(self) -> dict:
         """Status and QP statistics of the last feedback: ``{"status", "status_name",
-        "qp_iterations", "n_active"}``; of the last :meth:`solve`: ``"sqp_iterations"``, ``"step"``
+        "qp_iterations", "n_active"}`` (``qp_iterations``: the active-set iterations of feedback's QP;
+        with ``[qp] presolve`` those that ``prepare`` ran for the predicted state are not counted); of the last :meth:`solve`: ``"sqp_iterations"``, ``"step"``
         (the largest component of its last full step) and ``"alpha"`` (the step length taken)."""
         self._fn("get_info")(self._s, self._info)
         return {

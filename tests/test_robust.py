@@ -105,6 +105,8 @@ def test_clamp_tilt_penalty_and_approach_reach_ipopt(tmp_path):
         ({"tilt_max": 200}, "robust.tilt_max"),
         ({"jump_iterations": 1.5}, "robust.jump_iterations"),
         ({"approach_sped": 3}, "robust.approach_sped"),
+        ({"replan_tilt": [80, 45]}, "robust.replan_tilt"),
+        ({"replan_tilt": [45]}, "robust.replan_tilt"),
     ],
 )
 def test_robust_table_errors_name_the_field(table, match):
@@ -115,6 +117,54 @@ def test_robust_table_errors_name_the_field(table, match):
 def test_shipped_config_sets_the_safeguards():
     cfg = load_config(ROOT / "configs" / "quad_paper.toml")
     assert cfg.robust.attitude_error == "double_cover" and cfg.robust.position_clamp > 0
+    assert cfg.robust.replan_tilt == (45.0, 80.0)
+    assert from_dict({"robust": {"replan_tilt": []}}).robust.replan_tilt is None  # TOML's way to turn it off
+
+
+def test_replan_tilt_drops_a_plan_that_flips_an_upright_vehicle(tmp_path):
+    """An upright vehicle asked to hover, its plan tilted 120 deg about x at nodes 4..7: after one
+    feedback the iterate restarts from x0 with the rest input ([robust] replan_tilt); with the
+    safeguard off the step's plan keeps tilting beyond 80 deg."""
+    x0 = hover_state(p=(0.0, 0.0, 1.0))
+    on = Config(name="replanon")
+    off = on.replace(name="replanoff", robust=dataclasses.replace(on.robust, replan_tilt=None))
+    yref = constant_reference(on, (0.0, 0.0, 1.0))
+    out = {}
+    for cfg in (on, off):
+        s = _solver(tmp_path, cfg)
+        s.reset(x0)
+        X, U = s.iterate()
+        for k in range(4, 8):
+            X[k, 3:7] = (math.cos(math.radians(60.0)), math.sin(math.radians(60.0)), 0.0, 0.0)
+        s.set_iterate(X, U)
+        s.set_reference(yref)
+        s.prepare()
+        u = s.feedback(x0)
+        assert s.last_status == 0 and np.all(np.isfinite(u))
+        out[cfg.name] = s.iterate()
+    Xon, Uon = out["replanon"]
+    assert np.array_equal(Xon, np.tile(x0, (on.ocp.N + 1, 1)))  # restarted from x0 ...
+    assert np.allclose(Uon, Uon[0]) and np.all(Uon[0] > 0)  # ... with the rest input at every node
+    Xoff, _ = out["replanoff"]
+    assert robust.tilt_deg(Xoff).max() > 80.0  # the plan it dropped
+
+
+def test_upside_down_start_recovers_from_perturbed_starts(tmp_path):
+    """tilt_180 (upside down at rest, hover asked for) from starts perturbed by 1e-9: without
+    [robust] replan_tilt one of eight (seed 6 on this machine) recovered to upright, then settled
+    in a plan that tilts to the 85 deg soft limit with the thrust near zero, and fell 15 m; with it
+    all eight recover."""
+    cfg = load_config(ROOT / "configs" / "quad_paper.toml")
+    solver = _solver(tmp_path, cfg.replace(name="flip8"))
+    case = robust.cases(names=["tilt_180"])[0]
+    lost = []
+    for seed in range(8):
+        x0 = case.x0 + 1e-9 * np.random.default_rng(seed).standard_normal(case.x0.size)
+        r = robust.fly_case(solver, cfg, dataclasses.replace(case, x0=x0))
+        print(f"\n  seed {seed}: " + robust.line(r))
+        if not r.success or r.bad_commands:
+            lost.append((seed, r.reason))
+    assert not lost, lost
 
 
 # --------------------------------------------------------------------------------------------

@@ -862,7 +862,8 @@ CONSTRAINT_TARGET = 2.0  # constrained RTI step / unconstrained RTI step, same r
 
 def _best_of_rounds(variants: dict, problems: Problems, work: Path, rounds: int) -> dict:
     """{key: (artefact, cfg)} timed by the C profile program on the same problems, taking turns for
-    ``rounds`` rounds: per key the profile of its best round (smallest prepare + feedback, ``step_us``)."""
+    ``rounds`` rounds: per key the profile of its best round (smallest median whole step, ``step_us``: the
+    median over the problems of prepare + feedback, not the sum of the two medians)."""
     best = dict.fromkeys(variants)
     for _ in range(rounds):
         for key, (art, cfg) in variants.items():
@@ -870,9 +871,8 @@ def _best_of_rounds(variants: dict, problems: Problems, work: Path, rounds: int)
             prof = profile_step(art, cfg.name, problems, work / f"prof_{cfg.name}", callgrind=False)
             if prof is None:
                 raise RuntimeError(f"bench: the profile program of {cfg.name} failed")
-            step = prof["prepare_us"] + prof["feedback_us"]
-            if best[key] is None or step < best[key]["step_us"]:
-                best[key] = dict(prof, step_us=step)
+            if best[key] is None or prof["step_us"] < best[key]["step_us"]:
+                best[key] = prof
     return best
 
 
@@ -1222,8 +1222,8 @@ def render_markdown(report: dict) -> str:
             "",
             "Nominal solver with a 30° tilt limit, a 6 m/s speed limit and two soft spheres (radius 0.6 m, "
             "l1 = 1000, l2 = 10) on the circle: 4 rows a node. Both solvers replay the same problems (the "
-            "circle flown with the constrained one) in the C profile program, taking turns; step = median "
-            "prepare + median feedback, best of the rounds.",
+            "circle flown with the constrained one) in the C profile program, taking turns; step = the median "
+            "over the problems of prepare + feedback (prepare and feedback: their own medians), best of the rounds.",
             "",
             *constraints_table(report["constraints"]),
         ]
@@ -1233,7 +1233,9 @@ def render_markdown(report: dict) -> str:
             "## Pre-solve",
             "",
             'The Riccati solver with `qp.presolve` off and on (`"auto"` is on from N = 40) on the same '
-            "recorded circle problems in the C profile program, taking turns; medians, best of the rounds. "
+            "recorded circle problems in the C profile program, taking turns; medians (step: of prepare + "
+            "feedback per problem, which is not the sum of the two medians: the work moves between them), "
+            "best of the rounds. "
             "With it prepare solves for node 0 of the iterate (dx0 = 0) when the last QP changed its working "
             "set, and feedback starts from that working set.",
             "",

@@ -538,6 +538,7 @@ PLAIN = dict(
     position_clamp=0.0,
     jump_iterations=0,
     attitude_first=None,
+    replan_tilt=None,
     tilt_max=0.0,
     approach_speed=0.0,
     lm=0.0,
