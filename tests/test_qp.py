@@ -1159,6 +1159,38 @@ def test_qp_solver_choice_and_errors():
 
 
 # ---------------------------------------------------------------------------------------------
+# The Riccati factorisation over the structural nonzeros of A and B
+def test_riccati_products_follow_the_stage_function_pattern(tmp_path):
+    """The quadrotor's A has 88 structural nonzeros of 169 (identity in position, no velocity in
+    attitude): the generated factorisation multiplies over exactly those, read from the CasADi
+    stage function; every entry outside them is an exact zero of the stage function's C, at random
+    points."""
+    import casadi as ca
+
+    from nmpcgen.codegen import jacobian_pattern
+    from nmpcgen.layout import SlotLayout
+    from nmpcgen.ocp import stage_functions
+
+    cfg = Config(name="pat", ocp=OcpConfig(N=12))
+    sf = stage_functions(cfg, SlotLayout.none(), "pat")
+    pat = jacobian_pattern(sf.lin, stage_loop=False)
+    assert pat["a_nnz"] == 88 and pat["b_nnz"] == 52
+    assert jacobian_pattern(sf.lin, stage_loop=True)["a_cols"] is None  # the order-2 stage loop: generic
+    art = nmpcgen.generate(cfg, out_dir=tmp_path / "pat")
+    src = " ".join((art / "pat_qp.c").read_text().split())
+    assert "nonzeros of A (88 of 169) and B (52 of 52)" in src and "#define mm_a_lower mm_a" not in src
+    rng = np.random.default_rng(3)
+    mask = np.zeros((13, 13), bool)
+    for j, rows in enumerate(pat["a_cols"]):
+        mask[rows, j] = True
+    for _ in range(5):
+        x = rng.standard_normal(13)
+        x[3:7] /= np.linalg.norm(x[3:7])
+        A = np.array(ca.DM(sf.lin(x, rng.uniform(0, 1, 4), 0)[1]))
+        assert np.all(A[~mask] == 0.0) and np.count_nonzero(A[mask]) > 60
+
+
+# ---------------------------------------------------------------------------------------------
 # qp.presolve: prepare solves for the predicted state
 def test_presolve_choice():
     assert not QpConfig().presolve_for(QpConfig.PRESOLVE_MIN_N - 1, "riccati")  # auto: short horizons off
