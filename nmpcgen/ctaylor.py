@@ -103,10 +103,13 @@ def _pad(n: int, q: int) -> int:
     return -(-n // q) * q
 
 
-def _narrow(n_out: int, pq: int) -> bool:
+def _narrow(n_out: int, pq: int, n_in: int) -> bool:
     """A layer this narrow (the output layer, typically) gets a kernel of its own: padded to a whole vector and
-    put through the register blocks, most of its products would be zeros."""
-    return 2 * n_out <= pq
+    put through the register blocks, most of its products would be zeros.  Unless its input is narrow too:
+    the kernel's sums end in a reduction across a vector per output and row, which below two vectors of
+    inputs costs more than the zeros (c-exact, 3-16-16-3 MLP: 4.6k instructions more of 107k a step; from
+    32 float inputs on the narrow kernel is as fast or faster, 3-64-64-64-64-3 by 2 %: callgrind counts)."""
+    return 2 * n_out <= pq and n_in >= 2 * pq
 
 
 def precision(model) -> str:
@@ -152,7 +155,7 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         pw = _pad(no, PQ)
         bp = np.zeros(pw)
         bp[:no] = b
-        narrow = li > 0 and _narrow(no, PQ)
+        narrow = li > 0 and _narrow(no, PQ, ni)
         if not narrow:
             Wt = np.zeros((ni, pw))
             Wt[:, :no] = W.T

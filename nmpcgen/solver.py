@@ -115,7 +115,12 @@ def check_module(lib, ffi, man: dict, art_dir) -> None:
             )
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _as_array(value, shape, name: str) -> np.ndarray:
+    if type(value) is np.ndarray and value.dtype is _F64 and value.shape == shape and value.flags.c_contiguous:
+        return value  # the common case, in a few attribute reads
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -132,6 +137,22 @@ class UnlistedFilesWarning(UserWarning):
     """The artefact folder holds files its manifest does not list (``Solver.unlisted``)."""
 
 
+_get_ident = threading.get_ident
+
+
+class _Functions(dict):
+    """The C functions of one solver by short name (``"prepare"`` -> ``<name>_nmpc_prepare``), looked up in
+    the cffi module once: an attribute lookup of a formatted name on every call cost 0.2 µs, a few per step."""
+
+    def __init__(self, lib, name: str):
+        super().__init__()
+        self.lib, self.prefix = lib, f"{name}_nmpc_"
+
+    def __missing__(self, short: str):
+        fn = self[short] = getattr(self.lib, self.prefix + short)
+        return fn
+
+
 def _exclusive(method):
     """One thread at a time per solver: a call while another thread is inside a method of the same
     solver raises :class:`ConcurrentUseError` instead of letting two threads share the C workspace
@@ -140,21 +161,17 @@ def _exclusive(method):
 
     @functools.wraps(method)
     def guarded(self, *args, **kwargs):
-        me = threading.get_ident()
-        if self._owner == me:
-            return method(self, *args, **kwargs)
-        if not self._busy.acquire(blocking=False):
+        busy = self._busy  # an RLock: the thread inside a call may enter again, another may not
+        if not busy.acquire(False):
             raise ConcurrentUseError(
-                f"solver {self.name!r}: {method.__name__}() called from thread {me} while "
+                f"solver {self.name!r}: {method.__name__}() called from thread {_get_ident()} while "
                 f"another thread is inside a call of the same solver; one Solver serves "
                 f"one thread at a time (load one solver per thread, or serialise the calls)"
             )
-        self._owner = me
         try:
             return method(self, *args, **kwargs)
         finally:
-            self._owner = None
-            self._busy.release()
+            busy.release()
 
     return guarded
 
@@ -178,8 +195,6 @@ class Solver:
     another thread's call on the same solver raises :class:`~nmpcgen.errors.ConcurrentUseError`
     (nothing is computed).  Separate solvers, even of one artefact, run in parallel."""
 
-    _owner = None
-
     def __init__(
         self,
         art_dir,
@@ -191,7 +206,7 @@ class Solver:
         warmup: bool = True,
     ):
         device = check_device(device)
-        self._busy = threading.Lock()
+        self._busy = threading.RLock()
         self.dir = Path(art_dir)
         man = verify_artefact(self.dir) if verify else read_manifest(self.dir)
         self.manifest = man
@@ -212,7 +227,7 @@ class Solver:
             import warnings
 
             warnings.warn(f"{self.dir}: {describe_unlisted(self.unlisted)}", UnlistedFilesWarning, stacklevel=3)
-        self._fn = lambda n: getattr(self.lib, f"{self.name}_nmpc_{n}")  # noqa: E731
+        self._fn = _Functions(self.lib, self.name).__getitem__
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
         self._check(self._fn("create")(pp), "create")
         self._s = self.ffi.gc(pp[0], self._fn("free"))
@@ -554,7 +569,9 @@ class Solver:
         were in (``prepare_start`` ran inside it) and ``prepare_us`` that of ``prepare_finish``."""
         if not self.overlap:
             t0 = time.perf_counter_ns()
-            self.update_slots()
+            if self.linearizer is not None:  # update_slots, inside this call's guard
+                self._fn("features")(self._s, self._zp)
+                self.linearizer(self._z, out=self.slots)
             t1 = time.perf_counter_ns()
             st = self._fn("prepare")(self._s)
             t2 = time.perf_counter_ns()
@@ -610,7 +627,10 @@ class Solver:
     def feedback(self, x0) -> np.ndarray:
         """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
         raise_on_error=False, returns the fallback command and sets ``last_status``)."""
-        self._x0[:] = _as_array(x0, (self.nx,), "x0")
+        if type(x0) is np.ndarray and x0.dtype is _F64 and x0.shape == self._x0.shape:
+            self._x0[:] = x0  # the common case, in a few attribute reads: feedback is on the latency path
+        else:
+            self._x0[:] = _as_array(x0, (self.nx,), "x0")
         t0 = time.perf_counter_ns()
         st = self._fn("feedback")(self._s, self._x0p, self._u0p)
         self.timings["feedback_us"] = (time.perf_counter_ns() - t0) * _NS
