@@ -364,6 +364,21 @@ def test_c_exact_targets():
     assert vs["N-3-32"]["measured"] == pytest.approx(60 / 280) and vs["N-3-32"]["ok"] is False
     assert vs["N-4-64"]["measured"] == pytest.approx(0.25) and vs["N-4-64"]["ok"] is False
     assert vs["N-5-128"]["ok"] is None and vs["N-5-128"]["measured"] is None
+    # on the double integrator, at every size the casadi backend builds (there the naive is the casadi backend)
+    di = [
+        _fake(DI, "2x16", "c-exact", 387, 20.0, round_step_us=[20.0, 21.0]),
+        _fake(DI, "2x16", "naive", 387, 60.0, "casadi-backend", round_step_us=[60.0, 70.0]),
+        _fake(DI, "5x16", "c-exact", 1203, 30.0),
+        _fake(DI, "5x16", "naive", 1203, 200.0, "casadi-backend"),
+        _fake(DI, "2x128", "c-exact", 17411, 80.0),
+        _fake(DI, "2x128", "naive", 17411, 700.0, "mx-codegen"),
+    ]
+    t = {x["target"]: x for x in scaling_report.target_checks(recs + di, {"mm_rate_gflops": 100.0})}
+    vs = {k.split(" ")[0]: v for k, v in t.items() if "c-exact median full step / the casadi backend's" in k}
+    assert sorted(vs) == ["2x16", "5x16"]  # 2x128: the casadi backend refuses it
+    assert vs["2x16"]["measured"] == pytest.approx(1 / 3) and vs["2x16"]["ok"] is False
+    assert "0.333 / 0.300" in vs["2x16"]["note"]
+    assert vs["5x16"]["measured"] == pytest.approx(0.15) and vs["5x16"]["ok"] is True
     recs[1] = dict(recs[1], network_c_us=30.0)
     t = {x["target"]: x for x in scaling_report.target_checks(recs, {"mm_rate_gflops": 100.0})}
     assert t["N-3-32 (quadrotor): c-exact network phase / c-taylor's"]["ok"] is False

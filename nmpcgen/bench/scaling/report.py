@@ -149,7 +149,8 @@ def target_checks(records, meta) -> list[dict]:
 
 def _c_exact_targets(records, add) -> None:
     """c-exact's targets: its network phase against c-taylor's (N-3-32, quadrotor), its step against c-taylor's
-    (N-3-32) and against the exact-network naive's at every quadrotor size (Table III)."""
+    (N-3-32) and against the exact-network naive's at every quadrotor size (Table III) and at every
+    double-integrator size the casadi backend builds."""
     QUAD = "quadrotor"
     ok = lambda r: r is not None and r["status"] == "ok"  # noqa: E731
     ce, ct = find(records, "N-3-32", "c-exact", plant=QUAD), find(records, "N-3-32", "c-taylor", plant=QUAD)
@@ -198,6 +199,23 @@ def _c_exact_targets(records, add) -> None:
             )
         else:
             add(label, None, f"<= {lim:g}x", None, "naive not measured")
+    # the casadi backend builds only the small double-integrator networks: there its step is the naive's
+    DI = "double_integrator"
+    for m in _model_names(records, DI):
+        ce, nv = find(records, m, "c-exact", plant=DI), find(records, m, "naive", plant=DI)
+        if not ok(ce) or not ok(nv) or nv["variant"] != "casadi-backend":
+            continue
+        v = ce["step_us"] / nv["step_us"]
+        note = f"{ce['step_us']:.1f} µs against {nv['step_us']:.1f} µs (casadi backend)"
+        if ce.get("round_step_us") and nv.get("round_step_us"):
+            note += "; rounds " + " / ".join(f"{a / b:.3f}" for a, b in zip(ce["round_step_us"], nv["round_step_us"]))
+        add(
+            f"{m} (double integrator): c-exact median full step / the casadi backend's",
+            v,
+            f"<= {lim:g}x",
+            v <= lim,
+            note,
+        )
 
 
 def largest_at(records, rates=(50.0, 100.0), plant: str = "double_integrator") -> dict:
