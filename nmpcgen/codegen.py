@@ -343,6 +343,7 @@ def robust_context(cfg: Config) -> dict:
         replan_tilt=[_fmt((1.0 - math.cos(math.radians(a))) / 2.0) for a in rb.replan_tilt]
         if rb.replan_tilt is not None and cfg.spec.quaternion is not None
         else None,
+        replan_steps=rb.replan_steps,
         tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
         if rb.tilt_max > 0 and cfg.spec.quaternion is not None
         else None,

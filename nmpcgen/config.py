@@ -513,9 +513,10 @@ class RobustConfig:
       a reference closer than that is left alone.  0 turns it off.
     * ``replan_tilt`` = [upright, astray] degrees: when, after ``feedback``, the vehicle is tilted less
       than ``upright`` and the plan tilts some node beyond ``astray`` where the reference at that node
-      is tilted less than ``upright``, the RTI iterate has settled in a plan that flips the vehicle
-      (a local minimum left over from a recovery): the iterate restarts from the measured state with
-      the rest input, as after a reset.  None (TOML: ``[]``) turns it off.
+      is tilted less than ``upright``, for ``replan_steps`` feedback calls in a row, the RTI iterate has
+      settled in a plan that flips the vehicle (a local minimum left over from a recovery): the iterate
+      restarts from the measured state with the rest input, as after a reset.  None (TOML: ``[]``)
+      turns it off.
     """
 
     #: "double_cover": the error against the nearer of q_ref, -q_ref; "components": plain difference
@@ -530,6 +531,7 @@ class RobustConfig:
     approach_speed: float = 4.0  # [m/s] a far waypoint is approached at this speed; 0: off
     approach_radius: float = 0.5  # [m] the tracking error node 0 is asked to close at most
     replan_tilt: tuple | None = (45.0, 80.0)  # [deg] upright, astray: a plan that flips an upright vehicle restarts
+    replan_steps: int = 25  # ... once it has been astray this many feedback calls in a row
 
     def __post_init__(self):
         p = "robust"
@@ -555,6 +557,9 @@ class RobustConfig:
                         f"or [] (off), got {list(rt)!r}"
                     )
                 object.__setattr__(self, "replan_tilt", rt)
+        object.__setattr__(
+            self, "replan_steps", _number(self.replan_steps, f"{p}.replan_steps", lo=1, hi=100000, integer=True)
+        )
         if self.attitude_error not in ("double_cover", "components"):
             raise ConfigError(
                 f"{p}.attitude_error: expected 'double_cover' or 'components', got {self.attitude_error!r}"

@@ -107,6 +107,7 @@ def test_clamp_tilt_penalty_and_approach_reach_ipopt(tmp_path):
         ({"approach_sped": 3}, "robust.approach_sped"),
         ({"replan_tilt": [80, 45]}, "robust.replan_tilt"),
         ({"replan_tilt": [45]}, "robust.replan_tilt"),
+        ({"replan_steps": 0}, "robust.replan_steps"),
     ],
 )
 def test_robust_table_errors_name_the_field(table, match):
@@ -122,15 +123,17 @@ def test_shipped_config_sets_the_safeguards():
 
 
 def test_replan_tilt_drops_a_plan_that_flips_an_upright_vehicle(tmp_path):
-    """An upright vehicle asked to hover, its plan tilted 120 deg about x at nodes 4..7: after one
-    feedback the iterate restarts from x0 with the rest input ([robust] replan_tilt); with the
-    safeguard off the step's plan keeps tilting beyond 80 deg."""
+    """An upright vehicle asked to hover, its plan tilted 120 deg about x at nodes 4..7: with
+    replan_steps = 1, after one feedback the iterate restarts from x0 with the rest input ([robust]
+    replan_tilt); with replan_steps = 2 (one astray step is not enough) and with the safeguard off
+    the step's plan keeps tilting beyond 80 deg."""
     x0 = hover_state(p=(0.0, 0.0, 1.0))
-    on = Config(name="replanon")
+    on = Config(name="replanon", robust=RobustConfig(replan_steps=1))
+    two = on.replace(name="replantwo", robust=RobustConfig(replan_steps=2))
     off = on.replace(name="replanoff", robust=dataclasses.replace(on.robust, replan_tilt=None))
     yref = constant_reference(on, (0.0, 0.0, 1.0))
     out = {}
-    for cfg in (on, off):
+    for cfg in (on, two, off):
         s = _solver(tmp_path, cfg)
         s.reset(x0)
         X, U = s.iterate()
@@ -145,8 +148,8 @@ def test_replan_tilt_drops_a_plan_that_flips_an_upright_vehicle(tmp_path):
     Xon, Uon = out["replanon"]
     assert np.array_equal(Xon, np.tile(x0, (on.ocp.N + 1, 1)))  # restarted from x0 ...
     assert np.allclose(Uon, Uon[0]) and np.all(Uon[0] > 0)  # ... with the rest input at every node
-    Xoff, _ = out["replanoff"]
-    assert robust.tilt_deg(Xoff).max() > 80.0  # the plan it dropped
+    for name in ("replantwo", "replanoff"):
+        assert robust.tilt_deg(out[name][0]).max() > 80.0, name  # the plan the first one dropped
 
 
 def test_upside_down_start_recovers_from_perturbed_starts(tmp_path):
