@@ -677,7 +677,8 @@ class Solver:
     def info(self) -> dict:
         """Status and QP statistics of the last feedback: ``{"status", "status_name",
         "qp_iterations", "n_active"}`` (``qp_iterations``: the active-set iterations of feedback's QP;
-        with ``[qp] presolve`` those that ``prepare`` ran for the predicted state are not counted); of the last :meth:`solve`: ``"sqp_iterations"``, ``"step"``
+        with ``[qp] presolve`` those that ``prepare`` ran for the predicted state are not counted) and
+        ``"replans"`` (plans that ``[robust] replan_tilt`` dropped since the last :meth:`reset`); of the last :meth:`solve`: ``"sqp_iterations"``, ``"step"``
         (the largest component of its last full step) and ``"alpha"`` (the step length taken)."""
         self._fn("get_info")(self._s, self._info)
         return {
@@ -688,6 +689,7 @@ class Solver:
             "sqp_iterations": self._info.sqp_iterations if self._sqp_iterations is None else self._sqp_iterations,
             "step": self._info.step,
             "alpha": self._info.alpha,
+            "replans": self._info.replans,
         }
 
     # ---------------------------------------------------------------------------------------

@@ -144,6 +144,7 @@ def test_replan_tilt_drops_a_plan_that_flips_an_upright_vehicle(tmp_path):
         s.prepare()
         u = s.feedback(x0)
         assert s.last_status == 0 and np.all(np.isfinite(u))
+        assert s.info()["replans"] == (1 if cfg is on else 0)
         out[cfg.name] = s.iterate()
     Xon, Uon = out["replanon"]
     assert np.array_equal(Xon, np.tile(x0, (on.ocp.N + 1, 1)))  # restarted from x0 ...
