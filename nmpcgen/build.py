@@ -5,6 +5,10 @@ shell) so that a failed compile raises :class:`BuildError` with the command, the
 the compiler's output.  The module is named after the solver and the hash of every input, so two
 different solvers load side by side in one process and nothing is rebuilt when nothing changed.
 
+Each source is compiled on its own (``-c``), as many at once as the machine has cores, then linked
+with the binding; the CasADi stage functions' file gets its own optimisation flags
+(:data:`STRAIGHT_LINE_FLAGS`).
+
 Only the files the manifest lists are compiled, and not where they lie: their bytes are copied
 into a private folder of the module cache (:func:`cache_dir`; owned by the user, mode 0700) and
 compiled there without any ``-I`` of a folder the artefact controls, so a header placed beside the
@@ -15,6 +19,7 @@ cache, not in the artefact folder, where someone else's prebuilt ``.so`` could w
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import importlib.machinery
@@ -27,6 +32,7 @@ import sys
 import sysconfig
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cffi
@@ -42,6 +48,16 @@ DEFAULT_CFLAGS = ("-O3",)
 MODULE_FP_FLAGS = ("-ffp-contract=off",)
 #: Extra flags for the host build; override with the environment variable NMPCGEN_ARCH_FLAGS.
 DEFAULT_ARCH_FLAGS = ("-march=native",)
+#: The optimisation flags of ``<name>_casadi.c`` in the module when it is straight-line (:func:`straight_line`)
+#: and the compiler is gcc (otherwise DEFAULT_CFLAGS); the environment variable NMPCGEN_CASADI_CFLAGS (e.g.
+#: "-O3") overrides them.  The straight-line file is CasADi's RK4 step and its Jacobian (some 9000 statements
+#: in one function for an order-1 hexa), where gcc -O3 spends most of its time in the register allocator's
+#: hard register assignment (5.9 s of a 10 s hexa compile); at -O1 with the priority colouring allocator it
+#: compiles in 2.4 s, the same bits come out and the step is no slower (benchmarks/results/buildsize.md).
+STRAIGHT_LINE_FLAGS = ("-O1", "-fira-algorithm=priority")
+#: The optimisation flags of the cffi binding's C (argument conversion, no arithmetic of the solver): 1.65 s
+#: at -O3, 0.87 s at -O1 for hexa's 92 KB.
+BINDING_CFLAGS = ("-O1",)
 BUILD_DIR = "_build"
 
 
@@ -54,6 +70,42 @@ def _arch_flags() -> list[str]:
 
 def compiler() -> str:
     return os.environ.get("CC", "gcc")
+
+
+@functools.lru_cache(maxsize=8)
+def _is_gcc(cc: str) -> bool:
+    """``cc`` is gcc (it defines __GNUC__ and not __clang__): it takes :data:`STRAIGHT_LINE_FLAGS`."""
+    try:
+        r = subprocess.run([cc, "-dM", "-E", "-x", "c", os.devnull], capture_output=True, text=True, check=False)
+    except OSError:
+        return False
+    return r.returncode == 0 and "#define __GNUC__ " in r.stdout and "__clang__" not in r.stdout
+
+
+def straight_line(src: str, data: bytes) -> bool:
+    """``src`` holds CasADi's straight-line stage functions: the ``_casadi.c`` file without a loop (an order-2
+    node's RK4 stage loop, templates/casadi_rk4_stages.c.j2, keeps -O3: 1.26x slower prepare at -O1)."""
+    return src.endswith("_casadi.c") and b"for (" not in data
+
+
+def source_flags(name: str, src: str, data: bytes | None = None) -> list[str]:
+    """The compile flags of source ``src`` (content ``data``) of solver ``name`` in the module (besides -fPIC)."""
+    opt = list(DEFAULT_CFLAGS)
+    if src == f"{name}_casadi.c":
+        env = os.environ.get("NMPCGEN_CASADI_CFLAGS")
+        if env is not None:
+            opt = env.split()
+        elif data is not None and straight_line(src, data) and _is_gcc(compiler()):
+            opt = list(STRAIGHT_LINE_FLAGS)
+    return opt + list(MODULE_FP_FLAGS) + _arch_flags()
+
+
+def build_jobs() -> int:
+    """How many sources are compiled at once: the cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def module_name(name: str, digest: str) -> str:
@@ -198,7 +250,9 @@ def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
     art_dir = Path(art_dir)
     flags = list(DEFAULT_CFLAGS) + list(MODULE_FP_FLAGS) + _arch_flags()
     files = _sources(art_dir, name, expected)
-    digest = _digest(files, flags)
+    srcs = artefact_sources(art_dir, name)
+    src_flags = {s: source_flags(name, s, files[s]) for s in srcs}
+    digest = _digest(files, flags + list(BINDING_CFLAGS) + [f"{s}:{' '.join(f)}" for s, f in src_flags.items()])
     mod = module_name(name, digest)
     suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
     cache = cache_dir()
@@ -211,8 +265,7 @@ def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
             (work / f).write_bytes(data)
         ffi = cffi.FFI()
         # the API header and the headers of the functions the module exports besides it (not the QP's)
-        srcs = [f for f in artefact_sources(art_dir, name) if f != f"{name}_qp.c"]
-        cdef, wrapper = _wrapper(name, c_headers(name, srcs)[:-1])
+        cdef, wrapper = _wrapper(name, c_headers(name, [f for f in srcs if f != f"{name}_qp.c"])[:-1])
         ffi.cdef(files[f"{name}_cffi.h"].decode() + cdef)
         ffi.set_source(mod, wrapper)
         csrc = work / f"{mod}.c"
@@ -220,33 +273,36 @@ def build_module(art_dir, name: str, expected: dict | None = None) -> Path:
             ffi.emit_c_code(str(csrc))
         inc = sysconfig.get_paths()["include"]
         tmp = work / (mod + suffix)
-        # quoted includes resolve in the sources' own (private) folder; no -I of the artefact's
-        cmd = [
-            compiler(),
-            "-shared",
-            "-fPIC",
-            *flags,
-            "-fvisibility=default",
-            f"-I{inc}",
-            csrc.name,
-            *artefact_sources(art_dir, name),
-            "-o",
-            tmp.name,
-            "-lm",
-        ]
-        try:
-            res = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=work)
-        except FileNotFoundError:
-            raise BuildError(f"C compiler {compiler()!r} not found (set CC)", cmd) from None
+        # quoted includes resolve in the sources' own (private) folder; no -I of the artefact's; the
+        # biggest sources first, so the last one to finish is a small one
+        binding = [*BINDING_CFLAGS, *MODULE_FP_FLAGS, *_arch_flags(), "-fvisibility=default", f"-I{inc}"]
+        units = [(csrc.name, binding)]
+        units += [(s, src_flags[s]) for s in srcs]
+        units.sort(key=lambda u: -len(files.get(u[0], b"")))
+        cmds = [[compiler(), "-fPIC", *f, "-c", s, "-o", s[:-2] + ".o"] for s, f in units]
+        with ThreadPoolExecutor(max_workers=min(len(cmds), build_jobs())) as pool:
+            results = list(pool.map(lambda c: _run_compiler(c, work), cmds))
+        for cmd, res in zip(cmds, results):
+            if res.returncode != 0:
+                raise BuildError(
+                    f"compiling solver {name!r} failed", cmd, res.returncode, (res.stdout + res.stderr).strip()
+                )
+        cmd = [compiler(), "-shared", "-fPIC", *flags, *(c[-1] for c in cmds), "-o", tmp.name, "-lm"]
+        res = _run_compiler(cmd, work)
         if res.returncode != 0:
-            raise BuildError(
-                f"compiling solver {name!r} failed", cmd, res.returncode, (res.stdout + res.stderr).strip()
-            )
+            raise BuildError(f"linking solver {name!r} failed", cmd, res.returncode, (res.stdout + res.stderr).strip())
         os.replace(tmp, target)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     _prune(cache, target)
     return target
+
+
+def _run_compiler(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=cwd)
+    except FileNotFoundError:
+        raise BuildError(f"C compiler {compiler()!r} not found (set CC)", cmd) from None
 
 
 def import_module(path: Path):

@@ -119,3 +119,73 @@ def test_order2_stage_loop_matches_casadi(kind, tmp_path):
         assert np.allclose(A, rA.ravel(order="F"), rtol=1e-12, atol=1e-12)
         assert np.allclose(B, rB.ravel(order="F"), rtol=1e-12, atol=1e-12)
         assert np.abs(rB).max() > 1e-3 and np.abs(rA - np.eye(cfg.nx)).max() > 1e-3
+
+
+def test_every_shipped_config_emits_under_budget(tmp_path):
+    """Every configs/*.toml with an MLP of its residual sizes (the bench's 2 x 32 tanh) emits at most 500 KB of
+    C (the build-time half of the target is benchmarks/results/buildsize.md's: wall seconds on a shared machine
+    are no test)."""
+    sizes = {}
+    for path in sorted((ROOT / "configs").glob("*.toml")):
+        cfg = load_config(path)
+        model = tmp_path / f"{path.stem}.pt"
+        nets.save(nets.mlp(cfg.residual.n_in, cfg.residual.n_out, 2, 32, seed=0), model)
+        out = nmpcgen.generate(cfg, model, out_dir=tmp_path / path.stem)
+        sizes[path.stem] = sum(f.stat().st_size for f in out.iterdir() if f.suffix in (".c", ".h"))
+    assert len(sizes) >= 5 and max(sizes.values()) <= MAX_C_BYTES, sizes
+
+
+def _compile_cpu_s(cmd, cwd) -> float:
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def test_straight_line_stage_functions_compile_light(tmp_path):
+    """The order-1 hexa's hexa_casadi.c (one straight-line function of some 9000 statements) is compiled for the
+    module with STRAIGHT_LINE_FLAGS: measured in this run against -O3 (the flags of every other source),
+    in CPU seconds of gcc, so the load of the machine cancels out (2.4 s against 5.9 s when this was written)."""
+    from nmpcgen.build import STRAIGHT_LINE_FLAGS, _is_gcc, compiler, source_flags
+
+    if not _is_gcc(compiler()):
+        pytest.skip("the light flags are gcc's")
+    cfg = load_config(ROOT / "configs" / "hexa.toml")
+    assert cfg.residual.order == 1
+    model = tmp_path / "hexa.pt"
+    nets.save(nets.mlp(cfg.residual.n_in, cfg.residual.n_out, 2, 32, seed=0), model)
+    out = nmpcgen.generate(cfg, model, out_dir=tmp_path / "hexa")
+    src = "hexa_casadi.c"
+    light = source_flags("hexa", src, (out / src).read_bytes())
+    assert light[: len(STRAIGHT_LINE_FLAGS)] == list(STRAIGHT_LINE_FLAGS)
+    for other in ("hexa_qp.c", "hexa_nmpc.c"):  # the QP and the RTI driver keep -O3
+        assert source_flags("hexa", other, (out / other).read_bytes())[0] == "-O3"
+    o3 = ["-O3", *light[len(STRAIGHT_LINE_FLAGS) :]]
+    t = {}
+    for label, flags in (("light", light), ("O3", o3)):
+        t[label] = _compile_cpu_s([compiler(), "-fPIC", *flags, "-c", src, "-o", f"{label}.o"], out)
+    assert t["light"] <= 0.6 * t["O3"], t
+
+
+def test_light_flags_only_for_straight_line_gcc(monkeypatch, tmp_path):
+    """The light flags go to a loop-free stage functions' file compiled by gcc; a stage loop (order 2: 1.26x
+    slower at -O1), another compiler (clang defines __GNUC__ too) and every other source keep -O3, and
+    NMPCGEN_CASADI_CFLAGS overrides the stage functions' flags."""
+    from nmpcgen.build import STRAIGHT_LINE_FLAGS, _is_gcc, compiler, source_flags
+
+    line, loop = b"void x_casadi_dyn(void) { w0 = w1 * w2; }\n", b"void f(void) { int i; for (i = 0; i < 3; ++i) ; }\n"
+    monkeypatch.delenv("NMPCGEN_CASADI_CFLAGS", raising=False)
+    if _is_gcc(compiler()):
+        assert source_flags("x", "x_casadi.c", line)[0] == STRAIGHT_LINE_FLAGS[0]
+    assert source_flags("x", "x_casadi.c", loop)[0] == "-O3"
+    assert source_flags("x", "x_nmpc.c", line)[0] == "-O3"
+    fake = tmp_path / "cc"
+    fake.write_text("#!/bin/sh\necho '#define __clang__ 1'\necho '#define __GNUC__ 4'\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    assert source_flags("x", "x_casadi.c", line)[0] == "-O3"
+    monkeypatch.setenv("NMPCGEN_CASADI_CFLAGS", "-O2 -g")
+    assert source_flags("x", "x_casadi.c", loop)[:2] == ["-O2", "-g"]
+    assert source_flags("x", "x_nmpc.c", line)[0] == "-O3"
