@@ -201,7 +201,8 @@ def _c_exact_targets(records, add) -> None:
             add(label, None, f"<= {lim:g}x", None, "naive not measured")
     # the casadi backend builds only the small double-integrator networks: there its step is the naive's
     DI = "double_integrator"
-    for m in _model_names(records, DI):
+    table2 = {n.name for n in NETWORKS if n.plant == DI}  # the benchmark's networks (not a test's tiny ones)
+    for m in (m for m in _model_names(records, DI) if m in table2):
         ce, nv = find(records, m, "c-exact", plant=DI), find(records, m, "naive", plant=DI)
         if not ok(ce) or not ok(nv) or nv["variant"] != "casadi-backend":
             continue
