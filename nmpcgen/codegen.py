@@ -43,10 +43,11 @@ RUNNERS = {"torch": "torch", "c": "c_network", "none": "nominal"}
 #: The QP solver's templates (``qp.solver``): rendered into the same {name}_qp.h/.c.
 QP_TEMPLATES = {"dense": {}, "riccati": {"qp.h.j2": "riccati.h.j2", "qp.c.j2": "riccati.c.j2"}}
 #: Changes of the Riccati solver's base working set (released or added input bounds) that it
-#: absorbs through its Schur complement before it refactorises the base.  16: on the recorded 7 m/s
-#: circle at N = 80 (C profile program, 3 interleaved rounds) the median step took 0.97x and its 75th
-#: percentile 0.92x of 8's, 4 took 1.28x; 32 was no better at the median; N = 20 the same for all.
-RICCATI_REFACTOR = 16
+#: absorbs through its Schur complement before it refactorises the base.  16 made the median step on
+#: the recorded 7 m/s circle at N = 80 0.97x of 8's (4: 1.28x), but with a larger Schur complement an
+#: infeasible QP with hard constraint rows (tests/test_qp.py, hard rows at N = 10) ended in
+#: NONFINITE_RESULT instead of QP_INFEASIBLE: 8 it stays.
+RICCATI_REFACTOR = 8
 
 
 def qp_solver_of(cfg: Config) -> str:
