@@ -230,15 +230,10 @@ def jacobian_pattern(lin, stage_loop: bool) -> dict:
         sp = lin.sparsity_out(name)
         ci, row = sp.colind(), sp.row()
         cols[name] = [list(row[ci[j] : ci[j + 1]]) for j in range(sp.size2())]
-    nnz = sum(len(c) for c in cols["A"]) + sum(len(c) for c in cols["B"])
-    if nnz > RICCATI_PATTERN_MAX_NNZ:
+    a_nnz, b_nnz = (sum(map(len, cols[name])) for name in ("A", "B"))
+    if a_nnz + b_nnz > RICCATI_PATTERN_MAX_NNZ:
         return out
-    return {
-        "a_cols": cols["A"],
-        "b_cols": cols["B"],
-        "a_nnz": sum(map(len, cols["A"])),
-        "b_nnz": sum(map(len, cols["B"])),
-    }
+    return {"a_cols": cols["A"], "b_cols": cols["B"], "a_nnz": a_nnz, "b_nnz": b_nnz}
 
 
 def _casadi_source(
@@ -290,9 +285,9 @@ def _casadi_source(
         )
     protos, defs = (list(v) for v in zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs)))
     if sf.stages is not None:
-        loop = _stage_loop(cfg, layout, p, prototype(sf.dyn, f"{p}_casadi_dyn"), prototype(sf.lin, f"{p}_casadi_lin"))
-        protos = [prototype(sf.dyn, f"{p}_casadi_dyn") + ";", prototype(sf.lin, f"{p}_casadi_lin") + ";", *protos]
-        defs.append(loop)
+        dyn_proto, lin_proto = prototype(sf.dyn, f"{p}_casadi_dyn"), prototype(sf.lin, f"{p}_casadi_lin")
+        protos = [dyn_proto + ";", lin_proto + ";", *protos]
+        defs.append(_stage_loop(cfg, layout, p, dyn_proto, lin_proto))
     ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
     head = render_template("casadi.h.j2", prototypes=protos, **ctx)
     body = render_template("casadi.c.j2", definitions=defs, **ctx)
@@ -325,6 +320,11 @@ def _stage_loop(cfg: Config, layout: SlotLayout, p: str, dyn_proto: str, lin_pro
     )
 
 
+def _tilt_s(deg: float) -> float:
+    """A tilt angle as the generated C's tilt measure qx^2 + qy^2 = (1 - cos tilt) / 2."""
+    return (1.0 - math.cos(math.radians(deg))) / 2.0
+
+
 def robust_context(cfg: Config) -> dict:
     """Template values of the ``[robust]`` safeguards (see :class:`nmpcgen.config.RobustConfig`)."""
     rb = cfg.robust
@@ -341,11 +341,11 @@ def robust_context(cfg: Config) -> dict:
         else None,
         approach_speed=_fmt(rb.approach_speed) if rb.approach_speed > 0 else None,
         approach_r0=_fmt(rb.approach_radius),
-        replan_tilt=[_fmt((1.0 - math.cos(math.radians(a))) / 2.0) for a in rb.replan_tilt]
+        replan_tilt=[_fmt(_tilt_s(a)) for a in rb.replan_tilt]
         if rb.replan_tilt is not None and cfg.spec.quaternion is not None
         else None,
         replan_steps=rb.replan_steps,
-        tilt_penalty=[_fmt((1.0 - math.cos(math.radians(rb.tilt_max))) / 2.0), _fmt(rb.tilt_weight)]
+        tilt_penalty=[_fmt(_tilt_s(rb.tilt_max)), _fmt(rb.tilt_weight)]
         if rb.tilt_max > 0 and cfg.spec.quaternion is not None
         else None,
     )
