@@ -296,6 +296,13 @@ def test_c_taylor_runner_needs_no_torch(model_file, tmp_path):
     assert "network in C (jetct_mlp.c, float" in out and "solver failures 0" in out
     assert worst_u(out) <= TOL, out
     assert float(re.search(r"max \|slots - expected\| (\S+)", out).group(1)) <= 1e-9, out
+    # make check with the Makefile's own flags (no -march: no fused multiply-adds on x86-64) passes at the
+    # float tolerance (bit-exact was asked for once and failed), and with the Python build's flags it is exact
+    out = run(["make", "-s", "check"], art)
+    assert "(tolerance 1e-06)" in out and worst_u(out) <= 1e-6, out
+    run(["make", "-s", "clean"], art)
+    out = run(["make", "-s", "check", f"ARCH_FLAGS={arch}"], art)
+    assert worst_u(out) == 0.0, out
     # the plant of the c-taylor flight holds the network (float64: the same slots as torch's to rounding)
     ct = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ct2", backend="c-taylor"))
     ta = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ta2"))
