@@ -87,6 +87,7 @@ def aarch64_libtorch() -> Path:
     return path
 
 
+@pytest.mark.slow  # a 700 MB download and a libtorch C++ cross-build; test_deploy cross-builds the C artefact in make test
 def test_taylor_runner_cross_built_for_aarch64_matches_python(tmp_path):
     for tool in ("aarch64-linux-gnu-gcc", "aarch64-linux-gnu-g++", "qemu-aarch64", "cmake"):
         need(tool)

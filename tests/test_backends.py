@@ -38,6 +38,7 @@ def _converged(gen_dir, cfg, path, backend):
     return s, X, U
 
 
+@pytest.mark.slow  # the quadrotor repeat of test_double_integrator's naive-backend optimum check
 def test_naive_backend_reaches_exact_network_optimum(gen_dir, net):
     model, path = net
     cfg = Config(name="naive")
@@ -50,7 +51,7 @@ def test_naive_backend_reaches_exact_network_optimum(gen_dir, net):
     compile_strict(s.dir, "naive")
 
 
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order", [1, pytest.param(2, marks=pytest.mark.slow)])  # order 2: make test-all
 def test_c_taylor_equals_torch_slots(gen_dir, net, order):
     _, path = net
     cfg = Config(name=f"ct{order}", residual=ResidualConfig(order=order))

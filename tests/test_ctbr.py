@@ -317,6 +317,7 @@ def _c10_toml(path):
     return cfg
 
 
+@pytest.mark.slow  # the 10-state repeat of test_ctbr_collect_train_fly_small's lab pipeline
 def test_ctbr_without_rate_state_in_the_lab(tmp_path, capsys):
     """The 10-state CTBR model (no rate state) in collect, train, fly and demo: the plant (its rate
     loop deadbeat) measures and records all 13 states, the solver takes [p, q, v]; a GP trained on

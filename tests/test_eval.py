@@ -289,6 +289,7 @@ def test_trained_models_are_stale_after_a_recipe_change(tmp_path):
     assert ev._stale(path, object())
 
 
+@pytest.mark.slow  # trains the same models twice (1 and 2 worker processes)
 def test_parallel_training_gives_the_same_models(tmp_path):
     """train_missing trains in worker processes; the models do not depend on how many, and a
     model that is present and current is not trained again."""

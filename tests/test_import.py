@@ -298,6 +298,7 @@ def test_csv_without_velocity_differentiates_the_position(tmp_path, cfg, flown):
     assert np.all(err < 0.01)
 
 
+@pytest.mark.slow  # trains two models; the import's labels are checked against the known drag in make test
 def test_a_residual_from_the_imported_ulog_is_as_good_as_one_from_collect(tmp_path, cfg, nominal, gen_dir, capsys):
     """Same flights, two datasets: collect's labels and the ULog import's; a small MLP from each;
     both fly the circle in the drag plant."""
