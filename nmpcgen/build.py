@@ -53,7 +53,7 @@ DEFAULT_ARCH_FLAGS = ("-march=native",)
 #: "-O3") overrides them.  The straight-line file is CasADi's RK4 step and its Jacobian (some 9000 statements
 #: in one function for an order-1 hexa), where gcc -O3 spends most of its time in the register allocator's
 #: hard register assignment (5.9 s of a 10 s hexa compile); at -O1 with the priority colouring allocator it
-#: compiles in 2.4 s, the same bits come out and the step is no slower (benchmarks/results/buildsize.md).
+#: compiles in 2.4 s, the same bits come out and the step is no slower (benchmarks/results/buildsize_before_after.md).
 STRAIGHT_LINE_FLAGS = ("-O1", "-fira-algorithm=priority")
 #: The optimisation flags of the cffi binding's C (argument conversion, no arithmetic of the solver): 1.65 s
 #: at -O3, 0.87 s at -O1 for hexa's 92 KB.

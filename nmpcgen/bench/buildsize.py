@@ -1,6 +1,6 @@
-"""Build cost of every shipped config with an MLP of its residual sizes, two source trees side by side:
-``python -m nmpcgen.bench.buildsize --before DIR [--after DIR] [--out benchmarks/results]`` writes
-``buildsize.md`` and ``buildsize.json``.
+"""Build cost of every shipped config with an MLP of its residual sizes, two source trees side by side (or one:
+without ``--before``): ``python -m nmpcgen.bench.buildsize [--before DIR] [--after DIR] [--out benchmarks/results]``
+writes ``buildsize.md`` and ``buildsize.json``.
 
 Per config and tree, ``--repeat`` rounds in which the trees build in turn: the wall time of ``nmpcgen build
 --no-compile`` (code generation) and of ``nmpcgen build`` (generation, the compile with an empty module cache, the
@@ -173,7 +173,12 @@ def markdown(report: dict) -> str:
         "",
         f"`python -m nmpcgen.bench.buildsize` on {report['machine']}; every config with an untrained tanh MLP of its "
         f"residual sizes ({LAYERS} hidden layers of {WIDTH}), backend taylor, a fresh module cache per build. "
-        f"before: {report['before']}, after: {report['after']}. Build = `nmpcgen build` (generation, compile, test "
+        + (
+            f"before: {report['before']}, after: {report['after']}"
+            if report.get("before")
+            else f"tree: {report['after']}"
+        )
+        + ". Build = `nmpcgen build` (generation, compile, test "
         f"vectors), the best of {report.get('repeat', 1)} builds (every build's seconds in `builds s`); CPU = the "
         "least CPU time of a build, its own and its compilers' (what the load of the machine changes least); load = "
         "the 1-minute load average of the shared machine as the best build started; generate = `--no-compile` (best); "
@@ -246,7 +251,9 @@ def markdown(report: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nmpcgen.bench.buildsize", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--before", required=True, type=Path, help="source tree of the revision before")
+    ap.add_argument(
+        "--before", type=Path, help="source tree of the revision before (default: none, the after tree alone)"
+    )
     ap.add_argument("--after", type=Path, default=ROOT, help="source tree after (default: this checkout)")
     ap.add_argument("--names", default="before,after", help="what the two trees are, for the report (e.g. revisions)")
     ap.add_argument("--configs", default="", help="comma-separated config names (default: every configs/*.toml)")
@@ -262,7 +269,7 @@ def main(argv=None) -> int:
     )
     work = a.work.resolve()
     rows = []
-    trees = {"before": a.before.resolve(), "after": a.after.resolve()}
+    trees = {"before": a.before.resolve(), "after": a.after.resolve()} if a.before else {"after": a.after.resolve()}
     for path in configs:
         rows += measure_config(path, trees, work, a.repeat)
         for r in rows[-len(trees) :]:
@@ -275,7 +282,7 @@ def main(argv=None) -> int:
             print(c, json.dumps(steps[c]), flush=True)
     report = {
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
-        "before": a.names.split(",")[0],
+        "before": a.names.split(",")[0] if a.before else None,
         "after": a.names.split(",")[-1],
         "builds": [{k: v for k, v in r.items() if k not in ("dir", "module")} for r in rows],
         "steps": steps,
