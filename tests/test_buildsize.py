@@ -189,3 +189,38 @@ def test_light_flags_only_for_straight_line_gcc(monkeypatch, tmp_path):
     monkeypatch.setenv("NMPCGEN_CASADI_CFLAGS", "-O2 -g")
     assert source_flags("x", "x_casadi.c", loop)[:2] == ["-O2", "-g"]
     assert source_flags("x", "x_nmpc.c", line)[0] == "-O3"
+
+
+def test_buildsize_report_of_one_tree():
+    """``python -m nmpcgen.bench.buildsize`` without ``--before``: the report names the one tree in its rows and
+    header, and a build over 10 s reads as a missed target."""
+    from nmpcgen.bench.buildsize import markdown
+
+    row = {
+        "tree": "after",
+        "n_in": 3,
+        "n_out": 3,
+        "order": 1,
+        "N": 10,
+        "generate_s": 3.0,
+        "build_cpu_s": 7.0,
+        "build_load": 0.5,
+        "peak_mb": 260.0,
+        "c_bytes": 100_000,
+        "casadi_c_bytes": 18_000,
+        "vectors_bytes": 260_000,
+    }
+    rows = [
+        dict(row, config="fast", build_s=5.0, build_runs_s=[5.0, 5.2]),
+        dict(row, config="slow", build_s=10.5, build_runs_s=[10.5, 11.0]),
+    ]
+    report = {"machine": "x", "before": None, "after": "main@abc", "builds": rows, "steps": {}, "repeat": 2}
+    md = markdown(report)
+    assert "tree: main@abc." in md and "before:" not in md
+    lines = {
+        ln.split(" | ")[0].strip("| "): ln
+        for ln in md.splitlines()
+        if ln.startswith("| fast") or ln.startswith("| slow")
+    }
+    assert "| main@abc |" in lines["fast"] and lines["fast"].endswith("| yes |")
+    assert lines["slow"].endswith("| no |")

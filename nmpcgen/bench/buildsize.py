@@ -201,7 +201,7 @@ def markdown(report: dict) -> str:
                 [
                     c,
                     f"{r['n_in']}-{r['n_out']}, order {r['order']}, N {r['N']}",
-                    t,
+                    t if report.get("before") else report["after"],  # one tree: its name
                     f"{r['generate_s']:.1f}",
                     f"{r['build_s']:.1f}",
                     f"{r['build_cpu_s']:.1f}" if r.get("build_cpu_s") is not None else "-",
