@@ -281,8 +281,8 @@ def test_nominal_runner_needs_no_torch(tmp_path):
 def test_c_taylor_runner_needs_no_torch(model_file, tmp_path):
     """A c-taylor artefact's runner computes the network in C (the plant's slots too, like the Python
     fly), builds without libtorch and reproduces the Python runtime's commands and slots; with a float32
-    network, so that the float C takes part.  Its Python flight has the network in the plant: the
-    taylor artefact of the same float64 network flies the same commands."""
+    network, so that the float C takes part.  (That its Python flight has the network in the plant:
+    test_c_taylor_flight_has_the_network_in_its_plant.)"""
     torch.manual_seed(3)
     f32 = nets.save(nets.mlp(3, 3, 2, 24, seed=3, output_scale=0.5), tmp_path / "f32.pt")
     art = nmpcgen.build(Config(name="jetct"), f32, out_dir=tmp_path / "jetct", backend="c-taylor")
@@ -303,7 +303,11 @@ def test_c_taylor_runner_needs_no_torch(model_file, tmp_path):
     run(["make", "-s", "clean"], art)
     out = run(["make", "-s", "check", f"ARCH_FLAGS={arch}"], art)
     assert worst_u(out) == 0.0, out
-    # the plant of the c-taylor flight holds the network (float64: the same slots as torch's to rounding)
+
+
+@pytest.mark.slow  # three more builds and flights; the runner's replay above checks the c-taylor vectors
+def test_c_taylor_flight_has_the_network_in_its_plant(model_file, tmp_path):
+    """The plant of the c-taylor flight holds the network (float64: the same slots as torch's to rounding)."""
     ct = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ct2", backend="c-taylor"))
     ta = nmpcgen.load(nmpcgen.build(Config(name="jetct2"), model_file, out_dir=tmp_path / "ta2"))
     nominal = nmpcgen.load(nmpcgen.build(Config(name="jetnom2"), out_dir=tmp_path / "nom2"))

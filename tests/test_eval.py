@@ -76,6 +76,7 @@ def test_perfect_residual_is_the_simulators_disturbance():
     np.testing.assert_allclose(ypred[3:], -tau / np.array(cfg.airframe.inertia), atol=1e-12)
 
 
+@pytest.mark.slow  # trains and flies the reduced table; test_installed runs nmpcgen eval from the wheel
 def test_reduced_table_runs_and_writes(tmp_path, configs_dir):
     out = tmp_path / "results"
     rc = cli.main(

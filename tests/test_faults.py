@@ -199,7 +199,8 @@ def _c_build(art, name, out, flags, extra_src):
 SAN = ["-O1", "-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
 
 
-@pytest.mark.parametrize("with_model", [False, True], ids=["nominal", "mlp"])
+# the nominal artefact's matrix is the MLP one's without the network: make test-all
+@pytest.mark.parametrize("with_model", [pytest.param(False, marks=pytest.mark.slow), True], ids=["nominal", "mlp"])
 def test_c_fault_matrix_under_sanitizers(tmp_path, with_model):
     from pathlib import Path
 

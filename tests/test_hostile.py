@@ -608,6 +608,7 @@ def test_load_warms_up_the_first_step(compiled):
     assert ok, (cold, warm, res["1"]["warmup_ms"])
 
 
+@pytest.mark.slow  # 300-step latency loops in C and Python; test_load_warms_up_the_first_step stays
 def test_latency_tails_and_realtime(compiled, tmp_path):
     import gc
     from nmpcgen.bench import latency

@@ -60,7 +60,12 @@ CASES_A = [
 ]
 
 
-@pytest.mark.parametrize("label,order,case,saturating", CASES_A, ids=[c[0] for c in CASES_A])
+# the mild cases repeat the saturating ones without active bounds: make test-all
+@pytest.mark.parametrize(
+    "label,order,case,saturating",
+    [pytest.param(*c, marks=() if c[3] else pytest.mark.slow) for c in CASES_A],
+    ids=[c[0] for c in CASES_A],
+)
 def test_exact_cases_reach_nlp_optimum(tmp_path, label, order, case, saturating):
     res = ResidualConfig(inputs=("v_body",), outputs=("a_body",), order=order or 1)
     cfg = Config(name=label, residual=res)
@@ -130,7 +135,7 @@ def _exact_distance(cfg, model, x0, yref, X, U):
     return np.abs(X - Xe).max(), np.abs(U - Ue).max()
 
 
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order", [1, pytest.param(2, marks=pytest.mark.slow)])  # order 2: make test-all
 def test_mlp_rti_equals_frozen_slot_fixed_point(tmp_path, order):
     cfg, model, solver = _mlp_setup(tmp_path, order)
     x0 = AGGRESSIVE["x0"]
@@ -151,6 +156,7 @@ def test_mlp_rti_equals_frozen_slot_fixed_point(tmp_path, order):
     assert dxe < 0.2  # the approximation is close, though not exact
 
 
+@pytest.mark.slow  # a study of the distance over manoeuvres and dt; the exactness checks above stay in make test
 def test_taylor_distance_depends_on_manoeuvre_and_dt(tmp_path):
     """Measures the distance of the RTI fixed point to the exact-network optimum for a gentle and
     an aggressive manoeuvre at two step sizes; prints the table."""
