@@ -31,17 +31,9 @@ def constant_reference(cfg: Config, p=(0.0, 0.0, 1.0)):
 
 @pytest.fixture(scope="session", autouse=True)
 def _module_cache(tmp_path_factory):
-    """Compiled solver modules go to a cache of this session (also for the CLI's subprocesses), one for all
-    pytest-xdist workers (their temporary folders share a parent): a module one worker compiled, the other
-    loads.  Modules are written to a private folder and renamed into place, so two workers compiling the
-    same one at once is safe."""
+    """Compiled solver modules go to a cache of this session (also for the CLI's subprocesses)."""
     old = os.environ.get("NMPCGEN_CACHE_DIR")
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        cache = tmp_path_factory.getbasetemp().parent / "module-cache"
-        cache.mkdir(mode=0o700, exist_ok=True)
-    else:
-        cache = tmp_path_factory.mktemp("module-cache")
-    os.environ["NMPCGEN_CACHE_DIR"] = str(cache)
+    os.environ["NMPCGEN_CACHE_DIR"] = str(tmp_path_factory.mktemp("module-cache"))
     yield
     if old is None:
         os.environ.pop("NMPCGEN_CACHE_DIR", None)
