@@ -454,6 +454,9 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         backend=desc,  # the templates read its flags (nmpcgen.backends.Backend), never its name
         mlp_work=mlp_work,
         mlp_real=mlp_real,
+        # |u0 - expected| of the vectors' replay (the example's make check, the runner's default --tol): a float
+        # network in the C rounds as the target's ARCH_FLAGS allow (FMAs or not), double arithmetic to rounding
+        check_tol="1e-6" if mlp_real == "float" else "1e-9",
         residual=cfg.residual,
         layout=layout.to_dict(),
         # the runner: the network in libtorch (taylor), in the C (c-taylor: no libtorch), or none

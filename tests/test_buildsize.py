@@ -217,10 +217,6 @@ def test_buildsize_report_of_one_tree():
     report = {"machine": "x", "before": None, "after": "main@abc", "builds": rows, "steps": {}, "repeat": 2}
     md = markdown(report)
     assert "tree: main@abc." in md and "before:" not in md
-    lines = {
-        ln.split(" | ")[0].strip("| "): ln
-        for ln in md.splitlines()
-        if ln.startswith("| fast") or ln.startswith("| slow")
-    }
+    lines = {ln.split("|")[1].strip(): ln for ln in md.splitlines() if ln.startswith(("| fast", "| slow"))}
     assert "| main@abc |" in lines["fast"] and lines["fast"].endswith("| yes |")
     assert lines["slow"].endswith("| no |")
