@@ -56,10 +56,10 @@ demo: setup
 	$(PY) -m nmpcgen demo
 
 test: setup lint
-	$(PY) -m pytest -q -n 2 -m "not slow"
+	$(PY) -m pytest -q -n 2 -m "not slow" --durations=30
 
 test-all: setup lint
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --durations=30
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -40,6 +40,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 import scipy.sparse as sp
+import scipy.sparse.linalg
 from scipy.optimize import lsq_linear, nnls
 
 import nmpcgen
@@ -278,17 +279,44 @@ def _independent_rows(M, rtol=1e-10) -> np.ndarray:
     return np.sort(piv[: int(np.sum(diag > rtol * diag[0]))])
 
 
+def kkt_multipliers(M: sp.spmatrix, grad, ne: int):
+    """Multipliers y that minimise |M y + grad| (columns of M: the ne equality gradients, then the
+    active inequality normals, whose multipliers must be >= 0).
+
+    Fast path: the sparse semi-normal equations (M^T M) y = -M^T grad by a sparse LU, with two
+    steps of iterative refinement; kept only when it proves the KKT conditions outright
+    (stationarity, unscaled, and signs within KKT_TOL / 10: a y that does is a certificate however
+    it was found). Otherwise, and where M^T M is singular (dependent constraints), the dense least squares
+    and, if that gives a negative multiplier, bounded least squares decide, as before."""
+    try:
+        lu = scipy.sparse.linalg.splu((M.T @ M).tocsc())
+        y = lu.solve(-(M.T @ grad))
+        for _ in range(2):
+            y += lu.solve(M.T @ (-grad - M @ y))
+        if (
+            np.all(np.isfinite(y))
+            and np.abs(M @ y + grad).max() <= 0.1 * KKT_TOL
+            and (y.size == ne or y[ne:].min() >= -0.1 * KKT_TOL)
+        ):
+            return y
+    except RuntimeError:  # singular: dependent active constraints
+        pass
+    Md = M.toarray()
+    y = scipy.linalg.lstsq(Md, -grad, lapack_driver="gelsy")[0]
+    if y.size > ne and y[ne:].min() < -KKT_TOL:
+        lb = np.r_[np.full(ne, -np.inf), np.zeros(Md.shape[1] - ne)]
+        y = lsq_linear(Md, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
+    return y
+
+
 def kkt_residuals(qp: SparseQP, w, act_tol=1e-9) -> dict:
     """KKT conditions of w: multipliers of the constraints active at w by least squares
     (bounded least squares if that gives a negative one: dependent constraints)."""
     lo, hi = qp.active(w, act_tol)
-    M = qp.normals(lo, hi).toarray()
+    M = qp.normals(lo, hi)
     grad = qp.h * w + qp.g
     ne = qp.n_eq()
-    y = scipy.linalg.lstsq(M, -grad, lapack_driver="gelsd")[0]
-    if y.size > ne and y[ne:].min() < -KKT_TOL:
-        lb = np.r_[np.full(ne, -np.inf), np.zeros(M.shape[1] - ne)]
-        y = lsq_linear(M, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
+    y = kkt_multipliers(M, grad, ne)
     stat = np.abs(M @ y + grad).max()
     scale = 1.0 + np.abs(qp.g).max()
     return {
@@ -985,13 +1013,10 @@ def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
     qp = q.base
     lo, hi = qp.active(w, act_tol)
     rlo, rhi = q.row_active(w, act_tol)
-    M = sp.hstack([qp.normals(lo, hi), sp.csc_matrix(-q.Cg[rlo].T), sp.csc_matrix(q.Cg[rhi].T)]).toarray()
+    M = sp.hstack([qp.normals(lo, hi), sp.csc_matrix(-q.Cg[rlo].T), sp.csc_matrix(q.Cg[rhi].T)], format="csc")
     grad = qp.h * w + qp.g
     ne = qp.n_eq()
-    y = scipy.linalg.lstsq(M, -grad, lapack_driver="gelsd")[0]
-    if y.size > ne and y[ne:].min() < -KKT_TOL:
-        lb = np.r_[np.full(ne, -np.inf), np.zeros(M.shape[1] - ne)]
-        y = lsq_linear(M, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
+    y = kkt_multipliers(M, grad, ne)
     return {
         "stationarity": np.abs(M @ y + grad).max() / (1.0 + np.abs(qp.g).max()),
         "feasibility": q.feasibility(w),

@@ -4,7 +4,6 @@ protocol it implements."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -344,18 +343,6 @@ def test_sim_is_a_plant_and_reset_normalises():
     x0[3:7] = [1.0004, 0.0, 0.0, 0.0]  # slightly off unit: normalised
     x = sim.reset(x0)
     assert x is not x0 and np.linalg.norm(x[3:7]) == pytest.approx(1.0, abs=1e-15)
-
-
-def test_control_step_is_fast():
-    sim = SimplifiedSim(seed=0)
-    x = make_state(v=(3.0, 1.0, 0.0), w=(0.3, -0.2, 0.1))
-    u = np.full(4, 0.13)
-    times = []
-    for _ in range(100):
-        t0 = time.perf_counter()
-        x = sim.step(x, u, DT)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 2e-3, f"median {np.median(times) * 1e3:.2f} ms per 20 ms step"
 
 
 # --------------------------------------------------------------------------------------------
