@@ -14,6 +14,7 @@ nav:
   - Design: design.md
   - Getting started: getting-started.md
   - Config reference: config.md
+  - Constraints: constraints.md
   - Command line: cli.md
   - Python API: python-api.md
   - C API: c-api.md

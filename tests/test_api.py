@@ -220,6 +220,41 @@ def test_generated_references_cover_the_code():
     assert page.startswith("a\n### Top level") and page.endswith("\nb")
 
 
+def test_constraints_guide_lists_every_kind_key_and_run_time_parameter():
+    """docs/constraints.md's table of kinds against nmpcgen.constraints: a row per kind, every key the
+    parser accepts for it, and the run-time parameters the built layout gives it."""
+    import re
+
+    from nmpcgen import constraints as C
+    from nmpcgen.config import Config
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "constraints.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        m = re.match(r"^\| `([a-z]+)` \|(.*)\|(.*)\|(.*)\|$", line)
+        if m and m.group(1) in C.KINDS:
+            rows[m.group(1)] = (m.group(2), m.group(4))
+    assert set(rows) == set(C.KINDS), sorted(set(C.KINDS) ^ set(rows))
+    for kind, (keys, _) in rows.items():
+        for key, _, _ in C.KINDS[kind] + C.STRUCTURAL.get(kind, ()):
+            assert f"`{key}`" in keys, (kind, key)
+    for key in C.COMMON_KEYS:
+        assert re.search(rf"^\| (`[a-z0-9]+`, )*`{key}`( |,)", text, re.M), key
+    examples = {
+        "state": {"states": ["pz"], "min": [0.2], "max": [5.0]},
+        "tilt": {"max_deg": 30},
+        "speed": {"max": 5.0},
+        "sphere": {"centre": [1.0, 0.0, 1.0], "radius": 0.5},
+        "cylinder": {"centre": [1.0, 0.0], "radius": 0.5},
+    }
+    assert set(examples) == set(C.KINDS) - {"expression"}
+    for kind, params in examples.items():
+        lay = C.layout(Config(constraints=[dict(kind=kind, **params)]))
+        fields = {p["field"] for p in lay.to_dict()["params"]}
+        listed = set(re.findall(r"`([a-z_]+)`", rows[kind][1]))
+        assert fields <= listed, (kind, fields, listed)
+
+
 def test_docs_build_with_warnings_as_errors(tmp_path):
     """mkdocs build --strict: a broken link, a missing page or an API name that no longer exists fails."""
     pytest.importorskip("mkdocs", reason="the docs extra is not installed: run make setup")
