@@ -481,6 +481,12 @@ def make_parser() -> argparse.ArgumentParser:
         help="qp: only the vehicle models' step side by side (compiled-in weights, run-time "
         "parameters, CTBR); writes models.md",
     )
+    be.add_argument(
+        "--rows-only",
+        action="store_true",
+        help="qp: only the dense and Riccati solvers side by side on hard constraint rows (a floor that "
+        "never binds, a binding tilt and speed limit); writes rows.md",
+    )
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument(
         "--out",

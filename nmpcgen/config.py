@@ -436,8 +436,8 @@ class QpConfig:
     #: QP solver of the generated C: "dense" (condensing + dense dual active set, O(N^3)),
     #: "riccati" (dual active set on the stage structure, O(N); hard constraint rows only: it has no
     #: slack variables), or "auto": riccati above N = DENSE_MAX_N (the crossover measured on the
-    #: quadrotor lies between N = 3 and 5) when the QP has no constraint rows, and from
-    #: N = RICCATI_ROWS_MIN_N when its rows are all hard; dense otherwise (README, "The QP solver").
+    #: quadrotor lies between N = 3 and 5) when the QP has no soft constraint rows; dense otherwise
+    #: (README, "The QP solver").
     solver: str = "auto"
     #: Riccati solver: "on" makes prepare solve the QP for the predicted state (dx0 = 0) whenever the
     #: last QP changed its working set, so that feedback starts from that working set and, when the
@@ -450,10 +450,6 @@ class QpConfig:
     DENSE_MAX_N = 4
     #: The shortest horizon for which presolve = "auto" is on.
     PRESOLVE_MIN_N = 40
-    #: The shortest horizon for which solver = "auto" takes riccati for hard constraint rows: measured,
-    #: the dense solver is not exact with rows at N = 80 and exact at N = 40, where it was also the
-    #: faster of the two (a tilt and a speed limit on the 7 m/s circle: 5.0 against 6.2 ms a step).
-    RICCATI_ROWS_MIN_N = 80
 
     def __post_init__(self):
         if self.solver not in QP_SOLVERS:
@@ -472,9 +468,13 @@ class QpConfig:
         ``solver`` unless it is "auto"."""
         if self.solver != "auto":
             return self.solver
+        # Hard rows too: measured on the 7 m/s circle (benchmarks/results/rows.md, `nmpcgen bench qp
+        # --rows-only`), the Riccati solver's step is 0.37x / 0.19x / 0.09x the dense one's at N = 10 /
+        # 20 / 40 with a floor that never binds, and 0.94x / 1.11x / 0.91x with a tilt and a speed limit
+        # that bind along the horizon; the dense solver is not exact with rows at N = 80.
         if N <= self.DENSE_MAX_N or soft_rows > 0:
             return "dense"
-        return "riccati" if general_rows == 0 or N >= self.RICCATI_ROWS_MIN_N else "dense"
+        return "riccati"
 
     def presolve_for(self, N: int, solver: str) -> bool:
         """Whether the generated prepare solves for the predicted state (the riccati solver only)."""

@@ -1025,7 +1025,7 @@ def kkt_general(q: GeneralQP, w, act_tol=1e-9) -> dict:
     }
 
 
-def _general_solvers(gen_dir, cases, solver="auto"):
+def _general_solvers(gen_dir, cases, solver="dense"):
     limit_blas_threads(1)
     out = []
     for name, N, cons, rb in cases:
@@ -1036,7 +1036,7 @@ def _general_solvers(gen_dir, cases, solver="auto"):
             qp=QpConfig(max_iter=MAX_ITER, solver=solver),
             constraints=cons,
         )
-        assert qp_solver_of(cfg) == ("dense" if solver == "auto" else solver)
+        assert qp_solver_of(cfg) == solver
         out.append((cfg, nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / name)), GeneralReferenceQP(cfg)))
     return out
 
@@ -1163,8 +1163,9 @@ def test_qp_solver_choice_and_errors():
     assert solver_of() == "riccati"  # auto, N = 10, no rows
     assert solver_of(N=QpConfig.DENSE_MAX_N) == "dense"  # short horizons: dense
     assert solver_of(N=QpConfig.DENSE_MAX_N + 1) == "riccati"
-    assert solver_of(rate_bound=RATE) == "dense"  # constraint rows: auto takes dense
-    assert solver_of(constraints=[{"kind": "tilt", "max_deg": 30.0}]) == "dense"
+    assert solver_of(rate_bound=RATE) == "riccati"  # hard constraint rows: riccati as well
+    assert solver_of(constraints=[{"kind": "tilt", "max_deg": 30.0}]) == "riccati"
+    assert solver_of(N=QpConfig.DENSE_MAX_N, rate_bound=RATE) == "dense"
     assert solver_of(N=3, qp=QpConfig(solver="riccati")) == "riccati"  # explicit choices stand
     assert solver_of(N=80, qp=QpConfig(solver="dense")) == "dense"
     with pytest.raises(ConfigError, match=r"qp\.solver.*'sparse'"):
@@ -1175,11 +1176,10 @@ def test_qp_solver_choice_and_errors():
     assert solver_of(constraints=soft) == "dense"  # auto serves them on the dense solver
     with pytest.raises(ConfigError, match=r"qp\.solver"):
         nmpcgen.config.from_dict({"name": "x", "qp": {"solver": "riccati"}, "constraints": soft})
-    # hard rows: riccati when asked for, and auto's choice from N = RICCATI_ROWS_MIN_N
+    # hard rows: dense when asked for
     tilt = [{"kind": "tilt", "max_deg": 30.0}]
-    assert solver_of(qp=QpConfig(solver="riccati"), constraints=tilt) == "riccati"
-    assert solver_of(N=QpConfig.RICCATI_ROWS_MIN_N, constraints=tilt) == "riccati"
-    assert solver_of(N=QpConfig.RICCATI_ROWS_MIN_N - 1, rate_bound=RATE) == "dense"
+    assert solver_of(qp=QpConfig(solver="dense"), constraints=tilt) == "dense"
+    assert solver_of(N=80, constraints=tilt) == "riccati"
     assert solver_of(N=80, constraints=tilt + soft) == "dense"  # any soft row: dense
 
 

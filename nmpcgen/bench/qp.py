@@ -786,11 +786,13 @@ def run(
                         profiles.append(prof)
         constrained = constraint_overhead(tuple(n for n in horizons if n in (10, 20)), quick, work, log=log)
         presolve = presolve_effect(tuple(n for n in horizons if n >= 40), quick, work / "presolve", log=log)
+        rows = hard_rows_solvers(tuple(n for n in horizons if n <= 40), quick, work / "rows", log=log)
         log("  vehicle models (side by side):")
         models = bench_models(quick, log=log, work=work / "models")
         report = {
             "constraints": constrained,
             "presolve": presolve,
+            "hard_rows": rows,
             "models": models,
             "meta": {
                 "nmpcgen": __version__,
@@ -972,6 +974,73 @@ def constraints_table(recs: list[dict]) -> list[str]:
             f"| {r['ratio']:.2f}x | <= {r['target']:g}x {'met' if r['met'] else 'MISSED'} |"
         )
     return lines
+
+
+#: Hard rows for the solver comparison: a floor that never binds, and a tilt and a speed limit that
+#: bind on the circle (its reference needs about 36° and 7 m/s).
+HARD_ROWS = {
+    "floor (never binds)": [{"kind": "state", "states": ["pz"], "min": [-50.0], "name": "floor"}],
+    "tilt 30° + speed 6 m/s": [{"kind": "tilt", "max_deg": 30.0}, {"kind": "speed", "max": 6.0}],
+}
+
+
+def hard_rows_solvers(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
+    """The dense and the Riccati solver (and the Riccati solver without rows) on hard constraint rows
+    (:data:`HARD_ROWS`), timed by the C profile program on the same recorded problems (the circle
+    flown with the Riccati solver), taking turns for ``rounds`` rounds: what ``qp.solver = "auto"``
+    chooses for hard rows rests on this."""
+    from ..config import Config, OcpConfig, QpConfig
+    from ..pipeline import build
+    from ..solver import load
+
+    out = []
+    for N in horizons:
+        for i, (label, cons) in enumerate(HARD_ROWS.items()):
+            arts = {}
+            for key, solver, rows in (("riccati", "riccati", cons), ("dense", "dense", cons), ("free", "riccati", [])):
+                cfg = Config(name=f"hr{i}{key}{N}", ocp=OcpConfig(N=N), qp=QpConfig(solver=solver), constraints=rows)
+                arts[key] = (build(cfg, out_dir=work / cfg.name), cfg)
+            lead = load(arts["riccati"][0], raise_on_error=False, threads=1)
+            problems = record_closed_loop(lead, arts["riccati"][1], "circle", quick)
+            best = _best_of_rounds(arts, problems, work, rounds)
+            ratio = best["riccati"]["step_us"] / best["dense"]["step_us"]
+            rec = {
+                "N": N,
+                "rows": label,
+                "problems": len(problems),
+                "failures": problems.failures,
+                "tracking_mm": problems.tracking_mm,
+                "dense": best["dense"],
+                "riccati": best["riccati"],
+                "riccati_without_rows": best["free"],
+                "riccati_over_dense": ratio,
+            }
+            log(
+                f"  hard rows N = {N}, {label}: riccati {best['riccati']['step_us']:.1f} µs, dense "
+                f"{best['dense']['step_us']:.1f} µs ({ratio:.2f}x), riccati without rows {best['free']['step_us']:.1f} µs"
+            )
+            out.append(rec)
+    return out
+
+
+def hard_rows_table(recs: list[dict]) -> list[str]:
+    lines = table(
+        ["N", "hard rows", "dense step", "riccati step", "riccati / dense", "riccati, no rows", "failed steps"], []
+    )
+    for r in recs:
+        lines.append(
+            f"| {r['N']} | {r['rows']} | {r['dense']['step_us']:.1f} µs | {r['riccati']['step_us']:.1f} µs "
+            f"| {r['riccati_over_dense']:.2f}x | {r['riccati_without_rows']['step_us']:.1f} µs | {r['failures']} |"
+        )
+    return lines
+
+
+HARD_ROWS_TEXT = (
+    "Hard rows on the circle, the dense and the Riccati solver side by side (and the Riccati solver without the "
+    "rows) on the same recorded problems (the circle flown with the Riccati solver) in the C profile program, "
+    "taking turns; step = the median over the problems of prepare + feedback, best of the rounds. "
+    '`qp.solver = "auto"` takes the Riccati solver for hard rows above N = 4 on this measurement.'
+)
 
 
 def _flags_list() -> list[str]:
@@ -1227,6 +1296,8 @@ def render_markdown(report: dict) -> str:
             "",
             *constraints_table(report["constraints"]),
         ]
+    if report.get("hard_rows"):
+        lines += ["", "## Hard rows: dense or Riccati", "", HARD_ROWS_TEXT, "", *hard_rows_table(report["hard_rows"])]
     if report.get("presolve"):
         lines += [
             "",
@@ -1280,6 +1351,34 @@ def main(args) -> int:
         (out / "models.md").write_text(md)
         if args.json:
             Path(args.json).write_text(json.dumps(models, indent=2) + "\n")
+        print(md)
+        return 0
+    if getattr(args, "rows_only", False):
+        from .. import __version__
+
+        pin = pin_single_core()
+        with tempfile.TemporaryDirectory(prefix="nmpcgen_rows_") as tmp:
+            rows = hard_rows_solvers((10, 20) if args.quick else (10, 20, 40), bool(args.quick), Path(tmp))
+        md = (
+            "\n".join(
+                [
+                    "# Hard constraint rows: dense or Riccati",
+                    "",
+                    f"`nmpcgen bench qp --rows-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
+                    f"{cpu_model()}, one thread (CPU {pin['cpu']}).",
+                    "",
+                    HARD_ROWS_TEXT,
+                    "",
+                    *hard_rows_table(rows),
+                ]
+            )
+            + "\n"
+        )
+        out = Path(args.out or "benchmarks/results")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "rows.md").write_text(md)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
         print(md)
         return 0
     run(quick=bool(args.quick), out_dir=args.out or "benchmarks/results", json_path=args.json)
