@@ -356,6 +356,7 @@ int main(void)
     assert odd == "1" and bounded == "1" and float(t0) == 0.0 and float(tbig) == 1.0 and float(tneg) == -1.0
 
 
+@pytest.mark.slow  # a study behind docs/design.md's explanation; c-exact's exactness and the frozen-slot point stay
 def test_order2_sits_farther_from_the_exact_optimum_than_order1(gen_dir, net):
     """Why the Taylor backends' order 2 lies farther from the exact-network optimum than order 1 on an aggressive
     start (docs/design.md, "c-exact"): along the exact optimum, the Taylor model of node k (expanded at its RK4
