@@ -1325,6 +1325,19 @@ def render_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _partial_report(args, stem: str, title: str, body: list, data) -> int:
+    """Write one section's report (``--models-only``, ``--rows-only``): ``<out>/<stem>.md``, the JSON
+    with ``--json``, and print it."""
+    md = "\n".join([title, "", *body]) + "\n"
+    out = Path(args.out or "benchmarks/results")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.md").write_text(md)
+    if args.json:
+        Path(args.json).write_text(json.dumps(data, indent=2) + "\n")
+    print(md)
+    return 0
+
+
 def main(args) -> int:
     """Entry point of ``nmpcgen bench``: ``args.what`` ('qp'), ``args.quick``, ``args.json``,
     ``args.out``."""
@@ -1334,52 +1347,21 @@ def main(args) -> int:
         raise ConfigError(f"bench: unknown benchmark {args.what!r}; expected 'qp'")
     if getattr(args, "models_only", False):
         models = bench_models(bool(args.quick))
-        md = (
-            "\n".join(
-                [
-                    "# RTI step of the vehicle models",
-                    "",
-                    f"`nmpcgen bench qp --models-only{' --quick' if args.quick else ''}`; {cpu_model()}, one thread.",
-                    "",
-                    *models_markdown(models),
-                ]
-            )
-            + "\n"
+        head = f"`nmpcgen bench qp --models-only{' --quick' if args.quick else ''}`; {cpu_model()}, one thread."
+        return _partial_report(
+            args, "models", "# RTI step of the vehicle models", [head, "", *models_markdown(models)], models
         )
-        out = Path(args.out or "benchmarks/results")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "models.md").write_text(md)
-        if args.json:
-            Path(args.json).write_text(json.dumps(models, indent=2) + "\n")
-        print(md)
-        return 0
     if getattr(args, "rows_only", False):
         from .. import __version__
 
         pin = pin_single_core()
         with tempfile.TemporaryDirectory(prefix="nmpcgen_rows_") as tmp:
             rows = hard_rows_solvers((10, 20) if args.quick else (10, 20, 40), bool(args.quick), Path(tmp))
-        md = (
-            "\n".join(
-                [
-                    "# Hard constraint rows: dense or Riccati",
-                    "",
-                    f"`nmpcgen bench qp --rows-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
-                    f"{cpu_model()}, one thread (CPU {pin['cpu']}).",
-                    "",
-                    HARD_ROWS_TEXT,
-                    "",
-                    *hard_rows_table(rows),
-                ]
-            )
-            + "\n"
+        head = (
+            f"`nmpcgen bench qp --rows-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
+            f"{cpu_model()}, one thread (CPU {pin['cpu']})."
         )
-        out = Path(args.out or "benchmarks/results")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "rows.md").write_text(md)
-        if args.json:
-            Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
-        print(md)
-        return 0
+        body = [head, "", HARD_ROWS_TEXT, "", *hard_rows_table(rows)]
+        return _partial_report(args, "rows", "# Hard constraint rows: dense or Riccati", body, rows)
     run(quick=bool(args.quick), out_dir=args.out or "benchmarks/results", json_path=args.json)
     return 0
