@@ -302,7 +302,7 @@ def kkt_multipliers(M: sp.spmatrix, grad, ne: int):
     except RuntimeError:  # singular: dependent active constraints
         pass
     Md = M.toarray()
-    y = scipy.linalg.lstsq(Md, -grad, lapack_driver="gelsy")[0]
+    y = scipy.linalg.lstsq(Md, -grad, lapack_driver="gelsd")[0]
     if y.size > ne and y[ne:].min() < -KKT_TOL:
         lb = np.r_[np.full(ne, -np.inf), np.zeros(Md.shape[1] - ne)]
         y = lsq_linear(Md, -grad, bounds=(lb, np.inf), method="bvls", tol=1e-14).x
