@@ -487,6 +487,12 @@ def make_parser() -> argparse.ArgumentParser:
         help="qp: only the dense and Riccati solvers side by side on hard constraint rows (a floor that "
         "never binds, a binding tilt and speed limit); writes rows.md",
     )
+    be.add_argument(
+        "--constraints-only",
+        action="store_true",
+        help="qp: only the RTI step with and without constraint rows (tilt, speed, two soft spheres) and "
+        "the constrained flights with and without the iterate step; writes constraints.md",
+    )
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument(
         "--out",

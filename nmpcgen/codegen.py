@@ -334,6 +334,7 @@ def robust_context(cfg: Config) -> dict:
         p_index=pi,
         pos_clamp=_fmt(rb.position_clamp) if rb.position_clamp > 0 else None,
         lm=_fmt(rb.lm) if rb.lm > 0 else None,
+        iterate_step=_fmt(step) if (step := rb.iterate_step_for(constraint_layout(cfg).ng > 0)) < 1.0 else None,
         jump_iterations=rb.jump_iterations,
         jump_threshold=_fmt(rb.jump_threshold),
         attitude_first=[_fmt(math.cos(math.radians(a))) for a in rb.attitude_first]

@@ -10,7 +10,7 @@ A config has four tables besides the solver's ``name`` and its nominal ``model``
     [qp]         max_iter, warm_start, quat_tol, fallback, solver, presolve
     [[constraints]]  kind, its parameters, name, nodes, soft, l1, l2 (see nmpcgen.constraints)
     [parameters] runtime: model parameters kept as symbols in the C, set at run time
-    [robust]     attitude_error, position_clamp, lm, jump_iterations, jump_threshold (safeguards)
+    [robust]     attitude_error, position_clamp, lm, iterate_step, jump_iterations, jump_threshold (safeguards)
 
 The state and input sizes, the feature and output blocks a residual may use and the defaults of
 ``[ocp]`` and ``[residual]`` come from the model (:data:`MODELS`).
@@ -483,6 +483,12 @@ class QpConfig:
         return self.presolve == "on" or N >= self.PRESOLVE_MIN_N
 
 
+#: The iterate's step fraction of ``[robust] iterate_step = "auto"`` where the OCP has constraint rows
+#: (docs/robust.md, "Binding constraints and the iterate step": measured on the constrained closed loops of
+#: the test suite and of ``nmpcgen bench qp``).
+ITERATE_STEP_ROWS = 0.4
+
+
 @dataclass(frozen=True)
 class RobustConfig:
     """Safeguards of the closed loop (``[robust]``; README, "Robust closed loop").  Each is optional; the
@@ -496,6 +502,15 @@ class RobustConfig:
       waypoint pulls as hard as one ``position_clamp`` away; 0 turns it off.
     * ``lm``: Levenberg-Marquardt regularisation added to the condensed Hessian's diagonal
       (damps every QP step; the fixed point is unchanged); 0 turns it off.
+    * ``iterate_step``: the fraction of each real-time iteration's QP step the iterate takes (the next
+      step's linearisation point); the command sent is always the full step's first input, so the QP's
+      feedback on the measured state is not damped.  Where constraint rows bind, the full-step
+      iteration can settle into a period-2 oscillation (the rotor commands alternate between two plans
+      at every control step; the Gauss-Newton model misses the curvature the rows' large multipliers
+      weight), and a fraction below 1 removes it; a fixed point of the iteration is one of the full
+      step too.  ``"auto"`` (default): :data:`ITERATE_STEP_ROWS` where the OCP has constraint rows
+      (``[[constraints]]``, ``ocp.rate_bound``), 1 (the full step) otherwise.  ``solve`` and the jump
+      iterations always take full steps (the first has its own line search).
     * ``jump_iterations``, ``jump_threshold``: when the measured x0 differs from the iterate's
       first node by more than ``jump_threshold`` in some component (SI units), ``feedback`` runs
       up to ``jump_iterations`` further SQP iterations at that x0 (slots held) before it returns.
@@ -523,6 +538,7 @@ class RobustConfig:
     attitude_error: str = "double_cover"
     position_clamp: float = 1.0  # [m] beyond it the position cost grows linearly (Huber); 0: off
     lm: float = 0.0  # Levenberg-Marquardt term added to the condensed Hessian's diagonal; 0: off
+    iterate_step: float | str = "auto"  # fraction of each RTI step the iterate takes; "auto": see the docstring
     jump_iterations: int = 3  # extra SQP iterations in feedback when x0 jumps away from the prediction
     jump_threshold: float = 0.5  # [SI units] a component of x0 this far from the iterate's first node is a jump
     attitude_first: tuple | None = (80.0, 140.0)  # [deg] tilts between which position and velocity errors fade out
@@ -532,6 +548,12 @@ class RobustConfig:
     approach_radius: float = 0.5  # [m] the tracking error node 0 is asked to close at most
     replan_tilt: tuple | None = (45.0, 80.0)  # [deg] upright, astray: a plan that flips an upright vehicle restarts
     replan_steps: int = 25  # ... once it has been astray this many feedback calls in a row
+
+    def iterate_step_for(self, has_rows: bool) -> float:
+        """The iterate's step fraction of an OCP with (``has_rows``) or without constraint rows."""
+        if self.iterate_step == "auto":
+            return ITERATE_STEP_ROWS if has_rows else 1.0
+        return float(self.iterate_step)
 
     def __post_init__(self):
         p = "robust"
@@ -566,6 +588,12 @@ class RobustConfig:
             )
         object.__setattr__(self, "position_clamp", _number(self.position_clamp, f"{p}.position_clamp", lo=0))
         object.__setattr__(self, "lm", _number(self.lm, f"{p}.lm", lo=0))
+        if self.iterate_step != "auto":
+            if isinstance(self.iterate_step, str):
+                raise ConfigError(f"{p}.iterate_step: expected 'auto' or a number in (0, 1], got {self.iterate_step!r}")
+            object.__setattr__(
+                self, "iterate_step", _number(self.iterate_step, f"{p}.iterate_step", lo=0, hi=1, lo_open=True)
+            )
         object.__setattr__(
             self, "jump_iterations", _number(self.jump_iterations, f"{p}.jump_iterations", lo=0, hi=100, integer=True)
         )

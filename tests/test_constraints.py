@@ -123,6 +123,32 @@ def test_tilt_between_nodes_settles(tmp_path):
             assert np.degrees(np.arccos(np.clip(1 - 2 * (Z[:, 4] ** 2 + Z[:, 5] ** 2), -1, 1))).max() <= 30 + 1e-6
 
 
+def test_iterate_step_settles_what_the_full_step_2_cycles(tmp_path):
+    """The tilt limit alone at the nodes, at the x0 and target where full-step RTI 2-cycles (the test
+    above): with ``[robust] iterate_step = "auto"`` (0.4 with constraint rows: the iterate takes 0.4 of
+    each QP step, the command all of it) RTI converges to IPOPT's optimum, the active sets agree; the
+    full-step solver of the same NLP does not converge at all."""
+    from nmpcgen.config import ITERATE_STEP_ROWS
+
+    cons = [{"kind": "tilt", "max_deg": 30}]
+    x0, target = hover_state(p=(0, 0, 0.5)), (1.5, 0.0, 0.5)
+    full_cfg = Config(robust=PLAIN_ROBUST, name="ctiltfull", constraints=cons)
+    full = _build(tmp_path, full_cfg)
+    full.reset(x0)
+    with pytest.raises(AssertionError, match="did not converge"):
+        rti_converge(full, x0, constant_reference(full_cfg, target), max_iter=600)
+    cfg = Config(robust=RobustConfig(**dict(_PLAIN, iterate_step="auto")), name="ctiltdamp", constraints=cons)
+    assert cfg.robust.iterate_step_for(True) == ITERATE_STEP_ROWS < 1.0
+    s = _build(tmp_path, cfg)
+    assert f"#define ITERATE_STEP {ITERATE_STEP_ROWS:g}" in (tmp_path / "ctiltdamp" / "ctiltdamp_nmpc.c").read_text()
+    ex, eu, ds, ar, ai, X, _ = oracle(s, cfg, x0, target)
+    assert ex < TOL and eu < TOL
+    np.testing.assert_array_equal(ar, ai)
+    assert np.any(ar != 0)  # the limit is active at the optimum
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (X[1:, 4] ** 2 + X[1:, 5] ** 2), -1, 1)))
+    assert tilt.max() <= 30 + 1e-6
+
+
 @pytest.fixture(scope="module")
 def obstacles(tmp_path_factory):
     cons = [

@@ -37,6 +37,13 @@ def tilt_deg(x):
     return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x[:, 4] ** 2 + x[:, 5] ** 2), -1.0, 1.0)))
 
 
+def alternation(u):
+    """Mean change of the command from one step to the next over its mean change across two steps:
+    about 0.5 for a smooth command, well above 1 where it alternates between two plans at every step
+    (a period-2 real-time iteration: 4.8 on the tilt-limited circle with full steps when measured)."""
+    return float(np.abs(np.diff(u, axis=0)).mean() / np.abs(u[2:] - u[:-2]).mean())
+
+
 def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
     traj = tr.circle(v_max=12.0)
     free = nmpcgen.load(nmpcgen.build(Config(name="cfree"), out_dir=tmp_path / "cfree"))
@@ -49,10 +56,12 @@ def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
     print(
         f"\n  12 m/s circle: unconstrained max tilt {tilt_deg(fu.x).max():.1f} deg, mean error "
         f"{fu.mean_error:.3f} m; tilt <= 30 deg: max tilt {tilt_deg(fc.x).max():.2f} deg, mean error "
-        f"{fc.mean_error:.3f} m (RMSE {fc.rmse:.3f}), failures {fc.failures}"
+        f"{fc.mean_error:.3f} m (RMSE {fc.rmse:.3f}), failures {fc.failures}; command alternation "
+        f"{alternation(fc.u):.2f} (unconstrained {alternation(fu.u):.2f})"
     )
     assert tilt_deg(fu.x).max() > 40.0  # the limit matters on this track
     assert tilt_deg(fc.x).max() <= 30.5
+    assert alternation(fc.u) < 1.0  # [robust] iterate_step: no period-2 command where the limit binds
     assert fc.failures == 0
     assert fc.mean_error < 10 * fu.mean_error + 2.0  # degrades, but still follows the track
 
@@ -65,10 +74,11 @@ def test_tilt_limit_alone_between_nodes_on_the_12_m_s_circle(tmp_path):
     f = fly(s, SimplifiedSim(seed=3), tr.circle(v_max=12.0))
     print(
         f"\n  12 m/s circle, tilt <= 30 deg alone, between = 1: max tilt {tilt_deg(f.x).max():.2f} deg, mean error "
-        f"{f.mean_error:.3f} m, failures {f.failures}"
+        f"{f.mean_error:.3f} m, failures {f.failures}, command alternation {alternation(f.u):.2f}"
     )
     assert tilt_deg(f.x).max() <= 30.5
     assert f.failures == 0
+    assert alternation(f.u) < 1.0
 
 
 def test_sphere_across_a_straight_reference(tmp_path):

@@ -1255,3 +1255,29 @@ def test_presolve_moves_the_working_set_changes_to_prepare(gen_dir):
             steps[pre] = s.iterate()[1]
         assert np.abs(steps["on"] - steps["off"]).max() < 1e-8, n
     assert fb_iters["on"] == 0 and fb_iters["off"] > 0, fb_iters
+
+
+def test_bench_flight_figures_tell_an_alternating_command_from_a_smooth_one():
+    """`nmpcgen bench qp`'s constraint section: the command alternation of a recorded flight (mean
+    change a step over the mean change across two steps) is about 0.5 for a smooth command and above 1
+    for one that alternates between two plans at every step; tilt and speed come from the states."""
+    from nmpcgen.bench.qp import Problems, _flight_figures
+
+    P = 200
+    t = np.arange(P) * 0.02
+    x0 = np.zeros((P, 13))
+    x0[:, 3] = 1.0
+    tilt = np.radians(20.0)
+    x0[:, 3], x0[:, 4] = np.cos(tilt / 2), np.sin(tilt / 2)
+    x0[:, 7] = 3.0 * np.sin(t)
+    smooth = np.stack([0.5 + 0.1 * np.sin(t)] * 4, axis=1)
+    chatter = smooth + 0.05 * (-1.0) ** np.arange(P)[:, None]
+
+    def figures(u):
+        z = np.zeros((P, 2, 13))
+        return _flight_figures(Problems(z, np.zeros((P, 1, 4)), np.zeros((P, 2, 17)), x0, commands=u))
+
+    f = figures(smooth)
+    assert 0.4 < f["alternation"] < 0.6
+    assert abs(f["max_tilt_deg"] - 20.0) < 1e-9 and abs(f["max_speed"] - 3.0) < 1e-3
+    assert figures(chatter)["alternation"] > 5.0

@@ -108,6 +108,9 @@ def test_clamp_tilt_penalty_and_approach_reach_ipopt(tmp_path):
         ({"replan_tilt": [80, 45]}, "robust.replan_tilt"),
         ({"replan_tilt": [45]}, "robust.replan_tilt"),
         ({"replan_steps": 0}, "robust.replan_steps"),
+        ({"iterate_step": 0}, r"robust.iterate_step: value 0 is out of range; expected a number in \(0, 1\]"),
+        ({"iterate_step": 1.5}, "robust.iterate_step"),
+        ({"iterate_step": "half"}, r"robust.iterate_step: expected 'auto' or a number in \(0, 1\], got 'half'"),
     ],
 )
 def test_robust_table_errors_name_the_field(table, match):
@@ -119,6 +122,9 @@ def test_shipped_config_sets_the_safeguards():
     cfg = load_config(ROOT / "configs" / "quad_paper.toml")
     assert cfg.robust.attitude_error == "double_cover" and cfg.robust.position_clamp > 0
     assert cfg.robust.replan_tilt == (45.0, 80.0)
+    assert cfg.robust.iterate_step == "auto" and cfg.robust.iterate_step_for(True) < 1.0 == cfg.robust.iterate_step_for(
+        False
+    )
     assert from_dict({"robust": {"replan_tilt": []}}).robust.replan_tilt is None  # TOML's way to turn it off
 
 

@@ -65,6 +65,7 @@ class Problems:
     python_us: dict = field(default_factory=dict)  # nmpcgen Python API timings, (P,) each
     tracking_mm: float = float("nan")  # mean position error of the loop
     failures: int = 0
+    commands: np.ndarray | None = None  # (P, 4): the command each step sent
 
     def __len__(self) -> int:
         return len(self.x0)
@@ -113,7 +114,7 @@ def record_closed_loop(solver, cfg, scenario: str, quick: bool) -> Problems:
     solver.reset(x)
     raise_before = solver.raise_on_error
     solver.raise_on_error = False
-    Xs, Us, Ys, x0s, prep, fb, err = [], [], [], [], [], [], []
+    Xs, Us, Ys, x0s, prep, fb, err, cmd = [], [], [], [], [], [], [], []
     failures = 0
     try:
         for i in range(steps):
@@ -129,6 +130,7 @@ def record_closed_loop(solver, cfg, scenario: str, quick: bool) -> Problems:
             Us.append(U)
             Ys.append(Y)
             x0s.append(x.copy())
+            cmd.append(np.array(u, dtype=float))
             prep.append(solver.timings["prepare_us"])
             fb.append(solver.timings["feedback_us"])
             err.append(np.linalg.norm(x[0:3] - Xr[0, 0:3]))
@@ -144,6 +146,7 @@ def record_closed_loop(solver, cfg, scenario: str, quick: bool) -> Problems:
         {"prepare": prep, "feedback": fb, "step": prep + fb},
         1000.0 * float(np.mean(err)),
         failures,
+        np.array(cmd),
     )
 
 
@@ -860,6 +863,12 @@ BENCH_CONSTRAINTS = [
     },
 ]
 CONSTRAINT_TARGET = 2.0  # constrained RTI step / unconstrained RTI step, same run
+CONSTRAINTS_TEXT = (
+    "Nominal solver with a 30° tilt limit, a 6 m/s speed limit and two soft spheres (radius 0.6 m, "
+    "l1 = 1000, l2 = 10) on the circle: 4 rows a node. Both solvers replay the same problems (the "
+    "circle flown with the constrained one) in the C profile program, taking turns; step = the median "
+    "over the problems of prepare + feedback (prepare and feedback: their own medians), best of the rounds."
+)
 
 
 def _best_of_rounds(variants: dict, problems: Problems, work: Path, rounds: int) -> dict:
@@ -916,26 +925,53 @@ def presolve_table(recs: list[dict]) -> list[str]:
     return lines
 
 
+def _flight_figures(problems: Problems) -> dict:
+    """Max tilt [deg], max speed [m/s] and command alternation (mean |u_k - u_k-1| over mean
+    |u_k - u_k-2|: about 0.5 for a smooth command, above 1 where it alternates between two plans at
+    every step) of a recorded closed loop."""
+    q, v, u = problems.x0[:, 3:7], problems.x0[:, 7:10], problems.commands
+    tilt = np.degrees(np.arccos(np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0)))
+    return {
+        "max_tilt_deg": float(tilt.max()),
+        "max_speed": float(np.linalg.norm(v, axis=1).max()),
+        "alternation": float(np.abs(np.diff(u, axis=0)).mean() / np.abs(u[2:] - u[:-2]).mean()),
+    }
+
+
 def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
     """Whole RTI step (prepare + feedback, medians over the steps, C profile program) of the nominal
     solver with and without :data:`BENCH_CONSTRAINTS`, on the same recorded problems (the circle
     flown with the constrained solver); the two take turns for ``rounds`` rounds, the best round of
-    each counts."""
+    each counts.  Beside them the constrained solver with full RTI steps (``[robust] iterate_step =
+    1``), timed on the problems of its own flight (whose plans alternate between two solutions), and
+    each flight's tilt, speed and command alternation."""
+    import dataclasses
+
     from ..config import Config, OcpConfig, QpConfig
     from ..pipeline import build
     from ..solver import load
 
     out = []
     for N in horizons:
-        # the same QP solver on both sides (auto takes dense with constraint rows): the overhead of the rows
+        # the same QP solver on both sides (auto takes dense with soft rows): the overhead of the rows
         free_cfg = Config(name=f"cfree{N}", ocp=OcpConfig(N=N), qp=QpConfig(solver="dense"))
         con_cfg = Config(name=f"ccon{N}", ocp=OcpConfig(N=N), constraints=BENCH_CONSTRAINTS)
-        free_art = build(free_cfg, out_dir=work / free_cfg.name)
-        con_art = build(con_cfg, out_dir=work / con_cfg.name)
-        con = load(con_art, raise_on_error=False, threads=1)
+        full_cfg = dataclasses.replace(
+            con_cfg, name=f"cfull{N}", robust=dataclasses.replace(con_cfg.robust, iterate_step=1.0)
+        )
+        arts = {
+            k: build(c, out_dir=work / c.name) for k, c in (("free", free_cfg), ("con", con_cfg), ("full", full_cfg))
+        }
+        con = load(arts["con"], raise_on_error=False, threads=1)
         problems = record_closed_loop(con, con_cfg, "circle", quick)
         act = int(sum(np.count_nonzero(v["values"]) for v in con.active_constraints().values()))
-        best = _best_of_rounds({"free": (free_art, free_cfg), "con": (con_art, con_cfg)}, problems, work, rounds)
+        full_problems = record_closed_loop(
+            load(arts["full"], raise_on_error=False, threads=1), full_cfg, "circle", quick
+        )
+        best = _best_of_rounds(
+            {"free": (arts["free"], free_cfg), "con": (arts["con"], con_cfg)}, problems, work, rounds
+        )
+        best_full = _best_of_rounds({"full": (arts["full"], full_cfg)}, full_problems, work, rounds)["full"]
         ratio = best["con"]["step_us"] / best["free"]["step_us"]
         rec = {
             "N": N,
@@ -944,9 +980,18 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
             "tracking_mm": problems.tracking_mm,
             "rows": con.ng,
             "slacks": con.ns,
+            "iterate_step": con_cfg.robust.iterate_step_for(True),
             "active_rows_last_step": act,
             "unconstrained": best["free"],
             "constrained": best["con"],
+            "flight": _flight_figures(problems),
+            "full_step": {
+                "profile": best_full,
+                "failures": full_problems.failures,
+                "tracking_mm": full_problems.tracking_mm,
+                "flight": _flight_figures(full_problems),
+                "ratio": best_full["step_us"] / best["free"]["step_us"],
+            },
             "ratio": ratio,
             "target": CONSTRAINT_TARGET,
             "met": ratio <= CONSTRAINT_TARGET,
@@ -954,7 +999,9 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
         log(
             f"  constraints N = {N}: {con.ng} rows ({con.ns} soft), step {best['con']['step_us']:.1f} µs vs "
             f"unconstrained {best['free']['step_us']:.1f} µs: {ratio:.2f}x (target <= {CONSTRAINT_TARGET:g}x), "
-            f"{problems.failures} failed steps"
+            f"{problems.failures} failed steps; full RTI steps: {best_full['step_us']:.1f} µs "
+            f"({rec['full_step']['ratio']:.2f}x), command alternation {rec['full_step']['flight']['alternation']:.2f} "
+            f"against {rec['flight']['alternation']:.2f}"
         )
         out.append(rec)
     return out
@@ -973,6 +1020,38 @@ def constraints_table(recs: list[dict]) -> list[str]:
             f"{f['feedback_us']:.1f} | {c['step_us']:.1f} µs | {c['prepare_us']:.1f} / {c['feedback_us']:.1f} "
             f"| {r['ratio']:.2f}x | <= {r['target']:g}x {'met' if r['met'] else 'MISSED'} |"
         )
+    if recs and "full_step" in recs[0]:
+        lines += [
+            "",
+            "The constrained flights, with the default iterate step (0.4 of each QP step into the iterate, the "
+            "whole step into the command) and with full RTI steps (`[robust] iterate_step = 1`; its step "
+            "timed on the problems of its own flight). Alternation: mean |u_k - u_k-1| over mean |u_k - u_k-2| "
+            "of the commands, about 0.5 when smooth, above 1 when they alternate between two plans.",
+            "",
+        ]
+        lines += table(
+            [
+                "N",
+                "iterate step",
+                "step",
+                "step / unconstrained",
+                "max tilt",
+                "max speed",
+                "alternation",
+                "failed steps",
+            ],
+            [],
+        )
+        for r in recs:
+            fs = r["full_step"]
+            for label, step, ratio, fl, fails in (
+                (f"{r['iterate_step']:g}", r["constrained"]["step_us"], r["ratio"], r["flight"], r["failures"]),
+                ("1 (full)", fs["profile"]["step_us"], fs["ratio"], fs["flight"], fs["failures"]),
+            ):
+                lines.append(
+                    f"| {r['N']} | {label} | {step:.1f} µs | {ratio:.2f}x | {fl['max_tilt_deg']:.2f}° | "
+                    f"{fl['max_speed']:.2f} m/s | {fl['alternation']:.2f} | {fails} |"
+                )
     return lines
 
 
@@ -1289,10 +1368,7 @@ def render_markdown(report: dict) -> str:
             "",
             "## Constraints",
             "",
-            "Nominal solver with a 30° tilt limit, a 6 m/s speed limit and two soft spheres (radius 0.6 m, "
-            "l1 = 1000, l2 = 10) on the circle: 4 rows a node. Both solvers replay the same problems (the "
-            "circle flown with the constrained one) in the C profile program, taking turns; step = the median "
-            "over the problems of prepare + feedback (prepare and feedback: their own medians), best of the rounds.",
+            CONSTRAINTS_TEXT,
             "",
             *constraints_table(report["constraints"]),
         ]
@@ -1326,7 +1402,7 @@ def render_markdown(report: dict) -> str:
 
 
 def _partial_report(args, stem: str, title: str, body: list, data) -> int:
-    """Write one section's report (``--models-only``, ``--rows-only``): ``<out>/<stem>.md``, the JSON
+    """Write one section's report (``--models-only``, ``--rows-only``, ``--constraints-only``): ``<out>/<stem>.md``, the JSON
     with ``--json``, and print it."""
     md = "\n".join([title, "", *body]) + "\n"
     out = Path(args.out or "benchmarks/results")
@@ -1351,6 +1427,18 @@ def main(args) -> int:
         return _partial_report(
             args, "models", "# RTI step of the vehicle models", [head, "", *models_markdown(models)], models
         )
+    if getattr(args, "constraints_only", False):
+        from .. import __version__
+
+        pin = pin_single_core()
+        with tempfile.TemporaryDirectory(prefix="nmpcgen_constraints_") as tmp:
+            recs = constraint_overhead((10, 20), bool(args.quick), Path(tmp))
+        head = (
+            f"`nmpcgen bench qp --constraints-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
+            f"{cpu_model()}, one thread (CPU {pin['cpu']})."
+        )
+        body = [head, "", CONSTRAINTS_TEXT, "", *constraints_table(recs)]
+        return _partial_report(args, "constraints", "# Constraint rows: the RTI step", body, recs)
     if getattr(args, "rows_only", False):
         from .. import __version__
 

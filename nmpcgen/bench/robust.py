@@ -542,6 +542,7 @@ PLAIN = dict(
     tilt_max=0.0,
     approach_speed=0.0,
     lm=0.0,
+    iterate_step=1.0,
 )
 
 
