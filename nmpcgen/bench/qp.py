@@ -710,10 +710,9 @@ def callgrind_breakdown(path: Path, art_dir: Path, name: str) -> list[tuple[str,
             parts["stage function (CasADi C, RK4 + Jacobians)"] = (
                 parts.get("stage function (CasADi C, RK4 + Jacobians)", 0) + ir
             )
-        elif fn == f"{name}_qp_factor":
-            parts["qp_factor (Cholesky, L^-1)"] = parts.get("qp_factor (Cholesky, L^-1)", 0) + ir
-        elif fn == f"{name}_qp_warm_factor":
-            parts["qp_warm_factor (guessed working set)"] = parts.get("qp_warm_factor (guessed working set)", 0) + ir
+        elif fn == f"{name}_qp_factor" or fn.split(".")[0] == "qp_add_guess":
+            lab = "qp_factor (Cholesky, L^-1, the guessed working set)"
+            parts[lab] = parts.get(lab, 0) + ir
         elif fn == f"{name}_qp_solve":
             parts["qp_solve (dual active set)"] = parts.get("qp_solve (dual active set)", 0) + ir
         elif fn == f"{name}_nmpc_feedback":
