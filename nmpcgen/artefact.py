@@ -151,6 +151,8 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
             "ncp": constraint_layout(cfg).ncp,
         },
         "qp_solver": qp_solver_of(cfg),
+        # the fraction of each RTI step the iterate takes ([robust] iterate_step, resolved)
+        "iterate_step": cfg.robust.iterate_step_for(constraint_layout(cfg).ng > 0),
         "constraints": constraint_layout(cfg).to_dict(),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs), **layout.to_dict()}
         if layout.order

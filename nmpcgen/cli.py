@@ -63,6 +63,13 @@ def _cmd_inspect(a) -> int:
         f"dims       nx={d['nx']} nu={d['nu']} N={d['N']} dt={d['dt']} nv={d['nv']} "
         f"constraint rows={d.get('ng', 0)} slacks={d.get('ns', 0)}"
     )
+    if "qp_solver" in man:
+        step = man.get("iterate_step", 1.0)
+        print(
+            f"rti        qp solver {man['qp_solver']}; the iterate takes "
+            + ("the whole step" if step >= 1.0 else f"{step:g} of each step, the command all of it")
+            + " ([robust] iterate_step)"
+        )
     res = man.get("residual")
     if res:
         print(

@@ -43,8 +43,10 @@ def test_build_and_inspect(tmp_path, configs_dir):
     r = run_cli("inspect", tmp_path / "q")
     assert r.returncode == 0, r.stderr
     assert "nx=13 nu=4 N=10" in r.stdout and "order=1 n_in=3 n_out=3 nslot=15" in r.stdout
+    assert "qp solver riccati; the iterate takes the whole step" in r.stdout  # no constraint rows
     r = run_cli("inspect", tmp_path / "q", "--json")
     man = json.loads(r.stdout)
+    assert man["iterate_step"] == 1.0
     assert man["residual"]["offsets"] == {"zbar": 0, "gbar": 3, "J": 6, "H": None}
     # an edited artefact is detected
     f = tmp_path / "q" / "quad_qp.c"

@@ -141,6 +141,7 @@ def test_iterate_step_settles_what_the_full_step_2_cycles(tmp_path):
     assert cfg.robust.iterate_step_for(True) == ITERATE_STEP_ROWS < 1.0
     s = _build(tmp_path, cfg)
     assert f"#define ITERATE_STEP {ITERATE_STEP_ROWS:g}" in (tmp_path / "ctiltdamp" / "ctiltdamp_nmpc.c").read_text()
+    assert s.manifest["iterate_step"] == ITERATE_STEP_ROWS
     ex, eu, ds, ar, ai, X, _ = oracle(s, cfg, x0, target)
     assert ex < TOL and eu < TOL
     np.testing.assert_array_equal(ar, ai)
