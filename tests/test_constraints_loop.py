@@ -109,3 +109,34 @@ def test_altitude_floor_under_a_dipping_reference(tmp_path):
     assert f.x_ref[:, 2].min() < 0.2
     assert f.x[:, 2].min() >= 0.5 - 0.01
     assert f.failures == 0
+
+
+def test_waypoint_step_with_a_floor_that_never_binds(tmp_path):
+    """Hover to a hover 2 m away with a floor far below: the rows make the iterate take 0.4 of each
+    step ([robust] iterate_step = "auto"), which must not cost the step its speed or smoothness (0.84 s
+    to within 10 cm when measured, 0.82 s with full steps)."""
+    cfg = Config(name="cwp", constraints=[{"kind": "state", "states": ["pz"], "min": [-50.0], "name": "floor"}])
+    s = nmpcgen.load(nmpcgen.build(cfg, out_dir=tmp_path / "cwp"), raise_on_error=False)
+    assert s.manifest["iterate_step"] < 1.0
+    x = np.zeros(13)
+    x[2], x[3] = 1.0, 1.0
+    target = np.array([2.0, 0.0, 1.0])
+    yref = np.zeros((s.N + 1, 17))
+    yref[:, 0:3], yref[:, 3] = target, 1.0
+    plant, s_in, us, fails = SimplifiedSim(seed=1), None, [], 0
+    s.reset(x)
+    for k in range(150):
+        u = s.step(x, yref)
+        fails += s.last_status != 0
+        us.append(u)
+        x = plant.step(x, u, 0.02)
+        if s_in is None and np.linalg.norm(x[0:3] - target) < 0.1:
+            s_in = (k + 1) * 0.02
+    us = np.array(us)
+    print(
+        f"\n  2 m step, floor at -50 m: within 10 cm after {s_in} s, final error "
+        f"{np.linalg.norm(x[0:3] - target):.4f} m, alternation {alternation(us):.2f}, failures {fails}"
+    )
+    assert fails == 0 and s_in is not None and s_in <= 1.0
+    assert np.linalg.norm(x[0:3] - target) < 0.01
+    assert alternation(us) < 1.0
