@@ -7,7 +7,7 @@ import numpy as np
 import nmpcgen
 from nmpcgen.lab import trajectories as tr
 from nmpcgen.config import Config, OcpConfig
-from nmpcgen.lab.experiment import fly
+from nmpcgen.lab.experiment import command_alternation, fly
 from nmpcgen.lab.sim import SimplifiedSim
 
 
@@ -37,11 +37,9 @@ def tilt_deg(x):
     return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x[:, 4] ** 2 + x[:, 5] ** 2), -1.0, 1.0)))
 
 
-def alternation(u):
-    """Mean change of the command from one step to the next over its mean change across two steps:
-    about 0.5 for a smooth command, well above 1 where it alternates between two plans at every step
-    (a period-2 real-time iteration: 4.8 on the tilt-limited circle with full steps when measured)."""
-    return float(np.abs(np.diff(u, axis=0)).mean() / np.abs(u[2:] - u[:-2]).mean())
+#: command alternation (nmpcgen.lab.experiment.command_alternation): 4.8 on the tilt-limited circle with
+#: full RTI steps when measured, about 0.5 for a smooth command
+alternation = command_alternation
 
 
 def test_tilt_limit_on_the_12_m_s_circle(tmp_path):

@@ -18,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..lab.experiment import CONTROL_DT
+from ..lab.experiment import CONTROL_DT, command_alternation
 from ..templating import render_template
 from .reporting import pyplot, save_figure, table
 from .machine import cpu_model, pin_single_core
+from .robust import tilt_deg
 
 SOLVERS = ("nmpcgen", "casadi+qrqp", "casadi+hpipm", "casadi+osqp", "nmpcgen (dense)")
 DENSE_ROW = "nmpcgen (dense)"
@@ -928,12 +929,10 @@ def _flight_figures(problems: Problems) -> dict:
     """Max tilt [deg], max speed [m/s] and command alternation (mean |u_k - u_k-1| over mean
     |u_k - u_k-2|: about 0.5 for a smooth command, above 1 where it alternates between two plans at
     every step) of a recorded closed loop."""
-    q, v, u = problems.x0[:, 3:7], problems.x0[:, 7:10], problems.commands
-    tilt = np.degrees(np.arccos(np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0)))
     return {
-        "max_tilt_deg": float(tilt.max()),
-        "max_speed": float(np.linalg.norm(v, axis=1).max()),
-        "alternation": float(np.abs(np.diff(u, axis=0)).mean() / np.abs(u[2:] - u[:-2]).mean()),
+        "max_tilt_deg": float(tilt_deg(problems.x0).max()),
+        "max_speed": float(np.linalg.norm(problems.x0[:, 7:10], axis=1).max()),
+        "alternation": command_alternation(problems.commands),
     }
 
 
@@ -1413,6 +1412,21 @@ def _partial_report(args, stem: str, title: str, body: list, data) -> int:
     return 0
 
 
+def _pinned_section(args, stem: str, title: str, text: str, to_table, measure) -> int:
+    """``--constraints-only``, ``--rows-only``: ``measure(work)`` on one pinned core in a temporary work
+    folder, then its report (the command, version, CPU and core; ``text``; ``to_table`` of the records)."""
+    from .. import __version__
+
+    pin = pin_single_core()
+    with tempfile.TemporaryDirectory(prefix=f"nmpcgen_{stem}_") as tmp:
+        recs = measure(Path(tmp))
+    head = (
+        f"`nmpcgen bench qp --{stem}-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
+        f"{cpu_model()}, one thread (CPU {pin['cpu']})."
+    )
+    return _partial_report(args, stem, title, [head, "", text, "", *to_table(recs)], recs)
+
+
 def main(args) -> int:
     """Entry point of ``nmpcgen bench``: ``args.what`` ('qp'), ``args.quick``, ``args.json``,
     ``args.out``."""
@@ -1427,28 +1441,22 @@ def main(args) -> int:
             args, "models", "# RTI step of the vehicle models", [head, "", *models_markdown(models)], models
         )
     if getattr(args, "constraints_only", False):
-        from .. import __version__
-
-        pin = pin_single_core()
-        with tempfile.TemporaryDirectory(prefix="nmpcgen_constraints_") as tmp:
-            recs = constraint_overhead((10, 20), bool(args.quick), Path(tmp))
-        head = (
-            f"`nmpcgen bench qp --constraints-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
-            f"{cpu_model()}, one thread (CPU {pin['cpu']})."
+        return _pinned_section(
+            args,
+            "constraints",
+            "# Constraint rows: the RTI step",
+            CONSTRAINTS_TEXT,
+            constraints_table,
+            lambda work: constraint_overhead((10, 20), bool(args.quick), work),
         )
-        body = [head, "", CONSTRAINTS_TEXT, "", *constraints_table(recs)]
-        return _partial_report(args, "constraints", "# Constraint rows: the RTI step", body, recs)
     if getattr(args, "rows_only", False):
-        from .. import __version__
-
-        pin = pin_single_core()
-        with tempfile.TemporaryDirectory(prefix="nmpcgen_rows_") as tmp:
-            rows = hard_rows_solvers((10, 20) if args.quick else (10, 20, 40), bool(args.quick), Path(tmp))
-        head = (
-            f"`nmpcgen bench qp --rows-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
-            f"{cpu_model()}, one thread (CPU {pin['cpu']})."
+        return _pinned_section(
+            args,
+            "rows",
+            "# Hard constraint rows: dense or Riccati",
+            HARD_ROWS_TEXT,
+            hard_rows_table,
+            lambda work: hard_rows_solvers((10, 20) if args.quick else (10, 20, 40), bool(args.quick), work),
         )
-        body = [head, "", HARD_ROWS_TEXT, "", *hard_rows_table(rows)]
-        return _partial_report(args, "rows", "# Hard constraint rows: dense or Riccati", body, rows)
     run(quick=bool(args.quick), out_dir=args.out or "benchmarks/results", json_path=args.json)
     return 0

@@ -15,6 +15,14 @@ import numpy as np
 CONTROL_DT = 0.02
 
 
+def command_alternation(u) -> float:
+    """Mean change of the commands ``u`` (steps, inputs) from one step to the next over their mean
+    change across two steps: about 0.5 for a smooth command, well above 1 where it alternates between
+    two plans at every step (a period-2 real-time iteration)."""
+    u = np.asarray(u, dtype=float)
+    return float(np.abs(np.diff(u, axis=0)).mean() / np.abs(u[2:] - u[:-2]).mean())
+
+
 @dataclass
 class Flight:
     t: np.ndarray  # (T,) time of each control step [s]
