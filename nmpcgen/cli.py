@@ -500,6 +500,14 @@ def make_parser() -> argparse.ArgumentParser:
         help="qp: only the RTI step with and without constraint rows (tilt, speed, two soft spheres) and "
         "the constrained flights with and without the iterate step; writes constraints.md",
     )
+    be.add_argument(
+        "--before",
+        type=Path,
+        default=None,
+        metavar="TREE",
+        help="qp --constraints-only: also time the unconstrained solver built by this source tree (a folder with "
+        "the nmpcgen and templates packages, e.g. git archive REV | tar -x -C TREE): the regression check",
+    )
     be.add_argument("--json", default=None, help="also write the figures as JSON to this path")
     be.add_argument(
         "--out",

@@ -1281,3 +1281,49 @@ def test_bench_flight_figures_tell_an_alternating_command_from_a_smooth_one():
     assert 0.4 < f["alternation"] < 0.6
     assert abs(f["max_tilt_deg"] - 20.0) < 1e-9 and abs(f["max_speed"] - 3.0) < 1e-3
     assert figures(chatter)["alternation"] > 5.0
+
+
+def test_bench_before_tree_builds_the_unconstrained_solver_and_flags_a_regression(tmp_path, capsys):
+    """`nmpcgen bench qp --constraints-only --before TREE`: a folder that is not a source tree is refused
+    naming it; a source tree (this one) builds the unconstrained dense solver in a fresh process; the
+    report's regression row says met at 1.02x and MISSED at 1.2x the step before."""
+    from pathlib import Path
+
+    from nmpcgen.bench.qp import UNCONSTRAINED_REGRESSION_TARGET, _build_unconstrained_in_tree, constraints_table
+    from nmpcgen.cli import main
+
+    assert main(["bench", "qp", "--constraints-only", "--before", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path) in err and "not an nmpcgen source tree" in err
+    assert main(["bench", "qp", "--before", str(tmp_path)]) == 2
+    assert "--before applies to bench qp --constraints-only" in capsys.readouterr().err
+
+    root = Path(__file__).resolve().parents[1]
+    art = _build_unconstrained_in_tree(root, "tree5", 5, tmp_path / "tree5")
+    from nmpcgen.artefact import read_manifest
+
+    assert read_manifest(art)["name"] == "tree5" and "#define TREE5_QP_NG 0" in (art / "tree5_qp.h").read_text()
+
+    prof = {"step_us": 100.0, "prepare_us": 90.0, "feedback_us": 10.0}
+
+    def rec(now):
+        return {
+            "N": 10,
+            "rows": 40,
+            "slacks": 20,
+            "unconstrained": {**prof, "step_us": now},
+            "constrained": prof,
+            "ratio": 1.5,
+            "target": 2.0,
+            "met": True,
+            "before": {
+                "tree": "before-x",
+                "profile": prof,
+                "ratio": now / 100.0,
+                "target": UNCONSTRAINED_REGRESSION_TARGET,
+                "met": now / 100.0 <= UNCONSTRAINED_REGRESSION_TARGET,
+            },
+        }
+
+    rows = [ln for ln in constraints_table([rec(102.0), rec(120.0)]) if ln.startswith("| 10 | 100.0 µs")]
+    assert len(rows) == 2 and rows[0].endswith("1.02x | <= 1.1x met |") and rows[1].endswith("1.20x | <= 1.1x MISSED |")

@@ -936,13 +936,45 @@ def _flight_figures(problems: Problems) -> dict:
     }
 
 
-def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=print) -> list[dict]:
+#: The unconstrained step against the tree before the constraints (``--before``): now / before, same run.
+UNCONSTRAINED_REGRESSION_TARGET = 1.1
+
+_BUILD_IN_TREE = """
+import sys
+from pathlib import Path
+from nmpcgen.config import Config, OcpConfig, QpConfig
+from nmpcgen.pipeline import build
+try:
+    qp = QpConfig(solver="dense")
+except TypeError:  # a tree from before qp.solver: the dense solver is the only one
+    qp = QpConfig()
+build(Config(name=sys.argv[1], ocp=OcpConfig(N=int(sys.argv[2])), qp=qp), out_dir=Path(sys.argv[3]))
+"""
+
+
+def _build_unconstrained_in_tree(tree: Path, name: str, N: int, out: Path) -> Path:
+    """The unconstrained nominal dense solver at horizon N, built by the nmpcgen of the source tree
+    ``tree`` (a folder with the ``nmpcgen`` and ``templates`` packages, ``git archive REV | tar -x``)
+    in a fresh process with that folder first on ``PYTHONPATH``."""
+    env = {**os.environ, "PYTHONPATH": str(Path(tree).resolve())}
+    res = subprocess.run(
+        [sys.executable, "-c", _BUILD_IN_TREE, name, str(N), str(out)], capture_output=True, text=True, env=env
+    )
+    if res.returncode != 0:
+        raise RuntimeError(f"bench: building {name} with the tree {tree} failed:\n{res.stderr[-3000:]}")
+    return out
+
+
+def constraint_overhead(
+    horizons, quick: bool, work: Path, rounds: int = 3, log=print, before: Path | None = None
+) -> list[dict]:
     """Whole RTI step (prepare + feedback, medians over the steps, C profile program) of the nominal
     solver with and without :data:`BENCH_CONSTRAINTS`, on the same recorded problems (the circle
     flown with the constrained solver); the two take turns for ``rounds`` rounds, the best round of
     each counts.  Beside them the constrained solver with full RTI steps (``[robust] iterate_step =
     1``), timed on the problems of its own flight (whose plans alternate between two solutions), and
-    each flight's tilt, speed and command alternation."""
+    each flight's tilt, speed and command alternation.  With ``before`` (a source tree), the
+    unconstrained solver built by that tree takes its turns too: the regression check."""
     import dataclasses
 
     from ..config import Config, OcpConfig, QpConfig
@@ -966,9 +998,14 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
         full_problems = record_closed_loop(
             load(arts["full"], raise_on_error=False, threads=1), full_cfg, "circle", quick
         )
-        best = _best_of_rounds(
-            {"free": (arts["free"], free_cfg), "con": (arts["con"], con_cfg)}, problems, work, rounds
-        )
+        variants = {"free": (arts["free"], free_cfg), "con": (arts["con"], con_cfg)}
+        if before is not None:
+            before_cfg = dataclasses.replace(free_cfg, name=f"cbefore{N}")
+            variants["before"] = (
+                _build_unconstrained_in_tree(before, before_cfg.name, N, work / before_cfg.name),
+                before_cfg,
+            )
+        best = _best_of_rounds(variants, problems, work, rounds)
         best_full = _best_of_rounds({"full": (arts["full"], full_cfg)}, full_problems, work, rounds)["full"]
         ratio = best["con"]["step_us"] / best["free"]["step_us"]
         rec = {
@@ -994,6 +1031,18 @@ def constraint_overhead(horizons, quick: bool, work: Path, rounds: int = 3, log=
             "target": CONSTRAINT_TARGET,
             "met": ratio <= CONSTRAINT_TARGET,
         }
+        if before is not None:
+            reg = best["free"]["step_us"] / best["before"]["step_us"]
+            rec["before"] = {
+                "tree": Path(before).name,
+                "profile": best["before"],
+                "ratio": reg,
+                "target": UNCONSTRAINED_REGRESSION_TARGET,
+                "met": reg <= UNCONSTRAINED_REGRESSION_TARGET,
+            }
+            log(
+                f"  unconstrained N = {N}: {best['free']['step_us']:.1f} µs now, {best['before']['step_us']:.1f} µs before"
+            )
         log(
             f"  constraints N = {N}: {con.ng} rows ({con.ns} soft), step {best['con']['step_us']:.1f} µs vs "
             f"unconstrained {best['free']['step_us']:.1f} µs: {ratio:.2f}x (target <= {CONSTRAINT_TARGET:g}x), "
@@ -1018,6 +1067,20 @@ def constraints_table(recs: list[dict]) -> list[str]:
             f"{f['feedback_us']:.1f} | {c['step_us']:.1f} µs | {c['prepare_us']:.1f} / {c['feedback_us']:.1f} "
             f"| {r['ratio']:.2f}x | <= {r['target']:g}x {'met' if r['met'] else 'MISSED'} |"
         )
+    if recs and "before" in recs[0]:
+        lines += [
+            "",
+            f"The unconstrained step against the tree before the constraints (`--before {recs[0]['before']['tree']}`; "
+            "the same dense solver without rows, built by that tree, taking its turns on the same problems):",
+            "",
+        ]
+        lines += table(["N", "before", "now", "now / before", "target"], [])
+        for r in recs:
+            b = r["before"]
+            lines.append(
+                f"| {r['N']} | {b['profile']['step_us']:.1f} µs | {r['unconstrained']['step_us']:.1f} µs | "
+                f"{b['ratio']:.2f}x | <= {b['target']:g}x {'met' if b['met'] else 'MISSED'} |"
+            )
     if recs and "full_step" in recs[0]:
         lines += [
             "",
@@ -1420,8 +1483,9 @@ def _pinned_section(args, stem: str, title: str, text: str, to_table, measure) -
     pin = pin_single_core()
     with tempfile.TemporaryDirectory(prefix=f"nmpcgen_{stem}_") as tmp:
         recs = measure(Path(tmp))
+    before = f" --before {Path(args.before).name}" if getattr(args, "before", None) else ""
     head = (
-        f"`nmpcgen bench qp --{stem}-only{' --quick' if args.quick else ''}`; nmpcgen {__version__}, "
+        f"`nmpcgen bench qp --{stem}-only{' --quick' if args.quick else ''}{before}`; nmpcgen {__version__}, "
         f"{cpu_model()}, one thread (CPU {pin['cpu']})."
     )
     return _partial_report(args, stem, title, [head, "", text, "", *to_table(recs)], recs)
@@ -1440,6 +1504,17 @@ def main(args) -> int:
         return _partial_report(
             args, "models", "# RTI step of the vehicle models", [head, "", *models_markdown(models)], models
         )
+    before = getattr(args, "before", None)
+    if before is not None:
+        from ..errors import ConfigError
+
+        if not getattr(args, "constraints_only", False):
+            raise ConfigError("bench: --before applies to bench qp --constraints-only")
+        if not (Path(before) / "nmpcgen" / "__init__.py").is_file() or not (Path(before) / "templates").is_dir():
+            raise ConfigError(
+                f"bench --before: {before} is not an nmpcgen source tree (expected a folder with the nmpcgen "
+                "and templates packages, e.g. git archive REV | tar -x -C DIR)"
+            )
     if getattr(args, "constraints_only", False):
         return _pinned_section(
             args,
@@ -1447,7 +1522,9 @@ def main(args) -> int:
             "# Constraint rows: the RTI step",
             CONSTRAINTS_TEXT,
             constraints_table,
-            lambda work: constraint_overhead((10, 20), bool(args.quick), work),
+            lambda work: constraint_overhead(
+                (10, 20), bool(args.quick), work, rounds=3 if args.quick else 7, before=before
+            ),
         )
     if getattr(args, "rows_only", False):
         return _pinned_section(
