@@ -108,7 +108,16 @@ def _cmd_demo(a) -> int:
     return run_demo(a)
 
 
+#: ``nmpcgen bench`` options that only ``bench qp`` reads.
+QP_BENCH_OPTIONS = ("models_only", "rows_only", "constraints_only", "before")
+
+
 def _cmd_bench(a) -> int:
+    if a.what != "qp":
+        given = [o for o in QP_BENCH_OPTIONS if getattr(a, o, None)]
+        if given:
+            flag = "--" + given[0].replace("_", "-")
+            raise ConfigError(f"bench {a.what}: {flag} applies to bench qp only")
     if a.out is None:
         a.out = f"bench_{a.what}"
     if a.what == "scaling":

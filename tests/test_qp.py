@@ -1297,6 +1297,10 @@ def test_bench_before_tree_builds_the_unconstrained_solver_and_flags_a_regressio
     assert str(tmp_path) in err and "not an nmpcgen source tree" in err
     assert main(["bench", "qp", "--before", str(tmp_path)]) == 2
     assert "--before applies to bench qp --constraints-only" in capsys.readouterr().err
+    assert main(["bench", "scaling", "--before", str(tmp_path)]) == 2
+    assert "bench scaling: --before applies to bench qp only" in capsys.readouterr().err
+    assert main(["bench", "robust", "--rows-only"]) == 2
+    assert "bench robust: --rows-only applies to bench qp only" in capsys.readouterr().err
 
     root = Path(__file__).resolve().parents[1]
     art = _build_unconstrained_in_tree(root, "tree5", 5, tmp_path / "tree5")

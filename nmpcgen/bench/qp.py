@@ -1070,8 +1070,8 @@ def constraints_table(recs: list[dict]) -> list[str]:
     if recs and "before" in recs[0]:
         lines += [
             "",
-            f"The unconstrained step against the tree before the constraints (`--before {recs[0]['before']['tree']}`; "
-            "the same dense solver without rows, built by that tree, taking its turns on the same problems):",
+            f"The unconstrained step against an older source tree (`--before {recs[0]['before']['tree']}`): the "
+            "same dense solver without rows, built by that tree, taking its turns on the same problems:",
             "",
         ]
         lines += table(["N", "before", "now", "now / before", "target"], [])
