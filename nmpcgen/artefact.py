@@ -128,6 +128,8 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
     from .constraints import layout as constraint_layout
     from .version import __version__
 
+    cons = constraint_layout(cfg)
+
     return {
         "format": FORMAT,
         "name": cfg.name,
@@ -146,14 +148,14 @@ def make_manifest(cfg, layout, files: dict, model_sha: str | None, backend: str 
             "N": cfg.ocp.N,
             "dt": cfg.ocp.dt,
             "nv": cfg.ocp.N * cfg.nu,
-            "ng": constraint_layout(cfg).ng,
-            "ns": constraint_layout(cfg).ns,
-            "ncp": constraint_layout(cfg).ncp,
+            "ng": cons.ng,
+            "ns": cons.ns,
+            "ncp": cons.ncp,
         },
         "qp_solver": qp_solver_of(cfg),
         # the fraction of each RTI step the iterate takes ([robust] iterate_step, resolved)
-        "iterate_step": cfg.robust.iterate_step_for(constraint_layout(cfg).ng > 0),
-        "constraints": constraint_layout(cfg).to_dict(),
+        "iterate_step": cfg.robust.iterate_step_for(cons.ng > 0),
+        "constraints": cons.to_dict(),
         "residual": {"inputs": list(cfg.residual.inputs), "outputs": list(cfg.residual.outputs), **layout.to_dict()}
         if layout.order
         else None,

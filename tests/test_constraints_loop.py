@@ -7,7 +7,9 @@ import numpy as np
 import nmpcgen
 from nmpcgen.lab import trajectories as tr
 from nmpcgen.config import Config, OcpConfig
-from nmpcgen.lab.experiment import command_alternation, fly
+from nmpcgen.bench.robust import tilt_deg
+from nmpcgen.lab.experiment import command_alternation as alternation
+from nmpcgen.lab.experiment import fly
 from nmpcgen.lab.sim import SimplifiedSim
 
 
@@ -31,15 +33,6 @@ class Smooth(tr.Trajectory):
                 d[order, i] = (self._s.deriv(order)(tau) if order else self._s(tau)) / self.leg**order * (b - a)
             d[0, i] += a
         return d
-
-
-def tilt_deg(x):
-    return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x[:, 4] ** 2 + x[:, 5] ** 2), -1.0, 1.0)))
-
-
-#: command alternation (nmpcgen.lab.experiment.command_alternation): 4.8 on the tilt-limited circle with
-#: full RTI steps when measured, about 0.5 for a smooth command
-alternation = command_alternation
 
 
 def test_tilt_limit_on_the_12_m_s_circle(tmp_path):
