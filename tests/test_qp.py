@@ -1302,11 +1302,21 @@ def test_bench_before_tree_builds_the_unconstrained_solver_and_flags_a_regressio
     assert main(["bench", "robust", "--rows-only"]) == 2
     assert "bench robust: --rows-only applies to bench qp only" in capsys.readouterr().err
 
+    # the tree's own code builds it, not the nmpcgen of the working directory (this repository, from
+    # which the tests run): a copy of this tree whose dense QP template carries a marker
+    import shutil
+
     root = Path(__file__).resolve().parents[1]
-    art = _build_unconstrained_in_tree(root, "tree5", 5, tmp_path / "tree5")
+    tree = tmp_path / "tree"
+    for part in ("nmpcgen", "templates"):
+        shutil.copytree(root / part, tree / part, ignore=shutil.ignore_patterns("__pycache__"))
+    qp_tpl = tree / "templates" / "qp.c.j2"
+    qp_tpl.write_text("/* built-by-the-older-tree */\n" + qp_tpl.read_text())
+    art = _build_unconstrained_in_tree(tree, "tree5", 5, tmp_path / "tree5")
     from nmpcgen.artefact import read_manifest
 
     assert read_manifest(art)["name"] == "tree5" and "#define TREE5_QP_NG 0" in (art / "tree5_qp.h").read_text()
+    assert (art / "tree5_qp.c").read_text().startswith("/* built-by-the-older-tree */")
 
     prof = {"step_us": 100.0, "prepare_us": 90.0, "feedback_us": 10.0}
 

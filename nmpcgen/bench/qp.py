@@ -955,10 +955,17 @@ build(Config(name=sys.argv[1], ocp=OcpConfig(N=int(sys.argv[2])), qp=qp), out_di
 def _build_unconstrained_in_tree(tree: Path, name: str, N: int, out: Path) -> Path:
     """The unconstrained nominal dense solver at horizon N, built by the nmpcgen of the source tree
     ``tree`` (a folder with the ``nmpcgen`` and ``templates`` packages, ``git archive REV | tar -x``)
-    in a fresh process with that folder first on ``PYTHONPATH``."""
-    env = {**os.environ, "PYTHONPATH": str(Path(tree).resolve())}
+    in a fresh process with that folder first on ``PYTHONPATH`` and as its working directory (``python -c``
+    puts the working directory before ``PYTHONPATH``: run from this repository, it would build with this
+    tree's nmpcgen)."""
+    tree = Path(tree).resolve()
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     res = subprocess.run(
-        [sys.executable, "-c", _BUILD_IN_TREE, name, str(N), str(out)], capture_output=True, text=True, env=env
+        [sys.executable, "-c", _BUILD_IN_TREE, name, str(N), str(Path(out).resolve())],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tree,
     )
     if res.returncode != 0:
         raise RuntimeError(f"bench: building {name} with the tree {tree} failed:\n{res.stderr[-3000:]}")
