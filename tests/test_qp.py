@@ -774,7 +774,7 @@ int main(int argc, char **argv)
 def alloc_harness(gen_dir, tmp_path_factory, request):
     # rate bounds, and soft and hard constraints of every other kind (far away / loose: the rate and
     # thrust bounds stay what the loop hits; the rows are condensed and checked all the same); the
-    # riccati solver serves input bounds only: its harness flies those alone
+    # riccati solver takes no soft rows: its harness flies the input and rate bounds alone
     cons = []
     if request.param == "dense":
         cons += [
@@ -783,13 +783,15 @@ def alloc_harness(gen_dir, tmp_path_factory, request):
             {"kind": "sphere", "centre": [50, 50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
             {"kind": "cylinder", "centre": [-50, 50], "radius": 1, "soft": True, "l1": 100, "l2": 1},
         ]
-    # the riccati variant (no rows) flies the [robust] defaults: without rate bounds this loop is chaotic
-    # (its OK feedbacks out of 400, measured: 56 with the plain cost, 190 with the safeguards, 400 with a
-    # factorisation that differs in the last digits; the failed ones not investigated further)
+    # the riccati variant (no rows) flies the [robust] defaults with the rate bounds: without them this
+    # loop loses the vehicle (100 m below the reference within 400 steps, with either solver), and which
+    # of the feedbacks of a tumbling vehicle's QPs fail then turns on the last digits of the
+    # factorisation (OK ones out of 400, measured: 400 with one order of the passes' sums, 75 with
+    # another); with them it stays between z = -1.4 and 5.4 m and every feedback is OK
     cfg = Config(
         robust=PLAIN_ROBUST if request.param == "dense" else RobustConfig(),
         name=f"qpalloc{request.param[0]}",
-        ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0) if request.param == "dense" else None),
+        ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)),
         constraints=cons,
         qp=QpConfig(solver=request.param),
     )
@@ -818,7 +820,7 @@ def alloc_harness(gen_dir, tmp_path_factory, request):
     ]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, " ".join(cmd) + "\n" + r.stdout + r.stderr
-    return exe, 300 if request.param == "dense" else 100
+    return exe, 300 if request.param == "dense" else 390
 
 
 def _run_harness(exe, *args) -> dict:
