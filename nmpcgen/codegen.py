@@ -222,7 +222,7 @@ def jacobian_pattern(lin, stage_loop: bool) -> dict:
     for the Riccati solver's unrolled products, or ``None`` each where the generic loops serve: a
     larger model, or the order-2 stage loop, whose C computes A and B as dense products (its zeros
     are not written as literals)."""
-    out = {"a_cols": None, "b_cols": None, "a_nnz": 0, "b_nnz": 0}
+    out = {"a_cols": None, "b_cols": None, "a_nnz": 0, "b_nnz": 0, "a_spans": None, "at_spans": None}
     if stage_loop:
         return out
     cols = {}
@@ -233,7 +233,27 @@ def jacobian_pattern(lin, stage_loop: bool) -> dict:
     a_nnz, b_nnz = (sum(map(len, cols[name])) for name in ("A", "B"))
     if a_nnz + b_nnz > RICCATI_PATTERN_MAX_NNZ:
         return out
-    return {"a_cols": cols["A"], "b_cols": cols["B"], "a_nnz": a_nnz, "b_nnz": b_nnz}
+    nx = len(cols["A"])
+    rows_of = [[j for j in range(nx) if m in cols["A"][j]] for m in range(nx)]  # A^T's columns
+    return {
+        "a_cols": cols["A"],
+        "b_cols": cols["B"],
+        "a_nnz": a_nnz,
+        "b_nnz": b_nnz,
+        "a_spans": [_spans(rows) for rows in cols["A"]],
+        "at_spans": [_spans(rows) for rows in rows_of],
+    }
+
+
+def _spans(rows: list[int]) -> list[tuple[int, int]]:
+    """Sorted row indices as runs [lo, hi) of consecutive rows: [0, 1, 2, 7] -> [(0, 3), (7, 8)]."""
+    out: list[tuple[int, int]] = []
+    for r in sorted(rows):
+        if out and out[-1][1] == r:
+            out[-1] = (out[-1][0], r + 1)
+        else:
+            out.append((r, r + 1))
+    return out
 
 
 def _casadi_source(

@@ -1206,6 +1206,12 @@ def test_riccati_products_follow_the_stage_function_pattern(tmp_path):
     art = nmpcgen.generate(cfg, out_dir=tmp_path / "pat")
     src = " ".join((art / "pat_qp.c").read_text().split())
     assert "nonzeros of A (88 of 169) and B (52 of 52)" in src and "#define mm_a_lower mm_a" not in src
+    # the passes' A x and A^T pi run over the same nonzeros, a loop per run of consecutive rows: attitude
+    # moves position, attitude and velocity (rows 0-9), the rates every state, velocity only p and v
+    assert pat["a_spans"][3] == [(0, 10)] and pat["a_spans"][10] == [(0, 13)]
+    assert pat["a_spans"][7] == [(0, 1), (7, 8)] and pat["at_spans"][10] == [(10, 13)]
+    assert "for (i = 0; i < 10; ++i) xa[i] += Ak[39 + i] * xk[3];" in src
+    assert "xa[7] += Ak[98] * xk[7];" in src and "for (i = 10; i < 13; ++i) pk[i] += At[130 + i] * pi[10];" in src
     rng = np.random.default_rng(3)
     mask = np.zeros((13, 13), bool)
     for j, rows in enumerate(pat["a_cols"]):
