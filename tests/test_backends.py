@@ -71,7 +71,13 @@ def test_c_taylor_equals_torch_slots(gen_dir, net, order):
 
 
 @pytest.mark.parametrize(
-    "inputs,order", [(("v_body",), 2), (("v_body", "u"), 1)], ids=["v_body-order2", "v_body,u-order1"]
+    "inputs,order",
+    [
+        pytest.param(("v_body",), 2, id="v_body-order2"),
+        # the same check with the input in the network (a minute; make test keeps the case above and
+        # test_c_exact_with_runtime_parameters_reaches_the_ipopt_optimum)
+        pytest.param(("v_body", "u"), 1, id="v_body,u-order1", marks=pytest.mark.slow),
+    ],
 )
 def test_c_exact_reaches_the_exact_network_point(gen_dir, inputs, order):
     """c-exact's RTI fixed point is the casadi backend's (the exact-network optimum) in float64, on an

@@ -209,6 +209,8 @@ def _nominal_and_gp_flights(cfg, solver, ds, tmp_path):
     return out
 
 
+@pytest.mark.slow  # a minute; make test keeps collect + eval of CTBR (test_cli_heading_and_ctbr) and
+# collect + train + fly of the quadrotor (test_learn.py::test_learned_model_beats_nominal_on_a_drag_plant)
 def test_ctbr_collect_train_fly_small(tmp_path):
     """collect + train + fly for CTBR on the simulator with drag (a small version of the committed
     benchmarks/results/eval_ctbr.md): the labels are the drag the CTBR nominal lacks, and a small
