@@ -138,6 +138,7 @@ class UnlistedFilesWarning(UserWarning):
 
 
 _get_ident = threading.get_ident
+_now_ns = time.perf_counter_ns
 
 
 class _Functions(dict):
@@ -163,17 +164,21 @@ def _exclusive(method):
     def guarded(self, *args, **kwargs):
         busy = self._busy  # an RLock: the thread inside a call may enter again, another may not
         if not busy.acquire(False):
-            raise ConcurrentUseError(
-                f"solver {self.name!r}: {method.__name__}() called from thread {_get_ident()} while "
-                f"another thread is inside a call of the same solver; one Solver serves "
-                f"one thread at a time (load one solver per thread, or serialise the calls)"
-            )
+            _concurrent(self, method.__name__)
         try:
             return method(self, *args, **kwargs)
         finally:
             busy.release()
 
     return guarded
+
+
+def _concurrent(solver, what: str):
+    raise ConcurrentUseError(
+        f"solver {solver.name!r}: {what}() called from thread {_get_ident()} while "
+        f"another thread is inside a call of the same solver; one Solver serves "
+        f"one thread at a time (load one solver per thread, or serialise the calls)"
+    )
 
 
 class Solver:
@@ -270,6 +275,7 @@ class Solver:
         self._u0 = np.zeros(self.nu)
         self._u0p = self.ffi.cast("double *", self._u0.ctypes.data)
         self._x0 = np.zeros(self.nx)
+        self._xshape = self._x0.shape
         self._x0p = self.ffi.cast("double *", self._x0.ctypes.data)
         self._info = self.ffi.new(f"{self.name}_nmpc_info_t *")
         self._sqp_iterations = None  # a taylor artefact's solve: the iterations of its Python loop
@@ -556,7 +562,6 @@ class Solver:
         self._fn("features")(self._s, self._zp)
         self.linearizer(self._z, out=self.slots)
 
-    @_exclusive
     def prepare(self) -> int:
         """Network phase, then the C preparation (linearise, condense, factorise).
 
@@ -567,28 +572,47 @@ class Solver:
         factorisation: everything else) starts once the slots are in, since every node's dynamics
         Jacobian depends on them.  ``timings["network_us"]`` is then the wall time until the slots
         were in (``prepare_start`` ran inside it) and ``prepare_us`` that of ``prepare_finish``."""
-        if not self.overlap:
-            t0 = time.perf_counter_ns()
-            if self.linearizer is not None:  # update_slots, inside this call's guard
+        # @_exclusive's guard, written out: prepare and feedback are the calls of every step, and the
+        # decorator's argument forwarding cost 0.5 us of each on the development machine (with the
+        # other lookups saved here, prepare + feedback took 5.0 instead of 7.5 us besides the C).
+        busy = self._busy
+        if not busy.acquire(False):
+            _concurrent(self, "prepare")
+        try:
+            if self.overlap:
+                return self._prepare_overlapped()
+            lin = self.linearizer
+            t0 = _now_ns()
+            if lin is not None:  # update_slots, inside this call's guard
                 self._fn("features")(self._s, self._zp)
-                self.linearizer(self._z, out=self.slots)
-            t1 = time.perf_counter_ns()
+                lin(self._z, out=self.slots)
+            t1 = _now_ns()
             st = self._fn("prepare")(self._s)
-            t2 = time.perf_counter_ns()
-        else:
-            if self._worker is None:
-                from concurrent.futures import ThreadPoolExecutor
+            t2 = _now_ns()
+            tm = self.timings
+            tm["network_us"] = (t1 - t0) * _NS
+            tm["prepare_us"] = (t2 - t1) * _NS
+            self.last_status = st
+            if st != 0 and self.raise_on_error:
+                raise SolverError(f"{self.name}_nmpc_prepare failed", st, self.status_name(st))
+            return st
+        finally:
+            busy.release()
 
-                self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
-            t0 = time.perf_counter_ns()
-            self._fn("features")(self._s, self._zp)
-            pending = self._worker.submit(self.linearizer, self._z, self.slots)
-            st = self._fn("prepare_start")(self._s)
-            pending.result()  # re-raises the network's error, if any
-            t1 = time.perf_counter_ns()
-            if st == 0:
-                st = self._fn("prepare_finish")(self._s)
-            t2 = time.perf_counter_ns()
+    def _prepare_overlapped(self) -> int:
+        if self._worker is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-network")
+        t0 = time.perf_counter_ns()
+        self._fn("features")(self._s, self._zp)
+        pending = self._worker.submit(self.linearizer, self._z, self.slots)
+        st = self._fn("prepare_start")(self._s)
+        pending.result()  # re-raises the network's error, if any
+        t1 = time.perf_counter_ns()
+        if st == 0:
+            st = self._fn("prepare_finish")(self._s)
+        t2 = time.perf_counter_ns()
         self.timings["network_us"] = (t1 - t0) * _NS
         self.timings["prepare_us"] = (t2 - t1) * _NS
         return self._check(st, "prepare")
@@ -623,19 +647,26 @@ class Solver:
         if worker is not None:
             worker.shutdown(wait=False)
 
-    @_exclusive
     def feedback(self, x0) -> np.ndarray:
         """Solve for the measured state; returns u0.  On failure raises SolverError (or, with
         raise_on_error=False, returns the fallback command and sets ``last_status``)."""
-        if type(x0) is np.ndarray and x0.dtype is _F64 and x0.shape == self._x0.shape:
-            self._x0[:] = x0  # the common case, in a few attribute reads: feedback is on the latency path
-        else:
-            self._x0[:] = _as_array(x0, (self.nx,), "x0")
-        t0 = time.perf_counter_ns()
-        st = self._fn("feedback")(self._s, self._x0p, self._u0p)
-        self.timings["feedback_us"] = (time.perf_counter_ns() - t0) * _NS
-        self._check(st, "feedback")
-        return self._u0.copy()
+        busy = self._busy  # @_exclusive's guard, written out as in prepare
+        if not busy.acquire(False):
+            _concurrent(self, "feedback")
+        try:
+            if type(x0) is np.ndarray and x0.dtype is _F64 and x0.shape == self._xshape:
+                self._x0[...] = x0  # the common case, in a few attribute reads: feedback is on the latency path
+            else:
+                self._x0[...] = _as_array(x0, self._xshape, "x0")
+            t0 = _now_ns()
+            st = self._fn("feedback")(self._s, self._x0p, self._u0p)
+            self.timings["feedback_us"] = (_now_ns() - t0) * _NS
+            self.last_status = st
+            if st != 0 and self.raise_on_error:
+                raise SolverError(f"{self.name}_nmpc_feedback failed", st, self.status_name(st))
+            return self._u0.copy()
+        finally:
+            busy.release()
 
     @_exclusive
     def solve(self, x0, max_iter: int = 50, tol: float = 1e-8) -> np.ndarray:
