@@ -222,7 +222,7 @@ def jacobian_pattern(lin, stage_loop: bool) -> dict:
     for the Riccati solver's unrolled products, or ``None`` each where the generic loops serve: a
     larger model, or the order-2 stage loop, whose C computes A and B as dense products (its zeros
     are not written as literals)."""
-    out = {"a_cols": None, "b_cols": None, "a_nnz": 0, "b_nnz": 0, "a_spans": None, "at_spans": None}
+    out = {"a_cols": None, "b_cols": None, "a_nnz": 0, "b_nnz": 0, "a_spans": None}
     if stage_loop:
         return out
     cols = {}
@@ -233,15 +233,12 @@ def jacobian_pattern(lin, stage_loop: bool) -> dict:
     a_nnz, b_nnz = (sum(map(len, cols[name])) for name in ("A", "B"))
     if a_nnz + b_nnz > RICCATI_PATTERN_MAX_NNZ:
         return out
-    nx = len(cols["A"])
-    rows_of = [[j for j in range(nx) if m in cols["A"][j]] for m in range(nx)]  # A^T's columns
     return {
         "a_cols": cols["A"],
         "b_cols": cols["B"],
         "a_nnz": a_nnz,
         "b_nnz": b_nnz,
         "a_spans": [_spans(rows) for rows in cols["A"]],
-        "at_spans": [_spans(rows) for rows in rows_of],
     }
 
 

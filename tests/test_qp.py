@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import warnings
 from dataclasses import dataclass, field
@@ -1207,11 +1208,15 @@ def test_riccati_products_follow_the_stage_function_pattern(tmp_path):
     src = " ".join((art / "pat_qp.c").read_text().split())
     assert "nonzeros of A (88 of 169) and B (52 of 52)" in src and "#define mm_a_lower mm_a" not in src
     # the passes' A x and A^T pi run over the same nonzeros, a loop per run of consecutive rows: attitude
-    # moves position, attitude and velocity (rows 0-9), the rates every state, velocity only p and v
+    # moves position, attitude and velocity (rows 0-9), the rates every state, velocity only p and v;
+    # A^T pi as the dot products of A's columns (no transposed copy of A)
     assert pat["a_spans"][3] == [(0, 10)] and pat["a_spans"][10] == [(0, 13)]
-    assert pat["a_spans"][7] == [(0, 1), (7, 8)] and pat["at_spans"][10] == [(10, 13)]
+    assert pat["a_spans"][7] == [(0, 1), (7, 8)]
     assert "for (i = 0; i < 10; ++i) xa[i] += Ak[39 + i] * xk[3];" in src
-    assert "xa[7] += Ak[98] * xk[7];" in src and "for (i = 10; i < 13; ++i) pk[i] += At[130 + i] * pi[10];" in src
+    assert "xa[7] += Ak[98] * xk[7];" in src
+    assert "double acc_ = pk[7]; acc_ += Ak[91] * pi[0]; acc_ += Ak[98] * pi[7]; pk[7] = acc_;" in src
+    assert "double acc_ = pk[10]; for (i = 0; i < 13; ++i) acc_ += Ak[130 + i] * pi[i]; pk[10] = acc_;" in src
+    assert "qp->At" not in src and re.search(r"\bAt\[", src) is None
     rng = np.random.default_rng(3)
     mask = np.zeros((13, 13), bool)
     for j, rows in enumerate(pat["a_cols"]):
