@@ -593,9 +593,7 @@ class Solver:
             tm["network_us"] = (t1 - t0) * _NS
             tm["prepare_us"] = (t2 - t1) * _NS
             self.last_status = st
-            if st != 0 and self.raise_on_error:
-                raise SolverError(f"{self.name}_nmpc_prepare failed", st, self.status_name(st))
-            return st
+            return self._check(st, "prepare") if st != 0 else st  # _check raises, if it is to
         finally:
             busy.release()
 
@@ -662,8 +660,8 @@ class Solver:
             st = self._fn("feedback")(self._s, self._x0p, self._u0p)
             self.timings["feedback_us"] = (_now_ns() - t0) * _NS
             self.last_status = st
-            if st != 0 and self.raise_on_error:
-                raise SolverError(f"{self.name}_nmpc_feedback failed", st, self.status_name(st))
+            if st != 0:
+                self._check(st, "feedback")  # raises, if it is to
             return self._u0.copy()
         finally:
             busy.release()
