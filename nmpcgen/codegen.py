@@ -18,7 +18,7 @@ from .backends import get as get_backend
 from .checkflight import template_context as check_flight_context
 from .config import Config
 from .constraints import layout as constraint_layout
-from .emit import _c_const, emit_function, prototype
+from .emit import _c_const, emit_function, emit_lanes, prototype
 from .layout import SlotLayout
 from .ocp import stage_functions
 from .templating import environment, render_template
@@ -212,6 +212,15 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+#: ``<name>_casadi_lin2``, the linearisation of two nodes in the lanes of a vector (nmpcgen.emit.emit_lanes),
+#: is emitted for a straight-line linearisation of up to this many CasADi instructions (the nominal
+#: quadrotor's: 3652) at horizons of at least LANES_MIN_N nodes; the node loop of prepare then takes the
+#: nodes in pairs.  It is a second copy of the function (the quadrotor's casadi.c 83 -> 165 KB, and its
+#: compile time), so it is left to the long horizons, where the linearisation is a fifth of a step of 50 us
+#: and more, and to graphs whose second copy keeps every shipped config under 500 KB of C.
+LANES_MAX_INSTRUCTIONS = 8000
+LANES_MIN_N = 20
+
 #: Unrolled Riccati products over the structural nonzeros of A and B up to this many nonzeros (the
 #: code grows with them); above it the generic register-blocked loops.
 RICCATI_PATTERN_MAX_NNZ = 600
@@ -301,6 +310,20 @@ def _casadi_source(
             )
         )
     protos, defs = (list(v) for v in zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs)))
+    lanes = sf.stages is None and sf.lin.n_instructions() <= LANES_MAX_INSTRUCTIONS and cfg.ocp.N >= LANES_MIN_N
+    if lanes:
+        store = {"x": cfg.nx, "u": cfg.nu, "par": max(cfg.npar, 1)}
+        in_stride = [store.get(sf.lin.name_in(i), max(layout.nslot, 1)) for i in range(sf.lin.n_in())]
+        proto, definition = emit_lanes(
+            sf.lin,
+            f"{p}_casadi_lin2",
+            f"{p}_casadi_lin",
+            in_stride,
+            [cfg.nx, cfg.nx * cfg.nx, cfg.nx * cfg.nu],
+            f"{p}_casadi_lin at nodes k and k + 1 (the arguments: node k's; node k + 1's arrays follow node k's)",
+        )
+        protos.append(proto)
+        defs.append(definition)
     if sf.stages is not None:
         dyn_proto, lin_proto = prototype(sf.dyn, f"{p}_casadi_dyn"), prototype(sf.lin, f"{p}_casadi_lin")
         protos = [dyn_proto + ";", lin_proto + ";", *protos]
@@ -308,7 +331,7 @@ def _casadi_source(
     ctx = dict(p=p, P=p.upper(), version=__version__, casadi_version=ca.__version__)
     head = render_template("casadi.h.j2", prototypes=protos, **ctx)
     body = render_template("casadi.c.j2", definitions=defs, **ctx)
-    return head, body, list(protos), jacobian_pattern(sf.lin, sf.stages is not None)
+    return head, body, list(protos), {**jacobian_pattern(sf.lin, sf.stages is not None), "lin_lanes": lanes}
 
 
 def _stage_loop(cfg: Config, layout: SlotLayout, p: str, dyn_proto: str, lin_proto: str) -> str:

@@ -422,3 +422,88 @@ def test_order2_sits_farther_from_the_exact_optimum_than_order1(gen_dir, net):
     assert dist[2] > dist[1] > 1e-3
     assert near[:, 2].max() < near[:, 1].max()  # near the expansion point order 2 is the better model
     assert far[0] > 2.0 and far[2] > far[1] and far[4] > far[3]  # at the farthest stage point it is the worse one
+
+
+@pytest.mark.parametrize("backend", ["taylor", "c-exact", "casadi"])
+def test_two_node_linearisation_is_the_scalar_ones_bit_for_bit(gen_dir, net, backend, monkeypatch):
+    """<name>_casadi_lin2 (prepare's node loop takes the nodes in pairs, in the lanes of a vector) returns for
+    nodes k and k + 1 exactly the bits of two <name>_casadi_lin calls: x_next, A and B, the structural zeros
+    included, with the slots (taylor), the stage points' slots (c-exact) and run-time parameters (mass,
+    f_ext), and the exact network's tanh per lane (casadi: a graph above codegen.LANES_MAX_INSTRUCTIONS, the
+    limit raised here); an N = 10 solver has none (codegen.LANES_MIN_N)."""
+    import re
+
+    from nmpcgen.config import ParametersConfig
+
+    from nmpcgen import codegen
+
+    _, path = net
+    if backend == "casadi":  # the exact network's graph is above the limit: raised for this test
+        path = models.save(models.tanh_mlp(3, 3, width=4, layers=1, seed=2), gen_dir / "lanes_net.pt")
+        monkeypatch.setattr(codegen, "LANES_MAX_INSTRUCTIONS", 40000)
+    cfg = Config(name=f"lanes_{backend.replace('-', '_')}", parameters=ParametersConfig(runtime=("mass", "f_ext")))
+    cfg = cfg.replace(ocp=OcpConfig(N=codegen.LANES_MIN_N))
+    s = nmpcgen.load(nmpcgen.build(cfg, path, gen_dir / cfg.name, backend=backend))
+    header = (s.dir / f"{cfg.name}_casadi.h").read_text()
+    proto = re.search(rf"void {cfg.name}_casadi_lin2\(([^)]*)\)", header)
+    assert proto, header
+    names = re.findall(r"\*restrict (\w+)", proto.group(1))
+    nslot = int(np.asarray(s.slots).shape[-1]) if backend != "casadi" else 1  # the casadi backend: no slots
+    size = {"in_x": cfg.nx, "in_u": cfg.nu, "in_par": cfg.npar, "out_x_next": cfg.nx}
+    size.update(out_A=cfg.nx * cfg.nx, out_B=cfg.nx * cfg.nu)
+    assert names[:2] == ["in_x", "in_u"] and names[-3:] == ["out_x_next", "out_A", "out_B"], names
+    rng = np.random.default_rng(7)
+    ins = {}
+    for n in names[:-3]:
+        m = size.get(n, nslot)
+        v = rng.normal(scale=0.3, size=2 * m)
+        if n == "in_x":
+            v[: cfg.nx] += np.array(cfg.x_rest)
+            v[cfg.nx :] += np.array(cfg.x_rest)
+            for j in (0, cfg.nx):
+                v[j + 3 : j + 7] /= np.linalg.norm(v[j + 3 : j + 7])
+        if n == "in_u":
+            v = rng.uniform(0.2, 0.8, 2 * m)
+        if n == "in_par":
+            v = np.tile(np.array([1.2, 0.3, -0.2, 0.4]), 2) * rng.uniform(0.9, 1.1, 2 * m)
+        ins[n] = v
+    c = s.ffi.cast
+    two = {n: np.full(2 * size[n], np.nan) for n in names[-3:]}
+    one = {n: np.full(2 * size[n], np.nan) for n in names[-3:]}
+    getattr(s.lib, f"{cfg.name}_casadi_lin2")(*(c("double *", a.ctypes.data) for a in [*ins.values(), *two.values()]))
+    for lane in (0, 1):
+        args = [c("double *", a.ctypes.data) + lane * (a.size // 2) for a in ins.values()]
+        args += [c("double *", a.ctypes.data) + lane * size[n] for n, a in one.items()]
+        getattr(s.lib, f"{cfg.name}_casadi_lin")(*args)
+    for n in names[-3:]:
+        assert np.isfinite(two[n]).all() and two[n].tobytes() == one[n].tobytes(), n
+    assert not np.array_equal(two["out_A"][: size["out_A"]], two["out_A"][size["out_A"] :])  # two different nodes
+    if backend == "taylor":
+        short = nmpcgen.generate(cfg.replace(name="lanes_short", ocp=OcpConfig(N=10)), path, gen_dir / "lanes_short")
+        assert "_casadi_lin2" not in (short / "lanes_short_casadi.c").read_text()
+
+
+def test_odd_horizon_with_pairs_flies_as_one_node_at_a_time(gen_dir, net, monkeypatch):
+    """N = 21 (ten pairs and a last node alone): 30 closed-loop steps of a 2 m waypoint step give the commands
+    and iterates of the same solver built without the two-node function, bit for bit."""
+    from nmpcgen import codegen
+
+    _, path = net
+    cfg = Config(name="lanes_odd", ocp=OcpConfig(N=21))
+    pairs = nmpcgen.load(nmpcgen.build(cfg, path, gen_dir / "lanes_odd"))
+    monkeypatch.setattr(codegen, "LANES_MIN_N", 1000)
+    single = nmpcgen.load(nmpcgen.build(cfg.replace(name="lanes_odd1"), path, gen_dir / "lanes_odd1"))
+    assert "_casadi_lin2(" in (pairs.dir / "lanes_odd_nmpc.c").read_text()
+    assert "_casadi_lin2(" not in (single.dir / "lanes_odd1_nmpc.c").read_text()
+    yref = constant_reference(cfg, (2.0, 0.0, 1.0))
+    x = hover_state(p=(0.0, 0.0, 1.0))
+    for s in (pairs, single):
+        s.reset(x)
+    for _ in range(30):
+        u = [s.step(x, yref, shift=True) for s in (pairs, single)]
+        assert u[0].tobytes() == u[1].tobytes()
+        a, b = pairs.iterate(), single.iterate()
+        assert all(p.tobytes() == q.tobytes() for p, q in zip(a, b))
+        x = a[0][0].copy()  # after the shift, node 0 is the prediction of the next state: the plant
+        x[3:7] /= np.linalg.norm(x[3:7])
+    assert abs(x[0]) > 0.2  # it flew toward the waypoint
