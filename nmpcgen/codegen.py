@@ -19,6 +19,7 @@ from .checkflight import template_context as check_flight_context
 from .config import Config
 from .constraints import layout as constraint_layout
 from .emit import _c_const, emit_function, emit_lanes, prototype
+from .errors import BuildError
 from .layout import SlotLayout
 from .ocp import stage_functions
 from .templating import environment, render_template
@@ -312,8 +313,13 @@ def _casadi_source(
     protos, defs = (list(v) for v in zip(*(emit_function(f, cname, doc) for f, cname, doc in funcs)))
     lanes = sf.stages is None and sf.lin.n_instructions() <= LANES_MAX_INSTRUCTIONS and cfg.ocp.N >= LANES_MIN_N
     if lanes:
-        store = {"x": cfg.nx, "u": cfg.nu, "par": max(cfg.npar, 1)}
-        in_stride = [store.get(sf.lin.name_in(i), max(layout.nslot, 1)) for i in range(sf.lin.n_in())]
+        # node k + 1's arrays after node k's: the iterate's x and u, the slot vectors (stage points' too), par
+        nslot = max(layout.nslot, 1)
+        store = {"x": cfg.nx, "u": cfg.nu, "par": max(cfg.npar, 1), "p": nslot, "p2": nslot, "p3": nslot, "p4": nslot}
+        names = [sf.lin.name_in(i) for i in range(sf.lin.n_in())]
+        if any(n not in store for n in names):
+            raise BuildError(f"{p}_casadi_lin2: no node stride for the inputs {[n for n in names if n not in store]}")
+        in_stride = [store[n] for n in names]
         proto, definition = emit_lanes(
             sf.lin,
             f"{p}_casadi_lin2",
