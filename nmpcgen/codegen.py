@@ -222,6 +222,12 @@ def _fmt(v: float) -> str:
 LANES_MAX_INSTRUCTIONS = 8000
 LANES_MIN_N = 20
 
+#: The Riccati solver solves two working-set changes' columns in one sweep of its passes on two lanes
+#: (``backward2``/``forward2``, GNU C vectors) from this horizon on: a drop or an addition solves the
+#: next likely one beside it (the second most negative multiplier, the second most violated
+#: constraint) and keeps it while the base stands.
+COLUMN_PAIRS_MIN_N = 20
+
 #: Unrolled Riccati products over the structural nonzeros of A and B up to this many nonzeros (the
 #: code grows with them); above it the generic register-blocked loops.
 RICCATI_PATTERN_MAX_NNZ = 600
@@ -493,6 +499,7 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         qp_solver=qp_solver_of(cfg),
         presolve=cfg.qp.presolve_for(cfg.ocp.N, qp_solver_of(cfg)),
         refactor=RICCATI_REFACTOR,
+        column_pairs=cfg.ocp.N >= COLUMN_PAIRS_MIN_N,
         **robust_context(cfg),
         warm_start=cfg.qp.warm_start,
         quat_tol=_fmt(cfg.qp.quat_tol),

@@ -771,7 +771,7 @@ int main(int argc, char **argv)
 """
 
 
-@pytest.fixture(scope="module", params=["dense", "riccati"])
+@pytest.fixture(scope="module", params=["dense", "riccati", "riccati-N20"])
 def alloc_harness(gen_dir, tmp_path_factory, request):
     # rate bounds, and soft and hard constraints of every other kind (far away / loose: the rate and
     # thrust bounds stay what the loop hits; the rows are condensed and checked all the same); the
@@ -789,12 +789,14 @@ def alloc_harness(gen_dir, tmp_path_factory, request):
     # of the feedbacks of a tumbling vehicle's QPs fail then turns on the last digits of the
     # factorisation (OK ones out of 400, measured: 400 with one order of the passes' sums, 75 with
     # another); with them it stays between z = -1.4 and 5.4 m and every feedback is OK
+    # (riccati-N20: the column pairs and the two-node linearisation of the long horizons)
+    solver, _, horizon = request.param.partition("-N")
     cfg = Config(
-        robust=PLAIN_ROBUST if request.param == "dense" else RobustConfig(),
-        name=f"qpalloc{request.param[0]}",
-        ocp=OcpConfig(N=10, rate_bound=(1.0, 1.0, 1.0)),
+        robust=PLAIN_ROBUST if solver == "dense" else RobustConfig(),
+        name=f"qpalloc{solver[0]}{horizon}",
+        ocp=OcpConfig(N=int(horizon or 10), rate_bound=(1.0, 1.0, 1.0)),
         constraints=cons,
-        qp=QpConfig(solver=request.param),
+        qp=QpConfig(solver=solver),
     )
     art = nmpcgen.generate(cfg, out_dir=gen_dir / cfg.name)
     r = subprocess.run(["make", "-s", "-C", str(art), "static"], capture_output=True, text=True)
@@ -821,7 +823,7 @@ def alloc_harness(gen_dir, tmp_path_factory, request):
     ]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, " ".join(cmd) + "\n" + r.stdout + r.stderr
-    return exe, 300 if request.param == "dense" else 390
+    return exe, 300 if solver == "dense" else 390
 
 
 def _run_harness(exe, *args) -> dict:
@@ -1354,3 +1356,182 @@ def test_bench_before_tree_builds_the_unconstrained_solver_and_flags_a_regressio
 
     rows = [ln for ln in constraints_table([rec(102.0), rec(120.0)]) if ln.startswith("| 10 | 100.0 µs")]
     assert len(rows) == 2 and rows[0].endswith("1.02x | <= 1.1x met |") and rows[1].endswith("1.20x | <= 1.1x MISSED |")
+
+
+# ---------------------------------------------------------------------------------------------
+# Column pairs: two working-set changes' Riccati solves in one sweep (N >= codegen.COLUMN_PAIRS_MIN_N)
+PAIR_HARNESS = r"""
+/* Flies a few SQP steps toward a waypoint 2 m away (bounds and rows active), prepares the QP with
+ * the solver's working set, then solves the columns of candidate working-set changes one at a
+ * time (column) and in pairs (column2) and counts the entries that differ.
+ * Prints "pairs <n> differ <n> adds <n> releases <n> rows <n> stages <n>". */
+#include <stdio.h>
+#include <string.h>
+#include "@P@_nmpc.c"
+#undef NX
+#undef NU
+#undef N
+#undef NG
+#undef NV
+#undef NW
+#include "@P@_qp.c"
+
+#define NYR @PU@_NY
+#define MAXC 64
+
+int main(void)
+{
+    static double yref[(N + 1) * NYR], x0[NX], u0[NU];
+    static double w1[NW], g1[NV], w2[NW], g2[NV], wa[NW], ga[NV];
+    int kind[MAXC], con[MAXC], nc = 0, i, j, t, k, pairs = 0, differ = 0, adds = 0, releases = 0, rows = 0;
+    int seen[N + 1], stages = 0;
+    @P@_nmpc_t *s;
+    @P@_qp_t *qp;
+    if (@P@_nmpc_create(&s) != @PU@_OK)
+        return 2;
+    memset(x0, 0, sizeof(x0));
+    x0[2] = 1.0;
+    x0[3] = 1.0;
+    for (k = 0; k <= N; ++k) {
+        double *y = yref + k * NYR;
+        y[0] = 2.0;
+        y[2] = 1.0;
+        y[3] = 1.0;
+    }
+    @P@_nmpc_reset(s, x0);
+    @P@_nmpc_set_reference(s, yref);
+    for (t = 0; t < 6; ++t)
+        if (@P@_nmpc_prepare(s) != @PU@_OK || @P@_nmpc_feedback(s, x0, u0) != @PU@_OK)
+            return 3;
+    qp = &s->qp;
+    { /* the base: the solver's working set and more fixed inputs (every third input at a bound) */
+        static int ids[2 * (NV + NG) + NV];
+        int n = s->n_ws;
+        memcpy(ids, s->ws, sizeof(int) * n);
+        for (i = 0; i < NV; i += 3)
+            ids[n++] = 2 * i + (i / 3 & 1);
+        if (@P@_qp_prepare(qp, ids, n) != @PU@_QPST_OK)
+            return 4;
+    }
+    for (i = 0; i < NV && nc < MAXC; i += 7) { /* input bounds: releases of the base's, additions of others */
+        const int c = qp->fix[i] >= 0 ? qp->fix[i] : 2 * i + (i & 1);
+        kind[nc] = qp->fix[i] >= 0;
+        con[nc++] = c;
+    }
+    for (i = 0; i < NV && nc < MAXC - 8; ++i)
+        if (qp->fix[i] >= 0 && i % 7 != 0) {
+            kind[nc] = 1;
+            con[nc++] = qp->fix[i];
+        }
+    for (i = 0; i < 2 * NG && nc < MAXC; i += 5) { /* general rows, both sides */
+        kind[nc] = 0;
+        con[nc++] = 2 * NV + i;
+    }
+    memset(seen, 0, sizeof(seen));
+    for (i = 0; i < nc; ++i) {
+        const int st = kind[i] == 1 || con[i] < 2 * NV ? (con[i] >> 1) / NU : qp->gstage[(con[i] - 2 * NV) >> 1];
+        adds += kind[i] == 0 && con[i] < 2 * NV;
+        releases += kind[i] == 1;
+        rows += con[i] >= 2 * NV;
+        stages += !seen[st];
+        seen[st] = 1;
+    }
+    for (i = 0; i < nc; ++i)
+        for (j = 0; j < nc; ++j) {
+            if (i == j)
+                continue;
+            qp->pc_valid = 0;
+            qp->hint_c = -1;
+            column(qp, kind[i], con[i], w1, g1);
+            column(qp, kind[j], con[j], w2, g2);
+            qp->pc_valid = 0;
+            column2(qp, kind[i], con[i], wa, ga, kind[j], con[j]);
+            for (k = 0; k < NW; ++k) /* == : an exact zero may come out as -0.0 in a lane above its stage */
+                differ += (wa[k] != w1[k]) + (qp->pcw[k] != w2[k]);
+            for (k = 0; k < NV; ++k)
+                differ += (ga[k] != g1[k]) + (qp->pcg[k] != g2[k]);
+            ++pairs;
+        }
+    /* the kept column answers a later call for it; the hint is used once */
+    qp->pc_valid = 0;
+    qp->hint_kind = kind[1];
+    qp->hint_c = con[1];
+    column(qp, kind[0], con[0], wa, ga);
+    if (!qp->pc_valid || qp->pc_c != con[1] || qp->hint_c != -1)
+        return 5;
+    memset(w1, 0, sizeof(w1));
+    column(qp, kind[1], con[1], w1, g1);
+    column(qp, kind[1], con[1], w2, g2); /* kept, not hinted: the same */
+    differ += memcmp(w1, w2, sizeof(w1)) != 0;
+    @P@_qp_prepare(qp, s->ws, s->n_ws); /* a new base: the kept column is gone */
+    if (qp->pc_valid)
+        return 6;
+    printf("pairs %d differ %d adds %d releases %d rows %d stages %d\n", pairs, differ, adds, releases, rows, stages);
+    @P@_nmpc_free(s);
+    return 0;
+}
+"""
+
+
+def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
+    """The two-lane passes (column2) give each working-set change's column as the one-at-a-time solve
+    does, entry by entry: additions of input bounds and of general rows, releases of the base's
+    fixed inputs, at different stages (the lane below the other's stage starts from zeros); the kept
+    column answers the next call for it and a new base drops it."""
+    from nmpcgen.codegen import COLUMN_PAIRS_MIN_N
+
+    cfg = Config(
+        robust=PLAIN_ROBUST,
+        name="qpcol2",
+        ocp=OcpConfig(N=COLUMN_PAIRS_MIN_N, rate_bound=RATE),
+        qp=QpConfig(solver="riccati"),
+        constraints=[{"kind": "tilt", "max_deg": 20.0}, {"kind": "speed", "max": 1.5}],
+    )
+    art = nmpcgen.generate(cfg, out_dir=gen_dir / cfg.name)
+    assert "column2(" in (art / "qpcol2_qp.c").read_text()
+    src = tmp_path / "pairs.c"
+    src.write_text(PAIR_HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
+    exe = tmp_path / "pairs"
+    cmd = ["gcc", "-std=c99", "-O2", f"-I{art}", str(src), str(art / "qpcol2_casadi.c"), "-lm", "-o", str(exe)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.returncode, r.stdout, r.stderr)
+    words = r.stdout.split()
+    got = {words[i]: int(words[i + 1]) for i in range(0, len(words), 2)}
+    assert got["differ"] == 0, got
+    assert got["pairs"] > 1000 and got["adds"] > 0 and got["releases"] > 3 and got["rows"] > 3, got
+    assert got["stages"] > 8, got
+
+
+def test_column_pairs_fly_as_one_column_at_a_time(gen_dir, monkeypatch):
+    """A 2 m waypoint step at N = 20 with a tilt limit and a speed limit, 80 closed-loop steps (50 Hz): the
+    solver that solves columns in pairs gives the commands and iterates of the one built without
+    them, bit for bit, through dozens of working-set changes."""
+    from nmpcgen import codegen
+    from nmpcgen.lab.sim import rk4_step
+
+    cons = [{"kind": "tilt", "max_deg": 15.0}, {"kind": "speed", "max": 1.0}]
+    cfg = Config(name="qpfly2", ocp=OcpConfig(N=codegen.COLUMN_PAIRS_MIN_N), constraints=cons)
+    assert qp_solver_of(cfg) == "riccati"
+    pairs = nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / cfg.name))
+    monkeypatch.setattr(codegen, "COLUMN_PAIRS_MIN_N", 1000)
+    single = nmpcgen.load(nmpcgen.build(cfg.replace(name="qpfly1"), out_dir=gen_dir / "qpfly1"))
+    assert "column2(" in (pairs.dir / "qpfly2_qp.c").read_text()
+    assert "column2(" not in (single.dir / "qpfly1_qp.c").read_text()
+    x = np.zeros(NX)
+    x[2] = x[3] = 1.0
+    yref = np.zeros((cfg.ocp.N + 1, NX + NU))
+    yref[:, 0], yref[:, 2], yref[:, 3] = 2.0, 1.0, 1.0
+    yref[:, NX:] = cfg.airframe.hover_thrust
+    for s in (pairs, single):
+        s.reset(x)
+    iterations = 0
+    for _ in range(80):
+        u = [s.step(x, yref) for s in (pairs, single)]
+        assert u[0].tobytes() == u[1].tobytes()
+        a, b = pairs.iterate(), single.iterate()
+        assert all(p.tobytes() == q.tobytes() for p, q in zip(a, b))
+        iterations += pairs.info()["qp_iterations"]
+        x = rk4_step(x, u[0], 0.02, cfg.airframe)
+    assert iterations > 50 and x[0] > 0.3, (iterations, x[0:3])
