@@ -1463,7 +1463,7 @@ int main(void)
     column(qp, kind[1], con[1], w1, g1);
     column(qp, kind[1], con[1], w2, g2); /* kept, not hinted: the same */
     differ += memcmp(w1, w2, sizeof(w1)) != 0;
-    @P@_qp_prepare(qp, s->ws, s->n_ws); /* a new base: the kept column is gone */
+    @P@_qp_prepare(qp, s->ws, 0); /* a new base (no guessed rows to solve): the kept column is gone */
     if (qp->pc_valid)
         return 6;
     printf("pairs %d differ %d adds %d releases %d rows %d stages %d\n", pairs, differ, adds, releases, rows, stages);
