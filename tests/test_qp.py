@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import warnings
 from dataclasses import dataclass, field
@@ -1366,6 +1367,7 @@ PAIR_HARNESS = r"""
  * time (column) and in pairs (column2) and counts the entries that differ.
  * Prints "pairs <n> differ <n> adds <n> releases <n> rows <n> stages <n>". */
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 #include "@P@_nmpc.c"
 #undef NX
@@ -1379,11 +1381,12 @@ PAIR_HARNESS = r"""
 #define NYR @PU@_NY
 #define MAXC 64
 
-int main(void)
+int main(int argc, char **argv)
 {
     static double yref[(N + 1) * NYR], x0[NX], u0[NU];
     static double w1[NW], g1[NV], w2[NW], g2[NV], wa[NW], ga[NV];
     int kind[MAXC], con[MAXC], nc = 0, i, j, t, k, pairs = 0, differ = 0, adds = 0, releases = 0, rows = 0;
+    const int maxc = argc > 1 && atoi(argv[1]) > 8 && atoi(argv[1]) <= MAXC ? atoi(argv[1]) : MAXC;
     int seen[N + 1], stages = 0;
     @P@_nmpc_t *s;
     @P@_qp_t *qp;
@@ -1413,17 +1416,17 @@ int main(void)
         if (@P@_qp_prepare(qp, ids, n) != @PU@_QPST_OK)
             return 4;
     }
-    for (i = 0; i < NV && nc < MAXC; i += 7) { /* input bounds: releases of the base's, additions of others */
+    for (i = 0; i < NV && nc < maxc; i += 7) { /* input bounds: releases of the base's, additions of others */
         const int c = qp->fix[i] >= 0 ? qp->fix[i] : 2 * i + (i & 1);
         kind[nc] = qp->fix[i] >= 0;
         con[nc++] = c;
     }
-    for (i = 0; i < NV && nc < MAXC - 8; ++i)
+    for (i = 0; i < NV && nc < maxc - 8; ++i)
         if (qp->fix[i] >= 0 && i % 7 != 0) {
             kind[nc] = 1;
             con[nc++] = qp->fix[i];
         }
-    for (i = 0; i < 2 * NG && nc < MAXC; i += 5) { /* general rows, both sides */
+    for (i = 0; i < 2 * NG && nc < maxc; i += 5) { /* general rows, both sides */
         kind[nc] = 0;
         con[nc++] = 2 * NV + i;
     }
@@ -1477,7 +1480,8 @@ def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
     """The two-lane passes (column2) give each working-set change's column as the one-at-a-time solve
     does, entry by entry: additions of input bounds and of general rows, releases of the base's
     fixed inputs, at different stages (the lane below the other's stage starts from zeros); the kept
-    column answers the next call for it and a new base drops it."""
+    column answers the next call for it and a new base drops it.  Built for this machine and for the
+    board (aarch64, NEON, under qemu)."""
     from nmpcgen.codegen import COLUMN_PAIRS_MIN_N
 
     cfg = Config(
@@ -1491,17 +1495,24 @@ def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
     assert "column2(" in (art / "qpcol2_qp.c").read_text()
     src = tmp_path / "pairs.c"
     src.write_text(PAIR_HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
-    exe = tmp_path / "pairs"
-    cmd = ["gcc", "-std=c99", "-O2", f"-I{art}", str(src), str(art / "qpcol2_casadi.c"), "-lm", "-o", str(exe)]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    r = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, (r.returncode, r.stdout, r.stderr)
-    words = r.stdout.split()
-    got = {words[i]: int(words[i + 1]) for i in range(0, len(words), 2)}
-    assert got["differ"] == 0, got
-    assert got["pairs"] > 1000 and got["adds"] > 0 and got["releases"] > 3 and got["rows"] > 3, got
-    assert got["stages"] > 8, got
+    builds = {  # this machine's vectors, and the board's (NEON) under qemu
+        "native": (["gcc", "-O3", "-march=native"], [], 64),
+        "aarch64": (["aarch64-linux-gnu-gcc", "-O3"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"], 40),
+    }
+    for what, (cc, run, n_changes) in builds.items():
+        if shutil.which(cc[0]) is None or (run and shutil.which(run[0]) is None):
+            pytest.fail(f"{cc[0]} / {run[:1]} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
+        exe = tmp_path / f"pairs_{what}"
+        cmd = [*cc, "-std=c99", f"-I{art}", str(src), str(art / "qpcol2_casadi.c"), "-lm", "-o", str(exe)]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        assert r.returncode == 0, (what, r.stderr)
+        r = subprocess.run([*run, str(exe), str(n_changes)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, (what, r.returncode, r.stdout, r.stderr)
+        words = r.stdout.split()
+        got = {words[i]: int(words[i + 1]) for i in range(0, len(words), 2)}
+        assert got["differ"] == 0, (what, got)
+        assert got["pairs"] > 1000 and got["adds"] > 0 and got["releases"] > 3 and got["rows"] > 3, (what, got)
+        assert got["stages"] > 8, (what, got)
 
 
 def test_column_pairs_fly_as_one_column_at_a_time(gen_dir, monkeypatch):
