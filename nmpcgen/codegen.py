@@ -223,9 +223,10 @@ LANES_MAX_INSTRUCTIONS = 8000
 LANES_MIN_N = 20
 
 #: The Riccati solver solves two working-set changes' columns in one sweep of its passes on two lanes
-#: (``backward2``/``forward2``, GNU C vectors) from this horizon on: a drop or an addition solves the
-#: next likely one beside it (the second most negative multiplier, the second most violated
-#: constraint) and keeps it while the base stands.
+#: (``backward2``/``forward2``, GNU C vectors) from this horizon on: a change solves the likely next one
+#: beside it (a drop: the release of the second most negative multiplier, or the most violated
+#: constraint's column; an addition: the most violated constraint at another stage; a general row of
+#: the refactorisation or of prepare: the next row) and keeps it until the base is factorised again.
 COLUMN_PAIRS_MIN_N = 20
 
 #: Unrolled Riccati products over the structural nonzeros of A and B up to this many nonzeros (the
