@@ -1480,8 +1480,8 @@ def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
     """The two-lane passes (column2) give each working-set change's column as the one-at-a-time solve
     does, entry by entry: additions of input bounds and of general rows, releases of the base's
     fixed inputs, at different stages (the lane below the other's stage starts from zeros); the kept
-    column answers the next call for it and a new base drops it.  Built for this machine and for the
-    board (aarch64, NEON, under qemu)."""
+    column answers the next call for it and a new base drops it.  Built (-O2) for this machine and for
+    the board (aarch64, NEON, under qemu); the module's -O3 build is the flight test's below."""
     from nmpcgen.codegen import COLUMN_PAIRS_MIN_N
 
     cfg = Config(
@@ -1496,14 +1496,21 @@ def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
     src = tmp_path / "pairs.c"
     src.write_text(PAIR_HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
     builds = {  # this machine's vectors, and the board's (NEON) under qemu
-        "native": (["gcc", "-O3", "-march=native"], [], 64),
-        "aarch64": (["aarch64-linux-gnu-gcc", "-O3"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"], 40),
+        "native": (["gcc", "-O2", "-march=native"], [], 64),
+        "aarch64": (["aarch64-linux-gnu-gcc", "-O2"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"], 40),
     }
     for what, (cc, run, n_changes) in builds.items():
         if shutil.which(cc[0]) is None or (run and shutil.which(run[0]) is None):
             pytest.fail(f"{cc[0]} / {run[:1]} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
-        exe = tmp_path / f"pairs_{what}"
-        cmd = [*cc, "-std=c99", f"-I{art}", str(src), str(art / "qpcol2_casadi.c"), "-lm", "-o", str(exe)]
+        exe, lin = tmp_path / f"pairs_{what}", tmp_path / f"casadi_{what}.o"
+        # the stage functions unoptimised (their compile's time; their numbers feed both sides alike)
+        r = subprocess.run(
+            [cc[0], "-std=c99", "-O0", "-c", str(art / "qpcol2_casadi.c"), "-o", str(lin)],
+            capture_output=True,
+            text=True,
+        )
+        assert r.returncode == 0, (what, r.stderr)
+        cmd = [*cc, "-std=c99", f"-I{art}", str(src), str(lin), "-lm", "-o", str(exe)]
         r = subprocess.run(cmd, capture_output=True, text=True)
         assert r.returncode == 0, (what, r.stderr)
         r = subprocess.run([*run, str(exe), str(n_changes)], capture_output=True, text=True, timeout=300)
