@@ -222,12 +222,22 @@ def _fmt(v: float) -> str:
 LANES_MAX_INSTRUCTIONS = 8000
 LANES_MIN_N = 20
 
-#: The Riccati solver solves two working-set changes' columns in one sweep of its passes on two lanes
-#: (``backward2``/``forward2``, GNU C vectors) from this horizon on: a change solves the likely next one
-#: beside it (a drop: the release of the second most negative multiplier, or the most violated
-#: constraint's column; an addition: the most violated constraint at another stage; a general row of
-#: the refactorisation or of prepare: the next row) and keeps it until the base is factorised again.
-COLUMN_PAIRS_MIN_N = 20
+#: From this horizon on the Riccati solver solves several working-set changes' columns in one sweep of its
+#: passes, on the lanes of GNU C vectors: a change solves the likely next ones beside it (a drop: the
+#: releases of the next most negative multipliers, or the most violated constraints' columns; an addition:
+#: the next most violated constraints at other stages; a general row of the refactorisation or of prepare:
+#: the next rows) and keeps them until the base is factorised again.  One more change takes the two-lane
+#: passes (``backward2``/``forward2``), two or three the COLUMN_LANES-lane ones (``backward4``/``forward4``).
+#: Measured on the recorded 7 m/s circle (C profile program, interleaved rounds): four lanes against two,
+#: the N = 80 step 0.96x, the N = 20 step 1.00x (see benchmarks/README.md).
+COLUMN_LANES_MIN_N = 20
+COLUMN_LANES = 4
+
+
+def column_lanes(N: int) -> int:
+    """Most lanes of the Riccati solver's column sweeps at horizon N: 0 (one column a sweep) or COLUMN_LANES."""
+    return COLUMN_LANES if N >= COLUMN_LANES_MIN_N else 0
+
 
 #: Unrolled Riccati products over the structural nonzeros of A and B up to this many nonzeros (the
 #: code grows with them); above it the generic register-blocked loops.
@@ -500,7 +510,8 @@ def render(cfg: Config, layout: SlotLayout, backend: str = "taylor", model=None,
         qp_solver=qp_solver_of(cfg),
         presolve=cfg.qp.presolve_for(cfg.ocp.N, qp_solver_of(cfg)),
         refactor=RICCATI_REFACTOR,
-        column_pairs=cfg.ocp.N >= COLUMN_PAIRS_MIN_N,
+        column_pairs=column_lanes(cfg.ocp.N) > 0,
+        lanes=column_lanes(cfg.ocp.N),
         **robust_context(cfg),
         warm_start=cfg.qp.warm_start,
         quat_tol=_fmt(cfg.qp.quat_tol),

@@ -1360,12 +1360,14 @@ def test_bench_before_tree_builds_the_unconstrained_solver_and_flags_a_regressio
 
 
 # ---------------------------------------------------------------------------------------------
-# Column pairs: two working-set changes' Riccati solves in one sweep (N >= codegen.COLUMN_PAIRS_MIN_N)
-PAIR_HARNESS = r"""
+# Column lanes: several working-set changes' Riccati solves in one sweep (N >= codegen.COLUMN_LANES_MIN_N)
+LANES_HARNESS = r"""
 /* Flies a few SQP steps toward a waypoint 2 m away (bounds and rows active), prepares the QP with
  * the solver's working set, then solves the columns of candidate working-set changes one at a
- * time (column) and in pairs (column2) and counts the entries that differ.
- * Prints "pairs <n> differ <n> adds <n> releases <n> rows <n> stages <n>". */
+ * time (column, nothing kept, no hints) and in sweeps of two and four lanes (column_sweep with one and
+ * with two or three more changes) and counts the entries that differ.
+ * Prints "pairs <n> quads <n> differ <n> adds <n> releases <n> rows <n> stages <n> last <n>" (last: changes at
+ * the last stage, N for a terminal row). */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -1380,14 +1382,54 @@ PAIR_HARNESS = r"""
 
 #define NYR @PU@_NY
 #define MAXC 64
+#define SLOTS ((int)(sizeof(((@P@_qp_t *)0)->pc_c) / sizeof(int)))
+
+static double W1[MAXC][NW], G1[MAXC][NV];
+
+static void forget(@P@_qp_t *qp) /* nothing kept, no hints */
+{
+    int j;
+    for (j = 0; j < SLOTS; ++j)
+        qp->pc_c[j] = -1;
+    qp->n_hint = 0;
+}
+
+/* entries of the sweep's lanes (its own into wa, ga; the others in their kept slots) that differ from
+ * the single columns of changes ids[0 .. 1 + m) */
+static int sweep_differs(@P@_qp_t *qp, const int *kind, const int *con, const int *ids, int m)
+{
+    static double wa[NW], ga[NV];
+    int hk[SLOTS], hc[SLOTS], l, j, k, d = 0;
+    for (l = 0; l < m; ++l) {
+        hk[l] = kind[ids[l + 1]];
+        hc[l] = con[ids[l + 1]];
+    }
+    forget(qp);
+    column_sweep(qp, kind[ids[0]], con[ids[0]], wa, ga, m, hk, hc, 0);
+    for (k = 0; k < NW; ++k) /* == : an exact zero may come out as -0.0 in a lane above its stage */
+        d += wa[k] != W1[ids[0]][k];
+    for (k = 0; k < NV; ++k)
+        d += ga[k] != G1[ids[0]][k];
+    for (l = 0; l < m; ++l) {
+        for (j = 0; j < SLOTS && !(qp->pc_c[j] == hc[l] && qp->pc_kind[j] == hk[l]); ++j)
+            ;
+        if (j == SLOTS)
+            return 1000000; /* not kept */
+        for (k = 0; k < NW; ++k)
+            d += qp->pcw[j * NW + k] != W1[ids[l + 1]][k];
+        for (k = 0; k < NV; ++k)
+            d += qp->pcg[j * NV + k] != G1[ids[l + 1]][k];
+    }
+    return d;
+}
 
 int main(int argc, char **argv)
 {
     static double yref[(N + 1) * NYR], x0[NX], u0[NU];
-    static double w1[NW], g1[NV], w2[NW], g2[NV], wa[NW], ga[NV];
-    int kind[MAXC], con[MAXC], nc = 0, i, j, t, k, pairs = 0, differ = 0, adds = 0, releases = 0, rows = 0;
+    static double w1[NW], g1[NV], w2[NW], g2[NV];
+    int kind[MAXC], con[MAXC], nc = 0, i, j, t, k, pairs = 0, quads = 0, differ = 0, adds = 0, releases = 0, rows = 0;
     const int maxc = argc > 1 && atoi(argv[1]) > 8 && atoi(argv[1]) <= MAXC ? atoi(argv[1]) : MAXC;
-    int seen[N + 1], stages = 0;
+    int seen[N + 1], stages = 0, last = 0;
     @P@_nmpc_t *s;
     @P@_qp_t *qp;
     if (@P@_nmpc_create(&s) != @PU@_OK)
@@ -1426,10 +1468,15 @@ int main(int argc, char **argv)
             kind[nc] = 1;
             con[nc++] = qp->fix[i];
         }
-    for (i = 0; i < 2 * NG && nc < maxc; i += 5) { /* general rows, both sides */
+    for (i = 0; i < 2 * NG && nc < maxc - 2; i += 5) { /* general rows, both sides */
         kind[nc] = 0;
         con[nc++] = 2 * NV + i;
     }
+    for (i = 2 * NG - 2; i >= 0 && i < 2 * NG; ++i) /* and the last two (the terminal stage's, if it has rows) */
+        if (i % 5 != 0) {
+            kind[nc] = 0;
+            con[nc++] = 2 * NV + i;
+        }
     memset(seen, 0, sizeof(seen));
     for (i = 0; i < nc; ++i) {
         const int st = kind[i] == 1 || con[i] < 2 * NV ? (con[i] >> 1) / NU : qp->gstage[(con[i] - 2 * NV) >> 1];
@@ -1438,63 +1485,75 @@ int main(int argc, char **argv)
         rows += con[i] >= 2 * NV;
         stages += !seen[st];
         seen[st] = 1;
+        last += st == N;
+        forget(qp);
+        column(qp, kind[i], con[i], W1[i], G1[i]);
     }
     for (i = 0; i < nc; ++i)
         for (j = 0; j < nc; ++j) {
+            int ids[4];
             if (i == j)
                 continue;
-            qp->pc_valid = 0;
-            qp->hint_c = -1;
-            column(qp, kind[i], con[i], w1, g1);
-            column(qp, kind[j], con[j], w2, g2);
-            qp->pc_valid = 0;
-            column2(qp, kind[i], con[i], wa, ga, kind[j], con[j]);
-            for (k = 0; k < NW; ++k) /* == : an exact zero may come out as -0.0 in a lane above its stage */
-                differ += (wa[k] != w1[k]) + (qp->pcw[k] != w2[k]);
-            for (k = 0; k < NV; ++k)
-                differ += (ga[k] != g1[k]) + (qp->pcg[k] != g2[k]);
+            ids[0] = i;
+            ids[1] = j;
+            differ += sweep_differs(qp, kind, con, ids, 1);
             ++pairs;
+            if (SLOTS >= 3) { /* four lanes: two and three more changes */
+                ids[2] = (j + 5) % nc;
+                ids[3] = (j + 11) % nc;
+                if (ids[2] != i && ids[2] != j && ids[3] != i && ids[3] != j && ids[3] != ids[2]) {
+                    differ += sweep_differs(qp, kind, con, ids, 2) + sweep_differs(qp, kind, con, ids, 3);
+                    quads += 2;
+                }
+            }
         }
-    /* the kept column answers a later call for it; the hint is used once */
-    qp->pc_valid = 0;
-    qp->hint_kind = kind[1];
-    qp->hint_c = con[1];
-    column(qp, kind[0], con[0], wa, ga);
-    if (!qp->pc_valid || qp->pc_c != con[1] || qp->hint_c != -1)
+    /* the kept columns answer later calls for them; the hints are used once */
+    forget(qp);
+    qp->hint_kind[0] = kind[1];
+    qp->hint_c[0] = con[1];
+    qp->n_hint = 1;
+    column(qp, kind[0], con[0], w1, g1);
+    for (j = 0; j < SLOTS && qp->pc_c[j] != con[1]; ++j)
+        ;
+    if (j == SLOTS || qp->n_hint != 0)
         return 5;
     memset(w1, 0, sizeof(w1));
     column(qp, kind[1], con[1], w1, g1);
     column(qp, kind[1], con[1], w2, g2); /* kept, not hinted: the same */
-    differ += memcmp(w1, w2, sizeof(w1)) != 0;
-    @P@_qp_prepare(qp, s->ws, 0); /* a new base (no guessed rows to solve): the kept column is gone */
-    if (qp->pc_valid)
-        return 6;
-    printf("pairs %d differ %d adds %d releases %d rows %d stages %d\n", pairs, differ, adds, releases, rows, stages);
+    differ += memcmp(w1, w2, sizeof(w1)) != 0 || memcmp(w1, W1[1], sizeof(w1)) != 0;
+    @P@_qp_prepare(qp, s->ws, 0); /* a new base (no guessed rows to solve): the kept columns are gone */
+    for (j = 0; j < SLOTS; ++j)
+        if (qp->pc_c[j] >= 0)
+            return 6;
+    printf("pairs %d quads %d differ %d adds %d releases %d rows %d stages %d last %d\n", pairs, quads, differ, adds,
+           releases, rows, stages, last);
     @P@_nmpc_free(s);
     return 0;
 }
 """
 
 
-def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
-    """The two-lane passes (column2) give each working-set change's column as the one-at-a-time solve
-    does, entry by entry: additions of input bounds and of general rows, releases of the base's
-    fixed inputs, at different stages (the lane below the other's stage starts from zeros); the kept
-    column answers the next call for it and a new base drops it.  Built (-O2) for this machine and for
+def test_column_lanes_are_the_single_columns(gen_dir, tmp_path):
+    """The two- and four-lane passes (column_sweep with one, two and three more changes) give each
+    working-set change's column as the one-at-a-time solve does, entry by entry: additions of input
+    bounds and of general rows, releases of the base's fixed inputs, at different stages (a lane below
+    another's stage starts from zeros), and a four-lane sweep with a lane left empty; the kept columns
+    answer the next calls for them and a new base drops them.  Built (-O2) for this machine and for
     the board (aarch64, NEON, under qemu); the module's -O3 build is the flight test's below."""
-    from nmpcgen.codegen import COLUMN_PAIRS_MIN_N
+    from nmpcgen.codegen import COLUMN_LANES, COLUMN_LANES_MIN_N
 
     cfg = Config(
         robust=PLAIN_ROBUST,
         name="qpcol2",
-        ocp=OcpConfig(N=COLUMN_PAIRS_MIN_N, rate_bound=RATE),
+        ocp=OcpConfig(N=COLUMN_LANES_MIN_N, rate_bound=RATE),
         qp=QpConfig(solver="riccati"),
         constraints=[{"kind": "tilt", "max_deg": 20.0}, {"kind": "speed", "max": 1.5}],
     )
     art = nmpcgen.generate(cfg, out_dir=gen_dir / cfg.name)
-    assert "column2(" in (art / "qpcol2_qp.c").read_text()
-    src = tmp_path / "pairs.c"
-    src.write_text(PAIR_HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
+    text = (art / "qpcol2_qp.c").read_text()
+    assert "column_sweep(" in text and "forward2(" in text and f"forward{COLUMN_LANES}(" in text
+    src = tmp_path / "lanes.c"
+    src.write_text(LANES_HARNESS.replace("@PU@", cfg.name.upper()).replace("@P@", cfg.name))
     builds = {  # this machine's vectors, and the board's (NEON) under qemu
         "native": (["gcc", "-O2", "-march=native"], [], 64),
         "aarch64": (["aarch64-linux-gnu-gcc", "-O2"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"], 40),
@@ -1502,7 +1561,7 @@ def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
     for what, (cc, run, n_changes) in builds.items():
         if shutil.which(cc[0]) is None or (run and shutil.which(run[0]) is None):
             pytest.fail(f"{cc[0]} / {run[:1]} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
-        exe, lin = tmp_path / f"pairs_{what}", tmp_path / f"casadi_{what}.o"
+        exe, lin = tmp_path / f"lanes_{what}", tmp_path / f"casadi_{what}.o"
         # the stage functions unoptimised (their compile's time; their numbers feed both sides alike)
         r = subprocess.run(
             [cc[0], "-std=c99", "-O0", "-c", str(art / "qpcol2_casadi.c"), "-o", str(lin)],
@@ -1518,25 +1577,26 @@ def test_column_pairs_are_the_single_columns(gen_dir, tmp_path):
         words = r.stdout.split()
         got = {words[i]: int(words[i + 1]) for i in range(0, len(words), 2)}
         assert got["differ"] == 0, (what, got)
-        assert got["pairs"] > 1000 and got["adds"] > 0 and got["releases"] > 3 and got["rows"] > 3, (what, got)
-        assert got["stages"] > 8, (what, got)
+        assert got["pairs"] > 1000 and got["quads"] > 1000, (what, got)
+        assert got["adds"] > 0 and got["releases"] > 3 and got["rows"] > 3, (what, got)
+        assert got["stages"] > 8 and got["last"] > 0, (what, got)
 
 
-def test_column_pairs_fly_as_one_column_at_a_time(gen_dir, monkeypatch):
+def test_column_lanes_fly_as_one_column_at_a_time(gen_dir, monkeypatch):
     """A 2 m waypoint step at N = 20 with a tilt limit and a speed limit, 80 closed-loop steps (50 Hz): the
-    solver that solves columns in pairs gives the commands and iterates of the one built without
-    them, bit for bit, through dozens of working-set changes."""
+    solver that solves columns in sweeps of several lanes gives the commands and iterates of the one
+    built without them, bit for bit, through dozens of working-set changes."""
     from nmpcgen import codegen
     from nmpcgen.lab.sim import rk4_step
 
     cons = [{"kind": "tilt", "max_deg": 15.0}, {"kind": "speed", "max": 1.0}]
-    cfg = Config(name="qpfly2", ocp=OcpConfig(N=codegen.COLUMN_PAIRS_MIN_N), constraints=cons)
+    cfg = Config(name="qpfly2", ocp=OcpConfig(N=codegen.COLUMN_LANES_MIN_N), constraints=cons)
     assert qp_solver_of(cfg) == "riccati"
     pairs = nmpcgen.load(nmpcgen.build(cfg, out_dir=gen_dir / cfg.name))
-    monkeypatch.setattr(codegen, "COLUMN_PAIRS_MIN_N", 1000)
+    monkeypatch.setattr(codegen, "COLUMN_LANES_MIN_N", 1000)
     single = nmpcgen.load(nmpcgen.build(cfg.replace(name="qpfly1"), out_dir=gen_dir / "qpfly1"))
-    assert "column2(" in (pairs.dir / "qpfly2_qp.c").read_text()
-    assert "column2(" not in (single.dir / "qpfly1_qp.c").read_text()
+    assert "column_sweep(" in (pairs.dir / "qpfly2_qp.c").read_text()
+    assert "column_sweep(" not in (single.dir / "qpfly1_qp.c").read_text()
     x = np.zeros(NX)
     x[2] = x[3] = 1.0
     yref = np.zeros((cfg.ocp.N + 1, NX + NU))
