@@ -103,13 +103,32 @@ def _pad(n: int, q: int) -> int:
     return -(-n // q) * q
 
 
+#: The padding quantum of a thin layer's columns: one 16-byte register (SSE, NEON), 4 floats or 2 doubles.
+THIN_BYTES = 16
+#: Rows per register block of a thin layer's product at one 16-byte register of columns (fewer as it widens:
+#: the block's accumulators stay at eight 16-byte registers).
+THIN_ROWS = 8
+
+
 def _narrow(n_out: int, pq: int, n_in: int) -> bool:
-    """A layer this narrow (the output layer, typically) gets a kernel of its own: padded to a whole vector and
-    put through the register blocks, most of its products would be zeros.  Unless its input is narrow too:
-    the kernel's sums end in a reduction across a vector per output and row, which below two vectors of
-    inputs costs more than the zeros (c-exact, 3-16-16-3 MLP: 4.6k instructions more of 107k a step; from
-    32 float inputs on the narrow kernel is as fast or faster, 3-64-64-64-64-3 by 2 %: callgrind counts)."""
-    return 2 * n_out <= pq and n_in >= 2 * pq
+    """A layer this narrow (the output layer, typically) with inputs this wide gets the dot-product kernel:
+    every row's outputs as sums along the inputs in ``pq`` partial sums each, ended by one reduction per
+    output and row.  Below four vectors of inputs the reduction costs more than the thin product's padding
+    (:func:`_thin`); from there on it is the faster of the two (interleaved prepare + feedback on the circle of
+    ``bench scaling``, float, direct C calls: c-taylor 3-128-128-3, dot products 40.9 against thin 41.8 µs;
+    c-taylor 3-64-64-64-3, 50.9 against 51.2 µs)."""
+    return 2 * n_out <= pq and n_in >= 4 * pq
+
+
+def _thin(n_out: int, size: int) -> bool:
+    """A layer whose outputs pad to at most half a 64-byte vector in 16-byte registers (the output layer,
+    typically; unless :func:`_narrow`) gets a product of its own: its columns padded to 16 bytes, not to a
+    whole vector, and :data:`THIN_ROWS` rows per register block.  Through the whole-vector blocks most of its
+    products would be zeros (13 of every 16 for 3 float outputs).  Same sums in the same order as the
+    whole-vector blocks: the same bits.  Measured as in :func:`_narrow`: c-exact 3-16-16-3 9.98 against
+    9.57 µs (float), 24.8 against 24.1 µs (double, against the dot products); c-exact 3-32-32-32-3 48.9
+    against 47.7 µs (against the dot products)."""
+    return _pad(n_out, THIN_BYTES // size) * size <= VECTOR_BYTES // 2
 
 
 def precision(model) -> str:
@@ -156,11 +175,25 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         bp = np.zeros(pw)
         bp[:no] = b
         narrow = li > 0 and _narrow(no, PQ, ni)
+        thin = li > 0 and not narrow and _thin(no, r.size)
+        tw = _pad(no, THIN_BYTES // r.size) if thin else pw  # the columns of W^T
         if not narrow:
-            Wt = np.zeros((ni, pw))
+            Wt = np.zeros((ni, tw))
             Wt[:, :no] = W.T
         weights.append(
-            dict(li=li, ni=ni, no=no, pw=pw, narrow=narrow, full=ni - ni % PQ, W=lits(W if narrow else Wt), B=lits(bp))
+            dict(
+                li=li,
+                ni=ni,
+                no=no,
+                pw=pw,
+                tw=tw,
+                thin=thin,
+                tr=THIN_ROWS * (THIN_BYTES // r.size) // tw if thin else 0,
+                narrow=narrow,
+                full=ni - ni % PQ,
+                W=lits(W if narrow else Wt),
+                B=lits(bp),
+            )
         )
 
     def prm(kind: str, params: dict) -> dict:
@@ -184,7 +217,9 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
     for l in ops:
         if l[0] == "affine":
             w = weights[li]
-            steps.append(dict(kind="affine", li=li, ni=w["ni"], no=w["no"], pw=w["pw"], narrow=w["narrow"]))
+            steps.append(
+                dict(kind="affine", li=li, ni=w["ni"], no=w["no"], pw=w["pw"], narrow=w["narrow"], thin=w["thin"])
+            )
             pending, width = f"B{li}", w["no"]
             li += 1
         else:
@@ -223,7 +258,9 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         stride=stride,
         work=2 * rows * stride + PQ,  # two buffers, and room to align them to 64 bytes
         affines=weights,
-        wide=any(w["li"] > 0 and not w["narrow"] for w in weights),  # the register-blocked product is used
+        wide=any(
+            w["li"] > 0 and not (w["narrow"] or w["thin"]) for w in weights
+        ),  # the register-blocked product is used
         tanh=tanh,
         steps=steps,
         bias=pending,

@@ -284,13 +284,18 @@ SHAPES = {
     "one affine map": lambda: _nn.Sequential(_nn.Linear(3, 3)),
     "two activations in a row": lambda: _nn.Sequential(_nn.Linear(3, 33), _nn.Tanh(), _nn.ReLU(), _nn.Linear(33, 3)),
     "a wide output layer": lambda: _nn.Sequential(_nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 20)),
+    "a thin hidden layer": lambda: _nn.Sequential(
+        _nn.Linear(3, 20), _nn.Tanh(), _nn.Linear(20, 6), _nn.Tanh(), _nn.Linear(6, 3)
+    ),
+    "dot products from wide inputs": lambda: _nn.Sequential(_nn.Linear(3, 70), _nn.Tanh(), _nn.Linear(70, 3)),
 }
 
 
 @pytest.mark.parametrize("shape", sorted(SHAPES))
 def test_c_taylor_network_shapes(tmp_path, shape):
     """The other shapes a chain can have (no leading affine map, none after the last activation, no activation,
-    an output layer too wide for the dot-product kernel), float and double, orders 1 and 2."""
+    an output layer too wide for the thin product, a thin hidden layer of 6 (float: 8 columns, 4 rows a
+    block), an output layer of 3 from 70 inputs, in dot products), float and double, orders 1 and 2."""
     from nmpcgen.layout import SlotLayout
     from nmpcgen.residual import make_linearizer, Linearizer
 
