@@ -238,6 +238,11 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         MR=f"{P}_MLP_MR",
         NB=f"{P}_MLP_NB",
         FMA=f"{P}_MLP_FMA",
+        PACK=f"{P}_MLP_PACK",
+        isfx="ps" if r.ctype == "float" else "pd",  # the x86 vector intrinsics' suffix and vector types'
+        vsfx="" if r.ctype == "float" else "d",
+        tl=THIN_BYTES // r.size,  # lanes of a 16-byte vector
+        vl=32 // r.size,  # lanes of a 32-byte vector
         fast_fma=r.fast_fma,
         fma=r.fn("fma"),
         exp=r.fn("exp"),
