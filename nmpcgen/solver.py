@@ -236,6 +236,8 @@ class Solver:
         pp = self.ffi.new(f"{self.name}_nmpc_t **")
         self._check(self._fn("create")(pp), "create")
         self._s = self.ffi.gc(pp[0], self._fn("free"))
+        # the two C calls of every step, bound once (close() replaces them by the closed solver's error)
+        self._c_prepare, self._c_feedback = self._fn("prepare"), self._fn("feedback")
         res = man.get("residual")
         self.backend = man.get("backend")
         self.layout = None
@@ -582,16 +584,18 @@ class Solver:
             if self.overlap:
                 return self._prepare_overlapped()
             lin = self.linearizer
-            t0 = _now_ns()
+            tm = self.timings
             if lin is not None:  # update_slots, inside this call's guard
+                t0 = _now_ns()
                 self._fn("features")(self._s, self._zp)
                 lin(self._z, out=self.slots)
-            t1 = _now_ns()
-            st = self._fn("prepare")(self._s)
-            t2 = _now_ns()
-            tm = self.timings
-            tm["network_us"] = (t1 - t0) * _NS
-            tm["prepare_us"] = (t2 - t1) * _NS
+                t1 = _now_ns()
+                tm["network_us"] = (t1 - t0) * _NS
+            else:  # the C computes or holds the slots: no network phase of its own (c-taylor's is in prepare_us)
+                t1 = _now_ns()
+                tm["network_us"] = 0.0
+            st = self._c_prepare(self._s)
+            tm["prepare_us"] = (_now_ns() - t1) * _NS
             self.last_status = st
             return self._check(st, "prepare") if st != 0 else st  # _check raises, if it is to
         finally:
@@ -635,6 +639,8 @@ class Solver:
                 )
 
             self._fn = closed
+            self._c_prepare = lambda *_: closed("prepare")
+            self._c_feedback = lambda *_: closed("feedback")
             if getattr(self, "slots", None) is not None:
                 self.slots = self.slots.copy()  # the C buffer it viewed goes away
             self.ffi.release(self._s)
@@ -657,7 +663,7 @@ class Solver:
             else:
                 self._x0[...] = _as_array(x0, self._xshape, "x0")
             t0 = _now_ns()
-            st = self._fn("feedback")(self._s, self._x0p, self._u0p)
+            st = self._c_feedback(self._s, self._x0p, self._u0p)
             self.timings["feedback_us"] = (_now_ns() - t0) * _NS
             self.last_status = st
             if st != 0:
