@@ -273,21 +273,14 @@ def test_solver_shared_by_two_threads_raises(tmp_path):
     s.reset(x0)
     s.set_reference(constant_reference(Config()))
     inside, release = threading.Event(), threading.Event()
-    real_fn = s._fn
+    real_prepare = s._c_prepare  # the C function prepare calls, bound at load
 
-    def slow_fn(n):
-        f = real_fn(n)
-        if n != "prepare":
-            return f
+    def blocking(handle):
+        inside.set()
+        release.wait(30)
+        return real_prepare(handle)
 
-        def blocking(handle):
-            inside.set()
-            release.wait(30)
-            return f(handle)
-
-        return blocking
-
-    s._fn = slow_fn
+    s._c_prepare = blocking
     t = threading.Thread(target=s.prepare)
     t.start()
     assert inside.wait(30)
@@ -299,7 +292,7 @@ def test_solver_shared_by_two_threads_raises(tmp_path):
             errors.append(e)
     release.set()
     t.join(30)
-    s._fn = real_fn
+    s._c_prepare = real_prepare
     u = s.feedback(x0)  # the prepare of the other thread completed; the solver works on
     ok = len(errors) == 3 and all(e.status_name == "CONCURRENT_USE" for e in errors) and np.all(np.isfinite(u))
     record(GROUP, "one Solver from two threads: ConcurrentUseError", ok)
