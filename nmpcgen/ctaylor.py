@@ -225,6 +225,7 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         else:
             steps.append(dict(kind="act", act=l[0], prm=prm(l[0], l[1]), bias=pending, width=width))
             pending = None
+    vl = 32 // r.size  # lanes of a 32-byte vector
     tanh = None
     if r.ctype == "float" and any(l[0] in ("tanh", "sigmoid", "silu") for l in layers):
         tanh = dict(P=[r.lit(c) for c in TANH_P], Q=[r.lit(c) for c in TANH_Q], clamp=r.lit(TANH_CLAMP))
@@ -242,7 +243,9 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         isfx="ps" if r.ctype == "float" else "pd",  # the x86 vector intrinsics' suffix and vector types'
         vsfx="" if r.ctype == "float" else "d",
         tl=THIN_BYTES // r.size,  # lanes of a 16-byte vector
-        vl=32 // r.size,  # lanes of a 32-byte vector
+        vl=vl,
+        # a tanh activation with a whole 32-byte vector of width: its loop has the explicit-vector part (x86 AVX)
+        vtanh=r.ctype == "float" and any(st.get("act") == "tanh" and st["width"] >= vl for st in steps),
         fast_fma=r.fast_fma,
         fma=r.fn("fma"),
         exp=r.fn("exp"),

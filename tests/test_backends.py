@@ -3,6 +3,7 @@ c-exact (the MLP's value and Jacobian at every RK4 stage point, in the C) and ca
 every RK4 stage: the paper's naive approach)."""
 
 import copy
+from pathlib import Path
 import shutil
 import subprocess
 
@@ -246,6 +247,40 @@ def test_c_taylor_kernels_on_every_blocking(tmp_path, dtype, order):
     for what, (cc, run) in BUILDS.items():
         err = np.abs(_c_slots(tmp_path, model, layout, z, cc, run, what) - exact).max()
         assert err <= tol, f"{what}: max |C - exact| {err:.3g} > {tol:.3g}"
+
+
+def _x86_v3() -> bool:
+    """This host runs x86-64-v3 code (AVX2 and FMA)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return all(f" {f}" in flags for f in ("avx2", "fma", "bmi2"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
+@pytest.mark.parametrize("order", [1, 2])
+def test_c_taylor_explicit_vectors_are_the_scalar_loops_bit_for_bit(tmp_path, dtype, order):
+    """On x86 with FMA the products (and the float tanh loops) are explicit vectors; built with <NAME>_MLP_SCALAR
+    the same file runs the scalar loops: both give the same slots to the last bit, for every layer kind
+    (the whole-vector, thin and dot-product products, every activation, head and inner tanh loops with
+    their remainders, N = 7: row remainders)."""
+    from nmpcgen.layout import SlotLayout
+
+    if not _x86_v3():
+        pytest.skip("needs an x86-64 host with AVX2 and FMA to run the vector code")
+    N = 7
+    z = np.random.default_rng(3).normal(size=(N, 3)) * 3.0
+    z[2, 1] = 40.0  # beyond the tanh clamp
+    models = {"every activation": _every_activation(dtype)}
+    for name in ("a thin hidden layer", "dot products from wide inputs", "ends in an activation"):
+        torch.manual_seed(2)
+        models[name] = SHAPES[name]().to(dtype).eval()
+    cc = ["gcc", "-O3", "-march=x86-64-v3", "-ffp-contract=off"]
+    for name, model in models.items():
+        vec = _c_slots(tmp_path, model, SlotLayout(3, 3, order), z, cc, what=name)
+        scalar = _c_slots(tmp_path, model, SlotLayout(3, 3, order), z, [*cc, "-DKT_MLP_SCALAR"], what=name)
+        assert np.array_equal(vec, scalar), f"{name}: max |vector - scalar| {np.abs(vec - scalar).max():.3g}"
 
 
 def _c_slots(tmp_path, model, layout, z, cc, run=None, what=""):
