@@ -226,6 +226,8 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
             steps.append(dict(kind="act", act=l[0], prm=prm(l[0], l[1]), bias=pending, width=width))
             pending = None
     vl = 32 // r.size  # lanes of a 32-byte vector
+    # the whole-vector (register-blocked) product is used
+    wide = any(w["li"] > 0 and not (w["narrow"] or w["thin"]) for w in weights)
     tanh = None
     if r.ctype == "float" and any(l[0] in ("tanh", "sigmoid", "silu") for l in layers):
         tanh = dict(P=[r.lit(c) for c in TANH_P], Q=[r.lit(c) for c in TANH_Q], clamp=r.lit(TANH_CLAMP))
@@ -266,9 +268,7 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         stride=stride,
         work=2 * rows * stride + PQ,  # two buffers, and room to align them to 64 bytes
         affines=weights,
-        wide=any(
-            w["li"] > 0 and not (w["narrow"] or w["thin"]) for w in weights
-        ),  # the register-blocked product is used
+        wide=wide,
         tanh=tanh,
         steps=steps,
         bias=pending,
