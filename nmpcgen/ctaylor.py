@@ -244,6 +244,8 @@ def plan(name: str, model, layout: SlotLayout, N: int) -> dict:
         PACK=f"{P}_MLP_PACK",
         isfx="ps" if r.ctype == "float" else "pd",  # the x86 vector intrinsics' suffix and vector types'
         vsfx="" if r.ctype == "float" else "d",
+        nsfx="f32" if r.ctype == "float" else "f64",  # the NEON intrinsics' suffix and vector type
+        ntype="float32x4_t" if r.ctype == "float" else "float64x2_t",
         tl=THIN_BYTES // r.size,  # lanes of a 16-byte vector
         vl=vl,
         # a tanh activation with a whole 32-byte vector of width: its loop has the explicit-vector part (x86 AVX)

@@ -261,14 +261,21 @@ def _x86_v3() -> bool:
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
 @pytest.mark.parametrize("order", [1, 2])
 def test_c_taylor_explicit_vectors_are_the_scalar_loops_bit_for_bit(tmp_path, dtype, order):
-    """On x86 with FMA the products (and the float tanh loops) are explicit vectors; built with <NAME>_MLP_SCALAR
-    the same file runs the scalar loops: both give the same slots to the last bit, for every layer kind
-    (the whole-vector, thin and dot-product products, every activation, head and inner tanh loops with
-    their remainders, N = 7: row remainders)."""
+    """On x86 with FMA (the products, the float tanh loops) and on AArch64 (the products) the MLP's C runs explicit
+    vectors; built with <NAME>_MLP_SCALAR the same file runs the scalar loops: both give the same slots to the
+    last bit, for every layer kind (the whole-vector, thin and dot-product products, every activation, head and
+    inner tanh loops with their remainders, N = 7: row remainders). AArch64 under qemu; x86 where this host
+    runs x86-64-v3 code."""
     from nmpcgen.layout import SlotLayout
 
-    if not _x86_v3():
-        pytest.skip("needs an x86-64 host with AVX2 and FMA to run the vector code")
+    need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
+    if need:
+        pytest.fail(f"{', '.join(need)} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
+    builds = {
+        "aarch64 -O3 under qemu": (["aarch64-linux-gnu-gcc", "-O3"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"])
+    }
+    if _x86_v3():
+        builds["x86-64-v3 -O3"] = (["gcc", "-O3", "-march=x86-64-v3"], None)
     N = 7
     z = np.random.default_rng(3).normal(size=(N, 3)) * 3.0
     z[2, 1] = 40.0  # beyond the tanh clamp
@@ -276,11 +283,15 @@ def test_c_taylor_explicit_vectors_are_the_scalar_loops_bit_for_bit(tmp_path, dt
     for name in ("a thin hidden layer", "dot products from wide inputs", "ends in an activation"):
         torch.manual_seed(2)
         models[name] = SHAPES[name]().to(dtype).eval()
-    cc = ["gcc", "-O3", "-march=x86-64-v3", "-ffp-contract=off"]
-    for name, model in models.items():
-        vec = _c_slots(tmp_path, model, SlotLayout(3, 3, order), z, cc, what=name)
-        scalar = _c_slots(tmp_path, model, SlotLayout(3, 3, order), z, [*cc, "-DKT_MLP_SCALAR"], what=name)
-        assert np.array_equal(vec, scalar), f"{name}: max |vector - scalar| {np.abs(vec - scalar).max():.3g}"
+    for what, (cc, run) in builds.items():
+        cc = [*cc, "-ffp-contract=off"]
+        for name, model in models.items():
+            lay = SlotLayout(3, 3, order)
+            vec = _c_slots(tmp_path, model, lay, z, cc, run, what=name)
+            scalar = _c_slots(tmp_path, model, lay, z, [*cc, "-DKT_MLP_SCALAR"], run, what=name)
+            assert np.array_equal(vec, scalar), (
+                f"{what}, {name}: max |vector - scalar| {np.abs(vec - scalar).max():.3g}"
+            )
 
 
 def _c_slots(tmp_path, model, layout, z, cc, run=None, what=""):
