@@ -192,10 +192,13 @@ int main(void)
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 #: the builds and which blocking of <name>_mlp.c each one takes (see the #if chain in ctaylor.render)
 BUILDS = {
-    "native -O3 (AVX-512 here: 10 x 2 vectors)": (["gcc", "-O3", "-march=native"], None),
-    "x86-64-v3 -O3 (AVX2: 6 x 1)": (["gcc", "-O3", "-march=x86-64-v3"], None),
+    "native -O3 (this host's instruction set: AVX-512 10 x 2 vectors, AVX2 6 x 1)": (
+        ["gcc", "-O3", "-march=native"],
+        None,
+    ),
+    "x86-64-v3 -O3 (AVX2: 6 x 1, explicit vectors)": (["gcc", "-O3", "-march=x86-64-v3"], None),
     "x86-64 -O2 (plain C: 3 x 1)": (["gcc", "-O2"], None),
-    "aarch64 -O3 under qemu (NEON: 6 x 1)": (
+    "aarch64 -O3 under qemu (NEON: 4 x 1, explicit vectors)": (
         ["aarch64-linux-gnu-gcc", "-O3"],
         ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"],
     ),
