@@ -190,6 +190,8 @@ int main(void)
 """
 
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+#: the AArch64 build (compiler) and how it runs here (qemu-user)
+AARCH64 = (["aarch64-linux-gnu-gcc", "-O3"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"])
 #: the builds and which blocking of <name>_mlp.c each one takes (see the #if chain in ctaylor.render)
 BUILDS = {
     "native -O3 (this host's instruction set: AVX-512 10 x 2 vectors, AVX2 6 x 1)": (
@@ -198,11 +200,15 @@ BUILDS = {
     ),
     "x86-64-v3 -O3 (AVX2: 6 x 1, explicit vectors)": (["gcc", "-O3", "-march=x86-64-v3"], None),
     "x86-64 -O2 (plain C: 3 x 1)": (["gcc", "-O2"], None),
-    "aarch64 -O3 under qemu (NEON: 4 x 1, explicit vectors)": (
-        ["aarch64-linux-gnu-gcc", "-O3"],
-        ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"],
-    ),
+    "aarch64 -O3 under qemu (NEON: 4 x 1, explicit vectors)": AARCH64,
 }
+
+
+def _need_cross_tools():
+    """Fail (make setup installs them) where the AArch64 cross compiler or qemu-user is missing."""
+    need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
+    if need:
+        pytest.fail(f"{', '.join(need)} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
 
 
 def _every_activation(dtype):
@@ -236,9 +242,7 @@ def test_c_taylor_kernels_on_every_blocking(tmp_path, dtype, order):
     from nmpcgen.layout import SlotLayout
     from nmpcgen.residual import make_linearizer, Linearizer
 
-    need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
-    if need:
-        pytest.fail(f"{', '.join(need)} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
+    _need_cross_tools()
     N = 7
     model = _every_activation(dtype)
     layout = SlotLayout(3, 3, order)
@@ -271,12 +275,8 @@ def test_c_taylor_explicit_vectors_are_the_scalar_loops_bit_for_bit(tmp_path, dt
     runs x86-64-v3 code."""
     from nmpcgen.layout import SlotLayout
 
-    need = [t for t in ("aarch64-linux-gnu-gcc", "qemu-aarch64") if shutil.which(t) is None]
-    if need:
-        pytest.fail(f"{', '.join(need)} not found on PATH: run `make setup` (gcc-aarch64-linux-gnu, qemu-user)")
-    builds = {
-        "aarch64 -O3 under qemu": (["aarch64-linux-gnu-gcc", "-O3"], ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"])
-    }
+    _need_cross_tools()
+    builds = {"aarch64 -O3 under qemu": AARCH64}
     if _x86_v3():
         builds["x86-64-v3 -O3"] = (["gcc", "-O3", "-march=x86-64-v3"], None)
     N = 7
